@@ -1,0 +1,289 @@
+"""Typed, frozen, validated configuration.
+
+Every run records its configuration: each dataclass here serialises to a plain
+``dict`` (``to_dict``) and back (``from_dict``), and :class:`EnvConfig` also to
+and from JSON / YAML files.
+
+Defaults of the formation gains come from the paper's parameter table
+(SPEC.md §3). The gains the paper does not give were tuned so that the expert
+behaviour of issue 3 holds on every built-in scenario:
+
+==========  =======  ========================================================
+symbol      default  meaning / how chosen
+==========  =======  ========================================================
+r_a         1        formation radius [m] (paper)
+k_s         5        attraction to the leader's sphere [1/(m² s²)] (paper)
+k_r         4        inter-drone Coulomb repulsion [m³/s²] (paper)
+k_t         2        leader-target attraction [1/s²] (paper)
+k_m         1.5      leader damping [1/s] (paper)
+d           2        switching distance [m] (paper)
+k_v         3        follower relative-velocity damping [1/s] (SPEC resolution)
+k_o         0.5      obstacle barrier gain [m/s²] (tuned)
+delta0      1        influence clearance δ0 (normalised, tuned)
+k_p         4        leader-follower slot gain [1/s²] (tuned)
+==========  =======  ========================================================
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any, Mapping
+
+__all__ = [
+    "Gains",
+    "RewardWeights",
+    "EnvConfig",
+    "LEADER_MODES",
+    "ENVELOPES",
+]
+
+LEADER_MODES = ("composite", "conventional", "rigid", "agent")
+ENVELOPES = ("ellipsoid", "sphere")
+
+
+def _check_finite(obj: Any) -> None:
+    for f in fields(obj):
+        v = getattr(obj, f.name)
+        if isinstance(v, bool):
+            continue
+        if isinstance(v, (int, float)) and not math.isfinite(v):
+            raise ValueError(f"{type(obj).__name__}.{f.name} must be finite, got {v!r}")
+
+
+def _check_nonneg(obj: Any, names: tuple[str, ...]) -> None:
+    for n in names:
+        v = getattr(obj, n)
+        if v < 0:
+            raise ValueError(f"{type(obj).__name__}.{n} must be >= 0, got {v!r}")
+
+
+def _check_pos(obj: Any, names: tuple[str, ...]) -> None:
+    for n in names:
+        v = getattr(obj, n)
+        if not v > 0:
+            raise ValueError(f"{type(obj).__name__}.{n} must be > 0, got {v!r}")
+
+
+class _Serialisable:
+    """Mixin: ``to_dict`` / ``from_dict`` with unknown-key detection."""
+
+    def to_dict(self) -> dict:
+        out = {}
+        for f in fields(self):  # type: ignore[arg-type]
+            v = getattr(self, f.name)
+            out[f.name] = v.to_dict() if isinstance(v, _Serialisable) else v
+        return out
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]):
+        if not isinstance(data, Mapping):
+            raise ValueError(f"{cls.__name__}: expected a mapping, got {type(data).__name__}")
+        known = {f.name: f for f in fields(cls)}  # type: ignore[arg-type]
+        unknown = sorted(set(data) - set(known))
+        if unknown:
+            raise KeyError(f"{cls.__name__}: unknown field(s) {unknown}; valid fields are {sorted(known)}")
+        kwargs = {}
+        for name, value in data.items():
+            sub = _NESTED.get((cls.__name__, name))
+            kwargs[name] = sub.from_dict(value) if sub is not None and isinstance(value, Mapping) else value
+        return cls(**kwargs)
+
+    def replace(self, **changes):
+        return dataclasses.replace(self, **changes)
+
+
+@dataclass(frozen=True)
+class Gains(_Serialisable):
+    """Formation and avoidance gains (SPEC.md §3-§4).
+
+    Attributes:
+        r_a: formation radius [m].
+        k_s: attraction of a follower to the leader's sphere, F = -k_s d (|d|² - r_a²).
+        k_r: inter-drone Coulomb repulsion gain (charges q = 1).
+        k_t: leader-target attraction gain [1/s²].
+        k_m: leader damping [1/s].
+        d: switching distance of the leader's conic attraction [m].
+        k_v: follower relative-velocity damping [1/s]; 0 reproduces the paper's undamped law.
+        k_o: barrier gain of the obstacle/floor repulsion [m/s²].
+        delta0: influence region on the normalised clearance δ (δ < δ0).
+        k_p: slot-tracking gain of the leader-follower baseline [1/s²].
+        k_pv: velocity gain of the leader-follower baseline [1/s].
+    """
+
+    r_a: float = 1.0
+    k_s: float = 5.0
+    k_r: float = 4.0
+    k_t: float = 2.0
+    k_m: float = 1.5
+    d: float = 2.0
+    k_v: float = 3.0
+    k_o: float = 0.5
+    delta0: float = 1.0
+    k_p: float = 4.0
+    k_pv: float = 3.0
+
+    def __post_init__(self) -> None:
+        _check_finite(self)
+        _check_pos(self, ("r_a", "d", "delta0"))
+        _check_nonneg(self, ("k_s", "k_r", "k_t", "k_m", "k_v", "k_o", "k_p", "k_pv"))
+
+
+@dataclass(frozen=True)
+class RewardWeights(_Serialisable):
+    """Weights of the shaped reward (SPEC.md §7).
+
+    r = -formation·E - collision·[collided] + progress·Δ(leader distance to target)/s_ref
+        - effort·|a|² - residual·|residual|²
+
+    ``E`` is the formation error [m], ``a`` the agent's normalised action and the progress term
+    is the decrease of the leader-target distance during the step, divided by ``v_max·dt`` so
+    that it lies in [-1, 1].
+    """
+
+    formation: float = 1.0
+    collision: float = 10.0
+    progress: float = 0.5
+    effort: float = 0.01
+    residual: float = 0.1
+
+    def __post_init__(self) -> None:
+        _check_finite(self)
+        _check_nonneg(self, ("formation", "collision", "progress", "effort", "residual"))
+
+
+@dataclass(frozen=True)
+class EnvConfig(_Serialisable):
+    """Simulator configuration; scenario-specific values (dt, horizon, floor, r_drone) live
+    in :class:`vapf_env.scenarios.Scenario` and may be overridden here when not ``None``.
+
+    Attributes:
+        a_max: norm limit of the virtual acceleration μ [m/s²]; actions are scaled by it.
+        v_max: norm limit of every drone's speed [m/s].
+        substeps: semi-implicit Euler substeps per env step.
+        envelope: ``"ellipsoid"`` (minimum-volume, default) or ``"sphere"`` (circumscribed).
+        leader: virtual leader controller: ``"composite"``, ``"conventional"``, ``"rigid"``
+            (envelopes inflated by r_a) or ``"agent"`` (an RL agent named ``"leader"``).
+        floor_length: ℓ_f of the floor clearance δ_f = (z - r_drone)/ℓ_f [m].
+        mass: drone mass for the aircraft mapping [kg].
+        gravity: g [m/s²].
+        drag_coeff: c_D of the drag D = c_D V² [kg/m].
+        formation_tol: ε_f of the reconfiguration and success tests [m].
+        hold_time: how long E ≤ ε_f must hold for reconfiguration [s].
+        stall_speed: speed under which an agent counts as stalled [m/s].
+        stall_time: stall duration that counts as one local minimum [s].
+        goal_radius: leader-target distance of success and stall exemption [m].
+        num_obstacle_obs: K, nearest obstacles in each observation.
+        pos_scale: length scale that normalises positions in observations [m].
+        max_obstacles: pad every lane to this many obstacles (None: the scenario's maximum).
+        dt, horizon, floor, r_drone: overrides of the scenario's values (None keeps them).
+        gains: the formation gains used by the env's virtual leader.
+        reward: the reward weights.
+    """
+
+    a_max: float = 6.0
+    v_max: float = 3.0
+    substeps: int = 1
+    envelope: str = "ellipsoid"
+    leader: str = "composite"
+    floor_length: float = 0.5
+    mass: float = 1.0
+    gravity: float = 9.81
+    drag_coeff: float = 0.05
+    formation_tol: float = 0.2
+    hold_time: float = 1.0
+    stall_speed: float = 0.05
+    stall_time: float = 2.0
+    goal_radius: float = 0.5
+    num_obstacle_obs: int = 4
+    pos_scale: float = 5.0
+    max_obstacles: int | None = None
+    dt: float | None = None
+    horizon: float | None = None
+    floor: bool | None = None
+    r_drone: float | None = None
+    gains: Gains = field(default_factory=Gains)
+    reward: RewardWeights = field(default_factory=RewardWeights)
+
+    def __post_init__(self) -> None:
+        if isinstance(self.gains, Mapping):
+            object.__setattr__(self, "gains", Gains.from_dict(self.gains))
+        if isinstance(self.reward, Mapping):
+            object.__setattr__(self, "reward", RewardWeights.from_dict(self.reward))
+        if not isinstance(self.gains, Gains):
+            raise ValueError(f"EnvConfig.gains must be a Gains, got {type(self.gains).__name__}")
+        if not isinstance(self.reward, RewardWeights):
+            raise ValueError(f"EnvConfig.reward must be a RewardWeights, got {type(self.reward).__name__}")
+        _check_finite(self)
+        _check_pos(self, ("a_max", "v_max", "substeps", "floor_length", "mass", "formation_tol",
+                          "hold_time", "stall_speed", "stall_time", "goal_radius", "pos_scale"))
+        _check_nonneg(self, ("gravity", "drag_coeff", "num_obstacle_obs"))
+        if not isinstance(self.substeps, int) or isinstance(self.substeps, bool):
+            raise ValueError(f"EnvConfig.substeps must be an int, got {self.substeps!r}")
+        if self.envelope not in ENVELOPES:
+            raise ValueError(f"EnvConfig.envelope must be one of {ENVELOPES}, got {self.envelope!r}")
+        if self.leader not in LEADER_MODES:
+            raise ValueError(f"EnvConfig.leader must be one of {LEADER_MODES}, got {self.leader!r}")
+        for name in ("dt", "horizon", "r_drone"):
+            v = getattr(self, name)
+            if v is not None and not (math.isfinite(v) and v > 0):
+                raise ValueError(f"EnvConfig.{name} must be > 0, got {v!r}")
+        if self.max_obstacles is not None and self.max_obstacles < 0:
+            raise ValueError(f"EnvConfig.max_obstacles must be >= 0, got {self.max_obstacles!r}")
+
+    # ------------------------------------------------------------------ files
+    def to_json(self, path: str | Path | None = None) -> str:
+        text = json.dumps(self.to_dict(), indent=2, sort_keys=True)
+        if path is not None:
+            Path(path).write_text(text)
+        return text
+
+    @classmethod
+    def from_file(cls, path: str | Path) -> "EnvConfig":
+        """Load from a ``.json`` or ``.yaml``/``.yml`` file."""
+        path = Path(path)
+        text = path.read_text()
+        try:
+            if path.suffix in (".yaml", ".yml"):
+                import yaml
+
+                data = yaml.safe_load(text)
+            else:
+                data = json.loads(text)
+            return cls.from_dict(data)
+        except (ValueError, KeyError, TypeError) as exc:
+            raise ValueError(f"{path}: invalid EnvConfig: {exc}") from exc
+
+    @classmethod
+    def from_overrides(cls, base: "EnvConfig | None" = None, **overrides: Any) -> "EnvConfig":
+        """Build a config from keyword overrides; gain names (``k_o=...``) and reward names
+        (``reward_collision=...``) are routed to the nested dataclasses."""
+        base = base or cls()
+        top = {f.name for f in fields(cls)}
+        gain_names = {f.name for f in fields(Gains)}
+        reward_names = {f"reward_{f.name}" for f in fields(RewardWeights)}
+        direct, gains, reward = {}, {}, {}
+        for k, v in overrides.items():
+            if k in top:
+                direct[k] = v
+            elif k in gain_names:
+                gains[k] = v
+            elif k in reward_names:
+                reward[k[len("reward_"):]] = v
+            else:
+                raise KeyError(
+                    f"unknown env option {k!r}; valid options are {sorted(top)}, the gains "
+                    f"{sorted(gain_names)} and the reward weights {sorted(reward_names)}"
+                )
+        cfg = dataclasses.replace(base, **direct)
+        if gains:
+            cfg = dataclasses.replace(cfg, gains=dataclasses.replace(cfg.gains, **gains))
+        if reward:
+            cfg = dataclasses.replace(cfg, reward=dataclasses.replace(cfg.reward, **reward))
+        return cfg
+
+
+_NESTED = {("EnvConfig", "gains"): Gains, ("EnvConfig", "reward"): RewardWeights}

@@ -1,0 +1,356 @@
+"""The one simulation core: pure functions over a batched :class:`State` and the
+:class:`FormationCore` that owns the state, the per-lane RNGs and the metric accumulators.
+
+The PettingZoo env (B = 1), the Gymnasium env and the SB3 VecEnv are thin adapters over
+:class:`FormationCore`. No step contains a Python loop over lanes or drones.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from . import laws
+from .config import EnvConfig
+from .dynamics import aircraft_mapping, flight_angles, integrate
+from .geometry import collisions
+from .metrics import MetricsAccumulator, formation_error, thomson_template
+from .scenarios import Scenario, ScenarioSource, TargetPath, get_scenario, target_path_arrays, target_state
+
+__all__ = ["State", "StepResult", "FormationCore", "resolve_config", "leader_acceleration", "transition",
+           "shaped_reward"]
+
+_PAD_CENTER = np.array([0.0, 0.0, -1.0e3])
+
+
+@dataclass(frozen=True)
+class State:
+    """Batched simulation state of B lanes, N followers, M (padded) obstacles.
+
+    Attributes:
+        pos, vel: ``(B, N, 3)`` follower position [m] and velocity [m/s].
+        leader_pos, leader_vel: ``(B, 3)`` virtual leader.
+        target_pos, target_vel: ``(B, 3)`` target, from its trajectory at ``time``.
+        obstacle_center, obstacle_vel: ``(B, M, 3)``; obstacle_radius, obstacle_height: ``(B, M)``;
+        obstacle_active: ``(B, M)`` bool (padding is inactive).
+        time: ``(B,)`` [s]; step: ``(B,)`` int; episode_id: ``(B,)`` int, bumped at every lane reset
+        (experts use it to clear their latches).
+        leader_latch: ``(B, M)`` int8, the env leader's plane/sense latch.
+        target: the target trajectories; config: the resolved :class:`EnvConfig`.
+    """
+
+    pos: np.ndarray
+    vel: np.ndarray
+    leader_pos: np.ndarray
+    leader_vel: np.ndarray
+    target_pos: np.ndarray
+    target_vel: np.ndarray
+    obstacle_center: np.ndarray
+    obstacle_vel: np.ndarray
+    obstacle_radius: np.ndarray
+    obstacle_height: np.ndarray
+    obstacle_active: np.ndarray
+    time: np.ndarray
+    step: np.ndarray
+    episode_id: np.ndarray
+    leader_latch: np.ndarray
+    target: TargetPath
+    config: EnvConfig
+
+    @property
+    def num_envs(self) -> int:
+        return self.pos.shape[0]
+
+    @property
+    def num_followers(self) -> int:
+        return self.pos.shape[1]
+
+    @property
+    def num_obstacles(self) -> int:
+        return self.obstacle_radius.shape[1]
+
+    def obstacle_field(self, inflate: float = 0.0) -> laws.ObstacleField:
+        """Envelopes of the obstacles under the env's envelope shape, semi-axes + ``inflate``."""
+        c = self.config
+        return laws.obstacle_field(self.obstacle_center, self.obstacle_radius, self.obstacle_height,
+                                   self.obstacle_active, r_drone=c.r_drone, floor=c.floor,
+                                   envelope=c.envelope, inflate=inflate)
+
+    def replace(self, **changes: Any) -> "State":
+        return dataclasses.replace(self, **changes)
+
+
+def resolve_config(source: ScenarioSource, config: EnvConfig) -> EnvConfig:
+    """Fill ``dt``, ``horizon``, ``floor``, ``r_drone`` and ``max_obstacles`` from the scenario
+    where the config leaves them ``None``."""
+    sample = source.build(np.random.default_rng(0))
+    return dataclasses.replace(
+        config,
+        dt=config.dt if config.dt is not None else sample.dt,
+        horizon=config.horizon if config.horizon is not None else sample.horizon,
+        floor=config.floor if config.floor is not None else sample.floor,
+        r_drone=config.r_drone if config.r_drone is not None else sample.r_drone,
+        max_obstacles=config.max_obstacles if config.max_obstacles is not None else source.max_obstacles,
+    )
+
+
+# ----------------------------------------------------------------------------- pure functions
+def leader_acceleration(state: State):
+    """The env's virtual-leader controller (``config.leader``), before the a_max clip.
+    Returns (μ_l ``(B, 3)``, latch ``(B, M)``)."""
+    c = state.config
+    inflate = c.gains.r_a if c.leader == "rigid" else 0.0
+    mu, latch, _ = laws.leader_control(
+        c.leader, state.leader_pos, state.leader_vel, state.target_pos, state.target_vel,
+        state.obstacle_field(inflate), state.leader_latch, c.gains, floor=c.floor, r_drone=c.r_drone,
+        floor_length=c.floor_length, min_speed=c.stall_speed)
+    return mu, latch
+
+
+def transition(state: State, follower_accel: np.ndarray, leader_accel: np.ndarray | None = None):
+    """Advance every lane by one env step of ``dt``.
+
+    Args:
+        follower_accel: ``(B, N, 3)`` commanded μ [m/s²] (norm-clipped to a_max here).
+        leader_accel: ``(B, 3)`` commanded leader μ when ``config.leader == "agent"``.
+    Returns: (new state, follower μ applied ``(B, N, 3)``, leader μ applied ``(B, 3)``).
+    """
+    c = state.config
+    if c.leader == "agent":
+        if leader_accel is None:
+            raise ValueError("transition: config.leader == 'agent' needs a leader acceleration")
+        latch = state.leader_latch
+    else:
+        leader_accel, latch = leader_acceleration(state)
+    pos, vel, mu = integrate(state.pos, state.vel, follower_accel, dt=c.dt, a_max=c.a_max,
+                             v_max=c.v_max, substeps=c.substeps)
+    lpos, lvel, lmu = integrate(state.leader_pos, state.leader_vel, leader_accel, dt=c.dt, a_max=c.a_max,
+                                v_max=c.v_max, substeps=c.substeps)
+    time = state.time + c.dt
+    tpos, tvel = target_state(state.target, time)
+    new = state.replace(
+        pos=pos, vel=vel, leader_pos=lpos, leader_vel=lvel, target_pos=tpos, target_vel=tvel,
+        obstacle_center=state.obstacle_center + state.obstacle_vel * c.dt,
+        time=time, step=state.step + 1, leader_latch=latch)
+    return new, mu, lmu
+
+
+def shaped_reward(weights, *, error, collided, progress, action, residual=None):
+    """Shaped reward per follower ``(B, N)`` (SPEC §7; weights in :class:`RewardWeights`).
+
+    Args: error ``(B,)`` formation error [m]; collided ``(B,)``; progress ``(B,)`` normalised
+    leader progress in [-1, 1]; action ``(B, N, 3)`` normalised; residual ``(B, N, 3)`` or None.
+    """
+    shared = -weights.formation * error - weights.collision * collided + weights.progress * progress
+    own = -weights.effort * (action * action).sum(axis=2)
+    if residual is not None:
+        own = own - weights.residual * (residual * residual).sum(axis=2)
+    return shared[:, None] + own
+
+
+@dataclass
+class StepResult:
+    """What one core step reports, all batched over lanes.
+
+    reward ``(B, N)``, terminated / truncated / collided / success ``(B,)``, formation_error ``(B,)``,
+    aircraft: dict of ``(B, N)`` arrays (alpha, beta, bank, lift, thrust), mu ``(B, N, 3)`` applied.
+    """
+
+    reward: np.ndarray
+    terminated: np.ndarray
+    truncated: np.ndarray
+    collided: np.ndarray
+    success: np.ndarray
+    formation_error: np.ndarray
+    aircraft: dict
+    mu: np.ndarray
+    leader_mu: np.ndarray
+
+
+# ----------------------------------------------------------------------------- the core
+class FormationCore:
+    """Batched formation simulator of ``num_envs`` lanes over one scenario source.
+
+    Each lane has its own ``numpy.random.Generator``: seeding with ``s`` gives lane i the seed
+    ``s + i`` (SB3's convention), so a batch of B equals B single-lane cores seeded s..s+B−1.
+    """
+
+    def __init__(self, scenario: "str | Scenario | ScenarioSource" = "paper", num_envs: int = 1,
+                 config: EnvConfig | None = None, **overrides: Any):
+        if not isinstance(num_envs, (int, np.integer)) or isinstance(num_envs, bool) or num_envs < 1:
+            raise ValueError(f"num_envs must be a positive int, got {num_envs!r}")
+        self.source = get_scenario(scenario)
+        base = EnvConfig.from_overrides(config, **overrides)
+        self.config = resolve_config(self.source, base)
+        self.num_envs = int(num_envs)
+        self.num_followers = self.source.num_followers
+        self.num_obstacles = int(self.config.max_obstacles)
+        self.horizon_steps = max(1, int(round(self.config.horizon / self.config.dt)))
+        self.template = thomson_template(self.num_followers, self.config.gains.r_a)
+        self._fe_state: dict = {}
+        self._rngs = [np.random.default_rng() for _ in range(self.num_envs)]
+        self.state: State | None = None
+        self.goal_time = np.zeros(self.num_envs)
+        self.goal_pos = np.zeros((self.num_envs, 3))
+        self.error = np.zeros(self.num_envs)
+        self.metrics = MetricsAccumulator(
+            self.num_envs, self.num_followers, tol=self.config.formation_tol, hold=self.config.hold_time,
+            stall_speed=self.config.stall_speed, stall_time=self.config.stall_time)
+        self._empty_state()
+
+    # ------------------------------------------------------------------ reset
+    def _empty_state(self) -> None:
+        b, n, m = self.num_envs, self.num_followers, self.num_obstacles
+        spec = self.source.build(np.random.default_rng(0)).target
+        self.state = State(
+            pos=np.zeros((b, n, 3)), vel=np.zeros((b, n, 3)), leader_pos=np.zeros((b, 3)),
+            leader_vel=np.zeros((b, 3)), target_pos=np.zeros((b, 3)), target_vel=np.zeros((b, 3)),
+            obstacle_center=np.tile(_PAD_CENTER, (b, m, 1)), obstacle_vel=np.zeros((b, m, 3)),
+            obstacle_radius=np.full((b, m), 0.1), obstacle_height=np.full((b, m), 0.1),
+            obstacle_active=np.zeros((b, m), dtype=bool), time=np.zeros(b),
+            step=np.zeros(b, dtype=np.int64), episode_id=np.zeros(b, dtype=np.int64),
+            leader_latch=np.zeros((b, m), dtype=np.int8), target=target_path_arrays([spec] * b),
+            config=self.config)
+        self._started = False
+
+    @property
+    def started(self) -> bool:
+        return self._started
+
+    def seed(self, seed: int | None) -> None:
+        """Reseed every lane: lane i gets ``seed + i`` (fresh entropy when ``seed`` is None)."""
+        if seed is None:
+            self._rngs = [np.random.default_rng() for _ in range(self.num_envs)]
+        else:
+            if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+                raise ValueError(f"seed must be a non-negative int or None, got {seed!r}")
+            self._rngs = [np.random.default_rng(int(seed) + i) for i in range(self.num_envs)]
+
+    def rng(self, lane: int) -> np.random.Generator:
+        return self._rngs[lane]
+
+    def reset(self, seed: int | None = None, mask: np.ndarray | None = None) -> State:
+        """Reset the lanes in ``mask`` (all when None); ``seed`` reseeds all lanes first."""
+        if seed is not None:
+            self.seed(seed)
+        if mask is None:
+            mask = np.ones(self.num_envs, dtype=bool)
+        mask = np.asarray(mask, dtype=bool)
+        if mask.shape != (self.num_envs,):
+            raise ValueError(f"reset mask must have shape ({self.num_envs},), got {mask.shape}")
+        idx = np.nonzero(mask)[0]
+        if len(idx) == 0:
+            return self.state
+        scenarios = [self.source.build(self._rngs[i]) for i in idx]  # reset-time only, not per step
+        self._write_lanes(idx, scenarios)
+        self.metrics.reset(mask)
+        self._fe_state.clear()
+        self.error = self.error.copy()
+        self.error[idx] = formation_error(self.state.pos[idx] - self.state.leader_pos[idx, None], self.template)
+        self._started = True
+        return self.state
+
+    def _write_lanes(self, idx: np.ndarray, scenarios: list[Scenario]) -> None:
+        c = self.config
+        s = self.state
+        m = self.num_obstacles
+        arrays = {k: getattr(s, k).copy() for k in (
+            "pos", "vel", "leader_pos", "leader_vel", "obstacle_center", "obstacle_vel", "obstacle_radius",
+            "obstacle_height", "obstacle_active", "time", "step", "episode_id", "leader_latch")}
+        for k, scn in zip(idx, scenarios):
+            if scn.num_followers != self.num_followers:
+                raise ValueError(f"scenario {scn.name!r} has {scn.num_followers} followers, the env has "
+                                 f"{self.num_followers}")
+            if len(scn.obstacles) > m:
+                raise ValueError(f"scenario {scn.name!r} has {len(scn.obstacles)} obstacles, more than "
+                                 f"max_obstacles={m}")
+            arrays["pos"][k] = scn.followers
+            arrays["leader_pos"][k] = scn.leader
+            arrays["obstacle_center"][k] = _PAD_CENTER
+            arrays["obstacle_vel"][k] = 0.0
+            arrays["obstacle_radius"][k] = 0.1
+            arrays["obstacle_height"][k] = 0.1
+            arrays["obstacle_active"][k] = False
+            for j, o in enumerate(scn.obstacles):
+                arrays["obstacle_center"][k, j] = o.center
+                arrays["obstacle_vel"][k, j] = o.velocity
+                arrays["obstacle_radius"][k, j] = o.radius
+                arrays["obstacle_height"][k, j] = o.height
+                arrays["obstacle_active"][k, j] = True
+        arrays["vel"][idx] = 0.0
+        arrays["leader_vel"][idx] = 0.0
+        arrays["time"][idx] = 0.0
+        arrays["step"][idx] = 0
+        arrays["episode_id"][idx] += 1
+        arrays["leader_latch"][idx] = laws.LATCH_NONE
+        new_path = target_path_arrays([scn.target for scn in scenarios])
+        path = TargetPath(*[_set_rows(old, idx, new) for old, new in zip(s.target, new_path)])
+        tpos, tvel = target_state(path, arrays["time"])
+        self.state = s.replace(target=path, target_pos=tpos, target_vel=tvel, **arrays)
+        goal_t = np.minimum(path.motion_time, c.horizon)
+        self.goal_time = goal_t
+        self.goal_pos, _ = target_state(path, goal_t)
+
+    # ------------------------------------------------------------------ step
+    def step(self, follower_accel: np.ndarray, leader_accel: np.ndarray | None = None,
+             residual: np.ndarray | None = None) -> StepResult:
+        """Advance all lanes by one env step.
+
+        Args:
+            follower_accel: ``(B, N, 3)`` commanded μ [m/s²], finite (the adapters validate).
+            leader_accel: ``(B, 3)`` for ``leader="agent"``.
+            residual: ``(B, N, 3)`` normalised residual for the reward's residual penalty.
+        """
+        if not self._started:
+            raise RuntimeError("step() called before reset()")
+        c = self.config
+        prev = self.state
+        new, mu, lmu = transition(prev, follower_accel, leader_accel)
+        self.state = new
+        rel = new.pos - new.leader_pos[:, None, :]
+        error = formation_error(rel, self.template, state=self._fe_state)
+        self.error = error
+        hit, clear, pairs = collisions(new.pos, new.obstacle_center, new.obstacle_radius, new.obstacle_height,
+                                       new.obstacle_active, r_drone=c.r_drone, floor=c.floor)
+        field = new.obstacle_field()
+        agents = np.concatenate([new.pos, new.leader_pos[:, None, :]], axis=1)
+        _, delta, _ = laws.clearance(agents, field)
+        inside_any = (field.active[:, None, :] & (delta < c.gains.delta0)).any(axis=(1, 2))
+        alpha, beta, speed = flight_angles(new.vel)
+        air = aircraft_mapping(new.vel, mu, mass=c.mass, gravity=c.gravity, drag_coeff=c.drag_coeff)
+        lspeed = laws.norm(new.leader_vel)
+        d_goal_now = laws.norm(new.leader_pos - new.target_pos)
+        leader_far = d_goal_now > c.goal_radius
+        self.metrics.update(
+            dt=c.dt, time=new.time, pos_prev=prev.pos, pos=new.pos, leader_prev=prev.leader_pos,
+            leader=new.leader_pos, speed_all=np.concatenate([speed, lspeed[:, None]], axis=1),
+            leader_far=leader_far, error=error, inside_any=inside_any, collided=hit, clearance=clear,
+            pairs=pairs, alpha=alpha, beta=beta, moving=speed >= c.stall_speed, mu=mu, bank=air["bank"])
+        # success: no collision, the leader at the target's final position after it stopped, and
+        # the formation re-formed (E <= eps_f held for hold_time; at the horizon, final E <= eps_f)
+        near_goal = laws.norm(new.leader_pos - self.goal_pos) < c.goal_radius
+        clean = ~hit & (self.metrics.collisions == 0) & near_goal & (new.time >= self.goal_time - 1e-9)
+        at_horizon = new.step >= self.horizon_steps
+        held = self.metrics.formed_for(new.time) >= c.hold_time - 1e-9
+        success = clean & (held | (at_horizon & (error <= c.formation_tol)))
+        self.metrics.mark_success(success, new.time)
+        terminated = hit | success
+        truncated = at_horizon & ~terminated
+        progress = (laws.norm(prev.leader_pos - prev.target_pos) - d_goal_now) / (c.v_max * c.dt)
+        reward = shaped_reward(c.reward, error=error, collided=hit.astype(float), progress=progress,
+                               action=mu / c.a_max, residual=residual)
+        return StepResult(reward=reward, terminated=terminated, truncated=truncated, collided=hit,
+                          success=success, formation_error=error, aircraft=air, mu=mu, leader_mu=lmu)
+
+    def episode_metrics(self, lane: int) -> dict:
+        """The §6 metrics of ``lane``'s current (just finished) episode."""
+        return self.metrics.episode(lane)
+
+
+def _set_rows(old: np.ndarray, idx: np.ndarray, new: np.ndarray) -> np.ndarray:
+    out = old.copy()
+    out[idx] = new
+    return out

@@ -1,0 +1,334 @@
+"""The force laws of SPEC.md §3-§4 as pure batched numpy functions.
+
+This is the only place where the laws are written. The env's virtual leader
+(:func:`leader_control`) and the experts in ``agents/`` are compositions of the
+functions here.
+
+Shapes: ``B`` lanes (environments), ``A`` agents evaluated together (followers,
+or the leader as ``A = 1``), ``M`` obstacles. Vectors have a trailing axis of 3
+(x, y, z; z up). All forces are accelerations in m/s² (unit mass).
+
+Latch codes (:data:`LATCH_NONE` ...) record the plane and sense that a drone
+chose when it entered an obstacle's influence region.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from .config import Gains
+
+__all__ = [
+    "LATCH_NONE", "LATCH_H_POS", "LATCH_H_NEG", "LATCH_V_POS", "LATCH_V_NEG",
+    "ObstacleField", "norm", "clip_norm", "leader_force", "follower_force",
+    "envelope_axes", "obstacle_field", "clearance", "floor_clearance", "barrier",
+    "travel_direction", "horizontal_tangent", "vertical_tangent", "choose_avoidance",
+    "update_latch", "avoidance", "leader_control",
+]
+
+LATCH_NONE = 0
+LATCH_H_POS = 1  # horizontal vortex, counter-clockwise seen from above
+LATCH_H_NEG = 2  # horizontal vortex, clockwise
+LATCH_V_POS = 3  # vertical vortex, over the top
+LATCH_V_NEG = 4  # vertical vortex, under the bottom
+
+CLEARANCE_FLOOR = 1e-3  # δ is clipped below at this value
+_EPS = 1e-12
+
+
+def norm(x: np.ndarray) -> np.ndarray:
+    """Euclidean norm over the last axis of length 3, written out so that it is
+    bit-identical for any batch size. ``(..., 3) -> (...)``."""
+    return np.sqrt(x[..., 0] * x[..., 0] + x[..., 1] * x[..., 1] + x[..., 2] * x[..., 2])
+
+
+def clip_norm(x: np.ndarray, limit: float) -> np.ndarray:
+    """Scale vectors ``(..., 3)`` whose norm exceeds ``limit`` back onto the ball."""
+    n = norm(x)
+    scale = np.where(n > limit, limit / np.maximum(n, _EPS), 1.0)
+    return x * scale[..., None]
+
+
+# ----------------------------------------------------------------------------- formation
+def leader_force(p_l, v_l, p_t, v_t, gains: Gains) -> np.ndarray:
+    """Leader law F_l = F_a + F_dam (SPEC §3, conic far branch).
+
+    Args: p_l, v_l, p_t, v_t: ``(B, 3)`` leader / target position [m] and velocity [m/s].
+    Returns: ``(B, 3)`` acceleration [m/s²].
+    """
+    e = p_l - p_t
+    d_lt = norm(e)
+    far = d_lt >= gains.d
+    scale = np.where(far, gains.d / np.maximum(d_lt, _EPS), 1.0)
+    f_a = -gains.k_t * e * scale[..., None]
+    f_dam = -gains.k_m * (v_l - v_t)
+    return f_a + f_dam
+
+
+def follower_force(p, v, p_l, v_l, gains: Gains) -> np.ndarray:
+    """Follower desired force F_des = F_na + F_rn + F_vn (SPEC §3).
+
+    Args:
+        p, v: ``(B, N, 3)`` follower positions [m] and velocities [m/s].
+        p_l, v_l: ``(B, 3)`` leader position and velocity.
+    Returns: ``(B, N, 3)`` acceleration [m/s²].
+    """
+    rel = p - p_l[:, None, :]
+    sq = rel[..., 0] ** 2 + rel[..., 1] ** 2 + rel[..., 2] ** 2
+    f_na = -gains.k_s * rel * (sq - gains.r_a**2)[..., None]
+    # Coulomb repulsion: sum over i != n of (p_n - p_i)/|p_n - p_i|^3, diagonal masked.
+    diff = p[:, :, None, :] - p[:, None, :, :]  # (B, N, N, 3)
+    r2 = diff[..., 0] ** 2 + diff[..., 1] ** 2 + diff[..., 2] ** 2
+    n = p.shape[1]
+    eye = np.eye(n, dtype=bool)
+    inv3 = np.where(eye, 0.0, 1.0 / np.maximum(r2, _EPS) ** 1.5)
+    w = diff * inv3[..., None]
+    f_rn = gains.k_r * _sum_axis2(w)
+    f_vn = -gains.k_v * (v - v_l[:, None, :])
+    return f_na + f_rn + f_vn
+
+
+def _sum_axis2(x: np.ndarray) -> np.ndarray:
+    """Sum over axis 2 by explicit sequential adds (batch-size independent rounding)."""
+    out = x[:, :, 0].copy()
+    for k in range(1, x.shape[2]):
+        out += x[:, :, k]
+    return out
+
+
+# ----------------------------------------------------------------------------- geometry
+class ObstacleField(NamedTuple):
+    """Obstacle envelopes as the laws see them.
+
+    center: ``(B, M, 3)`` [m]; a, b: ``(B, M)`` horizontal / vertical semi-axes [m];
+    active: ``(B, M)`` bool; under_allowed: ``(B, M)`` bool (vertical vortex may pass below).
+    """
+
+    center: np.ndarray
+    a: np.ndarray
+    b: np.ndarray
+    active: np.ndarray
+    under_allowed: np.ndarray
+
+
+def envelope_axes(radius, height, r_drone: float, envelope: str = "ellipsoid", inflate: float = 0.0):
+    """Semi-axes (a, b) of the envelope of the inflated cylinder (SPEC §4).
+
+    ``ellipsoid``: a = √(3/2)(r + r_drone), b = √3 (h/2 + r_drone), the minimum-volume
+    enclosing ellipsoid. ``sphere``: a = b = √((r + r_drone)² + (h/2 + r_drone)²).
+    ``inflate`` is added to both semi-axes (the rigid leader uses r_a).
+    """
+    ri = np.asarray(radius, dtype=float) + r_drone
+    hi = np.asarray(height, dtype=float) / 2.0 + r_drone
+    if envelope == "ellipsoid":
+        a = np.sqrt(1.5) * ri
+        b = np.sqrt(3.0) * hi
+    elif envelope == "sphere":
+        a = np.sqrt(ri * ri + hi * hi)
+        b = a.copy()
+    else:
+        raise ValueError(f"envelope must be 'ellipsoid' or 'sphere', got {envelope!r}")
+    return a + inflate, b + inflate
+
+
+def obstacle_field(center, radius, height, active, *, r_drone: float, floor: bool,
+                   envelope: str = "ellipsoid", inflate: float = 0.0) -> ObstacleField:
+    """Build the :class:`ObstacleField` of physical cylinders ``(B, M)``.
+
+    Going under is allowed only when the envelope's bottom is more than 2·r_drone above
+    the floor (always when there is no floor).
+    """
+    a, b = envelope_axes(radius, height, r_drone, envelope, inflate)
+    if floor:
+        under = (center[..., 2] - b) > 2.0 * r_drone
+    else:
+        under = np.ones(a.shape, dtype=bool)
+    return ObstacleField(center, a, b, np.asarray(active, dtype=bool), under)
+
+
+def clearance(p, field: ObstacleField):
+    """Normalised clearance to every envelope.
+
+    Args: p: ``(B, A, 3)`` positions [m].
+    Returns: (d, delta, normal) with d = p - c as a tuple of three ``(B, A, M)`` arrays,
+    delta ``(B, A, M)`` = ρ - 1 clipped below at 1e-3, and the outward normal n̂ = ∇ρ/|∇ρ|
+    as a tuple of three ``(B, A, M)`` arrays.
+    """
+    c = field.center
+    dx = p[:, :, None, 0] - c[:, None, :, 0]
+    dy = p[:, :, None, 1] - c[:, None, :, 1]
+    dz = p[:, :, None, 2] - c[:, None, :, 2]
+    a2 = (field.a * field.a)[:, None, :]
+    b2 = (field.b * field.b)[:, None, :]
+    rho = np.sqrt((dx * dx + dy * dy) / a2 + dz * dz / b2)
+    delta = np.maximum(rho - 1.0, CLEARANCE_FLOOR)
+    gx, gy, gz = dx / a2, dy / a2, dz / b2
+    gn = np.sqrt(gx * gx + gy * gy + gz * gz)
+    gn = np.where(gn > _EPS, gn, 1.0)
+    # at the exact centre the normal is undefined: use +z (deterministic)
+    gz = np.where((gx == 0) & (gy == 0) & (gz == 0), 1.0, gz)
+    return (dx, dy, dz), delta, (gx / gn, gy / gn, gz / gn)
+
+
+def floor_clearance(z, r_drone: float, floor_length: float):
+    """Floor clearance δ_f = (z - r_drone)/ℓ_f, clipped below at 1e-3. ``(...) -> (...)``."""
+    return np.maximum((z - r_drone) / floor_length, CLEARANCE_FLOOR)
+
+
+def barrier(delta, delta0: float, k_o: float):
+    """Khatib barrier magnitude k_o (1/δ - 1/δ0)/δ² inside δ < δ0, else 0 [m/s²]."""
+    return np.where(delta < delta0, k_o * (1.0 / delta - 1.0 / delta0) / (delta * delta), 0.0)
+
+
+# ----------------------------------------------------------------------------- vortex fields
+def travel_direction(v, f_des, min_speed: float = 0.05):
+    """Horizontal unit heading u = (cos Φ, sin Φ, 0), Φ = atan2(ẏ, ẋ).
+
+    Uses F_des for the direction where the speed is below ``min_speed``; +x where both
+    have no horizontal component. ``(B, A, 3) -> (ux, uy)`` each ``(B, A)``.
+    """
+    slow = norm(v) < min_speed
+    hx = np.where(slow, f_des[..., 0], v[..., 0])
+    hy = np.where(slow, f_des[..., 1], v[..., 1])
+    phi = np.arctan2(hy, hx)  # atan2(0, 0) = 0 -> +x
+    return np.cos(phi), np.sin(phi)
+
+
+def horizontal_tangent(d):
+    """Counter-clockwise unit tangent (−(y−y0), x−x0, 0)/‖·‖ around the cylinder axis.
+
+    ``d``: tuple of three ``(B, A, M)`` arrays. Returns a tuple of three arrays.
+    """
+    dx, dy, _ = d
+    n = np.sqrt(dx * dx + dy * dy)
+    on_axis = n <= _EPS
+    n = np.where(on_axis, 1.0, n)
+    tx = np.where(on_axis, 0.0, -dy / n)
+    ty = np.where(on_axis, 1.0, dx / n)
+    return tx, ty, np.zeros_like(tx)
+
+
+def vertical_tangent(d, ux, uy, a, b):
+    """Over-the-top unit tangent ((a/b)·w·u − (b/a)·ς·ẑ)/‖·‖ in the vertical plane of travel.
+
+    ς = d·u, w = z − z0. It is tangent to the ellipse ς²/a² + w²/b² = const.
+    ``d``: three ``(B, A, M)``; ``ux, uy``: ``(B, A)``; ``a, b``: ``(B, M)``.
+    """
+    dx, dy, dz = d
+    ux = ux[:, :, None]
+    uy = uy[:, :, None]
+    ab = (a / b)[:, None, :]
+    ba = (b / a)[:, None, :]
+    sigma = dx * ux + dy * uy
+    h = ab * dz
+    vz = -ba * sigma
+    n = np.sqrt(h * h + vz * vz)
+    degenerate = n <= _EPS
+    n = np.where(degenerate, 1.0, n)
+    tx = np.where(degenerate, 0.0, h * ux / n)
+    ty = np.where(degenerate, 0.0, h * uy / n)
+    tz = np.where(degenerate, 1.0, vz / n)
+    return tx, ty, tz
+
+
+def choose_avoidance(d, ux, uy, f_des, field: ObstacleField, th, tv):
+    """Plane and sense choice (SPEC §4), as a latch code ``(B, A, M)`` int8.
+
+    Plane: c_h = a − lateral offset of the centre from the line of travel, c_v = b − |w|
+    (b − w, i.e. the way over the top, where going under is not allowed); horizontal when
+    c_h ≤ c_v. Sense: the one with t·F_des > 0; exact ties go counter-clockwise seen from
+    above, or over the top. Under is replaced by over where it is not allowed.
+    """
+    dx, dy, dz = d
+    fx = f_des[:, :, None, 0]
+    fy = f_des[:, :, None, 1]
+    fz = f_des[:, :, None, 2]
+    offset = np.abs(dx * uy[:, :, None] - dy * ux[:, :, None])
+    a = field.a[:, None, :]
+    b = field.b[:, None, :]
+    under = field.under_allowed[:, None, :]
+    c_h = a - offset
+    c_v = np.where(under, b - np.abs(dz), b - dz)
+    horizontal = c_h <= c_v
+    dot_h = th[0] * fx + th[1] * fy + th[2] * fz
+    dot_v = tv[0] * fx + tv[1] * fy + tv[2] * fz
+    code_h = np.where(dot_h < 0, LATCH_H_NEG, LATCH_H_POS)
+    code_v = np.where((dot_v < 0) & under, LATCH_V_NEG, LATCH_V_POS)
+    return np.where(horizontal, code_h, code_v).astype(np.int8)
+
+
+def update_latch(latch, inside, choice):
+    """Keep the latched code while inside; take ``choice`` on entry; clear on exit.
+    All ``(B, A, M)``."""
+    return np.where(inside, np.where(latch == LATCH_NONE, choice, latch), LATCH_NONE).astype(np.int8)
+
+
+def _latched_tangent(latch, th, tv):
+    horiz = (latch == LATCH_H_POS) | (latch == LATCH_H_NEG)
+    sign = np.where((latch == LATCH_H_NEG) | (latch == LATCH_V_NEG), -1.0, 1.0)
+    return tuple(sign * np.where(horiz, h, v) for h, v in zip(th, tv))
+
+
+def avoidance(p, v, f_des, field: ObstacleField, latch, gains: Gains, *, floor: bool,
+              r_drone: float, floor_length: float, vortex: bool = True, min_speed: float = 0.05):
+    """Obstacle (and floor) avoidance added to F_des.
+
+    ``vortex=False`` is the conventional APF: μ = F_des + Σ_j F_rep,j (+ floor).
+    ``vortex=True`` is the composite VAPF: μ = F_des + Σ_j (F_rep,j + F_rot,j), with the
+    rotational term |F_des|·δ0²·(1/δ − 1/δ0)·t only for obstacles the drone approaches
+    (d·F_des < 0) and t the latched tangent.
+
+    Args:
+        p, v, f_des: ``(B, A, 3)``; field: envelopes ``(B, M)``; latch: ``(B, A, M)`` int8
+        (ignored and returned unchanged when ``vortex=False``).
+    Returns: (μ ``(B, A, 3)`` [m/s²], new latch ``(B, A, M)``, inside ``(B, A, M)`` bool).
+    """
+    d, delta, nrm = clearance(p, field)
+    inside = field.active[:, None, :] & (delta < gains.delta0)
+    rep = np.where(inside, barrier(delta, gains.delta0, gains.k_o), 0.0)
+    fx = rep * nrm[0]
+    fy = rep * nrm[1]
+    fz = rep * nrm[2]
+    if vortex:
+        ux, uy = travel_direction(v, f_des, min_speed)
+        th = horizontal_tangent(d)
+        tv = vertical_tangent(d, ux, uy, field.a, field.b)
+        choice = choose_avoidance(d, ux, uy, f_des, field, th, tv)
+        latch = update_latch(latch, inside, choice)
+        t = _latched_tangent(latch, th, tv)
+        approach = inside & ((d[0] * f_des[:, :, None, 0] + d[1] * f_des[:, :, None, 1]
+                              + d[2] * f_des[:, :, None, 2]) < 0)
+        mag = np.where(approach, norm(f_des)[:, :, None] * gains.delta0**2
+                       * (1.0 / delta - 1.0 / gains.delta0), 0.0)
+        fx = fx + mag * t[0]
+        fy = fy + mag * t[1]
+        fz = fz + mag * t[2]
+    out = f_des.copy()
+    for k, comp in enumerate((fx, fy, fz)):
+        acc = np.zeros(comp.shape[:2])
+        for j in range(comp.shape[2]):
+            acc = acc + comp[:, :, j]
+        out[..., k] += acc
+    if floor:
+        df = floor_clearance(p[..., 2], r_drone, floor_length)
+        out[..., 2] += barrier(df, gains.delta0, gains.k_o)
+    return out, latch, inside
+
+
+def leader_control(mode: str, p_l, v_l, p_t, v_t, field: ObstacleField, latch, gains: Gains, *,
+                   floor: bool, r_drone: float, floor_length: float, min_speed: float = 0.05):
+    """The virtual leader's controller for ``mode`` in ``composite``, ``conventional`` or
+    ``rigid`` (composite on envelopes already inflated by r_a; pass such a ``field``).
+
+    Args: p_l, v_l, p_t, v_t: ``(B, 3)``; latch: ``(B, M)``.
+    Returns: (μ_l ``(B, 3)``, latch ``(B, M)``, inside ``(B, M)``).
+    """
+    if mode not in ("composite", "conventional", "rigid"):
+        raise ValueError(f"leader_control: mode must be composite, conventional or rigid, got {mode!r}")
+    f_l = leader_force(p_l, v_l, p_t, v_t, gains)
+    mu, latch, inside = avoidance(p_l[:, None], v_l[:, None], f_l[:, None], field, latch[:, None], gains,
+                                  floor=floor, r_drone=r_drone, floor_length=floor_length,
+                                  vortex=mode != "conventional", min_speed=min_speed)
+    return mu[:, 0], latch[:, 0], inside[:, 0]

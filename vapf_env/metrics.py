@@ -1,0 +1,376 @@
+"""The paper's metrics (SPEC.md §6), as pure functions and as a batched accumulator that the
+core updates every step.
+
+Every field of :data:`METRIC_NAMES` ends up in ``info["episode"]`` when an episode ends.
+"""
+
+from __future__ import annotations
+
+import functools
+import itertools
+import math
+
+import numpy as np
+
+__all__ = [
+    "METRIC_NAMES", "thomson_template", "formation_error", "path_length",
+    "reconfiguration_time", "count_stalls", "separation_variation", "MetricsAccumulator",
+]
+
+METRIC_NAMES = (
+    "path_length", "leader_path_length", "formation_error_mean", "formation_error_max",
+    "reconfiguration_time", "local_minima", "collisions", "min_clearance", "min_separation",
+    "separation_variation", "success", "time_to_goal", "heading_rate_rms", "pitch_rate_rms",
+    "control_effort", "max_bank_angle", "episode_length", "episode_time",
+)
+
+
+# ----------------------------------------------------------------------------- template
+@functools.lru_cache(maxsize=None)
+def _unit_thomson(n: int) -> np.ndarray:
+    """N points on the unit sphere with minimal Coulomb energy (Thomson problem), by projected
+    gradient descent from a Fibonacci-sphere start. Deterministic; cached per N."""
+    if n == 2:
+        return np.array([[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]])
+    if n == 3:
+        ang = 2 * np.pi * np.arange(3) / 3
+        return np.stack([np.cos(ang), np.sin(ang), np.zeros(3)], axis=1)
+    k = np.arange(n) + 0.5
+    phi = np.arccos(1 - 2 * k / n)
+    theta = np.pi * (1 + 5**0.5) * k
+    x = np.stack([np.cos(theta) * np.sin(phi), np.sin(theta) * np.sin(phi), np.cos(phi)], axis=1)
+    step = 0.05
+    for _ in range(4000):
+        diff = x[:, None, :] - x[None, :, :]
+        r = np.linalg.norm(diff, axis=2) + np.eye(n)
+        force = (diff / r[..., None] ** 3).sum(axis=1)
+        force -= (force * x).sum(axis=1, keepdims=True) * x  # tangential part
+        x = x + step * force / n
+        x /= np.linalg.norm(x, axis=1, keepdims=True)
+    return x
+
+
+def thomson_template(n: int, r_a: float = 1.0) -> np.ndarray:
+    """Ideal formation offsets ``(N, 3)`` [m]: the Thomson configuration at radius ``r_a``.
+    N = 3 is an equilateral triangle in the horizontal plane."""
+    if n < 2:
+        raise ValueError(f"thomson_template: need N >= 2, got {n}")
+    return r_a * _unit_thomson(n)
+
+
+def _planar_basis(t: np.ndarray):
+    """Return (T2 (N, 2), True) if the template lies in a plane through the origin."""
+    _, s, vt = np.linalg.svd(t)
+    if s[-1] < 1e-9 * max(s[0], 1.0):
+        return t @ vt[:2].T, True
+    return None, False
+
+
+def formation_error(rel: np.ndarray, template: np.ndarray, *, state=None):
+    """Formation error E = sqrt(1/N Σ_n |x_n − R s_π(n)|²) minimised over rotations R about
+    the leader and assignments π (SPEC §6).
+
+    Args:
+        rel: ``(B, N, 3)`` follower positions relative to the leader [m].
+        template: ``(N, 3)`` ideal offsets (:func:`thomson_template`).
+        state: optional dict reused between calls for the N > 6 warm start.
+    Returns: ``(B,)`` E [m].
+
+    A planar template (N ≤ 3) uses the closed form max_R tr(RᵀH) = σ1 + σ2 of the 3×2
+    correlation matrix (every assignment is a rotation of the regular polygon, so none is
+    searched); N ≤ 6 takes Kabsch over all permutations; N > 6 alternates Hungarian matching
+    and Kabsch (warm-started from the previous call, restarted from 8 fixed rotations).
+    """
+    b, n, _ = rel.shape
+    xx = (rel * rel).sum(axis=(1, 2))
+    ss = float((template * template).sum())
+    t2, planar = _planar_basis(template)
+    if planar:
+        # G = Σ_n x_n t2_nᵀ (B, 3, 2), by explicit adds so rounding is batch-size independent
+        g = np.zeros((b, 3, 2))
+        for k in range(n):
+            g += rel[:, k, :, None] * t2[k][None, None, :]
+        gtg00 = (g[:, :, 0] ** 2).sum(axis=1)
+        gtg11 = (g[:, :, 1] ** 2).sum(axis=1)
+        gtg01 = (g[:, :, 0] * g[:, :, 1]).sum(axis=1)
+        det = np.maximum(gtg00 * gtg11 - gtg01 * gtg01, 0.0)
+        best = np.sqrt(np.maximum(gtg00 + gtg11 + 2 * np.sqrt(det), 0.0))
+    elif n <= 6:
+        perms = np.array(list(itertools.permutations(range(n))))
+        tp = template[perms]  # (P, N, 3)
+        h = np.einsum("bni,pnj->bpij", rel, tp)
+        sv = np.linalg.svd(h, compute_uv=False)
+        sign = np.sign(np.linalg.det(h))
+        sign = np.where(sign == 0, 1.0, sign)
+        best = (sv[..., 0] + sv[..., 1] + sign * sv[..., 2]).max(axis=1)
+    else:
+        best = _icp_best(rel, template, state if state is not None else {})
+    return np.sqrt(np.maximum(xx + ss - 2 * best, 0.0) / n)
+
+
+def _kabsch_score(x: np.ndarray, s: np.ndarray):
+    h = x.T @ s
+    u, sv, vt = np.linalg.svd(h)
+    d = 1.0 if np.linalg.det(u @ vt) >= 0 else -1.0
+    rot = u @ np.diag([1.0, 1.0, d]) @ vt
+    return sv[0] + sv[1] + d * sv[2], rot
+
+
+def _restart_rotations():
+    rng = np.random.default_rng(12345)
+    rots = [np.eye(3)]
+    for _ in range(7):
+        q = rng.normal(size=4)
+        q /= np.linalg.norm(q)
+        w, x, y, z = q
+        rots.append(np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                              [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                              [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]]))
+    return rots
+
+
+_RESTARTS = _restart_rotations()
+
+
+def _icp_best(rel, template, state):
+    from scipy.optimize import linear_sum_assignment
+
+    b = rel.shape[0]
+    prev = state.get("rot")
+    if prev is None or prev.shape[0] != b:
+        prev = np.repeat(np.eye(3)[None], b, axis=0)
+    out = np.empty(b)
+    new_rot = np.empty_like(prev)
+    for i in range(b):  # N > 6 only: Hungarian matching is per lane
+        best, best_rot = -np.inf, prev[i]
+        for r0 in [prev[i]] + (_RESTARTS if state.get("calls", 0) % 50 == 0 else []):
+            rot = r0
+            score = -np.inf
+            for _ in range(6):
+                moved = template @ rot.T
+                cost = ((rel[i][:, None, :] - moved[None, :, :]) ** 2).sum(axis=2)
+                _, col = linear_sum_assignment(cost)
+                new_score, rot = _kabsch_score(rel[i], template[col])
+                if new_score <= score + 1e-12:
+                    score = max(score, new_score)
+                    break
+                score = new_score
+            if score > best:
+                best, best_rot = score, rot
+        out[i] = best
+        new_rot[i] = best_rot
+    state["rot"] = new_rot
+    state["calls"] = state.get("calls", 0) + 1
+    return out
+
+
+# ----------------------------------------------------------------------------- pure helpers
+def path_length(traj: np.ndarray) -> np.ndarray:
+    """Σ|Δp| of trajectories ``(T, ..., 3)`` → ``(...)`` [m]."""
+    d = np.diff(traj, axis=0)
+    return np.sqrt((d * d).sum(axis=-1)).sum(axis=0)
+
+
+def reconfiguration_time(t, error, inside, *, tol: float = 0.2, hold: float = 1.0) -> float:
+    """Time from the last instant any drone was inside an influence region until E ≤ tol
+    holds for ``hold`` seconds (measured to the start of that window).
+
+    Args: t, error, inside: ``(T,)`` sample times [s], E(t) [m] and "any drone inside".
+    Returns: seconds, NaN if no region was ever entered or the formation never re-forms.
+    """
+    t = np.asarray(t, float)
+    error = np.asarray(error, float)
+    inside = np.asarray(inside, bool)
+    if not inside.any():
+        return math.nan
+    k_exit = int(np.nonzero(inside)[0][-1])
+    t_exit = t[k_exit]
+    run_start = None
+    for k in range(k_exit + 1, len(t)):
+        if error[k] <= tol:
+            if run_start is None:
+                run_start = t[k]
+            if t[k] - run_start >= hold - 1e-9:
+                return float(run_start - t_exit)
+        else:
+            run_start = None
+    return math.nan
+
+
+def count_stalls(speed, leader_far, dt: float, *, min_speed: float = 0.05, min_time: float = 2.0) -> int:
+    """Stall events in sampled speeds ``(T, A)``: an agent slower than ``min_speed`` for at
+    least ``min_time`` while ``leader_far`` ``(T,)`` holds counts once per continuous stall."""
+    speed = np.asarray(speed, float)
+    leader_far = np.asarray(leader_far, bool)
+    timer = np.zeros(speed.shape[1])
+    counted = np.zeros(speed.shape[1], bool)
+    events = 0
+    for k in range(speed.shape[0]):
+        slow = (speed[k] < min_speed) & leader_far[k]
+        timer = np.where(slow, timer + dt, 0.0)
+        counted &= slow
+        new = slow & (timer >= min_time - 1e-9) & ~counted
+        events += int(new.sum())
+        counted |= new
+    return events
+
+
+def separation_variation(pairs: np.ndarray) -> float:
+    """Max relative deviation of each pair distance from its time mean. ``(T, P) -> float``."""
+    mean = pairs.mean(axis=0)
+    dev = np.maximum(pairs.max(axis=0) - mean, mean - pairs.min(axis=0)) / mean
+    return float(dev.max())
+
+
+# ----------------------------------------------------------------------------- accumulator
+class MetricsAccumulator:
+    """Batched running sums of every §6 metric for B lanes with N followers and P pairs.
+
+    ``reset(mask)`` clears lanes; ``update(...)`` adds one step; ``result()`` returns a dict of
+    ``(B,)`` arrays named as in :data:`METRIC_NAMES`.
+    """
+
+    def __init__(self, num_envs: int, num_followers: int, *, tol: float, hold: float,
+                 stall_speed: float, stall_time: float):
+        self.b, self.n = num_envs, num_followers
+        self.p = num_followers * (num_followers - 1) // 2
+        self.tol, self.hold = tol, hold
+        self.stall_speed, self.stall_time = stall_speed, stall_time
+        b, n, p = self.b, self.n, self.p
+        self.path = np.zeros((b, n))
+        self.leader_path = np.zeros(b)
+        self.err_sum = np.zeros(b)
+        self.err_max = np.zeros(b)
+        self.err_last = np.zeros(b)
+        self.steps = np.zeros(b, dtype=np.int64)
+        self.time = np.zeros(b)
+        self.t_exit = np.full(b, np.nan)
+        self.run_start = np.full(b, np.nan)
+        self.formed_start = np.full(b, np.nan)
+        self.reconf = np.full(b, np.nan)
+        self.stall_timer = np.zeros((b, n + 1))
+        self.stall_counted = np.zeros((b, n + 1), dtype=bool)
+        self.stalls = np.zeros(b, dtype=np.int64)
+        self.collisions = np.zeros(b, dtype=np.int64)
+        self.min_clear = np.full(b, np.inf)
+        self.min_sep = np.full(b, np.inf)
+        self.pair_sum = np.zeros((b, p))
+        self.pair_min = np.full((b, p), np.inf)
+        self.pair_max = np.full((b, p), -np.inf)
+        self.time_to_goal = np.full(b, np.nan)
+        self.success = np.zeros(b, dtype=bool)
+        self.heading_sq = np.zeros(b)
+        self.pitch_sq = np.zeros(b)
+        self.rate_count = np.zeros(b)
+        self.prev_alpha = np.zeros((b, n))
+        self.prev_beta = np.zeros((b, n))
+        self.prev_moving = np.zeros((b, n), dtype=bool)
+        self.effort = np.zeros(b)
+        self.max_bank = np.zeros(b)
+
+    def reset(self, mask: np.ndarray) -> None:
+        fresh = MetricsAccumulator(int(mask.sum()), self.n, tol=self.tol, hold=self.hold,
+                                   stall_speed=self.stall_speed, stall_time=self.stall_time)
+        for name, value in vars(fresh).items():
+            if isinstance(value, np.ndarray):
+                getattr(self, name)[mask] = value
+
+    def update(self, *, dt, time, pos_prev, pos, leader_prev, leader, speed_all, leader_far,
+               error, inside_any, collided, clearance, pairs, alpha, beta, moving, mu, bank) -> None:
+        """Add one step. ``time`` (B,) after the step; ``speed_all`` (B, N+1) speeds of the
+        followers and the leader; ``clearance`` (B, N, M) to the physical cylinders; ``pairs``
+        (B, P); ``alpha``, ``beta``, ``bank`` (B, N) [rad]; ``moving`` (B, N) heading defined;
+        ``mu`` (B, N, 3) applied accelerations."""
+        d = pos - pos_prev
+        self.path += np.sqrt((d * d).sum(axis=2))
+        dl = leader - leader_prev
+        self.leader_path += np.sqrt((dl * dl).sum(axis=1))
+        self.err_sum += error
+        self.err_max = np.maximum(self.err_max, error)
+        self.err_last = error
+        self.steps += 1
+        self.time = time.copy()
+        # reconfiguration time
+        self.t_exit = np.where(inside_any, time, self.t_exit)
+        self.reconf = np.where(inside_any, np.nan, self.reconf)
+        ok = ~inside_any & (error <= self.tol)
+        self.run_start = np.where(ok, np.where(np.isnan(self.run_start), time, self.run_start), np.nan)
+        done = ok & ~np.isnan(self.t_exit) & np.isnan(self.reconf) & (time - self.run_start >= self.hold - 1e-9)
+        self.reconf = np.where(done, self.run_start - self.t_exit, self.reconf)
+        formed = error <= self.tol
+        self.formed_start = np.where(formed, np.where(np.isnan(self.formed_start), time, self.formed_start), np.nan)
+        # stalls
+        slow = (speed_all < self.stall_speed) & leader_far[:, None]
+        self.stall_timer = np.where(slow, self.stall_timer + dt, 0.0)
+        self.stall_counted &= slow
+        new = slow & (self.stall_timer >= self.stall_time - 1e-9) & ~self.stall_counted
+        self.stalls += new.sum(axis=1)
+        self.stall_counted |= new
+        # safety
+        self.collisions += collided
+        if clearance.shape[2]:
+            self.min_clear = np.minimum(self.min_clear, clearance.min(axis=(1, 2)))
+        if pairs.shape[1]:
+            self.min_sep = np.minimum(self.min_sep, pairs.min(axis=1))
+            self.pair_sum += pairs
+            self.pair_min = np.minimum(self.pair_min, pairs)
+            self.pair_max = np.maximum(self.pair_max, pairs)
+        # smoothness: angle rates where the heading is defined at both ends of the step
+        both = moving & self.prev_moving
+        dbeta = np.angle(np.exp(1j * (beta - self.prev_beta)))
+        dalpha = alpha - self.prev_alpha
+        self.heading_sq += np.where(both, (dbeta / dt) ** 2, 0.0).sum(axis=1)
+        self.pitch_sq += np.where(both, (dalpha / dt) ** 2, 0.0).sum(axis=1)
+        self.rate_count += both.sum(axis=1)
+        self.prev_alpha, self.prev_beta, self.prev_moving = alpha, beta, moving
+        self.effort += (mu * mu).sum(axis=2).mean(axis=1) * dt
+        self.max_bank = np.maximum(self.max_bank, np.abs(bank).max(axis=1))
+
+    def formed_for(self, time: np.ndarray) -> np.ndarray:
+        """How long E ≤ tol has held without a break up to ``time`` (B,), 0 where it does not."""
+        return np.where(np.isnan(self.formed_start), 0.0, time - self.formed_start)
+
+    def mark_success(self, success: np.ndarray, time: np.ndarray) -> None:
+        first = success & ~self.success
+        self.time_to_goal = np.where(first, time, self.time_to_goal)
+        self.success |= success
+
+    def result(self) -> dict[str, np.ndarray]:
+        steps = np.maximum(self.steps, 1)
+        count = np.maximum(self.rate_count, 1)
+        mean_pair = self.pair_sum / steps[:, None]
+        if self.p:
+            dev = np.maximum(self.pair_max - mean_pair, mean_pair - self.pair_min) / mean_pair
+            sep_var = dev.max(axis=1)
+        else:
+            sep_var = np.full(self.b, np.nan)
+        with np.errstate(invalid="ignore"):
+            return {
+                "path_length": self.path.mean(axis=1),
+                "leader_path_length": self.leader_path.copy(),
+                "formation_error_mean": self.err_sum / steps,
+                "formation_error_max": self.err_max.copy(),
+                "reconfiguration_time": self.reconf.copy(),
+                "local_minima": self.stalls.copy(),
+                "collisions": self.collisions.copy(),
+                "min_clearance": np.where(np.isinf(self.min_clear), np.nan, self.min_clear),
+                "min_separation": np.where(np.isinf(self.min_sep), np.nan, self.min_sep),
+                "separation_variation": sep_var,
+                "success": self.success.copy(),
+                "time_to_goal": self.time_to_goal.copy(),
+                "heading_rate_rms": np.sqrt(self.heading_sq / count),
+                "pitch_rate_rms": np.sqrt(self.pitch_sq / count),
+                "control_effort": self.effort / np.maximum(self.time, 1e-12),
+                "max_bank_angle": self.max_bank.copy(),
+                "episode_length": self.steps.copy(),
+                "episode_time": self.time.copy(),
+            }
+
+    def episode(self, lane: int) -> dict:
+        """The finished metrics of one lane as a JSON-ready dict of Python scalars."""
+        res = self.result()
+        out = {}
+        for k, v in res.items():
+            x = v[lane]
+            out[k] = bool(x) if v.dtype == bool else (int(x) if np.issubdtype(v.dtype, np.integer) else float(x))
+        return out

@@ -1,0 +1,185 @@
+"""PettingZoo ``ParallelEnv`` adapter: the batched core with B = 1."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from pettingzoo import ParallelEnv
+
+from .config import EnvConfig
+from .core import FormationCore
+from .observation import follower_layout, leader_layout, observe_followers, observe_leader
+from .validation import as_action, check_action_dict
+
+__all__ = ["FormationParallelEnv", "parallel_env", "state_vector"]
+
+
+def state_vector(state) -> np.ndarray:
+    """Global state ``(B, S)`` float32 for centralised critics: follower positions and velocities,
+    leader and target position and velocity, then per obstacle centre, velocity, r, h, active."""
+    b = state.num_envs
+    parts = [state.pos.reshape(b, -1), state.vel.reshape(b, -1), state.leader_pos, state.leader_vel,
+             state.target_pos, state.target_vel,
+             np.concatenate([state.obstacle_center, state.obstacle_vel, state.obstacle_radius[..., None],
+                             state.obstacle_height[..., None], state.obstacle_active[..., None]],
+                            axis=2).reshape(b, -1)]
+    return np.concatenate(parts, axis=1).astype(np.float32)
+
+
+class FormationParallelEnv(ParallelEnv):
+    """Drone-formation obstacle avoidance (PettingZoo parallel API).
+
+    ## Description
+    N follower drones keep a formation of radius r_a around a virtual leader that tracks a
+    moving target through upright cylinders (SPEC.md). Each follower is a double integrator
+    ẍ = μ; the leader is driven by the env's leader law (``leader`` option) unless
+    ``leader="agent"``, which adds an agent ``"leader"``.
+
+    ## Action Space
+    ``Box(-1, 1, (3,), float32)`` per agent: μ / a_max. μ is norm-clipped to a_max (the physical
+    limit); any finite value is accepted, NaN/inf raise ``ValueError``.
+
+    ## Observation Space
+    ``Box(float32)`` per follower with the named slices of
+    :func:`vapf_env.observation.follower_layout`; see :mod:`vapf_env.observation`.
+
+    ## Rewards
+    Shaped (weights in :class:`vapf_env.config.RewardWeights`): −formation error − collision
+    penalty + shared leader progress − control effort.
+
+    ## Starting State
+    The scenario's positions (random scenarios draw them from the env's seeded RNG).
+
+    ## Episode End
+    Termination for all agents on a collision or on success (leader within goal_radius of the
+    target's final position after it stopped, E ≤ ε_f, no collision). Truncation at the horizon.
+    ``infos[agent]["episode"]`` then holds the SPEC §6 metrics.
+
+    ## Arguments
+    ``scenario`` (name, file or Scenario), ``render_mode`` (None, "rgb_array", "human") and any
+    :class:`vapf_env.config.EnvConfig` field, gain or ``reward_*`` weight as keyword.
+
+    ## Version History
+    v0: initial release.
+    """
+
+    metadata = {"render_modes": ["human", "rgb_array"], "name": "vapf_formation_v0", "is_parallelizable": True,
+                "render_fps": 25}
+
+    def __init__(self, scenario: Any = "paper", render_mode: str | None = None, config: EnvConfig | None = None,
+                 **overrides: Any):
+        if render_mode not in (None, "human", "rgb_array"):
+            raise ValueError(f"render_mode must be None, 'human' or 'rgb_array', got {render_mode!r}")
+        self.core = FormationCore(scenario, num_envs=1, config=config, **overrides)
+        self.config = self.core.config
+        self.render_mode = render_mode
+        n = self.core.num_followers
+        self.follower_names = [f"follower_{i}" for i in range(n)]
+        self.has_leader_agent = self.config.leader == "agent"
+        self.possible_agents = self.follower_names + (["leader"] if self.has_leader_agent else [])
+        self.agents: list[str] = []
+        k = self.config.num_obstacle_obs
+        self.layout = follower_layout(n, k)
+        self.leader_obs_layout = leader_layout(n, k)
+        low, high = self.layout.bounds()
+        fspace = spaces.Box(low, high, dtype=np.float32)
+        self.observation_spaces = {a: fspace for a in self.follower_names}
+        self.action_spaces = {a: spaces.Box(-1.0, 1.0, (3,), np.float32) for a in self.possible_agents}
+        if self.has_leader_agent:
+            llow, lhigh = self.leader_obs_layout.bounds()
+            self.observation_spaces["leader"] = spaces.Box(llow, lhigh, dtype=np.float32)
+        s_dim = state_vector(self.core.state).shape[1]
+        self.state_space = spaces.Box(-np.inf, np.inf, (s_dim,), np.float32)
+        self._trail: list[np.ndarray] = []
+        self._figure = None
+
+    def observation_space(self, agent: str):
+        self._check_agent(agent)
+        return self.observation_spaces[agent]
+
+    def action_space(self, agent: str):
+        self._check_agent(agent)
+        return self.action_spaces[agent]
+
+    def _check_agent(self, agent: str) -> None:
+        if agent not in self.possible_agents:
+            raise KeyError(f"unknown agent {agent!r}; agents are {self.possible_agents}")
+
+    # ------------------------------------------------------------------ API
+    def _observations(self) -> dict[str, np.ndarray]:
+        fo = observe_followers(self.core.state)[0]
+        obs = {a: fo[i] for i, a in enumerate(self.follower_names)}
+        if self.has_leader_agent:
+            obs["leader"] = observe_leader(self.core.state)[0]
+        return obs
+
+    def reset(self, seed: int | None = None, options: dict | None = None):
+        self.core.reset(seed=seed)
+        self.agents = list(self.possible_agents)
+        self._trail = [self._positions()]
+        infos = {a: {} for a in self.agents}
+        return self._observations(), infos
+
+    def _positions(self) -> np.ndarray:
+        s = self.core.state
+        return np.concatenate([s.pos[0], s.leader_pos[0][None], s.target_pos[0][None]], axis=0)
+
+    def step(self, actions: dict):
+        if not self.core.started:
+            raise RuntimeError("step() called before reset()")
+        if not self.agents:
+            raise RuntimeError("step() called after the episode ended; call reset()")
+        check_action_dict(actions, self.agents, self.possible_agents)
+        a_max = self.config.a_max
+        follower = np.stack([as_action(actions[a], a) for a in self.follower_names])[None] * a_max
+        leader = as_action(actions["leader"], "leader")[None] * a_max if self.has_leader_agent else None
+        res = self.core.step(follower, leader)
+        self._trail.append(self._positions())
+        obs = self._observations()
+        rewards = {a: float(res.reward[0, i]) for i, a in enumerate(self.follower_names)}
+        if self.has_leader_agent:
+            rewards["leader"] = float(res.reward[0].mean())
+        term = bool(res.terminated[0])
+        trunc = bool(res.truncated[0])
+        terms = {a: term for a in self.agents}
+        truncs = {a: trunc for a in self.agents}
+        infos = {}
+        for i, a in enumerate(self.follower_names):
+            infos[a] = {k: float(v[0, i]) for k, v in res.aircraft.items()}
+            infos[a].update(formation_error=float(res.formation_error[0]), collided=bool(res.collided[0]))
+        if self.has_leader_agent:
+            infos["leader"] = {"formation_error": float(res.formation_error[0]), "collided": bool(res.collided[0])}
+        if term or trunc:
+            ep = self.core.episode_metrics(0)
+            for a in self.agents:
+                infos[a]["episode"] = dict(ep)
+            self.agents = []
+        if self.render_mode == "human":
+            self.render()
+        return obs, rewards, terms, truncs, infos
+
+    def state(self) -> np.ndarray:
+        return state_vector(self.core.state)[0]
+
+    def render(self):
+        if self.render_mode is None:
+            return None
+        from .render import render_frame
+
+        frame, self._figure = render_frame(self.core.state, np.array(self._trail), figure=self._figure,
+                                           show=self.render_mode == "human")
+        return frame if self.render_mode == "rgb_array" else None
+
+    def close(self) -> None:
+        if self._figure is not None:
+            import matplotlib.pyplot as plt
+
+            plt.close(self._figure)
+            self._figure = None
+
+
+def parallel_env(scenario: Any = "paper", render_mode: str | None = None, **overrides: Any) -> FormationParallelEnv:
+    """Create the PettingZoo ``ParallelEnv`` (SPEC §7)."""
+    return FormationParallelEnv(scenario=scenario, render_mode=render_mode, **overrides)

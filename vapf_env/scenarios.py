@@ -1,0 +1,528 @@
+"""Scenarios (SPEC.md §5): frozen dataclasses, a JSON/YAML schema and the built-in registry.
+
+File schema (JSON or YAML; lengths in m, times in s, speeds in m/s)::
+
+    name: my_scenario              # optional, defaults to the file stem
+    followers: [[x, y, z], ...]    # N >= 2 initial follower positions
+    leader: [x, y, z]              # optional, defaults to the followers' centroid
+    obstacles:                     # optional list of upright cylinders
+      - center: [x0, y0, z0]       # centre at mid-height
+        radius: 0.5
+        height: 2.0
+        velocity: [vx, vy, vz]     # optional constant velocity
+    target:
+      kind: static | line | sinusoid | circle | waypoints
+      start: [x, y, z]             # static/line/sinusoid: initial position; circle: centre
+      velocity: [vx, vy, vz]       # line/sinusoid: mean velocity
+      amplitude: [ax, ay, az]      # sinusoid: offset amplitude vector
+      period: 8.0                  # sinusoid / circle: period (circle: negative = clockwise)
+      radius: 3.0                  # circle
+      phase: 0.0                   # circle: initial angle [rad]
+      points: [[x, y, z], ...]     # waypoints (visited at constant `speed`)
+      speed: 1.0                   # waypoints
+      duration: 16.0               # line/sinusoid/circle: the target stops after this time
+    dt: 0.02
+    horizon: 30.0
+    floor: true
+    r_drone: 0.1
+
+A malformed file raises ``ValueError`` naming the file and the field.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Mapping, NamedTuple
+
+import numpy as np
+
+__all__ = [
+    "Obstacle", "TargetSpec", "Scenario", "ScenarioSource", "TargetPath", "REGISTRY",
+    "TARGET_KINDS", "get_scenario", "scenario_names", "load_scenario",
+]
+
+TARGET_KINDS = ("static", "line", "sinusoid", "circle", "waypoints")
+MAX_WAYPOINTS = 8
+
+
+def _vec3(value: Any, where: str) -> tuple[float, float, float]:
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{where}: expected 3 numbers, got {value!r}") from exc
+    if arr.shape != (3,):
+        raise ValueError(f"{where}: expected 3 numbers, got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{where}: values must be finite, got {value!r}")
+    return tuple(float(x) for x in arr)
+
+
+def _num(value: Any, where: str, *, positive: bool = False, nonneg: bool = False) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
+        raise ValueError(f"{where}: expected a number, got {value!r}")
+    x = float(value)
+    if not math.isfinite(x):
+        raise ValueError(f"{where}: must be finite, got {value!r}")
+    if positive and not x > 0:
+        raise ValueError(f"{where}: must be > 0, got {value!r}")
+    if nonneg and x < 0:
+        raise ValueError(f"{where}: must be >= 0, got {value!r}")
+    return x
+
+
+@dataclass(frozen=True)
+class Obstacle:
+    """Upright cylinder: ``center`` at mid-height [m], ``radius`` r, ``height`` h, constant
+    ``velocity`` [m/s]."""
+
+    center: tuple[float, float, float]
+    radius: float
+    height: float
+    velocity: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "center", _vec3(self.center, "obstacle.center"))
+        object.__setattr__(self, "velocity", _vec3(self.velocity, "obstacle.velocity"))
+        object.__setattr__(self, "radius", _num(self.radius, "obstacle.radius", positive=True))
+        object.__setattr__(self, "height", _num(self.height, "obstacle.height", positive=True))
+
+
+@dataclass(frozen=True)
+class TargetSpec:
+    """Target trajectory; see the module docstring for the fields of each ``kind``."""
+
+    kind: str = "static"
+    start: tuple[float, float, float] = (0.0, 0.0, 1.0)
+    velocity: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    amplitude: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    period: float = 1.0
+    radius: float = 0.0
+    phase: float = 0.0
+    points: tuple[tuple[float, float, float], ...] = ()
+    speed: float = 1.0
+    duration: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.kind not in TARGET_KINDS:
+            raise ValueError(f"target.kind: must be one of {TARGET_KINDS}, got {self.kind!r}")
+        for name in ("start", "velocity", "amplitude"):
+            object.__setattr__(self, name, _vec3(getattr(self, name), f"target.{name}"))
+        object.__setattr__(self, "period", _num(self.period, "target.period"))
+        if self.period == 0:
+            raise ValueError("target.period: must be non-zero")
+        object.__setattr__(self, "radius", _num(self.radius, "target.radius", nonneg=True))
+        object.__setattr__(self, "phase", _num(self.phase, "target.phase"))
+        object.__setattr__(self, "speed", _num(self.speed, "target.speed", positive=True))
+        object.__setattr__(self, "duration", _num(self.duration, "target.duration", nonneg=True))
+        pts = tuple(_vec3(p, f"target.points[{i}]") for i, p in enumerate(self.points))
+        if self.kind == "waypoints" and not 1 <= len(pts) <= MAX_WAYPOINTS:
+            raise ValueError(f"target.points: waypoints need 1..{MAX_WAYPOINTS} points, got {len(pts)}")
+        object.__setattr__(self, "points", pts)
+
+    def motion_time(self) -> float:
+        """Time after which the target stands still [s]."""
+        if self.kind == "static":
+            return 0.0
+        if self.kind == "waypoints":
+            pts = np.array((self.start,) + self.points)
+            return float(np.sum(np.linalg.norm(np.diff(pts, axis=0), axis=1)) / self.speed)
+        return self.duration
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A fully specified episode layout (SPEC §5)."""
+
+    followers: tuple[tuple[float, float, float], ...]
+    target: TargetSpec
+    obstacles: tuple[Obstacle, ...] = ()
+    leader: tuple[float, float, float] | None = None
+    dt: float = 0.02
+    horizon: float = 30.0
+    floor: bool = True
+    r_drone: float = 0.1
+    name: str = "custom"
+
+    def __post_init__(self) -> None:
+        fol = tuple(_vec3(p, f"followers[{i}]") for i, p in enumerate(self.followers))
+        if len(fol) < 2:
+            raise ValueError(f"followers: need at least 2 followers (N >= 2), got {len(fol)}")
+        object.__setattr__(self, "followers", fol)
+        if self.leader is None:
+            object.__setattr__(self, "leader", tuple(float(x) for x in np.mean(np.array(fol), axis=0)))
+        else:
+            object.__setattr__(self, "leader", _vec3(self.leader, "leader"))
+        if not isinstance(self.target, TargetSpec):
+            raise ValueError("target: must be a TargetSpec")
+        obs = tuple(self.obstacles)
+        for i, o in enumerate(obs):
+            if not isinstance(o, Obstacle):
+                raise ValueError(f"obstacles[{i}]: must be an Obstacle")
+        object.__setattr__(self, "obstacles", obs)
+        object.__setattr__(self, "dt", _num(self.dt, "dt", positive=True))
+        object.__setattr__(self, "horizon", _num(self.horizon, "horizon", positive=True))
+        object.__setattr__(self, "r_drone", _num(self.r_drone, "r_drone", positive=True))
+        if not isinstance(self.floor, bool):
+            raise ValueError(f"floor: expected true/false, got {self.floor!r}")
+        if self.horizon < self.dt:
+            raise ValueError(f"horizon: must be at least dt ({self.dt}), got {self.horizon}")
+
+    @property
+    def num_followers(self) -> int:
+        return len(self.followers)
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["obstacles"] = [dataclasses.asdict(o) for o in self.obstacles]
+        return d
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any], *, source: str = "<dict>") -> "Scenario":
+        def fail(msg: str):
+            raise ValueError(f"{source}: {msg}")
+
+        if not isinstance(data, Mapping):
+            fail(f"expected a mapping at the top level, got {type(data).__name__}")
+        allowed = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - allowed)
+        if unknown:
+            fail(f"unknown field(s) {unknown}; valid fields are {sorted(allowed)}")
+        for req in ("followers", "target"):
+            if req not in data:
+                fail(f"missing required field '{req}'")
+        kw = dict(data)
+        try:
+            tgt = kw["target"]
+            if not isinstance(tgt, Mapping):
+                fail("target: expected a mapping")
+            t_allowed = {f.name for f in dataclasses.fields(TargetSpec)}
+            t_unknown = sorted(set(tgt) - t_allowed)
+            if t_unknown:
+                fail(f"target: unknown field(s) {t_unknown}; valid fields are {sorted(t_allowed)}")
+            kw["target"] = TargetSpec(**tgt)
+            obstacles = kw.get("obstacles") or []
+            if not isinstance(obstacles, (list, tuple)):
+                fail("obstacles: expected a list")
+            built = []
+            o_allowed = {f.name for f in dataclasses.fields(Obstacle)}
+            for i, o in enumerate(obstacles):
+                if not isinstance(o, Mapping):
+                    fail(f"obstacles[{i}]: expected a mapping")
+                o_unknown = sorted(set(o) - o_allowed)
+                if o_unknown:
+                    fail(f"obstacles[{i}]: unknown field(s) {o_unknown}; valid fields are {sorted(o_allowed)}")
+                missing = sorted({"center", "radius", "height"} - set(o))
+                if missing:
+                    fail(f"obstacles[{i}]: missing field(s) {missing}")
+                try:
+                    built.append(Obstacle(**o))
+                except ValueError as exc:
+                    fail(str(exc).replace("obstacle.", f"obstacles[{i}]."))
+            kw["obstacles"] = tuple(built)
+            if not isinstance(kw["followers"], (list, tuple)):
+                fail("followers: expected a list of [x, y, z]")
+            return cls(**kw)
+        except ValueError as exc:
+            msg = str(exc)
+            if msg.startswith(source):
+                raise
+            raise ValueError(f"{source}: {msg}") from exc
+        except TypeError as exc:
+            raise ValueError(f"{source}: {exc}") from exc
+
+    @classmethod
+    def from_file(cls, path: str | Path) -> "Scenario":
+        path = Path(path)
+        if not path.exists():
+            raise FileNotFoundError(f"scenario file {path} does not exist")
+        text = path.read_text()
+        try:
+            if path.suffix.lower() in (".yaml", ".yml"):
+                import yaml
+
+                data = yaml.safe_load(text)
+            else:
+                data = json.loads(text)
+        except Exception as exc:  # noqa: BLE001 - re-raised with the file name
+            raise ValueError(f"{path}: cannot parse: {exc}") from exc
+        if isinstance(data, Mapping) and "name" not in data:
+            data = {**data, "name": path.stem}
+        return cls.from_dict(data, source=str(path))
+
+
+# ----------------------------------------------------------------------------- batched target
+class TargetPath(NamedTuple):
+    """Target trajectories of B lanes as arrays (see :func:`target_path_arrays`)."""
+
+    kind: np.ndarray       # (B,) int
+    start: np.ndarray      # (B, 3)
+    velocity: np.ndarray   # (B, 3)
+    amplitude: np.ndarray  # (B, 3)
+    omega: np.ndarray      # (B,) rad/s
+    radius: np.ndarray     # (B,)
+    phase: np.ndarray      # (B,)
+    motion_time: np.ndarray  # (B,) s
+    points: np.ndarray     # (B, W, 3), W = MAX_WAYPOINTS + 1, start first, padded with the last
+    arclen: np.ndarray     # (B, W) cumulative arc length
+    speed: np.ndarray      # (B,)
+
+
+def target_path_arrays(specs: list[TargetSpec]) -> TargetPath:
+    """Pack target specs into a :class:`TargetPath` of ``len(specs)`` lanes."""
+    b = len(specs)
+    w = MAX_WAYPOINTS + 1
+    pts = np.zeros((b, w, 3))
+    for i, s in enumerate(specs):
+        chain = (s.start,) + (s.points if s.kind == "waypoints" else ())
+        arr = np.array(chain, dtype=float)
+        pts[i, : len(arr)] = arr
+        pts[i, len(arr):] = arr[-1]
+    seg = np.linalg.norm(np.diff(pts, axis=1), axis=2)
+    arclen = np.concatenate([np.zeros((b, 1)), np.cumsum(seg, axis=1)], axis=1)
+    return TargetPath(
+        kind=np.array([TARGET_KINDS.index(s.kind) for s in specs], dtype=np.int64),
+        start=np.array([s.start for s in specs], dtype=float).reshape(b, 3),
+        velocity=np.array([s.velocity for s in specs], dtype=float).reshape(b, 3),
+        amplitude=np.array([s.amplitude for s in specs], dtype=float).reshape(b, 3),
+        omega=np.array([2 * np.pi / s.period for s in specs], dtype=float),
+        radius=np.array([s.radius for s in specs], dtype=float),
+        phase=np.array([s.phase for s in specs], dtype=float),
+        motion_time=np.array([s.motion_time() for s in specs], dtype=float),
+        points=pts,
+        arclen=arclen,
+        speed=np.array([s.speed for s in specs], dtype=float),
+    )
+
+
+def target_state(path: TargetPath, t: np.ndarray):
+    """Target position and velocity at times ``t`` ``(B,)``. Returns two ``(B, 3)`` arrays."""
+    moving = (t < path.motion_time)[:, None]
+    te = np.minimum(t, path.motion_time)
+    col = te[:, None]
+    kind = path.kind[:, None]
+    # line and sinusoid share the drift term
+    drift_p = path.start + path.velocity * col
+    ang = path.omega * te
+    sin_p = drift_p + path.amplitude * np.sin(ang)[:, None]
+    sin_v = path.velocity + path.amplitude * (path.omega * np.cos(ang))[:, None]
+    ca = np.cos(ang + path.phase)
+    sa = np.sin(ang + path.phase)
+    zeros = np.zeros_like(ca)
+    circ_p = path.start + path.radius[:, None] * np.stack([ca, sa, zeros], axis=1)
+    circ_v = (path.radius * path.omega)[:, None] * np.stack([-sa, ca, zeros], axis=1)
+    # waypoints: piecewise linear at constant speed
+    s = np.minimum(path.speed * t, path.arclen[:, -1])
+    seg = np.clip((path.arclen[:, 1:] <= s[:, None]).sum(axis=1), 0, path.arclen.shape[1] - 2)
+    rows = np.arange(len(t))
+    p0 = path.points[rows, seg]
+    p1 = path.points[rows, seg + 1]
+    seglen = path.arclen[rows, seg + 1] - path.arclen[rows, seg]
+    frac = np.where(seglen > 0, (s - path.arclen[rows, seg]) / np.where(seglen > 0, seglen, 1.0), 0.0)
+    way_p = p0 + (p1 - p0) * frac[:, None]
+    direction = (p1 - p0) / np.where(seglen > 0, seglen, 1.0)[:, None]
+    way_v = direction * path.speed[:, None]
+    pos = np.select([kind == 0, kind == 1, kind == 2, kind == 3], [path.start, drift_p, sin_p, circ_p], way_p)
+    vel = np.select([kind == 0, kind == 1, kind == 2, kind == 3],
+                    [np.zeros_like(path.start), path.velocity, sin_v, circ_v], way_v)
+    return pos, np.where(moving, vel, 0.0)
+
+
+# ----------------------------------------------------------------------------- registry
+@dataclass(frozen=True)
+class ScenarioSource:
+    """A named scenario family: ``build(rng)`` draws one :class:`Scenario`.
+
+    ``max_obstacles`` pads every lane, ``num_followers`` is N; ``randomised`` says whether
+    ``build`` uses the rng (fixed scenarios ignore it).
+    """
+
+    name: str
+    build: Callable[[np.random.Generator], Scenario]
+    num_followers: int
+    max_obstacles: int
+    randomised: bool = False
+    description: str = ""
+
+
+def _fixed(s: Scenario, description: str) -> ScenarioSource:
+    return ScenarioSource(s.name, lambda rng, _s=s: _s, s.num_followers, len(s.obstacles), False, description)
+
+
+PAPER_FOLLOWERS = ((1.0, 1.0, 1.2), (2.0, 1.0, 1.5), (1.5, 1.87, 1.35))
+
+
+def _paper() -> Scenario:
+    # The target leaves from in front of the formation and weaves along +x for 16 m.
+    target = TargetSpec(kind="sinusoid", start=(3.0, 1.29, 1.35), velocity=(1.0, 0.0, 0.0),
+                        amplitude=(0.0, 1.0, 0.0), period=8.0, duration=16.0)
+    obstacles = (
+        Obstacle(center=(6.5, 2.2, 0.8), radius=0.5, height=2.0),
+        Obstacle(center=(11.0, 1.2, 0.8), radius=0.5, height=2.0),
+        Obstacle(center=(15.5, 0.4, 0.8), radius=0.5, height=2.0),
+    )
+    return Scenario(followers=PAPER_FOLLOWERS, target=target, obstacles=obstacles, horizon=30.0, name="paper")
+
+
+def _triangle(center, radius=1.0, z_offsets=(0.0, 0.0, 0.0)):
+    cx, cy, cz = center
+    return tuple((cx + radius * math.cos(a), cy + radius * math.sin(a), cz + dz)
+                 for a, dz in zip((math.pi, math.pi / 3, -math.pi / 3), z_offsets))
+
+
+def _collinear() -> Scenario:
+    start = (0.0, 0.0, 1.5)
+    return Scenario(followers=_triangle(start), leader=start,
+                    target=TargetSpec(kind="static", start=(12.0, 0.0, 1.5)),
+                    obstacles=(Obstacle(center=(6.0, 0.0, 1.5), radius=0.6, height=3.0),),
+                    horizon=25.0, name="collinear")
+
+
+def _gap() -> Scenario:
+    start = (0.0, 0.0, 1.5)
+    return Scenario(followers=_triangle(start), leader=start,
+                    target=TargetSpec(kind="static", start=(12.0, 0.0, 1.5)),
+                    obstacles=(Obstacle(center=(6.0, 1.0, 1.5), radius=0.5, height=3.0),
+                               Obstacle(center=(6.0, -1.0, 1.5), radius=0.5, height=3.0)),
+                    horizon=25.0, name="gap")
+
+
+def _moving() -> Scenario:
+    start = (0.0, 0.0, 1.5)
+    return Scenario(followers=_triangle(start), leader=start,
+                    target=TargetSpec(kind="line", start=(2.0, 0.0, 1.5), velocity=(0.8, 0.0, 0.0),
+                                      duration=14.0),
+                    obstacles=(Obstacle(center=(5.0, -4.0, 1.5), radius=0.5, height=3.0, velocity=(0.0, 0.5, 0.0)),
+                               Obstacle(center=(9.0, 5.0, 1.5), radius=0.5, height=3.0, velocity=(0.0, -0.5, 0.0)),
+                               Obstacle(center=(13.0, -3.0, 1.5), radius=0.4, height=3.0, velocity=(0.0, 0.25, 0.0))),
+                    horizon=30.0, name="moving")
+
+
+def _forest_obstacles(rng: np.random.Generator, count: int, x_range, y_half: float, keep_out, min_gap=0.6):
+    """Draw ``count`` ground-standing cylinders in a box, keeping ``min_gap`` between
+    cylinder surfaces and away from the points in ``keep_out`` (x, y, radius)."""
+    obstacles: list[Obstacle] = []
+    tries = 0
+    while len(obstacles) < count and tries < 2000:
+        tries += 1
+        r = float(rng.uniform(0.3, 0.55))
+        h = float(rng.uniform(2.5, 4.0))
+        x = float(rng.uniform(*x_range))
+        y = float(rng.uniform(-y_half, y_half))
+        if any(math.hypot(x - kx, y - ky) < r + kr for kx, ky, kr in keep_out):
+            continue
+        if any(math.hypot(x - o.center[0], y - o.center[1]) < r + o.radius + min_gap for o in obstacles):
+            continue
+        obstacles.append(Obstacle(center=(x, y, h / 2), radius=r, height=h))
+    return tuple(obstacles)
+
+
+FOREST_COUNT = 8
+
+
+def _forest(rng: np.random.Generator, name="forest", followers=None, count=FOREST_COUNT) -> Scenario:
+    start = (0.0, 0.0, 1.5)
+    goal = (16.0, 0.0, 1.5)
+    fol = followers if followers is not None else _triangle(start)
+    obstacles = _forest_obstacles(rng, count, (3.5, 13.0), 2.5,
+                                  keep_out=[(0, 0, 2.5), (goal[0], goal[1], 2.5)], min_gap=1.0)
+    return Scenario(followers=fol, leader=start, target=TargetSpec(kind="static", start=goal),
+                    obstacles=obstacles, horizon=35.0, name=name)
+
+
+def _hexagon9(rng: np.random.Generator) -> Scenario:
+    start = (0.0, 0.0, 1.8)
+    ring = [(start[0] + 1.2 * math.cos(k * math.pi / 3), start[1] + 1.2 * math.sin(k * math.pi / 3), start[2])
+            for k in range(6)]
+    inner = [(start[0] + 0.6 * math.cos(k * 2 * math.pi / 3 + 0.5), start[1] + 0.6 * math.sin(k * 2 * math.pi / 3 + 0.5),
+              start[2] + (0.5 if k % 2 else -0.5)) for k in range(3)]
+    return _forest(rng, name="hexagon9", followers=tuple(ring + inner))
+
+
+RANDOM_MAX_OBSTACLES = 8
+
+
+def _random(rng: np.random.Generator) -> Scenario:
+    """Domain randomisation: obstacle count, sizes and layout, and target path type."""
+    start = np.array([0.0, 0.0, float(rng.uniform(1.2, 2.0))])
+    heading = float(rng.uniform(-math.pi, math.pi))
+    length = float(rng.uniform(10.0, 16.0))
+    fwd = np.array([math.cos(heading), math.sin(heading), 0.0])
+    goal = start + length * fwd
+    kind = TARGET_KINDS[int(rng.integers(0, len(TARGET_KINDS)))]
+    speed = float(rng.uniform(0.5, 1.0))
+    lateral = np.array([-fwd[1], fwd[0], 0.0])
+    if kind == "static":
+        target = TargetSpec(kind="static", start=tuple(goal))
+    elif kind == "line":
+        target = TargetSpec(kind="line", start=tuple(start + 2 * fwd), velocity=tuple(speed * fwd),
+                            duration=(length - 2) / speed)
+    elif kind == "sinusoid":
+        target = TargetSpec(kind="sinusoid", start=tuple(start + 2 * fwd), velocity=tuple(speed * fwd),
+                            amplitude=tuple(float(rng.uniform(0.3, 1.2)) * lateral),
+                            period=float(rng.uniform(6, 12)), duration=(length - 2) / speed)
+    elif kind == "circle":
+        radius = length / 2
+        center = start + radius * fwd
+        target = TargetSpec(kind="circle", start=tuple(center), radius=radius, phase=heading + math.pi,
+                            period=float(rng.choice([-1.0, 1.0])) * 2 * math.pi * radius / speed,
+                            duration=math.pi * radius / speed)
+    else:
+        mid = start + 0.5 * length * fwd + float(rng.uniform(-3, 3)) * lateral
+        target = TargetSpec(kind="waypoints", start=tuple(start + 2 * fwd), points=(tuple(mid), tuple(goal)),
+                            speed=speed)
+    count = int(rng.integers(0, RANDOM_MAX_OBSTACLES + 1))
+    # obstacles in the route's frame, then rotated onto the heading
+    local = _forest_obstacles(rng, count, (3.0, length - 3.0), 3.0,
+                              keep_out=[(0, 0, 2.5), (length, 0, 2.5)], min_gap=0.8)
+    obstacles = []
+    for o in local:
+        x, y = o.center[0], o.center[1]
+        c = start[:2] + x * fwd[:2] + y * lateral[:2]
+        obstacles.append(Obstacle(center=(float(c[0]), float(c[1]), o.center[2]), radius=o.radius, height=o.height))
+    fol = _triangle(tuple(start))
+    return Scenario(followers=fol, leader=tuple(start), target=target, obstacles=tuple(obstacles),
+                    horizon=40.0, name="random")
+
+
+REGISTRY: dict[str, ScenarioSource] = {
+    "paper": _fixed(_paper(), "The paper's §4 setup: sinusoidal target, three paper-sized cylinders on the route."),
+    "collinear": _fixed(_collinear(), "Start, obstacle centre and target on one line: the classic APF trap."),
+    "gap": _fixed(_gap(), "Two cylinders with a gap narrower than the formation, in front of the target."),
+    "forest": ScenarioSource("forest", _forest, 3, FOREST_COUNT, True,
+                             f"{FOREST_COUNT} seeded random cylinders between start and target."),
+    "moving": _fixed(_moving(), "Cylinders crossing the route at constant velocity."),
+    "hexagon9": ScenarioSource("hexagon9", _hexagon9, 9, FOREST_COUNT, True,
+                               "9 followers (the paper's scalability test) in a forest."),
+    "random": ScenarioSource("random", _random, 3, RANDOM_MAX_OBSTACLES, True,
+                             "Procedural: obstacle count/sizes/layout and target path type drawn per episode."),
+}
+
+
+def scenario_names() -> list[str]:
+    return list(REGISTRY)
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    return Scenario.from_file(path)
+
+
+def get_scenario(spec: "str | Path | Scenario | ScenarioSource") -> ScenarioSource:
+    """Resolve a registry name, a JSON/YAML file path or a :class:`Scenario` to a source."""
+    if isinstance(spec, ScenarioSource):
+        return spec
+    if isinstance(spec, Scenario):
+        return _fixed(spec, "user scenario")
+    if isinstance(spec, (str, Path)):
+        key = str(spec)
+        if key in REGISTRY:
+            return REGISTRY[key]
+        p = Path(key)
+        if p.suffix.lower() in (".json", ".yaml", ".yml") or p.exists():
+            return _fixed(Scenario.from_file(p), f"from {p}")
+        raise KeyError(f"unknown scenario {key!r}; built-in scenarios are {scenario_names()}, "
+                       "or pass a .json/.yaml file")
+    raise TypeError(f"scenario must be a name, a file path or a Scenario, got {type(spec).__name__}")

@@ -1,0 +1,53 @@
+"""Input validation shared by the adapters: every bad input gets a clear error that names
+what is wrong, before anything reaches numpy."""
+
+from __future__ import annotations
+
+from typing import Iterable, Mapping
+
+import numpy as np
+
+__all__ = ["as_action", "check_action_dict", "as_batched_actions"]
+
+
+def as_action(value, name: str, size: int = 3) -> np.ndarray:
+    """Convert one agent's action to a finite float64 vector of ``size``; raise ValueError
+    naming ``name`` otherwise."""
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"action for {name!r} cannot be converted to float: {value!r}") from exc
+    if arr.shape != (size,):
+        raise ValueError(f"action for {name!r} must have shape ({size},), got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"action for {name!r} contains NaN or inf: {arr.tolist()}")
+    return arr
+
+
+def check_action_dict(actions, agents: Iterable[str], possible: Iterable[str]) -> None:
+    """Every live agent must have an action and no key may be unknown (KeyError otherwise)."""
+    if not isinstance(actions, Mapping):
+        raise ValueError(f"actions must be a dict {{agent: action}}, got {type(actions).__name__}")
+    agents = list(agents)
+    possible = set(possible)
+    unknown = sorted(set(actions) - possible)
+    if unknown:
+        raise KeyError(f"unknown agent name(s) {unknown}; agents are {sorted(possible)}")
+    missing = [a for a in agents if a not in actions]
+    if missing:
+        raise KeyError(f"missing action(s) for agent(s) {missing}")
+
+
+def as_batched_actions(actions, shape: tuple[int, ...], what: str = "actions") -> np.ndarray:
+    """Validate a batched action array of exactly ``shape`` (finite floats)."""
+    try:
+        arr = np.asarray(actions, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{what} cannot be converted to float") from exc
+    if arr.shape != tuple(shape):
+        raise ValueError(f"{what} must have shape {tuple(shape)}, got {arr.shape}")
+    bad = ~np.isfinite(arr)
+    if bad.any():
+        where = np.argwhere(bad)[0].tolist()
+        raise ValueError(f"{what} contain NaN or inf (first at index {where})")
+    return arr
