@@ -1,0 +1,275 @@
+"""The APF family of scripted experts (SPEC.md §3-§4), composed from :mod:`vapf_env.laws`.
+
+Three experts share one interface:
+
+=====================  ===============  ===================================================
+class                  ``leader_mode``  follower law
+=====================  ===============  ===================================================
+:class:`CompositeVAPF`  ``composite``    F_des + Σ_j (F_rep,j + F_rot,j), latched vortex
+:class:`ConventionalAPF` ``conventional`` F_des + Σ_j F_rep,j (Khatib barrier)
+:class:`LeaderFollower` ``rigid``        k_p (p_l + s_n − p) + k_pv (v_l − v), fixed slots
+=====================  ===============  ===================================================
+
+Interface (all batched over ``B`` lanes and ``N`` followers):
+
+- ``expert(state) -> (B, N, 3)`` float64 follower actions in the env's normalised units:
+  μ norm-clipped to ``a_max`` and divided by it (so every row has norm ≤ 1).
+- ``expert.act(state) -> (followers (B, N, 3), leader (B, 3))``, the leader computed with the
+  same laws (for envs built with ``leader="agent"``).
+- ``expert.actions(env) -> {agent: float32 (3,)}`` for a :class:`vapf_env.FormationParallelEnv`.
+- ``expert.reset()`` forgets all per-lane memory (latches, slots).
+
+Per-lane memory (the composite latch, the leader-follower slots) is keyed on
+``state.episode_id``: a lane whose id changed since the last call (a lane the env reset, also
+mid-batch) starts fresh, and the memory is re-allocated when B, N or M change. Calling an
+expert twice on the same state gives the same result (the latch update is idempotent).
+
+The gains are a frozen :class:`vapf_env.config.Gains`; the default is the paper's table plus
+the tuned k_o, δ0, k_p and k_pv. Env-side settings (a_max, floor, r_drone, ℓ_f, stall speed,
+envelope shape) are read from ``state.config``.
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+
+from vapf_env import laws
+from vapf_env.config import Gains
+from vapf_env.core import State
+
+__all__ = ["APFExpert", "CompositeVAPF", "ConventionalAPF", "LeaderFollower", "regular_slots", "assign_slots"]
+
+
+class APFExpert:
+    """Base class of the APF experts. Subclasses set :attr:`leader_mode` and implement
+    :meth:`follower_accel` (μ in m/s², before the a_max clip)."""
+
+    #: the env ``leader`` mode this expert belongs with
+    leader_mode: str = "composite"
+    #: human-readable name used by ``vapf-eval``
+    name: str = "apf"
+
+    def __init__(self, gains: Gains | None = None):
+        if gains is None:
+            gains = Gains()
+        if not isinstance(gains, Gains):
+            raise TypeError(f"{type(self).__name__}: gains must be a vapf_env.config.Gains, got "
+                            f"{type(gains).__name__}")
+        self.gains = gains
+        self._leader_latch: np.ndarray | None = None
+        self._leader_episode: np.ndarray | None = None
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(gains={self.gains!r})"
+
+    # ------------------------------------------------------------------ memory
+    def reset(self) -> None:
+        """Forget all per-lane memory."""
+        self._leader_latch = None
+        self._leader_episode = None
+
+    @staticmethod
+    def _fresh_lanes(memory: np.ndarray | None, shape: tuple, episode: np.ndarray | None,
+                     state: State) -> np.ndarray:
+        """Lanes ``(B,)`` whose memory must be cleared: all when it is missing or has another
+        shape, else those whose ``episode_id`` changed."""
+        if memory is None or memory.shape != shape or episode is None or episode.shape != state.episode_id.shape:
+            return np.ones(state.num_envs, dtype=bool)
+        return episode != state.episode_id
+
+    # ------------------------------------------------------------------ laws
+    def follower_accel(self, state: State) -> np.ndarray:
+        """Follower μ ``(B, N, 3)`` [m/s²] before the a_max clip."""
+        raise NotImplementedError
+
+    def _leader_field(self, state: State) -> laws.ObstacleField:
+        return state.obstacle_field()
+
+    def leader_accel(self, state: State) -> np.ndarray:
+        """Leader μ ``(B, 3)`` [m/s²] from :func:`vapf_env.laws.leader_control` in
+        :attr:`leader_mode`, with this expert's own leader latch."""
+        b, m = state.num_envs, state.num_obstacles
+        fresh = self._fresh_lanes(self._leader_latch, (b, m), self._leader_episode, state)
+        if self._leader_latch is None or self._leader_latch.shape != (b, m):
+            self._leader_latch = np.zeros((b, m), dtype=np.int8)
+        latch = np.where(fresh[:, None], np.int8(laws.LATCH_NONE), self._leader_latch).astype(np.int8)
+        c = state.config
+        mu, latch, _ = laws.leader_control(
+            self.leader_mode, state.leader_pos, state.leader_vel, state.target_pos, state.target_vel,
+            self._leader_field(state), latch, self.gains, floor=c.floor, r_drone=c.r_drone,
+            floor_length=c.floor_length, min_speed=c.stall_speed)
+        self._leader_latch = latch
+        self._leader_episode = state.episode_id.copy()
+        return mu
+
+    # ------------------------------------------------------------------ API
+    @staticmethod
+    def normalise(mu: np.ndarray, a_max: float) -> np.ndarray:
+        """μ [m/s²] → action: norm-clip to ``a_max`` and divide by it (norm ≤ 1)."""
+        return laws.clip_norm(np.asarray(mu, dtype=np.float64), a_max) / a_max
+
+    def __call__(self, state: State) -> np.ndarray:
+        """Normalised follower actions ``(B, N, 3)`` float64 for ``state``."""
+        return self.normalise(self.follower_accel(state), state.config.a_max)
+
+    def act(self, state: State) -> tuple[np.ndarray, np.ndarray]:
+        """Normalised (followers ``(B, N, 3)``, leader ``(B, 3)``) actions."""
+        a_max = state.config.a_max
+        return self(state), self.normalise(self.leader_accel(state), a_max)
+
+    def actions(self, env) -> dict[str, np.ndarray]:
+        """``{agent: float32 (3,)}`` for a :class:`vapf_env.FormationParallelEnv` (B = 1);
+        includes ``"leader"`` when the env has a leader agent."""
+        state = env.core.state
+        names = list(getattr(env, "follower_names", [a for a in env.possible_agents if a != "leader"]))
+        has_leader = bool(getattr(env, "has_leader_agent", "leader" in env.possible_agents))
+        if has_leader:
+            fol, lead = self.act(state)
+        else:
+            fol, lead = self(state), None
+        out = {a: fol[0, i].astype(np.float32) for i, a in enumerate(names)}
+        if lead is not None:
+            out["leader"] = lead[0].astype(np.float32)
+        return out
+
+
+class CompositeVAPF(APFExpert):
+    """The paper's composite vector APF (SPEC §4): μ = F_des + Σ_j (F_rep,j + F_rot,j).
+
+    The plane/sense latch ``(B, N, M)`` int8 (codes :data:`vapf_env.laws.LATCH_NONE` ...) is
+    chosen when a follower enters an obstacle's influence region and held until it leaves.
+    """
+
+    leader_mode = "composite"
+    name = "composite"
+    vortex = True
+
+    def __init__(self, gains: Gains | None = None):
+        super().__init__(gains)
+        self._latch: np.ndarray | None = None
+        self._episode: np.ndarray | None = None
+
+    @property
+    def latch(self) -> np.ndarray | None:
+        """The follower latch ``(B, N, M)`` after the last call (None before the first)."""
+        return self._latch
+
+    def reset(self) -> None:
+        super().reset()
+        self._latch = None
+        self._episode = None
+
+    def follower_accel(self, state: State) -> np.ndarray:
+        c = state.config
+        g = self.gains
+        shape = (state.num_envs, state.num_followers, state.num_obstacles)
+        f_des = laws.follower_force(state.pos, state.vel, state.leader_pos, state.leader_vel, g)
+        if self.vortex:
+            fresh = self._fresh_lanes(self._latch, shape, self._episode, state)
+            if self._latch is None or self._latch.shape != shape:
+                self._latch = np.zeros(shape, dtype=np.int8)
+            latch = np.where(fresh[:, None, None], np.int8(laws.LATCH_NONE), self._latch).astype(np.int8)
+        else:
+            latch = np.zeros(shape, dtype=np.int8)
+        mu, latch, _ = laws.avoidance(state.pos, state.vel, f_des, state.obstacle_field(), latch, g,
+                                      floor=c.floor, r_drone=c.r_drone, floor_length=c.floor_length,
+                                      vortex=self.vortex, min_speed=c.stall_speed)
+        if self.vortex:
+            self._latch = latch
+            self._episode = state.episode_id.copy()
+        return mu
+
+
+class ConventionalAPF(CompositeVAPF):
+    """Conventional APF baseline (SPEC §4): μ = F_des + Σ_j F_rep,j (+ floor); no vortex, no latch."""
+
+    leader_mode = "conventional"
+    name = "conventional"
+    vortex = False
+
+
+# ----------------------------------------------------------------------------- leader-follower
+def regular_slots(n: int, r_a: float, theta0: float = 0.0) -> np.ndarray:
+    """Regular N-gon ``(N, 3)`` of radius ``r_a`` in the horizontal plane, first vertex at
+    angle ``theta0`` [rad]."""
+    ang = theta0 + 2.0 * np.pi * np.arange(n) / n
+    return np.stack([r_a * np.cos(ang), r_a * np.sin(ang), np.zeros(n)], axis=1)
+
+
+_ROTATIONS = 360
+
+
+def assign_slots(rel: np.ndarray, r_a: float) -> np.ndarray:
+    """Nearest matching of followers to a regular N-gon: the polygon's rotation about the
+    vertical axis (1° grid) and the follower-to-vertex assignment that minimise the summed
+    squared distance. ``rel`` ``(B, N, 3)`` positions relative to the leader → slots ``(B, N, 3)``
+    where ``slots[b, n]`` is follower n's offset."""
+    from scipy.optimize import linear_sum_assignment
+
+    b, n, _ = rel.shape
+    out = np.empty_like(rel, dtype=np.float64)
+    thetas = 2.0 * np.pi / n * np.arange(_ROTATIONS) / _ROTATIONS  # the N-gon repeats after 2π/N
+    polys = np.stack([regular_slots(n, r_a, t) for t in thetas])  # (R, N, 3)
+    small = n <= 6
+    perms = np.array(list(itertools.permutations(range(n)))) if small else None
+    for i in range(b):  # reset time only
+        cost = ((rel[i][None, :, None, :] - polys[:, None, :, :]) ** 2).sum(axis=-1)  # (R, N, N)
+        if small:
+            total = cost[:, np.arange(n), perms].sum(axis=-1)  # (R, P)
+            r, p = np.unravel_index(np.argmin(total), total.shape)
+            out[i] = polys[r, perms[p]]
+        else:
+            best, best_slots = np.inf, None
+            for r in range(len(thetas)):
+                row, col = linear_sum_assignment(cost[r])
+                tot = cost[r, row, col].sum()
+                if tot < best - 1e-12:
+                    best, best_slots = tot, polys[r, col]
+            out[i] = best_slots
+    return out
+
+
+class LeaderFollower(APFExpert):
+    """Leader-follower-only baseline (SPEC §4): followers track fixed slots,
+    μ = k_p (p_l + s_n − p) + k_pv (v_l − v), with no repulsion and no individual avoidance.
+    The slots (a regular N-gon of radius r_a in the horizontal plane) are assigned per lane at
+    the episode's first call by nearest matching; the leader (``leader_mode="rigid"``) avoids
+    envelopes inflated by r_a."""
+
+    leader_mode = "rigid"
+    name = "leader-follower"
+
+    def __init__(self, gains: Gains | None = None):
+        super().__init__(gains)
+        self._slots: np.ndarray | None = None
+        self._episode: np.ndarray | None = None
+
+    @property
+    def slots(self) -> np.ndarray | None:
+        """Slot offsets ``(B, N, 3)`` [m] of the current episodes."""
+        return self._slots
+
+    def reset(self) -> None:
+        super().reset()
+        self._slots = None
+        self._episode = None
+
+    def _leader_field(self, state: State) -> laws.ObstacleField:
+        return state.obstacle_field(self.gains.r_a)
+
+    def follower_accel(self, state: State) -> np.ndarray:
+        g = self.gains
+        shape = (state.num_envs, state.num_followers, 3)
+        fresh = self._fresh_lanes(self._slots, shape, self._episode, state)
+        if self._slots is None or self._slots.shape != shape:
+            self._slots = np.zeros(shape)
+        if fresh.any():
+            slots = self._slots.copy()
+            rel = state.pos[fresh] - state.leader_pos[fresh][:, None, :]
+            slots[fresh] = assign_slots(rel, g.r_a)
+            self._slots = slots
+        self._episode = state.episode_id.copy()
+        goal = state.leader_pos[:, None, :] + self._slots
+        return g.k_p * (goal - state.pos) + g.k_pv * (state.leader_vel[:, None, :] - state.vel)

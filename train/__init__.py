@@ -1,0 +1,1 @@
+"""Command-line programs: vapf-train, vapf-eval, vapf-bench."""

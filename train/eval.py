@@ -1,0 +1,347 @@
+"""``vapf-eval``: score policies on scenarios with the paper's metrics (SPEC.md §6-§7).
+
+Example::
+
+    vapf-eval --scenario paper --policy all --seeds 0-9
+    vapf-eval --scenario paper gap my_layout.yaml --policy composite,conventional \\
+        --seeds 0,3,5 --json out.json --plot figures/
+
+Every seed of a policy runs as one batch of a :class:`vapf_env.FormationCore` whose virtual
+leader is the policy's ``leader_mode``; lane i is seeded with ``seeds[i]``. A lane runs until
+it terminates (collision or success) or truncates (horizon); its metrics are recorded at that
+moment and the lane is then frozen (no autoreset). The table printed per scenario is the
+paper's Table 3 extended: mean ± std over the episodes for every policy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import re
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from vapf_env.core import FormationCore
+from vapf_env.metrics import METRIC_NAMES
+from vapf_env.scenarios import get_scenario, scenario_names
+
+__all__ = ["main", "rollout", "parse_seeds", "make_policy", "format_table", "Trace", "POLICY_NAMES"]
+
+POLICY_NAMES = ("composite", "conventional", "leader-follower")
+
+#: columns of the printed table: (metric, header, format)
+TABLE_COLUMNS = (
+    ("path_length", "path (m)", "{:.2f}"),
+    ("formation_error_mean", "form. err (m)", "{:.3f}"),
+    ("reconfiguration_time", "reconfig (s)", "{:.2f}"),
+    ("local_minima", "local minima", "{:.2f}"),
+    ("collisions", "collisions", "{:.2f}"),
+    ("success", "success", "{:.2f}"),
+    ("separation_variation", "sep. var.", "{:.3f}"),
+    ("min_clearance", "min clear (m)", "{:.3f}"),
+    ("time_to_goal", "t goal (s)", "{:.2f}"),
+)
+
+
+# ----------------------------------------------------------------------------- parsing
+def parse_seeds(text: str) -> list[int]:
+    """``"0-19"``, ``"0,3,5"`` or a mix (``"0-4,10"``) → list of distinct non-negative ints."""
+    if not isinstance(text, str) or not text.strip():
+        raise ValueError("empty seed list; use e.g. 0-19 or 0,3,5")
+    out: list[int] = []
+    for part in text.split(","):
+        part = part.strip()
+        m = re.fullmatch(r"(\d+)(?:-(\d+))?", part)
+        if m is None:
+            raise ValueError(f"malformed seed range {part!r} in {text!r}; use e.g. 0-19 or 0,3,5 "
+                             "(non-negative integers, ranges as LO-HI)")
+        lo = int(m.group(1))
+        hi = int(m.group(2)) if m.group(2) is not None else lo
+        if hi < lo:
+            raise ValueError(f"malformed seed range {part!r}: {hi} < {lo}")
+        out.extend(range(lo, hi + 1))
+    seen = set()
+    uniq = [s for s in out if not (s in seen or seen.add(s))]
+    return uniq
+
+
+def expand_policies(specs: Sequence[str]) -> list[str]:
+    """Split comma lists, expand ``all``, validate names; keep ``residual:PATH`` as is."""
+    out: list[str] = []
+    for spec in specs:
+        for p in spec.split(",") if not spec.startswith("residual:") else [spec]:
+            p = p.strip()
+            if p == "all":
+                out.extend(POLICY_NAMES)
+            elif p in POLICY_NAMES:
+                out.append(p)
+            elif p.startswith("residual:") and len(p) > len("residual:"):
+                out.append(p)
+            else:
+                raise ValueError(f"unknown policy {p!r}; valid policies are {', '.join(POLICY_NAMES)}, "
+                                 "all, or residual:PATH")
+    seen = set()
+    return [p for p in out if not (p in seen or seen.add(p))]
+
+
+def make_policy(name: str):
+    """Build the policy named ``name`` (see :data:`POLICY_NAMES`, or ``residual:PATH``)."""
+    from agents import CompositeVAPF, ConventionalAPF, LeaderFollower
+
+    if name == "composite":
+        return CompositeVAPF()
+    if name == "conventional":
+        return ConventionalAPF()
+    if name == "leader-follower":
+        return LeaderFollower()
+    if name.startswith("residual:"):
+        path = name[len("residual:"):]
+        try:
+            from agents.residual import ResidualPolicy
+        except ImportError as exc:
+            raise RuntimeError(f"policy {name!r} needs agents.residual.ResidualPolicy, which is not "
+                               f"available: {exc}") from exc
+        policy = ResidualPolicy.load(path)
+        if not callable(policy) or not hasattr(policy, "leader_mode"):
+            raise RuntimeError(f"ResidualPolicy.load({path!r}) did not return a policy with a leader_mode "
+                               "that is callable on a State")
+        return policy
+    raise ValueError(f"unknown policy {name!r}; valid policies are {', '.join(POLICY_NAMES)}, all, "
+                     "or residual:PATH")
+
+
+# ----------------------------------------------------------------------------- rollout
+@dataclass
+class Trace:
+    """Recorded history of one lane, sampled every step including t = 0.
+
+    time ``(T,)``; pos ``(T, N, 3)``; leader ``(T, 3)``; target ``(T, 3)``; error ``(T,)`` E(t);
+    pairs ``(T, P)``; alpha, beta ``(T, N)`` pitch (flight-path) and heading angles [rad];
+    obstacles: list of (centre (T, 3), radius, height) of the active cylinders.
+    """
+
+    time: np.ndarray
+    pos: np.ndarray
+    leader: np.ndarray
+    target: np.ndarray
+    error: np.ndarray
+    pairs: np.ndarray
+    alpha: np.ndarray
+    beta: np.ndarray
+    obstacles: list = field(default_factory=list)
+
+
+def rollout(scenario, policy, seeds: Sequence[int], *, record: bool = False, progress=None,
+            max_steps: int | None = None, **overrides: Any):
+    """Run ``policy`` on ``scenario`` for every seed as one batch.
+
+    Args:
+        scenario: name, file or :class:`vapf_env.Scenario`.
+        policy: an expert (``leader_mode`` attribute, ``policy(state) -> (B, N, 3)`` normalised).
+        seeds: one seed per lane.
+        record: also return a :class:`Trace` per lane.
+        progress: optional tqdm-like object; ``update(1)`` is called once per finished episode.
+        max_steps: stop after this many steps (unfinished lanes are recorded as they stand).
+        overrides: :class:`vapf_env.config.EnvConfig` options for the core.
+    Returns: (list of metric dicts, one per seed in order; list of traces or None).
+    """
+    from vapf_env.dynamics import flight_angles
+    from vapf_env.geometry import pair_distances
+
+    seeds = [int(s) for s in seeds]
+    core = FormationCore(scenario, num_envs=len(seeds), leader=policy.leader_mode, **overrides)
+    core.seed_lanes(seeds)
+    core.reset()
+    if hasattr(policy, "reset"):
+        policy.reset()
+    a_max = core.config.a_max
+    b = core.num_envs
+    done = np.zeros(b, dtype=bool)
+    results: list[dict | None] = [None] * b
+    hist: dict[str, list] = {k: [] for k in ("time", "pos", "leader", "target", "error", "pairs", "alpha",
+                                             "beta", "obst")}
+    end_step = np.full(b, -1)
+
+    def snap(error):
+        s = core.state
+        alpha, beta, _ = flight_angles(s.vel)
+        hist["time"].append(s.time.copy())
+        hist["pos"].append(s.pos.copy())
+        hist["leader"].append(s.leader_pos.copy())
+        hist["target"].append(s.target_pos.copy())
+        hist["error"].append(np.asarray(error, float).copy())
+        hist["pairs"].append(pair_distances(s.pos))
+        hist["alpha"].append(alpha)
+        hist["beta"].append(beta)
+        hist["obst"].append(s.obstacle_center.copy())
+
+    if record:
+        snap(core.error)
+    steps = core.horizon_steps if max_steps is None else min(max_steps, core.horizon_steps)
+    for k in range(steps):
+        action = np.asarray(policy(core.state), dtype=np.float64)
+        res = core.step(action * a_max)
+        if record:
+            snap(res.formation_error)
+        fin = (res.terminated | res.truncated) & ~done
+        for i in np.nonzero(fin)[0]:
+            results[i] = core.episode_metrics(int(i))
+            end_step[i] = k + 1
+            if progress is not None:
+                progress.update(1)
+        done |= fin
+        if done.all():
+            break
+    for i in np.nonzero(~done)[0]:  # only with max_steps
+        results[i] = core.episode_metrics(int(i))
+        end_step[i] = steps
+        if progress is not None:
+            progress.update(1)
+    traces = None
+    if record:
+        arr = {k: np.stack(v) for k, v in hist.items()}
+        s = core.state
+        traces = []
+        for i in range(b):
+            t_end = end_step[i] + 1
+            obst = [(arr["obst"][:t_end, i, j], float(s.obstacle_radius[i, j]), float(s.obstacle_height[i, j]))
+                    for j in np.nonzero(s.obstacle_active[i])[0]]
+            traces.append(Trace(time=arr["time"][:t_end, i], pos=arr["pos"][:t_end, i],
+                                leader=arr["leader"][:t_end, i], target=arr["target"][:t_end, i],
+                                error=arr["error"][:t_end, i], pairs=arr["pairs"][:t_end, i],
+                                alpha=arr["alpha"][:t_end, i], beta=arr["beta"][:t_end, i], obstacles=obst))
+    return results, traces
+
+
+# ----------------------------------------------------------------------------- table
+def _mean_std(values) -> str | None:
+    x = np.array([np.nan if v is None else float(v) for v in values], dtype=float)
+    x = x[np.isfinite(x)]
+    if x.size == 0:
+        return None
+    return x.mean(), x.std(), x.size
+
+
+def format_table(scenario: str, rows: dict[str, list[dict]]) -> str:
+    """Table-3 style: one row per policy, mean ± std per metric over its episodes.
+    Metrics that can be NaN (reconfiguration, time to goal) average the finite episodes and show
+    their count in brackets when some are missing."""
+    header = ["policy"] + [h for _, h, _ in TABLE_COLUMNS]
+    lines = []
+    for pol, recs in rows.items():
+        cells = [pol]
+        for key, _, fmt in TABLE_COLUMNS:
+            ms = _mean_std([r[key] for r in recs])
+            if ms is None:
+                cells.append("n/a")
+                continue
+            mean, std, count = ms
+            cell = f"{fmt.format(mean)} ± {fmt.format(std)}"
+            if count < len(recs):
+                cell += f" [{count}]"
+            cells.append(cell)
+        lines.append(cells)
+    widths = [max(len(h), *(len(r[c]) for r in lines)) for c, h in enumerate(header)]
+    n_ep = max((len(r) for r in rows.values()), default=0)
+    out = [f"scenario {scenario}: {n_ep} episodes per policy (mean ± std)"]
+    out.append("  ".join(h.ljust(w) for h, w in zip(header, widths)))
+    out.append("  ".join("-" * w for w in widths))
+    out.extend("  ".join(c.ljust(w) for c, w in zip(r, widths)) for r in lines)
+    return "\n".join(out)
+
+
+def _json_value(v):
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    return v
+
+
+# ----------------------------------------------------------------------------- CLI
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="vapf-eval",
+        description="Score policies on scenarios with the paper's metrics (Table 3 style).",
+        epilog=f"built-in scenarios: {', '.join(scenario_names())}; policies: {', '.join(POLICY_NAMES)}, "
+               "all, residual:PATH")
+    p.add_argument("--scenario", nargs="+", default=["paper"], metavar="NAME|FILE",
+                   help="scenario names or JSON/YAML files (several allowed; default: paper)")
+    p.add_argument("--policy", nargs="+", default=["all"], metavar="POLICY",
+                   help="composite, conventional, leader-follower, all, or residual:PATH; several "
+                        "allowed, also comma-separated (default: all)")
+    p.add_argument("--seeds", default="0-9", help="seed range like 0-19, or a list like 0,3,5 (default 0-9)")
+    p.add_argument("--json", type=Path, default=None, metavar="OUT.json",
+                   help="write one record per episode (every metric plus scenario, policy, seed)")
+    p.add_argument("--plot", type=Path, default=None, metavar="DIR",
+                   help="write PNG figures of the first seed of each scenario and policy to DIR")
+    p.add_argument("--no-progress", action="store_true", help="disable the progress bar")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        seeds = parse_seeds(args.seeds)
+    except ValueError as exc:
+        parser.error(f"--seeds: {exc}")
+    try:
+        policies = expand_policies(args.policy)
+    except ValueError as exc:
+        parser.error(f"--policy: {exc}")
+    scenarios = []
+    for name in args.scenario:
+        try:
+            get_scenario(name)
+        except KeyError as exc:
+            parser.error(f"--scenario: {exc.args[0] if exc.args else exc}")
+        except (ValueError, FileNotFoundError) as exc:
+            parser.error(f"--scenario: {exc}")
+        scenarios.append(name)
+    built = {}
+    for name in policies:
+        try:
+            built[name] = make_policy(name)
+        except (RuntimeError, ValueError, OSError) as exc:
+            parser.error(f"--policy: {exc}")
+
+    from tqdm.auto import tqdm
+
+    records: list[dict] = []
+    tables = []
+    plots: list[Path] = []
+    total = len(scenarios) * len(policies) * len(seeds)
+    with tqdm(total=total, desc="vapf-eval", unit="ep", disable=args.no_progress, file=sys.stderr) as bar:
+        for scn in scenarios:
+            rows: dict[str, list[dict]] = {}
+            for pname, pol in built.items():
+                bar.set_postfix_str(f"{Path(scn).stem}/{pname}")
+                res, traces = rollout(scn, pol, seeds, record=args.plot is not None, progress=bar)
+                rows[pname] = res
+                for seed, r in zip(seeds, res):
+                    rec = {"scenario": str(scn), "policy": pname, "seed": seed}
+                    rec.update({k: _json_value(r[k]) for k in METRIC_NAMES})
+                    records.append(rec)
+                if args.plot is not None:
+                    from .plots import plot_trace
+
+                    label = f"{Path(scn).stem}_{pname.replace(':', '_').replace('/', '_')}_seed{seeds[0]}"
+                    plots.append(plot_trace(traces[0], args.plot / f"{label}.png",
+                                            title=f"{Path(scn).stem} / {pname} / seed {seeds[0]}"))
+            tables.append(format_table(str(scn), rows))
+    print("\n\n".join(tables))
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(records, indent=1))
+        print(f"wrote {len(records)} episode records to {args.json}")
+    for p in plots:
+        print(f"wrote {p}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
