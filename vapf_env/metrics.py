@@ -39,7 +39,7 @@ def _unit_thomson(n: int) -> np.ndarray:
     phi = np.arccos(1 - 2 * k / n)
     theta = np.pi * (1 + 5**0.5) * k
     x = np.stack([np.cos(theta) * np.sin(phi), np.sin(theta) * np.sin(phi), np.cos(phi)], axis=1)
-    step = 0.05
+    step = 0.5
     for _ in range(4000):
         diff = x[:, None, :] - x[None, :, :]
         r = np.linalg.norm(diff, axis=2) + np.eye(n)
@@ -79,7 +79,7 @@ def formation_error(rel: np.ndarray, template: np.ndarray, *, state=None):
     A planar template (N ≤ 3) uses the closed form max_R tr(RᵀH) = σ1 + σ2 of the 3×2
     correlation matrix (every assignment is a rotation of the regular polygon, so none is
     searched); N ≤ 6 takes Kabsch over all permutations; N > 6 alternates Hungarian matching
-    and Kabsch (warm-started from the previous call, restarted from 8 fixed rotations).
+    and Kabsch (warm-started from the previous call, restarted from 32 fixed rotations).
     """
     b, n, _ = rel.shape
     xx = (rel * rel).sum(axis=(1, 2))
@@ -119,7 +119,7 @@ def _kabsch_score(x: np.ndarray, s: np.ndarray):
 def _restart_rotations():
     rng = np.random.default_rng(12345)
     rots = [np.eye(3)]
-    for _ in range(7):
+    for _ in range(31):
         q = rng.normal(size=4)
         q /= np.linalg.norm(q)
         w, x, y, z = q

@@ -1,0 +1,177 @@
+"""Bad input gets a clear error that names what is wrong."""
+
+import json
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import vapf_env
+from vapf_env.config import EnvConfig, Gains
+from vapf_env.core import FormationCore
+from vapf_env.scenarios import Scenario
+
+
+@pytest.fixture
+def env():
+    e = vapf_env.parallel_env("paper")
+    e.reset(seed=0)
+    return e
+
+
+def _zeros(env):
+    return {a: np.zeros(3, np.float32) for a in env.agents}
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_nan_or_inf_action_names_the_agent(env, bad):
+    acts = _zeros(env)
+    acts["follower_1"] = np.array([0.0, bad, 0.0])
+    with pytest.raises(ValueError, match="follower_1.*NaN or inf"):
+        env.step(acts)
+
+
+@pytest.mark.parametrize("value", [np.zeros(2), np.zeros((1, 3)), np.zeros(4), 0.5])
+def test_wrong_action_shape(env, value):
+    acts = _zeros(env)
+    acts["follower_0"] = value
+    with pytest.raises(ValueError, match=r"follower_0.*shape \(3,\)"):
+        env.step(acts)
+
+
+def test_uncastable_action_dtype(env):
+    acts = _zeros(env)
+    acts["follower_2"] = ["a", "b", "c"]
+    with pytest.raises(ValueError, match="follower_2.*float"):
+        env.step(acts)
+
+
+def test_castable_dtypes_are_accepted(env):
+    acts = {a: np.zeros(3, dtype=np.int64) for a in env.agents}
+    acts["follower_0"] = [0, 0.5, 1]
+    env.step(acts)
+
+
+def test_missing_and_unknown_agent_keys(env):
+    acts = _zeros(env)
+    del acts["follower_0"]
+    with pytest.raises(KeyError, match="missing.*follower_0"):
+        env.step(acts)
+    acts = _zeros(env)
+    acts["follower_7"] = np.zeros(3)
+    with pytest.raises(KeyError, match="unknown agent.*follower_7"):
+        env.step(acts)
+    with pytest.raises(KeyError, match="unknown agent"):
+        env.action_space("drone_0")
+    with pytest.raises(ValueError, match="dict"):
+        env.step([np.zeros(3)] * 3)
+
+
+def test_step_before_reset():
+    e = vapf_env.parallel_env("paper")
+    with pytest.raises(RuntimeError, match="before reset"):
+        e.step({a: np.zeros(3) for a in e.possible_agents})
+    core = FormationCore("paper")
+    with pytest.raises(RuntimeError, match="before reset"):
+        core.step(np.zeros((1, 3, 3)))
+    g = gym.make("vapf_env/Formation-v0").unwrapped
+    with pytest.raises(RuntimeError, match="before reset"):
+        g.step(np.zeros(9, np.float32))
+
+
+def test_gym_env_bad_actions():
+    g = gym.make("vapf_env/Formation-v0").unwrapped
+    g.reset(seed=0)
+    with pytest.raises(ValueError, match=r"shape \(9,\)"):
+        g.step(np.zeros(8))
+    a = np.zeros(9)
+    a[4] = np.nan
+    with pytest.raises(ValueError, match="NaN or inf"):
+        g.step(a)
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(dt=0.0), "dt must be > 0"),
+    (dict(dt=-0.01), "dt must be > 0"),
+    (dict(r_a=0.0), "r_a must be > 0"),
+    (dict(r_a=-1.0), "r_a must be > 0"),
+    (dict(k_s=-1.0), "k_s must be >= 0"),
+    (dict(k_o=-0.1), "k_o must be >= 0"),
+    (dict(a_max=0.0), "a_max must be > 0"),
+    (dict(v_max=float("nan")), "v_max must be finite"),
+    (dict(envelope="cube"), "envelope must be one of"),
+    (dict(leader="boss"), "leader must be one of"),
+    (dict(substeps=0), "substeps must be > 0"),
+    (dict(reward_collision=-1.0), "collision must be >= 0"),
+])
+def test_invalid_config_values(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        vapf_env.parallel_env("paper", **kwargs)
+
+
+def test_unknown_option_and_scenario():
+    with pytest.raises(KeyError, match="unknown env option 'k_zz'"):
+        vapf_env.parallel_env("paper", k_zz=1.0)
+    with pytest.raises(KeyError, match="unknown scenario 'papr'.*paper"):
+        vapf_env.parallel_env("papr")
+    with pytest.raises(ValueError, match="render_mode"):
+        vapf_env.parallel_env("paper", render_mode="video")
+
+
+def test_too_few_followers():
+    with pytest.raises(ValueError, match="N >= 2"):
+        Scenario(followers=((0, 0, 1),), target=vapf_env.scenarios.TargetSpec())
+
+
+def test_num_envs_and_seed_validation():
+    with pytest.raises(ValueError, match="num_envs"):
+        FormationCore("paper", num_envs=0)
+    core = FormationCore("paper", num_envs=2)
+    with pytest.raises(ValueError, match="seed"):
+        core.reset(seed=-1)
+    with pytest.raises(ValueError, match="mask"):
+        core.reset(mask=np.ones(3, bool))
+
+
+def _write(tmp_path, data, name="s.json"):
+    p = tmp_path / name
+    p.write_text(json.dumps(data) if name.endswith(".json") else data)
+    return p
+
+
+GOOD = {"followers": [[0, 0, 1], [1, 0, 1], [0, 1, 1]], "target": {"kind": "static", "start": [5, 0, 1]},
+        "obstacles": [{"center": [2, 0, 1], "radius": 0.3, "height": 2.0}]}
+
+
+@pytest.mark.parametrize("mutate, field", [
+    (lambda d: d.pop("target"), "target"),
+    (lambda d: d.update(followers=[[0, 0]]), r"followers\[0\]"),
+    (lambda d: d["obstacles"][0].update(radius=-1), r"obstacles\[0\].radius"),
+    (lambda d: d["obstacles"][0].pop("height"), r"obstacles\[0\].*height"),
+    (lambda d: d["obstacles"][0].update(colour="red"), r"obstacles\[0\].*colour"),
+    (lambda d: d["target"].update(kind="spiral"), "target.kind"),
+    (lambda d: d.update(dt="fast"), "dt"),
+    (lambda d: d.update(horizon=0), "horizon"),
+    (lambda d: d.update(floor="yes"), "floor"),
+    (lambda d: d.update(wind=3), "wind"),
+])
+def test_malformed_scenario_file_names_file_and_field(tmp_path, mutate, field):
+    data = json.loads(json.dumps(GOOD))
+    mutate(data)
+    p = _write(tmp_path, data)
+    with pytest.raises(ValueError, match=field) as info:
+        Scenario.from_file(p)
+    assert str(p) in str(info.value)
+
+
+def test_unparseable_yaml(tmp_path):
+    p = _write(tmp_path, "followers: [[0, 0, 1]\n  target: {", "bad.yaml")
+    with pytest.raises(ValueError, match="bad.yaml.*cannot parse"):
+        Scenario.from_file(p)
+
+
+def test_gains_reject_negative():
+    with pytest.raises(ValueError, match="k_r"):
+        Gains(k_r=-1)
+    with pytest.raises(KeyError, match="unknown field"):
+        EnvConfig.from_dict({"a_max": 6, "speed": 3})

@@ -1,0 +1,135 @@
+"""Metrics on hand-built trajectories, and the online accumulator against the pure helpers."""
+
+import itertools
+import math
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from vapf_env.metrics import (MetricsAccumulator, count_stalls, formation_error, path_length,
+                              reconfiguration_time, separation_variation, thomson_template)
+
+
+@pytest.mark.parametrize("n", [2, 3, 4, 5, 6, 9])
+def test_formation_error_zero_for_rotated_permuted_template(n):
+    t = thomson_template(n, 1.0)
+    rots = Rotation.random(6, random_state=n).as_matrix()
+    rng = np.random.default_rng(n)
+    rel = []
+    for r in rots:
+        perm = rng.permutation(n)
+        rel.append((t @ r.T)[perm])
+    e = formation_error(np.array(rel), t)
+    assert np.all(e < 1e-6), e
+
+
+def test_formation_error_known_value():
+    t = thomson_template(3, 1.0)
+    # radial scaling by 1.13 (the expert's equilibrium) gives E = 0.13 exactly
+    e = formation_error((1.13 * t)[None], t)
+    assert e[0] == pytest.approx(0.13, abs=1e-12)
+    # one drone displaced by 0.3 along z: E = 0.3/sqrt(3) is an upper bound, rotation can only help
+    rel = t.copy()
+    rel[0, 2] += 0.3
+    e = formation_error(rel[None], t)[0]
+    assert 0 < e <= 0.3 / math.sqrt(3) + 1e-12
+
+
+def test_formation_error_against_brute_force_kabsch():
+    rng = np.random.default_rng(3)
+    for n in (3, 4):
+        t = thomson_template(n)
+        rel = rng.normal(size=(20, n, 3))
+        got = formation_error(rel, t)
+        for b in range(20):
+            best = np.inf
+            for perm in itertools.permutations(range(n)):
+                h = rel[b].T @ t[list(perm)]
+                u, s, vt = np.linalg.svd(h)
+                d = np.sign(np.linalg.det(u @ vt))
+                rot = u @ np.diag([1, 1, d]) @ vt
+                best = min(best, np.sqrt(((rel[b] - t[list(perm)] @ rot.T) ** 2).sum() / n))
+            assert got[b] == pytest.approx(best, abs=1e-9)
+
+
+def test_thomson_template_properties():
+    t3 = thomson_template(3, 2.0)
+    np.testing.assert_allclose(np.linalg.norm(t3, axis=1), 2.0)
+    d = np.linalg.norm(t3[:, None] - t3[None], axis=2)
+    np.testing.assert_allclose(d[np.triu_indices(3, 1)], 2.0 * math.sqrt(3))
+    t4 = thomson_template(4)
+    d4 = np.linalg.norm(t4[:, None] - t4[None], axis=2)[np.triu_indices(4, 1)]
+    np.testing.assert_allclose(d4, math.sqrt(8 / 3), atol=1e-4)  # regular tetrahedron
+    assert thomson_template(9) is not None and thomson_template(9).shape == (9, 3)
+
+
+def test_path_length_of_known_polyline():
+    poly = np.array([[0, 0, 0], [3, 4, 0], [3, 4, 12], [3, 4, 12]], float)
+    assert path_length(poly) == pytest.approx(5 + 12)
+
+
+def test_reconfiguration_time_of_constructed_error():
+    dt = 0.1
+    t = np.arange(0, 10, dt)
+    inside = (t >= 1.0) & (t < 3.0)  # last inside sample at t = 2.9
+    err = np.where(t < 4.0, 0.5, 0.1)
+    err[(t >= 4.5) & (t < 4.7)] = 0.3  # a blip restarts the 1 s window at 4.7
+    got = reconfiguration_time(t, err, inside, tol=0.2, hold=1.0)
+    assert got == pytest.approx(4.7 - 2.9)
+    assert math.isnan(reconfiguration_time(t, err, np.zeros_like(inside)))
+    assert math.isnan(reconfiguration_time(t, np.full_like(t, 0.5), inside))
+
+
+def test_stall_detection_on_constructed_stop():
+    dt = 0.05
+    k = 200
+    speed = np.ones((k, 2))
+    speed[40:100, 0] = 0.0  # 3 s stop of agent 0: one event
+    speed[120:150, 1] = 0.0  # 1.5 s stop of agent 1: no event
+    far = np.ones(k, bool)
+    assert count_stalls(speed, far, dt) == 1
+    far[:] = False  # leader at the target: stopping is not a stall
+    assert count_stalls(speed, far, dt) == 0
+
+
+def _accumulate(pos, leader, err, inside, dt):
+    k, n = pos.shape[:2]
+    acc = MetricsAccumulator(1, n, tol=0.2, hold=1.0, stall_speed=0.05, stall_time=2.0)
+    p = n * (n - 1) // 2
+    speeds = np.zeros(n + 1)
+    for i in range(1, k):
+        vel = (pos[i] - pos[i - 1]) / dt
+        speeds = np.concatenate([np.linalg.norm(vel, axis=1), [np.linalg.norm(leader[i] - leader[i - 1]) / dt]])
+        pairs = np.linalg.norm(pos[i][:, None] - pos[i][None], axis=2)[np.triu_indices(n, 1)]
+        acc.update(dt=dt, time=np.array([i * dt]), pos_prev=pos[i - 1][None], pos=pos[i][None],
+                   leader_prev=leader[i - 1][None], leader=leader[i][None], speed_all=speeds[None],
+                   leader_far=np.array([True]), error=np.array([err[i]]), inside_any=np.array([inside[i]]),
+                   collided=np.array([False]), clearance=np.full((1, n, 1), 1.0), pairs=pairs[None],
+                   alpha=np.zeros((1, n)), beta=np.zeros((1, n)), moving=np.ones((1, n), bool),
+                   mu=np.zeros((1, n, 3)), bank=np.zeros((1, n)))
+    return acc.episode(0)
+
+
+def test_accumulator_matches_pure_helpers():
+    rng = np.random.default_rng(4)
+    dt, k, n = 0.05, 300, 3
+    pos = np.cumsum(rng.normal(scale=0.01, size=(k, n, 3)), axis=0) + thomson_template(3)
+    pos[100:160] = pos[99]  # everybody stops for 3 s
+    leader = np.cumsum(rng.normal(scale=0.01, size=(k, 3)), axis=0)
+    leader[100:160] = leader[99]
+    t = np.arange(k) * dt
+    inside = (t > 1) & (t < 2)
+    err = np.where(t < 4, 0.5, 0.1)
+    ep = _accumulate(pos, leader, err, inside, dt)
+    assert ep["path_length"] == pytest.approx(path_length(pos).mean())
+    assert ep["leader_path_length"] == pytest.approx(path_length(leader))
+    assert ep["reconfiguration_time"] == pytest.approx(reconfiguration_time(t[1:], err[1:], inside[1:]))
+    pairs = np.linalg.norm(pos[1:, :, None] - pos[1:, None], axis=3)[:, *np.triu_indices(n, 1)]
+    assert ep["separation_variation"] == pytest.approx(separation_variation(pairs))
+    assert ep["min_separation"] == pytest.approx(pairs.min())
+    speeds = np.concatenate([np.linalg.norm(np.diff(pos, axis=0), axis=2),
+                             np.linalg.norm(np.diff(leader, axis=0), axis=1)[:, None]], axis=1) / dt
+    assert ep["local_minima"] == count_stalls(speeds, np.ones(k - 1, bool), dt) == 4
+    assert ep["formation_error_mean"] == pytest.approx(err[1:].mean())
+    assert ep["formation_error_max"] == pytest.approx(0.5)
