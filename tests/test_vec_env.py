@@ -1,0 +1,222 @@
+"""The native SB3 VecEnv: DummyVecEnv contract, batch-vs-single equivalence, residual mode."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import vapf_env
+from vapf_env.core import FormationCore
+from vapf_env.observation import follower_layout, observe_followers
+from vapf_env.vec_env import VecFormationEnv, residual_action
+
+pytest.importorskip("stable_baselines3")
+
+
+def _expert():
+    from agents import CompositeVAPF
+
+    return CompositeVAPF()
+
+
+def test_spaces_and_lanes():
+    v = VecFormationEnv(num_envs=3, scenario="paper", seed=0)
+    n = v.num_followers
+    assert v.num_envs == 3 * n
+    d = follower_layout(n, v.config.num_obstacle_obs).dim
+    assert v.observation_space.shape == (d,)
+    assert v.action_space.shape == (3,) and v.action_space.dtype == np.float32
+    obs = v.reset()
+    assert obs.shape == (3 * n, d) and obs.dtype == np.float32
+    # lane l is follower l % N of env l // N
+    ref = observe_followers(v.core.state).reshape(3 * n, d)
+    np.testing.assert_array_equal(obs, ref)
+
+
+def test_residual_layout_extends_obs():
+    v = VecFormationEnv(num_envs=2, scenario="paper", expert=_expert())
+    base = follower_layout(v.num_followers, v.config.num_obstacle_obs)
+    assert v.layout.names[-1] == "expert_action"
+    assert v.observation_space.shape == (base.dim + 3,)
+    obs = v.reset()
+    e = obs[:, v.layout.slice("expert_action")]
+    assert np.all(np.linalg.norm(e, axis=1) <= 1 + 1e-6)
+    assert v.observation_space.contains(obs[0])
+
+
+def test_timeout_autoreset_terminal_observation_and_episode_info():
+    # horizon of 10 steps: every env truncates in the same step and autoresets in that step
+    v = VecFormationEnv(num_envs=2, scenario="paper", seed=3, horizon=0.2)
+    first = v.reset()
+    act = np.zeros((v.num_envs, 3), np.float32)
+    ret = np.zeros(v.num_envs)
+    for k in range(9):
+        obs, rew, done, infos = v.step(act)
+        ret += rew
+        assert not done.any()
+        assert all(info["TimeLimit.truncated"] is False for info in infos)
+        assert all("terminal_observation" not in info for info in infos)
+    obs, rew, done, infos = v.step(act)
+    ret += rew
+    assert done.all()
+    for lane, info in enumerate(infos):
+        assert info["TimeLimit.truncated"] is True
+        term = info["terminal_observation"]
+        assert term.shape == v.observation_space.shape and term.dtype == np.float32
+        assert not np.array_equal(term, obs[lane])  # obs is already the new episode's
+        ep = info["episode"]
+        assert ep["l"] == 10
+        assert ep["r"] == pytest.approx(ret[lane], rel=1e-5, abs=1e-5)
+        assert ep["t"] >= 0
+        for key in ("path_length", "formation_error_mean", "collisions", "local_minima", "success"):
+            assert key in ep
+    # paper has a deterministic start: the autoreset obs is the first obs again
+    np.testing.assert_array_equal(obs, first)
+    assert (v.core.state.step == 0).all()
+
+
+def test_collision_terminates_without_timelimit_flag():
+    v = VecFormationEnv(num_envs=2, scenario="paper", seed=0)
+    v.reset()
+    down = np.tile(np.array([0.0, 0.0, -1.0], np.float32), (v.num_envs, 1))
+    for _ in range(400):
+        obs, rew, done, infos = v.step(down)
+        if done.any():
+            break
+    assert done.any(), "flying into the floor must end the episode"
+    for lane in np.nonzero(done)[0]:
+        assert infos[lane]["TimeLimit.truncated"] is False
+        assert infos[lane]["episode"]["collisions"] >= 1
+        assert "terminal_observation" in infos[lane]
+
+
+def test_batch_equals_single_lane_envs_with_autoreset():
+    """B lanes (with per-env autoresets at different times) step-for-step equal B single envs."""
+    b, seed = 3, 11
+    rng = np.random.default_rng(0)
+    v = VecFormationEnv(num_envs=b, scenario="random", seed=seed)
+    singles = [VecFormationEnv(num_envs=1, scenario="random", seed=seed + i) for i in range(b)]
+    n = v.num_followers
+    obs = v.reset()
+    sobs = [s.reset() for s in singles]
+    np.testing.assert_allclose(obs, np.concatenate(sobs), atol=1e-6)
+    down = np.array([0.0, 0.0, -1.0])
+    resets = 0
+    for k in range(250):
+        act = np.clip(rng.normal(0, 0.5, (b * n, 3)) + 0.6 * down, -1, 1).astype(np.float32)
+        obs, rew, done, infos = v.step(act)
+        for i, s in enumerate(singles):
+            o, r, d, inf = s.step(act[i * n:(i + 1) * n])
+            np.testing.assert_allclose(obs[i * n:(i + 1) * n], o, atol=1e-5)
+            np.testing.assert_allclose(rew[i * n:(i + 1) * n], r, atol=1e-5)
+            np.testing.assert_array_equal(done[i * n:(i + 1) * n], d)
+            for lane in range(n):
+                big = infos[i * n + lane]
+                assert big["TimeLimit.truncated"] == inf[lane]["TimeLimit.truncated"]
+                if d[lane]:
+                    np.testing.assert_allclose(big["terminal_observation"], inf[lane]["terminal_observation"],
+                                               atol=1e-5)
+        # all N lanes of one env end together
+        assert (done.reshape(b, n) == done.reshape(b, n)[:, :1]).all()
+        resets += int(done.reshape(b, n)[:, 0].sum())
+    assert resets >= 2, "the test should cover autoresets"
+
+
+def test_action_validation():
+    v = VecFormationEnv(num_envs=2, scenario="paper")
+    v.reset()
+    good = np.zeros((v.num_envs, 3), np.float32)
+    bad = good.copy()
+    bad[1, 2] = np.nan
+    with pytest.raises(ValueError, match="NaN or inf"):
+        v.step(bad)
+    bad[1, 2] = np.inf
+    with pytest.raises(ValueError, match="NaN or inf"):
+        v.step(bad)
+    with pytest.raises(ValueError, match="shape"):
+        v.step(np.zeros((v.num_envs, 2), np.float32))
+    with pytest.raises(ValueError, match="shape"):
+        v.step(np.zeros(v.num_envs * 3, np.float32))
+    v.step(good)  # still usable after rejected actions
+
+
+def test_step_before_reset_and_bad_args():
+    v = VecFormationEnv(num_envs=1, scenario="paper")
+    with pytest.raises(RuntimeError):
+        v.step(np.zeros((v.num_envs, 3), np.float32))
+    with pytest.raises(ValueError):
+        VecFormationEnv(num_envs=0)
+    with pytest.raises(ValueError):
+        VecFormationEnv(num_envs=1, residual_scale=-1.0)
+    with pytest.raises(KeyError):
+        VecFormationEnv(num_envs=1, not_an_option=3)
+    with pytest.raises(ValueError, match="leader"):
+        VecFormationEnv(num_envs=1, scenario="paper", expert=_expert(), leader="rigid")
+
+
+def test_seed_reproducible_and_returned_per_lane():
+    a = VecFormationEnv(num_envs=2, scenario="random", seed=None)
+    b = VecFormationEnv(num_envs=2, scenario="random", seed=None)
+    assert a.seed(5) == [5, 5, 5, 6, 6, 6]
+    b.seed(5)
+    oa = a.reset()
+    np.testing.assert_array_equal(oa, b.reset())
+    # env i gets seed + i: a single env seeded 6 is env 1 of the seed-5 batch
+    c = VecFormationEnv(num_envs=1, scenario="random", seed=6)
+    np.testing.assert_array_equal(c.reset(), oa[3:6])
+    # the seed is used once: a later reset continues the RNG streams
+    assert not np.array_equal(a.reset(), oa)
+    with pytest.raises(ValueError):
+        a.seed(-1)
+
+
+def test_vecenv_methods_and_render():
+    v = VecFormationEnv(num_envs=2, scenario="paper", render_mode="rgb_array")
+    v.reset()
+    assert v.get_attr("residual_scale") == [0.3] * v.num_envs
+    assert v.get_attr("render_mode", indices=[0, 4]) == ["rgb_array", "rgb_array"]
+    v.set_attr("residual_scale", 0.2)
+    assert v.get_attr("residual_scale", indices=1) == [0.2]
+    assert v.env_method("seed", 3, indices=[0, 1]) == [v.seed(3)] * 2
+    assert v.env_is_wrapped(gym.Wrapper) == [False] * v.num_envs
+    with pytest.raises(IndexError):
+        v.get_attr("residual_scale", indices=[99])
+    v.step(np.zeros((v.num_envs, 3), np.float32))
+    frame = v.render()
+    assert frame.ndim == 3 and frame.shape[2] == 3 and frame.dtype == np.uint8
+    v.close()
+    assert VecFormationEnv(num_envs=1, scenario="paper").render() is None
+
+
+def test_lazy_export():
+    assert vapf_env.VecFormationEnv is VecFormationEnv
+
+
+def test_residual_clip_is_per_component():
+    e = np.array([[0.9, -0.5, 0.0]])
+    out = residual_action(e, np.array([[1.0, -5.0, 0.5]]), 0.3)
+    np.testing.assert_array_equal(out, np.clip(np.array([[1.2, -0.8, 0.15]]), -1, 1))
+
+
+@pytest.mark.parametrize("scenario", ["paper", "random"])
+def test_zero_residual_is_expert_bit_for_bit(scenario):
+    """VecEnv residual mode with a = 0 reproduces a direct core rollout of the expert exactly."""
+    b, steps = 2, 300
+    v = VecFormationEnv(num_envs=b, scenario=scenario, seed=4, expert=_expert())
+    obs = v.reset()
+    core = FormationCore(scenario, num_envs=b)
+    core.reset(seed=4)
+    ref_expert = _expert()
+    zero = np.zeros((v.num_envs, 3), np.float32)
+    n = v.num_followers
+    for k in range(steps):
+        e = ref_expert(core.state)
+        np.testing.assert_array_equal(obs[:, v.layout.slice("expert_action")], e.reshape(b * n, 3).astype(np.float32))
+        res = core.step(e * core.config.a_max, residual=np.zeros_like(e))
+        obs, rew, done, infos = v.step(zero)
+        if done.any():
+            break
+        np.testing.assert_array_equal(v.core.state.pos, core.state.pos)
+        np.testing.assert_array_equal(v.core.state.vel, core.state.vel)
+        np.testing.assert_array_equal(rew, res.reward.reshape(-1).astype(np.float32))

@@ -1,0 +1,351 @@
+"""``vapf-train``: train an SB3 PPO (default) or SAC policy on the batched :class:`VecFormationEnv`,
+as a residual on top of an APF expert (default) or from scratch.
+
+Example (the shipped model, see ``models/config.json``)::
+
+    vapf-train --run-dir runs/residual_ppo --timesteps 3000000 --num-envs 32 --seed 0
+
+The run directory receives ``config.json`` (env config, scenario, scale, algo, all arguments),
+the checkpoint ``<name>.zip`` (``residual_ppo.zip`` by default), TensorBoard logs under ``tb/``,
+``eval.json`` / ``eval.csv`` (the SPEC §6 metrics on held-out seeds at every evaluation) and
+``learning_curve.png``. ``vapf-eval --policy residual:RUN_DIR/residual_ppo.zip`` evaluates it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+__all__ = ["Args", "parse_args", "main", "evaluate", "EvalCallback", "plot_learning_curve"]
+
+#: metrics averaged over the held-out episodes in eval.json / eval.csv
+EVAL_KEYS = ("formation_error_mean", "formation_error_max", "path_length", "collisions", "local_minima",
+             "success", "time_to_goal", "min_clearance", "reconfiguration_time", "control_effort")
+
+
+@dataclass
+class Args:
+    """Command-line options of ``vapf-train``."""
+
+    algo: str = "ppo"
+    """``ppo`` (default) or ``sac``."""
+    residual: bool = True
+    """learn a residual on top of ``--expert`` (``--no-residual``: from scratch)."""
+    expert: str = "composite"
+    """the expert of residual mode (``composite``, ``conventional``, ``leader-follower``)."""
+    scenario: str = "random"
+    """training scenario (name or file); ``random`` is domain-randomised."""
+    num_envs: int = 16
+    """B environments; SB3 sees B·N lanes."""
+    timesteps: int = 200_000
+    """total lane-steps (SB3 timesteps)."""
+    seed: int = 0
+    """seed of torch/numpy and of the training environments (env i gets seed + i)."""
+    run_dir: str = "runs/residual_ppo"
+    """output directory."""
+    name: str | None = None
+    """checkpoint name without .zip (default ``residual_<algo>`` or ``scratch_<algo>``)."""
+    scale: float = 0.3
+    """residual scale: applied = clip(expert + scale·a, -1, 1)."""
+    learning_rate: float = 3e-4
+    n_steps: int = 256
+    """PPO rollout length per lane."""
+    batch_size: int = 1024
+    n_epochs: int = 5
+    gamma: float = 0.99
+    ent_coef: float = 0.0
+    log_std_init: float = -2.0
+    """initial log σ of the residual (PPO) / SAC log-std bias."""
+    net_arch: tuple = (64, 64)
+    warmup_steps: int = 500
+    """SAC/TD3: vector steps of expert-only (zero-residual) transitions put in the replay buffer."""
+    buffer_size: int = 200_000
+    eval_freq: int = 100_000
+    """evaluate every this many timesteps (and at the start and the end); 0 disables."""
+    eval_scenarios: tuple = ("forest", "paper")
+    eval_seeds: tuple = tuple(range(1000, 1008))
+    """held-out seeds (the shipped model's report uses seeds 0-19 of forest, never seen)."""
+    progress: bool = True
+    device: str = "cpu"
+    torch_threads: int = 1
+    overrides: dict = field(default_factory=dict)
+    """EnvConfig overrides (``--env KEY=VALUE``)."""
+
+
+def _seed_list(text: str) -> tuple:
+    out = []
+    for part in text.split(","):
+        part = part.strip()
+        if not part:
+            continue
+        if "-" in part:
+            lo, hi = part.split("-", 1)
+            out.extend(range(int(lo), int(hi) + 1))
+        else:
+            out.append(int(part))
+    if not out:
+        raise argparse.ArgumentTypeError(f"empty seed list {text!r}")
+    return tuple(out)
+
+
+def _override(text: str):
+    if "=" not in text:
+        raise argparse.ArgumentTypeError(f"--env expects KEY=VALUE, got {text!r}")
+    k, v = text.split("=", 1)
+    try:
+        value = json.loads(v)
+    except json.JSONDecodeError:
+        value = v
+    return k.strip(), value
+
+
+def parse_args(argv: Sequence[str] | None = None) -> Args:
+    d = Args()
+    p = argparse.ArgumentParser(prog="vapf-train", description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--algo", choices=("ppo", "sac"), default=d.algo)
+    p.add_argument("--residual", action=argparse.BooleanOptionalAction, default=d.residual,
+                   help="residual on top of --expert (--no-residual: from scratch)")
+    p.add_argument("--expert", default=d.expert, choices=("composite", "conventional", "leader-follower"))
+    p.add_argument("--scenario", default=d.scenario)
+    p.add_argument("--num-envs", type=int, default=d.num_envs)
+    p.add_argument("--timesteps", type=int, default=d.timesteps)
+    p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument("--run-dir", default=d.run_dir)
+    p.add_argument("--name", default=None)
+    p.add_argument("--scale", type=float, default=d.scale)
+    p.add_argument("--learning-rate", type=float, default=d.learning_rate)
+    p.add_argument("--n-steps", type=int, default=d.n_steps)
+    p.add_argument("--batch-size", type=int, default=d.batch_size)
+    p.add_argument("--n-epochs", type=int, default=d.n_epochs)
+    p.add_argument("--gamma", type=float, default=d.gamma)
+    p.add_argument("--ent-coef", type=float, default=d.ent_coef)
+    p.add_argument("--log-std-init", type=float, default=d.log_std_init)
+    p.add_argument("--net-arch", type=lambda s: tuple(int(x) for x in s.split(",")), default=d.net_arch)
+    p.add_argument("--warmup-steps", type=int, default=d.warmup_steps)
+    p.add_argument("--buffer-size", type=int, default=d.buffer_size)
+    p.add_argument("--eval-freq", type=int, default=d.eval_freq)
+    p.add_argument("--eval-scenarios", type=lambda s: tuple(x for x in s.split(",") if x), default=d.eval_scenarios)
+    p.add_argument("--eval-seeds", type=_seed_list, default=d.eval_seeds, help="e.g. 1000-1007")
+    p.add_argument("--progress", action=argparse.BooleanOptionalAction, default=d.progress)
+    p.add_argument("--device", default=d.device)
+    p.add_argument("--torch-threads", type=int, default=d.torch_threads)
+    p.add_argument("--env", dest="overrides", type=_override, action="append", default=[],
+                   metavar="KEY=VALUE", help="EnvConfig override, repeatable (e.g. --env k_v=3)")
+    ns = p.parse_args(argv)
+    kw = vars(ns)
+    kw["overrides"] = dict(kw["overrides"])
+    args = Args(**kw)
+    for name in ("num_envs", "timesteps", "n_steps", "batch_size", "n_epochs"):
+        if getattr(args, name) < 1:
+            p.error(f"--{name.replace('_', '-')} must be >= 1")
+    if not (math.isfinite(args.scale) and args.scale > 0):
+        p.error("--scale must be > 0")
+    if args.eval_freq < 0:
+        p.error("--eval-freq must be >= 0")
+    return args
+
+
+# ----------------------------------------------------------------------------- evaluation
+def evaluate(policy, scenario: str, seeds: Sequence[int], **overrides) -> list[dict]:
+    """Run ``policy`` (``policy(state) -> (B, N, 3)``, ``leader_mode``) on ``scenario`` for every seed
+    as one batch; returns the §6 metric dicts in seed order."""
+    from vapf_env.core import FormationCore
+
+    core = FormationCore(scenario, num_envs=len(seeds), leader=policy.leader_mode, **overrides)
+    core.seed_lanes([int(s) for s in seeds])
+    core.reset()
+    if hasattr(policy, "reset"):
+        policy.reset()
+    done = np.zeros(core.num_envs, dtype=bool)
+    out: list = [None] * core.num_envs
+    for _ in range(core.horizon_steps):
+        res = core.step(np.asarray(policy(core.state), dtype=np.float64) * core.config.a_max)
+        fin = (res.terminated | res.truncated) & ~done
+        for i in np.nonzero(fin)[0]:
+            out[i] = core.episode_metrics(int(i))
+        done |= fin
+        if done.all():
+            break
+    return out
+
+
+def summarise(records: list[dict]) -> dict:
+    out = {}
+    for k in EVAL_KEYS:
+        vals = np.array([float(r[k]) for r in records if k in r and r[k] is not None], dtype=float)
+        vals = vals[np.isfinite(vals)]
+        out[k] = float(vals.mean()) if len(vals) else float("nan")
+    out["collision_episodes"] = int(sum(1 for r in records if r["collisions"] > 0))
+    out["episodes"] = len(records)
+    return out
+
+
+def plot_learning_curve(history: list[dict], path: Path, title: str = "") -> None:
+    """Held-out formation error (and success) against timesteps; the t = 0 point is the expert."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    scenarios = sorted({h["scenario"] for h in history})
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    for s in scenarios:
+        hs = [h for h in history if h["scenario"] == s]
+        x = [h["timesteps"] for h in hs]
+        line, = axes[0].plot(x, [h["formation_error_mean"] for h in hs], "o-", label=f"{s}")
+        axes[0].axhline(hs[0]["formation_error_mean"], ls="--", color=line.get_color(), alpha=0.6,
+                        label=f"{s}: expert (t=0)")
+        axes[1].plot(x, [h["success"] for h in hs], "o-", color=line.get_color(), label=f"{s} success")
+        axes[1].plot(x, [h["collision_episodes"] / max(h["episodes"], 1) for h in hs], "x:",
+                     color=line.get_color(), label=f"{s} collision rate")
+    axes[0].set_xlabel("timesteps (lane-steps)")
+    axes[0].set_ylabel("formation_error_mean [m]")
+    axes[0].legend(fontsize=8)
+    axes[1].set_xlabel("timesteps (lane-steps)")
+    axes[1].set_ylim(-0.05, 1.05)
+    axes[1].legend(fontsize=8)
+    fig.suptitle(title or "held-out evaluation")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def _make_callback(args: Args, run_dir: Path, config: dict, expert_factory):
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    from agents.residual import ResidualPolicy
+
+    class EvalCallback(BaseCallback):
+        """Scores the current policy on held-out seeds with the §6 metrics every ``eval_freq``
+        timesteps (and at the start and the end); writes eval.json, eval.csv, the curve, and
+        logs ``eval/<scenario>/<metric>`` to TensorBoard."""
+
+        def __init__(self):
+            super().__init__()
+            self.history: list[dict] = []
+            self._next = 0
+
+        def run_eval(self) -> None:
+            policy = ResidualPolicy(self.model, config, expert_factory() if args.residual else None)
+            for scn in args.eval_scenarios:
+                t = time.time()
+                recs = evaluate(policy, scn, args.eval_seeds, **args.overrides)
+                s = summarise(recs)
+                s.update(timesteps=int(self.num_timesteps), scenario=scn, eval_seconds=round(time.time() - t, 2))
+                self.history.append(s)
+                for k in ("formation_error_mean", "success", "collisions", "local_minima", "path_length"):
+                    self.logger.record(f"eval/{scn}/{k}", s[k])
+            self.write()
+
+        def write(self) -> None:
+            (run_dir / "eval.json").write_text(json.dumps(self.history, indent=2))
+            keys = ["timesteps", "scenario", "episodes", "collision_episodes", *EVAL_KEYS, "eval_seconds"]
+            with open(run_dir / "eval.csv", "w", newline="") as fh:
+                w = csv.DictWriter(fh, fieldnames=keys, extrasaction="ignore")
+                w.writeheader()
+                w.writerows(self.history)
+            try:
+                plot_learning_curve(self.history, run_dir / "learning_curve.png",
+                                    title=f"{args.algo.upper()} {'residual' if args.residual else 'scratch'} "
+                                          f"on {args.scenario}")
+            except Exception as exc:  # plotting must never kill a training run
+                print(f"vapf-train: could not plot the learning curve: {exc}", file=sys.stderr)
+
+        def _on_training_start(self) -> None:
+            if args.eval_freq > 0:
+                self.run_eval()
+                self._next = self.num_timesteps + args.eval_freq
+
+        def _on_step(self) -> bool:
+            if args.eval_freq > 0 and self.num_timesteps >= self._next:
+                self.run_eval()
+                self._next = self.num_timesteps + args.eval_freq
+            return True
+
+        def _on_training_end(self) -> None:
+            if args.eval_freq > 0 and (not self.history or self.history[-1]["timesteps"] != self.num_timesteps):
+                self.run_eval()
+
+    return EvalCallback()
+
+
+# ----------------------------------------------------------------------------- main
+def train(args: Args) -> Path:
+    import torch
+    from stable_baselines3 import PPO, SAC
+    from stable_baselines3.common.utils import set_random_seed
+
+    from agents.residual import expert_warmup, make_expert, policy_kwargs, write_config
+    from vapf_env.vec_env import VecFormationEnv
+
+    # --- seeding: one explicit block
+    set_random_seed(args.seed)
+    torch.set_num_threads(max(1, args.torch_threads))
+
+    run_dir = Path(args.run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    name = args.name or f"{'residual' if args.residual else 'scratch'}_{args.algo}"
+    expert = make_expert(args.expert) if args.residual else None
+    overrides = dict(args.overrides)
+    if expert is not None:
+        overrides.setdefault("leader", expert.leader_mode)
+    venv = VecFormationEnv(num_envs=args.num_envs, scenario=args.scenario, seed=args.seed, expert=expert,
+                           residual_scale=args.scale, **overrides)
+    config = write_config(
+        run_dir / "config.json", env_config=venv.config, scenario=args.scenario, scale=args.scale, algo=args.algo,
+        expert=args.expert if args.residual else None, residual=args.residual,
+        extra={"checkpoint": f"{name}.zip", "args": asdict(args),
+               "command": "vapf-train " + " ".join(sys.argv[1:]) if sys.argv and sys.argv[0].endswith("vapf-train") else None,
+               "obs_dim": int(venv.observation_space.shape[0]), "num_followers": venv.num_followers})
+    pk = policy_kwargs(args.algo, net_arch=args.net_arch, log_std_init=args.log_std_init)
+    if not args.residual:  # from scratch: the default SB3 initialisation
+        from stable_baselines3.common.policies import ActorCriticPolicy
+        from stable_baselines3.sac.policies import SACPolicy
+
+        pk["policy"] = ActorCriticPolicy if args.algo == "ppo" else SACPolicy
+    tb = str(run_dir / "tb")
+    common = dict(learning_rate=args.learning_rate, gamma=args.gamma, tensorboard_log=tb, seed=args.seed,
+                  device=args.device, verbose=0, policy_kwargs=pk["policy_kwargs"])
+    if args.algo == "ppo":
+        model = PPO(pk["policy"], venv, n_steps=args.n_steps, batch_size=args.batch_size, n_epochs=args.n_epochs,
+                    ent_coef=args.ent_coef, **common)
+    else:
+        model = SAC(pk["policy"], venv, buffer_size=args.buffer_size, batch_size=min(args.batch_size, 256),
+                    learning_starts=0, train_freq=1, gradient_steps=1, **common)
+        if args.residual and args.warmup_steps > 0:
+            expert_warmup(model, args.warmup_steps)
+    callback = _make_callback(args, run_dir, config, lambda: make_expert(args.expert))
+    t0 = time.time()
+    model.learn(total_timesteps=args.timesteps, callback=callback, progress_bar=args.progress, tb_log_name=name)
+    ckpt = run_dir / f"{name}.zip"
+    model.save(str(ckpt))
+    config["train_seconds"] = round(time.time() - t0, 1)
+    config["timesteps_done"] = int(model.num_timesteps)
+    (run_dir / "config.json").write_text(json.dumps(config, indent=2, sort_keys=True, default=str))
+    venv.close()
+    print(f"vapf-train: saved {ckpt} ({model.num_timesteps} timesteps in {config['train_seconds']} s)")
+    if callback.history:
+        for h in callback.history[-len(args.eval_scenarios):]:
+            print(f"  eval {h['scenario']}: formation_error_mean={h['formation_error_mean']:.4f} "
+                  f"success={h['success']:.2f} collisions={h['collisions']:.2f}")
+    return ckpt
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = parse_args(argv)
+    train(args)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,273 @@
+"""Native batched Stable-Baselines3 ``VecEnv``: B environments × N followers = B·N lanes.
+
+The whole batch is stepped by one :class:`vapf_env.core.FormationCore` call; the only Python
+loop in :meth:`VecFormationEnv.step_wait` builds the ``infos`` list that SB3 requires.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any, Sequence
+
+import numpy as np
+from gymnasium import spaces
+from stable_baselines3.common.vec_env.base_vec_env import VecEnv
+
+from .config import EnvConfig
+from .core import FormationCore
+from .observation import follower_layout, observe_followers
+from .validation import as_batched_actions
+
+__all__ = ["VecFormationEnv", "residual_action", "expert_actions"]
+
+
+def expert_actions(expert, state) -> np.ndarray:
+    """The expert's normalised follower actions ``(B, N, 3)`` float64 for ``state``, checked."""
+    out = np.asarray(expert(state), dtype=np.float64)
+    want = (state.num_envs, state.num_followers, 3)
+    if out.shape != want:
+        raise ValueError(f"expert {type(expert).__name__} returned shape {out.shape}, expected {want}")
+    if not np.all(np.isfinite(out)):
+        raise ValueError(f"expert {type(expert).__name__} returned NaN or inf actions")
+    return out
+
+
+def residual_action(expert_action: np.ndarray, residual: np.ndarray, scale: float) -> np.ndarray:
+    """``clip(expert + scale · clip(residual, -1, 1), -1, 1)`` per component (the action Box).
+
+    The clip is per component so that the result lies in the action space
+    ``Box(-1, 1, (3,))`` (μ is then norm-clipped to a_max by the dynamics). With a zero
+    residual and an expert of norm ≤ 1 the result is the expert action, bit for bit.
+    """
+    return np.clip(expert_action + scale * np.clip(residual, -1.0, 1.0), -1.0, 1.0)
+
+
+def check_expert_leader(expert, config: EnvConfig) -> None:
+    """Raise if the expert belongs with another env leader mode than ``config.leader``."""
+    mode = getattr(expert, "leader_mode", None)
+    if mode is not None and mode != config.leader:
+        raise ValueError(f"expert {type(expert).__name__} belongs with leader={mode!r} but the env has "
+                         f"leader={config.leader!r}; build the env with leader={mode!r}")
+
+
+class VecFormationEnv(VecEnv):
+    """The formation env as a native SB3 ``VecEnv`` with parameter sharing.
+
+    ## Description
+    ``num_envs`` independent formation environments, each with N followers, stepped together by
+    the batched core. Every follower is one SB3 lane, so SB3 sees ``num_envs · N`` lanes; lane
+    ``l`` is follower ``l % N`` of environment ``l // N``.
+
+    ## Action Space
+    ``Box(-1, 1, (3,), float32)`` per lane. Without an expert the action is μ / a_max (μ is
+    norm-clipped to a_max). With an expert (residual mode) the lane's action ``a`` is a residual:
+    the applied action is ``clip(expert + residual_scale · clip(a, -1, 1), -1, 1)`` per component
+    (see :func:`residual_action`). NaN/inf or a wrong shape raise ``ValueError``.
+
+    ## Observation Space
+    ``Box(float32)`` per lane: :func:`vapf_env.observation.follower_layout`, plus (residual mode)
+    the field ``expert_action`` (3, the expert's normalised action). :attr:`layout` names the slices.
+
+    ## Rewards
+    The core's shaped reward per follower; in residual mode with the penalty on the correction
+    actually applied, ``applied − expert`` (normalised units).
+
+    ## Episode End and autoreset
+    All N lanes of an environment end together (collision, success or horizon) and are reset in
+    the same step, as SB3's ``DummyVecEnv`` does: the returned observation is the first one of
+    the new episode, ``infos[l]["terminal_observation"]`` holds the last one,
+    ``infos[l]["TimeLimit.truncated"]`` is True on a horizon timeout (it is set every step), and
+    ``infos[l]["episode"]`` holds the SPEC §6 metrics plus ``r`` (that lane's return), ``l``
+    (length in steps) and ``t`` (wall time since the env was created, s).
+
+    ## Seeding
+    ``seed`` (constructor or :meth:`seed`) applies at the next :meth:`reset`: environment i gets
+    ``seed + i`` (the core's convention), shared by its N lanes. Autoresets continue the lanes'
+    RNG streams.
+
+    ## Arguments
+    ``num_envs`` (B), ``scenario`` (name, file or Scenario), ``seed``, ``expert`` (any object with
+    ``expert(state) -> (B, N, 3)``; residual mode when given), ``residual_scale``,
+    ``render_mode`` (None or "rgb_array": draws environment 0) and any
+    :class:`vapf_env.config.EnvConfig` option as keyword.
+
+    The expert is called once per step on the new state, and a second time after an autoreset
+    (experts must tolerate a repeated call on an unchanged lane; the APF experts' latches do).
+    """
+
+    def __init__(self, num_envs: int = 64, scenario: Any = "random", seed: int | None = 0, expert=None,
+                 residual_scale: float = 0.3, render_mode: str | None = None, config: EnvConfig | None = None,
+                 **overrides: Any):
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        scale = float(residual_scale)
+        if not (np.isfinite(scale) and scale > 0):
+            raise ValueError(f"residual_scale must be a finite number > 0, got {residual_scale!r}")
+        if expert is not None and not callable(expert):
+            raise ValueError(f"expert must be callable as expert(state) -> (B, N, 3), got {expert!r}")
+        self.core = FormationCore(scenario, num_envs=num_envs, config=config, **overrides)
+        self.config = self.core.config
+        self.scenario = scenario
+        self.expert = expert
+        self.residual_scale = scale
+        self.render_mode = render_mode
+        if expert is not None:
+            check_expert_leader(expert, self.config)
+        if self.config.leader == "agent":
+            raise ValueError("VecFormationEnv does not support leader='agent' (the lanes are followers)")
+        self.num_envs_core = self.core.num_envs
+        self.num_followers = self.core.num_followers
+        layout = follower_layout(self.num_followers, self.config.num_obstacle_obs)
+        if expert is not None:
+            layout = layout.extend("expert_action", 3, -1.0, 1.0)
+        self.layout = layout
+        low, high = layout.bounds()
+        super().__init__(self.num_envs_core * self.num_followers, spaces.Box(low, high, dtype=np.float32),
+                         spaces.Box(-1.0, 1.0, (3,), np.float32))
+        self._seed = seed
+        self._actions: np.ndarray | None = None
+        self._expert_now: np.ndarray | None = None
+        self._returns = np.zeros((self.num_envs_core, self.num_followers))
+        self._t0 = time.time()
+        self._trail: list[np.ndarray] = []
+        self._figure = None
+
+    # ------------------------------------------------------------------ helpers
+    @property
+    def residual(self) -> bool:
+        return self.expert is not None
+
+    def _obs(self) -> np.ndarray:
+        """Lane observations ``(B·N, D)`` float32 of the current state (computes the expert)."""
+        state = self.core.state
+        obs = observe_followers(state)
+        if self.expert is not None:
+            self._expert_now = expert_actions(self.expert, state)
+            obs = np.concatenate([obs, self._expert_now.astype(np.float32)], axis=2)
+        return obs.reshape(self.num_envs, -1)
+
+    def _positions(self) -> np.ndarray:
+        s = self.core.state
+        return np.concatenate([s.pos[0], s.leader_pos[0][None], s.target_pos[0][None]], axis=0)
+
+    # ------------------------------------------------------------------ VecEnv API
+    def seed(self, seed: int | None = None) -> Sequence[int | None]:
+        """Seed for the next :meth:`reset`: environment i gets ``seed + i``. Returns the per-lane
+        seeds (the N lanes of an environment share its seed)."""
+        if seed is None:
+            seed = int(np.random.default_rng().integers(0, 2**31 - 1))
+        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+            raise ValueError(f"seed must be a non-negative int or None, got {seed!r}")
+        self._seed = int(seed)
+        return [self._seed + lane // self.num_followers for lane in range(self.num_envs)]
+
+    def reset(self) -> np.ndarray:
+        self.core.reset(seed=self._seed)
+        self._seed = None  # used once, as in DummyVecEnv
+        self._returns[:] = 0.0
+        self._actions = None
+        self.reset_infos = [{} for _ in range(self.num_envs)]
+        if self.render_mode is not None:
+            self._trail = [self._positions()]
+        return self._obs()
+
+    def step_async(self, actions: np.ndarray) -> None:
+        self._actions = as_batched_actions(actions, (self.num_envs, 3), "VecFormationEnv actions")
+
+    def step_wait(self):
+        if self._actions is None:
+            raise RuntimeError("step_wait() called without step_async(actions)")
+        if not self.core.started:
+            raise RuntimeError("step() called before reset()")
+        b, n = self.num_envs_core, self.num_followers
+        a = self._actions.reshape(b, n, 3)
+        self._actions = None
+        residual = None
+        if self.expert is not None:
+            applied = residual_action(self._expert_now, a, self.residual_scale)
+            residual = applied - self._expert_now
+        else:
+            applied = a
+        res = self.core.step(applied * self.config.a_max, residual=residual)
+        self._returns += res.reward
+        done = res.terminated | res.truncated
+        obs = self._obs()
+        trunc_lanes = np.repeat(res.truncated & ~res.terminated, n)
+        infos = [{"TimeLimit.truncated": bool(t)} for t in trunc_lanes]
+        if done.any():
+            t_now = round(time.time() - self._t0, 6)
+            steps = self.core.state.step.copy()
+            for i in np.nonzero(done)[0]:
+                ep = self.core.episode_metrics(int(i))
+                for k in range(n):
+                    lane = i * n + k
+                    info = infos[lane]
+                    info["terminal_observation"] = obs[lane].copy()
+                    info["episode"] = dict(ep, r=float(self._returns[i, k]), l=int(steps[i]), t=t_now)
+            self._returns[done] = 0.0
+            self.core.reset(mask=done)
+            new_obs = self._obs()
+            lanes = np.repeat(done, n)
+            obs[lanes] = new_obs[lanes]
+        if self.render_mode is not None:
+            if done[0]:
+                self._trail = []
+            self._trail.append(self._positions())
+        rewards = res.reward.reshape(-1).astype(np.float32)
+        dones = np.repeat(done, n)
+        return obs, rewards, dones, infos
+
+    def close(self) -> None:
+        if self._figure is not None:
+            import matplotlib.pyplot as plt
+
+            plt.close(self._figure)
+            self._figure = None
+
+    def get_images(self) -> Sequence[np.ndarray | None]:
+        """One frame of environment 0 (the lanes share it), when ``render_mode="rgb_array"``."""
+        if self.render_mode != "rgb_array" or not self.core.started:
+            return [None]
+        from .render import render_frame
+
+        frame, self._figure = render_frame(self.core.state, np.array(self._trail), lane=0, figure=self._figure)
+        return [frame]
+
+    def render(self, mode: str | None = None) -> np.ndarray | None:
+        """(H, W, 3) uint8 frame of environment 0 when ``render_mode="rgb_array"``, else None."""
+        if mode is not None and mode != self.render_mode:
+            raise ValueError(f"render mode {mode!r} differs from the env's render_mode={self.render_mode!r}")
+        return self.get_images()[0]
+
+    # The lanes are views of one batched object: attributes and methods are those of this
+    # VecEnv, and per-lane queries return the same value for every index.
+    def _indices(self, indices) -> list[int]:
+        if indices is None:
+            return list(range(self.num_envs))
+        if isinstance(indices, (int, np.integer)):
+            indices = [int(indices)]
+        out = [int(i) for i in indices]
+        bad = [i for i in out if not 0 <= i < self.num_envs]
+        if bad:
+            raise IndexError(f"lane indices {bad} out of range [0, {self.num_envs})")
+        return out
+
+    def get_attr(self, attr_name: str, indices=None) -> list[Any]:
+        """``getattr(self, attr_name)`` once per requested lane index."""
+        value = getattr(self, attr_name)
+        return [value for _ in self._indices(indices)]
+
+    def set_attr(self, attr_name: str, value: Any, indices=None) -> None:
+        """Set an attribute of the (shared) env; it applies to every lane."""
+        self._indices(indices)
+        setattr(self, attr_name, value)
+
+    def env_method(self, method_name: str, *method_args, indices=None, **method_kwargs) -> list[Any]:
+        """Call the shared env's method once; the result is repeated for each requested lane."""
+        idx = self._indices(indices)
+        result = getattr(self, method_name)(*method_args, **method_kwargs)
+        return [result for _ in idx]
+
+    def env_is_wrapped(self, wrapper_class, indices=None) -> list[bool]:
+        """The lanes are not Gymnasium envs, so no Gymnasium wrapper applies."""
+        return [False for _ in self._indices(indices)]
