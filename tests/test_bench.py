@@ -1,0 +1,40 @@
+"""``vapf-bench`` keeps working: the smallest configuration and a tiny soak complete, and the
+soak reports zero faults. No timing assertions (benchmarks are not timed unit tests)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from train import bench
+
+
+def test_quick_bench_completes(tmp_path, capsys):
+    out = tmp_path / "bench.json"
+    assert bench.main(["--quick", "--json", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "Targets (issue 5)" in text
+    data = json.loads(out.read_text())
+    rows = {r["key"]: r for r in data["rows"]}
+    for key in ("core/random/B=1", "core/random/B=16", "env/parallel_env paper"):
+        assert len(rows[key]["rates"]) >= 3, rows[key]
+        assert all(np.isfinite(rows[key]["rates"])) and rows[key]["median"] > 0
+    # rows that cannot run here are reported, not crashed on
+    for r in data["rows"]:
+        assert r["rates"] or r["note"], r
+    assert {t["name"] for t in data["targets"]} == {t[0] for t in bench.TARGETS}
+
+
+def test_tiny_soak_has_zero_faults(tmp_path, capsys):
+    out = tmp_path / "soak.json"
+    assert bench.main(["--soak", "--soak-steps", "3000", "--soak-envs", "8", "--json", str(out)]) == 0
+    soak = json.loads(out.read_text())["soak"]
+    assert soak["agent_steps"] >= 3000
+    assert soak["faults"] == 0, soak
+    assert "soak faults: 0" in capsys.readouterr().out
+
+
+def test_bench_scenario_shapes():
+    scn = bench.bench_scenario(9, 32)
+    assert scn.num_followers == 9 and len(scn.obstacles) == 32

@@ -1,0 +1,586 @@
+"""``vapf-bench``: throughput of the formation simulator beside its peers (SPEC.md §8, issue 5).
+
+Every figure is measured in one process run, and the benchmarks are *interleaved*: after a
+warm-up and a calibration of each benchmark, the repeats run in rounds (round r runs repeat r
+of every benchmark). A slow period of the machine (other jobs on the same cores) then hits all
+rows alike, and each ratio is also reported per round (paired), with its spread.
+
+Rows:
+
+- ``core``: :class:`vapf_env.core.FormationCore` agent-steps/s (B·N per step) at
+  B ∈ {1, 64, 1024, 4096}, N = 3, M = 8 active obstacles, with fixed random actions and with
+  the composite expert (``agents.CompositeVAPF``) computed every step. Lanes are not reset.
+- ``scaling``: the same with the expert at B = 1024 for N ∈ {3, 9, 27} (M = 8) and
+  M ∈ {0, 8, 32} (N = 3).
+- ``env``: PettingZoo ``parallel_env("paper")`` env-steps/s at B = 1, random actions, reset
+  when the episode ends.
+- ``train``: SB3 PPO training fps (samples / wall time of ``learn``) on
+  ``VecFormationEnv(num_envs=64)`` in residual mode, with :data:`PPO_HPARAMS`.
+- peers: mpe2 ``simple_spread_v3`` (parallel, continuous, N = 3), VMAS ``simple_spread`` and
+  ``navigation`` on CPU (N = 3, B = 4096), and SB3 PPO + SuperSuit on mpe2 (8 copies) with the
+  same PPO hyperparameters. A peer that is not installed is listed as not available.
+
+``--soak`` runs random actions over ``random`` scenarios and counts NaN/inf, exceptions and
+out-of-bounds states (speed > v_max, |μ| > a_max); the expected count is zero.
+
+Examples::
+
+    vapf-bench                       # full table
+    vapf-bench --json bench.json     # also write the figures as JSON
+    vapf-bench --quick               # smallest configuration (used by the tests)
+    vapf-bench --soak                # >= 1e7 agent-steps of random actions
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import statistics
+import sys
+import time
+import traceback
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import numpy as np
+
+__all__ = ["main", "bench_scenario", "run_soak", "PPO_HPARAMS", "TARGETS"]
+
+#: PPO hyperparameters used for both training rows (ours and the SuperSuit peer)
+PPO_HPARAMS: dict[str, Any] = dict(n_steps=64, batch_size=256, n_epochs=4, learning_rate=3e-4, gamma=0.99,
+                                   gae_lambda=0.95, clip_range=0.2, ent_coef=0.0,
+                                   policy_kwargs=dict(net_arch=[64, 64]))
+#: episode length of the mpe2 peers (close to our paper horizon of 1500 steps, so that both
+#: sides reset about as often)
+MPE_MAX_CYCLES = 1500
+
+#: issue 5 targets: (name, description, ours row, reference row or None, minimum ratio or value)
+TARGETS = (
+    ("core_expert_4096", "core + expert, B=4096, N=3, M=8 >= 3,000,000 agent-steps/s",
+     "core/expert/B=4096", None, 3.0e6),
+    ("core_vs_vmas_spread", "core + expert B=4096 >= 1x VMAS simple_spread (agent-steps/s)",
+     "core/expert/B=4096", "peer/vmas simple_spread/B=4096", 1.0),
+    ("core_vs_vmas_nav", "core + expert B=4096 >= 10x VMAS navigation (agent-steps/s)",
+     "core/expert/B=4096", "peer/vmas navigation/B=4096", 10.0),
+    ("env_vs_mpe", "parallel_env (B=1) >= 5x mpe2 simple_spread_v3 (env-steps/s)",
+     "env/parallel_env paper", "peer/mpe2 simple_spread_v3", 5.0),
+    ("ppo_vs_supersuit", "PPO fps on VecFormationEnv >= 2x SB3+SuperSuit on mpe2",
+     "train/ppo VecFormationEnv residual", "peer/ppo supersuit mpe2", 2.0),
+    ("scaling_n9", "N=9 >= 50% of N=3 (B=1024, expert, agent-steps/s)",
+     "scaling/expert/B=1024/N=9 M=8", "scaling/expert/B=1024/N=3 M=8", 0.5),
+    ("scaling_m32", "M=32 >= 40% of M=8 (B=1024, expert, agent-steps/s)",
+     "scaling/expert/B=1024/N=3 M=32", "scaling/expert/B=1024/N=3 M=8", 0.4),
+)
+
+
+# ----------------------------------------------------------------------------- scenarios
+def bench_scenario(n: int = 3, m: int = 8):
+    """A fixed benchmark :class:`vapf_env.scenarios.Scenario`: N followers on the Thomson
+    template around the leader at (0, 0, 2), M active cylinders on a grid along the route
+    (4 across, 2 m apart; rows 1.5 m apart from x = 4), a target on a line along +x."""
+    from vapf_env.metrics import thomson_template
+    from vapf_env.scenarios import Obstacle, Scenario, TargetSpec
+
+    start = np.array([0.0, 0.0, 2.0])
+    followers = [tuple(float(x) for x in start + p) for p in thomson_template(n, 1.0)]
+    obstacles = tuple(Obstacle(center=(4.0 + 1.5 * (j // 4), -3.0 + 2.0 * (j % 4), 1.5), radius=0.3, height=3.0)
+                      for j in range(m))
+    target = TargetSpec(kind="line", start=(2.0, 0.0, 2.0), velocity=(0.8, 0.0, 0.0), duration=25.0)
+    return Scenario(followers=tuple(followers), leader=tuple(start), target=target, obstacles=obstacles,
+                    horizon=30.0, name=f"bench_n{n}_m{m}")
+
+
+def _expert_factory():
+    """``agents.CompositeVAPF`` or None (with the reason) when it cannot be imported."""
+    try:
+        from agents import CompositeVAPF
+    except Exception as exc:  # noqa: BLE001 - reported as "not available"
+        return None, f"agents.CompositeVAPF not available ({type(exc).__name__}: {exc})"
+    return CompositeVAPF, ""
+
+
+# ----------------------------------------------------------------------------- benchmarks
+class NotAvailable(Exception):
+    """A benchmark cannot run here (missing package or component); the message says why."""
+
+
+@dataclass
+class Bench:
+    """One row: ``setup()`` returns ``run(k) -> units`` that does k iterations.
+
+    ``unit`` names what a rate counts (agent-steps/s, env-steps/s, samples/s); ``per_iter`` is
+    the number of units per iteration (for the table's second rate column, env-steps/s).
+    """
+
+    key: str
+    config: str
+    unit: str
+    setup: Callable[[], Callable[[int], float]]
+    env_per_iter: float = 0.0  # env-steps per iteration (0: not applicable)
+    agents_per_env: float = 0.0
+    min_iters: int = 1
+    rates: list[float] = field(default_factory=list)
+    note: str = ""
+    iters: int = 0
+    _run: Callable[[int], float] | None = None
+
+
+def _core_bench(scenario, b: int, *, expert: bool, seed: int = 0):
+    def setup():
+        from vapf_env.core import FormationCore
+
+        core = FormationCore(scenario, num_envs=b)
+        core.reset(seed=seed)
+        n = core.num_followers
+        a_max = core.config.a_max
+        if expert:
+            cls, why = _expert_factory()
+            if cls is None:
+                raise NotAvailable(why)
+            pol = cls()
+
+            def run(k: int) -> float:
+                for _ in range(k):
+                    core.step(pol(core.state) * a_max)
+                return k * b * n
+        else:
+            rng = np.random.default_rng(seed)
+            pool = [rng.uniform(-1.0, 1.0, (b, n, 3)) * a_max for _ in range(8)]
+
+            def run(k: int) -> float:
+                for i in range(k):
+                    core.step(pool[i % 8])
+                return k * b * n
+        return run
+    return setup
+
+
+def _parallel_env_bench(seed: int = 0):
+    def setup():
+        import vapf_env
+
+        env = vapf_env.parallel_env("paper")
+        env.reset(seed=seed)
+        rng = np.random.default_rng(seed)
+        names = list(env.possible_agents)
+        pool = [{a: rng.uniform(-1, 1, 3).astype(np.float32) for a in names} for _ in range(64)]
+        state = {"i": 0}
+
+        def run(k: int) -> float:
+            i = state["i"]
+            for _ in range(k):
+                env.step(pool[i % 64])
+                i += 1
+                if not env.agents:
+                    env.reset()
+            state["i"] = i
+            return k
+        return run
+    return setup
+
+
+def _mpe_bench(seed: int = 0):
+    def setup():
+        try:
+            from mpe2 import simple_spread_v3
+        except Exception as exc:  # noqa: BLE001
+            raise NotAvailable(f"mpe2 not installed ({exc}); pip install 'vapf-env[bench]'") from exc
+        env = simple_spread_v3.parallel_env(N=3, continuous_actions=True, max_cycles=MPE_MAX_CYCLES)
+        env.reset(seed=seed)
+        rng = np.random.default_rng(seed)
+        names = list(env.possible_agents)
+        spaces_ = {a: env.action_space(a) for a in names}
+        pool = [{a: rng.uniform(spaces_[a].low, spaces_[a].high).astype(np.float32) for a in names}
+                for _ in range(64)]
+        state = {"i": 0}
+
+        def run(k: int) -> float:
+            i = state["i"]
+            for _ in range(k):
+                env.step(pool[i % 64])
+                i += 1
+                if not env.agents:
+                    env.reset()
+            state["i"] = i
+            return k
+        return run
+    return setup
+
+
+def _vmas_bench(scenario: str, b: int, n: int = 3, seed: int = 0):
+    def setup():
+        try:
+            import torch
+            import vmas
+        except Exception as exc:  # noqa: BLE001
+            raise NotAvailable(f"vmas/torch not installed ({exc}); pip install 'vapf-env[bench]'") from exc
+        torch.manual_seed(seed)
+        env = vmas.make_env(scenario, num_envs=b, device="cpu", continuous_actions=True, seed=seed, n_agents=n)
+        pool = [[env.get_random_action(a) for a in env.agents] for _ in range(4)]
+
+        def run(k: int) -> float:
+            with torch.no_grad():
+                for i in range(k):
+                    env.step(pool[i % 4])
+            return k * b * n
+        return run
+    return setup
+
+
+def _ppo_model(env, seed: int):
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.utils import set_random_seed
+
+    set_random_seed(seed)
+    # seed=None: SuperSuit's ConcatVecEnv has no ``seed`` (SPEC §8); the same path for both rows
+    return PPO("MlpPolicy", env, seed=None, verbose=0, device="cpu", **PPO_HPARAMS)
+
+
+def _ppo_run(model, rollout: int):
+    def run(k: int) -> float:
+        before = model.num_timesteps
+        model.learn(total_timesteps=k * rollout, reset_num_timesteps=False, progress_bar=False)
+        return model.num_timesteps - before
+    return run
+
+
+def _ppo_ours_bench(num_envs: int, seed: int = 0):
+    def setup():
+        try:
+            import stable_baselines3  # noqa: F401
+            from vapf_env.vec_env import VecFormationEnv
+        except Exception as exc:  # noqa: BLE001
+            raise NotAvailable(f"VecFormationEnv / stable-baselines3 not available ({type(exc).__name__}: {exc})") \
+                from exc
+        cls, why = _expert_factory()
+        if cls is None:
+            raise NotAvailable(why)
+        env = VecFormationEnv(num_envs=num_envs, scenario="random", seed=seed, expert=cls())
+        model = _ppo_model(env, seed)
+        return _ppo_run(model, PPO_HPARAMS["n_steps"] * env.num_envs)
+    return setup
+
+
+def _ppo_supersuit_bench(copies: int, seed: int = 0):
+    def setup():
+        try:
+            import stable_baselines3  # noqa: F401
+            import supersuit as ss
+            from mpe2 import simple_spread_v3
+        except Exception as exc:  # noqa: BLE001
+            raise NotAvailable(f"supersuit/mpe2/stable-baselines3 not installed ({type(exc).__name__}: {exc}); "
+                               "pip install 'vapf-env[bench]'") from exc
+        env = simple_spread_v3.parallel_env(N=3, continuous_actions=True, max_cycles=MPE_MAX_CYCLES)
+        env = ss.pettingzoo_env_to_vec_env_v1(env)
+        env = ss.concat_vec_envs_v1(env, copies, num_cpus=1, base_class="stable_baselines3")
+        model = _ppo_model(env, seed)
+        return _ppo_run(model, PPO_HPARAMS["n_steps"] * env.num_envs)
+    return setup
+
+
+def build_benches(quick: bool) -> list[Bench]:
+    core_b = (1, 16) if quick else (1, 64, 1024, 4096)
+    scale_b = 16 if quick else 1024
+    scale = ((3, 8), (9, 8), (3, 0)) if quick else ((3, 8), (9, 8), (27, 8), (3, 0), (3, 32))
+    vmas_b = 16 if quick else 4096
+    benches: list[Bench] = []
+    scn38 = bench_scenario(3, 8)
+    for expert in (False, True):
+        label = "expert" if expert else "random"
+        for b in core_b:
+            benches.append(Bench(f"core/{label}/B={b}", f"N=3 M=8 {'composite expert' if expert else 'random actions'}",
+                                 "agent-steps/s", _core_bench(scn38, b, expert=expert), env_per_iter=b,
+                                 agents_per_env=3))
+    for n, m in scale:
+        benches.append(Bench(f"scaling/expert/B={scale_b}/N={n} M={m}", f"B={scale_b}, composite expert", "agent-steps/s",
+                             _core_bench(bench_scenario(n, m), scale_b, expert=True), env_per_iter=scale_b,
+                             agents_per_env=n))
+    benches.append(Bench("env/parallel_env paper", "B=1, random actions, reset on episode end", "env-steps/s",
+                         _parallel_env_bench(), env_per_iter=1))
+    benches.append(Bench("peer/mpe2 simple_spread_v3", f"parallel, continuous, N=3, max_cycles={MPE_MAX_CYCLES}",
+                         "env-steps/s", _mpe_bench(), env_per_iter=1))
+    for scn in ("simple_spread", "navigation"):
+        benches.append(Bench(f"peer/vmas {scn}/B={vmas_b}", "CPU, N=3, random actions", "agent-steps/s",
+                             _vmas_bench(scn, vmas_b), env_per_iter=vmas_b, agents_per_env=3))
+    ppo_envs = 4 if quick else 64
+    benches.append(Bench("train/ppo VecFormationEnv residual", f"num_envs={ppo_envs} (x3 lanes), random, composite expert",
+                         "samples/s", _ppo_ours_bench(ppo_envs)))
+    benches.append(Bench("peer/ppo supersuit mpe2", "8 copies of simple_spread_v3 (x3 lanes)", "samples/s",
+                         _ppo_supersuit_bench(8)))
+    return benches
+
+
+# ----------------------------------------------------------------------------- timing
+def _calibrate(bench: Bench, min_time: float) -> None:
+    """Warm up, then pick the iteration count so that one repeat takes about ``min_time``."""
+    run = bench._run
+    k = bench.min_iters
+    run(k)  # warm-up (imports, caches, first allocations)
+    while True:
+        t0 = time.perf_counter()
+        run(k)
+        dt = time.perf_counter() - t0
+        if dt >= min_time / 4 or k >= 1 << 20:
+            break
+        k *= 2
+    bench.iters = max(bench.min_iters, int(math.ceil(k * min_time / max(dt, 1e-9))))
+
+
+def run_benches(benches: list[Bench], *, repeats: int, min_time: float, log=print) -> None:
+    for bench in benches:
+        try:
+            bench._run = bench.setup()
+            _calibrate(bench, min_time)
+        except NotAvailable as exc:
+            bench.note = f"not available: {exc}"
+            bench._run = None
+        except Exception as exc:  # noqa: BLE001 - a broken row must not hide the others
+            bench.note = f"error: {type(exc).__name__}: {exc}"
+            bench._run = None
+            traceback.print_exc(file=sys.stderr)
+        log(f"  set up {bench.key}: {bench.note or f'{bench.iters} iterations per repeat'}")
+    for r in range(repeats):
+        for bench in benches:
+            if bench._run is None:
+                continue
+            try:
+                t0 = time.perf_counter()
+                units = bench._run(bench.iters)
+                bench.rates.append(units / (time.perf_counter() - t0))
+            except Exception as exc:  # noqa: BLE001
+                bench.note = f"error in repeat {r}: {type(exc).__name__}: {exc}"
+                bench._run = None
+                traceback.print_exc(file=sys.stderr)
+        log(f"  round {r + 1}/{repeats} done")
+
+
+def _stats(rates: list[float]) -> dict:
+    if not rates:
+        return {}
+    med = statistics.median(rates)
+    return {"median": med, "min": min(rates), "max": max(rates), "spread_pct": 100.0 * (max(rates) - min(rates)) / med,
+            "repeats": len(rates)}
+
+
+def _fmt(x: float) -> str:
+    return f"{x:,.0f}" if x >= 100 else f"{x:,.3g}"
+
+
+def evaluate_targets(benches: list[Bench]) -> list[dict]:
+    by_key = {b.key: b for b in benches}
+    out = []
+    for name, desc, ours_key, ref_key, target in TARGETS:
+        ours = by_key.get(ours_key)
+        ref = by_key.get(ref_key) if ref_key else None
+        rec: dict[str, Any] = {"name": name, "target": desc, "ours": ours_key, "reference": ref_key,
+                               "threshold": target}
+        if ours is None or not ours.rates or (ref_key and (ref is None or not ref.rates)):
+            missing = [k for k, b in ((ours_key, ours), (ref_key, ref)) if k and (b is None or not b.rates)]
+            rec.update(value=None, met=None, note=f"not measured: {', '.join(missing)} missing in this run")
+        elif ref is None:
+            v = statistics.median(ours.rates)
+            rec.update(value=v, value_min=min(ours.rates), value_max=max(ours.rates), met=bool(v >= target))
+        else:
+            paired = [a / b for a, b in zip(ours.rates, ref.rates)]
+            v = statistics.median(ours.rates) / statistics.median(ref.rates)
+            rec.update(value=v, value_min=min(paired), value_max=max(paired), met=bool(v >= target))
+        out.append(rec)
+    return out
+
+
+def format_table(benches: list[Bench], targets: list[dict], header: str) -> str:
+    lines = [header, ""]
+    w = max(len(b.key) for b in benches)
+    lines.append(f"{'benchmark':<{w}}  {'median':>13}  {'min':>13}  {'max':>13}  {'spread':>7}  {'unit':<14} "
+                 f"{'env-steps/s':>12}  config")
+    lines.append("-" * (w + 110))
+    for b in benches:
+        s = _stats(b.rates)
+        if not s:
+            lines.append(f"{b.key:<{w}}  {'—':>13}  {'':>13}  {'':>13}  {'':>7}  {b.unit:<14} {'':>12}  "
+                         f"{b.config}  [{b.note}]")
+            continue
+        env_rate = ""
+        if b.agents_per_env:
+            env_rate = _fmt(s["median"] / b.agents_per_env)
+        elif b.unit == "env-steps/s":
+            env_rate = _fmt(s["median"])
+        note = f"  [{b.note}]" if b.note else ""
+        lines.append(f"{b.key:<{w}}  {_fmt(s['median']):>13}  {_fmt(s['min']):>13}  {_fmt(s['max']):>13}  "
+                     f"{s['spread_pct']:>6.1f}%  {b.unit:<14} {env_rate:>12}  {b.config}{note}")
+    lines += ["", "Targets (issue 5); ratio = median/median, [min, max] over the paired rounds:"]
+    for t in targets:
+        if t["value"] is None:
+            lines.append(f"  ?    {t['target']}: {t['note']}")
+            continue
+        mark = "MET " if t["met"] else "MISS"
+        if t["reference"] is None:
+            val = f"{_fmt(t['value'])} [{_fmt(t['value_min'])}, {_fmt(t['value_max'])}] " \
+                  f"= {t['value'] / t['threshold']:.2f}x of target"
+        else:
+            val = f"ratio {t['value']:.2f} [{t['value_min']:.2f}, {t['value_max']:.2f}] (need >= {t['threshold']:g})"
+        lines.append(f"  {mark} {t['target']}: {val}")
+    return "\n".join(lines)
+
+
+def _machine() -> dict:
+    info = {"python": platform.python_version(), "platform": platform.platform(), "cpus": os.cpu_count(),
+            "numpy": np.__version__}
+    try:
+        info["loadavg"] = os.getloadavg()
+    except OSError:
+        pass
+    try:
+        import torch
+
+        info["torch"] = torch.__version__
+        info["torch_threads"] = torch.get_num_threads()
+    except Exception:  # noqa: BLE001
+        pass
+    return info
+
+
+# ----------------------------------------------------------------------------- soak
+def run_soak(agent_steps: float = 1e7, num_envs: int = 4096, seed: int = 0, action_scale: float = 1.5,
+             log=print) -> dict:
+    """Random actions (uniform in ±``action_scale`` per component, in units of a_max, so the
+    a_max clip is exercised) over ``random`` scenarios for at least ``agent_steps`` agent-steps,
+    resetting lanes whose episode ended. Counts faults: non-finite state, reward, formation error,
+    aircraft quantities or observations; speed above v_max or applied |μ| above a_max (followers
+    and leader); exceptions. Returns a JSON-ready dict; ``faults`` is the total (expected 0)."""
+    from vapf_env import laws
+    from vapf_env.core import FormationCore
+    from vapf_env.observation import observe_followers
+
+    core = FormationCore("random", num_envs=num_envs)
+    core.reset(seed=seed)
+    c = core.config
+    n = core.num_followers
+    rng = np.random.default_rng(seed + 1)
+    counts = {"nonfinite_state": 0, "nonfinite_reward": 0, "nonfinite_error": 0, "nonfinite_aircraft": 0,
+              "nonfinite_obs": 0, "speed_over_vmax": 0, "accel_over_amax": 0, "leader_speed_over_vmax": 0,
+              "leader_accel_over_amax": 0, "exceptions": 0}
+    examples: list[str] = []
+    tol = 1e-9
+    steps = 0
+    episodes = 0
+    done_agent_steps = 0
+    t0 = time.perf_counter()
+    last_log = t0
+    while done_agent_steps < agent_steps:
+        a = rng.uniform(-action_scale, action_scale, (num_envs, n, 3)) * c.a_max
+        try:
+            res = core.step(a)
+            s = core.state
+            state_ok = np.ones(num_envs, dtype=bool)
+            for name in ("pos", "vel", "leader_pos", "leader_vel", "target_pos", "target_vel", "obstacle_center"):
+                arr = getattr(s, name)
+                state_ok &= np.isfinite(arr.reshape(num_envs, -1)).all(axis=1)
+            bad = {
+                "nonfinite_state": ~state_ok,
+                "nonfinite_reward": ~np.isfinite(res.reward).all(axis=1),
+                "nonfinite_error": ~np.isfinite(res.formation_error),
+                "nonfinite_aircraft": ~np.all([np.isfinite(v).all(axis=1) for v in res.aircraft.values()], axis=0),
+                "nonfinite_obs": ~np.isfinite(observe_followers(s).reshape(num_envs, -1)).all(axis=1),
+                "speed_over_vmax": (laws.norm(s.vel) > c.v_max * (1 + tol)).any(axis=1),
+                "accel_over_amax": (laws.norm(res.mu) > c.a_max * (1 + tol)).any(axis=1),
+                "leader_speed_over_vmax": laws.norm(s.leader_vel) > c.v_max * (1 + tol),
+                "leader_accel_over_amax": laws.norm(res.leader_mu) > c.a_max * (1 + tol),
+            }
+            for k, m in bad.items():
+                cnt = int(np.count_nonzero(m))
+                counts[k] += cnt
+                if cnt and len(examples) < 10:
+                    examples.append(f"step {steps}: {k} in lanes {np.nonzero(m)[0][:5].tolist()}")
+            done = res.terminated | res.truncated
+            if done.any():
+                episodes += int(done.sum())
+                core.reset(mask=done)
+        except Exception as exc:  # noqa: BLE001 - counted, then the batch restarts
+            counts["exceptions"] += 1
+            if len(examples) < 10:
+                examples.append(f"step {steps}: {type(exc).__name__}: {exc}")
+            core.reset(seed=seed + 1000 + steps)
+        steps += 1
+        done_agent_steps += num_envs * n
+        now = time.perf_counter()
+        if now - last_log > 10:
+            log(f"  soak: {done_agent_steps:,} / {int(agent_steps):,} agent-steps, {sum(counts.values())} faults")
+            last_log = now
+    wall = time.perf_counter() - t0
+    return {"agent_steps": done_agent_steps, "env_steps": steps * num_envs, "batch_steps": steps,
+            "num_envs": num_envs, "num_followers": n, "episodes_ended": episodes, "action_scale": action_scale,
+            "wall_s": wall, "counts": counts, "faults": int(sum(counts.values())), "examples": examples}
+
+
+# ----------------------------------------------------------------------------- CLI
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="vapf-bench", description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--quick", action="store_true", help="smallest configuration (B<=16, short repeats)")
+    p.add_argument("--repeats", type=int, default=None, help="repeats per figure (default 5, --quick 3)")
+    p.add_argument("--min-time", type=float, default=None,
+                   help="seconds per repeat (default 1.0, --quick 0.05)")
+    p.add_argument("--only", default=None, help="comma-separated substrings: run only matching rows")
+    p.add_argument("--json", default=None, metavar="PATH", help="also write the results as JSON")
+    p.add_argument("--soak", action="store_true", help="run the soak test instead of the table")
+    p.add_argument("--soak-steps", type=float, default=1e7, help="soak agent-steps (default 1e7)")
+    p.add_argument("--soak-envs", type=int, default=4096, help="soak batch size B (default 4096)")
+    p.add_argument("--seed", type=int, default=0)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    cmd = "vapf-bench " + " ".join(sys.argv[1:] if argv is None else argv)
+    result: dict[str, Any] = {"command": cmd.strip(), "machine": _machine(),
+                              "started": time.strftime("%Y-%m-%d %H:%M:%S")}
+    if args.soak:
+        print(f"soak: {args.soak_steps:,.0f} agent-steps of random actions on 'random' scenarios, B={args.soak_envs}")
+        soak = run_soak(args.soak_steps, args.soak_envs, seed=args.seed)
+        result["soak"] = soak
+        print(f"soak: {soak['agent_steps']:,} agent-steps ({soak['batch_steps']} batch steps, "
+              f"{soak['episodes_ended']} episodes ended) in {soak['wall_s']:.1f} s")
+        for k, v in soak["counts"].items():
+            print(f"  {k:<24} {v}")
+        for e in soak["examples"]:
+            print(f"  example: {e}")
+        print(f"soak faults: {soak['faults']}")
+        status = 0 if soak["faults"] == 0 else 1
+    else:
+        repeats = args.repeats or (3 if args.quick else 5)
+        if repeats < 3:
+            raise SystemExit("vapf-bench: --repeats must be at least 3")
+        min_time = args.min_time or (0.05 if args.quick else 1.0)
+        benches = build_benches(args.quick)
+        if args.only:
+            keys = [s.strip() for s in args.only.split(",") if s.strip()]
+            benches = [b for b in benches if any(k in b.key for k in keys)]
+        print(f"vapf-bench: {len(benches)} benchmarks, {repeats} interleaved rounds of ~{min_time:g} s each")
+        run_benches(benches, repeats=repeats, min_time=min_time)
+        targets = evaluate_targets(benches)
+        m = result["machine"]
+        header = (f"command: {result['command']}\nmachine: {m['cpus']} CPUs, {m['platform']}, numpy {m['numpy']}"
+                  + (f", torch {m['torch']} ({m['torch_threads']} threads)" if "torch" in m else "")
+                  + f"\nPPO hyperparameters (both training rows): {PPO_HPARAMS}"
+                  + f"\nmedian of {repeats} repeats after warm-up; spread = (max - min) / median")
+        print()
+        print(format_table(benches, targets, header))
+        result.update(repeats=repeats, min_time=min_time, ppo_hparams=PPO_HPARAMS, targets=targets,
+                      rows=[{"key": b.key, "config": b.config, "unit": b.unit, "rates": b.rates, **_stats(b.rates),
+                             "env_steps_per_s": (_stats(b.rates)["median"] / b.agents_per_env
+                                                 if b.rates and b.agents_per_env else None),
+                             "note": b.note} for b in benches])
+        status = 0
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(result, fh, indent=2, default=float)
+        print(f"wrote {args.json}")
+    return status
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
