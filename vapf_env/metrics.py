@@ -133,6 +133,60 @@ _RESTARTS = _restart_rotations()
 
 
 def _icp_best(rel, template, state):
+    """max over rotations R and assignments π of Σ_n x_n·(R s_π(n)) for N > 6, per lane.
+
+    ICP: alternate Hungarian matching and Kabsch, from the previous call's rotation (and, every
+    50th call, also from the 8 fixed :data:`_RESTARTS`), at most 6 rounds per start, stopping
+    when the score stops improving. The matrix work is batched over the lanes that are still
+    iterating (stacked ``matmul``/``svd``/``det`` run the same per-matrix LAPACK/BLAS call as a
+    single matrix, so the result of a lane does not depend on the batch); only the Hungarian
+    matching is a per-lane call. Identical, bit for bit, to :func:`_icp_best_reference`.
+    """
+    from scipy.optimize import linear_sum_assignment
+
+    b = rel.shape[0]
+    prev = state.get("rot")
+    if prev is None or prev.shape[0] != b:
+        prev = np.repeat(np.eye(3)[None], b, axis=0)
+    starts = [prev] + ([np.broadcast_to(r, (b, 3, 3)) for r in _RESTARTS]
+                       if state.get("calls", 0) % 50 == 0 else [])
+    best = np.full(b, -np.inf)
+    best_rot = prev.copy()
+    for r0 in starts:
+        rot = np.array(r0, dtype=float)
+        score = np.full(b, -np.inf)
+        live = np.arange(b)
+        for _ in range(6):
+            if live.size == 0:
+                break
+            x = rel[live]
+            moved = np.matmul(template[None], rot[live].transpose(0, 2, 1))  # (K, N, 3)
+            cost = ((x[:, :, None, :] - moved[:, None, :, :]) ** 2).sum(axis=3)
+            cols = np.stack([linear_sum_assignment(cost[k])[1] for k in range(live.size)])
+            h = np.matmul(x.transpose(0, 2, 1), template[cols])  # (K, 3, 3) = xᵀ s
+            u, sv, vt = np.linalg.svd(h)
+            d = np.where(np.linalg.det(np.matmul(u, vt)) >= 0, 1.0, -1.0)
+            diag = np.zeros((live.size, 3, 3))
+            diag[:, 0, 0] = 1.0
+            diag[:, 1, 1] = 1.0
+            diag[:, 2, 2] = d
+            new_rot = np.matmul(np.matmul(u, diag), vt)
+            new_score = sv[:, 0] + sv[:, 1] + d * sv[:, 2]
+            rot[live] = new_rot
+            old = score[live]
+            stop = new_score <= old + 1e-12
+            score[live] = np.where(stop, np.maximum(old, new_score), new_score)
+            live = live[~stop]
+        better = score > best
+        best = np.where(better, score, best)
+        best_rot[better] = rot[better]
+    state["rot"] = best_rot
+    state["calls"] = state.get("calls", 0) + 1
+    return best
+
+
+def _icp_best_reference(rel, template, state):
+    """Plain per-lane ICP (the definition :func:`_icp_best` is tested against)."""
     from scipy.optimize import linear_sum_assignment
 
     b = rel.shape[0]
@@ -141,7 +195,7 @@ def _icp_best(rel, template, state):
         prev = np.repeat(np.eye(3)[None], b, axis=0)
     out = np.empty(b)
     new_rot = np.empty_like(prev)
-    for i in range(b):  # N > 6 only: Hungarian matching is per lane
+    for i in range(b):
         best, best_rot = -np.inf, prev[i]
         for r0 in [prev[i]] + (_RESTARTS if state.get("calls", 0) % 50 == 0 else []):
             rot = r0
