@@ -220,6 +220,27 @@ def plot_learning_curve(history: list[dict], path: Path, title: str = "") -> Non
     plt.close(fig)
 
 
+def _progress_callback(total: int):
+    """A tqdm progress bar over timesteps (SB3's own bar needs ``rich``, not a dependency here)."""
+    from stable_baselines3.common.callbacks import BaseCallback
+    from tqdm.auto import tqdm
+
+    class TqdmCallback(BaseCallback):
+        def _on_training_start(self) -> None:
+            self.bar = tqdm(total=total, unit="step", desc="vapf-train", dynamic_ncols=True)
+            self._last = self.num_timesteps
+
+        def _on_step(self) -> bool:
+            self.bar.update(self.num_timesteps - self._last)
+            self._last = self.num_timesteps
+            return True
+
+        def _on_training_end(self) -> None:
+            self.bar.close()
+
+    return TqdmCallback()
+
+
 def _make_callback(args: Args, run_dir: Path, config: dict, expert_factory):
     from stable_baselines3.common.callbacks import BaseCallback
 
@@ -325,8 +346,9 @@ def train(args: Args) -> Path:
         if args.residual and args.warmup_steps > 0:
             expert_warmup(model, args.warmup_steps)
     callback = _make_callback(args, run_dir, config, lambda: make_expert(args.expert))
+    callbacks = [callback] + ([_progress_callback(args.timesteps)] if args.progress else [])
     t0 = time.time()
-    model.learn(total_timesteps=args.timesteps, callback=callback, progress_bar=args.progress, tb_log_name=name)
+    model.learn(total_timesteps=args.timesteps, callback=callbacks, tb_log_name=name)
     ckpt = run_dir / f"{name}.zip"
     model.save(str(ckpt))
     config["train_seconds"] = round(time.time() - t0, 1)
