@@ -306,8 +306,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     for name in policies:
         try:
             built[name] = make_policy(name)
-        except (RuntimeError, ValueError, OSError) as exc:
-            parser.error(f"--policy: {exc}")
+        except Exception as exc:  # noqa: BLE001 - a residual checkpoint may fail in many ways
+            parser.error(f"--policy: {name}: {exc}")
 
     from tqdm.auto import tqdm
 

@@ -18,10 +18,20 @@ k_t         2        leader-target attraction [1/s²] (paper)
 k_m         1.5      leader damping [1/s] (paper)
 d           2        switching distance [m] (paper)
 k_v         3        follower relative-velocity damping [1/s] (SPEC resolution)
-k_o         0.5      obstacle barrier gain [m/s²] (tuned)
-delta0      1        influence clearance δ0 (normalised, tuned)
-k_p         4        leader-follower slot gain [1/s²] (tuned)
+k_o         10       obstacle barrier gain [m/s²] (tuned: sweep 0.5-60, see below)
+delta0      1        influence clearance δ0 (normalised, tuned: sweep 1-2)
+k_p         9        leader-follower slot gain [1/s²] (tuned: ω = 3 rad/s)
+k_pv        6        leader-follower velocity gain [1/s] (tuned: ζ = 1)
 ==========  =======  ========================================================
+
+How k_o and δ0 were chosen (issue 3; grid k_o ∈ {0.5, 2, 5, 8, 10, 15, 20, 30, 60},
+δ0 ∈ {1, 1.25, 1.5, 2}, composite/conventional rollouts on the built-in scenarios): with
+k_o ≤ 2 the barrier cannot stop a follower arriving at ~2.7 m/s under the a_max = 6 m/s² clip
+(collisions on gap, forest, collinear); δ0 > 1 makes the vortex term |F_des|·δ0²(1/δ − 1/δ0)
+outgrow the barrier, and after the norm clip the barrier's share is lost (collisions in
+forest). k_o = 10, δ0 = 1 was the smallest barrier with no composite collision on paper,
+collinear, moving and forest. k_p, k_pv: critically damped slot tracking at ω = 3 rad/s
+(halves the formation error of k_p = 4, k_pv = 3 on paper).
 """
 
 from __future__ import annotations
@@ -121,10 +131,10 @@ class Gains(_Serialisable):
     k_m: float = 1.5
     d: float = 2.0
     k_v: float = 3.0
-    k_o: float = 0.5
+    k_o: float = 10.0
     delta0: float = 1.0
-    k_p: float = 4.0
-    k_pv: float = 3.0
+    k_p: float = 9.0
+    k_pv: float = 6.0
 
     def __post_init__(self) -> None:
         _check_finite(self)

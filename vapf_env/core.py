@@ -229,6 +229,16 @@ class FormationCore:
                 raise ValueError(f"seed must be a non-negative int or None, got {seed!r}")
             self._rngs = [np.random.default_rng(int(seed) + i) for i in range(self.num_envs)]
 
+    def seed_lanes(self, seeds) -> None:
+        """Seed lane i with ``seeds[i]`` (one non-negative int per lane), for arbitrary seed lists."""
+        seeds = list(seeds)
+        if len(seeds) != self.num_envs:
+            raise ValueError(f"seed_lanes: need {self.num_envs} seeds, got {len(seeds)}")
+        for s in seeds:
+            if isinstance(s, bool) or not isinstance(s, (int, np.integer)) or s < 0:
+                raise ValueError(f"seed_lanes: seeds must be non-negative ints, got {s!r}")
+        self._rngs = [np.random.default_rng(int(s)) for s in seeds]
+
     def rng(self, lane: int) -> np.random.Generator:
         return self._rngs[lane]
 

@@ -381,12 +381,16 @@ def _collinear() -> Scenario:
                     horizon=25.0, name="collinear")
 
 
+GAP_HALF_SPACING = 1.0
+
+
 def _gap() -> Scenario:
     start = (0.0, 0.0, 1.5)
     return Scenario(followers=_triangle(start), leader=start,
                     target=TargetSpec(kind="static", start=(12.0, 0.0, 1.5)),
-                    obstacles=(Obstacle(center=(6.0, 1.0, 1.5), radius=0.5, height=3.0),
-                               Obstacle(center=(6.0, -1.0, 1.5), radius=0.5, height=3.0)),
+                    # surfaces 1.0 m apart: narrower than the formation (equilibrium diameter ~2.3 m)
+                    obstacles=(Obstacle(center=(6.0, GAP_HALF_SPACING, 1.5), radius=0.5, height=3.0),
+                               Obstacle(center=(6.0, -GAP_HALF_SPACING, 1.5), radius=0.5, height=3.0)),
                     horizon=25.0, name="gap")
 
 
@@ -421,6 +425,7 @@ def _forest_obstacles(rng: np.random.Generator, count: int, x_range, y_half: flo
 
 
 FOREST_COUNT = 8
+FOREST_MIN_GAP = 3.0  # metres between cylinder surfaces: wider than the rigid formation's envelopes
 
 
 def _forest(rng: np.random.Generator, name="forest", followers=None, count=FOREST_COUNT) -> Scenario:
@@ -428,7 +433,7 @@ def _forest(rng: np.random.Generator, name="forest", followers=None, count=FORES
     goal = (16.0, 0.0, 1.5)
     fol = followers if followers is not None else _triangle(start)
     obstacles = _forest_obstacles(rng, count, (3.5, 13.0), 2.5,
-                                  keep_out=[(0, 0, 2.5), (goal[0], goal[1], 2.5)], min_gap=1.0)
+                                  keep_out=[(0, 0, 2.5), (goal[0], goal[1], 2.5)], min_gap=FOREST_MIN_GAP)
     return Scenario(followers=fol, leader=start, target=TargetSpec(kind="static", start=goal),
                     obstacles=obstacles, horizon=35.0, name=name)
 

@@ -1,0 +1,66 @@
+"""Tiny runs of ``vapf-eval`` (train/eval.py) through ``main()`` and one subprocess."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from train.eval import main, parse_seeds
+from vapf_env.metrics import METRIC_NAMES
+
+
+def test_parse_seeds():
+    assert parse_seeds("0-3") == [0, 1, 2, 3]
+    assert parse_seeds("0,3,5") == [0, 3, 5]
+    assert parse_seeds("0-1,5") == [0, 1, 5]
+    for bad in ("", "a-b", "3-1", "-1", "1..4", "1,,2"):
+        with pytest.raises(ValueError):
+            parse_seeds(bad)
+
+
+def test_main_json_and_plot(tmp_path, capsys):
+    out = tmp_path / "out.json"
+    rc = main(["--scenario", "collinear", "--policy", "composite,leader-follower", "--seeds", "0,2",
+               "--json", str(out), "--plot", str(tmp_path / "figs"), "--no-progress"])
+    assert rc == 0
+    text = capsys.readouterr().out
+    assert "composite" in text and "leader-follower" in text and "±" in text
+    recs = json.loads(out.read_text())
+    assert len(recs) == 4
+    for r in recs:
+        assert {"scenario", "policy", "seed"} <= set(r)
+        assert set(METRIC_NAMES) <= set(r)
+    assert sorted({r["seed"] for r in recs}) == [0, 2]
+    pngs = sorted(p.name for p in (tmp_path / "figs").glob("*.png"))
+    assert len(pngs) == 2 and all(p.startswith("collinear_") for p in pngs)
+
+
+@pytest.mark.parametrize("args, word", [
+    (["--policy", "nope"], "valid policies"),
+    (["--scenario", "nowhere"], "built-in scenarios"),
+    (["--seeds", "1-x"], "seed"),
+])
+def test_bad_args(args, word, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(args + ["--no-progress"])
+    assert exc.value.code == 2
+    assert word in capsys.readouterr().err
+
+
+def test_residual_hook_errors_clearly(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["--policy", f"residual:{tmp_path / 'missing.zip'}", "--seeds", "0", "--no-progress"])
+    assert exc.value.code == 2
+    assert "residual" in capsys.readouterr().err
+
+
+def test_subprocess_console_entry(tmp_path):
+    out = tmp_path / "o.json"
+    proc = subprocess.run([sys.executable, "-m", "train.eval", "--scenario", "moving", "--policy", "conventional",
+                           "--seeds", "0", "--json", str(out)], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert "conventional" in proc.stdout
+    assert len(json.loads(out.read_text())) == 1
