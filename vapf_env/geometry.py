@@ -16,14 +16,29 @@ def cylinder_distance(p, center, radius, height):
         center: ``(B, M, 3)`` cylinder centres at mid-height; radius, height: ``(B, M)``.
     Returns: ``(B, A, M)`` distance [m], negative inside the cylinder.
     """
-    dx = p[:, :, None, 0] - center[:, None, :, 0]
+    # in-place form of: radial = |d_xy| - r, vertical = |dz| - h/2,
+    # outside = sqrt(max(radial, 0)² + max(vertical, 0)²), inside = min(max(radial, vertical), 0),
+    # with the same operations in the same order (bit-identical), fewer temporaries
+    radial = p[:, :, None, 0] - center[:, None, :, 0]
     dy = p[:, :, None, 1] - center[:, None, :, 1]
-    dz = p[:, :, None, 2] - center[:, None, :, 2]
-    radial = np.sqrt(dx * dx + dy * dy) - radius[:, None, :]
-    vertical = np.abs(dz) - 0.5 * height[:, None, :]
-    outside = np.sqrt(np.maximum(radial, 0.0) ** 2 + np.maximum(vertical, 0.0) ** 2)
-    inside = np.minimum(np.maximum(radial, vertical), 0.0)
-    return outside + inside
+    vertical = p[:, :, None, 2] - center[:, None, :, 2]
+    radial *= radial
+    dy *= dy
+    radial += dy
+    np.sqrt(radial, out=radial)
+    radial -= radius[:, None, :]
+    np.abs(vertical, out=vertical)
+    vertical -= 0.5 * height[:, None, :]
+    inside = np.maximum(radial, vertical, out=dy)
+    np.minimum(inside, 0.0, out=inside)
+    np.maximum(radial, 0.0, out=radial)
+    radial *= radial
+    np.maximum(vertical, 0.0, out=vertical)
+    vertical *= vertical
+    radial += vertical
+    np.sqrt(radial, out=radial)
+    radial += inside
+    return radial
 
 
 def pair_distances(p):
@@ -42,8 +57,9 @@ def collisions(p, center, radius, height, active, *, r_drone: float, floor: bool
     A drone penetrates a cylinder when its centre is closer than r_drone to it, the floor when
     z < r_drone, and another drone when the centres are closer than 2·r_drone.
     """
-    dist = cylinder_distance(p, center, radius, height) - r_drone
-    dist = np.where(active[:, None, :], dist, np.inf)
+    dist = cylinder_distance(p, center, radius, height)
+    dist -= r_drone
+    np.copyto(dist, np.inf, where=~active[:, None, :])
     hit = (dist < 0).any(axis=(1, 2)) if dist.size else np.zeros(p.shape[0], dtype=bool)
     if floor:
         hit |= (p[..., 2] < r_drone).any(axis=1)
