@@ -58,8 +58,22 @@ def thomson_template(n: int, r_a: float = 1.0) -> np.ndarray:
     return r_a * _unit_thomson(n)
 
 
+_PLANAR_CACHE: dict = {}
+
+
 def _planar_basis(t: np.ndarray):
-    """Return (T2 (N, 2), True) if the template lies in a plane through the origin."""
+    """Return (T2 (N, 2), True) if the template lies in a plane through the origin.
+    Cached per template value (the core calls it every step with the same template)."""
+    key = (t.shape, t.dtype.str, t.tobytes())
+    hit = _PLANAR_CACHE.get(key)
+    if hit is None:
+        hit = _PLANAR_CACHE[key] = _planar_basis_uncached(t)
+        if hit[0] is not None:
+            hit[0].setflags(write=False)
+    return hit
+
+
+def _planar_basis_uncached(t: np.ndarray):
     _, s, vt = np.linalg.svd(t)
     if s[-1] < 1e-9 * max(s[0], 1.0):
         return t @ vt[:2].T, True
