@@ -49,6 +49,10 @@ def test_ppo_residual_smoke_run(tmp_path, capsys):
     assert all(np.isfinite(h["formation_error_mean"]) for h in hist)
     assert (run / "eval.csv").read_text().startswith("timesteps,scenario")
     assert (run / "learning_curve.png").stat().st_size > 1000
+    # the t = 0 evaluation (the expert) is the first "best"; best/ loads like the final checkpoint
+    assert hist[0].get("best") is True
+    assert json.loads((run / "best" / "config.json").read_text())["best_timesteps"] >= 0
+    ResidualPolicy.load(run / "best" / "residual_ppo.zip")
     assert any(p.name.startswith("events.out.tfevents") for p in (run / "tb").rglob("*"))
     # the checkpoint loads and acts
     policy = ResidualPolicy.load(ckpt)

@@ -7,7 +7,8 @@ Example (the shipped model, see ``models/config.json``)::
 
 The run directory receives ``config.json`` (env config, scenario, scale, algo, all arguments),
 the checkpoint ``<name>.zip`` (``residual_ppo.zip`` by default), TensorBoard logs under ``tb/``,
-``eval.json`` / ``eval.csv`` (the SPEC §6 metrics on held-out seeds at every evaluation) and
+``eval.json`` / ``eval.csv`` (the SPEC §6 metrics on held-out seeds at every evaluation),
+``best/`` (the best evaluated checkpoint that is no less safe than the expert, with its config) and
 ``learning_curve.png``. ``vapf-eval --policy residual:RUN_DIR/residual_ppo.zip`` evaluates it.
 """
 
@@ -241,7 +242,7 @@ def _progress_callback(total: int):
     return TqdmCallback()
 
 
-def _make_callback(args: Args, run_dir: Path, config: dict, expert_factory):
+def _make_callback(args: Args, run_dir: Path, config: dict, expert_factory, ckpt_name: str):
     from stable_baselines3.common.callbacks import BaseCallback
 
     from agents.residual import ResidualPolicy
@@ -255,6 +256,7 @@ def _make_callback(args: Args, run_dir: Path, config: dict, expert_factory):
             super().__init__()
             self.history: list[dict] = []
             self._next = 0
+            self.best_score = float("inf")
 
         def run_eval(self) -> None:
             policy = ResidualPolicy(self.model, config, expert_factory() if args.residual else None)
@@ -266,11 +268,32 @@ def _make_callback(args: Args, run_dir: Path, config: dict, expert_factory):
                 self.history.append(s)
                 for k in ("formation_error_mean", "success", "collisions", "local_minima", "path_length"):
                     self.logger.record(f"eval/{scn}/{k}", s[k])
+            self.select()
             self.write()
+
+        def select(self) -> None:
+            """Keep the best checkpoint so far in ``best/``: the lowest held-out formation error
+            among evaluations with no more collision episodes and no lower success than the
+            expert's (the t = 0 evaluation, where the zero-initialised residual is the expert)."""
+            k = len(args.eval_scenarios)
+            now, base = self.history[-k:], self.history[:k]
+            ok = all(h["collision_episodes"] <= b["collision_episodes"] and h["success"] >= b["success"] - 1e-9
+                     for h, b in zip(now, base))
+            score = float(np.mean([h["formation_error_mean"] for h in now]))
+            if ok and score < self.best_score:
+                self.best_score = score
+                best = run_dir / "best"
+                best.mkdir(exist_ok=True)
+                self.model.save(str(best / ckpt_name))
+                (best / "config.json").write_text(json.dumps(
+                    dict(config, best_timesteps=int(self.num_timesteps), best_score=score), indent=2,
+                    sort_keys=True, default=str))
+                for h in now:
+                    h["best"] = True
 
         def write(self) -> None:
             (run_dir / "eval.json").write_text(json.dumps(self.history, indent=2))
-            keys = ["timesteps", "scenario", "episodes", "collision_episodes", *EVAL_KEYS, "eval_seconds"]
+            keys = ["timesteps", "scenario", "episodes", "collision_episodes", *EVAL_KEYS, "eval_seconds", "best"]
             with open(run_dir / "eval.csv", "w", newline="") as fh:
                 w = csv.DictWriter(fh, fieldnames=keys, extrasaction="ignore")
                 w.writeheader()
@@ -345,7 +368,7 @@ def train(args: Args) -> Path:
                     learning_starts=0, train_freq=1, gradient_steps=1, **common)
         if args.residual and args.warmup_steps > 0:
             expert_warmup(model, args.warmup_steps)
-    callback = _make_callback(args, run_dir, config, lambda: make_expert(args.expert))
+    callback = _make_callback(args, run_dir, config, lambda: make_expert(args.expert), f"{name}.zip")
     callbacks = [callback] + ([_progress_callback(args.timesteps)] if args.progress else [])
     t0 = time.time()
     model.learn(total_timesteps=args.timesteps, callback=callbacks, tb_log_name=name)
