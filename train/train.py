@@ -66,6 +66,11 @@ class Args:
     ent_coef: float = 0.0
     log_std_init: float = -2.0
     """initial log σ of the residual (PPO) / SAC log-std bias."""
+    use_sde: bool = False
+    """PPO: generalised state-dependent exploration (noise held over a rollout; stronger signal
+    for a small residual than white per-step noise)."""
+    sde_sample_freq: int = -1
+    """PPO with --use-sde: resample the noise every this many steps (-1: once per rollout)."""
     net_arch: tuple = (64, 64)
     warmup_steps: int = 500
     """SAC/TD3: vector steps of expert-only (zero-residual) transitions put in the replay buffer."""
@@ -131,6 +136,8 @@ def parse_args(argv: Sequence[str] | None = None) -> Args:
     p.add_argument("--gamma", type=float, default=d.gamma)
     p.add_argument("--ent-coef", type=float, default=d.ent_coef)
     p.add_argument("--log-std-init", type=float, default=d.log_std_init)
+    p.add_argument("--use-sde", action=argparse.BooleanOptionalAction, default=d.use_sde)
+    p.add_argument("--sde-sample-freq", type=int, default=d.sde_sample_freq)
     p.add_argument("--net-arch", type=lambda s: tuple(int(x) for x in s.split(",")), default=d.net_arch)
     p.add_argument("--warmup-steps", type=int, default=d.warmup_steps)
     p.add_argument("--buffer-size", type=int, default=d.buffer_size)
@@ -362,7 +369,7 @@ def train(args: Args) -> Path:
                   device=args.device, verbose=0, policy_kwargs=pk["policy_kwargs"])
     if args.algo == "ppo":
         model = PPO(pk["policy"], venv, n_steps=args.n_steps, batch_size=args.batch_size, n_epochs=args.n_epochs,
-                    ent_coef=args.ent_coef, **common)
+                    ent_coef=args.ent_coef, use_sde=args.use_sde, sde_sample_freq=args.sde_sample_freq, **common)
     else:
         model = SAC(pk["policy"], venv, buffer_size=args.buffer_size, batch_size=min(args.batch_size, 256),
                     learning_starts=0, train_freq=1, gradient_steps=1, **common)
