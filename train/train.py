@@ -1,9 +1,17 @@
 """``vapf-train``: train an SB3 PPO (default) or SAC policy on the batched :class:`VecFormationEnv`,
 as a residual on top of an APF expert (default) or from scratch.
 
-Example (the shipped model, see ``models/config.json``)::
+The shipped ``models/residual_ppo.zip`` was trained by (about 11 min on a 2-core CPU; the
+exact command is also recorded in ``models/config.json``)::
 
-    vapf-train --run-dir runs/residual_ppo --timesteps 3000000 --num-envs 32 --seed 0
+    vapf-train --run-dir runs/residual_ppo_v3 --num-envs 32 --timesteps 12000000 --seed 0 \
+        --scale 0.5 --gamma 0.98 --n-epochs 10 --batch-size 2048 --eval-freq 1000000 \
+        --eval-scenarios forest,paper --eval-seeds 1000-1015 \
+        --env reward_collision=100 --env reward_progress=0
+
+(``reward_progress=0``: the followers cannot move the env's virtual leader, so the shared
+leader-progress term is pure noise to them; ``reward_collision=100``: with γ = 0.98 a penalty of
+10 is not worse than carrying on with −E per step.)
 
 The run directory receives ``config.json`` (env config, scenario, scale, algo, all arguments),
 the checkpoint ``<name>.zip`` (``residual_ppo.zip`` by default), TensorBoard logs under ``tb/``,
