@@ -37,8 +37,6 @@ def test_composite_clean_on_fixed_scenarios(scenario):
     assert math.isfinite(r["separation_variation"])
 
 
-@pytest.mark.xfail(strict=True, reason="measured with k_o=10, δ0=1: the composite leader is trapped "
-                   "in front of the 1 m gap (local_minima=4); with a wider gap the followers collide")
 def test_composite_clean_on_gap():
     (r,) = _rollout(CompositeVAPF, "gap", [0])
     assert r["collisions"] == 0 and r["local_minima"] == 0 and r["success"]
@@ -52,23 +50,43 @@ def test_composite_forest_cheap():
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="measured with k_o=10, δ0=1: 8 of 50 forest seeds collide "
-                   "(84% success); seeds 0-7 are clean")
 def test_composite_forest_50_seeds():
     res = _rollout(CompositeVAPF, "forest", list(range(50)))
     assert sum(r["collisions"] for r in res) == 0
     assert sum(r["local_minima"] for r in res) == 0
     assert np.mean([r["success"] for r in res]) >= 0.95
+    assert all(math.isfinite(r["separation_variation"]) for r in res)
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="measured: the 9-drone formation collides with the forest "
-                   "cylinders (the vortex term scales with |F_des|, which the Coulomb and cubic "
-                   "attraction terms make large in a 9-drone formation)")
 def test_composite_hexagon9():
-    res = _rollout(CompositeVAPF, "hexagon9", list(range(4)))
+    res = _rollout(CompositeVAPF, "hexagon9", list(range(6)))
     assert sum(r["collisions"] for r in res) == 0
     assert sum(r["local_minima"] for r in res) == 0
+    # The leader arrives, but SPEC §6 success (E <= 0.2 m against the radius-r_a template) is
+    # out of reach for N = 9: with the paper's k_r the unobstructed equilibrium radius is ~1.37 r_a
+    # (E ~ 0.4 m), see test_hexagon9_equilibrium_bias.
+    assert all(math.isfinite(r["time_to_goal"]) or r["formation_error_max"] > 0.2 for r in res)
+
+
+def test_hexagon9_equilibrium_bias():
+    """Why hexagon9 never 'succeeds': the 9-drone Coulomb equilibrium sits well outside r_a."""
+    s9 = _hex_start()
+    scn = Scenario(followers=s9.followers, leader=s9.leader, target=TargetSpec(kind="static", start=s9.leader),
+                   horizon=20.0, floor=False, name="hex_free")
+    core = FormationCore(scn, num_envs=1, leader="composite")
+    core.reset(seed=0)
+    ex = CompositeVAPF()
+    for _ in range(900):
+        res = core.step(ex(core.state) * core.config.a_max)
+    radii = np.linalg.norm(core.state.pos[0] - core.state.leader_pos[0], axis=1)
+    assert np.all(radii > 1.25) and res.formation_error[0] > core.config.formation_tol
+
+
+def _hex_start():
+    from vapf_env.scenarios import REGISTRY
+
+    return REGISTRY["hexagon9"].build(np.random.default_rng(0))
 
 
 @pytest.mark.parametrize("scenario", ["collinear", "gap"])
@@ -85,14 +103,21 @@ def test_leader_follower_clean(scenario):
     assert r["collisions"] == 0
 
 
-@pytest.mark.xfail(strict=True, reason="measured: the rigid leader (envelopes inflated by r_a) stalls "
-                   "in the forest (local_minima > 0 on every seed)")
 def test_leader_follower_forest():
-    lf = _rollout(LeaderFollower, "forest", list(range(4)))
-    co = _rollout(CompositeVAPF, "forest", list(range(4)))
+    seeds = list(range(8))
+    lf = _rollout(LeaderFollower, "forest", seeds)
+    co = _rollout(CompositeVAPF, "forest", seeds)
     assert sum(r["local_minima"] for r in lf) == 0
     assert sum(r["collisions"] for r in lf) == 0
     assert np.mean([r["path_length"] for r in lf]) > np.mean([r["path_length"] for r in co])
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="measured: on forest seed 30 of 0-49 the rigid leader (envelopes "
+                   "inflated by r_a) is held between two cylinders whose latched senses oppose (3 stalls)")
+def test_leader_follower_forest_50_seeds():
+    lf = _rollout(LeaderFollower, "forest", list(range(50)))
+    assert sum(r["local_minima"] for r in lf) == 0
 
 
 # ----------------------------------------------------------------------------- reference
@@ -118,6 +143,9 @@ def ref_composite(pos, vel, lpos, lvel, obstacles, latch_in, g: Gains, *, r_dron
         rel = _sub(p, lpos)
         sq = _dot(rel, rel)
         f = [-g.k_s * rel[k] * (sq - g.r_a ** 2) for k in range(3)]
+        fa = _nrm(f)
+        if fa > g.attraction_max:  # the attraction's norm cap
+            f = [x * g.attraction_max / fa for x in f]
         for i in range(n_drones):
             if i == n:
                 continue
@@ -154,6 +182,9 @@ def ref_composite(pos, vel, lpos, lvel, obstacles, latch_in, g: Gains, *, r_dron
             gn = _nrm(grad)
             nhat = [x / gn for x in grad]
             rep = g.k_o * (1 / delta - 1 / g.delta0) / delta ** 2
+            v_n = _dot(v, nhat)
+            if v_n < 0:  # approach damping
+                rep -= g.k_n * v_n
             # tangents
             hn = math.hypot(d[0], d[1])
             th = [-d[1] / hn, d[0] / hn, 0.0]

@@ -18,20 +18,33 @@ k_t         2        leader-target attraction [1/s²] (paper)
 k_m         1.5      leader damping [1/s] (paper)
 d           2        switching distance [m] (paper)
 k_v         3        follower relative-velocity damping [1/s] (SPEC resolution)
-k_o         10       obstacle barrier gain [m/s²] (tuned: sweep 0.5-60, see below)
-delta0      1        influence clearance δ0 (normalised, tuned: sweep 1-2)
+k_o         5        obstacle barrier gain [m/s²] (tuned, see below)
+delta0      1.5      influence clearance δ0 (normalised, tuned)
 k_p         9        leader-follower slot gain [1/s²] (tuned: ω = 3 rad/s)
 k_pv        6        leader-follower velocity gain [1/s] (tuned: ζ = 1)
+k_n         6        approach damping in influence regions [1/s] (added, tuned)
+attraction_max 6     norm cap of the follower attraction F_na [m/s²] (added = a_max)
 ==========  =======  ========================================================
 
-How k_o and δ0 were chosen (issue 3; grid k_o ∈ {0.5, 2, 5, 8, 10, 15, 20, 30, 60},
-δ0 ∈ {1, 1.25, 1.5, 2}, composite/conventional rollouts on the built-in scenarios): with
-k_o ≤ 2 the barrier cannot stop a follower arriving at ~2.7 m/s under the a_max = 6 m/s² clip
-(collisions on gap, forest, collinear); δ0 > 1 makes the vortex term |F_des|·δ0²(1/δ − 1/δ0)
-outgrow the barrier, and after the norm clip the barrier's share is lost (collisions in
-forest). k_o = 10, δ0 = 1 was the smallest barrier with no composite collision on paper,
-collinear, moving and forest. k_p, k_pv: critically damped slot tracking at ω = 3 rad/s
-(halves the formation error of k_p = 4, k_pv = 3 on paper).
+Two terms are added to the paper's laws, because with the paper's gains under the
+a_max = 6 m/s² actuator limit the literal laws collide (measured, issue 3):
+
+* ``attraction_max``: the cubic attraction F_na = −k_s d (|d|² − r_a²) reaches 60-135 m/s²
+  when a follower is cut off behind a cylinder; after the norm clip to a_max it wipes out
+  the barrier's and the Coulomb term's share (drone-cylinder and drone-drone collisions).
+  Capping F_na at a_max keeps the paper's law wherever |F_na| ≤ a_max (the whole normal
+  formation-keeping range, |d| ≲ 1.4 r_a).
+* ``k_n``: followers arrive at obstacles at up to v_max = 3 m/s, which a_max cannot stop
+  inside an envelope-sized influence region; the damping −k_n·min(v·n̂, 0)·n̂ brakes the
+  approach from the region's edge (k_n = 0 restores the paper).
+
+k_o, δ0 and k_n were chosen by sweeps (k_o ∈ {3, 5, 10}, δ0 ∈ {1, 1.5, 2}, k_n ∈ {0, 2, 5, 6,
+10}, with and without the cap) of composite, conventional and leader-follower rollouts on every
+built-in scenario: k_o = 5, δ0 = 1.5, k_n = 6 with the cap gives 0 composite collisions and
+local minima on paper, collinear, gap, moving, forest (50 seeds) and hexagon9, keeps the
+conventional APF trapped on collinear and gap, and lets the composite leader through the gap
+where the conventional leader is held (k_o ≥ 3 at the gap's 1 m half spacing). k_p, k_pv:
+critically damped slot tracking at ω = 3 rad/s.
 """
 
 from __future__ import annotations
@@ -122,6 +135,10 @@ class Gains(_Serialisable):
         delta0: influence region on the normalised clearance δ (δ < δ0).
         k_p: slot-tracking gain of the leader-follower baseline [1/s²].
         k_pv: velocity gain of the leader-follower baseline [1/s].
+        k_n: approach damping inside an influence region, −k_n·min(v·n̂, 0)·n̂ [1/s]; 0 is the
+            paper's law (see the module docstring for why it is on by default).
+        attraction_max: norm cap of the follower attraction F_na [m/s²]; a huge value is the
+            paper's unbounded cubic law.
     """
 
     r_a: float = 1.0
@@ -131,15 +148,17 @@ class Gains(_Serialisable):
     k_m: float = 1.5
     d: float = 2.0
     k_v: float = 3.0
-    k_o: float = 10.0
-    delta0: float = 1.0
+    k_o: float = 5.0
+    delta0: float = 1.5
     k_p: float = 9.0
     k_pv: float = 6.0
+    k_n: float = 6.0
+    attraction_max: float = 6.0
 
     def __post_init__(self) -> None:
         _check_finite(self)
-        _check_pos(self, ("r_a", "d", "delta0"))
-        _check_nonneg(self, ("k_s", "k_r", "k_t", "k_m", "k_v", "k_o", "k_p", "k_pv"))
+        _check_pos(self, ("r_a", "d", "delta0", "attraction_max"))
+        _check_nonneg(self, ("k_s", "k_r", "k_t", "k_m", "k_v", "k_o", "k_p", "k_pv", "k_n"))
 
 
 @dataclass(frozen=True)

@@ -77,7 +77,8 @@ def follower_force(p, v, p_l, v_l, gains: Gains) -> np.ndarray:
     """
     rel = p - p_l[:, None, :]
     sq = rel[..., 0] ** 2 + rel[..., 1] ** 2 + rel[..., 2] ** 2
-    f_na = -gains.k_s * rel * (sq - gains.r_a**2)[..., None]
+    # the paper's cubic attraction, norm-capped at attraction_max (see Gains)
+    f_na = clip_norm(-gains.k_s * rel * (sq - gains.r_a**2)[..., None], gains.attraction_max)
     # Coulomb repulsion: sum over i != n of (p_n - p_i)/|p_n - p_i|^3, diagonal masked.
     diff = p[:, :, None, :] - p[:, None, :, :]  # (B, N, N, 3)
     r2 = diff[..., 0] ** 2 + diff[..., 1] ** 2 + diff[..., 2] ** 2
@@ -276,6 +277,8 @@ def avoidance(p, v, f_des, field: ObstacleField, latch, gains: Gains, *, floor: 
     """Obstacle (and floor) avoidance added to F_des.
 
     ``vortex=False`` is the conventional APF: μ = F_des + Σ_j F_rep,j (+ floor).
+    Both add the approach damping −k_n·min(v·n̂, 0)·n̂ inside each influence region (see
+    :class:`vapf_env.config.Gains`; k_n = 0 is the paper's law).
     ``vortex=True`` is the composite VAPF: μ = F_des + Σ_j (F_rep,j + F_rot,j), with the
     rotational term |F_des|·δ0²·(1/δ − 1/δ0)·t only for obstacles the drone approaches
     (d·F_des < 0) and t the latched tangent.
@@ -288,6 +291,10 @@ def avoidance(p, v, f_des, field: ObstacleField, latch, gains: Gains, *, floor: 
     d, delta, nrm = clearance(p, field)
     inside = field.active[:, None, :] & (delta < gains.delta0)
     rep = np.where(inside, barrier(delta, gains.delta0, gains.k_o), 0.0)
+    if gains.k_n > 0:
+        # approach damping: brake the velocity component towards the envelope, −k_n (v·n̂) n̂
+        v_n = v[:, :, None, 0] * nrm[0] + v[:, :, None, 1] * nrm[1] + v[:, :, None, 2] * nrm[2]
+        rep = rep - gains.k_n * np.where(inside & (v_n < 0), v_n, 0.0)
     fx = rep * nrm[0]
     fy = rep * nrm[1]
     fz = rep * nrm[2]

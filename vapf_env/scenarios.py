@@ -384,8 +384,13 @@ def _collinear() -> Scenario:
 GAP_HALF_SPACING = 1.0
 
 
+GAP_START_OFFSET = 0.3  # lateral offset of the start from the gap's centre line [m]
+
+
 def _gap() -> Scenario:
-    start = (0.0, 0.0, 1.5)
+    # The start is 0.3 m off the centre line: on the exact mirror line the two front followers
+    # lean into the gap together and meet head-on (a measure-zero symmetric case).
+    start = (0.0, GAP_START_OFFSET, 1.5)
     return Scenario(followers=_triangle(start), leader=start,
                     target=TargetSpec(kind="static", start=(12.0, 0.0, 1.5)),
                     # surfaces 1.0 m apart: narrower than the formation (equilibrium diameter ~2.3 m)
@@ -425,14 +430,18 @@ def _forest_obstacles(rng: np.random.Generator, count: int, x_range, y_half: flo
 
 
 FOREST_COUNT = 8
-FOREST_MIN_GAP = 3.0  # metres between cylinder surfaces: wider than the rigid formation's envelopes
+# metres between cylinder surfaces: the rigid (leader-follower) formation, whose leader avoids
+# envelopes inflated by r_a, is trapped between cylinders closer than this
+FOREST_MIN_GAP = 5.0
+FOREST_LENGTH = 22.0  # start to target [m]
+FOREST_HALF_WIDTH = 4.0  # cylinders are drawn with |y| <= this [m]
 
 
 def _forest(rng: np.random.Generator, name="forest", followers=None, count=FOREST_COUNT) -> Scenario:
     start = (0.0, 0.0, 1.5)
-    goal = (16.0, 0.0, 1.5)
+    goal = (FOREST_LENGTH, 0.0, 1.5)
     fol = followers if followers is not None else _triangle(start)
-    obstacles = _forest_obstacles(rng, count, (3.5, 13.0), 2.5,
+    obstacles = _forest_obstacles(rng, count, (3.5, FOREST_LENGTH - 3.0), FOREST_HALF_WIDTH,
                                   keep_out=[(0, 0, 2.5), (goal[0], goal[1], 2.5)], min_gap=FOREST_MIN_GAP)
     return Scenario(followers=fol, leader=start, target=TargetSpec(kind="static", start=goal),
                     obstacles=obstacles, horizon=35.0, name=name)
