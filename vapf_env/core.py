@@ -13,9 +13,10 @@ from typing import Any
 
 import numpy as np
 
+from . import kernels as _k
 from . import laws
 from .config import EnvConfig
-from .dynamics import aircraft_mapping, flight_angles, integrate
+from .dynamics import flight_and_aircraft, integrate
 from .geometry import collisions
 from .metrics import MetricsAccumulator, formation_error, thomson_template
 from .scenarios import Scenario, ScenarioSource, TargetPath, get_scenario, target_path_arrays, target_state
@@ -325,12 +326,9 @@ class FormationCore:
         self.error = error
         hit, clear, pairs = collisions(new.pos, new.obstacle_center, new.obstacle_radius, new.obstacle_height,
                                        new.obstacle_active, r_drone=c.r_drone, floor=c.floor)
-        field = new.obstacle_field()
-        agents = np.concatenate([new.pos, new.leader_pos[:, None, :]], axis=1)
-        _, delta, _ = laws.clearance(agents, field)
-        inside_any = (field.active[:, None, :] & (delta < c.gains.delta0)).any(axis=(1, 2))
-        alpha, beta, speed = flight_angles(new.vel)
-        air = aircraft_mapping(new.vel, mu, mass=c.mass, gravity=c.gravity, drag_coeff=c.drag_coeff)
+        inside_any = _inside_any(new, c.gains.delta0)
+        alpha, beta, speed, air = flight_and_aircraft(new.vel, mu, mass=c.mass, gravity=c.gravity,
+                                                      drag_coeff=c.drag_coeff)
         lspeed = laws.norm(new.leader_vel)
         d_goal_now = laws.norm(new.leader_pos - new.target_pos)
         leader_far = d_goal_now > c.goal_radius
@@ -358,6 +356,18 @@ class FormationCore:
     def episode_metrics(self, lane: int) -> dict:
         """The §6 metrics of ``lane``'s current (just finished) episode."""
         return self.metrics.episode(lane)
+
+
+def _inside_any(state: State, delta0: float) -> np.ndarray:
+    """``(B,)``: any follower or the leader inside an obstacle's influence region (δ < δ0)."""
+    field = state.obstacle_field()
+    if _k.ENABLED:
+        out = np.empty(state.num_envs, dtype=bool)
+        _k.inside_any(state.pos, state.leader_pos, field.center, field.a, field.b, field.active, float(delta0), out)
+        return out
+    agents = np.concatenate([state.pos, state.leader_pos[:, None, :]], axis=1)
+    _, delta, _ = laws.clearance(agents, field)
+    return (field.active[:, None, :] & (delta < delta0)).any(axis=(1, 2))
 
 
 def _set_rows(old: np.ndarray, idx: np.ndarray, new: np.ndarray) -> np.ndarray:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from . import kernels as _k
 from .laws import clip_norm, norm
 
 __all__ = ["integrate", "flight_angles", "aircraft_mapping"]
@@ -18,6 +19,19 @@ def integrate(p, v, mu, *, dt: float, a_max: float, v_max: float, substeps: int 
 
     Args: p, v, mu: ``(..., 3)``. Returns: (p, v, clipped μ), each ``(..., 3)``.
     """
+    if _k.ENABLED and isinstance(substeps, (int, np.integer)) and substeps >= 1:
+        p, v, mu = (np.asarray(x, dtype=float) for x in (p, v, mu))
+        shape = np.broadcast_shapes(p.shape, v.shape, mu.shape)
+        if p.shape == shape and v.shape == shape and mu.shape == shape:
+            po, vo, muo = np.empty(shape), np.empty(shape), np.empty(shape)
+            _k.integrate(p.reshape(-1, 3), v.reshape(-1, 3), mu.reshape(-1, 3), float(dt), float(a_max),
+                         float(v_max), int(substeps), po.reshape(-1, 3), vo.reshape(-1, 3), muo.reshape(-1, 3))
+            return po, vo, muo
+    return _integrate_numpy(p, v, mu, dt=dt, a_max=a_max, v_max=v_max, substeps=substeps)
+
+
+def _integrate_numpy(p, v, mu, *, dt: float, a_max: float, v_max: float, substeps: int = 1):
+    """numpy definition of :func:`integrate`."""
     mu = clip_norm(mu, a_max)
     h = dt / substeps
     for _ in range(substeps):
@@ -47,6 +61,29 @@ def aircraft_mapping(v, mu, *, mass: float = 1.0, gravity: float = 9.81, drag_co
     a minus sign before the second term, which would make thrust fall as forward acceleration
     grows (see the README's notes on SPEC deviations).
     """
+    if _k.ENABLED:
+        return flight_and_aircraft(v, mu, mass=mass, gravity=gravity, drag_coeff=drag_coeff)[3]
+    return _aircraft_mapping_numpy(v, mu, mass=mass, gravity=gravity, drag_coeff=drag_coeff)
+
+
+def flight_and_aircraft(v, mu, *, mass: float = 1.0, gravity: float = 9.81, drag_coeff: float = 0.05):
+    """(alpha, beta, speed) of :func:`flight_angles` and the dict of :func:`aircraft_mapping`, in one
+    pass. ``v``, ``mu``: ``(..., 3)`` of the same shape."""
+    if _k.ENABLED:
+        v, mu = np.asarray(v, dtype=float), np.asarray(mu, dtype=float)
+        if v.shape == mu.shape:
+            shape = v.shape[:-1]
+            out = [np.empty(shape) for _ in range(6)]
+            _k.flight(v.reshape(-1, 3), mu.reshape(-1, 3), float(mass), float(gravity), float(drag_coeff),
+                      *[o.reshape(-1) for o in out])
+            alpha, beta, speed, bank, lift, thrust = out
+            return alpha, beta, speed, {"alpha": alpha, "beta": beta, "bank": bank, "lift": lift, "thrust": thrust}
+    alpha, beta, speed = flight_angles(v)
+    return alpha, beta, speed, _aircraft_mapping_numpy(v, mu, mass=mass, gravity=gravity, drag_coeff=drag_coeff)
+
+
+def _aircraft_mapping_numpy(v, mu, *, mass: float = 1.0, gravity: float = 9.81, drag_coeff: float = 0.05):
+    """numpy definition of :func:`aircraft_mapping`."""
     alpha, beta, speed = flight_angles(v)
     ca, sa, cb, sb = np.cos(alpha), np.sin(alpha), np.cos(beta), np.sin(beta)
     mx, my, mz = mu[..., 0], mu[..., 1], mu[..., 2]

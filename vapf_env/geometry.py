@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from . import kernels as _k
+
 __all__ = ["cylinder_distance", "pair_distances", "collisions"]
 
 
@@ -57,6 +59,21 @@ def collisions(p, center, radius, height, active, *, r_drone: float, floor: bool
     A drone penetrates a cylinder when its centre is closer than r_drone to it, the floor when
     z < r_drone, and another drone when the centres are closer than 2·r_drone.
     """
+    if _k.ENABLED:
+        p = np.asarray(p, dtype=float)
+        b, n = p.shape[:2]
+        m = center.shape[1]
+        dist = np.empty((b, n, m))
+        pairs = np.empty((b, n * (n - 1) // 2))
+        hit = np.empty(b, dtype=bool)
+        _k.collisions(p, center, np.asarray(radius, dtype=float), np.asarray(height, dtype=float),
+                      np.asarray(active, dtype=bool), float(r_drone), bool(floor), dist, pairs, hit)
+        return hit, dist, pairs
+    return _collisions_numpy(p, center, radius, height, active, r_drone=r_drone, floor=floor)
+
+
+def _collisions_numpy(p, center, radius, height, active, *, r_drone: float, floor: bool):
+    """numpy definition of :func:`collisions` (the fallback; kernels.collisions equals it)."""
     dist = cylinder_distance(p, center, radius, height)
     dist -= r_drone
     np.copyto(dist, np.inf, where=~active[:, None, :])

@@ -18,6 +18,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from . import kernels as _k
 from .config import Gains
 
 __all__ = [
@@ -75,6 +76,17 @@ def follower_force(p, v, p_l, v_l, gains: Gains) -> np.ndarray:
         p_l, v_l: ``(B, 3)`` leader position and velocity.
     Returns: ``(B, N, 3)`` acceleration [m/s²].
     """
+    if _k.ENABLED:
+        p, v, p_l, v_l = (np.asarray(x, dtype=float) for x in (p, v, p_l, v_l))
+        out = np.empty(np.broadcast_shapes(p.shape, v.shape))
+        _k.follower_force(p, v, p_l, v_l, float(gains.k_s), float(gains.r_a**2), float(gains.attraction_max),
+                          float(gains.k_r), float(gains.k_v), out)
+        return out
+    return _follower_force_numpy(p, v, p_l, v_l, gains)
+
+
+def _follower_force_numpy(p, v, p_l, v_l, gains: Gains) -> np.ndarray:
+    """numpy definition of :func:`follower_force` (the fallback; kernels.follower_force equals it)."""
     rel = p - p_l[:, None, :]
     sq = rel[..., 0] ** 2 + rel[..., 1] ** 2 + rel[..., 2] ** 2
     # the paper's cubic attraction, norm-capped at attraction_max (see Gains)
@@ -157,6 +169,17 @@ def clearance(p, field: ObstacleField):
     delta ``(B, A, M)`` = ρ - 1 clipped below at 1e-3, and the outward normal n̂ = ∇ρ/|∇ρ|
     as a tuple of three ``(B, A, M)`` arrays.
     """
+    if _k.ENABLED:
+        p = np.asarray(p, dtype=float)
+        shape = (p.shape[0], p.shape[1], field.center.shape[1])
+        out = [np.empty(shape) for _ in range(7)]
+        _k.clearance(p, field.center, np.asarray(field.a, dtype=float), np.asarray(field.b, dtype=float), *out)
+        return (out[0], out[1], out[2]), out[3], (out[4], out[5], out[6])
+    return _clearance_numpy(p, field)
+
+
+def _clearance_numpy(p, field: ObstacleField):
+    """numpy definition of :func:`clearance`."""
     c = field.center
     dx = p[:, :, None, 0] - c[:, None, :, 0]
     dy = p[:, :, None, 1] - c[:, None, :, 1]
@@ -288,7 +311,27 @@ def avoidance(p, v, f_des, field: ObstacleField, latch, gains: Gains, *, floor: 
         (ignored and returned unchanged when ``vortex=False``).
     Returns: (μ ``(B, A, 3)`` [m/s²], new latch ``(B, A, M)``, inside ``(B, A, M)`` bool).
     """
-    d, delta, nrm = clearance(p, field)
+    if _k.ENABLED:
+        p, v, f_des = (np.asarray(x, dtype=float) for x in (p, v, f_des))
+        b, a = p.shape[:2]
+        m = field.center.shape[1]
+        mu = np.empty((b, a, 3))
+        inside = np.empty((b, a, m), dtype=bool)
+        new_latch = np.empty((b, a, m), dtype=np.int8) if vortex else latch
+        _k.avoidance(p, v, f_des, field.center, np.asarray(field.a, dtype=float), np.asarray(field.b, dtype=float),
+                     field.active, field.under_allowed, np.asarray(latch, dtype=np.int8), float(gains.delta0),
+                     float(gains.k_o), float(gains.k_n), bool(vortex), bool(floor), float(r_drone),
+                     float(floor_length), float(min_speed), float(gains.delta0**2), mu,
+                     new_latch if vortex else inside.view(np.int8), inside)
+        return mu, new_latch, inside
+    return _avoidance_numpy(p, v, f_des, field, latch, gains, floor=floor, r_drone=r_drone,
+                            floor_length=floor_length, vortex=vortex, min_speed=min_speed)
+
+
+def _avoidance_numpy(p, v, f_des, field: ObstacleField, latch, gains: Gains, *, floor: bool,
+                     r_drone: float, floor_length: float, vortex: bool = True, min_speed: float = 0.05):
+    """numpy definition of :func:`avoidance` (the fallback; kernels.avoidance equals it)."""
+    d, delta, nrm = _clearance_numpy(p, field)
     inside = field.active[:, None, :] & (delta < gains.delta0)
     rep = np.where(inside, barrier(delta, gains.delta0, gains.k_o), 0.0)
     if gains.k_n > 0:

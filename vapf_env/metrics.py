@@ -12,6 +12,8 @@ import math
 
 import numpy as np
 
+from . import kernels as _k
+
 __all__ = [
     "METRIC_NAMES", "thomson_template", "formation_error", "path_length",
     "reconfiguration_time", "count_stalls", "separation_variation", "MetricsAccumulator",
@@ -99,7 +101,10 @@ def formation_error(rel: np.ndarray, template: np.ndarray, *, state=None):
     xx = (rel * rel).sum(axis=(1, 2))
     ss = float((template * template).sum())
     t2, planar = _planar_basis(template)
-    if planar:
+    if planar and _k.ENABLED:
+        best = np.empty(b)
+        _k.planar_best(np.asarray(rel, dtype=float), t2, best)
+    elif planar:
         # G = Σ_n x_n t2_nᵀ (B, 3, 2), by explicit adds so rounding is batch-size independent
         g = np.zeros((b, 3, 2))
         for k in range(n):

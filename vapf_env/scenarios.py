@@ -300,6 +300,20 @@ def target_path_arrays(specs: list[TargetSpec]) -> TargetPath:
 
 def target_state(path: TargetPath, t: np.ndarray):
     """Target position and velocity at times ``t`` ``(B,)``. Returns two ``(B, 3)`` arrays."""
+    from . import kernels as _k
+
+    if _k.ENABLED:
+        t = np.asarray(t, dtype=float)
+        b = t.shape[0]
+        pos, vel = np.empty((b, 3)), np.empty((b, 3))
+        _k.target_state(np.asarray(path.kind, dtype=np.int64), *[np.asarray(x, dtype=float) for x in path[1:]],
+                        t, pos, vel)
+        return pos, vel
+    return _target_state_numpy(path, t)
+
+
+def _target_state_numpy(path: TargetPath, t: np.ndarray):
+    """numpy definition of :func:`target_state` (the fallback; kernels.target_state equals it)."""
     moving = (t < path.motion_time)[:, None]
     te = np.minimum(t, path.motion_time)
     col = te[:, None]

@@ -1,0 +1,259 @@
+"""Correspondence of the numba kernels (vapf_env/kernels.py) with their numpy definitions
+(the fallback used without numba or with VAPF_NO_NUMBA=1): equal to 1e-10 on random states that
+cover every branch, identical latch codes, inside masks and collision flags."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from vapf_env import dynamics, geometry, kernels, laws, metrics, scenarios
+from vapf_env.config import Gains
+from vapf_env.scenarios import TargetSpec, target_path_arrays
+
+pytestmark = pytest.mark.skipif(not kernels.ENABLED, reason="numba not installed or VAPF_NO_NUMBA=1")
+
+TOL = dict(rtol=1e-10, atol=1e-10)
+
+
+def _field(rng, b, m, *, floor, envelope, inflate, p_active=0.8):
+    c = rng.uniform(-3, 3, (b, m, 3))
+    c[..., 2] = rng.uniform(0.3, 3.0, (b, m))
+    r = rng.uniform(0.2, 1.0, (b, m))
+    h = rng.uniform(0.3, 3.0, (b, m))
+    act = rng.random((b, m)) < p_active
+    return laws.obstacle_field(c, r, h, act, r_drone=0.1, floor=floor, envelope=envelope, inflate=inflate)
+
+
+def _agents_near(rng, field, b, a):
+    """Agents at normalised radius 0.6 .. 2.6 of a random obstacle of their lane (inside and outside)."""
+    m = field.center.shape[1]
+    j = rng.integers(m, size=(b, a))
+    rows = np.arange(b)[:, None]
+    u = rng.normal(size=(b, a, 3))
+    u /= np.linalg.norm(u, axis=2, keepdims=True)
+    rho = rng.uniform(0.6, 2.6, (b, a, 1))
+    ax = field.a[rows, j][..., None]
+    bx = field.b[rows, j][..., None]
+    p = field.center[rows, j] + rho * u * np.concatenate([ax, ax, bx], axis=2)
+    return p
+
+
+CASES = [(floor, env, infl) for floor in (True, False) for env in ("ellipsoid", "sphere") for infl in (0.0, 0.4)]
+
+
+@pytest.mark.parametrize("floor,envelope,inflate", CASES)
+@pytest.mark.parametrize("vortex", [True, False])
+@pytest.mark.parametrize("gains", [Gains(), Gains(k_n=0.0)])
+def test_avoidance_kernel_equals_numpy(floor, envelope, inflate, vortex, gains):
+    rng = np.random.default_rng(hash((floor, envelope, inflate, vortex, gains.k_n)) % 2**32)
+    b, a, m = 96, 3, 6
+    field = _field(rng, b, m, floor=floor, envelope=envelope, inflate=inflate)
+    p = _agents_near(rng, field, b, a)
+    v = rng.normal(size=(b, a, 3)) * rng.choice([0.0, 0.01, 1.0], size=(b, a, 1))
+    f = rng.normal(size=(b, a, 3)) * 3
+    f[::7, :, :2] = 0.0  # no horizontal F_des: +x heading for slow drones
+    kw = dict(floor=floor, r_drone=0.1, floor_length=0.8, vortex=vortex, min_speed=0.05)
+    seen = set()
+    for latch in (np.zeros((b, a, m), np.int8), rng.integers(0, 5, (b, a, m)).astype(np.int8)):
+        mu1, l1, i1 = laws.avoidance(p, v, f, field, latch, gains, **kw)
+        mu2, l2, i2 = laws._avoidance_numpy(p, v, f, field, latch, gains, **kw)
+        np.testing.assert_allclose(mu1, mu2, **TOL)
+        assert l1.dtype == l2.dtype == np.int8 and np.array_equal(l1, l2)
+        assert i1.dtype == bool and np.array_equal(i1, i2)
+        seen |= set(np.unique(l1).tolist())
+        if not vortex:
+            assert l1 is latch
+    assert i1.any() and (~i1).any()
+    if vortex:
+        assert seen == {0, 1, 2, 3, 4}
+
+
+def test_avoidance_kernel_degenerate_and_ties():
+    """Centre hits (normal +z), on-axis points (horizontal tangent +y), zero F_des and velocity
+    (t·F_des ties), exact zeros and the floor barrier."""
+    g = Gains()
+    b, m = 1, 2
+    field = laws.obstacle_field(np.array([[[0.0, 0.0, 1.5], [3.0, 0.0, 1.5]]]), np.array([[0.5, 1.0]]),
+                                np.array([[3.0, 0.4]]), np.array([[True, True]]), r_drone=0.1, floor=True)
+    p = np.array([[[0.0, 0.0, 1.5], [0.0, 0.0, 2.0], [2.0, 0.0, 1.5], [3.0, 0.0, 0.05], [-1.0, 0.0, 1.5]]])
+    for v, f in ((np.zeros((1, 5, 3)), np.zeros((1, 5, 3))),
+                 (np.zeros((1, 5, 3)), np.tile([1.0, 0.0, 0.0], (1, 5, 1))),
+                 (np.tile([0.5, 0.0, 0.0], (1, 5, 1)), np.tile([0.0, 0.0, -1.0], (1, 5, 1)))):
+        for latch in (np.zeros((b, 5, m), np.int8), np.full((b, 5, m), 3, np.int8)):
+            kw = dict(floor=True, r_drone=0.1, floor_length=0.8)
+            mu1, l1, i1 = laws.avoidance(p, v, f, field, latch, g, **kw)
+            mu2, l2, i2 = laws._avoidance_numpy(p, v, f, field, latch, g, **kw)
+            np.testing.assert_allclose(mu1, mu2, **TOL)
+            assert np.array_equal(l1, l2) and np.array_equal(i1, i2)
+
+
+def test_leader_control_all_modes():
+    rng = np.random.default_rng(3)
+    b, m = 64, 5
+    g = Gains()
+    for mode in ("composite", "conventional", "rigid"):
+        field = _field(rng, b, m, floor=True, envelope="ellipsoid", inflate=g.r_a if mode == "rigid" else 0.0)
+        p = _agents_near(rng, field, b, 1)[:, 0]
+        v = rng.normal(size=(b, 3))
+        t = p + rng.normal(size=(b, 3)) * 3
+        latch = rng.integers(0, 5, (b, m)).astype(np.int8)
+        args = (mode, p, v, t, np.zeros((b, 3)), field, latch, g)
+        kw = dict(floor=True, r_drone=0.1, floor_length=0.8)
+        mu1, l1, i1 = laws.leader_control(*args, **kw)
+        f_l = laws.leader_force(p, v, t, np.zeros((b, 3)), g)
+        mu2, l2, i2 = laws._avoidance_numpy(p[:, None], v[:, None], f_l[:, None], field, latch[:, None], g,
+                                            vortex=mode != "conventional", **kw)
+        np.testing.assert_allclose(mu1, mu2[:, 0], **TOL)
+        assert np.array_equal(l1, l2[:, 0]) and np.array_equal(i1, i2[:, 0])
+
+
+@pytest.mark.parametrize("n", [2, 3, 9])
+def test_follower_force_kernel_equals_numpy(n):
+    rng = np.random.default_rng(n)
+    b = 128
+    p = rng.normal(size=(b, n, 3))
+    p[0, 1] = p[0, 0]  # coincident drones: the _EPS guard
+    v = rng.normal(size=(b, n, 3))
+    pl = rng.normal(size=(b, 3)) * rng.choice([0.1, 5.0], size=(b, 1))  # capped and uncapped attraction
+    vl = rng.normal(size=(b, 3))
+    for g in (Gains(), Gains(attraction_max=1e9, k_v=0.0)):
+        np.testing.assert_allclose(laws.follower_force(p, v, pl, vl, g), laws._follower_force_numpy(p, v, pl, vl, g),
+                                   **TOL)
+
+
+def test_clearance_kernel_equals_numpy():
+    rng = np.random.default_rng(5)
+    field = _field(rng, 32, 7, floor=True, envelope="ellipsoid", inflate=0.0)
+    p = _agents_near(rng, field, 32, 4)
+    p[0, 0] = field.center[0, 0]  # exact centre: normal +z
+    d1, de1, n1 = laws.clearance(p, field)
+    d2, de2, n2 = laws._clearance_numpy(p, field)
+    for x, y in zip(d1 + (de1,) + n1, d2 + (de2,) + n2):
+        np.testing.assert_allclose(x, y, **TOL)
+    assert n1[2][0, 0, 0] == 1.0
+
+
+@pytest.mark.parametrize("floor", [True, False])
+def test_collisions_kernel_equals_numpy(floor):
+    rng = np.random.default_rng(11)
+    b, n, m = 64, 4, 6
+    field = _field(rng, b, m, floor=floor, envelope="ellipsoid", inflate=0.0)
+    p = _agents_near(rng, field, b, n) * 0.7
+    p[1, 1] = p[1, 0] + 0.05  # drone-drone hit
+    p[2, 0, 2] = 0.05          # floor hit
+    c = field.center
+    r = rng.uniform(0.2, 1.0, (b, m))
+    h = rng.uniform(0.3, 3.0, (b, m))
+    kw = dict(r_drone=0.1, floor=floor)
+    h1, dist1, pr1 = geometry.collisions(p, c, r, h, field.active, **kw)
+    h2, dist2, pr2 = geometry._collisions_numpy(p, c, r, h, field.active, **kw)
+    assert np.array_equal(h1, h2) and h1.any() and (~h1).any()
+    np.testing.assert_allclose(dist1, dist2, **TOL)
+    assert np.array_equal(np.isinf(dist1), np.isinf(dist2))
+    np.testing.assert_allclose(pr1, pr2, **TOL)
+    np.testing.assert_allclose(geometry.collisions(p, c[:, :0], r[:, :0], h[:, :0], field.active[:, :0], **kw)[0],
+                               geometry._collisions_numpy(p, c[:, :0], r[:, :0], h[:, :0], field.active[:, :0],
+                                                          **kw)[0])
+
+
+@pytest.mark.parametrize("substeps", [1, 3])
+def test_integrate_kernel_equals_numpy(substeps):
+    rng = np.random.default_rng(substeps)
+    p, v, mu = (rng.normal(size=(50, 3, 3)) * s for s in (1.0, 3.0, 10.0))
+    kw = dict(dt=0.02, a_max=6.0, v_max=2.0, substeps=substeps)
+    for x, y in zip(dynamics.integrate(p, v, mu, **kw), dynamics._integrate_numpy(p, v, mu, **kw)):
+        np.testing.assert_allclose(x, y, **TOL)
+    for x, y in zip(dynamics.integrate(p[:, 0], v[:, 0], mu[:, 0], **kw),
+                    dynamics._integrate_numpy(p[:, 0], v[:, 0], mu[:, 0], **kw)):
+        np.testing.assert_allclose(x, y, **TOL)
+
+
+def test_flight_kernel_equals_numpy():
+    rng = np.random.default_rng(2)
+    v = rng.normal(size=(40, 3, 3))
+    v[0, 0] = 0.0  # still: angles 0
+    mu = rng.normal(size=(40, 3, 3)) * 5
+    alpha, beta, speed, air = dynamics.flight_and_aircraft(v, mu)
+    a2, b2, s2 = dynamics.flight_angles(v)
+    air2 = dynamics._aircraft_mapping_numpy(v, mu)
+    for x, y in ((alpha, a2), (beta, b2), (speed, s2)):
+        np.testing.assert_allclose(x, y, **TOL)
+    assert air.keys() == air2.keys()
+    for k in air:
+        np.testing.assert_allclose(air[k], air2[k], **TOL)
+        np.testing.assert_allclose(dynamics.aircraft_mapping(v, mu)[k], air2[k], **TOL)
+
+
+def test_target_state_kernel_equals_numpy():
+    specs = [TargetSpec(kind="static", start=(1.0, 2.0, 3.0)),
+             TargetSpec(kind="line", start=(0.0, 0.0, 1.0), velocity=(1.0, 0.5, 0.0), duration=5.0),
+             TargetSpec(kind="sinusoid", start=(3.0, 1.0, 1.0), velocity=(1.0, 0.0, 0.0), amplitude=(0.0, 1.0, 0.2),
+                        period=8.0, duration=16.0),
+             TargetSpec(kind="circle", start=(0.0, 0.0, 2.0), radius=3.0, period=-10.0, phase=0.3, duration=12.0),
+             TargetSpec(kind="waypoints", start=(0.0, 0.0, 1.0), points=((2.0, 0.0, 1.0), (2.0, 0.0, 1.0),
+                                                                         (2.0, 3.0, 2.0)), speed=1.2)]
+    path = target_path_arrays(specs * 4)
+    for t in (0.0, 0.7, 2.0, 4.99, 5.0, 9.3, 16.0, 40.0):
+        tt = np.full(len(specs) * 4, t) + np.repeat([0.0, 0.01, 1.3, 3.0], len(specs))
+        for x, y in zip(scenarios.target_state(path, tt), scenarios._target_state_numpy(path, tt)):
+            np.testing.assert_allclose(x, y, **TOL)
+
+
+@pytest.mark.parametrize("n", [2, 3])
+def test_planar_formation_error_kernel_equals_numpy(n, monkeypatch):
+    rng = np.random.default_rng(n)
+    t = metrics.thomson_template(n)
+    rel = t[None] + rng.normal(scale=0.3, size=(64, n, 3))
+    rel[0] = 0.0
+    got = metrics.formation_error(rel, t)
+    monkeypatch.setattr(kernels, "ENABLED", False)
+    want = metrics.formation_error(rel, t)
+    np.testing.assert_allclose(got, want, **TOL)
+
+
+def test_inside_any_kernel_equals_numpy(monkeypatch):
+    from vapf_env.core import FormationCore, _inside_any
+
+    core = FormationCore("forest", num_envs=64)
+    core.reset(seed=1)
+    rng = np.random.default_rng(0)
+    field = core.state.obstacle_field()
+    hits = []
+    for scale in (1.0, 2.0, 3.0):
+        pos = _agents_near(rng, field, 64, core.num_followers + 1)
+        pos = field.center[:, :1] + (pos - field.center[:, :1]) * scale
+        state = core.state.replace(pos=pos[:, :-1], leader_pos=pos[:, -1])
+        got = _inside_any(state, core.config.gains.delta0)
+        monkeypatch.setattr(kernels, "ENABLED", False)
+        want = _inside_any(state, core.config.gains.delta0)
+        monkeypatch.setattr(kernels, "ENABLED", True)
+        assert np.array_equal(got, want)
+        hits.append(got)
+    assert np.any(hits) and not np.all(hits)
+
+
+def test_core_rollout_numba_equals_numpy(monkeypatch):
+    """A whole core + expert rollout with the kernels equals the numpy fallback to rounding."""
+    from agents import CompositeVAPF
+    from vapf_env.core import FormationCore
+
+    def run():
+        core = FormationCore("forest", num_envs=4)
+        core.reset(seed=2)
+        ex = CompositeVAPF()
+        out = []
+        for _ in range(60):
+            res = core.step(ex(core.state) * core.config.a_max)
+            out.append((core.state.pos.copy(), res.reward.copy(), ex.latch.copy(), core.state.leader_latch.copy()))
+        return out, core.metrics.result()
+
+    a, ma = run()
+    monkeypatch.setattr(kernels, "ENABLED", False)
+    b, mb = run()
+    for (p1, r1, l1, ll1), (p2, r2, l2, ll2) in zip(a, b):
+        np.testing.assert_allclose(p1, p2, rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(r1, r2, rtol=1e-9, atol=1e-9)
+        assert np.array_equal(l1, l2) and np.array_equal(ll1, ll2)
+    for k in ma:
+        np.testing.assert_allclose(ma[k], mb[k], rtol=1e-9, atol=1e-9, equal_nan=True)

@@ -1,0 +1,557 @@
+"""numba kernels of the hot paths (issue 5).
+
+Each kernel is the compiled form of one numpy function elsewhere in the package (the numpy
+code stays as the fallback, used when numba is not installed or ``VAPF_NO_NUMBA=1``):
+
+=====================  ===================================================================
+kernel                 numpy definition
+=====================  ===================================================================
+``avoidance``          :func:`vapf_env.laws.avoidance` (clearance, barrier, approach damping,
+                       tangents, plane/sense choice, latch, rotational term, floor)
+``follower_force``     :func:`vapf_env.laws.follower_force`
+``clearance``          :func:`vapf_env.laws.clearance`
+``inside_any``         the core's "any agent inside an influence region" test
+``collisions``         :func:`vapf_env.geometry.collisions`
+``integrate``          :func:`vapf_env.dynamics.integrate`
+``target_state``       :func:`vapf_env.scenarios.target_state`
+``planar_best``        the planar (N <= 3) branch of :func:`vapf_env.metrics.formation_error`
+``flight``             :func:`vapf_env.dynamics.flight_angles` + ``aircraft_mapping``
+=====================  ===================================================================
+
+The kernels use the same formulas in the same order, the same branch conditions and
+tie-breaks, and the same clipping as the numpy code; every lane is computed by its own loop
+iteration (no reductions across lanes), so a batch equals its lanes run one at a time, bit for
+bit. ``tests/test_kernels.py`` holds each kernel equal to its numpy definition.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+
+import numpy as np
+
+ENABLED = False
+if os.environ.get("VAPF_NO_NUMBA", "").strip().lower() not in ("1", "true", "yes"):
+    try:
+        import numba as _numba
+
+        ENABLED = True
+    except ImportError:  # pragma: no cover - numba is a base dependency
+        ENABLED = False
+
+if ENABLED:
+    def _jit(fn):
+        return _numba.njit(cache=True, nogil=True)(fn)
+else:
+    def _jit(fn):
+        return fn
+
+CLEARANCE_FLOOR = 1e-3
+_EPS = 1e-12
+
+
+@_jit
+def _nmax(x, y):
+    """np.maximum for scalars (NaN propagates)."""
+    if x != x:
+        return x
+    if y != y:
+        return y
+    return x if x >= y else y
+
+
+@_jit
+def _nmin(x, y):
+    """np.minimum for scalars (NaN propagates)."""
+    if x != x:
+        return x
+    if y != y:
+        return y
+    return x if x <= y else y
+
+
+# ----------------------------------------------------------------------------- laws
+@_jit
+def avoidance(p, v, f, center, ax, bx, active, under, latch, delta0, k_o, k_n, vortex, floor,
+              r_drone, floor_length, min_speed, d0sq, mu, latch_out, inside):
+    """laws.avoidance: writes μ ``(B, A, 3)``, the new latch and inside ``(B, A, M)``."""
+    nb = p.shape[0]
+    na = p.shape[1]
+    nm = center.shape[1]
+    inv_d0 = 1.0 / delta0
+    use_kn = k_n > 0
+    for bi in range(nb):
+        for ai in range(na):
+            px = p[bi, ai, 0]
+            py = p[bi, ai, 1]
+            pz = p[bi, ai, 2]
+            vx = v[bi, ai, 0]
+            vy = v[bi, ai, 1]
+            vz = v[bi, ai, 2]
+            fx = f[bi, ai, 0]
+            fy = f[bi, ai, 1]
+            fz = f[bi, ai, 2]
+            ux = 0.0
+            uy = 0.0
+            nf = 0.0
+            if vortex:
+                sp = math.sqrt(vx * vx + vy * vy + vz * vz)
+                if sp < min_speed:
+                    hx = fx
+                    hy = fy
+                else:
+                    hx = vx
+                    hy = vy
+                phi = math.atan2(hy, hx)
+                ux = math.cos(phi)
+                uy = math.sin(phi)
+                nf = math.sqrt(fx * fx + fy * fy + fz * fz)
+            accx = 0.0
+            accy = 0.0
+            accz = 0.0
+            for j in range(nm):
+                dx = px - center[bi, j, 0]
+                dy = py - center[bi, j, 1]
+                dz = pz - center[bi, j, 2]
+                aa = ax[bi, j]
+                bb = bx[bi, j]
+                a2 = aa * aa
+                b2 = bb * bb
+                rho = math.sqrt((dx * dx + dy * dy) / a2 + dz * dz / b2)
+                delta = _nmax(rho - 1.0, CLEARANCE_FLOOR)
+                gx = dx / a2
+                gy = dy / a2
+                gz = dz / b2
+                gn = math.sqrt(gx * gx + gy * gy + gz * gz)
+                if not gn > _EPS:
+                    gn = 1.0
+                if gx == 0 and gy == 0 and gz == 0:
+                    gz = 1.0
+                nx = gx / gn
+                ny = gy / gn
+                nz = gz / gn
+                ins = active[bi, j] and (delta < delta0)
+                inside[bi, ai, j] = ins
+                rep = 0.0
+                if ins:
+                    rep = k_o * (1.0 / delta - inv_d0) / (delta * delta)
+                if use_kn:
+                    vn = vx * nx + vy * ny + vz * nz
+                    damp = 0.0
+                    if ins and vn < 0:
+                        damp = vn
+                    rep = rep - k_n * damp
+                cx = rep * nx
+                cy = rep * ny
+                cz = rep * nz
+                if vortex:
+                    # horizontal tangent
+                    hn = math.sqrt(dx * dx + dy * dy)
+                    if hn <= _EPS:
+                        thx = 0.0
+                        thy = 1.0
+                    else:
+                        thx = -dy / hn
+                        thy = dx / hn
+                    thz = 0.0
+                    # vertical tangent
+                    ab = aa / bb
+                    ba = bb / aa
+                    sigma = dx * ux + dy * uy
+                    hh = ab * dz
+                    vv = -ba * sigma
+                    vnrm = math.sqrt(hh * hh + vv * vv)
+                    if vnrm <= _EPS:
+                        tvx = 0.0
+                        tvy = 0.0
+                        tvz = 1.0
+                    else:
+                        tvx = hh * ux / vnrm
+                        tvy = hh * uy / vnrm
+                        tvz = vv / vnrm
+                    # plane and sense choice
+                    und = under[bi, j]
+                    offset = abs(dx * uy - dy * ux)
+                    c_h = aa - offset
+                    if und:
+                        c_v = bb - abs(dz)
+                    else:
+                        c_v = bb - dz
+                    dot_h = thx * fx + thy * fy + thz * fz
+                    dot_v = tvx * fx + tvy * fy + tvz * fz
+                    if c_h <= c_v:
+                        choice = 2 if dot_h < 0 else 1
+                    else:
+                        choice = 4 if (dot_v < 0 and und) else 3
+                    code = 0
+                    if ins:
+                        code = latch[bi, ai, j]
+                        if code == 0:
+                            code = choice
+                    latch_out[bi, ai, j] = code
+                    sign = -1.0 if (code == 2 or code == 4) else 1.0
+                    if code == 1 or code == 2:
+                        tx = sign * thx
+                        ty = sign * thy
+                        tz = sign * thz
+                    else:
+                        tx = sign * tvx
+                        ty = sign * tvy
+                        tz = sign * tvz
+                    mag = 0.0
+                    if ins and (dx * fx + dy * fy + dz * fz) < 0:
+                        mag = nf * d0sq * (1.0 / delta - inv_d0)
+                    cx = cx + mag * tx
+                    cy = cy + mag * ty
+                    cz = cz + mag * tz
+                accx = accx + cx
+                accy = accy + cy
+                accz = accz + cz
+            mu[bi, ai, 0] = fx + accx
+            mu[bi, ai, 1] = fy + accy
+            oz = fz + accz
+            if floor:
+                df = _nmax((pz - r_drone) / floor_length, CLEARANCE_FLOOR)
+                if df < delta0:
+                    oz += k_o * (1.0 / df - inv_d0) / (df * df)
+                else:
+                    oz += 0.0
+            mu[bi, ai, 2] = oz
+
+
+@_jit
+def follower_force(p, v, pl, vl, k_s, ra2, att_max, k_r, k_v, out):
+    """laws.follower_force into ``out`` ``(B, N, 3)``."""
+    nb = p.shape[0]
+    nn = p.shape[1]
+    mks = -k_s
+    mkv = -k_v
+    for bi in range(nb):
+        for n in range(nn):
+            rx = p[bi, n, 0] - pl[bi, 0]
+            ry = p[bi, n, 1] - pl[bi, 1]
+            rz = p[bi, n, 2] - pl[bi, 2]
+            s = (rx * rx + ry * ry + rz * rz) - ra2
+            ax = mks * rx * s
+            ay = mks * ry * s
+            az = mks * rz * s
+            an = math.sqrt(ax * ax + ay * ay + az * az)
+            scale = 1.0
+            if an > att_max:
+                scale = att_max / _nmax(an, _EPS)
+            ax = ax * scale
+            ay = ay * scale
+            az = az * scale
+            sx = 0.0
+            sy = 0.0
+            sz = 0.0
+            for i in range(nn):
+                ddx = p[bi, n, 0] - p[bi, i, 0]
+                ddy = p[bi, n, 1] - p[bi, i, 1]
+                ddz = p[bi, n, 2] - p[bi, i, 2]
+                if i == n:
+                    inv3 = 0.0
+                else:
+                    r2 = ddx * ddx + ddy * ddy + ddz * ddz
+                    inv3 = 1.0 / _nmax(r2, _EPS) ** 1.5
+                wx = ddx * inv3
+                wy = ddy * inv3
+                wz = ddz * inv3
+                if i == 0:
+                    sx = wx
+                    sy = wy
+                    sz = wz
+                else:
+                    sx = sx + wx
+                    sy = sy + wy
+                    sz = sz + wz
+            out[bi, n, 0] = ax + k_r * sx + mkv * (v[bi, n, 0] - vl[bi, 0])
+            out[bi, n, 1] = ay + k_r * sy + mkv * (v[bi, n, 1] - vl[bi, 1])
+            out[bi, n, 2] = az + k_r * sz + mkv * (v[bi, n, 2] - vl[bi, 2])
+
+
+@_jit
+def _delta(px, py, pz, cx, cy, cz, aa, bb):
+    dx = px - cx
+    dy = py - cy
+    dz = pz - cz
+    rho = math.sqrt((dx * dx + dy * dy) / (aa * aa) + dz * dz / (bb * bb))
+    return _nmax(rho - 1.0, CLEARANCE_FLOOR)
+
+
+@_jit
+def clearance(p, center, ax, bx, dxo, dyo, dzo, delta, nxo, nyo, nzo):
+    """laws.clearance into seven ``(B, A, M)`` arrays."""
+    nb = p.shape[0]
+    na = p.shape[1]
+    nm = center.shape[1]
+    for bi in range(nb):
+        for ai in range(na):
+            for j in range(nm):
+                dx = p[bi, ai, 0] - center[bi, j, 0]
+                dy = p[bi, ai, 1] - center[bi, j, 1]
+                dz = p[bi, ai, 2] - center[bi, j, 2]
+                a2 = ax[bi, j] * ax[bi, j]
+                b2 = bx[bi, j] * bx[bi, j]
+                rho = math.sqrt((dx * dx + dy * dy) / a2 + dz * dz / b2)
+                delta[bi, ai, j] = _nmax(rho - 1.0, CLEARANCE_FLOOR)
+                gx = dx / a2
+                gy = dy / a2
+                gz = dz / b2
+                gn = math.sqrt(gx * gx + gy * gy + gz * gz)
+                if not gn > _EPS:
+                    gn = 1.0
+                if gx == 0 and gy == 0 and gz == 0:
+                    gz = 1.0
+                dxo[bi, ai, j] = dx
+                dyo[bi, ai, j] = dy
+                dzo[bi, ai, j] = dz
+                nxo[bi, ai, j] = gx / gn
+                nyo[bi, ai, j] = gy / gn
+                nzo[bi, ai, j] = gz / gn
+
+
+@_jit
+def inside_any(pos, lpos, center, ax, bx, active, delta0, out):
+    """Any follower or the leader inside an influence region: ``out`` ``(B,)`` bool."""
+    nb = pos.shape[0]
+    nn = pos.shape[1]
+    nm = center.shape[1]
+    for bi in range(nb):
+        hit = False
+        for j in range(nm):
+            if not active[bi, j]:
+                continue
+            for ai in range(nn + 1):
+                if ai < nn:
+                    px = pos[bi, ai, 0]
+                    py = pos[bi, ai, 1]
+                    pz = pos[bi, ai, 2]
+                else:
+                    px = lpos[bi, 0]
+                    py = lpos[bi, 1]
+                    pz = lpos[bi, 2]
+                d = _delta(px, py, pz, center[bi, j, 0], center[bi, j, 1], center[bi, j, 2], ax[bi, j], bx[bi, j])
+                if d < delta0:
+                    hit = True
+                    break
+            if hit:
+                break
+        out[bi] = hit
+
+
+# ----------------------------------------------------------------------------- geometry
+@_jit
+def collisions(p, center, radius, height, active, r_drone, floor, dist, pairs, hit):
+    """geometry.collisions into dist ``(B, N, M)``, pairs ``(B, P)``, hit ``(B,)``."""
+    nb = p.shape[0]
+    nn = p.shape[1]
+    nm = center.shape[1]
+    two_r = 2.0 * r_drone
+    for bi in range(nb):
+        h = False
+        for ai in range(nn):
+            for j in range(nm):
+                dx = p[bi, ai, 0] - center[bi, j, 0]
+                dy = p[bi, ai, 1] - center[bi, j, 1]
+                dz = p[bi, ai, 2] - center[bi, j, 2]
+                radial = math.sqrt(dx * dx + dy * dy) - radius[bi, j]
+                vertical = abs(dz) - 0.5 * height[bi, j]
+                ins = _nmin(_nmax(radial, vertical), 0.0)
+                ro = _nmax(radial, 0.0)
+                vo = _nmax(vertical, 0.0)
+                d = math.sqrt(ro * ro + vo * vo) + ins
+                d -= r_drone
+                if not active[bi, j]:
+                    d = np.inf
+                dist[bi, ai, j] = d
+                if d < 0:
+                    h = True
+            if floor and p[bi, ai, 2] < r_drone:
+                h = True
+        k = 0
+        for i in range(nn):
+            for j in range(i + 1, nn):
+                dx = p[bi, i, 0] - p[bi, j, 0]
+                dy = p[bi, i, 1] - p[bi, j, 1]
+                dz = p[bi, i, 2] - p[bi, j, 2]
+                d = math.sqrt(dx * dx + dy * dy + dz * dz)
+                pairs[bi, k] = d
+                if d < two_r:
+                    h = True
+                k += 1
+        hit[bi] = h
+
+
+# ----------------------------------------------------------------------------- dynamics
+@_jit
+def integrate(p, v, mu, dt, a_max, v_max, substeps, po, vo, muo):
+    """dynamics.integrate on ``(K, 3)`` rows into po, vo, muo."""
+    h = dt / substeps
+    for k in range(p.shape[0]):
+        mx = mu[k, 0]
+        my = mu[k, 1]
+        mz = mu[k, 2]
+        n = math.sqrt(mx * mx + my * my + mz * mz)
+        scale = 1.0
+        if n > a_max:
+            scale = a_max / _nmax(n, _EPS)
+        mx = mx * scale
+        my = my * scale
+        mz = mz * scale
+        px = p[k, 0]
+        py = p[k, 1]
+        pz = p[k, 2]
+        vx = v[k, 0]
+        vy = v[k, 1]
+        vz = v[k, 2]
+        for _ in range(substeps):
+            vx = vx + mx * h
+            vy = vy + my * h
+            vz = vz + mz * h
+            n = math.sqrt(vx * vx + vy * vy + vz * vz)
+            scale = 1.0
+            if n > v_max:
+                scale = v_max / _nmax(n, _EPS)
+            vx = vx * scale
+            vy = vy * scale
+            vz = vz * scale
+            px = px + vx * h
+            py = py + vy * h
+            pz = pz + vz * h
+        po[k, 0] = px
+        po[k, 1] = py
+        po[k, 2] = pz
+        vo[k, 0] = vx
+        vo[k, 1] = vy
+        vo[k, 2] = vz
+        muo[k, 0] = mx
+        muo[k, 1] = my
+        muo[k, 2] = mz
+
+
+@_jit
+def flight(v, mu, mass, gravity, drag_coeff, alpha, beta, speed, bank, lift, thrust):
+    """dynamics.flight_angles + aircraft_mapping on ``(K, 3)`` rows."""
+    for k in range(v.shape[0]):
+        vx = v[k, 0]
+        vy = v[k, 1]
+        vz = v[k, 2]
+        s = math.sqrt(vx * vx + vy * vy + vz * vz)
+        if s < 1e-6:
+            al = 0.0
+            be = 0.0
+        else:
+            al = math.atan2(vz, math.sqrt(vx * vx + vy * vy))
+            be = math.atan2(vy, vx)
+        alpha[k] = al
+        beta[k] = be
+        speed[k] = s
+        ca = math.cos(al)
+        sa = math.sin(al)
+        cb = math.cos(be)
+        sb = math.sin(be)
+        mx = mu[k, 0]
+        my = mu[k, 1]
+        mz = mu[k, 2]
+        along_h = mx * cb + my * sb
+        lateral = my * cb - mx * sb
+        normal = (mz + gravity) * ca - along_h * sa
+        bank[k] = math.atan2(lateral, normal)
+        lift[k] = mass * math.sqrt(lateral * lateral + normal * normal)
+        thrust[k] = mass * ((mz + gravity) * sa + along_h * ca) + drag_coeff * (s * s)
+
+
+# ----------------------------------------------------------------------------- metrics
+@_jit
+def planar_best(rel, t2, out):
+    """max_R tr(RᵀG) = σ1 + σ2 of G = Σ_n x_n t2_nᵀ for a planar template."""
+    nb = rel.shape[0]
+    nn = rel.shape[1]
+    for bi in range(nb):
+        g00 = 0.0
+        g01 = 0.0
+        g10 = 0.0
+        g11 = 0.0
+        g20 = 0.0
+        g21 = 0.0
+        for k in range(nn):
+            g00 = g00 + rel[bi, k, 0] * t2[k, 0]
+            g01 = g01 + rel[bi, k, 0] * t2[k, 1]
+            g10 = g10 + rel[bi, k, 1] * t2[k, 0]
+            g11 = g11 + rel[bi, k, 1] * t2[k, 1]
+            g20 = g20 + rel[bi, k, 2] * t2[k, 0]
+            g21 = g21 + rel[bi, k, 2] * t2[k, 1]
+        a00 = g00 * g00 + g10 * g10 + g20 * g20
+        a11 = g01 * g01 + g11 * g11 + g21 * g21
+        a01 = g00 * g01 + g10 * g11 + g20 * g21
+        det = _nmax(a00 * a11 - a01 * a01, 0.0)
+        out[bi] = math.sqrt(_nmax(a00 + a11 + 2 * math.sqrt(det), 0.0))
+
+
+# ----------------------------------------------------------------------------- scenarios
+@_jit
+def target_state(kind, start, velocity, amplitude, omega, radius, phase, motion_time, points, arclen,
+                 speed, t, pos, vel):
+    """scenarios.target_state into pos, vel ``(B, 3)``."""
+    nw = arclen.shape[1]
+    for bi in range(t.shape[0]):
+        tt = t[bi]
+        mt = motion_time[bi]
+        moving = tt < mt
+        te = _nmin(tt, mt)
+        k = kind[bi]
+        if k == 0:
+            for c in range(3):
+                pos[bi, c] = start[bi, c]
+                vel[bi, c] = 0.0
+        elif k == 1:
+            for c in range(3):
+                pos[bi, c] = start[bi, c] + velocity[bi, c] * te
+                vel[bi, c] = velocity[bi, c]
+        elif k == 2:
+            ang = omega[bi] * te
+            sn = math.sin(ang)
+            wc = omega[bi] * math.cos(ang)
+            for c in range(3):
+                pos[bi, c] = (start[bi, c] + velocity[bi, c] * te) + amplitude[bi, c] * sn
+                vel[bi, c] = velocity[bi, c] + amplitude[bi, c] * wc
+        elif k == 3:
+            ang = omega[bi] * te
+            ca = math.cos(ang + phase[bi])
+            sa = math.sin(ang + phase[bi])
+            r = radius[bi]
+            rw = r * omega[bi]
+            pos[bi, 0] = start[bi, 0] + r * ca
+            pos[bi, 1] = start[bi, 1] + r * sa
+            pos[bi, 2] = start[bi, 2] + r * 0.0
+            vel[bi, 0] = rw * -sa
+            vel[bi, 1] = rw * ca
+            vel[bi, 2] = rw * 0.0
+        else:
+            s = _nmin(speed[bi] * tt, arclen[bi, nw - 1])
+            cnt = 0
+            for w in range(1, nw):
+                if arclen[bi, w] <= s:
+                    cnt += 1
+            seg = cnt
+            if seg > nw - 2:
+                seg = nw - 2
+            if seg < 0:
+                seg = 0
+            seglen = arclen[bi, seg + 1] - arclen[bi, seg]
+            if seglen > 0:
+                frac = (s - arclen[bi, seg]) / seglen
+                den = seglen
+            else:
+                frac = 0.0
+                den = 1.0
+            for c in range(3):
+                p0 = points[bi, seg, c]
+                p1 = points[bi, seg + 1, c]
+                pos[bi, c] = p0 + (p1 - p0) * frac
+                vel[bi, c] = (p1 - p0) / den * speed[bi]
+        if not moving:
+            for c in range(3):
+                vel[bi, c] = 0.0
