@@ -257,3 +257,41 @@ def test_core_rollout_numba_equals_numpy(monkeypatch):
         assert np.array_equal(l1, l2) and np.array_equal(ll1, ll2)
     for k in ma:
         np.testing.assert_allclose(ma[k], mb[k], rtol=1e-9, atol=1e-9, equal_nan=True)
+
+
+@pytest.mark.parametrize("floor", [True, False])
+@pytest.mark.parametrize("envelope", ["ellipsoid", "sphere"])
+@pytest.mark.parametrize("inflate", [0.0, 1.0])
+def test_obstacle_field_kernel_equals_numpy(floor, envelope, inflate, monkeypatch):
+    rng = np.random.default_rng(4)
+    c = rng.uniform(-3, 3, (16, 5, 3))
+    r, h = rng.uniform(0.1, 1.0, (16, 5)), rng.uniform(0.2, 4.0, (16, 5))
+    act = rng.random((16, 5)) < 0.5
+    kw = dict(r_drone=0.1, floor=floor, envelope=envelope, inflate=inflate)
+    got = laws.obstacle_field(c, r, h, act, **kw)
+    monkeypatch.setattr(kernels, "ENABLED", False)
+    want = laws.obstacle_field(c, r, h, act, **kw)
+    for x, y in zip(got, want):
+        assert x.dtype == y.dtype and x.shape == y.shape
+        np.testing.assert_allclose(x, y, **TOL)
+
+
+def test_avoidance_kernel_propagates_nan_like_numpy():
+    g = Gains()
+    rng = np.random.default_rng(9)
+    field = _field(rng, 4, 3, floor=True, envelope="ellipsoid", inflate=0.0)
+    p = _agents_near(rng, field, 4, 2) * 5.0
+    v = rng.normal(size=(4, 2, 3))
+    f = rng.normal(size=(4, 2, 3))
+    p[0, 0, 0] = np.nan
+    p[1, 0, 1] = np.inf
+    v[2, 1, 0] = np.nan
+    latch = np.zeros((4, 2, 3), np.int8)
+    for vortex in (True, False):
+        kw = dict(floor=True, r_drone=0.1, floor_length=0.8, vortex=vortex)
+        with np.errstate(all="ignore"):
+            mu1, l1, i1 = laws.avoidance(p, v, f, field, latch, g, **kw)
+            mu2, l2, i2 = laws._avoidance_numpy(p, v, f, field, latch, g, **kw)
+        assert np.array_equal(np.isnan(mu1), np.isnan(mu2))
+        np.testing.assert_allclose(mu1, mu2, equal_nan=True, **TOL)
+        assert np.array_equal(l1, l2) and np.array_equal(i1, i2)

@@ -74,7 +74,20 @@ class State:
         return self.obstacle_radius.shape[1]
 
     def obstacle_field(self, inflate: float = 0.0) -> laws.ObstacleField:
-        """Envelopes of the obstacles under the env's envelope shape, semi-axes + ``inflate``."""
+        """Envelopes of the obstacles under the env's envelope shape, semi-axes + ``inflate``.
+
+        Memoised per state and ``inflate`` (a State and its arrays are not modified in place)."""
+        cache = self.__dict__.get("_field_cache")
+        if cache is None:
+            cache = {}
+            object.__setattr__(self, "_field_cache", cache)
+        key = float(inflate)
+        hit = cache.get(key)
+        if hit is None:
+            hit = cache[key] = self._build_obstacle_field(key)
+        return hit
+
+    def _build_obstacle_field(self, inflate: float) -> laws.ObstacleField:
         c = self.config
         return laws.obstacle_field(self.obstacle_center, self.obstacle_radius, self.obstacle_height,
                                    self.obstacle_active, r_drone=c.r_drone, floor=c.floor,

@@ -75,13 +75,30 @@ def _nmin(x, y):
 @_jit
 def avoidance(p, v, f, center, ax, bx, active, under, latch, delta0, k_o, k_n, vortex, floor,
               r_drone, floor_length, min_speed, d0sq, mu, latch_out, inside):
-    """laws.avoidance: writes μ ``(B, A, 3)``, the new latch and inside ``(B, A, M)``."""
+    """laws.avoidance: writes μ ``(B, A, 3)``, the new latch and inside ``(B, A, M)``.
+
+    Outside every influence region an obstacle's term is an exact zero in laws.avoidance
+    (barrier, damping and rotational magnitude are all masked to 0 and multiply finite unit
+    vectors), so the normal and the tangents are only evaluated inside; a non-finite ρ still
+    propagates NaN as the numpy code does.
+    """
     nb = p.shape[0]
     na = p.shape[1]
     nm = center.shape[1]
     inv_d0 = 1.0 / delta0
     use_kn = k_n > 0
+    a2s = np.empty(nm)
+    b2s = np.empty(nm)
+    abs_ = np.empty(nm)
+    bas = np.empty(nm)
     for bi in range(nb):
+        for j in range(nm):
+            aa = ax[bi, j]
+            bb = bx[bi, j]
+            a2s[j] = aa * aa
+            b2s[j] = bb * bb
+            abs_[j] = aa / bb
+            bas[j] = bb / aa
         for ai in range(na):
             px = p[bi, ai, 0]
             py = p[bi, ai, 1]
@@ -95,6 +112,7 @@ def avoidance(p, v, f, center, ax, bx, active, under, latch, delta0, k_o, k_n, v
             ux = 0.0
             uy = 0.0
             nf = 0.0
+            poison = False
             if vortex:
                 sp = math.sqrt(vx * vx + vy * vy + vz * vz)
                 if sp < min_speed:
@@ -107,6 +125,7 @@ def avoidance(p, v, f, center, ax, bx, active, under, latch, delta0, k_o, k_n, v
                 ux = math.cos(phi)
                 uy = math.sin(phi)
                 nf = math.sqrt(fx * fx + fy * fy + fz * fz)
+                poison = ux != ux or uy != uy  # a NaN heading makes every tangent NaN in laws.avoidance
             accx = 0.0
             accy = 0.0
             accz = 0.0
@@ -114,12 +133,17 @@ def avoidance(p, v, f, center, ax, bx, active, under, latch, delta0, k_o, k_n, v
                 dx = px - center[bi, j, 0]
                 dy = py - center[bi, j, 1]
                 dz = pz - center[bi, j, 2]
-                aa = ax[bi, j]
-                bb = bx[bi, j]
-                a2 = aa * aa
-                b2 = bb * bb
+                a2 = a2s[j]
+                b2 = b2s[j]
                 rho = math.sqrt((dx * dx + dy * dy) / a2 + dz * dz / b2)
                 delta = _nmax(rho - 1.0, CLEARANCE_FLOOR)
+                ins = active[bi, j] and (delta < delta0)
+                inside[bi, ai, j] = ins
+                if not ins and not poison and math.isfinite(rho):
+                    # exact zero term (see the docstring)
+                    if vortex:
+                        latch_out[bi, ai, j] = 0
+                    continue
                 gx = dx / a2
                 gy = dy / a2
                 gz = dz / b2
@@ -131,8 +155,6 @@ def avoidance(p, v, f, center, ax, bx, active, under, latch, delta0, k_o, k_n, v
                 nx = gx / gn
                 ny = gy / gn
                 nz = gz / gn
-                ins = active[bi, j] and (delta < delta0)
-                inside[bi, ai, j] = ins
                 rep = 0.0
                 if ins:
                     rep = k_o * (1.0 / delta - inv_d0) / (delta * delta)
@@ -146,49 +168,57 @@ def avoidance(p, v, f, center, ax, bx, active, under, latch, delta0, k_o, k_n, v
                 cy = rep * ny
                 cz = rep * nz
                 if vortex:
-                    # horizontal tangent
-                    hn = math.sqrt(dx * dx + dy * dy)
-                    if hn <= _EPS:
-                        thx = 0.0
-                        thy = 1.0
-                    else:
-                        thx = -dy / hn
-                        thy = dx / hn
-                    thz = 0.0
-                    # vertical tangent
-                    ab = aa / bb
-                    ba = bb / aa
-                    sigma = dx * ux + dy * uy
-                    hh = ab * dz
-                    vv = -ba * sigma
-                    vnrm = math.sqrt(hh * hh + vv * vv)
-                    if vnrm <= _EPS:
-                        tvx = 0.0
-                        tvy = 0.0
-                        tvz = 1.0
-                    else:
-                        tvx = hh * ux / vnrm
-                        tvy = hh * uy / vnrm
-                        tvz = vv / vnrm
-                    # plane and sense choice
-                    und = under[bi, j]
-                    offset = abs(dx * uy - dy * ux)
-                    c_h = aa - offset
-                    if und:
-                        c_v = bb - abs(dz)
-                    else:
-                        c_v = bb - dz
-                    dot_h = thx * fx + thy * fy + thz * fz
-                    dot_v = tvx * fx + tvy * fy + tvz * fz
-                    if c_h <= c_v:
-                        choice = 2 if dot_h < 0 else 1
-                    else:
-                        choice = 4 if (dot_v < 0 and und) else 3
                     code = 0
                     if ins:
                         code = latch[bi, ai, j]
-                        if code == 0:
-                            code = choice
+                    horiz = False
+                    vert = False
+                    if code == 0:
+                        horiz = ins
+                        vert = True
+                    elif code == 1 or code == 2:
+                        horiz = True
+                    else:
+                        vert = True
+                    thx = 0.0
+                    thy = 0.0
+                    thz = 0.0
+                    tvx = 0.0
+                    tvy = 0.0
+                    tvz = 0.0
+                    if horiz:  # horizontal tangent
+                        hn = math.sqrt(dx * dx + dy * dy)
+                        if hn <= _EPS:
+                            thx = 0.0
+                            thy = 1.0
+                        else:
+                            thx = -dy / hn
+                            thy = dx / hn
+                    if vert:  # vertical tangent
+                        sigma = dx * ux + dy * uy
+                        hh = abs_[j] * dz
+                        vv = -bas[j] * sigma
+                        vnrm = math.sqrt(hh * hh + vv * vv)
+                        if vnrm <= _EPS:
+                            tvz = 1.0
+                        else:
+                            tvx = hh * ux / vnrm
+                            tvy = hh * uy / vnrm
+                            tvz = vv / vnrm
+                    if ins and code == 0:  # entry: plane and sense choice
+                        und = under[bi, j]
+                        offset = abs(dx * uy - dy * ux)
+                        c_h = ax[bi, j] - offset
+                        if und:
+                            c_v = bx[bi, j] - abs(dz)
+                        else:
+                            c_v = bx[bi, j] - dz
+                        if c_h <= c_v:
+                            dot_h = thx * fx + thy * fy + thz * fz
+                            code = 2 if dot_h < 0 else 1
+                        else:
+                            dot_v = tvx * fx + tvy * fy + tvz * fz
+                            code = 4 if (dot_v < 0 and und) else 3
                     latch_out[bi, ai, j] = code
                     sign = -1.0 if (code == 2 or code == 4) else 1.0
                     if code == 1 or code == 2:
@@ -215,9 +245,30 @@ def avoidance(p, v, f, center, ax, bx, active, under, latch, delta0, k_o, k_n, v
                 df = _nmax((pz - r_drone) / floor_length, CLEARANCE_FLOOR)
                 if df < delta0:
                     oz += k_o * (1.0 / df - inv_d0) / (df * df)
-                else:
-                    oz += 0.0
             mu[bi, ai, 2] = oz
+
+
+@_jit
+def obstacle_field(center, radius, height, r_drone, floor, sphere, inflate, a, b, under):
+    """laws.obstacle_field's semi-axes and under-allowed flags ``(B, M)``."""
+    s15 = math.sqrt(1.5)
+    s3 = math.sqrt(3.0)
+    two_r = 2.0 * r_drone
+    for bi in range(radius.shape[0]):
+        for j in range(radius.shape[1]):
+            ri = radius[bi, j] + r_drone
+            hi = height[bi, j] / 2.0 + r_drone
+            if sphere:
+                aa = math.sqrt(ri * ri + hi * hi)
+                bb = aa
+            else:
+                aa = s15 * ri
+                bb = s3 * hi
+            aa = aa + inflate
+            bb = bb + inflate
+            a[bi, j] = aa
+            b[bi, j] = bb
+            under[bi, j] = (center[bi, j, 2] - bb) > two_r if floor else True
 
 
 @_jit

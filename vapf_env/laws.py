@@ -153,6 +153,17 @@ def obstacle_field(center, radius, height, active, *, r_drone: float, floor: boo
     Going under is allowed only when the envelope's bottom is more than 2·r_drone above
     the floor (always when there is no floor).
     """
+    if _k.ENABLED and envelope in ("ellipsoid", "sphere"):
+        center = np.asarray(center, dtype=float)
+        radius = np.asarray(radius, dtype=float)
+        height = np.asarray(height, dtype=float)
+        if radius.ndim == 2 and radius.shape == height.shape and center.shape == radius.shape + (3,):
+            a = np.empty(radius.shape)
+            b = np.empty(radius.shape)
+            under = np.empty(radius.shape, dtype=bool)
+            _k.obstacle_field(center, radius, height, float(r_drone), bool(floor), envelope == "sphere",
+                              float(inflate), a, b, under)
+            return ObstacleField(center, a, b, np.asarray(active, dtype=bool), under)
     a, b = envelope_axes(radius, height, r_drone, envelope, inflate)
     if floor:
         under = (center[..., 2] - b) > 2.0 * r_drone
