@@ -295,3 +295,40 @@ def test_avoidance_kernel_propagates_nan_like_numpy():
         assert np.array_equal(np.isnan(mu1), np.isnan(mu2))
         np.testing.assert_allclose(mu1, mu2, equal_nan=True, **TOL)
         assert np.array_equal(l1, l2) and np.array_equal(i1, i2)
+
+
+def test_metrics_update_kernel_equals_numpy():
+    """The accumulator through collisions, stalls, formation holds and re-entries, both ways."""
+    rng = np.random.default_rng(8)
+    b, n, m = 16, 3, 4
+    p = n * (n - 1) // 2
+    kw = dict(tol=0.2, hold=0.1, stall_speed=0.05, stall_time=0.06)
+    accs = [metrics.MetricsAccumulator(b, n, **kw) for _ in range(2)]
+    pos = rng.normal(size=(b, n, 3))
+    lead = rng.normal(size=(b, 3))
+    t = np.zeros(b)
+    for step in range(60):
+        t = t + 0.02
+        npos = pos + rng.normal(scale=0.05, size=pos.shape)
+        nlead = lead + rng.normal(scale=0.05, size=lead.shape)
+        speed = rng.uniform(0, 0.1, (b, n + 1)) * (rng.random((b, 1)) < 0.5)
+        clear = rng.normal(size=(b, n, m))
+        clear[rng.random((b, n, m)) < 0.3] = np.inf
+        args = dict(dt=0.02, time=t, pos_prev=pos, pos=npos, leader_prev=lead, leader=nlead, speed_all=speed,
+                    leader_far=rng.random(b) < 0.8, error=np.where(np.arange(b) % 2 == 0, 0.1, rng.uniform(0, 0.4, b)),
+                    inside_any=(rng.random(b) < 0.3) & (step % 30 < 8),
+                    collided=rng.random(b) < 0.05, clearance=clear, pairs=rng.uniform(0.1, 2, (b, p)),
+                    alpha=rng.uniform(-1, 1, (b, n)), beta=rng.uniform(-3.1, 3.1, (b, n)),
+                    moving=rng.random((b, n)) < 0.8, mu=rng.normal(size=(b, n, 3)), bank=rng.normal(size=(b, n)))
+        accs[0].update(**args)
+        accs[1]._update_numpy(**args)
+        if step == 30:
+            mask = rng.random(b) < 0.3
+            for acc in accs:
+                acc.reset(mask)
+        pos, lead = npos, nlead
+    r1, r2 = accs[0].result(), accs[1].result()
+    for k in r1:
+        np.testing.assert_allclose(r1[k], r2[k], equal_nan=True, **TOL)
+    assert np.isfinite(r1["reconfiguration_time"]).any() and (r1["local_minima"] > 0).any()
+    assert accs[0].formed_for(t).tolist() == pytest.approx(accs[1].formed_for(t).tolist(), abs=1e-12)

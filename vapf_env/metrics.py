@@ -354,6 +354,24 @@ class MetricsAccumulator:
         followers and the leader; ``clearance`` (B, N, M) to the physical cylinders; ``pairs``
         (B, P); ``alpha``, ``beta``, ``bank`` (B, N) [rad]; ``moving`` (B, N) heading defined;
         ``mu`` (B, N, 3) applied accelerations."""
+        if _k.ENABLED and self.b and self.n:
+            _k.metrics_update(
+                float(dt), time, pos_prev, pos, leader_prev, leader, speed_all, leader_far, error, inside_any,
+                collided, clearance, pairs, alpha, beta, moving, mu, bank, float(self.tol), float(self.hold),
+                float(self.stall_speed), float(self.stall_time), self.path, self.leader_path, self.err_sum,
+                self.err_max, self.err_last, self.steps, self.time, self.t_exit, self.run_start, self.formed_start,
+                self.reconf, self.stall_timer, self.stall_counted, self.stalls, self.collisions, self.min_clear,
+                self.min_sep, self.pair_sum, self.pair_min, self.pair_max, self.heading_sq, self.pitch_sq,
+                self.rate_count, self.prev_alpha, self.prev_beta, self.prev_moving, self.effort, self.max_bank)
+            return
+        self._update_numpy(dt=dt, time=time, pos_prev=pos_prev, pos=pos, leader_prev=leader_prev, leader=leader,
+                           speed_all=speed_all, leader_far=leader_far, error=error, inside_any=inside_any,
+                           collided=collided, clearance=clearance, pairs=pairs, alpha=alpha, beta=beta,
+                           moving=moving, mu=mu, bank=bank)
+
+    def _update_numpy(self, *, dt, time, pos_prev, pos, leader_prev, leader, speed_all, leader_far,
+                      error, inside_any, collided, clearance, pairs, alpha, beta, moving, mu, bank) -> None:
+        """numpy definition of :meth:`update` (the fallback; kernels.metrics_update equals it)."""
         d = pos - pos_prev
         self.path += np.sqrt((d * d).sum(axis=2))
         dl = leader - leader_prev
