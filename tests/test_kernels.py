@@ -332,3 +332,28 @@ def test_metrics_update_kernel_equals_numpy():
         np.testing.assert_allclose(r1[k], r2[k], equal_nan=True, **TOL)
     assert np.isfinite(r1["reconfiguration_time"]).any() and (r1["local_minima"] > 0).any()
     assert accs[0].formed_for(t).tolist() == pytest.approx(accs[1].formed_for(t).tolist(), abs=1e-12)
+
+
+@pytest.mark.parametrize("scenario,k", [("forest", 4), ("random", 2), ("paper", 0), ("paper", 6)])
+def test_observation_kernels_equal_numpy(scenario, k):
+    from vapf_env import observation
+    from vapf_env.core import FormationCore
+
+    core = FormationCore(scenario, num_envs=8, num_obstacle_obs=k)
+    core.reset(seed=3)
+    rng = np.random.default_rng(1)
+    for step in range(40):
+        core.step(rng.uniform(-1, 1, (8, core.num_followers, 3)) * core.config.a_max)
+        state = core.state
+        if step == 5:  # exact distance ties between neighbours
+            pos = state.pos.copy()
+            pos[0, 1] = pos[0, 0] + [0.5, 0.0, 0.0]
+            pos[0, 2] = pos[0, 0] - [0.5, 0.0, 0.0]
+            state = state.replace(pos=pos)
+        fo, fo2 = observation.observe_followers(state), observation._observe_followers_numpy(state)
+        lo, lo2 = observation.observe_leader(state), observation._observe_leader_numpy(state)
+        assert fo.dtype == fo2.dtype == lo.dtype == lo2.dtype == np.float32
+        assert fo.shape == fo2.shape and lo.shape == lo2.shape
+        np.testing.assert_allclose(fo, fo2, rtol=1e-6, atol=1e-7)
+        np.testing.assert_allclose(lo, lo2, rtol=1e-6, atol=1e-7)
+        assert np.array_equal(fo[..., -1:] != 0, fo2[..., -1:] != 0)

@@ -28,6 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import kernels as _k
 from . import laws
 
 __all__ = ["ObservationLayout", "follower_layout", "leader_layout", "observe_followers", "observe_leader",
@@ -150,6 +151,21 @@ def _sorted_neighbours(p, v, q, w, exclude_self: bool, s: float, vs: float):
 
 def observe_followers(state) -> np.ndarray:
     """Follower observations ``(B, N, dim)`` float32 in :func:`follower_layout` order."""
+    if _k.ENABLED:
+        c = state.config
+        b, n = state.pos.shape[:2]
+        k = int(c.num_obstacle_obs)
+        out = np.empty((b, n, 12 + 6 * (n - 1) + 7 * k), dtype=np.float32)
+        f = state.obstacle_field()
+        _k.observe_followers(state.pos, state.vel, state.leader_pos, state.leader_vel, state.target_pos, f.center,
+                             state.obstacle_radius, state.obstacle_height, f.a, f.b, f.active, float(c.pos_scale),
+                             float(c.v_max), k, out)
+        return out
+    return _observe_followers_numpy(state)
+
+
+def _observe_followers_numpy(state) -> np.ndarray:
+    """numpy definition of :func:`observe_followers` (the fallback; kernels.observe_followers equals it)."""
     c = state.config
     s, vm = c.pos_scale, c.v_max
     p, v = state.pos, state.vel
@@ -168,6 +184,21 @@ def observe_followers(state) -> np.ndarray:
 
 def observe_leader(state) -> np.ndarray:
     """Leader observations ``(B, dim)`` float32 in :func:`leader_layout` order."""
+    if _k.ENABLED:
+        c = state.config
+        b, n = state.pos.shape[:2]
+        k = int(c.num_obstacle_obs)
+        out = np.empty((b, 1, 9 + 6 * n + 7 * k), dtype=np.float32)
+        f = state.obstacle_field()
+        _k.observe_leader(state.pos, state.vel, state.leader_pos, state.leader_vel, state.target_pos,
+                          state.target_vel, f.center, state.obstacle_radius, state.obstacle_height, f.a, f.b,
+                          f.active, float(c.pos_scale), float(c.v_max), k, out)
+        return out[:, 0]
+    return _observe_leader_numpy(state)
+
+
+def _observe_leader_numpy(state) -> np.ndarray:
+    """numpy definition of :func:`observe_leader`."""
     c = state.config
     s, vm = c.pos_scale, c.v_max
     pl, vl = state.leader_pos[:, None, :], state.leader_vel[:, None, :]
