@@ -94,7 +94,20 @@ class State:
                                    envelope=c.envelope, inflate=inflate)
 
     def replace(self, **changes: Any) -> "State":
-        return dataclasses.replace(self, **changes)
+        """``dataclasses.replace`` (same result), without its per-call field introspection."""
+        if not changes.keys() <= _STATE_FIELD_SET:
+            return dataclasses.replace(self, **changes)  # raises the usual TypeError
+        new = object.__new__(State)
+        d = new.__dict__
+        old = self.__dict__
+        for name in _STATE_FIELD_NAMES:
+            d[name] = old[name]
+        d.update(changes)
+        return new
+
+
+_STATE_FIELD_NAMES = tuple(f.name for f in dataclasses.fields(State))
+_STATE_FIELD_SET = frozenset(_STATE_FIELD_NAMES)
 
 
 def resolve_config(source: ScenarioSource, config: EnvConfig) -> EnvConfig:

@@ -20,9 +20,9 @@ def integrate(p, v, mu, *, dt: float, a_max: float, v_max: float, substeps: int 
     Args: p, v, mu: ``(..., 3)``. Returns: (p, v, clipped μ), each ``(..., 3)``.
     """
     if _k.ENABLED and isinstance(substeps, (int, np.integer)) and substeps >= 1:
-        p, v, mu = (np.asarray(x, dtype=float) for x in (p, v, mu))
-        shape = np.broadcast_shapes(p.shape, v.shape, mu.shape)
-        if p.shape == shape and v.shape == shape and mu.shape == shape:
+        p, v, mu = np.asarray(p, dtype=float), np.asarray(v, dtype=float), np.asarray(mu, dtype=float)
+        shape = p.shape
+        if v.shape == shape and mu.shape == shape and shape and shape[-1] == 3:
             po, vo, muo = np.empty(shape), np.empty(shape), np.empty(shape)
             _k.integrate(p.reshape(-1, 3), v.reshape(-1, 3), mu.reshape(-1, 3), float(dt), float(a_max),
                          float(v_max), int(substeps), po.reshape(-1, 3), vo.reshape(-1, 3), muo.reshape(-1, 3))

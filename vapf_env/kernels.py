@@ -860,3 +860,30 @@ def observe_leader(pos, vel, lpos, lvel, tpos, tvel, center, radius, height, ax,
         if kobs > 0:
             _obstacles_block(px, py, pz, center, radius, height, ax, bx, active, bi, s, kobs, out, bi, 0,
                              9 + 6 * nn, key, dl, idx)
+
+
+@_jit
+def leader_force(pl, vl, pt, vt, k_t, k_m, d, out):
+    """laws.leader_force for pl, vl ``(B, 1, 3)``, pt, vt ``(B, 3)`` into out ``(B, 1, 3)``."""
+    mkt = -k_t
+    mkm = -k_m
+    for bi in range(pl.shape[0]):
+        ex = pl[bi, 0, 0] - pt[bi, 0]
+        ey = pl[bi, 0, 1] - pt[bi, 1]
+        ez = pl[bi, 0, 2] - pt[bi, 2]
+        dlt = math.sqrt(ex * ex + ey * ey + ez * ez)
+        scale = 1.0
+        if dlt >= d:
+            scale = d / _nmax(dlt, _EPS)
+        out[bi, 0, 0] = mkt * ex * scale + mkm * (vl[bi, 0, 0] - vt[bi, 0])
+        out[bi, 0, 1] = mkt * ey * scale + mkm * (vl[bi, 0, 1] - vt[bi, 1])
+        out[bi, 0, 2] = mkt * ez * scale + mkm * (vl[bi, 0, 2] - vt[bi, 2])
+
+
+@_jit
+def leader_control(pl, vl, pt, vt, k_t, k_m, d, center, ax, bx, active, under, latch, delta0, k_o, k_n, vortex,
+                   floor, r_drone, floor_length, min_speed, d0sq, f_tmp, mu, latch_out, inside):
+    """laws.leader_control: leader_force then avoidance, on ``(B, 1, ·)`` views."""
+    leader_force(pl, vl, pt, vt, k_t, k_m, d, f_tmp)
+    avoidance(pl, vl, f_tmp, center, ax, bx, active, under, latch, delta0, k_o, k_n, vortex, floor, r_drone,
+              floor_length, min_speed, d0sq, mu, latch_out, inside)

@@ -77,8 +77,11 @@ def follower_force(p, v, p_l, v_l, gains: Gains) -> np.ndarray:
     Returns: ``(B, N, 3)`` acceleration [m/s²].
     """
     if _k.ENABLED:
-        p, v, p_l, v_l = (np.asarray(x, dtype=float) for x in (p, v, p_l, v_l))
-        out = np.empty(np.broadcast_shapes(p.shape, v.shape))
+        p, v = np.asarray(p, dtype=float), np.asarray(v, dtype=float)
+        p_l, v_l = np.asarray(p_l, dtype=float), np.asarray(v_l, dtype=float)
+        if v.shape != p.shape:
+            return _follower_force_numpy(p, v, p_l, v_l, gains)
+        out = np.empty(p.shape)
         _k.follower_force(p, v, p_l, v_l, float(gains.k_s), float(gains.r_a**2), float(gains.attraction_max),
                           float(gains.k_r), float(gains.k_v), out)
         return out
@@ -388,6 +391,23 @@ def leader_control(mode: str, p_l, v_l, p_t, v_t, field: ObstacleField, latch, g
     """
     if mode not in ("composite", "conventional", "rigid"):
         raise ValueError(f"leader_control: mode must be composite, conventional or rigid, got {mode!r}")
+    if _k.ENABLED:
+        p_l, v_l = np.asarray(p_l, dtype=float), np.asarray(v_l, dtype=float)
+        p_t, v_t = np.asarray(p_t, dtype=float), np.asarray(v_t, dtype=float)
+        b = p_l.shape[0]
+        m = field.center.shape[1]
+        vortex = mode != "conventional"
+        mu = np.empty((b, 1, 3))
+        inside = np.empty((b, 1, m), dtype=bool)
+        latch = np.asarray(latch, dtype=np.int8)
+        new_latch = np.empty((b, 1, m), dtype=np.int8) if vortex else latch[:, None]
+        _k.leader_control(p_l[:, None], v_l[:, None], p_t, v_t, float(gains.k_t), float(gains.k_m), float(gains.d),
+                          field.center, np.asarray(field.a, dtype=float), np.asarray(field.b, dtype=float),
+                          field.active, field.under_allowed, latch[:, None], float(gains.delta0), float(gains.k_o),
+                          float(gains.k_n), vortex, bool(floor), float(r_drone), float(floor_length), float(min_speed),
+                          float(gains.delta0**2), np.empty((b, 1, 3)), mu,
+                          new_latch if vortex else inside.view(np.int8), inside)
+        return mu[:, 0], (new_latch[:, 0] if vortex else latch), inside[:, 0]
     f_l = leader_force(p_l, v_l, p_t, v_t, gains)
     mu, latch, inside = avoidance(p_l[:, None], v_l[:, None], f_l[:, None], field, latch[:, None], gains,
                                   floor=floor, r_drone=r_drone, floor_length=floor_length,

@@ -306,8 +306,10 @@ def target_state(path: TargetPath, t: np.ndarray):
         t = np.asarray(t, dtype=float)
         b = t.shape[0]
         pos, vel = np.empty((b, 3)), np.empty((b, 3))
-        _k.target_state(np.asarray(path.kind, dtype=np.int64), *[np.asarray(x, dtype=float) for x in path[1:]],
-                        t, pos, vel)
+        args = tuple(path)
+        if not all(type(x) is np.ndarray and x.dtype == np.float64 for x in args[1:]):
+            args = (args[0],) + tuple(np.asarray(x, dtype=float) for x in args[1:])
+        _k.target_state(np.asarray(args[0], dtype=np.int64), *args[1:], t, pos, vel)
         return pos, vel
     return _target_state_numpy(path, t)
 
