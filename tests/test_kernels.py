@@ -4,6 +4,8 @@ cover every branch, identical latch codes, inside masks and collision flags."""
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import pytest
 
@@ -357,3 +359,47 @@ def test_observation_kernels_equal_numpy(scenario, k):
         np.testing.assert_allclose(fo, fo2, rtol=1e-6, atol=1e-7)
         np.testing.assert_allclose(lo, lo2, rtol=1e-6, atol=1e-7)
         assert np.array_equal(fo[..., -1:] != 0, fo2[..., -1:] != 0)
+
+
+@pytest.mark.parametrize("scenario,leader", [("forest", "composite"), ("random", "conventional"),
+                                             ("paper", "rigid"), ("paper", "agent")])
+def test_fused_core_step_equals_numpy(scenario, leader, monkeypatch):
+    """FormationCore.step with the fused kernels (step_measure, step_tail) equals the numpy step:
+    rewards, flags, aircraft values and the episode metrics, through collisions and resets."""
+    from vapf_env.core import FormationCore
+
+    def run(enabled):
+        monkeypatch.setattr(kernels, "ENABLED", enabled)
+        core = FormationCore(scenario, num_envs=6, leader=leader)
+        core.reset(seed=4)
+        rng = np.random.default_rng(0)
+        out = []
+        for k in range(150):
+            a = rng.uniform(-1, 1, (6, core.num_followers, 3)) * core.config.a_max
+            la = rng.uniform(-1, 1, (6, 3)) * core.config.a_max if leader == "agent" else None
+            res = core.step(a, la, residual=rng.uniform(-1, 1, a.shape) if k % 2 else None)
+            # copy now: the numpy accumulator keeps references to some result arrays, and a reset
+            # writes into them
+            out.append(copy.deepcopy(res))
+            done = res.terminated | res.truncated
+            if done.any():
+                out.append([core.episode_metrics(i) for i in np.nonzero(done)[0]])
+                core.reset(mask=done)
+        return out
+
+    got, want = run(True), run(False)
+    assert len(got) == len(want)
+    for g, w in zip(got, want):
+        if isinstance(g, list):
+            for mg, mw in zip(g, w):
+                assert mg.keys() == mw.keys()
+                np.testing.assert_allclose([float(x) for x in mg.values()], [float(x) for x in mw.values()],
+                                           equal_nan=True, rtol=1e-9, atol=1e-9)
+            continue
+        for name in ("terminated", "truncated", "collided", "success"):
+            assert np.array_equal(getattr(g, name), getattr(w, name)), name
+        for name in ("reward", "formation_error", "mu", "leader_mu"):
+            np.testing.assert_allclose(getattr(g, name), getattr(w, name), rtol=1e-9, atol=1e-9)
+        assert g.aircraft.keys() == w.aircraft.keys()
+        for k in g.aircraft:
+            np.testing.assert_allclose(g.aircraft[k], w.aircraft[k], rtol=1e-9, atol=1e-9)

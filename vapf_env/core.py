@@ -350,6 +350,10 @@ class FormationCore:
         rel = new.pos - new.leader_pos[:, None, :]
         error = formation_error(rel, self.template, state=self._fe_state)
         self.error = error
+        if _k.ENABLED:
+            res = self._step_kernels(prev, new, mu, lmu, error, residual)
+            if res is not None:
+                return res
         hit, clear, pairs = collisions(new.pos, new.obstacle_center, new.obstacle_radius, new.obstacle_height,
                                        new.obstacle_active, r_drone=c.r_drone, floor=c.floor)
         inside_any = _inside_any(new, c.gains.delta0)
@@ -376,6 +380,51 @@ class FormationCore:
         progress = (laws.norm(prev.leader_pos - prev.target_pos) - d_goal_now) / (c.v_max * c.dt)
         reward = shaped_reward(c.reward, error=error, collided=hit.astype(float), progress=progress,
                                action=mu / c.a_max, residual=residual)
+        return StepResult(reward=reward, terminated=terminated, truncated=truncated, collided=hit,
+                          success=success, formation_error=error, aircraft=air, mu=mu, leader_mu=lmu)
+
+    def _step_kernels(self, prev: State, new: State, mu, lmu, error, residual) -> StepResult | None:
+        """The rest of :meth:`step` as two fused kernels around the metrics update (kernels.step_measure,
+        kernels.step_tail); None where the inputs do not fit them (the numpy code then runs)."""
+        c = self.config
+        b, n = new.pos.shape[:2]
+        if residual is not None:
+            residual = np.asarray(residual, dtype=float)
+            if residual.shape != (b, n, 3):
+                return None
+        m = new.obstacle_center.shape[1]
+        field = new.obstacle_field()
+        dist = np.empty((b, n, m))
+        pairs = np.empty((b, n * (n - 1) // 2))
+        hit = np.empty(b, dtype=bool)
+        inside_any = np.empty(b, dtype=bool)
+        alpha, beta, speed, bank, lift, thrust = (np.empty((b, n)) for _ in range(6))
+        speed_all = np.empty((b, n + 1))
+        leader_far = np.empty(b, dtype=bool)
+        moving = np.empty((b, n), dtype=bool)
+        d_goal = np.empty(b)
+        _k.step_measure(new.pos, new.vel, mu, new.leader_pos, new.leader_vel, new.target_pos, field.center,
+                        new.obstacle_radius, new.obstacle_height, field.a, field.b, field.active, float(c.r_drone),
+                        bool(c.floor), float(c.gains.delta0), float(c.mass), float(c.gravity), float(c.drag_coeff),
+                        float(c.goal_radius), float(c.stall_speed), dist, pairs, hit, inside_any, alpha, beta, speed,
+                        bank, lift, thrust, speed_all, leader_far, moving, d_goal)
+        self.metrics.update(
+            dt=c.dt, time=new.time, pos_prev=prev.pos, pos=new.pos, leader_prev=prev.leader_pos,
+            leader=new.leader_pos, speed_all=speed_all, leader_far=leader_far, error=error, inside_any=inside_any,
+            collided=hit, clearance=dist, pairs=pairs, alpha=alpha, beta=beta, moving=moving, mu=mu, bank=bank)
+        success = np.empty(b, dtype=bool)
+        terminated = np.empty(b, dtype=bool)
+        truncated = np.empty(b, dtype=bool)
+        reward = np.empty((b, n))
+        w = c.reward
+        acc = self.metrics
+        _k.step_tail(new.leader_pos, self.goal_pos, prev.leader_pos, prev.target_pos, d_goal, new.time, self.goal_time,
+                     new.step, int(self.horizon_steps), hit, acc.collisions, acc.formed_start, float(c.hold_time),
+                     float(c.formation_tol), error, float(c.goal_radius), float(c.v_max * c.dt), float(w.formation),
+                     float(w.collision), float(w.progress), float(w.effort), float(w.residual), mu, float(c.a_max),
+                     residual if residual is not None else mu, residual is not None, acc.success, acc.time_to_goal,
+                     success, terminated, truncated, reward)
+        air = {"alpha": alpha, "beta": beta, "bank": bank, "lift": lift, "thrust": thrust}
         return StepResult(reward=reward, terminated=terminated, truncated=truncated, collided=hit,
                           success=success, formation_error=error, aircraft=air, mu=mu, leader_mu=lmu)
 

@@ -483,35 +483,39 @@ def integrate(p, v, mu, dt, a_max, v_max, substeps, po, vo, muo):
 
 
 @_jit
+def _flight_one(vx, vy, vz, mx, my, mz, mass, gravity, drag_coeff):
+    """(alpha, beta, speed, bank, lift, thrust) of one drone."""
+    s = math.sqrt(vx * vx + vy * vy + vz * vz)
+    if s < 1e-6:
+        al = 0.0
+        be = 0.0
+    else:
+        al = math.atan2(vz, math.sqrt(vx * vx + vy * vy))
+        be = math.atan2(vy, vx)
+    ca = math.cos(al)
+    sa = math.sin(al)
+    cb = math.cos(be)
+    sb = math.sin(be)
+    along_h = mx * cb + my * sb
+    lateral = my * cb - mx * sb
+    normal = (mz + gravity) * ca - along_h * sa
+    bank = math.atan2(lateral, normal)
+    lift = mass * math.sqrt(lateral * lateral + normal * normal)
+    thrust = mass * ((mz + gravity) * sa + along_h * ca) + drag_coeff * (s * s)
+    return al, be, s, bank, lift, thrust
+
+
+@_jit
 def flight(v, mu, mass, gravity, drag_coeff, alpha, beta, speed, bank, lift, thrust):
     """dynamics.flight_angles + aircraft_mapping on ``(K, 3)`` rows."""
     for k in range(v.shape[0]):
-        vx = v[k, 0]
-        vy = v[k, 1]
-        vz = v[k, 2]
-        s = math.sqrt(vx * vx + vy * vy + vz * vz)
-        if s < 1e-6:
-            al = 0.0
-            be = 0.0
-        else:
-            al = math.atan2(vz, math.sqrt(vx * vx + vy * vy))
-            be = math.atan2(vy, vx)
-        alpha[k] = al
-        beta[k] = be
-        speed[k] = s
-        ca = math.cos(al)
-        sa = math.sin(al)
-        cb = math.cos(be)
-        sb = math.sin(be)
-        mx = mu[k, 0]
-        my = mu[k, 1]
-        mz = mu[k, 2]
-        along_h = mx * cb + my * sb
-        lateral = my * cb - mx * sb
-        normal = (mz + gravity) * ca - along_h * sa
-        bank[k] = math.atan2(lateral, normal)
-        lift[k] = mass * math.sqrt(lateral * lateral + normal * normal)
-        thrust[k] = mass * ((mz + gravity) * sa + along_h * ca) + drag_coeff * (s * s)
+        r = _flight_one(v[k, 0], v[k, 1], v[k, 2], mu[k, 0], mu[k, 1], mu[k, 2], mass, gravity, drag_coeff)
+        alpha[k] = r[0]
+        beta[k] = r[1]
+        speed[k] = r[2]
+        bank[k] = r[3]
+        lift[k] = r[4]
+        thrust[k] = r[5]
 
 
 # ----------------------------------------------------------------------------- metrics
@@ -887,3 +891,90 @@ def leader_control(pl, vl, pt, vt, k_t, k_m, d, center, ax, bx, active, under, l
     leader_force(pl, vl, pt, vt, k_t, k_m, d, f_tmp)
     avoidance(pl, vl, f_tmp, center, ax, bx, active, under, latch, delta0, k_o, k_n, vortex, floor, r_drone,
               floor_length, min_speed, d0sq, mu, latch_out, inside)
+
+
+# ----------------------------------------------------------------------------- core step (fused)
+@_jit
+def step_measure(pos, vel, mu, lpos, lvel, tpos, center, radius, height, ax, bx, active, r_drone, floor, delta0,
+                 mass, gravity, drag_coeff, goal_radius, stall_speed, dist, pairs, hit, inside, alpha, beta, speed,
+                 bank, lift, thrust, speed_all, leader_far, moving, d_goal):
+    """FormationCore.step's measurements after the transition, in one call: collisions, the
+    influence-region test, flight angles and aircraft mapping of the followers, the speeds of
+    all agents, the leader's distance to the target, leader_far and moving."""
+    collisions(pos, center, radius, height, active, r_drone, floor, dist, pairs, hit)
+    inside_any(pos, lpos, center, ax, bx, active, delta0, inside)
+    nb = pos.shape[0]
+    nn = pos.shape[1]
+    for bi in range(nb):
+        for n in range(nn):
+            r = _flight_one(vel[bi, n, 0], vel[bi, n, 1], vel[bi, n, 2], mu[bi, n, 0], mu[bi, n, 1], mu[bi, n, 2],
+                            mass, gravity, drag_coeff)
+            alpha[bi, n] = r[0]
+            beta[bi, n] = r[1]
+            speed[bi, n] = r[2]
+            bank[bi, n] = r[3]
+            lift[bi, n] = r[4]
+            thrust[bi, n] = r[5]
+            s = r[2]
+            speed_all[bi, n] = s
+            moving[bi, n] = s >= stall_speed
+        vx = lvel[bi, 0]
+        vy = lvel[bi, 1]
+        vz = lvel[bi, 2]
+        speed_all[bi, nn] = math.sqrt(vx * vx + vy * vy + vz * vz)
+        ex = lpos[bi, 0] - tpos[bi, 0]
+        ey = lpos[bi, 1] - tpos[bi, 1]
+        ez = lpos[bi, 2] - tpos[bi, 2]
+        dg = math.sqrt(ex * ex + ey * ey + ez * ez)
+        d_goal[bi] = dg
+        leader_far[bi] = dg > goal_radius
+
+@_jit
+def step_tail(lpos, goal_pos, prev_lpos, prev_tpos, d_goal, time, goal_time, step, horizon_steps, hit, n_collisions,
+              formed_start, hold_time, tol, error, goal_radius, v_dt, w_formation, w_collision, w_progress, w_effort,
+              w_residual, mu, a_max, residual, has_residual, acc_success, time_to_goal, success, terminated,
+              truncated, reward):
+    """FormationCore.step's success / termination logic, MetricsAccumulator.mark_success and
+    core.shaped_reward, in one call."""
+    nb = mu.shape[0]
+    nn = mu.shape[1]
+    mwf = -w_formation
+    mwe = -w_effort
+    for bi in range(nb):
+        gx = lpos[bi, 0] - goal_pos[bi, 0]
+        gy = lpos[bi, 1] - goal_pos[bi, 1]
+        gz = lpos[bi, 2] - goal_pos[bi, 2]
+        near_goal = math.sqrt(gx * gx + gy * gy + gz * gz) < goal_radius
+        t = time[bi]
+        h = hit[bi]
+        clean = (not h) and n_collisions[bi] == 0 and near_goal and (t >= goal_time[bi] - 1e-9)
+        at_horizon = step[bi] >= horizon_steps
+        fs = formed_start[bi]
+        formed_for = 0.0 if fs != fs else t - fs
+        held = formed_for >= hold_time - 1e-9
+        e = error[bi]
+        ok = clean and (held or (at_horizon and (e <= tol)))
+        success[bi] = ok
+        if ok and not acc_success[bi]:
+            time_to_goal[bi] = t
+        acc_success[bi] = acc_success[bi] or ok
+        term = h or ok
+        terminated[bi] = term
+        truncated[bi] = at_horizon and not term
+        px = prev_lpos[bi, 0] - prev_tpos[bi, 0]
+        py = prev_lpos[bi, 1] - prev_tpos[bi, 1]
+        pz = prev_lpos[bi, 2] - prev_tpos[bi, 2]
+        progress = (math.sqrt(px * px + py * py + pz * pz) - d_goal[bi]) / v_dt
+        coll = 1.0 if h else 0.0
+        shared = mwf * e - w_collision * coll + w_progress * progress
+        for n in range(nn):
+            a0 = mu[bi, n, 0] / a_max
+            a1 = mu[bi, n, 1] / a_max
+            a2 = mu[bi, n, 2] / a_max
+            own = mwe * (a0 * a0 + a1 * a1 + a2 * a2)
+            if has_residual:
+                r0 = residual[bi, n, 0]
+                r1 = residual[bi, n, 1]
+                r2 = residual[bi, n, 2]
+                own = own - w_residual * (r0 * r0 + r1 * r1 + r2 * r2)
+            reward[bi, n] = shared + own
