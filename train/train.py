@@ -1,13 +1,13 @@
 """``vapf-train``: train an SB3 PPO (default) or SAC policy on the batched :class:`VecFormationEnv`,
 as a residual on top of an APF expert (default) or from scratch.
 
-The shipped ``models/residual_ppo.zip`` was trained by (about 11 min on a 2-core CPU; the
+The shipped ``models/residual_ppo.zip`` was trained by (about 9 min on a 2-core CPU; the
 exact command is also recorded in ``models/config.json``)::
 
-    vapf-train --run-dir runs/residual_ppo_v3 --num-envs 32 --timesteps 12000000 --seed 0 \
-        --scale 0.5 --gamma 0.98 --n-epochs 10 --batch-size 2048 --eval-freq 1000000 \
-        --eval-scenarios forest,paper --eval-seeds 1000-1015 \
-        --env reward_collision=100 --env reward_progress=0
+    vapf-train --run-dir runs/residual_ppo_v4 --num-envs 32 --timesteps 12000000 --seed 0 \
+        --scale 0.3 --learning-rate 1e-4 --gamma 0.98 --n-epochs 10 --batch-size 2048 \
+        --eval-freq 1000000 --eval-scenarios forest,paper --eval-seeds 1000-1015 \
+        --env reward_collision=100 --env reward_progress=0 --env reward_residual=0.3
 
 (``reward_progress=0``: the followers cannot move the env's virtual leader, so the shared
 leader-progress term is pure noise to them; ``reward_collision=100``: with γ = 0.98 a penalty of
