@@ -220,3 +220,23 @@ def test_zero_residual_is_expert_bit_for_bit(scenario):
         np.testing.assert_array_equal(v.core.state.pos, core.state.pos)
         np.testing.assert_array_equal(v.core.state.vel, core.state.vel)
         np.testing.assert_array_equal(rew, res.reward.reshape(-1).astype(np.float32))
+
+
+def test_success_termination_can_be_disabled_for_training():
+    """collinear: the expert succeeds; with terminate_on_success=False the lane runs on to the
+    horizon instead of ending (and resetting) at the success step."""
+    kw = dict(num_envs=1, scenario="collinear", seed=0, expert=_expert(), horizon=14.0)
+    ends = {}
+    for flag in (True, False):
+        v = VecFormationEnv(terminate_on_success=flag, **kw)
+        v.reset()
+        zero = np.zeros((v.num_envs, 3), np.float32)
+        for k in range(1, v.core.horizon_steps + 1):
+            _, _, dones, infos = v.step(zero)
+            if dones.any():
+                ends[flag] = (k, infos[0]["episode"]["success"], infos[0]["TimeLimit.truncated"])
+                break
+    k_on, ok_on, trunc_on = ends[True]
+    k_off, ok_off, trunc_off = ends[False]
+    assert ok_on and not trunc_on and k_on < 700
+    assert k_off == 700 and trunc_off and ok_off  # ran to the horizon; success was recorded

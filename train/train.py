@@ -79,6 +79,9 @@ class Args:
     for a small residual than white per-step noise)."""
     sde_sample_freq: int = -1
     """PPO with --use-sde: resample the noise every this many steps (-1: once per rollout)."""
+    success_termination: bool = True
+    """End training episodes on success (the env default). --no-success-termination runs them to
+    the horizon, so the policy also trains on the formation at rest after the goal."""
     net_arch: tuple = (64, 64)
     warmup_steps: int = 500
     """SAC/TD3: vector steps of expert-only (zero-residual) transitions put in the replay buffer."""
@@ -146,6 +149,8 @@ def parse_args(argv: Sequence[str] | None = None) -> Args:
     p.add_argument("--log-std-init", type=float, default=d.log_std_init)
     p.add_argument("--use-sde", action=argparse.BooleanOptionalAction, default=d.use_sde)
     p.add_argument("--sde-sample-freq", type=int, default=d.sde_sample_freq)
+    p.add_argument("--success-termination", action=argparse.BooleanOptionalAction, default=d.success_termination,
+                   help="end training episodes on success (evaluation always does)")
     p.add_argument("--net-arch", type=lambda s: tuple(int(x) for x in s.split(",")), default=d.net_arch)
     p.add_argument("--warmup-steps", type=int, default=d.warmup_steps)
     p.add_argument("--buffer-size", type=int, default=d.buffer_size)
@@ -359,7 +364,7 @@ def train(args: Args) -> Path:
     if expert is not None:
         overrides.setdefault("leader", expert.leader_mode)
     venv = VecFormationEnv(num_envs=args.num_envs, scenario=args.scenario, seed=args.seed, expert=expert,
-                           residual_scale=args.scale, **overrides)
+                           residual_scale=args.scale, terminate_on_success=args.success_termination, **overrides)
     config = write_config(
         run_dir / "config.json", env_config=venv.config, scenario=args.scenario, scale=args.scale, algo=args.algo,
         expert=args.expert if args.residual else None, residual=args.residual,

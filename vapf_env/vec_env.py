@@ -88,7 +88,9 @@ class VecFormationEnv(VecEnv):
     ## Arguments
     ``num_envs`` (B), ``scenario`` (name, file or Scenario), ``seed``, ``expert`` (any object with
     ``expert(state) -> (B, N, 3)``; residual mode when given), ``residual_scale``,
-    ``render_mode`` (None or "rgb_array": draws environment 0) and any
+    ``render_mode`` (None or "rgb_array": draws environment 0), ``terminate_on_success`` (default
+    True; False keeps an episode running after success until a collision or the horizon, a training
+    option that shows the policy at-rest states) and any
     :class:`vapf_env.config.EnvConfig` option as keyword.
 
     The expert is called once per step on the new state, and a second time after an autoreset
@@ -97,7 +99,7 @@ class VecFormationEnv(VecEnv):
 
     def __init__(self, num_envs: int = 64, scenario: Any = "random", seed: int | None = 0, expert=None,
                  residual_scale: float = 0.3, render_mode: str | None = None, config: EnvConfig | None = None,
-                 **overrides: Any):
+                 terminate_on_success: bool = True, **overrides: Any):
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         scale = float(residual_scale)
@@ -111,6 +113,7 @@ class VecFormationEnv(VecEnv):
         self.expert = expert
         self.residual_scale = scale
         self.render_mode = render_mode
+        self.terminate_on_success = bool(terminate_on_success)
         if expert is not None:
             check_expert_leader(expert, self.config)
         if self.config.leader == "agent":
@@ -190,6 +193,12 @@ class VecFormationEnv(VecEnv):
             applied = a
         res = self.core.step(applied * self.config.a_max, residual=residual)
         self._returns += res.reward
+        if not self.terminate_on_success:
+            # training option: success does not end the episode, so at-rest states are visited;
+            # only collisions terminate and the horizon truncates
+            terminated = res.collided
+            truncated = (self.core.state.step >= self.core.horizon_steps) & ~terminated
+            res.terminated, res.truncated = terminated, truncated
         done = res.terminated | res.truncated
         obs = self._obs()
         trunc_lanes = np.repeat(res.truncated & ~res.terminated, n)
