@@ -403,3 +403,16 @@ def test_fused_core_step_equals_numpy(scenario, leader, monkeypatch):
         assert g.aircraft.keys() == w.aircraft.keys()
         for k in g.aircraft:
             np.testing.assert_allclose(g.aircraft[k], w.aircraft[k], rtol=1e-9, atol=1e-9)
+
+
+def test_clip_norm_kernel_equals_numpy(monkeypatch):
+    rng = np.random.default_rng(12)
+    x = rng.normal(size=(33, 4, 3)) * rng.choice([0.1, 10.0], size=(33, 4, 1))
+    x[0, 0] = 0.0
+    for arr in (x, x[:, 1], x[5, 2], x[:, ::2]):
+        got = laws.clip_norm(arr, 2.0)
+        monkeypatch.setattr(kernels, "ENABLED", False)
+        want = laws.clip_norm(arr, 2.0)
+        monkeypatch.setattr(kernels, "ENABLED", True)
+        assert got.shape == want.shape and got.dtype == want.dtype
+        np.testing.assert_allclose(got, want, **TOL)

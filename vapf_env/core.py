@@ -152,6 +152,10 @@ def transition(state: State, follower_accel: np.ndarray, leader_accel: np.ndarra
         latch = state.leader_latch
     else:
         leader_accel, latch = leader_acceleration(state)
+    if _k.ENABLED:
+        out = _advance_kernel(state, follower_accel, leader_accel, latch)
+        if out is not None:
+            return out
     pos, vel, mu = integrate(state.pos, state.vel, follower_accel, dt=c.dt, a_max=c.a_max,
                              v_max=c.v_max, substeps=c.substeps)
     lpos, lvel, lmu = integrate(state.leader_pos, state.leader_vel, leader_accel, dt=c.dt, a_max=c.a_max,
@@ -162,6 +166,34 @@ def transition(state: State, follower_accel: np.ndarray, leader_accel: np.ndarra
         pos=pos, vel=vel, leader_pos=lpos, leader_vel=lvel, target_pos=tpos, target_vel=tvel,
         obstacle_center=state.obstacle_center + state.obstacle_vel * c.dt,
         time=time, step=state.step + 1, leader_latch=latch)
+    return new, mu, lmu
+
+
+def _advance_kernel(state: State, follower_accel, leader_accel, latch):
+    """The rest of :func:`transition` as one kernel (kernels.advance); None where the inputs do
+    not fit it (the numpy code then runs)."""
+    c = state.config
+    facc = np.asarray(follower_accel, dtype=float)
+    lacc = np.asarray(leader_accel, dtype=float)
+    b, n = state.pos.shape[:2]
+    path = state.target
+    if (facc.shape != (b, n, 3) or lacc.shape != (b, 3) or not isinstance(c.substeps, (int, np.integer))
+            or c.substeps < 1 or path.kind.dtype != np.int64
+            or not all(x.dtype == np.float64 for x in path[1:])):
+        return None
+    m = state.obstacle_center.shape[1]
+    pos, vel, mu = np.empty((b, n, 3)), np.empty((b, n, 3)), np.empty((b, n, 3))
+    lpos, lvel, lmu = np.empty((b, 3)), np.empty((b, 3)), np.empty((b, 3))
+    time = np.empty(b)
+    step = np.empty(b, dtype=np.int64)
+    center = np.empty((b, m, 3))
+    tpos, tvel = np.empty((b, 3)), np.empty((b, 3))
+    _k.advance(state.pos, state.vel, facc, state.leader_pos, state.leader_vel, lacc, float(c.dt), float(c.a_max),
+               float(c.v_max), int(c.substeps), state.time, state.step, state.obstacle_center, state.obstacle_vel,
+               *path, pos, vel, mu, lpos, lvel, lmu, time, step, center, tpos, tvel)
+    new = state.replace(
+        pos=pos, vel=vel, leader_pos=lpos, leader_vel=lvel, target_pos=tpos, target_vel=tvel,
+        obstacle_center=center, time=time, step=step, leader_latch=latch)
     return new, mu, lmu
 
 

@@ -112,7 +112,10 @@ def avoidance(p, v, f, center, ax, bx, active, under, latch, delta0, k_o, k_n, v
             ux = 0.0
             uy = 0.0
             nf = 0.0
+            hx = 0.0
+            hy = 0.0
             poison = False
+            have_u = False  # the heading is evaluated at the first obstacle that needs it
             if vortex:
                 sp = math.sqrt(vx * vx + vy * vy + vz * vz)
                 if sp < min_speed:
@@ -121,11 +124,10 @@ def avoidance(p, v, f, center, ax, bx, active, under, latch, delta0, k_o, k_n, v
                 else:
                     hx = vx
                     hy = vy
-                phi = math.atan2(hy, hx)
-                ux = math.cos(phi)
-                uy = math.sin(phi)
                 nf = math.sqrt(fx * fx + fy * fy + fz * fz)
-                poison = ux != ux or uy != uy  # a NaN heading makes every tangent NaN in laws.avoidance
+                # a NaN heading (NaN in hx or hy: atan2 of anything else is a number) makes every
+                # tangent NaN in laws.avoidance
+                poison = hx != hx or hy != hy
             accx = 0.0
             accy = 0.0
             accz = 0.0
@@ -168,6 +170,11 @@ def avoidance(p, v, f, center, ax, bx, active, under, latch, delta0, k_o, k_n, v
                 cy = rep * ny
                 cz = rep * nz
                 if vortex:
+                    if not have_u:
+                        phi = math.atan2(hy, hx)
+                        ux = math.cos(phi)
+                        uy = math.sin(phi)
+                        have_u = True
                     code = 0
                     if ins:
                         code = latch[bi, ai, j]
@@ -412,7 +419,13 @@ def collisions(p, center, radius, height, active, r_drone, floor, dist, pairs, h
                 ins = _nmin(_nmax(radial, vertical), 0.0)
                 ro = _nmax(radial, 0.0)
                 vo = _nmax(vertical, 0.0)
-                d = math.sqrt(ro * ro + vo * vo) + ins
+                # sqrt(fl(x²)) == x for 0 <= x without underflow: skip the root when one part is 0
+                if vo == 0.0 and (ro == 0.0 or ro > 1e-150) and ro < 1e150:
+                    d = ro + ins
+                elif ro == 0.0 and vo > 1e-150 and vo < 1e150:
+                    d = vo + ins
+                else:
+                    d = math.sqrt(ro * ro + vo * vo) + ins
                 d -= r_drone
                 if not active[bi, j]:
                     d = np.inf
@@ -978,3 +991,44 @@ def step_tail(lpos, goal_pos, prev_lpos, prev_tpos, d_goal, time, goal_time, ste
                 r2 = residual[bi, n, 2]
                 own = own - w_residual * (r0 * r0 + r1 * r1 + r2 * r2)
             reward[bi, n] = shared + own
+
+
+@_jit
+def _integrate_rows(p, v, mu, dt, a_max, v_max, substeps, po, vo, muo):
+    """integrate on ``(B, A, 3)`` arrays of any layout."""
+    for bi in range(p.shape[0]):
+        integrate(p[bi], v[bi], mu[bi], dt, a_max, v_max, substeps, po[bi], vo[bi], muo[bi])
+
+
+@_jit
+def advance(pos, vel, facc, lpos, lvel, lacc, dt, a_max, v_max, substeps, time, step, center, ovel, kind, start,
+            velocity, amplitude, omega, radius, phase, motion_time, points, arclen, speed, pos_o, vel_o, mu_o,
+            lpos_o, lvel_o, lmu_o, time_o, step_o, center_o, tpos, tvel):
+    """core.transition after the leader's controller, in one call: integrate followers and leader,
+    advance time, step and obstacles, and evaluate the target at the new time."""
+    _integrate_rows(pos, vel, facc, dt, a_max, v_max, substeps, pos_o, vel_o, mu_o)
+    integrate(lpos, lvel, lacc, dt, a_max, v_max, substeps, lpos_o, lvel_o, lmu_o)
+    for bi in range(time.shape[0]):
+        time_o[bi] = time[bi] + dt
+        step_o[bi] = step[bi] + 1
+        for j in range(center.shape[1]):
+            for c in range(3):
+                center_o[bi, j, c] = center[bi, j, c] + ovel[bi, j, c] * dt
+    target_state(kind, start, velocity, amplitude, omega, radius, phase, motion_time, points, arclen, speed, time_o,
+                 tpos, tvel)
+
+
+@_jit
+def clip_norm(x, limit, out):
+    """laws.clip_norm on ``(K, 3)`` rows."""
+    for k in range(x.shape[0]):
+        a = x[k, 0]
+        b = x[k, 1]
+        c = x[k, 2]
+        n = math.sqrt(a * a + b * b + c * c)
+        scale = 1.0
+        if n > limit:
+            scale = limit / _nmax(n, _EPS)
+        out[k, 0] = a * scale
+        out[k, 1] = b * scale
+        out[k, 2] = c * scale

@@ -47,6 +47,11 @@ def norm(x: np.ndarray) -> np.ndarray:
 
 def clip_norm(x: np.ndarray, limit: float) -> np.ndarray:
     """Scale vectors ``(..., 3)`` whose norm exceeds ``limit`` back onto the ball."""
+    if (_k.ENABLED and type(x) is np.ndarray and x.dtype == np.float64 and x.ndim >= 1 and x.shape[-1] == 3
+            and isinstance(limit, (float, int)) and not isinstance(limit, bool)):
+        out = np.empty(x.shape)
+        _k.clip_norm(x.reshape(-1, 3), float(limit), out.reshape(-1, 3))
+        return out
     n = norm(x)
     scale = np.where(n > limit, limit / np.maximum(n, _EPS), 1.0)
     return x * scale[..., None]
