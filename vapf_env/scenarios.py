@@ -513,8 +513,18 @@ def _random(rng: np.random.Generator) -> Scenario:
         x, y = o.center[0], o.center[1]
         c = start[:2] + x * fwd[:2] + y * lateral[:2]
         obstacles.append(Obstacle(center=(float(c[0]), float(c[1]), o.center[2]), radius=o.radius, height=o.height))
-    fol = _triangle(tuple(start))
-    return Scenario(followers=fol, leader=tuple(start), target=target, obstacles=tuple(obstacles),
+    # start formation: a triangle at a random orientation and radius, each drone jittered by up to
+    # 0.3 m (the paper's own start is such an irregular triangle)
+    spin = float(rng.uniform(-math.pi, math.pi))
+    radius = float(rng.uniform(0.8, 1.3))
+    fol = []
+    for k in range(3):
+        ang = spin + 2 * math.pi * k / 3
+        jitter = rng.uniform(-0.3, 0.3, size=3)
+        fol.append((float(start[0] + radius * math.cos(ang) + jitter[0]),
+                    float(start[1] + radius * math.sin(ang) + jitter[1]),
+                    float(start[2] + 0.5 * jitter[2])))
+    return Scenario(followers=tuple(fol), leader=tuple(start), target=target, obstacles=tuple(obstacles),
                     horizon=40.0, name="random")
 
 
