@@ -18,7 +18,7 @@ from . import laws
 from .config import EnvConfig
 from .dynamics import flight_and_aircraft, integrate
 from .geometry import collisions
-from .metrics import MetricsAccumulator, formation_error, thomson_template
+from .metrics import MetricsAccumulator, _planar_basis, formation_error, thomson_template
 from .scenarios import Scenario, ScenarioSource, TargetPath, get_scenario, target_path_arrays, target_state
 
 __all__ = ["State", "StepResult", "FormationCore", "resolve_config", "leader_acceleration", "transition",
@@ -169,6 +169,9 @@ def transition(state: State, follower_accel: np.ndarray, leader_accel: np.ndarra
     return new, mu, lmu
 
 
+_ADVANCE_PATH_OK = None
+
+
 def _advance_kernel(state: State, follower_accel, leader_accel, latch):
     """The rest of :func:`transition` as one kernel (kernels.advance); None where the inputs do
     not fit it (the numpy code then runs)."""
@@ -177,10 +180,14 @@ def _advance_kernel(state: State, follower_accel, leader_accel, latch):
     lacc = np.asarray(leader_accel, dtype=float)
     b, n = state.pos.shape[:2]
     path = state.target
-    if (facc.shape != (b, n, 3) or lacc.shape != (b, 3) or not isinstance(c.substeps, (int, np.integer))
-            or c.substeps < 1 or path.kind.dtype != np.int64
-            or not all(x.dtype == np.float64 for x in path[1:])):
+    global _ADVANCE_PATH_OK
+    if facc.shape != (b, n, 3) or lacc.shape != (b, 3) or not isinstance(c.substeps, (int, np.integer)) or c.substeps < 1:
         return None
+    if path is not _ADVANCE_PATH_OK:
+        if not (path.kind.dtype == np.int64 and all(type(x) is np.ndarray and x.dtype == np.float64
+                                                     for x in path[1:])):
+            return None
+        _ADVANCE_PATH_OK = path  # TargetPath is an immutable tuple of arrays: check each one once
     m = state.obstacle_center.shape[1]
     pos, vel, mu = np.empty((b, n, 3)), np.empty((b, n, 3)), np.empty((b, n, 3))
     lpos, lvel, lmu = np.empty((b, 3)), np.empty((b, 3)), np.empty((b, 3))
@@ -250,6 +257,7 @@ class FormationCore:
         self.horizon_steps = max(1, int(round(self.config.horizon / self.config.dt)))
         self.template = thomson_template(self.num_followers, self.config.gains.r_a)
         self._fe_state: dict = {}
+        self._planar = None  # (planar?, T2, Σ template²) for the fused step, filled on first use
         self._rngs = [np.random.default_rng() for _ in range(self.num_envs)]
         self.state: State | None = None
         self.goal_time = np.zeros(self.num_envs)
@@ -379,13 +387,13 @@ class FormationCore:
         prev = self.state
         new, mu, lmu = transition(prev, follower_accel, leader_accel)
         self.state = new
+        if _k.ENABLED:
+            res = self._step_kernels(prev, new, mu, lmu, residual)
+            if res is not None:
+                return res
         rel = new.pos - new.leader_pos[:, None, :]
         error = formation_error(rel, self.template, state=self._fe_state)
         self.error = error
-        if _k.ENABLED:
-            res = self._step_kernels(prev, new, mu, lmu, error, residual)
-            if res is not None:
-                return res
         hit, clear, pairs = collisions(new.pos, new.obstacle_center, new.obstacle_radius, new.obstacle_height,
                                        new.obstacle_active, r_drone=c.r_drone, floor=c.floor)
         inside_any = _inside_any(new, c.gains.delta0)
@@ -415,7 +423,7 @@ class FormationCore:
         return StepResult(reward=reward, terminated=terminated, truncated=truncated, collided=hit,
                           success=success, formation_error=error, aircraft=air, mu=mu, leader_mu=lmu)
 
-    def _step_kernels(self, prev: State, new: State, mu, lmu, error, residual) -> StepResult | None:
+    def _step_kernels(self, prev: State, new: State, mu, lmu, residual) -> StepResult | None:
         """The rest of :meth:`step` as two fused kernels around the metrics update (kernels.step_measure,
         kernels.step_tail); None where the inputs do not fit them (the numpy code then runs)."""
         c = self.config
@@ -424,6 +432,16 @@ class FormationCore:
             residual = np.asarray(residual, dtype=float)
             if residual.shape != (b, n, 3):
                 return None
+        planar = self._planar
+        if planar is None:
+            t2, _ = _planar_basis(self.template)
+            ss = float((self.template * self.template).sum())
+            planar = self._planar = (t2 is not None, np.zeros((n, 2)) if t2 is None else np.ascontiguousarray(t2), ss)
+        if planar[0]:
+            error = np.empty(b)
+        else:
+            error = formation_error(new.pos - new.leader_pos[:, None, :], self.template, state=self._fe_state)
+        self.error = error
         m = new.obstacle_center.shape[1]
         field = new.obstacle_field()
         dist = np.empty((b, n, m))
@@ -438,7 +456,7 @@ class FormationCore:
         _k.step_measure(new.pos, new.vel, mu, new.leader_pos, new.leader_vel, new.target_pos, field.center,
                         new.obstacle_radius, new.obstacle_height, field.a, field.b, field.active, float(c.r_drone),
                         bool(c.floor), float(c.gains.delta0), float(c.mass), float(c.gravity), float(c.drag_coeff),
-                        float(c.goal_radius), float(c.stall_speed), dist, pairs, hit, inside_any, alpha, beta, speed,
+                        float(c.goal_radius), float(c.stall_speed), planar[0], planar[1], planar[2], error, dist, pairs, hit, inside_any, alpha, beta, speed,
                         bank, lift, thrust, speed_all, leader_far, moving, d_goal)
         self.metrics.update(
             dt=c.dt, time=new.time, pos_prev=prev.pos, pos=new.pos, leader_prev=prev.leader_pos,

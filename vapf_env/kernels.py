@@ -908,12 +908,70 @@ def leader_control(pl, vl, pt, vt, k_t, k_m, d, center, ax, bx, active, under, l
 
 # ----------------------------------------------------------------------------- core step (fused)
 @_jit
+def _np_sum(a, n):
+    """numpy's add.reduce of a contiguous a[:n] (n <= 128): 8-way unrolled pairwise sum, then the
+    remainder in order; below 8 elements a plain loop."""
+    if n < 8:
+        res = 0.0
+        for i in range(n):
+            res += a[i]
+        return res
+    r0 = a[0]
+    r1 = a[1]
+    r2 = a[2]
+    r3 = a[3]
+    r4 = a[4]
+    r5 = a[5]
+    r6 = a[6]
+    r7 = a[7]
+    i = 8
+    while i < n - (n % 8):
+        r0 += a[i]
+        r1 += a[i + 1]
+        r2 += a[i + 2]
+        r3 += a[i + 3]
+        r4 += a[i + 4]
+        r5 += a[i + 5]
+        r6 += a[i + 6]
+        r7 += a[i + 7]
+        i += 8
+    res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+    while i < n:
+        res += a[i]
+        i += 1
+    return res
+
+
+@_jit
+def planar_error(pos, lpos, t2, ss, out):
+    """metrics.formation_error for a planar template (t2 ``(N, 2)``, ss = Σ template²) of the
+    followers relative to the leader, into out ``(B,)``."""
+    nb = pos.shape[0]
+    nn = pos.shape[1]
+    rel = np.empty((nn, 3))
+    sq = np.empty(3 * nn)
+    best = np.empty(1)
+    for bi in range(nb):
+        for k in range(nn):
+            for c in range(3):
+                x = pos[bi, k, c] - lpos[bi, c]
+                rel[k, c] = x
+                sq[3 * k + c] = x * x
+        xx = _np_sum(sq, 3 * nn)
+        planar_best(rel.reshape((1, nn, 3)), t2, best)
+        out[bi] = math.sqrt(_nmax(xx + ss - 2 * best[0], 0.0) / nn)
+
+
+@_jit
 def step_measure(pos, vel, mu, lpos, lvel, tpos, center, radius, height, ax, bx, active, r_drone, floor, delta0,
-                 mass, gravity, drag_coeff, goal_radius, stall_speed, dist, pairs, hit, inside, alpha, beta, speed,
-                 bank, lift, thrust, speed_all, leader_far, moving, d_goal):
+                 mass, gravity, drag_coeff, goal_radius, stall_speed, planar, t2, ss, error, dist, pairs, hit, inside,
+                 alpha, beta, speed, bank, lift, thrust, speed_all, leader_far, moving, d_goal):
     """FormationCore.step's measurements after the transition, in one call: collisions, the
     influence-region test, flight angles and aircraft mapping of the followers, the speeds of
-    all agents, the leader's distance to the target, leader_far and moving."""
+    all agents, the leader's distance to the target, leader_far and moving; with ``planar`` also
+    the formation error (planar_error)."""
+    if planar:
+        planar_error(pos, lpos, t2, ss, error)
     collisions(pos, center, radius, height, active, r_drone, floor, dist, pairs, hit)
     inside_any(pos, lpos, center, ax, bx, active, delta0, inside)
     nb = pos.shape[0]
