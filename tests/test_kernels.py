@@ -416,3 +416,18 @@ def test_clip_norm_kernel_equals_numpy(monkeypatch):
         monkeypatch.setattr(kernels, "ENABLED", True)
         assert got.shape == want.shape and got.dtype == want.dtype
         np.testing.assert_allclose(got, want, **TOL)
+
+
+def test_broadcast_inputs_fall_back_to_numpy():
+    """Inputs the kernels do not index exactly (broadcast shapes) take the numpy code, not garbage."""
+    rng = np.random.default_rng(13)
+    g = Gains()
+    field = _field(rng, 4, 3, floor=True, envelope="ellipsoid", inflate=0.0)
+    p = _agents_near(rng, field, 4, 2)
+    v = rng.normal(size=(4, 1, 3))  # broadcast over the agents
+    f = rng.normal(size=(4, 2, 3))
+    latch = np.zeros((4, 2, 3), np.int8)
+    kw = dict(floor=True, r_drone=0.1, floor_length=0.8)
+    mu1, _, _ = laws.avoidance(p, v, f, field, latch, g, **kw)
+    mu2, _, _ = laws._avoidance_numpy(p, v, f, field, latch, g, **kw)
+    np.testing.assert_array_equal(mu1, mu2)

@@ -84,7 +84,7 @@ def follower_force(p, v, p_l, v_l, gains: Gains) -> np.ndarray:
     if _k.ENABLED:
         p, v = np.asarray(p, dtype=float), np.asarray(v, dtype=float)
         p_l, v_l = np.asarray(p_l, dtype=float), np.asarray(v_l, dtype=float)
-        if v.shape != p.shape:
+        if v.shape != p.shape or p.ndim != 3 or p.shape[2] != 3 or p_l.shape != (p.shape[0], 3) or v_l.shape != p_l.shape:
             return _follower_force_numpy(p, v, p_l, v_l, gains)
         out = np.empty(p.shape)
         _k.follower_force(p, v, p_l, v_l, float(gains.k_s), float(gains.r_a**2), float(gains.attraction_max),
@@ -188,7 +188,7 @@ def clearance(p, field: ObstacleField):
     delta ``(B, A, M)`` = ρ - 1 clipped below at 1e-3, and the outward normal n̂ = ∇ρ/|∇ρ|
     as a tuple of three ``(B, A, M)`` arrays.
     """
-    if _k.ENABLED:
+    if _k.ENABLED and _fits_kernel(p, field):
         p = np.asarray(p, dtype=float)
         shape = (p.shape[0], p.shape[1], field.center.shape[1])
         out = [np.empty(shape) for _ in range(7)]
@@ -223,6 +223,21 @@ def floor_clearance(z, r_drone: float, floor_length: float):
 def barrier(delta, delta0: float, k_o: float):
     """Khatib barrier magnitude k_o (1/δ - 1/δ0)/δ² inside δ < δ0, else 0 [m/s²]."""
     return np.where(delta < delta0, k_o * (1.0 / delta - 1.0 / delta0) / (delta * delta), 0.0)
+
+
+def _fits_kernel(p, field: ObstacleField) -> bool:
+    """Whether points ``p`` (an array or its shape) and ``field`` have the exact shapes the kernels
+    index, ``(B, A, 3)`` and ``(B, M, 3)`` / ``(B, M)`` (else the numpy code, which broadcasts, runs)."""
+    shape = p if isinstance(p, tuple) else np.shape(p)
+    if len(shape) != 3 or shape[2] != 3:
+        return False
+    cs = np.shape(field.center)
+    if len(cs) != 3 or cs[0] != shape[0] or cs[2] != 3:
+        return False
+    bm = cs[:2]
+    return (np.shape(field.a) == bm and np.shape(field.b) == bm and np.shape(field.active) == bm
+            and np.shape(field.under_allowed) == bm and np.asarray(field.active).dtype == bool
+            and np.asarray(field.under_allowed).dtype == bool)
 
 
 # ----------------------------------------------------------------------------- vortex fields
@@ -330,7 +345,8 @@ def avoidance(p, v, f_des, field: ObstacleField, latch, gains: Gains, *, floor: 
         (ignored and returned unchanged when ``vortex=False``).
     Returns: (μ ``(B, A, 3)`` [m/s²], new latch ``(B, A, M)``, inside ``(B, A, M)`` bool).
     """
-    if _k.ENABLED:
+    if _k.ENABLED and _fits_kernel(p, field) and np.shape(v) == np.shape(p) == np.shape(f_des) and (
+            not vortex or np.shape(latch) == np.shape(p)[:2] + (np.shape(field.center)[1],)):
         p, v, f_des = (np.asarray(x, dtype=float) for x in (p, v, f_des))
         b, a = p.shape[:2]
         m = field.center.shape[1]
@@ -396,7 +412,9 @@ def leader_control(mode: str, p_l, v_l, p_t, v_t, field: ObstacleField, latch, g
     """
     if mode not in ("composite", "conventional", "rigid"):
         raise ValueError(f"leader_control: mode must be composite, conventional or rigid, got {mode!r}")
-    if _k.ENABLED:
+    if (_k.ENABLED and np.shape(p_l) == np.shape(v_l) == np.shape(p_t) == np.shape(v_t)
+            and len(np.shape(p_l)) == 2 and np.shape(p_l)[1] == 3 and _fits_kernel(np.shape(p_l)[:1] + (1, 3), field)
+            and np.shape(latch) == (np.shape(p_l)[0], np.shape(field.center)[1])):
         p_l, v_l = np.asarray(p_l, dtype=float), np.asarray(v_l, dtype=float)
         p_t, v_t = np.asarray(p_t, dtype=float), np.asarray(v_t, dtype=float)
         b = p_l.shape[0]
