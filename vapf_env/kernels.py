@@ -4,24 +4,37 @@ Each kernel is the compiled form of one numpy function elsewhere in the package 
 code stays as the fallback, used when numba is not installed or ``VAPF_NO_NUMBA=1``):
 
 =====================  ===================================================================
-kernel                 numpy definition
+kernel                 numpy definition (the fallback)
 =====================  ===================================================================
 ``avoidance``          :func:`vapf_env.laws.avoidance` (clearance, barrier, approach damping,
                        tangents, plane/sense choice, latch, rotational term, floor)
+``leader_control``     :func:`vapf_env.laws.leader_control` (``leader_force`` + ``avoidance``)
 ``follower_force``     :func:`vapf_env.laws.follower_force`
+``clip_norm``          :func:`vapf_env.laws.clip_norm`
+``obstacle_field``     :func:`vapf_env.laws.obstacle_field` (semi-axes, under-allowed flags)
 ``clearance``          :func:`vapf_env.laws.clearance`
 ``inside_any``         the core's "any agent inside an influence region" test
 ``collisions``         :func:`vapf_env.geometry.collisions`
 ``integrate``          :func:`vapf_env.dynamics.integrate`
-``target_state``       :func:`vapf_env.scenarios.target_state`
-``planar_best``        the planar (N <= 3) branch of :func:`vapf_env.metrics.formation_error`
 ``flight``             :func:`vapf_env.dynamics.flight_angles` + ``aircraft_mapping``
+``target_state``       :func:`vapf_env.scenarios.target_state`
+``planar_best``,       the planar (N <= 3) branch of :func:`vapf_env.metrics.formation_error`
+``planar_error``
+``metrics_update``     :meth:`vapf_env.metrics.MetricsAccumulator.update`
+``observe_followers``, :func:`vapf_env.observation.observe_followers` / ``observe_leader``
+``observe_leader``
+``advance``,           :class:`vapf_env.core.FormationCore` step, fused from the kernels above
+``step_measure``,      (transition after the leader's controller; collisions, influence test,
+``step_tail``          flight, formation error; success, termination and shaped reward)
 =====================  ===================================================================
 
 The kernels use the same formulas in the same order, the same branch conditions and
 tie-breaks, and the same clipping as the numpy code; every lane is computed by its own loop
 iteration (no reductions across lanes), so a batch equals its lanes run one at a time, bit for
-bit. ``tests/test_kernels.py`` holds each kernel equal to its numpy definition.
+bit. ``tests/test_kernels.py`` holds each kernel equal to its numpy definition (to 1e-10; the
+kernels call libm for sqrt/pow/sin/cos/atan2 where numpy may use its SIMD loops, so the two paths
+can differ in the last bits, never in a branch taken on the test states). ``parallel=True`` was
+measured and not used: on the shared 2-core machine it was ~3x slower than one thread.
 """
 
 from __future__ import annotations
