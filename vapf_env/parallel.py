@@ -133,10 +133,11 @@ class FormationParallelEnv(ParallelEnv):
             raise RuntimeError("step() called after the episode ended; call reset()")
         check_action_dict(actions, self.agents, self.possible_agents)
         a_max = self.config.a_max
-        follower = np.stack([as_action(actions[a], a) for a in self.follower_names])[None] * a_max
+        follower = self._follower_actions(actions)[None] * a_max
         leader = as_action(actions["leader"], "leader")[None] * a_max if self.has_leader_agent else None
         res = self.core.step(follower, leader)
-        self._trail.append(self._positions())
+        if self.render_mode is not None:
+            self._trail.append(self._positions())
         obs = self._observations()
         rewards = {a: float(res.reward[0, i]) for i, a in enumerate(self.follower_names)}
         if self.has_leader_agent:
@@ -146,9 +147,11 @@ class FormationParallelEnv(ParallelEnv):
         terms = {a: term for a in self.agents}
         truncs = {a: trunc for a in self.agents}
         infos = {}
+        air = {k: v[0].tolist() for k, v in res.aircraft.items()}
+        error, collided = float(res.formation_error[0]), bool(res.collided[0])
         for i, a in enumerate(self.follower_names):
-            infos[a] = {k: float(v[0, i]) for k, v in res.aircraft.items()}
-            infos[a].update(formation_error=float(res.formation_error[0]), collided=bool(res.collided[0]))
+            infos[a] = {k: v[i] for k, v in air.items()}
+            infos[a].update(formation_error=error, collided=collided)
         if self.has_leader_agent:
             infos["leader"] = {"formation_error": float(res.formation_error[0]), "collided": bool(res.collided[0])}
         if term or trunc:
@@ -159,6 +162,17 @@ class FormationParallelEnv(ParallelEnv):
         if self.render_mode == "human":
             self.render()
         return obs, rewards, terms, truncs, infos
+
+    def _follower_actions(self, actions: dict) -> np.ndarray:
+        """Followers' actions ``(N, 3)`` float64: one conversion and one finiteness check for all;
+        on any problem the per-agent check runs and names the agent."""
+        try:
+            arr = np.asarray([actions[a] for a in self.follower_names], dtype=np.float64)
+        except (TypeError, ValueError):
+            arr = None
+        if arr is None or arr.shape != (len(self.follower_names), 3) or not np.isfinite(arr).all():
+            arr = np.stack([as_action(actions[a], a) for a in self.follower_names])
+        return arr
 
     def state(self) -> np.ndarray:
         return state_vector(self.core.state)[0]
