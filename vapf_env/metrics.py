@@ -151,6 +151,20 @@ def _restart_rotations():
 _RESTARTS = _restart_rotations()
 
 
+def _assignments(cost: np.ndarray, solver) -> np.ndarray:
+    """Optimal assignments ``(K, N)`` for cost matrices ``(K, N, N)``.
+
+    Where every row's minimum lies in a different column, giving each row its minimum is
+    optimal (it attains the lower bound Σ_n min_m c_nm), so the Hungarian ``solver`` runs only
+    for the other lanes — in a settled formation that is almost none of them."""
+    greedy = cost.argmin(axis=2)
+    srt = np.sort(greedy, axis=1)
+    distinct = np.all(srt[:, 1:] != srt[:, :-1], axis=1)
+    for k in np.nonzero(~distinct)[0]:
+        greedy[k] = solver(cost[k])[1]
+    return greedy
+
+
 def _icp_best(rel, template, state):
     """max over rotations R and assignments π of Σ_n x_n·(R s_π(n)) for N > 6, per lane.
 
@@ -181,7 +195,7 @@ def _icp_best(rel, template, state):
             x = rel[live]
             moved = np.matmul(template[None], rot[live].transpose(0, 2, 1))  # (K, N, 3)
             cost = ((x[:, :, None, :] - moved[:, None, :, :]) ** 2).sum(axis=3)
-            cols = np.stack([linear_sum_assignment(cost[k])[1] for k in range(live.size)])
+            cols = _assignments(cost, linear_sum_assignment)
             h = np.matmul(x.transpose(0, 2, 1), template[cols])  # (K, 3, 3) = xᵀ s
             u, sv, vt = np.linalg.svd(h)
             d = np.where(np.linalg.det(np.matmul(u, vt)) >= 0, 1.0, -1.0)
@@ -222,7 +236,7 @@ def _icp_best_reference(rel, template, state):
             for _ in range(6):
                 moved = template @ rot.T
                 cost = ((rel[i][:, None, :] - moved[None, :, :]) ** 2).sum(axis=2)
-                _, col = linear_sum_assignment(cost)
+                col = _assignments(cost[None], linear_sum_assignment)[0]
                 new_score, rot = _kabsch_score(rel[i], template[col])
                 if new_score <= score + 1e-12:
                     score = max(score, new_score)
