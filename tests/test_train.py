@@ -27,7 +27,9 @@ def test_parse_args_defaults_and_errors():
     assert (b.algo, b.residual, b.num_envs, b.timesteps, b.seed) == ("sac", False, 4, 10, 3)
     assert b.eval_seeds == (5, 6, 7, 9)
     assert b.overrides == {"k_o": 0.7, "leader": "composite"}
-    for bad in (["--num-envs", "0"], ["--algo", "dqn"], ["--scale", "-1"], ["--env", "novalue"]):
+    for bad in (["--num-envs", "0"], ["--algo", "dqn"], ["--scale", "-1"], ["--env", "novalue"],
+                ["--scenario", "papr"], ["--eval-scenarios", "forest,nope"], ["--env", "k_zz=1"],
+                ["--env", "k_o=-1"]):
         with pytest.raises(SystemExit):
             parse_args(bad)
 

@@ -173,6 +173,18 @@ def parse_args(argv: Sequence[str] | None = None) -> Args:
         p.error("--scale must be > 0")
     if args.eval_freq < 0:
         p.error("--eval-freq must be >= 0")
+    from vapf_env.config import EnvConfig
+    from vapf_env.scenarios import get_scenario
+
+    for scn in (args.scenario, *args.eval_scenarios):
+        try:
+            get_scenario(scn)
+        except (KeyError, ValueError, FileNotFoundError) as exc:
+            p.error(f"scenario {scn!r}: {exc.args[0] if exc.args else exc}")
+    try:
+        EnvConfig.from_overrides(**args.overrides)
+    except (KeyError, ValueError, TypeError) as exc:
+        p.error(f"--env: {exc.args[0] if exc.args else exc}")
     return args
 
 
