@@ -392,7 +392,7 @@ class MetricsAccumulator:
         self.leader_path += np.sqrt((dl * dl).sum(axis=1))
         self.err_sum += error
         self.err_max = np.maximum(self.err_max, error)
-        self.err_last = error
+        self.err_last = error.copy()
         self.steps += 1
         self.time = time.copy()
         # reconfiguration time
@@ -427,7 +427,7 @@ class MetricsAccumulator:
         self.heading_sq += np.where(both, (dbeta / dt) ** 2, 0.0).sum(axis=1)
         self.pitch_sq += np.where(both, (dalpha / dt) ** 2, 0.0).sum(axis=1)
         self.rate_count += both.sum(axis=1)
-        self.prev_alpha, self.prev_beta, self.prev_moving = alpha, beta, moving
+        self.prev_alpha, self.prev_beta, self.prev_moving = alpha.copy(), beta.copy(), moving.copy()
         self.effort += (mu * mu).sum(axis=2).mean(axis=1) * dt
         self.max_bank = np.maximum(self.max_bank, np.abs(bank).max(axis=1))
 
