@@ -512,16 +512,23 @@ def integrate(p, v, mu, dt, a_max, v_max, substeps, po, vo, muo):
 def _flight_one(vx, vy, vz, mx, my, mz, mass, gravity, drag_coeff):
     """(alpha, beta, speed, bank, lift, thrust) of one drone."""
     s = math.sqrt(vx * vx + vy * vy + vz * vz)
+    # cos/sin of α = atan2(vz, |v_h|) and β = atan2(vy, vx) as ratios (no trig; equal to
+    # rounding); α = β = 0 below 1e-6 m/s, and β = 0 where the velocity is vertical
     if s < 1e-6:
         al = 0.0
         be = 0.0
+        ca, sa, cb, sb = 1.0, 0.0, 1.0, 0.0
     else:
-        al = math.atan2(vz, math.sqrt(vx * vx + vy * vy))
+        horiz = math.sqrt(vx * vx + vy * vy)
+        al = math.atan2(vz, horiz)
         be = math.atan2(vy, vx)
-    ca = math.cos(al)
-    sa = math.sin(al)
-    cb = math.cos(be)
-    sb = math.sin(be)
+        ca = horiz / s
+        sa = vz / s
+        if horiz > 0.0:
+            cb = vx / horiz
+            sb = vy / horiz
+        else:
+            cb, sb = 1.0, 0.0
     along_h = mx * cb + my * sb
     lateral = my * cb - mx * sb
     normal = (mz + gravity) * ca - along_h * sa
