@@ -167,19 +167,25 @@ def _parallel_env_bench(seed: int = 0):
         rng = np.random.default_rng(seed)
         names = list(env.possible_agents)
         pool = [{a: rng.uniform(-1, 1, 3).astype(np.float32) for a in names} for _ in range(64)]
-        state = {"i": 0}
-
-        def run(k: int) -> float:
-            i = state["i"]
-            for _ in range(k):
-                env.step(pool[i % 64])
-                i += 1
-                if not env.agents:
-                    env.reset()
-            state["i"] = i
-            return k
-        return run
+        return _parallel_runner(env, pool)
     return setup
+
+
+def _parallel_runner(env, pool):
+    """A bench ``run(k)`` that steps a PettingZoo ParallelEnv ``k`` times with actions cycled from
+    ``pool``, resetting when the episode ends."""
+    state = {"i": 0}
+
+    def run(k: int) -> float:
+        i = state["i"]
+        for _ in range(k):
+            env.step(pool[i % len(pool)])
+            i += 1
+            if not env.agents:
+                env.reset()
+        state["i"] = i
+        return k
+    return run
 
 
 def _mpe_bench(seed: int = 0):
@@ -195,18 +201,7 @@ def _mpe_bench(seed: int = 0):
         spaces_ = {a: env.action_space(a) for a in names}
         pool = [{a: rng.uniform(spaces_[a].low, spaces_[a].high).astype(np.float32) for a in names}
                 for _ in range(64)]
-        state = {"i": 0}
-
-        def run(k: int) -> float:
-            i = state["i"]
-            for _ in range(k):
-                env.step(pool[i % 64])
-                i += 1
-                if not env.agents:
-                    env.reset()
-            state["i"] = i
-            return k
-        return run
+        return _parallel_runner(env, pool)
     return setup
 
 
