@@ -165,7 +165,8 @@ class CompositeVAPF(APFExpert):
         c = state.config
         g = self.gains
         shape = (state.num_envs, state.num_followers, state.num_obstacles)
-        f_des = laws.follower_force(state.pos, state.vel, state.leader_pos, state.leader_vel, g)
+        f_des, lean = laws.follower_force(state.pos, state.vel, state.leader_pos, state.leader_vel, g,
+                                          with_lean=True)
         if self.vortex:
             fresh = self._fresh_lanes(self._latch, shape, self._episode, state)
             if self._latch is None or self._latch.shape != shape:
@@ -175,7 +176,8 @@ class CompositeVAPF(APFExpert):
             latch = np.zeros(shape, dtype=np.int8)
         mu, latch, _ = laws.avoidance(state.pos, state.vel, f_des, state.obstacle_field(), latch, g,
                                       floor=c.floor, r_drone=c.r_drone, floor_length=c.floor_length,
-                                      vortex=self.vortex, min_speed=c.stall_speed)
+                                      vortex=self.vortex, min_speed=c.stall_speed,
+                                      lean=lean if g.undamped_sense else None)
         if self.vortex:
             self._latch = latch
             self._episode = state.episode_id.copy()

@@ -112,11 +112,22 @@ def test_leader_follower_forest():
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="measured: on forest seed 30 of 0-49 the rigid leader (envelopes "
-                   "inflated by r_a) is held between two cylinders whose latched senses oppose (3 stalls)")
 def test_leader_follower_forest_50_seeds():
     lf = _rollout(LeaderFollower, "forest", list(range(50)))
+    co = _rollout(CompositeVAPF, "forest", list(range(50)))
     assert sum(r["local_minima"] for r in lf) == 0
+    assert sum(r["collisions"] for r in lf) == 0
+    assert np.mean([r["path_length"] for r in lf]) > np.mean([r["path_length"] for r in co])
+
+
+def test_undamped_sense_frees_the_rigid_leader():
+    """Forest seed 30: with SPEC §4's literal sense rule (t·F_des > 0) the rigid leader, cruising
+    faster than k_t·d/k_m so that its damping outweighs its pull, picks the sense that leads back
+    and is then held between two cylinders; picking it from the undamped pull F_a does not."""
+    (literal,), _ = rollout("forest", LeaderFollower(Gains(undamped_sense=False)), [30], undamped_sense=False)
+    (fixed,) = _rollout(LeaderFollower, "forest", [30])
+    assert literal["local_minima"] >= 1 and not literal["success"]
+    assert fixed["local_minima"] == 0 and fixed["collisions"] == 0 and fixed["success"]
 
 
 # ----------------------------------------------------------------------------- reference
@@ -152,8 +163,10 @@ def ref_composite(pos, vel, lpos, lvel, obstacles, latch_in, g: Gains, *, r_dron
             r3 = _dot(dd, dd) ** 1.5
             for k in range(3):
                 f[k] += g.k_r * dd[k] / r3
+        lean = list(f) if g.undamped_sense else None  # the sense-picking force: F_na + F_rn
         for k in range(3):
             f[k] += -g.k_v * (v[k] - lvel[k])
+        lean = lean if lean is not None else f
         # travel direction
         if _nrm(v) < min_speed:
             phi = math.atan2(f[1], f[0])
@@ -197,9 +210,9 @@ def ref_composite(pos, vel, lpos, lvel, obstacles, latch_in, g: Gains, *, r_dron
                 c_h = a - offset
                 c_v = b - abs(d[2]) if under else b - d[2]
                 if c_h <= c_v:
-                    code = laws.LATCH_H_NEG if _dot(th, f) < 0 else laws.LATCH_H_POS
+                    code = laws.LATCH_H_NEG if _dot(th, lean) < 0 else laws.LATCH_H_POS
                 else:
-                    code = laws.LATCH_V_NEG if (_dot(tv, f) < 0 and under) else laws.LATCH_V_POS
+                    code = laws.LATCH_V_NEG if (_dot(tv, lean) < 0 and under) else laws.LATCH_V_POS
             row.append(code)
             t = th if code in (laws.LATCH_H_POS, laws.LATCH_H_NEG) else tv
             sign = -1.0 if code in (laws.LATCH_H_NEG, laws.LATCH_V_NEG) else 1.0
@@ -250,8 +263,8 @@ OBSTACLES = [((6.0, 0.0, 1.5), 0.5, 3.0, True),   # tall: horizontal vortex, und
              ((8.0, -2.0, 0.8), 0.6, 1.6, True)]  # paper-like
 
 
-def _compare(state, latch_in, obstacles):
-    expert = CompositeVAPF()
+def _compare(state, latch_in, obstacles, gains=None):
+    expert = CompositeVAPF(gains)
     b, n, m = state.pos.shape[0], state.pos.shape[1], state.num_obstacles
     expert._latch = np.array(latch_in, dtype=np.int8).reshape(b, n, m)
     expert._episode = state.episode_id.copy()
@@ -269,17 +282,18 @@ def _compare(state, latch_in, obstacles):
     return codes, mu
 
 
-def test_correspondence_random_states():
+@pytest.mark.parametrize("undamped_sense", [True, False])
+def test_correspondence_random_states(undamped_sense):
     rng = np.random.default_rng(7)
     lanes = [_random_lane(rng, OBSTACLES) for _ in range(64)]
     state = _make_state(*map(list, zip(*lanes)), obstacles=OBSTACLES)
     zero = [[[0] * 3 for _ in range(3)] for _ in range(64)]
-    codes, _ = _compare(state, zero, OBSTACLES)
+    codes, _ = _compare(state, zero, OBSTACLES, Gains(undamped_sense=undamped_sense))
     # every branch is exercised: outside, both planes and both senses
     assert codes >= {laws.LATCH_NONE, laws.LATCH_H_POS, laws.LATCH_H_NEG, laws.LATCH_V_POS, laws.LATCH_V_NEG}
     # a pre-set latch is kept while inside and cleared outside
     held = rng.integers(1, 5, size=(64, 3, 3)).tolist()
-    _compare(state, held, OBSTACLES)
+    _compare(state, held, OBSTACLES, Gains(undamped_sense=undamped_sense))
     # normalised output: clip to a_max, norm <= 1
     act = CompositeVAPF()(state)
     assert act.shape == (64, 3, 3) and act.dtype == np.float64

@@ -57,9 +57,11 @@ def test_avoidance_kernel_equals_numpy(floor, envelope, inflate, vortex, gains):
     f[::7, :, :2] = 0.0  # no horizontal F_des: +x heading for slow drones
     kw = dict(floor=floor, r_drone=0.1, floor_length=0.8, vortex=vortex, min_speed=0.05)
     seen = set()
-    for latch in (np.zeros((b, a, m), np.int8), rng.integers(0, 5, (b, a, m)).astype(np.int8)):
-        mu1, l1, i1 = laws.avoidance(p, v, f, field, latch, gains, **kw)
-        mu2, l2, i2 = laws._avoidance_numpy(p, v, f, field, latch, gains, **kw)
+    lean = f + rng.normal(size=(b, a, 3)) * 2  # a sense-picking force that differs from F_des
+    for latch, lw in ((np.zeros((b, a, m), np.int8), None), (np.zeros((b, a, m), np.int8), lean),
+                      (rng.integers(0, 5, (b, a, m)).astype(np.int8), None)):
+        mu1, l1, i1 = laws.avoidance(p, v, f, field, latch, gains, lean=lw, **kw)
+        mu2, l2, i2 = laws._avoidance_numpy(p, v, f, field, latch, gains, lean=lw, **kw)
         np.testing.assert_allclose(mu1, mu2, **TOL)
         assert l1.dtype == l2.dtype == np.int8 and np.array_equal(l1, l2)
         assert i1.dtype == bool and np.array_equal(i1, i2)
@@ -90,10 +92,11 @@ def test_avoidance_kernel_degenerate_and_ties():
             assert np.array_equal(l1, l2) and np.array_equal(i1, i2)
 
 
-def test_leader_control_all_modes():
+@pytest.mark.parametrize("undamped_sense", [True, False])
+def test_leader_control_all_modes(undamped_sense):
     rng = np.random.default_rng(3)
     b, m = 64, 5
-    g = Gains()
+    g = Gains(undamped_sense=undamped_sense)
     for mode in ("composite", "conventional", "rigid"):
         field = _field(rng, b, m, floor=True, envelope="ellipsoid", inflate=g.r_a if mode == "rigid" else 0.0)
         p = _agents_near(rng, field, b, 1)[:, 0]
@@ -103,9 +106,10 @@ def test_leader_control_all_modes():
         args = (mode, p, v, t, np.zeros((b, 3)), field, latch, g)
         kw = dict(floor=True, r_drone=0.1, floor_length=0.8)
         mu1, l1, i1 = laws.leader_control(*args, **kw)
-        f_l = laws.leader_force(p, v, t, np.zeros((b, 3)), g)
+        f_l, f_a = laws.leader_force(p, v, t, np.zeros((b, 3)), g, with_lean=True)
         mu2, l2, i2 = laws._avoidance_numpy(p[:, None], v[:, None], f_l[:, None], field, latch[:, None], g,
-                                            vortex=mode != "conventional", **kw)
+                                            vortex=mode != "conventional",
+                                            lean=f_a[:, None] if undamped_sense else None, **kw)
         np.testing.assert_allclose(mu1, mu2[:, 0], **TOL)
         assert np.array_equal(l1, l2[:, 0]) and np.array_equal(i1, i2[:, 0])
 
@@ -122,6 +126,12 @@ def test_follower_force_kernel_equals_numpy(n):
     for g in (Gains(), Gains(attraction_max=1e9, k_v=0.0)):
         np.testing.assert_allclose(laws.follower_force(p, v, pl, vl, g), laws._follower_force_numpy(p, v, pl, vl, g),
                                    **TOL)
+        f1, lean1 = laws.follower_force(p, v, pl, vl, g, with_lean=True)
+        f2, lean2 = laws._follower_force_numpy(p, v, pl, vl, g, with_lean=True)
+        np.testing.assert_allclose(lean1, lean2, **TOL)
+        np.testing.assert_array_equal(f1, laws.follower_force(p, v, pl, vl, g))
+        # the lean is F_des without its damping term
+        np.testing.assert_allclose(f1 - lean1, -g.k_v * (v - vl[:, None]), rtol=1e-9, atol=1e-9)
 
 
 def test_clearance_kernel_equals_numpy():

@@ -139,6 +139,9 @@ class Gains(_Serialisable):
             paper's law (see the module docstring for why it is on by default).
         attraction_max: norm cap of the follower attraction F_na [m/s²]; a huge value is the
             paper's unbounded cubic law.
+        undamped_sense: pick the vortex sense on entry from the desired force without its
+            damping term (F_na + F_rn for a follower, F_a for the leader); False is SPEC §4's
+            literal t·F_des > 0 (see :func:`vapf_env.laws.avoidance` for why).
     """
 
     r_a: float = 1.0
@@ -154,11 +157,14 @@ class Gains(_Serialisable):
     k_pv: float = 6.0
     k_n: float = 6.0
     attraction_max: float = 6.0
+    undamped_sense: bool = True
 
     def __post_init__(self) -> None:
         _check_finite(self)
         _check_pos(self, ("r_a", "d", "delta0", "attraction_max"))
         _check_nonneg(self, ("k_s", "k_r", "k_t", "k_m", "k_v", "k_o", "k_p", "k_pv", "k_n"))
+        if not isinstance(self.undamped_sense, bool):
+            raise ValueError(f"Gains.undamped_sense must be a bool, got {self.undamped_sense!r}")
 
 
 @dataclass(frozen=True)

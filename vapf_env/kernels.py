@@ -86,9 +86,10 @@ def _nmin(x, y):
 
 # ----------------------------------------------------------------------------- laws
 @_jit
-def avoidance(p, v, f, center, ax, bx, active, under, latch, delta0, k_o, k_n, vortex, floor,
+def avoidance(p, v, f, lean, center, ax, bx, active, under, latch, delta0, k_o, k_n, vortex, floor,
               r_drone, floor_length, min_speed, d0sq, mu, latch_out, inside):
     """laws.avoidance: writes μ ``(B, A, 3)``, the new latch and inside ``(B, A, M)``.
+    ``lean`` ``(B, A, 3)`` is the force that picks the sense on entry (laws.avoidance).
 
     Outside every influence region an obstacle's term is an exact zero in laws.avoidance
     (barrier, damping and rotational magnitude are all masked to 0 and multiply finite unit
@@ -122,6 +123,9 @@ def avoidance(p, v, f, center, ax, bx, active, under, latch, delta0, k_o, k_n, v
             fx = f[bi, ai, 0]
             fy = f[bi, ai, 1]
             fz = f[bi, ai, 2]
+            lx = lean[bi, ai, 0]
+            ly = lean[bi, ai, 1]
+            lz = lean[bi, ai, 2]
             ux = 0.0
             uy = 0.0
             nf = 0.0
@@ -234,10 +238,10 @@ def avoidance(p, v, f, center, ax, bx, active, under, latch, delta0, k_o, k_n, v
                         else:
                             c_v = bx[bi, j] - dz
                         if c_h <= c_v:
-                            dot_h = thx * fx + thy * fy + thz * fz
+                            dot_h = thx * lx + thy * ly + thz * lz
                             code = 2 if dot_h < 0 else 1
                         else:
-                            dot_v = tvx * fx + tvy * fy + tvz * fz
+                            dot_v = tvx * lx + tvy * ly + tvz * lz
                             code = 4 if (dot_v < 0 and und) else 3
                     latch_out[bi, ai, j] = code
                     sign = -1.0 if (code == 2 or code == 4) else 1.0
@@ -292,8 +296,8 @@ def obstacle_field(center, radius, height, r_drone, floor, sphere, inflate, a, b
 
 
 @_jit
-def follower_force(p, v, pl, vl, k_s, ra2, att_max, k_r, k_v, out):
-    """laws.follower_force into ``out`` ``(B, N, 3)``."""
+def follower_force(p, v, pl, vl, k_s, ra2, att_max, k_r, k_v, out, lean):
+    """laws.follower_force into ``out`` ``(B, N, 3)``; its undamped part F_na + F_rn into ``lean``."""
     nb = p.shape[0]
     nn = p.shape[1]
     mks = -k_s
@@ -337,9 +341,15 @@ def follower_force(p, v, pl, vl, k_s, ra2, att_max, k_r, k_v, out):
                     sx = sx + wx
                     sy = sy + wy
                     sz = sz + wz
-            out[bi, n, 0] = ax + k_r * sx + mkv * (v[bi, n, 0] - vl[bi, 0])
-            out[bi, n, 1] = ay + k_r * sy + mkv * (v[bi, n, 1] - vl[bi, 1])
-            out[bi, n, 2] = az + k_r * sz + mkv * (v[bi, n, 2] - vl[bi, 2])
+            lx = ax + k_r * sx
+            ly = ay + k_r * sy
+            lz = az + k_r * sz
+            lean[bi, n, 0] = lx
+            lean[bi, n, 1] = ly
+            lean[bi, n, 2] = lz
+            out[bi, n, 0] = lx + mkv * (v[bi, n, 0] - vl[bi, 0])
+            out[bi, n, 1] = ly + mkv * (v[bi, n, 1] - vl[bi, 1])
+            out[bi, n, 2] = lz + mkv * (v[bi, n, 2] - vl[bi, 2])
 
 
 @_jit
@@ -900,8 +910,9 @@ def observe_leader(pos, vel, lpos, lvel, tpos, tvel, center, radius, height, ax,
 
 
 @_jit
-def leader_force(pl, vl, pt, vt, k_t, k_m, d, out):
-    """laws.leader_force for pl, vl ``(B, 1, 3)``, pt, vt ``(B, 3)`` into out ``(B, 1, 3)``."""
+def leader_force(pl, vl, pt, vt, k_t, k_m, d, out, lean):
+    """laws.leader_force for pl, vl ``(B, 1, 3)``, pt, vt ``(B, 3)`` into out ``(B, 1, 3)``; its
+    attraction F_a into ``lean``."""
     mkt = -k_t
     mkm = -k_m
     for bi in range(pl.shape[0]):
@@ -912,17 +923,25 @@ def leader_force(pl, vl, pt, vt, k_t, k_m, d, out):
         scale = 1.0
         if dlt >= d:
             scale = d / _nmax(dlt, _EPS)
-        out[bi, 0, 0] = mkt * ex * scale + mkm * (vl[bi, 0, 0] - vt[bi, 0])
-        out[bi, 0, 1] = mkt * ey * scale + mkm * (vl[bi, 0, 1] - vt[bi, 1])
-        out[bi, 0, 2] = mkt * ez * scale + mkm * (vl[bi, 0, 2] - vt[bi, 2])
+        fax = mkt * ex * scale
+        fay = mkt * ey * scale
+        faz = mkt * ez * scale
+        lean[bi, 0, 0] = fax
+        lean[bi, 0, 1] = fay
+        lean[bi, 0, 2] = faz
+        out[bi, 0, 0] = fax + mkm * (vl[bi, 0, 0] - vt[bi, 0])
+        out[bi, 0, 1] = fay + mkm * (vl[bi, 0, 1] - vt[bi, 1])
+        out[bi, 0, 2] = faz + mkm * (vl[bi, 0, 2] - vt[bi, 2])
 
 
 @_jit
 def leader_control(pl, vl, pt, vt, k_t, k_m, d, center, ax, bx, active, under, latch, delta0, k_o, k_n, vortex,
-                   floor, r_drone, floor_length, min_speed, d0sq, f_tmp, mu, latch_out, inside):
-    """laws.leader_control: leader_force then avoidance, on ``(B, 1, ·)`` views."""
-    leader_force(pl, vl, pt, vt, k_t, k_m, d, f_tmp)
-    avoidance(pl, vl, f_tmp, center, ax, bx, active, under, latch, delta0, k_o, k_n, vortex, floor, r_drone,
+                   floor, r_drone, floor_length, min_speed, d0sq, undamped_sense, f_tmp, lean_tmp, mu, latch_out,
+                   inside):
+    """laws.leader_control: leader_force then avoidance (sense from F_a where ``undamped_sense``,
+    else from F_l), on ``(B, 1, ·)`` views."""
+    leader_force(pl, vl, pt, vt, k_t, k_m, d, f_tmp, lean_tmp)
+    avoidance(pl, vl, f_tmp, lean_tmp if undamped_sense else f_tmp, center, ax, bx, active, under, latch, delta0, k_o, k_n, vortex, floor, r_drone,
               floor_length, min_speed, d0sq, mu, latch_out, inside)
 
 

@@ -58,11 +58,13 @@ def clip_norm(x: np.ndarray, limit: float) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------- formation
-def leader_force(p_l, v_l, p_t, v_t, gains: Gains) -> np.ndarray:
+def leader_force(p_l, v_l, p_t, v_t, gains: Gains, *, with_lean: bool = False):
     """Leader law F_l = F_a + F_dam (SPEC §3, conic far branch).
 
     Args: p_l, v_l, p_t, v_t: ``(B, 3)`` leader / target position [m] and velocity [m/s].
-    Returns: ``(B, 3)`` acceleration [m/s²].
+        with_lean: also return the attraction F_a, the leader's undamped "lean" that picks the
+            vortex sense (see :func:`avoidance`).
+    Returns: ``(B, 3)`` acceleration [m/s²], or (F_l, F_a) with ``with_lean``.
     """
     e = p_l - p_t
     d_lt = norm(e)
@@ -70,30 +72,33 @@ def leader_force(p_l, v_l, p_t, v_t, gains: Gains) -> np.ndarray:
     scale = np.where(far, gains.d / np.maximum(d_lt, _EPS), 1.0)
     f_a = -gains.k_t * e * scale[..., None]
     f_dam = -gains.k_m * (v_l - v_t)
-    return f_a + f_dam
+    return (f_a + f_dam, f_a) if with_lean else f_a + f_dam
 
 
-def follower_force(p, v, p_l, v_l, gains: Gains) -> np.ndarray:
+def follower_force(p, v, p_l, v_l, gains: Gains, *, with_lean: bool = False):
     """Follower desired force F_des = F_na + F_rn + F_vn (SPEC §3).
 
     Args:
         p, v: ``(B, N, 3)`` follower positions [m] and velocities [m/s].
         p_l, v_l: ``(B, 3)`` leader position and velocity.
-    Returns: ``(B, N, 3)`` acceleration [m/s²].
+        with_lean: also return the undamped part F_na + F_rn, the follower's "lean" that
+            picks the vortex sense (see :func:`avoidance`).
+    Returns: ``(B, N, 3)`` acceleration [m/s²], or (F_des, F_na + F_rn) with ``with_lean``.
     """
     if _k.ENABLED:
         p, v = np.asarray(p, dtype=float), np.asarray(v, dtype=float)
         p_l, v_l = np.asarray(p_l, dtype=float), np.asarray(v_l, dtype=float)
         if v.shape != p.shape or p.ndim != 3 or p.shape[2] != 3 or p_l.shape != (p.shape[0], 3) or v_l.shape != p_l.shape:
-            return _follower_force_numpy(p, v, p_l, v_l, gains)
+            return _follower_force_numpy(p, v, p_l, v_l, gains, with_lean)
         out = np.empty(p.shape)
+        lean = np.empty(p.shape)
         _k.follower_force(p, v, p_l, v_l, float(gains.k_s), float(gains.r_a**2), float(gains.attraction_max),
-                          float(gains.k_r), float(gains.k_v), out)
-        return out
-    return _follower_force_numpy(p, v, p_l, v_l, gains)
+                          float(gains.k_r), float(gains.k_v), out, lean)
+        return (out, lean) if with_lean else out
+    return _follower_force_numpy(p, v, p_l, v_l, gains, with_lean)
 
 
-def _follower_force_numpy(p, v, p_l, v_l, gains: Gains) -> np.ndarray:
+def _follower_force_numpy(p, v, p_l, v_l, gains: Gains, with_lean: bool = False):
     """numpy definition of :func:`follower_force` (the fallback; kernels.follower_force equals it)."""
     rel = p - p_l[:, None, :]
     sq = rel[..., 0] ** 2 + rel[..., 1] ** 2 + rel[..., 2] ** 2
@@ -106,9 +111,9 @@ def _follower_force_numpy(p, v, p_l, v_l, gains: Gains) -> np.ndarray:
     eye = np.eye(n, dtype=bool)
     inv3 = np.where(eye, 0.0, 1.0 / np.maximum(r2, _EPS) ** 1.5)
     w = diff * inv3[..., None]
-    f_rn = gains.k_r * _sum_axis2(w)
+    lean = f_na + gains.k_r * _sum_axis2(w)
     f_vn = -gains.k_v * (v - v_l[:, None, :])
-    return f_na + f_rn + f_vn
+    return (lean + f_vn, lean) if with_lean else lean + f_vn
 
 
 def _sum_axis2(x: np.ndarray) -> np.ndarray:
@@ -330,7 +335,8 @@ def _latched_tangent(latch, th, tv):
 
 
 def avoidance(p, v, f_des, field: ObstacleField, latch, gains: Gains, *, floor: bool,
-              r_drone: float, floor_length: float, vortex: bool = True, min_speed: float = 0.05):
+              r_drone: float, floor_length: float, vortex: bool = True, min_speed: float = 0.05,
+              lean=None):
     """Obstacle (and floor) avoidance added to F_des.
 
     ``vortex=False`` is the conventional APF: μ = F_des + Σ_j F_rep,j (+ floor).
@@ -340,31 +346,41 @@ def avoidance(p, v, f_des, field: ObstacleField, latch, gains: Gains, *, floor: 
     rotational term |F_des|·δ0²·(1/δ − 1/δ0)·t only for obstacles the drone approaches
     (d·F_des < 0) and t the latched tangent.
 
+    The sense is picked on entry by t·lean > 0 (SPEC: "the way it already leans"). ``lean`` is
+    the desired force without its damping term (:func:`follower_force` / :func:`leader_force`
+    ``with_lean``); None uses F_des itself, the SPEC's literal rule. The damping term is left
+    out because it points backwards whenever a drone moves faster than its pull would hold it:
+    a leader cruising above k_t·d/k_m then picks the sense that leads back, and is held between
+    two cylinders once it slows (measured: leader-follower, forest seed 30; see the README).
+
     Args:
         p, v, f_des: ``(B, A, 3)``; field: envelopes ``(B, M)``; latch: ``(B, A, M)`` int8
-        (ignored and returned unchanged when ``vortex=False``).
+        (ignored and returned unchanged when ``vortex=False``); lean: ``(B, A, 3)`` or None.
     Returns: (μ ``(B, A, 3)`` [m/s²], new latch ``(B, A, M)``, inside ``(B, A, M)`` bool).
     """
-    if _k.ENABLED and _fits_kernel(p, field) and np.shape(v) == np.shape(p) == np.shape(f_des) and (
+    if lean is None:
+        lean = f_des
+    if _k.ENABLED and _fits_kernel(p, field) and np.shape(v) == np.shape(p) == np.shape(f_des) == np.shape(lean) and (
             not vortex or np.shape(latch) == np.shape(p)[:2] + (np.shape(field.center)[1],)):
-        p, v, f_des = (np.asarray(x, dtype=float) for x in (p, v, f_des))
+        p, v, f_des, lean = (np.asarray(x, dtype=float) for x in (p, v, f_des, lean))
         b, a = p.shape[:2]
         m = field.center.shape[1]
         mu = np.empty((b, a, 3))
         inside = np.empty((b, a, m), dtype=bool)
         new_latch = np.empty((b, a, m), dtype=np.int8) if vortex else latch
-        _k.avoidance(p, v, f_des, field.center, np.asarray(field.a, dtype=float), np.asarray(field.b, dtype=float),
+        _k.avoidance(p, v, f_des, lean, field.center, np.asarray(field.a, dtype=float), np.asarray(field.b, dtype=float),
                      field.active, field.under_allowed, np.asarray(latch, dtype=np.int8), float(gains.delta0),
                      float(gains.k_o), float(gains.k_n), bool(vortex), bool(floor), float(r_drone),
                      float(floor_length), float(min_speed), float(gains.delta0**2), mu,
                      new_latch if vortex else inside.view(np.int8), inside)
         return mu, new_latch, inside
     return _avoidance_numpy(p, v, f_des, field, latch, gains, floor=floor, r_drone=r_drone,
-                            floor_length=floor_length, vortex=vortex, min_speed=min_speed)
+                            floor_length=floor_length, vortex=vortex, min_speed=min_speed, lean=lean)
 
 
 def _avoidance_numpy(p, v, f_des, field: ObstacleField, latch, gains: Gains, *, floor: bool,
-                     r_drone: float, floor_length: float, vortex: bool = True, min_speed: float = 0.05):
+                     r_drone: float, floor_length: float, vortex: bool = True, min_speed: float = 0.05,
+                     lean=None):
     """numpy definition of :func:`avoidance` (the fallback; kernels.avoidance equals it)."""
     d, delta, nrm = _clearance_numpy(p, field)
     inside = field.active[:, None, :] & (delta < gains.delta0)
@@ -380,7 +396,7 @@ def _avoidance_numpy(p, v, f_des, field: ObstacleField, latch, gains: Gains, *, 
         ux, uy = travel_direction(v, f_des, min_speed)
         th = horizontal_tangent(d)
         tv = vertical_tangent(d, ux, uy, field.a, field.b)
-        choice = choose_avoidance(d, ux, uy, f_des, field, th, tv)
+        choice = choose_avoidance(d, ux, uy, f_des if lean is None else lean, field, th, tv)
         latch = update_latch(latch, inside, choice)
         t = _latched_tangent(latch, th, tv)
         approach = inside & ((d[0] * f_des[:, :, None, 0] + d[1] * f_des[:, :, None, 1]
@@ -428,11 +444,13 @@ def leader_control(mode: str, p_l, v_l, p_t, v_t, field: ObstacleField, latch, g
                           field.center, np.asarray(field.a, dtype=float), np.asarray(field.b, dtype=float),
                           field.active, field.under_allowed, latch[:, None], float(gains.delta0), float(gains.k_o),
                           float(gains.k_n), vortex, bool(floor), float(r_drone), float(floor_length), float(min_speed),
-                          float(gains.delta0**2), np.empty((b, 1, 3)), mu,
+                          float(gains.delta0**2), bool(gains.undamped_sense), np.empty((b, 1, 3)),
+                          np.empty((b, 1, 3)), mu,
                           new_latch if vortex else inside.view(np.int8), inside)
         return mu[:, 0], (new_latch[:, 0] if vortex else latch), inside[:, 0]
-    f_l = leader_force(p_l, v_l, p_t, v_t, gains)
+    f_l, f_a = leader_force(p_l, v_l, p_t, v_t, gains, with_lean=True)
     mu, latch, inside = avoidance(p_l[:, None], v_l[:, None], f_l[:, None], field, latch[:, None], gains,
                                   floor=floor, r_drone=r_drone, floor_length=floor_length,
-                                  vortex=mode != "conventional", min_speed=min_speed)
+                                  vortex=mode != "conventional", min_speed=min_speed,
+                                  lean=f_a[:, None] if gains.undamped_sense else None)
     return mu[:, 0], latch[:, 0], inside[:, 0]
