@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from vapf_env import laws
+from vapf_env.core import FormationCore
 from vapf_env.dynamics import aircraft_mapping, integrate
 from vapf_env.geometry import collisions, cylinder_distance, pair_distances
 
@@ -201,3 +202,19 @@ def test_follower_force_equilibrium_radius():
         forces.append((f[0, 0] * p[0, 0]).sum() / r)
     r_eq = rs[np.argmin(np.abs(forces))]
     assert 1.10 < r_eq < 1.16
+
+
+def test_reward_radial_term_is_each_followers_distance_from_the_sphere():
+    """reward_radial adds −w·| |p_n − p_l| − r_a | per follower to SPEC §7's reward (and 0 leaves
+    it untouched), computed from the state after the step."""
+    rng = np.random.default_rng(2)
+    base = FormationCore("forest", num_envs=4)
+    radial = FormationCore("forest", num_envs=4, reward_radial=0.5)
+    base.reset(seed=1)
+    radial.reset(seed=1)
+    for _ in range(20):
+        a = rng.uniform(-1, 1, (4, 3, 3)) * base.config.a_max
+        r0, r1 = base.step(a), radial.step(a)
+        np.testing.assert_array_equal(base.state.pos, radial.state.pos)
+        dist = np.linalg.norm(radial.state.pos - radial.state.leader_pos[:, None], axis=2)
+        np.testing.assert_allclose(r0.reward - r1.reward, 0.5 * np.abs(dist - 1.0), rtol=1e-9, atol=1e-12)

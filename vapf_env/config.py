@@ -172,11 +172,13 @@ class RewardWeights(_Serialisable):
     """Weights of the shaped reward (SPEC.md §7).
 
     r = -formation·E - collision·[collided] + progress·Δ(leader distance to target)/s_ref
-        - effort·|a|² - residual·|residual|²
+        - effort·|a|² - residual·|residual|² - radial·| |p_n − p_l| − r_a |
 
     ``E`` is the formation error [m], ``a`` the agent's normalised action and the progress term
     is the decrease of the leader-target distance during the step, divided by ``v_max·dt`` so
-    that it lies in [-1, 1].
+    that it lies in [-1, 1]. The radial term is each follower's own distance from the formation
+    sphere [m]: every template slot lies at radius r_a, so it is a per-drone lower bound of that
+    drone's share of E, a credit the shared E does not give (0 by default: SPEC §7's reward).
     """
 
     formation: float = 1.0
@@ -184,10 +186,11 @@ class RewardWeights(_Serialisable):
     progress: float = 0.5
     effort: float = 0.01
     residual: float = 0.1
+    radial: float = 0.0
 
     def __post_init__(self) -> None:
         _check_finite(self)
-        _check_nonneg(self, ("formation", "collision", "progress", "effort", "residual"))
+        _check_nonneg(self, ("formation", "collision", "progress", "effort", "residual", "radial"))
 
 
 @dataclass(frozen=True)

@@ -204,16 +204,19 @@ def _advance_kernel(state: State, follower_accel, leader_accel, latch):
     return new, mu, lmu
 
 
-def shaped_reward(weights, *, error, collided, progress, action, residual=None):
+def shaped_reward(weights, *, error, collided, progress, action, residual=None, radial_error=None):
     """Shaped reward per follower ``(B, N)`` (SPEC §7; weights in :class:`RewardWeights`).
 
     Args: error ``(B,)`` formation error [m]; collided ``(B,)``; progress ``(B,)`` normalised
-    leader progress in [-1, 1]; action ``(B, N, 3)`` normalised; residual ``(B, N, 3)`` or None.
+    leader progress in [-1, 1]; action ``(B, N, 3)`` normalised; residual ``(B, N, 3)`` or None;
+    radial_error ``(B, N)`` | |p_n − p_l| − r_a | [m] (used where ``weights.radial`` > 0).
     """
     shared = -weights.formation * error - weights.collision * collided + weights.progress * progress
     own = -weights.effort * (action * action).sum(axis=2)
     if residual is not None:
         own = own - weights.residual * (residual * residual).sum(axis=2)
+    if weights.radial > 0 and radial_error is not None:
+        own = own - weights.radial * radial_error
     return shared[:, None] + own
 
 
@@ -418,8 +421,9 @@ class FormationCore:
         terminated = hit | success
         truncated = at_horizon & ~terminated
         progress = (laws.norm(prev.leader_pos - prev.target_pos) - d_goal_now) / (c.v_max * c.dt)
+        radial_error = np.abs(laws.norm(rel) - c.gains.r_a) if c.reward.radial > 0 else None
         reward = shaped_reward(c.reward, error=error, collided=hit.astype(float), progress=progress,
-                               action=mu / c.a_max, residual=residual)
+                               action=mu / c.a_max, residual=residual, radial_error=radial_error)
         return StepResult(reward=reward, terminated=terminated, truncated=truncated, collided=hit,
                           success=success, formation_error=error, aircraft=air, mu=mu, leader_mu=lmu)
 
@@ -472,8 +476,8 @@ class FormationCore:
                      new.step, int(self.horizon_steps), hit, acc.collisions, acc.formed_start, float(c.hold_time),
                      float(c.formation_tol), error, float(c.goal_radius), float(c.v_max * c.dt), float(w.formation),
                      float(w.collision), float(w.progress), float(w.effort), float(w.residual), mu, float(c.a_max),
-                     residual if residual is not None else mu, residual is not None, acc.success, acc.time_to_goal,
-                     success, terminated, truncated, reward)
+                     residual if residual is not None else mu, residual is not None, new.pos, float(c.gains.r_a),
+                     float(w.radial), acc.success, acc.time_to_goal, success, terminated, truncated, reward)
         air = {"alpha": alpha, "beta": beta, "bank": bank, "lift": lift, "thrust": thrust}
         return StepResult(reward=reward, terminated=terminated, truncated=truncated, collided=hit,
                           success=success, formation_error=error, aircraft=air, mu=mu, leader_mu=lmu)
