@@ -24,6 +24,7 @@ k_p         9        leader-follower slot gain [1/s²] (tuned: ω = 3 rad/s)
 k_pv        6        leader-follower velocity gain [1/s] (tuned: ζ = 1)
 k_n         6        approach damping in influence regions [1/s] (added, tuned)
 attraction_max 6     norm cap of the follower attraction F_na [m/s²] (added = a_max)
+undamped_sense True  vortex sense from the undamped desired force (added, see laws.avoidance)
 ==========  =======  ========================================================
 
 Two terms are added to the paper's laws, because with the paper's gains under the
