@@ -442,3 +442,193 @@ def test_broadcast_inputs_fall_back_to_numpy():
     mu1, _, _ = laws.avoidance(p, v, f, field, latch, g, **kw)
     mu2, _, _ = laws._avoidance_numpy(p, v, f, field, latch, g, **kw)
     np.testing.assert_array_equal(mu1, mu2)
+
+
+# ----------------------------------------------------------------------------- ICP formation error (N > 6)
+def _icp_state_pair():
+    return {}, {}
+
+
+def _same_point_set(t, ra, rb):
+    """Largest distance between the point sets t Raᵀ and t Rbᵀ: 0 where Ra and Rb differ by a
+    symmetry of the template (then both are optimal rotations)."""
+    d = np.linalg.norm((t @ ra.T)[:, None] - (t @ rb.T)[None], axis=2)
+    return max(d.min(axis=1).max(), d.min(axis=0).max())
+
+
+def _near_template(rng, t, rots, perms, noise):
+    return np.stack([(t @ r.T)[p] for r, p in zip(rots, perms)]) + rng.normal(scale=noise, size=(len(rots),) + t.shape)
+
+
+@pytest.mark.parametrize("n", [7, 9, 27])
+@pytest.mark.parametrize("template", ["thomson", "random"])
+def test_icp_kernel_equals_reference(n, template):
+    """kernels.icp_best (via metrics._icp_best_kernel) equals metrics._icp_best_reference on
+    random lanes and on lanes near the template (rotated, permuted, 1e-3 noise, turning a few
+    degrees per call), over successive calls: call 0 and call 50 restart from the 32 fixed
+    rotations, the others warm-start from the stored rotation. From call 1 on the near lanes are
+    tracked (the stored rotation is set to the true one, as in a formation that starts on its
+    template), and E is then at the noise level. (From the cold start of call 0 the ICP, the
+    reference as much as the kernel, may end in a local optimum: a near-symmetric copy of the
+    Thomson template or, for the asymmetric random template, another local fit; only equality
+    is checked there.) The stored rotations agree: exactly for the asymmetric random template, up
+    to a symmetry of the Thomson template (equal point sets R s) for that."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(1000 + n + (template == "random"))
+    t = metrics.thomson_template(n) if template == "thomson" else rng.normal(size=(n, 3))
+    b, noise = 24, 1e-3
+    near = np.arange(b) % 2 == 0
+    rots = Rotation.random(int(near.sum()), random_state=n).as_matrix()
+    spin = Rotation.from_rotvec(rng.normal(scale=0.05, size=(len(rots), 3))).as_matrix()
+    perms = [rng.permutation(n) for _ in rots]
+    s_k, s_r = _icp_state_pair()
+    ss = float((t * t).sum())
+    restarted = 0
+    for call in range(6):
+        if call == 1:  # track the near lanes from here on (the same state for both paths)
+            prime = s_r["rot"].copy()
+            prime[near] = rots
+            s_k["rot"], s_r["rot"] = prime.copy(), prime.copy()
+        if call == 3:  # skip ahead to the next restart call
+            s_k["calls"] = s_r["calls"] = 50
+        restarted += s_k.get("calls", 0) % 50 == 0
+        rots = spin @ rots
+        rel = rng.normal(size=(b, n, 3))
+        rel[near] = _near_template(rng, t, rots, perms, noise)
+        got = metrics._icp_best_kernel(rel, t, s_k)
+        want = metrics._icp_best_reference(rel, t, s_r)
+        assert got is not None and s_k["calls"] == s_r["calls"]
+        np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9)
+        e = np.sqrt(np.maximum((rel * rel).sum(axis=(1, 2)) + ss - 2 * got, 0.0) / n)
+        if call > 0:
+            assert np.all(e[near] > 0.3 * noise) and np.all(e[near] < 4 * noise), e[near]
+        assert np.all(e[~near] > 50 * noise)
+        for i in range(b):
+            if template == "random":
+                np.testing.assert_allclose(s_k["rot"][i], s_r["rot"][i], rtol=0, atol=1e-7)
+            else:
+                assert _same_point_set(t, s_k["rot"][i], s_r["rot"][i]) < 1e-7
+            r = s_k["rot"][i]
+            np.testing.assert_allclose(r @ r.T, np.eye(3), atol=1e-12)
+            assert np.linalg.det(r) > 0
+    assert restarted == 2
+
+
+@pytest.mark.parametrize("n", [9, 27])
+def test_icp_kernel_batch_equals_single_lanes(n):
+    """A batch of B equals B single-lane calls bit for bit (score and stored rotation), over a
+    restart call, warm-started calls and the call-50 restart."""
+    rng = np.random.default_rng(77 + n)
+    t = metrics.thomson_template(n)
+    b = 10
+    rel = t[None] + rng.normal(scale=0.3, size=(b, n, 3))
+    rel[::3] = rng.normal(size=(len(rel[::3]), n, 3))
+    whole = {}
+    lanes = [{} for _ in range(b)]
+    for call in range(4):
+        if call == 2:
+            whole["calls"] = 50
+            for s in lanes:
+                s["calls"] = 50
+        got = metrics._icp_best_kernel(rel, t, whole)
+        for i in range(b):
+            one = metrics._icp_best_kernel(rel[i:i + 1], t, lanes[i])
+            assert one[0] == got[i]
+            assert np.array_equal(lanes[i]["rot"][0], whole["rot"][i])
+        rel = rel + rng.normal(scale=0.05, size=rel.shape)
+
+
+def test_icp_kernel_degenerate_configurations():
+    """Rank-deficient correlations (all drones at the leader or at one point, on a line, in a
+    plane), the exact template (E = 0) and coincident drones: equal to the reference."""
+    from scipy.spatial.transform import Rotation
+
+    n = 9
+    t = metrics.thomson_template(n)
+    rng = np.random.default_rng(5)
+    r = Rotation.random(random_state=3).as_matrix()
+    lanes = [np.zeros((n, 3)), np.tile([0.3, -0.2, 0.5], (n, 1)),
+             np.outer(rng.normal(size=n), [1.0, 2.0, -0.5]), np.c_[rng.normal(size=(n, 2)), np.zeros(n)],
+             (t @ r.T)[rng.permutation(n)], 0.5 * t, t[[0, 0, 1, 2, 3, 4, 5, 6, 7]], -t]
+    rel = np.array(lanes)
+    s_k, s_r = _icp_state_pair()
+    for _ in range(2):
+        got = metrics._icp_best_kernel(rel, t, s_k)
+        want = metrics._icp_best_reference(rel, t, s_r)
+        np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9)
+    e = metrics.formation_error(rel, t)
+    assert e[4] < 1e-7 and e[5] == pytest.approx(0.5, abs=1e-9)
+
+
+def test_icp_kernel_declines_non_finite_offsets():
+    """NaN, inf or huge offsets: the kernel declines (state untouched) and formation_error behaves as
+    the numpy/scipy code always did (scipy rejects the cost matrix)."""
+    t = metrics.thomson_template(9)
+    for bad in (np.nan, np.inf, 1e200):
+        rel = np.repeat(t[None], 3, axis=0)
+        rel[1, 2, 0] = bad
+        state = {"calls": 7, "rot": np.repeat(np.eye(3)[None], 3, axis=0)}
+        before = copy.deepcopy(state)
+        assert metrics._icp_best_kernel(rel, t, state) is None
+        assert state["calls"] == before["calls"] and np.array_equal(state["rot"], before["rot"])
+        with np.errstate(over="ignore"), pytest.raises(ValueError):
+            metrics.formation_error(rel, t, state=state)
+
+
+def test_formation_error_n9_kernel_equals_numpy(monkeypatch):
+    """formation_error for N > 6 with the kernel equals the numpy/scipy fallback, state included."""
+    rng = np.random.default_rng(9)
+    t = metrics.thomson_template(9)
+    rel = t[None] + rng.normal(scale=0.2, size=(40, 9, 3))
+    s_k, s_n = _icp_state_pair()
+    got = [metrics.formation_error(rel + k * 0.01, t, state=s_k) for k in range(3)]
+    monkeypatch.setattr(kernels, "ENABLED", False)
+    want = [metrics.formation_error(rel + k * 0.01, t, state=s_n) for k in range(3)]
+    np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9)
+    assert s_k["calls"] == s_n["calls"] == 3 and s_k["rot"].shape == s_n["rot"].shape == (40, 3, 3)
+
+
+@pytest.mark.parametrize("n", [1, 2, 5, 9, 27])
+def test_assignment_kernel_is_optimal(n):
+    """kernels._assign is an exact minimum-cost assignment (scipy's total cost), on random costs,
+    on small integer costs (many ties) and where every row's minimum is in its own column."""
+    from scipy.optimize import linear_sum_assignment
+
+    rng = np.random.default_rng(n)
+    work = (np.empty(n + 1), np.empty(n + 1), np.empty(n + 1, np.int64), np.empty(n + 1, np.int64),
+            np.empty(n + 1), np.empty(n + 1, np.bool_), np.empty(n, np.bool_))
+    col = np.empty(n, np.int64)
+    for k in range(60):
+        if k % 3 == 0:
+            cost = rng.random((n, n))
+        elif k % 3 == 1:
+            cost = rng.integers(0, 3, (n, n)).astype(float)
+        else:
+            cost = rng.random((n, n)) + 10.0
+            cost[np.arange(n), rng.permutation(n)] = rng.random(n)
+        assert kernels._assign(cost, n, *work, col)
+        assert sorted(col.tolist()) == list(range(n))
+        r, c = linear_sum_assignment(cost)
+        assert cost[np.arange(n), col].sum() == pytest.approx(cost[r, c].sum(), rel=1e-12, abs=1e-12)
+
+
+def test_kabsch_kernel_equals_svd():
+    """kernels._kabsch: max over proper rotations of tr(RᵀH) as metrics._kabsch_score (LAPACK
+    SVD) to 1e-12 |H|, with a proper rotation attaining it, on random, reflected, scaled and
+    rank-deficient H."""
+    rng = np.random.default_rng(21)
+    hs = [rng.normal(size=(3, 3)) * s for s in (1e-8, 1.0, 1e6) for _ in range(30)]
+    hs += [np.diag([1.0, -1.0, 1.0]) @ rng.normal(size=(3, 3)) for _ in range(10)]
+    u, _, vt = np.linalg.svd(rng.normal(size=(3, 3)))
+    for sv in ([3, 2, 0], [3, 0, 0], [0, 0, 0], [2, 2, 2], [2, 1, 1], [1, 1e-9, 0], [1, 1e-7, 1e-8], [1, 1, 1e-14]):
+        hs += [u @ np.diag(sv) @ vt, u @ np.diag(sv) @ vt @ np.diag([1.0, 1.0, -1.0])]
+    w, vv, rot = np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3))
+    for h in hs:
+        score = kernels._kabsch(np.ascontiguousarray(h), w, vv, rot)
+        want, _ = metrics._kabsch_score(np.eye(3), h)
+        scale = max(np.abs(h).max(), 1e-300)
+        assert abs(score - want) <= 1e-12 * scale
+        np.testing.assert_allclose(rot @ rot.T, np.eye(3), atol=1e-12)
+        assert np.linalg.det(rot) > 0
+        assert abs(np.trace(rot.T @ h) - score) <= 1e-12 * scale

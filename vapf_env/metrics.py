@@ -123,7 +123,10 @@ def formation_error(rel: np.ndarray, template: np.ndarray, *, state=None):
         sign = np.where(sign == 0, 1.0, sign)
         best = (sv[..., 0] + sv[..., 1] + sign * sv[..., 2]).max(axis=1)
     else:
-        best = _icp_best(rel, template, state if state is not None else {})
+        state = state if state is not None else {}
+        best = _icp_best_kernel(rel, template, state) if _k.ENABLED else None
+        if best is None:
+            best = _icp_best(rel, template, state)
     return np.sqrt(np.maximum(xx + ss - 2 * best, 0.0) / n)
 
 
@@ -149,6 +152,8 @@ def _restart_rotations():
 
 
 _RESTARTS = _restart_rotations()
+_RESTARTS_ARRAY = np.ascontiguousarray(np.array(_RESTARTS, dtype=float))
+_RESTARTS_ARRAY.setflags(write=False)
 
 
 def _assignments(cost: np.ndarray, solver) -> np.ndarray:
@@ -169,11 +174,12 @@ def _icp_best(rel, template, state):
     """max over rotations R and assignments π of Σ_n x_n·(R s_π(n)) for N > 6, per lane.
 
     ICP: alternate Hungarian matching and Kabsch, from the previous call's rotation (and, every
-    50th call, also from the 8 fixed :data:`_RESTARTS`), at most 6 rounds per start, stopping
+    50th call, also from the 32 fixed :data:`_RESTARTS`), at most 6 rounds per start, stopping
     when the score stops improving. The matrix work is batched over the lanes that are still
     iterating (stacked ``matmul``/``svd``/``det`` run the same per-matrix LAPACK/BLAS call as a
     single matrix, so the result of a lane does not depend on the batch); only the Hungarian
     matching is a per-lane call. Identical, bit for bit, to :func:`_icp_best_reference`.
+    This is the numpy fallback; with numba :func:`formation_error` calls :func:`_icp_best_kernel`.
     """
     from scipy.optimize import linear_sum_assignment
 
@@ -215,6 +221,28 @@ def _icp_best(rel, template, state):
         best_rot[better] = rot[better]
     state["rot"] = best_rot
     state["calls"] = state.get("calls", 0) + 1
+    return best
+
+
+def _icp_best_kernel(rel, template, state):
+    """:func:`_icp_best` by :func:`vapf_env.kernels.icp_best` (numba): the same per-lane ICP with
+    its own exact assignment and 3×3 SVD, equal to :func:`_icp_best_reference` to rounding (where
+    two assignments or symmetric copies of the template tie, it may keep another of the equal
+    optima). Same ``state`` ("rot", "calls"). None, with ``state`` untouched, where the kernel
+    declines (a non-finite or huge offset): :func:`_icp_best` then runs as it always did."""
+    b = rel.shape[0]
+    prev = state.get("rot")
+    if prev is None or prev.shape[0] != b:
+        prev = np.repeat(np.eye(3)[None], b, axis=0)
+    calls = state.get("calls", 0)
+    best = np.empty(b)
+    rot = np.empty((b, 3, 3))
+    ok = _k.icp_best(np.ascontiguousarray(rel, dtype=float), np.ascontiguousarray(template, dtype=float),
+                     np.ascontiguousarray(prev, dtype=float), _RESTARTS_ARRAY, calls % 50 == 0, best, rot)
+    if not ok:
+        return None
+    state["rot"] = rot
+    state["calls"] = calls + 1
     return best
 
 
