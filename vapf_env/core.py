@@ -8,6 +8,7 @@ The PettingZoo env (B = 1), the Gymnasium env and the SB3 VecEnv are thin adapte
 from __future__ import annotations
 
 import dataclasses
+import functools
 from dataclasses import dataclass
 from typing import Any
 
@@ -89,6 +90,14 @@ class State:
 
     def _build_obstacle_field(self, inflate: float) -> laws.ObstacleField:
         c = self.config
+        k = self.__dict__.get(_CORE_BUILT)
+        if k is not None and k.field_kernel and _k.ENABLED:
+            # laws.obstacle_field's kernel branch, whose checks a core-built state passes
+            shape = self.obstacle_radius.shape
+            a, b, under = np.empty(shape), np.empty(shape), np.empty(shape, dtype=bool)
+            _k.obstacle_field(self.obstacle_center, self.obstacle_radius, self.obstacle_height, *k.field_args,
+                              float(inflate), a, b, under)
+            return _new_field((self.obstacle_center, a, b, self.obstacle_active, under))
         return laws.obstacle_field(self.obstacle_center, self.obstacle_radius, self.obstacle_height,
                                    self.obstacle_active, r_drone=c.r_drone, floor=c.floor,
                                    envelope=c.envelope, inflate=inflate)
@@ -108,6 +117,66 @@ class State:
 
 _STATE_FIELD_NAMES = tuple(f.name for f in dataclasses.fields(State))
 _STATE_FIELD_SET = frozenset(_STATE_FIELD_NAMES)
+#: whether State's fields are the ones _advance_kernel writes as one dict display (else it uses replace)
+_FIELD_ORDER_OK = _STATE_FIELD_NAMES == (
+    "pos", "vel", "leader_pos", "leader_vel", "target_pos", "target_vel", "obstacle_center", "obstacle_vel",
+    "obstacle_radius", "obstacle_height", "obstacle_active", "time", "step", "episode_id", "leader_latch", "target",
+    "config")
+
+#: key in a State's ``__dict__`` marking a state the core built itself: every array has the exact
+#: shape and dtype the kernels index (float64 ``(B, N, 3)`` / ``(B, 3)`` / ``(B, M, 3)`` / ``(B, M)``,
+#: bool active, int8 latch), so the kernel wrappers may skip their generic shape checks. Its value is
+#: the :class:`_Consts` of the state's config. It is not a field: ``State.replace`` and
+#: ``dataclasses.replace`` drop it (a user-built state takes the checked path).
+_CORE_BUILT = "_core_built"
+
+
+def _mark_core_built(state: State, consts: "_Consts | None" = None) -> State:
+    state.__dict__[_CORE_BUILT] = consts if consts is not None else _consts(state.config)
+    return state
+
+
+class _Consts:
+    """The scalar kernel arguments of one :class:`EnvConfig`, converted once (the same ``float()``/
+    ``bool()`` expressions the per-step code used)."""
+
+    def __init__(self, c: EnvConfig):
+        g, w = c.gains, c.reward
+        self.config = c
+        self.dt, self.a_max, self.v_max = float(c.dt), float(c.a_max), float(c.v_max)
+        self.substeps_ok = isinstance(c.substeps, (int, np.integer)) and c.substeps >= 1
+        self.substeps = int(c.substeps) if self.substeps_ok else None
+        self.field_kernel = c.envelope in ("ellipsoid", "sphere")
+        self.floor = bool(c.floor)
+        self.field_args = (float(c.r_drone), bool(c.floor), c.envelope == "sphere")
+        self.leader_inflate = g.r_a if c.leader == "rigid" else 0.0
+        self.leader_kernel = c.leader in ("composite", "conventional", "rigid")
+        self.vortex = c.leader != "conventional"
+        self.leader_gains = (float(g.k_t), float(g.k_m), float(g.d))
+        self.leader_tail = (float(g.delta0), float(g.k_o), float(g.k_n), self.vortex, bool(c.floor), float(c.r_drone),
+                            float(c.floor_length), float(c.stall_speed), float(g.delta0**2), bool(g.undamped_sense))
+        self.measure = (float(c.r_drone), bool(c.floor), float(g.delta0), float(c.mass), float(c.gravity),
+                        float(c.drag_coeff), float(c.goal_radius), float(c.stall_speed))
+        self.tail_a = (float(c.hold_time), float(c.formation_tol))
+        self.tail_b = (float(c.goal_radius), float(c.v_max * c.dt), float(w.formation), float(w.collision),
+                       float(w.progress), float(w.effort), float(w.residual))
+        self.tail_c = (float(c.gains.r_a), float(w.radial))
+
+
+_CONSTS: dict[int, _Consts] = {}
+_ObstacleField = laws.ObstacleField
+_tuple_new = tuple.__new__  # _tuple_new(_ObstacleField, (center, a, b, active, under)): the NamedTuple without its __new__
+_new_field = functools.partial(_tuple_new, _ObstacleField)
+
+
+def _consts(c: EnvConfig) -> _Consts:
+    """:class:`_Consts` of ``c``, memoised by identity (an EnvConfig is frozen)."""
+    hit = _CONSTS.get(id(c))
+    if hit is None or hit.config is not c:
+        if len(_CONSTS) > 256:
+            _CONSTS.clear()
+        hit = _CONSTS[id(c)] = _Consts(c)
+    return hit
 
 
 def resolve_config(source: ScenarioSource, config: EnvConfig) -> EnvConfig:
@@ -129,12 +198,40 @@ def leader_acceleration(state: State):
     """The env's virtual-leader controller (``config.leader``), before the a_max clip.
     Returns (μ_l ``(B, 3)``, latch ``(B, M)``)."""
     c = state.config
+    k = state.__dict__.get(_CORE_BUILT)
+    if k is not None and k.leader_kernel and _k.ENABLED:
+        return _leader_kernel(state, state.obstacle_field(k.leader_inflate), k)
     inflate = c.gains.r_a if c.leader == "rigid" else 0.0
     mu, latch, _ = laws.leader_control(
         c.leader, state.leader_pos, state.leader_vel, state.target_pos, state.target_vel,
         state.obstacle_field(inflate), state.leader_latch, c.gains, floor=c.floor, r_drone=c.r_drone,
         floor_length=c.floor_length, min_speed=c.stall_speed)
     return mu, latch
+
+
+def _leader_kernel(state: State, field: laws.ObstacleField, k: _Consts, scratch: dict | None = None):
+    """The kernel branch of :func:`laws.leader_control` for a core-built state (whose shapes and
+    dtypes that branch's checks would accept): the same kernel call on the same arguments.
+
+    With ``scratch`` (a dict owned by the caller) the kernel's temporaries (its two work arrays,
+    μ and the inside flags) are kept there between calls; the returned μ is then one of them, valid
+    until the next call with the same ``scratch``."""
+    p_l = state.leader_pos
+    b = p_l.shape[0]
+    m = field.center.shape[1]
+    vortex = k.vortex
+    tmp = None if scratch is None else scratch.get(("leader", b, m))
+    if tmp is None:
+        tmp = (np.empty((b, 1, 3)), np.empty((b, 1, 3)), np.empty((b, 1, 3)), np.empty((b, 1, m), dtype=bool))
+        if scratch is not None:
+            scratch[("leader", b, m)] = tmp
+    w1, w2, mu, inside = tmp
+    latch = state.leader_latch
+    new_latch = np.empty((b, 1, m), dtype=np.int8) if vortex else latch[:, None]
+    _k.leader_control(p_l[:, None], state.leader_vel[:, None], state.target_pos, state.target_vel, *k.leader_gains,
+                      field.center, field.a, field.b, field.active, field.under_allowed, latch[:, None],
+                      *k.leader_tail, w1, w2, mu, new_latch if vortex else inside.view(np.int8), inside)
+    return mu[:, 0], (new_latch[:, 0] if vortex else latch)
 
 
 def transition(state: State, follower_accel: np.ndarray, leader_accel: np.ndarray | None = None):
@@ -145,13 +242,23 @@ def transition(state: State, follower_accel: np.ndarray, leader_accel: np.ndarra
         leader_accel: ``(B, 3)`` commanded leader μ when ``config.leader == "agent"``.
     Returns: (new state, follower μ applied ``(B, N, 3)``, leader μ applied ``(B, 3)``).
     """
+    return _transition(state, follower_accel, leader_accel, None)
+
+
+def _transition(state: State, follower_accel, leader_accel, scratch: dict | None):
+    """:func:`transition`; ``scratch``: a dict the caller owns for the leader kernel's temporaries
+    (:meth:`FormationCore.step` passes its own)."""
     c = state.config
     if c.leader == "agent":
         if leader_accel is None:
             raise ValueError("transition: config.leader == 'agent' needs a leader acceleration")
         latch = state.leader_latch
     else:
-        leader_accel, latch = leader_acceleration(state)
+        k = state.__dict__.get(_CORE_BUILT)
+        if k is not None and k.leader_kernel and _k.ENABLED:
+            leader_accel, latch = _leader_kernel(state, state.obstacle_field(k.leader_inflate), k, scratch)
+        else:
+            leader_accel, latch = leader_acceleration(state)
     if _k.ENABLED:
         out = _advance_kernel(state, follower_accel, leader_accel, latch)
         if out is not None:
@@ -175,13 +282,14 @@ _ADVANCE_PATH_OK = None
 def _advance_kernel(state: State, follower_accel, leader_accel, latch):
     """The rest of :func:`transition` as one kernel (kernels.advance); None where the inputs do
     not fit it (the numpy code then runs)."""
-    c = state.config
+    trusted = state.__dict__.get(_CORE_BUILT)
+    k = trusted if trusted is not None else _consts(state.config)
     facc = np.asarray(follower_accel, dtype=float)
     lacc = np.asarray(leader_accel, dtype=float)
     b, n = state.pos.shape[:2]
     path = state.target
     global _ADVANCE_PATH_OK
-    if facc.shape != (b, n, 3) or lacc.shape != (b, 3) or not isinstance(c.substeps, (int, np.integer)) or c.substeps < 1:
+    if facc.shape != (b, n, 3) or lacc.shape != (b, 3) or not k.substeps_ok:
         return None
     if path is not _ADVANCE_PATH_OK:
         if not (path.kind.dtype == np.int64 and all(type(x) is np.ndarray and x.dtype == np.float64
@@ -195,13 +303,48 @@ def _advance_kernel(state: State, follower_accel, leader_accel, latch):
     step = np.empty(b, dtype=np.int64)
     center = np.empty((b, m, 3))
     tpos, tvel = np.empty((b, 3)), np.empty((b, 3))
-    _k.advance(state.pos, state.vel, facc, state.leader_pos, state.leader_vel, lacc, float(c.dt), float(c.a_max),
-               float(c.v_max), int(c.substeps), state.time, state.step, state.obstacle_center, state.obstacle_vel,
+    _k.advance(state.pos, state.vel, facc, state.leader_pos, state.leader_vel, lacc, k.dt, k.a_max,
+               k.v_max, k.substeps, state.time, state.step, state.obstacle_center, state.obstacle_vel,
                *path, pos, vel, mu, lpos, lvel, lmu, time, step, center, tpos, tvel)
-    new = state.replace(
-        pos=pos, vel=vel, leader_pos=lpos, leader_vel=lvel, target_pos=tpos, target_vel=tvel,
-        obstacle_center=center, time=time, step=step, leader_latch=latch)
+    if trusted is None or not _FIELD_ORDER_OK:
+        new = state.replace(
+            pos=pos, vel=vel, leader_pos=lpos, leader_vel=lvel, target_pos=tpos, target_vel=tvel,
+            obstacle_center=center, time=time, step=step, leader_latch=latch)
+        if trusted is not None:
+            _mark_core_built(new, k)
+        return new, mu, lmu
+    # a core-built state (so latch, from its leader or the state itself, is int8 (B, M)): the same
+    # State as state.replace(...) above, its __dict__ written in one display, marked core-built too
+    # (every new array is float64/int64 of the kernel's shape; the rest is carried)
+    old = state.__dict__
+    new = object.__new__(State)
+    d = {"pos": pos, "vel": vel, "leader_pos": lpos, "leader_vel": lvel, "target_pos": tpos, "target_vel": tvel,
+         "obstacle_center": center, "obstacle_vel": old["obstacle_vel"], "obstacle_radius": old["obstacle_radius"],
+         "obstacle_height": old["obstacle_height"], "obstacle_active": old["obstacle_active"], "time": time,
+         "step": step, "episode_id": old["episode_id"], "leader_latch": latch, "target": old["target"],
+         "config": old["config"], _CORE_BUILT: k}
+    cache = old.get("_field_cache")
+    if cache and (not k.floor or (_Z_STATIC[1] if _Z_STATIC[0] is old["obstacle_vel"] else _z_static(old["obstacle_vel"]))):
+        # the envelopes' semi-axes depend on radius and height only (carried), under_allowed on the
+        # centres' z only (unchanged where no obstacle moves vertically): the memoised fields of
+        # state are new's with the moved centres, equal to what _build_obstacle_field would give
+        carried = {}
+        for key, f in cache.items():
+            carried[key] = _tuple_new(_ObstacleField, (center, f[1], f[2], f[3], f[4]))
+        d["_field_cache"] = carried
+    object.__setattr__(new, "__dict__", d)
     return new, mu, lmu
+
+
+_Z_STATIC = (None, False)  # (obstacle_vel array, no obstacle moves vertically): a one-entry identity memo
+
+
+def _z_static(obstacle_vel: np.ndarray) -> bool:
+    global _Z_STATIC
+    memo = _Z_STATIC
+    if memo[0] is not obstacle_vel:
+        memo = _Z_STATIC = (obstacle_vel, not obstacle_vel[..., 2].any())  # one tuple: swapped atomically
+    return memo[1]
 
 
 def shaped_reward(weights, *, error, collided, progress, action, residual=None, radial_error=None):
@@ -261,6 +404,8 @@ class FormationCore:
         self.template = thomson_template(self.num_followers, self.config.gains.r_a)
         self._fe_state: dict = {}
         self._planar = None  # (planar?, T2, Σ template²) for the fused step, filled on first use
+        self._scratch: dict = {}  # (B, N, M) -> the fused step's temporaries
+        self._target_memo = None  # (TargetSpecs, (path, target pos, vel, goal time, goal pos)) of the last full reset
         self._rngs = [np.random.default_rng() for _ in range(self.num_envs)]
         self.state: State | None = None
         self.goal_time = np.zeros(self.num_envs)
@@ -284,6 +429,7 @@ class FormationCore:
             step=np.zeros(b, dtype=np.int64), episode_id=np.zeros(b, dtype=np.int64),
             leader_latch=np.zeros((b, m), dtype=np.int8), target=target_path_arrays([spec] * b),
             config=self.config)
+        _mark_core_built(self.state)
         self._started = False
 
     @property
@@ -366,13 +512,28 @@ class FormationCore:
         arrays["step"][idx] = 0
         arrays["episode_id"][idx] += 1
         arrays["leader_latch"][idx] = laws.LATCH_NONE
-        new_path = target_path_arrays([scn.target for scn in scenarios])
-        path = TargetPath(*[_set_rows(old, idx, new) for old, new in zip(s.target, new_path)])
-        tpos, tvel = target_state(path, arrays["time"])
+        specs = tuple(scn.target for scn in scenarios)
+        every = len(idx) == self.num_envs  # all lanes (idx is sorted and unique), so every time is 0
+        memo = self._target_memo
+        if every and memo is not None and len(memo[0]) == len(specs) and all(a is b for a, b in zip(memo[0], specs)):
+            # the same (frozen) TargetSpec objects as the last full reset: the same pure results
+            path, tpos, tvel, goal_t, goal_pos = memo[1]
+        else:
+            new_path = target_path_arrays(list(specs))
+            if every and all(o.dtype == w.dtype and o.shape == w.shape for o, w in zip(s.target, new_path)):
+                path = new_path  # what _set_rows would give: every row of each array replaced, same dtype
+            else:
+                path = TargetPath(*[_set_rows(old, idx, new) for old, new in zip(s.target, new_path)])
+            tpos, tvel = target_state(path, arrays["time"])
+            goal_t = np.minimum(path.motion_time, c.horizon)
+            goal_pos, _ = target_state(path, goal_t)
+            self._target_memo = (specs, (path, tpos, tvel, goal_t, goal_pos)) if every else None
         self.state = s.replace(target=path, target_pos=tpos, target_vel=tvel, **arrays)
-        goal_t = np.minimum(path.motion_time, c.horizon)
+        trusted = s.__dict__.get(_CORE_BUILT)
+        if trusted is not None:
+            _mark_core_built(self.state, trusted)  # the arrays are copies of s's, written in place
         self.goal_time = goal_t
-        self.goal_pos, _ = target_state(path, goal_t)
+        self.goal_pos = goal_pos
 
     # ------------------------------------------------------------------ step
     def step(self, follower_accel: np.ndarray, leader_accel: np.ndarray | None = None,
@@ -388,7 +549,7 @@ class FormationCore:
             raise RuntimeError("step() called before reset()")
         c = self.config
         prev = self.state
-        new, mu, lmu = transition(prev, follower_accel, leader_accel)
+        new, mu, lmu = _transition(prev, follower_accel, leader_accel, self._scratch)
         self.state = new
         if _k.ENABLED:
             res = self._step_kernels(prev, new, mu, lmu, residual)
@@ -448,21 +609,23 @@ class FormationCore:
         self.error = error
         m = new.obstacle_center.shape[1]
         field = new.obstacle_field()
-        dist = np.empty((b, n, m))
-        pairs = np.empty((b, n * (n - 1) // 2))
+        k = new.__dict__.get(_CORE_BUILT) or _consts(c)
         hit = np.empty(b, dtype=bool)
-        inside_any = np.empty(b, dtype=bool)
-        alpha, beta, speed, bank, lift, thrust = (np.empty((b, n)) for _ in range(6))
-        speed_all = np.empty((b, n + 1))
-        leader_far = np.empty(b, dtype=bool)
-        moving = np.empty((b, n), dtype=bool)
-        d_goal = np.empty(b)
+        alpha, beta, bank, lift, thrust = np.empty((b, n)), np.empty((b, n)), np.empty((b, n)), np.empty((b, n)), np.empty((b, n))
+        scratch = self._scratch.get((b, n, m))
+        if scratch is None:
+            # per-step temporaries that leave no trace in the result: the kernels overwrite every
+            # element before reading it and MetricsAccumulator.update only reads them
+            scratch = self._scratch[(b, n, m)] = (
+                np.empty((b, n, m)), np.empty((b, n * (n - 1) // 2)), np.empty(b, dtype=bool), np.empty((b, n)),
+                np.empty((b, n + 1)), np.empty(b, dtype=bool), np.empty((b, n), dtype=bool), np.empty(b))
+        dist, pairs, inside_any, speed, speed_all, leader_far, moving, d_goal = scratch
         _k.step_measure(new.pos, new.vel, mu, new.leader_pos, new.leader_vel, new.target_pos, field.center,
-                        new.obstacle_radius, new.obstacle_height, field.a, field.b, field.active, float(c.r_drone),
-                        bool(c.floor), float(c.gains.delta0), float(c.mass), float(c.gravity), float(c.drag_coeff),
-                        float(c.goal_radius), float(c.stall_speed), planar[0], planar[1], planar[2], error, dist, pairs, hit, inside_any, alpha, beta, speed,
+                        new.obstacle_radius, new.obstacle_height, field.a, field.b, field.active, *k.measure,
+                        *planar, error, dist, pairs, hit, inside_any, alpha, beta, speed,
                         bank, lift, thrust, speed_all, leader_far, moving, d_goal)
-        self.metrics.update(
+        acc = self.metrics
+        acc.update(
             dt=c.dt, time=new.time, pos_prev=prev.pos, pos=new.pos, leader_prev=prev.leader_pos,
             leader=new.leader_pos, speed_all=speed_all, leader_far=leader_far, error=error, inside_any=inside_any,
             collided=hit, clearance=dist, pairs=pairs, alpha=alpha, beta=beta, moving=moving, mu=mu, bank=bank)
@@ -470,14 +633,10 @@ class FormationCore:
         terminated = np.empty(b, dtype=bool)
         truncated = np.empty(b, dtype=bool)
         reward = np.empty((b, n))
-        w = c.reward
-        acc = self.metrics
         _k.step_tail(new.leader_pos, self.goal_pos, prev.leader_pos, prev.target_pos, d_goal, new.time, self.goal_time,
-                     new.step, int(self.horizon_steps), hit, acc.collisions, acc.formed_start, float(c.hold_time),
-                     float(c.formation_tol), error, float(c.goal_radius), float(c.v_max * c.dt), float(w.formation),
-                     float(w.collision), float(w.progress), float(w.effort), float(w.residual), mu, float(c.a_max),
-                     residual if residual is not None else mu, residual is not None, new.pos, float(c.gains.r_a),
-                     float(w.radial), acc.success, acc.time_to_goal, success, terminated, truncated, reward)
+                     new.step, int(self.horizon_steps), hit, acc.collisions, acc.formed_start, *k.tail_a, error,
+                     *k.tail_b, mu, k.a_max, residual if residual is not None else mu, residual is not None, new.pos,
+                     *k.tail_c, acc.success, acc.time_to_goal, success, terminated, truncated, reward)
         air = {"alpha": alpha, "beta": beta, "bank": bank, "lift": lift, "thrust": thrust}
         return StepResult(reward=reward, terminated=terminated, truncated=truncated, collided=hit,
                           success=success, formation_error=error, aircraft=air, mu=mu, leader_mu=lmu)

@@ -149,17 +149,28 @@ def _sorted_neighbours(p, v, q, w, exclude_self: bool, s: float, vs: float):
     return out.reshape(p.shape[0], p.shape[1], -1)
 
 
+_SCALARS: dict[int, tuple] = {}
+
+
+def _scalars(c):
+    """(config, K, pos_scale, v_max) as the kernels take them, memoised by the config's identity."""
+    hit = _SCALARS.get(id(c))
+    if hit is None or hit[0] is not c:
+        if len(_SCALARS) > 256:
+            _SCALARS.clear()
+        hit = _SCALARS[id(c)] = (c, int(c.num_obstacle_obs), float(c.pos_scale), float(c.v_max))
+    return hit
+
+
 def observe_followers(state) -> np.ndarray:
     """Follower observations ``(B, N, dim)`` float32 in :func:`follower_layout` order."""
     if _k.ENABLED:
-        c = state.config
+        _, k, s, vm = _scalars(state.config)
         b, n = state.pos.shape[:2]
-        k = int(c.num_obstacle_obs)
         out = np.empty((b, n, 12 + 6 * (n - 1) + 7 * k), dtype=np.float32)
         f = state.obstacle_field()
         _k.observe_followers(state.pos, state.vel, state.leader_pos, state.leader_vel, state.target_pos, f.center,
-                             state.obstacle_radius, state.obstacle_height, f.a, f.b, f.active, float(c.pos_scale),
-                             float(c.v_max), k, out)
+                             state.obstacle_radius, state.obstacle_height, f.a, f.b, f.active, s, vm, k, out)
         return out
     return _observe_followers_numpy(state)
 
@@ -185,14 +196,13 @@ def _observe_followers_numpy(state) -> np.ndarray:
 def observe_leader(state) -> np.ndarray:
     """Leader observations ``(B, dim)`` float32 in :func:`leader_layout` order."""
     if _k.ENABLED:
-        c = state.config
+        _, k, s, vm = _scalars(state.config)
         b, n = state.pos.shape[:2]
-        k = int(c.num_obstacle_obs)
         out = np.empty((b, 1, 9 + 6 * n + 7 * k), dtype=np.float32)
         f = state.obstacle_field()
         _k.observe_leader(state.pos, state.vel, state.leader_pos, state.leader_vel, state.target_pos,
                           state.target_vel, f.center, state.obstacle_radius, state.obstacle_height, f.a, f.b,
-                          f.active, float(c.pos_scale), float(c.v_max), k, out)
+                          f.active, s, vm, k, out)
         return out[:, 0]
     return _observe_leader_numpy(state)
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -14,6 +15,8 @@ from .observation import follower_layout, leader_layout, observe_followers, obse
 from .validation import as_action, check_action_dict
 
 __all__ = ["FormationParallelEnv", "parallel_env", "state_vector"]
+
+_AIR_KEYS = ("alpha", "beta", "bank", "lift", "thrust")
 
 
 def state_vector(state) -> np.ndarray:
@@ -74,12 +77,15 @@ class FormationParallelEnv(ParallelEnv):
             raise ValueError(f"render_mode must be None, 'human' or 'rgb_array', got {render_mode!r}")
         self.core = FormationCore(scenario, num_envs=1, config=config, **overrides)
         self.config = self.core.config
+        self._a_max = np.array(self.config.a_max, dtype=np.float64)  # 0-d: the cheapest scalar operand of a ufunc
         self.render_mode = render_mode
         n = self.core.num_followers
         self.follower_names = [f"follower_{i}" for i in range(n)]
         self.has_leader_agent = self.config.leader == "agent"
         self.possible_agents = self.follower_names + (["leader"] if self.has_leader_agent else [])
         self.agents: list[str] = []
+        self._live: list[str] | None = None  # the list reset() put in self.agents
+        self._live_set = frozenset(self.possible_agents)
         k = self.config.num_obstacle_obs
         self.layout = follower_layout(n, k)
         self.leader_obs_layout = leader_layout(n, k)
@@ -109,15 +115,14 @@ class FormationParallelEnv(ParallelEnv):
 
     # ------------------------------------------------------------------ API
     def _observations(self) -> dict[str, np.ndarray]:
-        fo = observe_followers(self.core.state)[0]
-        obs = {a: fo[i] for i, a in enumerate(self.follower_names)}
+        obs = dict(zip(self.follower_names, observe_followers(self.core.state)[0]))  # row views
         if self.has_leader_agent:
             obs["leader"] = observe_leader(self.core.state)[0]
         return obs
 
     def reset(self, seed: int | None = None, options: dict | None = None):
         self.core.reset(seed=seed)
-        self.agents = list(self.possible_agents)
+        self.agents = self._live = list(self.possible_agents)
         self._trail = [self._positions()]
         infos = {a: {} for a in self.agents}
         return self._observations(), infos
@@ -127,36 +132,45 @@ class FormationParallelEnv(ParallelEnv):
         return np.concatenate([s.pos[0], s.leader_pos[0][None], s.target_pos[0][None]], axis=0)
 
     def step(self, actions: dict):
-        if not self.core.started:
+        core = self.core
+        if not core._started:
             raise RuntimeError("step() called before reset()")
-        if not self.agents:
+        agents = self.agents
+        if not agents:
             raise RuntimeError("step() called after the episode ended; call reset()")
-        check_action_dict(actions, self.agents, self.possible_agents)
-        a_max = self.config.a_max
-        follower = self._follower_actions(actions)[None] * a_max
-        leader = as_action(actions["leader"], "leader")[None] * a_max if self.has_leader_agent else None
-        res = self.core.step(follower, leader)
+        # a plain dict keyed by exactly the live agents passes check_action_dict: skip its set work
+        if type(actions) is not dict or agents is not self._live or actions.keys() != self._live_set:
+            check_action_dict(actions, agents, self.possible_agents)
+        follower = self._follower_actions(actions)
+        np.multiply(follower, self._a_max, out=follower)  # a fresh float64 array: μ = action · a_max in place
+        follower = follower[None]
+        leader = as_action(actions["leader"], "leader")[None] * self.config.a_max if self.has_leader_agent else None
+        res = core.step(follower, leader)
         if self.render_mode is not None:
             self._trail.append(self._positions())
+        names = self.follower_names
         obs = self._observations()
-        rewards = {a: float(res.reward[0, i]) for i, a in enumerate(self.follower_names)}
+        rewards = dict(zip(names, res.reward.tolist()[0]))
         if self.has_leader_agent:
             rewards["leader"] = float(res.reward[0].mean())
-        term = bool(res.terminated[0])
-        trunc = bool(res.truncated[0])
-        terms = {a: term for a in self.agents}
-        truncs = {a: trunc for a in self.agents}
-        infos = {}
-        air = {k: v[0].tolist() for k, v in res.aircraft.items()}
-        error, collided = float(res.formation_error[0]), bool(res.collided[0])
-        for i, a in enumerate(self.follower_names):
-            infos[a] = {k: v[i] for k, v in air.items()}
-            infos[a].update(formation_error=error, collided=collided)
+        term = bool(res.terminated.item(0))
+        trunc = bool(res.truncated.item(0))
+        terms = dict.fromkeys(agents, term)
+        truncs = dict.fromkeys(agents, trunc)
+        error, collided = float(res.formation_error.item(0)), bool(res.collided.item(0))
+        air = res.aircraft
+        cols = [v.tolist()[0] for v in air.values()]
+        if tuple(air) == _AIR_KEYS:  # always (core.StepResult's aircraft dict): a dict display per follower
+            infos = {a: {"alpha": al, "beta": be, "bank": ba, "lift": li, "thrust": th, "formation_error": error,
+                         "collided": collided} for a, al, be, ba, li, th in zip(names, *cols)}
+        else:
+            keys = (*air, "formation_error", "collided")
+            infos = {a: dict(zip(keys, row + (error, collided))) for a, row in zip(names, zip(*cols))}
         if self.has_leader_agent:
-            infos["leader"] = {"formation_error": float(res.formation_error[0]), "collided": bool(res.collided[0])}
+            infos["leader"] = {"formation_error": error, "collided": collided}
         if term or trunc:
-            ep = self.core.episode_metrics(0)
-            for a in self.agents:
+            ep = core.episode_metrics(0)
+            for a in agents:
                 infos[a]["episode"] = dict(ep)
             self.agents = []
         if self.render_mode == "human":
@@ -166,12 +180,15 @@ class FormationParallelEnv(ParallelEnv):
     def _follower_actions(self, actions: dict) -> np.ndarray:
         """Followers' actions ``(N, 3)`` float64: one conversion and one finiteness check for all;
         on any problem the per-agent check runs and names the agent."""
+        names = self.follower_names
         try:
-            arr = np.asarray([actions[a] for a in self.follower_names], dtype=np.float64)
+            arr = np.asarray([actions[a] for a in names], dtype=np.float64)
         except (TypeError, ValueError):
             arr = None
-        if arr is None or arr.shape != (len(self.follower_names), 3) or not np.isfinite(arr).all():
-            arr = np.stack([as_action(actions[a], a) for a in self.follower_names])
+        # a finite sum means every entry is finite (NaN/inf propagate); a false alarm (overflow) only
+        # sends a valid action through the per-agent check
+        if arr is None or arr.shape != (len(names), 3) or not math.isfinite(sum(arr.ravel().tolist())):
+            arr = np.stack([as_action(actions[a], a) for a in names])
         return arr
 
     def state(self) -> np.ndarray:

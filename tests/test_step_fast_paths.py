@@ -1,0 +1,235 @@
+"""The step's fast paths equal the checked generic code they shortcut, bit for bit.
+
+FormationCore marks the states it builds (``core._CORE_BUILT``) and then calls the leader and
+obstacle-field kernels without the generic wrappers' shape checks, builds the next State in one
+dict display, carries the memoised obstacle fields to it (moved centres, same semi-axes) and
+memoises the target arrays of a repeated full reset. A state passed through ``State.replace``
+loses the mark and takes the generic path; the two must agree exactly. The ParallelEnv builds
+its dicts from the core's StepResult; they must hold the core's values.
+"""
+
+from __future__ import annotations
+
+import collections
+
+import numpy as np
+import pytest
+
+import vapf_env
+from vapf_env import core as core_mod
+from vapf_env import kernels
+from vapf_env.core import FormationCore
+from vapf_env.observation import observe_followers
+from vapf_env.scenarios import Obstacle, Scenario, TargetSpec
+
+FIELDS = core_mod._STATE_FIELD_NAMES[:-2]  # the arrays (not target, config)
+RESULT = ("reward", "terminated", "truncated", "collided", "success", "formation_error", "mu", "leader_mu")
+
+
+def _same_metrics(x: dict, y: dict) -> bool:
+    """Equal episode-metric dicts (NaN equals NaN)."""
+    return list(x) == list(y) and all(u == v or (u != u and v != v) for u, v in zip(x.values(), y.values()))
+
+
+def _lift(floor: bool = True) -> Scenario:
+    """Obstacles moving up and down through the floor's under-pass limit (under_allowed flips)."""
+    return Scenario(followers=((0.0, -1.0, 1.5), (-1.0, 0.5, 1.5), (1.0, 0.5, 1.5)), leader=(0.0, 0.0, 1.5),
+                    target=TargetSpec(kind="line", start=(1.0, 0.0, 1.5), velocity=(0.6, 0.0, 0.0), duration=10.0),
+                    obstacles=(Obstacle(center=(4.0, 0.0, 0.3), radius=0.4, height=0.5, velocity=(0.0, 0.0, 0.4)),
+                               Obstacle(center=(7.0, 0.5, 3.0), radius=0.5, height=1.0, velocity=(0.0, 0.0, -0.3)),
+                               Obstacle(center=(9.0, -0.5, 1.5), radius=0.3, height=3.0)),
+                    horizon=12.0, floor=floor, name="lift")
+
+
+CASES = [
+    ("paper", 1, {}),
+    ("paper", 1, {"leader": "rigid"}),
+    ("paper", 1, {"leader": "conventional", "envelope": "sphere"}),
+    ("moving", 1, {}),
+    ("lift", 1, {}),
+    ("lift", 1, {"leader": "rigid"}),
+    ("lift-nofloor", 1, {}),
+    ("random", 4, {}),
+]
+
+
+def _scenario(name):
+    return {"lift": _lift(True), "lift-nofloor": _lift(False)}.get(name, name)
+
+
+@pytest.mark.skipif(not kernels.ENABLED, reason="the fast paths are the kernel paths")
+@pytest.mark.parametrize("scenario,b,kw", CASES)
+def test_core_fast_paths_equal_the_generic_paths(scenario, b, kw):
+    fast = FormationCore(_scenario(scenario), num_envs=b, **kw)
+    slow = FormationCore(_scenario(scenario), num_envs=b, **kw)
+    fast.reset(seed=5)
+    slow.reset(seed=5)
+    assert fast.state.__dict__.get(core_mod._CORE_BUILT) is not None
+    rng = np.random.default_rng(1)
+    n = fast.num_followers
+    resets = 0
+    for t in range(700):
+        slow.state = slow.state.replace()  # drops the mark and the field memo: the checked path runs
+        assert core_mod._CORE_BUILT not in slow.state.__dict__
+        a = rng.uniform(-1.0, 1.0, (b, n, 3)) * fast.config.a_max * (1.0 if t % 3 else 0.3)
+        rf, rs = fast.step(a), slow.step(a)
+        assert fast.state.__dict__.get(core_mod._CORE_BUILT) is not None
+        for k in FIELDS:
+            assert np.array_equal(getattr(fast.state, k), getattr(slow.state, k)), (t, k)
+        for k in RESULT:
+            assert np.array_equal(getattr(rf, k), getattr(rs, k)), (t, k)
+        for k in rf.aircraft:
+            assert np.array_equal(rf.aircraft[k], rs.aircraft[k]), (t, k)
+        # the carried obstacle fields equal fresh builds for the new state
+        for inflate, f in fast.state.__dict__.get("_field_cache", {}).items():
+            fresh = fast.state._build_obstacle_field(inflate)
+            assert all(np.array_equal(x, y) for x, y in zip(f, fresh)), (t, inflate)
+            assert f.center is fast.state.obstacle_center
+        done = rf.terminated | rf.truncated
+        if done.any():
+            resets += 1
+            for lane in np.nonzero(done)[0]:
+                assert _same_metrics(fast.episode_metrics(int(lane)), slow.episode_metrics(int(lane)))
+            slow._target_memo = None  # the slow core recomputes the target arrays every reset
+            fast.reset(mask=done)
+            slow.reset(mask=done)
+            for k in FIELDS:
+                assert np.array_equal(getattr(fast.state, k), getattr(slow.state, k)), (t, k)
+            for x, y in zip(fast.state.target, slow.state.target):
+                assert np.array_equal(x, y)
+            assert np.array_equal(fast.goal_pos, slow.goal_pos) and np.array_equal(fast.goal_time, slow.goal_time)
+            assert np.array_equal(fast.error, slow.error)
+    assert resets > 0
+
+
+@pytest.mark.skipif(not kernels.ENABLED, reason="the fast paths are the kernel paths")
+def test_vertically_moving_obstacles_rebuild_the_field_and_static_ones_carry_it():
+    core = FormationCore(_lift(True), num_envs=1)
+    core.reset(seed=0)
+    flags = set()
+    for _ in range(300):
+        prev = core.state.obstacle_field()
+        core.step(np.zeros((1, 3, 3)))
+        f = core.state.obstacle_field()
+        assert f.a is not prev.a and f.under_allowed is not prev.under_allowed  # z moves: built afresh
+        flags.add(tuple(f.under_allowed[0].tolist()))
+    assert len(flags) > 1  # under_allowed changed during the episode
+    paper = FormationCore("paper", num_envs=1)
+    paper.reset(seed=0)
+    f0 = paper.state.obstacle_field()
+    paper.step(np.zeros((1, 3, 3)))
+    f1 = paper.state.__dict__["_field_cache"][0.0]
+    assert f1.a is f0.a and f1.under_allowed is f0.under_allowed and f1.center is paper.state.obstacle_center
+
+
+def test_user_built_state_takes_the_checked_path_and_agrees():
+    core = FormationCore("paper", num_envs=1)
+    core.reset(seed=2)
+    for _ in range(5):
+        core.step(np.full((1, 3, 3), 0.5))
+    s = core.state
+    plain = s.replace()
+    assert core_mod._CORE_BUILT not in plain.__dict__
+    a = np.full((1, 3, 3), -1.0)
+    nf, muf, lmuf = core_mod.transition(s, a)
+    ns, mus, lmus = core_mod.transition(plain, a)
+    assert core_mod._CORE_BUILT not in ns.__dict__
+    for k in FIELDS:
+        assert np.array_equal(getattr(nf, k), getattr(ns, k)), k
+    assert np.array_equal(muf, mus) and np.array_equal(lmuf, lmus)
+    lf, latch_f = core_mod.leader_acceleration(s)
+    ls, latch_s = core_mod.leader_acceleration(plain)
+    assert np.array_equal(lf, ls) and np.array_equal(latch_f, latch_s)
+    # the public function returns its own arrays (only FormationCore.step reuses a scratch)
+    again, _ = core_mod.leader_acceleration(s)
+    assert again is not lf and np.array_equal(again, lf)
+
+
+def test_repeated_full_reset_reuses_the_target_arrays_and_equals_a_fresh_core():
+    core = FormationCore("paper", num_envs=1)
+    core.reset(seed=0)
+    first = core.state.target
+    for _ in range(40):
+        core.step(np.full((1, 3, 3), 3.0))
+    core.reset()
+    assert core.state.target is first  # same frozen TargetSpec: the memoised arrays
+    fresh = FormationCore("paper", num_envs=1)
+    fresh.reset(seed=0)
+    for k in FIELDS:
+        if k != "episode_id":
+            assert np.array_equal(getattr(core.state, k), getattr(fresh.state, k)), k
+    assert core.state.episode_id[0] == fresh.state.episode_id[0] + 1
+    assert np.array_equal(core.goal_pos, fresh.goal_pos) and np.array_equal(core.goal_time, fresh.goal_time)
+
+
+def _reference_dicts(core, res, names):
+    """The adapter's dicts as written before the fast paths (per agent, from the StepResult)."""
+    fo = observe_followers(core.state)[0]
+    obs = {a: fo[i] for i, a in enumerate(names)}
+    rewards = {a: float(res.reward[0, i]) for i, a in enumerate(names)}
+    air = {k: v[0].tolist() for k, v in res.aircraft.items()}
+    infos = {}
+    for i, a in enumerate(names):
+        infos[a] = {k: v[i] for k, v in air.items()}
+        infos[a].update(formation_error=float(res.formation_error[0]), collided=bool(res.collided[0]))
+    return obs, rewards, infos
+
+
+@pytest.mark.parametrize("scenario", ["paper", "random"])
+def test_parallel_env_dicts_hold_the_core_values(scenario):
+    env = vapf_env.parallel_env(scenario)
+    ref = FormationCore(scenario, num_envs=1)
+    env.reset(seed=3)
+    ref.reset(seed=3)
+    names = env.follower_names
+    rng = np.random.default_rng(4)
+    pool = (rng.uniform(-1, 1, (8, len(names), 3)) + [0.2, 0.0, -0.5]).astype(np.float32)  # sinks: episodes end
+    episodes = 0
+    for t in range(400):
+        # a pool of 8 actions cycled (as vapf-bench does)
+        acts = {a: pool[t % 8][i] for i, a in enumerate(env.agents)}
+        obs, rewards, terms, truncs, infos = env.step(acts)
+        res = ref.step(np.asarray([acts[a] for a in names], dtype=np.float64)[None] * ref.config.a_max)
+        r_obs, r_rew, r_inf = _reference_dicts(ref, res, names)
+        assert list(obs) == names and list(rewards) == names and list(infos) == names
+        for a in names:
+            assert obs[a].dtype == np.float32 and np.array_equal(obs[a], r_obs[a])
+            assert type(rewards[a]) is float and rewards[a] == r_rew[a]
+            ep = infos[a].pop("episode", None)
+            assert infos[a] == r_inf[a] and list(infos[a]) == list(r_inf[a])
+            assert all(type(v) is float for k, v in infos[a].items() if k != "collided")
+            assert type(infos[a]["collided"]) is bool
+            assert terms[a] is bool(res.terminated[0]) and truncs[a] is bool(res.truncated[0])
+            if ep is not None:
+                assert _same_metrics(ep, ref.episode_metrics(0))
+        if not env.agents:
+            episodes += 1
+            env.reset()
+            ref.reset()
+    assert episodes > 0
+
+
+def test_action_fast_path_edge_cases():
+    env = vapf_env.parallel_env("paper")
+    env.reset(seed=0)
+    # finite entries whose sum overflows: a false alarm of the one-sum check, still accepted
+    big = {a: np.array([1e308, 1e308, 0.0]) for a in env.agents}
+    assert np.array_equal(env._follower_actions(big), np.array([[1e308, 1e308, 0.0]] * 3))
+    # any Mapping, lists of floats
+    env.step(collections.OrderedDict((a, [0.1, -0.2, 0.3]) for a in env.agents))
+    acts = {a: np.zeros(3) for a in env.agents}
+    acts["follower_2"] = np.array([0.0, 0.0, np.nan])
+    with pytest.raises(ValueError, match="follower_2.*NaN or inf"):
+        env.step(acts)
+    acts = {a: np.zeros(3) for a in env.agents}
+    acts["follower_1"] = np.array([np.inf, -np.inf, 0.0])
+    with pytest.raises(ValueError, match="follower_1.*NaN or inf"):
+        env.step(acts)
+    acts = {a: np.zeros(3) for a in env.agents}
+    acts["drone"] = np.zeros(3)
+    with pytest.raises(KeyError, match="unknown agent.*drone"):
+        env.step(acts)
+    # the actions are not modified by step
+    acts = {a: np.full(3, 0.5, np.float32) for a in env.agents}
+    env.step(acts)
+    assert all(np.array_equal(v, np.full(3, 0.5, np.float32)) for v in acts.values())
