@@ -382,6 +382,10 @@ class StepResult:
     leader_mu: np.ndarray
 
 
+_STEP_RESULT_POSITIONAL = tuple(f.name for f in dataclasses.fields(StepResult)) == (
+    "reward", "terminated", "truncated", "collided", "success", "formation_error", "aircraft", "mu", "leader_mu")
+
+
 # ----------------------------------------------------------------------------- the core
 class FormationCore:
     """Batched formation simulator of ``num_envs`` lanes over one scenario source.
@@ -638,6 +642,8 @@ class FormationCore:
                      *k.tail_b, mu, k.a_max, residual if residual is not None else mu, residual is not None, new.pos,
                      *k.tail_c, acc.success, acc.time_to_goal, success, terminated, truncated, reward)
         air = {"alpha": alpha, "beta": beta, "bank": bank, "lift": lift, "thrust": thrust}
+        if _STEP_RESULT_POSITIONAL:  # the same StepResult, without the keyword matching
+            return StepResult(reward, terminated, truncated, hit, success, error, air, mu, lmu)
         return StepResult(reward=reward, terminated=terminated, truncated=truncated, collided=hit,
                           success=success, formation_error=error, aircraft=air, mu=mu, leader_mu=lmu)
 

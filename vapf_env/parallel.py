@@ -149,7 +149,9 @@ class FormationParallelEnv(ParallelEnv):
         if self.render_mode is not None:
             self._trail.append(self._positions())
         names = self.follower_names
-        obs = self._observations()
+        obs = dict(zip(names, observe_followers(core.state)[0]))  # row views (self._observations without the leader)
+        if self.has_leader_agent:
+            obs["leader"] = observe_leader(core.state)[0]
         rewards = dict(zip(names, res.reward.tolist()[0]))
         if self.has_leader_agent:
             rewards["leader"] = float(res.reward[0].mean())
