@@ -309,6 +309,118 @@ def test_avoidance_kernel_propagates_nan_like_numpy():
         assert np.array_equal(l1, l2) and np.array_equal(i1, i2)
 
 
+
+def _on_shell(rng, field, b, a, rho):
+    """Agents at normalised radius ``rho`` ``(b, a)`` of a random obstacle of their lane."""
+    m = field.center.shape[1]
+    j = rng.integers(m, size=(b, a))
+    rows = np.arange(b)[:, None]
+    u = rng.normal(size=(b, a, 3))
+    u /= np.linalg.norm(u, axis=2, keepdims=True)
+    ax = field.a[rows, j][..., None]
+    bx = field.b[rows, j][..., None]
+    return field.center[rows, j] + rho[..., None] * u * np.concatenate([ax, ax, bx], axis=2)
+
+
+@pytest.mark.parametrize("delta0", [1.5, 0.3, 1e-3, 5e-4, 40.0])
+def test_influence_shortcut_at_the_region_boundary(delta0, monkeypatch):
+    """kernels._surely_outside skips a pair only where the exact test says outside: agents within a
+    few ulps .. 1e-8 (relative) of the boundary ρ = 1 + δ0 give the numpy definition's inside masks,
+    latches and μ (avoidance, the leader's controller and the core's influence test)."""
+    from vapf_env.core import FormationCore, _inside_any
+
+    rng = np.random.default_rng(int(abs(delta0) * 1e4))
+    g = Gains(delta0=delta0)
+    b, a, m = 256, 3, 5
+    field = _field(rng, b, m, floor=True, envelope="ellipsoid", inflate=0.0)
+    rel = rng.choice([-1e-8, -1e-12, -1e-15, -3e-16, 0.0, 3e-16, 1e-15, 1e-12, 1e-8], size=(b, a))
+    rho = abs(1.0 + delta0) * (1.0 + rel)
+    p = _on_shell(rng, field, b, a, rho)
+    v = rng.normal(size=(b, a, 3))
+    f = rng.normal(size=(b, a, 3)) * 3
+    kw = dict(floor=True, r_drone=0.1, floor_length=0.8, min_speed=0.05)
+    for vortex in (True, False):
+        latch = rng.integers(0, 5, (b, a, m)).astype(np.int8)
+        mu1, l1, i1 = laws.avoidance(p, v, f, field, latch, g, vortex=vortex, **kw)
+        mu2, l2, i2 = laws._avoidance_numpy(p, v, f, field, latch, g, vortex=vortex, **kw)
+        assert np.array_equal(i1, i2) and np.array_equal(l1, l2)
+        np.testing.assert_allclose(mu1, mu2, **TOL)
+    assert i1.any() == (delta0 > 1e-3) and (~i1).any()
+    pl, vl = p[:, 0], v[:, 0]
+    pt, vt = pl + rng.normal(size=(b, 3)), rng.normal(size=(b, 3))
+    for mode in ("composite", "conventional"):
+        latch = rng.integers(0, 5, (b, m)).astype(np.int8)
+        got = laws.leader_control(mode, pl, vl, pt, vt, field, latch, g, **kw)
+        monkeypatch.setattr(kernels, "ENABLED", False)
+        want = laws.leader_control(mode, pl, vl, pt, vt, field, latch, g, **kw)
+        monkeypatch.setattr(kernels, "ENABLED", True)
+        assert np.array_equal(got[1], want[1]) and np.array_equal(got[2], want[2])
+        np.testing.assert_allclose(got[0], want[0], **TOL)
+    # the core's influence test: one agent per lane on the shell, the others far away
+    core = FormationCore("forest", num_envs=b)
+    core.reset(seed=2)
+    f2 = core.state.obstacle_field()
+    pos = _on_shell(rng, f2, b, core.num_followers + 1, np.full((b, core.num_followers + 1), 40.0))
+    pos[:, rng.integers(core.num_followers + 1)] = _on_shell(rng, f2, b, 1, rho[:, :1])[:, 0]
+    state = core.state.replace(pos=pos[:, :-1], leader_pos=pos[:, -1])
+    got = _inside_any(state, delta0)
+    monkeypatch.setattr(kernels, "ENABLED", False)
+    want = _inside_any(state, delta0)
+    monkeypatch.setattr(kernels, "ENABLED", True)
+    assert np.array_equal(got, want)
+    if 1e-3 < delta0 < 10:
+        assert got.any() and (~got).any()
+
+
+def test_influence_shortcut_degenerate_envelopes():
+    """Tiny, huge and non-finite semi-axes and far-away or huge offsets take the exact test
+    (or skip only where it is certain): the kernel equals the numpy definition."""
+    g = Gains()
+    c = np.zeros((1, 7, 3))
+    a = np.array([[1e-100, 1e-160, 1e160, 1.0, np.inf, 1.0, 1.0]])  # (a zero semi-axis raises in the kernel)
+    bb = np.array([[1.0, 1.0, 1.0, 1e-150, 1.0, np.inf, 1.0]])
+    act = np.array([[True, True, True, True, True, True, False]])
+    field = laws.ObstacleField(c, a, bb, act, np.ones((1, 7), bool))
+    p = np.array([[[0.5, 0.0, 0.5], [1e155, 0.0, 0.0], [0.0, 0.0, 1e155], [3.0, 4.0, 0.0], [1e-170, 0.0, 0.0]]])
+    v = np.ones((1, 5, 3))
+    f = np.ones((1, 5, 3))
+    kw = dict(floor=False, r_drone=0.1, floor_length=0.8)
+    with np.errstate(all="ignore"):
+        for vortex in (True, False):
+            latch = np.zeros((1, 5, 7), np.int8)
+            mu1, l1, i1 = laws.avoidance(p, v, f, field, latch, g, vortex=vortex, **kw)
+            mu2, l2, i2 = laws._avoidance_numpy(p, v, f, field, latch, g, vortex=vortex, **kw)
+            assert np.array_equal(i1, i2) and np.array_equal(l1, l2)
+            assert np.array_equal(np.isnan(mu1), np.isnan(mu2))
+            np.testing.assert_allclose(mu1, mu2, equal_nan=True, **TOL)
+
+
+@pytest.mark.parametrize("limit", [6.0, 1e-3, 1e200])
+def test_integrate_clip_shortcut_at_the_limit(limit):
+    """kernels._integrate_one skips the root only where |x| is certainly not over the limit: norms
+    within a few ulps of a_max and v_max give the numpy definition's result bit for bit."""
+    rng = np.random.default_rng(5)
+    k = 4000
+    rel = rng.choice([-1e-12, -1e-15, -2e-16, 0.0, 2e-16, 1e-15, 1e-12], size=(k, 1))
+    u = rng.normal(size=(k, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    mu = u * limit * (1.0 + rel)
+    p = rng.normal(size=(k, 3))
+    v0 = np.zeros((k, 3))
+    kw = dict(dt=1.0, a_max=limit, v_max=limit)
+    for x, y in zip(dynamics.integrate(p, v0, mu, **kw), dynamics._integrate_numpy(p, v0, mu, **kw)):
+        assert np.array_equal(x, y)
+    # the velocity clip: v + μ·h lands on the v_max shell
+    kw = dict(dt=1.0, a_max=np.inf, v_max=limit)
+    for x, y in zip(dynamics.integrate(p, mu * 0.5, mu * 0.5, **kw), dynamics._integrate_numpy(p, mu * 0.5, mu * 0.5, **kw)):
+        assert np.array_equal(x, y)
+    for lim in (0.0, -1.0, np.nan):
+        kw = dict(dt=0.02, a_max=lim, v_max=lim)
+        with np.errstate(all="ignore"):
+            for x, y in zip(dynamics.integrate(p, v0, mu, **kw), dynamics._integrate_numpy(p, v0, mu, **kw)):
+                np.testing.assert_array_equal(x, y)
+
+
 def test_metrics_update_kernel_equals_numpy():
     """The accumulator through collisions, stalls, formation holds and re-entries, both ways."""
     rng = np.random.default_rng(8)

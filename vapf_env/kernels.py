@@ -38,6 +38,15 @@ bit. ``tests/test_kernels.py`` holds each kernel equal to its numpy definition (
 kernels call libm for sqrt/pow/sin/cos/atan2 where numpy may use its SIMD loops, so the two paths
 can differ in the last bits, never in a branch taken on the test states). ``parallel=True`` was
 measured and not used: on the shared 2-core machine it was ~3x slower than one thread.
+
+Some kernels skip work whose result is known exactly, so they stay bit for bit equal to their
+unskipped form: a pair that :func:`_surely_outside` places outside an influence region (a
+division-free bound with a 1e-9 margin) skips the exact ρ in ``avoidance`` and ``inside_any``;
+``_integrate_one`` skips the root of a norm certainly under its clip limit (the scale is then
+exactly 1); ``follower_force`` evaluates the pair weight once per unordered pair (r² is the same
+bit for bit both ways). ``tests/test_kernels.py`` places points within ulps of each boundary.
+Per-lane helpers take scalars: an array view per lane, or an out-of-line call taking arrays,
+cost more than the lane's arithmetic here.
 """
 
 from __future__ import annotations
@@ -62,6 +71,7 @@ if ENABLED:
 else:
     def _jit(fn):
         return fn
+
 
 CLEARANCE_FLOOR = 1e-3
 _EPS = 1e-12
@@ -89,6 +99,31 @@ def _nmin(x, y):
 
 # ----------------------------------------------------------------------------- laws
 @_jit
+def _far_bounds(aa, bb, delta0):
+    """(thr, lmax) of one envelope for the outside test of :func:`_surely_outside`: with a² = aa²,
+    b² = bb², thr = (1 + δ0)²·(1 + 1e-9)·a²b² and lmax = min(1e300·a²b², 1e307); where a²b² is not
+    in [1e-280, 1e280] (or not a number) thr = inf and lmax = −1, so no pair is ever skipped."""
+    a2 = aa * aa
+    b2 = bb * bb
+    ab = a2 * b2
+    if not (ab >= 1e-280 and ab <= 1e280):
+        return np.inf, -1.0
+    thr = (1.0 + delta0) * (1.0 + delta0) * (1.0 + 1e-9) * ab  # NaN (never far) for a NaN δ0
+    return thr, _nmin(1e300 * ab, 1e307)
+
+
+@_jit
+def _surely_outside(dx, dy, dz, a2, b2, thr, lmax, act):
+    """True only where the pair is outside the influence region δ < δ0 (or ``act`` is False) and
+    ρ = √((dx² + dy²)/a² + dz²/b²) is finite, by L = (dx² + dy²)·b² + dz²·a² without a division:
+    L > thr puts ρ² above (1 + δ0)²(1 + 1e-9)(1 − 1e-15), so fl(ρ) − 1 >= δ0 (a ρ² of a few ulps'
+    error cannot close that margin); L <= lmax keeps ρ² below ~1e300. False (the exact test runs)
+    anywhere else, NaN included."""
+    ell = (dx * dx + dy * dy) * b2 + dz * dz * a2
+    return (ell > thr or not act) and ell <= lmax
+
+
+@_jit
 def avoidance(p, v, f, lean, center, ax, bx, active, under, latch, delta0, k_o, k_n, vortex, floor,
               r_drone, floor_length, min_speed, d0sq, mu, latch_out, inside):
     """laws.avoidance: writes μ ``(B, A, 3)``, the new latch and inside ``(B, A, M)``.
@@ -98,6 +133,12 @@ def avoidance(p, v, f, lean, center, ax, bx, active, under, latch, delta0, k_o, 
     (barrier, damping and rotational magnitude are all masked to 0 and multiply finite unit
     vectors), so the normal and the tangents are only evaluated inside; a non-finite ρ still
     propagates NaN as the numpy code does.
+
+    Most pairs are far outside: a pair that :func:`_surely_outside` places outside (or at an
+    inactive obstacle) with a finite ρ has that exact zero term and is skipped without the
+    divisions and the root. Every other pair computes ρ as written. The heading (atan2, cos, sin) is evaluated at the first pair that needs the vertical
+    tangent or the plane choice (a pair latched horizontally needs neither), |F_des| at the first
+    rotational term.
     """
     nb = p.shape[0]
     na = p.shape[1]
@@ -106,16 +147,15 @@ def avoidance(p, v, f, lean, center, ax, bx, active, under, latch, delta0, k_o, 
     use_kn = k_n > 0
     a2s = np.empty(nm)
     b2s = np.empty(nm)
-    abs_ = np.empty(nm)
-    bas = np.empty(nm)
+    thrs = np.empty(nm)
+    lmaxs = np.empty(nm)
     for bi in range(nb):
         for j in range(nm):
             aa = ax[bi, j]
             bb = bx[bi, j]
             a2s[j] = aa * aa
             b2s[j] = bb * bb
-            abs_[j] = aa / bb
-            bas[j] = bb / aa
+            thrs[j], lmaxs[j] = _far_bounds(aa, bb, delta0)
         for ai in range(na):
             px = p[bi, ai, 0]
             py = p[bi, ai, 1]
@@ -135,19 +175,23 @@ def avoidance(p, v, f, lean, center, ax, bx, active, under, latch, delta0, k_o, 
             hx = 0.0
             hy = 0.0
             poison = False
-            have_u = False  # the heading is evaluated at the first obstacle that needs it
+            have_u = False  # the heading and |F_des| are evaluated at the first pair that needs them
+            have_nf = False
+            have_h = True
             if vortex:
-                sp = math.sqrt(vx * vx + vy * vy + vz * vz)
-                if sp < min_speed:
-                    hx = fx
-                    hy = fy
-                else:
-                    hx = vx
-                    hy = vy
-                nf = math.sqrt(fx * fx + fy * fy + fz * fz)
                 # a NaN heading (NaN in hx or hy: atan2 of anything else is a number) makes every
-                # tangent NaN in laws.avoidance
-                poison = hx != hx or hy != hy
+                # tangent NaN in laws.avoidance; with vx, vy, fx, fy all numbers either choice is one
+                have_h = False
+                if not (vx == vx and vy == vy and fx == fx and fy == fy):
+                    sp = math.sqrt(vx * vx + vy * vy + vz * vz)
+                    if sp < min_speed:
+                        hx = fx
+                        hy = fy
+                    else:
+                        hx = vx
+                        hy = vy
+                    have_h = True
+                    poison = hx != hx or hy != hy
             accx = 0.0
             accy = 0.0
             accz = 0.0
@@ -155,6 +199,11 @@ def avoidance(p, v, f, lean, center, ax, bx, active, under, latch, delta0, k_o, 
                 dx = px - center[bi, j, 0]
                 dy = py - center[bi, j, 1]
                 dz = pz - center[bi, j, 2]
+                if not poison and _surely_outside(dx, dy, dz, a2s[j], b2s[j], thrs[j], lmaxs[j], active[bi, j]):
+                    inside[bi, ai, j] = False
+                    if vortex:
+                        latch_out[bi, ai, j] = 0
+                    continue
                 a2 = a2s[j]
                 b2 = b2s[j]
                 rho = math.sqrt((dx * dx + dy * dy) / a2 + dz * dz / b2)
@@ -190,11 +239,6 @@ def avoidance(p, v, f, lean, center, ax, bx, active, under, latch, delta0, k_o, 
                 cy = rep * ny
                 cz = rep * nz
                 if vortex:
-                    if not have_u:
-                        phi = math.atan2(hy, hx)
-                        ux = math.cos(phi)
-                        uy = math.sin(phi)
-                        have_u = True
                     code = 0
                     if ins:
                         code = latch[bi, ai, j]
@@ -222,9 +266,23 @@ def avoidance(p, v, f, lean, center, ax, bx, active, under, latch, delta0, k_o, 
                             thx = -dy / hn
                             thy = dx / hn
                     if vert:  # vertical tangent
+                        if not have_u:  # (the entry choice below comes here first too)
+                            if not have_h:
+                                sp = math.sqrt(vx * vx + vy * vy + vz * vz)
+                                if sp < min_speed:
+                                    hx = fx
+                                    hy = fy
+                                else:
+                                    hx = vx
+                                    hy = vy
+                                have_h = True
+                            phi = math.atan2(hy, hx)
+                            ux = math.cos(phi)
+                            uy = math.sin(phi)
+                            have_u = True
                         sigma = dx * ux + dy * uy
-                        hh = abs_[j] * dz
-                        vv = -bas[j] * sigma
+                        hh = (ax[bi, j] / bx[bi, j]) * dz
+                        vv = -(bx[bi, j] / ax[bi, j]) * sigma
                         vnrm = math.sqrt(hh * hh + vv * vv)
                         if vnrm <= _EPS:
                             tvz = 1.0
@@ -258,6 +316,9 @@ def avoidance(p, v, f, lean, center, ax, bx, active, under, latch, delta0, k_o, 
                         tz = sign * tvz
                     mag = 0.0
                     if ins and (dx * fx + dy * fy + dz * fz) < 0:
+                        if not have_nf:
+                            nf = math.sqrt(fx * fx + fy * fy + fz * fz)
+                            have_nf = True
                         mag = nf * d0sq * (1.0 / delta - inv_d0)
                     cx = cx + mag * tx
                     cy = cy + mag * ty
@@ -300,12 +361,26 @@ def obstacle_field(center, radius, height, r_drone, floor, sphere, inflate, a, b
 
 @_jit
 def follower_force(p, v, pl, vl, k_s, ra2, att_max, k_r, k_v, out, lean):
-    """laws.follower_force into ``out`` ``(B, N, 3)``; its undamped part F_na + F_rn into ``lean``."""
+    """laws.follower_force into ``out`` ``(B, N, 3)``; its undamped part F_na + F_rn into ``lean``.
+
+    The pair weight 1/max(r², ε)^1.5 is evaluated once per unordered pair: p_i − p_n is the exact
+    negation of p_n − p_i in IEEE arithmetic, so both orders have the same r² bit for bit."""
     nb = p.shape[0]
     nn = p.shape[1]
     mks = -k_s
     mkv = -k_v
+    w3 = np.empty((nn, nn))
     for bi in range(nb):
+        for n in range(nn):
+            w3[n, n] = 0.0
+            for i in range(n + 1, nn):
+                ddx = p[bi, n, 0] - p[bi, i, 0]
+                ddy = p[bi, n, 1] - p[bi, i, 1]
+                ddz = p[bi, n, 2] - p[bi, i, 2]
+                r2 = ddx * ddx + ddy * ddy + ddz * ddz
+                inv3 = 1.0 / _nmax(r2, _EPS) ** 1.5
+                w3[n, i] = inv3
+                w3[i, n] = inv3
         for n in range(nn):
             rx = p[bi, n, 0] - pl[bi, 0]
             ry = p[bi, n, 1] - pl[bi, 1]
@@ -328,11 +403,7 @@ def follower_force(p, v, pl, vl, k_s, ra2, att_max, k_r, k_v, out, lean):
                 ddx = p[bi, n, 0] - p[bi, i, 0]
                 ddy = p[bi, n, 1] - p[bi, i, 1]
                 ddz = p[bi, n, 2] - p[bi, i, 2]
-                if i == n:
-                    inv3 = 0.0
-                else:
-                    r2 = ddx * ddx + ddy * ddy + ddz * ddz
-                    inv3 = 1.0 / _nmax(r2, _EPS) ** 1.5
+                inv3 = w3[n, i]
                 wx = ddx * inv3
                 wy = ddy * inv3
                 wz = ddz * inv3
@@ -398,7 +469,8 @@ def clearance(p, center, ax, bx, dxo, dyo, dzo, delta, nxo, nyo, nzo):
 
 @_jit
 def inside_any(pos, lpos, center, ax, bx, active, delta0, out):
-    """Any follower or the leader inside an influence region: ``out`` ``(B,)`` bool."""
+    """Any follower or the leader inside an influence region: ``out`` ``(B,)`` bool. A pair that
+    :func:`_surely_outside` places outside skips the exact test (whose result, False, it knows)."""
     nb = pos.shape[0]
     nn = pos.shape[1]
     nm = center.shape[1]
@@ -407,6 +479,14 @@ def inside_any(pos, lpos, center, ax, bx, active, delta0, out):
         for j in range(nm):
             if not active[bi, j]:
                 continue
+            aa = ax[bi, j]
+            bb = bx[bi, j]
+            a2 = aa * aa
+            b2 = bb * bb
+            thr, lmax = _far_bounds(aa, bb, delta0)
+            cx = center[bi, j, 0]
+            cy = center[bi, j, 1]
+            cz = center[bi, j, 2]
             for ai in range(nn + 1):
                 if ai < nn:
                     px = pos[bi, ai, 0]
@@ -416,8 +496,9 @@ def inside_any(pos, lpos, center, ax, bx, active, delta0, out):
                     px = lpos[bi, 0]
                     py = lpos[bi, 1]
                     pz = lpos[bi, 2]
-                d = _delta(px, py, pz, center[bi, j, 0], center[bi, j, 1], center[bi, j, 2], ax[bi, j], bx[bi, j])
-                if d < delta0:
+                if _surely_outside(px - cx, py - cy, pz - cz, a2, b2, thr, lmax, True):
+                    continue
+                if _delta(px, py, pz, cx, cy, cz, aa, bb) < delta0:
                     hit = True
                     break
             if hit:
@@ -476,49 +557,66 @@ def collisions(p, center, radius, height, active, r_drone, floor, dist, pairs, h
 
 # ----------------------------------------------------------------------------- dynamics
 @_jit
-def integrate(p, v, mu, dt, a_max, v_max, substeps, po, vo, muo):
-    """dynamics.integrate on ``(K, 3)`` rows into po, vo, muo."""
-    h = dt / substeps
-    for k in range(p.shape[0]):
-        mx = mu[k, 0]
-        my = mu[k, 1]
-        mz = mu[k, 2]
-        n = math.sqrt(mx * mx + my * my + mz * mz)
+def _clip_lim2(limit):
+    """A bound below which a squared norm is certainly not over ``limit`` after the root:
+    fl(√s) <= limit wherever s < limit²·(1 − 1e-12) (sqrt is correctly rounded and monotone);
+    −1 (no shortcut) for a limit that is not positive (or NaN)."""
+    if limit > 0:
+        return limit * limit * (1.0 - 1e-12)
+    return -1.0
+
+
+@_jit
+def _integrate_one(px, py, pz, vx, vy, vz, mx, my, mz, h, a_max, v_max, substeps, a_lim2, v_lim2):
+    """dynamics.integrate of one drone: (p, v, μ applied) as nine scalars. Where a squared norm
+    is below its ``_clip_lim2`` bound the root is skipped: the scale is then 1.0 exactly, as the
+    test n > limit would have given (a NaN fails the bound and takes the test)."""
+    s = mx * mx + my * my + mz * mz
+    if not s < a_lim2:
+        n = math.sqrt(s)
         scale = 1.0
         if n > a_max:
             scale = a_max / _nmax(n, _EPS)
         mx = mx * scale
         my = my * scale
         mz = mz * scale
-        px = p[k, 0]
-        py = p[k, 1]
-        pz = p[k, 2]
-        vx = v[k, 0]
-        vy = v[k, 1]
-        vz = v[k, 2]
-        for _ in range(substeps):
-            vx = vx + mx * h
-            vy = vy + my * h
-            vz = vz + mz * h
-            n = math.sqrt(vx * vx + vy * vy + vz * vz)
+    for _ in range(substeps):
+        vx = vx + mx * h
+        vy = vy + my * h
+        vz = vz + mz * h
+        s = vx * vx + vy * vy + vz * vz
+        if not s < v_lim2:
+            n = math.sqrt(s)
             scale = 1.0
             if n > v_max:
                 scale = v_max / _nmax(n, _EPS)
             vx = vx * scale
             vy = vy * scale
             vz = vz * scale
-            px = px + vx * h
-            py = py + vy * h
-            pz = pz + vz * h
-        po[k, 0] = px
-        po[k, 1] = py
-        po[k, 2] = pz
-        vo[k, 0] = vx
-        vo[k, 1] = vy
-        vo[k, 2] = vz
-        muo[k, 0] = mx
-        muo[k, 1] = my
-        muo[k, 2] = mz
+        px = px + vx * h
+        py = py + vy * h
+        pz = pz + vz * h
+    return px, py, pz, vx, vy, vz, mx, my, mz
+
+
+@_jit
+def integrate(p, v, mu, dt, a_max, v_max, substeps, po, vo, muo):
+    """dynamics.integrate on ``(K, 3)`` rows into po, vo, muo."""
+    h = dt / substeps
+    a_lim2 = _clip_lim2(a_max)
+    v_lim2 = _clip_lim2(v_max)
+    for k in range(p.shape[0]):
+        r = _integrate_one(p[k, 0], p[k, 1], p[k, 2], v[k, 0], v[k, 1], v[k, 2], mu[k, 0], mu[k, 1], mu[k, 2],
+                           h, a_max, v_max, substeps, a_lim2, v_lim2)
+        po[k, 0] = r[0]
+        po[k, 1] = r[1]
+        po[k, 2] = r[2]
+        vo[k, 0] = r[3]
+        vo[k, 1] = r[4]
+        vo[k, 2] = r[5]
+        muo[k, 0] = r[6]
+        muo[k, 1] = r[7]
+        muo[k, 2] = r[8]
 
 
 @_jit
@@ -566,29 +664,34 @@ def flight(v, mu, mass, gravity, drag_coeff, alpha, beta, speed, bank, lift, thr
 
 # ----------------------------------------------------------------------------- metrics
 @_jit
+def _planar_best_lane(rel, bi, t2):
+    """planar_best of lane ``bi`` of ``rel`` ``(B, N, 3)``."""
+    nn = rel.shape[1]
+    g00 = 0.0
+    g01 = 0.0
+    g10 = 0.0
+    g11 = 0.0
+    g20 = 0.0
+    g21 = 0.0
+    for k in range(nn):
+        g00 = g00 + rel[bi, k, 0] * t2[k, 0]
+        g01 = g01 + rel[bi, k, 0] * t2[k, 1]
+        g10 = g10 + rel[bi, k, 1] * t2[k, 0]
+        g11 = g11 + rel[bi, k, 1] * t2[k, 1]
+        g20 = g20 + rel[bi, k, 2] * t2[k, 0]
+        g21 = g21 + rel[bi, k, 2] * t2[k, 1]
+    a00 = g00 * g00 + g10 * g10 + g20 * g20
+    a11 = g01 * g01 + g11 * g11 + g21 * g21
+    a01 = g00 * g01 + g10 * g11 + g20 * g21
+    det = _nmax(a00 * a11 - a01 * a01, 0.0)
+    return math.sqrt(_nmax(a00 + a11 + 2 * math.sqrt(det), 0.0))
+
+
+@_jit
 def planar_best(rel, t2, out):
     """max_R tr(RᵀG) = σ1 + σ2 of G = Σ_n x_n t2_nᵀ for a planar template."""
-    nb = rel.shape[0]
-    nn = rel.shape[1]
-    for bi in range(nb):
-        g00 = 0.0
-        g01 = 0.0
-        g10 = 0.0
-        g11 = 0.0
-        g20 = 0.0
-        g21 = 0.0
-        for k in range(nn):
-            g00 = g00 + rel[bi, k, 0] * t2[k, 0]
-            g01 = g01 + rel[bi, k, 0] * t2[k, 1]
-            g10 = g10 + rel[bi, k, 1] * t2[k, 0]
-            g11 = g11 + rel[bi, k, 1] * t2[k, 1]
-            g20 = g20 + rel[bi, k, 2] * t2[k, 0]
-            g21 = g21 + rel[bi, k, 2] * t2[k, 1]
-        a00 = g00 * g00 + g10 * g10 + g20 * g20
-        a11 = g01 * g01 + g11 * g11 + g21 * g21
-        a01 = g00 * g01 + g10 * g11 + g20 * g21
-        det = _nmax(a00 * a11 - a01 * a01, 0.0)
-        out[bi] = math.sqrt(_nmax(a00 + a11 + 2 * math.sqrt(det), 0.0))
+    for bi in range(rel.shape[0]):
+        out[bi] = _planar_best_lane(rel, bi, t2)
 
 
 # ----------------------------------------------------------------------------- scenarios
@@ -990,18 +1093,17 @@ def planar_error(pos, lpos, t2, ss, out):
     followers relative to the leader, into out ``(B,)``."""
     nb = pos.shape[0]
     nn = pos.shape[1]
-    rel = np.empty((nn, 3))
+    rel = np.empty((1, nn, 3))
     sq = np.empty(3 * nn)
-    best = np.empty(1)
     for bi in range(nb):
         for k in range(nn):
             for c in range(3):
                 x = pos[bi, k, c] - lpos[bi, c]
-                rel[k, c] = x
+                rel[0, k, c] = x
                 sq[3 * k + c] = x * x
         xx = _np_sum(sq, 3 * nn)
-        planar_best(rel.reshape((1, nn, 3)), t2, best)
-        out[bi] = math.sqrt(_nmax(xx + ss - 2 * best[0], 0.0) / nn)
+        best = _planar_best_lane(rel, 0, t2)
+        out[bi] = math.sqrt(_nmax(xx + ss - 2 * best, 0.0) / nn)
 
 
 @_jit
@@ -1100,9 +1202,24 @@ def step_tail(lpos, goal_pos, prev_lpos, prev_tpos, d_goal, time, goal_time, ste
 
 @_jit
 def _integrate_rows(p, v, mu, dt, a_max, v_max, substeps, po, vo, muo):
-    """integrate on ``(B, A, 3)`` arrays of any layout."""
+    """integrate on ``(B, A, 3)`` arrays of any layout (indexed in place: a per-lane view costs more
+    than the lane's arithmetic)."""
+    h = dt / substeps
+    a_lim2 = _clip_lim2(a_max)
+    v_lim2 = _clip_lim2(v_max)
     for bi in range(p.shape[0]):
-        integrate(p[bi], v[bi], mu[bi], dt, a_max, v_max, substeps, po[bi], vo[bi], muo[bi])
+        for k in range(p.shape[1]):
+            r = _integrate_one(p[bi, k, 0], p[bi, k, 1], p[bi, k, 2], v[bi, k, 0], v[bi, k, 1], v[bi, k, 2],
+                               mu[bi, k, 0], mu[bi, k, 1], mu[bi, k, 2], h, a_max, v_max, substeps, a_lim2, v_lim2)
+            po[bi, k, 0] = r[0]
+            po[bi, k, 1] = r[1]
+            po[bi, k, 2] = r[2]
+            vo[bi, k, 0] = r[3]
+            vo[bi, k, 1] = r[4]
+            vo[bi, k, 2] = r[5]
+            muo[bi, k, 0] = r[6]
+            muo[bi, k, 1] = r[7]
+            muo[bi, k, 2] = r[8]
 
 
 @_jit
