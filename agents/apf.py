@@ -94,7 +94,9 @@ class APFExpert:
         fresh = self._fresh_lanes(self._leader_latch, (b, m), self._leader_episode, state)
         if self._leader_latch is None or self._leader_latch.shape != (b, m):
             self._leader_latch = np.zeros((b, m), dtype=np.int8)
-        latch = np.where(fresh[:, None], np.int8(laws.LATCH_NONE), self._leader_latch).astype(np.int8)
+        latch = self._leader_latch  # read only: the kernels and numpy code return a new latch
+        if fresh.any():
+            latch = np.where(fresh[:, None], np.int8(laws.LATCH_NONE), latch).astype(np.int8)
         c = state.config
         mu, latch, _ = laws.leader_control(
             self.leader_mode, state.leader_pos, state.leader_vel, state.target_pos, state.target_vel,
@@ -108,7 +110,9 @@ class APFExpert:
     @staticmethod
     def normalise(mu: np.ndarray, a_max: float) -> np.ndarray:
         """μ [m/s²] → action: norm-clip to ``a_max`` and divide by it (norm ≤ 1)."""
-        return laws.clip_norm(np.asarray(mu, dtype=np.float64), a_max) / a_max
+        out = laws.clip_norm(np.asarray(mu, dtype=np.float64), a_max)  # a new array
+        out /= a_max
+        return out
 
     def __call__(self, state: State) -> np.ndarray:
         """Normalised follower actions ``(B, N, 3)`` float64 for ``state``."""
@@ -171,7 +175,9 @@ class CompositeVAPF(APFExpert):
             fresh = self._fresh_lanes(self._latch, shape, self._episode, state)
             if self._latch is None or self._latch.shape != shape:
                 self._latch = np.zeros(shape, dtype=np.int8)
-            latch = np.where(fresh[:, None, None], np.int8(laws.LATCH_NONE), self._latch).astype(np.int8)
+            latch = self._latch  # read only: laws.avoidance returns a new latch
+            if fresh.any():
+                latch = np.where(fresh[:, None, None], np.int8(laws.LATCH_NONE), latch).astype(np.int8)
         else:
             latch = np.zeros(shape, dtype=np.int8)
         mu, latch, _ = laws.avoidance(state.pos, state.vel, f_des, state.obstacle_field(), latch, g,
