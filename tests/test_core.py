@@ -218,3 +218,17 @@ def test_reward_radial_term_is_each_followers_distance_from_the_sphere():
         np.testing.assert_array_equal(base.state.pos, radial.state.pos)
         dist = np.linalg.norm(radial.state.pos - radial.state.leader_pos[:, None], axis=2)
         np.testing.assert_allclose(r0.reward - r1.reward, 0.5 * np.abs(dist - 1.0), rtol=1e-9, atol=1e-12)
+
+
+def test_reward_residual_l1_term():
+    """reward_residual_l1 adds −w·Σ|residual| per follower (0 leaves the reward untouched)."""
+    rng = np.random.default_rng(3)
+    base = FormationCore("paper", num_envs=2)
+    l1 = FormationCore("paper", num_envs=2, reward_residual_l1=0.25)
+    base.reset(seed=0)
+    l1.reset(seed=0)
+    for _ in range(10):
+        a = rng.uniform(-1, 1, (2, 3, 3)) * base.config.a_max
+        res = rng.uniform(-0.3, 0.3, (2, 3, 3))
+        r0, r1 = base.step(a, residual=res), l1.step(a, residual=res)
+        np.testing.assert_allclose(r0.reward - r1.reward, 0.25 * np.abs(res).sum(axis=2), rtol=1e-9, atol=1e-12)

@@ -493,7 +493,7 @@ def test_fused_core_step_equals_numpy(scenario, leader, radial, monkeypatch):
 
     def run(enabled):
         monkeypatch.setattr(kernels, "ENABLED", enabled)
-        core = FormationCore(scenario, num_envs=6, leader=leader, reward_radial=radial)
+        core = FormationCore(scenario, num_envs=6, leader=leader, reward_radial=radial, reward_residual_l1=radial)
         core.reset(seed=4)
         rng = np.random.default_rng(0)
         out = []

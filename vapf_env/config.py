@@ -173,13 +173,15 @@ class RewardWeights(_Serialisable):
     """Weights of the shaped reward (SPEC.md §7).
 
     r = -formation·E - collision·[collided] + progress·Δ(leader distance to target)/s_ref
-        - effort·|a|² - residual·|residual|² - radial·| |p_n − p_l| − r_a |
+        - effort·|a|² - residual·|residual|² - residual_l1·|residual|₁ - radial·| |p_n − p_l| − r_a |
 
     ``E`` is the formation error [m], ``a`` the agent's normalised action and the progress term
     is the decrease of the leader-target distance during the step, divided by ``v_max·dt`` so
     that it lies in [-1, 1]. The radial term is each follower's own distance from the formation
     sphere [m]: every template slot lies at radius r_a, so it is a per-drone lower bound of that
     drone's share of E, a credit the shared E does not give (0 by default: SPEC §7's reward).
+    ``residual_l1`` prices a small constant residual linearly, where the quadratic term does not
+    (0 by default).
     """
 
     formation: float = 1.0
@@ -188,10 +190,11 @@ class RewardWeights(_Serialisable):
     effort: float = 0.01
     residual: float = 0.1
     radial: float = 0.0
+    residual_l1: float = 0.0
 
     def __post_init__(self) -> None:
         _check_finite(self)
-        _check_nonneg(self, ("formation", "collision", "progress", "effort", "residual", "radial"))
+        _check_nonneg(self, ("formation", "collision", "progress", "effort", "residual", "radial", "residual_l1"))
 
 
 @dataclass(frozen=True)

@@ -160,7 +160,7 @@ class _Consts:
         self.tail_a = (float(c.hold_time), float(c.formation_tol))
         self.tail_b = (float(c.goal_radius), float(c.v_max * c.dt), float(w.formation), float(w.collision),
                        float(w.progress), float(w.effort), float(w.residual))
-        self.tail_c = (float(c.gains.r_a), float(w.radial))
+        self.tail_c = (float(c.gains.r_a), float(w.radial), float(w.residual_l1))
 
 
 _CONSTS: dict[int, _Consts] = {}
@@ -358,6 +358,9 @@ def shaped_reward(weights, *, error, collided, progress, action, residual=None, 
     own = -weights.effort * (action * action).sum(axis=2)
     if residual is not None:
         own = own - weights.residual * (residual * residual).sum(axis=2)
+        if weights.residual_l1 > 0:
+            a = np.abs(residual)
+            own = own - weights.residual_l1 * ((a[..., 0] + a[..., 1]) + a[..., 2])
     if weights.radial > 0 and radial_error is not None:
         own = own - weights.radial * radial_error
     return shared[:, None] + own

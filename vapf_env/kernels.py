@@ -1147,7 +1147,7 @@ def step_measure(pos, vel, mu, lpos, lvel, tpos, center, radius, height, ax, bx,
 @_jit
 def step_tail(lpos, goal_pos, prev_lpos, prev_tpos, d_goal, time, goal_time, step, horizon_steps, hit, n_collisions,
               formed_start, hold_time, tol, error, goal_radius, v_dt, w_formation, w_collision, w_progress, w_effort,
-              w_residual, mu, a_max, residual, has_residual, pos, r_a, w_radial, acc_success, time_to_goal, success,
+              w_residual, mu, a_max, residual, has_residual, pos, r_a, w_radial, w_residual_l1, acc_success, time_to_goal, success,
               terminated, truncated, reward):
     """FormationCore.step's success / termination logic, MetricsAccumulator.mark_success and
     core.shaped_reward, in one call."""
@@ -1192,6 +1192,8 @@ def step_tail(lpos, goal_pos, prev_lpos, prev_tpos, d_goal, time, goal_time, ste
                 r1 = residual[bi, n, 1]
                 r2 = residual[bi, n, 2]
                 own = own - w_residual * (r0 * r0 + r1 * r1 + r2 * r2)
+                if w_residual_l1 > 0:
+                    own = own - w_residual_l1 * ((abs(r0) + abs(r1)) + abs(r2))
             if w_radial > 0:
                 qx = pos[bi, n, 0] - lpos[bi, 0]
                 qy = pos[bi, n, 1] - lpos[bi, 1]
