@@ -204,31 +204,23 @@ def test_follower_force_equilibrium_radius():
     assert 1.10 < r_eq < 1.16
 
 
-def test_reward_radial_term_is_each_followers_distance_from_the_sphere():
-    """reward_radial adds −w·| |p_n − p_l| − r_a | per follower to SPEC §7's reward (and 0 leaves
-    it untouched), computed from the state after the step."""
+@pytest.mark.parametrize("term", ["radial", "residual_l1"])
+def test_optional_reward_terms(term):
+    """reward_radial adds −w·| |p_n − p_l| − r_a | and reward_residual_l1 adds −w·Σ|residual| per
+    follower to SPEC §7's reward (both 0 by default), computed from the state after the step."""
     rng = np.random.default_rng(2)
     base = FormationCore("forest", num_envs=4)
-    radial = FormationCore("forest", num_envs=4, reward_radial=0.5)
+    other = FormationCore("forest", num_envs=4, **{f"reward_{term}": 0.5})
     base.reset(seed=1)
-    radial.reset(seed=1)
+    other.reset(seed=1)
     for _ in range(20):
         a = rng.uniform(-1, 1, (4, 3, 3)) * base.config.a_max
-        r0, r1 = base.step(a), radial.step(a)
-        np.testing.assert_array_equal(base.state.pos, radial.state.pos)
-        dist = np.linalg.norm(radial.state.pos - radial.state.leader_pos[:, None], axis=2)
-        np.testing.assert_allclose(r0.reward - r1.reward, 0.5 * np.abs(dist - 1.0), rtol=1e-9, atol=1e-12)
-
-
-def test_reward_residual_l1_term():
-    """reward_residual_l1 adds −w·Σ|residual| per follower (0 leaves the reward untouched)."""
-    rng = np.random.default_rng(3)
-    base = FormationCore("paper", num_envs=2)
-    l1 = FormationCore("paper", num_envs=2, reward_residual_l1=0.25)
-    base.reset(seed=0)
-    l1.reset(seed=0)
-    for _ in range(10):
-        a = rng.uniform(-1, 1, (2, 3, 3)) * base.config.a_max
-        res = rng.uniform(-0.3, 0.3, (2, 3, 3))
-        r0, r1 = base.step(a, residual=res), l1.step(a, residual=res)
-        np.testing.assert_allclose(r0.reward - r1.reward, 0.25 * np.abs(res).sum(axis=2), rtol=1e-9, atol=1e-12)
+        res = rng.uniform(-0.3, 0.3, (4, 3, 3))
+        r0, r1 = base.step(a, residual=res), other.step(a, residual=res)
+        np.testing.assert_array_equal(base.state.pos, other.state.pos)
+        if term == "radial":
+            dist = np.linalg.norm(other.state.pos - other.state.leader_pos[:, None], axis=2)
+            want = 0.5 * np.abs(dist - 1.0)
+        else:
+            want = 0.5 * np.abs(res).sum(axis=2)
+        np.testing.assert_allclose(r0.reward - r1.reward, want, rtol=1e-9, atol=1e-12)

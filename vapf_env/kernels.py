@@ -78,6 +78,15 @@ _EPS = 1e-12
 
 
 @_jit
+def _heading(vx, vy, vz, fx, fy, min_speed):
+    """laws.travel_direction's heading vector (before atan2): the velocity, or F_des where the
+    speed is below ``min_speed``."""
+    if math.sqrt(vx * vx + vy * vy + vz * vz) < min_speed:
+        return fx, fy
+    return vx, vy
+
+
+@_jit
 def _nmax(x, y):
     """np.maximum for scalars (NaN propagates)."""
     if x != x:
@@ -183,13 +192,7 @@ def avoidance(p, v, f, lean, center, ax, bx, active, under, latch, delta0, k_o, 
                 # tangent NaN in laws.avoidance; with vx, vy, fx, fy all numbers either choice is one
                 have_h = False
                 if not (vx == vx and vy == vy and fx == fx and fy == fy):
-                    sp = math.sqrt(vx * vx + vy * vy + vz * vz)
-                    if sp < min_speed:
-                        hx = fx
-                        hy = fy
-                    else:
-                        hx = vx
-                        hy = vy
+                    hx, hy = _heading(vx, vy, vz, fx, fy, min_speed)
                     have_h = True
                     poison = hx != hx or hy != hy
             accx = 0.0
@@ -268,13 +271,7 @@ def avoidance(p, v, f, lean, center, ax, bx, active, under, latch, delta0, k_o, 
                     if vert:  # vertical tangent
                         if not have_u:  # (the entry choice below comes here first too)
                             if not have_h:
-                                sp = math.sqrt(vx * vx + vy * vy + vz * vz)
-                                if sp < min_speed:
-                                    hx = fx
-                                    hy = fy
-                                else:
-                                    hx = vx
-                                    hy = vy
+                                hx, hy = _heading(vx, vy, vz, fx, fy, min_speed)
                                 have_h = True
                             phi = math.atan2(hy, hx)
                             ux = math.cos(phi)
