@@ -50,8 +50,15 @@ def test_composite_forest_cheap():
 
 
 @pytest.mark.slow
-def test_composite_forest_50_seeds():
+def test_composite_issue_episode_set():
+    """Issue 3's set: one episode each of paper, collinear, gap, moving and hexagon9, and 50
+    forest seeds: 0 collisions and 0 local minima everywhere, success on >= 95 % of all episodes
+    (hexagon9 is the one that fails, see test_hexagon9_equilibrium_bias)."""
     res = _rollout(CompositeVAPF, "forest", list(range(50)))
+    assert np.mean([r["success"] for r in res]) >= 0.95
+    for scenario in ("paper", "collinear", "gap", "moving", "hexagon9"):
+        res += _rollout(CompositeVAPF, scenario, [0])
+    assert len(res) == 55
     assert sum(r["collisions"] for r in res) == 0
     assert sum(r["local_minima"] for r in res) == 0
     assert np.mean([r["success"] for r in res]) >= 0.95
