@@ -169,6 +169,121 @@ def test_collisions_kernel_equals_numpy(floor):
                                                           **kw)[0])
 
 
+def _sequential_min(dist):
+    """metrics_update's reduction of a clearance (B, N, M): sequential np.minimum from [0, 0]."""
+    out = np.empty(dist.shape[0])
+    for bi in range(dist.shape[0]):
+        mn = dist[bi, 0, 0]
+        for x in dist[bi].ravel():
+            mn = np.minimum(mn, x)
+        out[bi] = mn
+    return out
+
+
+@pytest.mark.parametrize("floor", [True, False])
+def test_collisions_min_kernel_equals_collisions(floor):
+    """kernels.collisions_min (step_measure's collisions, clearance reduced to the lane minimum while
+    skipping pairs that cannot be it) equals kernels.collisions reduced as metrics_update reduces it,
+    bit for bit: hits (also of skipped-looking pairs), pairs, and the minimum through ties, NaN, inf,
+    inactive obstacles and pairs placed within ulps of the skip bound."""
+    rng = np.random.default_rng(12)
+    b, n, m = 256, 4, 6
+    field = _field(rng, b, m, floor=floor, envelope="ellipsoid", inflate=0.0)
+    p = _agents_near(rng, field, b, n) * rng.choice([0.5, 0.7, 1.0, 3.0], size=(b, 1, 1))
+    c = field.center.copy()
+    r = rng.uniform(0.2, 1.0, (b, m))
+    h = rng.uniform(0.3, 3.0, (b, m))
+    act = field.active.copy()
+    rd = 0.1
+    p[1, 1] = p[1, 0] + 0.05  # drone-drone hit
+    p[2, 0, 2] = 0.05          # floor hit
+    p[3, 2] = c[3, 1] + [r[3, 1] * 0.5, 0.0, 0.0]  # inside a cylinder, after farther pairs
+    act[3, 1] = True
+    act[4] = False             # no active obstacle: inf
+    p[5, 1, 2] = np.nan        # NaN position
+    h[6, 3] = np.nan           # NaN height (NaN vertical part only)
+    act[6, 3] = True
+    r[7, 2] = np.nan           # NaN radius
+    act[7, 2] = True
+    c[8, 0, 2] = np.inf        # an obstacle infinitely far below
+    act[8, 0] = True
+    # the same clearance to two obstacles (a tie: the first pair sets mn, the second must not be
+    # skipped over a rounding of the bound), and drones at radial distances within ulps of the
+    # skip bound q = mn + R + r_drone (+ margin) of the running minimum
+    for lane in range(10, 60):
+        act[lane] = True
+        c[lane, :, 2] = 1.5
+        h[lane] = 3.0
+        p[lane, :, 2] = 1.5
+        d0 = rng.uniform(0.05, 1.0)
+        p[lane, 0, :2] = c[lane, 0, :2] + [r[lane, 0] + rd + d0, 0.0]
+        for j in range(1, m):
+            extra = d0 * (1.0 + rng.choice([0.0, 1e-16, -1e-16, 1e-7, 2e-6, -1e-12]))
+            ang = rng.uniform(0, 2 * np.pi)
+            rad = r[lane, j] + rd + extra
+            p_j = c[lane, j, :2] + rad * np.array([np.cos(ang), np.sin(ang)])
+            if j < n:
+                p[lane, j, :2] = p_j
+    hit1, dist, pr1 = np.empty(b, dtype=bool), np.empty((b, n, m)), np.empty((b, n * (n - 1) // 2))
+    kernels.collisions(p, c, r, h, act, rd, floor, dist, pr1, hit1)
+    hit2, dmin, pr2 = np.empty(b, dtype=bool), np.full(b, 7.0), np.empty((b, n * (n - 1) // 2))
+    kernels.collisions_min(p, c, r, h, act, rd, floor, dmin, pr2, hit2)
+    assert np.array_equal(hit1, hit2) and hit1.any() and (~hit1).any()
+    assert np.array_equal(pr1, pr2, equal_nan=True)
+    want = _sequential_min(dist)
+    assert np.array_equal(dmin.view(np.int64), want.view(np.int64)) or np.array_equal(dmin, want, equal_nan=True)
+    assert np.isnan(dmin[5]) and np.isnan(dmin[6]) and np.isnan(dmin[7]) and np.isinf(dmin[4])
+    # and to the numpy definition
+    hn, dn, pn = geometry._collisions_numpy(p, c, r, h, act, r_drone=rd, floor=floor)
+    assert np.array_equal(hit2, hn)
+    np.testing.assert_allclose(dmin, dn.min(axis=(1, 2)), **TOL)
+    # M = 0: dmin untouched, hits and pairs as collisions
+    dmin0 = np.full(b, 7.0)
+    kernels.collisions_min(p, c[:, :0], r[:, :0], h[:, :0], act[:, :0], rd, floor, dmin0, pr2, hit2)
+    kernels.collisions(p, c[:, :0], r[:, :0], h[:, :0], act[:, :0], rd, floor, dist[:, :, :0], pr1, hit1)
+    assert np.array_equal(hit1, hit2) and (dmin0 == 7.0).all()
+
+
+def test_advance_static_centres(monkeypatch):
+    """kernels.advance carries the obstacle centres only where centre + velocity·dt is the centre bit
+    for bit (core._static_centres): not with a moving obstacle, a −0.0 or a NaN centre."""
+    from vapf_env import core as core_mod
+
+    st = core_mod._static_centres
+    c = np.array([[[1.0, 2.0, 3.0]]])
+    assert st(c, np.zeros((1, 1, 3)), 0.02)
+    assert st(c, np.array([[[0.0, -0.0, 0.0]]]), 0.02)
+    assert not st(c, np.array([[[0.0, 1e-300, 0.0]]]), 0.02)
+    assert not st(c, np.zeros((1, 1, 3)), float("inf"))
+    assert not st(np.array([[[1.0, -0.0, 3.0]]]), np.zeros((1, 1, 3)), 0.02)
+    assert not st(np.array([[[1.0, np.nan, 3.0]]]), np.zeros((1, 1, 3)), 0.02)
+    for moving in (False, True):
+        core = core_mod.FormationCore("forest", num_envs=3)
+        core.reset(seed=2)
+        s = core.state
+        vel = s.obstacle_vel.copy()
+        if moving:
+            vel[:, 0] = [0.0, 0.3, 0.0]
+        center = s.obstacle_center.copy()
+        center[0, 1, 0] = -0.0
+        s = core_mod._mark_core_built(s.replace(obstacle_vel=vel, obstacle_center=center), s.__dict__["_core_built"])
+        a = np.full((3, core.num_followers, 3), 0.5)
+        got = core_mod.transition(s, a)[0]
+        assert got.obstacle_center is not s.obstacle_center  # a −0.0 centre: recomputed
+        monkeypatch.setattr(kernels, "ENABLED", False)
+        want = core_mod.transition(s, a)[0]
+        monkeypatch.setattr(kernels, "ENABLED", True)
+        assert np.array_equal(got.obstacle_center.view(np.int64), want.obstacle_center.view(np.int64))
+        s2 = core.state  # no −0.0: carried where nothing moves
+        s2 = core_mod._mark_core_built(s2.replace(obstacle_vel=vel), s2.__dict__["_core_built"])
+        got = core_mod.transition(s2, a)[0]
+        assert (got.obstacle_center is s2.obstacle_center) == (not moving)
+        monkeypatch.setattr(kernels, "ENABLED", False)
+        want = core_mod.transition(s2, a)[0]
+        monkeypatch.setattr(kernels, "ENABLED", True)
+        assert np.array_equal(got.obstacle_center.view(np.int64), want.obstacle_center.view(np.int64))
+
+
 @pytest.mark.parametrize("substeps", [1, 3])
 def test_integrate_kernel_equals_numpy(substeps):
     rng = np.random.default_rng(substeps)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -301,11 +302,12 @@ def _advance_kernel(state: State, follower_accel, leader_accel, latch):
     lpos, lvel, lmu = np.empty((b, 3)), np.empty((b, 3)), np.empty((b, 3))
     time = np.empty(b)
     step = np.empty(b, dtype=np.int64)
-    center = np.empty((b, m, 3))
+    still = _static_centres(state.obstacle_center, state.obstacle_vel, k.dt)
+    center = state.obstacle_center if still else np.empty((b, m, 3))  # arrays of a State are not written
     tpos, tvel = np.empty((b, 3)), np.empty((b, 3))
     _k.advance(state.pos, state.vel, facc, state.leader_pos, state.leader_vel, lacc, k.dt, k.a_max,
                k.v_max, k.substeps, state.time, state.step, state.obstacle_center, state.obstacle_vel,
-               *path, pos, vel, mu, lpos, lvel, lmu, time, step, center, tpos, tvel)
+               *path, pos, vel, mu, lpos, lvel, lmu, time, step, center, tpos, tvel, not still)
     if trusted is None or not _FIELD_ORDER_OK:
         new = state.replace(
             pos=pos, vel=vel, leader_pos=lpos, leader_vel=lvel, target_pos=tpos, target_vel=tvel,
@@ -337,6 +339,21 @@ def _advance_kernel(state: State, follower_accel, leader_accel, latch):
 
 
 _Z_STATIC = (None, False)  # (obstacle_vel array, no obstacle moves vertically): a one-entry identity memo
+_STILL = (None, None, None, False)  # (obstacle_center, obstacle_vel, dt, _static_centres): a one-entry identity memo
+
+
+def _static_centres(center: np.ndarray, obstacle_vel: np.ndarray, dt: float) -> bool:
+    """Whether center + obstacle_vel·dt == center bit for bit, so that kernels.advance may carry the
+    centre array: every velocity is ±0 and dt finite (the product is ±0), and no centre is −0.0
+    (−0.0 + 0.0 is +0.0) or NaN. Memoised by the identity of the two arrays (a State's arrays are
+    not modified in place)."""
+    global _STILL
+    memo = _STILL
+    if memo[0] is not center or memo[1] is not obstacle_vel or memo[2] != dt:
+        ok = bool(math.isfinite(dt) and not obstacle_vel.any() and not np.isnan(center).any()
+                  and not ((center == 0.0) & np.signbit(center)).any())
+        memo = _STILL = (center, obstacle_vel, dt, ok)  # one tuple: swapped atomically
+    return memo[3]
 
 
 def _z_static(obstacle_vel: np.ndarray) -> bool:
@@ -623,13 +640,17 @@ class FormationCore:
         if scratch is None:
             # per-step temporaries that leave no trace in the result: the kernels overwrite every
             # element before reading it and MetricsAccumulator.update only reads them
+            # the clearance is reduced to its lane minimum (kernels.collisions_min), all that
+            # MetricsAccumulator.update reads of it: given to it as (B, 1, 1) (M = 0: empty (B, N, 0))
+            dmin = np.empty(b)
             scratch = self._scratch[(b, n, m)] = (
-                np.empty((b, n, m)), np.empty((b, n * (n - 1) // 2)), np.empty(b, dtype=bool), np.empty((b, n)),
-                np.empty((b, n + 1)), np.empty(b, dtype=bool), np.empty((b, n), dtype=bool), np.empty(b))
-        dist, pairs, inside_any, speed, speed_all, leader_far, moving, d_goal = scratch
+                dmin, dmin.reshape(b, 1, 1) if m else np.empty((b, n, 0)), np.empty((b, n * (n - 1) // 2)),
+                np.empty(b, dtype=bool), np.empty((b, n)), np.empty((b, n + 1)), np.empty(b, dtype=bool),
+                np.empty((b, n), dtype=bool), np.empty(b))
+        dmin, dist, pairs, inside_any, speed, speed_all, leader_far, moving, d_goal = scratch
         _k.step_measure(new.pos, new.vel, mu, new.leader_pos, new.leader_vel, new.target_pos, field.center,
                         new.obstacle_radius, new.obstacle_height, field.a, field.b, field.active, *k.measure,
-                        *planar, error, dist, pairs, hit, inside_any, alpha, beta, speed,
+                        *planar, error, dmin, pairs, hit, inside_any, alpha, beta, speed,
                         bank, lift, thrust, speed_all, leader_far, moving, d_goal)
         acc = self.metrics
         acc.update(

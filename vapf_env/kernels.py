@@ -15,6 +15,7 @@ kernel                 numpy definition (the fallback)
 ``clearance``          :func:`vapf_env.laws.clearance`
 ``inside_any``         the core's "any agent inside an influence region" test
 ``collisions``         :func:`vapf_env.geometry.collisions`
+``collisions_min``     the same, the clearance reduced to its lane minimum (step_measure)
 ``integrate``          :func:`vapf_env.dynamics.integrate`
 ``flight``             :func:`vapf_env.dynamics.flight_angles` + ``aircraft_mapping``
 ``target_state``       :func:`vapf_env.scenarios.target_state`
@@ -44,7 +45,10 @@ unskipped form: a pair that :func:`_surely_outside` places outside an influence 
 division-free bound with a 1e-9 margin) skips the exact ρ in ``avoidance`` and ``inside_any``;
 ``_integrate_one`` skips the root of a norm certainly under its clip limit (the scale is then
 exactly 1); ``follower_force`` evaluates the pair weight once per unordered pair (r² is the same
-bit for bit both ways). ``tests/test_kernels.py`` places points within ulps of each boundary.
+bit for bit both ways); ``collisions_min`` skips a pair whose clearance is certainly above the
+running minimum (a radial lower bound with a 1e-6 margin), and ``advance`` leaves the obstacle
+centres as they are where none moves (``core._static_centres``). ``tests/test_kernels.py`` places
+points within ulps of each boundary.
 Per-lane helpers take scalars: an array view per lane, or an out-of-line call taking arrays,
 cost more than the lane's arithmetic here.
 """
@@ -552,6 +556,93 @@ def collisions(p, center, radius, height, active, r_drone, floor, dist, pairs, h
         hit[bi] = h
 
 
+@_jit
+def _cyl_clearance(dx, dy, dz, rad, hgt, r_drone):
+    """One pair's term of :func:`collisions` (an active obstacle): distance to the cylinder minus
+    r_drone."""
+    radial = math.sqrt(dx * dx + dy * dy) - rad
+    vertical = abs(dz) - 0.5 * hgt
+    ins = _nmin(_nmax(radial, vertical), 0.0)
+    ro = _nmax(radial, 0.0)
+    vo = _nmax(vertical, 0.0)
+    # sqrt(fl(x²)) == x for 0 <= x without underflow: skip the root when one part is 0
+    if vo == 0.0 and (ro == 0.0 or ro > 1e-150) and ro < 1e150:
+        d = ro + ins
+    elif ro == 0.0 and vo > 1e-150 and vo < 1e150:
+        d = vo + ins
+    else:
+        d = math.sqrt(ro * ro + vo * vo) + ins
+    return d - r_drone
+
+
+@_jit
+def collisions_min(p, center, radius, height, active, r_drone, floor, dmin, pairs, hit):
+    """:func:`collisions` with the clearance reduced to its lane minimum: dmin ``(B,)`` is the
+    sequential np.minimum (NaN first-wins, as metrics_update reduces it) of dist over (N, M), inf
+    where there is none; pairs and hit as in :func:`collisions`.
+
+    A pair is skipped only where its clearance is certainly strictly above the running minimum
+    ``mn`` (so it can be neither the minimum nor a hit: a negative clearance above ``mn`` means
+    ``mn`` < 0 is already a hit): at an inactive obstacle (clearance inf), or where the radial
+    lower bound d >= √(dx² + dy²) − R − r_drone is above ``mn`` with a margin of
+    1e-6·(|mn| + max_j |R_j| + |r_drone|), tested as dx² + dy² > q² with
+    q = (mn + margin) + (R + r_drone) in [1e-150, 1e150] and dx² + dy² <= 1e300 (every rounding
+    step of the clearance is monotone and off by ~1e-16 of those magnitudes, far below the
+    margin). A NaN anywhere (q, dx² + dy², the vertical part) fails the test, so the exact
+    clearance is computed."""
+    nb = p.shape[0]
+    nn = p.shape[1]
+    nm = center.shape[1]
+    two_r = 2.0 * r_drone
+    rr = np.empty(nm)
+    for bi in range(nb):
+        h = False
+        mn = np.inf
+        rmax = abs(r_drone)
+        for j in range(nm):
+            rad = radius[bi, j]
+            rr[j] = rad + r_drone
+            rmax = _nmax(rmax, abs(rad) + abs(r_drone))
+        mnm = np.inf  # mn + its margin
+        for ai in range(nn):
+            px = p[bi, ai, 0]
+            py = p[bi, ai, 1]
+            pz = p[bi, ai, 2]
+            for j in range(nm):
+                if not active[bi, j]:
+                    continue
+                dx = px - center[bi, j, 0]
+                dy = py - center[bi, j, 1]
+                dz = pz - center[bi, j, 2]
+                s = dx * dx + dy * dy
+                q = mnm + rr[j]
+                if q >= 1e-150 and q <= 1e150 and s > q * q and s <= 1e300:
+                    if abs(dz) - 0.5 * height[bi, j] == abs(dz) - 0.5 * height[bi, j]:
+                        continue
+                d = _cyl_clearance(dx, dy, dz, radius[bi, j], height[bi, j], r_drone)
+                if not d >= mn:  # a new minimum (or NaN): mn = np.minimum(mn, d) as metrics_update takes it
+                    mn = _nmin(mn, d)
+                    mnm = mn + 1e-6 * (abs(mn) + rmax)
+                if d < 0:
+                    h = True
+            if floor and pz < r_drone:
+                h = True
+        if nm:
+            dmin[bi] = mn
+        k = 0
+        for i in range(nn):
+            for j in range(i + 1, nn):
+                dx = p[bi, i, 0] - p[bi, j, 0]
+                dy = p[bi, i, 1] - p[bi, j, 1]
+                dz = p[bi, i, 2] - p[bi, j, 2]
+                d = math.sqrt(dx * dx + dy * dy + dz * dz)
+                pairs[bi, k] = d
+                if d < two_r:
+                    h = True
+                k += 1
+        hit[bi] = h
+
+
 # ----------------------------------------------------------------------------- dynamics
 @_jit
 def _clip_lim2(limit):
@@ -771,6 +862,7 @@ def metrics_update(dt, time, pos_prev, pos, leader_prev, leader, speed_all, lead
     nn = pos.shape[1]
     na = speed_all.shape[1]
     nm = clearance.shape[2]
+    nc = clearance.shape[1]  # N, or 1 for the lane minima of kernels.collisions_min
     npairs = pairs.shape[1]
     for bi in range(nb):
         for n in range(nn):
@@ -828,7 +920,7 @@ def metrics_update(dt, time, pos_prev, pos, leader_prev, leader, speed_all, lead
             collisions[bi] += 1
         if nm:
             mn = clearance[bi, 0, 0]
-            for n in range(nn):
+            for n in range(nc):
                 for j in range(nm):
                     mn = _nmin(mn, clearance[bi, n, j])
             min_clear[bi] = _nmin(min_clear[bi], mn)
@@ -1105,15 +1197,16 @@ def planar_error(pos, lpos, t2, ss, out):
 
 @_jit
 def step_measure(pos, vel, mu, lpos, lvel, tpos, center, radius, height, ax, bx, active, r_drone, floor, delta0,
-                 mass, gravity, drag_coeff, goal_radius, stall_speed, planar, t2, ss, error, dist, pairs, hit, inside,
+                 mass, gravity, drag_coeff, goal_radius, stall_speed, planar, t2, ss, error, dmin, pairs, hit, inside,
                  alpha, beta, speed, bank, lift, thrust, speed_all, leader_far, moving, d_goal):
-    """FormationCore.step's measurements after the transition, in one call: collisions, the
-    influence-region test, flight angles and aircraft mapping of the followers, the speeds of
-    all agents, the leader's distance to the target, leader_far and moving; with ``planar`` also
-    the formation error (planar_error)."""
+    """FormationCore.step's measurements after the transition, in one call: collisions (the
+    clearance as its lane minimum ``dmin`` ``(B,)``, collisions_min), the influence-region test,
+    flight angles and aircraft mapping of the followers, the speeds of all agents, the leader's
+    distance to the target, leader_far and moving; with ``planar`` also the formation error
+    (planar_error)."""
     if planar:
         planar_error(pos, lpos, t2, ss, error)
-    collisions(pos, center, radius, height, active, r_drone, floor, dist, pairs, hit)
+    collisions_min(pos, center, radius, height, active, r_drone, floor, dmin, pairs, hit)
     inside_any(pos, lpos, center, ax, bx, active, delta0, inside)
     nb = pos.shape[0]
     nn = pos.shape[1]
@@ -1224,17 +1317,20 @@ def _integrate_rows(p, v, mu, dt, a_max, v_max, substeps, po, vo, muo):
 @_jit
 def advance(pos, vel, facc, lpos, lvel, lacc, dt, a_max, v_max, substeps, time, step, center, ovel, kind, start,
             velocity, amplitude, omega, radius, phase, motion_time, points, arclen, speed, pos_o, vel_o, mu_o,
-            lpos_o, lvel_o, lmu_o, time_o, step_o, center_o, tpos, tvel):
+            lpos_o, lvel_o, lmu_o, time_o, step_o, center_o, tpos, tvel, move):
     """core.transition after the leader's controller, in one call: integrate followers and leader,
-    advance time, step and obstacles, and evaluate the target at the new time."""
+    advance time, step and obstacles, and evaluate the target at the new time. With ``move``
+    False ``center_o`` is not written (the caller knows center + ovel·dt == center bit for bit:
+    every ovel is ±0, dt finite, no centre is −0.0 or NaN)."""
     _integrate_rows(pos, vel, facc, dt, a_max, v_max, substeps, pos_o, vel_o, mu_o)
     integrate(lpos, lvel, lacc, dt, a_max, v_max, substeps, lpos_o, lvel_o, lmu_o)
     for bi in range(time.shape[0]):
         time_o[bi] = time[bi] + dt
         step_o[bi] = step[bi] + 1
-        for j in range(center.shape[1]):
-            for c in range(3):
-                center_o[bi, j, c] = center[bi, j, c] + ovel[bi, j, c] * dt
+        if move:
+            for j in range(center.shape[1]):
+                for c in range(3):
+                    center_o[bi, j, c] = center[bi, j, c] + ovel[bi, j, c] * dt
     target_state(kind, start, velocity, amplitude, omega, radius, phase, motion_time, points, arclen, speed, time_o,
                  tpos, tvel)
 
