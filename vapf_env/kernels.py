@@ -509,57 +509,9 @@ def inside_any(pos, lpos, center, ax, bx, active, delta0, out):
 
 # ----------------------------------------------------------------------------- geometry
 @_jit
-def collisions(p, center, radius, height, active, r_drone, floor, dist, pairs, hit):
-    """geometry.collisions into dist ``(B, N, M)``, pairs ``(B, P)``, hit ``(B,)``."""
-    nb = p.shape[0]
-    nn = p.shape[1]
-    nm = center.shape[1]
-    two_r = 2.0 * r_drone
-    for bi in range(nb):
-        h = False
-        for ai in range(nn):
-            for j in range(nm):
-                dx = p[bi, ai, 0] - center[bi, j, 0]
-                dy = p[bi, ai, 1] - center[bi, j, 1]
-                dz = p[bi, ai, 2] - center[bi, j, 2]
-                radial = math.sqrt(dx * dx + dy * dy) - radius[bi, j]
-                vertical = abs(dz) - 0.5 * height[bi, j]
-                ins = _nmin(_nmax(radial, vertical), 0.0)
-                ro = _nmax(radial, 0.0)
-                vo = _nmax(vertical, 0.0)
-                # sqrt(fl(x²)) == x for 0 <= x without underflow: skip the root when one part is 0
-                if vo == 0.0 and (ro == 0.0 or ro > 1e-150) and ro < 1e150:
-                    d = ro + ins
-                elif ro == 0.0 and vo > 1e-150 and vo < 1e150:
-                    d = vo + ins
-                else:
-                    d = math.sqrt(ro * ro + vo * vo) + ins
-                d -= r_drone
-                if not active[bi, j]:
-                    d = np.inf
-                dist[bi, ai, j] = d
-                if d < 0:
-                    h = True
-            if floor and p[bi, ai, 2] < r_drone:
-                h = True
-        k = 0
-        for i in range(nn):
-            for j in range(i + 1, nn):
-                dx = p[bi, i, 0] - p[bi, j, 0]
-                dy = p[bi, i, 1] - p[bi, j, 1]
-                dz = p[bi, i, 2] - p[bi, j, 2]
-                d = math.sqrt(dx * dx + dy * dy + dz * dz)
-                pairs[bi, k] = d
-                if d < two_r:
-                    h = True
-                k += 1
-        hit[bi] = h
-
-
-@_jit
 def _cyl_clearance(dx, dy, dz, rad, hgt, r_drone):
-    """One pair's term of :func:`collisions` (an active obstacle): distance to the cylinder minus
-    r_drone."""
+    """One drone-cylinder term of :func:`collisions` (offset d from the centre): the distance of
+    the drone's sphere to the solid cylinder (negative inside)."""
     radial = math.sqrt(dx * dx + dy * dy) - rad
     vertical = abs(dz) - 0.5 * hgt
     ins = _nmin(_nmax(radial, vertical), 0.0)
@@ -573,6 +525,53 @@ def _cyl_clearance(dx, dy, dz, rad, hgt, r_drone):
     else:
         d = math.sqrt(ro * ro + vo * vo) + ins
     return d - r_drone
+
+
+@_jit
+def _pair_distances(p, bi, two_r, pairs):
+    """Lane ``bi``'s follower pair distances into pairs[bi] (i < j order); True if any is below
+    ``two_r``."""
+    nn = p.shape[1]
+    h = False
+    k = 0
+    for i in range(nn):
+        for j in range(i + 1, nn):
+            dx = p[bi, i, 0] - p[bi, j, 0]
+            dy = p[bi, i, 1] - p[bi, j, 1]
+            dz = p[bi, i, 2] - p[bi, j, 2]
+            d = math.sqrt(dx * dx + dy * dy + dz * dz)
+            pairs[bi, k] = d
+            if d < two_r:
+                h = True
+            k += 1
+    return h
+
+
+@_jit
+def collisions(p, center, radius, height, active, r_drone, floor, dist, pairs, hit):
+    """geometry.collisions into dist ``(B, N, M)``, pairs ``(B, P)``, hit ``(B,)``."""
+    nb = p.shape[0]
+    nn = p.shape[1]
+    nm = center.shape[1]
+    two_r = 2.0 * r_drone
+    for bi in range(nb):
+        h = False
+        for ai in range(nn):
+            for j in range(nm):
+                dx = p[bi, ai, 0] - center[bi, j, 0]
+                dy = p[bi, ai, 1] - center[bi, j, 1]
+                dz = p[bi, ai, 2] - center[bi, j, 2]
+                d = _cyl_clearance(dx, dy, dz, radius[bi, j], height[bi, j], r_drone)
+                if not active[bi, j]:
+                    d = np.inf
+                dist[bi, ai, j] = d
+                if d < 0:
+                    h = True
+            if floor and p[bi, ai, 2] < r_drone:
+                h = True
+        if _pair_distances(p, bi, two_r, pairs):
+            h = True
+        hit[bi] = h
 
 
 @_jit
@@ -629,17 +628,8 @@ def collisions_min(p, center, radius, height, active, r_drone, floor, dmin, pair
                 h = True
         if nm:
             dmin[bi] = mn
-        k = 0
-        for i in range(nn):
-            for j in range(i + 1, nn):
-                dx = p[bi, i, 0] - p[bi, j, 0]
-                dy = p[bi, i, 1] - p[bi, j, 1]
-                dz = p[bi, i, 2] - p[bi, j, 2]
-                d = math.sqrt(dx * dx + dy * dy + dz * dz)
-                pairs[bi, k] = d
-                if d < two_r:
-                    h = True
-                k += 1
+        if _pair_distances(p, bi, two_r, pairs):
+            h = True
         hit[bi] = h
 
 
