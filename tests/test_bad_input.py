@@ -175,3 +175,14 @@ def test_gains_reject_negative():
         Gains(k_r=-1)
     with pytest.raises(KeyError, match="unknown field"):
         EnvConfig.from_dict({"a_max": 6, "speed": 3})
+
+
+def test_avoidance_rejects_a_lean_of_the_wrong_shape():
+    from vapf_env import laws
+
+    field = laws.obstacle_field(np.zeros((1, 1, 3)), np.ones((1, 1)), np.ones((1, 1)), np.ones((1, 1), bool),
+                                r_drone=0.1, floor=False)
+    p = np.ones((1, 2, 3))
+    with pytest.raises(ValueError, match="lean"):
+        laws.avoidance(p, p, p, field, np.zeros((1, 2, 1), np.int8), Gains(), floor=False, r_drone=0.1,
+                       floor_length=0.5, lean=np.ones((1, 3, 3)))

@@ -360,6 +360,8 @@ def avoidance(p, v, f_des, field: ObstacleField, latch, gains: Gains, *, floor: 
     """
     if lean is None:
         lean = f_des
+    elif np.shape(lean) != np.shape(f_des):
+        raise ValueError(f"avoidance: lean must have F_des's shape {np.shape(f_des)}, got {np.shape(lean)}")
     if _k.ENABLED and _fits_kernel(p, field) and np.shape(v) == np.shape(p) == np.shape(f_des) == np.shape(lean) and (
             not vortex or np.shape(latch) == np.shape(p)[:2] + (np.shape(field.center)[1],)):
         p, v, f_des, lean = (np.asarray(x, dtype=float) for x in (p, v, f_des, lean))
