@@ -133,3 +133,53 @@ def test_accumulator_matches_pure_helpers():
     assert ep["local_minima"] == count_stalls(speeds, np.ones(k - 1, bool), dt) == 4
     assert ep["formation_error_mean"] == pytest.approx(err[1:].mean())
     assert ep["formation_error_max"] == pytest.approx(0.5)
+
+
+# ----------------------------------------------------------------------------- formation_fit
+@pytest.mark.parametrize("n", [2, 3, 4, 5, 6])
+def test_formation_fit_attains_formation_error(n):
+    from vapf_env.metrics import formation_fit
+
+    t = thomson_template(n, 1.3)
+    rng = np.random.default_rng(10 + n)
+    rel = np.concatenate([t[None] + rng.normal(scale=0.3, size=(40, n, 3)), rng.normal(size=(40, n, 3))])
+    slots = formation_fit(rel, t)
+    assert slots.shape == rel.shape
+    e_fit = np.sqrt(((rel - slots) ** 2).sum(axis=(1, 2)) / n)
+    np.testing.assert_allclose(e_fit, formation_error(rel, t), rtol=0, atol=1e-12)
+    # every slot set is a rigid image of the template: same pair distances (a permutation of them)
+    d_t = np.sort(np.linalg.norm(t[:, None] - t[None], axis=2).ravel())
+    d_s = np.sort(np.linalg.norm(slots[:, :, None] - slots[:, None], axis=3).reshape(len(rel), -1), axis=1)
+    np.testing.assert_allclose(d_s, np.broadcast_to(d_t, d_s.shape), atol=1e-12)
+
+
+@pytest.mark.parametrize("n", [3, 4, 6])
+def test_formation_fit_zero_at_template_and_equivariant(n):
+    from vapf_env.metrics import formation_fit
+
+    t = thomson_template(n, 1.0)
+    rots = Rotation.random(5, random_state=n).as_matrix()
+    rng = np.random.default_rng(n)
+    perms = [rng.permutation(n) for _ in rots]
+    ideal = np.array([(t @ r.T)[p] for r, p in zip(rots, perms)])
+    np.testing.assert_allclose(formation_fit(ideal, t) - ideal, 0.0, atol=1e-12)
+    # a perturbed formation: rotating it rotates the slots, permuting the followers permutes them
+    rel = t[None] + rng.normal(scale=0.2, size=(1, n, 3))
+    slots = formation_fit(rel, t)[0]
+    for r, p in zip(rots, perms):
+        np.testing.assert_allclose(formation_fit((rel[0] @ r.T)[None], t)[0], slots @ r.T, atol=1e-10)
+        np.testing.assert_allclose(formation_fit(rel[:, p], t)[0], slots[p], atol=1e-10)
+
+
+def test_formation_fit_rejects_bad_input():
+    from vapf_env.metrics import formation_fit
+
+    t = thomson_template(3, 1.0)
+    with pytest.raises(ValueError, match="shape"):
+        formation_fit(np.zeros((2, 3)), t)
+    with pytest.raises(ValueError, match="template"):
+        formation_fit(np.zeros((1, 4, 3)), t)
+    with pytest.raises(ValueError, match="NaN"):
+        formation_fit(np.full((1, 3, 3), np.nan), t)
+    with pytest.raises(NotImplementedError, match="N=9"):
+        formation_fit(np.zeros((1, 9, 3)), thomson_template(9, 1.0))

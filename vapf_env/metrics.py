@@ -15,7 +15,7 @@ import numpy as np
 from . import kernels as _k
 
 __all__ = [
-    "METRIC_NAMES", "thomson_template", "formation_error", "path_length",
+    "METRIC_NAMES", "thomson_template", "formation_error", "formation_fit", "path_length",
     "reconfiguration_time", "count_stalls", "separation_variation", "MetricsAccumulator",
 ]
 
@@ -128,6 +128,60 @@ def formation_error(rel: np.ndarray, template: np.ndarray, *, state=None):
         if best is None:
             best = _icp_best(rel, template, state)
     return np.sqrt(np.maximum(xx + ss - 2 * best, 0.0) / n)
+
+
+#: the largest N :func:`formation_fit` supports (the exact minimisation of :func:`formation_error`)
+FIT_MAX_FOLLOWERS = 6
+
+
+def formation_fit(rel: np.ndarray, template: np.ndarray) -> np.ndarray:
+    """The best-fit slots ``R s_π(n)`` ``(B, N, 3)`` [m, relative to the leader]: the rotated (and
+    permuted) template that attains :func:`formation_error`, by the same minimisation.
+
+    ``sqrt(mean_n |rel_n − slots_n|²)`` equals ``formation_error(rel, template)`` (to rounding), and
+    ``slots − rel`` is each follower's own slot error: it vanishes exactly at the ideal formation.
+
+    A planar template uses the closed form of :func:`formation_error`: with the thin SVD
+    G = U Σ Vᵀ of the 3×2 correlation matrix, Q = U Vᵀ (two orthonormal columns, the first two
+    columns of a rotation) attains σ1 + σ2 and slot n is Q t2_n (no assignment is searched: for the
+    regular polygon every assignment is a rotation). Other templates with N ≤ 6 take Kabsch over all
+    permutations (the first best one where several tie). N > 6 (the ICP of :func:`formation_error`,
+    warm-started and not exact) raises ``NotImplementedError``.
+    Where the optimum is not unique (a degenerate G) any optimal slot set may be returned.
+    """
+    rel = np.asarray(rel, dtype=float)
+    template = np.asarray(template, dtype=float)
+    if rel.ndim != 3 or rel.shape[2] != 3:
+        raise ValueError(f"formation_fit: rel must have shape (B, N, 3), got {rel.shape}")
+    b, n, _ = rel.shape
+    if template.shape != (n, 3):
+        raise ValueError(f"formation_fit: template must have shape ({n}, 3) for N={n}, got {template.shape}")
+    if not np.all(np.isfinite(rel)):
+        raise ValueError("formation_fit: rel contains NaN or inf")
+    t2, planar = _planar_basis(template)
+    if planar:
+        g = np.zeros((b, 3, 2))
+        for k in range(n):
+            g += rel[:, k, :, None] * t2[k][None, None, :]
+        u, _, vt = np.linalg.svd(g, full_matrices=False)  # (B, 3, 2), (B, 2, 2)
+        q = np.matmul(u, vt)  # (B, 3, 2), orthonormal columns
+        return np.einsum("nj,bij->bni", t2, q)
+    if n > FIT_MAX_FOLLOWERS:
+        raise NotImplementedError(f"formation_fit: N={n} > {FIT_MAX_FOLLOWERS} followers with a non-planar "
+                                  f"template (formation_error uses a warm-started ICP there)")
+    perms = np.array(list(itertools.permutations(range(n))))
+    tp = template[perms]  # (P, N, 3)
+    h = np.einsum("bni,pnj->bpij", rel, tp)
+    u, sv, vt = np.linalg.svd(h)
+    d = np.sign(np.linalg.det(h))
+    d = np.where(d == 0, 1.0, d)
+    score = sv[..., 0] + sv[..., 1] + d * sv[..., 2]
+    k = score.argmax(axis=1)
+    idx = np.arange(b)
+    diag = np.ones((b, 3))
+    diag[:, 2] = d[idx, k]
+    rot = np.matmul(u[idx, k] * diag[:, None, :], vt[idx, k])  # U diag(1, 1, d) Vᵀ
+    return np.matmul(tp[k], rot.transpose(0, 2, 1))
 
 
 def _kabsch_score(x: np.ndarray, s: np.ndarray):

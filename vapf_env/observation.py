@@ -16,6 +16,9 @@ others                 6 (N − 1)   per other follower, nearest first: Δp / po
 obstacles              7 K         per obstacle, smallest clearance first: (c − p_n) / pos_scale,
                                    r / pos_scale, h / pos_scale, δ, mask; zero-padded
 expert_action          3           (residual wrappers only) the expert's normalised action
+slot_error             3           (residual wrappers with ``slot_error_obs=True`` only) the
+                                   follower's best-fit slot minus its position, world frame [m]
+                                   (:func:`slot_errors`; zero at the ideal formation)
 =====================  ==========  =========================================================
 
 Leader observation (``leader="agent"``): own_velocity, target_rel_leader, target_velocity
@@ -32,7 +35,10 @@ from . import kernels as _k
 from . import laws
 
 __all__ = ["ObservationLayout", "follower_layout", "leader_layout", "observe_followers", "observe_leader",
-           "OBSTACLE_FEATURES"]
+           "OBSTACLE_FEATURES", "slot_errors", "SLOT_ERROR_FIELD", "check_slot_error_obs"]
+
+#: (name, size, low, high) of the optional residual observation field of :func:`slot_errors`
+SLOT_ERROR_FIELD = ("slot_error", 3, -np.inf, np.inf)
 
 OBSTACLE_FEATURES = ("dx", "dy", "dz", "radius", "height", "clearance", "mask")
 
@@ -220,3 +226,23 @@ def _observe_leader_numpy(state) -> np.ndarray:
         _nearest_obstacles(pl, state, c.num_obstacle_obs),
     ]
     return np.concatenate(parts, axis=2)[:, 0].astype(np.float32)
+
+
+def check_slot_error_obs(num_followers: int) -> None:
+    """Raise ``ValueError`` where :func:`slot_errors` cannot be computed (N > 6 followers)."""
+    from .metrics import FIT_MAX_FOLLOWERS
+
+    if num_followers > FIT_MAX_FOLLOWERS:
+        raise ValueError(f"slot_error_obs needs N <= {FIT_MAX_FOLLOWERS} followers (the exact best fit of "
+                         f"formation_error), the env has N={num_followers}")
+
+
+def slot_errors(state) -> np.ndarray:
+    """Each follower's slot error ``(B, N, 3)`` float64 [m, world frame]: its best-fit slot
+    ``p_l + R s_π(n)`` (:func:`vapf_env.metrics.formation_fit`, the fit that attains the formation
+    error) minus its position. ``sqrt(mean_n |slot_error_n|²)`` is the formation error E."""
+    from .metrics import formation_fit, thomson_template
+
+    rel = state.pos - state.leader_pos[:, None, :]
+    template = thomson_template(state.num_followers, state.config.gains.r_a)
+    return formation_fit(rel, template) - rel

@@ -15,7 +15,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 
 from .config import EnvConfig
 from .core import FormationCore
-from .observation import follower_layout, observe_followers
+from .observation import SLOT_ERROR_FIELD, check_slot_error_obs, follower_layout, observe_followers, slot_errors
 from .validation import as_batched_actions
 
 __all__ = ["VecFormationEnv", "residual_action", "expert_actions"]
@@ -66,7 +66,9 @@ class VecFormationEnv(VecEnv):
 
     ## Observation Space
     ``Box(float32)`` per lane: :func:`vapf_env.observation.follower_layout`, plus (residual mode)
-    the field ``expert_action`` (3, the expert's normalised action). :attr:`layout` names the slices.
+    the field ``expert_action`` (3, the expert's normalised action) and, with ``slot_error_obs=True``,
+    ``slot_error`` (3, the follower's best-fit slot minus its position, world frame, metres; see
+    :func:`vapf_env.observation.slot_errors`). :attr:`layout` names the slices.
 
     ## Rewards
     The core's shaped reward per follower; in residual mode with the penalty on the correction
@@ -90,7 +92,8 @@ class VecFormationEnv(VecEnv):
     ``expert(state) -> (B, N, 3)``; residual mode when given), ``residual_scale``,
     ``render_mode`` (None or "rgb_array": draws environment 0), ``terminate_on_success`` (default
     True; False keeps an episode running after success until a collision or the horizon, a training
-    option that shows the policy at-rest states) and any
+    option that shows the policy at-rest states), ``slot_error_obs`` (default False; residual mode
+    only, N <= 6) and any
     :class:`vapf_env.config.EnvConfig` option as keyword.
 
     The expert is called once per step on the new state, and a second time after an autoreset
@@ -99,12 +102,16 @@ class VecFormationEnv(VecEnv):
 
     def __init__(self, num_envs: int = 64, scenario: Any = "random", seed: int | None = 0, expert=None,
                  residual_scale: float = 0.3, render_mode: str | None = None, config: EnvConfig | None = None,
-                 terminate_on_success: bool = True, **overrides: Any):
+                 terminate_on_success: bool = True, slot_error_obs: bool = False, **overrides: Any):
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         scale = float(residual_scale)
         if not (np.isfinite(scale) and scale > 0):
             raise ValueError(f"residual_scale must be a finite number > 0, got {residual_scale!r}")
+        if not isinstance(slot_error_obs, (bool, np.bool_)):
+            raise ValueError(f"slot_error_obs must be a bool, got {slot_error_obs!r}")
+        if slot_error_obs and expert is None:
+            raise ValueError("slot_error_obs=True needs residual mode (an expert)")
         if expert is not None and not callable(expert):
             raise ValueError(f"expert must be callable as expert(state) -> (B, N, 3), got {expert!r}")
         self.core = FormationCore(scenario, num_envs=num_envs, config=config, **overrides)
@@ -114,6 +121,7 @@ class VecFormationEnv(VecEnv):
         self.residual_scale = scale
         self.render_mode = render_mode
         self.terminate_on_success = bool(terminate_on_success)
+        self.slot_error_obs = bool(slot_error_obs)
         if expert is not None:
             check_expert_leader(expert, self.config)
         if self.config.leader == "agent":
@@ -123,6 +131,9 @@ class VecFormationEnv(VecEnv):
         layout = follower_layout(self.num_followers, self.config.num_obstacle_obs)
         if expert is not None:
             layout = layout.extend("expert_action", 3, -1.0, 1.0)
+        if self.slot_error_obs:
+            check_slot_error_obs(self.num_followers)
+            layout = layout.extend(*SLOT_ERROR_FIELD)
         self.layout = layout
         low, high = layout.bounds()
         super().__init__(self.num_envs_core * self.num_followers, spaces.Box(low, high, dtype=np.float32),
@@ -146,7 +157,10 @@ class VecFormationEnv(VecEnv):
         obs = observe_followers(state)
         if self.expert is not None:
             self._expert_now = expert_actions(self.expert, state)
-            obs = np.concatenate([obs, self._expert_now.astype(np.float32)], axis=2)
+            parts = [obs, self._expert_now.astype(np.float32)]
+            if self.slot_error_obs:
+                parts.append(slot_errors(state).astype(np.float32))
+            obs = np.concatenate(parts, axis=2)
         return obs.reshape(self.num_envs, -1)
 
     def _positions(self) -> np.ndarray:
