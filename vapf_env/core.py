@@ -229,9 +229,10 @@ def _leader_kernel(state: State, field: laws.ObstacleField, k: _Consts, scratch:
     w1, w2, mu, inside = tmp
     latch = state.leader_latch
     new_latch = np.empty((b, 1, m), dtype=np.int8) if vortex else latch[:, None]
-    _k.leader_control(p_l[:, None], state.leader_vel[:, None], state.target_pos, state.target_vel, *k.leader_gains,
-                      field.center, field.a, field.b, field.active, field.under_allowed, latch[:, None],
-                      *k.leader_tail, w1, w2, mu, new_latch if vortex else inside.view(np.int8), inside)
+    kern = _k.batched(_k.leader_control, b)
+    kern(p_l[:, None], state.leader_vel[:, None], state.target_pos, state.target_vel, *k.leader_gains,
+         field.center, field.a, field.b, field.active, field.under_allowed, latch[:, None],
+         *k.leader_tail, w1, w2, mu, new_latch if vortex else inside.view(np.int8), inside)
     return mu[:, 0], (new_latch[:, 0] if vortex else latch)
 
 
@@ -305,9 +306,10 @@ def _advance_kernel(state: State, follower_accel, leader_accel, latch):
     still = _static_centres(state.obstacle_center, state.obstacle_vel, k.dt)
     center = state.obstacle_center if still else np.empty((b, m, 3))  # arrays of a State are not written
     tpos, tvel = np.empty((b, 3)), np.empty((b, 3))
-    _k.advance(state.pos, state.vel, facc, state.leader_pos, state.leader_vel, lacc, k.dt, k.a_max,
-               k.v_max, k.substeps, state.time, state.step, state.obstacle_center, state.obstacle_vel,
-               *path, pos, vel, mu, lpos, lvel, lmu, time, step, center, tpos, tvel, not still)
+    kern = _k.batched(_k.advance, b)
+    kern(state.pos, state.vel, facc, state.leader_pos, state.leader_vel, lacc, k.dt, k.a_max,
+         k.v_max, k.substeps, state.time, state.step, state.obstacle_center, state.obstacle_vel,
+         *path, pos, vel, mu, lpos, lvel, lmu, time, step, center, tpos, tvel, not still)
     if trusted is None or not _FIELD_ORDER_OK:
         new = state.replace(
             pos=pos, vel=vel, leader_pos=lpos, leader_vel=lvel, target_pos=tpos, target_vel=tvel,
@@ -648,10 +650,11 @@ class FormationCore:
                 np.empty(b, dtype=bool), np.empty((b, n)), np.empty((b, n + 1)), np.empty(b, dtype=bool),
                 np.empty((b, n), dtype=bool), np.empty(b))
         dmin, dist, pairs, inside_any, speed, speed_all, leader_far, moving, d_goal = scratch
-        _k.step_measure(new.pos, new.vel, mu, new.leader_pos, new.leader_vel, new.target_pos, field.center,
-                        new.obstacle_radius, new.obstacle_height, field.a, field.b, field.active, *k.measure,
-                        *planar, error, dmin, pairs, hit, inside_any, alpha, beta, speed,
-                        bank, lift, thrust, speed_all, leader_far, moving, d_goal)
+        kern = _k.batched(_k.step_measure, b)
+        kern(new.pos, new.vel, mu, new.leader_pos, new.leader_vel, new.target_pos, field.center,
+             new.obstacle_radius, new.obstacle_height, field.a, field.b, field.active, *k.measure,
+             *planar, error, dmin, pairs, hit, inside_any, alpha, beta, speed,
+             bank, lift, thrust, speed_all, leader_far, moving, d_goal)
         acc = self.metrics
         acc.update(
             dt=c.dt, time=new.time, pos_prev=prev.pos, pos=new.pos, leader_prev=prev.leader_pos,
@@ -661,10 +664,11 @@ class FormationCore:
         terminated = np.empty(b, dtype=bool)
         truncated = np.empty(b, dtype=bool)
         reward = np.empty((b, n))
-        _k.step_tail(new.leader_pos, self.goal_pos, prev.leader_pos, prev.target_pos, d_goal, new.time, self.goal_time,
-                     new.step, int(self.horizon_steps), hit, acc.collisions, acc.formed_start, *k.tail_a, error,
-                     *k.tail_b, mu, k.a_max, residual if residual is not None else mu, residual is not None, new.pos,
-                     *k.tail_c, acc.success, acc.time_to_goal, success, terminated, truncated, reward)
+        kern = _k.batched(_k.step_tail, b)
+        kern(new.leader_pos, self.goal_pos, prev.leader_pos, prev.target_pos, d_goal, new.time, self.goal_time,
+             new.step, int(self.horizon_steps), hit, acc.collisions, acc.formed_start, *k.tail_a, error,
+             *k.tail_b, mu, k.a_max, residual if residual is not None else mu, residual is not None, new.pos,
+             *k.tail_c, acc.success, acc.time_to_goal, success, terminated, truncated, reward)
         air = {"alpha": alpha, "beta": beta, "bank": bank, "lift": lift, "thrust": thrust}
         if _STEP_RESULT_POSITIONAL:  # the same StepResult, without the keyword matching
             return StepResult(reward, terminated, truncated, hit, success, error, air, mu, lmu)

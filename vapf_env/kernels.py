@@ -37,8 +37,13 @@ tie-breaks, and the same clipping as the numpy code; every lane is computed by i
 iteration (no reductions across lanes), so a batch equals its lanes run one at a time, bit for
 bit. ``tests/test_kernels.py`` holds each kernel equal to its numpy definition (to 1e-10; the
 kernels call libm for sqrt/pow/sin/cos/atan2 where numpy may use its SIMD loops, so the two paths
-can differ in the last bits, never in a branch taken on the test states). ``parallel=True`` was
-measured and not used: on the shared 2-core machine it was ~3x slower than one thread.
+can differ in the last bits, never in a branch taken on the test states).
+
+Threads (opt-in: :func:`set_num_threads` or ``VAPF_NUM_THREADS``). The per-lane body of each
+batched kernel is one ``_*_rows(lo, hi, ...)`` function over lanes ``lo:hi``; ``K`` runs it on all
+lanes, and ``K_par(..., nt)`` (``parallel=True``) on ``nt`` chunks of lanes at once. Callers pick
+with :func:`batched`, which gives ``K`` below :data:`PARALLEL_MIN_LANES` lanes or with one
+thread. No lane reads another's data, so every thread count gives the same bits (tested).
 
 Some kernels skip work whose result is known exactly, so they stay bit for bit equal to their
 unskipped form: a pair that :func:`_surely_outside` places outside an influence region (a
@@ -72,9 +77,129 @@ if os.environ.get("VAPF_NO_NUMBA", "").strip().lower() not in ("1", "true", "yes
 if ENABLED:
     def _jit(fn):
         return _numba.njit(cache=True, nogil=True)(fn)
+
+    def _pjit(fn):
+        return _numba.njit(cache=True, nogil=True, parallel=True)(fn)
+
+    _prange = _numba.prange
 else:
     def _jit(fn):
         return fn
+
+    _pjit = _jit
+    _prange = range
+
+
+# ----------------------------------------------------------------------------- threads
+#: Batches of fewer lanes than this run on one thread (a parallel launch costs more than it saves).
+PARALLEL_MIN_LANES = 256
+# serial kernel -> its ``*_par`` form (the same ``_*_rows`` body over chunks of lanes)
+_PARALLEL: dict = {}
+_threads = {"n": None, "forked": False, "explicit": False}
+
+
+def _env_threads() -> int | None:
+    raw = os.environ.get("VAPF_NUM_THREADS", "").strip()
+    if not raw:
+        return None
+    try:
+        n = int(raw)
+    except ValueError:
+        raise ValueError(f"VAPF_NUM_THREADS must be a positive integer, got {raw!r}") from None
+    if n < 1:
+        raise ValueError(f"VAPF_NUM_THREADS must be a positive integer, got {raw!r}")
+    return n
+
+
+def _usable_layer() -> bool:
+    """Launch numba's threading layer once (on two lanes) and report whether it is one that is
+    cheap to enter and safe to call from several Python threads (omp or tbb; numba's fallback
+    ``workqueue`` layer is neither: ~150 µs a launch here, and concurrent calls abort)."""
+    out = np.empty(2, dtype=np.int64)
+    _probe_par(out, 2)
+    layer = _numba.threading_layer()
+    if layer in ("omp", "tbb"):
+        return True
+    import warnings
+
+    warnings.warn(f"vapf_env.kernels: numba's threading layer is {layer!r} (not thread-safe, slow to launch); "
+                  "the kernels run on one thread. Install tbb or a GNU/Intel OpenMP runtime for threads.",
+                  RuntimeWarning, stacklevel=3)
+    return False
+
+
+def set_num_threads(n: int | None) -> None:
+    """Threads the batched kernels use for a batch of at least :data:`PARALLEL_MIN_LANES` lanes.
+
+    ``None`` restores the default: ``VAPF_NUM_THREADS`` if set, else 1. The result is bit for bit
+    the same for every count (each lane is computed by one thread, from its own data only); only
+    the speed changes. Threads are opt-in: numba's OpenMP threads spin while they wait, and on a
+    machine whose cores are busy with other work a spinning thread holds the core its partner needs
+    (measured here with one other busy process: 2 threads 15x slower than 1; with
+    ``OMP_WAIT_POLICY=PASSIVE`` set before the first parallel call, 0.9x). Use them where the
+    cores are free (2 threads on 2 idle cores: 1.5x at B = 4096)."""
+    if n is not None and (isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1):
+        raise ValueError(f"set_num_threads: n must be a positive integer or None, got {n!r}")
+    if n is not None and n > 1 and ENABLED and _threads.get("layer_ok") is None:
+        _threads["layer_ok"] = _usable_layer()
+    if n is not None and n > 1 and not (ENABLED and _threads.get("layer_ok")):
+        n = 1
+    _threads["n"] = None if n is None else int(n)
+    _threads["explicit"] = n is not None
+    _threads["forked"] = False
+
+
+def get_num_threads() -> int:
+    """The thread count :func:`threads_for` gives a large batch (1 without numba)."""
+    n = _threads["n"]
+    if n is None:
+        n = 1
+        if ENABLED and not _threads["forked"]:
+            env = _env_threads()
+            n = env if env is not None else 1
+            if n > 1:
+                if _threads.get("layer_ok") is None:
+                    _threads["layer_ok"] = _usable_layer()
+                if not _threads["layer_ok"]:
+                    n = 1
+        _threads["n"] = n
+    return 1 if (_threads["forked"] and not _threads["explicit"]) else n
+
+
+def threads_for(num_lanes: int) -> int:
+    """Threads for a kernel call over ``num_lanes`` lanes: 1 below :data:`PARALLEL_MIN_LANES`."""
+    if num_lanes < PARALLEL_MIN_LANES or not ENABLED:
+        return 1
+    return get_num_threads()
+
+
+def batched(kernel, num_lanes: int):
+    """``kernel``, or its parallel form bound to :func:`threads_for` ``(num_lanes)`` threads: call
+    the result with ``kernel``'s arguments."""
+    if num_lanes < PARALLEL_MIN_LANES:
+        return kernel
+    nt = threads_for(num_lanes)
+    if nt <= 1:
+        return kernel
+    par = _PARALLEL[kernel]
+    return lambda *args: par(*args, nt)
+
+
+@_pjit
+def _probe_par(out, nt):
+    for c in _prange(nt):
+        out[c] = c
+
+
+def _after_fork_in_child() -> None:
+    # numba's GNU OpenMP layer aborts in a forked child of a process that launched it: a child
+    # runs the kernels on one thread unless it calls set_num_threads itself
+    _threads["forked"] = True
+    _threads["explicit"] = False
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_after_fork_in_child)
 
 
 CLEARANCE_FLOOR = 1e-3
@@ -137,7 +262,7 @@ def _surely_outside(dx, dy, dz, a2, b2, thr, lmax, act):
 
 
 @_jit
-def avoidance(p, v, f, lean, center, ax, bx, active, under, latch, delta0, k_o, k_n, vortex, floor,
+def _avoidance_rows(lo, hi, p, v, f, lean, center, ax, bx, active, under, latch, delta0, k_o, k_n, vortex, floor,
               r_drone, floor_length, min_speed, d0sq, mu, latch_out, inside):
     """laws.avoidance: writes μ ``(B, A, 3)``, the new latch and inside ``(B, A, M)``.
     ``lean`` ``(B, A, 3)`` is the force that picks the sense on entry (laws.avoidance).
@@ -153,7 +278,6 @@ def avoidance(p, v, f, lean, center, ax, bx, active, under, latch, delta0, k_o, 
     tangent or the plane choice (a pair latched horizontally needs neither), |F_des| at the first
     rotational term.
     """
-    nb = p.shape[0]
     na = p.shape[1]
     nm = center.shape[1]
     inv_d0 = 1.0 / delta0
@@ -162,7 +286,7 @@ def avoidance(p, v, f, lean, center, ax, bx, active, under, latch, delta0, k_o, 
     b2s = np.empty(nm)
     thrs = np.empty(nm)
     lmaxs = np.empty(nm)
-    for bi in range(nb):
+    for bi in range(lo, hi):
         for j in range(nm):
             aa = ax[bi, j]
             bb = bx[bi, j]
@@ -338,6 +462,28 @@ def avoidance(p, v, f, lean, center, ax, bx, active, under, latch, delta0, k_o, 
 
 
 @_jit
+def avoidance(p, v, f, lean, center, ax, bx, active, under, latch, delta0, k_o, k_n, vortex, floor, r_drone,
+              floor_length, min_speed, d0sq, mu, latch_out, inside):
+    """:func:`_avoidance_rows` on every lane."""
+    _avoidance_rows(0, p.shape[0], p, v, f, lean, center, ax, bx, active, under, latch, delta0, k_o, k_n, vortex,
+                    floor, r_drone, floor_length, min_speed, d0sq, mu, latch_out, inside)
+
+
+@_pjit
+def avoidance_par(p, v, f, lean, center, ax, bx, active, under, latch, delta0, k_o, k_n, vortex, floor, r_drone,
+                  floor_length, min_speed, d0sq, mu, latch_out, inside, nt):
+    """:func:`avoidance` on ``nt`` chunks of lanes in parallel (bit for bit :func:`avoidance`)."""
+    nb = p.shape[0]
+    for c in _prange(nt):
+        _avoidance_rows(c * nb // nt, (c + 1) * nb // nt, p, v, f, lean, center, ax, bx, active, under, latch,
+                        delta0, k_o, k_n, vortex, floor, r_drone, floor_length, min_speed, d0sq, mu, latch_out,
+                        inside)
+
+
+_PARALLEL[avoidance] = avoidance_par
+
+
+@_jit
 def obstacle_field(center, radius, height, r_drone, floor, sphere, inflate, a, b, under):
     """laws.obstacle_field's semi-axes and under-allowed flags ``(B, M)``."""
     s15 = math.sqrt(1.5)
@@ -361,17 +507,16 @@ def obstacle_field(center, radius, height, r_drone, floor, sphere, inflate, a, b
 
 
 @_jit
-def follower_force(p, v, pl, vl, k_s, ra2, att_max, k_r, k_v, out, lean):
+def _follower_force_rows(lo, hi, p, v, pl, vl, k_s, ra2, att_max, k_r, k_v, out, lean):
     """laws.follower_force into ``out`` ``(B, N, 3)``; its undamped part F_na + F_rn into ``lean``.
 
     The pair weight 1/max(r², ε)^1.5 is evaluated once per unordered pair: p_i − p_n is the exact
     negation of p_n − p_i in IEEE arithmetic, so both orders have the same r² bit for bit."""
-    nb = p.shape[0]
     nn = p.shape[1]
     mks = -k_s
     mkv = -k_v
     w3 = np.empty((nn, nn))
-    for bi in range(nb):
+    for bi in range(lo, hi):
         for n in range(nn):
             w3[n, n] = 0.0
             for i in range(n + 1, nn):
@@ -428,6 +573,24 @@ def follower_force(p, v, pl, vl, k_s, ra2, att_max, k_r, k_v, out, lean):
 
 
 @_jit
+def follower_force(p, v, pl, vl, k_s, ra2, att_max, k_r, k_v, out, lean):
+    """:func:`_follower_force_rows` on every lane."""
+    _follower_force_rows(0, p.shape[0], p, v, pl, vl, k_s, ra2, att_max, k_r, k_v, out, lean)
+
+
+@_pjit
+def follower_force_par(p, v, pl, vl, k_s, ra2, att_max, k_r, k_v, out, lean, nt):
+    """:func:`follower_force` on ``nt`` chunks of lanes in parallel (bit for bit :func:`follower_force`)."""
+    nb = p.shape[0]
+    for c in _prange(nt):
+        _follower_force_rows(c * nb // nt, (c + 1) * nb // nt, p, v, pl, vl, k_s, ra2, att_max, k_r, k_v, out,
+                             lean)
+
+
+_PARALLEL[follower_force] = follower_force_par
+
+
+@_jit
 def _delta(px, py, pz, cx, cy, cz, aa, bb):
     dx = px - cx
     dy = py - cy
@@ -469,13 +632,12 @@ def clearance(p, center, ax, bx, dxo, dyo, dzo, delta, nxo, nyo, nzo):
 
 
 @_jit
-def inside_any(pos, lpos, center, ax, bx, active, delta0, out):
+def _inside_any_rows(lo, hi, pos, lpos, center, ax, bx, active, delta0, out):
     """Any follower or the leader inside an influence region: ``out`` ``(B,)`` bool. A pair that
     :func:`_surely_outside` places outside skips the exact test (whose result, False, it knows)."""
-    nb = pos.shape[0]
     nn = pos.shape[1]
     nm = center.shape[1]
-    for bi in range(nb):
+    for bi in range(lo, hi):
         hit = False
         for j in range(nm):
             if not active[bi, j]:
@@ -505,6 +667,12 @@ def inside_any(pos, lpos, center, ax, bx, active, delta0, out):
             if hit:
                 break
         out[bi] = hit
+
+
+@_jit
+def inside_any(pos, lpos, center, ax, bx, active, delta0, out):
+    """:func:`_inside_any_rows` on every lane."""
+    _inside_any_rows(0, pos.shape[0], pos, lpos, center, ax, bx, active, delta0, out)
 
 
 # ----------------------------------------------------------------------------- geometry
@@ -575,7 +743,7 @@ def collisions(p, center, radius, height, active, r_drone, floor, dist, pairs, h
 
 
 @_jit
-def collisions_min(p, center, radius, height, active, r_drone, floor, dmin, pairs, hit):
+def _collisions_min_rows(lo, hi, p, center, radius, height, active, r_drone, floor, dmin, pairs, hit):
     """:func:`collisions` with the clearance reduced to its lane minimum: dmin ``(B,)`` is the
     sequential np.minimum (NaN first-wins, as metrics_update reduces it) of dist over (N, M), inf
     where there is none; pairs and hit as in :func:`collisions`.
@@ -589,12 +757,11 @@ def collisions_min(p, center, radius, height, active, r_drone, floor, dmin, pair
     step of the clearance is monotone and off by ~1e-16 of those magnitudes, far below the
     margin). A NaN anywhere (q, dx² + dy², the vertical part) fails the test, so the exact
     clearance is computed."""
-    nb = p.shape[0]
     nn = p.shape[1]
     nm = center.shape[1]
     two_r = 2.0 * r_drone
     rr = np.empty(nm)
-    for bi in range(nb):
+    for bi in range(lo, hi):
         h = False
         mn = np.inf
         rmax = abs(r_drone)
@@ -631,6 +798,12 @@ def collisions_min(p, center, radius, height, active, r_drone, floor, dmin, pair
         if _pair_distances(p, bi, two_r, pairs):
             h = True
         hit[bi] = h
+
+
+@_jit
+def collisions_min(p, center, radius, height, active, r_drone, floor, dmin, pairs, hit):
+    """:func:`_collisions_min_rows` on every lane."""
+    _collisions_min_rows(0, p.shape[0], p, center, radius, height, active, r_drone, floor, dmin, pairs, hit)
 
 
 # ----------------------------------------------------------------------------- dynamics
@@ -678,12 +851,12 @@ def _integrate_one(px, py, pz, vx, vy, vz, mx, my, mz, h, a_max, v_max, substeps
 
 
 @_jit
-def integrate(p, v, mu, dt, a_max, v_max, substeps, po, vo, muo):
+def _integrate_rows(lo, hi, p, v, mu, dt, a_max, v_max, substeps, po, vo, muo):
     """dynamics.integrate on ``(K, 3)`` rows into po, vo, muo."""
     h = dt / substeps
     a_lim2 = _clip_lim2(a_max)
     v_lim2 = _clip_lim2(v_max)
-    for k in range(p.shape[0]):
+    for k in range(lo, hi):
         r = _integrate_one(p[k, 0], p[k, 1], p[k, 2], v[k, 0], v[k, 1], v[k, 2], mu[k, 0], mu[k, 1], mu[k, 2],
                            h, a_max, v_max, substeps, a_lim2, v_lim2)
         po[k, 0] = r[0]
@@ -695,6 +868,12 @@ def integrate(p, v, mu, dt, a_max, v_max, substeps, po, vo, muo):
         muo[k, 0] = r[6]
         muo[k, 1] = r[7]
         muo[k, 2] = r[8]
+
+
+@_jit
+def integrate(p, v, mu, dt, a_max, v_max, substeps, po, vo, muo):
+    """:func:`_integrate_rows` on every lane."""
+    _integrate_rows(0, p.shape[0], p, v, mu, dt, a_max, v_max, substeps, po, vo, muo)
 
 
 @_jit
@@ -774,11 +953,11 @@ def planar_best(rel, t2, out):
 
 # ----------------------------------------------------------------------------- scenarios
 @_jit
-def target_state(kind, start, velocity, amplitude, omega, radius, phase, motion_time, points, arclen,
+def _target_state_rows(lo, hi, kind, start, velocity, amplitude, omega, radius, phase, motion_time, points, arclen,
                  speed, t, pos, vel):
     """scenarios.target_state into pos, vel ``(B, 3)``."""
     nw = arclen.shape[1]
-    for bi in range(t.shape[0]):
+    for bi in range(lo, hi):
         tt = t[bi]
         mt = motion_time[bi]
         moving = tt < mt
@@ -839,22 +1018,29 @@ def target_state(kind, start, velocity, amplitude, omega, radius, phase, motion_
                 vel[bi, c] = 0.0
 
 
+@_jit
+def target_state(kind, start, velocity, amplitude, omega, radius, phase, motion_time, points, arclen, speed, t,
+                 pos, vel):
+    """:func:`_target_state_rows` on every lane."""
+    _target_state_rows(0, t.shape[0], kind, start, velocity, amplitude, omega, radius, phase, motion_time, points,
+                       arclen, speed, t, pos, vel)
+
+
 # ----------------------------------------------------------------------------- metrics accumulator
 @_jit
-def metrics_update(dt, time, pos_prev, pos, leader_prev, leader, speed_all, leader_far, error, inside_any,
+def _metrics_update_rows(lo, hi, dt, time, pos_prev, pos, leader_prev, leader, speed_all, leader_far, error, inside_any,
                    collided, clearance, pairs, alpha, beta, moving, mu, bank, tol, hold, stall_speed, stall_time,
                    path, leader_path, err_sum, err_max, err_last, steps, time_acc, t_exit, run_start,
                    formed_start, reconf, stall_timer, stall_counted, stalls, collisions, min_clear, min_sep,
                    pair_sum, pair_min, pair_max, heading_sq, pitch_sq, rate_count, prev_alpha, prev_beta,
                    prev_moving, effort, max_bank):
     """MetricsAccumulator.update, in place on the accumulator arrays."""
-    nb = pos.shape[0]
     nn = pos.shape[1]
     na = speed_all.shape[1]
     nm = clearance.shape[2]
     nc = clearance.shape[1]  # N, or 1 for the lane minima of kernels.collisions_min
     npairs = pairs.shape[1]
-    for bi in range(nb):
+    for bi in range(lo, hi):
         for n in range(nn):
             dx = pos[bi, n, 0] - pos_prev[bi, n, 0]
             dy = pos[bi, n, 1] - pos_prev[bi, n, 1]
@@ -965,6 +1151,44 @@ def metrics_update(dt, time, pos_prev, pos, leader_prev, leader, speed_all, lead
         max_bank[bi] = _nmax(max_bank[bi], bk)
 
 
+@_jit
+def metrics_update(dt, time, pos_prev, pos, leader_prev, leader, speed_all, leader_far, error, inside_any,
+                   collided, clearance, pairs, alpha, beta, moving, mu, bank, tol, hold, stall_speed, stall_time,
+                   path, leader_path, err_sum, err_max, err_last, steps, time_acc, t_exit, run_start, formed_start,
+                   reconf, stall_timer, stall_counted, stalls, collisions, min_clear, min_sep, pair_sum, pair_min,
+                   pair_max, heading_sq, pitch_sq, rate_count, prev_alpha, prev_beta, prev_moving, effort,
+                   max_bank):
+    """:func:`_metrics_update_rows` on every lane."""
+    _metrics_update_rows(0, pos.shape[0], dt, time, pos_prev, pos, leader_prev, leader, speed_all, leader_far,
+                         error, inside_any, collided, clearance, pairs, alpha, beta, moving, mu, bank, tol, hold,
+                         stall_speed, stall_time, path, leader_path, err_sum, err_max, err_last, steps, time_acc,
+                         t_exit, run_start, formed_start, reconf, stall_timer, stall_counted, stalls, collisions,
+                         min_clear, min_sep, pair_sum, pair_min, pair_max, heading_sq, pitch_sq, rate_count,
+                         prev_alpha, prev_beta, prev_moving, effort, max_bank)
+
+
+@_pjit
+def metrics_update_par(dt, time, pos_prev, pos, leader_prev, leader, speed_all, leader_far, error, inside_any,
+                       collided, clearance, pairs, alpha, beta, moving, mu, bank, tol, hold, stall_speed,
+                       stall_time, path, leader_path, err_sum, err_max, err_last, steps, time_acc, t_exit,
+                       run_start, formed_start, reconf, stall_timer, stall_counted, stalls, collisions, min_clear,
+                       min_sep, pair_sum, pair_min, pair_max, heading_sq, pitch_sq, rate_count, prev_alpha,
+                       prev_beta, prev_moving, effort, max_bank, nt):
+    """:func:`metrics_update` on ``nt`` chunks of lanes in parallel (bit for bit :func:`metrics_update`)."""
+    nb = pos.shape[0]
+    for c in _prange(nt):
+        _metrics_update_rows(c * nb // nt, (c + 1) * nb // nt, dt, time, pos_prev, pos, leader_prev, leader,
+                             speed_all, leader_far, error, inside_any, collided, clearance, pairs, alpha, beta,
+                             moving, mu, bank, tol, hold, stall_speed, stall_time, path, leader_path, err_sum,
+                             err_max, err_last, steps, time_acc, t_exit, run_start, formed_start, reconf,
+                             stall_timer, stall_counted, stalls, collisions, min_clear, min_sep, pair_sum,
+                             pair_min, pair_max, heading_sq, pitch_sq, rate_count, prev_alpha, prev_beta,
+                             prev_moving, effort, max_bank)
+
+
+_PARALLEL[metrics_update] = metrics_update_par
+
+
 # ----------------------------------------------------------------------------- observations
 @_jit
 def _sort_less(x, y):
@@ -1041,16 +1265,15 @@ def _obstacles_block(px, py, pz, center, radius, height, ax, bx, active, bi, s, 
 
 
 @_jit
-def observe_followers(pos, vel, lpos, lvel, tpos, center, radius, height, ax, bx, active, s, vm, kobs, out):
+def _observe_followers_rows(lo, hi, pos, vel, lpos, lvel, tpos, center, radius, height, ax, bx, active, s, vm, kobs, out):
     """observation.observe_followers into ``out`` ``(B, N, dim)`` float32."""
-    nb = pos.shape[0]
     nn = pos.shape[1]
     nm = center.shape[1]
     key = np.empty(max(nn, nm))
     dl = np.empty(max(nm, 1))
     idx = np.empty(max(nn, nm), dtype=np.int64)
     vs = 2 * vm
-    for bi in range(nb):
+    for bi in range(lo, hi):
         for n in range(nn):
             px = pos[bi, n, 0]
             py = pos[bi, n, 1]
@@ -1067,6 +1290,25 @@ def observe_followers(pos, vel, lpos, lvel, tpos, center, radius, height, ax, bx
             if kobs > 0:
                 _obstacles_block(px, py, pz, center, radius, height, ax, bx, active, bi, s, kobs, out, bi, n,
                                  12 + 6 * (nn - 1), key, dl, idx)
+
+
+@_jit
+def observe_followers(pos, vel, lpos, lvel, tpos, center, radius, height, ax, bx, active, s, vm, kobs, out):
+    """:func:`_observe_followers_rows` on every lane."""
+    _observe_followers_rows(0, pos.shape[0], pos, vel, lpos, lvel, tpos, center, radius, height, ax, bx, active, s,
+                            vm, kobs, out)
+
+
+@_pjit
+def observe_followers_par(pos, vel, lpos, lvel, tpos, center, radius, height, ax, bx, active, s, vm, kobs, out, nt):
+    """:func:`observe_followers` on ``nt`` chunks of lanes in parallel (bit for bit :func:`observe_followers`)."""
+    nb = pos.shape[0]
+    for c in _prange(nt):
+        _observe_followers_rows(c * nb // nt, (c + 1) * nb // nt, pos, vel, lpos, lvel, tpos, center, radius,
+                                height, ax, bx, active, s, vm, kobs, out)
+
+
+_PARALLEL[observe_followers] = observe_followers_par
 
 
 @_jit
@@ -1095,12 +1337,12 @@ def observe_leader(pos, vel, lpos, lvel, tpos, tvel, center, radius, height, ax,
 
 
 @_jit
-def leader_force(pl, vl, pt, vt, k_t, k_m, d, out, lean):
+def _leader_force_rows(lo, hi, pl, vl, pt, vt, k_t, k_m, d, out, lean):
     """laws.leader_force for pl, vl ``(B, 1, 3)``, pt, vt ``(B, 3)`` into out ``(B, 1, 3)``; its
     attraction F_a into ``lean``."""
     mkt = -k_t
     mkm = -k_m
-    for bi in range(pl.shape[0]):
+    for bi in range(lo, hi):
         ex = pl[bi, 0, 0] - pt[bi, 0]
         ey = pl[bi, 0, 1] - pt[bi, 1]
         ez = pl[bi, 0, 2] - pt[bi, 2]
@@ -1120,14 +1362,45 @@ def leader_force(pl, vl, pt, vt, k_t, k_m, d, out, lean):
 
 
 @_jit
-def leader_control(pl, vl, pt, vt, k_t, k_m, d, center, ax, bx, active, under, latch, delta0, k_o, k_n, vortex,
+def leader_force(pl, vl, pt, vt, k_t, k_m, d, out, lean):
+    """:func:`_leader_force_rows` on every lane."""
+    _leader_force_rows(0, pl.shape[0], pl, vl, pt, vt, k_t, k_m, d, out, lean)
+
+
+@_jit
+def _leader_control_rows(lo, hi, pl, vl, pt, vt, k_t, k_m, d, center, ax, bx, active, under, latch, delta0, k_o, k_n, vortex,
                    floor, r_drone, floor_length, min_speed, d0sq, undamped_sense, f_tmp, lean_tmp, mu, latch_out,
                    inside):
     """laws.leader_control: leader_force then avoidance (sense from F_a where ``undamped_sense``,
     else from F_l), on ``(B, 1, ·)`` views."""
-    leader_force(pl, vl, pt, vt, k_t, k_m, d, f_tmp, lean_tmp)
-    avoidance(pl, vl, f_tmp, lean_tmp if undamped_sense else f_tmp, center, ax, bx, active, under, latch, delta0, k_o, k_n, vortex, floor, r_drone,
+    _leader_force_rows(lo, hi, pl, vl, pt, vt, k_t, k_m, d, f_tmp, lean_tmp)
+    _avoidance_rows(lo, hi, pl, vl, f_tmp, lean_tmp if undamped_sense else f_tmp, center, ax, bx, active, under, latch, delta0, k_o, k_n, vortex, floor, r_drone,
               floor_length, min_speed, d0sq, mu, latch_out, inside)
+
+
+@_jit
+def leader_control(pl, vl, pt, vt, k_t, k_m, d, center, ax, bx, active, under, latch, delta0, k_o, k_n, vortex,
+                   floor, r_drone, floor_length, min_speed, d0sq, undamped_sense, f_tmp, lean_tmp, mu, latch_out,
+                   inside):
+    """:func:`_leader_control_rows` on every lane."""
+    _leader_control_rows(0, pl.shape[0], pl, vl, pt, vt, k_t, k_m, d, center, ax, bx, active, under, latch, delta0,
+                         k_o, k_n, vortex, floor, r_drone, floor_length, min_speed, d0sq, undamped_sense, f_tmp,
+                         lean_tmp, mu, latch_out, inside)
+
+
+@_pjit
+def leader_control_par(pl, vl, pt, vt, k_t, k_m, d, center, ax, bx, active, under, latch, delta0, k_o, k_n, vortex,
+                       floor, r_drone, floor_length, min_speed, d0sq, undamped_sense, f_tmp, lean_tmp, mu,
+                       latch_out, inside, nt):
+    """:func:`leader_control` on ``nt`` chunks of lanes in parallel (bit for bit :func:`leader_control`)."""
+    nb = pl.shape[0]
+    for c in _prange(nt):
+        _leader_control_rows(c * nb // nt, (c + 1) * nb // nt, pl, vl, pt, vt, k_t, k_m, d, center, ax, bx,
+                             active, under, latch, delta0, k_o, k_n, vortex, floor, r_drone, floor_length,
+                             min_speed, d0sq, undamped_sense, f_tmp, lean_tmp, mu, latch_out, inside)
+
+
+_PARALLEL[leader_control] = leader_control_par
 
 
 # ----------------------------------------------------------------------------- core step (fused)
@@ -1167,14 +1440,13 @@ def _np_sum(a, n):
 
 
 @_jit
-def planar_error(pos, lpos, t2, ss, out):
+def _planar_error_rows(lo, hi, pos, lpos, t2, ss, out):
     """metrics.formation_error for a planar template (t2 ``(N, 2)``, ss = Σ template²) of the
     followers relative to the leader, into out ``(B,)``."""
-    nb = pos.shape[0]
     nn = pos.shape[1]
     rel = np.empty((1, nn, 3))
     sq = np.empty(3 * nn)
-    for bi in range(nb):
+    for bi in range(lo, hi):
         for k in range(nn):
             for c in range(3):
                 x = pos[bi, k, c] - lpos[bi, c]
@@ -1186,7 +1458,13 @@ def planar_error(pos, lpos, t2, ss, out):
 
 
 @_jit
-def step_measure(pos, vel, mu, lpos, lvel, tpos, center, radius, height, ax, bx, active, r_drone, floor, delta0,
+def planar_error(pos, lpos, t2, ss, out):
+    """:func:`_planar_error_rows` on every lane."""
+    _planar_error_rows(0, pos.shape[0], pos, lpos, t2, ss, out)
+
+
+@_jit
+def _step_measure_rows(lo, hi, pos, vel, mu, lpos, lvel, tpos, center, radius, height, ax, bx, active, r_drone, floor, delta0,
                  mass, gravity, drag_coeff, goal_radius, stall_speed, planar, t2, ss, error, dmin, pairs, hit, inside,
                  alpha, beta, speed, bank, lift, thrust, speed_all, leader_far, moving, d_goal):
     """FormationCore.step's measurements after the transition, in one call: collisions (the
@@ -1195,12 +1473,11 @@ def step_measure(pos, vel, mu, lpos, lvel, tpos, center, radius, height, ax, bx,
     distance to the target, leader_far and moving; with ``planar`` also the formation error
     (planar_error)."""
     if planar:
-        planar_error(pos, lpos, t2, ss, error)
-    collisions_min(pos, center, radius, height, active, r_drone, floor, dmin, pairs, hit)
-    inside_any(pos, lpos, center, ax, bx, active, delta0, inside)
-    nb = pos.shape[0]
+        _planar_error_rows(lo, hi, pos, lpos, t2, ss, error)
+    _collisions_min_rows(lo, hi, pos, center, radius, height, active, r_drone, floor, dmin, pairs, hit)
+    _inside_any_rows(lo, hi, pos, lpos, center, ax, bx, active, delta0, inside)
     nn = pos.shape[1]
-    for bi in range(nb):
+    for bi in range(lo, hi):
         for n in range(nn):
             r = _flight_one(vel[bi, n, 0], vel[bi, n, 1], vel[bi, n, 2], mu[bi, n, 0], mu[bi, n, 1], mu[bi, n, 2],
                             mass, gravity, drag_coeff)
@@ -1225,17 +1502,16 @@ def step_measure(pos, vel, mu, lpos, lvel, tpos, center, radius, height, ax, bx,
         leader_far[bi] = dg > goal_radius
 
 @_jit
-def step_tail(lpos, goal_pos, prev_lpos, prev_tpos, d_goal, time, goal_time, step, horizon_steps, hit, n_collisions,
+def _step_tail_rows(lo, hi, lpos, goal_pos, prev_lpos, prev_tpos, d_goal, time, goal_time, step, horizon_steps, hit, n_collisions,
               formed_start, hold_time, tol, error, goal_radius, v_dt, w_formation, w_collision, w_progress, w_effort,
               w_residual, mu, a_max, residual, has_residual, pos, r_a, w_radial, w_residual_l1, acc_success, time_to_goal, success,
               terminated, truncated, reward):
     """FormationCore.step's success / termination logic, MetricsAccumulator.mark_success and
     core.shaped_reward, in one call."""
-    nb = mu.shape[0]
     nn = mu.shape[1]
     mwf = -w_formation
     mwe = -w_effort
-    for bi in range(nb):
+    for bi in range(lo, hi):
         gx = lpos[bi, 0] - goal_pos[bi, 0]
         gy = lpos[bi, 1] - goal_pos[bi, 1]
         gz = lpos[bi, 2] - goal_pos[bi, 2]
@@ -1283,13 +1559,72 @@ def step_tail(lpos, goal_pos, prev_lpos, prev_tpos, d_goal, time, goal_time, ste
 
 
 @_jit
-def _integrate_rows(p, v, mu, dt, a_max, v_max, substeps, po, vo, muo):
+def step_tail(lpos, goal_pos, prev_lpos, prev_tpos, d_goal, time, goal_time, step, horizon_steps, hit,
+              n_collisions, formed_start, hold_time, tol, error, goal_radius, v_dt, w_formation, w_collision,
+              w_progress, w_effort, w_residual, mu, a_max, residual, has_residual, pos, r_a, w_radial,
+              w_residual_l1, acc_success, time_to_goal, success, terminated, truncated, reward):
+    """:func:`_step_tail_rows` on every lane."""
+    _step_tail_rows(0, mu.shape[0], lpos, goal_pos, prev_lpos, prev_tpos, d_goal, time, goal_time, step,
+                    horizon_steps, hit, n_collisions, formed_start, hold_time, tol, error, goal_radius, v_dt,
+                    w_formation, w_collision, w_progress, w_effort, w_residual, mu, a_max, residual, has_residual,
+                    pos, r_a, w_radial, w_residual_l1, acc_success, time_to_goal, success, terminated, truncated,
+                    reward)
+
+
+@_pjit
+def step_tail_par(lpos, goal_pos, prev_lpos, prev_tpos, d_goal, time, goal_time, step, horizon_steps, hit,
+                  n_collisions, formed_start, hold_time, tol, error, goal_radius, v_dt, w_formation, w_collision,
+                  w_progress, w_effort, w_residual, mu, a_max, residual, has_residual, pos, r_a, w_radial,
+                  w_residual_l1, acc_success, time_to_goal, success, terminated, truncated, reward, nt):
+    """:func:`step_tail` on ``nt`` chunks of lanes in parallel (bit for bit :func:`step_tail`)."""
+    nb = mu.shape[0]
+    for c in _prange(nt):
+        _step_tail_rows(c * nb // nt, (c + 1) * nb // nt, lpos, goal_pos, prev_lpos, prev_tpos, d_goal, time,
+                        goal_time, step, horizon_steps, hit, n_collisions, formed_start, hold_time, tol, error,
+                        goal_radius, v_dt, w_formation, w_collision, w_progress, w_effort, w_residual, mu, a_max,
+                        residual, has_residual, pos, r_a, w_radial, w_residual_l1, acc_success, time_to_goal,
+                        success, terminated, truncated, reward)
+
+
+_PARALLEL[step_tail] = step_tail_par
+
+
+@_jit
+def step_measure(pos, vel, mu, lpos, lvel, tpos, center, radius, height, ax, bx, active, r_drone, floor, delta0,
+                 mass, gravity, drag_coeff, goal_radius, stall_speed, planar, t2, ss, error, dmin, pairs, hit,
+                 inside, alpha, beta, speed, bank, lift, thrust, speed_all, leader_far, moving, d_goal):
+    """:func:`_step_measure_rows` on every lane."""
+    _step_measure_rows(0, pos.shape[0], pos, vel, mu, lpos, lvel, tpos, center, radius, height, ax, bx, active,
+                       r_drone, floor, delta0, mass, gravity, drag_coeff, goal_radius, stall_speed, planar, t2, ss,
+                       error, dmin, pairs, hit, inside, alpha, beta, speed, bank, lift, thrust, speed_all,
+                       leader_far, moving, d_goal)
+
+
+@_pjit
+def step_measure_par(pos, vel, mu, lpos, lvel, tpos, center, radius, height, ax, bx, active, r_drone, floor,
+                     delta0, mass, gravity, drag_coeff, goal_radius, stall_speed, planar, t2, ss, error, dmin,
+                     pairs, hit, inside, alpha, beta, speed, bank, lift, thrust, speed_all, leader_far, moving,
+                     d_goal, nt):
+    """:func:`step_measure` on ``nt`` chunks of lanes in parallel (bit for bit :func:`step_measure`)."""
+    nb = pos.shape[0]
+    for c in _prange(nt):
+        _step_measure_rows(c * nb // nt, (c + 1) * nb // nt, pos, vel, mu, lpos, lvel, tpos, center, radius,
+                           height, ax, bx, active, r_drone, floor, delta0, mass, gravity, drag_coeff, goal_radius,
+                           stall_speed, planar, t2, ss, error, dmin, pairs, hit, inside, alpha, beta, speed, bank,
+                           lift, thrust, speed_all, leader_far, moving, d_goal)
+
+
+_PARALLEL[step_measure] = step_measure_par
+
+
+@_jit
+def _integrate_lanes_rows(lo, hi, p, v, mu, dt, a_max, v_max, substeps, po, vo, muo):
     """integrate on ``(B, A, 3)`` arrays of any layout (indexed in place: a per-lane view costs more
     than the lane's arithmetic)."""
     h = dt / substeps
     a_lim2 = _clip_lim2(a_max)
     v_lim2 = _clip_lim2(v_max)
-    for bi in range(p.shape[0]):
+    for bi in range(lo, hi):
         for k in range(p.shape[1]):
             r = _integrate_one(p[bi, k, 0], p[bi, k, 1], p[bi, k, 2], v[bi, k, 0], v[bi, k, 1], v[bi, k, 2],
                                mu[bi, k, 0], mu[bi, k, 1], mu[bi, k, 2], h, a_max, v_max, substeps, a_lim2, v_lim2)
@@ -1305,24 +1640,51 @@ def _integrate_rows(p, v, mu, dt, a_max, v_max, substeps, po, vo, muo):
 
 
 @_jit
-def advance(pos, vel, facc, lpos, lvel, lacc, dt, a_max, v_max, substeps, time, step, center, ovel, kind, start,
+def _advance_rows(lo, hi, pos, vel, facc, lpos, lvel, lacc, dt, a_max, v_max, substeps, time, step, center, ovel, kind, start,
             velocity, amplitude, omega, radius, phase, motion_time, points, arclen, speed, pos_o, vel_o, mu_o,
             lpos_o, lvel_o, lmu_o, time_o, step_o, center_o, tpos, tvel, move):
     """core.transition after the leader's controller, in one call: integrate followers and leader,
     advance time, step and obstacles, and evaluate the target at the new time. With ``move``
     False ``center_o`` is not written (the caller knows center + ovel·dt == center bit for bit:
     every ovel is ±0, dt finite, no centre is −0.0 or NaN)."""
-    _integrate_rows(pos, vel, facc, dt, a_max, v_max, substeps, pos_o, vel_o, mu_o)
-    integrate(lpos, lvel, lacc, dt, a_max, v_max, substeps, lpos_o, lvel_o, lmu_o)
-    for bi in range(time.shape[0]):
+    _integrate_lanes_rows(lo, hi, pos, vel, facc, dt, a_max, v_max, substeps, pos_o, vel_o, mu_o)
+    _integrate_rows(lo, hi, lpos, lvel, lacc, dt, a_max, v_max, substeps, lpos_o, lvel_o, lmu_o)
+    for bi in range(lo, hi):
         time_o[bi] = time[bi] + dt
         step_o[bi] = step[bi] + 1
         if move:
             for j in range(center.shape[1]):
                 for c in range(3):
                     center_o[bi, j, c] = center[bi, j, c] + ovel[bi, j, c] * dt
-    target_state(kind, start, velocity, amplitude, omega, radius, phase, motion_time, points, arclen, speed, time_o,
+    _target_state_rows(lo, hi, kind, start, velocity, amplitude, omega, radius, phase, motion_time, points, arclen, speed, time_o,
                  tpos, tvel)
+
+
+@_jit
+def advance(pos, vel, facc, lpos, lvel, lacc, dt, a_max, v_max, substeps, time, step, center, ovel, kind, start,
+            velocity, amplitude, omega, radius, phase, motion_time, points, arclen, speed, pos_o, vel_o, mu_o,
+            lpos_o, lvel_o, lmu_o, time_o, step_o, center_o, tpos, tvel, move):
+    """:func:`_advance_rows` on every lane."""
+    _advance_rows(0, time.shape[0], pos, vel, facc, lpos, lvel, lacc, dt, a_max, v_max, substeps, time, step,
+                  center, ovel, kind, start, velocity, amplitude, omega, radius, phase, motion_time, points,
+                  arclen, speed, pos_o, vel_o, mu_o, lpos_o, lvel_o, lmu_o, time_o, step_o, center_o, tpos, tvel,
+                  move)
+
+
+@_pjit
+def advance_par(pos, vel, facc, lpos, lvel, lacc, dt, a_max, v_max, substeps, time, step, center, ovel, kind,
+                start, velocity, amplitude, omega, radius, phase, motion_time, points, arclen, speed, pos_o, vel_o,
+                mu_o, lpos_o, lvel_o, lmu_o, time_o, step_o, center_o, tpos, tvel, move, nt):
+    """:func:`advance` on ``nt`` chunks of lanes in parallel (bit for bit :func:`advance`)."""
+    nb = time.shape[0]
+    for c in _prange(nt):
+        _advance_rows(c * nb // nt, (c + 1) * nb // nt, pos, vel, facc, lpos, lvel, lacc, dt, a_max, v_max,
+                      substeps, time, step, center, ovel, kind, start, velocity, amplitude, omega, radius, phase,
+                      motion_time, points, arclen, speed, pos_o, vel_o, mu_o, lpos_o, lvel_o, lmu_o, time_o,
+                      step_o, center_o, tpos, tvel, move)
+
+
+_PARALLEL[advance] = advance_par
 
 
 @_jit
@@ -1533,7 +1895,7 @@ def _kabsch(h, w, vv, rot):
 
 
 @_jit
-def icp_best(rel, template, prev_rot, restarts, do_restart, best_out, rot_out):
+def _icp_best_rows(lo, hi, rel, template, prev_rot, restarts, do_restart, best_out, rot_out):
     """metrics._icp_best_reference per lane: max over rotations R and assignments π of
     Σ_n x_n·(R s_π(n)) for ``rel`` ``(B, N, 3)`` and ``template`` ``(N, 3)``, by ICP from
     ``prev_rot[b]`` (and, with ``do_restart``, from each of ``restarts`` ``(K, 3, 3)``): at most 6
@@ -1544,7 +1906,6 @@ def icp_best(rel, template, prev_rot, restarts, do_restart, best_out, rot_out):
 
     Returns False (outputs then incomplete) where a lane has a non-finite or huge (> 1e100)
     offset or the assignment fails; the caller then runs the numpy/scipy code."""
-    nb = rel.shape[0]
     n = rel.shape[1]
     nr = restarts.shape[0] if do_restart else 0
     half_sq = np.empty(n)
@@ -1566,7 +1927,7 @@ def icp_best(rel, template, prev_rot, restarts, do_restart, best_out, rot_out):
     vv = np.empty((3, 3))
     rot = np.empty((3, 3))
     brot = np.empty((3, 3))
-    for bi in range(nb):
+    for bi in range(lo, hi):
         x = rel[bi]
         for k in range(n):
             for c in range(3):
@@ -1630,3 +1991,24 @@ def icp_best(rel, template, prev_rot, restarts, do_restart, best_out, rot_out):
             for c in range(3):
                 rot_out[bi, a, c] = brot[a, c]
     return True
+
+
+
+@_jit
+def icp_best(rel, template, prev_rot, restarts, do_restart, best_out, rot_out):
+    """:func:`_icp_best_rows` on every lane."""
+    return _icp_best_rows(0, rel.shape[0], rel, template, prev_rot, restarts, do_restart, best_out, rot_out)
+
+
+@_pjit
+def icp_best_par(rel, template, prev_rot, restarts, do_restart, best_out, rot_out, nt):
+    """:func:`icp_best` on ``nt`` chunks of lanes in parallel (bit for bit :func:`icp_best`)."""
+    nb = rel.shape[0]
+    ok = np.ones(nt, dtype=np.bool_)
+    for c in _prange(nt):
+        ok[c] = _icp_best_rows(c * nb // nt, (c + 1) * nb // nt, rel, template, prev_rot, restarts, do_restart,
+                               best_out, rot_out)
+    return ok.all()
+
+
+_PARALLEL[icp_best] = icp_best_par

@@ -92,8 +92,9 @@ def follower_force(p, v, p_l, v_l, gains: Gains, *, with_lean: bool = False):
             return _follower_force_numpy(p, v, p_l, v_l, gains, with_lean)
         out = np.empty(p.shape)
         lean = np.empty(p.shape)
-        _k.follower_force(p, v, p_l, v_l, float(gains.k_s), float(gains.r_a**2), float(gains.attraction_max),
-                          float(gains.k_r), float(gains.k_v), out, lean)
+        kern = _k.batched(_k.follower_force, p.shape[0])
+        kern(p, v, p_l, v_l, float(gains.k_s), float(gains.r_a**2), float(gains.attraction_max),
+             float(gains.k_r), float(gains.k_v), out, lean)
         return (out, lean) if with_lean else out
     return _follower_force_numpy(p, v, p_l, v_l, gains, with_lean)
 
@@ -370,11 +371,12 @@ def avoidance(p, v, f_des, field: ObstacleField, latch, gains: Gains, *, floor: 
         mu = np.empty((b, a, 3))
         inside = np.empty((b, a, m), dtype=bool)
         new_latch = np.empty((b, a, m), dtype=np.int8) if vortex else latch
-        _k.avoidance(p, v, f_des, lean, field.center, np.asarray(field.a, dtype=float), np.asarray(field.b, dtype=float),
-                     field.active, field.under_allowed, np.asarray(latch, dtype=np.int8), float(gains.delta0),
-                     float(gains.k_o), float(gains.k_n), bool(vortex), bool(floor), float(r_drone),
-                     float(floor_length), float(min_speed), float(gains.delta0**2), mu,
-                     new_latch if vortex else inside.view(np.int8), inside)
+        kern = _k.batched(_k.avoidance, b)
+        kern(p, v, f_des, lean, field.center, np.asarray(field.a, dtype=float), np.asarray(field.b, dtype=float),
+             field.active, field.under_allowed, np.asarray(latch, dtype=np.int8), float(gains.delta0),
+             float(gains.k_o), float(gains.k_n), bool(vortex), bool(floor), float(r_drone),
+             float(floor_length), float(min_speed), float(gains.delta0**2), mu,
+             new_latch if vortex else inside.view(np.int8), inside)
         return mu, new_latch, inside
     return _avoidance_numpy(p, v, f_des, field, latch, gains, floor=floor, r_drone=r_drone,
                             floor_length=floor_length, vortex=vortex, min_speed=min_speed, lean=lean)
@@ -442,13 +444,14 @@ def leader_control(mode: str, p_l, v_l, p_t, v_t, field: ObstacleField, latch, g
         inside = np.empty((b, 1, m), dtype=bool)
         latch = np.asarray(latch, dtype=np.int8)
         new_latch = np.empty((b, 1, m), dtype=np.int8) if vortex else latch[:, None]
-        _k.leader_control(p_l[:, None], v_l[:, None], p_t, v_t, float(gains.k_t), float(gains.k_m), float(gains.d),
-                          field.center, np.asarray(field.a, dtype=float), np.asarray(field.b, dtype=float),
-                          field.active, field.under_allowed, latch[:, None], float(gains.delta0), float(gains.k_o),
-                          float(gains.k_n), vortex, bool(floor), float(r_drone), float(floor_length), float(min_speed),
-                          float(gains.delta0**2), bool(gains.undamped_sense), np.empty((b, 1, 3)),
-                          np.empty((b, 1, 3)), mu,
-                          new_latch if vortex else inside.view(np.int8), inside)
+        kern = _k.batched(_k.leader_control, b)
+        kern(p_l[:, None], v_l[:, None], p_t, v_t, float(gains.k_t), float(gains.k_m), float(gains.d),
+             field.center, np.asarray(field.a, dtype=float), np.asarray(field.b, dtype=float),
+             field.active, field.under_allowed, latch[:, None], float(gains.delta0), float(gains.k_o),
+             float(gains.k_n), vortex, bool(floor), float(r_drone), float(floor_length), float(min_speed),
+             float(gains.delta0**2), bool(gains.undamped_sense), np.empty((b, 1, 3)),
+             np.empty((b, 1, 3)), mu,
+             new_latch if vortex else inside.view(np.int8), inside)
         return mu[:, 0], (new_latch[:, 0] if vortex else latch), inside[:, 0]
     f_l, f_a = leader_force(p_l, v_l, p_t, v_t, gains, with_lean=True)
     mu, latch, inside = avoidance(p_l[:, None], v_l[:, None], f_l[:, None], field, latch[:, None], gains,

@@ -291,8 +291,9 @@ def _icp_best_kernel(rel, template, state):
     calls = state.get("calls", 0)
     best = np.empty(b)
     rot = np.empty((b, 3, 3))
-    ok = _k.icp_best(np.ascontiguousarray(rel, dtype=float), np.ascontiguousarray(template, dtype=float),
-                     np.ascontiguousarray(prev, dtype=float), _RESTARTS_ARRAY, calls % 50 == 0, best, rot)
+    kern = _k.batched(_k.icp_best, b)
+    ok = kern(np.ascontiguousarray(rel, dtype=float), np.ascontiguousarray(template, dtype=float),
+              np.ascontiguousarray(prev, dtype=float), _RESTARTS_ARRAY, calls % 50 == 0, best, rot)
     if not ok:
         return None
     state["rot"] = rot
@@ -451,7 +452,7 @@ class MetricsAccumulator:
         (B, P); ``alpha``, ``beta``, ``bank`` (B, N) [rad]; ``moving`` (B, N) heading defined;
         ``mu`` (B, N, 3) applied accelerations."""
         if _k.ENABLED and self.b and self.n:
-            _k.metrics_update(
+            _k.batched(_k.metrics_update, self.b)(
                 float(dt), time, pos_prev, pos, leader_prev, leader, speed_all, leader_far, error, inside_any,
                 collided, clearance, pairs, alpha, beta, moving, mu, bank, float(self.tol), float(self.hold),
                 float(self.stall_speed), float(self.stall_time), self.path, self.leader_path, self.err_sum,

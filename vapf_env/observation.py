@@ -175,8 +175,9 @@ def observe_followers(state) -> np.ndarray:
         b, n = state.pos.shape[:2]
         out = np.empty((b, n, 12 + 6 * (n - 1) + 7 * k), dtype=np.float32)
         f = state.obstacle_field()
-        _k.observe_followers(state.pos, state.vel, state.leader_pos, state.leader_vel, state.target_pos, f.center,
-                             state.obstacle_radius, state.obstacle_height, f.a, f.b, f.active, s, vm, k, out)
+        kern = _k.batched(_k.observe_followers, b)
+        kern(state.pos, state.vel, state.leader_pos, state.leader_vel, state.target_pos, f.center,
+             state.obstacle_radius, state.obstacle_height, f.a, f.b, f.active, s, vm, k, out)
         return out
     return _observe_followers_numpy(state)
 

@@ -1,0 +1,117 @@
+"""Opt-in kernel threads (vapf_env.kernels.set_num_threads): every thread count gives the same
+bits, and the thread settings reject bad values."""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+
+import numpy as np
+import pytest
+
+from vapf_env import kernels
+from vapf_env.core import FormationCore
+from vapf_env.observation import observe_followers
+
+pytestmark = pytest.mark.skipif(not kernels.ENABLED, reason="threads need the numba kernels")
+
+B = kernels.PARALLEL_MIN_LANES + 37  # over the threshold, and not a multiple of any chunk count
+
+
+@pytest.fixture
+def restore_threads():
+    yield
+    kernels.set_num_threads(None)
+
+
+def _rollout(scenario: str, threads: int, steps: int = 60, b: int = B):
+    from agents import CompositeVAPF
+
+    kernels.set_num_threads(threads)
+    core = FormationCore(scenario, num_envs=b)
+    core.reset(seed=7)
+    pol = CompositeVAPF()
+    rows = []
+    for _ in range(steps):
+        res = core.step(pol(core.state) * core.config.a_max)
+        s = core.state
+        rows.append((s.pos, s.vel, s.leader_pos, s.leader_vel, s.leader_latch, res.reward, res.formation_error,
+                     res.terminated, res.truncated, res.aircraft["bank"], observe_followers(s)))
+    metrics = core.metrics.result()
+    return rows, metrics
+
+
+@pytest.mark.parametrize("scenario", ["random", "hexagon9"])
+def test_threads_give_the_same_bits(scenario, restore_threads):
+    """random: obstacles, vortex latches, success/termination; hexagon9: N = 9, the ICP error."""
+    steps = 60 if scenario == "random" else 25
+    ref_rows, ref_metrics = _rollout(scenario, 1, steps)
+    for nt in (2, 3):
+        rows, metrics = _rollout(scenario, nt, steps)
+        for k, (a, b) in enumerate(zip(ref_rows, rows)):
+            for x, y in zip(a, b):
+                assert np.array_equal(x, y, equal_nan=True), (scenario, nt, k)
+        for key in ref_metrics:
+            assert np.array_equal(ref_metrics[key], metrics[key], equal_nan=True), (scenario, nt, key)
+
+
+def test_every_parallel_kernel_is_registered():
+    """Each ``K_par`` is the registered parallel form of ``K`` (what :func:`batched` calls)."""
+    pars = {name[:-4] for name in dir(kernels) if name.endswith("_par") and name != "_probe_par"}
+    assert {"avoidance", "follower_force", "step_measure", "metrics_update", "icp_best"} <= pars
+    assert {getattr(kernels, name) for name in pars} == set(kernels._PARALLEL)
+    for name in pars:
+        assert kernels._PARALLEL[getattr(kernels, name)] is getattr(kernels, name + "_par")
+
+
+def test_batched_picks_serial_below_the_threshold(restore_threads):
+    kernels.set_num_threads(2)
+    assert kernels.threads_for(kernels.PARALLEL_MIN_LANES - 1) == 1
+    assert kernels.batched(kernels.step_tail, 1) is kernels.step_tail
+    assert kernels.threads_for(kernels.PARALLEL_MIN_LANES) == kernels.get_num_threads()
+    kernels.set_num_threads(1)
+    assert kernels.batched(kernels.step_tail, 10**6) is kernels.step_tail
+
+
+@pytest.mark.parametrize("bad", [0, -2, 1.5, True, "2"])
+def test_set_num_threads_rejects(bad, restore_threads):
+    with pytest.raises(ValueError, match="positive integer"):
+        kernels.set_num_threads(bad)
+
+
+@pytest.mark.parametrize("raw", ["abc", "0", "-1"])
+def test_env_threads_rejects(raw, monkeypatch, restore_threads):
+    monkeypatch.setenv("VAPF_NUM_THREADS", raw)
+    kernels.set_num_threads(None)
+    with pytest.raises(ValueError, match="VAPF_NUM_THREADS"):
+        kernels.get_num_threads()
+
+
+def test_env_threads_default(monkeypatch, restore_threads):
+    monkeypatch.delenv("VAPF_NUM_THREADS", raising=False)
+    kernels.set_num_threads(None)
+    assert kernels.get_num_threads() == 1
+    monkeypatch.setenv("VAPF_NUM_THREADS", "3")
+    kernels.set_num_threads(None)
+    assert kernels.get_num_threads() in (1, 3)  # 1 where numba's threading layer is not usable
+
+
+def _child_threads(q):
+    q.put((kernels.get_num_threads(), _rollout("paper", kernels.get_num_threads(), steps=3, b=B)[1]["path_length"]))
+
+
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="needs fork")
+def test_forked_child_runs_on_one_thread(restore_threads):
+    """numba's GNU OpenMP layer aborts in a forked child of a process that used it: a child runs
+    the kernels on one thread (and gets the parent's numbers)."""
+    kernels.set_num_threads(2)
+    parent = _rollout("paper", 2, steps=3)[1]["path_length"]
+    ctx = mp.get_context("fork")
+    q = ctx.Queue()
+    proc = ctx.Process(target=_child_threads, args=(q,))
+    proc.start()
+    n, child = q.get(timeout=120)
+    proc.join(timeout=60)
+    assert proc.exitcode == 0
+    assert n == 1
+    assert np.array_equal(parent, child)
