@@ -65,6 +65,10 @@ TARGETS = (
      "core/expert/B=4096", "peer/vmas simple_spread/B=4096", 1.0),
     ("core_vs_vmas_nav", "core + expert B=4096 >= 10x VMAS navigation (agent-steps/s)",
      "core/expert/B=4096", "peer/vmas navigation/B=4096", 10.0),
+    ("core_threads_vs_vmas_spread", "the same with kernel threads (opt-in) >= 1x VMAS simple_spread",
+     "core/expert/B=4096/threads", "peer/vmas simple_spread/B=4096", 1.0),
+    ("core_threads_vs_vmas_nav", "the same with kernel threads (opt-in) >= 10x VMAS navigation",
+     "core/expert/B=4096/threads", "peer/vmas navigation/B=4096", 10.0),
     ("env_vs_mpe", "parallel_env (B=1) >= 5x mpe2 simple_spread_v3 (env-steps/s)",
      "env/parallel_env paper", "peer/mpe2 simple_spread_v3", 5.0),
     ("ppo_vs_supersuit", "PPO fps on VecFormationEnv >= 2x SB3+SuperSuit on mpe2",
@@ -128,10 +132,15 @@ class Bench:
     _run: Callable[[int], float] | None = None
 
 
-def _core_bench(scenario, b: int, *, expert: bool, seed: int = 0):
+def _core_bench(scenario, b: int, *, expert: bool, seed: int = 0, threads: int = 1):
+    """Core steps at batch ``b``; the kernels run on ``threads`` threads (kernels.set_num_threads)
+    while the row is timed, and on the caller's setting otherwise."""
     def setup():
+        from vapf_env import kernels
         from vapf_env.core import FormationCore
 
+        if threads > 1 and not kernels.ENABLED:
+            raise NotAvailable("kernel threads need numba")
         core = FormationCore(scenario, num_envs=b)
         core.reset(seed=seed)
         n = core.num_followers
@@ -142,7 +151,7 @@ def _core_bench(scenario, b: int, *, expert: bool, seed: int = 0):
                 raise NotAvailable(why)
             pol = cls()
 
-            def run(k: int) -> float:
+            def steps(k: int) -> float:
                 for _ in range(k):
                     core.step(pol(core.state) * a_max)
                 return k * b * n
@@ -150,10 +159,21 @@ def _core_bench(scenario, b: int, *, expert: bool, seed: int = 0):
             rng = np.random.default_rng(seed)
             pool = [rng.uniform(-1.0, 1.0, (b, n, 3)) * a_max for _ in range(8)]
 
-            def run(k: int) -> float:
+            def steps(k: int) -> float:
                 for i in range(k):
                     core.step(pool[i % 8])
                 return k * b * n
+
+        def run(k: int) -> float:
+            saved = dict(kernels._threads)
+            kernels.set_num_threads(threads)
+            if threads > 1 and kernels.get_num_threads() != threads:
+                kernels._threads.update(saved)
+                raise NotAvailable("numba's threading layer is not usable here (see kernels.set_num_threads)")
+            try:
+                return steps(k)
+            finally:
+                kernels._threads.update(saved)
         return run
     return setup
 
@@ -289,6 +309,14 @@ def build_benches(quick: bool) -> list[Bench]:
             benches.append(Bench(f"core/{label}/B={b}", f"N=3 M=8 {'composite expert' if expert else 'random actions'}",
                                  "agent-steps/s", _core_bench(scn38, b, expert=expert), env_per_iter=b,
                                  agents_per_env=3))
+    threads = os.cpu_count() or 1
+    if threads > 1:
+        from vapf_env.kernels import PARALLEL_MIN_LANES
+
+        for b in ((PARALLEL_MIN_LANES,) if quick else (1024, 4096)):
+            benches.append(Bench(f"core/expert/B={b}/threads", f"N=3 M=8 composite expert, {threads} kernel threads "
+                                 "(kernels.set_num_threads)", "agent-steps/s",
+                                 _core_bench(scn38, b, expert=True, threads=threads), env_per_iter=b, agents_per_env=3))
     for n, m in scale:
         benches.append(Bench(f"scaling/expert/B={scale_b}/N={n} M={m}", f"B={scale_b}, composite expert", "agent-steps/s",
                              _core_bench(bench_scenario(n, m), scale_b, expert=True), env_per_iter=scale_b,
@@ -561,6 +589,8 @@ def main(argv: list[str] | None = None) -> int:
         header = (f"command: {result['command']}\nmachine: {m['cpus']} CPUs, {m['platform']}, numpy {m['numpy']}"
                   + (f", torch {m['torch']} ({m['torch_threads']} threads)" if "torch" in m else "")
                   + f"\nPPO hyperparameters (both training rows): {PPO_HPARAMS}"
+                  + "\ncore and scaling rows run the kernels on 1 thread, rows ending /threads on "
+                  + f"{os.cpu_count()} (opt-in: kernels.set_num_threads / VAPF_NUM_THREADS)"
                   + f"\nmedian of {repeats} repeats after warm-up; spread = (max - min) / median")
         print()
         print(format_table(benches, targets, header))
