@@ -96,6 +96,14 @@ def test_env_threads_default(monkeypatch, restore_threads):
     assert kernels.get_num_threads() in (1, 3)  # 1 where numba's threading layer is not usable
 
 
+def test_spin_setting_is_not_left_in_the_environment(restore_threads):
+    """kernels sets GOMP_SPINCOUNT only while numba loads its OpenMP runtime."""
+    before = os.environ.get("GOMP_SPINCOUNT")
+    kernels.set_num_threads(2)
+    kernels.get_num_threads()
+    assert os.environ.get("GOMP_SPINCOUNT") == before
+
+
 def _child_threads(q):
     q.put((kernels.get_num_threads(), _rollout("paper", kernels.get_num_threads(), steps=3, b=B)[1]["path_length"]))
 

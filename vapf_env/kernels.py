@@ -93,6 +93,8 @@ else:
 # ----------------------------------------------------------------------------- threads
 #: Batches of fewer lanes than this run on one thread (a parallel launch costs more than it saves).
 PARALLEL_MIN_LANES = 256
+#: GNU OpenMP spin count set for numba's threads where the user has set none (see _usable_layer).
+GOMP_SPINCOUNT = 10_000
 # serial kernel -> its ``*_par`` form (the same ``_*_rows`` body over chunks of lanes)
 _PARALLEL: dict = {}
 _threads = {"n": None, "forked": False, "explicit": False}
@@ -116,7 +118,19 @@ def _usable_layer() -> bool:
     cheap to enter and safe to call from several Python threads (omp or tbb; numba's fallback
     ``workqueue`` layer is neither: ~150 µs a launch here, and concurrent calls abort)."""
     out = np.empty(2, dtype=np.int64)
-    _probe_par(out, 2)
+    # GNU OpenMP reads its settings when numba's first parallel call loads it. A waiting thread spins
+    # 300,000 times by default: where another process holds a core, a spinning thread keeps its
+    # partner off the core it needs (2 threads were 15x slower than 1 here). 10,000 spins were as fast
+    # as the default on idle cores and bounded the loss on busy ones (0.6x of one thread, measured);
+    # set only for that load, and only where the user has not chosen (GOMP_SPINCOUNT, OMP_WAIT_POLICY)
+    chosen = "GOMP_SPINCOUNT" in os.environ or "OMP_WAIT_POLICY" in os.environ
+    if not chosen:
+        os.environ["GOMP_SPINCOUNT"] = str(GOMP_SPINCOUNT)
+    try:
+        _probe_par(out, 2)
+    finally:
+        if not chosen:
+            os.environ.pop("GOMP_SPINCOUNT", None)
     layer = _numba.threading_layer()
     if layer in ("omp", "tbb"):
         return True
@@ -133,11 +147,10 @@ def set_num_threads(n: int | None) -> None:
 
     ``None`` restores the default: ``VAPF_NUM_THREADS`` if set, else 1. The result is bit for bit
     the same for every count (each lane is computed by one thread, from its own data only); only
-    the speed changes. Threads are opt-in: numba's OpenMP threads spin while they wait, and on a
-    machine whose cores are busy with other work a spinning thread holds the core its partner needs
-    (measured here with one other busy process: 2 threads 15x slower than 1; with
-    ``OMP_WAIT_POLICY=PASSIVE`` set before the first parallel call, 0.9x). Use them where the
-    cores are free (2 threads on 2 idle cores: 1.5x at B = 4096)."""
+    the speed changes. Threads are opt-in because they pay only where the cores are free. Measured
+    at B = 4096 on this 2-core machine, 2 threads against 1: 1.65-1.8x on idle cores; 0.6x with one
+    other busy process (0.06x with GNU OpenMP's default spin count, hence :data:`GOMP_SPINCOUNT`;
+    ``OMP_WAIT_POLICY=PASSIVE`` gives 0.9x busy and 1.1-1.2x idle)."""
     if n is not None and (isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1):
         raise ValueError(f"set_num_threads: n must be a positive integer or None, got {n!r}")
     if n is not None and n > 1 and ENABLED and _threads.get("layer_ok") is None:
