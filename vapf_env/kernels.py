@@ -39,11 +39,11 @@ bit. ``tests/test_kernels.py`` holds each kernel equal to its numpy definition (
 kernels call libm for sqrt/pow/sin/cos/atan2 where numpy may use its SIMD loops, so the two paths
 can differ in the last bits, never in a branch taken on the test states).
 
-Threads (opt-in: :func:`set_num_threads` or ``VAPF_NUM_THREADS``). The per-lane body of each
-batched kernel is one ``_*_rows(lo, hi, ...)`` function over lanes ``lo:hi``; ``K`` runs it on all
-lanes, and ``K_par(..., nt)`` (``parallel=True``) on ``nt`` chunks of lanes at once. Callers pick
-with :func:`batched`, which gives ``K`` below :data:`PARALLEL_MIN_LANES` lanes or with one
-thread. No lane reads another's data, so every thread count gives the same bits (tested).
+Threads (opt-in: :func:`set_num_threads` or ``VAPF_NUM_THREADS``). Each top-level batched kernel
+``K`` has a ``K_par(..., nt)`` (``parallel=True``) that calls ``K`` itself on ``nt`` chunks of
+lanes at once, on views ``x[lo:hi]`` of its batched arguments (the physics stays in ``K``).
+Callers pick with :func:`batched`, which gives ``K`` below :data:`PARALLEL_MIN_LANES` lanes or with
+one thread. No lane reads another's data, so every thread count gives the same bits (tested).
 
 Some kernels skip work whose result is known exactly, so they stay bit for bit equal to their
 unskipped form: a pair that :func:`_surely_outside` places outside an influence region (a
@@ -95,7 +95,7 @@ else:
 PARALLEL_MIN_LANES = 256
 #: GNU OpenMP spin count set for numba's threads where the user has set none (see _usable_layer).
 GOMP_SPINCOUNT = 10_000
-# serial kernel -> its ``*_par`` form (the same ``_*_rows`` body over chunks of lanes)
+# serial kernel -> its ``*_par`` form (the kernel on chunks of lanes)
 _PARALLEL: dict = {}
 _threads = {"n": None, "forked": False, "explicit": False}
 
@@ -275,7 +275,7 @@ def _surely_outside(dx, dy, dz, a2, b2, thr, lmax, act):
 
 
 @_jit
-def _avoidance_rows(lo, hi, p, v, f, lean, center, ax, bx, active, under, latch, delta0, k_o, k_n, vortex, floor,
+def avoidance(p, v, f, lean, center, ax, bx, active, under, latch, delta0, k_o, k_n, vortex, floor,
               r_drone, floor_length, min_speed, d0sq, mu, latch_out, inside):
     """laws.avoidance: writes μ ``(B, A, 3)``, the new latch and inside ``(B, A, M)``.
     ``lean`` ``(B, A, 3)`` is the force that picks the sense on entry (laws.avoidance).
@@ -291,6 +291,7 @@ def _avoidance_rows(lo, hi, p, v, f, lean, center, ax, bx, active, under, latch,
     tangent or the plane choice (a pair latched horizontally needs neither), |F_des| at the first
     rotational term.
     """
+    nb = p.shape[0]
     na = p.shape[1]
     nm = center.shape[1]
     inv_d0 = 1.0 / delta0
@@ -299,7 +300,7 @@ def _avoidance_rows(lo, hi, p, v, f, lean, center, ax, bx, active, under, latch,
     b2s = np.empty(nm)
     thrs = np.empty(nm)
     lmaxs = np.empty(nm)
-    for bi in range(lo, hi):
+    for bi in range(nb):
         for j in range(nm):
             aa = ax[bi, j]
             bb = bx[bi, j]
@@ -475,28 +476,6 @@ def _avoidance_rows(lo, hi, p, v, f, lean, center, ax, bx, active, under, latch,
 
 
 @_jit
-def avoidance(p, v, f, lean, center, ax, bx, active, under, latch, delta0, k_o, k_n, vortex, floor, r_drone,
-              floor_length, min_speed, d0sq, mu, latch_out, inside):
-    """:func:`_avoidance_rows` on every lane."""
-    _avoidance_rows(0, p.shape[0], p, v, f, lean, center, ax, bx, active, under, latch, delta0, k_o, k_n, vortex,
-                    floor, r_drone, floor_length, min_speed, d0sq, mu, latch_out, inside)
-
-
-@_pjit
-def avoidance_par(p, v, f, lean, center, ax, bx, active, under, latch, delta0, k_o, k_n, vortex, floor, r_drone,
-                  floor_length, min_speed, d0sq, mu, latch_out, inside, nt):
-    """:func:`avoidance` on ``nt`` chunks of lanes in parallel (bit for bit :func:`avoidance`)."""
-    nb = p.shape[0]
-    for c in _prange(nt):
-        _avoidance_rows(c * nb // nt, (c + 1) * nb // nt, p, v, f, lean, center, ax, bx, active, under, latch,
-                        delta0, k_o, k_n, vortex, floor, r_drone, floor_length, min_speed, d0sq, mu, latch_out,
-                        inside)
-
-
-_PARALLEL[avoidance] = avoidance_par
-
-
-@_jit
 def obstacle_field(center, radius, height, r_drone, floor, sphere, inflate, a, b, under):
     """laws.obstacle_field's semi-axes and under-allowed flags ``(B, M)``."""
     s15 = math.sqrt(1.5)
@@ -520,16 +499,17 @@ def obstacle_field(center, radius, height, r_drone, floor, sphere, inflate, a, b
 
 
 @_jit
-def _follower_force_rows(lo, hi, p, v, pl, vl, k_s, ra2, att_max, k_r, k_v, out, lean):
+def follower_force(p, v, pl, vl, k_s, ra2, att_max, k_r, k_v, out, lean):
     """laws.follower_force into ``out`` ``(B, N, 3)``; its undamped part F_na + F_rn into ``lean``.
 
     The pair weight 1/max(r², ε)^1.5 is evaluated once per unordered pair: p_i − p_n is the exact
     negation of p_n − p_i in IEEE arithmetic, so both orders have the same r² bit for bit."""
+    nb = p.shape[0]
     nn = p.shape[1]
     mks = -k_s
     mkv = -k_v
     w3 = np.empty((nn, nn))
-    for bi in range(lo, hi):
+    for bi in range(nb):
         for n in range(nn):
             w3[n, n] = 0.0
             for i in range(n + 1, nn):
@@ -586,24 +566,6 @@ def _follower_force_rows(lo, hi, p, v, pl, vl, k_s, ra2, att_max, k_r, k_v, out,
 
 
 @_jit
-def follower_force(p, v, pl, vl, k_s, ra2, att_max, k_r, k_v, out, lean):
-    """:func:`_follower_force_rows` on every lane."""
-    _follower_force_rows(0, p.shape[0], p, v, pl, vl, k_s, ra2, att_max, k_r, k_v, out, lean)
-
-
-@_pjit
-def follower_force_par(p, v, pl, vl, k_s, ra2, att_max, k_r, k_v, out, lean, nt):
-    """:func:`follower_force` on ``nt`` chunks of lanes in parallel (bit for bit :func:`follower_force`)."""
-    nb = p.shape[0]
-    for c in _prange(nt):
-        _follower_force_rows(c * nb // nt, (c + 1) * nb // nt, p, v, pl, vl, k_s, ra2, att_max, k_r, k_v, out,
-                             lean)
-
-
-_PARALLEL[follower_force] = follower_force_par
-
-
-@_jit
 def _delta(px, py, pz, cx, cy, cz, aa, bb):
     dx = px - cx
     dy = py - cy
@@ -645,12 +607,13 @@ def clearance(p, center, ax, bx, dxo, dyo, dzo, delta, nxo, nyo, nzo):
 
 
 @_jit
-def _inside_any_rows(lo, hi, pos, lpos, center, ax, bx, active, delta0, out):
+def inside_any(pos, lpos, center, ax, bx, active, delta0, out):
     """Any follower or the leader inside an influence region: ``out`` ``(B,)`` bool. A pair that
     :func:`_surely_outside` places outside skips the exact test (whose result, False, it knows)."""
+    nb = pos.shape[0]
     nn = pos.shape[1]
     nm = center.shape[1]
-    for bi in range(lo, hi):
+    for bi in range(nb):
         hit = False
         for j in range(nm):
             if not active[bi, j]:
@@ -680,12 +643,6 @@ def _inside_any_rows(lo, hi, pos, lpos, center, ax, bx, active, delta0, out):
             if hit:
                 break
         out[bi] = hit
-
-
-@_jit
-def inside_any(pos, lpos, center, ax, bx, active, delta0, out):
-    """:func:`_inside_any_rows` on every lane."""
-    _inside_any_rows(0, pos.shape[0], pos, lpos, center, ax, bx, active, delta0, out)
 
 
 # ----------------------------------------------------------------------------- geometry
@@ -756,7 +713,7 @@ def collisions(p, center, radius, height, active, r_drone, floor, dist, pairs, h
 
 
 @_jit
-def _collisions_min_rows(lo, hi, p, center, radius, height, active, r_drone, floor, dmin, pairs, hit):
+def collisions_min(p, center, radius, height, active, r_drone, floor, dmin, pairs, hit):
     """:func:`collisions` with the clearance reduced to its lane minimum: dmin ``(B,)`` is the
     sequential np.minimum (NaN first-wins, as metrics_update reduces it) of dist over (N, M), inf
     where there is none; pairs and hit as in :func:`collisions`.
@@ -770,11 +727,12 @@ def _collisions_min_rows(lo, hi, p, center, radius, height, active, r_drone, flo
     step of the clearance is monotone and off by ~1e-16 of those magnitudes, far below the
     margin). A NaN anywhere (q, dx² + dy², the vertical part) fails the test, so the exact
     clearance is computed."""
+    nb = p.shape[0]
     nn = p.shape[1]
     nm = center.shape[1]
     two_r = 2.0 * r_drone
     rr = np.empty(nm)
-    for bi in range(lo, hi):
+    for bi in range(nb):
         h = False
         mn = np.inf
         rmax = abs(r_drone)
@@ -811,12 +769,6 @@ def _collisions_min_rows(lo, hi, p, center, radius, height, active, r_drone, flo
         if _pair_distances(p, bi, two_r, pairs):
             h = True
         hit[bi] = h
-
-
-@_jit
-def collisions_min(p, center, radius, height, active, r_drone, floor, dmin, pairs, hit):
-    """:func:`_collisions_min_rows` on every lane."""
-    _collisions_min_rows(0, p.shape[0], p, center, radius, height, active, r_drone, floor, dmin, pairs, hit)
 
 
 # ----------------------------------------------------------------------------- dynamics
@@ -864,12 +816,12 @@ def _integrate_one(px, py, pz, vx, vy, vz, mx, my, mz, h, a_max, v_max, substeps
 
 
 @_jit
-def _integrate_rows(lo, hi, p, v, mu, dt, a_max, v_max, substeps, po, vo, muo):
+def integrate(p, v, mu, dt, a_max, v_max, substeps, po, vo, muo):
     """dynamics.integrate on ``(K, 3)`` rows into po, vo, muo."""
     h = dt / substeps
     a_lim2 = _clip_lim2(a_max)
     v_lim2 = _clip_lim2(v_max)
-    for k in range(lo, hi):
+    for k in range(p.shape[0]):
         r = _integrate_one(p[k, 0], p[k, 1], p[k, 2], v[k, 0], v[k, 1], v[k, 2], mu[k, 0], mu[k, 1], mu[k, 2],
                            h, a_max, v_max, substeps, a_lim2, v_lim2)
         po[k, 0] = r[0]
@@ -881,12 +833,6 @@ def _integrate_rows(lo, hi, p, v, mu, dt, a_max, v_max, substeps, po, vo, muo):
         muo[k, 0] = r[6]
         muo[k, 1] = r[7]
         muo[k, 2] = r[8]
-
-
-@_jit
-def integrate(p, v, mu, dt, a_max, v_max, substeps, po, vo, muo):
-    """:func:`_integrate_rows` on every lane."""
-    _integrate_rows(0, p.shape[0], p, v, mu, dt, a_max, v_max, substeps, po, vo, muo)
 
 
 @_jit
@@ -966,11 +912,11 @@ def planar_best(rel, t2, out):
 
 # ----------------------------------------------------------------------------- scenarios
 @_jit
-def _target_state_rows(lo, hi, kind, start, velocity, amplitude, omega, radius, phase, motion_time, points, arclen,
+def target_state(kind, start, velocity, amplitude, omega, radius, phase, motion_time, points, arclen,
                  speed, t, pos, vel):
     """scenarios.target_state into pos, vel ``(B, 3)``."""
     nw = arclen.shape[1]
-    for bi in range(lo, hi):
+    for bi in range(t.shape[0]):
         tt = t[bi]
         mt = motion_time[bi]
         moving = tt < mt
@@ -1031,29 +977,22 @@ def _target_state_rows(lo, hi, kind, start, velocity, amplitude, omega, radius, 
                 vel[bi, c] = 0.0
 
 
-@_jit
-def target_state(kind, start, velocity, amplitude, omega, radius, phase, motion_time, points, arclen, speed, t,
-                 pos, vel):
-    """:func:`_target_state_rows` on every lane."""
-    _target_state_rows(0, t.shape[0], kind, start, velocity, amplitude, omega, radius, phase, motion_time, points,
-                       arclen, speed, t, pos, vel)
-
-
 # ----------------------------------------------------------------------------- metrics accumulator
 @_jit
-def _metrics_update_rows(lo, hi, dt, time, pos_prev, pos, leader_prev, leader, speed_all, leader_far, error, inside_any,
+def metrics_update(dt, time, pos_prev, pos, leader_prev, leader, speed_all, leader_far, error, inside_any,
                    collided, clearance, pairs, alpha, beta, moving, mu, bank, tol, hold, stall_speed, stall_time,
                    path, leader_path, err_sum, err_max, err_last, steps, time_acc, t_exit, run_start,
                    formed_start, reconf, stall_timer, stall_counted, stalls, collisions, min_clear, min_sep,
                    pair_sum, pair_min, pair_max, heading_sq, pitch_sq, rate_count, prev_alpha, prev_beta,
                    prev_moving, effort, max_bank):
     """MetricsAccumulator.update, in place on the accumulator arrays."""
+    nb = pos.shape[0]
     nn = pos.shape[1]
     na = speed_all.shape[1]
     nm = clearance.shape[2]
     nc = clearance.shape[1]  # N, or 1 for the lane minima of kernels.collisions_min
     npairs = pairs.shape[1]
-    for bi in range(lo, hi):
+    for bi in range(nb):
         for n in range(nn):
             dx = pos[bi, n, 0] - pos_prev[bi, n, 0]
             dy = pos[bi, n, 1] - pos_prev[bi, n, 1]
@@ -1164,44 +1103,6 @@ def _metrics_update_rows(lo, hi, dt, time, pos_prev, pos, leader_prev, leader, s
         max_bank[bi] = _nmax(max_bank[bi], bk)
 
 
-@_jit
-def metrics_update(dt, time, pos_prev, pos, leader_prev, leader, speed_all, leader_far, error, inside_any,
-                   collided, clearance, pairs, alpha, beta, moving, mu, bank, tol, hold, stall_speed, stall_time,
-                   path, leader_path, err_sum, err_max, err_last, steps, time_acc, t_exit, run_start, formed_start,
-                   reconf, stall_timer, stall_counted, stalls, collisions, min_clear, min_sep, pair_sum, pair_min,
-                   pair_max, heading_sq, pitch_sq, rate_count, prev_alpha, prev_beta, prev_moving, effort,
-                   max_bank):
-    """:func:`_metrics_update_rows` on every lane."""
-    _metrics_update_rows(0, pos.shape[0], dt, time, pos_prev, pos, leader_prev, leader, speed_all, leader_far,
-                         error, inside_any, collided, clearance, pairs, alpha, beta, moving, mu, bank, tol, hold,
-                         stall_speed, stall_time, path, leader_path, err_sum, err_max, err_last, steps, time_acc,
-                         t_exit, run_start, formed_start, reconf, stall_timer, stall_counted, stalls, collisions,
-                         min_clear, min_sep, pair_sum, pair_min, pair_max, heading_sq, pitch_sq, rate_count,
-                         prev_alpha, prev_beta, prev_moving, effort, max_bank)
-
-
-@_pjit
-def metrics_update_par(dt, time, pos_prev, pos, leader_prev, leader, speed_all, leader_far, error, inside_any,
-                       collided, clearance, pairs, alpha, beta, moving, mu, bank, tol, hold, stall_speed,
-                       stall_time, path, leader_path, err_sum, err_max, err_last, steps, time_acc, t_exit,
-                       run_start, formed_start, reconf, stall_timer, stall_counted, stalls, collisions, min_clear,
-                       min_sep, pair_sum, pair_min, pair_max, heading_sq, pitch_sq, rate_count, prev_alpha,
-                       prev_beta, prev_moving, effort, max_bank, nt):
-    """:func:`metrics_update` on ``nt`` chunks of lanes in parallel (bit for bit :func:`metrics_update`)."""
-    nb = pos.shape[0]
-    for c in _prange(nt):
-        _metrics_update_rows(c * nb // nt, (c + 1) * nb // nt, dt, time, pos_prev, pos, leader_prev, leader,
-                             speed_all, leader_far, error, inside_any, collided, clearance, pairs, alpha, beta,
-                             moving, mu, bank, tol, hold, stall_speed, stall_time, path, leader_path, err_sum,
-                             err_max, err_last, steps, time_acc, t_exit, run_start, formed_start, reconf,
-                             stall_timer, stall_counted, stalls, collisions, min_clear, min_sep, pair_sum,
-                             pair_min, pair_max, heading_sq, pitch_sq, rate_count, prev_alpha, prev_beta,
-                             prev_moving, effort, max_bank)
-
-
-_PARALLEL[metrics_update] = metrics_update_par
-
-
 # ----------------------------------------------------------------------------- observations
 @_jit
 def _sort_less(x, y):
@@ -1278,15 +1179,16 @@ def _obstacles_block(px, py, pz, center, radius, height, ax, bx, active, bi, s, 
 
 
 @_jit
-def _observe_followers_rows(lo, hi, pos, vel, lpos, lvel, tpos, center, radius, height, ax, bx, active, s, vm, kobs, out):
+def observe_followers(pos, vel, lpos, lvel, tpos, center, radius, height, ax, bx, active, s, vm, kobs, out):
     """observation.observe_followers into ``out`` ``(B, N, dim)`` float32."""
+    nb = pos.shape[0]
     nn = pos.shape[1]
     nm = center.shape[1]
     key = np.empty(max(nn, nm))
     dl = np.empty(max(nm, 1))
     idx = np.empty(max(nn, nm), dtype=np.int64)
     vs = 2 * vm
-    for bi in range(lo, hi):
+    for bi in range(nb):
         for n in range(nn):
             px = pos[bi, n, 0]
             py = pos[bi, n, 1]
@@ -1303,25 +1205,6 @@ def _observe_followers_rows(lo, hi, pos, vel, lpos, lvel, tpos, center, radius, 
             if kobs > 0:
                 _obstacles_block(px, py, pz, center, radius, height, ax, bx, active, bi, s, kobs, out, bi, n,
                                  12 + 6 * (nn - 1), key, dl, idx)
-
-
-@_jit
-def observe_followers(pos, vel, lpos, lvel, tpos, center, radius, height, ax, bx, active, s, vm, kobs, out):
-    """:func:`_observe_followers_rows` on every lane."""
-    _observe_followers_rows(0, pos.shape[0], pos, vel, lpos, lvel, tpos, center, radius, height, ax, bx, active, s,
-                            vm, kobs, out)
-
-
-@_pjit
-def observe_followers_par(pos, vel, lpos, lvel, tpos, center, radius, height, ax, bx, active, s, vm, kobs, out, nt):
-    """:func:`observe_followers` on ``nt`` chunks of lanes in parallel (bit for bit :func:`observe_followers`)."""
-    nb = pos.shape[0]
-    for c in _prange(nt):
-        _observe_followers_rows(c * nb // nt, (c + 1) * nb // nt, pos, vel, lpos, lvel, tpos, center, radius,
-                                height, ax, bx, active, s, vm, kobs, out)
-
-
-_PARALLEL[observe_followers] = observe_followers_par
 
 
 @_jit
@@ -1350,12 +1233,12 @@ def observe_leader(pos, vel, lpos, lvel, tpos, tvel, center, radius, height, ax,
 
 
 @_jit
-def _leader_force_rows(lo, hi, pl, vl, pt, vt, k_t, k_m, d, out, lean):
+def leader_force(pl, vl, pt, vt, k_t, k_m, d, out, lean):
     """laws.leader_force for pl, vl ``(B, 1, 3)``, pt, vt ``(B, 3)`` into out ``(B, 1, 3)``; its
     attraction F_a into ``lean``."""
     mkt = -k_t
     mkm = -k_m
-    for bi in range(lo, hi):
+    for bi in range(pl.shape[0]):
         ex = pl[bi, 0, 0] - pt[bi, 0]
         ey = pl[bi, 0, 1] - pt[bi, 1]
         ez = pl[bi, 0, 2] - pt[bi, 2]
@@ -1375,45 +1258,14 @@ def _leader_force_rows(lo, hi, pl, vl, pt, vt, k_t, k_m, d, out, lean):
 
 
 @_jit
-def leader_force(pl, vl, pt, vt, k_t, k_m, d, out, lean):
-    """:func:`_leader_force_rows` on every lane."""
-    _leader_force_rows(0, pl.shape[0], pl, vl, pt, vt, k_t, k_m, d, out, lean)
-
-
-@_jit
-def _leader_control_rows(lo, hi, pl, vl, pt, vt, k_t, k_m, d, center, ax, bx, active, under, latch, delta0, k_o, k_n, vortex,
+def leader_control(pl, vl, pt, vt, k_t, k_m, d, center, ax, bx, active, under, latch, delta0, k_o, k_n, vortex,
                    floor, r_drone, floor_length, min_speed, d0sq, undamped_sense, f_tmp, lean_tmp, mu, latch_out,
                    inside):
     """laws.leader_control: leader_force then avoidance (sense from F_a where ``undamped_sense``,
     else from F_l), on ``(B, 1, ·)`` views."""
-    _leader_force_rows(lo, hi, pl, vl, pt, vt, k_t, k_m, d, f_tmp, lean_tmp)
-    _avoidance_rows(lo, hi, pl, vl, f_tmp, lean_tmp if undamped_sense else f_tmp, center, ax, bx, active, under, latch, delta0, k_o, k_n, vortex, floor, r_drone,
+    leader_force(pl, vl, pt, vt, k_t, k_m, d, f_tmp, lean_tmp)
+    avoidance(pl, vl, f_tmp, lean_tmp if undamped_sense else f_tmp, center, ax, bx, active, under, latch, delta0, k_o, k_n, vortex, floor, r_drone,
               floor_length, min_speed, d0sq, mu, latch_out, inside)
-
-
-@_jit
-def leader_control(pl, vl, pt, vt, k_t, k_m, d, center, ax, bx, active, under, latch, delta0, k_o, k_n, vortex,
-                   floor, r_drone, floor_length, min_speed, d0sq, undamped_sense, f_tmp, lean_tmp, mu, latch_out,
-                   inside):
-    """:func:`_leader_control_rows` on every lane."""
-    _leader_control_rows(0, pl.shape[0], pl, vl, pt, vt, k_t, k_m, d, center, ax, bx, active, under, latch, delta0,
-                         k_o, k_n, vortex, floor, r_drone, floor_length, min_speed, d0sq, undamped_sense, f_tmp,
-                         lean_tmp, mu, latch_out, inside)
-
-
-@_pjit
-def leader_control_par(pl, vl, pt, vt, k_t, k_m, d, center, ax, bx, active, under, latch, delta0, k_o, k_n, vortex,
-                       floor, r_drone, floor_length, min_speed, d0sq, undamped_sense, f_tmp, lean_tmp, mu,
-                       latch_out, inside, nt):
-    """:func:`leader_control` on ``nt`` chunks of lanes in parallel (bit for bit :func:`leader_control`)."""
-    nb = pl.shape[0]
-    for c in _prange(nt):
-        _leader_control_rows(c * nb // nt, (c + 1) * nb // nt, pl, vl, pt, vt, k_t, k_m, d, center, ax, bx,
-                             active, under, latch, delta0, k_o, k_n, vortex, floor, r_drone, floor_length,
-                             min_speed, d0sq, undamped_sense, f_tmp, lean_tmp, mu, latch_out, inside)
-
-
-_PARALLEL[leader_control] = leader_control_par
 
 
 # ----------------------------------------------------------------------------- core step (fused)
@@ -1453,13 +1305,14 @@ def _np_sum(a, n):
 
 
 @_jit
-def _planar_error_rows(lo, hi, pos, lpos, t2, ss, out):
+def planar_error(pos, lpos, t2, ss, out):
     """metrics.formation_error for a planar template (t2 ``(N, 2)``, ss = Σ template²) of the
     followers relative to the leader, into out ``(B,)``."""
+    nb = pos.shape[0]
     nn = pos.shape[1]
     rel = np.empty((1, nn, 3))
     sq = np.empty(3 * nn)
-    for bi in range(lo, hi):
+    for bi in range(nb):
         for k in range(nn):
             for c in range(3):
                 x = pos[bi, k, c] - lpos[bi, c]
@@ -1471,13 +1324,7 @@ def _planar_error_rows(lo, hi, pos, lpos, t2, ss, out):
 
 
 @_jit
-def planar_error(pos, lpos, t2, ss, out):
-    """:func:`_planar_error_rows` on every lane."""
-    _planar_error_rows(0, pos.shape[0], pos, lpos, t2, ss, out)
-
-
-@_jit
-def _step_measure_rows(lo, hi, pos, vel, mu, lpos, lvel, tpos, center, radius, height, ax, bx, active, r_drone, floor, delta0,
+def step_measure(pos, vel, mu, lpos, lvel, tpos, center, radius, height, ax, bx, active, r_drone, floor, delta0,
                  mass, gravity, drag_coeff, goal_radius, stall_speed, planar, t2, ss, error, dmin, pairs, hit, inside,
                  alpha, beta, speed, bank, lift, thrust, speed_all, leader_far, moving, d_goal):
     """FormationCore.step's measurements after the transition, in one call: collisions (the
@@ -1486,11 +1333,12 @@ def _step_measure_rows(lo, hi, pos, vel, mu, lpos, lvel, tpos, center, radius, h
     distance to the target, leader_far and moving; with ``planar`` also the formation error
     (planar_error)."""
     if planar:
-        _planar_error_rows(lo, hi, pos, lpos, t2, ss, error)
-    _collisions_min_rows(lo, hi, pos, center, radius, height, active, r_drone, floor, dmin, pairs, hit)
-    _inside_any_rows(lo, hi, pos, lpos, center, ax, bx, active, delta0, inside)
+        planar_error(pos, lpos, t2, ss, error)
+    collisions_min(pos, center, radius, height, active, r_drone, floor, dmin, pairs, hit)
+    inside_any(pos, lpos, center, ax, bx, active, delta0, inside)
+    nb = pos.shape[0]
     nn = pos.shape[1]
-    for bi in range(lo, hi):
+    for bi in range(nb):
         for n in range(nn):
             r = _flight_one(vel[bi, n, 0], vel[bi, n, 1], vel[bi, n, 2], mu[bi, n, 0], mu[bi, n, 1], mu[bi, n, 2],
                             mass, gravity, drag_coeff)
@@ -1515,16 +1363,17 @@ def _step_measure_rows(lo, hi, pos, vel, mu, lpos, lvel, tpos, center, radius, h
         leader_far[bi] = dg > goal_radius
 
 @_jit
-def _step_tail_rows(lo, hi, lpos, goal_pos, prev_lpos, prev_tpos, d_goal, time, goal_time, step, horizon_steps, hit, n_collisions,
+def step_tail(lpos, goal_pos, prev_lpos, prev_tpos, d_goal, time, goal_time, step, horizon_steps, hit, n_collisions,
               formed_start, hold_time, tol, error, goal_radius, v_dt, w_formation, w_collision, w_progress, w_effort,
               w_residual, mu, a_max, residual, has_residual, pos, r_a, w_radial, w_residual_l1, acc_success, time_to_goal, success,
               terminated, truncated, reward):
     """FormationCore.step's success / termination logic, MetricsAccumulator.mark_success and
     core.shaped_reward, in one call."""
+    nb = mu.shape[0]
     nn = mu.shape[1]
     mwf = -w_formation
     mwe = -w_effort
-    for bi in range(lo, hi):
+    for bi in range(nb):
         gx = lpos[bi, 0] - goal_pos[bi, 0]
         gy = lpos[bi, 1] - goal_pos[bi, 1]
         gz = lpos[bi, 2] - goal_pos[bi, 2]
@@ -1572,72 +1421,13 @@ def _step_tail_rows(lo, hi, lpos, goal_pos, prev_lpos, prev_tpos, d_goal, time, 
 
 
 @_jit
-def step_tail(lpos, goal_pos, prev_lpos, prev_tpos, d_goal, time, goal_time, step, horizon_steps, hit,
-              n_collisions, formed_start, hold_time, tol, error, goal_radius, v_dt, w_formation, w_collision,
-              w_progress, w_effort, w_residual, mu, a_max, residual, has_residual, pos, r_a, w_radial,
-              w_residual_l1, acc_success, time_to_goal, success, terminated, truncated, reward):
-    """:func:`_step_tail_rows` on every lane."""
-    _step_tail_rows(0, mu.shape[0], lpos, goal_pos, prev_lpos, prev_tpos, d_goal, time, goal_time, step,
-                    horizon_steps, hit, n_collisions, formed_start, hold_time, tol, error, goal_radius, v_dt,
-                    w_formation, w_collision, w_progress, w_effort, w_residual, mu, a_max, residual, has_residual,
-                    pos, r_a, w_radial, w_residual_l1, acc_success, time_to_goal, success, terminated, truncated,
-                    reward)
-
-
-@_pjit
-def step_tail_par(lpos, goal_pos, prev_lpos, prev_tpos, d_goal, time, goal_time, step, horizon_steps, hit,
-                  n_collisions, formed_start, hold_time, tol, error, goal_radius, v_dt, w_formation, w_collision,
-                  w_progress, w_effort, w_residual, mu, a_max, residual, has_residual, pos, r_a, w_radial,
-                  w_residual_l1, acc_success, time_to_goal, success, terminated, truncated, reward, nt):
-    """:func:`step_tail` on ``nt`` chunks of lanes in parallel (bit for bit :func:`step_tail`)."""
-    nb = mu.shape[0]
-    for c in _prange(nt):
-        _step_tail_rows(c * nb // nt, (c + 1) * nb // nt, lpos, goal_pos, prev_lpos, prev_tpos, d_goal, time,
-                        goal_time, step, horizon_steps, hit, n_collisions, formed_start, hold_time, tol, error,
-                        goal_radius, v_dt, w_formation, w_collision, w_progress, w_effort, w_residual, mu, a_max,
-                        residual, has_residual, pos, r_a, w_radial, w_residual_l1, acc_success, time_to_goal,
-                        success, terminated, truncated, reward)
-
-
-_PARALLEL[step_tail] = step_tail_par
-
-
-@_jit
-def step_measure(pos, vel, mu, lpos, lvel, tpos, center, radius, height, ax, bx, active, r_drone, floor, delta0,
-                 mass, gravity, drag_coeff, goal_radius, stall_speed, planar, t2, ss, error, dmin, pairs, hit,
-                 inside, alpha, beta, speed, bank, lift, thrust, speed_all, leader_far, moving, d_goal):
-    """:func:`_step_measure_rows` on every lane."""
-    _step_measure_rows(0, pos.shape[0], pos, vel, mu, lpos, lvel, tpos, center, radius, height, ax, bx, active,
-                       r_drone, floor, delta0, mass, gravity, drag_coeff, goal_radius, stall_speed, planar, t2, ss,
-                       error, dmin, pairs, hit, inside, alpha, beta, speed, bank, lift, thrust, speed_all,
-                       leader_far, moving, d_goal)
-
-
-@_pjit
-def step_measure_par(pos, vel, mu, lpos, lvel, tpos, center, radius, height, ax, bx, active, r_drone, floor,
-                     delta0, mass, gravity, drag_coeff, goal_radius, stall_speed, planar, t2, ss, error, dmin,
-                     pairs, hit, inside, alpha, beta, speed, bank, lift, thrust, speed_all, leader_far, moving,
-                     d_goal, nt):
-    """:func:`step_measure` on ``nt`` chunks of lanes in parallel (bit for bit :func:`step_measure`)."""
-    nb = pos.shape[0]
-    for c in _prange(nt):
-        _step_measure_rows(c * nb // nt, (c + 1) * nb // nt, pos, vel, mu, lpos, lvel, tpos, center, radius,
-                           height, ax, bx, active, r_drone, floor, delta0, mass, gravity, drag_coeff, goal_radius,
-                           stall_speed, planar, t2, ss, error, dmin, pairs, hit, inside, alpha, beta, speed, bank,
-                           lift, thrust, speed_all, leader_far, moving, d_goal)
-
-
-_PARALLEL[step_measure] = step_measure_par
-
-
-@_jit
-def _integrate_lanes_rows(lo, hi, p, v, mu, dt, a_max, v_max, substeps, po, vo, muo):
+def _integrate_rows(p, v, mu, dt, a_max, v_max, substeps, po, vo, muo):
     """integrate on ``(B, A, 3)`` arrays of any layout (indexed in place: a per-lane view costs more
     than the lane's arithmetic)."""
     h = dt / substeps
     a_lim2 = _clip_lim2(a_max)
     v_lim2 = _clip_lim2(v_max)
-    for bi in range(lo, hi):
+    for bi in range(p.shape[0]):
         for k in range(p.shape[1]):
             r = _integrate_one(p[bi, k, 0], p[bi, k, 1], p[bi, k, 2], v[bi, k, 0], v[bi, k, 1], v[bi, k, 2],
                                mu[bi, k, 0], mu[bi, k, 1], mu[bi, k, 2], h, a_max, v_max, substeps, a_lim2, v_lim2)
@@ -1653,51 +1443,24 @@ def _integrate_lanes_rows(lo, hi, p, v, mu, dt, a_max, v_max, substeps, po, vo, 
 
 
 @_jit
-def _advance_rows(lo, hi, pos, vel, facc, lpos, lvel, lacc, dt, a_max, v_max, substeps, time, step, center, ovel, kind, start,
+def advance(pos, vel, facc, lpos, lvel, lacc, dt, a_max, v_max, substeps, time, step, center, ovel, kind, start,
             velocity, amplitude, omega, radius, phase, motion_time, points, arclen, speed, pos_o, vel_o, mu_o,
             lpos_o, lvel_o, lmu_o, time_o, step_o, center_o, tpos, tvel, move):
     """core.transition after the leader's controller, in one call: integrate followers and leader,
     advance time, step and obstacles, and evaluate the target at the new time. With ``move``
     False ``center_o`` is not written (the caller knows center + ovel·dt == center bit for bit:
     every ovel is ±0, dt finite, no centre is −0.0 or NaN)."""
-    _integrate_lanes_rows(lo, hi, pos, vel, facc, dt, a_max, v_max, substeps, pos_o, vel_o, mu_o)
-    _integrate_rows(lo, hi, lpos, lvel, lacc, dt, a_max, v_max, substeps, lpos_o, lvel_o, lmu_o)
-    for bi in range(lo, hi):
+    _integrate_rows(pos, vel, facc, dt, a_max, v_max, substeps, pos_o, vel_o, mu_o)
+    integrate(lpos, lvel, lacc, dt, a_max, v_max, substeps, lpos_o, lvel_o, lmu_o)
+    for bi in range(time.shape[0]):
         time_o[bi] = time[bi] + dt
         step_o[bi] = step[bi] + 1
         if move:
             for j in range(center.shape[1]):
                 for c in range(3):
                     center_o[bi, j, c] = center[bi, j, c] + ovel[bi, j, c] * dt
-    _target_state_rows(lo, hi, kind, start, velocity, amplitude, omega, radius, phase, motion_time, points, arclen, speed, time_o,
+    target_state(kind, start, velocity, amplitude, omega, radius, phase, motion_time, points, arclen, speed, time_o,
                  tpos, tvel)
-
-
-@_jit
-def advance(pos, vel, facc, lpos, lvel, lacc, dt, a_max, v_max, substeps, time, step, center, ovel, kind, start,
-            velocity, amplitude, omega, radius, phase, motion_time, points, arclen, speed, pos_o, vel_o, mu_o,
-            lpos_o, lvel_o, lmu_o, time_o, step_o, center_o, tpos, tvel, move):
-    """:func:`_advance_rows` on every lane."""
-    _advance_rows(0, time.shape[0], pos, vel, facc, lpos, lvel, lacc, dt, a_max, v_max, substeps, time, step,
-                  center, ovel, kind, start, velocity, amplitude, omega, radius, phase, motion_time, points,
-                  arclen, speed, pos_o, vel_o, mu_o, lpos_o, lvel_o, lmu_o, time_o, step_o, center_o, tpos, tvel,
-                  move)
-
-
-@_pjit
-def advance_par(pos, vel, facc, lpos, lvel, lacc, dt, a_max, v_max, substeps, time, step, center, ovel, kind,
-                start, velocity, amplitude, omega, radius, phase, motion_time, points, arclen, speed, pos_o, vel_o,
-                mu_o, lpos_o, lvel_o, lmu_o, time_o, step_o, center_o, tpos, tvel, move, nt):
-    """:func:`advance` on ``nt`` chunks of lanes in parallel (bit for bit :func:`advance`)."""
-    nb = time.shape[0]
-    for c in _prange(nt):
-        _advance_rows(c * nb // nt, (c + 1) * nb // nt, pos, vel, facc, lpos, lvel, lacc, dt, a_max, v_max,
-                      substeps, time, step, center, ovel, kind, start, velocity, amplitude, omega, radius, phase,
-                      motion_time, points, arclen, speed, pos_o, vel_o, mu_o, lpos_o, lvel_o, lmu_o, time_o,
-                      step_o, center_o, tpos, tvel, move)
-
-
-_PARALLEL[advance] = advance_par
 
 
 @_jit
@@ -1908,7 +1671,7 @@ def _kabsch(h, w, vv, rot):
 
 
 @_jit
-def _icp_best_rows(lo, hi, rel, template, prev_rot, restarts, do_restart, best_out, rot_out):
+def icp_best(rel, template, prev_rot, restarts, do_restart, best_out, rot_out):
     """metrics._icp_best_reference per lane: max over rotations R and assignments π of
     Σ_n x_n·(R s_π(n)) for ``rel`` ``(B, N, 3)`` and ``template`` ``(N, 3)``, by ICP from
     ``prev_rot[b]`` (and, with ``do_restart``, from each of ``restarts`` ``(K, 3, 3)``): at most 6
@@ -1919,6 +1682,7 @@ def _icp_best_rows(lo, hi, rel, template, prev_rot, restarts, do_restart, best_o
 
     Returns False (outputs then incomplete) where a lane has a non-finite or huge (> 1e100)
     offset or the assignment fails; the caller then runs the numpy/scipy code."""
+    nb = rel.shape[0]
     n = rel.shape[1]
     nr = restarts.shape[0] if do_restart else 0
     half_sq = np.empty(n)
@@ -1940,7 +1704,7 @@ def _icp_best_rows(lo, hi, rel, template, prev_rot, restarts, do_restart, best_o
     vv = np.empty((3, 3))
     rot = np.empty((3, 3))
     brot = np.empty((3, 3))
-    for bi in range(lo, hi):
+    for bi in range(nb):
         x = rel[bi]
         for k in range(n):
             for c in range(3):
@@ -2006,21 +1770,169 @@ def _icp_best_rows(lo, hi, rel, template, prev_rot, restarts, do_restart, best_o
     return True
 
 
+# ----------------------------------------------------------------------------- parallel forms
+@_pjit
+def avoidance_par(p, v, f, lean, center, ax, bx, active, under, latch, delta0, k_o, k_n, vortex, floor, r_drone,
+                  floor_length, min_speed, d0sq, mu, latch_out, inside, nt):
+    """:func:`avoidance` on ``nt`` chunks of lanes at once (the same call on each chunk's views)."""
+    nb = p.shape[0]
+    for c in _prange(nt):
+        lo = c * nb // nt
+        hi = (c + 1) * nb // nt
+        avoidance(p[lo:hi], v[lo:hi], f[lo:hi], lean[lo:hi], center[lo:hi], ax[lo:hi], bx[lo:hi], active[lo:hi],
+                  under[lo:hi], latch[lo:hi], delta0, k_o, k_n, vortex, floor, r_drone, floor_length, min_speed,
+                  d0sq, mu[lo:hi], latch_out[lo:hi], inside[lo:hi])
 
-@_jit
-def icp_best(rel, template, prev_rot, restarts, do_restart, best_out, rot_out):
-    """:func:`_icp_best_rows` on every lane."""
-    return _icp_best_rows(0, rel.shape[0], rel, template, prev_rot, restarts, do_restart, best_out, rot_out)
+
+_PARALLEL[avoidance] = avoidance_par
+
+
+@_pjit
+def follower_force_par(p, v, pl, vl, k_s, ra2, att_max, k_r, k_v, out, lean, nt):
+    """:func:`follower_force` on ``nt`` chunks of lanes at once (the same call on each chunk's views)."""
+    nb = p.shape[0]
+    for c in _prange(nt):
+        lo = c * nb // nt
+        hi = (c + 1) * nb // nt
+        follower_force(p[lo:hi], v[lo:hi], pl[lo:hi], vl[lo:hi], k_s, ra2, att_max, k_r, k_v, out[lo:hi],
+                       lean[lo:hi])
+
+
+_PARALLEL[follower_force] = follower_force_par
+
+
+@_pjit
+def leader_control_par(pl, vl, pt, vt, k_t, k_m, d, center, ax, bx, active, under, latch, delta0, k_o, k_n, vortex,
+                       floor, r_drone, floor_length, min_speed, d0sq, undamped_sense, f_tmp, lean_tmp, mu,
+                       latch_out, inside, nt):
+    """:func:`leader_control` on ``nt`` chunks of lanes at once (the same call on each chunk's views)."""
+    nb = pl.shape[0]
+    for c in _prange(nt):
+        lo = c * nb // nt
+        hi = (c + 1) * nb // nt
+        leader_control(pl[lo:hi], vl[lo:hi], pt[lo:hi], vt[lo:hi], k_t, k_m, d, center[lo:hi], ax[lo:hi],
+                       bx[lo:hi], active[lo:hi], under[lo:hi], latch[lo:hi], delta0, k_o, k_n, vortex, floor,
+                       r_drone, floor_length, min_speed, d0sq, undamped_sense, f_tmp[lo:hi], lean_tmp[lo:hi],
+                       mu[lo:hi], latch_out[lo:hi], inside[lo:hi])
+
+
+_PARALLEL[leader_control] = leader_control_par
+
+
+@_pjit
+def step_measure_par(pos, vel, mu, lpos, lvel, tpos, center, radius, height, ax, bx, active, r_drone, floor,
+                     delta0, mass, gravity, drag_coeff, goal_radius, stall_speed, planar, t2, ss, error, dmin,
+                     pairs, hit, inside, alpha, beta, speed, bank, lift, thrust, speed_all, leader_far, moving,
+                     d_goal, nt):
+    """:func:`step_measure` on ``nt`` chunks of lanes at once (the same call on each chunk's views)."""
+    nb = pos.shape[0]
+    for c in _prange(nt):
+        lo = c * nb // nt
+        hi = (c + 1) * nb // nt
+        step_measure(pos[lo:hi], vel[lo:hi], mu[lo:hi], lpos[lo:hi], lvel[lo:hi], tpos[lo:hi], center[lo:hi],
+                     radius[lo:hi], height[lo:hi], ax[lo:hi], bx[lo:hi], active[lo:hi], r_drone, floor, delta0,
+                     mass, gravity, drag_coeff, goal_radius, stall_speed, planar, t2, ss, error[lo:hi],
+                     dmin[lo:hi], pairs[lo:hi], hit[lo:hi], inside[lo:hi], alpha[lo:hi], beta[lo:hi], speed[lo:hi],
+                     bank[lo:hi], lift[lo:hi], thrust[lo:hi], speed_all[lo:hi], leader_far[lo:hi], moving[lo:hi],
+                     d_goal[lo:hi])
+
+
+_PARALLEL[step_measure] = step_measure_par
+
+
+@_pjit
+def step_tail_par(lpos, goal_pos, prev_lpos, prev_tpos, d_goal, time, goal_time, step, horizon_steps, hit,
+                  n_collisions, formed_start, hold_time, tol, error, goal_radius, v_dt, w_formation, w_collision,
+                  w_progress, w_effort, w_residual, mu, a_max, residual, has_residual, pos, r_a, w_radial,
+                  w_residual_l1, acc_success, time_to_goal, success, terminated, truncated, reward, nt):
+    """:func:`step_tail` on ``nt`` chunks of lanes at once (the same call on each chunk's views)."""
+    nb = lpos.shape[0]
+    for c in _prange(nt):
+        lo = c * nb // nt
+        hi = (c + 1) * nb // nt
+        step_tail(lpos[lo:hi], goal_pos[lo:hi], prev_lpos[lo:hi], prev_tpos[lo:hi], d_goal[lo:hi], time[lo:hi],
+                  goal_time[lo:hi], step[lo:hi], horizon_steps, hit[lo:hi], n_collisions[lo:hi],
+                  formed_start[lo:hi], hold_time, tol, error[lo:hi], goal_radius, v_dt, w_formation, w_collision,
+                  w_progress, w_effort, w_residual, mu[lo:hi], a_max, residual[lo:hi], has_residual, pos[lo:hi],
+                  r_a, w_radial, w_residual_l1, acc_success[lo:hi], time_to_goal[lo:hi], success[lo:hi],
+                  terminated[lo:hi], truncated[lo:hi], reward[lo:hi])
+
+
+_PARALLEL[step_tail] = step_tail_par
+
+
+@_pjit
+def advance_par(pos, vel, facc, lpos, lvel, lacc, dt, a_max, v_max, substeps, time, step, center, ovel, kind,
+                start, velocity, amplitude, omega, radius, phase, motion_time, points, arclen, speed, pos_o, vel_o,
+                mu_o, lpos_o, lvel_o, lmu_o, time_o, step_o, center_o, tpos, tvel, move, nt):
+    """:func:`advance` on ``nt`` chunks of lanes at once (the same call on each chunk's views)."""
+    nb = pos.shape[0]
+    for c in _prange(nt):
+        lo = c * nb // nt
+        hi = (c + 1) * nb // nt
+        advance(pos[lo:hi], vel[lo:hi], facc[lo:hi], lpos[lo:hi], lvel[lo:hi], lacc[lo:hi], dt, a_max, v_max,
+                substeps, time[lo:hi], step[lo:hi], center[lo:hi], ovel[lo:hi], kind[lo:hi], start[lo:hi],
+                velocity[lo:hi], amplitude[lo:hi], omega[lo:hi], radius[lo:hi], phase[lo:hi], motion_time[lo:hi],
+                points[lo:hi], arclen[lo:hi], speed[lo:hi], pos_o[lo:hi], vel_o[lo:hi], mu_o[lo:hi], lpos_o[lo:hi],
+                lvel_o[lo:hi], lmu_o[lo:hi], time_o[lo:hi], step_o[lo:hi], center_o[lo:hi], tpos[lo:hi],
+                tvel[lo:hi], move)
+
+
+_PARALLEL[advance] = advance_par
+
+
+@_pjit
+def metrics_update_par(dt, time, pos_prev, pos, leader_prev, leader, speed_all, leader_far, error, inside_any,
+                       collided, clearance, pairs, alpha, beta, moving, mu, bank, tol, hold, stall_speed,
+                       stall_time, path, leader_path, err_sum, err_max, err_last, steps, time_acc, t_exit,
+                       run_start, formed_start, reconf, stall_timer, stall_counted, stalls, collisions, min_clear,
+                       min_sep, pair_sum, pair_min, pair_max, heading_sq, pitch_sq, rate_count, prev_alpha,
+                       prev_beta, prev_moving, effort, max_bank, nt):
+    """:func:`metrics_update` on ``nt`` chunks of lanes at once (the same call on each chunk's views)."""
+    nb = time.shape[0]
+    for c in _prange(nt):
+        lo = c * nb // nt
+        hi = (c + 1) * nb // nt
+        metrics_update(dt, time[lo:hi], pos_prev[lo:hi], pos[lo:hi], leader_prev[lo:hi], leader[lo:hi],
+                       speed_all[lo:hi], leader_far[lo:hi], error[lo:hi], inside_any[lo:hi], collided[lo:hi],
+                       clearance[lo:hi], pairs[lo:hi], alpha[lo:hi], beta[lo:hi], moving[lo:hi], mu[lo:hi],
+                       bank[lo:hi], tol, hold, stall_speed, stall_time, path[lo:hi], leader_path[lo:hi],
+                       err_sum[lo:hi], err_max[lo:hi], err_last[lo:hi], steps[lo:hi], time_acc[lo:hi],
+                       t_exit[lo:hi], run_start[lo:hi], formed_start[lo:hi], reconf[lo:hi], stall_timer[lo:hi],
+                       stall_counted[lo:hi], stalls[lo:hi], collisions[lo:hi], min_clear[lo:hi], min_sep[lo:hi],
+                       pair_sum[lo:hi], pair_min[lo:hi], pair_max[lo:hi], heading_sq[lo:hi], pitch_sq[lo:hi],
+                       rate_count[lo:hi], prev_alpha[lo:hi], prev_beta[lo:hi], prev_moving[lo:hi], effort[lo:hi],
+                       max_bank[lo:hi])
+
+
+_PARALLEL[metrics_update] = metrics_update_par
+
+
+@_pjit
+def observe_followers_par(pos, vel, lpos, lvel, tpos, center, radius, height, ax, bx, active, s, vm, kobs, out, nt):
+    """:func:`observe_followers` on ``nt`` chunks of lanes at once (the same call on each chunk's views)."""
+    nb = pos.shape[0]
+    for c in _prange(nt):
+        lo = c * nb // nt
+        hi = (c + 1) * nb // nt
+        observe_followers(pos[lo:hi], vel[lo:hi], lpos[lo:hi], lvel[lo:hi], tpos[lo:hi], center[lo:hi],
+                          radius[lo:hi], height[lo:hi], ax[lo:hi], bx[lo:hi], active[lo:hi], s, vm, kobs,
+                          out[lo:hi])
+
+
+_PARALLEL[observe_followers] = observe_followers_par
 
 
 @_pjit
 def icp_best_par(rel, template, prev_rot, restarts, do_restart, best_out, rot_out, nt):
-    """:func:`icp_best` on ``nt`` chunks of lanes in parallel (bit for bit :func:`icp_best`)."""
+    """:func:`icp_best` on ``nt`` chunks of lanes at once (the same call on each chunk's views)."""
     nb = rel.shape[0]
     ok = np.ones(nt, dtype=np.bool_)
     for c in _prange(nt):
-        ok[c] = _icp_best_rows(c * nb // nt, (c + 1) * nb // nt, rel, template, prev_rot, restarts, do_restart,
-                               best_out, rot_out)
+        lo = c * nb // nt
+        hi = (c + 1) * nb // nt
+        ok[c] = icp_best(rel[lo:hi], template, prev_rot[lo:hi], restarts, do_restart, best_out[lo:hi],
+                         rot_out[lo:hi])
     return ok.all()
 
 
