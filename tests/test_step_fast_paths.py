@@ -233,3 +233,41 @@ def test_action_fast_path_edge_cases():
     acts = {a: np.full(3, 0.5, np.float32) for a in env.agents}
     env.step(acts)
     assert all(np.array_equal(v, np.full(3, 0.5, np.float32)) for v in acts.values())
+
+
+class _PlainAccumulator(core_mod.MetricsAccumulator):
+    """A subclass: FormationCore then takes the three-call path (step_measure, update, step_tail)."""
+
+
+@pytest.mark.skipif(not kernels.ENABLED, reason="the fused step is a numba kernel")
+@pytest.mark.parametrize("scenario,b", [("random", 6), ("paper", 1), ("hexagon9", 2)])
+def test_fused_step_finish_equals_the_three_calls(scenario, b):
+    """kernels.step_finish (the default) gives the same results and metrics as the separate
+    step_measure / MetricsAccumulator.update / step_tail calls, bit for bit, with a residual too."""
+    from agents import CompositeVAPF
+
+    cores = [FormationCore(scenario, num_envs=b) for _ in range(2)]
+    acc = cores[1].metrics
+    plain = _PlainAccumulator.__new__(_PlainAccumulator)
+    plain.__dict__.update(acc.__dict__)
+    cores[1].metrics = plain
+    for c in cores:
+        c.reset(seed=3)
+    pols = [CompositeVAPF(), CompositeVAPF()]
+    rng = np.random.default_rng(0)
+    for step in range(120):
+        residual = rng.uniform(-1, 1, (b, cores[0].num_followers, 3)) if step % 2 else None
+        outs = [c.step(p(c.state) * c.config.a_max, residual=residual) for c, p in zip(cores, pols)]
+        for name in RESULT:
+            assert np.array_equal(getattr(outs[0], name), getattr(outs[1], name), equal_nan=True), (step, name)
+        for key in outs[0].aircraft:
+            assert np.array_equal(outs[0].aircraft[key], outs[1].aircraft[key], equal_nan=True), (step, key)
+        done = outs[0].terminated | outs[0].truncated
+        for lane in np.nonzero(done)[0]:
+            assert _same_metrics(cores[0].episode_metrics(int(lane)), cores[1].episode_metrics(int(lane)))
+        if done.any():
+            for c in cores:
+                c.reset(mask=done)
+    r0, r1 = cores[0].metrics.result(), cores[1].metrics.result()
+    for key in r0:
+        assert np.array_equal(r0[key], r1[key], equal_nan=True), key

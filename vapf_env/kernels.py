@@ -1421,6 +1421,36 @@ def step_tail(lpos, goal_pos, prev_lpos, prev_tpos, d_goal, time, goal_time, ste
 
 
 @_jit
+def step_finish(pos, vel, mu, lpos, lvel, tpos, center, radius, height, ax, bx, active, r_drone, floor, delta0,
+                mass, gravity, drag_coeff, goal_radius, stall_speed, planar, t2, ss, error, dmin, pairs, hit, inside,
+                alpha, beta, speed, bank, lift, thrust, speed_all, leader_far, moving, d_goal,
+                dt, time, pos_prev, lpos_prev, clearance, m_tol, m_hold, m_stall_speed, stall_time, path, leader_path, err_sum,
+                err_max, err_last, steps, time_acc, t_exit, run_start, formed_start, reconf, stall_timer,
+                stall_counted, stalls, collisions, min_clear, min_sep, pair_sum, pair_min, pair_max, heading_sq,
+                pitch_sq, rate_count, prev_alpha, prev_beta, prev_moving, effort, max_bank,
+                goal_pos, tpos_prev, goal_time, step, horizon_steps, hold_time, tol, t_goal_radius, v_dt,
+                w_formation,
+                w_collision, w_progress, w_effort, w_residual, a_max, residual, has_residual, r_a, w_radial,
+                w_residual_l1, acc_success, time_to_goal, success, terminated, truncated, reward):
+    """FormationCore.step after the transition in one call: :func:`step_measure`, then
+    :func:`metrics_update` (the accumulator's arrays; ``clearance`` is the view of ``dmin`` that
+    step_measure's caller gives it), then :func:`step_tail`, on the same arrays in the same order
+    as the three separate calls (which cost more to enter at small B than they compute)."""
+    step_measure(pos, vel, mu, lpos, lvel, tpos, center, radius, height, ax, bx, active, r_drone, floor, delta0,
+                 mass, gravity, drag_coeff, goal_radius, stall_speed, planar, t2, ss, error, dmin, pairs, hit,
+                 inside, alpha, beta, speed, bank, lift, thrust, speed_all, leader_far, moving, d_goal)
+    metrics_update(dt, time, pos_prev, pos, lpos_prev, lpos, speed_all, leader_far, error, inside, hit, clearance,
+                   pairs, alpha, beta, moving, mu, bank, m_tol, m_hold, m_stall_speed, stall_time, path, leader_path,
+                   err_sum, err_max, err_last, steps, time_acc, t_exit, run_start, formed_start, reconf,
+                   stall_timer, stall_counted, stalls, collisions, min_clear, min_sep, pair_sum, pair_min, pair_max,
+                   heading_sq, pitch_sq, rate_count, prev_alpha, prev_beta, prev_moving, effort, max_bank)
+    step_tail(lpos, goal_pos, lpos_prev, tpos_prev, d_goal, time, goal_time, step, horizon_steps, hit, collisions,
+              formed_start, hold_time, tol, error, t_goal_radius, v_dt, w_formation, w_collision, w_progress,
+              w_effort, w_residual, mu, a_max, residual, has_residual, pos, r_a, w_radial, w_residual_l1,
+              acc_success, time_to_goal, success, terminated, truncated, reward)
+
+
+@_jit
 def _integrate_rows(p, v, mu, dt, a_max, v_max, substeps, po, vo, muo):
     """integrate on ``(B, A, 3)`` arrays of any layout (indexed in place: a per-lane view costs more
     than the lane's arithmetic)."""
@@ -1937,3 +1967,41 @@ def icp_best_par(rel, template, prev_rot, restarts, do_restart, best_out, rot_ou
 
 
 _PARALLEL[icp_best] = icp_best_par
+
+
+@_pjit
+def step_finish_par(pos, vel, mu, lpos, lvel, tpos, center, radius, height, ax, bx, active, r_drone, floor, delta0,
+                    mass, gravity, drag_coeff, goal_radius, stall_speed, planar, t2, ss, error, dmin, pairs, hit,
+                    inside, alpha, beta, speed, bank, lift, thrust, speed_all, leader_far, moving, d_goal, dt,
+                    time, pos_prev, lpos_prev, clearance, m_tol, m_hold, m_stall_speed, stall_time, path,
+                    leader_path, err_sum, err_max, err_last, steps, time_acc, t_exit, run_start, formed_start,
+                    reconf, stall_timer, stall_counted, stalls, collisions, min_clear, min_sep, pair_sum, pair_min,
+                    pair_max, heading_sq, pitch_sq, rate_count, prev_alpha, prev_beta, prev_moving, effort,
+                    max_bank, goal_pos, tpos_prev, goal_time, step, horizon_steps, hold_time, tol, t_goal_radius,
+                    v_dt, w_formation, w_collision, w_progress, w_effort, w_residual, a_max, residual,
+                    has_residual, r_a, w_radial, w_residual_l1, acc_success, time_to_goal, success, terminated,
+                    truncated, reward, nt):
+    """:func:`step_finish` on ``nt`` chunks of lanes at once (the same call on each chunk's views)."""
+    nb = pos.shape[0]
+    for c in _prange(nt):
+        lo = c * nb // nt
+        hi = (c + 1) * nb // nt
+        step_finish(pos[lo:hi], vel[lo:hi], mu[lo:hi], lpos[lo:hi], lvel[lo:hi], tpos[lo:hi], center[lo:hi],
+                    radius[lo:hi], height[lo:hi], ax[lo:hi], bx[lo:hi], active[lo:hi], r_drone, floor, delta0,
+                    mass, gravity, drag_coeff, goal_radius, stall_speed, planar, t2, ss, error[lo:hi], dmin[lo:hi],
+                    pairs[lo:hi], hit[lo:hi], inside[lo:hi], alpha[lo:hi], beta[lo:hi], speed[lo:hi], bank[lo:hi],
+                    lift[lo:hi], thrust[lo:hi], speed_all[lo:hi], leader_far[lo:hi], moving[lo:hi], d_goal[lo:hi],
+                    dt, time[lo:hi], pos_prev[lo:hi], lpos_prev[lo:hi], clearance[lo:hi], m_tol, m_hold,
+                    m_stall_speed, stall_time, path[lo:hi], leader_path[lo:hi], err_sum[lo:hi], err_max[lo:hi],
+                    err_last[lo:hi], steps[lo:hi], time_acc[lo:hi], t_exit[lo:hi], run_start[lo:hi],
+                    formed_start[lo:hi], reconf[lo:hi], stall_timer[lo:hi], stall_counted[lo:hi], stalls[lo:hi],
+                    collisions[lo:hi], min_clear[lo:hi], min_sep[lo:hi], pair_sum[lo:hi], pair_min[lo:hi],
+                    pair_max[lo:hi], heading_sq[lo:hi], pitch_sq[lo:hi], rate_count[lo:hi], prev_alpha[lo:hi],
+                    prev_beta[lo:hi], prev_moving[lo:hi], effort[lo:hi], max_bank[lo:hi], goal_pos[lo:hi],
+                    tpos_prev[lo:hi], goal_time[lo:hi], step[lo:hi], horizon_steps, hold_time, tol, t_goal_radius,
+                    v_dt, w_formation, w_collision, w_progress, w_effort, w_residual, a_max, residual[lo:hi],
+                    has_residual, r_a, w_radial, w_residual_l1, acc_success[lo:hi], time_to_goal[lo:hi],
+                    success[lo:hi], terminated[lo:hi], truncated[lo:hi], reward[lo:hi])
+
+
+_PARALLEL[step_finish] = step_finish_par
