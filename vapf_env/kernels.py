@@ -741,6 +741,28 @@ def collisions_min(p, center, radius, height, active, r_drone, floor, dmin, pair
             rr[j] = rad + r_drone
             rmax = _nmax(rmax, abs(rad) + abs(r_drone))
         mnm = np.inf  # mn + its margin
+        # seed mn with the exact clearance of the pair most likely to be the minimum (least
+        # dx² + dy² − (R + r_drone)²): the loop below then skips more pairs. mn stays a value the
+        # loop itself computes (the same pair, bit for bit), so the minimum is unchanged
+        best = np.inf
+        ba = -1
+        bj = -1
+        for ai in range(nn):
+            for j in range(nm):
+                if active[bi, j]:
+                    dx = p[bi, ai, 0] - center[bi, j, 0]
+                    dy = p[bi, ai, 1] - center[bi, j, 1]
+                    v = dx * dx + dy * dy - rr[j] * rr[j]
+                    if v < best:
+                        best = v
+                        ba = ai
+                        bj = j
+        if ba >= 0:
+            d = _cyl_clearance(p[bi, ba, 0] - center[bi, bj, 0], p[bi, ba, 1] - center[bi, bj, 1],
+                               p[bi, ba, 2] - center[bi, bj, 2], radius[bi, bj], height[bi, bj], r_drone)
+            if d == d:  # a NaN seed is left to the loop (which meets it in its own order)
+                mn = d
+                mnm = mn + 1e-6 * (abs(mn) + rmax)
         for ai in range(nn):
             px = p[bi, ai, 0]
             py = p[bi, ai, 1]
