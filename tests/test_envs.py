@@ -95,6 +95,29 @@ def test_collision_terminates_all_agents():
     assert infos["follower_0"]["episode"]["success"] is False
 
 
+def test_undefined_metrics_are_none_in_infos_and_nan_in_the_metrics():
+    """A collided episode has no reconfiguration or success time: NaN in core.episode_metrics (SPEC
+    §6), None in the infos of the PettingZoo env and of the SB3 VecEnv (NaN != NaN would make two
+    identical episodes' infos unequal), every defined metric the same in both."""
+    env = vapf_env.parallel_env("collinear")
+    env.reset(seed=0)
+    down = np.array([0.0, 0.0, -1.0], np.float32)
+    while env.agents:
+        _, _, _, _, infos = env.step({a: down for a in env.agents})
+    ep, raw = infos["follower_0"]["episode"], env.core.episode_metrics(0)
+    assert ep["time_to_goal"] is None and np.isnan(raw["time_to_goal"])
+    for key, v in raw.items():
+        assert ep[key] == v if v == v else ep[key] is None, key
+    v = vapf_env.VecFormationEnv(num_envs=2, scenario="collinear", seed=0)
+    v.reset()
+    for _ in range(400):
+        _, _, done, vinfos = v.step(np.tile([0.0, 0.0, -1.0], (v.num_envs, 1)).astype(np.float32))
+        if done.any():
+            break
+    ended = [i["episode"] for i in vinfos if "episode" in i]
+    assert ended and all(e["time_to_goal"] is None for e in ended)
+
+
 def test_gymnasium_env_checker():
     env = gym.make("vapf_env/Formation-v0", scenario="paper")
     check_env(env.unwrapped)

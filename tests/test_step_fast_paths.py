@@ -19,6 +19,7 @@ import vapf_env
 from vapf_env import core as core_mod
 from vapf_env import kernels
 from vapf_env.core import FormationCore
+from vapf_env.metrics import info_metrics
 from vapf_env.observation import observe_followers
 from vapf_env.scenarios import Obstacle, Scenario, TargetSpec
 
@@ -201,7 +202,7 @@ def test_parallel_env_dicts_hold_the_core_values(scenario):
             assert type(infos[a]["collided"]) is bool
             assert terms[a] is bool(res.terminated[0]) and truncs[a] is bool(res.truncated[0])
             if ep is not None:
-                assert _same_metrics(ep, ref.episode_metrics(0))
+                assert _same_metrics(ep, info_metrics(ref.episode_metrics(0)))  # NaN as None
         if not env.agents:
             episodes += 1
             env.reset()

@@ -69,6 +69,7 @@ def test_batched_picks_serial_below_the_threshold(restore_threads):
     assert kernels.threads_for(kernels.PARALLEL_MIN_LANES - 1) == 1
     assert kernels.batched(kernels.step_tail, 1) is kernels.step_tail
     assert kernels.threads_for(kernels.PARALLEL_MIN_LANES) == kernels.get_num_threads()
+    assert kernels.batched(kernels.clip_norm, 10**6) is kernels.clip_norm  # no parallel form: serial
     kernels.set_num_threads(1)
     assert kernels.batched(kernels.step_tail, 10**6) is kernels.step_tail
 

@@ -153,30 +153,32 @@ def set_num_threads(n: int | None) -> None:
     ``OMP_WAIT_POLICY=PASSIVE`` gives 0.9x busy and 1.1-1.2x idle)."""
     if n is not None and (isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1):
         raise ValueError(f"set_num_threads: n must be a positive integer or None, got {n!r}")
-    if n is not None and n > 1 and ENABLED and _threads.get("layer_ok") is None:
-        _threads["layer_ok"] = _usable_layer()
-    if n is not None and n > 1 and not (ENABLED and _threads.get("layer_ok")):
+    if n is not None and n > 1 and not _layer_ok():
         n = 1
     _threads["n"] = None if n is None else int(n)
     _threads["explicit"] = n is not None
     _threads["forked"] = False
 
 
+def _layer_ok() -> bool:
+    """Whether numba's threading layer is usable (:func:`_usable_layer`, checked once)."""
+    ok = _threads.get("layer_ok")
+    if ok is None:
+        ok = _threads["layer_ok"] = ENABLED and _usable_layer()
+    return ok
+
+
 def get_num_threads() -> int:
-    """The thread count :func:`threads_for` gives a large batch (1 without numba)."""
+    """The thread count :func:`threads_for` gives a large batch (1 without numba, and in a forked
+    child that has not called :func:`set_num_threads`)."""
+    if _threads["forked"] and not _threads["explicit"]:
+        return 1
     n = _threads["n"]
     if n is None:
-        n = 1
-        if ENABLED and not _threads["forked"]:
-            env = _env_threads()
-            n = env if env is not None else 1
-            if n > 1:
-                if _threads.get("layer_ok") is None:
-                    _threads["layer_ok"] = _usable_layer()
-                if not _threads["layer_ok"]:
-                    n = 1
+        env = _env_threads() if ENABLED else None
+        n = env if env is not None and (env == 1 or _layer_ok()) else 1
         _threads["n"] = n
-    return 1 if (_threads["forked"] and not _threads["explicit"]) else n
+    return n
 
 
 def threads_for(num_lanes: int) -> int:
@@ -194,7 +196,9 @@ def batched(kernel, num_lanes: int):
     nt = threads_for(num_lanes)
     if nt <= 1:
         return kernel
-    par = _PARALLEL[kernel]
+    par = _PARALLEL.get(kernel)
+    if par is None:  # a kernel without a parallel form
+        return kernel
     return lambda *args: par(*args, nt)
 
 

@@ -16,7 +16,7 @@ from . import kernels as _k
 
 __all__ = [
     "METRIC_NAMES", "thomson_template", "formation_error", "formation_fit", "path_length",
-    "reconfiguration_time", "count_stalls", "separation_variation", "MetricsAccumulator",
+    "reconfiguration_time", "count_stalls", "separation_variation", "MetricsAccumulator", "info_metrics",
 ]
 
 METRIC_NAMES = (
@@ -332,6 +332,18 @@ def _icp_best_reference(rel, template, state):
     state["rot"] = new_rot
     state["calls"] = state.get("calls", 0) + 1
     return out
+
+
+def info_metrics(metrics: dict) -> dict:
+    """``metrics`` (an episode's §6 metrics, as :meth:`MetricsAccumulator.episode` gives them) for
+    an ``info`` dict: a metric that is undefined (NaN: ``reconfiguration_time`` where no obstacle
+    was met or the formation never re-formed, ``time_to_goal`` without success) becomes None.
+
+    The env checkers compare infos with ``==`` (PettingZoo's ``parallel_seed_test`` from 1.28 on
+    compares them at every step, the last included), and NaN != NaN, so two identical episodes
+    would read as different. The metrics themselves (``episode_metrics``, ``vapf-eval``) keep NaN.
+    """
+    return {k: (None if isinstance(v, float) and v != v else v) for k, v in metrics.items()}
 
 
 # ----------------------------------------------------------------------------- pure helpers

@@ -11,6 +11,7 @@ from pettingzoo import ParallelEnv
 
 from .config import EnvConfig
 from .core import FormationCore
+from .metrics import info_metrics
 from .observation import follower_layout, leader_layout, observe_followers, observe_leader
 from .validation import as_action, check_action_dict
 
@@ -58,7 +59,8 @@ class FormationParallelEnv(ParallelEnv):
     ## Episode End
     Termination for all agents on a collision or on success (leader within goal_radius of the
     target's final position after it stopped, E ≤ ε_f, no collision). Truncation at the horizon.
-    ``infos[agent]["episode"]`` then holds the SPEC §6 metrics.
+    ``infos[agent]["episode"]`` then holds the SPEC §6 metrics, an undefined one (NaN in
+    :meth:`FormationCore.episode_metrics`) as None (:func:`vapf_env.metrics.info_metrics`).
 
     ## Arguments
     ``scenario`` (name, file or Scenario), ``render_mode`` (None, "rgb_array", "human") and any
@@ -171,7 +173,7 @@ class FormationParallelEnv(ParallelEnv):
         if self.has_leader_agent:
             infos["leader"] = {"formation_error": error, "collided": collided}
         if term or trunc:
-            ep = core.episode_metrics(0)
+            ep = info_metrics(core.episode_metrics(0))
             for a in agents:
                 infos[a]["episode"] = dict(ep)
             self.agents = []

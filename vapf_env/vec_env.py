@@ -15,6 +15,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 
 from .config import EnvConfig
 from .core import FormationCore
+from .metrics import info_metrics
 from .observation import SLOT_ERROR_FIELD, check_slot_error_obs, follower_layout, observe_followers, slot_errors
 from .validation import as_batched_actions
 
@@ -79,8 +80,9 @@ class VecFormationEnv(VecEnv):
     the same step, as SB3's ``DummyVecEnv`` does: the returned observation is the first one of
     the new episode, ``infos[l]["terminal_observation"]`` holds the last one,
     ``infos[l]["TimeLimit.truncated"]`` is True on a horizon timeout (it is set every step), and
-    ``infos[l]["episode"]`` holds the SPEC §6 metrics plus ``r`` (that lane's return), ``l``
-    (length in steps) and ``t`` (wall time since the env was created, s).
+    ``infos[l]["episode"]`` holds the SPEC §6 metrics (an undefined one as None, see
+    :func:`vapf_env.metrics.info_metrics`) plus ``r`` (that lane's return), ``l`` (length in
+    steps) and ``t`` (wall time since the env was created, s).
 
     ## Seeding
     ``seed`` (constructor or :meth:`seed`) applies at the next :meth:`reset`: environment i gets
@@ -221,7 +223,7 @@ class VecFormationEnv(VecEnv):
             t_now = round(time.time() - self._t0, 6)
             steps = self.core.state.step.copy()
             for i in np.nonzero(done)[0]:
-                ep = self.core.episode_metrics(int(i))
+                ep = info_metrics(self.core.episode_metrics(int(i)))
                 for k in range(n):
                     lane = i * n + k
                     info = infos[lane]
