@@ -4,10 +4,11 @@ Not a learned policy: ``SlotPD`` adds ``scale · clip(a)`` to the composite VAPF
 
     a = (k_p · (slot − p) + k_d · (v_l − v)) / (scale · a_max)
 
-per follower, where ``slot`` is the best-fit template slot (:func:`vapf_env.metrics.formation_fit`,
-the slots that attain the formation error E) and ``v_l`` the leader's velocity. With ``gate`` > 0
-the correction is switched off for a follower while it or the leader is within normalised
-clearance ``gate`` of an active obstacle. It shows what a simple feedback residual of the size the
+per follower, where ``slot − p`` is the follower's slot error
+(:func:`vapf_env.observation.slot_errors`: the best-fit template slot that attains the formation
+error E, minus its position) and ``v_l`` the leader's velocity. With ``gate`` > 0 the correction
+is switched off for a follower while it or the leader is within normalised clearance ``gate`` of
+an active obstacle. It shows what a simple feedback residual of the size the
 trained ones have (``--scale``) can do to E::
 
     python -m train.slot_pd_probe --kp 4 --kd 3 --scale 0.3 --seeds 0-19
@@ -23,7 +24,7 @@ import numpy as np
 
 from agents import CompositeVAPF
 from vapf_env import laws
-from vapf_env.metrics import formation_fit, thomson_template
+from vapf_env.observation import slot_errors
 
 __all__ = ["SlotPD", "main"]
 
@@ -48,9 +49,7 @@ class SlotPD:
     def __call__(self, state) -> np.ndarray:
         """Normalised follower actions ``(B, N, 3)``."""
         action = np.asarray(self.expert(state), dtype=float)
-        rel = state.pos - state.leader_pos[:, None]
-        slots = formation_fit(rel, thomson_template(state.num_followers, state.config.gains.r_a))
-        acc = self.kp * (slots - rel) + self.kd * (state.leader_vel[:, None] - state.vel)
+        acc = self.kp * slot_errors(state) + self.kd * (state.leader_vel[:, None] - state.vel)
         if self.gate > 0:
             field = state.obstacle_field()
             agents = np.concatenate([state.pos, state.leader_pos[:, None]], axis=1)
