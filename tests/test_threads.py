@@ -58,7 +58,7 @@ def test_threads_give_the_same_bits(scenario, restore_threads):
 def test_every_parallel_kernel_is_registered():
     """Each ``K_par`` is the registered parallel form of ``K`` (what :func:`batched` calls)."""
     pars = {name[:-4] for name in dir(kernels) if name.endswith("_par") and name != "_probe_par"}
-    assert {"avoidance", "follower_force", "step_measure", "metrics_update", "icp_best"} <= pars
+    assert {"avoidance", "follower_force", "step_finish", "metrics_update", "icp_best"} <= pars
     assert {getattr(kernels, name) for name in pars} == set(kernels._PARALLEL)
     for name in pars:
         assert kernels._PARALLEL[getattr(kernels, name)] is getattr(kernels, name + "_par")

@@ -1876,48 +1876,6 @@ _PARALLEL[leader_control] = leader_control_par
 
 
 @_pjit
-def step_measure_par(pos, vel, mu, lpos, lvel, tpos, center, radius, height, ax, bx, active, r_drone, floor,
-                     delta0, mass, gravity, drag_coeff, goal_radius, stall_speed, planar, t2, ss, error, dmin,
-                     pairs, hit, inside, alpha, beta, speed, bank, lift, thrust, speed_all, leader_far, moving,
-                     d_goal, nt):
-    """:func:`step_measure` on ``nt`` chunks of lanes at once (the same call on each chunk's views)."""
-    nb = pos.shape[0]
-    for c in _prange(nt):
-        lo = c * nb // nt
-        hi = (c + 1) * nb // nt
-        step_measure(pos[lo:hi], vel[lo:hi], mu[lo:hi], lpos[lo:hi], lvel[lo:hi], tpos[lo:hi], center[lo:hi],
-                     radius[lo:hi], height[lo:hi], ax[lo:hi], bx[lo:hi], active[lo:hi], r_drone, floor, delta0,
-                     mass, gravity, drag_coeff, goal_radius, stall_speed, planar, t2, ss, error[lo:hi],
-                     dmin[lo:hi], pairs[lo:hi], hit[lo:hi], inside[lo:hi], alpha[lo:hi], beta[lo:hi], speed[lo:hi],
-                     bank[lo:hi], lift[lo:hi], thrust[lo:hi], speed_all[lo:hi], leader_far[lo:hi], moving[lo:hi],
-                     d_goal[lo:hi])
-
-
-_PARALLEL[step_measure] = step_measure_par
-
-
-@_pjit
-def step_tail_par(lpos, goal_pos, prev_lpos, prev_tpos, d_goal, time, goal_time, step, horizon_steps, hit,
-                  n_collisions, formed_start, hold_time, tol, error, goal_radius, v_dt, w_formation, w_collision,
-                  w_progress, w_effort, w_residual, mu, a_max, residual, has_residual, pos, r_a, w_radial,
-                  w_residual_l1, acc_success, time_to_goal, success, terminated, truncated, reward, nt):
-    """:func:`step_tail` on ``nt`` chunks of lanes at once (the same call on each chunk's views)."""
-    nb = lpos.shape[0]
-    for c in _prange(nt):
-        lo = c * nb // nt
-        hi = (c + 1) * nb // nt
-        step_tail(lpos[lo:hi], goal_pos[lo:hi], prev_lpos[lo:hi], prev_tpos[lo:hi], d_goal[lo:hi], time[lo:hi],
-                  goal_time[lo:hi], step[lo:hi], horizon_steps, hit[lo:hi], n_collisions[lo:hi],
-                  formed_start[lo:hi], hold_time, tol, error[lo:hi], goal_radius, v_dt, w_formation, w_collision,
-                  w_progress, w_effort, w_residual, mu[lo:hi], a_max, residual[lo:hi], has_residual, pos[lo:hi],
-                  r_a, w_radial, w_residual_l1, acc_success[lo:hi], time_to_goal[lo:hi], success[lo:hi],
-                  terminated[lo:hi], truncated[lo:hi], reward[lo:hi])
-
-
-_PARALLEL[step_tail] = step_tail_par
-
-
-@_pjit
 def advance_par(pos, vel, facc, lpos, lvel, lacc, dt, a_max, v_max, substeps, time, step, center, ovel, kind,
                 start, velocity, amplitude, omega, radius, phase, motion_time, points, arclen, speed, pos_o, vel_o,
                 mu_o, lpos_o, lvel_o, lmu_o, time_o, step_o, center_o, tpos, tvel, move, nt):
