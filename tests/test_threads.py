@@ -94,15 +94,29 @@ def test_env_threads_default(monkeypatch, restore_threads):
     assert kernels.get_num_threads() == 1
     monkeypatch.setenv("VAPF_NUM_THREADS", "3")
     kernels.set_num_threads(None)
-    assert kernels.get_num_threads() in (1, 3)  # 1 where numba's threading layer is not usable
+    assert kernels.get_num_threads() == (3 if kernels._layer_ok() else 1)  # 1: numba's layer not usable
 
 
-def test_spin_setting_is_not_left_in_the_environment(restore_threads):
-    """kernels sets GOMP_SPINCOUNT only while numba loads its OpenMP runtime."""
-    before = os.environ.get("GOMP_SPINCOUNT")
+@pytest.mark.parametrize("user", [None, "123"])
+def test_spin_setting_is_not_left_in_the_environment(user, monkeypatch, restore_threads):
+    """kernels sets GOMP_SPINCOUNT only while numba loads its OpenMP runtime, and never over a
+    value the user set."""
+    if user is None:
+        monkeypatch.delenv("GOMP_SPINCOUNT", raising=False)
+    else:
+        monkeypatch.setenv("GOMP_SPINCOUNT", user)
+    seen = []
+    real = kernels._probe_par
+
+    def probe(out, nt):
+        seen.append(os.environ.get("GOMP_SPINCOUNT"))
+        return real(out, nt)
+
+    monkeypatch.setattr(kernels, "_probe_par", probe)
+    monkeypatch.setitem(kernels._threads, "layer_ok", None)  # check the layer again
     kernels.set_num_threads(2)
-    kernels.get_num_threads()
-    assert os.environ.get("GOMP_SPINCOUNT") == before
+    assert seen == [str(kernels.GOMP_SPINCOUNT) if user is None else user]
+    assert os.environ.get("GOMP_SPINCOUNT") == user
 
 
 def _child_threads(q):
