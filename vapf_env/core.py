@@ -656,7 +656,7 @@ class FormationCore:
         truncated = np.empty(b, dtype=bool)
         reward = np.empty((b, n))
         if type(acc) is MetricsAccumulator and acc.b and acc.n:
-            # the three calls below as one kernel (kernels.step_finish: the same kernels, in order)
+            # the three calls of the else branch as one kernel (kernels.step_finish: the same, in order)
             kern = _k.batched(_k.step_finish, b)
             kern(new.pos, new.vel, mu, new.leader_pos, new.leader_vel, new.target_pos, field.center,
                  new.obstacle_radius, new.obstacle_height, field.a, field.b, field.active, *k.measure,
@@ -665,31 +665,27 @@ class FormationCore:
                  k.dt, new.time, prev.pos, prev.leader_pos, dist, float(acc.tol), float(acc.hold),
                  float(acc.stall_speed), float(acc.stall_time), acc.path, acc.leader_path, acc.err_sum, acc.err_max,
                  acc.err_last, acc.steps, acc.time, acc.t_exit, acc.run_start, acc.formed_start, acc.reconf,
-                 acc.stall_timer, acc.stall_counted, acc.stalls, acc.collisions, acc.min_clear, acc.min_sep, acc.pair_sum,
-                 acc.pair_min, acc.pair_max, acc.heading_sq, acc.pitch_sq, acc.rate_count, acc.prev_alpha,
+                 acc.stall_timer, acc.stall_counted, acc.stalls, acc.collisions, acc.min_clear, acc.min_sep,
+                 acc.pair_sum, acc.pair_min, acc.pair_max, acc.heading_sq, acc.pitch_sq, acc.rate_count, acc.prev_alpha,
                  acc.prev_beta, acc.prev_moving, acc.effort, acc.max_bank,
                  self.goal_pos, prev.target_pos, self.goal_time, new.step, int(self.horizon_steps), *k.tail_a,
                  *k.tail_b, k.a_max, residual if residual is not None else mu, residual is not None, *k.tail_c,
                  acc.success, acc.time_to_goal, success, terminated, truncated, reward)
-            air = {"alpha": alpha, "beta": beta, "bank": bank, "lift": lift, "thrust": thrust}
-            if _STEP_RESULT_POSITIONAL:
-                return StepResult(reward, terminated, truncated, hit, success, error, air, mu, lmu)
-            return StepResult(reward=reward, terminated=terminated, truncated=truncated, collided=hit,
-                              success=success, formation_error=error, aircraft=air, mu=mu, leader_mu=lmu)
-        kern = _k.batched(_k.step_measure, b)
-        kern(new.pos, new.vel, mu, new.leader_pos, new.leader_vel, new.target_pos, field.center,
-             new.obstacle_radius, new.obstacle_height, field.a, field.b, field.active, *k.measure,
-             *planar, error, dmin, pairs, hit, inside_any, alpha, beta, speed,
-             bank, lift, thrust, speed_all, leader_far, moving, d_goal)
-        acc.update(
-            dt=c.dt, time=new.time, pos_prev=prev.pos, pos=new.pos, leader_prev=prev.leader_pos,
-            leader=new.leader_pos, speed_all=speed_all, leader_far=leader_far, error=error, inside_any=inside_any,
-            collided=hit, clearance=dist, pairs=pairs, alpha=alpha, beta=beta, moving=moving, mu=mu, bank=bank)
-        kern = _k.batched(_k.step_tail, b)
-        kern(new.leader_pos, self.goal_pos, prev.leader_pos, prev.target_pos, d_goal, new.time, self.goal_time,
-             new.step, int(self.horizon_steps), hit, acc.collisions, acc.formed_start, *k.tail_a, error,
-             *k.tail_b, mu, k.a_max, residual if residual is not None else mu, residual is not None, new.pos,
-             *k.tail_c, acc.success, acc.time_to_goal, success, terminated, truncated, reward)
+        else:  # another accumulator: its own update between the two kernels
+            _k.step_measure(new.pos, new.vel, mu, new.leader_pos, new.leader_vel, new.target_pos, field.center,
+                            new.obstacle_radius, new.obstacle_height, field.a, field.b, field.active, *k.measure,
+                            *planar, error, dmin, pairs, hit, inside_any, alpha, beta, speed,
+                            bank, lift, thrust, speed_all, leader_far, moving, d_goal)
+            acc.update(
+                dt=c.dt, time=new.time, pos_prev=prev.pos, pos=new.pos, leader_prev=prev.leader_pos,
+                leader=new.leader_pos, speed_all=speed_all, leader_far=leader_far, error=error,
+                inside_any=inside_any, collided=hit, clearance=dist, pairs=pairs, alpha=alpha, beta=beta,
+                moving=moving, mu=mu, bank=bank)
+            _k.step_tail(new.leader_pos, self.goal_pos, prev.leader_pos, prev.target_pos, d_goal, new.time,
+                         self.goal_time, new.step, int(self.horizon_steps), hit, acc.collisions, acc.formed_start,
+                         *k.tail_a, error, *k.tail_b, mu, k.a_max, residual if residual is not None else mu,
+                         residual is not None, new.pos, *k.tail_c, acc.success, acc.time_to_goal, success,
+                         terminated, truncated, reward)
         air = {"alpha": alpha, "beta": beta, "bank": bank, "lift": lift, "thrust": thrust}
         if _STEP_RESULT_POSITIONAL:  # the same StepResult, without the keyword matching
             return StepResult(reward, terminated, truncated, hit, success, error, air, mu, lmu)
