@@ -506,7 +506,7 @@ def obstacle_field(center, radius, height, r_drone, floor, sphere, inflate, a, b
 def follower_force(p, v, pl, vl, k_s, ra2, att_max, k_r, k_v, out, lean):
     """laws.follower_force into ``out`` ``(B, N, 3)``; its undamped part F_na + F_rn into ``lean``.
 
-    The pair weight 1/max(r², ε)^1.5 is evaluated once per unordered pair: p_i − p_n is the exact
+    The pair weight 1/(m·√m), m = max(r², ε) (= 1/m^1.5, ~4x cheaper than pow) is evaluated once per unordered pair: p_i − p_n is the exact
     negation of p_n − p_i in IEEE arithmetic, so both orders have the same r² bit for bit."""
     nb = p.shape[0]
     nn = p.shape[1]
@@ -521,7 +521,8 @@ def follower_force(p, v, pl, vl, k_s, ra2, att_max, k_r, k_v, out, lean):
                 ddy = p[bi, n, 1] - p[bi, i, 1]
                 ddz = p[bi, n, 2] - p[bi, i, 2]
                 r2 = ddx * ddx + ddy * ddy + ddz * ddz
-                inv3 = 1.0 / _nmax(r2, _EPS) ** 1.5
+                rc = _nmax(r2, _EPS)
+                inv3 = 1.0 / (rc * math.sqrt(rc))
                 w3[n, i] = inv3
                 w3[i, n] = inv3
         for n in range(nn):

@@ -110,7 +110,8 @@ def _follower_force_numpy(p, v, p_l, v_l, gains: Gains, with_lean: bool = False)
     r2 = diff[..., 0] ** 2 + diff[..., 1] ** 2 + diff[..., 2] ** 2
     n = p.shape[1]
     eye = np.eye(n, dtype=bool)
-    inv3 = np.where(eye, 0.0, 1.0 / np.maximum(r2, _EPS) ** 1.5)
+    rc = np.maximum(r2, _EPS)
+    inv3 = np.where(eye, 0.0, 1.0 / (rc * np.sqrt(rc)))
     w = diff * inv3[..., None]
     lean = f_na + gains.k_r * _sum_axis2(w)
     f_vn = -gains.k_v * (v - v_l[:, None, :])
