@@ -506,8 +506,9 @@ def obstacle_field(center, radius, height, r_drone, floor, sphere, inflate, a, b
 def follower_force(p, v, pl, vl, k_s, ra2, att_max, k_r, k_v, out, lean):
     """laws.follower_force into ``out`` ``(B, N, 3)``; its undamped part F_na + F_rn into ``lean``.
 
-    The pair weight 1/(m·√m), m = max(r², ε) (= 1/m^1.5, ~4x cheaper than pow) is evaluated once per unordered pair: p_i − p_n is the exact
-    negation of p_n − p_i in IEEE arithmetic, so both orders have the same r² bit for bit."""
+    The pair weight 1/(m·√m), m = max(r², ε) (= 1/m^1.5, written as laws.follower_force writes it;
+    ~4x cheaper than pow) is evaluated once per unordered pair: p_i − p_n is the exact negation of
+    p_n − p_i in IEEE arithmetic, so both orders have the same r² bit for bit."""
     nb = p.shape[0]
     nn = p.shape[1]
     mks = -k_s
