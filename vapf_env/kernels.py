@@ -1099,7 +1099,9 @@ def metrics_update(dt, time, pos_prev, pos, leader_prev, leader, speed_all, lead
             both = moving[bi, n] and prev_moving[bi, n]
             if both:
                 x = beta[bi, n] - prev_beta[bi, n]
-                db = math.atan2(math.sin(x), math.cos(x)) / dt
+                if not (x > -math.pi and x <= math.pi):  # wrapped to (-pi, pi] (NaN stays NaN)
+                    x = math.atan2(math.sin(x), math.cos(x))
+                db = x / dt
                 da = (alpha[bi, n] - prev_alpha[bi, n]) / dt
                 hs_n = db * db
                 ps_n = da * da

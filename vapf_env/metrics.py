@@ -517,7 +517,10 @@ class MetricsAccumulator:
             self.pair_max = np.maximum(self.pair_max, pairs)
         # smoothness: angle rates where the heading is defined at both ends of the step
         both = moving & self.prev_moving
-        dbeta = np.angle(np.exp(1j * (beta - self.prev_beta)))
+        # the heading change wrapped to (-pi, pi]; a change already in it is taken as it is (the
+        # round trip through exp/angle would only add rounding)
+        dbeta = beta - self.prev_beta
+        dbeta = np.where((dbeta > -np.pi) & (dbeta <= np.pi), dbeta, np.angle(np.exp(1j * dbeta)))
         dalpha = alpha - self.prev_alpha
         self.heading_sq += np.where(both, (dbeta / dt) ** 2, 0.0).sum(axis=1)
         self.pitch_sq += np.where(both, (dalpha / dt) ** 2, 0.0).sum(axis=1)
