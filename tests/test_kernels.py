@@ -859,3 +859,27 @@ def test_kabsch_kernel_equals_svd():
         np.testing.assert_allclose(rot @ rot.T, np.eye(3), atol=1e-12)
         assert np.linalg.det(rot) > 0
         assert abs(np.trace(rot.T @ h) - score) <= 1e-12 * scale
+
+
+def test_fast_atan2_matches_math_atan2():
+    """kernels._atan2 (the flight angles' atan2 through atan(y/x)): the quadrants, signed zeros,
+    infinities and NaN of math.atan2, and within 2 ulp of it elsewhere."""
+    import math
+
+    vals = [0.0, -0.0, 1e-300, -1e-300, 5e-324, -5e-324, 1.0, -1.0, 3.7, -2.5, 1e300, -1e300, np.inf, -np.inf,
+            np.nan]
+    for y in vals:
+        for x in vals:
+            a, b = kernels._atan2(y, x), math.atan2(y, x)
+            if b != b:
+                assert a != a, (y, x)
+            elif b == 0.0 or abs(b) in (math.pi, math.pi / 2, math.pi / 4, 3 * math.pi / 4):
+                assert a == b and math.copysign(1.0, a) == math.copysign(1.0, b), (y, x, a, b)
+            else:
+                assert abs(a - b) <= 2 * np.spacing(abs(b)), (y, x, a, b)
+    rng = np.random.default_rng(3)
+    ys = rng.normal(0, 1, 5000) * 10.0 ** rng.uniform(-8, 8, 5000)
+    xs = rng.normal(0, 1, 5000) * 10.0 ** rng.uniform(-8, 8, 5000)
+    for y, x in zip(ys, xs):
+        b = math.atan2(y, x)
+        assert abs(kernels._atan2(y, x) - b) <= 2 * np.spacing(abs(b)), (y, x)

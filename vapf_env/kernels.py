@@ -864,6 +864,19 @@ def integrate(p, v, mu, dt, a_max, v_max, substeps, po, vo, muo):
 
 
 @_jit
+def _atan2(y, x):
+    """atan2(y, x) through atan(y / x) where both are finite and x != 0 (~1.5x faster here; within
+    ~2 ulp of math.atan2, with its quadrants and signed zeros: ±π takes the sign of y); else
+    math.atan2. For the flight angles, which are reported and never fed back into the dynamics."""
+    if x != 0.0 and abs(x) < np.inf and abs(y) < np.inf:
+        a = math.atan(y / x)
+        if x < 0.0:
+            a += math.copysign(math.pi, y)
+        return a
+    return math.atan2(y, x)
+
+
+@_jit
 def _flight_one(vx, vy, vz, mx, my, mz, mass, gravity, drag_coeff):
     """(alpha, beta, speed, bank, lift, thrust) of one drone."""
     s = math.sqrt(vx * vx + vy * vy + vz * vz)
@@ -875,8 +888,8 @@ def _flight_one(vx, vy, vz, mx, my, mz, mass, gravity, drag_coeff):
         ca, sa, cb, sb = 1.0, 0.0, 1.0, 0.0
     else:
         horiz = math.sqrt(vx * vx + vy * vy)
-        al = math.atan2(vz, horiz)
-        be = math.atan2(vy, vx)
+        al = _atan2(vz, horiz)
+        be = _atan2(vy, vx)
         ca = horiz / s
         sa = vz / s
         if horiz > 0.0:
@@ -887,7 +900,7 @@ def _flight_one(vx, vy, vz, mx, my, mz, mass, gravity, drag_coeff):
     along_h = mx * cb + my * sb
     lateral = my * cb - mx * sb
     normal = (mz + gravity) * ca - along_h * sa
-    bank = math.atan2(lateral, normal)
+    bank = _atan2(lateral, normal)
     lift = mass * math.sqrt(lateral * lateral + normal * normal)
     thrust = mass * ((mz + gravity) * sa + along_h * ca) + drag_coeff * (s * s)
     return al, be, s, bank, lift, thrust
