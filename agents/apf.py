@@ -110,9 +110,7 @@ class APFExpert:
     @staticmethod
     def normalise(mu: np.ndarray, a_max: float) -> np.ndarray:
         """μ [m/s²] → action: norm-clip to ``a_max`` and divide by it (norm ≤ 1)."""
-        out = laws.clip_norm(np.asarray(mu, dtype=np.float64), a_max)  # a new array
-        out /= a_max
-        return out
+        return laws.normalised(np.asarray(mu, dtype=np.float64), a_max)  # a new array
 
     def __call__(self, state: State) -> np.ndarray:
         """Normalised follower actions ``(B, N, 3)`` float64 for ``state``."""

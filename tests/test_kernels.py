@@ -883,3 +883,31 @@ def test_fast_atan2_matches_math_atan2():
     for y, x in zip(ys, xs):
         b = math.atan2(y, x)
         assert abs(kernels._atan2(y, x) - b) <= 2 * np.spacing(abs(b)), (y, x)
+
+
+def test_normalised_is_clip_norm_then_divide():
+    """laws.normalised (kernels.clip_norm_over, also on threads) equals clip_norm followed by
+    /= limit bit for bit, through zero, huge, NaN and inf rows; the numpy fallback too."""
+    from vapf_env import laws
+
+    rng = np.random.default_rng(5)
+    x = rng.normal(0, 4, (700, 3, 3))
+    x[0, 0] = 0.0
+    x[1, 1] = [1e300, -1e300, 3.0]
+    x[2, 2] = [np.nan, 1.0, 0.0]
+    x[3, 0] = [np.inf, 0.0, 0.0]
+    want = laws.clip_norm(x, 6.0)
+    want /= 6.0
+    got = laws.normalised(x, 6.0)
+    assert np.array_equal(got.view(np.int64), want.view(np.int64))
+    kernels.set_num_threads(2)
+    try:
+        got2 = laws.normalised(x, 6.0)
+    finally:
+        kernels.set_num_threads(None)
+    assert np.array_equal(got2.view(np.int64), want.view(np.int64))
+    sub = x[:, :, ::1][::2]  # a non-contiguous view takes the same kernel on a copy
+    assert np.array_equal(laws.normalised(sub, 6.0).view(np.int64), want[::2].view(np.int64))
+    ref = laws.clip_norm(x[:5], 6)  # an int limit takes the kernel path too
+    ref /= 6
+    assert np.array_equal(laws.normalised(x[:5], 6).view(np.int64), ref.view(np.int64))

@@ -1552,6 +1552,23 @@ def clip_norm(x, limit, out):
         out[k, 2] = c * scale
 
 
+@_jit
+def clip_norm_over(x, limit, out):
+    """laws.normalised on ``(K, 3)`` rows: :func:`clip_norm`, then each component divided by
+    ``limit`` (the same two roundings as clip_norm followed by ``/= limit``)."""
+    for k in range(x.shape[0]):
+        a = x[k, 0]
+        b = x[k, 1]
+        c = x[k, 2]
+        n = math.sqrt(a * a + b * b + c * c)
+        scale = 1.0
+        if n > limit:
+            scale = limit / _nmax(n, _EPS)
+        out[k, 0] = (a * scale) / limit
+        out[k, 1] = (b * scale) / limit
+        out[k, 2] = (c * scale) / limit
+
+
 # ----------------------------------------------------------------------------- formation error, N > 6 (ICP)
 @_jit
 def _assign(cost, n, u, v, p, way, minv, used, free, col):
@@ -1968,6 +1985,19 @@ def icp_best_par(rel, template, prev_rot, restarts, do_restart, best_out, rot_ou
 
 
 _PARALLEL[icp_best] = icp_best_par
+
+
+@_pjit
+def clip_norm_over_par(x, limit, out, nt):
+    """:func:`clip_norm_over` on ``nt`` chunks of lanes at once (the same call on each chunk's views)."""
+    nb = x.shape[0]
+    for c in _prange(nt):
+        lo = c * nb // nt
+        hi = (c + 1) * nb // nt
+        clip_norm_over(x[lo:hi], limit, out[lo:hi])
+
+
+_PARALLEL[clip_norm_over] = clip_norm_over_par
 
 
 @_pjit

@@ -23,7 +23,7 @@ from .config import Gains
 
 __all__ = [
     "LATCH_NONE", "LATCH_H_POS", "LATCH_H_NEG", "LATCH_V_POS", "LATCH_V_NEG",
-    "ObstacleField", "norm", "clip_norm", "leader_force", "follower_force",
+    "ObstacleField", "norm", "clip_norm", "normalised", "leader_force", "follower_force",
     "envelope_axes", "obstacle_field", "clearance", "floor_clearance", "barrier",
     "travel_direction", "horizontal_tangent", "vertical_tangent", "choose_avoidance",
     "update_latch", "avoidance", "leader_control",
@@ -55,6 +55,20 @@ def clip_norm(x: np.ndarray, limit: float) -> np.ndarray:
     n = norm(x)
     scale = np.where(n > limit, limit / np.maximum(n, _EPS), 1.0)
     return x * scale[..., None]
+
+
+def normalised(x: np.ndarray, limit: float) -> np.ndarray:
+    """``clip_norm(x, limit) / limit``: accelerations ``(..., 3)`` [m/s²] as actions of norm ≤ 1,
+    in one pass (a new array)."""
+    if (_k.ENABLED and type(x) is np.ndarray and x.dtype == np.float64 and x.ndim >= 1 and x.shape[-1] == 3
+            and isinstance(limit, (float, int)) and not isinstance(limit, bool)):
+        out = np.empty(x.shape)
+        rows = x.reshape(-1, 3)
+        _k.batched(_k.clip_norm_over, rows.shape[0])(rows, float(limit), out.reshape(-1, 3))
+        return out
+    out = clip_norm(x, limit)
+    out /= limit
+    return out
 
 
 # ----------------------------------------------------------------------------- formation
