@@ -1561,9 +1561,10 @@ def clip_norm_over(x, limit, out):
         b = x[k, 1]
         c = x[k, 2]
         n = math.sqrt(a * a + b * b + c * c)
-        scale = 1.0
-        if n > limit:
-            scale = limit / _nmax(n, _EPS)
+        # clip_norm's scale without its branch (which mispredicts on data half of it clips):
+        # limit / n >= 1 exactly where n <= limit (limit > 0; a NaN n keeps scale 1, as there)
+        q = limit / _nmax(n, _EPS)
+        scale = q if q < 1.0 else 1.0
         out[k, 0] = (a * scale) / limit
         out[k, 1] = (b * scale) / limit
         out[k, 2] = (c * scale) / limit
