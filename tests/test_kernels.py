@@ -908,6 +908,9 @@ def test_normalised_is_clip_norm_then_divide():
     assert np.array_equal(got2.view(np.int64), want.view(np.int64))
     sub = x[:, :, ::1][::2]  # a non-contiguous view takes the same kernel on a copy
     assert np.array_equal(laws.normalised(sub, 6.0).view(np.int64), want[::2].view(np.int64))
+    for bad in (0.0, -1.0, np.nan, np.inf, True, "6"):
+        with pytest.raises(ValueError, match="limit"):
+            laws.normalised(x, bad)
     ref = laws.clip_norm(x[:5], 6)  # an int limit takes the kernel path too
     ref /= 6
     assert np.array_equal(laws.normalised(x[:5], 6).view(np.int64), ref.view(np.int64))

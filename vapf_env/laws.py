@@ -59,7 +59,10 @@ def clip_norm(x: np.ndarray, limit: float) -> np.ndarray:
 
 def normalised(x: np.ndarray, limit: float) -> np.ndarray:
     """``clip_norm(x, limit) / limit``: accelerations ``(..., 3)`` [m/s²] as actions of norm ≤ 1,
-    in one pass (a new array)."""
+    in one pass (a new array). ``limit`` must be a finite number > 0."""
+    if isinstance(limit, bool) or not isinstance(limit, (float, int, np.floating, np.integer)) or not (
+            0 < limit < np.inf):
+        raise ValueError(f"normalised: limit must be a finite number > 0, got {limit!r}")
     if (_k.ENABLED and type(x) is np.ndarray and x.dtype == np.float64 and x.ndim >= 1 and x.shape[-1] == 3
             and isinstance(limit, (float, int)) and not isinstance(limit, bool)):
         out = np.empty(x.shape)
