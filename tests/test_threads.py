@@ -138,3 +138,16 @@ def test_forked_child_runs_on_one_thread(restore_threads):
     assert proc.exitcode == 0
     assert n == 1
     assert np.array_equal(parent, child)
+
+
+def test_thread_count_restores_the_setting(restore_threads):
+    kernels.set_num_threads(None)
+    before = kernels.get_num_threads()
+    with kernels.thread_count(3) as got:
+        assert got == kernels.get_num_threads() == (3 if kernels._layer_ok() else 1)
+    assert kernels.get_num_threads() == before and kernels._threads["explicit"] is False
+    kernels.set_num_threads(2)
+    with pytest.raises(RuntimeError):
+        with kernels.thread_count(1):
+            raise RuntimeError("inside")
+    assert kernels.get_num_threads() == (2 if kernels._layer_ok() else 1)

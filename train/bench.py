@@ -165,15 +165,10 @@ def _core_bench(scenario, b: int, *, expert: bool, seed: int = 0, threads: int =
                 return k * b * n
 
         def run(k: int) -> float:
-            saved = dict(kernels._threads)
-            kernels.set_num_threads(threads)
-            if threads > 1 and kernels.get_num_threads() != threads:
-                kernels._threads.update(saved)
-                raise NotAvailable("numba's threading layer is not usable here (see kernels.set_num_threads)")
-            try:
+            with kernels.thread_count(threads) as got:
+                if got != threads:
+                    raise NotAvailable("numba's threading layer is not usable here (see kernels.set_num_threads)")
                 return steps(k)
-            finally:
-                kernels._threads.update(saved)
         return run
     return setup
 

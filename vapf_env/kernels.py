@@ -60,6 +60,7 @@ cost more than the lane's arithmetic here.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 
@@ -206,6 +207,19 @@ def batched(kernel, num_lanes: int):
 def _probe_par(out, nt):
     for c in _prange(nt):
         out[c] = c
+
+
+@contextlib.contextmanager
+def thread_count(n: int | None):
+    """``with thread_count(n):`` runs the block as :func:`set_num_threads` ``(n)`` and then
+    restores the setting before it (explicit, from ``VAPF_NUM_THREADS`` or default); yields
+    :func:`get_num_threads` inside."""
+    saved = {k: _threads[k] for k in ("n", "forked", "explicit")}
+    set_num_threads(n)
+    try:
+        yield get_num_threads()
+    finally:
+        _threads.update(saved)
 
 
 def _after_fork_in_child() -> None:
@@ -1537,19 +1551,28 @@ def advance(pos, vel, facc, lpos, lvel, lacc, dt, a_max, v_max, substeps, time, 
 
 
 @_jit
+def _clip_row(x, k, limit):
+    """Row ``k`` of ``x`` ``(K, 3)`` norm-clipped to ``limit`` (laws.clip_norm's scale
+    limit / max(n, ε) where n > limit, else 1; for limit > 0 taken without the branch, which
+    mispredicts on data half of which clips: limit / n >= 1 exactly where n <= limit, and a NaN n
+    keeps the scale 1 either way)."""
+    a = x[k, 0]
+    b = x[k, 1]
+    c = x[k, 2]
+    n = math.sqrt(a * a + b * b + c * c)
+    if limit > 0:
+        q = limit / _nmax(n, _EPS)
+        scale = q if q < 1.0 else 1.0
+    else:
+        scale = limit / _nmax(n, _EPS) if n > limit else 1.0
+    return a * scale, b * scale, c * scale
+
+
+@_jit
 def clip_norm(x, limit, out):
     """laws.clip_norm on ``(K, 3)`` rows."""
     for k in range(x.shape[0]):
-        a = x[k, 0]
-        b = x[k, 1]
-        c = x[k, 2]
-        n = math.sqrt(a * a + b * b + c * c)
-        scale = 1.0
-        if n > limit:
-            scale = limit / _nmax(n, _EPS)
-        out[k, 0] = a * scale
-        out[k, 1] = b * scale
-        out[k, 2] = c * scale
+        out[k, 0], out[k, 1], out[k, 2] = _clip_row(x, k, limit)
 
 
 @_jit
@@ -1557,17 +1580,10 @@ def clip_norm_over(x, limit, out):
     """laws.normalised on ``(K, 3)`` rows: :func:`clip_norm`, then each component divided by
     ``limit`` (the same two roundings as clip_norm followed by ``/= limit``)."""
     for k in range(x.shape[0]):
-        a = x[k, 0]
-        b = x[k, 1]
-        c = x[k, 2]
-        n = math.sqrt(a * a + b * b + c * c)
-        # clip_norm's scale without its branch (which mispredicts on data half of it clips):
-        # limit / n >= 1 exactly where n <= limit (limit > 0; a NaN n keeps scale 1, as there)
-        q = limit / _nmax(n, _EPS)
-        scale = q if q < 1.0 else 1.0
-        out[k, 0] = (a * scale) / limit
-        out[k, 1] = (b * scale) / limit
-        out[k, 2] = (c * scale) / limit
+        a, b, c = _clip_row(x, k, limit)
+        out[k, 0] = a / limit
+        out[k, 1] = b / limit
+        out[k, 2] = c / limit
 
 
 # ----------------------------------------------------------------------------- formation error, N > 6 (ICP)
