@@ -74,8 +74,8 @@ def flight_and_aircraft(v, mu, *, mass: float = 1.0, gravity: float = 9.81, drag
         if v.shape == mu.shape:
             shape = v.shape[:-1]
             out = [np.empty(shape) for _ in range(6)]
-            _k.flight(v.reshape(-1, 3), mu.reshape(-1, 3), float(mass), float(gravity), float(drag_coeff),
-                      *[o.reshape(-1) for o in out])
+            _k.flight3(v.reshape(1, -1, 3), mu.reshape(1, -1, 3), float(mass), float(gravity), float(drag_coeff),
+                       *[o.reshape(1, -1) for o in out])
             alpha, beta, speed, bank, lift, thrust = out
             return alpha, beta, speed, {"alpha": alpha, "beta": beta, "bank": bank, "lift": lift, "thrust": thrust}
     alpha, beta, speed = flight_angles(v)
