@@ -752,6 +752,7 @@ def collisions_min(p, center, radius, height, active, r_drone, floor, dmin, pair
     nm = center.shape[1]
     two_r = 2.0 * r_drone
     rr = np.empty(nm)
+    hs = np.empty((nn, nm))  # dx² + dy² of each pair of the lane
     for bi in range(nb):
         h = False
         mn = np.inf
@@ -768,11 +769,15 @@ def collisions_min(p, center, radius, height, active, r_drone, floor, dmin, pair
         ba = -1
         bj = -1
         for ai in range(nn):
+            px = p[bi, ai, 0]
+            py = p[bi, ai, 1]
             for j in range(nm):
+                dx = px - center[bi, j, 0]
+                dy = py - center[bi, j, 1]
+                sq = dx * dx + dy * dy
+                hs[ai, j] = sq  # the main loop's dx² + dy², the same expression
                 if active[bi, j]:
-                    dx = p[bi, ai, 0] - center[bi, j, 0]
-                    dy = p[bi, ai, 1] - center[bi, j, 1]
-                    v = dx * dx + dy * dy - rr[j] * rr[j]
+                    v = sq - rr[j] * rr[j]
                     if v < best:
                         best = v
                         ba = ai
@@ -790,15 +795,14 @@ def collisions_min(p, center, radius, height, active, r_drone, floor, dmin, pair
             for j in range(nm):
                 if not active[bi, j]:
                     continue
-                dx = px - center[bi, j, 0]
-                dy = py - center[bi, j, 1]
-                dz = pz - center[bi, j, 2]
-                s = dx * dx + dy * dy
+                s = hs[ai, j]
                 q = mnm + rr[j]
+                dz = pz - center[bi, j, 2]
                 if q >= 1e-150 and q <= 1e150 and s > q * q and s <= 1e300:
                     if abs(dz) - 0.5 * height[bi, j] == abs(dz) - 0.5 * height[bi, j]:
                         continue
-                d = _cyl_clearance(dx, dy, dz, radius[bi, j], height[bi, j], r_drone)
+                d = _cyl_clearance(px - center[bi, j, 0], py - center[bi, j, 1], dz, radius[bi, j], height[bi, j],
+                                   r_drone)
                 if not d >= mn:  # a new minimum (or NaN): mn = np.minimum(mn, d) as metrics_update takes it
                     mn = _nmin(mn, d)
                     mnm = mn + 1e-6 * (abs(mn) + rmax)
