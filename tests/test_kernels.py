@@ -885,6 +885,57 @@ def test_fast_atan2_matches_math_atan2():
         assert abs(kernels._atan2(y, x) - b) <= 2 * np.spacing(abs(b)), (y, x)
 
 
+def test_flight3_block_passes_equal_the_scalar_atan2():
+    """kernels.flight3 runs its three atan2 as vectorised passes over blocks of rows, with
+    math.atan2 only where a row has a zero or non-finite input: every angle equals kernels._atan2
+    on that row bit for bit (signed zeros included), across block boundaries and through still,
+    vertical, huge, inf and NaN velocities; and _atan is math.atan to 1 ulp with its specials."""
+    import math
+
+    rng = np.random.default_rng(11)
+    b, n = kernels.FLIGHT_BLOCK // 3 * 2 + 5, 3  # several blocks, the last one partial
+    v = rng.normal(size=(b, n, 3)) * 10.0 ** rng.uniform(-3, 3, (b, n, 1))
+    mu = rng.normal(size=(b, n, 3)) * 4
+    special = [(0.0, 0.0, 0.0), (0.0, 0.0, 2.0), (0.0, 0.0, -2.0), (-0.0, 0.0, 1.0), (1e-7, 0.0, 0.0),
+               (-3.0, 0.0, 0.0), (-3.0, -0.0, 0.5), (1e300, 1e300, 0.0), (np.inf, 1.0, 0.0), (np.nan, 0.0, 1.0),
+               (2.0, -1e-300, 0.0), (-1e-300, 5.0, -1.0)]
+    for k, row in enumerate(special):
+        v[k * 7 % b, k % n] = row
+    mu[3, 1] = (0.0, 0.0, -9.81)  # normal = 0 at level flight: atan2(lateral, 0)
+    mu[5, 2] = (np.nan, 0.0, 0.0)
+    out = [np.empty((b, n)) for _ in range(6)]
+    kernels.flight3(v, mu, 1.0, 9.81, 0.05, *out)
+    alpha, beta, speed, bank, lift, thrust = out
+
+    def same(x, y):
+        return (x != x and y != y) or (x == y and math.copysign(1.0, x) == math.copysign(1.0, y))
+
+    for bi in range(b):
+        for k in range(n):
+            vx, vy, vz = v[bi, k]
+            s = math.sqrt(vx * vx + vy * vy + vz * vz)
+            horiz = math.sqrt(vx * vx + vy * vy)
+            slow = s < 1e-6
+            assert same(alpha[bi, k], 0.0 if slow else kernels._atan2(vz, horiz)), (bi, k, v[bi, k])
+            assert same(beta[bi, k], 0.0 if slow else kernels._atan2(vy, vx)), (bi, k, v[bi, k])
+            cb = vx / horiz if (horiz > 0 and not slow) else 1.0
+            sb = vy / horiz if (horiz > 0 and not slow) else 0.0
+            ca = 1.0 if slow else horiz / s
+            sa = 0.0 if slow else vz / s
+            mx, my, mz = mu[bi, k]
+            along = mx * cb + my * sb
+            lateral = my * cb - mx * sb
+            normal = (mz + 9.81) * ca - along * sa
+            assert same(bank[bi, k], kernels._atan2(lateral, normal)), (bi, k)
+    finite = np.isfinite(v).all(axis=2)
+    np.testing.assert_array_equal(speed[finite], np.sqrt((v[finite] ** 2).sum(axis=1)))
+    for x in [0.0, -0.0, 1e-310, 0.3, 0.66, 0.6600000000000001, 1.0, 2.414213562373095, 2.4142135623730954,
+              1e8, 1e300, np.inf, -np.inf, np.nan] + list(rng.normal(0, 1, 2000) * 10.0 ** rng.uniform(-6, 6, 2000)):
+        for y in (x, -x):
+            a, want = kernels._atan(y), math.atan(y)
+            assert same(a, want) or abs(a - want) <= np.spacing(abs(want)), (y, a, want)
+
+
 def test_normalised_is_clip_norm_then_divide():
     """laws.normalised (kernels.clip_norm_over, also on threads) equals clip_norm followed by
     /= limit bit for bit, through zero, huge, NaN and inf rows; the numpy fallback too."""
