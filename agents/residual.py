@@ -26,7 +26,7 @@ from stable_baselines3.common.policies import ActorCriticPolicy
 from stable_baselines3.sac.policies import SACPolicy
 
 from vapf_env.config import EnvConfig
-from vapf_env.observation import follower_layout, observe_followers, slot_errors
+from vapf_env.observation import follower_layout, leader_accels, observe_followers, slot_errors
 from vapf_env.vec_env import expert_actions, residual_action
 
 __all__ = ["ResidualActorCriticPolicy", "ResidualSACPolicy", "policy_kwargs", "zero_action_head",
@@ -142,14 +142,16 @@ def make_expert(name: str):
 
 def write_config(path: str | Path, *, env_config: EnvConfig, scenario: str, scale: float, algo: str,
                  expert: str | None, residual: bool, extra: dict | None = None,
-                 slot_error_obs: bool = False) -> dict:
+                 slot_error_obs: bool = False, leader_accel_obs: bool = False) -> dict:
     """Write the run's ``config.json`` (env config via ``EnvConfig.to_dict()``) and return it.
-    ``slot_error_obs`` is recorded only when True, so configs of runs without it are unchanged
-    (a missing field reads as False)."""
+    ``slot_error_obs`` and ``leader_accel_obs`` are recorded only when True, so configs of runs
+    without them are unchanged (a missing field reads as False)."""
     data = {"format": "vapf-residual-v1", "algo": algo, "residual": bool(residual), "scale": float(scale),
             "expert": expert, "scenario": str(scenario), "env_config": env_config.to_dict()}
     if slot_error_obs:
         data["slot_error_obs"] = True
+    if leader_accel_obs:
+        data["leader_accel_obs"] = True
     if extra:
         data.update(extra)
     Path(path).write_text(json.dumps(data, indent=2, sort_keys=True, default=str))
@@ -183,6 +185,9 @@ class ResidualPolicy:
         self.slot_error_obs = bool(config.get("slot_error_obs", False))
         if self.slot_error_obs and not self.residual:
             raise CheckpointMismatch("slot_error_obs needs a residual checkpoint (the field follows expert_action)")
+        self.leader_accel_obs = bool(config.get("leader_accel_obs", False))
+        if self.leader_accel_obs and not self.residual:
+            raise CheckpointMismatch("leader_accel_obs needs a residual checkpoint (the field follows expert_action)")
         self.saved_env = dict(config.get("env_config", {}))
         self.leader_mode = getattr(expert, "leader_mode", self.saved_env.get("leader", "composite"))
         self.name = f"residual:{path}" if path else "residual"
@@ -222,6 +227,10 @@ class ResidualPolicy:
         slot = config.get("slot_error_obs", False)
         if not isinstance(slot, bool):
             raise ValueError(f"{cfg_path}: field 'slot_error_obs' must be true or false, got {slot!r}")
+        lacc = config.get("leader_accel_obs", False)
+        if not isinstance(lacc, bool):
+            raise ValueError(f"{cfg_path}: field 'leader_accel_obs' must be true or false, got {lacc!r}")
+        flags = f"slot_error_obs={slot}, leader_accel_obs={lacc}"
         policy = cls(model, config, expert, str(path))
         want = 3
         if model.action_space.shape != (want,):
@@ -231,7 +240,7 @@ class ResidualPolicy:
         if saved_dim is not None and obs_shape != (int(saved_dim),):
             raise CheckpointMismatch(
                 f"{path}: the checkpoint's observation shape {obs_shape} differs from {cfg_path}'s obs_dim "
-                f"{saved_dim} (slot_error_obs={slot}); the config.json belongs with another checkpoint")
+                f"{saved_dim} ({flags}); the config.json belongs with another checkpoint")
         n = config.get("num_followers")
         k = policy.saved_env.get("num_obstacle_obs")
         if n is not None and k is not None:
@@ -239,14 +248,14 @@ class ResidualPolicy:
             if obs_shape != (dim,):
                 raise CheckpointMismatch(
                     f"{path}: observation shape {obs_shape} does not fit {cfg_path} (N={n}, num_obstacle_obs={k}, "
-                    f"residual={policy.residual}, slot_error_obs={slot} give ({dim},)); was the checkpoint "
-                    f"trained {'without' if slot else 'with'} --slot-error-obs?")
+                    f"residual={policy.residual}, {flags} give ({dim},)); was the checkpoint trained with "
+                    f"other observation flags (--slot-error-obs, --leader-accel-obs)?")
         return policy
 
     def obs_dim(self, num_followers: int, num_obstacle_obs: int) -> int:
         """The lane observation size this policy builds for N followers and K obstacles."""
         return (follower_layout(num_followers, num_obstacle_obs).dim + (3 if self.residual else 0)
-                + (3 if self.slot_error_obs else 0))
+                + (3 if self.slot_error_obs else 0) + (3 if self.leader_accel_obs else 0))
 
     # ------------------------------------------------------------------ checks
     def check_compatible(self, config: EnvConfig, num_followers: int) -> None:
@@ -257,7 +266,8 @@ class ResidualPolicy:
         if obs_shape != (dim,):
             problems.insert(0, f"observation shape: checkpoint {obs_shape} vs env ({dim},) "
                                f"(N={num_followers}, num_obstacle_obs={config.num_obstacle_obs}, "
-                               f"residual={self.residual}, slot_error_obs={self.slot_error_obs})")
+                               f"residual={self.residual}, slot_error_obs={self.slot_error_obs}, "
+                               f"leader_accel_obs={self.leader_accel_obs})")
         if problems:
             raise CheckpointMismatch(f"residual checkpoint {self.path} does not match the env: " + "; ".join(problems))
 
@@ -272,6 +282,9 @@ class ResidualPolicy:
             parts = [obs, expert_action.astype(np.float32)]
             if self.slot_error_obs:
                 parts.append(slot_errors(state).astype(np.float32))
+            if self.leader_accel_obs:
+                la = leader_accels(state).astype(np.float32)
+                parts.append(np.broadcast_to(la[:, None, :], (la.shape[0], state.num_followers, 3)))
             obs = np.concatenate(parts, axis=2)
         return obs
 

@@ -85,6 +85,9 @@ class Args:
     slot_error_obs: bool = False
     """append each follower's slot error (best-fit slot − position, metres) to the residual
     observation (residual mode only; recorded in config.json)."""
+    leader_accel_obs: bool = False
+    """append the virtual leader's acceleration (core leader law, norm-clipped to a_max, / a_max) to
+    the residual observation (residual mode only; recorded in config.json)."""
     net_arch: tuple = (64, 64)
     warmup_steps: int = 500
     """SAC/TD3: vector steps of expert-only (zero-residual) transitions put in the replay buffer."""
@@ -156,6 +159,8 @@ def parse_args(argv: Sequence[str] | None = None) -> Args:
                    help="end training episodes on success (evaluation always does)")
     p.add_argument("--slot-error-obs", action=argparse.BooleanOptionalAction, default=d.slot_error_obs,
                    help="append each follower's slot error (metres) to the residual observation")
+    p.add_argument("--leader-accel-obs", action=argparse.BooleanOptionalAction, default=d.leader_accel_obs,
+                   help="append the virtual leader's normalised acceleration to the residual observation")
     p.add_argument("--net-arch", type=lambda s: tuple(int(x) for x in s.split(",")), default=d.net_arch)
     p.add_argument("--warmup-steps", type=int, default=d.warmup_steps)
     p.add_argument("--buffer-size", type=int, default=d.buffer_size)
@@ -180,6 +185,8 @@ def parse_args(argv: Sequence[str] | None = None) -> Args:
         p.error("--eval-freq must be >= 0")
     if args.slot_error_obs and not args.residual:
         p.error("--slot-error-obs needs residual mode (not --no-residual)")
+    if args.leader_accel_obs and not args.residual:
+        p.error("--leader-accel-obs needs residual mode (not --no-residual)")
     from vapf_env.config import EnvConfig
     from vapf_env.scenarios import get_scenario
 
@@ -384,10 +391,11 @@ def train(args: Args) -> Path:
         overrides.setdefault("leader", expert.leader_mode)
     venv = VecFormationEnv(num_envs=args.num_envs, scenario=args.scenario, seed=args.seed, expert=expert,
                            residual_scale=args.scale, terminate_on_success=args.success_termination,
-                           slot_error_obs=args.slot_error_obs, **overrides)
+                           slot_error_obs=args.slot_error_obs, leader_accel_obs=args.leader_accel_obs, **overrides)
     config = write_config(
         run_dir / "config.json", env_config=venv.config, scenario=args.scenario, scale=args.scale, algo=args.algo,
         expert=args.expert if args.residual else None, residual=args.residual, slot_error_obs=args.slot_error_obs,
+        leader_accel_obs=args.leader_accel_obs,
         extra={"checkpoint": f"{name}.zip", "args": asdict(args),
                "command": "vapf-train " + " ".join(sys.argv[1:]) if sys.argv and sys.argv[0].endswith("vapf-train") else None,
                "obs_dim": int(venv.observation_space.shape[0]), "num_followers": venv.num_followers})

@@ -19,6 +19,10 @@ expert_action          3           (residual wrappers only) the expert's normali
 slot_error             3           (residual wrappers with ``slot_error_obs=True`` only) the
                                    follower's best-fit slot minus its position, world frame [m]
                                    (:func:`slot_errors`; zero at the ideal formation)
+leader_accel           3           (residual wrappers with ``leader_accel_obs=True`` only) the
+                                   virtual leader's acceleration μ_l of this state as the core's
+                                   leader law gives it, norm-clipped to a_max, / a_max, world
+                                   frame (:func:`leader_accels`; the same for every follower)
 =====================  ==========  =========================================================
 
 Leader observation (``leader="agent"``): own_velocity, target_rel_leader, target_velocity
@@ -35,10 +39,13 @@ from . import kernels as _k
 from . import laws
 
 __all__ = ["ObservationLayout", "follower_layout", "leader_layout", "observe_followers", "observe_leader",
-           "OBSTACLE_FEATURES", "slot_errors", "SLOT_ERROR_FIELD", "check_slot_error_obs"]
+           "OBSTACLE_FEATURES", "slot_errors", "SLOT_ERROR_FIELD", "check_slot_error_obs", "leader_accels",
+           "LEADER_ACCEL_FIELD", "check_leader_accel_obs", "check_obs_flag"]
 
 #: (name, size, low, high) of the optional residual observation field of :func:`slot_errors`
 SLOT_ERROR_FIELD = ("slot_error", 3, -np.inf, np.inf)
+#: (name, size, low, high) of the optional residual observation field of :func:`leader_accels`
+LEADER_ACCEL_FIELD = ("leader_accel", 3, -1.0, 1.0)
 
 OBSTACLE_FEATURES = ("dx", "dy", "dz", "radius", "height", "clearance", "mask")
 
@@ -247,3 +254,31 @@ def slot_errors(state) -> np.ndarray:
     rel = state.pos - state.leader_pos[:, None, :]
     template = thomson_template(state.num_followers, state.config.gains.r_a)
     return formation_fit(rel, template) - rel
+
+
+def check_obs_flag(name: str, value) -> bool:
+    """``value`` as a bool; ``ValueError`` naming ``name`` unless it is a bool (or numpy bool)."""
+    if not isinstance(value, (bool, np.bool_)):
+        raise ValueError(f"{name} must be a bool, got {value!r}")
+    return bool(value)
+
+
+def check_leader_accel_obs(config) -> None:
+    """Raise ``ValueError`` where :func:`leader_accels` is undefined (``leader="agent"``: the leader's
+    acceleration is then an action, not the core's law)."""
+    if config.leader == "agent":
+        raise ValueError("leader_accel_obs needs a virtual leader driven by the core's law "
+                         "(config.leader != 'agent')")
+
+
+def leader_accels(state) -> np.ndarray:
+    """The virtual leader's acceleration ``(B, 3)`` float64 as a normalised action: μ_l of
+    ``state`` from the core's leader law (:func:`vapf_env.core.leader_acceleration`, the value the
+    next transition applies), norm-clipped to a_max and divided by a_max (norm ≤ 1, world frame).
+    One batched call on the whole state; it does not change the state (the latch it returns is
+    discarded)."""
+    from .core import leader_acceleration
+
+    check_leader_accel_obs(state.config)
+    mu, _ = leader_acceleration(state)
+    return laws.normalised(np.asarray(mu, dtype=np.float64), float(state.config.a_max))

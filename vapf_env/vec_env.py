@@ -16,7 +16,8 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 from .config import EnvConfig
 from .core import FormationCore
 from .metrics import info_metrics
-from .observation import SLOT_ERROR_FIELD, check_slot_error_obs, follower_layout, observe_followers, slot_errors
+from .observation import (LEADER_ACCEL_FIELD, SLOT_ERROR_FIELD, check_leader_accel_obs, check_obs_flag,
+                          check_slot_error_obs, follower_layout, leader_accels, observe_followers, slot_errors)
 from .validation import as_batched_actions
 
 __all__ = ["VecFormationEnv", "residual_action", "expert_actions"]
@@ -69,7 +70,10 @@ class VecFormationEnv(VecEnv):
     ``Box(float32)`` per lane: :func:`vapf_env.observation.follower_layout`, plus (residual mode)
     the field ``expert_action`` (3, the expert's normalised action) and, with ``slot_error_obs=True``,
     ``slot_error`` (3, the follower's best-fit slot minus its position, world frame, metres; see
-    :func:`vapf_env.observation.slot_errors`). :attr:`layout` names the slices.
+    :func:`vapf_env.observation.slot_errors`) and, with ``leader_accel_obs=True``, ``leader_accel``
+    (3, the virtual leader's acceleration of this state from the core's leader law, norm-clipped to
+    a_max, / a_max, world frame, the same in the N lanes of an environment; see
+    :func:`vapf_env.observation.leader_accels`). :attr:`layout` names the slices.
 
     ## Rewards
     The core's shaped reward per follower; in residual mode with the penalty on the correction
@@ -95,7 +99,7 @@ class VecFormationEnv(VecEnv):
     ``render_mode`` (None or "rgb_array": draws environment 0), ``terminate_on_success`` (default
     True; False keeps an episode running after success until a collision or the horizon, a training
     option that shows the policy at-rest states), ``slot_error_obs`` (default False; residual mode
-    only, N <= 6) and any
+    only, N <= 6), ``leader_accel_obs`` (default False; residual mode only) and any
     :class:`vapf_env.config.EnvConfig` option as keyword.
 
     The expert is called once per step on the new state, and a second time after an autoreset
@@ -104,7 +108,8 @@ class VecFormationEnv(VecEnv):
 
     def __init__(self, num_envs: int = 64, scenario: Any = "random", seed: int | None = 0, expert=None,
                  residual_scale: float = 0.3, render_mode: str | None = None, config: EnvConfig | None = None,
-                 terminate_on_success: bool = True, slot_error_obs: bool = False, **overrides: Any):
+                 terminate_on_success: bool = True, slot_error_obs: bool = False,
+                 leader_accel_obs: bool = False, **overrides: Any):
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         scale = float(residual_scale)
@@ -114,6 +119,9 @@ class VecFormationEnv(VecEnv):
             raise ValueError(f"slot_error_obs must be a bool, got {slot_error_obs!r}")
         if slot_error_obs and expert is None:
             raise ValueError("slot_error_obs=True needs residual mode (an expert)")
+        check_obs_flag("leader_accel_obs", leader_accel_obs)
+        if leader_accel_obs and expert is None:
+            raise ValueError("leader_accel_obs=True needs residual mode (an expert)")
         if expert is not None and not callable(expert):
             raise ValueError(f"expert must be callable as expert(state) -> (B, N, 3), got {expert!r}")
         self.core = FormationCore(scenario, num_envs=num_envs, config=config, **overrides)
@@ -124,6 +132,7 @@ class VecFormationEnv(VecEnv):
         self.render_mode = render_mode
         self.terminate_on_success = bool(terminate_on_success)
         self.slot_error_obs = bool(slot_error_obs)
+        self.leader_accel_obs = bool(leader_accel_obs)
         if expert is not None:
             check_expert_leader(expert, self.config)
         if self.config.leader == "agent":
@@ -136,6 +145,9 @@ class VecFormationEnv(VecEnv):
         if self.slot_error_obs:
             check_slot_error_obs(self.num_followers)
             layout = layout.extend(*SLOT_ERROR_FIELD)
+        if self.leader_accel_obs:
+            check_leader_accel_obs(self.config)
+            layout = layout.extend(*LEADER_ACCEL_FIELD)
         self.layout = layout
         low, high = layout.bounds()
         super().__init__(self.num_envs_core * self.num_followers, spaces.Box(low, high, dtype=np.float32),
@@ -162,6 +174,9 @@ class VecFormationEnv(VecEnv):
             parts = [obs, self._expert_now.astype(np.float32)]
             if self.slot_error_obs:
                 parts.append(slot_errors(state).astype(np.float32))
+            if self.leader_accel_obs:
+                la = leader_accels(state).astype(np.float32)
+                parts.append(np.broadcast_to(la[:, None, :], (la.shape[0], self.num_followers, 3)))
             obs = np.concatenate(parts, axis=2)
         return obs.reshape(self.num_envs, -1)
 

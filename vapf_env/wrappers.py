@@ -10,8 +10,11 @@ The applied action is ``clip(expert + scale · clip(a, -1, 1), -1, 1)`` per comp
 (:func:`vapf_env.vec_env.residual_action`), so it stays in the action Box; a zero action
 reproduces the expert bit for bit. Each wrapper appends the expert's action to the
 observation (field ``expert_action`` of :attr:`layout`), with ``slot_error_obs=True`` also each
-follower's slot error (field ``slot_error``, metres, :func:`vapf_env.observation.slot_errors`), and subtracts the reward's residual
-penalty ``reward.residual · |applied − expert|²`` per follower, as the batched VecEnv does.
+follower's slot error (field ``slot_error``, metres, :func:`vapf_env.observation.slot_errors`),
+with ``leader_accel_obs=True`` also the virtual leader's normalised acceleration (field
+``leader_accel``, :func:`vapf_env.observation.leader_accels`; after ``slot_error`` when both are
+on), and subtracts the reward's residual penalty ``reward.residual · |applied − expert|²`` per
+follower, as the batched VecEnv does.
 
 The expert is evaluated once per state (at reset and after every step); the value is cached
 and used both in the observation and for the next action. These wrappers are stateful (the
@@ -27,17 +30,16 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo.utils.wrappers import BaseParallelWrapper
 
-from .observation import SLOT_ERROR_FIELD, check_slot_error_obs, slot_errors
+from .observation import (LEADER_ACCEL_FIELD, SLOT_ERROR_FIELD, check_leader_accel_obs, check_obs_flag,
+                          check_slot_error_obs, leader_accels, slot_errors)
 from .validation import as_action, as_batched_actions, check_action_dict
 from .vec_env import check_expert_leader, expert_actions, residual_action
 
 __all__ = ["ResidualParallelEnv", "ResidualActionEnv", "residual_action"]
 
 
-def _check_flag(value) -> bool:
-    if not isinstance(value, (bool, np.bool_)):
-        raise ValueError(f"slot_error_obs must be a bool, got {value!r}")
-    return bool(value)
+def _check_flag(value, name: str = "slot_error_obs") -> bool:
+    return check_obs_flag(name, value)
 
 
 def _check_scale(scale) -> float:
@@ -56,16 +58,19 @@ class ResidualParallelEnv(BaseParallelWrapper):
             optionally ``leader_mode``, checked against the env's ``leader``).
         scale: residual scale (> 0).
         slot_error_obs: also append the follower's slot error (3, metres; N <= 6).
+        leader_accel_obs: also append the virtual leader's normalised acceleration (3).
 
     Observation per follower: the env's follower observation + ``expert_action`` (3)
-    [+ ``slot_error`` (3)].
+    [+ ``slot_error`` (3)] [+ ``leader_accel`` (3)].
     ``infos[agent]["expert_action"]`` and ``["applied_action"]`` report both actions.
     """
 
-    def __init__(self, env, expert, scale: float = 0.3, slot_error_obs: bool = False):
+    def __init__(self, env, expert, scale: float = 0.3, slot_error_obs: bool = False,
+                 leader_accel_obs: bool = False):
         super().__init__(env)
         base = env.unwrapped
         self.slot_error_obs = _check_flag(slot_error_obs)
+        self.leader_accel_obs = _check_flag(leader_accel_obs, "leader_accel_obs")
         if getattr(base, "has_leader_agent", False):
             raise ValueError("ResidualParallelEnv does not support leader='agent'")
         if not hasattr(expert, "actions"):
@@ -79,6 +84,9 @@ class ResidualParallelEnv(BaseParallelWrapper):
         if self.slot_error_obs:
             check_slot_error_obs(len(self.follower_names))
             self.layout = self.layout.extend(*SLOT_ERROR_FIELD)
+        if self.leader_accel_obs:
+            check_leader_accel_obs(self.config)
+            self.layout = self.layout.extend(*LEADER_ACCEL_FIELD)
         low, high = self.layout.bounds()
         space = spaces.Box(low, high, dtype=np.float32)
         self.observation_spaces = {a: space for a in self.follower_names}
@@ -111,11 +119,21 @@ class ResidualParallelEnv(BaseParallelWrapper):
 
     def _extend(self, obs: dict) -> dict:
         ex = self._expert_now()
-        if not self.slot_error_obs:
+        if not (self.slot_error_obs or self.leader_accel_obs):
             return {a: np.concatenate([obs[a], ex[a].astype(np.float32)]) for a in obs}
-        se = slot_errors(self.core.state)[0].astype(np.float32)
+        state = self.core.state
+        se = slot_errors(state)[0].astype(np.float32) if self.slot_error_obs else None
+        la = leader_accels(state)[0].astype(np.float32) if self.leader_accel_obs else None
         idx = {a: i for i, a in enumerate(self.follower_names)}
-        return {a: np.concatenate([obs[a], ex[a].astype(np.float32), se[idx[a]]]) for a in obs}
+        out = {}
+        for a in obs:
+            parts = [obs[a], ex[a].astype(np.float32)]
+            if se is not None:
+                parts.append(se[idx[a]])
+            if la is not None:
+                parts.append(la)
+            out[a] = np.concatenate(parts)
+        return out
 
     def reset(self, seed: int | None = None, options: dict | None = None):
         obs, infos = self.env.reset(seed=seed, options=options)
@@ -145,20 +163,25 @@ class ResidualActionEnv(gym.Wrapper):
 
     ``action = clip(expert + scale · a, -1, 1)`` with the expert's ``(1, N, 3)`` batched output
     flattened follower-major. The observation is the env's ``(N·D,)`` followed by the expert's
-    flattened action ``(3N,)`` and, with ``slot_error_obs=True``, the followers' flattened slot
-    errors ``(3N,)`` (metres, follower-major). ``info["expert_action"]`` / ``["applied_action"]`` report both.
+    flattened action ``(3N,)``, with ``slot_error_obs=True`` the followers' flattened slot
+    errors ``(3N,)`` (metres, follower-major) and, with ``leader_accel_obs=True``, the virtual
+    leader's normalised acceleration ``(3,)`` (once: it is the same for every follower).
+    ``info["expert_action"]`` / ``["applied_action"]`` report both.
 
     Args:
         env: a Gymnasium env whose ``unwrapped`` is :class:`vapf_env.gym_env.FormationEnv`.
         expert: callable ``expert(state) -> (1, N, 3)`` normalised actions.
         scale: residual scale (> 0).
         slot_error_obs: also append the slot errors (N <= 6).
+        leader_accel_obs: also append the leader's normalised acceleration (3).
     """
 
-    def __init__(self, env: gym.Env, expert, scale: float = 0.3, slot_error_obs: bool = False):
+    def __init__(self, env: gym.Env, expert, scale: float = 0.3, slot_error_obs: bool = False,
+                 leader_accel_obs: bool = False):
         super().__init__(env)
         base = env.unwrapped
         self.slot_error_obs = _check_flag(slot_error_obs)
+        self.leader_accel_obs = _check_flag(leader_accel_obs, "leader_accel_obs")
         if not hasattr(base, "core"):
             raise ValueError(f"ResidualActionEnv needs a vapf_env FormationEnv, got {type(base).__name__}")
         if not callable(expert):
@@ -174,6 +197,10 @@ class ResidualActionEnv(gym.Wrapper):
             check_slot_error_obs(self.n)
             low.append(np.full(3 * self.n, SLOT_ERROR_FIELD[2], np.float32))
             high.append(np.full(3 * self.n, SLOT_ERROR_FIELD[3], np.float32))
+        if self.leader_accel_obs:
+            check_leader_accel_obs(base.config)
+            low.append(np.full(3, LEADER_ACCEL_FIELD[2], np.float32))
+            high.append(np.full(3, LEADER_ACCEL_FIELD[3], np.float32))
         self.observation_space = spaces.Box(np.concatenate(low), np.concatenate(high), dtype=np.float32)
         self.action_space = spaces.Box(-1.0, 1.0, (3 * self.n,), np.float32)
         self._expert: np.ndarray | None = None
@@ -184,6 +211,8 @@ class ResidualActionEnv(gym.Wrapper):
         parts = [obs, self._expert.astype(np.float32)]
         if self.slot_error_obs:
             parts.append(slot_errors(state)[0].reshape(-1).astype(np.float32))
+        if self.leader_accel_obs:
+            parts.append(leader_accels(state)[0].astype(np.float32))
         return np.concatenate(parts).astype(np.float32)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
