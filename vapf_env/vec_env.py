@@ -115,13 +115,9 @@ class VecFormationEnv(VecEnv):
         scale = float(residual_scale)
         if not (np.isfinite(scale) and scale > 0):
             raise ValueError(f"residual_scale must be a finite number > 0, got {residual_scale!r}")
-        if not isinstance(slot_error_obs, (bool, np.bool_)):
-            raise ValueError(f"slot_error_obs must be a bool, got {slot_error_obs!r}")
-        if slot_error_obs and expert is None:
-            raise ValueError("slot_error_obs=True needs residual mode (an expert)")
-        check_obs_flag("leader_accel_obs", leader_accel_obs)
-        if leader_accel_obs and expert is None:
-            raise ValueError("leader_accel_obs=True needs residual mode (an expert)")
+        for name, flag in (("slot_error_obs", slot_error_obs), ("leader_accel_obs", leader_accel_obs)):
+            if check_obs_flag(name, flag) and expert is None:
+                raise ValueError(f"{name}=True needs residual mode (an expert)")
         if expert is not None and not callable(expert):
             raise ValueError(f"expert must be callable as expert(state) -> (B, N, 3), got {expert!r}")
         self.core = FormationCore(scenario, num_envs=num_envs, config=config, **overrides)

@@ -38,10 +38,6 @@ from .vec_env import check_expert_leader, expert_actions, residual_action
 __all__ = ["ResidualParallelEnv", "ResidualActionEnv", "residual_action"]
 
 
-def _check_flag(value, name: str = "slot_error_obs") -> bool:
-    return check_obs_flag(name, value)
-
-
 def _check_scale(scale) -> float:
     s = float(scale)
     if not (np.isfinite(s) and s > 0):
@@ -69,8 +65,8 @@ class ResidualParallelEnv(BaseParallelWrapper):
                  leader_accel_obs: bool = False):
         super().__init__(env)
         base = env.unwrapped
-        self.slot_error_obs = _check_flag(slot_error_obs)
-        self.leader_accel_obs = _check_flag(leader_accel_obs, "leader_accel_obs")
+        self.slot_error_obs = check_obs_flag("slot_error_obs", slot_error_obs)
+        self.leader_accel_obs = check_obs_flag("leader_accel_obs", leader_accel_obs)
         if getattr(base, "has_leader_agent", False):
             raise ValueError("ResidualParallelEnv does not support leader='agent'")
         if not hasattr(expert, "actions"):
@@ -180,8 +176,8 @@ class ResidualActionEnv(gym.Wrapper):
                  leader_accel_obs: bool = False):
         super().__init__(env)
         base = env.unwrapped
-        self.slot_error_obs = _check_flag(slot_error_obs)
-        self.leader_accel_obs = _check_flag(leader_accel_obs, "leader_accel_obs")
+        self.slot_error_obs = check_obs_flag("slot_error_obs", slot_error_obs)
+        self.leader_accel_obs = check_obs_flag("leader_accel_obs", leader_accel_obs)
         if not hasattr(base, "core"):
             raise ValueError(f"ResidualActionEnv needs a vapf_env FormationEnv, got {type(base).__name__}")
         if not callable(expert):
