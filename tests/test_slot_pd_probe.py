@@ -35,10 +35,28 @@ def test_correction_points_at_the_slot():
 
 
 @pytest.mark.parametrize("kw", [dict(kp=-1.0, kd=0.0), dict(kp=1.0, kd=np.nan), dict(kp=1.0, kd=1.0, scale=0.0),
-                                dict(kp=1.0, kd=1.0, gate=-2.0)])
+                                dict(kp=1.0, kd=1.0, gate=-2.0), dict(kp=0.0, kd=0.0, ff=-1.0),
+                                dict(kp=0.0, kd=0.0, ff=np.inf)])
 def test_bad_gains_raise(kw):
     with pytest.raises(ValueError, match="SlotPD"):
         SlotPD(**kw)
+
+
+def test_feed_forward_adds_the_leader_acceleration():
+    """With only k_ff, the correction is scale·clip(k_ff·μ_l / (scale·a_max)) of the leader's
+    clipped acceleration, the same for every follower (the leader accelerates at the start)."""
+    from vapf_env.core import leader_acceleration
+    from vapf_env.laws import clip_norm
+
+    core = FormationCore("paper", num_envs=2)
+    core.reset(seed=0)
+    for _ in range(3):
+        s = core.state
+        mu_l = clip_norm(leader_acceleration(s)[0], s.config.a_max)
+        assert np.linalg.norm(mu_l[0]) > 1.0
+        want = np.clip(CompositeVAPF()(s) + 0.3 * np.clip(mu_l[:, None, :] / (0.3 * s.config.a_max), -1, 1), -1, 1)
+        np.testing.assert_allclose(SlotPD(0.0, 0.0, scale=0.3, ff=1.0)(s), want, rtol=0, atol=1e-12)
+        core.step(want * s.config.a_max)
 
 
 def test_main_prints_both_policies(capsys):
