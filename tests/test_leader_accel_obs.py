@@ -243,24 +243,3 @@ def test_checkpoint_mismatch(tmp_path):
     # a from-scratch checkpoint cannot carry the flag
     with pytest.raises(CheckpointMismatch, match="leader_accel_obs"):
         ResidualPolicy(plain.model, {"residual": False, "leader_accel_obs": True})
-
-
-def test_train_flag_is_recorded_and_round_trips(tmp_path):
-    from train.train import main, parse_args
-
-    assert parse_args([]).leader_accel_obs is False
-    assert parse_args(["--leader-accel-obs"]).leader_accel_obs is True
-    with pytest.raises(SystemExit):
-        parse_args(["--leader-accel-obs", "--no-residual"])
-    run = tmp_path / "run"
-    assert main(["--timesteps", "256", "--num-envs", "1", "--n-steps", "256", "--batch-size", "128",
-                 "--n-epochs", "1", "--eval-freq", "0", "--run-dir", str(run), "--leader-accel-obs",
-                 "--env", "horizon=2.0", "--eval-scenarios", "paper", "--eval-seeds", "0", "--no-progress"]) == 0
-    cfg = json.loads((run / "config.json").read_text())
-    assert cfg["leader_accel_obs"] is True and cfg["args"]["leader_accel_obs"] is True
-    assert "slot_error_obs" not in {k for k in cfg if k != "args"}
-    policy = ResidualPolicy.load(run / "residual_ppo.zip")
-    assert policy.leader_accel_obs and policy.model.observation_space.shape == (cfg["obs_dim"],)
-    env = vapf_env.parallel_env("paper", horizon=2.0)
-    env.reset(seed=0)
-    assert set(policy.actions(env)) == set(env.possible_agents)

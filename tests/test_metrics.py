@@ -96,7 +96,6 @@ def test_stall_detection_on_constructed_stop():
 def _accumulate(pos, leader, err, inside, dt):
     k, n = pos.shape[:2]
     acc = MetricsAccumulator(1, n, tol=0.2, hold=1.0, stall_speed=0.05, stall_time=2.0)
-    p = n * (n - 1) // 2
     speeds = np.zeros(n + 1)
     for i in range(1, k):
         vel = (pos[i] - pos[i - 1]) / dt

@@ -34,7 +34,7 @@ from typing import Sequence
 
 import numpy as np
 
-__all__ = ["Args", "parse_args", "main", "evaluate", "EvalCallback", "plot_learning_curve"]
+__all__ = ["Args", "parse_args", "main", "evaluate", "plot_learning_curve"]
 
 #: metrics averaged over the held-out episodes in eval.json / eval.csv
 EVAL_KEYS = ("formation_error_mean", "formation_error_max", "path_length", "collisions", "local_minima",
