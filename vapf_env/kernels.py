@@ -17,7 +17,8 @@ kernel                 numpy definition (the fallback)
 ``collisions``         :func:`vapf_env.geometry.collisions`
 ``collisions_min``     the same, the clearance reduced to its lane minimum (step_measure)
 ``integrate``          :func:`vapf_env.dynamics.integrate`
-``flight``             :func:`vapf_env.dynamics.flight_angles` + ``aircraft_mapping``
+``flight3``            :func:`vapf_env.dynamics.flight_angles` + ``aircraft_mapping`` on
+                       ``(B, N, 3)`` (its atan2 as vectorised block passes of Cephes' atan)
 ``target_state``       :func:`vapf_env.scenarios.target_state`
 ``planar_best``,       the planar (N <= 3) branch of :func:`vapf_env.metrics.formation_error`
 ``planar_error``
@@ -36,8 +37,10 @@ The kernels use the same formulas in the same order, the same branch conditions 
 tie-breaks, and the same clipping as the numpy code; every lane is computed by its own loop
 iteration (no reductions across lanes), so a batch equals its lanes run one at a time, bit for
 bit. ``tests/test_kernels.py`` holds each kernel equal to its numpy definition (to 1e-10; the
-kernels call libm for sqrt/pow/sin/cos/atan2 where numpy may use its SIMD loops, so the two paths
-can differ in the last bits, never in a branch taken on the test states).
+kernels call libm for sqrt/pow/sin/cos/atan2, and a polynomial atan for the reported flight
+angles, where numpy may use its SIMD loops, so the two paths can differ in the last bits, never in
+a branch taken on the test states). The kernels compile with ``error_model="numpy"``: a float
+division by zero gives inf/NaN, as in the numpy code, and does not raise (so loops can vectorise).
 
 Threads (opt-in: :func:`set_num_threads` or ``VAPF_NUM_THREADS``). Each top-level batched kernel
 ``K`` has a ``K_par(..., nt)`` (``parallel=True``) that calls ``K`` itself on ``nt`` chunks of
