@@ -23,7 +23,6 @@ cached expert action), in the sense of Gymnasium's ``stateful_*`` wrappers.
 
 from __future__ import annotations
 
-
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
