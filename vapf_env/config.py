@@ -174,6 +174,7 @@ class RewardWeights(_Serialisable):
 
     r = -formation·E - collision·[collided] + progress·Δ(leader distance to target)/s_ref
         - effort·|a|² - residual·|residual|² - residual_l1·|residual|₁ - radial·| |p_n − p_l| − r_a |
+        - slot·|slot_error_n|
 
     ``E`` is the formation error [m], ``a`` the agent's normalised action and the progress term
     is the decrease of the leader-target distance during the step, divided by ``v_max·dt`` so
@@ -181,7 +182,11 @@ class RewardWeights(_Serialisable):
     sphere [m]: every template slot lies at radius r_a, so it is a per-drone lower bound of that
     drone's share of E, a credit the shared E does not give (0 by default: SPEC §7's reward).
     ``residual_l1`` prices a small constant residual linearly, where the quadratic term does not
-    (0 by default).
+    (0 by default). The slot term is each follower's own slot error [m]
+    (:func:`vapf_env.observation.slot_errors`: its best-fit template slot, the fit that attains E,
+    minus its position, on the state after the step); the RMS of |slot_error_n| over the followers
+    is E, so it splits the shared E into per-drone credit (0 by default; needs N <= 6 followers,
+    :class:`vapf_env.core.FormationCore` raises ``ValueError`` otherwise).
     """
 
     formation: float = 1.0
@@ -191,10 +196,12 @@ class RewardWeights(_Serialisable):
     residual: float = 0.1
     radial: float = 0.0
     residual_l1: float = 0.0
+    slot: float = 0.0
 
     def __post_init__(self) -> None:
         _check_finite(self)
-        _check_nonneg(self, ("formation", "collision", "progress", "effort", "residual", "radial", "residual_l1"))
+        _check_nonneg(self, ("formation", "collision", "progress", "effort", "residual", "radial", "residual_l1",
+                             "slot"))
 
 
 @dataclass(frozen=True)
