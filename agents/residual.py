@@ -25,7 +25,7 @@ from stable_baselines3.common.policies import ActorCriticPolicy
 from stable_baselines3.sac.policies import SACPolicy
 
 from vapf_env.config import EnvConfig
-from vapf_env.observation import follower_layout, leader_accels, observe_followers, slot_errors
+from vapf_env.observation import follower_layout, observe_followers, residual_observation
 from vapf_env.vec_env import expert_actions, residual_action
 
 __all__ = ["ResidualActorCriticPolicy", "ResidualSACPolicy", "policy_kwargs", "zero_action_head",
@@ -278,13 +278,8 @@ class ResidualPolicy:
     def _obs(self, state, expert_action):
         obs = observe_followers(state)
         if expert_action is not None:
-            parts = [obs, expert_action.astype(np.float32)]
-            if self.slot_error_obs:
-                parts.append(slot_errors(state).astype(np.float32))
-            if self.leader_accel_obs:
-                la = leader_accels(state).astype(np.float32)
-                parts.append(np.broadcast_to(la[:, None, :], (la.shape[0], state.num_followers, 3)))
-            obs = np.concatenate(parts, axis=2)
+            obs = residual_observation(obs, state, expert_action, slot_error_obs=self.slot_error_obs,
+                                       leader_accel_obs=self.leader_accel_obs)
         return obs
 
     def _apply(self, obs, expert_action) -> np.ndarray:

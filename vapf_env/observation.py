@@ -40,7 +40,7 @@ from . import laws
 
 __all__ = ["ObservationLayout", "follower_layout", "leader_layout", "observe_followers", "observe_leader",
            "OBSTACLE_FEATURES", "slot_errors", "SLOT_ERROR_FIELD", "check_slot_error_obs", "leader_accels",
-           "LEADER_ACCEL_FIELD", "check_leader_accel_obs", "check_obs_flag"]
+           "LEADER_ACCEL_FIELD", "check_leader_accel_obs", "check_obs_flag", "residual_observation"]
 
 #: (name, size, low, high) of the optional residual observation field of :func:`slot_errors`
 SLOT_ERROR_FIELD = ("slot_error", 3, -np.inf, np.inf)
@@ -282,3 +282,18 @@ def leader_accels(state) -> np.ndarray:
     check_leader_accel_obs(state.config)
     mu, _ = leader_acceleration(state)
     return laws.normalised(np.asarray(mu, dtype=np.float64), float(state.config.a_max))
+
+
+def residual_observation(obs: np.ndarray, state, expert_action: np.ndarray, *, slot_error_obs: bool = False,
+                         leader_accel_obs: bool = False) -> np.ndarray:
+    """The residual adapters' lane observation ``(B, N, D')`` float32: the follower observation
+    ``obs`` ``(B, N, D)`` (:func:`observe_followers`), then ``expert_action`` ``(B, N, 3)``, then
+    the optional fields in layout order (:func:`slot_errors`, then :func:`leader_accels`, the same
+    for every follower of an environment)."""
+    parts = [obs, np.asarray(expert_action).astype(np.float32)]
+    if slot_error_obs:
+        parts.append(slot_errors(state).astype(np.float32))
+    if leader_accel_obs:
+        la = leader_accels(state).astype(np.float32)
+        parts.append(np.broadcast_to(la[:, None, :], (la.shape[0], state.num_followers, 3)))
+    return np.concatenate(parts, axis=2)

@@ -17,7 +17,7 @@ from .config import EnvConfig
 from .core import FormationCore
 from .metrics import info_metrics
 from .observation import (LEADER_ACCEL_FIELD, SLOT_ERROR_FIELD, check_leader_accel_obs, check_obs_flag,
-                          check_slot_error_obs, follower_layout, leader_accels, observe_followers, slot_errors)
+                          check_slot_error_obs, follower_layout, observe_followers, residual_observation)
 from .validation import as_batched_actions
 
 __all__ = ["VecFormationEnv", "residual_action", "expert_actions"]
@@ -167,13 +167,8 @@ class VecFormationEnv(VecEnv):
         obs = observe_followers(state)
         if self.expert is not None:
             self._expert_now = expert_actions(self.expert, state)
-            parts = [obs, self._expert_now.astype(np.float32)]
-            if self.slot_error_obs:
-                parts.append(slot_errors(state).astype(np.float32))
-            if self.leader_accel_obs:
-                la = leader_accels(state).astype(np.float32)
-                parts.append(np.broadcast_to(la[:, None, :], (la.shape[0], self.num_followers, 3)))
-            obs = np.concatenate(parts, axis=2)
+            obs = residual_observation(obs, state, self._expert_now, slot_error_obs=self.slot_error_obs,
+                                       leader_accel_obs=self.leader_accel_obs)
         return obs.reshape(self.num_envs, -1)
 
     def _positions(self) -> np.ndarray:
