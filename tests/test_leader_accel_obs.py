@@ -243,3 +243,27 @@ def test_checkpoint_mismatch(tmp_path):
     # a from-scratch checkpoint cannot carry the flag
     with pytest.raises(CheckpointMismatch, match="leader_accel_obs"):
         ResidualPolicy(plain.model, {"residual": False, "leader_accel_obs": True})
+
+
+def test_residual_observation_checks_shapes():
+    """observation.residual_observation (the lane observation of VecFormationEnv and
+    ResidualPolicy) appends the fields in layout order and names a wrong shape."""
+    from vapf_env.observation import residual_observation, slot_errors
+
+    core = FormationCore("paper", num_envs=2)
+    core.reset(seed=0)
+    s = core.state
+    obs = observe_followers(s)
+    ex = CompositeVAPF()(s)
+    full = residual_observation(obs, s, ex, slot_error_obs=True, leader_accel_obs=True)
+    d = obs.shape[2]
+    assert full.dtype == np.float32 and full.shape == obs.shape[:2] + (d + 9,)
+    np.testing.assert_array_equal(full[..., d:d + 3], ex.astype(np.float32))
+    np.testing.assert_array_equal(full[..., d + 3:d + 6], slot_errors(s).astype(np.float32))
+    np.testing.assert_array_equal(full[..., d + 6:], np.broadcast_to(leader_accels(s).astype(np.float32)[:, None],
+                                                                     (2, 3, 3)))
+    with pytest.raises(ValueError, match="expert_action"):
+        residual_observation(obs, s, ex[:, :2])
+    with pytest.raises(ValueError, match="obs must be"):
+        residual_observation(obs[0], s, ex)
+

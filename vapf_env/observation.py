@@ -290,7 +290,14 @@ def residual_observation(obs: np.ndarray, state, expert_action: np.ndarray, *, s
     ``obs`` ``(B, N, D)`` (:func:`observe_followers`), then ``expert_action`` ``(B, N, 3)``, then
     the optional fields in layout order (:func:`slot_errors`, then :func:`leader_accels`, the same
     for every follower of an environment)."""
-    parts = [obs, np.asarray(expert_action).astype(np.float32)]
+    obs = np.asarray(obs)
+    expert_action = np.asarray(expert_action)
+    want = (state.num_envs, state.num_followers)
+    if obs.ndim != 3 or obs.shape[:2] != want:
+        raise ValueError(f"residual_observation: obs must be (B, N, D) with (B, N) = {want}, got {obs.shape}")
+    if expert_action.shape != want + (3,):
+        raise ValueError(f"residual_observation: expert_action must be {want + (3,)}, got {expert_action.shape}")
+    parts = [obs, expert_action.astype(np.float32)]
     if slot_error_obs:
         parts.append(slot_errors(state).astype(np.float32))
     if leader_accel_obs:
