@@ -24,6 +24,8 @@ from agents import CompositeVAPF  # noqa: E402
 from agents.residual import CheckpointMismatch, ResidualPolicy, policy_kwargs, write_config  # noqa: E402
 from vapf_env.vec_env import VecFormationEnv  # noqa: E402
 
+from helpers import edit_config  # noqa: E402
+
 
 def _reference(state) -> np.ndarray:
     """leader_acceleration(state) norm-clipped to a_max, / a_max, in plain numpy."""
@@ -217,17 +219,14 @@ def test_checkpoint_mismatch(tmp_path):
             d.mkdir()
             bad = _save(d, lacc, config_lacc)
             if not keep_dim:
-                cfg = json.loads((d / "config.json").read_text())
-                cfg.pop("obs_dim")
-                (d / "config.json").write_text(json.dumps(cfg))
+                edit_config(d, drop=("obs_dim",))
             with pytest.raises(CheckpointMismatch, match="leader_accel_obs"):
                 ResidualPolicy.load(bad)
     # a non-bool field is refused
     d = tmp_path / "nonbool"
     d.mkdir()
     bad = _save(d, True)
-    cfg = json.loads((d / "config.json").read_text())
-    (d / "config.json").write_text(json.dumps(dict(cfg, leader_accel_obs="yes")))
+    edit_config(d, leader_accel_obs="yes")
     with pytest.raises(ValueError, match="leader_accel_obs"):
         ResidualPolicy.load(bad)
     # at act time: a policy that would build the field for a plain checkpoint

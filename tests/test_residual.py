@@ -21,6 +21,8 @@ from agents.residual import (CheckpointMismatch, ResidualPolicy, expert_warmup, 
                              write_config)
 from vapf_env.vec_env import VecFormationEnv  # noqa: E402
 
+from helpers import edit_config  # noqa: E402
+
 ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = ROOT / "models" / "residual_ppo.zip"
 
@@ -335,17 +337,14 @@ def test_slot_error_checkpoint_round_trip_and_mismatch(tmp_path):
         d = tmp_path / f"bad_{slot}"
         d.mkdir()
         bad = _save_slot(d, slot, config_slot)
-        cfg = json.loads((d / "config.json").read_text())
-        cfg.pop("obs_dim")  # only the N/K/flag check is left
-        (d / "config.json").write_text(json.dumps(cfg))
+        edit_config(d, drop=("obs_dim",))  # only the N/K/flag check is left
         with pytest.raises(CheckpointMismatch, match="slot_error_obs"):
             ResidualPolicy.load(bad)
     # obs_dim disagreeing with the checkpoint is refused too
     d = tmp_path / "bad_dim"
     d.mkdir()
     bad = _save_slot(d, False)
-    cfg = json.loads((d / "config.json").read_text())
-    (d / "config.json").write_text(json.dumps(dict(cfg, obs_dim=cfg["obs_dim"] + 3)))
+    edit_config(d, obs_dim=json.loads((d / "config.json").read_text())["obs_dim"] + 3)
     with pytest.raises(CheckpointMismatch, match="obs_dim"):
         ResidualPolicy.load(bad)
     # at act time: a policy that would build the slot-error observation for a plain checkpoint
