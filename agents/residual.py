@@ -11,7 +11,9 @@ residual RL that these helpers implement:
 - SAC/TD3 warm up on expert-only transitions (zero residual) instead of uniform random actions
   (:func:`expert_warmup`);
 - :meth:`ResidualPolicy.load` restores a checkpoint plus its ``config.json`` and refuses an env
-  whose spaces or configuration do not match.
+  whose spaces or configuration do not match;
+- a residual can be warm-started by behaviour cloning (DAgger) from a hand-written teacher
+  (:class:`CentroidTeacher`, :func:`behaviour_clone`) and then fine-tuned by PPO.
 """
 
 from __future__ import annotations
@@ -21,7 +23,9 @@ from pathlib import Path
 
 import numpy as np
 import torch as th
+from gymnasium import spaces
 from stable_baselines3.common.policies import ActorCriticPolicy
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.sac.policies import SACPolicy
 
 from vapf_env.config import EnvConfig
@@ -30,7 +34,8 @@ from vapf_env.vec_env import expert_actions, residual_action
 
 __all__ = ["ResidualActorCriticPolicy", "ResidualSACPolicy", "policy_kwargs", "zero_action_head",
            "expert_warmup", "ResidualPolicy", "CheckpointMismatch", "ALGOS", "write_config", "make_expert",
-           "MATCH_FIELDS", "CONFIG_NAME"]
+           "MATCH_FIELDS", "CONFIG_NAME", "CentroidTeacher", "TEACHERS", "behaviour_clone",
+           "ObsSelect"]
 
 ALGOS = ("ppo", "sac")
 CONFIG_NAME = "config.json"
@@ -59,6 +64,23 @@ def zero_action_head(policy) -> None:
         layer.bias.zero_()
 
 
+class ObsSelect(BaseFeaturesExtractor):
+    """Features extractor that passes only the observation entries ``indices`` (flat, in that
+    order) to the policy and value networks: a residual that sees what it needs and nothing a
+    training scenario could make it overfit to (e.g. ``ObservationLayout.indices``)."""
+
+    def __init__(self, observation_space: spaces.Box, indices):
+        idx = [int(i) for i in indices]
+        dim = int(np.prod(observation_space.shape))
+        if not idx or min(idx) < 0 or max(idx) >= dim:
+            raise ValueError(f"ObsSelect: indices must be a non-empty list in [0, {dim}), got {indices!r}")
+        super().__init__(observation_space, features_dim=len(idx))
+        self.register_buffer("index", th.as_tensor(idx, dtype=th.long), persistent=False)
+
+    def forward(self, observations: th.Tensor) -> th.Tensor:
+        return observations.flatten(1).index_select(1, self.index)
+
+
 class ResidualActorCriticPolicy(ActorCriticPolicy):
     """``ActorCriticPolicy`` whose action mean starts at exactly 0 (zero residual = the expert)."""
 
@@ -81,22 +103,28 @@ class ResidualSACPolicy(SACPolicy):
                 log_std.bias.fill_(float(self.actor.log_std_init))
 
 
-def policy_kwargs(algo: str = "ppo", *, net_arch=(64, 64), log_std_init: float = -2.0) -> dict:
+def policy_kwargs(algo: str = "ppo", *, net_arch=(64, 64), log_std_init: float = -2.0, obs_indices=None) -> dict:
     """SB3 ``policy`` and ``policy_kwargs`` for a residual learner.
 
     Returns ``{"policy": class, "policy_kwargs": {...}}``; pass both to ``PPO(...)``/``SAC(...)``.
     PPO: zero-initialised action mean and ``log_std_init`` (σ = e^-2 ≈ 0.14 by default).
     SAC: zero-initialised mean and log-std bias ``log_std_init``.
+    ``obs_indices``: the networks see only these observation entries (:class:`ObsSelect`).
     """
     algo = algo.lower()
     arch = [int(x) for x in net_arch]
     if algo == "ppo":
-        return {"policy": ResidualActorCriticPolicy,
-                "policy_kwargs": {"net_arch": dict(pi=arch, vf=arch), "log_std_init": float(log_std_init)}}
-    if algo == "sac":
-        return {"policy": ResidualSACPolicy,
-                "policy_kwargs": {"net_arch": arch, "log_std_init": float(log_std_init)}}
-    raise ValueError(f"unknown algo {algo!r}; valid algos are {ALGOS}")
+        out = {"policy": ResidualActorCriticPolicy,
+               "policy_kwargs": {"net_arch": dict(pi=arch, vf=arch), "log_std_init": float(log_std_init)}}
+    elif algo == "sac":
+        out = {"policy": ResidualSACPolicy,
+               "policy_kwargs": {"net_arch": arch, "log_std_init": float(log_std_init)}}
+    else:
+        raise ValueError(f"unknown algo {algo!r}; valid algos are {ALGOS}")
+    if obs_indices is not None:
+        out["policy_kwargs"].update(features_extractor_class=ObsSelect,
+                                    features_extractor_kwargs={"indices": [int(i) for i in obs_indices]})
+    return out
 
 
 def expert_warmup(model, steps: int) -> int:
@@ -127,6 +155,191 @@ def expert_warmup(model, steps: int) -> int:
         stored += env.num_envs
     model._last_obs = obs
     return stored
+
+
+# ----------------------------------------------------------------------------- teacher and BC
+class CentroidTeacher:
+    """A hand-written residual: a common-mode PD that holds the formation's centroid on the leader.
+
+    Every follower of an environment gets the same correction (in m/s²)
+
+        μ_c = w · (k_c · (p_l − c) + k_cd · (v_l − v̄)),
+
+    with c and v̄ the followers' mean position and velocity, and w = clip(δ_min / gate, 0, 1)
+    a fade-out by the smallest normalised clearance δ_min of any follower to any active obstacle
+    (w = 1 with ``gate`` = 0 or no obstacle). w is the same for all followers of an environment, so
+    the correction is exactly common mode. The residual action is ``clip(μ_c / (scale · a_max), -1, 1)``
+    per component, so the applied action is the expert's plus ``scale`` times it, as in
+    :func:`vapf_env.vec_env.residual_action`.
+
+    Why common mode: the centroid's offset from the leader is most of the composite expert's
+    formation error (on forest seeds 0-19 an RMS of 0.31 m of E's 0.41 m; on ``paper`` 0.56 of
+    0.60), and a correction that moves all followers alike leaves their relative motion, and so
+    the vortex senses they latch at each cylinder, as the expert has them (a per-follower fade-out,
+    measured, broke that and let two followers touch). The fade-out keeps it from pushing the
+    formation into a cylinder. Its inputs are in a follower's residual observation
+    (``leader_rel_position``, ``leader_rel_velocity``, the other followers' Δp and Δv), except
+    the other followers' clearances, which a policy must infer from the obstacles it observes.
+
+    ``teacher(state)`` gives the applied actions ``(B, N, 3)`` (it acts like an expert, for
+    ``vapf-eval``-style rollouts); ``teacher.residual(state)`` the residual actions in [-1, 1].
+    """
+
+    leader_mode = "composite"
+
+    def __init__(self, kc: float = 8.0, kcd: float = 6.0, gate: float = 1.0, scale: float = 0.5, expert=None,
+                 fade: str = "own"):
+        if fade not in ("own", "formation"):
+            raise ValueError(f"CentroidTeacher: fade must be 'own' or 'formation', got {fade!r}")
+        self.fade = fade
+        for name, v in (("kc", kc), ("kcd", kcd), ("gate", gate)):
+            if not (np.isfinite(v) and v >= 0):
+                raise ValueError(f"CentroidTeacher: {name} must be finite and >= 0, got {v!r}")
+        if not (np.isfinite(scale) and 0 < scale <= 1):
+            raise ValueError(f"CentroidTeacher: scale must be in (0, 1], got {scale!r}")
+        self.kc, self.kcd, self.gate, self.scale = float(kc), float(kcd), float(gate), float(scale)
+        self.expert = expert if expert is not None else make_expert("composite")
+        self.leader_mode = getattr(self.expert, "leader_mode", "composite")
+
+    def __repr__(self) -> str:
+        return (f"CentroidTeacher(kc={self.kc}, kcd={self.kcd}, gate={self.gate}, scale={self.scale}, "
+                f"fade={self.fade!r})")
+
+    def reset(self) -> None:
+        if hasattr(self.expert, "reset"):
+            self.expert.reset()
+
+    def accel(self, state) -> np.ndarray:
+        """The correction μ_c ``(B, N, 3)`` [m/s²] (before the clip)."""
+        from vapf_env import laws
+
+        common = (self.kc * (state.leader_pos - state.pos.mean(axis=1))
+                  + self.kcd * (state.leader_vel - state.vel.mean(axis=1)))  # (B, 3)
+        acc = np.broadcast_to(common[:, None, :], state.pos.shape).copy()
+        if self.gate > 0:
+            field = state.obstacle_field()
+            if field.center.shape[1] > 0:
+                _, delta, _ = laws.clearance(state.pos, field)  # (B, N, M)
+                nearest = np.min(np.where(field.active[:, None, :], delta, np.inf), axis=2)  # (B, N)
+                if self.fade == "formation":
+                    nearest = np.broadcast_to(nearest.min(axis=1, keepdims=True), nearest.shape)
+                acc *= np.clip(nearest / self.gate, 0.0, 1.0)[..., None]
+        return acc
+
+    def residual(self, state) -> np.ndarray:
+        """Residual actions ``(B, N, 3)`` in [-1, 1] for the applied scale ``self.scale``."""
+        return np.clip(self.accel(state) / (self.scale * state.config.a_max), -1.0, 1.0)
+
+    def __call__(self, state) -> np.ndarray:
+        """Applied normalised follower actions ``(B, N, 3)``: the expert plus the residual."""
+        return residual_action(expert_actions(self.expert, state), self.residual(state), self.scale)
+
+
+#: teachers of ``vapf-train --bc-teacher``
+TEACHERS = {"centroid": CentroidTeacher}
+
+
+def behaviour_clone(model, venv, teacher, lane_steps: int, *, rounds: int = 4, epochs: int = 10,
+                    batch_size: int = 4096, learning_rate: float = 1e-3, value_epochs: int = 5, seed: int = 0,
+                    log=None) -> list[dict]:
+    """Warm-start a PPO residual ``model`` by DAgger on ``teacher``'s residual actions.
+
+    Each of ``rounds`` rounds steps the :class:`vapf_env.VecFormationEnv` ``venv`` (residual mode)
+    for ``lane_steps / rounds`` lane-steps and labels every lane observation with
+    ``teacher.residual(venv.core.state)`` of the state it was observed in. Round 0 acts with the
+    teacher, later rounds with the model's own deterministic action (DAgger: the labels then cover
+    the states the learner visits). After each round the action mean is fitted to all labels so
+    far (MSE, Adam, ``epochs`` passes). After the last round the value net is fitted to that
+    round's discounted returns (``model.gamma``; the last 1/(1-γ)·4 steps of the round, whose
+    returns are cut short, are left out), so that PPO fine-tuning does not start from a random
+    critic. ``log_std`` is left as it is.
+
+    Returns one dict per round (``round``, ``samples``, ``loss``: the final epoch's mean MSE,
+    ``teacher_rms``: the labels' RMS, ``value_loss`` on the last one).
+    """
+    from stable_baselines3 import PPO
+
+    if not isinstance(model, PPO):
+        raise TypeError(f"behaviour_clone supports PPO models, got {type(model).__name__}")
+    if getattr(venv, "expert", None) is None:
+        raise ValueError("behaviour_clone needs a VecFormationEnv in residual mode (with an expert)")
+    if rounds < 1 or epochs < 1 or batch_size < 1:
+        raise ValueError(f"behaviour_clone: rounds, epochs and batch_size must be >= 1, got {rounds}, {epochs}, "
+                         f"{batch_size}")
+    if not np.isclose(getattr(teacher, "scale", venv.residual_scale), venv.residual_scale):
+        raise ValueError(f"behaviour_clone: the teacher's scale {teacher.scale} differs from the env's "
+                         f"residual_scale {venv.residual_scale}")
+    lanes = venv.num_envs
+    steps = max(1, int(lane_steps) // (rounds * lanes))
+    policy = model.policy
+    opt = th.optim.Adam(policy.parameters(), lr=learning_rate)
+    gen = th.Generator().manual_seed(int(seed))
+    obs_all: list[np.ndarray] = []
+    lab_all: list[np.ndarray] = []
+    history: list[dict] = []
+    obs = venv.reset()
+    for r in range(rounds):
+        round_obs, round_rew, round_done = [], [], []
+        for _ in range(steps):
+            label = teacher.residual(venv.core.state).reshape(lanes, 3).astype(np.float32)
+            obs_all.append(obs.copy())
+            lab_all.append(label)
+            round_obs.append(obs.copy())
+            act = label if r == 0 else policy.predict(obs, deterministic=True)[0]
+            obs, rew, done, _ = venv.step(act)
+            round_rew.append(rew.astype(np.float32))
+            round_done.append(done.copy())
+        x = th.as_tensor(np.concatenate(obs_all))
+        y = th.as_tensor(np.concatenate(lab_all))
+        policy.set_training_mode(True)
+        for _ in range(epochs):
+            perm = th.randperm(len(x), generator=gen)
+            total, count = 0.0, 0
+            for i in range(0, len(x), batch_size):
+                idx = perm[i:i + batch_size]
+                mean = policy.get_distribution(x[idx]).distribution.mean
+                loss = th.mean((mean - y[idx]) ** 2)
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+                total += loss.item() * len(idx)
+                count += len(idx)
+        rec = {"round": r, "samples": int(len(x)), "loss": total / count,
+               "teacher_rms": float(th.sqrt(th.mean(y ** 2)))}
+        history.append(rec)
+        if log is not None:
+            log(rec)
+    # the critic, on the last round's own returns
+    rew = np.stack(round_rew)  # (T, lanes)
+    done = np.stack(round_done)
+    ret = np.zeros_like(rew)
+    acc = np.zeros(lanes, dtype=np.float32)
+    for t in range(len(rew) - 1, -1, -1):
+        acc = rew[t] + model.gamma * acc * (~done[t])
+        ret[t] = acc
+    keep = max(0, len(rew) - int(4 / max(1e-6, 1 - model.gamma)))
+    if keep > 0 and value_epochs > 0:
+        xv = th.as_tensor(np.concatenate(round_obs[:keep]))
+        yv = th.as_tensor(ret[:keep].reshape(-1, 1))
+        vopt = th.optim.Adam(policy.parameters(), lr=learning_rate)
+        for _ in range(value_epochs):
+            perm = th.randperm(len(xv), generator=gen)
+            total, count = 0.0, 0
+            for i in range(0, len(xv), batch_size):
+                idx = perm[i:i + batch_size]
+                # only the critic's own layers move: the actor's output is held by the gradient mask
+                vloss = th.mean((policy.predict_values(xv[idx]) - yv[idx]) ** 2)
+                vopt.zero_grad()
+                vloss.backward()
+                for name, prm in policy.named_parameters():
+                    if not (name.startswith("mlp_extractor.value_net") or name.startswith("value_net")):
+                        prm.grad = None
+                vopt.step()
+                total += vloss.item() * len(idx)
+                count += len(idx)
+        history[-1]["value_loss"] = total / count
+    policy.set_training_mode(False)
+    return history
 
 
 # ----------------------------------------------------------------------------- config / experts

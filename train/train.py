@@ -88,6 +88,25 @@ class Args:
     leader_accel_obs: bool = False
     """append the virtual leader's acceleration (core leader law, norm-clipped to a_max, / a_max) to
     the residual observation (residual mode only; recorded in config.json)."""
+    bc_teacher: str | None = None
+    """warm-start the residual by behaviour cloning (DAgger) from this hand-written teacher before
+    PPO (``centroid``: :class:`agents.residual.CentroidTeacher`); None: no BC."""
+    bc_steps: int = 1_000_000
+    """lane-steps of BC data (over all rounds; not counted in --timesteps)."""
+    bc_rounds: int = 4
+    bc_epochs: int = 10
+    teacher_kc: float = 8.0
+    """CentroidTeacher k_c [1/s²]."""
+    teacher_kcd: float = 6.0
+    """CentroidTeacher k_cd [1/s]."""
+    teacher_gate: float = 1.0
+    """CentroidTeacher fade-out clearance."""
+    teacher_fade: str = "own"
+    """CentroidTeacher fade-out by each follower's own clearance (``own``) or the formation's
+    smallest (``formation``)."""
+    policy_obs: tuple | None = None
+    """the networks see only these observation parts (field names or ``obstacles.K.FEATURE``;
+    :class:`agents.residual.ObsSelect`); None: all of it."""
     net_arch: tuple = (64, 64)
     warmup_steps: int = 500
     """SAC/TD3: vector steps of expert-only (zero-residual) transitions put in the replay buffer."""
@@ -161,6 +180,18 @@ def parse_args(argv: Sequence[str] | None = None) -> Args:
                    help="append each follower's slot error (metres) to the residual observation")
     p.add_argument("--leader-accel-obs", action=argparse.BooleanOptionalAction, default=d.leader_accel_obs,
                    help="append the virtual leader's normalised acceleration to the residual observation")
+    p.add_argument("--bc-teacher", choices=("centroid",), default=d.bc_teacher,
+                   help="behaviour-clone this hand-written teacher (DAgger) before PPO")
+    p.add_argument("--bc-steps", type=int, default=d.bc_steps, help="lane-steps of BC data")
+    p.add_argument("--bc-rounds", type=int, default=d.bc_rounds)
+    p.add_argument("--bc-epochs", type=int, default=d.bc_epochs)
+    p.add_argument("--teacher-kc", type=float, default=d.teacher_kc)
+    p.add_argument("--teacher-kcd", type=float, default=d.teacher_kcd)
+    p.add_argument("--teacher-gate", type=float, default=d.teacher_gate)
+    p.add_argument("--teacher-fade", choices=("own", "formation"), default=d.teacher_fade)
+    p.add_argument("--policy-obs", type=lambda s: tuple(x for x in s.split(",") if x), default=d.policy_obs,
+                   help="comma-separated observation parts the networks see (e.g. "
+                        "leader_rel_position,others,obstacles.0.clearance); default: all")
     p.add_argument("--net-arch", type=lambda s: tuple(int(x) for x in s.split(",")), default=d.net_arch)
     p.add_argument("--warmup-steps", type=int, default=d.warmup_steps)
     p.add_argument("--buffer-size", type=int, default=d.buffer_size)
@@ -187,6 +218,16 @@ def parse_args(argv: Sequence[str] | None = None) -> Args:
         p.error("--slot-error-obs needs residual mode (not --no-residual)")
     if args.leader_accel_obs and not args.residual:
         p.error("--leader-accel-obs needs residual mode (not --no-residual)")
+    if args.bc_teacher is not None:
+        if args.algo != "ppo" or not args.residual:
+            p.error("--bc-teacher needs --algo ppo in residual mode")
+        for name in ("bc_steps", "bc_rounds", "bc_epochs"):
+            if getattr(args, name) < 1:
+                p.error(f"--{name.replace('_', '-')} must be >= 1")
+        try:
+            _teacher(args)
+        except ValueError as exc:
+            p.error(f"--bc-teacher {args.bc_teacher}: {exc}")
     from vapf_env.config import EnvConfig
     from vapf_env.scenarios import get_scenario
 
@@ -200,6 +241,14 @@ def parse_args(argv: Sequence[str] | None = None) -> Args:
     except (KeyError, ValueError, TypeError) as exc:
         p.error(f"--env: {exc.args[0] if exc.args else exc}")
     return args
+
+
+def _teacher(args: Args):
+    """The BC teacher of ``args`` (``--bc-teacher``), with the run's residual scale."""
+    from agents.residual import TEACHERS, make_expert
+
+    return TEACHERS[args.bc_teacher](kc=args.teacher_kc, kcd=args.teacher_kcd, gate=args.teacher_gate,
+                                     scale=args.scale, expert=make_expert(args.expert), fade=args.teacher_fade)
 
 
 # ----------------------------------------------------------------------------- evaluation
@@ -304,23 +353,29 @@ def _make_callback(args: Args, run_dir: Path, config: dict, expert_factory, ckpt
             self._next = 0
             self.best_score = float("inf")
 
-        def run_eval(self) -> None:
+        def run_eval(self, phase: str | None = None, log: bool = True) -> None:
+            """Evaluate now; ``phase`` labels the records (``expert``: the untrained residual,
+            ``bc``: after behaviour cloning, ``rl``: during training)."""
+            phase = phase or "rl"
             policy = ResidualPolicy(self.model, config, expert_factory() if args.residual else None)
             for scn in args.eval_scenarios:
                 t = time.time()
                 recs = evaluate(policy, scn, args.eval_seeds, **args.overrides)
                 s = summarise(recs)
-                s.update(timesteps=int(self.num_timesteps), scenario=scn, eval_seconds=round(time.time() - t, 2))
+                s.update(timesteps=int(self.num_timesteps), scenario=scn, eval_seconds=round(time.time() - t, 2),
+                         phase=phase)
                 self.history.append(s)
-                for k in ("formation_error_mean", "success", "collisions", "local_minima", "path_length"):
-                    self.logger.record(f"eval/{scn}/{k}", s[k])
+                if log:
+                    for k in ("formation_error_mean", "success", "collisions", "local_minima", "path_length"):
+                        self.logger.record(f"eval/{scn}/{k}", s[k])
             self.select()
             self.write()
 
         def select(self) -> None:
             """Keep the best checkpoint so far in ``best/``: the lowest held-out formation error
             among evaluations with no more collision episodes and no lower success than the
-            expert's (the t = 0 evaluation, where the zero-initialised residual is the expert)."""
+            expert's (the first evaluation, where the zero-initialised residual is the expert; with
+            ``--bc-teacher`` it runs before behaviour cloning)."""
             k = len(args.eval_scenarios)
             now, base = self.history[-k:], self.history[:k]
             ok = all(h["collision_episodes"] <= b["collision_episodes"] and h["success"] >= b["success"] - 1e-9
@@ -339,7 +394,7 @@ def _make_callback(args: Args, run_dir: Path, config: dict, expert_factory, ckpt
 
         def write(self) -> None:
             (run_dir / "eval.json").write_text(json.dumps(self.history, indent=2))
-            keys = ["timesteps", "scenario", "episodes", "collision_episodes", *EVAL_KEYS, "eval_seconds", "best"]
+            keys = ["timesteps", "phase", "scenario", "episodes", "collision_episodes", *EVAL_KEYS, "eval_seconds", "best"]
             with open(run_dir / "eval.csv", "w", newline="") as fh:
                 w = csv.DictWriter(fh, fieldnames=keys, extrasaction="ignore")
                 w.writeheader()
@@ -353,7 +408,7 @@ def _make_callback(args: Args, run_dir: Path, config: dict, expert_factory, ckpt
 
         def _on_training_start(self) -> None:
             if args.eval_freq > 0:
-                self.run_eval()
+                self.run_eval(phase="bc" if args.bc_teacher else "expert")
                 self._next = self.num_timesteps + args.eval_freq
 
         def _on_step(self) -> bool:
@@ -399,7 +454,14 @@ def train(args: Args) -> Path:
         extra={"checkpoint": f"{name}.zip", "args": asdict(args),
                "command": "vapf-train " + " ".join(sys.argv[1:]) if sys.argv and sys.argv[0].endswith("vapf-train") else None,
                "obs_dim": int(venv.observation_space.shape[0]), "num_followers": venv.num_followers})
-    pk = policy_kwargs(args.algo, net_arch=args.net_arch, log_std_init=args.log_std_init)
+    obs_indices = None
+    if args.policy_obs:
+        try:
+            obs_indices = venv.layout.indices(args.policy_obs)
+        except KeyError as exc:
+            raise SystemExit(f"vapf-train: --policy-obs: {exc.args[0]}") from None
+        config["policy_obs_indices"] = obs_indices
+    pk = policy_kwargs(args.algo, net_arch=args.net_arch, log_std_init=args.log_std_init, obs_indices=obs_indices)
     if not args.residual:  # from scratch: the default SB3 initialisation
         from stable_baselines3.common.policies import ActorCriticPolicy
         from stable_baselines3.sac.policies import SACPolicy
@@ -419,6 +481,17 @@ def train(args: Args) -> Path:
     callback = _make_callback(args, run_dir, config, lambda: make_expert(args.expert), f"{name}.zip")
     callbacks = [callback] + ([_progress_callback(args.timesteps)] if args.progress else [])
     t0 = time.time()
+    if args.bc_teacher is not None:
+        from agents.residual import behaviour_clone
+
+        callback.init_callback(model)
+        if args.eval_freq > 0:
+            callback.run_eval(phase="expert", log=False)  # the baseline of best/ selection
+        teacher = _teacher(args)
+        t_bc = time.time()
+        bc = behaviour_clone(model, venv, teacher, args.bc_steps, rounds=args.bc_rounds, epochs=args.bc_epochs,
+                             seed=args.seed, log=lambda rec: print(f"vapf-train: BC {rec}", flush=True))
+        config["bc"] = {"teacher": repr(teacher), "rounds": bc, "seconds": round(time.time() - t_bc, 1)}
     model.learn(total_timesteps=args.timesteps, callback=callbacks, tb_log_name=name)
     ckpt = run_dir / f"{name}.zip"
     model.save(str(ckpt))

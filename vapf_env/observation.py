@@ -72,6 +72,31 @@ class ObservationLayout:
             start += size
         raise KeyError(f"observation has no field {name!r}; fields are {self.names}")
 
+    def indices(self, names) -> list[int]:
+        """Flat indices of the named parts, in the order given: a field name (all its entries)
+        or ``obstacles.K.FEATURE`` (feature FEATURE of the K-th nearest obstacle, FEATURE one of
+        :data:`OBSTACLE_FEATURES`). Raises ``KeyError`` naming an unknown part."""
+        out: list[int] = []
+        for name in names:
+            parts = str(name).split(".")
+            if len(parts) == 3 and parts[0] == "obstacles":
+                block = self.slice("obstacles")
+                k_obs = (block.stop - block.start) // len(OBSTACLE_FEATURES)
+                if not parts[1].isdigit() or int(parts[1]) >= k_obs:
+                    raise KeyError(f"observation part {name!r}: obstacle index must be 0..{k_obs - 1}")
+                if parts[2] not in OBSTACLE_FEATURES:
+                    raise KeyError(f"observation part {name!r}: feature must be one of {OBSTACLE_FEATURES}")
+                out.append(block.start + int(parts[1]) * len(OBSTACLE_FEATURES) + OBSTACLE_FEATURES.index(parts[2]))
+            elif len(parts) == 1:
+                sl = self.slice(name)
+                out.extend(range(sl.start, sl.stop))
+            else:
+                raise KeyError(f"observation part {name!r}: use a field name or obstacles.K.FEATURE; "
+                               f"fields are {self.names}")
+        if len(set(out)) != len(out):
+            raise KeyError(f"observation parts {list(names)} select an entry twice")
+        return out
+
     def split(self, obs: np.ndarray) -> dict[str, np.ndarray]:
         """Views of ``obs[..., dim]`` per field."""
         return {name: obs[..., self.slice(name)] for name in self.names}
