@@ -49,7 +49,7 @@ def test_ppo_residual_smoke_run(tmp_path, capsys):
     steps = [h["timesteps"] for h in hist]
     assert steps[0] == 0 and steps[-1] >= 2048 and len(steps) >= 3
     assert all(np.isfinite(h["formation_error_mean"]) for h in hist)
-    assert (run / "eval.csv").read_text().startswith("timesteps,scenario")
+    assert (run / "eval.csv").read_text().startswith("timesteps,phase,scenario")
     assert (run / "learning_curve.png").stat().st_size > 1000
     # the t = 0 evaluation (the expert) is the first "best"; best/ loads like the final checkpoint
     assert hist[0].get("best") is True

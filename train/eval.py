@@ -82,11 +82,21 @@ def expand_policies(specs: Sequence[str]) -> list[str]:
                 out.append(p)
             elif p.startswith("residual:") and len(p) > len("residual:"):
                 out.append(p)
+            elif p.startswith("teacher:") and p[len("teacher:"):] in _teacher_names():
+                out.append(p)
             else:
                 raise ValueError(f"unknown policy {p!r}; valid policies are {', '.join(POLICY_NAMES)}, "
-                                 "all, or residual:PATH")
+                                 f"all, residual:PATH, or teacher:NAME with NAME in {_teacher_names()}")
     seen = set()
     return [p for p in out if not (p in seen or seen.add(p))]
+
+
+def _teacher_names() -> tuple:
+    try:
+        from agents.residual import TEACHERS
+    except ImportError:  # stable-baselines3 / torch not installed
+        return ()
+    return tuple(sorted(TEACHERS))
 
 
 def make_policy(name: str):
@@ -111,8 +121,12 @@ def make_policy(name: str):
             raise RuntimeError(f"ResidualPolicy.load({path!r}) did not return a policy with a leader_mode "
                                "that is callable on a State")
         return policy
+    if name.startswith("teacher:") and name[len("teacher:"):] in _teacher_names():
+        from agents.residual import TEACHERS
+
+        return TEACHERS[name[len("teacher:"):]]()  # the hand-written residual with its default gains
     raise ValueError(f"unknown policy {name!r}; valid policies are {', '.join(POLICY_NAMES)}, all, "
-                     "or residual:PATH")
+                     f"residual:PATH, or teacher:NAME with NAME in {_teacher_names()}")
 
 
 # ----------------------------------------------------------------------------- rollout
@@ -271,7 +285,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenario", nargs="+", default=["paper"], metavar="NAME|FILE",
                    help="scenario names or JSON/YAML files (several allowed; default: paper)")
     p.add_argument("--policy", nargs="+", default=["all"], metavar="POLICY",
-                   help="composite, conventional, leader-follower, all, or residual:PATH; several "
+                   help="composite, conventional, leader-follower, all, residual:PATH, or teacher:centroid "
+                        "(the hand-written residual that vapf-train --bc-teacher clones); several "
                         "allowed, also comma-separated (default: all)")
     p.add_argument("--seeds", default="0-9", help="seed range like 0-19, or a list like 0,3,5 (default 0-9)")
     p.add_argument("--json", type=Path, default=None, metavar="OUT.json",

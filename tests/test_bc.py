@@ -1,0 +1,199 @@
+"""The hand-written centroid teacher, DAgger behaviour cloning and the ObsSelect extractor."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+pytest.importorskip("stable_baselines3")
+
+import torch as th  # noqa: E402
+from stable_baselines3 import PPO, SAC  # noqa: E402
+
+from agents import CompositeVAPF  # noqa: E402
+from agents.residual import (CentroidTeacher, ObsSelect, ResidualPolicy, behaviour_clone,  # noqa: E402
+                             policy_kwargs)
+from train.eval import expand_policies, make_policy  # noqa: E402
+from train.train import main, parse_args  # noqa: E402
+from vapf_env import laws  # noqa: E402
+from vapf_env.core import FormationCore  # noqa: E402
+from vapf_env.observation import OBSTACLE_FEATURES, follower_layout  # noqa: E402
+from vapf_env.vec_env import VecFormationEnv  # noqa: E402
+
+TINY = ["--env", "horizon=2.0", "--eval-scenarios", "paper", "--eval-seeds", "0", "--no-progress"]
+POLICY_OBS = "leader_rel_position,leader_rel_velocity,others,obstacles.0.clearance,obstacles.0.mask"
+
+
+def _moved_core(scenario="forest", seeds=(0, 1, 2), steps=40):
+    """A core some steps into its episodes (the formation off its ideal, obstacles near)."""
+    core = FormationCore(scenario, num_envs=len(seeds), leader="composite")
+    core.seed_lanes(list(seeds))
+    core.reset()
+    expert = CompositeVAPF()
+    for _ in range(steps):
+        core.step(np.asarray(expert(core.state)) * core.config.a_max)
+    return core
+
+
+# ----------------------------------------------------------------------------- teacher
+def test_centroid_teacher_is_the_common_mode_pd_and_fades_near_obstacles():
+    state = _moved_core().state
+    kc, kcd, scale = 8.0, 6.0, 0.5
+    raw = CentroidTeacher(kc=kc, kcd=kcd, gate=0.0, scale=scale)
+    want = kc * (state.leader_pos - state.pos.mean(1)) + kcd * (state.leader_vel - state.vel.mean(1))
+    acc = raw.accel(state)
+    np.testing.assert_allclose(acc, np.broadcast_to(want[:, None], acc.shape), rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(raw.residual(state), np.clip(acc / (scale * state.config.a_max), -1, 1))
+    assert np.abs(raw.residual(state)).max() > 0.05  # the moved formation is off its centroid
+
+    field = state.obstacle_field()
+    _, delta, _ = laws.clearance(state.pos, field)
+    nearest = np.min(np.where(field.active[:, None, :], delta, np.inf), axis=2)  # (B, N)
+    gate = 6.0
+    assert (nearest < gate).any() and (nearest > gate).any()  # both sides of the fade zone occur
+    own = CentroidTeacher(kc=kc, kcd=kcd, gate=gate, scale=scale)
+    np.testing.assert_allclose(own.accel(state), acc * np.clip(nearest / gate, 0, 1)[..., None], atol=1e-12)
+    formation = CentroidTeacher(kc=kc, kcd=kcd, gate=gate, scale=scale, fade="formation")
+    f_acc = formation.accel(state)
+    np.testing.assert_array_equal(f_acc, np.broadcast_to(f_acc[:, :1], f_acc.shape))  # exactly common mode
+    np.testing.assert_allclose(f_acc[:, 0], want * np.clip(nearest.min(1) / gate, 0, 1)[:, None], atol=1e-12)
+
+
+def test_centroid_teacher_acts_as_expert_plus_scaled_residual_and_rejects_bad_gains():
+    state = _moved_core(steps=10).state
+    t = CentroidTeacher()
+    expert = CompositeVAPF()
+    np.testing.assert_array_equal(t(state), np.clip(expert(state) + t.scale * t.residual(state), -1, 1))
+    for bad in (dict(kc=-1), dict(kcd=np.nan), dict(gate=np.inf), dict(scale=0), dict(scale=1.5),
+                dict(fade="all")):
+        with pytest.raises(ValueError, match="CentroidTeacher"):
+            CentroidTeacher(**bad)
+
+
+def test_centroid_teacher_lowers_formation_error_on_paper_safely():
+    """The teacher as a policy (what the BC residual imitates) on the paper scenario."""
+    from train.eval import rollout
+
+    (comp,), _ = rollout("paper", CompositeVAPF(), [0])
+    (teach,), _ = rollout("paper", CentroidTeacher(), [0])
+    assert teach["collisions"] == 0 and teach["success"] and teach["local_minima"] == 0
+    assert teach["formation_error_mean"] < 0.7 * comp["formation_error_mean"]
+
+
+def test_vapf_eval_knows_the_teacher():
+    assert expand_policies(["composite,teacher:centroid"]) == ["composite", "teacher:centroid"]
+    assert isinstance(make_policy("teacher:centroid"), CentroidTeacher)
+    with pytest.raises(ValueError, match="teacher:NAME"):
+        expand_policies(["teacher:nope"])
+
+
+# ----------------------------------------------------------------------------- observation parts
+def test_layout_indices_resolve_fields_and_obstacle_features():
+    layout = follower_layout(3, 4)
+    assert layout.indices(["leader_rel_position"]) == list(range(3, 6))
+    ob = layout.slice("obstacles").start
+    assert layout.indices(["obstacles.0.clearance", "obstacles.1.mask"]) == [
+        ob + OBSTACLE_FEATURES.index("clearance"), ob + 7 + OBSTACLE_FEATURES.index("mask")]
+    for bad, msg in ((["nope"], "no field"), (["obstacles.4.dx"], "obstacle index"),
+                     (["obstacles.0.colour"], "feature"), (["a.b"], "field name"),
+                     (["others", "others"], "twice")):
+        with pytest.raises(KeyError, match=msg):
+            layout.indices(bad)
+
+
+def test_obs_select_sees_only_its_entries():
+    from gymnasium import spaces
+
+    space = spaces.Box(-np.inf, np.inf, (6,), np.float32)
+    ext = ObsSelect(space, [4, 1])
+    x = th.arange(12, dtype=th.float32).reshape(2, 6)
+    assert ext.features_dim == 2
+    assert th.equal(ext(x), th.tensor([[4.0, 1.0], [10.0, 7.0]]))
+    for bad in ([], [6], [-1]):
+        with pytest.raises(ValueError, match="ObsSelect"):
+            ObsSelect(space, bad)
+
+
+# ----------------------------------------------------------------------------- behaviour cloning
+def _venv(**kw):
+    return VecFormationEnv(num_envs=4, scenario="forest", seed=3, expert=CompositeVAPF(), residual_scale=0.5,
+                           **kw)
+
+
+def test_behaviour_clone_fits_the_teacher_and_checks_its_inputs():
+    venv = _venv()
+    idx = venv.layout.indices(POLICY_OBS.split(","))
+    pk = policy_kwargs("ppo", obs_indices=idx)
+    th.manual_seed(0)
+    model = PPO(pk["policy"], venv, n_steps=16, batch_size=64, seed=0, device="cpu",
+                policy_kwargs=pk["policy_kwargs"])
+    teacher = CentroidTeacher(scale=0.5)
+
+    def label_error():
+        """RMS of (policy mean − teacher) on fresh states of another seed."""
+        other = _venv()
+        other.seed(99)
+        obs = other.reset()
+        errs = []
+        for _ in range(60):
+            lab = teacher.residual(other.core.state).reshape(-1, 3)
+            act = model.policy.predict(obs, deterministic=True)[0]
+            errs.append(act - lab)
+            obs = other.step(act)[0]
+        return float(np.sqrt(np.mean(np.square(errs))))
+
+    before = label_error()
+    # 600 steps a round: the last one's returns (γ = 0.99) leave 200 steps for the critic
+    hist = behaviour_clone(model, venv, teacher, 4 * 3 * 1200, rounds=2, epochs=15, batch_size=512, seed=0)
+    assert [h["round"] for h in hist] == [0, 1] and hist[-1]["samples"] == 4 * 3 * 1200
+    assert hist[-1]["loss"] < 0.2 * hist[-1]["teacher_rms"] ** 2 and np.isfinite(hist[-1]["value_loss"])
+    after = label_error()
+    assert after < 0.5 * before, (before, after)
+
+    with pytest.raises(ValueError, match="residual_scale"):
+        behaviour_clone(model, venv, CentroidTeacher(scale=0.3), 100)
+    with pytest.raises(ValueError, match="rounds"):
+        behaviour_clone(model, venv, teacher, 100, rounds=0)
+    plain = VecFormationEnv(num_envs=2, scenario="forest", seed=0)
+    with pytest.raises(ValueError, match="residual mode"):
+        behaviour_clone(PPO("MlpPolicy", plain, n_steps=8, batch_size=16, device="cpu"), plain, teacher, 100)
+    with pytest.raises(TypeError, match="PPO"):
+        behaviour_clone(SAC("MlpPolicy", venv, device="cpu"), venv, teacher, 100)
+
+
+def test_train_with_bc_teacher_and_policy_obs(tmp_path, capsys):
+    run = tmp_path / "run"
+    assert main(["--timesteps", "512", "--num-envs", "2", "--n-steps", "64", "--batch-size", "128",
+                 "--n-epochs", "1", "--eval-freq", "256", "--run-dir", str(run), "--seed", "1", "--scale", "0.5",
+                 "--bc-teacher", "centroid", "--bc-steps", "600", "--bc-rounds", "2", "--bc-epochs", "2",
+                 "--policy-obs", POLICY_OBS, *TINY]) == 0
+    assert "BC" in capsys.readouterr().out
+    hist = json.loads((run / "eval.json").read_text())
+    assert [h["phase"] for h in hist[:3]] == ["expert", "bc", "rl"]
+    assert hist[0]["timesteps"] == hist[1]["timesteps"] == 0
+    assert (run / "eval.csv").read_text().startswith("timesteps,phase,scenario")
+    cfg = json.loads((run / "config.json").read_text())
+    assert len(cfg["bc"]["rounds"]) == 2 and "CentroidTeacher" in cfg["bc"]["teacher"]
+    assert len(cfg["policy_obs_indices"]) == 3 + 3 + 12 + 2
+    policy = ResidualPolicy.load(run / "residual_ppo.zip")
+    assert isinstance(policy.model.policy.features_extractor, ObsSelect)
+    # the networks see only the selected parts: changing any other entry leaves the action as it is
+    obs = np.random.default_rng(0).standard_normal((5, policy.model.observation_space.shape[0])).astype(np.float32)
+    keep = set(cfg["policy_obs_indices"])
+    other = obs.copy()
+    other[:, [i for i in range(obs.shape[1]) if i not in keep]] += 3.0
+    np.testing.assert_array_equal(policy.model.predict(obs, deterministic=True)[0],
+                                  policy.model.predict(other, deterministic=True)[0])
+
+
+def test_train_bc_argument_errors():
+    for bad in (["--bc-teacher", "centroid", "--algo", "sac"], ["--bc-teacher", "centroid", "--no-residual"],
+                ["--bc-teacher", "centroid", "--bc-steps", "0"], ["--bc-teacher", "nope"],
+                ["--bc-teacher", "centroid", "--teacher-kc", "-1"],
+                ["--bc-teacher", "centroid", "--scale", "1.5"]):
+        with pytest.raises(SystemExit):
+            parse_args(bad)
+    with pytest.raises(SystemExit, match="policy-obs"):
+        main(["--timesteps", "64", "--num-envs", "1", "--policy-obs", "nope", "--eval-freq", "0", *TINY])
