@@ -30,7 +30,7 @@ from stable_baselines3.sac.policies import SACPolicy
 
 from vapf_env.config import EnvConfig
 from vapf_env.observation import follower_layout, observe_followers, residual_observation
-from vapf_env.vec_env import expert_actions, residual_action
+from vapf_env.vec_env import ResidualShape, expert_actions, residual_action
 
 __all__ = ["ResidualActorCriticPolicy", "ResidualSACPolicy", "policy_kwargs", "zero_action_head",
            "expert_warmup", "ResidualPolicy", "CheckpointMismatch", "ALGOS", "write_config", "make_expert",
@@ -163,41 +163,43 @@ class CentroidTeacher:
 
     Every follower of an environment gets the same correction (in m/s²)
 
-        μ_c = w · (k_c · (p_l − c) + k_cd · (v_l − v̄)),
+        μ_c = k_c · (p_l − c) + k_cd · (v_l − v̄),
 
-    with c and v̄ the followers' mean position and velocity, and w = clip(δ_min / gate, 0, 1)
-    a fade-out by the smallest normalised clearance δ_min of any follower to any active obstacle
-    (w = 1 with ``gate`` = 0 or no obstacle). w is the same for all followers of an environment, so
-    the correction is exactly common mode. The residual action is ``clip(μ_c / (scale · a_max), -1, 1)``
-    per component, so the applied action is the expert's plus ``scale`` times it, as in
-    :func:`vapf_env.vec_env.residual_action`.
+    with c and v̄ the followers' mean position and velocity. The raw residual action is
+    ``clip(μ_c / (scale · a_max), -1, 1)`` per component (:meth:`raw_residual`); the residual
+    (:meth:`residual`) is that times the fade w of :class:`vapf_env.vec_env.ResidualShape` with
+    ``gate``: w = clip(δ / gate, 0, 1) by the smallest normalised clearance δ to an active obstacle
+    of any follower of the environment (``fade="formation"``, the default: the correction stays
+    exactly common mode) or of the follower itself (``fade="own"``). The applied action is the
+    expert's plus ``scale`` times the residual, as in :func:`vapf_env.vec_env.residual_action`.
 
     Why common mode: the centroid's offset from the leader is most of the composite expert's
     formation error (on forest seeds 0-19 an RMS of 0.31 m of E's 0.41 m; on ``paper`` 0.56 of
     0.60), and a correction that moves all followers alike leaves their relative motion, and so
-    the vortex senses they latch at each cylinder, as the expert has them (a per-follower fade-out,
-    measured, broke that and let two followers touch). The fade-out keeps it from pushing the
-    formation into a cylinder. Its inputs are in a follower's residual observation
-    (``leader_rel_position``, ``leader_rel_velocity``, the other followers' Δp and Δv), except
-    the other followers' clearances, which a policy must infer from the obstacles it observes.
+    the vortex senses they latch at each cylinder, as the expert has them. The fade keeps it from
+    pushing the formation into a cylinder. :meth:`raw_residual`'s inputs are all in a follower's
+    residual observation (``leader_rel_position``, ``leader_rel_velocity``, the other followers'
+    Δp and Δv), so a policy can represent it exactly; an env with the same
+    :class:`~vapf_env.vec_env.ResidualShape` (``residual_common=True, residual_gate=gate``) then
+    applies the fade itself.
 
     ``teacher(state)`` gives the applied actions ``(B, N, 3)`` (it acts like an expert, for
-    ``vapf-eval``-style rollouts); ``teacher.residual(state)`` the residual actions in [-1, 1].
+    ``vapf-eval --policy teacher:centroid``); ``teacher.residual(state)`` the residual in [-1, 1].
     """
 
     leader_mode = "composite"
 
     def __init__(self, kc: float = 8.0, kcd: float = 6.0, gate: float = 1.0, scale: float = 0.5, expert=None,
-                 fade: str = "own"):
-        if fade not in ("own", "formation"):
-            raise ValueError(f"CentroidTeacher: fade must be 'own' or 'formation', got {fade!r}")
-        self.fade = fade
+                 fade: str = "formation"):
         for name, v in (("kc", kc), ("kcd", kcd), ("gate", gate)):
             if not (np.isfinite(v) and v >= 0):
                 raise ValueError(f"CentroidTeacher: {name} must be finite and >= 0, got {v!r}")
         if not (np.isfinite(scale) and 0 < scale <= 1):
             raise ValueError(f"CentroidTeacher: scale must be in (0, 1], got {scale!r}")
-        self.kc, self.kcd, self.gate, self.scale = float(kc), float(kcd), float(gate), float(scale)
+        if fade not in ("own", "formation"):
+            raise ValueError(f"CentroidTeacher: fade must be 'own' or 'formation', got {fade!r}")
+        self.kc, self.kcd, self.gate, self.scale, self.fade = float(kc), float(kcd), float(gate), float(scale), fade
+        self.shape = ResidualShape(common=fade == "formation", gate=self.gate)
         self.expert = expert if expert is not None else make_expert("composite")
         self.leader_mode = getattr(self.expert, "leader_mode", "composite")
 
@@ -210,25 +212,19 @@ class CentroidTeacher:
             self.expert.reset()
 
     def accel(self, state) -> np.ndarray:
-        """The correction μ_c ``(B, N, 3)`` [m/s²] (before the clip)."""
-        from vapf_env import laws
-
+        """The correction μ_c ``(B, N, 3)`` [m/s²], before the clip and the fade."""
         common = (self.kc * (state.leader_pos - state.pos.mean(axis=1))
                   + self.kcd * (state.leader_vel - state.vel.mean(axis=1)))  # (B, 3)
-        acc = np.broadcast_to(common[:, None, :], state.pos.shape).copy()
-        if self.gate > 0:
-            field = state.obstacle_field()
-            if field.center.shape[1] > 0:
-                _, delta, _ = laws.clearance(state.pos, field)  # (B, N, M)
-                nearest = np.min(np.where(field.active[:, None, :], delta, np.inf), axis=2)  # (B, N)
-                if self.fade == "formation":
-                    nearest = np.broadcast_to(nearest.min(axis=1, keepdims=True), nearest.shape)
-                acc *= np.clip(nearest / self.gate, 0.0, 1.0)[..., None]
-        return acc
+        return np.broadcast_to(common[:, None, :], state.pos.shape).copy()
+
+    def raw_residual(self, state) -> np.ndarray:
+        """``clip(μ_c / (scale · a_max), -1, 1)`` ``(B, N, 3)``, without the fade."""
+        return np.clip(self.accel(state) / (self.scale * state.config.a_max), -1.0, 1.0)
 
     def residual(self, state) -> np.ndarray:
-        """Residual actions ``(B, N, 3)`` in [-1, 1] for the applied scale ``self.scale``."""
-        return np.clip(self.accel(state) / (self.scale * state.config.a_max), -1.0, 1.0)
+        """Residual actions ``(B, N, 3)`` in [-1, 1]: :meth:`raw_residual` times the fade."""
+        raw = self.raw_residual(state)
+        return raw * self.shape.weights(state)[..., None] if self.gate > 0 else raw
 
     def __call__(self, state) -> np.ndarray:
         """Applied normalised follower actions ``(B, N, 3)``: the expert plus the residual."""
@@ -246,7 +242,9 @@ def behaviour_clone(model, venv, teacher, lane_steps: int, *, rounds: int = 4, e
 
     Each of ``rounds`` rounds steps the :class:`vapf_env.VecFormationEnv` ``venv`` (residual mode)
     for ``lane_steps / rounds`` lane-steps and labels every lane observation with
-    ``teacher.residual(venv.core.state)`` of the state it was observed in. Round 0 acts with the
+    ``teacher.residual(venv.core.state)`` of the state it was observed in (``raw_residual`` when
+    the env applies the teacher's :class:`~vapf_env.vec_env.ResidualShape` itself; another shape
+    raises ``ValueError``). Round 0 acts with the
     teacher, later rounds with the model's own deterministic action (DAgger: the labels then cover
     the states the learner visits). After each round the action mean is fitted to all labels so
     far (MSE, Adam, ``epochs`` passes). After the last round the value net is fitted to that
@@ -269,6 +267,13 @@ def behaviour_clone(model, venv, teacher, lane_steps: int, *, rounds: int = 4, e
     if not np.isclose(getattr(teacher, "scale", venv.residual_scale), venv.residual_scale):
         raise ValueError(f"behaviour_clone: the teacher's scale {teacher.scale} differs from the env's "
                          f"residual_scale {venv.residual_scale}")
+    shape = getattr(venv, "residual_shape", None)
+    shaped = shape is not None and shape.active
+    if shaped and getattr(teacher, "shape", None) != shape:
+        raise ValueError(f"behaviour_clone: the env shapes residuals by {shape} but the teacher by "
+                         f"{getattr(teacher, 'shape', None)}; build the teacher with the env's gate and fade")
+    # an env that applies the teacher's fade itself is taught the teacher's raw residual
+    target = teacher.raw_residual if shaped else teacher.residual
     lanes = venv.num_envs
     steps = max(1, int(lane_steps) // (rounds * lanes))
     policy = model.policy
@@ -281,7 +286,7 @@ def behaviour_clone(model, venv, teacher, lane_steps: int, *, rounds: int = 4, e
     for r in range(rounds):
         round_obs, round_rew, round_done = [], [], []
         for _ in range(steps):
-            label = teacher.residual(venv.core.state).reshape(lanes, 3).astype(np.float32)
+            label = target(venv.core.state).reshape(lanes, 3).astype(np.float32)
             obs_all.append(obs.copy())
             lab_all.append(label)
             round_obs.append(obs.copy())
@@ -354,16 +359,21 @@ def make_expert(name: str):
 
 def write_config(path: str | Path, *, env_config: EnvConfig, scenario: str, scale: float, algo: str,
                  expert: str | None, residual: bool, extra: dict | None = None,
-                 slot_error_obs: bool = False, leader_accel_obs: bool = False) -> dict:
+                 slot_error_obs: bool = False, leader_accel_obs: bool = False,
+                 residual_common: bool = False, residual_gate: float = 0.0) -> dict:
     """Write the run's ``config.json`` (env config via ``EnvConfig.to_dict()``) and return it.
-    ``slot_error_obs`` and ``leader_accel_obs`` are recorded only when True, so configs of runs
-    without them are unchanged (a missing field reads as False)."""
+    ``slot_error_obs``, ``leader_accel_obs``, ``residual_common`` and ``residual_gate`` are recorded
+    only when set, so configs of runs without them are unchanged (a missing field reads as off)."""
     data = {"format": "vapf-residual-v1", "algo": algo, "residual": bool(residual), "scale": float(scale),
             "expert": expert, "scenario": str(scenario), "env_config": env_config.to_dict()}
     if slot_error_obs:
         data["slot_error_obs"] = True
     if leader_accel_obs:
         data["leader_accel_obs"] = True
+    if residual_common:
+        data["residual_common"] = True
+    if residual_gate:
+        data["residual_gate"] = float(residual_gate)
     if extra:
         data.update(extra)
     Path(path).write_text(json.dumps(data, indent=2, sort_keys=True, default=str))
@@ -400,6 +410,13 @@ class ResidualPolicy:
         self.leader_accel_obs = bool(config.get("leader_accel_obs", False))
         if self.leader_accel_obs and not self.residual:
             raise CheckpointMismatch("leader_accel_obs needs a residual checkpoint (the field follows expert_action)")
+        common, gate = config.get("residual_common", False), config.get("residual_gate", 0.0)
+        if not isinstance(common, bool) or isinstance(gate, bool) or not isinstance(gate, (int, float)):
+            raise CheckpointMismatch(f"residual_common must be true/false and residual_gate a number, got "
+                                     f"{common!r}, {gate!r}")
+        self.residual_shape = ResidualShape(common, gate)
+        if self.residual_shape.active and not self.residual:
+            raise CheckpointMismatch("residual_common / residual_gate need a residual checkpoint")
         self.saved_env = dict(config.get("env_config", {}))
         self.leader_mode = getattr(expert, "leader_mode", self.saved_env.get("leader", "composite"))
         self.name = f"residual:{path}" if path else "residual"
@@ -495,19 +512,21 @@ class ResidualPolicy:
                                        leader_accel_obs=self.leader_accel_obs)
         return obs
 
-    def _apply(self, obs, expert_action) -> np.ndarray:
+    def _apply(self, obs, expert_action, state) -> np.ndarray:
         b, n, d = obs.shape
         a, _ = self.model.predict(obs.reshape(b * n, d), deterministic=True)
         a = np.asarray(a, dtype=np.float64).reshape(b, n, 3)
         if expert_action is None:
             return np.clip(a, -1.0, 1.0)
+        if self.residual_shape.active:
+            a = self.residual_shape.apply(a, state)
         return residual_action(expert_action, a, self.scale)
 
     def __call__(self, state) -> np.ndarray:
         """Normalised follower actions ``(B, N, 3)`` float64 for a batched ``state``."""
         self.check_compatible(state.config, state.num_followers)
         e = expert_actions(self.expert, state) if self.expert is not None else None
-        return self._apply(self._obs(state, e), e)
+        return self._apply(self._obs(state, e), e, state)
 
     def act(self, state):
         """(followers ``(B, N, 3)``, leader ``(B, 3)``) normalised; the leader action is the
@@ -534,5 +553,5 @@ class ResidualPolicy:
             e = np.stack([np.asarray(ex[a], dtype=np.float64) for a in names])[None]
         else:
             e = None
-        act = self._apply(self._obs(state, e), e)
+        act = self._apply(self._obs(state, e), e, state)
         return {a: act[0, i].astype(np.float32) for i, a in enumerate(names)}

@@ -39,26 +39,29 @@ def _moved_core(scenario="forest", seeds=(0, 1, 2), steps=40):
 
 # ----------------------------------------------------------------------------- teacher
 def test_centroid_teacher_is_the_common_mode_pd_and_fades_near_obstacles():
-    state = _moved_core().state
+    state = _moved_core(steps=150).state
     kc, kcd, scale = 8.0, 6.0, 0.5
     raw = CentroidTeacher(kc=kc, kcd=kcd, gate=0.0, scale=scale)
     want = kc * (state.leader_pos - state.pos.mean(1)) + kcd * (state.leader_vel - state.vel.mean(1))
     acc = raw.accel(state)
     np.testing.assert_allclose(acc, np.broadcast_to(want[:, None], acc.shape), rtol=0, atol=1e-12)
-    np.testing.assert_array_equal(raw.residual(state), np.clip(acc / (scale * state.config.a_max), -1, 1))
-    assert np.abs(raw.residual(state)).max() > 0.05  # the moved formation is off its centroid
+    clipped = np.clip(acc / (scale * state.config.a_max), -1, 1)
+    np.testing.assert_array_equal(raw.raw_residual(state), clipped)
+    np.testing.assert_array_equal(raw.residual(state), clipped)  # gate 0: no fade
+    assert np.abs(clipped).max() > 0.05  # the moved formation is off its centroid
 
     field = state.obstacle_field()
     _, delta, _ = laws.clearance(state.pos, field)
     nearest = np.min(np.where(field.active[:, None, :], delta, np.inf), axis=2)  # (B, N)
-    gate = 6.0
+    gate = 4.0
     assert (nearest < gate).any() and (nearest > gate).any()  # both sides of the fade zone occur
-    own = CentroidTeacher(kc=kc, kcd=kcd, gate=gate, scale=scale)
-    np.testing.assert_allclose(own.accel(state), acc * np.clip(nearest / gate, 0, 1)[..., None], atol=1e-12)
-    formation = CentroidTeacher(kc=kc, kcd=kcd, gate=gate, scale=scale, fade="formation")
-    f_acc = formation.accel(state)
-    np.testing.assert_array_equal(f_acc, np.broadcast_to(f_acc[:, :1], f_acc.shape))  # exactly common mode
-    np.testing.assert_allclose(f_acc[:, 0], want * np.clip(nearest.min(1) / gate, 0, 1)[:, None], atol=1e-12)
+    own = CentroidTeacher(kc=kc, kcd=kcd, gate=gate, scale=scale, fade="own")
+    np.testing.assert_array_equal(own.raw_residual(state), clipped)
+    np.testing.assert_allclose(own.residual(state), clipped * np.clip(nearest / gate, 0, 1)[..., None], atol=1e-15)
+    formation = CentroidTeacher(kc=kc, kcd=kcd, gate=gate, scale=scale)  # the default fade
+    f_res = formation.residual(state)
+    np.testing.assert_array_equal(f_res, np.broadcast_to(f_res[:, :1], f_res.shape))  # exactly common mode
+    np.testing.assert_allclose(f_res, clipped * np.clip(nearest.min(1) / gate, 0, 1)[:, None, None], atol=1e-15)
 
 
 def test_centroid_teacher_acts_as_expert_plus_scaled_residual_and_rejects_bad_gains():
@@ -197,3 +200,80 @@ def test_train_bc_argument_errors():
             parse_args(bad)
     with pytest.raises(SystemExit, match="policy-obs"):
         main(["--timesteps", "64", "--num-envs", "1", "--policy-obs", "nope", "--eval-freq", "0", *TINY])
+
+
+# ----------------------------------------------------------------------------- residual shape
+def test_residual_shape_common_mode_and_gate():
+    from vapf_env.vec_env import ResidualShape
+
+    state = _moved_core(steps=150).state
+    r = np.random.default_rng(0).uniform(-2, 2, state.pos.shape)
+    np.testing.assert_array_equal(ResidualShape().apply(r, state), np.clip(r, -1, 1))
+    common = ResidualShape(common=True).apply(r, state)
+    np.testing.assert_array_equal(common, np.broadcast_to(np.clip(r, -1, 1).mean(1, keepdims=True), r.shape))
+    field = state.obstacle_field()
+    _, delta, _ = laws.clearance(state.pos, field)
+    nearest = np.min(np.where(field.active[:, None, :], delta, np.inf), axis=2)
+    gate = 4.0
+    assert (nearest < gate).any() and (nearest > gate).any()
+    own = ResidualShape(gate=gate).apply(r, state)
+    np.testing.assert_array_equal(own, np.clip(r, -1, 1) * np.clip(nearest / gate, 0, 1)[..., None])
+    both = ResidualShape(common=True, gate=gate).apply(r, state)
+    w = np.clip(nearest.min(1) / gate, 0, 1)
+    np.testing.assert_allclose(both, common * w[:, None, None], rtol=0, atol=0)
+    assert not ResidualShape(common=True, gate=gate).apply(np.zeros_like(r), state).any()
+    for bad in (dict(gate=-1), dict(gate=np.nan), dict(common="yes")):
+        with pytest.raises(ValueError, match="residual"):
+            ResidualShape(**bad)
+
+
+def test_residual_shape_same_in_all_adapters_and_zero_is_expert():
+    """With common mode and a gate, the same lane residuals move the same state the same way in
+    the VecEnv, the PettingZoo wrapper and the Gymnasium wrapper (and ResidualPolicy's rollout),
+    and a zero residual is still the expert."""
+    import gymnasium as gym
+
+    import vapf_env
+    from vapf_env.vec_env import ResidualShape, residual_action
+    from vapf_env.wrappers import ResidualActionEnv, ResidualParallelEnv
+
+    kw = dict(common=True, gate=1.0)
+    venv = VecFormationEnv(num_envs=1, scenario="forest", seed=5, expert=CompositeVAPF(), residual_scale=0.5,
+                           residual_common=True, residual_gate=1.0)
+    penv = ResidualParallelEnv(vapf_env.parallel_env("forest"), CompositeVAPF(), scale=0.5, **kw)
+    genv = ResidualActionEnv(gym.make("vapf_env/Formation-v0", scenario="forest"), CompositeVAPF(), scale=0.5, **kw)
+    venv.reset()
+    penv.reset(seed=5)
+    genv.reset(seed=5)
+    names = penv.follower_names
+    rng = np.random.default_rng(1)
+    shape = ResidualShape(**kw)
+    faded = False
+    for k in range(300):
+        a = rng.uniform(-1, 1, (3, 3)).astype(np.float32)
+        state = venv.core.state
+        faded |= bool((shape.weights(state) < 1).any())
+        # the PettingZoo expert acts in float32, so that adapter is checked on its own state
+        p_state = penv.core.state
+        p_want = residual_action(np.stack([penv._expert[n] for n in names])[None].astype(np.float64),
+                                 shape.apply(a[None], p_state), 0.5)[0]
+        venv.step(a)
+        _, _, _, _, p_info = penv.step({n: a[i] for i, n in enumerate(names)})
+        genv.step(a.reshape(-1))
+        np.testing.assert_array_equal(genv.unwrapped.core.state.pos, venv.core.state.pos)
+        np.testing.assert_array_equal(np.stack([p_info[n]["applied_action"] for n in names]),
+                                      p_want.astype(np.float32))
+    assert faded  # the episode passed cylinders, so the gate acted
+    # a zero residual is the expert, bit for bit
+    ref = VecFormationEnv(num_envs=2, scenario="forest", seed=7, expert=CompositeVAPF(), residual_scale=0.5)
+    shaped = VecFormationEnv(num_envs=2, scenario="forest", seed=7, expert=CompositeVAPF(), residual_scale=0.5,
+                             residual_common=True, residual_gate=1.0)
+    ref.reset()
+    shaped.reset()
+    zero = np.zeros((6, 3), np.float32)
+    for _ in range(200):
+        o1 = ref.step(zero)[0]
+        o2 = shaped.step(zero)[0]
+        np.testing.assert_array_equal(o1, o2)
+    with pytest.raises(ValueError, match="residual mode"):
+        VecFormationEnv(num_envs=1, scenario="forest", residual_gate=1.0)

@@ -101,9 +101,16 @@ class Args:
     """CentroidTeacher k_cd [1/s]."""
     teacher_gate: float = 1.0
     """CentroidTeacher fade-out clearance."""
-    teacher_fade: str = "own"
-    """CentroidTeacher fade-out by each follower's own clearance (``own``) or the formation's
-    smallest (``formation``)."""
+    teacher_fade: str = "formation"
+    """CentroidTeacher fade-out by the formation's smallest clearance (``formation``) or each
+    follower's own (``own``). With --residual-gate / --residual-common the teacher takes the env's
+    residual shape instead of --teacher-gate / --teacher-fade."""
+    residual_common: bool = False
+    """apply the mean of the N followers' residuals to each of them (common mode;
+    :class:`vapf_env.vec_env.ResidualShape`; recorded in config.json)."""
+    residual_gate: float = 0.0
+    """fade the residual out by the normalised clearance to the nearest cylinder: × clip(δ / gate,
+    0, 1), δ of the follower or, with --residual-common, of the formation (0: off)."""
     policy_obs: tuple | None = None
     """the networks see only these observation parts (field names or ``obstacles.K.FEATURE``;
     :class:`agents.residual.ObsSelect`); None: all of it."""
@@ -189,6 +196,10 @@ def parse_args(argv: Sequence[str] | None = None) -> Args:
     p.add_argument("--teacher-kcd", type=float, default=d.teacher_kcd)
     p.add_argument("--teacher-gate", type=float, default=d.teacher_gate)
     p.add_argument("--teacher-fade", choices=("own", "formation"), default=d.teacher_fade)
+    p.add_argument("--residual-common", action=argparse.BooleanOptionalAction, default=d.residual_common,
+                   help="apply the followers' mean residual to each (common mode)")
+    p.add_argument("--residual-gate", type=float, default=d.residual_gate,
+                   help="fade the residual out within this normalised clearance of a cylinder (0: off)")
     p.add_argument("--policy-obs", type=lambda s: tuple(x for x in s.split(",") if x), default=d.policy_obs,
                    help="comma-separated observation parts the networks see (e.g. "
                         "leader_rel_position,others,obstacles.0.clearance); default: all")
@@ -218,6 +229,10 @@ def parse_args(argv: Sequence[str] | None = None) -> Args:
         p.error("--slot-error-obs needs residual mode (not --no-residual)")
     if args.leader_accel_obs and not args.residual:
         p.error("--leader-accel-obs needs residual mode (not --no-residual)")
+    if not (math.isfinite(args.residual_gate) and args.residual_gate >= 0):
+        p.error("--residual-gate must be a finite number >= 0")
+    if (args.residual_common or args.residual_gate > 0) and not args.residual:
+        p.error("--residual-common / --residual-gate need residual mode (not --no-residual)")
     if args.bc_teacher is not None:
         if args.algo != "ppo" or not args.residual:
             p.error("--bc-teacher needs --algo ppo in residual mode")
@@ -247,8 +262,11 @@ def _teacher(args: Args):
     """The BC teacher of ``args`` (``--bc-teacher``), with the run's residual scale."""
     from agents.residual import TEACHERS, make_expert
 
-    return TEACHERS[args.bc_teacher](kc=args.teacher_kc, kcd=args.teacher_kcd, gate=args.teacher_gate,
-                                     scale=args.scale, expert=make_expert(args.expert), fade=args.teacher_fade)
+    gate, fade = args.teacher_gate, args.teacher_fade
+    if args.residual_common or args.residual_gate > 0:  # the env applies the fade: the teacher's must match
+        gate, fade = args.residual_gate, ("formation" if args.residual_common else "own")
+    return TEACHERS[args.bc_teacher](kc=args.teacher_kc, kcd=args.teacher_kcd, gate=gate, scale=args.scale,
+                                     expert=make_expert(args.expert), fade=fade)
 
 
 # ----------------------------------------------------------------------------- evaluation
@@ -446,11 +464,13 @@ def train(args: Args) -> Path:
         overrides.setdefault("leader", expert.leader_mode)
     venv = VecFormationEnv(num_envs=args.num_envs, scenario=args.scenario, seed=args.seed, expert=expert,
                            residual_scale=args.scale, terminate_on_success=args.success_termination,
-                           slot_error_obs=args.slot_error_obs, leader_accel_obs=args.leader_accel_obs, **overrides)
+                           slot_error_obs=args.slot_error_obs, leader_accel_obs=args.leader_accel_obs,
+                           residual_common=args.residual_common, residual_gate=args.residual_gate, **overrides)
     config = write_config(
         run_dir / "config.json", env_config=venv.config, scenario=args.scenario, scale=args.scale, algo=args.algo,
         expert=args.expert if args.residual else None, residual=args.residual, slot_error_obs=args.slot_error_obs,
-        leader_accel_obs=args.leader_accel_obs,
+        leader_accel_obs=args.leader_accel_obs, residual_common=args.residual_common,
+        residual_gate=args.residual_gate,
         extra={"checkpoint": f"{name}.zip", "args": asdict(args),
                "command": "vapf-train " + " ".join(sys.argv[1:]) if sys.argv and sys.argv[0].endswith("vapf-train") else None,
                "obs_dim": int(venv.observation_space.shape[0]), "num_followers": venv.num_followers})

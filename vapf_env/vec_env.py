@@ -20,7 +20,7 @@ from .observation import (LEADER_ACCEL_FIELD, SLOT_ERROR_FIELD, check_leader_acc
                           check_slot_error_obs, follower_layout, observe_followers, residual_observation)
 from .validation import as_batched_actions
 
-__all__ = ["VecFormationEnv", "residual_action", "expert_actions"]
+__all__ = ["VecFormationEnv", "residual_action", "expert_actions", "ResidualShape"]
 
 
 def expert_actions(expert, state) -> np.ndarray:
@@ -42,6 +42,65 @@ def residual_action(expert_action: np.ndarray, residual: np.ndarray, scale: floa
     residual and an expert of norm ≤ 1 the result is the expert action, bit for bit.
     """
     return np.clip(expert_action + scale * np.clip(residual, -1.0, 1.0), -1.0, 1.0)
+
+
+class ResidualShape:
+    """Structure imposed on a residual before it is added to the expert (off by default).
+
+    ``apply(residual, state)`` takes the policy's residual ``(B, N, 3)``, clips it to [-1, 1],
+    then
+
+    - with ``common=True`` replaces every follower's residual by the mean over the N followers of
+      its environment: the correction moves the formation as a whole and leaves the followers'
+      relative motion, and so the vortex senses they latch, to the expert;
+    - with ``gate`` > 0 multiplies it by w = clip(δ / gate, 0, 1), δ the smallest normalised
+      clearance to an active obstacle: of the follower itself, or (``common=True``) of any
+      follower of the environment, so that the residual fades out near cylinders and is 0 on an
+      envelope, by construction.
+
+    A zero residual stays exactly zero, so a zero policy is still the expert bit for bit.
+    """
+
+    def __init__(self, common: bool = False, gate: float = 0.0):
+        if not isinstance(common, (bool, np.bool_)):
+            raise ValueError(f"residual common must be True or False, got {common!r}")
+        g = float(gate)
+        if not (np.isfinite(g) and g >= 0):
+            raise ValueError(f"residual gate must be a finite number >= 0, got {gate!r}")
+        self.common, self.gate = bool(common), g
+
+    @property
+    def active(self) -> bool:
+        return self.common or self.gate > 0
+
+    def __eq__(self, other) -> bool:
+        return isinstance(other, ResidualShape) and (self.common, self.gate) == (other.common, other.gate)
+
+    def __repr__(self) -> str:
+        return f"ResidualShape(common={self.common}, gate={self.gate})"
+
+    def weights(self, state) -> np.ndarray:
+        """The fade w ``(B, N)`` in [0, 1] (ones with ``gate`` = 0 or no obstacle)."""
+        from . import laws
+
+        w = np.ones((state.num_envs, state.num_followers))
+        if self.gate <= 0 or state.num_obstacles == 0:
+            return w
+        field = state.obstacle_field()
+        _, delta, _ = laws.clearance(state.pos, field)  # (B, N, M)
+        nearest = np.min(np.where(field.active[:, None, :], delta, np.inf), axis=2)  # (B, N)
+        if self.common:
+            nearest = np.broadcast_to(nearest.min(axis=1, keepdims=True), nearest.shape)
+        return np.clip(nearest / self.gate, 0.0, 1.0)
+
+    def apply(self, residual: np.ndarray, state) -> np.ndarray:
+        """The shaped residual ``(B, N, 3)`` float64 in [-1, 1]."""
+        r = np.clip(np.asarray(residual, dtype=np.float64), -1.0, 1.0)
+        if not self.active:
+            return r
+        if self.common:
+            r = np.broadcast_to(r.mean(axis=1, keepdims=True), r.shape)
+        return r * self.weights(state)[..., None] if self.gate > 0 else r.copy()
 
 
 def check_expert_leader(expert, config: EnvConfig) -> None:
@@ -96,6 +155,8 @@ class VecFormationEnv(VecEnv):
     ## Arguments
     ``num_envs`` (B), ``scenario`` (name, file or Scenario), ``seed``, ``expert`` (any object with
     ``expert(state) -> (B, N, 3)``; residual mode when given), ``residual_scale``,
+    ``residual_common`` / ``residual_gate`` (residual mode only; default off: the structure of
+    :class:`ResidualShape`, applied to the lanes' residuals before they are added),
     ``render_mode`` (None or "rgb_array": draws environment 0), ``terminate_on_success`` (default
     True; False keeps an episode running after success until a collision or the horizon, a training
     option that shows the policy at-rest states), ``slot_error_obs`` (default False; residual mode
@@ -109,7 +170,8 @@ class VecFormationEnv(VecEnv):
     def __init__(self, num_envs: int = 64, scenario: Any = "random", seed: int | None = 0, expert=None,
                  residual_scale: float = 0.3, render_mode: str | None = None, config: EnvConfig | None = None,
                  terminate_on_success: bool = True, slot_error_obs: bool = False,
-                 leader_accel_obs: bool = False, **overrides: Any):
+                 leader_accel_obs: bool = False, residual_common: bool = False, residual_gate: float = 0.0,
+                 **overrides: Any):
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         scale = float(residual_scale)
@@ -120,6 +182,9 @@ class VecFormationEnv(VecEnv):
                 raise ValueError(f"{name}=True needs residual mode (an expert)")
         if expert is not None and not callable(expert):
             raise ValueError(f"expert must be callable as expert(state) -> (B, N, 3), got {expert!r}")
+        self.residual_shape = ResidualShape(residual_common, residual_gate)
+        if self.residual_shape.active and expert is None:
+            raise ValueError("residual_common / residual_gate need residual mode (an expert)")
         self.core = FormationCore(scenario, num_envs=num_envs, config=config, **overrides)
         self.config = self.core.config
         self.scenario = scenario
@@ -209,6 +274,8 @@ class VecFormationEnv(VecEnv):
         self._actions = None
         residual = None
         if self.expert is not None:
+            if self.residual_shape.active:
+                a = self.residual_shape.apply(a, self.core.state)
             applied = residual_action(self._expert_now, a, self.residual_scale)
             residual = applied - self._expert_now
         else:

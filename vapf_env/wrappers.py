@@ -31,7 +31,7 @@ from pettingzoo.utils.wrappers import BaseParallelWrapper
 from .observation import (LEADER_ACCEL_FIELD, SLOT_ERROR_FIELD, check_leader_accel_obs, check_obs_flag,
                           check_slot_error_obs, leader_accels, slot_errors)
 from .validation import as_action, as_batched_actions, check_action_dict
-from .vec_env import check_expert_leader, expert_actions, residual_action
+from .vec_env import ResidualShape, check_expert_leader, expert_actions, residual_action
 
 __all__ = ["ResidualParallelEnv", "ResidualActionEnv", "residual_action"]
 
@@ -53,6 +53,7 @@ class ResidualParallelEnv(BaseParallelWrapper):
         scale: residual scale (> 0).
         slot_error_obs: also append the follower's slot error (3, metres; N <= 6).
         leader_accel_obs: also append the virtual leader's normalised acceleration (3).
+        common, gate: the :class:`vapf_env.vec_env.ResidualShape` of the residuals (default off).
 
     Observation per follower: the env's follower observation + ``expert_action`` (3)
     [+ ``slot_error`` (3)] [+ ``leader_accel`` (3)].
@@ -60,11 +61,12 @@ class ResidualParallelEnv(BaseParallelWrapper):
     """
 
     def __init__(self, env, expert, scale: float = 0.3, slot_error_obs: bool = False,
-                 leader_accel_obs: bool = False):
+                 leader_accel_obs: bool = False, common: bool = False, gate: float = 0.0):
         super().__init__(env)
         base = env.unwrapped
         self.slot_error_obs = check_obs_flag("slot_error_obs", slot_error_obs)
         self.leader_accel_obs = check_obs_flag("leader_accel_obs", leader_accel_obs)
+        self.residual_shape = ResidualShape(common, gate)
         if getattr(base, "has_leader_agent", False):
             raise ValueError("ResidualParallelEnv does not support leader='agent'")
         if not hasattr(expert, "actions"):
@@ -137,10 +139,16 @@ class ResidualParallelEnv(BaseParallelWrapper):
         if self._expert is None:
             raise RuntimeError("step() called before reset()")
         check_action_dict(actions, self.env.agents, self.follower_names)
+        residuals = {a: as_action(actions[a], a) for a in self.env.agents}
+        if self.residual_shape.active:
+            # the agents of a formation act together (all end together), in follower order
+            stacked = np.stack([residuals.get(a, np.zeros(3)) for a in self.follower_names])[None]
+            shaped = self.residual_shape.apply(stacked, self.core.state)[0]
+            residuals = {a: shaped[i] for i, a in enumerate(self.follower_names) if a in residuals}
         applied, corr = {}, {}
         for a in self.env.agents:
             e = self._expert[a]
-            act = residual_action(e, as_action(actions[a], a), self.scale)
+            act = residual_action(e, residuals[a], self.scale)
             applied[a] = act
             corr[a] = act - e
         obs, rewards, terms, truncs, infos = self.env.step(applied)
@@ -168,14 +176,16 @@ class ResidualActionEnv(gym.Wrapper):
         scale: residual scale (> 0).
         slot_error_obs: also append the slot errors (N <= 6).
         leader_accel_obs: also append the leader's normalised acceleration (3).
+        common, gate: the :class:`vapf_env.vec_env.ResidualShape` of the residuals (default off).
     """
 
     def __init__(self, env: gym.Env, expert, scale: float = 0.3, slot_error_obs: bool = False,
-                 leader_accel_obs: bool = False):
+                 leader_accel_obs: bool = False, common: bool = False, gate: float = 0.0):
         super().__init__(env)
         base = env.unwrapped
         self.slot_error_obs = check_obs_flag("slot_error_obs", slot_error_obs)
         self.leader_accel_obs = check_obs_flag("leader_accel_obs", leader_accel_obs)
+        self.residual_shape = ResidualShape(common, gate)
         if not hasattr(base, "core"):
             raise ValueError(f"ResidualActionEnv needs a vapf_env FormationEnv, got {type(base).__name__}")
         if not callable(expert):
@@ -217,6 +227,8 @@ class ResidualActionEnv(gym.Wrapper):
         if self._expert is None:
             raise RuntimeError("step() called before reset()")
         a = as_batched_actions(action, (3 * self.n,), "residual action")
+        if self.residual_shape.active:
+            a = self.residual_shape.apply(a.reshape(1, self.n, 3), self.env.unwrapped.core.state).reshape(-1)
         e = self._expert
         applied = residual_action(e, a, self.scale)
         corr = (applied - e).reshape(self.n, 3)
