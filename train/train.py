@@ -1,17 +1,17 @@
 """``vapf-train``: train an SB3 PPO (default) or SAC policy on the batched :class:`VecFormationEnv`,
 as a residual on top of an APF expert (default) or from scratch.
 
-The shipped ``models/residual_ppo.zip`` was trained by (about 9 min on a 2-core CPU; the
-exact command is also recorded in ``models/config.json``)::
+The shipped ``models/residual_ppo.zip`` was trained by the command in the README (section
+"Residual learning"; it is also recorded in ``models/config.json``): behaviour cloning (DAgger)
+of the hand-written :class:`agents.residual.CentroidTeacher` (``--bc-teacher centroid``) into a
+common-mode, clearance-gated residual (``--residual-common --residual-gate 1``) that sees only the
+formation's relative state (``--policy-obs``), then PPO fine-tuning; ``best/`` keeps the best
+held-out checkpoint (the expert, the BC policy and every PPO evaluation compete).
 
-    vapf-train --run-dir runs/residual_ppo_v4 --num-envs 32 --timesteps 12000000 --seed 0 \
-        --scale 0.3 --learning-rate 1e-4 --gamma 0.98 --n-epochs 10 --batch-size 2048 \
-        --eval-freq 1000000 --eval-scenarios forest,paper --eval-seeds 1000-1015 \
-        --env reward_collision=100 --env reward_progress=0 --env reward_residual=0.3
-
-(``reward_progress=0``: the followers cannot move the env's virtual leader, so the shared
-leader-progress term is pure noise to them; ``reward_collision=100``: with γ = 0.98 a penalty of
-10 is not worse than carrying on with −E per step.)
+Without ``--bc-teacher`` PPO starts from the expert (zero-initialised action head):
+``reward_progress=0`` (the followers cannot move the env's virtual leader, so the shared
+leader-progress term is pure noise to them) and ``reward_collision=100`` (with γ = 0.98 a penalty
+of 10 is not worse than carrying on with −E per step) were the settings of those runs.
 
 The run directory receives ``config.json`` (env config, scenario, scale, algo, all arguments),
 the checkpoint ``<name>.zip`` (``residual_ppo.zip`` by default), TensorBoard logs under ``tb/``,
@@ -314,11 +314,17 @@ def plot_learning_curve(history: list[dict], path: Path, title: str = "") -> Non
     scenarios = sorted({h["scenario"] for h in history})
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
     for s in scenarios:
-        hs = [h for h in history if h["scenario"] == s]
+        every = [h for h in history if h["scenario"] == s]
+        # with --bc-teacher the expert is evaluated before BC: it is the dashed line, not a point
+        hs = [h for h in every if h.get("phase") != "expert"] or every
         x = [h["timesteps"] for h in hs]
         line, = axes[0].plot(x, [h["formation_error_mean"] for h in hs], "o-", label=f"{s}")
-        axes[0].axhline(hs[0]["formation_error_mean"], ls="--", color=line.get_color(), alpha=0.6,
-                        label=f"{s}: expert (t=0)")
+        bc = [h for h in hs if h.get("phase") == "bc"]
+        if bc:
+            axes[0].plot([h["timesteps"] for h in bc], [h["formation_error_mean"] for h in bc], "*",
+                         ms=14, color=line.get_color(), label=f"{s}: after BC (t=0)")
+        axes[0].axhline(every[0]["formation_error_mean"], ls="--", color=line.get_color(), alpha=0.6,
+                        label=f"{s}: expert")
         axes[1].plot(x, [h["success"] for h in hs], "o-", color=line.get_color(), label=f"{s} success")
         axes[1].plot(x, [h["collision_episodes"] / max(h["episodes"], 1) for h in hs], "x:",
                      color=line.get_color(), label=f"{s} collision rate")
