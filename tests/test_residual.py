@@ -229,6 +229,21 @@ def test_shipped_model_loads_and_completes_an_episode():
     assert ep["collisions"] == 0
 
 
+@pytest.mark.skipif(not SHIPPED.exists(), reason="models/residual_ppo.zip not trained yet")
+def test_shipped_model_beats_the_expert_on_paper_and_matches_its_config():
+    """The README's paper row: the shipped residual's E is at least 30 % below the composite's,
+    safely; and it is the common-mode, gated residual its config.json says."""
+    from train.eval import rollout
+
+    policy = ResidualPolicy.load(SHIPPED)
+    assert policy.residual_shape.common and policy.residual_shape.gate == 1.0
+    (comp,), _ = rollout("paper", CompositeVAPF(), [0])
+    (res,), _ = rollout("paper", policy, [0])
+    assert res["collisions"] == 0 and res["local_minima"] == 0 and res["success"]
+    assert res["formation_error_mean"] < 0.7 * comp["formation_error_mean"]
+    assert res["path_length"] < 1.03 * comp["path_length"]
+
+
 # ----------------------------------------------------------------------------- slot-error observation
 def test_slot_error_obs_same_feature_in_all_adapters_and_zero_residual_is_expert():
     """The optional slot_error field: in every space, equal across the three adapters for the
