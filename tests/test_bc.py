@@ -277,3 +277,23 @@ def test_residual_shape_same_in_all_adapters_and_zero_is_expert():
         np.testing.assert_array_equal(o1, o2)
     with pytest.raises(ValueError, match="residual mode"):
         VecFormationEnv(num_envs=1, scenario="forest", residual_gate=1.0)
+
+
+def test_compare_per_seed(tmp_path, capsys):
+    from train.compare import compare, main as compare_main
+
+    recs = [{"scenario": "forest", "policy": p, "seed": s, "formation_error_mean": e}
+            for p, vals in (("a", [0.4, 0.3, 1.0]), ("b", [0.2, 0.3, 1.2])) for s, e in enumerate(vals)]
+    recs.append({"scenario": "forest", "policy": "b", "seed": 9, "formation_error_mean": 0.1})  # only b ran it
+    t = compare(recs, "a", "b")["forest"]
+    assert t["seeds"] == 3 and t["mean_a"] == pytest.approx(1.7 / 3) and t["mean_b"] == pytest.approx(1.7 / 3)
+    assert t["median_ratio"] == pytest.approx(1.0) and t["share_lower"] == pytest.approx(1 / 3)
+    assert (t["high_a"], t["high_b"]) == (1, 1)
+    with pytest.raises(ValueError, match="not in the records"):
+        compare(recs, "a", "c")
+    with pytest.raises(ValueError, match="no field"):
+        compare([{"policy": "a"}], "a", "b")
+    path = tmp_path / "r.json"
+    path.write_text(json.dumps(recs))
+    assert compare_main([str(path), "a", "b"]) == 0
+    assert "median per-seed ratio 1.00" in capsys.readouterr().out
