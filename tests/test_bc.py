@@ -297,3 +297,42 @@ def test_compare_per_seed(tmp_path, capsys):
     path.write_text(json.dumps(recs))
     assert compare_main([str(path), "a", "b"]) == 0
     assert "median per-seed ratio 1.00" in capsys.readouterr().out
+
+
+def test_behaviour_clone_is_deterministic_and_its_critic_phase_leaves_the_actor():
+    """Same seeds, same clone bit for bit; the value fit (last) moves only the critic."""
+    def run(value_epochs):
+        venv = _venv()
+        pk = policy_kwargs("ppo", obs_indices=venv.layout.indices(POLICY_OBS.split(",")))
+        model = PPO(pk["policy"], venv, n_steps=16, batch_size=64, seed=0, device="cpu", gamma=0.9,
+                    policy_kwargs=pk["policy_kwargs"])
+        hist = behaviour_clone(model, venv, CentroidTeacher(scale=0.5), 12 * 100, rounds=1, epochs=3,
+                               batch_size=256, seed=0, value_epochs=value_epochs)
+        obs = np.random.default_rng(3).standard_normal((7, venv.observation_space.shape[0])).astype(np.float32)
+        x = th.as_tensor(obs)
+        with th.no_grad():
+            return (hist, model.policy.get_distribution(x).distribution.mean.numpy(),
+                    model.policy.predict_values(x).numpy())
+
+    h1, mean1, v1 = run(5)
+    h2, mean2, v2 = run(5)
+    h0, mean0, v0 = run(0)
+    assert h1 == h2
+    np.testing.assert_array_equal(mean1, mean2)
+    np.testing.assert_array_equal(v1, v2)
+    np.testing.assert_array_equal(mean1, mean0)  # the critic phase did not touch the actor
+    assert "value_loss" in h1[-1] and "value_loss" not in h0[-1] and not np.array_equal(v1, v0)
+
+
+def test_shaped_wrappers_pass_the_api_checkers():
+    import gymnasium as gym
+    from pettingzoo.test import parallel_api_test
+    from stable_baselines3.common.env_checker import check_env
+
+    import vapf_env
+    from vapf_env.wrappers import ResidualActionEnv, ResidualParallelEnv
+
+    parallel_api_test(ResidualParallelEnv(vapf_env.parallel_env("forest"), CompositeVAPF(), scale=0.5, common=True,
+                                          gate=1.0), num_cycles=200)
+    check_env(ResidualActionEnv(gym.make("vapf_env/Formation-v0", scenario="forest").unwrapped, CompositeVAPF(),
+                                scale=0.5, common=True, gate=1.0))
