@@ -70,8 +70,11 @@ class ObsSelect(BaseFeaturesExtractor):
     training scenario could make it overfit to (e.g. ``ObservationLayout.indices``)."""
 
     def __init__(self, observation_space: spaces.Box, indices):
-        idx = [int(i) for i in indices]
         dim = int(np.prod(observation_space.shape))
+        idx = list(indices)
+        if not all(isinstance(i, (int, np.integer)) and not isinstance(i, bool) for i in idx):
+            raise ValueError(f"ObsSelect: indices must be integers, got {indices!r}")
+        idx = [int(i) for i in idx]
         if not idx or min(idx) < 0 or max(idx) >= dim:
             raise ValueError(f"ObsSelect: indices must be a non-empty list in [0, {dim}), got {indices!r}")
         super().__init__(observation_space, features_dim=len(idx))
@@ -264,6 +267,9 @@ def behaviour_clone(model, venv, teacher, lane_steps: int, *, rounds: int = 4, e
     if rounds < 1 or epochs < 1 or batch_size < 1:
         raise ValueError(f"behaviour_clone: rounds, epochs and batch_size must be >= 1, got {rounds}, {epochs}, "
                          f"{batch_size}")
+    if lane_steps < rounds * venv.num_envs:
+        raise ValueError(f"behaviour_clone: lane_steps must be at least rounds x lanes = {rounds * venv.num_envs} "
+                         f"(one vector step a round), got {lane_steps}")
     if not np.isclose(getattr(teacher, "scale", venv.residual_scale), venv.residual_scale):
         raise ValueError(f"behaviour_clone: the teacher's scale {teacher.scale} differs from the env's "
                          f"residual_scale {venv.residual_scale}")
@@ -289,7 +295,7 @@ def behaviour_clone(model, venv, teacher, lane_steps: int, *, rounds: int = 4, e
             label = target(venv.core.state).reshape(lanes, 3).astype(np.float32)
             obs_all.append(obs.copy())
             lab_all.append(label)
-            round_obs.append(obs.copy())
+            round_obs.append(obs_all[-1])
             act = label if r == 0 else policy.predict(obs, deterministic=True)[0]
             obs, rew, done, _ = venv.step(act)
             round_rew.append(rew.astype(np.float32))
@@ -326,19 +332,18 @@ def behaviour_clone(model, venv, teacher, lane_steps: int, *, rounds: int = 4, e
     if keep > 0 and value_epochs > 0:
         xv = th.as_tensor(np.concatenate(round_obs[:keep]))
         yv = th.as_tensor(ret[:keep].reshape(-1, 1))
-        vopt = th.optim.Adam(policy.parameters(), lr=learning_rate)
+        # only the critic's own layers move (a shared features extractor is left as the actor has it)
+        critic = [prm for name, prm in policy.named_parameters()
+                  if name.startswith(("mlp_extractor.value_net.", "value_net."))]
+        vopt = th.optim.Adam(critic, lr=learning_rate)
         for _ in range(value_epochs):
             perm = th.randperm(len(xv), generator=gen)
             total, count = 0.0, 0
             for i in range(0, len(xv), batch_size):
                 idx = perm[i:i + batch_size]
-                # only the critic's own layers move: the actor's output is held by the gradient mask
                 vloss = th.mean((policy.predict_values(xv[idx]) - yv[idx]) ** 2)
                 vopt.zero_grad()
                 vloss.backward()
-                for name, prm in policy.named_parameters():
-                    if not (name.startswith("mlp_extractor.value_net") or name.startswith("value_net")):
-                        prm.grad = None
                 vopt.step()
                 total += vloss.item() * len(idx)
                 count += len(idx)

@@ -114,7 +114,7 @@ def test_obs_select_sees_only_its_entries():
     x = th.arange(12, dtype=th.float32).reshape(2, 6)
     assert ext.features_dim == 2
     assert th.equal(ext(x), th.tensor([[4.0, 1.0], [10.0, 7.0]]))
-    for bad in ([], [6], [-1]):
+    for bad in ([], [6], [-1], [1.5], [True]):
         with pytest.raises(ValueError, match="ObsSelect"):
             ObsSelect(space, bad)
 
@@ -159,6 +159,8 @@ def test_behaviour_clone_fits_the_teacher_and_checks_its_inputs():
         behaviour_clone(model, venv, CentroidTeacher(scale=0.3), 100)
     with pytest.raises(ValueError, match="rounds"):
         behaviour_clone(model, venv, teacher, 100, rounds=0)
+    with pytest.raises(ValueError, match="lane_steps"):
+        behaviour_clone(model, venv, teacher, 5, rounds=2)
     plain = VecFormationEnv(num_envs=2, scenario="forest", seed=0)
     with pytest.raises(ValueError, match="residual mode"):
         behaviour_clone(PPO("MlpPolicy", plain, n_steps=8, batch_size=16, device="cpu"), plain, teacher, 100)
@@ -222,6 +224,8 @@ def test_residual_shape_common_mode_and_gate():
     w = np.clip(nearest.min(1) / gate, 0, 1)
     np.testing.assert_allclose(both, common * w[:, None, None], rtol=0, atol=0)
     assert not ResidualShape(common=True, gate=gate).apply(np.zeros_like(r), state).any()
+    with pytest.raises(ValueError, match="shape"):
+        ResidualShape(common=True).apply(r[:, :2], state)
     for bad in (dict(gate=-1), dict(gate=np.nan), dict(common="yes")):
         with pytest.raises(ValueError, match="residual"):
             ResidualShape(**bad)

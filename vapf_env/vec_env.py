@@ -96,6 +96,9 @@ class ResidualShape:
     def apply(self, residual: np.ndarray, state) -> np.ndarray:
         """The shaped residual ``(B, N, 3)`` float64 in [-1, 1]."""
         r = np.clip(np.asarray(residual, dtype=np.float64), -1.0, 1.0)
+        want = (state.num_envs, state.num_followers, 3)
+        if r.shape != want:
+            raise ValueError(f"ResidualShape.apply: residual must have shape {want}, got {r.shape}")
         if not self.active:
             return r
         if self.common:
