@@ -226,6 +226,10 @@ def test_residual_shape_common_mode_and_gate():
     assert not ResidualShape(common=True, gate=gate).apply(np.zeros_like(r), state).any()
     with pytest.raises(ValueError, match="shape"):
         ResidualShape(common=True).apply(r[:, :2], state)
+    bad = r.copy()
+    bad[0, 1, 2] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        ResidualShape(gate=gate).apply(bad, state)
     for bad in (dict(gate=-1), dict(gate=np.nan), dict(common="yes")):
         with pytest.raises(ValueError, match="residual"):
             ResidualShape(**bad)

@@ -95,10 +95,13 @@ class ResidualShape:
 
     def apply(self, residual: np.ndarray, state) -> np.ndarray:
         """The shaped residual ``(B, N, 3)`` float64 in [-1, 1]."""
-        r = np.clip(np.asarray(residual, dtype=np.float64), -1.0, 1.0)
+        r = np.asarray(residual, dtype=np.float64)
         want = (state.num_envs, state.num_followers, 3)
         if r.shape != want:
             raise ValueError(f"ResidualShape.apply: residual must have shape {want}, got {r.shape}")
+        if not np.all(np.isfinite(r)):
+            raise ValueError("ResidualShape.apply: residual contains NaN or inf")
+        r = np.clip(r, -1.0, 1.0)
         if not self.active:
             return r
         if self.common:
