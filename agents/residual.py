@@ -34,7 +34,7 @@ from vapf_env.vec_env import ResidualShape, expert_actions, residual_action
 
 __all__ = ["ResidualActorCriticPolicy", "ResidualSACPolicy", "policy_kwargs", "zero_action_head",
            "expert_warmup", "ResidualPolicy", "CheckpointMismatch", "ALGOS", "write_config", "make_expert",
-           "MATCH_FIELDS", "CONFIG_NAME", "CentroidTeacher", "TEACHERS", "behaviour_clone",
+           "MATCH_FIELDS", "CONFIG_NAME", "CentroidTeacher", "EdgeOnTeacher", "TEACHERS", "behaviour_clone",
            "ObsSelect"]
 
 ALGOS = ("ppo", "sac")
@@ -234,8 +234,96 @@ class CentroidTeacher:
         return residual_action(expert_actions(self.expert, state), self.residual(state), self.scale)
 
 
+class EdgeOnTeacher(CentroidTeacher):
+    """A hand-written residual that turns the formation edge-on to its direction of travel.
+
+    The formation error E (SPEC §6) leaves the template's orientation free, so the triangle may
+    fly in any plane through the leader. This teacher steers it into the *vertical* plane that
+    holds the leader's horizontal velocity: seen from the side it is a triangle, seen from ahead
+    a vertical line of width 0. Every follower then passes a cylinder on the leader's side of it,
+    at the leader's clearance, which removes most of the "split" episodes (a cylinder passing
+    between the followers' slots, which the composite expert's un-inflated leader causes) that
+    dominate the composite's forest error.
+
+    With u the unit horizontal leader velocity (or, below ``v_min`` m/s, the horizontal direction
+    to the target; +x if that is 0 too) and z the vertical, the slots are
+    s_k = r_a (cos φ_k u + sin φ_k z), φ_k = ``apex`` + 360°·k/N (``apex`` 0: one follower ahead
+    of the leader at its height). Follower n takes slot π(n), the assignment that minimises
+    Σ_n |p_n − p_l − s_π(n)|² (all N! of them). The correction [m/s²] is
+
+        μ_n = μ_c + (m_n − mean_n m_n),   m_n = k_s (p_l + s_π(n) − p_n) + k_sd (v_l − v_n),
+
+    with μ_c :class:`CentroidTeacher`'s common-mode centroid PD (k_c, k_cd): the shape part is a
+    slot PD with its formation mean removed, the centroid part the common mode. The raw residual
+    is ``clip(μ_n / (scale · a_max), -1, 1)``, and the residual that times one fade for the whole
+    formation (``fade="formation"``: w = clip(δ_min / gate, 0, 1), δ_min the smallest normalised
+    clearance of any follower; :class:`~vapf_env.vec_env.ResidualShape` with ``common=False``).
+    Every input is in a follower's residual observation (``own_velocity``, ``leader_rel_position``,
+    ``leader_rel_velocity``, ``target_rel_leader``, ``others``), so a policy can represent the raw
+    residual; the env then applies the fade (``residual_gate=gate, residual_fade="formation"``).
+
+    The defaults (k_s 8 s⁻², k_sd 5 s⁻¹, apex 0°, gate 1.5, scale 0.8) came from a small grid on
+    forest seeds 0-19, 2000-2059, 3000-3059, ``paper`` and ``random`` 0-59 (README). Needs N <= 3
+    (a planar template).
+    """
+
+    def __init__(self, ks: float = 8.0, ksd: float = 5.0, apex: float = 0.0, v_min: float = 0.2,
+                 kc: float = 8.0, kcd: float = 6.0, gate: float = 1.5, scale: float = 0.8, expert=None,
+                 fade: str = "formation"):
+        for name, v in (("ks", ks), ("ksd", ksd), ("v_min", v_min)):
+            if not (np.isfinite(v) and v >= 0):
+                raise ValueError(f"EdgeOnTeacher: {name} must be finite and >= 0, got {v!r}")
+        if not np.isfinite(apex):
+            raise ValueError(f"EdgeOnTeacher: apex must be finite (degrees), got {apex!r}")
+        try:
+            super().__init__(kc=kc, kcd=kcd, gate=gate, scale=scale, expert=expert, fade=fade)
+        except ValueError as exc:
+            raise ValueError(str(exc).replace("CentroidTeacher", "EdgeOnTeacher")) from None
+        self.ks, self.ksd, self.apex, self.v_min = float(ks), float(ksd), float(apex), float(v_min)
+        self.shape = ResidualShape(common=False, gate=self.gate, fade=fade)
+
+    def __repr__(self) -> str:
+        return (f"EdgeOnTeacher(ks={self.ks}, ksd={self.ksd}, apex={self.apex}, v_min={self.v_min}, "
+                f"kc={self.kc}, kcd={self.kcd}, gate={self.gate}, scale={self.scale}, fade={self.fade!r})")
+
+    def slots(self, state) -> np.ndarray:
+        """Each follower's edge-on slot relative to the leader ``(B, N, 3)`` [m]."""
+        import itertools
+
+        b, n = state.num_envs, state.num_followers
+        if n > 3:
+            raise ValueError(f"EdgeOnTeacher needs a planar template (N <= 3 followers), got N = {n}")
+        v = state.leader_vel.copy()
+        v[:, 2] = 0.0
+        to_target = state.target_pos - state.leader_pos
+        to_target[:, 2] = 0.0
+        speed = np.sqrt((v * v).sum(axis=1, keepdims=True))
+        u = np.where(speed > self.v_min, v, to_target)
+        length = np.sqrt((u * u).sum(axis=1, keepdims=True))
+        u = np.where(length > 1e-9, u / np.where(length > 1e-9, length, 1.0), np.array([1.0, 0.0, 0.0]))
+        phi = np.radians(self.apex) + 2.0 * np.pi * np.arange(n) / n
+        up = np.array([0.0, 0.0, 1.0])
+        slot = state.config.gains.r_a * (np.cos(phi)[None, :, None] * u[:, None, :]
+                                         + np.sin(phi)[None, :, None] * up[None, None, :])  # (B, N, 3)
+        perms = np.array(list(itertools.permutations(range(n))))  # (P, N): follower i -> slot perms[p, i]
+        rel = state.pos - state.leader_pos[:, None, :]
+        cost = ((rel[:, None] - slot[:, perms]) ** 2).sum(axis=(2, 3))  # (B, P)
+        best = perms[np.argmin(cost, axis=1)]  # (B, N)
+        return np.take_along_axis(slot, best[:, :, None], axis=1)
+
+    def accel(self, state) -> np.ndarray:
+        """The correction μ ``(B, N, 3)`` [m/s²], before the clip and the fade."""
+        rel = state.pos - state.leader_pos[:, None, :]
+        m = self.ks * (self.slots(state) - rel) + self.ksd * (state.leader_vel[:, None, :] - state.vel)
+        return super().accel(state) + (m - m.mean(axis=1, keepdims=True))
+
+    def residual(self, state) -> np.ndarray:
+        """Residual actions ``(B, N, 3)`` in [-1, 1]: :meth:`raw_residual` times the fade."""
+        return self.shape.apply(self.raw_residual(state), state)
+
+
 #: teachers of ``vapf-train --bc-teacher``
-TEACHERS = {"centroid": CentroidTeacher}
+TEACHERS = {"centroid": CentroidTeacher, "edge-on": EdgeOnTeacher}
 
 
 def behaviour_clone(model, venv, teacher, lane_steps: int, *, rounds: int = 4, epochs: int = 10,
@@ -365,10 +453,13 @@ def make_expert(name: str):
 def write_config(path: str | Path, *, env_config: EnvConfig, scenario: str, scale: float, algo: str,
                  expert: str | None, residual: bool, extra: dict | None = None,
                  slot_error_obs: bool = False, leader_accel_obs: bool = False,
-                 residual_common: bool = False, residual_gate: float = 0.0) -> dict:
+                 residual_common: bool = False, residual_gate: float = 0.0,
+                 residual_fade: str | None = None) -> dict:
     """Write the run's ``config.json`` (env config via ``EnvConfig.to_dict()``) and return it.
-    ``slot_error_obs``, ``leader_accel_obs``, ``residual_common`` and ``residual_gate`` are recorded
-    only when set, so configs of runs without them are unchanged (a missing field reads as off)."""
+    ``slot_error_obs``, ``leader_accel_obs``, ``residual_common``, ``residual_gate`` and
+    ``residual_fade`` are recorded only when set, so configs of runs without them are unchanged (a
+    missing field reads as off; a missing fade as :class:`~vapf_env.vec_env.ResidualShape`'s
+    default for ``residual_common``)."""
     data = {"format": "vapf-residual-v1", "algo": algo, "residual": bool(residual), "scale": float(scale),
             "expert": expert, "scenario": str(scenario), "env_config": env_config.to_dict()}
     if slot_error_obs:
@@ -379,6 +470,8 @@ def write_config(path: str | Path, *, env_config: EnvConfig, scenario: str, scal
         data["residual_common"] = True
     if residual_gate:
         data["residual_gate"] = float(residual_gate)
+    if residual_fade is not None:
+        data["residual_fade"] = str(residual_fade)
     if extra:
         data.update(extra)
     Path(path).write_text(json.dumps(data, indent=2, sort_keys=True, default=str))
@@ -416,10 +509,13 @@ class ResidualPolicy:
         if self.leader_accel_obs and not self.residual:
             raise CheckpointMismatch("leader_accel_obs needs a residual checkpoint (the field follows expert_action)")
         common, gate = config.get("residual_common", False), config.get("residual_gate", 0.0)
+        fade = config.get("residual_fade")
         if not isinstance(common, bool) or isinstance(gate, bool) or not isinstance(gate, (int, float)):
             raise CheckpointMismatch(f"residual_common must be true/false and residual_gate a number, got "
                                      f"{common!r}, {gate!r}")
-        self.residual_shape = ResidualShape(common, gate)
+        if fade not in (None, *ResidualShape.FADES):
+            raise CheckpointMismatch(f"residual_fade must be one of {ResidualShape.FADES}, got {fade!r}")
+        self.residual_shape = ResidualShape(common, gate, fade)
         if self.residual_shape.active and not self.residual:
             raise CheckpointMismatch("residual_common / residual_gate need a residual checkpoint")
         self.saved_env = dict(config.get("env_config", {}))

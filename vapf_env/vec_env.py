@@ -54,30 +54,41 @@ class ResidualShape:
       its environment: the correction moves the formation as a whole and leaves the followers'
       relative motion, and so the vortex senses they latch, to the expert;
     - with ``gate`` > 0 multiplies it by w = clip(δ / gate, 0, 1), δ the smallest normalised
-      clearance to an active obstacle: of the follower itself, or (``common=True``) of any
-      follower of the environment, so that the residual fades out near cylinders and is 0 on an
-      envelope, by construction.
+      clearance to an active obstacle: of the follower itself (``fade="own"``) or of any follower
+      of the environment (``fade="formation"``: one weight for the whole formation), so that the
+      residual fades out near cylinders and is 0 on an envelope, by construction. ``fade``
+      defaults to ``"formation"`` with ``common=True`` and to ``"own"`` without it.
 
     A zero residual stays exactly zero, so a zero policy is still the expert bit for bit.
     """
 
-    def __init__(self, common: bool = False, gate: float = 0.0):
+    FADES = ("own", "formation")
+
+    def __init__(self, common: bool = False, gate: float = 0.0, fade: str | None = None):
         if not isinstance(common, (bool, np.bool_)):
             raise ValueError(f"residual common must be True or False, got {common!r}")
         g = float(gate)
         if not (np.isfinite(g) and g >= 0):
             raise ValueError(f"residual gate must be a finite number >= 0, got {gate!r}")
-        self.common, self.gate = bool(common), g
+        if fade is None:
+            fade = "formation" if common else "own"
+        if fade not in self.FADES:
+            raise ValueError(f"residual fade must be one of {self.FADES}, got {fade!r}")
+        self.common, self.gate, self.fade = bool(common), g, fade
 
     @property
     def active(self) -> bool:
         return self.common or self.gate > 0
 
     def __eq__(self, other) -> bool:
-        return isinstance(other, ResidualShape) and (self.common, self.gate) == (other.common, other.gate)
+        return isinstance(other, ResidualShape) and self._key() == other._key()
+
+    def _key(self):
+        # the fade scope only matters with a gate
+        return (self.common, self.gate, self.fade if self.gate > 0 else None)
 
     def __repr__(self) -> str:
-        return f"ResidualShape(common={self.common}, gate={self.gate})"
+        return f"ResidualShape(common={self.common}, gate={self.gate}, fade={self.fade!r})"
 
     def weights(self, state) -> np.ndarray:
         """The fade w ``(B, N)`` in [0, 1] (ones with ``gate`` = 0 or no obstacle)."""
@@ -89,7 +100,7 @@ class ResidualShape:
         field = state.obstacle_field()
         _, delta, _ = laws.clearance(state.pos, field)  # (B, N, M)
         nearest = np.min(np.where(field.active[:, None, :], delta, np.inf), axis=2)  # (B, N)
-        if self.common:
+        if self.fade == "formation":
             nearest = np.broadcast_to(nearest.min(axis=1, keepdims=True), nearest.shape)
         return np.clip(nearest / self.gate, 0.0, 1.0)
 
@@ -161,8 +172,8 @@ class VecFormationEnv(VecEnv):
     ## Arguments
     ``num_envs`` (B), ``scenario`` (name, file or Scenario), ``seed``, ``expert`` (any object with
     ``expert(state) -> (B, N, 3)``; residual mode when given), ``residual_scale``,
-    ``residual_common`` / ``residual_gate`` (residual mode only; default off: the structure of
-    :class:`ResidualShape`, applied to the lanes' residuals before they are added),
+    ``residual_common`` / ``residual_gate`` / ``residual_fade`` (residual mode only; default off:
+    the structure of :class:`ResidualShape`, applied to the lanes' residuals before they are added),
     ``render_mode`` (None or "rgb_array": draws environment 0), ``terminate_on_success`` (default
     True; False keeps an episode running after success until a collision or the horizon, a training
     option that shows the policy at-rest states), ``slot_error_obs`` (default False; residual mode
@@ -177,7 +188,7 @@ class VecFormationEnv(VecEnv):
                  residual_scale: float = 0.3, render_mode: str | None = None, config: EnvConfig | None = None,
                  terminate_on_success: bool = True, slot_error_obs: bool = False,
                  leader_accel_obs: bool = False, residual_common: bool = False, residual_gate: float = 0.0,
-                 **overrides: Any):
+                 residual_fade: str | None = None, **overrides: Any):
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         scale = float(residual_scale)
@@ -188,7 +199,7 @@ class VecFormationEnv(VecEnv):
                 raise ValueError(f"{name}=True needs residual mode (an expert)")
         if expert is not None and not callable(expert):
             raise ValueError(f"expert must be callable as expert(state) -> (B, N, 3), got {expert!r}")
-        self.residual_shape = ResidualShape(residual_common, residual_gate)
+        self.residual_shape = ResidualShape(residual_common, residual_gate, residual_fade)
         if self.residual_shape.active and expert is None:
             raise ValueError("residual_common / residual_gate need residual mode (an expert)")
         self.core = FormationCore(scenario, num_envs=num_envs, config=config, **overrides)
