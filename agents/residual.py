@@ -249,7 +249,9 @@ class EdgeOnTeacher(CentroidTeacher):
     to the target; +x if that is 0 too) and z the vertical, the slots are
     s_k = r_a (cos φ_k u + sin φ_k z), φ_k = ``apex`` + 360°·k/N (``apex`` 0: one follower ahead
     of the leader at its height). Follower n takes slot π(n), the assignment that minimises
-    Σ_n |p_n − p_l − s_π(n)|² (all N! of them). The correction [m/s²] is
+    Σ_n |p_n − p_l − s_π(n)|² (all N! of them; :attr:`TIE_BREAK` · Σ_n lateral_n · z(s_π(n)) is
+    subtracted so that mirror-image followers, as at the start, are told apart by which side of
+    the leader they are on rather than by their index). The correction [m/s²] is
 
         μ_n = μ_c + (m_n − mean_n m_n),   m_n = k_s (p_l + s_π(n) − p_n) + k_sd (v_l − v_n),
 
@@ -266,6 +268,9 @@ class EdgeOnTeacher(CentroidTeacher):
     forest seeds 0-19, 2000-2059, 3000-3059, ``paper`` and ``random`` 0-59 (README). Needs N <= 3
     (a planar template).
     """
+
+    #: weight (dimensionless) of the geometric tie-break in the slot assignment's cost
+    TIE_BREAK = 1e-3
 
     def __init__(self, ks: float = 8.0, ksd: float = 5.0, apex: float = 0.0, v_min: float = 0.2,
                  kc: float = 8.0, kcd: float = 6.0, gate: float = 1.5, scale: float = 0.8, expert=None,
@@ -307,7 +312,14 @@ class EdgeOnTeacher(CentroidTeacher):
                                          + np.sin(phi)[None, :, None] * up[None, None, :])  # (B, N, 3)
         perms = np.array(list(itertools.permutations(range(n))))  # (P, N): follower i -> slot perms[p, i]
         rel = state.pos - state.leader_pos[:, None, :]
-        cost = ((rel[:, None] - slot[:, perms]) ** 2).sum(axis=(2, 3))  # (B, P)
+        cand = slot[:, perms]  # (B, P, N, 3)
+        cost = ((rel[:, None] - cand) ** 2).sum(axis=(2, 3))  # (B, P)
+        # ties (the symmetric start: two followers mirror images across the plane) are broken by
+        # geometry, not by follower index, so that one follower's observation decides its slot:
+        # a follower to the left of the leader's velocity prefers a higher slot
+        left = np.stack([-u[:, 1], u[:, 0], np.zeros(b)], axis=1)
+        lat = (rel * left[:, None, :]).sum(axis=2)  # (B, N)
+        cost = cost - self.TIE_BREAK * (lat[:, None, :] * cand[..., 2]).sum(axis=2)
         best = perms[np.argmin(cost, axis=1)]  # (B, N)
         return np.take_along_axis(slot, best[:, :, None], axis=1)
 

@@ -90,7 +90,8 @@ class Args:
     the residual observation (residual mode only; recorded in config.json)."""
     bc_teacher: str | None = None
     """warm-start the residual by behaviour cloning (DAgger) from this hand-written teacher before
-    PPO (``centroid``: :class:`agents.residual.CentroidTeacher`); None: no BC."""
+    PPO (``centroid``: :class:`agents.residual.CentroidTeacher`, ``edge-on``:
+    :class:`agents.residual.EdgeOnTeacher`); None: no BC."""
     bc_steps: int = 1_000_000
     """lane-steps of BC data (over all rounds; not counted in --timesteps)."""
     bc_rounds: int = 4
@@ -102,15 +103,24 @@ class Args:
     teacher_gate: float = 1.0
     """CentroidTeacher fade-out clearance."""
     teacher_fade: str = "formation"
-    """CentroidTeacher fade-out by the formation's smallest clearance (``formation``) or each
+    """teacher fade-out by the formation's smallest clearance (``formation``) or each
     follower's own (``own``). With --residual-gate / --residual-common the teacher takes the env's
     residual shape instead of --teacher-gate / --teacher-fade."""
+    teacher_ks: float = 8.0
+    """EdgeOnTeacher slot gain k_s [1/s²]."""
+    teacher_ksd: float = 5.0
+    """EdgeOnTeacher slot damping k_sd [1/s]."""
+    teacher_apex: float = 0.0
+    """EdgeOnTeacher angle of the first slot in the edge-on plane [deg] (0: ahead of the leader)."""
     residual_common: bool = False
     """apply the mean of the N followers' residuals to each of them (common mode;
     :class:`vapf_env.vec_env.ResidualShape`; recorded in config.json)."""
     residual_gate: float = 0.0
     """fade the residual out by the normalised clearance to the nearest cylinder: × clip(δ / gate,
-    0, 1), δ of the follower or, with --residual-common, of the formation (0: off)."""
+    0, 1), δ of the follower or of the formation (see --residual-fade) (0: off)."""
+    residual_fade: str | None = None
+    """whose clearance fades the residual: ``own`` (each follower's) or ``formation`` (the smallest
+    of the environment's followers); None: ``formation`` with --residual-common, else ``own``."""
     policy_obs: tuple | None = None
     """the networks see only these observation parts (field names or ``obstacles.K.FEATURE``;
     :class:`agents.residual.ObsSelect`); None: all of it."""
@@ -187,7 +197,7 @@ def parse_args(argv: Sequence[str] | None = None) -> Args:
                    help="append each follower's slot error (metres) to the residual observation")
     p.add_argument("--leader-accel-obs", action=argparse.BooleanOptionalAction, default=d.leader_accel_obs,
                    help="append the virtual leader's normalised acceleration to the residual observation")
-    p.add_argument("--bc-teacher", choices=("centroid",), default=d.bc_teacher,
+    p.add_argument("--bc-teacher", choices=("centroid", "edge-on"), default=d.bc_teacher,
                    help="behaviour-clone this hand-written teacher (DAgger) before PPO")
     p.add_argument("--bc-steps", type=int, default=d.bc_steps, help="lane-steps of BC data")
     p.add_argument("--bc-rounds", type=int, default=d.bc_rounds)
@@ -196,10 +206,17 @@ def parse_args(argv: Sequence[str] | None = None) -> Args:
     p.add_argument("--teacher-kcd", type=float, default=d.teacher_kcd)
     p.add_argument("--teacher-gate", type=float, default=d.teacher_gate)
     p.add_argument("--teacher-fade", choices=("own", "formation"), default=d.teacher_fade)
+    p.add_argument("--teacher-ks", type=float, default=d.teacher_ks, help="edge-on teacher slot gain [1/s²]")
+    p.add_argument("--teacher-ksd", type=float, default=d.teacher_ksd, help="edge-on teacher slot damping [1/s]")
+    p.add_argument("--teacher-apex", type=float, default=d.teacher_apex,
+                   help="edge-on teacher: angle of the first slot in the plane [deg]")
     p.add_argument("--residual-common", action=argparse.BooleanOptionalAction, default=d.residual_common,
                    help="apply the followers' mean residual to each (common mode)")
     p.add_argument("--residual-gate", type=float, default=d.residual_gate,
                    help="fade the residual out within this normalised clearance of a cylinder (0: off)")
+    p.add_argument("--residual-fade", choices=("own", "formation"), default=d.residual_fade,
+                   help="fade by each follower's clearance or the formation's smallest (default: formation "
+                        "with --residual-common, else own)")
     p.add_argument("--policy-obs", type=lambda s: tuple(x for x in s.split(",") if x), default=d.policy_obs,
                    help="comma-separated observation parts the networks see (e.g. "
                         "leader_rel_position,others,obstacles.0.clearance); default: all")
@@ -233,6 +250,8 @@ def parse_args(argv: Sequence[str] | None = None) -> Args:
         p.error("--residual-gate must be a finite number >= 0")
     if (args.residual_common or args.residual_gate > 0) and not args.residual:
         p.error("--residual-common / --residual-gate need residual mode (not --no-residual)")
+    if args.residual_fade is not None and args.residual_gate <= 0:
+        p.error("--residual-fade needs --residual-gate > 0")
     if args.bc_teacher is not None:
         if args.algo != "ppo" or not args.residual:
             p.error("--bc-teacher needs --algo ppo in residual mode")
@@ -240,9 +259,13 @@ def parse_args(argv: Sequence[str] | None = None) -> Args:
             if getattr(args, name) < 1:
                 p.error(f"--{name.replace('_', '-')} must be >= 1")
         try:
-            _teacher(args)
+            teacher = _teacher(args)
         except ValueError as exc:
             p.error(f"--bc-teacher {args.bc_teacher}: {exc}")
+        env_shape = _residual_shape(args)
+        if env_shape.active and teacher.shape != env_shape:
+            p.error(f"--bc-teacher {args.bc_teacher} shapes its residual by {teacher.shape}, the env by {env_shape} "
+                    f"(--residual-common / --residual-gate / --residual-fade); make them agree")
     from vapf_env.config import EnvConfig
     from vapf_env.scenarios import get_scenario
 
@@ -258,15 +281,26 @@ def parse_args(argv: Sequence[str] | None = None) -> Args:
     return args
 
 
+def _residual_shape(args: Args):
+    """The env's :class:`vapf_env.vec_env.ResidualShape` for ``args``."""
+    from vapf_env.vec_env import ResidualShape
+
+    return ResidualShape(args.residual_common, args.residual_gate, args.residual_fade)
+
+
 def _teacher(args: Args):
     """The BC teacher of ``args`` (``--bc-teacher``), with the run's residual scale."""
     from agents.residual import TEACHERS, make_expert
 
     gate, fade = args.teacher_gate, args.teacher_fade
-    if args.residual_common or args.residual_gate > 0:  # the env applies the fade: the teacher's must match
-        gate, fade = args.residual_gate, ("formation" if args.residual_common else "own")
-    return TEACHERS[args.bc_teacher](kc=args.teacher_kc, kcd=args.teacher_kcd, gate=gate, scale=args.scale,
-                                     expert=make_expert(args.expert), fade=fade)
+    shape = _residual_shape(args)
+    if shape.active:  # the env applies the fade: the teacher's must match
+        gate, fade = args.residual_gate, shape.fade
+    kw = dict(kc=args.teacher_kc, kcd=args.teacher_kcd, gate=gate, scale=args.scale,
+              expert=make_expert(args.expert), fade=fade)
+    if args.bc_teacher == "edge-on":
+        kw.update(ks=args.teacher_ks, ksd=args.teacher_ksd, apex=args.teacher_apex)
+    return TEACHERS[args.bc_teacher](**kw)
 
 
 # ----------------------------------------------------------------------------- evaluation
@@ -471,12 +505,13 @@ def train(args: Args) -> Path:
     venv = VecFormationEnv(num_envs=args.num_envs, scenario=args.scenario, seed=args.seed, expert=expert,
                            residual_scale=args.scale, terminate_on_success=args.success_termination,
                            slot_error_obs=args.slot_error_obs, leader_accel_obs=args.leader_accel_obs,
-                           residual_common=args.residual_common, residual_gate=args.residual_gate, **overrides)
+                           residual_common=args.residual_common, residual_gate=args.residual_gate,
+                           residual_fade=args.residual_fade, **overrides)
     config = write_config(
         run_dir / "config.json", env_config=venv.config, scenario=args.scenario, scale=args.scale, algo=args.algo,
         expert=args.expert if args.residual else None, residual=args.residual, slot_error_obs=args.slot_error_obs,
         leader_accel_obs=args.leader_accel_obs, residual_common=args.residual_common,
-        residual_gate=args.residual_gate,
+        residual_gate=args.residual_gate, residual_fade=args.residual_fade,
         extra={"checkpoint": f"{name}.zip", "args": asdict(args),
                "command": "vapf-train " + " ".join(sys.argv[1:]) if sys.argv and sys.argv[0].endswith("vapf-train") else None,
                "obs_dim": int(venv.observation_space.shape[0]), "num_followers": venv.num_followers})
