@@ -245,8 +245,7 @@ class EdgeOnTeacher(CentroidTeacher):
     between the followers' slots, which the composite expert's un-inflated leader causes) that
     dominate the composite's forest error.
 
-    With u the unit horizontal leader velocity (or, below ``v_min`` m/s, the horizontal direction
-    to the target; +x if that is 0 too) and z the vertical, the slots are
+    With u the unit horizontal leader velocity (+x when it is 0) and z the vertical, the slots are
     s_k = r_a (cos φ_k u + sin φ_k z), φ_k = ``apex`` + 360°·k/N (``apex`` 0: one follower ahead
     of the leader at its height). Follower n takes slot π(n), the assignment that minimises
     Σ_n |p_n − p_l − s_π(n)|² (all N! of them; :attr:`TIE_BREAK` · Σ_n lateral_n · z(s_π(n)) is
@@ -256,12 +255,14 @@ class EdgeOnTeacher(CentroidTeacher):
         μ_n = μ_c + (m_n − mean_n m_n),   m_n = k_s (p_l + s_π(n) − p_n) + k_sd (v_l − v_n),
 
     with μ_c :class:`CentroidTeacher`'s common-mode centroid PD (k_c, k_cd): the shape part is a
-    slot PD with its formation mean removed, the centroid part the common mode. The raw residual
+    slot PD with its formation mean removed, the centroid part the common mode. The shape part is
+    scaled by clip(|v_l,xy| / ``v_min``, 0, 1), so a leader at rest (at the start, at the goal,
+    where its heading is noise) does not spin the formation. The raw residual
     is ``clip(μ_n / (scale · a_max), -1, 1)``, and the residual that times one fade for the whole
     formation (``fade="formation"``: w = clip(δ_min / gate, 0, 1), δ_min the smallest normalised
     clearance of any follower; :class:`~vapf_env.vec_env.ResidualShape` with ``common=False``).
     Every input is in a follower's residual observation (``own_velocity``, ``leader_rel_position``,
-    ``leader_rel_velocity``, ``target_rel_leader``, ``others``), so a policy can represent the raw
+    ``leader_rel_velocity``, ``others``), so a policy can represent the raw
     residual; the env then applies the fade (``residual_gate=gate, residual_fade="formation"``).
 
     The defaults (k_s 8 s⁻², k_sd 5 s⁻¹, apex 0°, gate 1.5, scale 0.8) came from a small grid on
@@ -298,12 +299,8 @@ class EdgeOnTeacher(CentroidTeacher):
         b, n = state.num_envs, state.num_followers
         if n > 3:
             raise ValueError(f"EdgeOnTeacher needs a planar template (N <= 3 followers), got N = {n}")
-        v = state.leader_vel.copy()
-        v[:, 2] = 0.0
-        to_target = state.target_pos - state.leader_pos
-        to_target[:, 2] = 0.0
-        speed = np.sqrt((v * v).sum(axis=1, keepdims=True))
-        u = np.where(speed > self.v_min, v, to_target)
+        u = state.leader_vel.copy()
+        u[:, 2] = 0.0
         length = np.sqrt((u * u).sum(axis=1, keepdims=True))
         u = np.where(length > 1e-9, u / np.where(length > 1e-9, length, 1.0), np.array([1.0, 0.0, 0.0]))
         phi = np.radians(self.apex) + 2.0 * np.pi * np.arange(n) / n
@@ -327,7 +324,9 @@ class EdgeOnTeacher(CentroidTeacher):
         """The correction μ ``(B, N, 3)`` [m/s²], before the clip and the fade."""
         rel = state.pos - state.leader_pos[:, None, :]
         m = self.ks * (self.slots(state) - rel) + self.ksd * (state.leader_vel[:, None, :] - state.vel)
-        return super().accel(state) + (m - m.mean(axis=1, keepdims=True))
+        speed = np.sqrt((state.leader_vel[:, :2] ** 2).sum(axis=1))
+        w = np.clip(speed / self.v_min, 0.0, 1.0) if self.v_min > 0 else (speed > 0).astype(float)
+        return super().accel(state) + w[:, None, None] * (m - m.mean(axis=1, keepdims=True))
 
     def residual(self, state) -> np.ndarray:
         """Residual actions ``(B, N, 3)`` in [-1, 1]: :meth:`raw_residual` times the fade."""

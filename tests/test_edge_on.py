@@ -64,6 +64,9 @@ def test_accel_is_centroid_pd_plus_zero_mean_slot_pd_and_zero_at_the_edge_on_for
     at = dataclasses.replace(state, pos=state.leader_pos[:, None] + t.slots(state),
                              vel=np.repeat(state.leader_vel[:, None], 3, axis=1))
     np.testing.assert_allclose(t.accel(at), 0.0, atol=1e-12)
+    # a leader at rest: only the centroid part acts (the heading of a still leader is noise)
+    still = dataclasses.replace(state, leader_vel=np.zeros_like(state.leader_vel))
+    np.testing.assert_allclose(t.accel(still), super(EdgeOnTeacher, t).accel(still), atol=1e-12)
 
 
 def test_residual_fades_by_the_formation_clearance_and_acts_as_expert_plus_residual():
@@ -87,7 +90,7 @@ def test_residual_fades_by_the_formation_clearance_and_acts_as_expert_plus_resid
 
 def test_raw_residual_is_a_function_of_one_followers_observation():
     """What BC relies on: each follower's raw residual can be rebuilt from its own observation
-    (own_velocity, leader_rel_position, leader_rel_velocity, target_rel_leader, others)."""
+    (own_velocity, leader_rel_position, leader_rel_velocity, others)."""
     state = _moved_state(steps=120)
     c = state.config
     t = EdgeOnTeacher()
@@ -104,8 +107,7 @@ def test_raw_residual_is_a_function_of_one_followers_observation():
         pos = np.concatenate([rel_self[:, None], rel_self[:, None] + others[..., :3] * s], 1)
         vel = np.concatenate([v_self[:, None], v_self[:, None] + others[..., 3:] * vs], 1)
         fake = types.SimpleNamespace(pos=pos, vel=vel, leader_pos=np.zeros((len(obs), 3)), leader_vel=v_lead,
-                                     target_pos=f["target_rel_leader"] * s, config=c, num_envs=len(obs),
-                                     num_followers=3)
+                                     config=c, num_envs=len(obs), num_followers=3)
         np.testing.assert_allclose(t.raw_residual(fake)[:, 0], want[:, n], atol=2e-5)  # float32 observations
 
 

@@ -230,18 +230,24 @@ def test_shipped_model_loads_and_completes_an_episode():
 
 
 @pytest.mark.skipif(not SHIPPED.exists(), reason="models/residual_ppo.zip not trained yet")
-def test_shipped_model_beats_the_expert_on_paper_and_matches_its_config():
-    """The README's paper row: the shipped residual's E is at least 30 % below the composite's,
-    safely; and it is the common-mode, gated residual its config.json says."""
+def test_shipped_model_beats_the_expert_on_paper_and_forest_and_matches_its_config():
+    """The README's target rows: on ``paper`` and on forest seeds 0-19 the shipped residual's mean
+    E is at least 30 % below the composite's, with no collision, no local minimum, every episode a
+    success and the path within +3 %; and it is the per-drone residual faded by the formation's
+    clearance that its config.json says."""
+    from agents.residual import ResidualShape
     from train.eval import rollout
 
     policy = ResidualPolicy.load(SHIPPED)
-    assert policy.residual_shape.common and policy.residual_shape.gate == 1.0
-    (comp,), _ = rollout("paper", CompositeVAPF(), [0])
-    (res,), _ = rollout("paper", policy, [0])
-    assert res["collisions"] == 0 and res["local_minima"] == 0 and res["success"]
-    assert res["formation_error_mean"] < 0.7 * comp["formation_error_mean"]
-    assert res["path_length"] < 1.03 * comp["path_length"]
+    assert policy.residual_shape == ResidualShape(gate=1.5, fade="formation")
+    assert policy.scale == 0.8
+    for scenario, seeds in (("paper", [0]), ("forest", list(range(20)))):
+        comp, _ = rollout(scenario, CompositeVAPF(), seeds)
+        res, _ = rollout(scenario, policy, seeds)
+        assert all(r["collisions"] == 0 and r["local_minima"] == 0 and r["success"] for r in res), scenario
+        mean = lambda rows, k: np.mean([r[k] for r in rows])  # noqa: E731
+        assert mean(res, "formation_error_mean") < 0.7 * mean(comp, "formation_error_mean"), scenario
+        assert mean(res, "path_length") < 1.03 * mean(comp, "path_length"), scenario
 
 
 # ----------------------------------------------------------------------------- slot-error observation
