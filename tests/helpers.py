@@ -16,3 +16,20 @@ def edit_config(run_dir: Path, drop: tuple = (), **changes) -> dict:
     cfg.update(changes)
     path.write_text(json.dumps(cfg))
     return cfg
+
+
+def moved_core(scenario="forest", seeds=(0, 1, 2), steps=40):
+    """A core run ``steps`` steps by the composite expert (the formation off its ideal, obstacles
+    near)."""
+    import numpy as np
+
+    from agents import CompositeVAPF
+    from vapf_env.core import FormationCore
+
+    core = FormationCore(scenario, num_envs=len(seeds), leader="composite")
+    core.seed_lanes(list(seeds))
+    core.reset()
+    expert = CompositeVAPF()
+    for _ in range(steps):
+        core.step(np.asarray(expert(core.state)) * core.config.a_max)
+    return core

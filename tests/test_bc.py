@@ -13,12 +13,12 @@ import torch as th  # noqa: E402
 from stable_baselines3 import PPO, SAC  # noqa: E402
 
 from agents import CompositeVAPF  # noqa: E402
+from helpers import moved_core  # noqa: E402
 from agents.residual import (CentroidTeacher, ObsSelect, ResidualPolicy, behaviour_clone,  # noqa: E402
                              policy_kwargs)
 from train.eval import expand_policies, make_policy  # noqa: E402
 from train.train import main, parse_args  # noqa: E402
 from vapf_env import laws  # noqa: E402
-from vapf_env.core import FormationCore  # noqa: E402
 from vapf_env.observation import OBSTACLE_FEATURES, follower_layout  # noqa: E402
 from vapf_env.vec_env import VecFormationEnv  # noqa: E402
 
@@ -26,15 +26,7 @@ TINY = ["--env", "horizon=2.0", "--eval-scenarios", "paper", "--eval-seeds", "0"
 POLICY_OBS = "leader_rel_position,leader_rel_velocity,others,obstacles.0.clearance,obstacles.0.mask"
 
 
-def _moved_core(scenario="forest", seeds=(0, 1, 2), steps=40):
-    """A core some steps into its episodes (the formation off its ideal, obstacles near)."""
-    core = FormationCore(scenario, num_envs=len(seeds), leader="composite")
-    core.seed_lanes(list(seeds))
-    core.reset()
-    expert = CompositeVAPF()
-    for _ in range(steps):
-        core.step(np.asarray(expert(core.state)) * core.config.a_max)
-    return core
+_moved_core = moved_core
 
 
 # ----------------------------------------------------------------------------- teacher

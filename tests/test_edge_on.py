@@ -12,23 +12,17 @@ import pytest
 pytest.importorskip("stable_baselines3")
 
 from agents import CompositeVAPF  # noqa: E402
+from helpers import moved_core  # noqa: E402
 from agents.residual import CheckpointMismatch, EdgeOnTeacher, ResidualPolicy  # noqa: E402
 from train.eval import make_policy, rollout  # noqa: E402
 from train.train import parse_args  # noqa: E402
 from vapf_env import laws  # noqa: E402
-from vapf_env.core import FormationCore  # noqa: E402
 from vapf_env.observation import follower_layout, observe_followers  # noqa: E402
 from vapf_env.vec_env import ResidualShape, VecFormationEnv  # noqa: E402
 
 
 def _moved_state(scenario="forest", seeds=(0, 1, 2), steps=150):
-    core = FormationCore(scenario, num_envs=len(seeds), leader="composite")
-    core.seed_lanes(list(seeds))
-    core.reset()
-    expert = CompositeVAPF()
-    for _ in range(steps):
-        core.step(np.asarray(expert(core.state)) * core.config.a_max)
-    return core.state
+    return moved_core(scenario, seeds, steps).state
 
 
 def test_slots_are_edge_on_and_the_assignment_is_the_cheapest():
