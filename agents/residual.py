@@ -193,7 +193,7 @@ class CentroidTeacher:
     leader_mode = "composite"
 
     def __init__(self, kc: float = 8.0, kcd: float = 6.0, gate: float = 1.0, scale: float = 0.5, expert=None,
-                 fade: str = "formation"):
+                 fade: str = "formation", lookahead: float = 0.0):
         for name, v in (("kc", kc), ("kcd", kcd), ("gate", gate)):
             if not (np.isfinite(v) and v >= 0):
                 raise ValueError(f"CentroidTeacher: {name} must be finite and >= 0, got {v!r}")
@@ -201,14 +201,17 @@ class CentroidTeacher:
             raise ValueError(f"CentroidTeacher: scale must be in (0, 1], got {scale!r}")
         if fade not in ("own", "formation"):
             raise ValueError(f"CentroidTeacher: fade must be 'own' or 'formation', got {fade!r}")
+        if not (np.isfinite(lookahead) and lookahead >= 0):
+            raise ValueError(f"CentroidTeacher: lookahead must be finite and >= 0, got {lookahead!r}")
         self.kc, self.kcd, self.gate, self.scale, self.fade = float(kc), float(kcd), float(gate), float(scale), fade
-        self.shape = ResidualShape(common=fade == "formation", gate=self.gate)
+        self.lookahead = float(lookahead)
+        self.shape = ResidualShape(common=fade == "formation", gate=self.gate, lookahead=self.lookahead)
         self.expert = expert if expert is not None else make_expert("composite")
         self.leader_mode = getattr(self.expert, "leader_mode", "composite")
 
     def __repr__(self) -> str:
         return (f"CentroidTeacher(kc={self.kc}, kcd={self.kcd}, gate={self.gate}, scale={self.scale}, "
-                f"fade={self.fade!r})")
+                f"fade={self.fade!r}, lookahead={self.lookahead})")
 
     def reset(self) -> None:
         if hasattr(self.expert, "reset"):
@@ -260,14 +263,16 @@ class EdgeOnTeacher(CentroidTeacher):
     where its heading is noise) does not spin the formation. The raw residual
     is ``clip(μ_n / (scale · a_max), -1, 1)``, and the residual that times one fade for the whole
     formation (``fade="formation"``: w = clip(δ_min / gate, 0, 1), δ_min the smallest normalised
-    clearance of any follower; :class:`~vapf_env.vec_env.ResidualShape` with ``common=False``).
+    clearance of any follower, now or ``lookahead`` seconds ahead at the present velocities;
+    :class:`~vapf_env.vec_env.ResidualShape` with ``common=False``).
     Every input is in a follower's residual observation (``own_velocity``, ``leader_rel_position``,
     ``leader_rel_velocity``, ``others``), so a policy can represent the raw
-    residual; the env then applies the fade (``residual_gate=gate, residual_fade="formation"``).
+    residual; the env then applies the fade (``residual_gate=gate, residual_fade="formation",
+    residual_lookahead=lookahead``).
 
-    The defaults (k_s 8 s⁻², k_sd 5 s⁻¹, apex 0°, gate 1.5, scale 0.8) came from a small grid on
-    forest seeds 0-19, 2000-2059, 3000-3059, ``paper`` and ``random`` 0-59 (README). Needs N <= 3
-    (a planar template).
+    The defaults (k_s 8 s⁻², k_sd 5 s⁻¹, apex 0°, gate 1.5, scale 0.8, lookahead 0.4 s) came from a
+    small grid on forest seeds 0-19, 2000-2099, 3000-3099, ``paper`` and ``random`` 0-199 and
+    1000-1047 (README). Needs N <= 3 (a planar template).
     """
 
     #: weight (dimensionless) of the geometric tie-break in the slot assignment's cost
@@ -275,22 +280,23 @@ class EdgeOnTeacher(CentroidTeacher):
 
     def __init__(self, ks: float = 8.0, ksd: float = 5.0, apex: float = 0.0, v_min: float = 0.2,
                  kc: float = 8.0, kcd: float = 6.0, gate: float = 1.5, scale: float = 0.8, expert=None,
-                 fade: str = "formation"):
+                 fade: str = "formation", lookahead: float = 0.4):
         for name, v in (("ks", ks), ("ksd", ksd), ("v_min", v_min)):
             if not (np.isfinite(v) and v >= 0):
                 raise ValueError(f"EdgeOnTeacher: {name} must be finite and >= 0, got {v!r}")
         if not np.isfinite(apex):
             raise ValueError(f"EdgeOnTeacher: apex must be finite (degrees), got {apex!r}")
         try:
-            super().__init__(kc=kc, kcd=kcd, gate=gate, scale=scale, expert=expert, fade=fade)
+            super().__init__(kc=kc, kcd=kcd, gate=gate, scale=scale, expert=expert, fade=fade, lookahead=lookahead)
         except ValueError as exc:
             raise ValueError(str(exc).replace("CentroidTeacher", "EdgeOnTeacher")) from None
         self.ks, self.ksd, self.apex, self.v_min = float(ks), float(ksd), float(apex), float(v_min)
-        self.shape = ResidualShape(common=False, gate=self.gate, fade=fade)
+        self.shape = ResidualShape(common=False, gate=self.gate, fade=fade, lookahead=self.lookahead)
 
     def __repr__(self) -> str:
         return (f"EdgeOnTeacher(ks={self.ks}, ksd={self.ksd}, apex={self.apex}, v_min={self.v_min}, "
-                f"kc={self.kc}, kcd={self.kcd}, gate={self.gate}, scale={self.scale}, fade={self.fade!r})")
+                f"kc={self.kc}, kcd={self.kcd}, gate={self.gate}, scale={self.scale}, fade={self.fade!r}, "
+                f"lookahead={self.lookahead})")
 
     def slots(self, state) -> np.ndarray:
         """Each follower's edge-on slot relative to the leader ``(B, N, 3)`` [m]."""
@@ -465,10 +471,10 @@ def write_config(path: str | Path, *, env_config: EnvConfig, scenario: str, scal
                  expert: str | None, residual: bool, extra: dict | None = None,
                  slot_error_obs: bool = False, leader_accel_obs: bool = False,
                  residual_common: bool = False, residual_gate: float = 0.0,
-                 residual_fade: str | None = None) -> dict:
+                 residual_fade: str | None = None, residual_lookahead: float = 0.0) -> dict:
     """Write the run's ``config.json`` (env config via ``EnvConfig.to_dict()``) and return it.
-    ``slot_error_obs``, ``leader_accel_obs``, ``residual_common``, ``residual_gate`` and
-    ``residual_fade`` are recorded only when set, so configs of runs without them are unchanged (a
+    ``slot_error_obs``, ``leader_accel_obs``, ``residual_common``, ``residual_gate``,
+    ``residual_fade`` and ``residual_lookahead`` are recorded only when set, so configs of runs without them are unchanged (a
     missing field reads as off; a missing fade as :class:`~vapf_env.vec_env.ResidualShape`'s
     default for ``residual_common``)."""
     data = {"format": "vapf-residual-v1", "algo": algo, "residual": bool(residual), "scale": float(scale),
@@ -483,6 +489,8 @@ def write_config(path: str | Path, *, env_config: EnvConfig, scenario: str, scal
         data["residual_gate"] = float(residual_gate)
     if residual_fade is not None:
         data["residual_fade"] = str(residual_fade)
+    if residual_lookahead:
+        data["residual_lookahead"] = float(residual_lookahead)
     if extra:
         data.update(extra)
     Path(path).write_text(json.dumps(data, indent=2, sort_keys=True, default=str))
@@ -520,13 +528,17 @@ class ResidualPolicy:
         if self.leader_accel_obs and not self.residual:
             raise CheckpointMismatch("leader_accel_obs needs a residual checkpoint (the field follows expert_action)")
         common, gate = config.get("residual_common", False), config.get("residual_gate", 0.0)
-        fade = config.get("residual_fade")
-        if not isinstance(common, bool) or isinstance(gate, bool) or not isinstance(gate, (int, float)):
-            raise CheckpointMismatch(f"residual_common must be true/false and residual_gate a number, got "
-                                     f"{common!r}, {gate!r}")
+        fade, lookahead = config.get("residual_fade"), config.get("residual_lookahead", 0.0)
+        if not isinstance(common, bool) or any(isinstance(v, bool) or not isinstance(v, (int, float))
+                                               for v in (gate, lookahead)):
+            raise CheckpointMismatch(f"residual_common must be true/false and residual_gate and residual_lookahead "
+                                     f"numbers, got {common!r}, {gate!r}, {lookahead!r}")
         if fade not in (None, *ResidualShape.FADES):
             raise CheckpointMismatch(f"residual_fade must be one of {ResidualShape.FADES}, got {fade!r}")
-        self.residual_shape = ResidualShape(common, gate, fade)
+        try:
+            self.residual_shape = ResidualShape(common, gate, fade, lookahead)
+        except ValueError as exc:
+            raise CheckpointMismatch(f"residual shape in config: {exc}") from None
         if self.residual_shape.active and not self.residual:
             raise CheckpointMismatch("residual_common / residual_gate need a residual checkpoint")
         self.saved_env = dict(config.get("env_config", {}))

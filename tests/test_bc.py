@@ -237,9 +237,9 @@ def test_residual_shape_same_in_all_adapters_and_zero_is_expert():
     from vapf_env.vec_env import ResidualShape, residual_action
     from vapf_env.wrappers import ResidualActionEnv, ResidualParallelEnv
 
-    kw = dict(common=True, gate=1.0)
+    kw = dict(common=True, gate=1.0, lookahead=0.4)
     venv = VecFormationEnv(num_envs=1, scenario="forest", seed=5, expert=CompositeVAPF(), residual_scale=0.5,
-                           residual_common=True, residual_gate=1.0)
+                           residual_common=True, residual_gate=1.0, residual_lookahead=0.4)
     penv = ResidualParallelEnv(vapf_env.parallel_env("forest"), CompositeVAPF(), scale=0.5, **kw)
     genv = ResidualActionEnv(gym.make("vapf_env/Formation-v0", scenario="forest"), CompositeVAPF(), scale=0.5, **kw)
     venv.reset()

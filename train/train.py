@@ -121,6 +121,9 @@ class Args:
     residual_fade: str | None = None
     """whose clearance fades the residual: ``own`` (each follower's) or ``formation`` (the smallest
     of the environment's followers); None: ``formation`` with --residual-common, else ``own``."""
+    residual_lookahead: float = 0.0
+    """with --residual-gate: also fade by the clearance this many seconds ahead at the present
+    velocities (the smaller of the two fades); 0: off."""
     policy_obs: tuple | None = None
     """the networks see only these observation parts (field names or ``obstacles.K.FEATURE``;
     :class:`agents.residual.ObsSelect`); None: all of it."""
@@ -214,6 +217,8 @@ def parse_args(argv: Sequence[str] | None = None) -> Args:
                    help="apply the followers' mean residual to each (common mode)")
     p.add_argument("--residual-gate", type=float, default=d.residual_gate,
                    help="fade the residual out within this normalised clearance of a cylinder (0: off)")
+    p.add_argument("--residual-lookahead", type=float, default=d.residual_lookahead,
+                   help="with --residual-gate: also fade by the clearance this many seconds ahead (0: off)")
     p.add_argument("--residual-fade", choices=("own", "formation"), default=d.residual_fade,
                    help="fade by each follower's clearance or the formation's smallest (default: formation "
                         "with --residual-common, else own)")
@@ -252,6 +257,10 @@ def parse_args(argv: Sequence[str] | None = None) -> Args:
         p.error("--residual-common / --residual-gate need residual mode (not --no-residual)")
     if args.residual_fade is not None and args.residual_gate <= 0:
         p.error("--residual-fade needs --residual-gate > 0")
+    if not (math.isfinite(args.residual_lookahead) and args.residual_lookahead >= 0):
+        p.error("--residual-lookahead must be a finite number of seconds >= 0")
+    if args.residual_lookahead > 0 and args.residual_gate <= 0:
+        p.error("--residual-lookahead needs --residual-gate > 0")
     if args.bc_teacher is not None:
         if args.algo != "ppo" or not args.residual:
             p.error("--bc-teacher needs --algo ppo in residual mode")
@@ -285,19 +294,19 @@ def _residual_shape(args: Args):
     """The env's :class:`vapf_env.vec_env.ResidualShape` for ``args``."""
     from vapf_env.vec_env import ResidualShape
 
-    return ResidualShape(args.residual_common, args.residual_gate, args.residual_fade)
+    return ResidualShape(args.residual_common, args.residual_gate, args.residual_fade, args.residual_lookahead)
 
 
 def _teacher(args: Args):
     """The BC teacher of ``args`` (``--bc-teacher``), with the run's residual scale."""
     from agents.residual import TEACHERS, make_expert
 
-    gate, fade = args.teacher_gate, args.teacher_fade
+    gate, fade, lookahead = args.teacher_gate, args.teacher_fade, 0.0
     shape = _residual_shape(args)
     if shape.active:  # the env applies the fade: the teacher's must match
-        gate, fade = args.residual_gate, shape.fade
+        gate, fade, lookahead = args.residual_gate, shape.fade, shape.lookahead
     kw = dict(kc=args.teacher_kc, kcd=args.teacher_kcd, gate=gate, scale=args.scale,
-              expert=make_expert(args.expert), fade=fade)
+              expert=make_expert(args.expert), fade=fade, lookahead=lookahead)
     if args.bc_teacher == "edge-on":
         kw.update(ks=args.teacher_ks, ksd=args.teacher_ksd, apex=args.teacher_apex)
     return TEACHERS[args.bc_teacher](**kw)
@@ -506,12 +515,13 @@ def train(args: Args) -> Path:
                            residual_scale=args.scale, terminate_on_success=args.success_termination,
                            slot_error_obs=args.slot_error_obs, leader_accel_obs=args.leader_accel_obs,
                            residual_common=args.residual_common, residual_gate=args.residual_gate,
-                           residual_fade=args.residual_fade, **overrides)
+                           residual_fade=args.residual_fade, residual_lookahead=args.residual_lookahead, **overrides)
     config = write_config(
         run_dir / "config.json", env_config=venv.config, scenario=args.scenario, scale=args.scale, algo=args.algo,
         expert=args.expert if args.residual else None, residual=args.residual, slot_error_obs=args.slot_error_obs,
         leader_accel_obs=args.leader_accel_obs, residual_common=args.residual_common,
         residual_gate=args.residual_gate, residual_fade=args.residual_fade,
+        residual_lookahead=args.residual_lookahead,
         extra={"checkpoint": f"{name}.zip", "args": asdict(args),
                "command": "vapf-train " + " ".join(sys.argv[1:]) if sys.argv and sys.argv[0].endswith("vapf-train") else None,
                "obs_dim": int(venv.observation_space.shape[0]), "num_followers": venv.num_followers})

@@ -6,6 +6,8 @@ loop in :meth:`VecFormationEnv.step_wait` builds the ``infos`` list that SB3 req
 
 from __future__ import annotations
 
+import dataclasses
+
 import time
 from typing import Any, Sequence
 
@@ -57,14 +59,17 @@ class ResidualShape:
       clearance to an active obstacle: of the follower itself (``fade="own"``) or of any follower
       of the environment (``fade="formation"``: one weight for the whole formation), so that the
       residual fades out near cylinders and is 0 on an envelope, by construction. ``fade``
-      defaults to ``"formation"`` with ``common=True`` and to ``"own"`` without it.
+      defaults to ``"formation"`` with ``common=True`` and to ``"own"`` without it;
+    - with ``lookahead`` τ > 0 [s] (and a gate), δ is also taken where the drone will be in τ at
+      its present velocity (and each obstacle at its own), and the smaller of the two fades: a
+      drone closing fast on a cylinder loses its residual sooner.
 
     A zero residual stays exactly zero, so a zero policy is still the expert bit for bit.
     """
 
     FADES = ("own", "formation")
 
-    def __init__(self, common: bool = False, gate: float = 0.0, fade: str | None = None):
+    def __init__(self, common: bool = False, gate: float = 0.0, fade: str | None = None, lookahead: float = 0.0):
         if not isinstance(common, (bool, np.bool_)):
             raise ValueError(f"residual common must be True or False, got {common!r}")
         g = float(gate)
@@ -74,7 +79,10 @@ class ResidualShape:
             fade = "formation" if common else "own"
         if fade not in self.FADES:
             raise ValueError(f"residual fade must be one of {self.FADES}, got {fade!r}")
-        self.common, self.gate, self.fade = bool(common), g, fade
+        tau = float(lookahead)
+        if not (np.isfinite(tau) and tau >= 0):
+            raise ValueError(f"residual lookahead must be a finite number of seconds >= 0, got {lookahead!r}")
+        self.common, self.gate, self.fade, self.lookahead = bool(common), g, fade, tau
 
     @property
     def active(self) -> bool:
@@ -84,11 +92,13 @@ class ResidualShape:
         return isinstance(other, ResidualShape) and self._key() == other._key()
 
     def _key(self):
-        # the fade scope only matters with a gate
-        return (self.common, self.gate, self.fade if self.gate > 0 else None)
+        # the fade scope and lookahead only matter with a gate
+        return (self.common, self.gate, self.fade if self.gate > 0 else None,
+                self.lookahead if self.gate > 0 else None)
 
     def __repr__(self) -> str:
-        return f"ResidualShape(common={self.common}, gate={self.gate}, fade={self.fade!r})"
+        return (f"ResidualShape(common={self.common}, gate={self.gate}, fade={self.fade!r}, "
+                f"lookahead={self.lookahead})")
 
     def weights(self, state) -> np.ndarray:
         """The fade w ``(B, N)`` in [0, 1] (ones with ``gate`` = 0 or no obstacle)."""
@@ -100,6 +110,14 @@ class ResidualShape:
         field = state.obstacle_field()
         _, delta, _ = laws.clearance(state.pos, field)  # (B, N, M)
         nearest = np.min(np.where(field.active[:, None, :], delta, np.inf), axis=2)  # (B, N)
+        if self.lookahead > 0:
+            moved = state
+            if np.any(state.obstacle_vel):  # a fresh State, so that its obstacle field is rebuilt
+                moved = dataclasses.replace(state, obstacle_center=state.obstacle_center
+                                            + self.lookahead * state.obstacle_vel)
+            ahead = moved.obstacle_field()
+            _, delta, _ = laws.clearance(state.pos + self.lookahead * state.vel, ahead)
+            nearest = np.minimum(nearest, np.min(np.where(ahead.active[:, None, :], delta, np.inf), axis=2))
         if self.fade == "formation":
             nearest = np.broadcast_to(nearest.min(axis=1, keepdims=True), nearest.shape)
         return np.clip(nearest / self.gate, 0.0, 1.0)
@@ -172,7 +190,8 @@ class VecFormationEnv(VecEnv):
     ## Arguments
     ``num_envs`` (B), ``scenario`` (name, file or Scenario), ``seed``, ``expert`` (any object with
     ``expert(state) -> (B, N, 3)``; residual mode when given), ``residual_scale``,
-    ``residual_common`` / ``residual_gate`` / ``residual_fade`` (residual mode only; default off:
+    ``residual_common`` / ``residual_gate`` / ``residual_fade`` / ``residual_lookahead`` (residual
+    mode only; default off:
     the structure of :class:`ResidualShape`, applied to the lanes' residuals before they are added),
     ``render_mode`` (None or "rgb_array": draws environment 0), ``terminate_on_success`` (default
     True; False keeps an episode running after success until a collision or the horizon, a training
@@ -188,7 +207,7 @@ class VecFormationEnv(VecEnv):
                  residual_scale: float = 0.3, render_mode: str | None = None, config: EnvConfig | None = None,
                  terminate_on_success: bool = True, slot_error_obs: bool = False,
                  leader_accel_obs: bool = False, residual_common: bool = False, residual_gate: float = 0.0,
-                 residual_fade: str | None = None, **overrides: Any):
+                 residual_fade: str | None = None, residual_lookahead: float = 0.0, **overrides: Any):
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         scale = float(residual_scale)
@@ -199,7 +218,7 @@ class VecFormationEnv(VecEnv):
                 raise ValueError(f"{name}=True needs residual mode (an expert)")
         if expert is not None and not callable(expert):
             raise ValueError(f"expert must be callable as expert(state) -> (B, N, 3), got {expert!r}")
-        self.residual_shape = ResidualShape(residual_common, residual_gate, residual_fade)
+        self.residual_shape = ResidualShape(residual_common, residual_gate, residual_fade, residual_lookahead)
         if self.residual_shape.active and expert is None:
             raise ValueError("residual_common / residual_gate need residual mode (an expert)")
         self.core = FormationCore(scenario, num_envs=num_envs, config=config, **overrides)

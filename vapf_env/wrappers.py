@@ -53,7 +53,8 @@ class ResidualParallelEnv(BaseParallelWrapper):
         scale: residual scale (> 0).
         slot_error_obs: also append the follower's slot error (3, metres; N <= 6).
         leader_accel_obs: also append the virtual leader's normalised acceleration (3).
-        common, gate, fade: the :class:`vapf_env.vec_env.ResidualShape` of the residuals (default off).
+        common, gate, fade, lookahead: the :class:`vapf_env.vec_env.ResidualShape` of the residuals
+            (default off).
 
     Observation per follower: the env's follower observation + ``expert_action`` (3)
     [+ ``slot_error`` (3)] [+ ``leader_accel`` (3)].
@@ -62,12 +63,12 @@ class ResidualParallelEnv(BaseParallelWrapper):
 
     def __init__(self, env, expert, scale: float = 0.3, slot_error_obs: bool = False,
                  leader_accel_obs: bool = False, common: bool = False, gate: float = 0.0,
-                 fade: str | None = None):
+                 fade: str | None = None, lookahead: float = 0.0):
         super().__init__(env)
         base = env.unwrapped
         self.slot_error_obs = check_obs_flag("slot_error_obs", slot_error_obs)
         self.leader_accel_obs = check_obs_flag("leader_accel_obs", leader_accel_obs)
-        self.residual_shape = ResidualShape(common, gate, fade)
+        self.residual_shape = ResidualShape(common, gate, fade, lookahead)
         if getattr(base, "has_leader_agent", False):
             raise ValueError("ResidualParallelEnv does not support leader='agent'")
         if not hasattr(expert, "actions"):
@@ -177,17 +178,18 @@ class ResidualActionEnv(gym.Wrapper):
         scale: residual scale (> 0).
         slot_error_obs: also append the slot errors (N <= 6).
         leader_accel_obs: also append the leader's normalised acceleration (3).
-        common, gate, fade: the :class:`vapf_env.vec_env.ResidualShape` of the residuals (default off).
+        common, gate, fade, lookahead: the :class:`vapf_env.vec_env.ResidualShape` of the residuals
+            (default off).
     """
 
     def __init__(self, env: gym.Env, expert, scale: float = 0.3, slot_error_obs: bool = False,
                  leader_accel_obs: bool = False, common: bool = False, gate: float = 0.0,
-                 fade: str | None = None):
+                 fade: str | None = None, lookahead: float = 0.0):
         super().__init__(env)
         base = env.unwrapped
         self.slot_error_obs = check_obs_flag("slot_error_obs", slot_error_obs)
         self.leader_accel_obs = check_obs_flag("leader_accel_obs", leader_accel_obs)
-        self.residual_shape = ResidualShape(common, gate, fade)
+        self.residual_shape = ResidualShape(common, gate, fade, lookahead)
         if not hasattr(base, "core"):
             raise ValueError(f"ResidualActionEnv needs a vapf_env FormationEnv, got {type(base).__name__}")
         if not callable(expert):
