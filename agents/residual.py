@@ -270,9 +270,9 @@ class EdgeOnTeacher(CentroidTeacher):
     residual; the env then applies the fade (``residual_gate=gate, residual_fade="formation",
     residual_lookahead=lookahead``).
 
-    The defaults (k_s 8 s⁻², k_sd 5 s⁻¹, apex 0°, gate 1.5, scale 0.8, lookahead 0.4 s) came from a
-    small grid on forest seeds 0-19, 2000-2099, 3000-3099, ``paper`` and ``random`` 0-199 and
-    1000-1047 (README). Needs N <= 3 (a planar template).
+    The defaults (k_s 8 s⁻², k_sd 5 s⁻¹, apex 0°, gate 1.5, scale 0.8, no lookahead) came from a
+    small grid on forest seeds 0-19, 2000-2059, 3000-3059, ``paper`` and ``random`` 0-59 (README;
+    a lookahead of 0.2-0.4 s was tried and not adopted). Needs N <= 3 (a planar template).
     """
 
     #: weight (dimensionless) of the geometric tie-break in the slot assignment's cost
@@ -280,7 +280,7 @@ class EdgeOnTeacher(CentroidTeacher):
 
     def __init__(self, ks: float = 8.0, ksd: float = 5.0, apex: float = 0.0, v_min: float = 0.2,
                  kc: float = 8.0, kcd: float = 6.0, gate: float = 1.5, scale: float = 0.8, expert=None,
-                 fade: str = "formation", lookahead: float = 0.4):
+                 fade: str = "formation", lookahead: float = 0.0):
         for name, v in (("ks", ks), ("ksd", ksd), ("v_min", v_min)):
             if not (np.isfinite(v) and v >= 0):
                 raise ValueError(f"EdgeOnTeacher: {name} must be finite and >= 0, got {v!r}")

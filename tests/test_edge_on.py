@@ -74,7 +74,8 @@ def test_residual_fades_by_the_formation_clearance_and_acts_as_expert_plus_resid
     np.testing.assert_allclose(t.residual(state), t.raw_residual(state) * np.clip(nearest / gate, 0, 1)[:, None, None],
                                atol=1e-15)
     assert t.shape == ResidualShape(gate=gate, fade="formation")
-    assert EdgeOnTeacher().shape == ResidualShape(gate=1.5, fade="formation", lookahead=0.4)  # the defaults
+    assert EdgeOnTeacher().shape == ResidualShape(gate=1.5, fade="formation")  # the defaults
+    assert EdgeOnTeacher(lookahead=0.4).shape == ResidualShape(gate=1.5, fade="formation", lookahead=0.4)
     np.testing.assert_array_equal(t(state), np.clip(CompositeVAPF()(state) + t.scale * t.residual(state), -1, 1))
     for bad in (dict(ks=-1), dict(ksd=np.inf), dict(apex=np.nan), dict(v_min=-0.1), dict(scale=0), dict(fade="x"),
                 dict(lookahead=-1)):
