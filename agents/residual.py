@@ -186,6 +186,9 @@ class CentroidTeacher:
     :class:`~vapf_env.vec_env.ResidualShape` (``residual_common=True, residual_gate=gate``) then
     applies the fade itself.
 
+    ``lookahead`` > 0 [s] also fades by the clearance that far ahead (ResidualShape's
+    ``lookahead``; 0 by default).
+
     ``teacher(state)`` gives the applied actions ``(B, N, 3)`` (it acts like an expert, for
     ``vapf-eval --policy teacher:centroid``); ``teacher.residual(state)`` the residual in [-1, 1].
     """
@@ -243,8 +246,8 @@ class EdgeOnTeacher(CentroidTeacher):
     The formation error E (SPEC §6) leaves the template's orientation free, so the triangle may
     fly in any plane through the leader. This teacher steers it into the *vertical* plane that
     holds the leader's horizontal velocity: seen from the side it is a triangle, seen from ahead
-    a vertical line of width 0. Every follower then passes a cylinder on the leader's side of it,
-    at the leader's clearance, which removes most of the "split" episodes (a cylinder passing
+    a vertical line of width 0. Every follower then passes a cylinder on the same side as the
+    leader, at about the leader's clearance, which removes most of the "split" episodes (a cylinder passing
     between the followers' slots, which the composite expert's un-inflated leader causes) that
     dominate the composite's forest error.
 
@@ -474,9 +477,9 @@ def write_config(path: str | Path, *, env_config: EnvConfig, scenario: str, scal
                  residual_fade: str | None = None, residual_lookahead: float = 0.0) -> dict:
     """Write the run's ``config.json`` (env config via ``EnvConfig.to_dict()``) and return it.
     ``slot_error_obs``, ``leader_accel_obs``, ``residual_common``, ``residual_gate``,
-    ``residual_fade`` and ``residual_lookahead`` are recorded only when set, so configs of runs without them are unchanged (a
-    missing field reads as off; a missing fade as :class:`~vapf_env.vec_env.ResidualShape`'s
-    default for ``residual_common``)."""
+    ``residual_fade`` and ``residual_lookahead`` are recorded only when set, so configs of runs
+    without them are unchanged (a missing field reads as off; a missing fade as
+    :class:`~vapf_env.vec_env.ResidualShape`'s default for ``residual_common``)."""
     data = {"format": "vapf-residual-v1", "algo": algo, "residual": bool(residual), "scale": float(scale),
             "expert": expert, "scenario": str(scenario), "env_config": env_config.to_dict()}
     if slot_error_obs:
