@@ -18,6 +18,7 @@ residual RL that these helpers implement:
 
 from __future__ import annotations
 
+import itertools
 import json
 from pathlib import Path
 
@@ -202,8 +203,8 @@ class CentroidTeacher:
                 raise ValueError(f"CentroidTeacher: {name} must be finite and >= 0, got {v!r}")
         if not (np.isfinite(scale) and 0 < scale <= 1):
             raise ValueError(f"CentroidTeacher: scale must be in (0, 1], got {scale!r}")
-        if fade not in ("own", "formation"):
-            raise ValueError(f"CentroidTeacher: fade must be 'own' or 'formation', got {fade!r}")
+        if fade not in ResidualShape.FADES:
+            raise ValueError(f"CentroidTeacher: fade must be one of {ResidualShape.FADES}, got {fade!r}")
         if not (np.isfinite(lookahead) and lookahead >= 0):
             raise ValueError(f"CentroidTeacher: lookahead must be finite and >= 0, got {lookahead!r}")
         self.kc, self.kcd, self.gate, self.scale, self.fade = float(kc), float(kcd), float(gate), float(scale), fade
@@ -303,8 +304,6 @@ class EdgeOnTeacher(CentroidTeacher):
 
     def slots(self, state) -> np.ndarray:
         """Each follower's edge-on slot relative to the leader ``(B, N, 3)`` [m]."""
-        import itertools
-
         b, n = state.num_envs, state.num_followers
         if n > 3:
             raise ValueError(f"EdgeOnTeacher needs a planar template (N <= 3 followers), got N = {n}")
