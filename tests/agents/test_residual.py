@@ -23,7 +23,7 @@ from vapf_env.vec_env import VecFormationEnv  # noqa: E402
 
 from helpers import edit_config  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 SHIPPED = ROOT / "models" / "residual_ppo.zip"
 
 
