@@ -13,7 +13,7 @@ residual RL that these helpers implement:
 - :meth:`ResidualPolicy.load` restores a checkpoint plus its ``config.json`` and refuses an env
   whose spaces or configuration do not match;
 - a residual can be warm-started by behaviour cloning (DAgger) from a hand-written teacher
-  (:class:`CentroidTeacher`, :func:`behaviour_clone`) and then fine-tuned by PPO.
+  (:class:`EdgeOnTeacher`, :func:`behaviour_clone`) and then fine-tuned by PPO.
 """
 
 from __future__ import annotations
@@ -35,7 +35,7 @@ from vapf_env.vec_env import ResidualShape, expert_actions, residual_action
 
 __all__ = ["ResidualActorCriticPolicy", "ResidualSACPolicy", "policy_kwargs", "zero_action_head",
            "expert_warmup", "ResidualPolicy", "CheckpointMismatch", "ALGOS", "write_config", "make_expert",
-           "MATCH_FIELDS", "CONFIG_NAME", "CentroidTeacher", "EdgeOnTeacher", "TEACHERS", "behaviour_clone",
+           "MATCH_FIELDS", "CONFIG_NAME", "EdgeOnTeacher", "TEACHERS", "behaviour_clone",
            "ObsSelect"]
 
 ALGOS = ("ppo", "sac")
@@ -162,86 +162,7 @@ def expert_warmup(model, steps: int) -> int:
 
 
 # ----------------------------------------------------------------------------- teacher and BC
-class CentroidTeacher:
-    """A hand-written residual: a common-mode PD that holds the formation's centroid on the leader.
-
-    Every follower of an environment gets the same correction (in m/s²)
-
-        μ_c = k_c · (p_l − c) + k_cd · (v_l − v̄),
-
-    with c and v̄ the followers' mean position and velocity. The raw residual action is
-    ``clip(μ_c / (scale · a_max), -1, 1)`` per component (:meth:`raw_residual`); the residual
-    (:meth:`residual`) is that times the fade w of :class:`vapf_env.vec_env.ResidualShape` with
-    ``gate``: w = clip(δ / gate, 0, 1) by the smallest normalised clearance δ to an active obstacle
-    of any follower of the environment (``fade="formation"``, the default: the correction stays
-    exactly common mode) or of the follower itself (``fade="own"``). The applied action is the
-    expert's plus ``scale`` times the residual, as in :func:`vapf_env.vec_env.residual_action`.
-
-    Why common mode: the centroid's offset from the leader is most of the composite expert's
-    formation error (on forest seeds 0-19 an RMS of 0.31 m of E's 0.41 m; on ``paper`` 0.56 of
-    0.60), and a correction that moves all followers alike leaves their relative motion, and so
-    the vortex senses they latch at each cylinder, as the expert has them. The fade keeps it from
-    pushing the formation into a cylinder. :meth:`raw_residual`'s inputs are all in a follower's
-    residual observation (``leader_rel_position``, ``leader_rel_velocity``, the other followers'
-    Δp and Δv), so a policy can represent it exactly; an env with the same
-    :class:`~vapf_env.vec_env.ResidualShape` (``residual_common=True, residual_gate=gate``) then
-    applies the fade itself.
-
-    ``lookahead`` > 0 [s] also fades by the clearance that far ahead (ResidualShape's
-    ``lookahead``; 0 by default).
-
-    ``teacher(state)`` gives the applied actions ``(B, N, 3)`` (it acts like an expert, for
-    ``vapf-eval --policy teacher:centroid``); ``teacher.residual(state)`` the residual in [-1, 1].
-    """
-
-    leader_mode = "composite"
-
-    def __init__(self, kc: float = 8.0, kcd: float = 6.0, gate: float = 1.0, scale: float = 0.5, expert=None,
-                 fade: str = "formation", lookahead: float = 0.0):
-        for name, v in (("kc", kc), ("kcd", kcd), ("gate", gate)):
-            if not (np.isfinite(v) and v >= 0):
-                raise ValueError(f"CentroidTeacher: {name} must be finite and >= 0, got {v!r}")
-        if not (np.isfinite(scale) and 0 < scale <= 1):
-            raise ValueError(f"CentroidTeacher: scale must be in (0, 1], got {scale!r}")
-        if fade not in ResidualShape.FADES:
-            raise ValueError(f"CentroidTeacher: fade must be one of {ResidualShape.FADES}, got {fade!r}")
-        if not (np.isfinite(lookahead) and lookahead >= 0):
-            raise ValueError(f"CentroidTeacher: lookahead must be finite and >= 0, got {lookahead!r}")
-        self.kc, self.kcd, self.gate, self.scale, self.fade = float(kc), float(kcd), float(gate), float(scale), fade
-        self.lookahead = float(lookahead)
-        self.shape = ResidualShape(common=fade == "formation", gate=self.gate, lookahead=self.lookahead)
-        self.expert = expert if expert is not None else make_expert("composite")
-        self.leader_mode = getattr(self.expert, "leader_mode", "composite")
-
-    def __repr__(self) -> str:
-        return (f"CentroidTeacher(kc={self.kc}, kcd={self.kcd}, gate={self.gate}, scale={self.scale}, "
-                f"fade={self.fade!r}, lookahead={self.lookahead})")
-
-    def reset(self) -> None:
-        if hasattr(self.expert, "reset"):
-            self.expert.reset()
-
-    def accel(self, state) -> np.ndarray:
-        """The correction μ_c ``(B, N, 3)`` [m/s²], before the clip and the fade."""
-        common = (self.kc * (state.leader_pos - state.pos.mean(axis=1))
-                  + self.kcd * (state.leader_vel - state.vel.mean(axis=1)))  # (B, 3)
-        return np.broadcast_to(common[:, None, :], state.pos.shape).copy()
-
-    def raw_residual(self, state) -> np.ndarray:
-        """``clip(μ_c / (scale · a_max), -1, 1)`` ``(B, N, 3)``, without the fade."""
-        return np.clip(self.accel(state) / (self.scale * state.config.a_max), -1.0, 1.0)
-
-    def residual(self, state) -> np.ndarray:
-        """Residual actions ``(B, N, 3)`` in [-1, 1]: :meth:`raw_residual` times the fade."""
-        raw = self.raw_residual(state)
-        return raw * self.shape.weights(state)[..., None] if self.gate > 0 else raw
-
-    def __call__(self, state) -> np.ndarray:
-        """Applied normalised follower actions ``(B, N, 3)``: the expert plus the residual."""
-        return residual_action(expert_actions(self.expert, state), self.residual(state), self.scale)
-
-
-class EdgeOnTeacher(CentroidTeacher):
+class EdgeOnTeacher:
     """A hand-written residual that turns the formation edge-on to its direction of travel.
 
     The formation error E (SPEC §6) leaves the template's orientation free, so the triangle may
@@ -261,46 +182,56 @@ class EdgeOnTeacher(CentroidTeacher):
 
         μ_n = μ_c + (m_n − mean_n m_n),   m_n = k_s (p_l + s_π(n) − p_n) + k_sd (v_l − v_n),
 
-    with μ_c :class:`CentroidTeacher`'s common-mode centroid PD (k_c, k_cd): the shape part is a
-    slot PD with its formation mean removed, the centroid part the common mode. The shape part is
+    with μ_c = k_c (p_l − c) + k_cd (v_l − v̄) the common-mode centroid PD (c and v̄ the followers'
+    mean position and velocity): the shape part is a slot PD with its formation mean removed, the
+    centroid part the common mode. The shape part is
     scaled by clip(|v_l,xy| / ``v_min``, 0, 1), so a leader at rest (at the start, at the goal,
     where its heading is noise) does not spin the formation. The raw residual
     is ``clip(μ_n / (scale · a_max), -1, 1)``, and the residual that times one fade for the whole
     formation (``fade="formation"``: w = clip(δ_min / gate, 0, 1), δ_min the smallest normalised
-    clearance of any follower, now or ``lookahead`` seconds ahead at the present velocities;
-    :class:`~vapf_env.vec_env.ResidualShape` with ``common=False``).
+    clearance of any follower; :class:`~vapf_env.vec_env.ResidualShape`).
     Every input is in a follower's residual observation (``own_velocity``, ``leader_rel_position``,
     ``leader_rel_velocity``, ``others``), so a policy can represent the raw
-    residual; the env then applies the fade (``residual_gate=gate, residual_fade="formation",
-    residual_lookahead=lookahead``).
+    residual; the env then applies the fade (``residual_gate=gate, residual_fade="formation"``).
 
-    The defaults (k_s 8 s⁻², k_sd 5 s⁻¹, apex 0°, gate 1.5, scale 0.8, no lookahead) came from a
-    small grid on forest seeds 0-19, 2000-2059, 3000-3059, ``paper`` and ``random`` 0-59 (README;
-    a lookahead of 0.2-0.4 s was tried and not adopted). Needs N <= 3 (a planar template).
+    The defaults (k_s 8 s⁻², k_sd 5 s⁻¹, apex 0°, gate 1.5, scale 0.8) came from a small grid on
+    forest seeds 0-19, 2000-2059, 3000-3059, ``paper`` and ``random`` 0-59
+    (docs/residual-learning.md). Needs N <= 3 (a planar template).
+
+    ``teacher(state)`` gives the applied actions ``(B, N, 3)`` (it acts like an expert, for
+    ``vapf-eval --policy teacher:edge-on``); ``teacher.residual(state)`` the residual in [-1, 1].
     """
+
+    leader_mode = "composite"
 
     #: weight (dimensionless) of the geometric tie-break in the slot assignment's cost
     TIE_BREAK = 1e-3
 
     def __init__(self, ks: float = 8.0, ksd: float = 5.0, apex: float = 0.0, v_min: float = 0.2,
                  kc: float = 8.0, kcd: float = 6.0, gate: float = 1.5, scale: float = 0.8, expert=None,
-                 fade: str = "formation", lookahead: float = 0.0):
-        for name, v in (("ks", ks), ("ksd", ksd), ("v_min", v_min)):
+                 fade: str = "formation"):
+        for name, v in (("ks", ks), ("ksd", ksd), ("v_min", v_min), ("kc", kc), ("kcd", kcd), ("gate", gate)):
             if not (np.isfinite(v) and v >= 0):
                 raise ValueError(f"EdgeOnTeacher: {name} must be finite and >= 0, got {v!r}")
         if not np.isfinite(apex):
             raise ValueError(f"EdgeOnTeacher: apex must be finite (degrees), got {apex!r}")
-        try:
-            super().__init__(kc=kc, kcd=kcd, gate=gate, scale=scale, expert=expert, fade=fade, lookahead=lookahead)
-        except ValueError as exc:
-            raise ValueError(str(exc).replace("CentroidTeacher", "EdgeOnTeacher")) from None
+        if not (np.isfinite(scale) and 0 < scale <= 1):
+            raise ValueError(f"EdgeOnTeacher: scale must be in (0, 1], got {scale!r}")
+        if fade not in ResidualShape.FADES:
+            raise ValueError(f"EdgeOnTeacher: fade must be one of {ResidualShape.FADES}, got {fade!r}")
         self.ks, self.ksd, self.apex, self.v_min = float(ks), float(ksd), float(apex), float(v_min)
-        self.shape = ResidualShape(common=False, gate=self.gate, fade=fade, lookahead=self.lookahead)
+        self.kc, self.kcd, self.gate, self.scale, self.fade = float(kc), float(kcd), float(gate), float(scale), fade
+        self.shape = ResidualShape(gate=self.gate, fade=fade)
+        self.expert = expert if expert is not None else make_expert("composite")
+        self.leader_mode = getattr(self.expert, "leader_mode", "composite")
 
     def __repr__(self) -> str:
         return (f"EdgeOnTeacher(ks={self.ks}, ksd={self.ksd}, apex={self.apex}, v_min={self.v_min}, "
-                f"kc={self.kc}, kcd={self.kcd}, gate={self.gate}, scale={self.scale}, fade={self.fade!r}, "
-                f"lookahead={self.lookahead})")
+                f"kc={self.kc}, kcd={self.kcd}, gate={self.gate}, scale={self.scale}, fade={self.fade!r})")
+
+    def reset(self) -> None:
+        if hasattr(self.expert, "reset"):
+            self.expert.reset()
 
     def slots(self, state) -> np.ndarray:
         """Each follower's edge-on slot relative to the leader ``(B, N, 3)`` [m]."""
@@ -334,15 +265,26 @@ class EdgeOnTeacher(CentroidTeacher):
         m = self.ks * (self.slots(state) - rel) + self.ksd * (state.leader_vel[:, None, :] - state.vel)
         speed = np.sqrt((state.leader_vel[:, :2] ** 2).sum(axis=1))
         w = np.clip(speed / self.v_min, 0.0, 1.0) if self.v_min > 0 else (speed > 0).astype(float)
-        return super().accel(state) + w[:, None, None] * (m - m.mean(axis=1, keepdims=True))
+        common = (self.kc * (state.leader_pos - state.pos.mean(axis=1))
+                  + self.kcd * (state.leader_vel - state.vel.mean(axis=1)))  # (B, 3): the centroid PD
+        centroid = np.broadcast_to(common[:, None, :], state.pos.shape).copy()
+        return centroid + w[:, None, None] * (m - m.mean(axis=1, keepdims=True))
+
+    def raw_residual(self, state) -> np.ndarray:
+        """``clip(μ / (scale · a_max), -1, 1)`` ``(B, N, 3)``, without the fade."""
+        return np.clip(self.accel(state) / (self.scale * state.config.a_max), -1.0, 1.0)
 
     def residual(self, state) -> np.ndarray:
         """Residual actions ``(B, N, 3)`` in [-1, 1]: :meth:`raw_residual` times the fade."""
         return self.shape.apply(self.raw_residual(state), state)
 
+    def __call__(self, state) -> np.ndarray:
+        """Applied normalised follower actions ``(B, N, 3)``: the expert plus the residual."""
+        return residual_action(expert_actions(self.expert, state), self.residual(state), self.scale)
+
 
 #: teachers of ``vapf-train --bc-teacher``
-TEACHERS = {"centroid": CentroidTeacher, "edge-on": EdgeOnTeacher}
+TEACHERS = {"edge-on": EdgeOnTeacher}
 
 
 def behaviour_clone(model, venv, teacher, lane_steps: int, *, rounds: int = 4, epochs: int = 10,
@@ -470,33 +412,38 @@ def make_expert(name: str):
 
 
 def write_config(path: str | Path, *, env_config: EnvConfig, scenario: str, scale: float, algo: str,
-                 expert: str | None, residual: bool, extra: dict | None = None,
-                 slot_error_obs: bool = False, leader_accel_obs: bool = False,
-                 residual_common: bool = False, residual_gate: float = 0.0,
-                 residual_fade: str | None = None, residual_lookahead: float = 0.0) -> dict:
+                 expert: str | None, residual: bool, extra: dict | None = None, residual_gate: float = 0.0,
+                 residual_fade: str | None = None) -> dict:
     """Write the run's ``config.json`` (env config via ``EnvConfig.to_dict()``) and return it.
-    ``slot_error_obs``, ``leader_accel_obs``, ``residual_common``, ``residual_gate``,
-    ``residual_fade`` and ``residual_lookahead`` are recorded only when set, so configs of runs
-    without them are unchanged (a missing field reads as off; a missing fade as
-    :class:`~vapf_env.vec_env.ResidualShape`'s default for ``residual_common``)."""
+    ``residual_gate`` and ``residual_fade`` are recorded only when set, so configs of runs without
+    them are unchanged (a missing gate reads as off, a missing fade as ``own``)."""
     data = {"format": "vapf-residual-v1", "algo": algo, "residual": bool(residual), "scale": float(scale),
             "expert": expert, "scenario": str(scenario), "env_config": env_config.to_dict()}
-    if slot_error_obs:
-        data["slot_error_obs"] = True
-    if leader_accel_obs:
-        data["leader_accel_obs"] = True
-    if residual_common:
-        data["residual_common"] = True
     if residual_gate:
         data["residual_gate"] = float(residual_gate)
     if residual_fade is not None:
         data["residual_fade"] = str(residual_fade)
-    if residual_lookahead:
-        data["residual_lookahead"] = float(residual_lookahead)
     if extra:
         data.update(extra)
     Path(path).write_text(json.dumps(data, indent=2, sort_keys=True, default=str))
     return data
+
+
+#: options of abandoned experiments, removed after tag v0.1-lab, with the neutral value at which a
+#: config.json (its top level or its ``args``) may still name them
+REMOVED_OPTIONS = {"slot_error_obs": False, "leader_accel_obs": False, "residual_common": False,
+                   "residual_lookahead": 0.0, "use_sde": False, "sde_sample_freq": -1}
+
+
+def check_removed_options(config: dict, where: str = "config.json") -> None:
+    """Raise :class:`CheckpointMismatch` naming an option of :data:`REMOVED_OPTIONS` that ``config``
+    (or its ``args``) sets to anything but its neutral value; at that value it is tolerated."""
+    for scope, data in (("", config), ("args.", config.get("args") or {})):
+        for key, neutral in REMOVED_OPTIONS.items():
+            if key in data and (data[key] != neutral or isinstance(data[key], bool) != isinstance(neutral, bool)):
+                raise CheckpointMismatch(
+                    f"{where}: option {scope}{key}={data[key]!r} was removed (an experiment that was not adopted); "
+                    f"reproduce this run with git tag v0.1-lab")
 
 
 def _config_diff(saved: dict, config: EnvConfig) -> list[str]:
@@ -523,26 +470,18 @@ class ResidualPolicy:
         self.path = path
         self.residual = bool(config.get("residual", expert is not None))
         self.scale = float(config.get("scale", 0.3))
-        self.slot_error_obs = bool(config.get("slot_error_obs", False))
-        if self.slot_error_obs and not self.residual:
-            raise CheckpointMismatch("slot_error_obs needs a residual checkpoint (the field follows expert_action)")
-        self.leader_accel_obs = bool(config.get("leader_accel_obs", False))
-        if self.leader_accel_obs and not self.residual:
-            raise CheckpointMismatch("leader_accel_obs needs a residual checkpoint (the field follows expert_action)")
-        common, gate = config.get("residual_common", False), config.get("residual_gate", 0.0)
-        fade, lookahead = config.get("residual_fade"), config.get("residual_lookahead", 0.0)
-        if not isinstance(common, bool) or any(isinstance(v, bool) or not isinstance(v, (int, float))
-                                               for v in (gate, lookahead)):
-            raise CheckpointMismatch(f"residual_common must be true/false and residual_gate and residual_lookahead "
-                                     f"numbers, got {common!r}, {gate!r}, {lookahead!r}")
+        check_removed_options(config, path or "config.json")
+        gate, fade = config.get("residual_gate", 0.0), config.get("residual_fade")
+        if isinstance(gate, bool) or not isinstance(gate, (int, float)):
+            raise CheckpointMismatch(f"residual_gate must be a number, got {gate!r}")
         if fade not in (None, *ResidualShape.FADES):
             raise CheckpointMismatch(f"residual_fade must be one of {ResidualShape.FADES}, got {fade!r}")
         try:
-            self.residual_shape = ResidualShape(common, gate, fade, lookahead)
+            self.residual_shape = ResidualShape(gate, fade)
         except ValueError as exc:
             raise CheckpointMismatch(f"residual shape in config: {exc}") from None
         if self.residual_shape.active and not self.residual:
-            raise CheckpointMismatch("residual_common / residual_gate need a residual checkpoint")
+            raise CheckpointMismatch("residual_gate needs a residual checkpoint")
         self.saved_env = dict(config.get("env_config", {}))
         self.leader_mode = getattr(expert, "leader_mode", self.saved_env.get("leader", "composite"))
         self.name = f"residual:{path}" if path else "residual"
@@ -579,13 +518,7 @@ class ResidualPolicy:
         expert = make_expert(config["expert"]) if config.get("residual", True) and config.get("expert") else None
         if config.get("residual", True) and expert is None:
             raise ValueError(f"{cfg_path}: a residual checkpoint needs field 'expert'")
-        slot = config.get("slot_error_obs", False)
-        if not isinstance(slot, bool):
-            raise ValueError(f"{cfg_path}: field 'slot_error_obs' must be true or false, got {slot!r}")
-        lacc = config.get("leader_accel_obs", False)
-        if not isinstance(lacc, bool):
-            raise ValueError(f"{cfg_path}: field 'leader_accel_obs' must be true or false, got {lacc!r}")
-        flags = f"slot_error_obs={slot}, leader_accel_obs={lacc}"
+        check_removed_options(config, str(cfg_path))
         policy = cls(model, config, expert, str(path))
         want = 3
         if model.action_space.shape != (want,):
@@ -595,7 +528,7 @@ class ResidualPolicy:
         if saved_dim is not None and obs_shape != (int(saved_dim),):
             raise CheckpointMismatch(
                 f"{path}: the checkpoint's observation shape {obs_shape} differs from {cfg_path}'s obs_dim "
-                f"{saved_dim} ({flags}); the config.json belongs with another checkpoint")
+                f"{saved_dim}; the config.json belongs with another checkpoint")
         n = config.get("num_followers")
         k = policy.saved_env.get("num_obstacle_obs")
         if n is not None and k is not None:
@@ -603,14 +536,12 @@ class ResidualPolicy:
             if obs_shape != (dim,):
                 raise CheckpointMismatch(
                     f"{path}: observation shape {obs_shape} does not fit {cfg_path} (N={n}, num_obstacle_obs={k}, "
-                    f"residual={policy.residual}, {flags} give ({dim},)); was the checkpoint trained with "
-                    f"other observation flags (--slot-error-obs, --leader-accel-obs)?")
+                    f"residual={policy.residual} give ({dim},)); the config.json belongs with another checkpoint")
         return policy
 
     def obs_dim(self, num_followers: int, num_obstacle_obs: int) -> int:
         """The lane observation size this policy builds for N followers and K obstacles."""
-        return (follower_layout(num_followers, num_obstacle_obs).dim + (3 if self.residual else 0)
-                + (3 if self.slot_error_obs else 0) + (3 if self.leader_accel_obs else 0))
+        return follower_layout(num_followers, num_obstacle_obs).dim + (3 if self.residual else 0)
 
     # ------------------------------------------------------------------ checks
     def check_compatible(self, config: EnvConfig, num_followers: int) -> None:
@@ -621,8 +552,7 @@ class ResidualPolicy:
         if obs_shape != (dim,):
             problems.insert(0, f"observation shape: checkpoint {obs_shape} vs env ({dim},) "
                                f"(N={num_followers}, num_obstacle_obs={config.num_obstacle_obs}, "
-                               f"residual={self.residual}, slot_error_obs={self.slot_error_obs}, "
-                               f"leader_accel_obs={self.leader_accel_obs})")
+                               f"residual={self.residual})")
         if problems:
             raise CheckpointMismatch(f"residual checkpoint {self.path} does not match the env: " + "; ".join(problems))
 
@@ -634,8 +564,7 @@ class ResidualPolicy:
     def _obs(self, state, expert_action):
         obs = observe_followers(state)
         if expert_action is not None:
-            obs = residual_observation(obs, state, expert_action, slot_error_obs=self.slot_error_obs,
-                                       leader_accel_obs=self.leader_accel_obs)
+            obs = residual_observation(obs, state, expert_action)
         return obs
 
     def _apply(self, obs, expert_action, state) -> np.ndarray:

@@ -285,9 +285,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenario", nargs="+", default=["paper"], metavar="NAME|FILE",
                    help="scenario names or JSON/YAML files (several allowed; default: paper)")
     p.add_argument("--policy", nargs="+", default=["all"], metavar="POLICY",
-                   help="composite, conventional, leader-follower, all, residual:PATH, or teacher:centroid / "
-                        "teacher:edge-on (the hand-written residuals that vapf-train --bc-teacher clones); several "
-                        "allowed, also comma-separated (default: all)")
+                   help="composite, conventional, leader-follower, all, residual:PATH, or teacher:edge-on (the "
+                        "hand-written residual that vapf-train --bc-teacher clones); several allowed, also "
+                        "comma-separated (default: all)")
     p.add_argument("--seeds", default="0-9", help="seed range like 0-19, or a list like 0,3,5 (default 0-9)")
     p.add_argument("--json", type=Path, default=None, metavar="OUT.json",
                    help="write one record per episode (every metric plus scenario, policy, seed)")

@@ -3,9 +3,9 @@ as a residual on top of an APF expert (default) or from scratch.
 
 The shipped ``models/residual_ppo.zip`` was trained by the command in the README (section
 "Residual learning"; it is also recorded in ``models/config.json``): behaviour cloning (DAgger)
-of the hand-written :class:`agents.residual.CentroidTeacher` (``--bc-teacher centroid``) into a
-common-mode, clearance-gated residual (``--residual-common --residual-gate 1``) that sees only the
-formation's relative state (``--policy-obs``), then PPO fine-tuning; ``best/`` keeps the best
+of the hand-written :class:`agents.residual.EdgeOnTeacher` (``--bc-teacher edge-on``) into a
+residual faded by the formation's clearance (``--residual-gate 1.5 --residual-fade formation``)
+that sees only the formation's relative state (``--policy-obs``), then PPO fine-tuning; ``best/`` keeps the best
 held-out checkpoint (the expert, the BC policy and every PPO evaluation compete).
 
 Without ``--bc-teacher`` PPO starts from the expert (zero-initialised action head):
@@ -74,56 +74,38 @@ class Args:
     ent_coef: float = 0.0
     log_std_init: float = -2.0
     """initial log σ of the residual (PPO) / SAC log-std bias."""
-    use_sde: bool = False
-    """PPO: generalised state-dependent exploration (noise held over a rollout; stronger signal
-    for a small residual than white per-step noise)."""
-    sde_sample_freq: int = -1
-    """PPO with --use-sde: resample the noise every this many steps (-1: once per rollout)."""
     success_termination: bool = True
     """End training episodes on success (the env default). --no-success-termination runs them to
     the horizon, so the policy also trains on the formation at rest after the goal."""
-    slot_error_obs: bool = False
-    """append each follower's slot error (best-fit slot − position, metres) to the residual
-    observation (residual mode only; recorded in config.json)."""
-    leader_accel_obs: bool = False
-    """append the virtual leader's acceleration (core leader law, norm-clipped to a_max, / a_max) to
-    the residual observation (residual mode only; recorded in config.json)."""
     bc_teacher: str | None = None
     """warm-start the residual by behaviour cloning (DAgger) from this hand-written teacher before
-    PPO (``centroid``: :class:`agents.residual.CentroidTeacher`, ``edge-on``:
-    :class:`agents.residual.EdgeOnTeacher`); None: no BC."""
+    PPO (``edge-on``: :class:`agents.residual.EdgeOnTeacher`); None: no BC."""
     bc_steps: int = 1_000_000
     """lane-steps of BC data (over all rounds; not counted in --timesteps)."""
     bc_rounds: int = 4
     bc_epochs: int = 10
     teacher_kc: float = 8.0
-    """CentroidTeacher k_c [1/s²]."""
+    """EdgeOnTeacher centroid gain k_c [1/s²]."""
     teacher_kcd: float = 6.0
-    """CentroidTeacher k_cd [1/s]."""
+    """EdgeOnTeacher centroid damping k_cd [1/s]."""
     teacher_gate: float = 1.0
-    """CentroidTeacher fade-out clearance."""
+    """teacher fade-out clearance (without --residual-gate; with it the teacher takes the env's)."""
     teacher_fade: str = "formation"
     """teacher fade-out by the formation's smallest clearance (``formation``) or each
-    follower's own (``own``). With --residual-gate / --residual-common the teacher takes the env's
-    residual shape instead of --teacher-gate / --teacher-fade."""
+    follower's own (``own``). With --residual-gate the teacher takes the env's fade instead of
+    --teacher-gate / --teacher-fade."""
     teacher_ks: float = 8.0
     """EdgeOnTeacher slot gain k_s [1/s²]."""
     teacher_ksd: float = 5.0
     """EdgeOnTeacher slot damping k_sd [1/s]."""
     teacher_apex: float = 0.0
     """EdgeOnTeacher angle of the first slot in the edge-on plane [deg] (0: ahead of the leader)."""
-    residual_common: bool = False
-    """apply the mean of the N followers' residuals to each of them (common mode;
-    :class:`vapf_env.vec_env.ResidualShape`; recorded in config.json)."""
     residual_gate: float = 0.0
     """fade the residual out by the normalised clearance to the nearest cylinder: × clip(δ / gate,
     0, 1), δ of the follower or of the formation (see --residual-fade) (0: off)."""
     residual_fade: str | None = None
     """whose clearance fades the residual: ``own`` (each follower's) or ``formation`` (the smallest
-    of the environment's followers); None: ``formation`` with --residual-common, else ``own``."""
-    residual_lookahead: float = 0.0
-    """with --residual-gate: also fade by the clearance this many seconds ahead at the present
-    velocities (the smaller of the two fades); 0: off."""
+    of the environment's followers); None: ``own``."""
     policy_obs: tuple | None = None
     """the networks see only these observation parts (field names or ``obstacles.K.FEATURE``;
     :class:`agents.residual.ObsSelect`); None: all of it."""
@@ -192,15 +174,9 @@ def parse_args(argv: Sequence[str] | None = None) -> Args:
     p.add_argument("--gamma", type=float, default=d.gamma)
     p.add_argument("--ent-coef", type=float, default=d.ent_coef)
     p.add_argument("--log-std-init", type=float, default=d.log_std_init)
-    p.add_argument("--use-sde", action=argparse.BooleanOptionalAction, default=d.use_sde)
-    p.add_argument("--sde-sample-freq", type=int, default=d.sde_sample_freq)
     p.add_argument("--success-termination", action=argparse.BooleanOptionalAction, default=d.success_termination,
                    help="end training episodes on success (evaluation always does)")
-    p.add_argument("--slot-error-obs", action=argparse.BooleanOptionalAction, default=d.slot_error_obs,
-                   help="append each follower's slot error (metres) to the residual observation")
-    p.add_argument("--leader-accel-obs", action=argparse.BooleanOptionalAction, default=d.leader_accel_obs,
-                   help="append the virtual leader's normalised acceleration to the residual observation")
-    p.add_argument("--bc-teacher", choices=("centroid", "edge-on"), default=d.bc_teacher,
+    p.add_argument("--bc-teacher", choices=("edge-on",), default=d.bc_teacher,
                    help="behaviour-clone this hand-written teacher (DAgger) before PPO")
     p.add_argument("--bc-steps", type=int, default=d.bc_steps, help="lane-steps of BC data")
     p.add_argument("--bc-rounds", type=int, default=d.bc_rounds)
@@ -213,15 +189,10 @@ def parse_args(argv: Sequence[str] | None = None) -> Args:
     p.add_argument("--teacher-ksd", type=float, default=d.teacher_ksd, help="edge-on teacher slot damping [1/s]")
     p.add_argument("--teacher-apex", type=float, default=d.teacher_apex,
                    help="edge-on teacher: angle of the first slot in the plane [deg]")
-    p.add_argument("--residual-common", action=argparse.BooleanOptionalAction, default=d.residual_common,
-                   help="apply the followers' mean residual to each (common mode)")
     p.add_argument("--residual-gate", type=float, default=d.residual_gate,
                    help="fade the residual out within this normalised clearance of a cylinder (0: off)")
-    p.add_argument("--residual-lookahead", type=float, default=d.residual_lookahead,
-                   help="with --residual-gate: also fade by the clearance this many seconds ahead (0: off)")
     p.add_argument("--residual-fade", choices=("own", "formation"), default=d.residual_fade,
-                   help="fade by each follower's clearance or the formation's smallest (default: formation "
-                        "with --residual-common, else own)")
+                   help="fade by each follower's clearance or the formation's smallest (default: own)")
     p.add_argument("--policy-obs", type=lambda s: tuple(x for x in s.split(",") if x), default=d.policy_obs,
                    help="comma-separated observation parts the networks see (e.g. "
                         "leader_rel_position,others,obstacles.0.clearance); default: all")
@@ -247,20 +218,12 @@ def parse_args(argv: Sequence[str] | None = None) -> Args:
         p.error("--scale must be > 0")
     if args.eval_freq < 0:
         p.error("--eval-freq must be >= 0")
-    if args.slot_error_obs and not args.residual:
-        p.error("--slot-error-obs needs residual mode (not --no-residual)")
-    if args.leader_accel_obs and not args.residual:
-        p.error("--leader-accel-obs needs residual mode (not --no-residual)")
     if not (math.isfinite(args.residual_gate) and args.residual_gate >= 0):
         p.error("--residual-gate must be a finite number >= 0")
-    if (args.residual_common or args.residual_gate > 0) and not args.residual:
-        p.error("--residual-common / --residual-gate need residual mode (not --no-residual)")
+    if args.residual_gate > 0 and not args.residual:
+        p.error("--residual-gate needs residual mode (not --no-residual)")
     if args.residual_fade is not None and args.residual_gate <= 0:
         p.error("--residual-fade needs --residual-gate > 0")
-    if not (math.isfinite(args.residual_lookahead) and args.residual_lookahead >= 0):
-        p.error("--residual-lookahead must be a finite number of seconds >= 0")
-    if args.residual_lookahead > 0 and args.residual_gate <= 0:
-        p.error("--residual-lookahead needs --residual-gate > 0")
     if args.bc_teacher is not None:
         if args.algo != "ppo" or not args.residual:
             p.error("--bc-teacher needs --algo ppo in residual mode")
@@ -274,7 +237,7 @@ def parse_args(argv: Sequence[str] | None = None) -> Args:
         env_shape = _residual_shape(args)
         if env_shape.active and teacher.shape != env_shape:
             p.error(f"--bc-teacher {args.bc_teacher} shapes its residual by {teacher.shape}, the env by {env_shape} "
-                    f"(--residual-common / --residual-gate / --residual-fade); make them agree")
+                    f"(--residual-gate / --residual-fade); make them agree")
     from vapf_env.config import EnvConfig
     from vapf_env.scenarios import get_scenario
 
@@ -294,22 +257,20 @@ def _residual_shape(args: Args):
     """The env's :class:`vapf_env.vec_env.ResidualShape` for ``args``."""
     from vapf_env.vec_env import ResidualShape
 
-    return ResidualShape(args.residual_common, args.residual_gate, args.residual_fade, args.residual_lookahead)
+    return ResidualShape(args.residual_gate, args.residual_fade)
 
 
 def _teacher(args: Args):
     """The BC teacher of ``args`` (``--bc-teacher``), with the run's residual scale."""
     from agents.residual import TEACHERS, make_expert
 
-    gate, fade, lookahead = args.teacher_gate, args.teacher_fade, 0.0
+    gate, fade = args.teacher_gate, args.teacher_fade
     shape = _residual_shape(args)
     if shape.active:  # the env applies the fade: the teacher's must match
-        gate, fade, lookahead = args.residual_gate, shape.fade, shape.lookahead
-    kw = dict(kc=args.teacher_kc, kcd=args.teacher_kcd, gate=gate, scale=args.scale,
-              expert=make_expert(args.expert), fade=fade, lookahead=lookahead)
-    if args.bc_teacher == "edge-on":
-        kw.update(ks=args.teacher_ks, ksd=args.teacher_ksd, apex=args.teacher_apex)
-    return TEACHERS[args.bc_teacher](**kw)
+        gate, fade = args.residual_gate, shape.fade
+    return TEACHERS[args.bc_teacher](kc=args.teacher_kc, kcd=args.teacher_kcd, gate=gate, scale=args.scale,
+                                     expert=make_expert(args.expert), fade=fade, ks=args.teacher_ks,
+                                     ksd=args.teacher_ksd, apex=args.teacher_apex)
 
 
 # ----------------------------------------------------------------------------- evaluation
@@ -513,15 +474,11 @@ def train(args: Args) -> Path:
         overrides.setdefault("leader", expert.leader_mode)
     venv = VecFormationEnv(num_envs=args.num_envs, scenario=args.scenario, seed=args.seed, expert=expert,
                            residual_scale=args.scale, terminate_on_success=args.success_termination,
-                           slot_error_obs=args.slot_error_obs, leader_accel_obs=args.leader_accel_obs,
-                           residual_common=args.residual_common, residual_gate=args.residual_gate,
-                           residual_fade=args.residual_fade, residual_lookahead=args.residual_lookahead, **overrides)
+                           residual_gate=args.residual_gate, residual_fade=args.residual_fade, **overrides)
     config = write_config(
         run_dir / "config.json", env_config=venv.config, scenario=args.scenario, scale=args.scale, algo=args.algo,
-        expert=args.expert if args.residual else None, residual=args.residual, slot_error_obs=args.slot_error_obs,
-        leader_accel_obs=args.leader_accel_obs, residual_common=args.residual_common,
+        expert=args.expert if args.residual else None, residual=args.residual,
         residual_gate=args.residual_gate, residual_fade=args.residual_fade,
-        residual_lookahead=args.residual_lookahead,
         extra={"checkpoint": f"{name}.zip", "args": asdict(args),
                "command": "vapf-train " + " ".join(sys.argv[1:]) if sys.argv and sys.argv[0].endswith("vapf-train") else None,
                "obs_dim": int(venv.observation_space.shape[0]), "num_followers": venv.num_followers})
@@ -543,7 +500,7 @@ def train(args: Args) -> Path:
                   device=args.device, verbose=0, policy_kwargs=pk["policy_kwargs"])
     if args.algo == "ppo":
         model = PPO(pk["policy"], venv, n_steps=args.n_steps, batch_size=args.batch_size, n_epochs=args.n_epochs,
-                    ent_coef=args.ent_coef, use_sde=args.use_sde, sde_sample_freq=args.sde_sample_freq, **common)
+                    ent_coef=args.ent_coef, **common)
     else:
         model = SAC(pk["policy"], venv, buffer_size=args.buffer_size, batch_size=min(args.batch_size, 256),
                     learning_starts=0, train_freq=1, gradient_steps=1, **common)

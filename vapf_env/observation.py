@@ -16,13 +16,6 @@ others                 6 (N − 1)   per other follower, nearest first: Δp / po
 obstacles              7 K         per obstacle, smallest clearance first: (c − p_n) / pos_scale,
                                    r / pos_scale, h / pos_scale, δ, mask; zero-padded
 expert_action          3           (residual wrappers only) the expert's normalised action
-slot_error             3           (residual wrappers with ``slot_error_obs=True`` only) the
-                                   follower's best-fit slot minus its position, world frame [m]
-                                   (:func:`slot_errors`; zero at the ideal formation)
-leader_accel           3           (residual wrappers with ``leader_accel_obs=True`` only) the
-                                   virtual leader's acceleration μ_l of this state as the core's
-                                   leader law gives it, norm-clipped to a_max, / a_max, world
-                                   frame (:func:`leader_accels`; the same for every follower)
 =====================  ==========  =========================================================
 
 Leader observation (``leader="agent"``): own_velocity, target_rel_leader, target_velocity
@@ -39,13 +32,7 @@ from . import kernels as _k
 from . import laws
 
 __all__ = ["ObservationLayout", "follower_layout", "leader_layout", "observe_followers", "observe_leader",
-           "OBSTACLE_FEATURES", "slot_errors", "SLOT_ERROR_FIELD", "check_slot_error_obs", "leader_accels",
-           "LEADER_ACCEL_FIELD", "check_leader_accel_obs", "check_obs_flag", "residual_observation"]
-
-#: (name, size, low, high) of the optional residual observation field of :func:`slot_errors`
-SLOT_ERROR_FIELD = ("slot_error", 3, -np.inf, np.inf)
-#: (name, size, low, high) of the optional residual observation field of :func:`leader_accels`
-LEADER_ACCEL_FIELD = ("leader_accel", 3, -1.0, 1.0)
+           "OBSTACLE_FEATURES", "residual_observation"]
 
 OBSTACLE_FEATURES = ("dx", "dy", "dz", "radius", "height", "clearance", "mask")
 
@@ -261,60 +248,9 @@ def _observe_leader_numpy(state) -> np.ndarray:
     return np.concatenate(parts, axis=2)[:, 0].astype(np.float32)
 
 
-def check_slot_error_obs(num_followers: int) -> None:
-    """Raise ``ValueError`` where :func:`slot_errors` cannot be computed (N > 6 followers)."""
-    from .metrics import FIT_MAX_FOLLOWERS
-
-    if num_followers > FIT_MAX_FOLLOWERS:
-        raise ValueError(f"slot_error_obs needs N <= {FIT_MAX_FOLLOWERS} followers (the exact best fit of "
-                         f"formation_error), the env has N={num_followers}")
-
-
-def slot_errors(state) -> np.ndarray:
-    """Each follower's slot error ``(B, N, 3)`` float64 [m, world frame]: its best-fit slot
-    ``p_l + R s_π(n)`` (:func:`vapf_env.metrics.formation_fit`, the fit that attains the formation
-    error) minus its position. ``sqrt(mean_n |slot_error_n|²)`` is the formation error E."""
-    from .metrics import formation_fit, thomson_template
-
-    rel = state.pos - state.leader_pos[:, None, :]
-    template = thomson_template(state.num_followers, state.config.gains.r_a)
-    return formation_fit(rel, template) - rel
-
-
-def check_obs_flag(name: str, value) -> bool:
-    """``value`` as a bool; ``ValueError`` naming ``name`` unless it is a bool (or numpy bool)."""
-    if not isinstance(value, (bool, np.bool_)):
-        raise ValueError(f"{name} must be a bool, got {value!r}")
-    return bool(value)
-
-
-def check_leader_accel_obs(config) -> None:
-    """Raise ``ValueError`` where :func:`leader_accels` is undefined (``leader="agent"``: the leader's
-    acceleration is then an action, not the core's law)."""
-    if config.leader == "agent":
-        raise ValueError("leader_accel_obs needs a virtual leader driven by the core's law "
-                         "(config.leader != 'agent')")
-
-
-def leader_accels(state) -> np.ndarray:
-    """The virtual leader's acceleration ``(B, 3)`` float64 as a normalised action: μ_l of
-    ``state`` from the core's leader law (:func:`vapf_env.core.leader_acceleration`, the value the
-    next transition applies), norm-clipped to a_max and divided by a_max (norm ≤ 1, world frame).
-    One batched call on the whole state; it does not change the state (the latch it returns is
-    discarded)."""
-    from .core import leader_acceleration
-
-    check_leader_accel_obs(state.config)
-    mu, _ = leader_acceleration(state)
-    return laws.normalised(np.asarray(mu, dtype=np.float64), float(state.config.a_max))
-
-
-def residual_observation(obs: np.ndarray, state, expert_action: np.ndarray, *, slot_error_obs: bool = False,
-                         leader_accel_obs: bool = False) -> np.ndarray:
-    """The residual adapters' lane observation ``(B, N, D')`` float32: the follower observation
-    ``obs`` ``(B, N, D)`` (:func:`observe_followers`), then ``expert_action`` ``(B, N, 3)``, then
-    the optional fields in layout order (:func:`slot_errors`, then :func:`leader_accels`, the same
-    for every follower of an environment)."""
+def residual_observation(obs: np.ndarray, state, expert_action: np.ndarray) -> np.ndarray:
+    """The residual adapters' lane observation ``(B, N, D + 3)`` float32: the follower observation
+    ``obs`` ``(B, N, D)`` (:func:`observe_followers`), then ``expert_action`` ``(B, N, 3)``."""
     obs = np.asarray(obs)
     expert_action = np.asarray(expert_action)
     want = (state.num_envs, state.num_followers)
@@ -322,10 +258,4 @@ def residual_observation(obs: np.ndarray, state, expert_action: np.ndarray, *, s
         raise ValueError(f"residual_observation: obs must be (B, N, D) with (B, N) = {want}, got {obs.shape}")
     if expert_action.shape != want + (3,):
         raise ValueError(f"residual_observation: expert_action must be {want + (3,)}, got {expert_action.shape}")
-    parts = [obs, expert_action.astype(np.float32)]
-    if slot_error_obs:
-        parts.append(slot_errors(state).astype(np.float32))
-    if leader_accel_obs:
-        la = leader_accels(state).astype(np.float32)
-        parts.append(np.broadcast_to(la[:, None, :], (la.shape[0], state.num_followers, 3)))
-    return np.concatenate(parts, axis=2)
+    return np.concatenate([obs, expert_action.astype(np.float32)], axis=2)

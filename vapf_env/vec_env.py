@@ -6,8 +6,6 @@ loop in :meth:`VecFormationEnv.step_wait` builds the ``infos`` list that SB3 req
 
 from __future__ import annotations
 
-import dataclasses
-
 import time
 from typing import Any, Sequence
 
@@ -18,8 +16,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 from .config import EnvConfig
 from .core import FormationCore
 from .metrics import info_metrics
-from .observation import (LEADER_ACCEL_FIELD, SLOT_ERROR_FIELD, check_leader_accel_obs, check_obs_flag,
-                          check_slot_error_obs, follower_layout, observe_followers, residual_observation)
+from .observation import follower_layout, observe_followers, residual_observation
 from .validation import as_batched_actions
 
 __all__ = ["VecFormationEnv", "residual_action", "expert_actions", "ResidualShape"]
@@ -47,58 +44,42 @@ def residual_action(expert_action: np.ndarray, residual: np.ndarray, scale: floa
 
 
 class ResidualShape:
-    """Structure imposed on a residual before it is added to the expert (off by default).
+    """The fade imposed on a residual before it is added to the expert (off by default).
 
     ``apply(residual, state)`` takes the policy's residual ``(B, N, 3)``, clips it to [-1, 1],
-    then
-
-    - with ``common=True`` replaces every follower's residual by the mean over the N followers of
-      its environment: the correction moves the formation as a whole and leaves the followers'
-      relative motion, and so the vortex senses they latch, to the expert;
-    - with ``gate`` > 0 multiplies it by w = clip(δ / gate, 0, 1), δ the smallest normalised
-      clearance to an active obstacle: of the follower itself (``fade="own"``) or of any follower
-      of the environment (``fade="formation"``: one weight for the whole formation), so that the
-      residual fades out near cylinders and is 0 on an envelope, by construction. ``fade``
-      defaults to ``"formation"`` with ``common=True`` and to ``"own"`` without it;
-    - with ``lookahead`` τ > 0 [s] (and a gate), δ is also taken where the drone will be in τ at
-      its present velocity (and each obstacle at its own), and the smaller of the two fades: a
-      drone closing fast on a cylinder loses its residual sooner.
+    then, with ``gate`` > 0, multiplies it by w = clip(δ / gate, 0, 1), δ the smallest normalised
+    clearance to an active obstacle: of the follower itself (``fade="own"``, the default) or of
+    any follower of the environment (``fade="formation"``: one weight for the whole formation), so
+    that the residual fades out near cylinders and is 0 on an envelope, by construction.
 
     A zero residual stays exactly zero, so a zero policy is still the expert bit for bit.
     """
 
     FADES = ("own", "formation")
 
-    def __init__(self, common: bool = False, gate: float = 0.0, fade: str | None = None, lookahead: float = 0.0):
-        if not isinstance(common, (bool, np.bool_)):
-            raise ValueError(f"residual common must be True or False, got {common!r}")
+    def __init__(self, gate: float = 0.0, fade: str | None = None):
         g = float(gate)
         if not (np.isfinite(g) and g >= 0):
             raise ValueError(f"residual gate must be a finite number >= 0, got {gate!r}")
         if fade is None:
-            fade = "formation" if common else "own"
+            fade = "own"
         if fade not in self.FADES:
             raise ValueError(f"residual fade must be one of {self.FADES}, got {fade!r}")
-        tau = float(lookahead)
-        if not (np.isfinite(tau) and tau >= 0):
-            raise ValueError(f"residual lookahead must be a finite number of seconds >= 0, got {lookahead!r}")
-        self.common, self.gate, self.fade, self.lookahead = bool(common), g, fade, tau
+        self.gate, self.fade = g, fade
 
     @property
     def active(self) -> bool:
-        return self.common or self.gate > 0
+        return self.gate > 0
 
     def __eq__(self, other) -> bool:
         return isinstance(other, ResidualShape) and self._key() == other._key()
 
     def _key(self):
-        # the fade scope and lookahead only matter with a gate
-        return (self.common, self.gate, self.fade if self.gate > 0 else None,
-                self.lookahead if self.gate > 0 else None)
+        # the fade scope only matters with a gate
+        return (self.gate, self.fade if self.gate > 0 else None)
 
     def __repr__(self) -> str:
-        return (f"ResidualShape(common={self.common}, gate={self.gate}, fade={self.fade!r}, "
-                f"lookahead={self.lookahead})")
+        return f"ResidualShape(gate={self.gate}, fade={self.fade!r})"
 
     def weights(self, state) -> np.ndarray:
         """The fade w ``(B, N)`` in [0, 1] (ones with ``gate`` = 0 or no obstacle)."""
@@ -110,14 +91,6 @@ class ResidualShape:
         field = state.obstacle_field()
         _, delta, _ = laws.clearance(state.pos, field)  # (B, N, M)
         nearest = np.min(np.where(field.active[:, None, :], delta, np.inf), axis=2)  # (B, N)
-        if self.lookahead > 0:
-            moved = state
-            if np.any(state.obstacle_vel):  # a fresh State, so that its obstacle field is rebuilt
-                moved = dataclasses.replace(state, obstacle_center=state.obstacle_center
-                                            + self.lookahead * state.obstacle_vel)
-            ahead = moved.obstacle_field()
-            _, delta, _ = laws.clearance(state.pos + self.lookahead * state.vel, ahead)
-            nearest = np.minimum(nearest, np.min(np.where(ahead.active[:, None, :], delta, np.inf), axis=2))
         if self.fade == "formation":
             nearest = np.broadcast_to(nearest.min(axis=1, keepdims=True), nearest.shape)
         return np.clip(nearest / self.gate, 0.0, 1.0)
@@ -133,9 +106,7 @@ class ResidualShape:
         r = np.clip(r, -1.0, 1.0)
         if not self.active:
             return r
-        if self.common:
-            r = np.broadcast_to(r.mean(axis=1, keepdims=True), r.shape)
-        return r * self.weights(state)[..., None] if self.gate > 0 else r.copy()
+        return r * self.weights(state)[..., None]
 
 
 def check_expert_leader(expert, config: EnvConfig) -> None:
@@ -162,12 +133,8 @@ class VecFormationEnv(VecEnv):
 
     ## Observation Space
     ``Box(float32)`` per lane: :func:`vapf_env.observation.follower_layout`, plus (residual mode)
-    the field ``expert_action`` (3, the expert's normalised action) and, with ``slot_error_obs=True``,
-    ``slot_error`` (3, the follower's best-fit slot minus its position, world frame, metres; see
-    :func:`vapf_env.observation.slot_errors`) and, with ``leader_accel_obs=True``, ``leader_accel``
-    (3, the virtual leader's acceleration of this state from the core's leader law, norm-clipped to
-    a_max, / a_max, world frame, the same in the N lanes of an environment; see
-    :func:`vapf_env.observation.leader_accels`). :attr:`layout` names the slices.
+    the field ``expert_action`` (3, the expert's normalised action). :attr:`layout` names the
+    slices.
 
     ## Rewards
     The core's shaped reward per follower; in residual mode with the penalty on the correction
@@ -190,14 +157,12 @@ class VecFormationEnv(VecEnv):
     ## Arguments
     ``num_envs`` (B), ``scenario`` (name, file or Scenario), ``seed``, ``expert`` (any object with
     ``expert(state) -> (B, N, 3)``; residual mode when given), ``residual_scale``,
-    ``residual_common`` / ``residual_gate`` / ``residual_fade`` / ``residual_lookahead`` (residual
-    mode only; default off:
-    the structure of :class:`ResidualShape`, applied to the lanes' residuals before they are added),
+    ``residual_gate`` / ``residual_fade`` (residual mode only; default off: the fade of
+    :class:`ResidualShape`, applied to the lanes' residuals before they are added),
     ``render_mode`` (None or "rgb_array": draws environment 0), ``terminate_on_success`` (default
     True; False keeps an episode running after success until a collision or the horizon, a training
-    option that shows the policy at-rest states), ``slot_error_obs`` (default False; residual mode
-    only, N <= 6), ``leader_accel_obs`` (default False; residual mode only) and any
-    :class:`vapf_env.config.EnvConfig` option as keyword.
+    option that shows the policy at-rest states) and any :class:`vapf_env.config.EnvConfig` option
+    as keyword.
 
     The expert is called once per step on the new state, and a second time after an autoreset
     (experts must tolerate a repeated call on an unchanged lane; the APF experts' latches do).
@@ -205,22 +170,18 @@ class VecFormationEnv(VecEnv):
 
     def __init__(self, num_envs: int = 64, scenario: Any = "random", seed: int | None = 0, expert=None,
                  residual_scale: float = 0.3, render_mode: str | None = None, config: EnvConfig | None = None,
-                 terminate_on_success: bool = True, slot_error_obs: bool = False,
-                 leader_accel_obs: bool = False, residual_common: bool = False, residual_gate: float = 0.0,
-                 residual_fade: str | None = None, residual_lookahead: float = 0.0, **overrides: Any):
+                 terminate_on_success: bool = True, residual_gate: float = 0.0, residual_fade: str | None = None,
+                 **overrides: Any):
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         scale = float(residual_scale)
         if not (np.isfinite(scale) and scale > 0):
             raise ValueError(f"residual_scale must be a finite number > 0, got {residual_scale!r}")
-        for name, flag in (("slot_error_obs", slot_error_obs), ("leader_accel_obs", leader_accel_obs)):
-            if check_obs_flag(name, flag) and expert is None:
-                raise ValueError(f"{name}=True needs residual mode (an expert)")
         if expert is not None and not callable(expert):
             raise ValueError(f"expert must be callable as expert(state) -> (B, N, 3), got {expert!r}")
-        self.residual_shape = ResidualShape(residual_common, residual_gate, residual_fade, residual_lookahead)
+        self.residual_shape = ResidualShape(residual_gate, residual_fade)
         if self.residual_shape.active and expert is None:
-            raise ValueError("residual_common / residual_gate need residual mode (an expert)")
+            raise ValueError("residual_gate needs residual mode (an expert)")
         self.core = FormationCore(scenario, num_envs=num_envs, config=config, **overrides)
         self.config = self.core.config
         self.scenario = scenario
@@ -228,8 +189,6 @@ class VecFormationEnv(VecEnv):
         self.residual_scale = scale
         self.render_mode = render_mode
         self.terminate_on_success = bool(terminate_on_success)
-        self.slot_error_obs = bool(slot_error_obs)
-        self.leader_accel_obs = bool(leader_accel_obs)
         if expert is not None:
             check_expert_leader(expert, self.config)
         if self.config.leader == "agent":
@@ -239,12 +198,6 @@ class VecFormationEnv(VecEnv):
         layout = follower_layout(self.num_followers, self.config.num_obstacle_obs)
         if expert is not None:
             layout = layout.extend("expert_action", 3, -1.0, 1.0)
-        if self.slot_error_obs:
-            check_slot_error_obs(self.num_followers)
-            layout = layout.extend(*SLOT_ERROR_FIELD)
-        if self.leader_accel_obs:
-            check_leader_accel_obs(self.config)
-            layout = layout.extend(*LEADER_ACCEL_FIELD)
         self.layout = layout
         low, high = layout.bounds()
         super().__init__(self.num_envs_core * self.num_followers, spaces.Box(low, high, dtype=np.float32),
@@ -268,8 +221,7 @@ class VecFormationEnv(VecEnv):
         obs = observe_followers(state)
         if self.expert is not None:
             self._expert_now = expert_actions(self.expert, state)
-            obs = residual_observation(obs, state, self._expert_now, slot_error_obs=self.slot_error_obs,
-                                       leader_accel_obs=self.leader_accel_obs)
+            obs = residual_observation(obs, state, self._expert_now)
         return obs.reshape(self.num_envs, -1)
 
     def _positions(self) -> np.ndarray:

@@ -9,11 +9,7 @@ Both wrappers take ANY expert as an argument (``vapf_env`` never imports ``agent
 The applied action is ``clip(expert + scale · clip(a, -1, 1), -1, 1)`` per component
 (:func:`vapf_env.vec_env.residual_action`), so it stays in the action Box; a zero action
 reproduces the expert bit for bit. Each wrapper appends the expert's action to the
-observation (field ``expert_action`` of :attr:`layout`), with ``slot_error_obs=True`` also each
-follower's slot error (field ``slot_error``, metres, :func:`vapf_env.observation.slot_errors`),
-with ``leader_accel_obs=True`` also the virtual leader's normalised acceleration (field
-``leader_accel``, :func:`vapf_env.observation.leader_accels`; after ``slot_error`` when both are
-on), and subtracts the reward's residual penalty ``reward.residual · |applied − expert|²`` per
+observation (field ``expert_action`` of :attr:`layout`) and subtracts the reward's residual penalty ``reward.residual · |applied − expert|²`` per
 follower, as the batched VecEnv does.
 
 The expert is evaluated once per state (at reset and after every step); the value is cached
@@ -28,8 +24,6 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo.utils.wrappers import BaseParallelWrapper
 
-from .observation import (LEADER_ACCEL_FIELD, SLOT_ERROR_FIELD, check_leader_accel_obs, check_obs_flag,
-                          check_slot_error_obs, leader_accels, slot_errors)
 from .validation import as_action, as_batched_actions, check_action_dict
 from .vec_env import ResidualShape, check_expert_leader, expert_actions, residual_action
 
@@ -51,24 +45,16 @@ class ResidualParallelEnv(BaseParallelWrapper):
         expert: object with ``actions(env) -> {follower: (3,)}`` normalised actions (and
             optionally ``leader_mode``, checked against the env's ``leader``).
         scale: residual scale (> 0).
-        slot_error_obs: also append the follower's slot error (3, metres; N <= 6).
-        leader_accel_obs: also append the virtual leader's normalised acceleration (3).
-        common, gate, fade, lookahead: the :class:`vapf_env.vec_env.ResidualShape` of the residuals
-            (default off).
+        gate, fade: the :class:`vapf_env.vec_env.ResidualShape` of the residuals (default off).
 
-    Observation per follower: the env's follower observation + ``expert_action`` (3)
-    [+ ``slot_error`` (3)] [+ ``leader_accel`` (3)].
+    Observation per follower: the env's follower observation + ``expert_action`` (3).
     ``infos[agent]["expert_action"]`` and ``["applied_action"]`` report both actions.
     """
 
-    def __init__(self, env, expert, scale: float = 0.3, slot_error_obs: bool = False,
-                 leader_accel_obs: bool = False, common: bool = False, gate: float = 0.0,
-                 fade: str | None = None, lookahead: float = 0.0):
+    def __init__(self, env, expert, scale: float = 0.3, gate: float = 0.0, fade: str | None = None):
         super().__init__(env)
         base = env.unwrapped
-        self.slot_error_obs = check_obs_flag("slot_error_obs", slot_error_obs)
-        self.leader_accel_obs = check_obs_flag("leader_accel_obs", leader_accel_obs)
-        self.residual_shape = ResidualShape(common, gate, fade, lookahead)
+        self.residual_shape = ResidualShape(gate, fade)
         if getattr(base, "has_leader_agent", False):
             raise ValueError("ResidualParallelEnv does not support leader='agent'")
         if not hasattr(expert, "actions"):
@@ -79,12 +65,6 @@ class ResidualParallelEnv(BaseParallelWrapper):
         self.config = base.config
         self.follower_names = list(base.follower_names)
         self.layout = base.layout.extend("expert_action", 3, -1.0, 1.0)
-        if self.slot_error_obs:
-            check_slot_error_obs(len(self.follower_names))
-            self.layout = self.layout.extend(*SLOT_ERROR_FIELD)
-        if self.leader_accel_obs:
-            check_leader_accel_obs(self.config)
-            self.layout = self.layout.extend(*LEADER_ACCEL_FIELD)
         low, high = self.layout.bounds()
         space = spaces.Box(low, high, dtype=np.float32)
         self.observation_spaces = {a: space for a in self.follower_names}
@@ -117,21 +97,7 @@ class ResidualParallelEnv(BaseParallelWrapper):
 
     def _extend(self, obs: dict) -> dict:
         ex = self._expert_now()
-        if not (self.slot_error_obs or self.leader_accel_obs):
-            return {a: np.concatenate([obs[a], ex[a].astype(np.float32)]) for a in obs}
-        state = self.core.state
-        se = slot_errors(state)[0].astype(np.float32) if self.slot_error_obs else None
-        la = leader_accels(state)[0].astype(np.float32) if self.leader_accel_obs else None
-        idx = {a: i for i, a in enumerate(self.follower_names)}
-        out = {}
-        for a in obs:
-            parts = [obs[a], ex[a].astype(np.float32)]
-            if se is not None:
-                parts.append(se[idx[a]])
-            if la is not None:
-                parts.append(la)
-            out[a] = np.concatenate(parts)
-        return out
+        return {a: np.concatenate([obs[a], ex[a].astype(np.float32)]) for a in obs}
 
     def reset(self, seed: int | None = None, options: dict | None = None):
         obs, infos = self.env.reset(seed=seed, options=options)
@@ -167,29 +133,20 @@ class ResidualActionEnv(gym.Wrapper):
 
     ``action = clip(expert + scale · a, -1, 1)`` with the expert's ``(1, N, 3)`` batched output
     flattened follower-major. The observation is the env's ``(N·D,)`` followed by the expert's
-    flattened action ``(3N,)``, with ``slot_error_obs=True`` the followers' flattened slot
-    errors ``(3N,)`` (metres, follower-major) and, with ``leader_accel_obs=True``, the virtual
-    leader's normalised acceleration ``(3,)`` (once: it is the same for every follower).
+    flattened action ``(3N,)``.
     ``info["expert_action"]`` / ``["applied_action"]`` report both.
 
     Args:
         env: a Gymnasium env whose ``unwrapped`` is :class:`vapf_env.gym_env.FormationEnv`.
         expert: callable ``expert(state) -> (1, N, 3)`` normalised actions.
         scale: residual scale (> 0).
-        slot_error_obs: also append the slot errors (N <= 6).
-        leader_accel_obs: also append the leader's normalised acceleration (3).
-        common, gate, fade, lookahead: the :class:`vapf_env.vec_env.ResidualShape` of the residuals
-            (default off).
+        gate, fade: the :class:`vapf_env.vec_env.ResidualShape` of the residuals (default off).
     """
 
-    def __init__(self, env: gym.Env, expert, scale: float = 0.3, slot_error_obs: bool = False,
-                 leader_accel_obs: bool = False, common: bool = False, gate: float = 0.0,
-                 fade: str | None = None, lookahead: float = 0.0):
+    def __init__(self, env: gym.Env, expert, scale: float = 0.3, gate: float = 0.0, fade: str | None = None):
         super().__init__(env)
         base = env.unwrapped
-        self.slot_error_obs = check_obs_flag("slot_error_obs", slot_error_obs)
-        self.leader_accel_obs = check_obs_flag("leader_accel_obs", leader_accel_obs)
-        self.residual_shape = ResidualShape(common, gate, fade, lookahead)
+        self.residual_shape = ResidualShape(gate, fade)
         if not hasattr(base, "core"):
             raise ValueError(f"ResidualActionEnv needs a vapf_env FormationEnv, got {type(base).__name__}")
         if not callable(expert):
@@ -201,14 +158,6 @@ class ResidualActionEnv(gym.Wrapper):
         inner = env.observation_space
         low = [inner.low, -np.ones(3 * self.n, np.float32)]
         high = [inner.high, np.ones(3 * self.n, np.float32)]
-        if self.slot_error_obs:
-            check_slot_error_obs(self.n)
-            low.append(np.full(3 * self.n, SLOT_ERROR_FIELD[2], np.float32))
-            high.append(np.full(3 * self.n, SLOT_ERROR_FIELD[3], np.float32))
-        if self.leader_accel_obs:
-            check_leader_accel_obs(base.config)
-            low.append(np.full(3, LEADER_ACCEL_FIELD[2], np.float32))
-            high.append(np.full(3, LEADER_ACCEL_FIELD[3], np.float32))
         self.observation_space = spaces.Box(np.concatenate(low), np.concatenate(high), dtype=np.float32)
         self.action_space = spaces.Box(-1.0, 1.0, (3 * self.n,), np.float32)
         self._expert: np.ndarray | None = None
@@ -216,12 +165,7 @@ class ResidualActionEnv(gym.Wrapper):
     def _extend(self, obs: np.ndarray) -> np.ndarray:
         state = self.env.unwrapped.core.state
         self._expert = expert_actions(self.expert, state)[0].reshape(-1)
-        parts = [obs, self._expert.astype(np.float32)]
-        if self.slot_error_obs:
-            parts.append(slot_errors(state)[0].reshape(-1).astype(np.float32))
-        if self.leader_accel_obs:
-            parts.append(leader_accels(state)[0].astype(np.float32))
-        return np.concatenate(parts).astype(np.float32)
+        return np.concatenate([obs, self._expert.astype(np.float32)]).astype(np.float32)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         obs, info = self.env.reset(seed=seed, options=options)

@@ -1,4 +1,4 @@
-"""The hand-written centroid teacher, DAgger behaviour cloning and the ObsSelect extractor."""
+"""DAgger behaviour cloning of the edge-on teacher, the ObsSelect extractor and the residual fade."""
 
 from __future__ import annotations
 
@@ -14,8 +14,7 @@ from stable_baselines3 import PPO, SAC  # noqa: E402
 
 from agents import CompositeVAPF  # noqa: E402
 from helpers import moved_core  # noqa: E402
-from agents.residual import (CentroidTeacher, ObsSelect, ResidualPolicy, behaviour_clone,  # noqa: E402
-                             policy_kwargs)
+from agents.residual import EdgeOnTeacher, ObsSelect, ResidualPolicy, behaviour_clone, policy_kwargs  # noqa: E402
 from train.eval import expand_policies, make_policy  # noqa: E402
 from train.train import main, parse_args  # noqa: E402
 from vapf_env import laws  # noqa: E402
@@ -23,65 +22,20 @@ from vapf_env.observation import OBSTACLE_FEATURES, follower_layout  # noqa: E40
 from vapf_env.vec_env import VecFormationEnv  # noqa: E402
 
 TINY = ["--env", "horizon=2.0", "--eval-scenarios", "paper", "--eval-seeds", "0", "--no-progress"]
-POLICY_OBS = "leader_rel_position,leader_rel_velocity,others,obstacles.0.clearance,obstacles.0.mask"
+POLICY_OBS = "own_velocity,leader_rel_position,leader_rel_velocity,others,obstacles.0.clearance,obstacles.0.mask"
 
 
 _moved_core = moved_core
 
 
 # ----------------------------------------------------------------------------- teacher
-def test_centroid_teacher_is_the_common_mode_pd_and_fades_near_obstacles():
-    state = _moved_core(steps=150).state
-    kc, kcd, scale = 8.0, 6.0, 0.5
-    raw = CentroidTeacher(kc=kc, kcd=kcd, gate=0.0, scale=scale)
-    want = kc * (state.leader_pos - state.pos.mean(1)) + kcd * (state.leader_vel - state.vel.mean(1))
-    acc = raw.accel(state)
-    np.testing.assert_allclose(acc, np.broadcast_to(want[:, None], acc.shape), rtol=0, atol=1e-12)
-    clipped = np.clip(acc / (scale * state.config.a_max), -1, 1)
-    np.testing.assert_array_equal(raw.raw_residual(state), clipped)
-    np.testing.assert_array_equal(raw.residual(state), clipped)  # gate 0: no fade
-    assert np.abs(clipped).max() > 0.05  # the moved formation is off its centroid
-
-    field = state.obstacle_field()
-    _, delta, _ = laws.clearance(state.pos, field)
-    nearest = np.min(np.where(field.active[:, None, :], delta, np.inf), axis=2)  # (B, N)
-    gate = 4.0
-    assert (nearest < gate).any() and (nearest > gate).any()  # both sides of the fade zone occur
-    own = CentroidTeacher(kc=kc, kcd=kcd, gate=gate, scale=scale, fade="own")
-    np.testing.assert_array_equal(own.raw_residual(state), clipped)
-    np.testing.assert_allclose(own.residual(state), clipped * np.clip(nearest / gate, 0, 1)[..., None], atol=1e-15)
-    formation = CentroidTeacher(kc=kc, kcd=kcd, gate=gate, scale=scale)  # the default fade
-    f_res = formation.residual(state)
-    np.testing.assert_array_equal(f_res, np.broadcast_to(f_res[:, :1], f_res.shape))  # exactly common mode
-    np.testing.assert_allclose(f_res, clipped * np.clip(nearest.min(1) / gate, 0, 1)[:, None, None], atol=1e-15)
-
-
-def test_centroid_teacher_acts_as_expert_plus_scaled_residual_and_rejects_bad_gains():
-    state = _moved_core(steps=10).state
-    t = CentroidTeacher()
-    expert = CompositeVAPF()
-    np.testing.assert_array_equal(t(state), np.clip(expert(state) + t.scale * t.residual(state), -1, 1))
-    for bad in (dict(kc=-1), dict(kcd=np.nan), dict(gate=np.inf), dict(scale=0), dict(scale=1.5),
-                dict(fade="all")):
-        with pytest.raises(ValueError, match="CentroidTeacher"):
-            CentroidTeacher(**bad)
-
-
-def test_centroid_teacher_lowers_formation_error_on_paper_safely():
-    """The teacher as a policy (what the BC residual imitates) on the paper scenario."""
-    from train.eval import rollout
-
-    (comp,), _ = rollout("paper", CompositeVAPF(), [0])
-    (teach,), _ = rollout("paper", CentroidTeacher(), [0])
-    assert teach["collisions"] == 0 and teach["success"] and teach["local_minima"] == 0
-    assert teach["formation_error_mean"] < 0.7 * comp["formation_error_mean"]
-
-
 def test_vapf_eval_knows_the_teacher():
-    assert expand_policies(["composite,teacher:centroid"]) == ["composite", "teacher:centroid"]
-    assert isinstance(make_policy("teacher:centroid"), CentroidTeacher)
+    assert expand_policies(["composite,teacher:edge-on"]) == ["composite", "teacher:edge-on"]
+    assert isinstance(make_policy("teacher:edge-on"), EdgeOnTeacher)
     with pytest.raises(ValueError, match="teacher:NAME"):
         expand_policies(["teacher:nope"])
+    with pytest.raises(ValueError, match="teacher:NAME"):
+        expand_policies(["teacher:centroid"])  # removed after v0.1-lab
 
 
 # ----------------------------------------------------------------------------- observation parts
@@ -124,7 +78,7 @@ def test_behaviour_clone_fits_the_teacher_and_checks_its_inputs():
     th.manual_seed(0)
     model = PPO(pk["policy"], venv, n_steps=16, batch_size=64, seed=0, device="cpu",
                 policy_kwargs=pk["policy_kwargs"])
-    teacher = CentroidTeacher(scale=0.5)
+    teacher = EdgeOnTeacher(scale=0.5)
 
     def label_error():
         """RMS of (policy mean − teacher) on fresh states of another seed."""
@@ -148,7 +102,7 @@ def test_behaviour_clone_fits_the_teacher_and_checks_its_inputs():
     assert after < 0.5 * before, (before, after)
 
     with pytest.raises(ValueError, match="residual_scale"):
-        behaviour_clone(model, venv, CentroidTeacher(scale=0.3), 100)
+        behaviour_clone(model, venv, EdgeOnTeacher(scale=0.3), 100)
     with pytest.raises(ValueError, match="rounds"):
         behaviour_clone(model, venv, teacher, 100, rounds=0)
     with pytest.raises(ValueError, match="lane_steps"):
@@ -164,7 +118,7 @@ def test_train_with_bc_teacher_and_policy_obs(tmp_path, capsys):
     run = tmp_path / "run"
     assert main(["--timesteps", "512", "--num-envs", "2", "--n-steps", "64", "--batch-size", "128",
                  "--n-epochs", "1", "--eval-freq", "256", "--run-dir", str(run), "--seed", "1", "--scale", "0.5",
-                 "--bc-teacher", "centroid", "--bc-steps", "600", "--bc-rounds", "2", "--bc-epochs", "2",
+                 "--bc-teacher", "edge-on", "--bc-steps", "600", "--bc-rounds", "2", "--bc-epochs", "2",
                  "--policy-obs", POLICY_OBS, *TINY]) == 0
     assert "BC" in capsys.readouterr().out
     hist = json.loads((run / "eval.json").read_text())
@@ -172,8 +126,8 @@ def test_train_with_bc_teacher_and_policy_obs(tmp_path, capsys):
     assert hist[0]["timesteps"] == hist[1]["timesteps"] == 0
     assert (run / "eval.csv").read_text().startswith("timesteps,phase,scenario")
     cfg = json.loads((run / "config.json").read_text())
-    assert len(cfg["bc"]["rounds"]) == 2 and "CentroidTeacher" in cfg["bc"]["teacher"]
-    assert len(cfg["policy_obs_indices"]) == 3 + 3 + 12 + 2
+    assert len(cfg["bc"]["rounds"]) == 2 and "EdgeOnTeacher" in cfg["bc"]["teacher"]
+    assert len(cfg["policy_obs_indices"]) == 3 + 3 + 3 + 12 + 2
     policy = ResidualPolicy.load(run / "residual_ppo.zip")
     assert isinstance(policy.model.policy.features_extractor, ObsSelect)
     # the networks see only the selected parts: changing any other entry leaves the action as it is
@@ -186,10 +140,10 @@ def test_train_with_bc_teacher_and_policy_obs(tmp_path, capsys):
 
 
 def test_train_bc_argument_errors():
-    for bad in (["--bc-teacher", "centroid", "--algo", "sac"], ["--bc-teacher", "centroid", "--no-residual"],
-                ["--bc-teacher", "centroid", "--bc-steps", "0"], ["--bc-teacher", "nope"],
-                ["--bc-teacher", "centroid", "--teacher-kc", "-1"],
-                ["--bc-teacher", "centroid", "--scale", "1.5"]):
+    for bad in (["--bc-teacher", "edge-on", "--algo", "sac"], ["--bc-teacher", "edge-on", "--no-residual"],
+                ["--bc-teacher", "edge-on", "--bc-steps", "0"], ["--bc-teacher", "nope"],
+                ["--bc-teacher", "centroid"], ["--bc-teacher", "edge-on", "--teacher-kc", "-1"],
+                ["--bc-teacher", "edge-on", "--scale", "1.5"]):
         with pytest.raises(SystemExit):
             parse_args(bad)
     with pytest.raises(SystemExit, match="policy-obs"):
@@ -197,14 +151,12 @@ def test_train_bc_argument_errors():
 
 
 # ----------------------------------------------------------------------------- residual shape
-def test_residual_shape_common_mode_and_gate():
+def test_residual_shape_gate():
     from vapf_env.vec_env import ResidualShape
 
     state = _moved_core(steps=150).state
     r = np.random.default_rng(0).uniform(-2, 2, state.pos.shape)
     np.testing.assert_array_equal(ResidualShape().apply(r, state), np.clip(r, -1, 1))
-    common = ResidualShape(common=True).apply(r, state)
-    np.testing.assert_array_equal(common, np.broadcast_to(np.clip(r, -1, 1).mean(1, keepdims=True), r.shape))
     field = state.obstacle_field()
     _, delta, _ = laws.clearance(state.pos, field)
     nearest = np.min(np.where(field.active[:, None, :], delta, np.inf), axis=2)
@@ -212,34 +164,33 @@ def test_residual_shape_common_mode_and_gate():
     assert (nearest < gate).any() and (nearest > gate).any()
     own = ResidualShape(gate=gate).apply(r, state)
     np.testing.assert_array_equal(own, np.clip(r, -1, 1) * np.clip(nearest / gate, 0, 1)[..., None])
-    both = ResidualShape(common=True, gate=gate).apply(r, state)
+    formation = ResidualShape(gate=gate, fade="formation").apply(r, state)
     w = np.clip(nearest.min(1) / gate, 0, 1)
-    np.testing.assert_allclose(both, common * w[:, None, None], rtol=0, atol=0)
-    assert not ResidualShape(common=True, gate=gate).apply(np.zeros_like(r), state).any()
+    np.testing.assert_allclose(formation, np.clip(r, -1, 1) * w[:, None, None], rtol=0, atol=0)
+    assert not ResidualShape(gate=gate, fade="formation").apply(np.zeros_like(r), state).any()
     with pytest.raises(ValueError, match="shape"):
-        ResidualShape(common=True).apply(r[:, :2], state)
+        ResidualShape(gate=gate).apply(r[:, :2], state)
     bad = r.copy()
     bad[0, 1, 2] = np.nan
     with pytest.raises(ValueError, match="NaN"):
         ResidualShape(gate=gate).apply(bad, state)
-    for bad in (dict(gate=-1), dict(gate=np.nan), dict(common="yes")):
+    for bad in (dict(gate=-1), dict(gate=np.nan), dict(fade="all")):
         with pytest.raises(ValueError, match="residual"):
             ResidualShape(**bad)
 
 
 def test_residual_shape_same_in_all_adapters_and_zero_is_expert():
-    """With common mode and a gate, the same lane residuals move the same state the same way in
-    the VecEnv, the PettingZoo wrapper and the Gymnasium wrapper (and ResidualPolicy's rollout),
-    and a zero residual is still the expert."""
+    """With a gate, the same lane residuals move the same state the same way in the VecEnv, the
+    PettingZoo wrapper and the Gymnasium wrapper, and a zero residual is still the expert."""
     import gymnasium as gym
 
     import vapf_env
     from vapf_env.vec_env import ResidualShape, residual_action
     from vapf_env.wrappers import ResidualActionEnv, ResidualParallelEnv
 
-    kw = dict(common=True, gate=1.0, lookahead=0.4)
+    kw = dict(gate=1.0, fade="formation")
     venv = VecFormationEnv(num_envs=1, scenario="forest", seed=5, expert=CompositeVAPF(), residual_scale=0.5,
-                           residual_common=True, residual_gate=1.0, residual_lookahead=0.4)
+                           residual_gate=1.0, residual_fade="formation")
     penv = ResidualParallelEnv(vapf_env.parallel_env("forest"), CompositeVAPF(), scale=0.5, **kw)
     genv = ResidualActionEnv(gym.make("vapf_env/Formation-v0", scenario="forest"), CompositeVAPF(), scale=0.5, **kw)
     venv.reset()
@@ -267,7 +218,7 @@ def test_residual_shape_same_in_all_adapters_and_zero_is_expert():
     # a zero residual is the expert, bit for bit
     ref = VecFormationEnv(num_envs=2, scenario="forest", seed=7, expert=CompositeVAPF(), residual_scale=0.5)
     shaped = VecFormationEnv(num_envs=2, scenario="forest", seed=7, expert=CompositeVAPF(), residual_scale=0.5,
-                             residual_common=True, residual_gate=1.0)
+                             residual_gate=1.0)
     ref.reset()
     shaped.reset()
     zero = np.zeros((6, 3), np.float32)
@@ -306,7 +257,7 @@ def test_behaviour_clone_is_deterministic_and_its_critic_phase_leaves_the_actor(
         pk = policy_kwargs("ppo", obs_indices=venv.layout.indices(POLICY_OBS.split(",")))
         model = PPO(pk["policy"], venv, n_steps=16, batch_size=64, seed=0, device="cpu", gamma=0.9,
                     policy_kwargs=pk["policy_kwargs"])
-        hist = behaviour_clone(model, venv, CentroidTeacher(scale=0.5), 12 * 100, rounds=1, epochs=3,
+        hist = behaviour_clone(model, venv, EdgeOnTeacher(scale=0.5), 12 * 100, rounds=1, epochs=3,
                                batch_size=256, seed=0, value_epochs=value_epochs)
         obs = np.random.default_rng(3).standard_normal((7, venv.observation_space.shape[0])).astype(np.float32)
         x = th.as_tensor(obs)
@@ -332,7 +283,7 @@ def test_shaped_wrappers_pass_the_api_checkers():
     import vapf_env
     from vapf_env.wrappers import ResidualActionEnv, ResidualParallelEnv
 
-    parallel_api_test(ResidualParallelEnv(vapf_env.parallel_env("forest"), CompositeVAPF(), scale=0.5, common=True,
-                                          gate=1.0), num_cycles=200)
+    parallel_api_test(ResidualParallelEnv(vapf_env.parallel_env("forest"), CompositeVAPF(), scale=0.5, gate=1.0),
+                      num_cycles=200)
     check_env(ResidualActionEnv(gym.make("vapf_env/Formation-v0", scenario="forest").unwrapped, CompositeVAPF(),
-                                scale=0.5, common=True, gate=1.0))
+                                scale=0.5, gate=1.0))

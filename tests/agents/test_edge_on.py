@@ -60,13 +60,14 @@ def test_accel_is_centroid_pd_plus_zero_mean_slot_pd_and_zero_at_the_edge_on_for
     np.testing.assert_allclose(t.accel(at), 0.0, atol=1e-12)
     # a leader at rest: only the centroid part acts (the heading of a still leader is noise)
     still = dataclasses.replace(state, leader_vel=np.zeros_like(state.leader_vel))
-    np.testing.assert_allclose(t.accel(still), super(EdgeOnTeacher, t).accel(still), atol=1e-12)
+    centroid = 8.0 * (still.leader_pos - still.pos.mean(1)) + 6.0 * (still.leader_vel - still.vel.mean(1))
+    np.testing.assert_allclose(t.accel(still), np.broadcast_to(centroid[:, None], still.pos.shape), atol=1e-12)
 
 
 def test_residual_fades_by_the_formation_clearance_and_acts_as_expert_plus_residual():
     state = _moved_state()
     gate = 4.0
-    t = EdgeOnTeacher(gate=gate, lookahead=0.0)
+    t = EdgeOnTeacher(gate=gate)
     field = state.obstacle_field()
     _, delta, _ = laws.clearance(state.pos, field)
     nearest = np.min(np.where(field.active[:, None, :], delta, np.inf), axis=2).min(1)  # (B,)
@@ -75,10 +76,9 @@ def test_residual_fades_by_the_formation_clearance_and_acts_as_expert_plus_resid
                                atol=1e-15)
     assert t.shape == ResidualShape(gate=gate, fade="formation")
     assert EdgeOnTeacher().shape == ResidualShape(gate=1.5, fade="formation")  # the defaults
-    assert EdgeOnTeacher(lookahead=0.4).shape == ResidualShape(gate=1.5, fade="formation", lookahead=0.4)
     np.testing.assert_array_equal(t(state), np.clip(CompositeVAPF()(state) + t.scale * t.residual(state), -1, 1))
     for bad in (dict(ks=-1), dict(ksd=np.inf), dict(apex=np.nan), dict(v_min=-0.1), dict(scale=0), dict(fade="x"),
-                dict(lookahead=-1)):
+                dict(kc=-1), dict(gate=np.nan)):
         with pytest.raises(ValueError, match="EdgeOnTeacher"):
             EdgeOnTeacher(**bad)
     with pytest.raises(ValueError, match="N <= 3"):
@@ -126,7 +126,7 @@ def test_residual_shape_fade_scope():
     r = np.random.default_rng(0).uniform(-1, 1, state.pos.shape)
     gate = 4.0
     own, formation = ResidualShape(gate=gate), ResidualShape(gate=gate, fade="formation")
-    assert own.fade == "own" and ResidualShape(common=True).fade == "formation"
+    assert own.fade == "own"
     w_own = own.weights(state)
     np.testing.assert_array_equal(formation.weights(state), np.broadcast_to(w_own.min(1, keepdims=True), w_own.shape))
     np.testing.assert_array_equal(formation.apply(r, state), r * w_own.min(1)[:, None, None])
@@ -136,44 +136,16 @@ def test_residual_shape_fade_scope():
     venv = VecFormationEnv(num_envs=2, scenario="forest", expert=CompositeVAPF(), residual_gate=gate,
                            residual_fade="formation")
     assert venv.residual_shape == formation
-    for bad in (-0.1, np.nan):
-        with pytest.raises(ValueError, match="lookahead"):
-            ResidualShape(gate=1.0, lookahead=bad)
-
-
-@pytest.mark.parametrize("scenario", ["forest", "moving"])
-def test_residual_shape_lookahead_fades_by_the_clearance_ahead(scenario):
-    """The fade with a lookahead τ is the smaller of the fade now and the fade at p + τ·v against
-    the obstacles at c + τ·v_obs (``moving``: the obstacles move)."""
-    state = _moved_state(scenario, seeds=(0, 1), steps=120)
-    tau, gate = 0.4, 3.0
-    shape = ResidualShape(gate=gate, lookahead=tau)
-    if scenario == "moving":
-        assert np.any(state.obstacle_vel)
-    now = ResidualShape(gate=gate).weights(state)
-    ahead_state = dataclasses.replace(state, pos=state.pos + tau * state.vel,
-                                      obstacle_center=state.obstacle_center + tau * state.obstacle_vel)
-    ahead = ResidualShape(gate=gate).weights(ahead_state)
-    w = shape.weights(state)
-    np.testing.assert_allclose(w, np.minimum(now, ahead), rtol=0, atol=1e-15)
-    assert (ahead < now).any()  # somewhere a drone closes on a cylinder
-    formation = ResidualShape(gate=gate, fade="formation", lookahead=tau).weights(state)
-    np.testing.assert_array_equal(formation, np.broadcast_to(w.min(1, keepdims=True), w.shape))
-    assert shape != ResidualShape(gate=gate) and ResidualShape(lookahead=tau) == ResidualShape()
 
 
 def test_train_fade_and_teacher_shape_arguments():
     base = ["--no-progress", "--bc-teacher", "edge-on", "--scale", "0.8"]
-    args = parse_args([*base, "--residual-gate", "1.5", "--residual-fade", "formation", "--teacher-ks", "6",
-                       "--residual-lookahead", "0.4"])
-    assert args.residual_fade == "formation" and args.teacher_ks == 6.0 and args.residual_lookahead == 0.4
+    args = parse_args([*base, "--residual-gate", "1.5", "--residual-fade", "formation", "--teacher-ks", "6"])
+    assert args.residual_fade == "formation" and args.teacher_ks == 6.0
     for bad in (["--residual-fade", "formation"],  # no gate to scope
-                [*base, "--residual-gate", "1.5", "--residual-common"],  # a common-mode env, a per-drone teacher
-                ["--no-progress", "--bc-teacher", "centroid", "--residual-gate", "1", "--residual-fade", "own",
-                 "--residual-common"],
                 [*base, "--teacher-ks", "-1"],
-                ["--no-progress", "--residual-lookahead", "0.4"],  # no gate to look ahead with
-                ["--no-progress", "--residual-gate", "1", "--residual-lookahead", "-1"]):
+                ["--no-progress", "--residual-lookahead", "0.4"],  # removed after v0.1-lab
+                ["--no-progress", "--residual-common"]):
         with pytest.raises(SystemExit):
             parse_args(bad)
 
@@ -183,9 +155,9 @@ def test_policy_config_fade_is_checked():
         ResidualPolicy(None, {"residual": True, "residual_gate": 1.0, "residual_fade": "everyone"},
                        expert=CompositeVAPF())
     p = ResidualPolicy(None, {"residual": True, "residual_gate": 1.5, "residual_fade": "formation",
-                              "residual_lookahead": 0.4}, expert=CompositeVAPF())
-    assert p.residual_shape == ResidualShape(gate=1.5, fade="formation", lookahead=0.4)
-    for bad in ("0.4", -1.0):
-        with pytest.raises(CheckpointMismatch, match="lookahead"):
+                              "residual_lookahead": 0.0}, expert=CompositeVAPF())
+    assert p.residual_shape == ResidualShape(gate=1.5, fade="formation")
+    for bad in (0.4, "0.4"):
+        with pytest.raises(CheckpointMismatch, match="residual_lookahead.*removed.*v0.1-lab"):
             ResidualPolicy(None, {"residual": True, "residual_gate": 1.0, "residual_lookahead": bad},
                            expert=CompositeVAPF())

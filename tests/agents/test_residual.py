@@ -250,128 +250,31 @@ def test_shipped_model_beats_the_expert_on_paper_and_forest_and_matches_its_conf
         assert mean(res, "path_length") < 1.03 * mean(comp, "path_length"), scenario
 
 
-# ----------------------------------------------------------------------------- slot-error observation
-def test_slot_error_obs_same_feature_in_all_adapters_and_zero_residual_is_expert():
-    """The optional slot_error field: in every space, equal across the three adapters for the
-    same state, its RMS over the followers is E, and a zero residual still is the expert bit for
-    bit (each adapter against the plain env it wraps; the PettingZoo expert acts in float32, so
-    the PettingZoo rollout is compared with a PettingZoo reference)."""
-    from vapf_env.core import FormationCore
-    from vapf_env.observation import slot_errors
-
-    scenario, seed, steps = "paper", 3, 150
-    v = VecFormationEnv(num_envs=1, scenario=scenario, seed=seed, expert=CompositeVAPF(), slot_error_obs=True)
-    p = ResidualParallelEnv(vapf_env.parallel_env(scenario), CompositeVAPF(), slot_error_obs=True)
-    g = ResidualActionEnv(gym.make("vapf_env/Formation-v0", scenario=scenario).unwrapped, CompositeVAPF(),
-                          slot_error_obs=True)
-    ref_p, ex_p = vapf_env.parallel_env(scenario), CompositeVAPF()
-    ref_c, ex_c = FormationCore(scenario, num_envs=1), CompositeVAPF()
-    assert v.layout.names[-2:] == ("expert_action", "slot_error")
-    assert p.layout.names[-2:] == ("expert_action", "slot_error")
-    sl = v.layout.slice("slot_error")
-    n = v.num_followers
-    ov = v.reset()
-    op, _ = p.reset(seed=seed)
-    og, _ = g.reset(seed=seed)
-    ref_p.reset(seed=seed)
-    ref_c.reset(seed=seed)
-    assert g.observation_space.shape == (ref_p.observation_space("follower_0").shape[0] * n + 6 * n,)
-    # the same (initial) state: the same whole lane observation in all three adapters
-    for i, a in enumerate(p.follower_names):
-        np.testing.assert_array_equal(op[a], ov[i])
-    np.testing.assert_array_equal(og[-3 * n:], ov[:, sl].reshape(-1))
-    assert np.any(ov[:, sl] != 0)
-    for k in range(steps):
-        se_v, se_p, se_g = (slot_errors(e.core.state)[0] for e in (v, p, g.unwrapped))
-        assert v.observation_space.contains(ov[0]) and g.observation_space.contains(og)
-        np.testing.assert_array_equal(ov[:, sl], se_v.astype(np.float32))
-        np.testing.assert_array_equal(og[-3 * n:], se_g.reshape(-1).astype(np.float32))
-        for i, a in enumerate(p.follower_names):
-            assert p.observation_space(a).contains(op[a])
-            np.testing.assert_array_equal(op[a][sl], se_p[i].astype(np.float32))
-        assert float(np.sqrt((se_v * se_v).sum() / n)) == pytest.approx(float(ref_c.error[0]), abs=1e-12)
-        ov, _, dv, _ = v.step(np.zeros((n, 3), np.float32))
-        op, *_ = p.step({a: np.zeros(3, np.float32) for a in p.follower_names})
-        og, *_ = g.step(np.zeros(3 * n, np.float32))
-        ref_p.step(ex_p.actions(ref_p))
-        e = ex_c(ref_c.state)
-        ref_c.step(e * ref_c.config.a_max, residual=np.zeros_like(e))
-        if dv.any():
-            break
-        np.testing.assert_array_equal(p.core.state.pos, ref_p.core.state.pos)
-        np.testing.assert_array_equal(v.core.state.pos, ref_c.state.pos)
-        np.testing.assert_array_equal(g.unwrapped.core.state.pos, ref_c.state.pos)
-    assert k == steps - 1
 
 
-def test_slot_error_obs_is_zero_at_the_ideal_formation_and_off_by_default():
-    from vapf_env.metrics import thomson_template
-    from vapf_env.observation import slot_errors
+@pytest.mark.skipif(not SHIPPED.exists(), reason="models/residual_ppo.zip not trained yet")
+@pytest.mark.parametrize("scope", ["args", "top"])
+def test_removed_options_load_at_their_neutral_values_only(tmp_path, scope):
+    """models/config.json still names the options removed after v0.1-lab, at their neutral values:
+    it loads. The same config with any of them set otherwise is refused, naming the option."""
+    import shutil
 
-    core = vapf_env.FormationCore("paper", num_envs=1)
-    core.reset(seed=0)
-    st = core.state
-    st.pos[:] = st.leader_pos[:, None, :] + thomson_template(core.num_followers, st.config.gains.r_a)
-    np.testing.assert_allclose(slot_errors(st), 0.0, atol=1e-12)
-    assert "slot_error" not in _venv().layout.names
-    assert "slot_error" not in ResidualParallelEnv(vapf_env.parallel_env("paper"), CompositeVAPF()).layout.names
-    with pytest.raises(ValueError, match="slot_error_obs"):
-        ResidualParallelEnv(vapf_env.parallel_env("paper"), CompositeVAPF(), slot_error_obs="yes")
-    with pytest.raises(ValueError, match="expert"):
-        VecFormationEnv(num_envs=1, scenario="paper", slot_error_obs=True)
+    from agents.residual import REMOVED_OPTIONS
 
-
-def _save_slot(tmp_path: Path, slot: bool, config_slot: bool | None = None):
-    venv = _venv(slot_error_obs=slot)
-    pk = policy_kwargs("ppo")
-    model = PPO(pk["policy"], venv, policy_kwargs=pk["policy_kwargs"], device="cpu", n_steps=16, batch_size=16)
-    path = tmp_path / "residual_ppo.zip"
-    model.save(str(path))
-    write_config(tmp_path / "config.json", env_config=venv.config, scenario="paper", scale=venv.residual_scale,
-                 algo="ppo", expert="composite", residual=True,
-                 slot_error_obs=slot if config_slot is None else config_slot,
-                 extra={"obs_dim": int(venv.observation_space.shape[0]), "num_followers": venv.num_followers})
-    return path
-
-
-def test_slot_error_checkpoint_round_trip_and_mismatch(tmp_path):
-    path = _save_slot(tmp_path, True)
-    cfg = json.loads((tmp_path / "config.json").read_text())
-    assert cfg["slot_error_obs"] is True
-    policy = ResidualPolicy.load(path)
-    assert policy.slot_error_obs
-    core = vapf_env.FormationCore("forest", num_envs=2)
-    core.reset(seed=0)
-    np.testing.assert_array_equal(policy(core.state), CompositeVAPF()(core.state))  # untrained: the expert
-    env = vapf_env.parallel_env("paper")
-    env.reset(seed=0)
-    acts, ref = policy.actions(env), CompositeVAPF().actions(env)
-    for a in env.possible_agents:
-        np.testing.assert_array_equal(acts[a], ref[a])
-    # the observation the policy builds is the VecEnv's
-    v = _venv(slot_error_obs=True)
-    obs = v.reset()
-    e = CompositeVAPF()(v.core.state)
-    np.testing.assert_array_equal(policy._obs(v.core.state, e).reshape(obs.shape), obs)
-    # a config that says the opposite of the checkpoint is refused at load
-    for slot, config_slot in ((True, False), (False, True)):
-        d = tmp_path / f"bad_{slot}"
-        d.mkdir()
-        bad = _save_slot(d, slot, config_slot)
-        edit_config(d, drop=("obs_dim",))  # only the N/K/flag check is left
-        with pytest.raises(CheckpointMismatch, match="slot_error_obs"):
-            ResidualPolicy.load(bad)
-    # obs_dim disagreeing with the checkpoint is refused too
-    d = tmp_path / "bad_dim"
-    d.mkdir()
-    bad = _save_slot(d, False)
-    edit_config(d, obs_dim=json.loads((d / "config.json").read_text())["obs_dim"] + 3)
-    with pytest.raises(CheckpointMismatch, match="obs_dim"):
-        ResidualPolicy.load(bad)
-    # at act time: a policy that would build the slot-error observation for a plain checkpoint
-    d = tmp_path / "plain"
-    d.mkdir()
-    plain = ResidualPolicy.load(_save(d, _venv()))
-    plain.slot_error_obs = True
-    with pytest.raises(CheckpointMismatch, match="slot_error_obs=True"):
-        plain(core.state)
+    shipped = json.loads((SHIPPED.parent / "config.json").read_text())
+    assert {k: shipped["args"][k] for k in ("slot_error_obs", "leader_accel_obs", "residual_common", "use_sde",
+                                            "sde_sample_freq")} == {k: v for k, v in REMOVED_OPTIONS.items()
+                                                                    if k != "residual_lookahead"}
+    for key, value in (("slot_error_obs", True), ("leader_accel_obs", True), ("residual_common", True),
+                       ("residual_lookahead", 0.4), ("use_sde", True), ("sde_sample_freq", 4)):
+        run = tmp_path / key
+        run.mkdir()
+        shutil.copy(SHIPPED, run / SHIPPED.name)
+        cfg = json.loads(json.dumps(shipped))
+        (cfg["args"] if scope == "args" else cfg)[key] = REMOVED_OPTIONS[key]
+        (run / "config.json").write_text(json.dumps(cfg))
+        ResidualPolicy.load(run / SHIPPED.name)  # the neutral value is tolerated
+        (cfg["args"] if scope == "args" else cfg)[key] = value
+        (run / "config.json").write_text(json.dumps(cfg))
+        with pytest.raises(CheckpointMismatch, match=rf"{key}={value!r} was removed.*v0\.1-lab"):
+            ResidualPolicy.load(run / SHIPPED.name)

@@ -242,22 +242,3 @@ def test_success_termination_can_be_disabled_for_training():
     assert k_off == 700 and trunc_off and ok_off  # ran to the horizon; success was recorded
 
 
-def test_slot_error_layout_extends_residual_obs():
-    from vapf_env.observation import slot_errors
-
-    v = VecFormationEnv(num_envs=2, scenario="random", seed=1, expert=_expert(), slot_error_obs=True)
-    base = follower_layout(v.num_followers, v.config.num_obstacle_obs)
-    assert v.layout.names[-2:] == ("expert_action", "slot_error")
-    assert v.observation_space.shape == (base.dim + 6,)
-    obs = v.reset()
-    assert all(v.observation_space.contains(o) for o in obs)
-    se = obs[:, v.layout.slice("slot_error")].reshape(2, v.num_followers, 3)
-    np.testing.assert_array_equal(se, slot_errors(v.core.state).astype(np.float32))
-    # RMS over the followers of the slot error is the formation error E
-    np.testing.assert_allclose(np.sqrt((slot_errors(v.core.state) ** 2).sum(axis=(1, 2)) / v.num_followers),
-                               v.core.error, atol=1e-12)
-    # the rest of the observation is the flag-free residual observation
-    w = VecFormationEnv(num_envs=2, scenario="random", seed=1, expert=_expert())
-    np.testing.assert_array_equal(obs[:, :-3], w.reset())
-    with pytest.raises(ValueError, match="slot_error_obs"):
-        VecFormationEnv(num_envs=1, scenario="paper", expert=_expert(), slot_error_obs=1)

@@ -113,29 +113,3 @@ def test_ppo_from_scratch_smoke_run(tmp_path):
     assert Path(run / "config.json").is_file()
 
 
-@pytest.mark.parametrize("flag", ["slot_error_obs", "leader_accel_obs"])
-def test_obs_flag_is_recorded_and_round_trips(tmp_path, flag):
-    """vapf-train --slot-error-obs / --leader-accel-obs: refused without residual mode, recorded in
-    config.json (only when on), and rebuilt by ResidualPolicy, which acts in a PettingZoo env."""
-    option = "--" + flag.replace("_", "-")
-    assert getattr(parse_args([]), flag) is False
-    assert getattr(parse_args([option]), flag) is True
-    with pytest.raises(SystemExit):
-        parse_args([option, "--no-residual"])
-    run = tmp_path / "run"
-    assert main(["--timesteps", "512", "--num-envs", "2", "--n-steps", "128", "--batch-size", "128",
-                 "--n-epochs", "1", "--eval-freq", "0", "--run-dir", str(run), option, *TINY]) == 0
-    cfg = json.loads((run / "config.json").read_text())
-    assert cfg[flag] is True and cfg["args"][flag] is True
-    other = {"slot_error_obs", "leader_accel_obs"} - {flag}
-    assert not other & {k for k in cfg if k != "args"}
-    policy = ResidualPolicy.load(run / "residual_ppo.zip")
-    assert getattr(policy, flag) and policy.model.observation_space.shape == (cfg["obs_dim"],)
-    env = vapf_env.parallel_env("paper", horizon=2.0)
-    env.reset(seed=0)
-    assert set(policy.actions(env)) == set(env.possible_agents)
-    # runs without the flag write no field (configs of earlier runs read the same)
-    plain = tmp_path / "plain"
-    assert main(["--timesteps", "256", "--num-envs", "1", "--n-steps", "256", "--batch-size", "128",
-                 "--n-epochs", "1", "--eval-freq", "0", "--run-dir", str(plain), *TINY]) == 0
-    assert flag not in {k for k in json.loads((plain / "config.json").read_text()) if k != "args"}
