@@ -1,9 +1,18 @@
-"""Policies for vapf-env: the APF family of scripted experts (:mod:`agents.apf`) and, in
-:mod:`agents.residual`, the helpers for SB3 residual policies on top of them."""
+"""Policies for vapf-env: the APF family of scripted experts (:mod:`agents.apf`), the hand-written
+residual teacher (:mod:`agents.teacher`) and, in :mod:`agents.residual`, the helpers for SB3
+residual policies on top of them (needs the ``train`` extra)."""
 
 from .apf import APFExpert, CompositeVAPF, ConventionalAPF, LeaderFollower
 
-__all__ = ["APFExpert", "CompositeVAPF", "ConventionalAPF", "LeaderFollower", "EXPERTS"]
+__all__ = ["APFExpert", "CompositeVAPF", "ConventionalAPF", "LeaderFollower", "EXPERTS", "make_expert"]
 
 #: ``vapf-eval --policy`` names of the experts
 EXPERTS = {"composite": CompositeVAPF, "conventional": ConventionalAPF, "leader-follower": LeaderFollower}
+
+
+def make_expert(name: str):
+    """An expert by its ``vapf-eval`` name (``composite``, ``conventional``, ``leader-follower``), with
+    no explicit gains: it acts with the gains of the env it acts in."""
+    if name not in EXPERTS:
+        raise ValueError(f"unknown expert {name!r}; valid experts are {sorted(EXPERTS)}")
+    return EXPERTS[name]()

@@ -1,8 +1,9 @@
 """Helpers for Stable-Baselines3 residual policies on top of an APF expert.
 
 A residual policy outputs ``a`` in ``Box(-1, 1, (3,))`` per follower; the applied action is
-``clip(expert + scale · a, -1, 1)`` (:func:`vapf_env.vec_env.residual_action`). Known facts on
-residual RL that these helpers implement:
+``clip(expert + scale · w · a, -1, 1)`` with the scale and clearance fade w of a
+:class:`vapf_env.config.ResidualConfig` (:func:`vapf_env.residual.apply_residual`;
+docs/residual-learning.md). Known facts on residual RL that these helpers implement:
 
 - the action head is zero-initialised (:class:`ResidualActorCriticPolicy`,
   :class:`ResidualSACPolicy`), so the untrained policy's mean action is exactly the expert;
@@ -13,12 +14,11 @@ residual RL that these helpers implement:
 - :meth:`ResidualPolicy.load` restores a checkpoint plus its ``config.json`` and refuses an env
   whose spaces or configuration do not match;
 - a residual can be warm-started by behaviour cloning (DAgger) from a hand-written teacher
-  (:class:`EdgeOnTeacher`, :func:`behaviour_clone`) and then fine-tuned by PPO.
+  (:class:`agents.teacher.EdgeOnTeacher`, :func:`behaviour_clone`) and then fine-tuned by PPO.
 """
 
 from __future__ import annotations
 
-import itertools
 import json
 from pathlib import Path
 
@@ -29,13 +29,16 @@ from stable_baselines3.common.policies import ActorCriticPolicy
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.sac.policies import SACPolicy
 
-from vapf_env.config import EnvConfig
-from vapf_env.observation import follower_layout, observe_followers, residual_observation
-from vapf_env.vec_env import ResidualShape, expert_actions, residual_action
+from agents import make_expert
+from agents.teacher import TEACHERS, EdgeOnTeacher
+from vapf_env.config import EnvConfig, ResidualConfig
+from vapf_env.observation import follower_layout, observe_followers
+from vapf_env.residual import apply_residual, expert_actions, residual_observation
 
 __all__ = ["ResidualActorCriticPolicy", "ResidualSACPolicy", "policy_kwargs", "zero_action_head",
            "expert_warmup", "ResidualPolicy", "CheckpointMismatch", "ALGOS", "write_config", "make_expert",
-           "MATCH_FIELDS", "CONFIG_NAME", "EdgeOnTeacher", "TEACHERS", "behaviour_clone",
+           "MATCH_FIELDS", "CONFIG_NAME", "EdgeOnTeacher", "TEACHERS", "behaviour_clone", "read_residual_config",
+           "REMOVED_OPTIONS", "check_removed_options",
            "ObsSelect"]
 
 ALGOS = ("ppo", "sac")
@@ -162,141 +165,16 @@ def expert_warmup(model, steps: int) -> int:
 
 
 # ----------------------------------------------------------------------------- teacher and BC
-class EdgeOnTeacher:
-    """A hand-written residual that turns the formation edge-on to its direction of travel.
-
-    The formation error E (SPEC §6) leaves the template's orientation free, so the triangle may
-    fly in any plane through the leader. This teacher steers it into the *vertical* plane that
-    holds the leader's horizontal velocity: seen from the side it is a triangle, seen from ahead
-    a vertical line of width 0. Every follower then passes a cylinder on the same side as the
-    leader, at about the leader's clearance, which removes most of the "split" episodes (a cylinder passing
-    between the followers' slots, which the composite expert's un-inflated leader causes) that
-    dominate the composite's forest error.
-
-    With u the unit horizontal leader velocity (+x when it is 0) and z the vertical, the slots are
-    s_k = r_a (cos φ_k u + sin φ_k z), φ_k = ``apex`` + 360°·k/N (``apex`` 0: one follower ahead
-    of the leader at its height). Follower n takes slot π(n), the assignment that minimises
-    Σ_n |p_n − p_l − s_π(n)|² (all N! of them; :attr:`TIE_BREAK` · Σ_n lateral_n · z(s_π(n)) is
-    subtracted so that mirror-image followers, as at the start, are told apart by which side of
-    the leader they are on rather than by their index). The correction [m/s²] is
-
-        μ_n = μ_c + (m_n − mean_n m_n),   m_n = k_s (p_l + s_π(n) − p_n) + k_sd (v_l − v_n),
-
-    with μ_c = k_c (p_l − c) + k_cd (v_l − v̄) the common-mode centroid PD (c and v̄ the followers'
-    mean position and velocity): the shape part is a slot PD with its formation mean removed, the
-    centroid part the common mode. The shape part is
-    scaled by clip(|v_l,xy| / ``v_min``, 0, 1), so a leader at rest (at the start, at the goal,
-    where its heading is noise) does not spin the formation. The raw residual
-    is ``clip(μ_n / (scale · a_max), -1, 1)``, and the residual that times one fade for the whole
-    formation (``fade="formation"``: w = clip(δ_min / gate, 0, 1), δ_min the smallest normalised
-    clearance of any follower; :class:`~vapf_env.vec_env.ResidualShape`).
-    Every input is in a follower's residual observation (``own_velocity``, ``leader_rel_position``,
-    ``leader_rel_velocity``, ``others``), so a policy can represent the raw
-    residual; the env then applies the fade (``residual_gate=gate, residual_fade="formation"``).
-
-    The defaults (k_s 8 s⁻², k_sd 5 s⁻¹, apex 0°, gate 1.5, scale 0.8) came from a small grid on
-    forest seeds 0-19, 2000-2059, 3000-3059, ``paper`` and ``random`` 0-59
-    (docs/residual-learning.md). Needs N <= 3 (a planar template).
-
-    ``teacher(state)`` gives the applied actions ``(B, N, 3)`` (it acts like an expert, for
-    ``vapf-eval --policy teacher:edge-on``); ``teacher.residual(state)`` the residual in [-1, 1].
-    """
-
-    leader_mode = "composite"
-
-    #: weight (dimensionless) of the geometric tie-break in the slot assignment's cost
-    TIE_BREAK = 1e-3
-
-    def __init__(self, ks: float = 8.0, ksd: float = 5.0, apex: float = 0.0, v_min: float = 0.2,
-                 kc: float = 8.0, kcd: float = 6.0, gate: float = 1.5, scale: float = 0.8, expert=None,
-                 fade: str = "formation"):
-        for name, v in (("ks", ks), ("ksd", ksd), ("v_min", v_min), ("kc", kc), ("kcd", kcd), ("gate", gate)):
-            if not (np.isfinite(v) and v >= 0):
-                raise ValueError(f"EdgeOnTeacher: {name} must be finite and >= 0, got {v!r}")
-        if not np.isfinite(apex):
-            raise ValueError(f"EdgeOnTeacher: apex must be finite (degrees), got {apex!r}")
-        if not (np.isfinite(scale) and 0 < scale <= 1):
-            raise ValueError(f"EdgeOnTeacher: scale must be in (0, 1], got {scale!r}")
-        if fade not in ResidualShape.FADES:
-            raise ValueError(f"EdgeOnTeacher: fade must be one of {ResidualShape.FADES}, got {fade!r}")
-        self.ks, self.ksd, self.apex, self.v_min = float(ks), float(ksd), float(apex), float(v_min)
-        self.kc, self.kcd, self.gate, self.scale, self.fade = float(kc), float(kcd), float(gate), float(scale), fade
-        self.shape = ResidualShape(gate=self.gate, fade=fade)
-        self.expert = expert if expert is not None else make_expert("composite")
-        self.leader_mode = getattr(self.expert, "leader_mode", "composite")
-
-    def __repr__(self) -> str:
-        return (f"EdgeOnTeacher(ks={self.ks}, ksd={self.ksd}, apex={self.apex}, v_min={self.v_min}, "
-                f"kc={self.kc}, kcd={self.kcd}, gate={self.gate}, scale={self.scale}, fade={self.fade!r})")
-
-    def reset(self) -> None:
-        if hasattr(self.expert, "reset"):
-            self.expert.reset()
-
-    def slots(self, state) -> np.ndarray:
-        """Each follower's edge-on slot relative to the leader ``(B, N, 3)`` [m]."""
-        b, n = state.num_envs, state.num_followers
-        if n > 3:
-            raise ValueError(f"EdgeOnTeacher needs a planar template (N <= 3 followers), got N = {n}")
-        u = state.leader_vel.copy()
-        u[:, 2] = 0.0
-        length = np.sqrt((u * u).sum(axis=1, keepdims=True))
-        u = np.where(length > 1e-9, u / np.where(length > 1e-9, length, 1.0), np.array([1.0, 0.0, 0.0]))
-        phi = np.radians(self.apex) + 2.0 * np.pi * np.arange(n) / n
-        up = np.array([0.0, 0.0, 1.0])
-        slot = state.config.gains.r_a * (np.cos(phi)[None, :, None] * u[:, None, :]
-                                         + np.sin(phi)[None, :, None] * up[None, None, :])  # (B, N, 3)
-        perms = np.array(list(itertools.permutations(range(n))))  # (P, N): follower i -> slot perms[p, i]
-        rel = state.pos - state.leader_pos[:, None, :]
-        cand = slot[:, perms]  # (B, P, N, 3)
-        cost = ((rel[:, None] - cand) ** 2).sum(axis=(2, 3))  # (B, P)
-        # ties (the symmetric start: two followers mirror images across the plane) are broken by
-        # geometry, not by follower index, so that one follower's observation decides its slot:
-        # a follower to the left of the leader's velocity prefers a higher slot
-        left = np.stack([-u[:, 1], u[:, 0], np.zeros(b)], axis=1)
-        lat = (rel * left[:, None, :]).sum(axis=2)  # (B, N)
-        cost = cost - self.TIE_BREAK * (lat[:, None, :] * cand[..., 2]).sum(axis=2)
-        best = perms[np.argmin(cost, axis=1)]  # (B, N)
-        return np.take_along_axis(slot, best[:, :, None], axis=1)
-
-    def accel(self, state) -> np.ndarray:
-        """The correction μ ``(B, N, 3)`` [m/s²], before the clip and the fade."""
-        rel = state.pos - state.leader_pos[:, None, :]
-        m = self.ks * (self.slots(state) - rel) + self.ksd * (state.leader_vel[:, None, :] - state.vel)
-        speed = np.sqrt((state.leader_vel[:, :2] ** 2).sum(axis=1))
-        w = np.clip(speed / self.v_min, 0.0, 1.0) if self.v_min > 0 else (speed > 0).astype(float)
-        common = (self.kc * (state.leader_pos - state.pos.mean(axis=1))
-                  + self.kcd * (state.leader_vel - state.vel.mean(axis=1)))  # (B, 3): the centroid PD
-        centroid = np.broadcast_to(common[:, None, :], state.pos.shape).copy()
-        return centroid + w[:, None, None] * (m - m.mean(axis=1, keepdims=True))
-
-    def raw_residual(self, state) -> np.ndarray:
-        """``clip(μ / (scale · a_max), -1, 1)`` ``(B, N, 3)``, without the fade."""
-        return np.clip(self.accel(state) / (self.scale * state.config.a_max), -1.0, 1.0)
-
-    def residual(self, state) -> np.ndarray:
-        """Residual actions ``(B, N, 3)`` in [-1, 1]: :meth:`raw_residual` times the fade."""
-        return self.shape.apply(self.raw_residual(state), state)
-
-    def __call__(self, state) -> np.ndarray:
-        """Applied normalised follower actions ``(B, N, 3)``: the expert plus the residual."""
-        return residual_action(expert_actions(self.expert, state), self.residual(state), self.scale)
-
-
-#: teachers of ``vapf-train --bc-teacher``
-TEACHERS = {"edge-on": EdgeOnTeacher}
-
-
 def behaviour_clone(model, venv, teacher, lane_steps: int, *, rounds: int = 4, epochs: int = 10,
                     batch_size: int = 4096, learning_rate: float = 1e-3, value_epochs: int = 5, seed: int = 0,
                     log=None) -> list[dict]:
     """Warm-start a PPO residual ``model`` by DAgger on ``teacher``'s residual actions.
 
-    Each of ``rounds`` rounds steps the :class:`vapf_env.VecFormationEnv` ``venv`` (residual mode)
-    for ``lane_steps / rounds`` lane-steps and labels every lane observation with
-    ``teacher.residual(venv.core.state)`` of the state it was observed in (``raw_residual`` when
-    the env applies the teacher's :class:`~vapf_env.vec_env.ResidualShape` itself; another shape
-    raises ``ValueError``). Round 0 acts with the
+    Each of ``rounds`` rounds steps the :class:`vapf_env.VecFormationEnv` ``venv`` (residual mode,
+    with the teacher's :class:`~vapf_env.config.ResidualConfig`: the env applies its scale and
+    fade, another config raises ``ValueError``) for ``lane_steps / rounds`` lane-steps and labels
+    every lane observation with ``teacher.raw_residual(venv.core.state)`` of the state it was
+    observed in. Round 0 acts with the
     teacher, later rounds with the model's own deterministic action (DAgger: the labels then cover
     the states the learner visits). After each round the action mean is fitted to all labels so
     far (MSE, Adam, ``epochs`` passes). After the last round the value net is fitted to that
@@ -319,16 +197,10 @@ def behaviour_clone(model, venv, teacher, lane_steps: int, *, rounds: int = 4, e
     if lane_steps < rounds * venv.num_envs:
         raise ValueError(f"behaviour_clone: lane_steps must be at least rounds x lanes = {rounds * venv.num_envs} "
                          f"(one vector step a round), got {lane_steps}")
-    if not np.isclose(getattr(teacher, "scale", venv.residual_scale), venv.residual_scale):
-        raise ValueError(f"behaviour_clone: the teacher's scale {teacher.scale} differs from the env's "
-                         f"residual_scale {venv.residual_scale}")
-    shape = getattr(venv, "residual_shape", None)
-    shaped = shape is not None and shape.active
-    if shaped and getattr(teacher, "shape", None) != shape:
-        raise ValueError(f"behaviour_clone: the env shapes residuals by {shape} but the teacher by "
-                         f"{getattr(teacher, 'shape', None)}; build the teacher with the env's gate and fade")
-    # an env that applies the teacher's fade itself is taught the teacher's raw residual
-    target = teacher.raw_residual if shaped else teacher.residual
+    if teacher.residual != venv.residual:
+        raise ValueError(f"behaviour_clone: the teacher's residual config {teacher.residual} differs from the "
+                         f"env's {venv.residual}; build both from the same ResidualConfig")
+    target = teacher.raw_residual  # the env applies the scale and the fade
     lanes = venv.num_envs
     steps = max(1, int(lane_steps) // (rounds * lanes))
     policy = model.policy
@@ -402,31 +274,34 @@ def behaviour_clone(model, venv, teacher, lane_steps: int, *, rounds: int = 4, e
 
 
 # ----------------------------------------------------------------------------- config / experts
-def make_expert(name: str):
-    """An expert by its ``vapf-eval`` name (``composite``, ``conventional``, ``leader-follower``)."""
-    from agents import EXPERTS
-
-    if name not in EXPERTS:
-        raise ValueError(f"unknown expert {name!r}; valid experts are {sorted(EXPERTS)}")
-    return EXPERTS[name]()
-
-
-def write_config(path: str | Path, *, env_config: EnvConfig, scenario: str, scale: float, algo: str,
-                 expert: str | None, residual: bool, extra: dict | None = None, residual_gate: float = 0.0,
-                 residual_fade: str | None = None) -> dict:
-    """Write the run's ``config.json`` (env config via ``EnvConfig.to_dict()``) and return it.
-    ``residual_gate`` and ``residual_fade`` are recorded only when set, so configs of runs without
-    them are unchanged (a missing gate reads as off, a missing fade as ``own``)."""
-    data = {"format": "vapf-residual-v1", "algo": algo, "residual": bool(residual), "scale": float(scale),
-            "expert": expert, "scenario": str(scenario), "env_config": env_config.to_dict()}
-    if residual_gate:
-        data["residual_gate"] = float(residual_gate)
-    if residual_fade is not None:
-        data["residual_fade"] = str(residual_fade)
+def write_config(path: str | Path, *, env_config: EnvConfig, scenario: str, algo: str, expert: str | None,
+                 residual: ResidualConfig | None, extra: dict | None = None) -> dict:
+    """Write the run's ``config.json`` and return it: ``env_config`` (``EnvConfig.to_dict()``),
+    ``residual`` (true for a residual run) with ``residual_config`` (``ResidualConfig.to_dict()``,
+    None from scratch), ``expert``, ``scenario``, ``algo`` and ``extra``."""
+    data = {"format": "vapf-residual-v1", "algo": algo, "residual": residual is not None,
+            "residual_config": residual.to_dict() if residual is not None else None, "expert": expert,
+            "scenario": str(scenario), "env_config": env_config.to_dict()}
     if extra:
         data.update(extra)
     Path(path).write_text(json.dumps(data, indent=2, sort_keys=True, default=str))
     return data
+
+
+def read_residual_config(config: dict) -> ResidualConfig | None:
+    """The :class:`ResidualConfig` a ``config.json`` records (None for a from-scratch run), as
+    :func:`write_config` writes it or, for runs before it, from the top-level ``scale``,
+    ``residual_gate`` and ``residual_fade`` (missing: 0.3, 0 and ``own``, as then). Raises
+    :class:`CheckpointMismatch` naming a bad field."""
+    if not config.get("residual", True):
+        return None
+    try:
+        if config.get("residual_config") is not None:
+            return ResidualConfig.from_dict(config["residual_config"])
+        return ResidualConfig(scale=config.get("scale", 0.3), gate=config.get("residual_gate", 0.0),
+                              fade=config.get("residual_fade") or "own")
+    except (KeyError, TypeError, ValueError) as exc:
+        raise CheckpointMismatch(f"residual settings in config.json: {exc.args[0] if exc.args else exc}") from None
 
 
 #: options of abandoned experiments, removed after tag v0.1-lab, with the neutral value at which a
@@ -468,26 +343,14 @@ class ResidualPolicy:
         self.config = config
         self.expert = expert
         self.path = path
-        self.residual = bool(config.get("residual", expert is not None))
-        self.scale = float(config.get("scale", 0.3))
         check_removed_options(config, path or "config.json")
-        gate, fade = config.get("residual_gate", 0.0), config.get("residual_fade")
-        if isinstance(gate, bool) or not isinstance(gate, (int, float)):
-            raise CheckpointMismatch(f"residual_gate must be a number, got {gate!r}")
-        if fade not in (None, *ResidualShape.FADES):
-            raise CheckpointMismatch(f"residual_fade must be one of {ResidualShape.FADES}, got {fade!r}")
-        try:
-            self.residual_shape = ResidualShape(gate, fade)
-        except ValueError as exc:
-            raise CheckpointMismatch(f"residual shape in config: {exc}") from None
-        if self.residual_shape.active and not self.residual:
-            raise CheckpointMismatch("residual_gate needs a residual checkpoint")
+        self.residual = read_residual_config(dict(config, residual=config.get("residual", expert is not None)))
         self.saved_env = dict(config.get("env_config", {}))
         self.leader_mode = getattr(expert, "leader_mode", self.saved_env.get("leader", "composite"))
         self.name = f"residual:{path}" if path else "residual"
 
     def __repr__(self) -> str:
-        return f"ResidualPolicy(path={self.path!r}, algo={self.config.get('algo')!r}, scale={self.scale})"
+        return f"ResidualPolicy(path={self.path!r}, algo={self.config.get('algo')!r}, residual={self.residual!r})"
 
     @classmethod
     def load(cls, path: str | Path, device: str = "cpu") -> "ResidualPolicy":
@@ -536,12 +399,13 @@ class ResidualPolicy:
             if obs_shape != (dim,):
                 raise CheckpointMismatch(
                     f"{path}: observation shape {obs_shape} does not fit {cfg_path} (N={n}, num_obstacle_obs={k}, "
-                    f"residual={policy.residual} give ({dim},)); the config.json belongs with another checkpoint")
+                    f"residual={policy.residual is not None} give ({dim},)); the config.json belongs with another "
+                    f"checkpoint")
         return policy
 
     def obs_dim(self, num_followers: int, num_obstacle_obs: int) -> int:
         """The lane observation size this policy builds for N followers and K obstacles."""
-        return follower_layout(num_followers, num_obstacle_obs).dim + (3 if self.residual else 0)
+        return follower_layout(num_followers, num_obstacle_obs).dim + (3 if self.residual is not None else 0)
 
     # ------------------------------------------------------------------ checks
     def check_compatible(self, config: EnvConfig, num_followers: int) -> None:
@@ -552,7 +416,7 @@ class ResidualPolicy:
         if obs_shape != (dim,):
             problems.insert(0, f"observation shape: checkpoint {obs_shape} vs env ({dim},) "
                                f"(N={num_followers}, num_obstacle_obs={config.num_obstacle_obs}, "
-                               f"residual={self.residual})")
+                               f"residual={self.residual is not None})")
         if problems:
             raise CheckpointMismatch(f"residual checkpoint {self.path} does not match the env: " + "; ".join(problems))
 
@@ -573,9 +437,7 @@ class ResidualPolicy:
         a = np.asarray(a, dtype=np.float64).reshape(b, n, 3)
         if expert_action is None:
             return np.clip(a, -1.0, 1.0)
-        if self.residual_shape.active:
-            a = self.residual_shape.apply(a, state)
-        return residual_action(expert_action, a, self.scale)
+        return apply_residual(self.residual, expert_action, a, state)
 
     def __call__(self, state) -> np.ndarray:
         """Normalised follower actions ``(B, N, 3)`` float64 for a batched ``state``."""

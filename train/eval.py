@@ -92,10 +92,8 @@ def expand_policies(specs: Sequence[str]) -> list[str]:
 
 
 def _teacher_names() -> tuple:
-    try:
-        from agents.residual import TEACHERS
-    except ImportError:  # stable-baselines3 / torch not installed
-        return ()
+    from agents.teacher import TEACHERS
+
     return tuple(sorted(TEACHERS))
 
 
@@ -122,7 +120,7 @@ def make_policy(name: str):
                                "that is callable on a State")
         return policy
     if name.startswith("teacher:") and name[len("teacher:"):] in _teacher_names():
-        from agents.residual import TEACHERS
+        from agents.teacher import TEACHERS
 
         return TEACHERS[name[len("teacher:"):]]()  # the hand-written residual with its default gains
     raise ValueError(f"unknown policy {name!r}; valid policies are {', '.join(POLICY_NAMES)}, all, "

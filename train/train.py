@@ -63,8 +63,8 @@ class Args:
     """output directory."""
     name: str | None = None
     """checkpoint name without .zip (default ``residual_<algo>`` or ``scratch_<algo>``)."""
-    scale: float = 0.3
-    """residual scale: applied = clip(expert + scale·a, -1, 1)."""
+    scale: float = 0.8
+    """residual scale: applied = clip(expert + scale·w·a, -1, 1) (ResidualConfig.scale)."""
     learning_rate: float = 3e-4
     n_steps: int = 256
     """PPO rollout length per lane."""
@@ -88,24 +88,18 @@ class Args:
     """EdgeOnTeacher centroid gain k_c [1/s²]."""
     teacher_kcd: float = 6.0
     """EdgeOnTeacher centroid damping k_cd [1/s]."""
-    teacher_gate: float = 1.0
-    """teacher fade-out clearance (without --residual-gate; with it the teacher takes the env's)."""
-    teacher_fade: str = "formation"
-    """teacher fade-out by the formation's smallest clearance (``formation``) or each
-    follower's own (``own``). With --residual-gate the teacher takes the env's fade instead of
-    --teacher-gate / --teacher-fade."""
     teacher_ks: float = 8.0
     """EdgeOnTeacher slot gain k_s [1/s²]."""
     teacher_ksd: float = 5.0
     """EdgeOnTeacher slot damping k_sd [1/s]."""
     teacher_apex: float = 0.0
     """EdgeOnTeacher angle of the first slot in the edge-on plane [deg] (0: ahead of the leader)."""
-    residual_gate: float = 0.0
+    residual_gate: float = 1.5
     """fade the residual out by the normalised clearance to the nearest cylinder: × clip(δ / gate,
     0, 1), δ of the follower or of the formation (see --residual-fade) (0: off)."""
-    residual_fade: str | None = None
+    residual_fade: str = "formation"
     """whose clearance fades the residual: ``own`` (each follower's) or ``formation`` (the smallest
-    of the environment's followers); None: ``own``."""
+    of the environment's followers)."""
     policy_obs: tuple | None = None
     """the networks see only these observation parts (field names or ``obstacles.K.FEATURE``;
     :class:`agents.residual.ObsSelect`); None: all of it."""
@@ -183,8 +177,6 @@ def parse_args(argv: Sequence[str] | None = None) -> Args:
     p.add_argument("--bc-epochs", type=int, default=d.bc_epochs)
     p.add_argument("--teacher-kc", type=float, default=d.teacher_kc)
     p.add_argument("--teacher-kcd", type=float, default=d.teacher_kcd)
-    p.add_argument("--teacher-gate", type=float, default=d.teacher_gate)
-    p.add_argument("--teacher-fade", choices=("own", "formation"), default=d.teacher_fade)
     p.add_argument("--teacher-ks", type=float, default=d.teacher_ks, help="edge-on teacher slot gain [1/s²]")
     p.add_argument("--teacher-ksd", type=float, default=d.teacher_ksd, help="edge-on teacher slot damping [1/s]")
     p.add_argument("--teacher-apex", type=float, default=d.teacher_apex,
@@ -214,16 +206,12 @@ def parse_args(argv: Sequence[str] | None = None) -> Args:
     for name in ("num_envs", "timesteps", "n_steps", "batch_size", "n_epochs"):
         if getattr(args, name) < 1:
             p.error(f"--{name.replace('_', '-')} must be >= 1")
-    if not (math.isfinite(args.scale) and args.scale > 0):
-        p.error("--scale must be > 0")
     if args.eval_freq < 0:
         p.error("--eval-freq must be >= 0")
-    if not (math.isfinite(args.residual_gate) and args.residual_gate >= 0):
-        p.error("--residual-gate must be a finite number >= 0")
-    if args.residual_gate > 0 and not args.residual:
-        p.error("--residual-gate needs residual mode (not --no-residual)")
-    if args.residual_fade is not None and args.residual_gate <= 0:
-        p.error("--residual-fade needs --residual-gate > 0")
+    try:
+        residual_config(args)
+    except ValueError as exc:
+        p.error(f"--scale / --residual-gate / --residual-fade: {exc}")
     if args.bc_teacher is not None:
         if args.algo != "ppo" or not args.residual:
             p.error("--bc-teacher needs --algo ppo in residual mode")
@@ -231,13 +219,9 @@ def parse_args(argv: Sequence[str] | None = None) -> Args:
             if getattr(args, name) < 1:
                 p.error(f"--{name.replace('_', '-')} must be >= 1")
         try:
-            teacher = _teacher(args)
+            _teacher(args)
         except ValueError as exc:
             p.error(f"--bc-teacher {args.bc_teacher}: {exc}")
-        env_shape = _residual_shape(args)
-        if env_shape.active and teacher.shape != env_shape:
-            p.error(f"--bc-teacher {args.bc_teacher} shapes its residual by {teacher.shape}, the env by {env_shape} "
-                    f"(--residual-gate / --residual-fade); make them agree")
     from vapf_env.config import EnvConfig
     from vapf_env.scenarios import get_scenario
 
@@ -253,24 +237,22 @@ def parse_args(argv: Sequence[str] | None = None) -> Args:
     return args
 
 
-def _residual_shape(args: Args):
-    """The env's :class:`vapf_env.vec_env.ResidualShape` for ``args``."""
-    from vapf_env.vec_env import ResidualShape
+def residual_config(args: Args):
+    """The run's :class:`vapf_env.config.ResidualConfig` (``--scale``, ``--residual-gate``,
+    ``--residual-fade``), used by the env, the teacher and config.json alike."""
+    from vapf_env.config import ResidualConfig
 
-    return ResidualShape(args.residual_gate, args.residual_fade)
+    return ResidualConfig(scale=args.scale, gate=args.residual_gate, fade=args.residual_fade)
 
 
 def _teacher(args: Args):
-    """The BC teacher of ``args`` (``--bc-teacher``), with the run's residual scale."""
-    from agents.residual import TEACHERS, make_expert
+    """The BC teacher of ``args`` (``--bc-teacher``), with the run's residual config."""
+    from agents import make_expert
+    from agents.teacher import TEACHERS
 
-    gate, fade = args.teacher_gate, args.teacher_fade
-    shape = _residual_shape(args)
-    if shape.active:  # the env applies the fade: the teacher's must match
-        gate, fade = args.residual_gate, shape.fade
-    return TEACHERS[args.bc_teacher](kc=args.teacher_kc, kcd=args.teacher_kcd, gate=gate, scale=args.scale,
-                                     expert=make_expert(args.expert), fade=fade, ks=args.teacher_ks,
-                                     ksd=args.teacher_ksd, apex=args.teacher_apex)
+    return TEACHERS[args.bc_teacher](ks=args.teacher_ks, ksd=args.teacher_ksd, apex=args.teacher_apex,
+                                     kc=args.teacher_kc, kcd=args.teacher_kcd, residual=residual_config(args),
+                                     expert=make_expert(args.expert))
 
 
 # ----------------------------------------------------------------------------- evaluation
@@ -458,7 +440,8 @@ def train(args: Args) -> Path:
     from stable_baselines3 import PPO, SAC
     from stable_baselines3.common.utils import set_random_seed
 
-    from agents.residual import expert_warmup, make_expert, policy_kwargs, write_config
+    from agents import make_expert
+    from agents.residual import expert_warmup, policy_kwargs, write_config
     from vapf_env.vec_env import VecFormationEnv
 
     # --- seeding: one explicit block
@@ -473,12 +456,11 @@ def train(args: Args) -> Path:
     if expert is not None:
         overrides.setdefault("leader", expert.leader_mode)
     venv = VecFormationEnv(num_envs=args.num_envs, scenario=args.scenario, seed=args.seed, expert=expert,
-                           residual_scale=args.scale, terminate_on_success=args.success_termination,
-                           residual_gate=args.residual_gate, residual_fade=args.residual_fade, **overrides)
+                           residual=residual_config(args) if args.residual else None,
+                           terminate_on_success=args.success_termination, **overrides)
     config = write_config(
-        run_dir / "config.json", env_config=venv.config, scenario=args.scenario, scale=args.scale, algo=args.algo,
-        expert=args.expert if args.residual else None, residual=args.residual,
-        residual_gate=args.residual_gate, residual_fade=args.residual_fade,
+        run_dir / "config.json", env_config=venv.config, scenario=args.scenario, algo=args.algo, residual=venv.residual,
+        expert=args.expert if args.residual else None,
         extra={"checkpoint": f"{name}.zip", "args": asdict(args),
                "command": "vapf-train " + " ".join(sys.argv[1:]) if sys.argv and sys.argv[0].endswith("vapf-train") else None,
                "obs_dim": int(venv.observation_space.shape[0]), "num_followers": venv.num_followers})

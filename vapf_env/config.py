@@ -61,12 +61,17 @@ __all__ = [
     "Gains",
     "RewardWeights",
     "EnvConfig",
+    "ResidualConfig",
+    "check_gains",
     "LEADER_MODES",
     "ENVELOPES",
+    "FADES",
 ]
 
 LEADER_MODES = ("composite", "conventional", "rigid", "agent")
 ENVELOPES = ("ellipsoid", "sphere")
+#: whose clearance fades a residual (:class:`ResidualConfig`)
+FADES = ("own", "formation")
 
 
 def _check_finite(obj: Any) -> None:
@@ -166,6 +171,22 @@ class Gains(_Serialisable):
         _check_nonneg(self, ("k_s", "k_r", "k_t", "k_m", "k_v", "k_o", "k_p", "k_pv", "k_n"))
         if not isinstance(self.undamped_sense, bool):
             raise ValueError(f"Gains.undamped_sense must be a bool, got {self.undamped_sense!r}")
+
+
+def check_gains(explicit: "Gains | None", env: "Gains", who: str) -> "Gains":
+    """The gains an expert acts with in an env whose gains are ``env``: ``env`` when ``explicit`` is
+    None (one source of truth), else ``explicit`` when it equals ``env``. Raises ``ValueError``
+    naming the fields that differ (an expert and its env must not disagree silently)."""
+    if explicit is None or explicit is env:
+        return env
+    if not isinstance(explicit, Gains):
+        raise TypeError(f"{who}: gains must be a vapf_env.config.Gains or None, got {type(explicit).__name__}")
+    if explicit == env:
+        return env
+    diff = [f"{f.name}={getattr(explicit, f.name)!r} (env {getattr(env, f.name)!r})" for f in fields(Gains)
+            if getattr(explicit, f.name) != getattr(env, f.name)]
+    raise ValueError(f"{who}: its explicit gains differ from the env's in {', '.join(diff)}; build the expert "
+                     f"without gains to act with the env's, or set them on the env (e.g. parallel_env(..., k_o=...))")
 
 
 @dataclass(frozen=True)
@@ -333,6 +354,45 @@ class EnvConfig(_Serialisable):
         if reward:
             cfg = dataclasses.replace(cfg, reward=dataclasses.replace(cfg.reward, **reward))
         return cfg
+
+
+@dataclass(frozen=True)
+class ResidualConfig(_Serialisable):
+    """How a residual action is added to the expert's, shared by every residual adapter, the
+    residual policies and the teacher (docs/residual-learning.md).
+
+    With the expert's normalised action e ``(3,)`` and the residual a ``(3,)`` of a follower,
+
+        applied = clip(e + scale · w · clip(a, -1, 1), -1, 1)  (per component),
+
+    w = clip(δ / gate, 0, 1), δ the smallest normalised clearance to an active obstacle of the
+    follower itself (``fade="own"``) or of any follower of its environment (``fade="formation"``:
+    one weight for the formation); w = 1 where ``gate`` = 0. The residual fades out near cylinders
+    and is 0 on an envelope; a zero residual is the expert bit for bit.
+
+    Attributes:
+        scale: residual scale, > 0 (normalised action per unit of residual).
+        gate: normalised clearance δ below which the residual fades, >= 0 (0: no fade).
+        fade: ``"own"`` or ``"formation"`` (see above).
+
+    The defaults are the recipe of the shipped ``models/residual_ppo.zip``.
+    """
+
+    scale: float = 0.8
+    gate: float = 1.5
+    fade: str = "formation"
+
+    def __post_init__(self) -> None:
+        for name in ("scale", "gate"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)):
+                raise ValueError(f"ResidualConfig.{name} must be a number, got {v!r}")
+            object.__setattr__(self, name, float(v))
+        _check_finite(self)
+        _check_pos(self, ("scale",))
+        _check_nonneg(self, ("gate",))
+        if self.fade not in FADES:
+            raise ValueError(f"ResidualConfig.fade must be one of {FADES}, got {self.fade!r}")
 
 
 _NESTED = {("EnvConfig", "gains"): Gains, ("EnvConfig", "reward"): RewardWeights}

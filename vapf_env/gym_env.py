@@ -1,4 +1,4 @@
-"""Gymnasium single-agent (centralised) view: one agent controls all N followers."""
+"""Gymnasium single-agent (centralised) env over the batched core with B = 1."""
 
 from __future__ import annotations
 
@@ -9,29 +9,54 @@ import numpy as np
 from gymnasium import spaces
 
 from .config import EnvConfig
-from .parallel import FormationParallelEnv
+from .core import FormationCore
+from .metrics import info_metrics
+from .observation import follower_layout, observe_followers
+from .parallel import follower_infos
+from .render import Trail
+from .validation import as_batched_actions
 
-__all__ = ["FormationEnv"]
+__all__ = ["FormationEnv", "centralised_spaces"]
+
+
+def centralised_spaces(core: FormationCore):
+    """(follower layout, observation ``Box((N·D,))``, action ``Box(-1, 1, (3N,))``) of one
+    environment of ``core``: the N follower observations / actions concatenated, follower 0 first."""
+    n = core.num_followers
+    layout = follower_layout(n, core.config.num_obstacle_obs)
+    low, high = layout.bounds()
+    obs = spaces.Box(np.tile(low, n), np.tile(high, n), dtype=np.float32)
+    return layout, obs, spaces.Box(-1.0, 1.0, (3 * n,), np.float32)
 
 
 class FormationEnv(gym.Env):
     """Centralised drone-formation env, id ``vapf_env/Formation-v0``.
 
     ## Description
-    The PettingZoo env (:class:`FormationParallelEnv`) seen as one agent.
+    One agent controls all N followers of the formation of :class:`vapf_env.FormationParallelEnv`
+    (docs/design.md); the virtual leader follows the env's leader law.
 
     ## Action Space
-    ``Box(-1, 1, (3N,), float32)``: the followers' normalised μ, follower 0 first.
+    ``Box(-1, 1, (3N,), float32)``: the followers' normalised μ (μ / a_max), follower 0 first.
+    NaN/inf or a wrong shape raise ``ValueError``.
 
     ## Observation Space
-    ``Box(float32, (N·D,))``: the N follower observations concatenated (layout
-    :attr:`layout` per follower).
+    ``Box(float32, (N·D,))``: the N follower observations concatenated, each with the named
+    slices of :attr:`layout` (:func:`vapf_env.observation.follower_layout`).
 
     ## Rewards
-    The mean of the followers' shaped rewards.
+    The mean of the followers' shaped rewards (:class:`vapf_env.config.RewardWeights`).
 
-    ## Starting State / Episode End / Arguments
-    As :class:`FormationParallelEnv`; ``leader="agent"`` is not supported here.
+    ## Starting State / Episode End
+    As :class:`vapf_env.FormationParallelEnv`: termination on a collision or success, truncation at
+    the horizon. ``info`` holds follower 0's aircraft mapping (alpha, beta, lift, thrust),
+    ``formation_error`` [m], ``collided``, ``followers`` (each follower's info) and, when the
+    episode ends, ``episode`` (the episode metrics, docs/metrics.md).
+
+    ## Arguments
+    ``scenario`` (name, file or Scenario), ``render_mode`` (None, "rgb_array", "human"),
+    ``config`` and any :class:`vapf_env.config.EnvConfig` option as keyword; ``leader="agent"``
+    is not supported here (use ``parallel_env``).
 
     ## Version History
     v0: initial release.
@@ -41,44 +66,53 @@ class FormationEnv(gym.Env):
 
     def __init__(self, scenario: Any = "paper", render_mode: str | None = None, config: EnvConfig | None = None,
                  **overrides: Any):
-        self.penv = FormationParallelEnv(scenario, render_mode=render_mode, config=config, **overrides)
-        if self.penv.has_leader_agent:
+        if render_mode not in (None, "human", "rgb_array"):
+            raise ValueError(f"render_mode must be None, 'human' or 'rgb_array', got {render_mode!r}")
+        self.core = FormationCore(scenario, num_envs=1, config=config, **overrides)
+        self.config = self.core.config
+        if self.config.leader == "agent":
             raise ValueError("FormationEnv (centralised) does not support leader='agent'; use parallel_env")
         self.render_mode = render_mode
-        self.config = self.penv.config
-        self.layout = self.penv.layout
-        self.names = self.penv.follower_names
-        n = len(self.names)
-        sp = self.penv.observation_spaces[self.names[0]]
-        self.observation_space = spaces.Box(np.tile(sp.low, n), np.tile(sp.high, n), dtype=np.float32)
-        self.action_space = spaces.Box(-1.0, 1.0, (3 * n,), np.float32)
+        self.names = [f"follower_{i}" for i in range(self.core.num_followers)]
+        self.layout, self.observation_space, self.action_space = centralised_spaces(self.core)
+        self._trail = Trail(render_mode)
+        self._ended = False
 
-    @property
-    def core(self):
-        return self.penv.core
-
-    def _flat(self, obs: dict) -> np.ndarray:
-        return np.concatenate([obs[a] for a in self.names]).astype(np.float32)
+    def _obs(self) -> np.ndarray:
+        return observe_followers(self.core.state)[0].reshape(-1)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
-        obs, _ = self.penv.reset(seed=seed, options=options)
-        return self._flat(obs), {}
+        self.core.reset(seed=seed)
+        self._ended = False
+        self._trail.reset(self.core.state)
+        return self._obs(), {}
 
     def step(self, action):
-        from .validation import as_batched_actions
-
-        arr = as_batched_actions(action, (3 * len(self.names),), "action")
-        acts = {a: arr[3 * i: 3 * i + 3] for i, a in enumerate(self.names)}
-        obs, rew, term, trunc, infos = self.penv.step(acts)
-        info = dict(infos[self.names[0]])
+        if not self.core.started:
+            raise RuntimeError("step() called before reset()")
+        if self._ended:
+            raise RuntimeError("step() called after the episode ended; call reset()")
+        n = len(self.names)
+        a = as_batched_actions(action, (3 * n,), "action")
+        res = self.core.step(a.reshape(1, n, 3) * self.config.a_max)
+        self._trail.append(self.core.state)
+        term, trunc = bool(res.terminated.item(0)), bool(res.truncated.item(0))
+        followers = follower_infos(res, self.names)
+        if term or trunc:
+            ep = info_metrics(self.core.episode_metrics(0))
+            for a in self.names:
+                followers[a]["episode"] = dict(ep)
+            self._ended = True
+        info = dict(followers[self.names[0]])
         info.pop("bank", None)
-        info["followers"] = {a: infos[a] for a in self.names}
-        reward = float(np.mean([rew[a] for a in self.names]))
-        return self._flat(obs), reward, bool(term[self.names[0]]), bool(trunc[self.names[0]]), info
+        info["followers"] = followers
+        if self.render_mode == "human":
+            self.render()
+        return self._obs(), float(res.reward[0].mean()), term, trunc, info
 
     def render(self):
-        return self.penv.render()
+        return self._trail.frame(self.core.state)
 
     def close(self) -> None:
-        self.penv.close()
+        self._trail.close()

@@ -15,7 +15,8 @@ target_rel_leader      3           (p_t − p_l) / pos_scale
 others                 6 (N − 1)   per other follower, nearest first: Δp / pos_scale, Δv / (2 v_max)
 obstacles              7 K         per obstacle, smallest clearance first: (c − p_n) / pos_scale,
                                    r / pos_scale, h / pos_scale, δ, mask; zero-padded
-expert_action          3           (residual wrappers only) the expert's normalised action
+expert_action          3           (residual adapters only, :mod:`vapf_env.residual`) the
+                                   expert's normalised action
 =====================  ==========  =========================================================
 
 Leader observation (``leader="agent"``): own_velocity, target_rel_leader, target_velocity
@@ -32,7 +33,7 @@ from . import kernels as _k
 from . import laws
 
 __all__ = ["ObservationLayout", "follower_layout", "leader_layout", "observe_followers", "observe_leader",
-           "OBSTACLE_FEATURES", "residual_observation"]
+           "OBSTACLE_FEATURES"]
 
 OBSTACLE_FEATURES = ("dx", "dy", "dz", "radius", "height", "clearance", "mask")
 
@@ -246,16 +247,3 @@ def _observe_leader_numpy(state) -> np.ndarray:
         _nearest_obstacles(pl, state, c.num_obstacle_obs),
     ]
     return np.concatenate(parts, axis=2)[:, 0].astype(np.float32)
-
-
-def residual_observation(obs: np.ndarray, state, expert_action: np.ndarray) -> np.ndarray:
-    """The residual adapters' lane observation ``(B, N, D + 3)`` float32: the follower observation
-    ``obs`` ``(B, N, D)`` (:func:`observe_followers`), then ``expert_action`` ``(B, N, 3)``."""
-    obs = np.asarray(obs)
-    expert_action = np.asarray(expert_action)
-    want = (state.num_envs, state.num_followers)
-    if obs.ndim != 3 or obs.shape[:2] != want:
-        raise ValueError(f"residual_observation: obs must be (B, N, D) with (B, N) = {want}, got {obs.shape}")
-    if expert_action.shape != want + (3,):
-        raise ValueError(f"residual_observation: expert_action must be {want + (3,)}, got {expert_action.shape}")
-    return np.concatenate([obs, expert_action.astype(np.float32)], axis=2)

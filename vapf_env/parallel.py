@@ -13,11 +13,26 @@ from .config import EnvConfig
 from .core import FormationCore
 from .metrics import info_metrics
 from .observation import follower_layout, leader_layout, observe_followers, observe_leader
+from .render import Trail
 from .validation import as_action, check_action_dict
 
-__all__ = ["FormationParallelEnv", "parallel_env", "state_vector"]
+__all__ = ["FormationParallelEnv", "parallel_env", "state_vector", "follower_infos"]
 
 _AIR_KEYS = ("alpha", "beta", "bank", "lift", "thrust")
+
+
+def follower_infos(res, names: list[str]) -> dict[str, dict]:
+    """Per-follower info of lane 0 of a :class:`vapf_env.core.StepResult`: the aircraft mapping
+    (``alpha``, ``beta``, ``bank`` [rad], ``lift``, ``thrust`` [N]), ``formation_error`` [m] and
+    ``collided``, as Python scalars."""
+    error, collided = float(res.formation_error.item(0)), bool(res.collided.item(0))
+    air = res.aircraft
+    cols = [v.tolist()[0] for v in air.values()]
+    if tuple(air) == _AIR_KEYS:  # always (core.StepResult's aircraft dict): a dict display per follower
+        return {a: {"alpha": al, "beta": be, "bank": ba, "lift": li, "thrust": th, "formation_error": error,
+                    "collided": collided} for a, al, be, ba, li, th in zip(names, *cols)}
+    keys = (*air, "formation_error", "collided")
+    return {a: dict(zip(keys, row + (error, collided))) for a, row in zip(names, zip(*cols))}
 
 
 def state_vector(state) -> np.ndarray:
@@ -37,7 +52,7 @@ class FormationParallelEnv(ParallelEnv):
 
     ## Description
     N follower drones keep a formation of radius r_a around a virtual leader that tracks a
-    moving target through upright cylinders (SPEC.md). Each follower is a double integrator
+    moving target through upright cylinders (docs/design.md). Each follower is a double integrator
     ẍ = μ; the leader is driven by the env's leader law (``leader`` option) unless
     ``leader="agent"``, which adds an agent ``"leader"``.
 
@@ -47,7 +62,8 @@ class FormationParallelEnv(ParallelEnv):
 
     ## Observation Space
     ``Box(float32)`` per follower with the named slices of
-    :func:`vapf_env.observation.follower_layout`; see :mod:`vapf_env.observation`.
+    :func:`vapf_env.observation.follower_layout`; see :mod:`vapf_env.observation` and
+    docs/design.md.
 
     ## Rewards
     Shaped (weights in :class:`vapf_env.config.RewardWeights`): −formation error − collision
@@ -59,7 +75,7 @@ class FormationParallelEnv(ParallelEnv):
     ## Episode End
     Termination for all agents on a collision or on success (leader within goal_radius of the
     target's final position after it stopped, E ≤ ε_f, no collision). Truncation at the horizon.
-    ``infos[agent]["episode"]`` then holds the SPEC §6 metrics, an undefined one (NaN in
+    ``infos[agent]["episode"]`` then holds the episode metrics (docs/metrics.md), an undefined one (NaN in
     :meth:`FormationCore.episode_metrics`) as None (:func:`vapf_env.metrics.info_metrics`).
 
     ## Arguments
@@ -100,8 +116,7 @@ class FormationParallelEnv(ParallelEnv):
             self.observation_spaces["leader"] = spaces.Box(llow, lhigh, dtype=np.float32)
         s_dim = state_vector(self.core.state).shape[1]
         self.state_space = spaces.Box(-np.inf, np.inf, (s_dim,), np.float32)
-        self._trail: list[np.ndarray] = []
-        self._figure = None
+        self._trail = Trail(render_mode)
 
     def observation_space(self, agent: str):
         self._check_agent(agent)
@@ -125,13 +140,9 @@ class FormationParallelEnv(ParallelEnv):
     def reset(self, seed: int | None = None, options: dict | None = None):
         self.core.reset(seed=seed)
         self.agents = self._live = list(self.possible_agents)
-        self._trail = [self._positions()]
+        self._trail.reset(self.core.state)
         infos = {a: {} for a in self.agents}
         return self._observations(), infos
-
-    def _positions(self) -> np.ndarray:
-        s = self.core.state
-        return np.concatenate([s.pos[0], s.leader_pos[0][None], s.target_pos[0][None]], axis=0)
 
     def step(self, actions: dict):
         core = self.core
@@ -148,8 +159,7 @@ class FormationParallelEnv(ParallelEnv):
         follower = follower[None]
         leader = as_action(actions["leader"], "leader")[None] * self.config.a_max if self.has_leader_agent else None
         res = core.step(follower, leader)
-        if self.render_mode is not None:
-            self._trail.append(self._positions())
+        self._trail.append(core.state)
         names = self.follower_names
         obs = dict(zip(names, observe_followers(core.state)[0]))  # row views (self._observations without the leader)
         if self.has_leader_agent:
@@ -161,17 +171,10 @@ class FormationParallelEnv(ParallelEnv):
         trunc = bool(res.truncated.item(0))
         terms = dict.fromkeys(agents, term)
         truncs = dict.fromkeys(agents, trunc)
-        error, collided = float(res.formation_error.item(0)), bool(res.collided.item(0))
-        air = res.aircraft
-        cols = [v.tolist()[0] for v in air.values()]
-        if tuple(air) == _AIR_KEYS:  # always (core.StepResult's aircraft dict): a dict display per follower
-            infos = {a: {"alpha": al, "beta": be, "bank": ba, "lift": li, "thrust": th, "formation_error": error,
-                         "collided": collided} for a, al, be, ba, li, th in zip(names, *cols)}
-        else:
-            keys = (*air, "formation_error", "collided")
-            infos = {a: dict(zip(keys, row + (error, collided))) for a, row in zip(names, zip(*cols))}
+        infos = follower_infos(res, names)
         if self.has_leader_agent:
-            infos["leader"] = {"formation_error": error, "collided": collided}
+            infos["leader"] = {"formation_error": float(res.formation_error.item(0)),
+                               "collided": bool(res.collided.item(0))}
         if term or trunc:
             ep = info_metrics(core.episode_metrics(0))
             for a in agents:
@@ -199,22 +202,12 @@ class FormationParallelEnv(ParallelEnv):
         return state_vector(self.core.state)[0]
 
     def render(self):
-        if self.render_mode is None:
-            return None
-        from .render import render_frame
-
-        frame, self._figure = render_frame(self.core.state, np.array(self._trail), figure=self._figure,
-                                           show=self.render_mode == "human")
-        return frame if self.render_mode == "rgb_array" else None
+        return self._trail.frame(self.core.state)
 
     def close(self) -> None:
-        if self._figure is not None:
-            import matplotlib.pyplot as plt
-
-            plt.close(self._figure)
-            self._figure = None
+        self._trail.close()
 
 
 def parallel_env(scenario: Any = "paper", render_mode: str | None = None, **overrides: Any) -> FormationParallelEnv:
-    """Create the PettingZoo ``ParallelEnv`` (SPEC §7)."""
+    """Create the PettingZoo ``ParallelEnv`` (:class:`FormationParallelEnv`)."""
     return FormationParallelEnv(scenario=scenario, render_mode=render_mode, **overrides)

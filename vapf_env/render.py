@@ -4,7 +4,46 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["render_frame", "cylinder_surface"]
+__all__ = ["render_frame", "cylinder_surface", "Trail", "positions"]
+
+
+def positions(state, lane: int = 0) -> np.ndarray:
+    """Followers, leader and target of ``lane`` ``(N + 2, 3)`` [m]: one row of a trail."""
+    return np.concatenate([state.pos[lane], state.leader_pos[lane][None], state.target_pos[lane][None]], axis=0)
+
+
+class Trail:
+    """What an adapter draws: the trail of lane 0 ``(T, N + 2, 3)`` and one reused figure.
+
+    ``mode`` is the adapter's ``render_mode`` (None, ``"rgb_array"`` or ``"human"``); with None
+    nothing is recorded and :meth:`frame` returns None.
+    """
+
+    def __init__(self, mode: str | None):
+        self.mode = mode
+        self.points: list[np.ndarray] = []
+        self.figure = None
+
+    def reset(self, state) -> None:
+        self.points = [positions(state)]
+
+    def append(self, state) -> None:
+        if self.mode is not None:
+            self.points.append(positions(state))
+
+    def frame(self, state):
+        """``(H, W, 3)`` uint8 for ``"rgb_array"``; draws (and returns None) for ``"human"``."""
+        if self.mode is None or not self.points:
+            return None
+        frame, self.figure = render_frame(state, np.array(self.points), figure=self.figure, show=self.mode == "human")
+        return frame if self.mode == "rgb_array" else None
+
+    def close(self) -> None:
+        if self.figure is not None:
+            import matplotlib.pyplot as plt
+
+            plt.close(self.figure)
+            self.figure = None
 
 
 def cylinder_surface(center, radius, height, n: int = 24):

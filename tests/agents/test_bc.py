@@ -14,6 +14,7 @@ from stable_baselines3 import PPO, SAC  # noqa: E402
 
 from agents import CompositeVAPF  # noqa: E402
 from helpers import moved_core  # noqa: E402
+from vapf_env.config import ResidualConfig  # noqa: E402
 from agents.residual import EdgeOnTeacher, ObsSelect, ResidualPolicy, behaviour_clone, policy_kwargs  # noqa: E402
 from train.eval import expand_policies, make_policy  # noqa: E402
 from train.train import main, parse_args  # noqa: E402
@@ -67,8 +68,7 @@ def test_obs_select_sees_only_its_entries():
 
 # ----------------------------------------------------------------------------- behaviour cloning
 def _venv(**kw):
-    return VecFormationEnv(num_envs=4, scenario="forest", seed=3, expert=CompositeVAPF(), residual_scale=0.5,
-                           **kw)
+    return VecFormationEnv(num_envs=4, scenario="forest", seed=3, expert=CompositeVAPF(), scale=0.5, **kw)
 
 
 def test_behaviour_clone_fits_the_teacher_and_checks_its_inputs():
@@ -78,7 +78,7 @@ def test_behaviour_clone_fits_the_teacher_and_checks_its_inputs():
     th.manual_seed(0)
     model = PPO(pk["policy"], venv, n_steps=16, batch_size=64, seed=0, device="cpu",
                 policy_kwargs=pk["policy_kwargs"])
-    teacher = EdgeOnTeacher(scale=0.5)
+    teacher = EdgeOnTeacher(residual=ResidualConfig(scale=0.5))
 
     def label_error():
         """RMS of (policy mean − teacher) on fresh states of another seed."""
@@ -87,7 +87,7 @@ def test_behaviour_clone_fits_the_teacher_and_checks_its_inputs():
         obs = other.reset()
         errs = []
         for _ in range(60):
-            lab = teacher.residual(other.core.state).reshape(-1, 3)
+            lab = teacher.raw_residual(other.core.state).reshape(-1, 3)
             act = model.policy.predict(obs, deterministic=True)[0]
             errs.append(act - lab)
             obs = other.step(act)[0]
@@ -101,8 +101,8 @@ def test_behaviour_clone_fits_the_teacher_and_checks_its_inputs():
     after = label_error()
     assert after < 0.5 * before, (before, after)
 
-    with pytest.raises(ValueError, match="residual_scale"):
-        behaviour_clone(model, venv, EdgeOnTeacher(scale=0.3), 100)
+    with pytest.raises(ValueError, match="residual config"):
+        behaviour_clone(model, venv, EdgeOnTeacher(residual=ResidualConfig(scale=0.3)), 100)
     with pytest.raises(ValueError, match="rounds"):
         behaviour_clone(model, venv, teacher, 100, rounds=0)
     with pytest.raises(ValueError, match="lane_steps"):
@@ -143,7 +143,7 @@ def test_train_bc_argument_errors():
     for bad in (["--bc-teacher", "edge-on", "--algo", "sac"], ["--bc-teacher", "edge-on", "--no-residual"],
                 ["--bc-teacher", "edge-on", "--bc-steps", "0"], ["--bc-teacher", "nope"],
                 ["--bc-teacher", "centroid"], ["--bc-teacher", "edge-on", "--teacher-kc", "-1"],
-                ["--bc-teacher", "edge-on", "--scale", "1.5"]):
+                ["--bc-teacher", "edge-on", "--scale", "0"]):
         with pytest.raises(SystemExit):
             parse_args(bad)
     with pytest.raises(SystemExit, match="policy-obs"):
@@ -151,63 +151,30 @@ def test_train_bc_argument_errors():
 
 
 # ----------------------------------------------------------------------------- residual shape
-def test_residual_shape_gate():
-    from vapf_env.vec_env import ResidualShape
-
-    state = _moved_core(steps=150).state
-    r = np.random.default_rng(0).uniform(-2, 2, state.pos.shape)
-    np.testing.assert_array_equal(ResidualShape().apply(r, state), np.clip(r, -1, 1))
-    field = state.obstacle_field()
-    _, delta, _ = laws.clearance(state.pos, field)
-    nearest = np.min(np.where(field.active[:, None, :], delta, np.inf), axis=2)
-    gate = 4.0
-    assert (nearest < gate).any() and (nearest > gate).any()
-    own = ResidualShape(gate=gate).apply(r, state)
-    np.testing.assert_array_equal(own, np.clip(r, -1, 1) * np.clip(nearest / gate, 0, 1)[..., None])
-    formation = ResidualShape(gate=gate, fade="formation").apply(r, state)
-    w = np.clip(nearest.min(1) / gate, 0, 1)
-    np.testing.assert_allclose(formation, np.clip(r, -1, 1) * w[:, None, None], rtol=0, atol=0)
-    assert not ResidualShape(gate=gate, fade="formation").apply(np.zeros_like(r), state).any()
-    with pytest.raises(ValueError, match="shape"):
-        ResidualShape(gate=gate).apply(r[:, :2], state)
-    bad = r.copy()
-    bad[0, 1, 2] = np.nan
-    with pytest.raises(ValueError, match="NaN"):
-        ResidualShape(gate=gate).apply(bad, state)
-    for bad in (dict(gate=-1), dict(gate=np.nan), dict(fade="all")):
-        with pytest.raises(ValueError, match="residual"):
-            ResidualShape(**bad)
-
-
 def test_residual_shape_same_in_all_adapters_and_zero_is_expert():
     """With a gate, the same lane residuals move the same state the same way in the VecEnv, the
     PettingZoo wrapper and the Gymnasium wrapper, and a zero residual is still the expert."""
     import gymnasium as gym
 
     import vapf_env
-    from vapf_env.vec_env import ResidualShape, residual_action
+    from vapf_env.residual import apply_residual, fade_weights
     from vapf_env.wrappers import ResidualActionEnv, ResidualParallelEnv
 
-    kw = dict(gate=1.0, fade="formation")
-    venv = VecFormationEnv(num_envs=1, scenario="forest", seed=5, expert=CompositeVAPF(), residual_scale=0.5,
-                           residual_gate=1.0, residual_fade="formation")
-    penv = ResidualParallelEnv(vapf_env.parallel_env("forest"), CompositeVAPF(), scale=0.5, **kw)
-    genv = ResidualActionEnv(gym.make("vapf_env/Formation-v0", scenario="forest"), CompositeVAPF(), scale=0.5, **kw)
+    cfg = ResidualConfig(scale=0.5, gate=1.0, fade="formation")
+    venv = VecFormationEnv(num_envs=1, scenario="forest", seed=5, expert=CompositeVAPF(), residual=cfg)
+    penv = ResidualParallelEnv(vapf_env.parallel_env("forest"), CompositeVAPF(), cfg)
+    genv = ResidualActionEnv(gym.make("vapf_env/Formation-v0", scenario="forest"), CompositeVAPF(), cfg)
     venv.reset()
     penv.reset(seed=5)
     genv.reset(seed=5)
     names = penv.follower_names
     rng = np.random.default_rng(1)
-    shape = ResidualShape(**kw)
     faded = False
     for k in range(300):
         a = rng.uniform(-1, 1, (3, 3)).astype(np.float32)
-        state = venv.core.state
-        faded |= bool((shape.weights(state) < 1).any())
+        faded |= bool((fade_weights(cfg, venv.core.state) < 1).any())
         # the PettingZoo expert acts in float32, so that adapter is checked on its own state
-        p_state = penv.core.state
-        p_want = residual_action(np.stack([penv._expert[n] for n in names])[None].astype(np.float64),
-                                 shape.apply(a[None], p_state), 0.5)[0]
+        p_want = apply_residual(cfg, penv._expert[None], a[None], penv.core.state)[0]
         venv.step(a)
         _, _, _, _, p_info = penv.step({n: a[i] for i, n in enumerate(names)})
         genv.step(a.reshape(-1))
@@ -215,10 +182,9 @@ def test_residual_shape_same_in_all_adapters_and_zero_is_expert():
         np.testing.assert_array_equal(np.stack([p_info[n]["applied_action"] for n in names]),
                                       p_want.astype(np.float32))
     assert faded  # the episode passed cylinders, so the gate acted
-    # a zero residual is the expert, bit for bit
-    ref = VecFormationEnv(num_envs=2, scenario="forest", seed=7, expert=CompositeVAPF(), residual_scale=0.5)
-    shaped = VecFormationEnv(num_envs=2, scenario="forest", seed=7, expert=CompositeVAPF(), residual_scale=0.5,
-                             residual_gate=1.0)
+    # a zero residual is the expert, bit for bit, with or without the gate
+    ref = VecFormationEnv(num_envs=2, scenario="forest", seed=7, expert=CompositeVAPF(), residual=cfg.replace(gate=0.0))
+    shaped = VecFormationEnv(num_envs=2, scenario="forest", seed=7, expert=CompositeVAPF(), residual=cfg)
     ref.reset()
     shaped.reset()
     zero = np.zeros((6, 3), np.float32)
@@ -227,7 +193,7 @@ def test_residual_shape_same_in_all_adapters_and_zero_is_expert():
         o2 = shaped.step(zero)[0]
         np.testing.assert_array_equal(o1, o2)
     with pytest.raises(ValueError, match="residual mode"):
-        VecFormationEnv(num_envs=1, scenario="forest", residual_gate=1.0)
+        VecFormationEnv(num_envs=1, scenario="forest", residual=cfg)
 
 
 def test_compare_per_seed(tmp_path, capsys):
@@ -257,7 +223,7 @@ def test_behaviour_clone_is_deterministic_and_its_critic_phase_leaves_the_actor(
         pk = policy_kwargs("ppo", obs_indices=venv.layout.indices(POLICY_OBS.split(",")))
         model = PPO(pk["policy"], venv, n_steps=16, batch_size=64, seed=0, device="cpu", gamma=0.9,
                     policy_kwargs=pk["policy_kwargs"])
-        hist = behaviour_clone(model, venv, EdgeOnTeacher(scale=0.5), 12 * 100, rounds=1, epochs=3,
+        hist = behaviour_clone(model, venv, EdgeOnTeacher(residual=ResidualConfig(scale=0.5)), 12 * 100, rounds=1, epochs=3,
                                batch_size=256, seed=0, value_epochs=value_epochs)
         obs = np.random.default_rng(3).standard_normal((7, venv.observation_space.shape[0])).astype(np.float32)
         x = th.as_tensor(obs)
@@ -283,7 +249,6 @@ def test_shaped_wrappers_pass_the_api_checkers():
     import vapf_env
     from vapf_env.wrappers import ResidualActionEnv, ResidualParallelEnv
 
-    parallel_api_test(ResidualParallelEnv(vapf_env.parallel_env("forest"), CompositeVAPF(), scale=0.5, gate=1.0),
-                      num_cycles=200)
-    check_env(ResidualActionEnv(gym.make("vapf_env/Formation-v0", scenario="forest").unwrapped, CompositeVAPF(),
-                                scale=0.5, gate=1.0))
+    cfg = ResidualConfig(scale=0.5, gate=1.0, fade="own")
+    parallel_api_test(ResidualParallelEnv(vapf_env.parallel_env("forest"), CompositeVAPF(), cfg), num_cycles=200)
+    check_env(ResidualActionEnv(gym.make("vapf_env/Formation-v0", scenario="forest").unwrapped, CompositeVAPF(), cfg))

@@ -18,7 +18,9 @@ from train.eval import make_policy, rollout  # noqa: E402
 from train.train import parse_args  # noqa: E402
 from vapf_env import laws  # noqa: E402
 from vapf_env.observation import follower_layout, observe_followers  # noqa: E402
-from vapf_env.vec_env import ResidualShape, VecFormationEnv  # noqa: E402
+from vapf_env.config import ResidualConfig  # noqa: E402
+from vapf_env.residual import fade_weights, shape_residual  # noqa: E402
+from vapf_env.vec_env import VecFormationEnv  # noqa: E402
 
 
 def _moved_state(scenario="forest", seeds=(0, 1, 2), steps=150):
@@ -67,20 +69,21 @@ def test_accel_is_centroid_pd_plus_zero_mean_slot_pd_and_zero_at_the_edge_on_for
 def test_residual_fades_by_the_formation_clearance_and_acts_as_expert_plus_residual():
     state = _moved_state()
     gate = 4.0
-    t = EdgeOnTeacher(gate=gate)
+    t = EdgeOnTeacher(residual=ResidualConfig(gate=gate))
     field = state.obstacle_field()
     _, delta, _ = laws.clearance(state.pos, field)
     nearest = np.min(np.where(field.active[:, None, :], delta, np.inf), axis=2).min(1)  # (B,)
     assert (nearest < gate).any()
-    np.testing.assert_allclose(t.residual(state), t.raw_residual(state) * np.clip(nearest / gate, 0, 1)[:, None, None],
-                               atol=1e-15)
-    assert t.shape == ResidualShape(gate=gate, fade="formation")
-    assert EdgeOnTeacher().shape == ResidualShape(gate=1.5, fade="formation")  # the defaults
-    np.testing.assert_array_equal(t(state), np.clip(CompositeVAPF()(state) + t.scale * t.residual(state), -1, 1))
-    for bad in (dict(ks=-1), dict(ksd=np.inf), dict(apex=np.nan), dict(v_min=-0.1), dict(scale=0), dict(fade="x"),
-                dict(kc=-1), dict(gate=np.nan)):
+    np.testing.assert_allclose(t.shaped_residual(state),
+                               t.raw_residual(state) * np.clip(nearest / gate, 0, 1)[:, None, None], atol=1e-15)
+    assert EdgeOnTeacher().residual == ResidualConfig(scale=0.8, gate=1.5, fade="formation")  # the defaults
+    np.testing.assert_array_equal(t(state), np.clip(CompositeVAPF()(state) + 0.8 * t.shaped_residual(state), -1, 1))
+    for bad in (dict(ks=-1), dict(ksd=np.inf), dict(apex=np.nan), dict(v_min=-0.1), dict(kc=-1)):
         with pytest.raises(ValueError, match="EdgeOnTeacher"):
             EdgeOnTeacher(**bad)
+    for bad in (dict(scale=0), dict(fade="x"), dict(gate=np.nan), dict(gate=-1), dict(scale="0.8")):
+        with pytest.raises(ValueError, match="ResidualConfig"):
+            ResidualConfig(**bad)
     with pytest.raises(ValueError, match="N <= 3"):
         EdgeOnTeacher().slots(_moved_state("hexagon9", seeds=(0,), steps=1))
 
@@ -121,29 +124,30 @@ def test_edge_on_teacher_lowers_formation_error_on_forest_and_paper_safely():
     assert isinstance(make_policy("teacher:edge-on"), EdgeOnTeacher)
 
 
-def test_residual_shape_fade_scope():
+def test_residual_fade_scope():
     state = _moved_state()
     r = np.random.default_rng(0).uniform(-1, 1, state.pos.shape)
     gate = 4.0
-    own, formation = ResidualShape(gate=gate), ResidualShape(gate=gate, fade="formation")
-    assert own.fade == "own"
-    w_own = own.weights(state)
-    np.testing.assert_array_equal(formation.weights(state), np.broadcast_to(w_own.min(1, keepdims=True), w_own.shape))
-    np.testing.assert_array_equal(formation.apply(r, state), r * w_own.min(1)[:, None, None])
-    assert formation != own and ResidualShape(fade="formation") == ResidualShape()  # no gate: no fade to differ
-    with pytest.raises(ValueError, match="fade"):
-        ResidualShape(gate=1.0, fade="leader")
-    venv = VecFormationEnv(num_envs=2, scenario="forest", expert=CompositeVAPF(), residual_gate=gate,
-                           residual_fade="formation")
-    assert venv.residual_shape == formation
+    own, formation = ResidualConfig(gate=gate, fade="own"), ResidualConfig(gate=gate, fade="formation")
+    w_own = fade_weights(own, state)
+    field = state.obstacle_field()
+    _, delta, _ = laws.clearance(state.pos, field)
+    nearest = np.min(np.where(field.active[:, None, :], delta, np.inf), axis=2)
+    np.testing.assert_array_equal(w_own, np.clip(nearest / gate, 0, 1))
+    np.testing.assert_array_equal(fade_weights(formation, state), np.broadcast_to(w_own.min(1, keepdims=True),
+                                                                                  w_own.shape))
+    np.testing.assert_array_equal(shape_residual(formation, r, state), r * w_own.min(1)[:, None, None])
+    np.testing.assert_array_equal(shape_residual(own.replace(gate=0.0), 3 * r, state), np.clip(3 * r, -1, 1))
+    venv = VecFormationEnv(num_envs=2, scenario="forest", expert=CompositeVAPF(), residual=formation)
+    assert venv.residual == formation
 
 
 def test_train_fade_and_teacher_shape_arguments():
     base = ["--no-progress", "--bc-teacher", "edge-on", "--scale", "0.8"]
     args = parse_args([*base, "--residual-gate", "1.5", "--residual-fade", "formation", "--teacher-ks", "6"])
     assert args.residual_fade == "formation" and args.teacher_ks == 6.0
-    for bad in (["--residual-fade", "formation"],  # no gate to scope
-                [*base, "--teacher-ks", "-1"],
+    for bad in ([*base, "--teacher-ks", "-1"], ["--residual-fade", "nobody"], ["--residual-gate", "-1"],
+                ["--scale", "0"], ["--teacher-gate", "1"],  # the teacher takes the run's residual config
                 ["--no-progress", "--residual-lookahead", "0.4"],  # removed after v0.1-lab
                 ["--no-progress", "--residual-common"]):
         with pytest.raises(SystemExit):
@@ -151,12 +155,20 @@ def test_train_fade_and_teacher_shape_arguments():
 
 
 def test_policy_config_fade_is_checked():
-    with pytest.raises(CheckpointMismatch, match="residual_fade"):
+    with pytest.raises(CheckpointMismatch, match="fade"):
         ResidualPolicy(None, {"residual": True, "residual_gate": 1.0, "residual_fade": "everyone"},
                        expert=CompositeVAPF())
-    p = ResidualPolicy(None, {"residual": True, "residual_gate": 1.5, "residual_fade": "formation",
+    with pytest.raises(CheckpointMismatch, match="gate"):
+        ResidualPolicy(None, {"residual": True, "residual_config": {"scale": 0.8, "gate": -1.0, "fade": "own"}},
+                       expert=CompositeVAPF())
+    p = ResidualPolicy(None, {"residual": True, "scale": 0.8, "residual_gate": 1.5, "residual_fade": "formation",
                               "residual_lookahead": 0.0}, expert=CompositeVAPF())
-    assert p.residual_shape == ResidualShape(gate=1.5, fade="formation")
+    assert p.residual == ResidualConfig(scale=0.8, gate=1.5, fade="formation")
+    # a run before ResidualConfig without the fields: scale 0.3, no gate (the defaults of then)
+    assert ResidualPolicy(None, {"residual": True}, expert=CompositeVAPF()).residual == ResidualConfig(
+        scale=0.3, gate=0.0, fade="own")
+    cfg = ResidualConfig(scale=0.5, gate=1.0, fade="own")
+    assert ResidualPolicy(None, {"residual": True, "residual_config": cfg.to_dict()}).residual == cfg
     for bad in (0.4, "0.4"):
         with pytest.raises(CheckpointMismatch, match="residual_lookahead.*removed.*v0.1-lab"):
             ResidualPolicy(None, {"residual": True, "residual_gate": 1.0, "residual_lookahead": bad},

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 import vapf_env
+from vapf_env.config import ResidualConfig
 from vapf_env.wrappers import ResidualActionEnv, ResidualParallelEnv
 
 pytest.importorskip("stable_baselines3")
@@ -61,7 +62,7 @@ def test_parallel_zero_residual_is_expert_bit_for_bit(scenario):
 
 def test_parallel_residual_applies_clip_and_penalty():
     scale = 0.3
-    renv = ResidualParallelEnv(vapf_env.parallel_env("paper"), CompositeVAPF(), scale=scale)
+    renv = ResidualParallelEnv(vapf_env.parallel_env("paper"), CompositeVAPF(), ResidualConfig(scale=scale, gate=0.0))
     base = vapf_env.parallel_env("paper")
     renv.reset(seed=0)
     base.reset(seed=0)
@@ -76,7 +77,7 @@ def test_parallel_residual_applies_clip_and_penalty():
     for k in a:
         np.testing.assert_allclose(info[k]["applied_action"], applied[k].astype(np.float32))
         corr = applied[k] - e[k]
-        assert r[k] == pytest.approx(r_base[k] - w * float(corr @ corr), abs=1e-12)
+        assert r[k] == r_base[k] - w * float((corr * corr).sum())  # vapf_env.residual.residual_penalty
     assert r["follower_0"] < r_base["follower_0"]
     with pytest.raises(ValueError, match="NaN"):
         renv.step({**a, "follower_2": np.array([np.nan, 0, 0])})
@@ -159,8 +160,8 @@ def _save(tmp_path: Path, venv, algo="ppo", scenario="paper"):
     model = cls(pk["policy"], venv, policy_kwargs=pk["policy_kwargs"], device="cpu", **kw)
     path = tmp_path / f"residual_{algo}.zip"
     model.save(str(path))
-    write_config(tmp_path / "config.json", env_config=venv.config, scenario=scenario, scale=venv.residual_scale,
-                 algo=algo, expert="composite", residual=True)
+    write_config(tmp_path / "config.json", env_config=venv.config, scenario=scenario, algo=algo, expert="composite",
+                 residual=venv.residual)
     return path
 
 
@@ -235,12 +236,10 @@ def test_shipped_model_beats_the_expert_on_paper_and_forest_and_matches_its_conf
     E is at least 30 % below the composite's, with no collision, no local minimum, every episode a
     success and the path within +3 %; and it is the per-drone residual faded by the formation's
     clearance that its config.json says."""
-    from agents.residual import ResidualShape
     from train.eval import rollout
 
     policy = ResidualPolicy.load(SHIPPED)
-    assert policy.residual_shape == ResidualShape(gate=1.5, fade="formation")
-    assert policy.scale == 0.8
+    assert policy.residual == ResidualConfig(scale=0.8, gate=1.5, fade="formation") == ResidualConfig()
     for scenario, seeds in (("paper", [0]), ("forest", list(range(20)))):
         comp, _ = rollout(scenario, CompositeVAPF(), seeds)
         res, _ = rollout(scenario, policy, seeds)

@@ -139,3 +139,31 @@ def test_render_rgb_array():
     assert frame.std() > 0  # something was drawn
     env.close()
     assert vapf_env.parallel_env("paper").render() is None
+
+
+@pytest.mark.parametrize("scenario", ["paper", "random"])
+def test_gym_env_is_the_parallel_env_seen_as_one_agent(scenario):
+    """Formation-v0 runs on the core directly; step for step it is the PettingZoo env with the
+    followers' observations concatenated, their mean reward and follower 0's info, bit for bit."""
+    g = gym.make("vapf_env/Formation-v0", scenario=scenario, horizon=4.0).unwrapped
+    p = vapf_env.parallel_env(scenario, horizon=4.0)
+    assert not hasattr(g, "penv")
+    obs_g, _ = g.reset(seed=3)
+    obs_p, _ = p.reset(seed=3)
+    names = p.possible_agents
+    rng = np.random.default_rng(0)
+    while True:
+        np.testing.assert_array_equal(obs_g, np.concatenate([obs_p[a] for a in names]))
+        act = np.clip(rng.normal(0, 0.6, 9) + np.tile([0, 0, -0.3], 3), -1, 1).astype(np.float32)
+        obs_g, r_g, t_g, tr_g, info = g.step(act)
+        obs_p, r_p, t_p, tr_p, infos = p.step({a: act[3 * i:3 * i + 3] for i, a in enumerate(names)})
+        assert r_g == float(np.mean([r_p[a] for a in names]))
+        assert (t_g, tr_g) == (t_p[names[0]], tr_p[names[0]])
+        want = dict(infos[names[0]])
+        want.pop("bank")
+        assert info == dict(want, followers=infos)
+        if t_g or tr_g:
+            break
+    assert "episode" in info
+    with pytest.raises(RuntimeError, match="episode ended"):
+        g.step(act)

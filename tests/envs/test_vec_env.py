@@ -9,6 +9,7 @@ import pytest
 import vapf_env
 from vapf_env.core import FormationCore
 from vapf_env.observation import follower_layout, observe_followers
+from vapf_env.config import ResidualConfig
 from vapf_env.vec_env import VecFormationEnv, residual_action
 
 pytest.importorskip("stable_baselines3")
@@ -148,7 +149,9 @@ def test_step_before_reset_and_bad_args():
     with pytest.raises(ValueError):
         VecFormationEnv(num_envs=0)
     with pytest.raises(ValueError):
-        VecFormationEnv(num_envs=1, residual_scale=-1.0)
+        VecFormationEnv(num_envs=1, expert=_expert(), scale=-1.0)
+    with pytest.raises(ValueError, match="residual mode"):
+        VecFormationEnv(num_envs=1, scale=0.3)
     with pytest.raises(KeyError):
         VecFormationEnv(num_envs=1, not_an_option=3)
     with pytest.raises(ValueError, match="leader"):
@@ -174,14 +177,14 @@ def test_seed_reproducible_and_returned_per_lane():
 def test_vecenv_methods_and_render():
     v = VecFormationEnv(num_envs=2, scenario="paper", render_mode="rgb_array")
     v.reset()
-    assert v.get_attr("residual_scale") == [0.3] * v.num_envs
+    assert v.get_attr("residual") == [None] * v.num_envs
     assert v.get_attr("render_mode", indices=[0, 4]) == ["rgb_array", "rgb_array"]
-    v.set_attr("residual_scale", 0.2)
-    assert v.get_attr("residual_scale", indices=1) == [0.2]
+    v.set_attr("terminate_on_success", False)
+    assert v.get_attr("terminate_on_success", indices=1) == [False]
     assert v.env_method("seed", 3, indices=[0, 1]) == [v.seed(3)] * 2
     assert v.env_is_wrapped(gym.Wrapper) == [False] * v.num_envs
     with pytest.raises(IndexError):
-        v.get_attr("residual_scale", indices=[99])
+        v.get_attr("residual", indices=[99])
     v.step(np.zeros((v.num_envs, 3), np.float32))
     frame = v.render()
     assert frame.ndim == 3 and frame.shape[2] == 3 and frame.dtype == np.uint8
@@ -213,7 +216,7 @@ def test_zero_residual_is_expert_bit_for_bit(scenario):
     for k in range(steps):
         e = ref_expert(core.state)
         np.testing.assert_array_equal(obs[:, v.layout.slice("expert_action")], e.reshape(b * n, 3).astype(np.float32))
-        res = core.step(e * core.config.a_max, residual=np.zeros_like(e))
+        res = core.step(e * core.config.a_max)  # a zero residual: no penalty
         obs, rew, done, infos = v.step(zero)
         if done.any():
             break

@@ -42,7 +42,8 @@ def test_ppo_residual_smoke_run(tmp_path, capsys):
     ckpt = run / "residual_ppo.zip"
     assert ckpt.is_file()
     cfg = json.loads((run / "config.json").read_text())
-    assert cfg["algo"] == "ppo" and cfg["residual"] is True and cfg["scale"] == 0.3
+    assert cfg["algo"] == "ppo" and cfg["residual"] is True
+    assert cfg["residual_config"] == {"scale": 0.8, "gate": 1.5, "fade": "formation"}  # ResidualConfig()
     assert cfg["scenario"] == "random" and cfg["expert"] == "composite"
     assert cfg["env_config"]["horizon"] == 2.0 and cfg["timesteps_done"] >= 2048
     hist = json.loads((run / "eval.json").read_text())
