@@ -1,4 +1,4 @@
-"""The APF family of scripted experts (SPEC.md §3-§4), composed from :mod:`vapf_env.laws`.
+"""The APF family of scripted experts (docs/design.md), composed from :mod:`vapf_env.laws`.
 
 Three experts share one interface:
 
@@ -24,9 +24,12 @@ Per-lane memory (the composite latch, the leader-follower slots) is keyed on
 mid-batch) starts fresh, and the memory is re-allocated when B, N or M change. Calling an
 expert twice on the same state gives the same result (the latch update is idempotent).
 
-The gains are a frozen :class:`vapf_env.config.Gains`; the default is the paper's table plus
-the tuned k_o, δ0, k_p and k_pv. Env-side settings (a_max, floor, r_drone, ℓ_f, stall speed,
-envelope shape) are read from ``state.config``.
+Gains have one source of truth, the env: an expert built without gains (``CompositeVAPF()``)
+acts with ``state.config.gains`` of the state it is called on, so an env override
+(``parallel_env("paper", k_o=20.0)``) reaches the virtual leader (in the core) and every follower
+alike. Explicit gains (``CompositeVAPF(Gains(...))``) must equal the env's: a difference raises
+``ValueError`` naming the fields (:func:`vapf_env.config.check_gains`). Env-side settings (a_max,
+floor, r_drone, ℓ_f, stall speed, envelope shape) are read from ``state.config`` too.
 """
 
 from __future__ import annotations
@@ -36,7 +39,7 @@ import itertools
 import numpy as np
 
 from vapf_env import laws
-from vapf_env.config import Gains
+from vapf_env.config import Gains, check_gains
 from vapf_env.core import State
 
 __all__ = ["APFExpert", "CompositeVAPF", "ConventionalAPF", "LeaderFollower", "regular_slots", "assign_slots"]
@@ -52,17 +55,21 @@ class APFExpert:
     name: str = "apf"
 
     def __init__(self, gains: Gains | None = None):
-        if gains is None:
-            gains = Gains()
-        if not isinstance(gains, Gains):
-            raise TypeError(f"{type(self).__name__}: gains must be a vapf_env.config.Gains, got "
+        if gains is not None and not isinstance(gains, Gains):
+            raise TypeError(f"{type(self).__name__}: gains must be a vapf_env.config.Gains or None, got "
                             f"{type(gains).__name__}")
+        #: explicit gains, or None: act with the env's (``state.config.gains``)
         self.gains = gains
         self._leader_latch: np.ndarray | None = None
         self._leader_episode: np.ndarray | None = None
 
     def __repr__(self) -> str:
-        return f"{type(self).__name__}(gains={self.gains!r})"
+        return f"{type(self).__name__}()" if self.gains is None else f"{type(self).__name__}(gains={self.gains!r})"
+
+    def gains_for(self, state: State) -> Gains:
+        """The gains this expert acts with on ``state``: the env's ``state.config.gains``
+        (``ValueError`` naming the fields where explicit gains differ from them)."""
+        return check_gains(self.gains, state.config.gains, type(self).__name__)
 
     # ------------------------------------------------------------------ memory
     def reset(self) -> None:
@@ -100,7 +107,7 @@ class APFExpert:
         c = state.config
         mu, latch, _ = laws.leader_control(
             self.leader_mode, state.leader_pos, state.leader_vel, state.target_pos, state.target_vel,
-            self._leader_field(state), latch, self.gains, floor=c.floor, r_drone=c.r_drone,
+            self._leader_field(state), latch, self.gains_for(state), floor=c.floor, r_drone=c.r_drone,
             floor_length=c.floor_length, min_speed=c.stall_speed)
         self._leader_latch = latch
         self._leader_episode = state.episode_id.copy()
@@ -138,7 +145,7 @@ class APFExpert:
 
 
 class CompositeVAPF(APFExpert):
-    """The paper's composite vector APF (SPEC §4): μ = F_des + Σ_j (F_rep,j + F_rot,j).
+    """The paper's composite vector APF (docs/design.md): μ = F_des + Σ_j (F_rep,j + F_rot,j).
 
     The plane/sense latch ``(B, N, M)`` int8 (codes :data:`vapf_env.laws.LATCH_NONE` ...) is
     chosen when a follower enters an obstacle's influence region and held until it leaves.
@@ -165,7 +172,7 @@ class CompositeVAPF(APFExpert):
 
     def follower_accel(self, state: State) -> np.ndarray:
         c = state.config
-        g = self.gains
+        g = self.gains_for(state)
         shape = (state.num_envs, state.num_followers, state.num_obstacles)
         f_des, lean = laws.follower_force(state.pos, state.vel, state.leader_pos, state.leader_vel, g,
                                           with_lean=True)
@@ -189,7 +196,7 @@ class CompositeVAPF(APFExpert):
 
 
 class ConventionalAPF(CompositeVAPF):
-    """Conventional APF baseline (SPEC §4): μ = F_des + Σ_j F_rep,j (+ floor); no vortex, no latch."""
+    """Conventional APF baseline (docs/design.md): μ = F_des + Σ_j F_rep,j (+ floor); no vortex, no latch."""
 
     leader_mode = "conventional"
     name = "conventional"
@@ -238,7 +245,7 @@ def assign_slots(rel: np.ndarray, r_a: float) -> np.ndarray:
 
 
 class LeaderFollower(APFExpert):
-    """Leader-follower-only baseline (SPEC §4): followers track fixed slots,
+    """Leader-follower-only baseline (docs/design.md): followers track fixed slots,
     μ = k_p (p_l + s_n − p) + k_pv (v_l − v), with no repulsion and no individual avoidance.
     The slots (a regular N-gon of radius r_a in the horizontal plane) are assigned per lane at
     the episode's first call by nearest matching; the leader (``leader_mode="rigid"``) avoids
@@ -263,10 +270,10 @@ class LeaderFollower(APFExpert):
         self._episode = None
 
     def _leader_field(self, state: State) -> laws.ObstacleField:
-        return state.obstacle_field(self.gains.r_a)
+        return state.obstacle_field(self.gains_for(state).r_a)
 
     def follower_accel(self, state: State) -> np.ndarray:
-        g = self.gains
+        g = self.gains_for(state)
         shape = (state.num_envs, state.num_followers, 3)
         fresh = self._fresh_lanes(self._slots, shape, self._episode, state)
         if self._slots is None or self._slots.shape != shape:

@@ -1,10 +1,16 @@
-"""``vapf-eval``: score policies on scenarios with the paper's metrics (SPEC.md §6-§7).
+"""``vapf-eval``: score policies on scenarios with the paper's metrics (docs/metrics.md).
 
 Example::
 
     vapf-eval --scenario paper --policy all --seeds 0-9
     vapf-eval --scenario paper gap my_layout.yaml --policy composite,conventional \\
         --seeds 0,3,5 --json out.json --plot figures/
+    vapf-eval --scenario paper --policy composite --env k_o=20 --env delta0=1
+
+``--env KEY=VALUE`` (repeatable) overrides an :class:`vapf_env.config.EnvConfig` option, gain or
+reward weight of every env; the experts act with the env's gains, so a gain override reaches the
+virtual leader and the followers alike. The overrides are printed in the header and recorded in
+every ``--json`` record (``env_overrides``).
 
 Every seed of a policy runs as one batch of a :class:`vapf_env.FormationCore` whose virtual
 leader is the policy's ``leader_mode``; lane i is seeded with ``seeds[i]``. A lane runs until
@@ -18,7 +24,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import re
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,6 +34,8 @@ import numpy as np
 from vapf_env.core import FormationCore
 from vapf_env.metrics import METRIC_NAMES
 from vapf_env.scenarios import get_scenario, scenario_names
+
+from .cli import format_overrides, parse_override, parse_seeds
 
 __all__ = ["main", "rollout", "parse_seeds", "make_policy", "format_table", "Trace", "POLICY_NAMES"]
 
@@ -49,27 +56,6 @@ TABLE_COLUMNS = (
 
 
 # ----------------------------------------------------------------------------- parsing
-def parse_seeds(text: str) -> list[int]:
-    """``"0-19"``, ``"0,3,5"`` or a mix (``"0-4,10"``) → list of distinct non-negative ints."""
-    if not isinstance(text, str) or not text.strip():
-        raise ValueError("empty seed list; use e.g. 0-19 or 0,3,5")
-    out: list[int] = []
-    for part in text.split(","):
-        part = part.strip()
-        m = re.fullmatch(r"(\d+)(?:-(\d+))?", part)
-        if m is None:
-            raise ValueError(f"malformed seed range {part!r} in {text!r}; use e.g. 0-19 or 0,3,5 "
-                             "(non-negative integers, ranges as LO-HI)")
-        lo = int(m.group(1))
-        hi = int(m.group(2)) if m.group(2) is not None else lo
-        if hi < lo:
-            raise ValueError(f"malformed seed range {part!r}: {hi} < {lo}")
-        out.extend(range(lo, hi + 1))
-    seen = set()
-    uniq = [s for s in out if not (s in seen or seen.add(s))]
-    return uniq
-
-
 def expand_policies(specs: Sequence[str]) -> list[str]:
     """Split comma lists, expand ``all``, validate names; keep ``residual:PATH`` as is."""
     out: list[str] = []
@@ -291,6 +277,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="write one record per episode (every metric plus scenario, policy, seed)")
     p.add_argument("--plot", type=Path, default=None, metavar="DIR",
                    help="write PNG figures of the first seed of each scenario and policy to DIR")
+    p.add_argument("--env", dest="overrides", type=parse_override, action="append", default=[], metavar="KEY=VALUE",
+                   help="EnvConfig option, gain or reward_* weight of every env, repeatable (e.g. --env k_o=20 "
+                        "--env delta0=1); the experts take the env's gains; recorded in --json as env_overrides")
     p.add_argument("--no-progress", action="store_true", help="disable the progress bar")
     return p
 
@@ -315,6 +304,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         except (ValueError, FileNotFoundError) as exc:
             parser.error(f"--scenario: {exc}")
         scenarios.append(name)
+    overrides = dict(args.overrides)
+    if "leader" in overrides:
+        parser.error("--env leader=...: vapf-eval builds each policy's env with the leader mode it belongs with")
+    try:
+        from vapf_env.config import EnvConfig
+
+        EnvConfig.from_overrides(**overrides)
+    except (KeyError, ValueError, TypeError) as exc:
+        parser.error(f"--env: {exc.args[0] if exc.args else exc}")
     built = {}
     for name in policies:
         try:
@@ -333,10 +331,13 @@ def main(argv: Sequence[str] | None = None) -> int:
             rows: dict[str, list[dict]] = {}
             for pname, pol in built.items():
                 bar.set_postfix_str(f"{Path(scn).stem}/{pname}")
-                res, traces = rollout(scn, pol, seeds, record=args.plot is not None, progress=bar)
+                try:
+                    res, traces = rollout(scn, pol, seeds, record=args.plot is not None, progress=bar, **overrides)
+                except ValueError as exc:  # e.g. a checkpoint trained with other gains than --env gives
+                    parser.exit(2, f"vapf-eval: {scn} / {pname}: {exc}\n")
                 rows[pname] = res
                 for seed, r in zip(seeds, res):
-                    rec = {"scenario": str(scn), "policy": pname, "seed": seed}
+                    rec = {"scenario": str(scn), "policy": pname, "seed": seed, "env_overrides": overrides}
                     rec.update({k: _json_value(r[k]) for k in METRIC_NAMES})
                     records.append(rec)
                 if args.plot is not None:
@@ -346,6 +347,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                     plots.append(plot_trace(traces[0], args.plot / f"{label}.png",
                                             title=f"{Path(scn).stem} / {pname} / seed {seeds[0]}"))
             tables.append(format_table(str(scn), rows))
+    print(f"env overrides: {format_overrides(overrides)}")
     print("\n\n".join(tables))
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)

@@ -34,6 +34,8 @@ from typing import Sequence
 
 import numpy as np
 
+from train.cli import parse_override, parse_seeds
+
 __all__ = ["Args", "parse_args", "main", "evaluate", "plot_learning_curve"]
 
 #: metrics averaged over the held-out episodes in eval.json / eval.csv
@@ -120,30 +122,10 @@ class Args:
 
 
 def _seed_list(text: str) -> tuple:
-    out = []
-    for part in text.split(","):
-        part = part.strip()
-        if not part:
-            continue
-        if "-" in part:
-            lo, hi = part.split("-", 1)
-            out.extend(range(int(lo), int(hi) + 1))
-        else:
-            out.append(int(part))
-    if not out:
-        raise argparse.ArgumentTypeError(f"empty seed list {text!r}")
-    return tuple(out)
-
-
-def _override(text: str):
-    if "=" not in text:
-        raise argparse.ArgumentTypeError(f"--env expects KEY=VALUE, got {text!r}")
-    k, v = text.split("=", 1)
     try:
-        value = json.loads(v)
-    except json.JSONDecodeError:
-        value = v
-    return k.strip(), value
+        return tuple(parse_seeds(text))
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def parse_args(argv: Sequence[str] | None = None) -> Args:
@@ -197,7 +179,7 @@ def parse_args(argv: Sequence[str] | None = None) -> Args:
     p.add_argument("--progress", action=argparse.BooleanOptionalAction, default=d.progress)
     p.add_argument("--device", default=d.device)
     p.add_argument("--torch-threads", type=int, default=d.torch_threads)
-    p.add_argument("--env", dest="overrides", type=_override, action="append", default=[],
+    p.add_argument("--env", dest="overrides", type=parse_override, action="append", default=[],
                    metavar="KEY=VALUE", help="EnvConfig override, repeatable (e.g. --env k_v=3)")
     ns = p.parse_args(argv)
     kw = vars(ns)

@@ -271,7 +271,9 @@ OBSTACLES = [((6.0, 0.0, 1.5), 0.5, 3.0, True),   # tall: horizontal vortex, und
 
 
 def _compare(state, latch_in, obstacles, gains=None):
-    expert = CompositeVAPF(gains)
+    if gains is not None:  # the env's gains, which the expert takes (one source of truth)
+        state = state.replace(config=state.config.replace(gains=gains))
+    expert = CompositeVAPF()
     b, n, m = state.pos.shape[0], state.pos.shape[1], state.num_obstacles
     expert._latch = np.array(latch_in, dtype=np.int8).reshape(b, n, m)
     expert._episode = state.episode_id.copy()
@@ -281,7 +283,7 @@ def _compare(state, latch_in, obstacles, gains=None):
     for lane in range(b):
         ref_mu, ref_latch = ref_composite(state.pos[lane].tolist(), state.vel[lane].tolist(),
                                           state.leader_pos[lane].tolist(), state.leader_vel[lane].tolist(),
-                                          obstacles, latch_in[lane], expert.gains, r_drone=c.r_drone,
+                                          obstacles, latch_in[lane], expert.gains_for(state), r_drone=c.r_drone,
                                           floor=c.floor, floor_length=c.floor_length)
         np.testing.assert_allclose(mu[lane], np.array(ref_mu), rtol=1e-9, atol=1e-9)
         np.testing.assert_array_equal(expert.latch[lane], np.array(ref_latch))
@@ -334,7 +336,7 @@ def test_latch_held_on_trajectory():
         s = core.state
         a = expert(s)
         _, delta, _ = laws.clearance(s.pos, s.obstacle_field())
-        field_inside.append((delta < expert.gains.delta0) & s.obstacle_active[:, None, :])
+        field_inside.append((delta < s.config.gains.delta0) & s.obstacle_active[:, None, :])
         codes.append(expert.latch.copy())
         res = core.step(a * s.config.a_max)
         if res.terminated[0] or res.truncated[0]:
@@ -430,3 +432,43 @@ def test_leader_follower_slots():
     # slots stay fixed during the episode
     core.step(lf(core.state) * 6)
     np.testing.assert_array_equal(lf.slots, slots)
+
+
+# ----------------------------------------------------------------------------- one source of gains
+def test_env_gain_overrides_reach_the_followers_and_explicit_gains_must_agree():
+    """Gains have one source of truth: an expert built without gains acts with its env's, so an env
+    override of k_o, δ0 or k_v changes the followers' accelerations; explicit gains that differ
+    from the env's raise, naming the fields."""
+    from helpers import moved_core
+
+    state = moved_core("forest", seeds=(0, 1, 2), steps=250).state
+    _, delta, _ = laws.clearance(state.pos, state.obstacle_field())
+    assert (np.where(state.obstacle_active[:, None, :], delta, np.inf) < 1.0).any()  # k_o and δ0 act
+    base = CompositeVAPF().follower_accel(state)
+    for change in (dict(k_o=20.0), dict(delta0=1.0), dict(k_v=1.0), dict(k_o=20.0, delta0=1.0, k_v=1.0)):
+        env = state.replace(config=state.config.replace(gains=state.config.gains.replace(**change)))
+        mu = CompositeVAPF().follower_accel(env)
+        assert np.abs(mu - base).max() > 1e-3, change
+        # explicit gains equal to the env's are the same thing, bit for bit
+        np.testing.assert_array_equal(CompositeVAPF(env.config.gains).follower_accel(env), mu)
+        for cls in (CompositeVAPF, ConventionalAPF, LeaderFollower):
+            with pytest.raises(ValueError, match="|".join(f"{k}={v!r} \\(env" for k, v in change.items())):
+                cls(env.config.gains)(state)
+    with pytest.raises(ValueError, match=r"k_o=20\.0 \(env 5\.0\), delta0=1\.0 \(env 1\.5\)"):
+        CompositeVAPF(Gains(k_o=20.0, delta0=1.0)).follower_accel(state)
+    assert repr(CompositeVAPF()) == "CompositeVAPF()"
+
+
+def test_env_gain_override_reaches_leader_and_followers_in_a_rollout():
+    """The issue's probe on ``paper``: k_o = 20, δ0 = 1 set on the env alone gave 28.06 m / 0.740 m
+    in v0.1-lab (only the leader saw it); with the expert taking the env's gains, 26.79 m / 0.439 m
+    (as setting both did there)."""
+    (rec,), _ = rollout("paper", CompositeVAPF(), [0], k_o=20.0, delta0=1.0)
+    assert round(rec["path_length"], 2) == 26.79 and round(rec["formation_error_mean"], 3) == 0.439
+    with pytest.raises(ValueError, match="k_o"):
+        rollout("paper", CompositeVAPF(Gains()), [0], k_o=20.0)
+    import vapf_env
+    from vapf_env.wrappers import ResidualParallelEnv
+
+    with pytest.raises(ValueError, match="k_o"):
+        ResidualParallelEnv(vapf_env.parallel_env("paper", k_o=20.0), CompositeVAPF(Gains()))

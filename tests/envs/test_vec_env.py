@@ -245,3 +245,26 @@ def test_success_termination_can_be_disabled_for_training():
     assert k_off == 700 and trunc_off and ok_off  # ran to the horizon; success was recorded
 
 
+
+
+def test_env_gain_overrides_reach_the_expert():
+    """One source of gains: VecFormationEnv(..., k_o=...) (and so vapf-train --env k_o=...) changes
+    the expert's follower actions, not only the core's leader."""
+    from agents import CompositeVAPF
+    from vapf_env.config import Gains
+
+    kw = dict(num_envs=2, scenario="forest", seed=0, expert=_expert())
+    plain, tuned = VecFormationEnv(**kw), VecFormationEnv(**kw, k_o=20.0, delta0=1.0, k_v=1.0)
+    plain.reset()
+    tuned.reset()
+    zero = np.zeros((plain.num_envs, 3), np.float32)
+    sl = tuned.layout.slice("expert_action")
+    differ = False
+    for _ in range(200):
+        o_p, o_t = plain.step(zero)[0], tuned.step(zero)[0]
+        want = CompositeVAPF(tuned.config.gains)(tuned.core.state).reshape(-1, 3).astype(np.float32)
+        np.testing.assert_array_equal(o_t[:, sl], want)
+        differ |= not np.array_equal(o_p[:, sl], o_t[:, sl])
+    assert differ
+    with pytest.raises(ValueError, match="k_o=5.0 \\(env 20.0\\)"):
+        VecFormationEnv(num_envs=1, scenario="paper", expert=CompositeVAPF(Gains()), k_o=20.0)

@@ -64,3 +64,43 @@ def test_subprocess_console_entry(tmp_path):
     assert proc.returncode == 0, proc.stderr
     assert "conventional" in proc.stdout
     assert len(json.loads(out.read_text())) == 1
+
+
+def test_env_overrides_reach_env_and_experts_and_are_recorded(tmp_path, capsys):
+    out = tmp_path / "o.json"
+    assert main(["--scenario", "paper", "--policy", "composite", "--seeds", "0", "--env", "k_o=20", "--env",
+                 "delta0=1", "--json", str(out), "--no-progress"]) == 0
+    assert "env overrides: k_o=20, delta0=1" in capsys.readouterr().out
+    (rec,) = json.loads(out.read_text())
+    assert rec["env_overrides"] == {"k_o": 20, "delta0": 1}
+    # the followers act with the env's k_o and δ0 too (v0.1-lab: 28.06 m / 0.740 m, the leader only)
+    assert round(rec["path_length"], 2) == 26.79 and round(rec["formation_error_mean"], 3) == 0.439
+    assert main(["--scenario", "paper", "--policy", "composite", "--seeds", "0", "--json", str(out),
+                 "--no-progress"]) == 0
+    assert json.loads(out.read_text())[0]["env_overrides"] == {}
+
+
+@pytest.mark.parametrize("args, word", [
+    (["--env", "k_zz=1"], "unknown env option 'k_zz'"),
+    (["--env", "k_o=-1"], "k_o must be >= 0"),
+    (["--env", "leader=rigid"], "leader mode"),
+    (["--env", "novalue"], "KEY=VALUE"),
+])
+def test_bad_env_overrides(args, word, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["--policy", "composite", "--seeds", "0", "--no-progress", *args])
+    assert exc.value.code == 2
+    assert word in capsys.readouterr().err
+
+
+def test_a_gain_override_the_shipped_residual_was_not_trained_with_is_refused(capsys):
+    from pathlib import Path
+
+    shipped = Path(__file__).resolve().parents[2] / "models" / "residual_ppo.zip"
+    pytest.importorskip("stable_baselines3")
+    if not shipped.exists():
+        pytest.skip("models/residual_ppo.zip not trained yet")
+    with pytest.raises(SystemExit) as exc:
+        main(["--policy", f"residual:{shipped}", "--seeds", "0", "--env", "k_o=20", "--no-progress"])
+    assert exc.value.code == 2
+    assert "gains" in capsys.readouterr().err

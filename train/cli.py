@@ -1,0 +1,103 @@
+"""Argument parsing shared by the command-line programs: seed ranges, ``--env KEY=VALUE``
+overrides, and an ``argparse`` parser generated from a dataclass (one declaration per option)."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import re
+import typing
+from typing import Any, Callable, Sequence
+
+__all__ = ["parse_seeds", "parse_override", "format_overrides", "option", "dataclass_parser", "from_namespace"]
+
+
+def parse_seeds(text: str) -> list[int]:
+    """``"0-19"``, ``"0,3,5"`` or a mix (``"0-4,10"``) → list of distinct non-negative ints, in order."""
+    if not isinstance(text, str) or not text.strip():
+        raise ValueError("empty seed list; use e.g. 0-19 or 0,3,5")
+    out: list[int] = []
+    for part in text.split(","):
+        part = part.strip()
+        m = re.fullmatch(r"(\d+)(?:-(\d+))?", part)
+        if m is None:
+            raise ValueError(f"malformed seed range {part!r} in {text!r}; use e.g. 0-19 or 0,3,5 "
+                             "(non-negative integers, ranges as LO-HI)")
+        lo = int(m.group(1))
+        hi = int(m.group(2)) if m.group(2) is not None else lo
+        if hi < lo:
+            raise ValueError(f"malformed seed range {part!r}: {hi} < {lo}")
+        out.extend(range(lo, hi + 1))
+    seen: set[int] = set()
+    return [s for s in out if not (s in seen or seen.add(s))]
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """``KEY=VALUE`` → ``(KEY, VALUE)``, VALUE read as JSON when it parses (``3``, ``true``) else a string."""
+    if "=" not in text:
+        raise argparse.ArgumentTypeError(f"--env expects KEY=VALUE, got {text!r}")
+    k, v = text.split("=", 1)
+    try:
+        value = json.loads(v)
+    except json.JSONDecodeError:
+        value = v
+    return k.strip(), value
+
+
+def format_overrides(overrides: dict) -> str:
+    """``k_o=20.0, delta0=1.0`` (``none`` when empty), for headers and logs."""
+    return ", ".join(f"{k}={v!r}" for k, v in overrides.items()) or "none"
+
+
+def option(default: Any = dataclasses.MISSING, help: str = "", *, flag: str | None = None,
+           parse: Callable[[str], Any] | None = None, choices: Sequence[Any] | None = None, metavar: str | None = None,
+           append: bool = False, default_factory: Callable[[], Any] | None = None) -> Any:
+    """A dataclass field that is also a command-line option (see :func:`dataclass_parser`).
+
+    ``help`` is the option's help text; ``flag`` its name (default ``--field-name``); ``parse``
+    turns one string into the field's value (default: the field's type); a bool becomes
+    ``--x / --no-x``; ``append`` collects repeated ``KEY=VALUE`` flags into a dict."""
+    meta = {"help": help, "flag": flag, "parse": parse, "choices": choices, "metavar": metavar, "append": append}
+    if default_factory is not None:
+        return dataclasses.field(default_factory=default_factory, metadata=meta)
+    return dataclasses.field(default=default, metadata=meta)
+
+
+def _scalar_type(annotation) -> Callable[[str], Any]:
+    args = [a for a in typing.get_args(annotation) if a is not type(None)]
+    base = args[0] if args else annotation
+    return base if base in (int, float, str) else str
+
+
+def dataclass_parser(cls, **parser_kwargs) -> argparse.ArgumentParser:
+    """An ``ArgumentParser`` with one option per field of the dataclass ``cls`` (fields made with
+    :func:`option`), each showing its help and default in ``--help``."""
+    parser = argparse.ArgumentParser(formatter_class=argparse.RawDescriptionHelpFormatter, **parser_kwargs)
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        meta = f.metadata
+        flag = meta.get("flag") or "--" + f.name.replace("_", "-")
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+        shown = default if not isinstance(default, tuple) else ",".join(map(str, default)) or "()"
+        text = f"{meta.get('help', '')} (default: {shown})"
+        kw: dict[str, Any] = {"dest": f.name, "help": text.replace("%", "%%")}
+        if meta.get("append"):
+            action = parser.add_argument(flag, type=parse_override, action="append", default=[], metavar="KEY=VALUE",
+                                         **kw)
+        elif hints[f.name] is bool:
+            action = parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=default, **kw)
+        else:
+            action = parser.add_argument(flag, type=meta.get("parse") or _scalar_type(hints[f.name]), default=default,
+                                         choices=meta.get("choices"), metavar=meta.get("metavar"), **kw)
+        action.help = kw["help"]  # BooleanOptionalAction of Python < 3.13 appends its own default
+    return parser
+
+
+def from_namespace(cls, ns: argparse.Namespace):
+    """The dataclass ``cls`` from a namespace of :func:`dataclass_parser` (``append`` fields as dicts)."""
+    values = {}
+    for f in dataclasses.fields(cls):
+        v = getattr(ns, f.name)
+        values[f.name] = dict(v) if f.metadata.get("append") else v
+    return cls(**values)
