@@ -52,13 +52,15 @@ def format_overrides(overrides: dict) -> str:
 
 def option(default: Any = dataclasses.MISSING, help: str = "", *, flag: str | None = None,
            parse: Callable[[str], Any] | None = None, choices: Sequence[Any] | None = None, metavar: str | None = None,
-           append: bool = False, default_factory: Callable[[], Any] | None = None) -> Any:
+           append: bool = False, default_factory: Callable[[], Any] | None = None, show: str | None = None) -> Any:
     """A dataclass field that is also a command-line option (see :func:`dataclass_parser`).
 
     ``help`` is the option's help text; ``flag`` its name (default ``--field-name``); ``parse``
     turns one string into the field's value (default: the field's type); a bool becomes
-    ``--x / --no-x``; ``append`` collects repeated ``KEY=VALUE`` flags into a dict."""
-    meta = {"help": help, "flag": flag, "parse": parse, "choices": choices, "metavar": metavar, "append": append}
+    ``--x / --no-x``; ``append`` collects repeated ``KEY=VALUE`` flags into a dict; ``show`` is the
+    default as ``--help`` prints it (default: the value, a tuple comma-separated)."""
+    meta = {"help": help, "flag": flag, "parse": parse, "choices": choices, "metavar": metavar, "append": append,
+            "show": show}
     if default_factory is not None:
         return dataclasses.field(default_factory=default_factory, metadata=meta)
     return dataclasses.field(default=default, metadata=meta)
@@ -79,7 +81,7 @@ def dataclass_parser(cls, **parser_kwargs) -> argparse.ArgumentParser:
         meta = f.metadata
         flag = meta.get("flag") or "--" + f.name.replace("_", "-")
         default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
-        shown = default if not isinstance(default, tuple) else ",".join(map(str, default)) or "()"
+        shown = meta.get("show") or (",".join(map(str, default)) if isinstance(default, tuple) else default)
         text = f"{meta.get('help', '')} (default: {shown})"
         kw: dict[str, Any] = {"dest": f.name, "help": text.replace("%", "%%")}
         if meta.get("append"):

@@ -1,23 +1,21 @@
 """``vapf-train``: train an SB3 PPO (default) or SAC policy on the batched :class:`VecFormationEnv`,
-as a residual on top of an APF expert (default) or from scratch.
+as a residual on top of an APF expert (default) or from scratch (docs/residual-learning.md).
 
-The shipped ``models/residual_ppo.zip`` was trained by the command in the README (section
-"Residual learning"; it is also recorded in ``models/config.json``): behaviour cloning (DAgger)
-of the hand-written :class:`agents.residual.EdgeOnTeacher` (``--bc-teacher edge-on``) into a
-residual faded by the formation's clearance (``--residual-gate 1.5 --residual-fade formation``)
-that sees only the formation's relative state (``--policy-obs``), then PPO fine-tuning; ``best/`` keeps the best
-held-out checkpoint (the expert, the BC policy and every PPO evaluation compete).
+Every option is declared once, as a field of :class:`Args` (its help text in the field's
+metadata); the command line is generated from it (:func:`train.cli.dataclass_parser`).
+
+The shipped ``models/residual_ppo.zip`` was trained by the command recorded in
+``models/config.json`` (key ``command``): behaviour cloning (DAgger) of the hand-written
+:class:`agents.teacher.EdgeOnTeacher` (``--bc-teacher edge-on``) into a residual faded by the
+formation's clearance (the default :class:`vapf_env.config.ResidualConfig`: ``--scale 0.8
+--residual-gate 1.5 --residual-fade formation``) that sees only the formation's relative state
+(``--policy-obs``), then PPO fine-tuning; ``best/`` keeps the best held-out checkpoint (the expert,
+the BC policy and every PPO evaluation compete).
 
 Without ``--bc-teacher`` PPO starts from the expert (zero-initialised action head):
 ``reward_progress=0`` (the followers cannot move the env's virtual leader, so the shared
 leader-progress term is pure noise to them) and ``reward_collision=100`` (with γ = 0.98 a penalty
 of 10 is not worse than carrying on with −E per step) were the settings of those runs.
-
-The run directory receives ``config.json`` (env config, scenario, scale, algo, all arguments),
-the checkpoint ``<name>.zip`` (``residual_ppo.zip`` by default), TensorBoard logs under ``tb/``,
-``eval.json`` / ``eval.csv`` (the SPEC §6 metrics on held-out seeds at every evaluation),
-``best/`` (the best evaluated checkpoint that is no less safe than the expert, with its config) and
-``learning_curve.png``. ``vapf-eval --policy residual:RUN_DIR/residual_ppo.zip`` evaluates it.
 """
 
 from __future__ import annotations
@@ -25,100 +23,51 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import math
+import shlex
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Sequence
 
 import numpy as np
 
-from train.cli import parse_override, parse_seeds
+from train.cli import dataclass_parser, from_namespace, option, parse_seeds
 
-__all__ = ["Args", "parse_args", "main", "evaluate", "plot_learning_curve"]
+__all__ = ["Args", "parse_args", "main", "evaluate", "plot_learning_curve", "residual_config", "RUN_DIR_LAYOUT"]
 
 #: metrics averaged over the held-out episodes in eval.json / eval.csv
 EVAL_KEYS = ("formation_error_mean", "formation_error_max", "path_length", "collisions", "local_minima",
              "success", "time_to_goal", "min_clearance", "reconfiguration_time", "control_effort")
 
+#: the ``--help`` epilog: what a run directory holds
+RUN_DIR_LAYOUT = """\
+run directory (--run-dir):
+  config.json         the run's settings: env_config (the EnvConfig, with --env applied), residual and
+                      residual_config (the ResidualConfig of --scale/--residual-gate/--residual-fade), expert,
+                      scenario, algo, args (every option), command, obs_dim, num_followers,
+                      policy_obs_indices (with --policy-obs), bc (with --bc-teacher: teacher and rounds),
+                      train_seconds and timesteps_done (at the end)
+  NAME.zip            the final SB3 checkpoint; NAME is --name, default residual_ppo, residual_sac,
+                      scratch_ppo or scratch_sac. Evaluate with vapf-eval --policy residual:RUN_DIR/NAME.zip
+  best/NAME.zip       the best held-out checkpoint so far that is no less safe than the expert, with
+  best/config.json    config.json plus best_timesteps and best_score (mean held-out formation error)
+  tb/                 TensorBoard logs (tensorboard --logdir RUN_DIR/tb), eval/<scenario>/<metric> included
+  eval.json, eval.csv the held-out metrics (--eval-scenarios x --eval-seeds, every --eval-freq timesteps, at
+                      the start and at the end): timesteps, phase (expert, bc, rl), scenario, episodes,
+                      collision_episodes, the episode metrics' means, eval_seconds, best
+  learning_curve.png  held-out formation error, success and collision rate against timesteps
 
-@dataclass
-class Args:
-    """Command-line options of ``vapf-train``."""
+example: vapf-train --run-dir runs/try --timesteps 200000 --env k_v=3 --env reward_collision=100
+(--env overrides reach the env's leader and the expert's followers alike: the expert takes the env's gains)"""
 
-    algo: str = "ppo"
-    """``ppo`` (default) or ``sac``."""
-    residual: bool = True
-    """learn a residual on top of ``--expert`` (``--no-residual``: from scratch)."""
-    expert: str = "composite"
-    """the expert of residual mode (``composite``, ``conventional``, ``leader-follower``)."""
-    scenario: str = "random"
-    """training scenario (name or file); ``random`` is domain-randomised."""
-    num_envs: int = 16
-    """B environments; SB3 sees B·N lanes."""
-    timesteps: int = 200_000
-    """total lane-steps (SB3 timesteps)."""
-    seed: int = 0
-    """seed of torch/numpy and of the training environments (env i gets seed + i)."""
-    run_dir: str = "runs/residual_ppo"
-    """output directory."""
-    name: str | None = None
-    """checkpoint name without .zip (default ``residual_<algo>`` or ``scratch_<algo>``)."""
-    scale: float = 0.8
-    """residual scale: applied = clip(expert + scale·w·a, -1, 1) (ResidualConfig.scale)."""
-    learning_rate: float = 3e-4
-    n_steps: int = 256
-    """PPO rollout length per lane."""
-    batch_size: int = 1024
-    n_epochs: int = 5
-    gamma: float = 0.99
-    ent_coef: float = 0.0
-    log_std_init: float = -2.0
-    """initial log σ of the residual (PPO) / SAC log-std bias."""
-    success_termination: bool = True
-    """End training episodes on success (the env default). --no-success-termination runs them to
-    the horizon, so the policy also trains on the formation at rest after the goal."""
-    bc_teacher: str | None = None
-    """warm-start the residual by behaviour cloning (DAgger) from this hand-written teacher before
-    PPO (``edge-on``: :class:`agents.residual.EdgeOnTeacher`); None: no BC."""
-    bc_steps: int = 1_000_000
-    """lane-steps of BC data (over all rounds; not counted in --timesteps)."""
-    bc_rounds: int = 4
-    bc_epochs: int = 10
-    teacher_kc: float = 8.0
-    """EdgeOnTeacher centroid gain k_c [1/s²]."""
-    teacher_kcd: float = 6.0
-    """EdgeOnTeacher centroid damping k_cd [1/s]."""
-    teacher_ks: float = 8.0
-    """EdgeOnTeacher slot gain k_s [1/s²]."""
-    teacher_ksd: float = 5.0
-    """EdgeOnTeacher slot damping k_sd [1/s]."""
-    teacher_apex: float = 0.0
-    """EdgeOnTeacher angle of the first slot in the edge-on plane [deg] (0: ahead of the leader)."""
-    residual_gate: float = 1.5
-    """fade the residual out by the normalised clearance to the nearest cylinder: × clip(δ / gate,
-    0, 1), δ of the follower or of the formation (see --residual-fade) (0: off)."""
-    residual_fade: str = "formation"
-    """whose clearance fades the residual: ``own`` (each follower's) or ``formation`` (the smallest
-    of the environment's followers)."""
-    policy_obs: tuple | None = None
-    """the networks see only these observation parts (field names or ``obstacles.K.FEATURE``;
-    :class:`agents.residual.ObsSelect`); None: all of it."""
-    net_arch: tuple = (64, 64)
-    warmup_steps: int = 500
-    """SAC/TD3: vector steps of expert-only (zero-residual) transitions put in the replay buffer."""
-    buffer_size: int = 200_000
-    eval_freq: int = 100_000
-    """evaluate every this many timesteps (and at the start and the end); 0 disables."""
-    eval_scenarios: tuple = ("forest", "paper")
-    eval_seeds: tuple = tuple(range(1000, 1008))
-    """held-out seeds (the shipped model's report uses seeds 0-19 of forest, never seen)."""
-    progress: bool = True
-    device: str = "cpu"
-    torch_threads: int = 1
-    overrides: dict = field(default_factory=dict)
-    """EnvConfig overrides (``--env KEY=VALUE``)."""
+
+def _words(text: str) -> tuple:
+    return tuple(x for x in text.split(",") if x)
+
+
+def _ints(text: str) -> tuple:
+    return tuple(int(x) for x in text.split(",") if x)
 
 
 def _seed_list(text: str) -> tuple:
@@ -128,63 +77,75 @@ def _seed_list(text: str) -> tuple:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
+@dataclass
+class Args:
+    """Command-line options of ``vapf-train``: one field per option (``--field-name``)."""
+
+    algo: str = option("ppo", "SB3 algorithm", choices=("ppo", "sac"))
+    residual: bool = option(True, "learn a residual on top of --expert (--no-residual: a policy from scratch)")
+    expert: str = option("composite", "the expert of residual mode",
+                         choices=("composite", "conventional", "leader-follower"))
+    scenario: str = option("random", "training scenario (name or file); random is domain-randomised")
+    num_envs: int = option(16, "B environments; SB3 sees B*N lanes")
+    timesteps: int = option(200_000, "total lane-steps (SB3 timesteps)")
+    seed: int = option(0, "seed of torch/numpy and of the training environments (env i gets seed + i)")
+    run_dir: str = option("runs/residual_ppo", "output directory (layout below)")
+    name: str | None = option(None, "checkpoint name without .zip (None: residual_<algo> or scratch_<algo>)")
+    scale: float = option(0.8, "residual scale: applied = clip(expert + scale*w*a, -1, 1) (ResidualConfig.scale, > 0)")
+    residual_gate: float = option(1.5, "fade the residual out by the normalised clearance delta to the nearest "
+                                       "cylinder, w = clip(delta / gate, 0, 1) (ResidualConfig.gate; 0: off)")
+    residual_fade: str = option("formation", "whose clearance fades the residual: each follower's own, or the "
+                                             "smallest of the formation's (ResidualConfig.fade)",
+                                choices=("own", "formation"))
+    learning_rate: float = option(3e-4, "learning rate")
+    n_steps: int = option(256, "PPO rollout length per lane")
+    batch_size: int = option(1024, "minibatch size (SAC: at most 256)")
+    n_epochs: int = option(5, "PPO epochs per rollout")
+    gamma: float = option(0.99, "discount factor")
+    ent_coef: float = option(0.0, "PPO entropy coefficient")
+    log_std_init: float = option(-2.0, "initial log sigma of the residual (PPO) / SAC log-std bias")
+    success_termination: bool = option(True, "end training episodes on success (the env default); "
+                                             "--no-success-termination runs them to the horizon, so the policy "
+                                             "also trains on the formation at rest after the goal")
+    bc_teacher: str | None = option(None, "warm-start the residual by behaviour cloning (DAgger) of this "
+                                          "hand-written teacher before PPO (None: no BC)", choices=("edge-on",))
+    bc_steps: int = option(1_000_000, "lane-steps of BC data over all rounds (not counted in --timesteps)")
+    bc_rounds: int = option(4, "DAgger rounds (round 0 acts with the teacher, later ones with the policy)")
+    bc_epochs: int = option(10, "passes over the labels after each round")
+    teacher_kc: float = option(8.0, "edge-on teacher centroid gain k_c [1/s^2]")
+    teacher_kcd: float = option(6.0, "edge-on teacher centroid damping k_cd [1/s]")
+    teacher_ks: float = option(8.0, "edge-on teacher slot gain k_s [1/s^2]")
+    teacher_ksd: float = option(5.0, "edge-on teacher slot damping k_sd [1/s]")
+    teacher_apex: float = option(0.0, "edge-on teacher angle of the first slot in the plane [deg] (0: ahead)")
+    policy_obs: tuple | None = option(None, "comma-separated observation parts the networks see, field names or "
+                                            "obstacles.K.FEATURE (e.g. leader_rel_position,others,"
+                                            "obstacles.0.clearance); None: all", parse=_words, metavar="PARTS")
+    net_arch: tuple = option((64, 64), "hidden layer sizes, comma-separated", parse=_ints, metavar="SIZES")
+    warmup_steps: int = option(500, "SAC: vector steps of expert-only (zero-residual) transitions put in the "
+                                    "replay buffer first")
+    buffer_size: int = option(200_000, "SAC replay buffer size")
+    eval_freq: int = option(100_000, "evaluate every this many timesteps (and at the start and the end); 0: never")
+    eval_scenarios: tuple = option(("forest", "paper"), "held-out evaluation scenarios, comma-separated",
+                                   parse=_words, metavar="NAMES")
+    eval_seeds: tuple = option(tuple(range(1000, 1008)), "held-out seeds, e.g. 1000-1007 or 3,5,9",
+                               parse=_seed_list, metavar="SEEDS", show="1000-1007")
+    progress: bool = option(True, "show a progress bar")
+    device: str = option("cpu", "torch device")
+    torch_threads: int = option(1, "torch threads")
+    overrides: dict = option(help="EnvConfig option, gain or reward_* weight, repeatable (e.g. --env k_v=3)",
+                             flag="--env", append=True, default_factory=dict, show="none")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``vapf-train`` parser, generated from :class:`Args`."""
+    return dataclass_parser(Args, prog="vapf-train", epilog=RUN_DIR_LAYOUT,
+                            description="Train an SB3 PPO (default) or SAC policy on the batched VecFormationEnv,\n"
+                                        "as a residual on top of an APF expert (default) or from scratch.")
+
+
 def parse_args(argv: Sequence[str] | None = None) -> Args:
-    d = Args()
-    p = argparse.ArgumentParser(prog="vapf-train", description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--algo", choices=("ppo", "sac"), default=d.algo)
-    p.add_argument("--residual", action=argparse.BooleanOptionalAction, default=d.residual,
-                   help="residual on top of --expert (--no-residual: from scratch)")
-    p.add_argument("--expert", default=d.expert, choices=("composite", "conventional", "leader-follower"))
-    p.add_argument("--scenario", default=d.scenario)
-    p.add_argument("--num-envs", type=int, default=d.num_envs)
-    p.add_argument("--timesteps", type=int, default=d.timesteps)
-    p.add_argument("--seed", type=int, default=d.seed)
-    p.add_argument("--run-dir", default=d.run_dir)
-    p.add_argument("--name", default=None)
-    p.add_argument("--scale", type=float, default=d.scale)
-    p.add_argument("--learning-rate", type=float, default=d.learning_rate)
-    p.add_argument("--n-steps", type=int, default=d.n_steps)
-    p.add_argument("--batch-size", type=int, default=d.batch_size)
-    p.add_argument("--n-epochs", type=int, default=d.n_epochs)
-    p.add_argument("--gamma", type=float, default=d.gamma)
-    p.add_argument("--ent-coef", type=float, default=d.ent_coef)
-    p.add_argument("--log-std-init", type=float, default=d.log_std_init)
-    p.add_argument("--success-termination", action=argparse.BooleanOptionalAction, default=d.success_termination,
-                   help="end training episodes on success (evaluation always does)")
-    p.add_argument("--bc-teacher", choices=("edge-on",), default=d.bc_teacher,
-                   help="behaviour-clone this hand-written teacher (DAgger) before PPO")
-    p.add_argument("--bc-steps", type=int, default=d.bc_steps, help="lane-steps of BC data")
-    p.add_argument("--bc-rounds", type=int, default=d.bc_rounds)
-    p.add_argument("--bc-epochs", type=int, default=d.bc_epochs)
-    p.add_argument("--teacher-kc", type=float, default=d.teacher_kc)
-    p.add_argument("--teacher-kcd", type=float, default=d.teacher_kcd)
-    p.add_argument("--teacher-ks", type=float, default=d.teacher_ks, help="edge-on teacher slot gain [1/s²]")
-    p.add_argument("--teacher-ksd", type=float, default=d.teacher_ksd, help="edge-on teacher slot damping [1/s]")
-    p.add_argument("--teacher-apex", type=float, default=d.teacher_apex,
-                   help="edge-on teacher: angle of the first slot in the plane [deg]")
-    p.add_argument("--residual-gate", type=float, default=d.residual_gate,
-                   help="fade the residual out within this normalised clearance of a cylinder (0: off)")
-    p.add_argument("--residual-fade", choices=("own", "formation"), default=d.residual_fade,
-                   help="fade by each follower's clearance or the formation's smallest (default: own)")
-    p.add_argument("--policy-obs", type=lambda s: tuple(x for x in s.split(",") if x), default=d.policy_obs,
-                   help="comma-separated observation parts the networks see (e.g. "
-                        "leader_rel_position,others,obstacles.0.clearance); default: all")
-    p.add_argument("--net-arch", type=lambda s: tuple(int(x) for x in s.split(",")), default=d.net_arch)
-    p.add_argument("--warmup-steps", type=int, default=d.warmup_steps)
-    p.add_argument("--buffer-size", type=int, default=d.buffer_size)
-    p.add_argument("--eval-freq", type=int, default=d.eval_freq)
-    p.add_argument("--eval-scenarios", type=lambda s: tuple(x for x in s.split(",") if x), default=d.eval_scenarios)
-    p.add_argument("--eval-seeds", type=_seed_list, default=d.eval_seeds, help="e.g. 1000-1007")
-    p.add_argument("--progress", action=argparse.BooleanOptionalAction, default=d.progress)
-    p.add_argument("--device", default=d.device)
-    p.add_argument("--torch-threads", type=int, default=d.torch_threads)
-    p.add_argument("--env", dest="overrides", type=parse_override, action="append", default=[],
-                   metavar="KEY=VALUE", help="EnvConfig override, repeatable (e.g. --env k_v=3)")
-    ns = p.parse_args(argv)
-    kw = vars(ns)
-    kw["overrides"] = dict(kw["overrides"])
-    args = Args(**kw)
+    p = build_parser()
+    args = from_namespace(Args, p.parse_args(argv))
     for name in ("num_envs", "timesteps", "n_steps", "batch_size", "n_epochs"):
         if getattr(args, name) < 1:
             p.error(f"--{name.replace('_', '-')} must be >= 1")
@@ -444,7 +405,7 @@ def train(args: Args) -> Path:
         run_dir / "config.json", env_config=venv.config, scenario=args.scenario, algo=args.algo, residual=venv.residual,
         expert=args.expert if args.residual else None,
         extra={"checkpoint": f"{name}.zip", "args": asdict(args),
-               "command": "vapf-train " + " ".join(sys.argv[1:]) if sys.argv and sys.argv[0].endswith("vapf-train") else None,
+               "command": shlex.join(["vapf-train", *sys.argv[1:]]) if sys.argv[0].endswith("vapf-train") else None,
                "obs_dim": int(venv.observation_space.shape[0]), "num_followers": venv.num_followers})
     obs_indices = None
     if args.policy_obs:

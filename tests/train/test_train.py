@@ -114,3 +114,53 @@ def test_ppo_from_scratch_smoke_run(tmp_path):
     assert Path(run / "config.json").is_file()
 
 
+
+
+def test_every_option_is_declared_once_with_help_and_default_and_help_skips_torch():
+    """Args is the one declaration: the parser has one option per field, each with its help text
+    and default in --help, and --help documents the run directory without importing torch."""
+    import dataclasses
+    import subprocess
+    import sys
+
+    from train.train import build_parser
+
+    fields = dataclasses.fields(Args)
+    actions = [a for a in build_parser()._actions if a.dest != "help"]
+    assert [a.dest for a in actions] == [f.name for f in fields]
+    for a in actions:
+        assert a.help and "(default: " in a.help and a.help.count("(default: ") == 1, a.dest
+    code = ("import sys\nfrom train.train import main\ntry:\n    main(['--help'])\nexcept SystemExit:\n    pass\n"
+            "assert 'torch' not in sys.modules and 'stable_baselines3' not in sys.modules, 'imported'\n")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    for word in ("config.json", "best/NAME.zip", "tb/", "eval.csv", "learning_curve.png", "--eval-seeds SEEDS",
+                 "(default: 1000-1007)", "--no-success-termination", "(default: 0.8)"):
+        assert word in " ".join(proc.stdout.split()), word  # argparse wraps the help
+
+
+def test_the_shipped_command_parses_to_the_shipped_settings():
+    """models/config.json's ``command`` gives every setting its ``args`` recorded; what the
+    recorded args hold beyond Args are the options removed after v0.1-lab, at neutral values."""
+    import shlex
+
+    from agents.residual import REMOVED_OPTIONS
+
+    shipped = json.loads((Path(__file__).resolve().parents[2] / "models" / "config.json").read_text())
+    words = shlex.split(shipped["command"])
+    assert words[0] == "vapf-train"
+    args = json.loads(json.dumps(dataclasses_asdict(parse_args(words[1:]))))
+    recorded = shipped["args"]
+    assert {k: recorded[k] for k in args} == args
+    assert set(recorded) - set(args) == {"slot_error_obs", "leader_accel_obs", "residual_common", "use_sde",
+                                         "sde_sample_freq", "teacher_gate", "teacher_fade"}
+    assert all(recorded[k] == v for k, v in REMOVED_OPTIONS.items() if k in recorded)
+    from train.train import residual_config
+
+    assert residual_config(parse_args(words[1:])).to_dict() == {"scale": 0.8, "gate": 1.5, "fade": "formation"}
+
+
+def dataclasses_asdict(obj):
+    import dataclasses
+
+    return dataclasses.asdict(obj)
