@@ -377,11 +377,11 @@ class ResidualPolicy:
             from stable_baselines3 import SAC as Algo
         else:
             raise ValueError(f"{cfg_path}: field 'algo' must be one of {ALGOS}, got {algo!r}")
+        check_removed_options(config, str(cfg_path))  # before the (slow) model load
         model = Algo.load(str(path), device=device)
         expert = make_expert(config["expert"]) if config.get("residual", True) and config.get("expert") else None
         if config.get("residual", True) and expert is None:
             raise ValueError(f"{cfg_path}: a residual checkpoint needs field 'expert'")
-        check_removed_options(config, str(cfg_path))
         policy = cls(model, config, expert, str(path))
         want = 3
         if model.action_space.shape != (want,):

@@ -129,17 +129,6 @@ class EdgeOnTeacher:
         centroid = np.broadcast_to(common[:, None, :], state.pos.shape).copy()
         return centroid + w[:, None, None] * (m - m.mean(axis=1, keepdims=True))
 
-    def accel(self, state) -> np.ndarray:
-        """The correction μ ``(B, N, 3)`` [m/s²], before the clip and the fade."""
-        rel = state.pos - state.leader_pos[:, None, :]
-        m = self.ks * (self.slots(state) - rel) + self.ksd * (state.leader_vel[:, None, :] - state.vel)
-        speed = np.sqrt((state.leader_vel[:, :2] ** 2).sum(axis=1))
-        w = np.clip(speed / self.v_min, 0.0, 1.0) if self.v_min > 0 else (speed > 0).astype(float)
-        common = (self.kc * (state.leader_pos - state.pos.mean(axis=1))
-                  + self.kcd * (state.leader_vel - state.vel.mean(axis=1)))  # (B, 3): the centroid PD
-        centroid = np.broadcast_to(common[:, None, :], state.pos.shape).copy()
-        return centroid + w[:, None, None] * (m - m.mean(axis=1, keepdims=True))
-
     def raw_residual(self, state) -> np.ndarray:
         """``clip(μ / (scale · a_max), -1, 1)`` ``(B, N, 3)``, without the fade."""
         return np.clip(self.accel(state) / (self.residual.scale * state.config.a_max), -1.0, 1.0)

@@ -2,11 +2,12 @@
 
 Every run records its configuration: each dataclass here serialises to a plain
 ``dict`` (``to_dict``) and back (``from_dict``), and :class:`EnvConfig` also to
-and from JSON / YAML files.
+and from JSON / YAML files. :class:`ResidualConfig` is the one recipe by which a residual
+action is added to the expert's.
 
 Defaults of the formation gains come from the paper's parameter table
-(SPEC.md §3). The gains the paper does not give were tuned so that the expert
-behaviour of issue 3 holds on every built-in scenario:
+(docs/design.md). The gains the paper does not give were tuned so that the experts avoid
+every built-in scenario's obstacles without collisions or local minima:
 
 ==========  =======  ========================================================
 symbol      default  meaning / how chosen
@@ -17,7 +18,7 @@ k_r         4        inter-drone Coulomb repulsion [m³/s²] (paper)
 k_t         2        leader-target attraction [1/s²] (paper)
 k_m         1.5      leader damping [1/s] (paper)
 d           2        switching distance [m] (paper)
-k_v         3        follower relative-velocity damping [1/s] (SPEC resolution)
+k_v         3        follower relative-velocity damping [1/s] (added, docs/design.md)
 k_o         5        obstacle barrier gain [m/s²] (tuned, see below)
 delta0      1.5      influence clearance δ0 (normalised, tuned)
 k_p         9        leader-follower slot gain [1/s²] (tuned: ω = 3 rad/s)
@@ -28,7 +29,7 @@ undamped_sense True  vortex sense from the undamped desired force (added, see la
 ==========  =======  ========================================================
 
 Two terms are added to the paper's laws, because with the paper's gains under the
-a_max = 6 m/s² actuator limit the literal laws collide (measured, issue 3):
+a_max = 6 m/s² actuator limit the literal laws collide (measured; docs/design.md):
 
 * ``attraction_max``: the cubic attraction F_na = −k_s d (|d|² − r_a²) reaches 60-135 m/s²
   when a follower is cut off behind a cylinder; after the norm clip to a_max it wipes out
@@ -127,7 +128,10 @@ class _Serialisable:
 
 @dataclass(frozen=True)
 class Gains(_Serialisable):
-    """Formation and avoidance gains (SPEC.md §3-§4).
+    """Formation and avoidance gains [SI units] (docs/design.md).
+
+    The env is the one source of truth: the core's virtual leader and every expert built without
+    explicit gains act with ``EnvConfig.gains`` (:func:`check_gains`).
 
     Attributes:
         r_a: formation radius [m].
@@ -146,7 +150,7 @@ class Gains(_Serialisable):
         attraction_max: norm cap of the follower attraction F_na [m/s²]; a huge value is the
             paper's unbounded cubic law.
         undamped_sense: pick the vortex sense on entry from the desired force without its
-            damping term (F_na + F_rn for a follower, F_a for the leader); False is SPEC §4's
+            damping term (F_na + F_rn for a follower, F_a for the leader); False is the paper's
             literal t·F_des > 0 (see :func:`vapf_env.laws.avoidance` for why).
     """
 
@@ -250,7 +254,8 @@ class EnvConfig(_Serialisable):
         pos_scale: length scale that normalises positions in observations [m].
         max_obstacles: pad every lane to this many obstacles (None: the scenario's maximum).
         dt, horizon, floor, r_drone: overrides of the scenario's values (None keeps them).
-        gains: the formation gains used by the env's virtual leader.
+        gains: the formation gains of the env's virtual leader and of every expert acting in the
+            env without explicit gains (one source of truth).
         reward: the reward weights.
     """
 

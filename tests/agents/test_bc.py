@@ -71,7 +71,14 @@ def _venv(**kw):
     return VecFormationEnv(num_envs=4, scenario="forest", seed=3, expert=CompositeVAPF(), scale=0.5, **kw)
 
 
-def test_behaviour_clone_fits_the_teacher_and_checks_its_inputs():
+def _bc_model(venv):
+    pk = policy_kwargs("ppo", obs_indices=venv.layout.indices(POLICY_OBS.split(",")))
+    th.manual_seed(0)
+    return PPO(pk["policy"], venv, n_steps=16, batch_size=64, seed=0, device="cpu", policy_kwargs=pk["policy_kwargs"])
+
+
+@pytest.mark.slow
+def test_behaviour_clone_fits_the_teacher():
     venv = _venv()
     idx = venv.layout.indices(POLICY_OBS.split(","))
     pk = policy_kwargs("ppo", obs_indices=idx)
@@ -101,6 +108,11 @@ def test_behaviour_clone_fits_the_teacher_and_checks_its_inputs():
     after = label_error()
     assert after < 0.5 * before, (before, after)
 
+
+def test_behaviour_clone_checks_its_inputs():
+    venv = _venv()
+    model = _bc_model(venv)
+    teacher = EdgeOnTeacher(residual=ResidualConfig(scale=0.5))
     with pytest.raises(ValueError, match="residual config"):
         behaviour_clone(model, venv, EdgeOnTeacher(residual=ResidualConfig(scale=0.3)), 100)
     with pytest.raises(ValueError, match="rounds"):

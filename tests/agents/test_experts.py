@@ -1,6 +1,6 @@
-"""Rollout, correspondence and latch tests of the APF experts (issue 3).
+"""Rollout, correspondence and latch tests of the APF experts, and their one source of gains.
 
-Behaviour the issue asks for that the tuned defaults do not (yet) achieve is marked
+Behaviour the design asks for (docs/design.md) that the tuned defaults do not (yet) achieve is marked
 ``xfail(strict=True)`` with the measured reason, so that a fix shows up as XPASS.
 """
 
@@ -70,7 +70,7 @@ def test_composite_hexagon9():
     res = _rollout(CompositeVAPF, "hexagon9", list(range(6)))
     assert sum(r["collisions"] for r in res) == 0
     assert sum(r["local_minima"] for r in res) == 0
-    # SPEC §6 success (E <= 0.2 m against the radius-r_a template) is out of reach for N = 9: with
+    # success (docs/metrics.md: E <= 0.2 m against the radius-r_a template) is out of reach for N = 9: with
     # the paper's k_r the unobstructed equilibrium radius is ~1.37 r_a (E ~ 0.4 m), see
     # test_hexagon9_equilibrium_bias; so success is not asserted here.
 
@@ -128,7 +128,7 @@ def test_leader_follower_forest_50_seeds():
 
 
 def test_undamped_sense_frees_the_rigid_leader():
-    """Forest seed 30: with SPEC §4's literal sense rule (t·F_des > 0) the rigid leader, cruising
+    """Forest seed 30: with the paper's literal sense rule (t·F_des > 0) the rigid leader, cruising
     faster than k_t·d/k_m so that its damping outweighs its pull, picks the sense that leads back
     and is then held between two cylinders; picking it from the undamped pull F_a does not."""
     (literal,), _ = rollout("forest", LeaderFollower(Gains(undamped_sense=False)), [30], undamped_sense=False)
@@ -460,7 +460,7 @@ def test_env_gain_overrides_reach_the_followers_and_explicit_gains_must_agree():
 
 
 def test_env_gain_override_reaches_leader_and_followers_in_a_rollout():
-    """The issue's probe on ``paper``: k_o = 20, δ0 = 1 set on the env alone gave 28.06 m / 0.740 m
+    """A gain sweep's point on ``paper``: k_o = 20, δ0 = 1 set on the env alone gave 28.06 m / 0.740 m
     in v0.1-lab (only the leader saw it); with the expert taking the env's gains, 26.79 m / 0.439 m
     (as setting both did there)."""
     (rec,), _ = rollout("paper", CompositeVAPF(), [0], k_o=20.0, delta0=1.0)

@@ -232,7 +232,7 @@ def test_shipped_model_loads_and_completes_an_episode():
 
 @pytest.mark.skipif(not SHIPPED.exists(), reason="models/residual_ppo.zip not trained yet")
 def test_shipped_model_beats_the_expert_on_paper_and_forest_and_matches_its_config():
-    """The README's target rows: on ``paper`` and on forest seeds 0-19 the shipped residual's mean
+    """The shipped residual's target rows (docs/residual-learning.md): on ``paper`` and on forest seeds 0-19 the shipped residual's mean
     E is at least 30 % below the composite's, with no collision, no local minimum, every episode a
     success and the path within +3 %; and it is the per-drone residual faded by the formation's
     clearance that its config.json says."""

@@ -96,8 +96,8 @@ def test_collision_terminates_all_agents():
 
 
 def test_undefined_metrics_are_none_in_infos_and_nan_in_the_metrics():
-    """A collided episode has no reconfiguration or success time: NaN in core.episode_metrics (SPEC
-    §6), None in the infos of the PettingZoo env and of the SB3 VecEnv (NaN != NaN would make two
+    """A collided episode has no reconfiguration or success time: NaN in core.episode_metrics
+    (docs/metrics.md), None in the infos of the PettingZoo env and of the SB3 VecEnv (NaN != NaN would make two
     identical episodes' infos unequal), every defined metric the same in both."""
     env = vapf_env.parallel_env("collinear")
     env.reset(seed=0)

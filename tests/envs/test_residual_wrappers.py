@@ -48,7 +48,7 @@ def test_residual_action_and_penalty():
 def test_spec_call_with_scale_shorthand():
     env = vapf_env.parallel_env("paper")
     renv = ResidualParallelEnv(env, vapf_env_expert(), scale=0.3)
-    assert renv.residual == ResidualConfig(scale=0.3)  # the shipped gate and fade, the SPEC's scale
+    assert renv.residual == ResidualConfig(scale=0.3)  # the shipped gate and fade, scale 0.3
     with pytest.raises(ValueError, match="scale"):
         ResidualParallelEnv(vapf_env.parallel_env("paper"), vapf_env_expert(), scale=0.0)
 
