@@ -2,11 +2,12 @@
 
 Every run records its configuration: each dataclass here serialises to a plain
 ``dict`` (``to_dict``) and back (``from_dict``), and :class:`EnvConfig` also to
-and from JSON / YAML files.
+and from JSON / YAML files. :class:`ResidualConfig` is the one recipe by which a residual
+action is added to the expert's.
 
 Defaults of the formation gains come from the paper's parameter table
-(SPEC.md §3). The gains the paper does not give were tuned so that the expert
-behaviour of issue 3 holds on every built-in scenario:
+(docs/design.md). The gains the paper does not give were tuned so that the experts avoid
+every built-in scenario's obstacles without collisions or local minima:
 
 ==========  =======  ========================================================
 symbol      default  meaning / how chosen
@@ -17,7 +18,7 @@ k_r         4        inter-drone Coulomb repulsion [m³/s²] (paper)
 k_t         2        leader-target attraction [1/s²] (paper)
 k_m         1.5      leader damping [1/s] (paper)
 d           2        switching distance [m] (paper)
-k_v         3        follower relative-velocity damping [1/s] (SPEC resolution)
+k_v         3        follower relative-velocity damping [1/s] (added, docs/design.md)
 k_o         5        obstacle barrier gain [m/s²] (tuned, see below)
 delta0      1.5      influence clearance δ0 (normalised, tuned)
 k_p         9        leader-follower slot gain [1/s²] (tuned: ω = 3 rad/s)
@@ -28,7 +29,7 @@ undamped_sense True  vortex sense from the undamped desired force (added, see la
 ==========  =======  ========================================================
 
 Two terms are added to the paper's laws, because with the paper's gains under the
-a_max = 6 m/s² actuator limit the literal laws collide (measured, issue 3):
+a_max = 6 m/s² actuator limit the literal laws collide (measured; docs/design.md):
 
 * ``attraction_max``: the cubic attraction F_na = −k_s d (|d|² − r_a²) reaches 60-135 m/s²
   when a follower is cut off behind a cylinder; after the norm clip to a_max it wipes out
@@ -61,12 +62,17 @@ __all__ = [
     "Gains",
     "RewardWeights",
     "EnvConfig",
+    "ResidualConfig",
+    "check_gains",
     "LEADER_MODES",
     "ENVELOPES",
+    "FADES",
 ]
 
 LEADER_MODES = ("composite", "conventional", "rigid", "agent")
 ENVELOPES = ("ellipsoid", "sphere")
+#: whose clearance fades a residual (:class:`ResidualConfig`)
+FADES = ("own", "formation")
 
 
 def _check_finite(obj: Any) -> None:
@@ -122,7 +128,10 @@ class _Serialisable:
 
 @dataclass(frozen=True)
 class Gains(_Serialisable):
-    """Formation and avoidance gains (SPEC.md §3-§4).
+    """Formation and avoidance gains [SI units] (docs/design.md).
+
+    The env is the one source of truth: the core's virtual leader and every expert built without
+    explicit gains act with ``EnvConfig.gains`` (:func:`check_gains`).
 
     Attributes:
         r_a: formation radius [m].
@@ -141,7 +150,7 @@ class Gains(_Serialisable):
         attraction_max: norm cap of the follower attraction F_na [m/s²]; a huge value is the
             paper's unbounded cubic law.
         undamped_sense: pick the vortex sense on entry from the desired force without its
-            damping term (F_na + F_rn for a follower, F_a for the leader); False is SPEC §4's
+            damping term (F_na + F_rn for a follower, F_a for the leader); False is the paper's
             literal t·F_des > 0 (see :func:`vapf_env.laws.avoidance` for why).
     """
 
@@ -166,6 +175,22 @@ class Gains(_Serialisable):
         _check_nonneg(self, ("k_s", "k_r", "k_t", "k_m", "k_v", "k_o", "k_p", "k_pv", "k_n"))
         if not isinstance(self.undamped_sense, bool):
             raise ValueError(f"Gains.undamped_sense must be a bool, got {self.undamped_sense!r}")
+
+
+def check_gains(explicit: "Gains | None", env: "Gains", who: str) -> "Gains":
+    """The gains an expert acts with in an env whose gains are ``env``: ``env`` when ``explicit`` is
+    None (one source of truth), else ``explicit`` when it equals ``env``. Raises ``ValueError``
+    naming the fields that differ (an expert and its env must not disagree silently)."""
+    if explicit is None or explicit is env:
+        return env
+    if not isinstance(explicit, Gains):
+        raise TypeError(f"{who}: gains must be a vapf_env.config.Gains or None, got {type(explicit).__name__}")
+    if explicit == env:
+        return env
+    diff = [f"{f.name}={getattr(explicit, f.name)!r} (env {getattr(env, f.name)!r})" for f in fields(Gains)
+            if getattr(explicit, f.name) != getattr(env, f.name)]
+    raise ValueError(f"{who}: its explicit gains differ from the env's in {', '.join(diff)}; build the expert "
+                     f"without gains to act with the env's, or set them on the env (e.g. parallel_env(..., k_o=...))")
 
 
 @dataclass(frozen=True)
@@ -229,7 +254,8 @@ class EnvConfig(_Serialisable):
         pos_scale: length scale that normalises positions in observations [m].
         max_obstacles: pad every lane to this many obstacles (None: the scenario's maximum).
         dt, horizon, floor, r_drone: overrides of the scenario's values (None keeps them).
-        gains: the formation gains used by the env's virtual leader.
+        gains: the formation gains of the env's virtual leader and of every expert acting in the
+            env without explicit gains (one source of truth).
         reward: the reward weights.
     """
 
@@ -333,6 +359,45 @@ class EnvConfig(_Serialisable):
         if reward:
             cfg = dataclasses.replace(cfg, reward=dataclasses.replace(cfg.reward, **reward))
         return cfg
+
+
+@dataclass(frozen=True)
+class ResidualConfig(_Serialisable):
+    """How a residual action is added to the expert's, shared by every residual adapter, the
+    residual policies and the teacher (docs/residual-learning.md).
+
+    With the expert's normalised action e ``(3,)`` and the residual a ``(3,)`` of a follower,
+
+        applied = clip(e + scale · w · clip(a, -1, 1), -1, 1)  (per component),
+
+    w = clip(δ / gate, 0, 1), δ the smallest normalised clearance to an active obstacle of the
+    follower itself (``fade="own"``) or of any follower of its environment (``fade="formation"``:
+    one weight for the formation); w = 1 where ``gate`` = 0. The residual fades out near cylinders
+    and is 0 on an envelope; a zero residual is the expert bit for bit.
+
+    Attributes:
+        scale: residual scale, > 0 (normalised action per unit of residual).
+        gate: normalised clearance δ below which the residual fades, >= 0 (0: no fade).
+        fade: ``"own"`` or ``"formation"`` (see above).
+
+    The defaults are the recipe of the shipped ``models/residual_ppo.zip``.
+    """
+
+    scale: float = 0.8
+    gate: float = 1.5
+    fade: str = "formation"
+
+    def __post_init__(self) -> None:
+        for name in ("scale", "gate"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)):
+                raise ValueError(f"ResidualConfig.{name} must be a number, got {v!r}")
+            object.__setattr__(self, name, float(v))
+        _check_finite(self)
+        _check_pos(self, ("scale",))
+        _check_nonneg(self, ("gate",))
+        if self.fade not in FADES:
+            raise ValueError(f"ResidualConfig.fade must be one of {FADES}, got {self.fade!r}")
 
 
 _NESTED = {("EnvConfig", "gains"): Gains, ("EnvConfig", "reward"): RewardWeights}

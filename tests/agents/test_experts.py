@@ -1,6 +1,6 @@
-"""Rollout, correspondence and latch tests of the APF experts (issue 3).
+"""Rollout, correspondence and latch tests of the APF experts, and their one source of gains.
 
-Behaviour the issue asks for that the tuned defaults do not (yet) achieve is marked
+Behaviour the design asks for (docs/design.md) that the tuned defaults do not (yet) achieve is marked
 ``xfail(strict=True)`` with the measured reason, so that a fix shows up as XPASS.
 """
 
@@ -70,7 +70,7 @@ def test_composite_hexagon9():
     res = _rollout(CompositeVAPF, "hexagon9", list(range(6)))
     assert sum(r["collisions"] for r in res) == 0
     assert sum(r["local_minima"] for r in res) == 0
-    # SPEC §6 success (E <= 0.2 m against the radius-r_a template) is out of reach for N = 9: with
+    # success (docs/metrics.md: E <= 0.2 m against the radius-r_a template) is out of reach for N = 9: with
     # the paper's k_r the unobstructed equilibrium radius is ~1.37 r_a (E ~ 0.4 m), see
     # test_hexagon9_equilibrium_bias; so success is not asserted here.
 
@@ -128,7 +128,7 @@ def test_leader_follower_forest_50_seeds():
 
 
 def test_undamped_sense_frees_the_rigid_leader():
-    """Forest seed 30: with SPEC §4's literal sense rule (t·F_des > 0) the rigid leader, cruising
+    """Forest seed 30: with the paper's literal sense rule (t·F_des > 0) the rigid leader, cruising
     faster than k_t·d/k_m so that its damping outweighs its pull, picks the sense that leads back
     and is then held between two cylinders; picking it from the undamped pull F_a does not."""
     (literal,), _ = rollout("forest", LeaderFollower(Gains(undamped_sense=False)), [30], undamped_sense=False)
@@ -271,7 +271,9 @@ OBSTACLES = [((6.0, 0.0, 1.5), 0.5, 3.0, True),   # tall: horizontal vortex, und
 
 
 def _compare(state, latch_in, obstacles, gains=None):
-    expert = CompositeVAPF(gains)
+    if gains is not None:  # the env's gains, which the expert takes (one source of truth)
+        state = state.replace(config=state.config.replace(gains=gains))
+    expert = CompositeVAPF()
     b, n, m = state.pos.shape[0], state.pos.shape[1], state.num_obstacles
     expert._latch = np.array(latch_in, dtype=np.int8).reshape(b, n, m)
     expert._episode = state.episode_id.copy()
@@ -281,7 +283,7 @@ def _compare(state, latch_in, obstacles, gains=None):
     for lane in range(b):
         ref_mu, ref_latch = ref_composite(state.pos[lane].tolist(), state.vel[lane].tolist(),
                                           state.leader_pos[lane].tolist(), state.leader_vel[lane].tolist(),
-                                          obstacles, latch_in[lane], expert.gains, r_drone=c.r_drone,
+                                          obstacles, latch_in[lane], expert.gains_for(state), r_drone=c.r_drone,
                                           floor=c.floor, floor_length=c.floor_length)
         np.testing.assert_allclose(mu[lane], np.array(ref_mu), rtol=1e-9, atol=1e-9)
         np.testing.assert_array_equal(expert.latch[lane], np.array(ref_latch))
@@ -334,7 +336,7 @@ def test_latch_held_on_trajectory():
         s = core.state
         a = expert(s)
         _, delta, _ = laws.clearance(s.pos, s.obstacle_field())
-        field_inside.append((delta < expert.gains.delta0) & s.obstacle_active[:, None, :])
+        field_inside.append((delta < s.config.gains.delta0) & s.obstacle_active[:, None, :])
         codes.append(expert.latch.copy())
         res = core.step(a * s.config.a_max)
         if res.terminated[0] or res.truncated[0]:
@@ -430,3 +432,43 @@ def test_leader_follower_slots():
     # slots stay fixed during the episode
     core.step(lf(core.state) * 6)
     np.testing.assert_array_equal(lf.slots, slots)
+
+
+# ----------------------------------------------------------------------------- one source of gains
+def test_env_gain_overrides_reach_the_followers_and_explicit_gains_must_agree():
+    """Gains have one source of truth: an expert built without gains acts with its env's, so an env
+    override of k_o, δ0 or k_v changes the followers' accelerations; explicit gains that differ
+    from the env's raise, naming the fields."""
+    from helpers import moved_core
+
+    state = moved_core("forest", seeds=(0, 1, 2), steps=250).state
+    _, delta, _ = laws.clearance(state.pos, state.obstacle_field())
+    assert (np.where(state.obstacle_active[:, None, :], delta, np.inf) < 1.0).any()  # k_o and δ0 act
+    base = CompositeVAPF().follower_accel(state)
+    for change in (dict(k_o=20.0), dict(delta0=1.0), dict(k_v=1.0), dict(k_o=20.0, delta0=1.0, k_v=1.0)):
+        env = state.replace(config=state.config.replace(gains=state.config.gains.replace(**change)))
+        mu = CompositeVAPF().follower_accel(env)
+        assert np.abs(mu - base).max() > 1e-3, change
+        # explicit gains equal to the env's are the same thing, bit for bit
+        np.testing.assert_array_equal(CompositeVAPF(env.config.gains).follower_accel(env), mu)
+        for cls in (CompositeVAPF, ConventionalAPF, LeaderFollower):
+            with pytest.raises(ValueError, match="|".join(f"{k}={v!r} \\(env" for k, v in change.items())):
+                cls(env.config.gains)(state)
+    with pytest.raises(ValueError, match=r"k_o=20\.0 \(env 5\.0\), delta0=1\.0 \(env 1\.5\)"):
+        CompositeVAPF(Gains(k_o=20.0, delta0=1.0)).follower_accel(state)
+    assert repr(CompositeVAPF()) == "CompositeVAPF()"
+
+
+def test_env_gain_override_reaches_leader_and_followers_in_a_rollout():
+    """A gain sweep's point on ``paper``: k_o = 20, δ0 = 1 set on the env alone gave 28.06 m / 0.740 m
+    in v0.1-lab (only the leader saw it); with the expert taking the env's gains, 26.79 m / 0.439 m
+    (as setting both did there)."""
+    (rec,), _ = rollout("paper", CompositeVAPF(), [0], k_o=20.0, delta0=1.0)
+    assert round(rec["path_length"], 2) == 26.79 and round(rec["formation_error_mean"], 3) == 0.439
+    with pytest.raises(ValueError, match="k_o"):
+        rollout("paper", CompositeVAPF(Gains()), [0], k_o=20.0)
+    import vapf_env
+    from vapf_env.wrappers import ResidualParallelEnv
+
+    with pytest.raises(ValueError, match="k_o"):
+        ResidualParallelEnv(vapf_env.parallel_env("paper", k_o=20.0), CompositeVAPF(Gains()))

@@ -9,6 +9,7 @@ import pytest
 import vapf_env
 from vapf_env.core import FormationCore
 from vapf_env.observation import follower_layout, observe_followers
+from vapf_env.config import ResidualConfig
 from vapf_env.vec_env import VecFormationEnv, residual_action
 
 pytest.importorskip("stable_baselines3")
@@ -148,7 +149,9 @@ def test_step_before_reset_and_bad_args():
     with pytest.raises(ValueError):
         VecFormationEnv(num_envs=0)
     with pytest.raises(ValueError):
-        VecFormationEnv(num_envs=1, residual_scale=-1.0)
+        VecFormationEnv(num_envs=1, expert=_expert(), scale=-1.0)
+    with pytest.raises(ValueError, match="residual mode"):
+        VecFormationEnv(num_envs=1, scale=0.3)
     with pytest.raises(KeyError):
         VecFormationEnv(num_envs=1, not_an_option=3)
     with pytest.raises(ValueError, match="leader"):
@@ -174,14 +177,14 @@ def test_seed_reproducible_and_returned_per_lane():
 def test_vecenv_methods_and_render():
     v = VecFormationEnv(num_envs=2, scenario="paper", render_mode="rgb_array")
     v.reset()
-    assert v.get_attr("residual_scale") == [0.3] * v.num_envs
+    assert v.get_attr("residual") == [None] * v.num_envs
     assert v.get_attr("render_mode", indices=[0, 4]) == ["rgb_array", "rgb_array"]
-    v.set_attr("residual_scale", 0.2)
-    assert v.get_attr("residual_scale", indices=1) == [0.2]
+    v.set_attr("terminate_on_success", False)
+    assert v.get_attr("terminate_on_success", indices=1) == [False]
     assert v.env_method("seed", 3, indices=[0, 1]) == [v.seed(3)] * 2
     assert v.env_is_wrapped(gym.Wrapper) == [False] * v.num_envs
     with pytest.raises(IndexError):
-        v.get_attr("residual_scale", indices=[99])
+        v.get_attr("residual", indices=[99])
     v.step(np.zeros((v.num_envs, 3), np.float32))
     frame = v.render()
     assert frame.ndim == 3 and frame.shape[2] == 3 and frame.dtype == np.uint8
@@ -213,7 +216,7 @@ def test_zero_residual_is_expert_bit_for_bit(scenario):
     for k in range(steps):
         e = ref_expert(core.state)
         np.testing.assert_array_equal(obs[:, v.layout.slice("expert_action")], e.reshape(b * n, 3).astype(np.float32))
-        res = core.step(e * core.config.a_max, residual=np.zeros_like(e))
+        res = core.step(e * core.config.a_max)  # a zero residual: no penalty
         obs, rew, done, infos = v.step(zero)
         if done.any():
             break
@@ -242,22 +245,26 @@ def test_success_termination_can_be_disabled_for_training():
     assert k_off == 700 and trunc_off and ok_off  # ran to the horizon; success was recorded
 
 
-def test_slot_error_layout_extends_residual_obs():
-    from vapf_env.observation import slot_errors
 
-    v = VecFormationEnv(num_envs=2, scenario="random", seed=1, expert=_expert(), slot_error_obs=True)
-    base = follower_layout(v.num_followers, v.config.num_obstacle_obs)
-    assert v.layout.names[-2:] == ("expert_action", "slot_error")
-    assert v.observation_space.shape == (base.dim + 6,)
-    obs = v.reset()
-    assert all(v.observation_space.contains(o) for o in obs)
-    se = obs[:, v.layout.slice("slot_error")].reshape(2, v.num_followers, 3)
-    np.testing.assert_array_equal(se, slot_errors(v.core.state).astype(np.float32))
-    # RMS over the followers of the slot error is the formation error E
-    np.testing.assert_allclose(np.sqrt((slot_errors(v.core.state) ** 2).sum(axis=(1, 2)) / v.num_followers),
-                               v.core.error, atol=1e-12)
-    # the rest of the observation is the flag-free residual observation
-    w = VecFormationEnv(num_envs=2, scenario="random", seed=1, expert=_expert())
-    np.testing.assert_array_equal(obs[:, :-3], w.reset())
-    with pytest.raises(ValueError, match="slot_error_obs"):
-        VecFormationEnv(num_envs=1, scenario="paper", expert=_expert(), slot_error_obs=1)
+
+def test_env_gain_overrides_reach_the_expert():
+    """One source of gains: VecFormationEnv(..., k_o=...) (and so vapf-train --env k_o=...) changes
+    the expert's follower actions, not only the core's leader."""
+    from agents import CompositeVAPF
+    from vapf_env.config import Gains
+
+    kw = dict(num_envs=2, scenario="forest", seed=0, expert=_expert())
+    plain, tuned = VecFormationEnv(**kw), VecFormationEnv(**kw, k_o=20.0, delta0=1.0, k_v=1.0)
+    plain.reset()
+    tuned.reset()
+    zero = np.zeros((plain.num_envs, 3), np.float32)
+    sl = tuned.layout.slice("expert_action")
+    differ = False
+    for _ in range(200):
+        o_p, o_t = plain.step(zero)[0], tuned.step(zero)[0]
+        want = CompositeVAPF(tuned.config.gains)(tuned.core.state).reshape(-1, 3).astype(np.float32)
+        np.testing.assert_array_equal(o_t[:, sl], want)
+        differ |= not np.array_equal(o_p[:, sl], o_t[:, sl])
+    assert differ
+    with pytest.raises(ValueError, match="k_o=5.0 \\(env 20.0\\)"):
+        VecFormationEnv(num_envs=1, scenario="paper", expert=CompositeVAPF(Gains()), k_o=20.0)

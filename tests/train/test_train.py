@@ -42,7 +42,8 @@ def test_ppo_residual_smoke_run(tmp_path, capsys):
     ckpt = run / "residual_ppo.zip"
     assert ckpt.is_file()
     cfg = json.loads((run / "config.json").read_text())
-    assert cfg["algo"] == "ppo" and cfg["residual"] is True and cfg["scale"] == 0.3
+    assert cfg["algo"] == "ppo" and cfg["residual"] is True
+    assert cfg["residual_config"] == {"scale": 0.8, "gate": 1.5, "fade": "formation"}  # ResidualConfig()
     assert cfg["scenario"] == "random" and cfg["expert"] == "composite"
     assert cfg["env_config"]["horizon"] == 2.0 and cfg["timesteps_done"] >= 2048
     hist = json.loads((run / "eval.json").read_text())
@@ -113,29 +114,53 @@ def test_ppo_from_scratch_smoke_run(tmp_path):
     assert Path(run / "config.json").is_file()
 
 
-@pytest.mark.parametrize("flag", ["slot_error_obs", "leader_accel_obs"])
-def test_obs_flag_is_recorded_and_round_trips(tmp_path, flag):
-    """vapf-train --slot-error-obs / --leader-accel-obs: refused without residual mode, recorded in
-    config.json (only when on), and rebuilt by ResidualPolicy, which acts in a PettingZoo env."""
-    option = "--" + flag.replace("_", "-")
-    assert getattr(parse_args([]), flag) is False
-    assert getattr(parse_args([option]), flag) is True
-    with pytest.raises(SystemExit):
-        parse_args([option, "--no-residual"])
-    run = tmp_path / "run"
-    assert main(["--timesteps", "512", "--num-envs", "2", "--n-steps", "128", "--batch-size", "128",
-                 "--n-epochs", "1", "--eval-freq", "0", "--run-dir", str(run), option, *TINY]) == 0
-    cfg = json.loads((run / "config.json").read_text())
-    assert cfg[flag] is True and cfg["args"][flag] is True
-    other = {"slot_error_obs", "leader_accel_obs"} - {flag}
-    assert not other & {k for k in cfg if k != "args"}
-    policy = ResidualPolicy.load(run / "residual_ppo.zip")
-    assert getattr(policy, flag) and policy.model.observation_space.shape == (cfg["obs_dim"],)
-    env = vapf_env.parallel_env("paper", horizon=2.0)
-    env.reset(seed=0)
-    assert set(policy.actions(env)) == set(env.possible_agents)
-    # runs without the flag write no field (configs of earlier runs read the same)
-    plain = tmp_path / "plain"
-    assert main(["--timesteps", "256", "--num-envs", "1", "--n-steps", "256", "--batch-size", "128",
-                 "--n-epochs", "1", "--eval-freq", "0", "--run-dir", str(plain), *TINY]) == 0
-    assert flag not in {k for k in json.loads((plain / "config.json").read_text()) if k != "args"}
+
+
+def test_every_option_is_declared_once_with_help_and_default_and_help_skips_torch():
+    """Args is the one declaration: the parser has one option per field, each with its help text
+    and default in --help, and --help documents the run directory without importing torch."""
+    import dataclasses
+    import subprocess
+    import sys
+
+    from train.train import build_parser
+
+    fields = dataclasses.fields(Args)
+    actions = [a for a in build_parser()._actions if a.dest != "help"]
+    assert [a.dest for a in actions] == [f.name for f in fields]
+    for a in actions:
+        assert a.help and "(default: " in a.help and a.help.count("(default: ") == 1, a.dest
+    code = ("import sys\nfrom train.train import main\ntry:\n    main(['--help'])\nexcept SystemExit:\n    pass\n"
+            "assert 'torch' not in sys.modules and 'stable_baselines3' not in sys.modules, 'imported'\n")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    for word in ("config.json", "best/NAME.zip", "tb/", "eval.csv", "learning_curve.png", "--eval-seeds SEEDS",
+                 "(default: 1000-1007)", "--no-success-termination", "(default: 0.8)"):
+        assert word in " ".join(proc.stdout.split()), word  # argparse wraps the help
+
+
+def test_the_shipped_command_parses_to_the_shipped_settings():
+    """models/config.json's ``command`` gives every setting its ``args`` recorded; what the
+    recorded args hold beyond Args are the options removed after v0.1-lab, at neutral values."""
+    import shlex
+
+    from agents.residual import REMOVED_OPTIONS
+
+    shipped = json.loads((Path(__file__).resolve().parents[2] / "models" / "config.json").read_text())
+    words = shlex.split(shipped["command"])
+    assert words[0] == "vapf-train"
+    args = json.loads(json.dumps(dataclasses_asdict(parse_args(words[1:]))))
+    recorded = shipped["args"]
+    assert {k: recorded[k] for k in args} == args
+    assert set(recorded) - set(args) == {"slot_error_obs", "leader_accel_obs", "residual_common", "use_sde",
+                                         "sde_sample_freq", "teacher_gate", "teacher_fade"}
+    assert all(recorded[k] == v for k, v in REMOVED_OPTIONS.items() if k in recorded)
+    from train.train import residual_config
+
+    assert residual_config(parse_args(words[1:])).to_dict() == {"scale": 0.8, "gate": 1.5, "fade": "formation"}
+
+
+def dataclasses_asdict(obj):
+    import dataclasses
+
+    return dataclasses.asdict(obj)
