@@ -168,25 +168,22 @@ class Gains(_Serialisable):
             raise ValueError(f"Gains.undamped_sense must be a bool, got {self.undamped_sense!r}")
 
 
+#: reward weights removed from :class:`RewardWeights` (abandoned experiments; git tag v0.1-lab has
+#: them). A saved config may still name one with the value 0, which is what they all defaulted to.
+REMOVED_REWARD_WEIGHTS = ("radial", "residual_l1", "slot")
+
+
 @dataclass(frozen=True)
 class RewardWeights(_Serialisable):
-    """Weights of the shaped reward (SPEC.md §7).
+    """Weights of the shaped reward (see docs/design.md).
 
-    r = -formation·E - collision·[collided] + progress·Δ(leader distance to target)/s_ref
-        - effort·|a|² - residual·|residual|² - residual_l1·|residual|₁ - radial·| |p_n − p_l| − r_a |
-        - slot·|slot_error_n|
+    r_n = -formation·E - collision·[collided] + progress·Δ(leader distance to target)/(v_max·dt)
+          - effort·|a_n|² - residual·|residual_n|²
 
-    ``E`` is the formation error [m], ``a`` the agent's normalised action and the progress term
-    is the decrease of the leader-target distance during the step, divided by ``v_max·dt`` so
-    that it lies in [-1, 1]. The radial term is each follower's own distance from the formation
-    sphere [m]: every template slot lies at radius r_a, so it is a per-drone lower bound of that
-    drone's share of E, a credit the shared E does not give (0 by default: SPEC §7's reward).
-    ``residual_l1`` prices a small constant residual linearly, where the quadratic term does not
-    (0 by default). The slot term is each follower's own slot error [m]
-    (:func:`vapf_env.observation.slot_errors`: its best-fit template slot, the fit that attains E,
-    minus its position, on the state after the step); the RMS of |slot_error_n| over the followers
-    is E, so it splits the shared E into per-drone credit (0 by default; needs N <= 6 followers,
-    :class:`vapf_env.core.FormationCore` raises ``ValueError`` otherwise).
+    ``E`` is the formation error [m] (shared by the followers), ``a_n`` follower n's normalised
+    action (applied μ / a_max) and the progress term the decrease of the leader-target distance
+    during the step, divided by ``v_max·dt`` so that it lies in [-1, 1]. The residual term applies
+    where the core is given a residual (the residual adapters).
     """
 
     formation: float = 1.0
@@ -194,14 +191,26 @@ class RewardWeights(_Serialisable):
     progress: float = 0.5
     effort: float = 0.01
     residual: float = 0.1
-    radial: float = 0.0
-    residual_l1: float = 0.0
-    slot: float = 0.0
 
     def __post_init__(self) -> None:
         _check_finite(self)
-        _check_nonneg(self, ("formation", "collision", "progress", "effort", "residual", "radial", "residual_l1",
-                             "slot"))
+        _check_nonneg(self, ("formation", "collision", "progress", "effort", "residual"))
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> "RewardWeights":
+        """As :meth:`_Serialisable.from_dict`; the keys of :data:`REMOVED_REWARD_WEIGHTS` are
+        accepted with the value 0 (and dropped), so that configs written before their removal
+        load; any other value raises ``ValueError`` naming the key."""
+        if isinstance(data, Mapping) and any(k in data for k in REMOVED_REWARD_WEIGHTS):
+            data = dict(data)
+            for key in REMOVED_REWARD_WEIGHTS:
+                if key in data:
+                    value = data.pop(key)
+                    if isinstance(value, bool) or not isinstance(value, (int, float)) or value != 0:
+                        raise ValueError(
+                            f"RewardWeights.{key}={value!r}: this reward term was removed; only 0 is accepted "
+                            f"(reproduce runs that used it with git tag v0.1-lab)")
+        return super().from_dict(data)
 
 
 @dataclass(frozen=True)

@@ -161,7 +161,6 @@ class _Consts:
         self.tail_a = (float(c.hold_time), float(c.formation_tol))
         self.tail_b = (float(c.goal_radius), float(c.v_max * c.dt), float(w.formation), float(w.collision),
                        float(w.progress), float(w.effort), float(w.residual))
-        self.tail_c = (float(c.gains.r_a), float(w.radial), float(w.residual_l1))
 
 
 _CONSTS: dict[int, _Consts] = {}
@@ -366,46 +365,17 @@ def _z_static(obstacle_vel: np.ndarray) -> bool:
     return memo[1]
 
 
-def shaped_reward(weights, *, error, collided, progress, action, residual=None, radial_error=None,
-                  slot_error=None):
-    """Shaped reward per follower ``(B, N)`` (SPEC §7; weights in :class:`RewardWeights`).
+def shaped_reward(weights, *, error, collided, progress, action, residual=None):
+    """Shaped reward per follower ``(B, N)`` (weights in :class:`RewardWeights`).
 
     Args: error ``(B,)`` formation error [m]; collided ``(B,)``; progress ``(B,)`` normalised
-    leader progress in [-1, 1]; action ``(B, N, 3)`` normalised; residual ``(B, N, 3)`` or None;
-    radial_error ``(B, N)`` | |p_n − p_l| − r_a | [m] (used where ``weights.radial`` > 0);
-    slot_error ``(B, N)`` |slot_error_n| [m] (:func:`slot_error_norms`; used where ``weights.slot`` > 0).
+    leader progress in [-1, 1]; action ``(B, N, 3)`` normalised; residual ``(B, N, 3)`` or None.
     """
     shared = -weights.formation * error - weights.collision * collided + weights.progress * progress
     own = -weights.effort * (action * action).sum(axis=2)
     if residual is not None:
         own = own - weights.residual * (residual * residual).sum(axis=2)
-        if weights.residual_l1 > 0:
-            a = np.abs(residual)
-            own = own - weights.residual_l1 * ((a[..., 0] + a[..., 1]) + a[..., 2])
-    if weights.radial > 0 and radial_error is not None:
-        own = own - weights.radial * radial_error
-    if weights.slot > 0 and slot_error is not None:
-        own = own - weights.slot * slot_error
     return shared[:, None] + own
-
-
-def slot_error_norms(state: State) -> np.ndarray:
-    """|slot_error_n| ``(B, N)`` [m] of the reward's slot term: the norm of each follower's
-    :func:`vapf_env.observation.slot_errors` (its best-fit slot minus its position; N <= 6)."""
-    from .observation import slot_errors
-
-    e = slot_errors(state)
-    return np.sqrt((e * e).sum(axis=2))
-
-
-def check_slot_reward(config: EnvConfig, num_followers: int) -> None:
-    """``ValueError`` where the reward's slot term is on (``config.reward.slot`` > 0) and undefined
-    (more than :data:`vapf_env.metrics.FIT_MAX_FOLLOWERS` = 6 followers)."""
-    from .metrics import FIT_MAX_FOLLOWERS
-
-    if config.reward.slot > 0 and num_followers > FIT_MAX_FOLLOWERS:
-        raise ValueError(f"reward_slot={config.reward.slot!r} > 0 needs N <= {FIT_MAX_FOLLOWERS} followers (the "
-                         f"exact best fit of vapf_env.metrics.formation_fit); this scenario has {num_followers}")
 
 
 @dataclass
@@ -448,7 +418,6 @@ class FormationCore:
         self.config = resolve_config(self.source, base)
         self.num_envs = int(num_envs)
         self.num_followers = self.source.num_followers
-        check_slot_reward(self.config, self.num_followers)
         self.num_obstacles = int(self.config.max_obstacles)
         self.horizon_steps = max(1, int(round(self.config.horizon / self.config.dt)))
         self.template = thomson_template(self.num_followers, self.config.gains.r_a)
@@ -604,8 +573,6 @@ class FormationCore:
         if _k.ENABLED:
             res = self._step_kernels(prev, new, mu, lmu, residual)
             if res is not None:
-                if c.reward.slot > 0:  # after the fused kernel, on the new state (as shaped_reward below)
-                    res.reward -= c.reward.slot * slot_error_norms(new)
                 return res
         rel = new.pos - new.leader_pos[:, None, :]
         error = formation_error(rel, self.template, state=self._fe_state)
@@ -634,11 +601,8 @@ class FormationCore:
         terminated = hit | success
         truncated = at_horizon & ~terminated
         progress = (laws.norm(prev.leader_pos - prev.target_pos) - d_goal_now) / (c.v_max * c.dt)
-        radial_error = np.abs(laws.norm(rel) - c.gains.r_a) if c.reward.radial > 0 else None
-        slot_error = slot_error_norms(new) if c.reward.slot > 0 else None
         reward = shaped_reward(c.reward, error=error, collided=hit.astype(float), progress=progress,
-                               action=mu / c.a_max, residual=residual, radial_error=radial_error,
-                               slot_error=slot_error)
+                               action=mu / c.a_max, residual=residual)
         return StepResult(reward=reward, terminated=terminated, truncated=truncated, collided=hit,
                           success=success, formation_error=error, aircraft=air, mu=mu, leader_mu=lmu)
 
@@ -697,7 +661,7 @@ class FormationCore:
                  acc.pair_sum, acc.pair_min, acc.pair_max, acc.heading_sq, acc.pitch_sq, acc.rate_count, acc.prev_alpha,
                  acc.prev_beta, acc.prev_moving, acc.effort, acc.max_bank,
                  self.goal_pos, prev.target_pos, self.goal_time, new.step, int(self.horizon_steps), *k.tail_a,
-                 *k.tail_b, k.a_max, residual if residual is not None else mu, residual is not None, *k.tail_c,
+                 *k.tail_b, k.a_max, residual if residual is not None else mu, residual is not None,
                  acc.success, acc.time_to_goal, success, terminated, truncated, reward)
         else:  # another accumulator: its own update between the two kernels
             _k.step_measure(new.pos, new.vel, mu, new.leader_pos, new.leader_vel, new.target_pos, field.center,
@@ -712,7 +676,7 @@ class FormationCore:
             _k.step_tail(new.leader_pos, self.goal_pos, prev.leader_pos, prev.target_pos, d_goal, new.time,
                          self.goal_time, new.step, int(self.horizon_steps), hit, acc.collisions, acc.formed_start,
                          *k.tail_a, error, *k.tail_b, mu, k.a_max, residual if residual is not None else mu,
-                         residual is not None, new.pos, *k.tail_c, acc.success, acc.time_to_goal, success,
+                         residual is not None, acc.success, acc.time_to_goal, success,
                          terminated, truncated, reward)
         air = {"alpha": alpha, "beta": beta, "bank": bank, "lift": lift, "thrust": thrust}
         if _STEP_RESULT_POSITIONAL:  # the same StepResult, without the keyword matching

@@ -1496,8 +1496,8 @@ def step_measure(pos, vel, mu, lpos, lvel, tpos, center, radius, height, ax, bx,
 @_jit
 def step_tail(lpos, goal_pos, prev_lpos, prev_tpos, d_goal, time, goal_time, step, horizon_steps, hit, n_collisions,
               formed_start, hold_time, tol, error, goal_radius, v_dt, w_formation, w_collision, w_progress, w_effort,
-              w_residual, mu, a_max, residual, has_residual, pos, r_a, w_radial, w_residual_l1, acc_success, time_to_goal, success,
-              terminated, truncated, reward):
+              w_residual, mu, a_max, residual, has_residual, acc_success, time_to_goal, success, terminated,
+              truncated, reward):
     """FormationCore.step's success / termination logic, MetricsAccumulator.mark_success and
     core.shaped_reward, in one call."""
     nb = mu.shape[0]
@@ -1541,13 +1541,6 @@ def step_tail(lpos, goal_pos, prev_lpos, prev_tpos, d_goal, time, goal_time, ste
                 r1 = residual[bi, n, 1]
                 r2 = residual[bi, n, 2]
                 own = own - w_residual * (r0 * r0 + r1 * r1 + r2 * r2)
-                if w_residual_l1 > 0:
-                    own = own - w_residual_l1 * ((abs(r0) + abs(r1)) + abs(r2))
-            if w_radial > 0:
-                qx = pos[bi, n, 0] - lpos[bi, 0]
-                qy = pos[bi, n, 1] - lpos[bi, 1]
-                qz = pos[bi, n, 2] - lpos[bi, 2]
-                own = own - w_radial * abs(math.sqrt(qx * qx + qy * qy + qz * qz) - r_a)
             reward[bi, n] = shared + own
 
 
@@ -1561,8 +1554,8 @@ def step_finish(pos, vel, mu, lpos, lvel, tpos, center, radius, height, ax, bx, 
                 pitch_sq, rate_count, prev_alpha, prev_beta, prev_moving, effort, max_bank,
                 goal_pos, tpos_prev, goal_time, step, horizon_steps, hold_time, tol, t_goal_radius, v_dt,
                 w_formation,
-                w_collision, w_progress, w_effort, w_residual, a_max, residual, has_residual, r_a, w_radial,
-                w_residual_l1, acc_success, time_to_goal, success, terminated, truncated, reward):
+                w_collision, w_progress, w_effort, w_residual, a_max, residual, has_residual, acc_success,
+                time_to_goal, success, terminated, truncated, reward):
     """FormationCore.step after the transition in one call: :func:`step_measure`, then
     :func:`metrics_update` (the accumulator's arrays; ``clearance`` is the view of ``dmin`` that
     step_measure's caller gives it), then :func:`step_tail`, on the same arrays in the same order
@@ -1577,8 +1570,8 @@ def step_finish(pos, vel, mu, lpos, lvel, tpos, center, radius, height, ax, bx, 
                    heading_sq, pitch_sq, rate_count, prev_alpha, prev_beta, prev_moving, effort, max_bank)
     step_tail(lpos, goal_pos, lpos_prev, tpos_prev, d_goal, time, goal_time, step, horizon_steps, hit, collisions,
               formed_start, hold_time, tol, error, t_goal_radius, v_dt, w_formation, w_collision, w_progress,
-              w_effort, w_residual, mu, a_max, residual, has_residual, pos, r_a, w_radial, w_residual_l1,
-              acc_success, time_to_goal, success, terminated, truncated, reward)
+              w_effort, w_residual, mu, a_max, residual, has_residual, acc_success, time_to_goal, success,
+              terminated, truncated, reward)
 
 
 @_jit
@@ -2101,8 +2094,7 @@ def step_finish_par(pos, vel, mu, lpos, lvel, tpos, center, radius, height, ax, 
                     pair_max, heading_sq, pitch_sq, rate_count, prev_alpha, prev_beta, prev_moving, effort,
                     max_bank, goal_pos, tpos_prev, goal_time, step, horizon_steps, hold_time, tol, t_goal_radius,
                     v_dt, w_formation, w_collision, w_progress, w_effort, w_residual, a_max, residual,
-                    has_residual, r_a, w_radial, w_residual_l1, acc_success, time_to_goal, success, terminated,
-                    truncated, reward, nt):
+                    has_residual, acc_success, time_to_goal, success, terminated, truncated, reward, nt):
     """:func:`step_finish` on ``nt`` chunks of lanes at once (the same call on each chunk's views)."""
     nb = pos.shape[0]
     for c in _prange(nt):
@@ -2122,7 +2114,7 @@ def step_finish_par(pos, vel, mu, lpos, lvel, tpos, center, radius, height, ax, 
                     prev_beta[lo:hi], prev_moving[lo:hi], effort[lo:hi], max_bank[lo:hi], goal_pos[lo:hi],
                     tpos_prev[lo:hi], goal_time[lo:hi], step[lo:hi], horizon_steps, hold_time, tol, t_goal_radius,
                     v_dt, w_formation, w_collision, w_progress, w_effort, w_residual, a_max, residual[lo:hi],
-                    has_residual, r_a, w_radial, w_residual_l1, acc_success[lo:hi], time_to_goal[lo:hi],
+                    has_residual, acc_success[lo:hi], time_to_goal[lo:hi],
                     success[lo:hi], terminated[lo:hi], truncated[lo:hi], reward[lo:hi])
 
 

@@ -204,23 +204,26 @@ def test_follower_force_equilibrium_radius():
     assert 1.10 < r_eq < 1.16
 
 
-@pytest.mark.parametrize("term", ["radial", "residual_l1"])
-def test_optional_reward_terms(term):
-    """reward_radial adds −w·| |p_n − p_l| − r_a | and reward_residual_l1 adds −w·Σ|residual| per
-    follower to SPEC §7's reward (both 0 by default), computed from the state after the step."""
-    rng = np.random.default_rng(2)
-    base = FormationCore("forest", num_envs=4)
-    other = FormationCore("forest", num_envs=4, **{f"reward_{term}": 0.5})
-    base.reset(seed=1)
-    other.reset(seed=1)
-    for _ in range(20):
-        a = rng.uniform(-1, 1, (4, 3, 3)) * base.config.a_max
-        res = rng.uniform(-0.3, 0.3, (4, 3, 3))
-        r0, r1 = base.step(a, residual=res), other.step(a, residual=res)
-        np.testing.assert_array_equal(base.state.pos, other.state.pos)
-        if term == "radial":
-            dist = np.linalg.norm(other.state.pos - other.state.leader_pos[:, None], axis=2)
-            want = 0.5 * np.abs(dist - 1.0)
-        else:
-            want = 0.5 * np.abs(res).sum(axis=2)
-        np.testing.assert_allclose(r0.reward - r1.reward, want, rtol=1e-9, atol=1e-12)
+def test_removed_reward_weights_load_only_as_zero():
+    """The shipped models/config.json names the removed weights radial, residual_l1 and slot with
+    the value 0: it loads (they are dropped); a non-zero value names the key and the tag."""
+    import json
+    from pathlib import Path
+
+    from vapf_env.config import EnvConfig, RewardWeights
+
+    saved = json.loads((Path(__file__).parents[2] / "models" / "config.json").read_text())["env_config"]
+    assert {"radial", "residual_l1", "slot"} <= set(saved["reward"])
+    cfg = EnvConfig.from_dict(saved)
+    assert cfg.reward == RewardWeights(formation=1.0, collision=100, progress=0, effort=0.01, residual=0)
+    assert EnvConfig.from_dict(cfg.to_dict()) == cfg
+    for key in ("radial", "residual_l1", "slot"):
+        for bad in (0.5, -1.0, "0", True):
+            with pytest.raises(ValueError, match=f"RewardWeights.{key}=.*removed.*v0.1-lab"):
+                RewardWeights.from_dict({key: bad})
+        with pytest.raises(ValueError, match=key):
+            EnvConfig.from_dict({"reward": {key: 0.1}})
+    with pytest.raises(KeyError, match="unknown field"):
+        RewardWeights.from_dict({"radial_l2": 0.0})
+    with pytest.raises(TypeError):
+        RewardWeights(radial=0.0)

@@ -598,17 +598,16 @@ def test_observation_kernels_equal_numpy(scenario, k):
         assert np.array_equal(fo[..., -1:] != 0, fo2[..., -1:] != 0)
 
 
-@pytest.mark.parametrize("scenario,leader,radial", [("forest", "composite", 0.0), ("random", "conventional", 0.0),
-                                                    ("paper", "rigid", 0.0), ("paper", "agent", 0.0),
-                                                    ("forest", "composite", 0.7)])
-def test_fused_core_step_equals_numpy(scenario, leader, radial, monkeypatch):
+@pytest.mark.parametrize("scenario,leader", [("forest", "composite"), ("random", "conventional"), ("paper", "rigid"),
+                                             ("paper", "agent")])
+def test_fused_core_step_equals_numpy(scenario, leader, monkeypatch):
     """FormationCore.step with the fused kernels (step_measure, step_tail) equals the numpy step:
     rewards, flags, aircraft values and the episode metrics, through collisions and resets."""
     from vapf_env.core import FormationCore
 
     def run(enabled):
         monkeypatch.setattr(kernels, "ENABLED", enabled)
-        core = FormationCore(scenario, num_envs=6, leader=leader, reward_radial=radial, reward_residual_l1=radial)
+        core = FormationCore(scenario, num_envs=6, leader=leader)
         core.reset(seed=4)
         rng = np.random.default_rng(0)
         out = []
