@@ -36,6 +36,7 @@ import itertools
 import numpy as np
 
 from vapf_env import laws
+from vapf_env.backend import get_backend
 from vapf_env.config import Gains
 from vapf_env.core import State
 
@@ -98,7 +99,7 @@ class APFExpert:
         if fresh.any():
             latch = np.where(fresh[:, None], np.int8(laws.LATCH_NONE), latch).astype(np.int8)
         c = state.config
-        mu, latch, _ = laws.leader_control(
+        mu, latch, _ = get_backend().leader_control(
             self.leader_mode, state.leader_pos, state.leader_vel, state.target_pos, state.target_vel,
             self._leader_field(state), latch, self.gains, floor=c.floor, r_drone=c.r_drone,
             floor_length=c.floor_length, min_speed=c.stall_speed)
@@ -110,7 +111,7 @@ class APFExpert:
     @staticmethod
     def normalise(mu: np.ndarray, a_max: float) -> np.ndarray:
         """μ [m/s²] → action: norm-clip to ``a_max`` and divide by it (norm ≤ 1)."""
-        return laws.normalised(np.asarray(mu, dtype=np.float64), a_max)  # a new array
+        return get_backend().normalised(np.asarray(mu, dtype=np.float64), a_max)  # a new array
 
     def __call__(self, state: State) -> np.ndarray:
         """Normalised follower actions ``(B, N, 3)`` float64 for ``state``."""
@@ -167,8 +168,8 @@ class CompositeVAPF(APFExpert):
         c = state.config
         g = self.gains
         shape = (state.num_envs, state.num_followers, state.num_obstacles)
-        f_des, lean = laws.follower_force(state.pos, state.vel, state.leader_pos, state.leader_vel, g,
-                                          with_lean=True)
+        f_des, lean = get_backend().follower_force(state.pos, state.vel, state.leader_pos, state.leader_vel, g,
+                                                   with_lean=True)
         if self.vortex:
             fresh = self._fresh_lanes(self._latch, shape, self._episode, state)
             if self._latch is None or self._latch.shape != shape:
@@ -178,10 +179,10 @@ class CompositeVAPF(APFExpert):
                 latch = np.where(fresh[:, None, None], np.int8(laws.LATCH_NONE), latch).astype(np.int8)
         else:
             latch = np.zeros(shape, dtype=np.int8)
-        mu, latch, _ = laws.avoidance(state.pos, state.vel, f_des, state.obstacle_field(), latch, g,
-                                      floor=c.floor, r_drone=c.r_drone, floor_length=c.floor_length,
-                                      vortex=self.vortex, min_speed=c.stall_speed,
-                                      lean=lean if g.undamped_sense else None)
+        mu, latch, _ = get_backend().avoidance(state.pos, state.vel, f_des, state.obstacle_field(), latch, g,
+                                               floor=c.floor, r_drone=c.r_drone, floor_length=c.floor_length,
+                                               vortex=self.vortex, min_speed=c.stall_speed,
+                                               lean=lean if g.undamped_sense else None)
         if self.vortex:
             self._latch = latch
             self._episode = state.episode_id.copy()

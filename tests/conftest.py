@@ -1,10 +1,22 @@
 """Shared test configuration. The folders mirror the package: ``envs/`` (vapf_env), ``agents/``
 (agents) and ``train/`` (the command-line programs). ``helpers.py`` beside this file holds small
-helpers imported as ``from helpers import ...`` (this folder is on ``sys.path``)."""
+helpers imported as ``from helpers import ...`` (this folder is on ``sys.path``). The ``backend``
+fixture runs a test once per available backend (:mod:`vapf_env.backend`)."""
 
 from __future__ import annotations
 
 import sys
 from pathlib import Path
 
+import pytest
+
+from vapf_env.backend import available_backends, resolve
+
 sys.path.insert(0, str(Path(__file__).parent))
+
+
+@pytest.fixture(params=available_backends())
+def backend(request):
+    """Each backend this installation can run (numba where it is installed, numpy), for the tests
+    that hold a backend equal to the numpy reference."""
+    return resolve(request.param)

@@ -5,10 +5,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import kernels as _k
 from .laws import clip_norm, norm
 
-__all__ = ["integrate", "flight_angles", "aircraft_mapping"]
+__all__ = ["integrate", "flight_angles", "aircraft_mapping", "flight_and_aircraft"]
 
 
 def integrate(p, v, mu, *, dt: float, a_max: float, v_max: float, substeps: int = 1):
@@ -19,19 +18,6 @@ def integrate(p, v, mu, *, dt: float, a_max: float, v_max: float, substeps: int 
 
     Args: p, v, mu: ``(..., 3)``. Returns: (p, v, clipped μ), each ``(..., 3)``.
     """
-    if _k.ENABLED and isinstance(substeps, (int, np.integer)) and substeps >= 1:
-        p, v, mu = np.asarray(p, dtype=float), np.asarray(v, dtype=float), np.asarray(mu, dtype=float)
-        shape = p.shape
-        if v.shape == shape and mu.shape == shape and shape and shape[-1] == 3:
-            po, vo, muo = np.empty(shape), np.empty(shape), np.empty(shape)
-            _k.integrate(p.reshape(-1, 3), v.reshape(-1, 3), mu.reshape(-1, 3), float(dt), float(a_max),
-                         float(v_max), int(substeps), po.reshape(-1, 3), vo.reshape(-1, 3), muo.reshape(-1, 3))
-            return po, vo, muo
-    return _integrate_numpy(p, v, mu, dt=dt, a_max=a_max, v_max=v_max, substeps=substeps)
-
-
-def _integrate_numpy(p, v, mu, *, dt: float, a_max: float, v_max: float, substeps: int = 1):
-    """numpy definition of :func:`integrate`."""
     mu = clip_norm(mu, a_max)
     h = dt / substeps
     for _ in range(substeps):
@@ -59,31 +45,8 @@ def aircraft_mapping(v, mu, *, mass: float = 1.0, gravity: float = 9.81, drag_co
     positive, and keeps L ≥ 0 otherwise). The thrust uses the component of μ + g along the
     velocity, ``T = m[(μ_z + g) sin α + (μ_x cos β + μ_y sin β) cos α] + D``: the paper prints
     a minus sign before the second term, which would make thrust fall as forward acceleration
-    grows (see the README's notes on SPEC deviations).
+    grows (docs/design.md lists this deviation from the paper).
     """
-    if _k.ENABLED:
-        return flight_and_aircraft(v, mu, mass=mass, gravity=gravity, drag_coeff=drag_coeff)[3]
-    return _aircraft_mapping_numpy(v, mu, mass=mass, gravity=gravity, drag_coeff=drag_coeff)
-
-
-def flight_and_aircraft(v, mu, *, mass: float = 1.0, gravity: float = 9.81, drag_coeff: float = 0.05):
-    """(alpha, beta, speed) of :func:`flight_angles` and the dict of :func:`aircraft_mapping`, in one
-    pass. ``v``, ``mu``: ``(..., 3)`` of the same shape."""
-    if _k.ENABLED:
-        v, mu = np.asarray(v, dtype=float), np.asarray(mu, dtype=float)
-        if v.shape == mu.shape:
-            shape = v.shape[:-1]
-            out = [np.empty(shape) for _ in range(6)]
-            _k.flight3(v.reshape(1, -1, 3), mu.reshape(1, -1, 3), float(mass), float(gravity), float(drag_coeff),
-                       *[o.reshape(1, -1) for o in out])
-            alpha, beta, speed, bank, lift, thrust = out
-            return alpha, beta, speed, {"alpha": alpha, "beta": beta, "bank": bank, "lift": lift, "thrust": thrust}
-    alpha, beta, speed = flight_angles(v)
-    return alpha, beta, speed, _aircraft_mapping_numpy(v, mu, mass=mass, gravity=gravity, drag_coeff=drag_coeff)
-
-
-def _aircraft_mapping_numpy(v, mu, *, mass: float = 1.0, gravity: float = 9.81, drag_coeff: float = 0.05):
-    """numpy definition of :func:`aircraft_mapping`."""
     alpha, beta, speed = flight_angles(v)
     ca, sa, cb, sb = np.cos(alpha), np.sin(alpha), np.cos(beta), np.sin(beta)
     mx, my, mz = mu[..., 0], mu[..., 1], mu[..., 2]
@@ -95,3 +58,10 @@ def _aircraft_mapping_numpy(v, mu, *, mass: float = 1.0, gravity: float = 9.81, 
     drag = drag_coeff * speed**2
     thrust = mass * ((mz + gravity) * sa + along_h * ca) + drag
     return {"alpha": alpha, "beta": beta, "bank": bank, "lift": lift, "thrust": thrust}
+
+
+def flight_and_aircraft(v, mu, *, mass: float = 1.0, gravity: float = 9.81, drag_coeff: float = 0.05):
+    """(alpha, beta, speed) of :func:`flight_angles` and the dict of :func:`aircraft_mapping`.
+    ``v`` [m/s], ``mu`` [m/s²]: ``(..., 3)`` of the same shape; angles [rad], speed [m/s]."""
+    air = aircraft_mapping(v, mu, mass=mass, gravity=gravity, drag_coeff=drag_coeff)
+    return air["alpha"], air["beta"], norm(v), air

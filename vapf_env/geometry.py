@@ -1,11 +1,10 @@
 """Exact physical geometry: distances and collision tests of sphere drones against
-upright cylinders, the floor and each other. Shapes as in :mod:`vapf_env.laws`."""
+upright cylinders, the floor and each other (the numpy reference; shapes as in
+:mod:`vapf_env.laws`, lengths in m)."""
 
 from __future__ import annotations
 
 import numpy as np
-
-from . import kernels as _k
 
 __all__ = ["cylinder_distance", "pair_distances", "collisions"]
 
@@ -59,23 +58,6 @@ def collisions(p, center, radius, height, active, *, r_drone: float, floor: bool
     A drone penetrates a cylinder when its centre is closer than r_drone to it, the floor when
     z < r_drone, and another drone when the centres are closer than 2·r_drone.
     """
-    if (_k.ENABLED and np.ndim(p) == 3 and np.shape(p)[2] == 3 and np.ndim(center) == 3
-            and np.shape(center)[0] == np.shape(p)[0] and np.shape(center)[2] == 3
-            and np.shape(radius) == np.shape(height) == np.shape(active) == np.shape(center)[:2]):
-        p = np.asarray(p, dtype=float)
-        b, n = p.shape[:2]
-        m = center.shape[1]
-        dist = np.empty((b, n, m))
-        pairs = np.empty((b, n * (n - 1) // 2))
-        hit = np.empty(b, dtype=bool)
-        _k.collisions(p, np.asarray(center, dtype=float), np.asarray(radius, dtype=float),
-                      np.asarray(height, dtype=float), np.asarray(active, dtype=bool), float(r_drone), bool(floor), dist, pairs, hit)
-        return hit, dist, pairs
-    return _collisions_numpy(p, center, radius, height, active, r_drone=r_drone, floor=floor)
-
-
-def _collisions_numpy(p, center, radius, height, active, *, r_drone: float, floor: bool):
-    """numpy definition of :func:`collisions` (the fallback; kernels.collisions equals it)."""
     dist = cylinder_distance(p, center, radius, height)
     dist -= r_drone
     np.copyto(dist, np.inf, where=~active[:, None, :])

@@ -70,13 +70,12 @@ import os
 import numpy as np
 
 ENABLED = False
-if os.environ.get("VAPF_NO_NUMBA", "").strip().lower() not in ("1", "true", "yes"):
-    try:
-        import numba as _numba
+try:
+    import numba as _numba
 
-        ENABLED = True
-    except ImportError:  # pragma: no cover - numba is a base dependency
-        ENABLED = False
+    ENABLED = True
+except ImportError:  # pragma: no cover - numba is a base dependency
+    ENABLED = False
 
 if ENABLED:
     def _jit(fn):

@@ -1,8 +1,10 @@
-"""The force laws of SPEC.md §3-§4 as pure batched numpy functions.
+"""The force laws (docs/design.md) as pure batched numpy functions: the reference.
 
-This is the only place where the laws are written. The env's virtual leader
-(:func:`leader_control`) and the experts in ``agents/`` are compositions of the
-functions here.
+This is where the laws are defined. The env's virtual leader (:func:`leader_control`) and
+the experts in ``agents/`` are compositions of the functions here, called through the
+backend the process or the core chose (:mod:`vapf_env.backend`): the numpy backend calls
+these functions, the numba backend their compiled twins in :mod:`vapf_env._numba`, which
+equal them (bit for bit or to 1e-10, see ``tests/envs/test_kernels.py``).
 
 Shapes: ``B`` lanes (environments), ``A`` agents evaluated together (followers,
 or the leader as ``A = 1``), ``M`` obstacles. Vectors have a trailing axis of 3
@@ -18,7 +20,6 @@ from typing import NamedTuple
 
 import numpy as np
 
-from . import kernels as _k
 from .config import Gains
 
 __all__ = [
@@ -26,7 +27,7 @@ __all__ = [
     "ObstacleField", "norm", "clip_norm", "normalised", "leader_force", "follower_force",
     "envelope_axes", "obstacle_field", "clearance", "floor_clearance", "barrier",
     "travel_direction", "horizontal_tangent", "vertical_tangent", "choose_avoidance",
-    "update_latch", "avoidance", "leader_control",
+    "update_latch", "avoidance", "leader_control", "any_inside",
 ]
 
 LATCH_NONE = 0
@@ -47,28 +48,22 @@ def norm(x: np.ndarray) -> np.ndarray:
 
 def clip_norm(x: np.ndarray, limit: float) -> np.ndarray:
     """Scale vectors ``(..., 3)`` whose norm exceeds ``limit`` back onto the ball."""
-    if (_k.ENABLED and type(x) is np.ndarray and x.dtype == np.float64 and x.ndim >= 1 and x.shape[-1] == 3
-            and isinstance(limit, (float, int)) and not isinstance(limit, bool)):
-        out = np.empty(x.shape)
-        _k.clip_norm(x.reshape(-1, 3), float(limit), out.reshape(-1, 3))
-        return out
     n = norm(x)
     scale = np.where(n > limit, limit / np.maximum(n, _EPS), 1.0)
     return x * scale[..., None]
 
 
-def normalised(x: np.ndarray, limit: float) -> np.ndarray:
-    """``clip_norm(x, limit) / limit``: accelerations ``(..., 3)`` [m/s²] as actions of norm ≤ 1,
-    in one pass (a new array). ``limit`` must be a finite number > 0."""
+def check_limit(limit) -> None:
+    """``ValueError`` unless ``limit`` (of :func:`normalised`) is a finite number > 0."""
     if isinstance(limit, bool) or not isinstance(limit, (float, int, np.floating, np.integer)) or not (
             0 < limit < np.inf):
         raise ValueError(f"normalised: limit must be a finite number > 0, got {limit!r}")
-    if (_k.ENABLED and type(x) is np.ndarray and x.dtype == np.float64 and x.ndim >= 1 and x.shape[-1] == 3
-            and isinstance(limit, (float, int)) and not isinstance(limit, bool)):
-        out = np.empty(x.shape)
-        rows = x.reshape(-1, 3)
-        _k.batched(_k.clip_norm_over, rows.shape[0])(rows, float(limit), out.reshape(-1, 3))
-        return out
+
+
+def normalised(x: np.ndarray, limit: float) -> np.ndarray:
+    """``clip_norm(x, limit) / limit``: accelerations ``(..., 3)`` [m/s²] as actions of norm ≤ 1,
+    (a new array). ``limit`` must be a finite number > 0."""
+    check_limit(limit)
     out = clip_norm(x, limit)
     out /= limit
     return out
@@ -76,7 +71,7 @@ def normalised(x: np.ndarray, limit: float) -> np.ndarray:
 
 # ----------------------------------------------------------------------------- formation
 def leader_force(p_l, v_l, p_t, v_t, gains: Gains, *, with_lean: bool = False):
-    """Leader law F_l = F_a + F_dam (SPEC §3, conic far branch).
+    """Leader law F_l = F_a + F_dam (conic far branch, docs/design.md).
 
     Args: p_l, v_l, p_t, v_t: ``(B, 3)`` leader / target position [m] and velocity [m/s].
         with_lean: also return the attraction F_a, the leader's undamped "lean" that picks the
@@ -93,7 +88,7 @@ def leader_force(p_l, v_l, p_t, v_t, gains: Gains, *, with_lean: bool = False):
 
 
 def follower_force(p, v, p_l, v_l, gains: Gains, *, with_lean: bool = False):
-    """Follower desired force F_des = F_na + F_rn + F_vn (SPEC §3).
+    """Follower desired force F_des = F_na + F_rn + F_vn (docs/design.md).
 
     Args:
         p, v: ``(B, N, 3)`` follower positions [m] and velocities [m/s].
@@ -102,22 +97,6 @@ def follower_force(p, v, p_l, v_l, gains: Gains, *, with_lean: bool = False):
             picks the vortex sense (see :func:`avoidance`).
     Returns: ``(B, N, 3)`` acceleration [m/s²], or (F_des, F_na + F_rn) with ``with_lean``.
     """
-    if _k.ENABLED:
-        p, v = np.asarray(p, dtype=float), np.asarray(v, dtype=float)
-        p_l, v_l = np.asarray(p_l, dtype=float), np.asarray(v_l, dtype=float)
-        if v.shape != p.shape or p.ndim != 3 or p.shape[2] != 3 or p_l.shape != (p.shape[0], 3) or v_l.shape != p_l.shape:
-            return _follower_force_numpy(p, v, p_l, v_l, gains, with_lean)
-        out = np.empty(p.shape)
-        lean = np.empty(p.shape)
-        kern = _k.batched(_k.follower_force, p.shape[0])
-        kern(p, v, p_l, v_l, float(gains.k_s), float(gains.r_a**2), float(gains.attraction_max),
-             float(gains.k_r), float(gains.k_v), out, lean)
-        return (out, lean) if with_lean else out
-    return _follower_force_numpy(p, v, p_l, v_l, gains, with_lean)
-
-
-def _follower_force_numpy(p, v, p_l, v_l, gains: Gains, with_lean: bool = False):
-    """numpy definition of :func:`follower_force` (the fallback; kernels.follower_force equals it)."""
     rel = p - p_l[:, None, :]
     sq = rel[..., 0] ** 2 + rel[..., 1] ** 2 + rel[..., 2] ** 2
     # the paper's cubic attraction, norm-capped at attraction_max (see Gains)
@@ -159,7 +138,7 @@ class ObstacleField(NamedTuple):
 
 
 def envelope_axes(radius, height, r_drone: float, envelope: str = "ellipsoid", inflate: float = 0.0):
-    """Semi-axes (a, b) of the envelope of the inflated cylinder (SPEC §4).
+    """Semi-axes (a, b) of the envelope of the inflated cylinder (docs/design.md).
 
     ``ellipsoid``: a = √(3/2)(r + r_drone), b = √3 (h/2 + r_drone), the minimum-volume
     enclosing ellipsoid. ``sphere``: a = b = √((r + r_drone)² + (h/2 + r_drone)²).
@@ -185,17 +164,6 @@ def obstacle_field(center, radius, height, active, *, r_drone: float, floor: boo
     Going under is allowed only when the envelope's bottom is more than 2·r_drone above
     the floor (always when there is no floor).
     """
-    if _k.ENABLED and envelope in ("ellipsoid", "sphere"):
-        center = np.asarray(center, dtype=float)
-        radius = np.asarray(radius, dtype=float)
-        height = np.asarray(height, dtype=float)
-        if radius.ndim == 2 and radius.shape == height.shape and center.shape == radius.shape + (3,):
-            a = np.empty(radius.shape)
-            b = np.empty(radius.shape)
-            under = np.empty(radius.shape, dtype=bool)
-            _k.obstacle_field(center, radius, height, float(r_drone), bool(floor), envelope == "sphere",
-                              float(inflate), a, b, under)
-            return ObstacleField(center, a, b, np.asarray(active, dtype=bool), under)
     a, b = envelope_axes(radius, height, r_drone, envelope, inflate)
     if floor:
         under = (center[..., 2] - b) > 2.0 * r_drone
@@ -212,17 +180,6 @@ def clearance(p, field: ObstacleField):
     delta ``(B, A, M)`` = ρ - 1 clipped below at 1e-3, and the outward normal n̂ = ∇ρ/|∇ρ|
     as a tuple of three ``(B, A, M)`` arrays.
     """
-    if _k.ENABLED and _fits_kernel(p, field):
-        p = np.asarray(p, dtype=float)
-        shape = (p.shape[0], p.shape[1], field.center.shape[1])
-        out = [np.empty(shape) for _ in range(7)]
-        _k.clearance(p, field.center, np.asarray(field.a, dtype=float), np.asarray(field.b, dtype=float), *out)
-        return (out[0], out[1], out[2]), out[3], (out[4], out[5], out[6])
-    return _clearance_numpy(p, field)
-
-
-def _clearance_numpy(p, field: ObstacleField):
-    """numpy definition of :func:`clearance`."""
     c = field.center
     dx = p[:, :, None, 0] - c[:, None, :, 0]
     dy = p[:, :, None, 1] - c[:, None, :, 1]
@@ -247,21 +204,6 @@ def floor_clearance(z, r_drone: float, floor_length: float):
 def barrier(delta, delta0: float, k_o: float):
     """Khatib barrier magnitude k_o (1/δ - 1/δ0)/δ² inside δ < δ0, else 0 [m/s²]."""
     return np.where(delta < delta0, k_o * (1.0 / delta - 1.0 / delta0) / (delta * delta), 0.0)
-
-
-def _fits_kernel(p, field: ObstacleField) -> bool:
-    """Whether points ``p`` (an array or its shape) and ``field`` have the exact shapes the kernels
-    index, ``(B, A, 3)`` and ``(B, M, 3)`` / ``(B, M)`` (else the numpy code, which broadcasts, runs)."""
-    shape = p if isinstance(p, tuple) else np.shape(p)
-    if len(shape) != 3 or shape[2] != 3:
-        return False
-    cs = np.shape(field.center)
-    if len(cs) != 3 or cs[0] != shape[0] or cs[2] != 3:
-        return False
-    bm = cs[:2]
-    return (np.shape(field.a) == bm and np.shape(field.b) == bm and np.shape(field.active) == bm
-            and np.shape(field.under_allowed) == bm and np.asarray(field.active).dtype == bool
-            and np.asarray(field.under_allowed).dtype == bool)
 
 
 # ----------------------------------------------------------------------------- vortex fields
@@ -316,7 +258,7 @@ def vertical_tangent(d, ux, uy, a, b):
 
 
 def choose_avoidance(d, ux, uy, f_des, field: ObstacleField, th, tv):
-    """Plane and sense choice (SPEC §4), as a latch code ``(B, A, M)`` int8.
+    """Plane and sense choice (docs/design.md), as a latch code ``(B, A, M)`` int8.
 
     Plane: c_h = a − lateral offset of the centre from the line of travel, c_v = b − |w|
     (b − w, i.e. the way over the top, where going under is not allowed); horizontal when
@@ -365,12 +307,12 @@ def avoidance(p, v, f_des, field: ObstacleField, latch, gains: Gains, *, floor: 
     rotational term |F_des|·δ0²·(1/δ − 1/δ0)·t only for obstacles the drone approaches
     (d·F_des < 0) and t the latched tangent.
 
-    The sense is picked on entry by t·lean > 0 (SPEC: "the way it already leans"). ``lean`` is
+    The sense is picked on entry by t·lean > 0 ("the way it already leans"). ``lean`` is
     the desired force without its damping term (:func:`follower_force` / :func:`leader_force`
-    ``with_lean``); None uses F_des itself, the SPEC's literal rule. The damping term is left
+    ``with_lean``); None uses F_des itself, the literal rule. The damping term is left
     out because it points backwards whenever a drone moves faster than its pull would hold it:
     a leader cruising above k_t·d/k_m then picks the sense that leads back, and is held between
-    two cylinders once it slows (measured: leader-follower, forest seed 30; see the README).
+    two cylinders once it slows (measured: leader-follower, forest seed 30; see docs/design.md).
 
     Args:
         p, v, f_des: ``(B, A, 3)``; field: envelopes ``(B, M)``; latch: ``(B, A, M)`` int8
@@ -381,30 +323,7 @@ def avoidance(p, v, f_des, field: ObstacleField, latch, gains: Gains, *, floor: 
         lean = f_des
     elif np.shape(lean) != np.shape(f_des):
         raise ValueError(f"avoidance: lean must have F_des's shape {np.shape(f_des)}, got {np.shape(lean)}")
-    if _k.ENABLED and _fits_kernel(p, field) and np.shape(v) == np.shape(p) == np.shape(f_des) == np.shape(lean) and (
-            not vortex or np.shape(latch) == np.shape(p)[:2] + (np.shape(field.center)[1],)):
-        p, v, f_des, lean = (np.asarray(x, dtype=float) for x in (p, v, f_des, lean))
-        b, a = p.shape[:2]
-        m = field.center.shape[1]
-        mu = np.empty((b, a, 3))
-        inside = np.empty((b, a, m), dtype=bool)
-        new_latch = np.empty((b, a, m), dtype=np.int8) if vortex else latch
-        kern = _k.batched(_k.avoidance, b)
-        kern(p, v, f_des, lean, field.center, np.asarray(field.a, dtype=float), np.asarray(field.b, dtype=float),
-             field.active, field.under_allowed, np.asarray(latch, dtype=np.int8), float(gains.delta0),
-             float(gains.k_o), float(gains.k_n), bool(vortex), bool(floor), float(r_drone),
-             float(floor_length), float(min_speed), float(gains.delta0**2), mu,
-             new_latch if vortex else inside.view(np.int8), inside)
-        return mu, new_latch, inside
-    return _avoidance_numpy(p, v, f_des, field, latch, gains, floor=floor, r_drone=r_drone,
-                            floor_length=floor_length, vortex=vortex, min_speed=min_speed, lean=lean)
-
-
-def _avoidance_numpy(p, v, f_des, field: ObstacleField, latch, gains: Gains, *, floor: bool,
-                     r_drone: float, floor_length: float, vortex: bool = True, min_speed: float = 0.05,
-                     lean=None):
-    """numpy definition of :func:`avoidance` (the fallback; kernels.avoidance equals it)."""
-    d, delta, nrm = _clearance_numpy(p, field)
+    d, delta, nrm = clearance(p, field)
     inside = field.active[:, None, :] & (delta < gains.delta0)
     rep = np.where(inside, barrier(delta, gains.delta0, gains.k_o), 0.0)
     if gains.k_n > 0:
@@ -418,7 +337,7 @@ def _avoidance_numpy(p, v, f_des, field: ObstacleField, latch, gains: Gains, *, 
         ux, uy = travel_direction(v, f_des, min_speed)
         th = horizontal_tangent(d)
         tv = vertical_tangent(d, ux, uy, field.a, field.b)
-        choice = choose_avoidance(d, ux, uy, f_des if lean is None else lean, field, th, tv)
+        choice = choose_avoidance(d, ux, uy, lean, field, th, tv)
         latch = update_latch(latch, inside, choice)
         t = _latched_tangent(latch, th, tv)
         approach = inside & ((d[0] * f_des[:, :, None, 0] + d[1] * f_des[:, :, None, 1]
@@ -450,30 +369,16 @@ def leader_control(mode: str, p_l, v_l, p_t, v_t, field: ObstacleField, latch, g
     """
     if mode not in ("composite", "conventional", "rigid"):
         raise ValueError(f"leader_control: mode must be composite, conventional or rigid, got {mode!r}")
-    if (_k.ENABLED and np.shape(p_l) == np.shape(v_l) == np.shape(p_t) == np.shape(v_t)
-            and len(np.shape(p_l)) == 2 and np.shape(p_l)[1] == 3 and _fits_kernel(np.shape(p_l)[:1] + (1, 3), field)
-            and np.shape(latch) == (np.shape(p_l)[0], np.shape(field.center)[1])):
-        p_l, v_l = np.asarray(p_l, dtype=float), np.asarray(v_l, dtype=float)
-        p_t, v_t = np.asarray(p_t, dtype=float), np.asarray(v_t, dtype=float)
-        b = p_l.shape[0]
-        m = field.center.shape[1]
-        vortex = mode != "conventional"
-        mu = np.empty((b, 1, 3))
-        inside = np.empty((b, 1, m), dtype=bool)
-        latch = np.asarray(latch, dtype=np.int8)
-        new_latch = np.empty((b, 1, m), dtype=np.int8) if vortex else latch[:, None]
-        kern = _k.batched(_k.leader_control, b)
-        kern(p_l[:, None], v_l[:, None], p_t, v_t, float(gains.k_t), float(gains.k_m), float(gains.d),
-             field.center, np.asarray(field.a, dtype=float), np.asarray(field.b, dtype=float),
-             field.active, field.under_allowed, latch[:, None], float(gains.delta0), float(gains.k_o),
-             float(gains.k_n), vortex, bool(floor), float(r_drone), float(floor_length), float(min_speed),
-             float(gains.delta0**2), bool(gains.undamped_sense), np.empty((b, 1, 3)),
-             np.empty((b, 1, 3)), mu,
-             new_latch if vortex else inside.view(np.int8), inside)
-        return mu[:, 0], (new_latch[:, 0] if vortex else latch), inside[:, 0]
     f_l, f_a = leader_force(p_l, v_l, p_t, v_t, gains, with_lean=True)
     mu, latch, inside = avoidance(p_l[:, None], v_l[:, None], f_l[:, None], field, latch[:, None], gains,
                                   floor=floor, r_drone=r_drone, floor_length=floor_length,
                                   vortex=mode != "conventional", min_speed=min_speed,
                                   lean=f_a[:, None] if gains.undamped_sense else None)
     return mu[:, 0], latch[:, 0], inside[:, 0]
+
+
+def any_inside(points, field: ObstacleField, delta0: float):
+    """Whether any of ``points`` ``(B, A, 3)`` [m] lies inside an active obstacle's influence
+    region (δ < δ0). Returns ``(B,)`` bool."""
+    _, delta, _ = clearance(points, field)
+    return (field.active[:, None, :] & (delta < delta0)).any(axis=(1, 2))

@@ -1,7 +1,7 @@
-"""The paper's metrics (SPEC.md §6), as pure functions and as a batched accumulator that the
-core updates every step.
+"""The paper's metrics (docs/metrics.md), as pure functions and as a batched accumulator that
+the core updates every step: the numpy reference (the numba backend's kernels equal it).
 
-Every field of :data:`METRIC_NAMES` ends up in ``info["episode"]`` when an episode ends.
+Every field of :data:`METRIC_NAMES` is in the episode statistics when an episode ends.
 """
 
 from __future__ import annotations
@@ -10,13 +10,14 @@ import functools
 import itertools
 import math
 
+from typing import NamedTuple
+
 import numpy as np
 
-from . import kernels as _k
-
 __all__ = [
-    "METRIC_NAMES", "thomson_template", "formation_error", "formation_fit", "path_length",
-    "reconfiguration_time", "count_stalls", "separation_variation", "MetricsAccumulator", "info_metrics",
+    "METRIC_NAMES", "thomson_template", "formation_error", "formation_fit", "best_fit", "error_from_fit",
+    "planar_basis", "path_length", "reconfiguration_time", "count_stalls", "separation_variation",
+    "MetricsAccumulator", "MetricArrays", "info_metrics", "FIT_MAX_FOLLOWERS", "RESTART_ROTATIONS",
 ]
 
 METRIC_NAMES = (
@@ -63,19 +64,19 @@ def thomson_template(n: int, r_a: float = 1.0) -> np.ndarray:
 _PLANAR_CACHE: dict = {}
 
 
-def _planar_basis(t: np.ndarray):
-    """Return (T2 (N, 2), True) if the template lies in a plane through the origin.
-    Cached per template value (the core calls it every step with the same template)."""
+def planar_basis(t: np.ndarray):
+    """(T2 ``(N, 2)`` read-only, True) if the template ``(N, 3)`` lies in a plane through the
+    origin (T2: its coordinates in that plane), else (None, False). Cached per template value."""
     key = (t.shape, t.dtype.str, t.tobytes())
     hit = _PLANAR_CACHE.get(key)
     if hit is None:
-        hit = _PLANAR_CACHE[key] = _planar_basis_uncached(t)
+        hit = _PLANAR_CACHE[key] = _planar_basis_svd(t)
         if hit[0] is not None:
             hit[0].setflags(write=False)
     return hit
 
 
-def _planar_basis_uncached(t: np.ndarray):
+def _planar_basis_svd(t: np.ndarray):
     _, s, vt = np.linalg.svd(t)
     if s[-1] < 1e-9 * max(s[0], 1.0):
         return t @ vt[:2].T, True
@@ -84,7 +85,7 @@ def _planar_basis_uncached(t: np.ndarray):
 
 def formation_error(rel: np.ndarray, template: np.ndarray, *, state=None):
     """Formation error E = sqrt(1/N Σ_n |x_n − R s_π(n)|²) minimised over rotations R about
-    the leader and assignments π (SPEC §6).
+    the leader and assignments π.
 
     Args:
         rel: ``(B, N, 3)`` follower positions relative to the leader [m].
@@ -92,19 +93,31 @@ def formation_error(rel: np.ndarray, template: np.ndarray, *, state=None):
         state: optional dict reused between calls for the N > 6 warm start.
     Returns: ``(B,)`` E [m].
 
+    E² = (Σ|x|² + Σ|s|² − 2 F)/N with the fit F of :func:`best_fit`.
+    """
+    return error_from_fit(rel, template, best_fit(rel, template, state=state))
+
+
+def error_from_fit(rel: np.ndarray, template: np.ndarray, best: np.ndarray) -> np.ndarray:
+    """E ``(B,)`` [m] from the fit ``best`` ``(B,)`` of :func:`best_fit`."""
+    n = rel.shape[1]
+    xx = (rel * rel).sum(axis=(1, 2))
+    ss = float((template * template).sum())
+    return np.sqrt(np.maximum(xx + ss - 2 * best, 0.0) / n)
+
+
+def best_fit(rel: np.ndarray, template: np.ndarray, *, state=None) -> np.ndarray:
+    """F = max over rotations R and assignments π of Σ_n x_n·(R s_π(n)), ``(B,)`` [m²].
+
     A planar template (N ≤ 3) uses the closed form max_R tr(RᵀH) = σ1 + σ2 of the 3×2
     correlation matrix (every assignment is a rotation of the regular polygon, so none is
     searched); N ≤ 6 takes Kabsch over all permutations; N > 6 alternates Hungarian matching
-    and Kabsch (warm-started from the previous call, restarted from 32 fixed rotations).
+    and Kabsch (warm-started from the previous call through ``state``, restarted from 32 fixed
+    rotations).
     """
     b, n, _ = rel.shape
-    xx = (rel * rel).sum(axis=(1, 2))
-    ss = float((template * template).sum())
-    t2, planar = _planar_basis(template)
-    if planar and _k.ENABLED:
-        best = np.empty(b)
-        _k.planar_best(np.asarray(rel, dtype=float), t2, best)
-    elif planar:
+    t2, planar = planar_basis(template)
+    if planar:
         # G = Σ_n x_n t2_nᵀ (B, 3, 2), by explicit adds so rounding is batch-size independent
         g = np.zeros((b, 3, 2))
         for k in range(n):
@@ -113,21 +126,16 @@ def formation_error(rel: np.ndarray, template: np.ndarray, *, state=None):
         gtg11 = (g[:, :, 1] ** 2).sum(axis=1)
         gtg01 = (g[:, :, 0] * g[:, :, 1]).sum(axis=1)
         det = np.maximum(gtg00 * gtg11 - gtg01 * gtg01, 0.0)
-        best = np.sqrt(np.maximum(gtg00 + gtg11 + 2 * np.sqrt(det), 0.0))
-    elif n <= 6:
+        return np.sqrt(np.maximum(gtg00 + gtg11 + 2 * np.sqrt(det), 0.0))
+    if n <= 6:
         perms = np.array(list(itertools.permutations(range(n))))
         tp = template[perms]  # (P, N, 3)
         h = np.einsum("bni,pnj->bpij", rel, tp)
         sv = np.linalg.svd(h, compute_uv=False)
         sign = np.sign(np.linalg.det(h))
         sign = np.where(sign == 0, 1.0, sign)
-        best = (sv[..., 0] + sv[..., 1] + sign * sv[..., 2]).max(axis=1)
-    else:
-        state = state if state is not None else {}
-        best = _icp_best_kernel(rel, template, state) if _k.ENABLED else None
-        if best is None:
-            best = _icp_best(rel, template, state)
-    return np.sqrt(np.maximum(xx + ss - 2 * best, 0.0) / n)
+        return (sv[..., 0] + sv[..., 1] + sign * sv[..., 2]).max(axis=1)
+    return _icp_best(rel, template, state if state is not None else {})
 
 
 #: the largest N :func:`formation_fit` supports (the exact minimisation of :func:`formation_error`)
@@ -158,7 +166,7 @@ def formation_fit(rel: np.ndarray, template: np.ndarray) -> np.ndarray:
         raise ValueError(f"formation_fit: template must have shape ({n}, 3) for N={n}, got {template.shape}")
     if not np.all(np.isfinite(rel)):
         raise ValueError("formation_fit: rel contains NaN or inf")
-    t2, planar = _planar_basis(template)
+    t2, planar = planar_basis(template)
     if planar:
         g = np.zeros((b, 3, 2))
         for k in range(n):
@@ -206,8 +214,9 @@ def _restart_rotations():
 
 
 _RESTARTS = _restart_rotations()
-_RESTARTS_ARRAY = np.ascontiguousarray(np.array(_RESTARTS, dtype=float))
-_RESTARTS_ARRAY.setflags(write=False)
+#: the same rotations as one read-only ``(32, 3, 3)`` array (the numba backend's ICP takes it)
+RESTART_ROTATIONS = np.ascontiguousarray(np.array(_RESTARTS, dtype=float))
+RESTART_ROTATIONS.setflags(write=False)
 
 
 def _assignments(cost: np.ndarray, solver) -> np.ndarray:
@@ -233,7 +242,6 @@ def _icp_best(rel, template, state):
     iterating (stacked ``matmul``/``svd``/``det`` run the same per-matrix LAPACK/BLAS call as a
     single matrix, so the result of a lane does not depend on the batch); only the Hungarian
     matching is a per-lane call. Identical, bit for bit, to :func:`_icp_best_reference`.
-    This is the numpy fallback; with numba :func:`formation_error` calls :func:`_icp_best_kernel`.
     """
     from scipy.optimize import linear_sum_assignment
 
@@ -278,29 +286,6 @@ def _icp_best(rel, template, state):
     return best
 
 
-def _icp_best_kernel(rel, template, state):
-    """:func:`_icp_best` by :func:`vapf_env.kernels.icp_best` (numba): the same per-lane ICP with
-    its own exact assignment and 3×3 SVD, equal to :func:`_icp_best_reference` to rounding (where
-    two assignments or symmetric copies of the template tie, it may keep another of the equal
-    optima). Same ``state`` ("rot", "calls"). None, with ``state`` untouched, where the kernel
-    declines (a non-finite or huge offset): :func:`_icp_best` then runs as it always did."""
-    b = rel.shape[0]
-    prev = state.get("rot")
-    if prev is None or prev.shape[0] != b:
-        prev = np.repeat(np.eye(3)[None], b, axis=0)
-    calls = state.get("calls", 0)
-    best = np.empty(b)
-    rot = np.empty((b, 3, 3))
-    kern = _k.batched(_k.icp_best, b)
-    ok = kern(np.ascontiguousarray(rel, dtype=float), np.ascontiguousarray(template, dtype=float),
-              np.ascontiguousarray(prev, dtype=float), _RESTARTS_ARRAY, calls % 50 == 0, best, rot)
-    if not ok:
-        return None
-    state["rot"] = rot
-    state["calls"] = calls + 1
-    return best
-
-
 def _icp_best_reference(rel, template, state):
     """Plain per-lane ICP (the definition :func:`_icp_best` is tested against)."""
     from scipy.optimize import linear_sum_assignment
@@ -335,7 +320,7 @@ def _icp_best_reference(rel, template, state):
 
 
 def info_metrics(metrics: dict) -> dict:
-    """``metrics`` (an episode's §6 metrics, as :meth:`MetricsAccumulator.episode` gives them) for
+    """``metrics`` (an episode's metrics, as :meth:`MetricsAccumulator.episode` gives them) for
     an ``info`` dict: a metric that is undefined (NaN: ``reconfiguration_time`` where no obstacle
     was met or the formation never re-formed, ``time_to_goal`` without success) becomes None.
 
@@ -405,11 +390,64 @@ def separation_variation(pairs: np.ndarray) -> float:
 
 
 # ----------------------------------------------------------------------------- accumulator
+class MetricArrays(NamedTuple):
+    """The running arrays of a :class:`MetricsAccumulator` of B lanes, N followers and P pairs.
+    They are updated in place (never rebound), so the numba backend writes them directly."""
+
+    path: np.ndarray           # (B, N) follower path length [m]
+    leader_path: np.ndarray    # (B,) leader path length [m]
+    err_sum: np.ndarray        # (B,) Σ E over the steps [m]
+    err_max: np.ndarray        # (B,) max E [m]
+    err_last: np.ndarray       # (B,) E of the last step [m]
+    steps: np.ndarray          # (B,) int64 steps of the episode
+    time: np.ndarray           # (B,) time of the last step [s]
+    t_exit: np.ndarray         # (B,) last time any agent was inside an influence region [s] (NaN: never)
+    run_start: np.ndarray      # (B,) start of the current run of E <= tol outside every region [s] (NaN: none)
+    formed_start: np.ndarray   # (B,) start of the current run of E <= tol [s] (NaN: none)
+    reconf: np.ndarray         # (B,) reconfiguration time [s] (NaN: not yet)
+    stall_timer: np.ndarray    # (B, N + 1) how long each follower and the leader has been slow [s]
+    stall_counted: np.ndarray  # (B, N + 1) bool: the current stall is counted
+    stalls: np.ndarray         # (B,) int64 stall events
+    collisions: np.ndarray     # (B,) int64 steps with a collision
+    min_clear: np.ndarray      # (B,) min clearance to the cylinders [m] (inf: none)
+    min_sep: np.ndarray        # (B,) min pair distance [m] (inf: none)
+    pair_sum: np.ndarray       # (B, P) Σ pair distance [m]
+    pair_min: np.ndarray       # (B, P) min pair distance [m]
+    pair_max: np.ndarray       # (B, P) max pair distance [m]
+    heading_sq: np.ndarray     # (B,) Σ (dβ/dt)² [rad²/s²]
+    pitch_sq: np.ndarray       # (B,) Σ (dα/dt)² [rad²/s²]
+    rate_count: np.ndarray     # (B,) float, samples of the two sums above
+    prev_alpha: np.ndarray     # (B, N) α of the last step [rad]
+    prev_beta: np.ndarray      # (B, N) β of the last step [rad]
+    prev_moving: np.ndarray    # (B, N) bool: the heading was defined at the last step
+    effort: np.ndarray         # (B,) ∫ mean_n |μ_n|² dt [m²/s³]
+    max_bank: np.ndarray       # (B,) max |bank angle| [rad]
+    success: np.ndarray        # (B,) bool: the episode has succeeded
+    time_to_goal: np.ndarray   # (B,) time of the first success [s] (NaN: none)
+
+
+def _initial_arrays(b: int, n: int) -> MetricArrays:
+    """The :class:`MetricArrays` of B fresh episodes with N followers."""
+    p = n * (n - 1) // 2
+    nan = np.nan
+    return MetricArrays(
+        path=np.zeros((b, n)), leader_path=np.zeros(b), err_sum=np.zeros(b), err_max=np.zeros(b),
+        err_last=np.zeros(b), steps=np.zeros(b, dtype=np.int64), time=np.zeros(b), t_exit=np.full(b, nan),
+        run_start=np.full(b, nan), formed_start=np.full(b, nan), reconf=np.full(b, nan),
+        stall_timer=np.zeros((b, n + 1)), stall_counted=np.zeros((b, n + 1), dtype=bool),
+        stalls=np.zeros(b, dtype=np.int64), collisions=np.zeros(b, dtype=np.int64), min_clear=np.full(b, np.inf),
+        min_sep=np.full(b, np.inf), pair_sum=np.zeros((b, p)), pair_min=np.full((b, p), np.inf),
+        pair_max=np.full((b, p), -np.inf), heading_sq=np.zeros(b), pitch_sq=np.zeros(b), rate_count=np.zeros(b),
+        prev_alpha=np.zeros((b, n)), prev_beta=np.zeros((b, n)), prev_moving=np.zeros((b, n), dtype=bool),
+        effort=np.zeros(b), max_bank=np.zeros(b), success=np.zeros(b, dtype=bool), time_to_goal=np.full(b, nan))
+
+
 class MetricsAccumulator:
-    """Batched running sums of every §6 metric for B lanes with N followers and P pairs.
+    """Batched running sums of every metric for B lanes with N followers and P pairs.
 
     ``reset(mask)`` clears lanes; ``update(...)`` adds one step; ``result()`` returns a dict of
-    ``(B,)`` arrays named as in :data:`METRIC_NAMES`.
+    ``(B,)`` arrays named as in :data:`METRIC_NAMES`. The running arrays are :attr:`arrays`
+    (a :class:`MetricArrays`), each also an attribute of the same name (``acc.collisions``).
     """
 
     def __init__(self, num_envs: int, num_followers: int, *, tol: float, hold: float,
@@ -418,44 +456,12 @@ class MetricsAccumulator:
         self.p = num_followers * (num_followers - 1) // 2
         self.tol, self.hold = tol, hold
         self.stall_speed, self.stall_time = stall_speed, stall_time
-        b, n, p = self.b, self.n, self.p
-        self.path = np.zeros((b, n))
-        self.leader_path = np.zeros(b)
-        self.err_sum = np.zeros(b)
-        self.err_max = np.zeros(b)
-        self.err_last = np.zeros(b)
-        self.steps = np.zeros(b, dtype=np.int64)
-        self.time = np.zeros(b)
-        self.t_exit = np.full(b, np.nan)
-        self.run_start = np.full(b, np.nan)
-        self.formed_start = np.full(b, np.nan)
-        self.reconf = np.full(b, np.nan)
-        self.stall_timer = np.zeros((b, n + 1))
-        self.stall_counted = np.zeros((b, n + 1), dtype=bool)
-        self.stalls = np.zeros(b, dtype=np.int64)
-        self.collisions = np.zeros(b, dtype=np.int64)
-        self.min_clear = np.full(b, np.inf)
-        self.min_sep = np.full(b, np.inf)
-        self.pair_sum = np.zeros((b, p))
-        self.pair_min = np.full((b, p), np.inf)
-        self.pair_max = np.full((b, p), -np.inf)
-        self.time_to_goal = np.full(b, np.nan)
-        self.success = np.zeros(b, dtype=bool)
-        self.heading_sq = np.zeros(b)
-        self.pitch_sq = np.zeros(b)
-        self.rate_count = np.zeros(b)
-        self.prev_alpha = np.zeros((b, n))
-        self.prev_beta = np.zeros((b, n))
-        self.prev_moving = np.zeros((b, n), dtype=bool)
-        self.effort = np.zeros(b)
-        self.max_bank = np.zeros(b)
+        self.arrays = _initial_arrays(self.b, self.n)
+        self.__dict__.update(self.arrays._asdict())
 
     def reset(self, mask: np.ndarray) -> None:
-        fresh = MetricsAccumulator(int(mask.sum()), self.n, tol=self.tol, hold=self.hold,
-                                   stall_speed=self.stall_speed, stall_time=self.stall_time)
-        for name, value in vars(fresh).items():
-            if isinstance(value, np.ndarray):
-                getattr(self, name)[mask] = value
+        for arr, fresh in zip(self.arrays, _initial_arrays(int(mask.sum()), self.n)):
+            arr[mask] = fresh
 
     def update(self, *, dt, time, pos_prev, pos, leader_prev, leader, speed_all, leader_far,
                error, inside_any, collided, clearance, pairs, alpha, beta, moving, mu, bank) -> None:
@@ -463,79 +469,65 @@ class MetricsAccumulator:
         followers and the leader; ``clearance`` (B, N, M) to the physical cylinders; ``pairs``
         (B, P); ``alpha``, ``beta``, ``bank`` (B, N) [rad]; ``moving`` (B, N) heading defined;
         ``mu`` (B, N, 3) applied accelerations."""
-        if _k.ENABLED and self.b and self.n:
-            _k.batched(_k.metrics_update, self.b)(
-                float(dt), time, pos_prev, pos, leader_prev, leader, speed_all, leader_far, error, inside_any,
-                collided, clearance, pairs, alpha, beta, moving, mu, bank, float(self.tol), float(self.hold),
-                float(self.stall_speed), float(self.stall_time), self.path, self.leader_path, self.err_sum,
-                self.err_max, self.err_last, self.steps, self.time, self.t_exit, self.run_start, self.formed_start,
-                self.reconf, self.stall_timer, self.stall_counted, self.stalls, self.collisions, self.min_clear,
-                self.min_sep, self.pair_sum, self.pair_min, self.pair_max, self.heading_sq, self.pitch_sq,
-                self.rate_count, self.prev_alpha, self.prev_beta, self.prev_moving, self.effort, self.max_bank)
-            return
-        self._update_numpy(dt=dt, time=time, pos_prev=pos_prev, pos=pos, leader_prev=leader_prev, leader=leader,
-                           speed_all=speed_all, leader_far=leader_far, error=error, inside_any=inside_any,
-                           collided=collided, clearance=clearance, pairs=pairs, alpha=alpha, beta=beta,
-                           moving=moving, mu=mu, bank=bank)
-
-    def _update_numpy(self, *, dt, time, pos_prev, pos, leader_prev, leader, speed_all, leader_far,
-                      error, inside_any, collided, clearance, pairs, alpha, beta, moving, mu, bank) -> None:
-        """numpy definition of :meth:`update` (the fallback; kernels.metrics_update equals it)."""
+        a = self.arrays
         d = pos - pos_prev
-        self.path += np.sqrt((d * d).sum(axis=2))
+        a.path[...] += np.sqrt((d * d).sum(axis=2))
         dl = leader - leader_prev
-        self.leader_path += np.sqrt((dl * dl).sum(axis=1))
-        self.err_sum += error
-        self.err_max = np.maximum(self.err_max, error)
-        self.err_last = error.copy()
-        self.steps += 1
-        self.time = time.copy()
+        a.leader_path[...] += np.sqrt((dl * dl).sum(axis=1))
+        a.err_sum[...] += error
+        a.err_max[...] = np.maximum(a.err_max, error)
+        a.err_last[...] = error
+        a.steps[...] += 1
+        a.time[...] = time
         # reconfiguration time
-        self.t_exit = np.where(inside_any, time, self.t_exit)
-        self.reconf = np.where(inside_any, np.nan, self.reconf)
+        a.t_exit[...] = np.where(inside_any, time, a.t_exit)
+        a.reconf[...] = np.where(inside_any, np.nan, a.reconf)
         ok = ~inside_any & (error <= self.tol)
-        self.run_start = np.where(ok, np.where(np.isnan(self.run_start), time, self.run_start), np.nan)
-        done = ok & ~np.isnan(self.t_exit) & np.isnan(self.reconf) & (time - self.run_start >= self.hold - 1e-9)
-        self.reconf = np.where(done, self.run_start - self.t_exit, self.reconf)
+        a.run_start[...] = np.where(ok, np.where(np.isnan(a.run_start), time, a.run_start), np.nan)
+        done = ok & ~np.isnan(a.t_exit) & np.isnan(a.reconf) & (time - a.run_start >= self.hold - 1e-9)
+        a.reconf[...] = np.where(done, a.run_start - a.t_exit, a.reconf)
         formed = error <= self.tol
-        self.formed_start = np.where(formed, np.where(np.isnan(self.formed_start), time, self.formed_start), np.nan)
+        a.formed_start[...] = np.where(formed, np.where(np.isnan(a.formed_start), time, a.formed_start), np.nan)
         # stalls
         slow = (speed_all < self.stall_speed) & leader_far[:, None]
-        self.stall_timer = np.where(slow, self.stall_timer + dt, 0.0)
-        self.stall_counted &= slow
-        new = slow & (self.stall_timer >= self.stall_time - 1e-9) & ~self.stall_counted
-        self.stalls += new.sum(axis=1)
-        self.stall_counted |= new
+        a.stall_timer[...] = np.where(slow, a.stall_timer + dt, 0.0)
+        a.stall_counted[...] &= slow
+        new = slow & (a.stall_timer >= self.stall_time - 1e-9) & ~a.stall_counted
+        a.stalls[...] += new.sum(axis=1)
+        a.stall_counted[...] |= new
         # safety
-        self.collisions += collided
+        a.collisions[...] += collided
         if clearance.shape[2]:
-            self.min_clear = np.minimum(self.min_clear, clearance.min(axis=(1, 2)))
+            a.min_clear[...] = np.minimum(a.min_clear, clearance.min(axis=(1, 2)))
         if pairs.shape[1]:
-            self.min_sep = np.minimum(self.min_sep, pairs.min(axis=1))
-            self.pair_sum += pairs
-            self.pair_min = np.minimum(self.pair_min, pairs)
-            self.pair_max = np.maximum(self.pair_max, pairs)
+            a.min_sep[...] = np.minimum(a.min_sep, pairs.min(axis=1))
+            a.pair_sum[...] += pairs
+            a.pair_min[...] = np.minimum(a.pair_min, pairs)
+            a.pair_max[...] = np.maximum(a.pair_max, pairs)
         # smoothness: angle rates where the heading is defined at both ends of the step
-        both = moving & self.prev_moving
+        both = moving & a.prev_moving
         # the heading change wrapped to (-pi, pi]; a change already in it is taken as it is (the
         # round trip through exp/angle would only add rounding)
-        dbeta = beta - self.prev_beta
+        dbeta = beta - a.prev_beta
         dbeta = np.where((dbeta > -np.pi) & (dbeta <= np.pi), dbeta, np.angle(np.exp(1j * dbeta)))
-        dalpha = alpha - self.prev_alpha
-        self.heading_sq += np.where(both, (dbeta / dt) ** 2, 0.0).sum(axis=1)
-        self.pitch_sq += np.where(both, (dalpha / dt) ** 2, 0.0).sum(axis=1)
-        self.rate_count += both.sum(axis=1)
-        self.prev_alpha, self.prev_beta, self.prev_moving = alpha.copy(), beta.copy(), moving.copy()
-        self.effort += (mu * mu).sum(axis=2).mean(axis=1) * dt
-        self.max_bank = np.maximum(self.max_bank, np.abs(bank).max(axis=1))
+        dalpha = alpha - a.prev_alpha
+        a.heading_sq[...] += np.where(both, (dbeta / dt) ** 2, 0.0).sum(axis=1)
+        a.pitch_sq[...] += np.where(both, (dalpha / dt) ** 2, 0.0).sum(axis=1)
+        a.rate_count[...] += both.sum(axis=1)
+        a.prev_alpha[...] = alpha
+        a.prev_beta[...] = beta
+        a.prev_moving[...] = moving
+        a.effort[...] += (mu * mu).sum(axis=2).mean(axis=1) * dt
+        a.max_bank[...] = np.maximum(a.max_bank, np.abs(bank).max(axis=1))
 
     def formed_for(self, time: np.ndarray) -> np.ndarray:
         """How long E ≤ tol has held without a break up to ``time`` (B,), 0 where it does not."""
         return np.where(np.isnan(self.formed_start), 0.0, time - self.formed_start)
 
     def mark_success(self, success: np.ndarray, time: np.ndarray) -> None:
+        """Record ``success`` ``(B,)`` at ``time`` ``(B,)`` [s]: the first success sets the time to goal."""
         first = success & ~self.success
-        self.time_to_goal = np.where(first, time, self.time_to_goal)
+        self.time_to_goal[...] = np.where(first, time, self.time_to_goal)
         self.success |= success
 
     def result(self) -> dict[str, np.ndarray]:

@@ -1,4 +1,5 @@
-"""The one observation layout: named slices, bounds and the batched ``observe`` functions.
+"""The one observation layout: named slices, bounds and the batched ``observe`` functions
+(with their numpy reference).
 
 Nothing in the project indexes observations by magic numbers: use
 ``layout.slice("obstacles")`` or ``layout.split(obs)["own_velocity"]``.
@@ -35,11 +36,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import kernels as _k
 from . import laws
 
 __all__ = ["ObservationLayout", "follower_layout", "leader_layout", "observe_followers", "observe_leader",
-           "OBSTACLE_FEATURES", "slot_errors", "SLOT_ERROR_FIELD", "check_slot_error_obs", "leader_accels",
+           "observe_followers_numpy", "observe_leader_numpy", "OBSTACLE_FEATURES", "slot_errors", "SLOT_ERROR_FIELD", "check_slot_error_obs", "leader_accels",
            "LEADER_ACCEL_FIELD", "check_leader_accel_obs", "check_obs_flag", "residual_observation"]
 
 #: (name, size, low, high) of the optional residual observation field of :func:`slot_errors`
@@ -187,35 +187,25 @@ def _sorted_neighbours(p, v, q, w, exclude_self: bool, s: float, vs: float):
     return out.reshape(p.shape[0], p.shape[1], -1)
 
 
-_SCALARS: dict[int, tuple] = {}
-
-
-def _scalars(c):
-    """(config, K, pos_scale, v_max) as the kernels take them, memoised by the config's identity."""
-    hit = _SCALARS.get(id(c))
-    if hit is None or hit[0] is not c:
-        if len(_SCALARS) > 256:
-            _SCALARS.clear()
-        hit = _SCALARS[id(c)] = (c, int(c.num_obstacle_obs), float(c.pos_scale), float(c.v_max))
-    return hit
-
-
 def observe_followers(state) -> np.ndarray:
-    """Follower observations ``(B, N, dim)`` float32 in :func:`follower_layout` order."""
-    if _k.ENABLED:
-        _, k, s, vm = _scalars(state.config)
-        b, n = state.pos.shape[:2]
-        out = np.empty((b, n, 12 + 6 * (n - 1) + 7 * k), dtype=np.float32)
-        f = state.obstacle_field()
-        kern = _k.batched(_k.observe_followers, b)
-        kern(state.pos, state.vel, state.leader_pos, state.leader_vel, state.target_pos, f.center,
-             state.obstacle_radius, state.obstacle_height, f.a, f.b, f.active, s, vm, k, out)
-        return out
-    return _observe_followers_numpy(state)
+    """Follower observations ``(B, N, dim)`` float32 in :func:`follower_layout` order, computed by
+    the process-wide backend (:func:`vapf_env.backend.get_backend`; the numpy backend runs
+    :func:`observe_followers_numpy`)."""
+    from .backend import get_backend  # here: the backend module imports this one
+
+    return get_backend().observe_followers(state)
 
 
-def _observe_followers_numpy(state) -> np.ndarray:
-    """numpy definition of :func:`observe_followers` (the fallback; kernels.observe_followers equals it)."""
+def observe_leader(state) -> np.ndarray:
+    """Leader observations ``(B, dim)`` float32 in :func:`leader_layout` order, computed by the
+    process-wide backend (the numpy backend runs :func:`observe_leader_numpy`)."""
+    from .backend import get_backend
+
+    return get_backend().observe_leader(state)
+
+
+def observe_followers_numpy(state) -> np.ndarray:
+    """The reference of :func:`observe_followers`: ``(B, N, dim)`` float32."""
     c = state.config
     s, vm = c.pos_scale, c.v_max
     p, v = state.pos, state.vel
@@ -232,22 +222,8 @@ def _observe_followers_numpy(state) -> np.ndarray:
     return np.concatenate(parts, axis=2).astype(np.float32)
 
 
-def observe_leader(state) -> np.ndarray:
-    """Leader observations ``(B, dim)`` float32 in :func:`leader_layout` order."""
-    if _k.ENABLED:
-        _, k, s, vm = _scalars(state.config)
-        b, n = state.pos.shape[:2]
-        out = np.empty((b, 1, 9 + 6 * n + 7 * k), dtype=np.float32)
-        f = state.obstacle_field()
-        _k.observe_leader(state.pos, state.vel, state.leader_pos, state.leader_vel, state.target_pos,
-                          state.target_vel, f.center, state.obstacle_radius, state.obstacle_height, f.a, f.b,
-                          f.active, s, vm, k, out)
-        return out[:, 0]
-    return _observe_leader_numpy(state)
-
-
-def _observe_leader_numpy(state) -> np.ndarray:
-    """numpy definition of :func:`observe_leader`."""
+def observe_leader_numpy(state) -> np.ndarray:
+    """The reference of :func:`observe_leader`: ``(B, dim)`` float32."""
     c = state.config
     s, vm = c.pos_scale, c.v_max
     pl, vl = state.leader_pos[:, None, :], state.leader_vel[:, None, :]

@@ -299,23 +299,8 @@ def target_path_arrays(specs: list[TargetSpec]) -> TargetPath:
 
 
 def target_state(path: TargetPath, t: np.ndarray):
-    """Target position and velocity at times ``t`` ``(B,)``. Returns two ``(B, 3)`` arrays."""
-    from . import kernels as _k
-
-    if _k.ENABLED:
-        t = np.asarray(t, dtype=float)
-        b = t.shape[0]
-        pos, vel = np.empty((b, 3)), np.empty((b, 3))
-        args = tuple(path)
-        if not all(type(x) is np.ndarray and x.dtype == np.float64 for x in args[1:]):
-            args = (args[0],) + tuple(np.asarray(x, dtype=float) for x in args[1:])
-        _k.target_state(np.asarray(args[0], dtype=np.int64), *args[1:], t, pos, vel)
-        return pos, vel
-    return _target_state_numpy(path, t)
-
-
-def _target_state_numpy(path: TargetPath, t: np.ndarray):
-    """numpy definition of :func:`target_state` (the fallback; kernels.target_state equals it)."""
+    """Target position [m] and velocity [m/s] at times ``t`` ``(B,)`` [s] (the numpy reference).
+    Returns two ``(B, 3)`` arrays."""
     moving = (t < path.motion_time)[:, None]
     te = np.minimum(t, path.motion_time)
     col = te[:, None]

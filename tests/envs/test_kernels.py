@@ -1,6 +1,7 @@
-"""Correspondence of the numba kernels (vapf_env/kernels.py) with their numpy definitions
-(the fallback used without numba or with VAPF_NO_NUMBA=1): equal to 1e-10 on random states that
-cover every branch, identical latch codes, inside masks and collision flags."""
+"""Correspondence of each backend (the ``backend`` fixture: numba where it is installed, and numpy)
+with the numpy reference (vapf_env.laws, dynamics, geometry, metrics, observation, step): equal to
+1e-10 on random states that cover every branch, identical latch codes, inside masks and collision
+flags; and the numba kernels' own building blocks against their definitions."""
 
 from __future__ import annotations
 
@@ -9,11 +10,14 @@ import copy
 import numpy as np
 import pytest
 
-from vapf_env import dynamics, geometry, kernels, laws, metrics, scenarios
+from vapf_env import dynamics, geometry, laws, metrics, observation, scenarios
+from vapf_env.backend import available_backends, use_backend
 from vapf_env.config import Gains
 from vapf_env.scenarios import TargetSpec, target_path_arrays
 
-pytestmark = pytest.mark.skipif(not kernels.ENABLED, reason="numba not installed or VAPF_NO_NUMBA=1")
+needs_numba = pytest.mark.skipif("numba" not in available_backends(), reason="numba not installed")
+if "numba" in available_backends():
+    from vapf_env import kernels
 
 TOL = dict(rtol=1e-10, atol=1e-10)
 
@@ -47,7 +51,7 @@ CASES = [(floor, env, infl) for floor in (True, False) for env in ("ellipsoid", 
 @pytest.mark.parametrize("floor,envelope,inflate", CASES)
 @pytest.mark.parametrize("vortex", [True, False])
 @pytest.mark.parametrize("gains", [Gains(), Gains(k_n=0.0)])
-def test_avoidance_kernel_equals_numpy(floor, envelope, inflate, vortex, gains):
+def test_avoidance_kernel_equals_numpy(floor, envelope, inflate, vortex, gains, backend):
     rng = np.random.default_rng(hash((floor, envelope, inflate, vortex, gains.k_n)) % 2**32)
     b, a, m = 96, 3, 6
     field = _field(rng, b, m, floor=floor, envelope=envelope, inflate=inflate)
@@ -60,8 +64,8 @@ def test_avoidance_kernel_equals_numpy(floor, envelope, inflate, vortex, gains):
     lean = f + rng.normal(size=(b, a, 3)) * 2  # a sense-picking force that differs from F_des
     for latch, lw in ((np.zeros((b, a, m), np.int8), None), (np.zeros((b, a, m), np.int8), lean),
                       (rng.integers(0, 5, (b, a, m)).astype(np.int8), None)):
-        mu1, l1, i1 = laws.avoidance(p, v, f, field, latch, gains, lean=lw, **kw)
-        mu2, l2, i2 = laws._avoidance_numpy(p, v, f, field, latch, gains, lean=lw, **kw)
+        mu1, l1, i1 = backend.avoidance(p, v, f, field, latch, gains, lean=lw, **kw)
+        mu2, l2, i2 = laws.avoidance(p, v, f, field, latch, gains, lean=lw, **kw)
         np.testing.assert_allclose(mu1, mu2, **TOL)
         assert l1.dtype == l2.dtype == np.int8 and np.array_equal(l1, l2)
         assert i1.dtype == bool and np.array_equal(i1, i2)
@@ -73,7 +77,7 @@ def test_avoidance_kernel_equals_numpy(floor, envelope, inflate, vortex, gains):
         assert seen == {0, 1, 2, 3, 4}
 
 
-def test_avoidance_kernel_degenerate_and_ties():
+def test_avoidance_kernel_degenerate_and_ties(backend):
     """Centre hits (normal +z), on-axis points (horizontal tangent +y), zero F_des and velocity
     (t·F_des ties), exact zeros and the floor barrier."""
     g = Gains()
@@ -86,14 +90,14 @@ def test_avoidance_kernel_degenerate_and_ties():
                  (np.tile([0.5, 0.0, 0.0], (1, 5, 1)), np.tile([0.0, 0.0, -1.0], (1, 5, 1)))):
         for latch in (np.zeros((b, 5, m), np.int8), np.full((b, 5, m), 3, np.int8)):
             kw = dict(floor=True, r_drone=0.1, floor_length=0.8)
-            mu1, l1, i1 = laws.avoidance(p, v, f, field, latch, g, **kw)
-            mu2, l2, i2 = laws._avoidance_numpy(p, v, f, field, latch, g, **kw)
+            mu1, l1, i1 = backend.avoidance(p, v, f, field, latch, g, **kw)
+            mu2, l2, i2 = laws.avoidance(p, v, f, field, latch, g, **kw)
             np.testing.assert_allclose(mu1, mu2, **TOL)
             assert np.array_equal(l1, l2) and np.array_equal(i1, i2)
 
 
 @pytest.mark.parametrize("undamped_sense", [True, False])
-def test_leader_control_all_modes(undamped_sense):
+def test_leader_control_all_modes(undamped_sense, backend):
     rng = np.random.default_rng(3)
     b, m = 64, 5
     g = Gains(undamped_sense=undamped_sense)
@@ -105,9 +109,9 @@ def test_leader_control_all_modes(undamped_sense):
         latch = rng.integers(0, 5, (b, m)).astype(np.int8)
         args = (mode, p, v, t, np.zeros((b, 3)), field, latch, g)
         kw = dict(floor=True, r_drone=0.1, floor_length=0.8)
-        mu1, l1, i1 = laws.leader_control(*args, **kw)
+        mu1, l1, i1 = backend.leader_control(*args, **kw)
         f_l, f_a = laws.leader_force(p, v, t, np.zeros((b, 3)), g, with_lean=True)
-        mu2, l2, i2 = laws._avoidance_numpy(p[:, None], v[:, None], f_l[:, None], field, latch[:, None], g,
+        mu2, l2, i2 = laws.avoidance(p[:, None], v[:, None], f_l[:, None], field, latch[:, None], g,
                                             vortex=mode != "conventional",
                                             lean=f_a[:, None] if undamped_sense else None, **kw)
         np.testing.assert_allclose(mu1, mu2[:, 0], **TOL)
@@ -115,7 +119,7 @@ def test_leader_control_all_modes(undamped_sense):
 
 
 @pytest.mark.parametrize("n", [2, 3, 9])
-def test_follower_force_kernel_equals_numpy(n):
+def test_follower_force_kernel_equals_numpy(n, backend):
     rng = np.random.default_rng(n)
     b = 128
     p = rng.normal(size=(b, n, 3))
@@ -124,30 +128,30 @@ def test_follower_force_kernel_equals_numpy(n):
     pl = rng.normal(size=(b, 3)) * rng.choice([0.1, 5.0], size=(b, 1))  # capped and uncapped attraction
     vl = rng.normal(size=(b, 3))
     for g in (Gains(), Gains(attraction_max=1e9, k_v=0.0)):
-        np.testing.assert_allclose(laws.follower_force(p, v, pl, vl, g), laws._follower_force_numpy(p, v, pl, vl, g),
+        np.testing.assert_allclose(backend.follower_force(p, v, pl, vl, g), laws.follower_force(p, v, pl, vl, g),
                                    **TOL)
-        f1, lean1 = laws.follower_force(p, v, pl, vl, g, with_lean=True)
-        f2, lean2 = laws._follower_force_numpy(p, v, pl, vl, g, with_lean=True)
+        f1, lean1 = backend.follower_force(p, v, pl, vl, g, with_lean=True)
+        f2, lean2 = laws.follower_force(p, v, pl, vl, g, with_lean=True)
         np.testing.assert_allclose(lean1, lean2, **TOL)
-        np.testing.assert_array_equal(f1, laws.follower_force(p, v, pl, vl, g))
+        np.testing.assert_array_equal(f1, backend.follower_force(p, v, pl, vl, g))
         # the lean is F_des without its damping term
         np.testing.assert_allclose(f1 - lean1, -g.k_v * (v - vl[:, None]), rtol=1e-9, atol=1e-9)
 
 
-def test_clearance_kernel_equals_numpy():
+def test_clearance_kernel_equals_numpy(backend):
     rng = np.random.default_rng(5)
     field = _field(rng, 32, 7, floor=True, envelope="ellipsoid", inflate=0.0)
     p = _agents_near(rng, field, 32, 4)
     p[0, 0] = field.center[0, 0]  # exact centre: normal +z
-    d1, de1, n1 = laws.clearance(p, field)
-    d2, de2, n2 = laws._clearance_numpy(p, field)
+    d1, de1, n1 = backend.clearance(p, field)
+    d2, de2, n2 = laws.clearance(p, field)
     for x, y in zip(d1 + (de1,) + n1, d2 + (de2,) + n2):
         np.testing.assert_allclose(x, y, **TOL)
     assert n1[2][0, 0, 0] == 1.0
 
 
 @pytest.mark.parametrize("floor", [True, False])
-def test_collisions_kernel_equals_numpy(floor):
+def test_collisions_kernel_equals_numpy(floor, backend):
     rng = np.random.default_rng(11)
     b, n, m = 64, 4, 6
     field = _field(rng, b, m, floor=floor, envelope="ellipsoid", inflate=0.0)
@@ -158,14 +162,14 @@ def test_collisions_kernel_equals_numpy(floor):
     r = rng.uniform(0.2, 1.0, (b, m))
     h = rng.uniform(0.3, 3.0, (b, m))
     kw = dict(r_drone=0.1, floor=floor)
-    h1, dist1, pr1 = geometry.collisions(p, c, r, h, field.active, **kw)
-    h2, dist2, pr2 = geometry._collisions_numpy(p, c, r, h, field.active, **kw)
+    h1, dist1, pr1 = backend.collisions(p, c, r, h, field.active, **kw)
+    h2, dist2, pr2 = geometry.collisions(p, c, r, h, field.active, **kw)
     assert np.array_equal(h1, h2) and h1.any() and (~h1).any()
     np.testing.assert_allclose(dist1, dist2, **TOL)
     assert np.array_equal(np.isinf(dist1), np.isinf(dist2))
     np.testing.assert_allclose(pr1, pr2, **TOL)
-    np.testing.assert_allclose(geometry.collisions(p, c[:, :0], r[:, :0], h[:, :0], field.active[:, :0], **kw)[0],
-                               geometry._collisions_numpy(p, c[:, :0], r[:, :0], h[:, :0], field.active[:, :0],
+    np.testing.assert_allclose(backend.collisions(p, c[:, :0], r[:, :0], h[:, :0], field.active[:, :0], **kw)[0],
+                               geometry.collisions(p, c[:, :0], r[:, :0], h[:, :0], field.active[:, :0],
                                                           **kw)[0])
 
 
@@ -180,6 +184,7 @@ def _sequential_min(dist):
     return out
 
 
+@needs_numba
 @pytest.mark.parametrize("floor", [True, False])
 def test_collisions_min_kernel_equals_collisions(floor):
     """kernels.collisions_min (step_measure's collisions, clearance reduced to the lane minimum while
@@ -234,7 +239,7 @@ def test_collisions_min_kernel_equals_collisions(floor):
     assert np.array_equal(dmin.view(np.int64), want.view(np.int64)) or np.array_equal(dmin, want, equal_nan=True)
     assert np.isnan(dmin[5]) and np.isnan(dmin[6]) and np.isnan(dmin[7]) and np.isinf(dmin[4])
     # and to the numpy definition
-    hn, dn, pn = geometry._collisions_numpy(p, c, r, h, act, r_drone=rd, floor=floor)
+    hn, dn, pn = geometry.collisions(p, c, r, h, act, r_drone=rd, floor=floor)
     assert np.array_equal(hit2, hn)
     np.testing.assert_allclose(dmin, dn.min(axis=(1, 2)), **TOL)
     # M = 0: dmin untouched, hits and pairs as collisions
@@ -244,12 +249,14 @@ def test_collisions_min_kernel_equals_collisions(floor):
     assert np.array_equal(hit1, hit2) and (dmin0 == 7.0).all()
 
 
-def test_advance_static_centres(monkeypatch):
-    """kernels.advance carries the obstacle centres only where centre + velocity·dt is the centre bit
-    for bit (core._static_centres): not with a moving obstacle, a −0.0 or a NaN centre."""
-    from vapf_env import core as core_mod
+def test_advance_static_centres(backend):
+    """A step carries the obstacle centres only where centre + velocity·dt is the centre bit for
+    bit (core.static_centres, checked at reset): not with a moving obstacle, a −0.0 or a NaN
+    centre; either way the centres equal the numpy reference's."""
+    from vapf_env import step
+    from vapf_env.core import FormationCore, static_centres
 
-    st = core_mod._static_centres
+    st = static_centres
     c = np.array([[[1.0, 2.0, 3.0]]])
     assert st(c, np.zeros((1, 1, 3)), 0.02)
     assert st(c, np.array([[[0.0, -0.0, 0.0]]]), 0.02)
@@ -257,62 +264,60 @@ def test_advance_static_centres(monkeypatch):
     assert not st(c, np.zeros((1, 1, 3)), float("inf"))
     assert not st(np.array([[[1.0, -0.0, 3.0]]]), np.zeros((1, 1, 3)), 0.02)
     assert not st(np.array([[[1.0, np.nan, 3.0]]]), np.zeros((1, 1, 3)), 0.02)
+    assert not FormationCore("forest", num_envs=2, backend=backend).reset(seed=0) is None
+    for name, moves in (("forest", False), ("moving", True)):
+        core = FormationCore(name, num_envs=2, backend=backend)
+        core.reset(seed=0)
+        assert core._obstacles_move == moves
     for moving in (False, True):
-        core = core_mod.FormationCore("forest", num_envs=3)
+        core = FormationCore("forest", num_envs=3, backend=backend)
         core.reset(seed=2)
         s = core.state
         vel = s.obstacle_vel.copy()
         if moving:
             vel[:, 0] = [0.0, 0.3, 0.0]
-        center = s.obstacle_center.copy()
-        center[0, 1, 0] = -0.0
-        s = core_mod._mark_core_built(s.replace(obstacle_vel=vel, obstacle_center=center), s.__dict__["_core_built"])
+        signed = s.obstacle_center.copy()
+        signed[0, 1, 0] = -0.0
         a = np.full((3, core.num_followers, 3), 0.5)
-        got = core_mod.transition(s, a)[0]
-        assert got.obstacle_center is not s.obstacle_center  # a −0.0 centre: recomputed
-        monkeypatch.setattr(kernels, "ENABLED", False)
-        want = core_mod.transition(s, a)[0]
-        monkeypatch.setattr(kernels, "ENABLED", True)
-        assert np.array_equal(got.obstacle_center.view(np.int64), want.obstacle_center.view(np.int64))
-        s2 = core.state  # no −0.0: carried where nothing moves
-        s2 = core_mod._mark_core_built(s2.replace(obstacle_vel=vel), s2.__dict__["_core_built"])
-        got = core_mod.transition(s2, a)[0]
-        assert (got.obstacle_center is s2.obstacle_center) == (not moving)
-        monkeypatch.setattr(kernels, "ENABLED", False)
-        want = core_mod.transition(s2, a)[0]
-        monkeypatch.setattr(kernels, "ENABLED", True)
-        assert np.array_equal(got.obstacle_center.view(np.int64), want.obstacle_center.view(np.int64))
+        for center in (signed, s.obstacle_center):
+            s2 = s.replace(obstacle_vel=vel, obstacle_center=center)
+            move = not st(center, vel, core.config.dt)
+            assert move == (moving or center is signed)
+            field = s2.obstacle_field()
+            got = backend.advance(core._ctx, s2, field, a, None, move)
+            want = step.advance(core.config, s2, field, a, None, True)
+            assert (got.obstacle_center is s2.obstacle_center) == (not move)
+            assert np.array_equal(got.obstacle_center.view(np.int64), want.obstacle_center.view(np.int64))
 
 
 @pytest.mark.parametrize("substeps", [1, 3])
-def test_integrate_kernel_equals_numpy(substeps):
+def test_integrate_kernel_equals_numpy(substeps, backend):
     rng = np.random.default_rng(substeps)
     p, v, mu = (rng.normal(size=(50, 3, 3)) * s for s in (1.0, 3.0, 10.0))
     kw = dict(dt=0.02, a_max=6.0, v_max=2.0, substeps=substeps)
-    for x, y in zip(dynamics.integrate(p, v, mu, **kw), dynamics._integrate_numpy(p, v, mu, **kw)):
+    for x, y in zip(backend.integrate(p, v, mu, **kw), dynamics.integrate(p, v, mu, **kw)):
         np.testing.assert_allclose(x, y, **TOL)
-    for x, y in zip(dynamics.integrate(p[:, 0], v[:, 0], mu[:, 0], **kw),
-                    dynamics._integrate_numpy(p[:, 0], v[:, 0], mu[:, 0], **kw)):
+    for x, y in zip(backend.integrate(p[:, 0], v[:, 0], mu[:, 0], **kw),
+                    dynamics.integrate(p[:, 0], v[:, 0], mu[:, 0], **kw)):
         np.testing.assert_allclose(x, y, **TOL)
 
 
-def test_flight_kernel_equals_numpy():
+def test_flight_kernel_equals_numpy(backend):
     rng = np.random.default_rng(2)
     v = rng.normal(size=(40, 3, 3))
     v[0, 0] = 0.0  # still: angles 0
     mu = rng.normal(size=(40, 3, 3)) * 5
-    alpha, beta, speed, air = dynamics.flight_and_aircraft(v, mu)
+    alpha, beta, speed, air = backend.flight_and_aircraft(v, mu)
     a2, b2, s2 = dynamics.flight_angles(v)
-    air2 = dynamics._aircraft_mapping_numpy(v, mu)
+    air2 = dynamics.aircraft_mapping(v, mu)
     for x, y in ((alpha, a2), (beta, b2), (speed, s2)):
         np.testing.assert_allclose(x, y, **TOL)
     assert air.keys() == air2.keys()
     for k in air:
         np.testing.assert_allclose(air[k], air2[k], **TOL)
-        np.testing.assert_allclose(dynamics.aircraft_mapping(v, mu)[k], air2[k], **TOL)
 
 
-def test_target_state_kernel_equals_numpy():
+def test_target_state_kernel_equals_numpy(backend):
     specs = [TargetSpec(kind="static", start=(1.0, 2.0, 3.0)),
              TargetSpec(kind="line", start=(0.0, 0.0, 1.0), velocity=(1.0, 0.5, 0.0), duration=5.0),
              TargetSpec(kind="sinusoid", start=(3.0, 1.0, 1.0), velocity=(1.0, 0.0, 0.0), amplitude=(0.0, 1.0, 0.2),
@@ -323,24 +328,21 @@ def test_target_state_kernel_equals_numpy():
     path = target_path_arrays(specs * 4)
     for t in (0.0, 0.7, 2.0, 4.99, 5.0, 9.3, 16.0, 40.0):
         tt = np.full(len(specs) * 4, t) + np.repeat([0.0, 0.01, 1.3, 3.0], len(specs))
-        for x, y in zip(scenarios.target_state(path, tt), scenarios._target_state_numpy(path, tt)):
+        for x, y in zip(backend.target_state(path, tt), scenarios.target_state(path, tt)):
             np.testing.assert_allclose(x, y, **TOL)
 
 
 @pytest.mark.parametrize("n", [2, 3])
-def test_planar_formation_error_kernel_equals_numpy(n, monkeypatch):
+def test_planar_formation_error_kernel_equals_numpy(n, backend):
     rng = np.random.default_rng(n)
     t = metrics.thomson_template(n)
     rel = t[None] + rng.normal(scale=0.3, size=(64, n, 3))
     rel[0] = 0.0
-    got = metrics.formation_error(rel, t)
-    monkeypatch.setattr(kernels, "ENABLED", False)
-    want = metrics.formation_error(rel, t)
-    np.testing.assert_allclose(got, want, **TOL)
+    np.testing.assert_allclose(backend.formation_error(rel, t), metrics.formation_error(rel, t), **TOL)
 
 
-def test_inside_any_kernel_equals_numpy(monkeypatch):
-    from vapf_env.core import FormationCore, _inside_any
+def test_inside_any_kernel_equals_numpy(backend):
+    from vapf_env.core import FormationCore
 
     core = FormationCore("forest", num_envs=64)
     core.reset(seed=1)
@@ -350,34 +352,32 @@ def test_inside_any_kernel_equals_numpy(monkeypatch):
     for scale in (1.0, 2.0, 3.0):
         pos = _agents_near(rng, field, 64, core.num_followers + 1)
         pos = field.center[:, :1] + (pos - field.center[:, :1]) * scale
-        state = core.state.replace(pos=pos[:, :-1], leader_pos=pos[:, -1])
-        got = _inside_any(state, core.config.gains.delta0)
-        monkeypatch.setattr(kernels, "ENABLED", False)
-        want = _inside_any(state, core.config.gains.delta0)
-        monkeypatch.setattr(kernels, "ENABLED", True)
+        got = backend.any_inside(pos, field, core.config.gains.delta0)
+        want = laws.any_inside(pos, field, core.config.gains.delta0)
         assert np.array_equal(got, want)
         hits.append(got)
     assert np.any(hits) and not np.all(hits)
 
 
-def test_core_rollout_numba_equals_numpy(monkeypatch):
-    """A whole core + expert rollout with the kernels equals the numpy fallback to rounding."""
+def test_core_rollout_numba_equals_numpy(backend):
+    """A whole core + expert rollout with the backend equals the numpy one to rounding."""
     from agents import CompositeVAPF
     from vapf_env.core import FormationCore
 
-    def run():
-        core = FormationCore("forest", num_envs=4)
-        core.reset(seed=2)
-        ex = CompositeVAPF()
-        out = []
-        for _ in range(60):
-            res = core.step(ex(core.state) * core.config.a_max)
-            out.append((core.state.pos.copy(), res.reward.copy(), ex.latch.copy(), core.state.leader_latch.copy()))
+    def run(be):
+        with use_backend(be):  # the expert's backend
+            core = FormationCore("forest", num_envs=4, backend=be)
+            core.reset(seed=2)
+            ex = CompositeVAPF()
+            out = []
+            for _ in range(60):
+                res = core.step(ex(core.state) * core.config.a_max)
+                out.append((core.state.pos.copy(), res.reward.copy(), ex.latch.copy(),
+                            core.state.leader_latch.copy()))
         return out, core.metrics.result()
 
-    a, ma = run()
-    monkeypatch.setattr(kernels, "ENABLED", False)
-    b, mb = run()
+    a, ma = run(backend)
+    b, mb = run("numpy")
     for (p1, r1, l1, ll1), (p2, r2, l2, ll2) in zip(a, b):
         np.testing.assert_allclose(p1, p2, rtol=1e-9, atol=1e-9)
         np.testing.assert_allclose(r1, r2, rtol=1e-9, atol=1e-9)
@@ -389,21 +389,20 @@ def test_core_rollout_numba_equals_numpy(monkeypatch):
 @pytest.mark.parametrize("floor", [True, False])
 @pytest.mark.parametrize("envelope", ["ellipsoid", "sphere"])
 @pytest.mark.parametrize("inflate", [0.0, 1.0])
-def test_obstacle_field_kernel_equals_numpy(floor, envelope, inflate, monkeypatch):
+def test_obstacle_field_kernel_equals_numpy(floor, envelope, inflate, backend):
     rng = np.random.default_rng(4)
     c = rng.uniform(-3, 3, (16, 5, 3))
     r, h = rng.uniform(0.1, 1.0, (16, 5)), rng.uniform(0.2, 4.0, (16, 5))
     act = rng.random((16, 5)) < 0.5
     kw = dict(r_drone=0.1, floor=floor, envelope=envelope, inflate=inflate)
-    got = laws.obstacle_field(c, r, h, act, **kw)
-    monkeypatch.setattr(kernels, "ENABLED", False)
+    got = backend.obstacle_field(c, r, h, act, **kw)
     want = laws.obstacle_field(c, r, h, act, **kw)
     for x, y in zip(got, want):
         assert x.dtype == y.dtype and x.shape == y.shape
-        np.testing.assert_allclose(x, y, **TOL)
+        assert np.array_equal(x, y)  # the State memo takes either: bit for bit
 
 
-def test_avoidance_kernel_propagates_nan_like_numpy():
+def test_avoidance_kernel_propagates_nan_like_numpy(backend):
     g = Gains()
     rng = np.random.default_rng(9)
     field = _field(rng, 4, 3, floor=True, envelope="ellipsoid", inflate=0.0)
@@ -417,8 +416,8 @@ def test_avoidance_kernel_propagates_nan_like_numpy():
     for vortex in (True, False):
         kw = dict(floor=True, r_drone=0.1, floor_length=0.8, vortex=vortex)
         with np.errstate(all="ignore"):
-            mu1, l1, i1 = laws.avoidance(p, v, f, field, latch, g, **kw)
-            mu2, l2, i2 = laws._avoidance_numpy(p, v, f, field, latch, g, **kw)
+            mu1, l1, i1 = backend.avoidance(p, v, f, field, latch, g, **kw)
+            mu2, l2, i2 = laws.avoidance(p, v, f, field, latch, g, **kw)
         assert np.array_equal(np.isnan(mu1), np.isnan(mu2))
         np.testing.assert_allclose(mu1, mu2, equal_nan=True, **TOL)
         assert np.array_equal(l1, l2) and np.array_equal(i1, i2)
@@ -438,11 +437,12 @@ def _on_shell(rng, field, b, a, rho):
 
 
 @pytest.mark.parametrize("delta0", [1.5, 0.3, 1e-3, 5e-4, 40.0])
-def test_influence_shortcut_at_the_region_boundary(delta0, monkeypatch):
-    """kernels._surely_outside skips a pair only where the exact test says outside: agents within a
-    few ulps .. 1e-8 (relative) of the boundary ρ = 1 + δ0 give the numpy definition's inside masks,
-    latches and μ (avoidance, the leader's controller and the core's influence test)."""
-    from vapf_env.core import FormationCore, _inside_any
+def test_influence_shortcut_at_the_region_boundary(delta0, backend):
+    """The numba kernels' _surely_outside skips a pair only where the exact test says outside:
+    agents within a few ulps .. 1e-8 (relative) of the boundary ρ = 1 + δ0 give the numpy
+    definition's inside masks, latches and μ (avoidance, the leader's controller and the core's
+    influence test)."""
+    from vapf_env.core import FormationCore
 
     rng = np.random.default_rng(int(abs(delta0) * 1e4))
     g = Gains(delta0=delta0)
@@ -456,8 +456,8 @@ def test_influence_shortcut_at_the_region_boundary(delta0, monkeypatch):
     kw = dict(floor=True, r_drone=0.1, floor_length=0.8, min_speed=0.05)
     for vortex in (True, False):
         latch = rng.integers(0, 5, (b, a, m)).astype(np.int8)
-        mu1, l1, i1 = laws.avoidance(p, v, f, field, latch, g, vortex=vortex, **kw)
-        mu2, l2, i2 = laws._avoidance_numpy(p, v, f, field, latch, g, vortex=vortex, **kw)
+        mu1, l1, i1 = backend.avoidance(p, v, f, field, latch, g, vortex=vortex, **kw)
+        mu2, l2, i2 = laws.avoidance(p, v, f, field, latch, g, vortex=vortex, **kw)
         assert np.array_equal(i1, i2) and np.array_equal(l1, l2)
         np.testing.assert_allclose(mu1, mu2, **TOL)
     assert i1.any() == (delta0 > 1e-3) and (~i1).any()
@@ -465,10 +465,8 @@ def test_influence_shortcut_at_the_region_boundary(delta0, monkeypatch):
     pt, vt = pl + rng.normal(size=(b, 3)), rng.normal(size=(b, 3))
     for mode in ("composite", "conventional"):
         latch = rng.integers(0, 5, (b, m)).astype(np.int8)
-        got = laws.leader_control(mode, pl, vl, pt, vt, field, latch, g, **kw)
-        monkeypatch.setattr(kernels, "ENABLED", False)
+        got = backend.leader_control(mode, pl, vl, pt, vt, field, latch, g, **kw)
         want = laws.leader_control(mode, pl, vl, pt, vt, field, latch, g, **kw)
-        monkeypatch.setattr(kernels, "ENABLED", True)
         assert np.array_equal(got[1], want[1]) and np.array_equal(got[2], want[2])
         np.testing.assert_allclose(got[0], want[0], **TOL)
     # the core's influence test: one agent per lane on the shell, the others far away
@@ -477,17 +475,14 @@ def test_influence_shortcut_at_the_region_boundary(delta0, monkeypatch):
     f2 = core.state.obstacle_field()
     pos = _on_shell(rng, f2, b, core.num_followers + 1, np.full((b, core.num_followers + 1), 40.0))
     pos[:, rng.integers(core.num_followers + 1)] = _on_shell(rng, f2, b, 1, rho[:, :1])[:, 0]
-    state = core.state.replace(pos=pos[:, :-1], leader_pos=pos[:, -1])
-    got = _inside_any(state, delta0)
-    monkeypatch.setattr(kernels, "ENABLED", False)
-    want = _inside_any(state, delta0)
-    monkeypatch.setattr(kernels, "ENABLED", True)
+    got = backend.any_inside(pos, f2, delta0)
+    want = laws.any_inside(pos, f2, delta0)
     assert np.array_equal(got, want)
     if 1e-3 < delta0 < 10:
         assert got.any() and (~got).any()
 
 
-def test_influence_shortcut_degenerate_envelopes():
+def test_influence_shortcut_degenerate_envelopes(backend):
     """Tiny, huge and non-finite semi-axes and far-away or huge offsets take the exact test
     (or skip only where it is certain): the kernel equals the numpy definition."""
     g = Gains()
@@ -503,15 +498,15 @@ def test_influence_shortcut_degenerate_envelopes():
     with np.errstate(all="ignore"):
         for vortex in (True, False):
             latch = np.zeros((1, 5, 7), np.int8)
-            mu1, l1, i1 = laws.avoidance(p, v, f, field, latch, g, vortex=vortex, **kw)
-            mu2, l2, i2 = laws._avoidance_numpy(p, v, f, field, latch, g, vortex=vortex, **kw)
+            mu1, l1, i1 = backend.avoidance(p, v, f, field, latch, g, vortex=vortex, **kw)
+            mu2, l2, i2 = laws.avoidance(p, v, f, field, latch, g, vortex=vortex, **kw)
             assert np.array_equal(i1, i2) and np.array_equal(l1, l2)
             assert np.array_equal(np.isnan(mu1), np.isnan(mu2))
             np.testing.assert_allclose(mu1, mu2, equal_nan=True, **TOL)
 
 
 @pytest.mark.parametrize("limit", [6.0, 1e-3, 1e200])
-def test_integrate_clip_shortcut_at_the_limit(limit):
+def test_integrate_clip_shortcut_at_the_limit(limit, backend):
     """kernels._integrate_one skips the root only where |x| is certainly not over the limit: norms
     within a few ulps of a_max and v_max give the numpy definition's result bit for bit."""
     rng = np.random.default_rng(5)
@@ -523,19 +518,28 @@ def test_integrate_clip_shortcut_at_the_limit(limit):
     p = rng.normal(size=(k, 3))
     v0 = np.zeros((k, 3))
     kw = dict(dt=1.0, a_max=limit, v_max=limit)
-    for x, y in zip(dynamics.integrate(p, v0, mu, **kw), dynamics._integrate_numpy(p, v0, mu, **kw)):
+    for x, y in zip(backend.integrate(p, v0, mu, **kw), dynamics.integrate(p, v0, mu, **kw)):
         assert np.array_equal(x, y)
     # the velocity clip: v + μ·h lands on the v_max shell
     kw = dict(dt=1.0, a_max=np.inf, v_max=limit)
-    for x, y in zip(dynamics.integrate(p, mu * 0.5, mu * 0.5, **kw), dynamics._integrate_numpy(p, mu * 0.5, mu * 0.5, **kw)):
+    for x, y in zip(backend.integrate(p, mu * 0.5, mu * 0.5, **kw), dynamics.integrate(p, mu * 0.5, mu * 0.5, **kw)):
         assert np.array_equal(x, y)
     for lim in (0.0, -1.0, np.nan):
         kw = dict(dt=0.02, a_max=lim, v_max=lim)
         with np.errstate(all="ignore"):
-            for x, y in zip(dynamics.integrate(p, v0, mu, **kw), dynamics._integrate_numpy(p, v0, mu, **kw)):
+            for x, y in zip(backend.integrate(p, v0, mu, **kw), dynamics.integrate(p, v0, mu, **kw)):
                 np.testing.assert_array_equal(x, y)
 
 
+def _kernel_update(acc, *, dt, time, pos_prev, pos, leader_prev, leader, speed_all, leader_far, error, inside_any,
+                   collided, clearance, pairs, alpha, beta, moving, mu, bank):
+    """MetricsAccumulator.update by the numba kernel (the fused step's metric update)."""
+    kernels.metrics_update(dt, time, pos_prev, pos, leader_prev, leader, speed_all, leader_far, error, inside_any,
+                           collided, clearance, pairs, alpha, beta, moving, mu, bank, acc.tol, acc.hold,
+                           acc.stall_speed, acc.stall_time, *acc.arrays[:-2])
+
+
+@needs_numba
 def test_metrics_update_kernel_equals_numpy():
     """The accumulator through collisions, stalls, formation holds and re-entries, both ways."""
     rng = np.random.default_rng(8)
@@ -559,8 +563,8 @@ def test_metrics_update_kernel_equals_numpy():
                     collided=rng.random(b) < 0.05, clearance=clear, pairs=rng.uniform(0.1, 2, (b, p)),
                     alpha=rng.uniform(-1, 1, (b, n)), beta=rng.uniform(-3.1, 3.1, (b, n)),
                     moving=rng.random((b, n)) < 0.8, mu=rng.normal(size=(b, n, 3)), bank=rng.normal(size=(b, n)))
-        accs[0].update(**args)
-        accs[1]._update_numpy(**args)
+        _kernel_update(accs[0], **args)
+        accs[1].update(**args)
         if step == 30:
             mask = rng.random(b) < 0.3
             for acc in accs:
@@ -573,9 +577,15 @@ def test_metrics_update_kernel_equals_numpy():
     assert accs[0].formed_for(t).tolist() == pytest.approx(accs[1].formed_for(t).tolist(), abs=1e-12)
 
 
+@needs_numba
+def test_metrics_update_kernel_wraps_heading():
+    from test_metrics import heading_wrap_check
+
+    heading_wrap_check(_kernel_update)
+
+
 @pytest.mark.parametrize("scenario,k", [("forest", 4), ("random", 2), ("paper", 0), ("paper", 6)])
-def test_observation_kernels_equal_numpy(scenario, k):
-    from vapf_env import observation
+def test_observation_kernels_equal_numpy(scenario, k, backend):
     from vapf_env.core import FormationCore
 
     core = FormationCore(scenario, num_envs=8, num_obstacle_obs=k)
@@ -589,8 +599,8 @@ def test_observation_kernels_equal_numpy(scenario, k):
             pos[0, 1] = pos[0, 0] + [0.5, 0.0, 0.0]
             pos[0, 2] = pos[0, 0] - [0.5, 0.0, 0.0]
             state = state.replace(pos=pos)
-        fo, fo2 = observation.observe_followers(state), observation._observe_followers_numpy(state)
-        lo, lo2 = observation.observe_leader(state), observation._observe_leader_numpy(state)
+        fo, fo2 = backend.observe_followers(state), observation.observe_followers_numpy(state)
+        lo, lo2 = backend.observe_leader(state), observation.observe_leader_numpy(state)
         assert fo.dtype == fo2.dtype == lo.dtype == lo2.dtype == np.float32
         assert fo.shape == fo2.shape and lo.shape == lo2.shape
         np.testing.assert_allclose(fo, fo2, rtol=1e-6, atol=1e-7)
@@ -600,14 +610,14 @@ def test_observation_kernels_equal_numpy(scenario, k):
 
 @pytest.mark.parametrize("scenario,leader", [("forest", "composite"), ("random", "conventional"), ("paper", "rigid"),
                                              ("paper", "agent")])
-def test_fused_core_step_equals_numpy(scenario, leader, monkeypatch):
-    """FormationCore.step with the fused kernels (step_measure, step_tail) equals the numpy step:
-    rewards, flags, aircraft values and the episode metrics, through collisions and resets."""
+def test_fused_core_step_equals_numpy(scenario, leader, backend):
+    """FormationCore.step on the backend (the numba one fuses it into two kernels) equals the numpy
+    reference step: rewards, flags, aircraft values and the episode metrics, through collisions
+    and resets."""
     from vapf_env.core import FormationCore
 
-    def run(enabled):
-        monkeypatch.setattr(kernels, "ENABLED", enabled)
-        core = FormationCore(scenario, num_envs=6, leader=leader)
+    def run(be):
+        core = FormationCore(scenario, num_envs=6, leader=leader, backend=be)
         core.reset(seed=4)
         rng = np.random.default_rng(0)
         out = []
@@ -624,7 +634,7 @@ def test_fused_core_step_equals_numpy(scenario, leader, monkeypatch):
                 core.reset(mask=done)
         return out
 
-    got, want = run(True), run(False)
+    got, want = run(backend), run("numpy")
     assert len(got) == len(want)
     for g, w in zip(got, want):
         if isinstance(g, list):
@@ -642,21 +652,20 @@ def test_fused_core_step_equals_numpy(scenario, leader, monkeypatch):
             np.testing.assert_allclose(g.aircraft[k], w.aircraft[k], rtol=1e-9, atol=1e-9)
 
 
-def test_clip_norm_kernel_equals_numpy(monkeypatch):
+def test_clip_norm_kernel_equals_numpy(backend):
     rng = np.random.default_rng(12)
     x = rng.normal(size=(33, 4, 3)) * rng.choice([0.1, 10.0], size=(33, 4, 1))
     x[0, 0] = 0.0
     for arr in (x, x[:, 1], x[5, 2], x[:, ::2]):
-        got = laws.clip_norm(arr, 2.0)
-        monkeypatch.setattr(kernels, "ENABLED", False)
+        got = backend.clip_norm(arr, 2.0)
         want = laws.clip_norm(arr, 2.0)
-        monkeypatch.setattr(kernels, "ENABLED", True)
         assert got.shape == want.shape and got.dtype == want.dtype
         np.testing.assert_allclose(got, want, **TOL)
 
 
-def test_broadcast_inputs_fall_back_to_numpy():
-    """Inputs the kernels do not index exactly (broadcast shapes) take the numpy code, not garbage."""
+def test_broadcast_inputs_equal_the_reference(backend):
+    """Inputs of broadcast shapes (not the exact shapes the kernels index) are broadcast, not
+    read as garbage: the reference's result."""
     rng = np.random.default_rng(13)
     g = Gains()
     field = _field(rng, 4, 3, floor=True, envelope="ellipsoid", inflate=0.0)
@@ -665,12 +674,19 @@ def test_broadcast_inputs_fall_back_to_numpy():
     f = rng.normal(size=(4, 2, 3))
     latch = np.zeros((4, 2, 3), np.int8)
     kw = dict(floor=True, r_drone=0.1, floor_length=0.8)
-    mu1, _, _ = laws.avoidance(p, v, f, field, latch, g, **kw)
-    mu2, _, _ = laws._avoidance_numpy(p, v, f, field, latch, g, **kw)
+    mu1, _, _ = backend.avoidance(p, v, f, field, latch, g, **kw)
+    mu2, _, _ = laws.avoidance(p, v, f, field, latch, g, **kw)
     np.testing.assert_array_equal(mu1, mu2)
 
 
 # ----------------------------------------------------------------------------- ICP formation error (N > 6)
+def _icp_kernel(rel, template, state):
+    """The numba ICP fit (None where it declines), as the numba backend's formation_error calls it."""
+    from vapf_env.backend import NumbaBackend
+
+    return NumbaBackend()._icp_best(rel, template, state)
+
+
 def _icp_state_pair():
     return {}, {}
 
@@ -686,6 +702,7 @@ def _near_template(rng, t, rots, perms, noise):
     return np.stack([(t @ r.T)[p] for r, p in zip(rots, perms)]) + rng.normal(scale=noise, size=(len(rots),) + t.shape)
 
 
+@needs_numba
 @pytest.mark.parametrize("n", [7, 9, 27])
 @pytest.mark.parametrize("template", ["thomson", "random"])
 def test_icp_kernel_equals_reference(n, template):
@@ -722,7 +739,7 @@ def test_icp_kernel_equals_reference(n, template):
         rots = spin @ rots
         rel = rng.normal(size=(b, n, 3))
         rel[near] = _near_template(rng, t, rots, perms, noise)
-        got = metrics._icp_best_kernel(rel, t, s_k)
+        got = _icp_kernel(rel, t, s_k)
         want = metrics._icp_best_reference(rel, t, s_r)
         assert got is not None and s_k["calls"] == s_r["calls"]
         np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9)
@@ -741,6 +758,7 @@ def test_icp_kernel_equals_reference(n, template):
     assert restarted == 2
 
 
+@needs_numba
 @pytest.mark.parametrize("n", [9, 27])
 def test_icp_kernel_batch_equals_single_lanes(n):
     """A batch of B equals B single-lane calls bit for bit (score and stored rotation), over a
@@ -757,14 +775,15 @@ def test_icp_kernel_batch_equals_single_lanes(n):
             whole["calls"] = 50
             for s in lanes:
                 s["calls"] = 50
-        got = metrics._icp_best_kernel(rel, t, whole)
+        got = _icp_kernel(rel, t, whole)
         for i in range(b):
-            one = metrics._icp_best_kernel(rel[i:i + 1], t, lanes[i])
+            one = _icp_kernel(rel[i:i + 1], t, lanes[i])
             assert one[0] == got[i]
             assert np.array_equal(lanes[i]["rot"][0], whole["rot"][i])
         rel = rel + rng.normal(scale=0.05, size=rel.shape)
 
 
+@needs_numba
 def test_icp_kernel_degenerate_configurations():
     """Rank-deficient correlations (all drones at the leader or at one point, on a line, in a
     plane), the exact template (E = 0) and coincident drones: equal to the reference."""
@@ -780,13 +799,14 @@ def test_icp_kernel_degenerate_configurations():
     rel = np.array(lanes)
     s_k, s_r = _icp_state_pair()
     for _ in range(2):
-        got = metrics._icp_best_kernel(rel, t, s_k)
+        got = _icp_kernel(rel, t, s_k)
         want = metrics._icp_best_reference(rel, t, s_r)
         np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9)
     e = metrics.formation_error(rel, t)
     assert e[4] < 1e-7 and e[5] == pytest.approx(0.5, abs=1e-9)
 
 
+@needs_numba
 def test_icp_kernel_declines_non_finite_offsets():
     """NaN, inf or huge offsets: the kernel declines (state untouched) and formation_error behaves as
     the numpy/scipy code always did (scipy rejects the cost matrix)."""
@@ -796,25 +816,28 @@ def test_icp_kernel_declines_non_finite_offsets():
         rel[1, 2, 0] = bad
         state = {"calls": 7, "rot": np.repeat(np.eye(3)[None], 3, axis=0)}
         before = copy.deepcopy(state)
-        assert metrics._icp_best_kernel(rel, t, state) is None
+        assert _icp_kernel(rel, t, state) is None
         assert state["calls"] == before["calls"] and np.array_equal(state["rot"], before["rot"])
-        with np.errstate(over="ignore"), pytest.raises(ValueError):
-            metrics.formation_error(rel, t, state=state)
+        from vapf_env.backend import NumbaBackend
+
+        for fe in (metrics.formation_error, NumbaBackend().formation_error):
+            with np.errstate(over="ignore"), pytest.raises(ValueError):
+                fe(rel, t, state=state)
 
 
-def test_formation_error_n9_kernel_equals_numpy(monkeypatch):
-    """formation_error for N > 6 with the kernel equals the numpy/scipy fallback, state included."""
+def test_formation_error_n9_kernel_equals_numpy(backend):
+    """formation_error for N > 6 on the backend equals the numpy/scipy reference, state included."""
     rng = np.random.default_rng(9)
     t = metrics.thomson_template(9)
     rel = t[None] + rng.normal(scale=0.2, size=(40, 9, 3))
     s_k, s_n = _icp_state_pair()
-    got = [metrics.formation_error(rel + k * 0.01, t, state=s_k) for k in range(3)]
-    monkeypatch.setattr(kernels, "ENABLED", False)
+    got = [backend.formation_error(rel + k * 0.01, t, state=s_k) for k in range(3)]
     want = [metrics.formation_error(rel + k * 0.01, t, state=s_n) for k in range(3)]
     np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9)
     assert s_k["calls"] == s_n["calls"] == 3 and s_k["rot"].shape == s_n["rot"].shape == (40, 3, 3)
 
 
+@needs_numba
 @pytest.mark.parametrize("n", [1, 2, 5, 9, 27])
 def test_assignment_kernel_is_optimal(n):
     """kernels._assign is an exact minimum-cost assignment (scipy's total cost), on random costs,
@@ -839,6 +862,7 @@ def test_assignment_kernel_is_optimal(n):
         assert cost[np.arange(n), col].sum() == pytest.approx(cost[r, c].sum(), rel=1e-12, abs=1e-12)
 
 
+@needs_numba
 def test_kabsch_kernel_equals_svd():
     """kernels._kabsch: max over proper rotations of tr(RᵀH) as metrics._kabsch_score (LAPACK
     SVD) to 1e-12 |H|, with a proper rotation attaining it, on random, reflected, scaled and
@@ -860,6 +884,7 @@ def test_kabsch_kernel_equals_svd():
         assert abs(np.trace(rot.T @ h) - score) <= 1e-12 * scale
 
 
+@needs_numba
 def test_fast_atan2_matches_math_atan2():
     """kernels._atan2 (the flight angles' atan2 through atan(y/x)): the quadrants, signed zeros,
     infinities and NaN of math.atan2, and within 2 ulp of it elsewhere."""
@@ -884,6 +909,7 @@ def test_fast_atan2_matches_math_atan2():
         assert abs(kernels._atan2(y, x) - b) <= 2 * np.spacing(abs(b)), (y, x)
 
 
+@needs_numba
 def test_flight3_block_passes_equal_the_scalar_atan2():
     """kernels.flight3 runs its three atan2 as vectorised passes over blocks of rows, with
     math.atan2 only where a row has a zero or non-finite input: every angle equals kernels._atan2
@@ -935,11 +961,9 @@ def test_flight3_block_passes_equal_the_scalar_atan2():
             assert same(a, want) or abs(a - want) <= np.spacing(abs(want)), (y, a, want)
 
 
-def test_normalised_is_clip_norm_then_divide():
-    """laws.normalised (kernels.clip_norm_over, also on threads) equals clip_norm followed by
-    /= limit bit for bit, through zero, huge, NaN and inf rows; the numpy fallback too."""
-    from vapf_env import laws
-
+def test_normalised_is_clip_norm_then_divide(backend):
+    """normalised (the numba kernel clip_norm_over, also on threads) equals the reference's
+    clip_norm followed by /= limit bit for bit, through zero, huge, NaN and inf rows."""
     rng = np.random.default_rng(5)
     x = rng.normal(0, 4, (700, 3, 3))
     x[0, 0] = 0.0
@@ -948,19 +972,20 @@ def test_normalised_is_clip_norm_then_divide():
     x[3, 0] = [np.inf, 0.0, 0.0]
     want = laws.clip_norm(x, 6.0)
     want /= 6.0
-    got = laws.normalised(x, 6.0)
+    got = backend.normalised(x, 6.0)
     assert np.array_equal(got.view(np.int64), want.view(np.int64))
-    kernels.set_num_threads(2)
-    try:
-        got2 = laws.normalised(x, 6.0)
-    finally:
-        kernels.set_num_threads(None)
-    assert np.array_equal(got2.view(np.int64), want.view(np.int64))
+    if backend.name == "numba":
+        kernels.set_num_threads(2)
+        try:
+            got2 = backend.normalised(x, 6.0)
+        finally:
+            kernels.set_num_threads(None)
+        assert np.array_equal(got2.view(np.int64), want.view(np.int64))
     sub = x[:, :, ::1][::2]  # a non-contiguous view takes the same kernel on a copy
-    assert np.array_equal(laws.normalised(sub, 6.0).view(np.int64), want[::2].view(np.int64))
+    assert np.array_equal(backend.normalised(sub, 6.0).view(np.int64), want[::2].view(np.int64))
     for bad in (0.0, -1.0, np.nan, np.inf, True, "6"):
         with pytest.raises(ValueError, match="limit"):
-            laws.normalised(x, bad)
-    ref = laws.clip_norm(x[:5], 6)  # an int limit takes the kernel path too
+            backend.normalised(x, bad)
+    ref = laws.clip_norm(x[:5], 6)  # an int limit too
     ref /= 6
-    assert np.array_equal(laws.normalised(x[:5], 6).view(np.int64), ref.view(np.int64))
+    assert np.array_equal(backend.normalised(x[:5], 6).view(np.int64), ref.view(np.int64))

@@ -184,18 +184,18 @@ def test_formation_fit_rejects_bad_input():
         formation_fit(np.zeros((1, 9, 3)), thomson_template(9, 1.0))
 
 
-@pytest.mark.parametrize("path", ["update", "_update_numpy"])
-def test_heading_rate_wraps_across_pi(path):
-    """A heading that turns through ±π (3.10 → −3.10 rad is a 0.083 rad turn, not 6.2) has the
-    rate of the short turn, in the kernel and the numpy update alike; a change inside (−π, π] is
-    taken exactly."""
+def heading_wrap_check(update):
+    """Check that ``update(acc, **step)`` (a metric update of MetricsAccumulator ``acc``) takes a
+    heading that turns through ±π (3.10 → −3.10 rad is a 0.083 rad turn, not 6.2) at the rate of
+    the short turn, and a change inside (−π, π] exactly."""
     from vapf_env.metrics import MetricsAccumulator
 
     b, n, dt = 2, 2, 0.02
     acc = MetricsAccumulator(b, n, tol=0.2, hold=1.0, stall_speed=0.05, stall_time=2.0)
     turns = [np.array([[3.10, 0.10], [-1.0, 1.0]]), np.array([[-3.10, 0.13], [-1.0, 1.0]])]
     for k, beta in enumerate(turns):
-        getattr(acc, path)(
+        update(
+            acc,
             dt=dt, time=np.full(b, dt * (k + 1)), pos_prev=np.zeros((b, n, 3)), pos=np.zeros((b, n, 3)),
             leader_prev=np.zeros((b, 3)), leader=np.zeros((b, 3)), speed_all=np.ones((b, n + 1)),
             leader_far=np.ones(b, bool), error=np.zeros(b), inside_any=np.zeros(b, bool),
@@ -207,3 +207,9 @@ def test_heading_rate_wraps_across_pi(path):
     want0 = np.sqrt(((short / dt) ** 2 + ((0.13 - 0.10) / dt) ** 2) / 2)
     np.testing.assert_allclose(rms[0], want0, rtol=1e-9)
     assert rms[1] == 0.0
+
+
+def test_heading_rate_wraps_across_pi():
+    """The heading rate of a turn through ±π is the short turn's (the numba kernel's update is held
+    to the same check in test_kernels.py)."""
+    heading_wrap_check(lambda acc, **step: acc.update(**step))

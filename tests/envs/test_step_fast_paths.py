@@ -1,29 +1,31 @@
-"""The step's fast paths equal the checked generic code they shortcut, bit for bit.
+"""The step's shortcuts equal the plain code they shortcut, bit for bit.
 
-FormationCore marks the states it builds (``core._CORE_BUILT``) and then calls the leader and
-obstacle-field kernels without the generic wrappers' shape checks, builds the next State in one
-dict display, carries the memoised obstacle fields to it (moved centres, same semi-axes) and
-memoises the target arrays of a repeated full reset. A state passed through ``State.replace``
-loses the mark and takes the generic path; the two must agree exactly. The ParallelEnv builds
-its dicts from the core's StepResult; they must hold the core's values.
+FormationCore records in every state it builds the obstacle envelopes it computed with its
+backend (carried from the previous state where the cylinders did not change: moved centres,
+the same semi-axes, the same under-pass flags where nothing moves vertically), carries the
+obstacle centres where nothing moves and memoises the target arrays of a repeated full reset.
+A state passed through ``State.replace`` starts with an empty memo (its envelopes are then
+computed by the numpy reference); the two must agree exactly. The ParallelEnv builds its dicts
+from the core's StepResult; they must hold the core's values.
 """
 
 from __future__ import annotations
 
 import collections
+import dataclasses
 
 import numpy as np
 import pytest
 
 import vapf_env
 from vapf_env import core as core_mod
-from vapf_env import kernels
+from vapf_env import laws
 from vapf_env.core import FormationCore
 from vapf_env.metrics import info_metrics
 from vapf_env.observation import observe_followers
 from vapf_env.scenarios import Obstacle, Scenario, TargetSpec
 
-FIELDS = core_mod._STATE_FIELD_NAMES[:-2]  # the arrays (not target, config)
+FIELDS = tuple(f.name for f in dataclasses.fields(core_mod.State))[:-2]  # the arrays (not target, config)
 RESULT = ("reward", "terminated", "truncated", "collided", "success", "formation_error", "mu", "leader_mu")
 
 
@@ -58,23 +60,26 @@ def _scenario(name):
     return {"lift": _lift(True), "lift-nofloor": _lift(False)}.get(name, name)
 
 
-@pytest.mark.skipif(not kernels.ENABLED, reason="the fast paths are the kernel paths")
+def _fresh_field(state, inflate):
+    c = state.config
+    return laws.obstacle_field(state.obstacle_center, state.obstacle_radius, state.obstacle_height,
+                               state.obstacle_active, r_drone=c.r_drone, floor=c.floor, envelope=c.envelope,
+                               inflate=inflate)
+
+
 @pytest.mark.parametrize("scenario,b,kw", CASES)
-def test_core_fast_paths_equal_the_generic_paths(scenario, b, kw):
-    fast = FormationCore(_scenario(scenario), num_envs=b, **kw)
-    slow = FormationCore(_scenario(scenario), num_envs=b, **kw)
+def test_core_fast_paths_equal_the_generic_paths(scenario, b, kw, backend):
+    fast = FormationCore(_scenario(scenario), num_envs=b, backend=backend, **kw)
+    slow = FormationCore(_scenario(scenario), num_envs=b, backend=backend, **kw)
     fast.reset(seed=5)
     slow.reset(seed=5)
-    assert fast.state.__dict__.get(core_mod._CORE_BUILT) is not None
     rng = np.random.default_rng(1)
     n = fast.num_followers
     resets = 0
     for t in range(700):
-        slow.state = slow.state.replace()  # drops the mark and the field memo: the checked path runs
-        assert core_mod._CORE_BUILT not in slow.state.__dict__
+        slow.state = slow.state.replace()  # an empty envelope memo: the reference builds them
         a = rng.uniform(-1.0, 1.0, (b, n, 3)) * fast.config.a_max * (1.0 if t % 3 else 0.3)
         rf, rs = fast.step(a), slow.step(a)
-        assert fast.state.__dict__.get(core_mod._CORE_BUILT) is not None
         for k in FIELDS:
             assert np.array_equal(getattr(fast.state, k), getattr(slow.state, k)), (t, k)
         for k in RESULT:
@@ -82,8 +87,9 @@ def test_core_fast_paths_equal_the_generic_paths(scenario, b, kw):
         for k in rf.aircraft:
             assert np.array_equal(rf.aircraft[k], rs.aircraft[k]), (t, k)
         # the carried obstacle fields equal fresh builds for the new state
-        for inflate, f in fast.state.__dict__.get("_field_cache", {}).items():
-            fresh = fast.state._build_obstacle_field(inflate)
+        for inflate in fast._inflates:
+            f = fast.state.obstacle_field(inflate)
+            fresh = _fresh_field(fast.state, inflate)
             assert all(np.array_equal(x, y) for x, y in zip(f, fresh)), (t, inflate)
             assert f.center is fast.state.obstacle_center
         done = rf.terminated | rf.truncated
@@ -103,9 +109,8 @@ def test_core_fast_paths_equal_the_generic_paths(scenario, b, kw):
     assert resets > 0
 
 
-@pytest.mark.skipif(not kernels.ENABLED, reason="the fast paths are the kernel paths")
-def test_vertically_moving_obstacles_rebuild_the_field_and_static_ones_carry_it():
-    core = FormationCore(_lift(True), num_envs=1)
+def test_vertically_moving_obstacles_rebuild_the_field_and_static_ones_carry_it(backend):
+    core = FormationCore(_lift(True), num_envs=1, backend=backend)
     core.reset(seed=0)
     flags = set()
     for _ in range(300):
@@ -115,35 +120,37 @@ def test_vertically_moving_obstacles_rebuild_the_field_and_static_ones_carry_it(
         assert f.a is not prev.a and f.under_allowed is not prev.under_allowed  # z moves: built afresh
         flags.add(tuple(f.under_allowed[0].tolist()))
     assert len(flags) > 1  # under_allowed changed during the episode
-    paper = FormationCore("paper", num_envs=1)
+    paper = FormationCore("paper", num_envs=1, backend=backend)
     paper.reset(seed=0)
     f0 = paper.state.obstacle_field()
     paper.step(np.zeros((1, 3, 3)))
-    f1 = paper.state.__dict__["_field_cache"][0.0]
+    f1 = paper.state.obstacle_field()
     assert f1.a is f0.a and f1.under_allowed is f0.under_allowed and f1.center is paper.state.obstacle_center
 
 
-def test_user_built_state_takes_the_checked_path_and_agrees():
-    core = FormationCore("paper", num_envs=1)
+def test_user_built_state_agrees_with_the_core_built_one(backend):
+    """transition and leader_acceleration of a state the core built (its envelopes recorded by the
+    core) and of the same state through replace (envelopes from the reference) agree bit for bit."""
+    core = FormationCore("paper", num_envs=1, backend=backend)
     core.reset(seed=2)
     for _ in range(5):
         core.step(np.full((1, 3, 3), 0.5))
     s = core.state
     plain = s.replace()
-    assert core_mod._CORE_BUILT not in plain.__dict__
     a = np.full((1, 3, 3), -1.0)
-    nf, muf, lmuf = core_mod.transition(s, a)
-    ns, mus, lmus = core_mod.transition(plain, a)
-    assert core_mod._CORE_BUILT not in ns.__dict__
+    nf, muf, lmuf = core_mod.transition(s, a, backend=backend)
+    ns, mus, lmus = core_mod.transition(plain, a, backend=backend)
     for k in FIELDS:
         assert np.array_equal(getattr(nf, k), getattr(ns, k)), k
     assert np.array_equal(muf, mus) and np.array_equal(lmuf, lmus)
-    lf, latch_f = core_mod.leader_acceleration(s)
-    ls, latch_s = core_mod.leader_acceleration(plain)
+    lf, latch_f = core_mod.leader_acceleration(s, backend=backend)
+    ls, latch_s = core_mod.leader_acceleration(plain, backend=backend)
     assert np.array_equal(lf, ls) and np.array_equal(latch_f, latch_s)
-    # the public function returns its own arrays (only FormationCore.step reuses a scratch)
-    again, _ = core_mod.leader_acceleration(s)
+    # the public function returns its own arrays
+    again, _ = core_mod.leader_acceleration(s, backend=backend)
     assert again is not lf and np.array_equal(again, lf)
+    with pytest.raises(ValueError, match="agent"):
+        core_mod.transition(FormationCore("paper", leader="agent").state, a)
 
 
 def test_repeated_full_reset_reuses_the_target_arrays_and_equals_a_fresh_core():
@@ -234,41 +241,3 @@ def test_action_fast_path_edge_cases():
     acts = {a: np.full(3, 0.5, np.float32) for a in env.agents}
     env.step(acts)
     assert all(np.array_equal(v, np.full(3, 0.5, np.float32)) for v in acts.values())
-
-
-class _PlainAccumulator(core_mod.MetricsAccumulator):
-    """A subclass: FormationCore then takes the three-call path (step_measure, update, step_tail)."""
-
-
-@pytest.mark.skipif(not kernels.ENABLED, reason="the fused step is a numba kernel")
-@pytest.mark.parametrize("scenario,b", [("random", 6), ("paper", 1), ("hexagon9", 2)])
-def test_fused_step_finish_equals_the_three_calls(scenario, b):
-    """kernels.step_finish (the default) gives the same results and metrics as the separate
-    step_measure / MetricsAccumulator.update / step_tail calls, bit for bit, with a residual too."""
-    from agents import CompositeVAPF
-
-    cores = [FormationCore(scenario, num_envs=b) for _ in range(2)]
-    acc = cores[1].metrics
-    plain = _PlainAccumulator.__new__(_PlainAccumulator)
-    plain.__dict__.update(acc.__dict__)
-    cores[1].metrics = plain
-    for c in cores:
-        c.reset(seed=3)
-    pols = [CompositeVAPF(), CompositeVAPF()]
-    rng = np.random.default_rng(0)
-    for step in range(120):
-        residual = rng.uniform(-1, 1, (b, cores[0].num_followers, 3)) if step % 2 else None
-        outs = [c.step(p(c.state) * c.config.a_max, residual=residual) for c, p in zip(cores, pols)]
-        for name in RESULT:
-            assert np.array_equal(getattr(outs[0], name), getattr(outs[1], name), equal_nan=True), (step, name)
-        for key in outs[0].aircraft:
-            assert np.array_equal(outs[0].aircraft[key], outs[1].aircraft[key], equal_nan=True), (step, key)
-        done = outs[0].terminated | outs[0].truncated
-        for lane in np.nonzero(done)[0]:
-            assert _same_metrics(cores[0].episode_metrics(int(lane)), cores[1].episode_metrics(int(lane)))
-        if done.any():
-            for c in cores:
-                c.reset(mask=done)
-    r0, r1 = cores[0].metrics.result(), cores[1].metrics.result()
-    for key in r0:
-        assert np.array_equal(r0[key], r1[key], equal_nan=True), key

@@ -1,0 +1,590 @@
+"""The one boundary between the simulator and its two implementations.
+
+Every law, measurement and step of the core exists twice: as the plain numpy reference
+(:mod:`vapf_env.laws`, :mod:`~vapf_env.dynamics`, :mod:`~vapf_env.geometry`,
+:mod:`~vapf_env.metrics`, :mod:`~vapf_env.observation`, :func:`vapf_env.scenarios.target_state`
+and :mod:`vapf_env.step`) and compiled with numba (:mod:`vapf_env._numba`). A :class:`Backend`
+is one of them behind one interface: :class:`NumpyBackend` calls the references,
+:class:`NumbaBackend` the kernels. The two agree bit for bit, or to 1e-10 where libm and numpy's
+SIMD loops round transcendental functions differently (``tests/envs/test_kernels.py``; see
+docs/performance.md).
+
+The process-wide backend is chosen once, at import: ``VAPF_BACKEND=numba|numpy`` (default:
+numba where it is installed; ``VAPF_NO_NUMBA=1`` means numpy). :func:`get_backend` returns it,
+:func:`set_backend` changes it and :func:`use_backend` changes it for a ``with`` block (tests).
+A :class:`vapf_env.core.FormationCore` takes its backend when it is built (``backend=``, default
+the process-wide one) and keeps it; the experts in ``agents`` call :func:`get_backend`.
+
+Shapes: ``B`` lanes, ``A`` agents evaluated together, ``N`` followers, ``M`` obstacles, vectors
+with a trailing axis of 3; SI units. Each method documents its own.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import importlib.util
+import os
+from typing import Iterator
+
+import numpy as np
+
+from . import dynamics, geometry, laws, metrics, observation, scenarios, step
+from .laws import ObstacleField
+
+__all__ = ["Backend", "NumpyBackend", "NumbaBackend", "BACKENDS", "available_backends", "get_backend",
+           "set_backend", "use_backend"]
+
+#: the backend names, in order of preference
+BACKENDS = ("numba", "numpy")
+
+
+class Backend:
+    """The interface both backends implement. Arguments and results are numpy arrays of the
+    shapes below (float64 unless said otherwise); results are new arrays unless said otherwise."""
+
+    #: ``"numpy"`` or ``"numba"``
+    name: str = ""
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}()"
+
+    # ------------------------------------------------------------------ laws (vapf_env.laws)
+    def clip_norm(self, x, limit: float):
+        """Vectors ``(..., 3)`` whose norm exceeds ``limit`` scaled back onto the ball."""
+        raise NotImplementedError
+
+    def normalised(self, x, limit: float):
+        """``clip_norm(x, limit) / limit``: accelerations ``(..., 3)`` [m/s²] as actions of norm <= 1;
+        ``ValueError`` unless ``limit`` is a finite number > 0."""
+        raise NotImplementedError
+
+    def follower_force(self, p, v, p_l, v_l, gains, *, with_lean: bool = False):
+        """F_des ``(B, N, 3)`` [m/s²] of followers at ``p``, ``v`` ``(B, N, 3)`` around the leader
+        ``p_l``, ``v_l`` ``(B, 3)``; with ``with_lean`` (F_des, F_na + F_rn)."""
+        raise NotImplementedError
+
+    def obstacle_field(self, center, radius, height, active, *, r_drone: float, floor: bool,
+                       envelope: str = "ellipsoid", inflate: float = 0.0) -> ObstacleField:
+        """The envelopes of cylinders ``center`` ``(B, M, 3)``, ``radius``, ``height``, ``active``
+        ``(B, M)`` [m], semi-axes + ``inflate`` [m]."""
+        raise NotImplementedError
+
+    def clearance(self, p, field: ObstacleField):
+        """(d, δ, n̂) of points ``(B, A, 3)``: d = p − c and the unit normal as three ``(B, A, M)``
+        arrays each, δ ``(B, A, M)`` the normalised clearance clipped below at 1e-3."""
+        raise NotImplementedError
+
+    def avoidance(self, p, v, f_des, field: ObstacleField, latch, gains, *, floor: bool, r_drone: float,
+                  floor_length: float, vortex: bool = True, min_speed: float = 0.05, lean=None):
+        """(μ ``(B, A, 3)`` [m/s²], latch ``(B, A, M)`` int8, inside ``(B, A, M)`` bool): F_des plus the
+        obstacle and floor terms (composite with ``vortex``, else conventional)."""
+        raise NotImplementedError
+
+    def leader_control(self, mode: str, p_l, v_l, p_t, v_t, field: ObstacleField, latch, gains, *, floor: bool,
+                       r_drone: float, floor_length: float, min_speed: float = 0.05):
+        """(μ_l ``(B, 3)`` [m/s²], latch ``(B, M)`` int8, inside ``(B, M)`` bool) of the leader law in
+        ``mode`` (composite, conventional or rigid) for leader and target ``(B, 3)``."""
+        raise NotImplementedError
+
+    def any_inside(self, points, field: ObstacleField, delta0: float):
+        """``(B,)`` bool: any of ``points`` ``(B, A, 3)`` inside an active influence region (δ < δ0)."""
+        raise NotImplementedError
+
+    # ------------------------------------------------------------------ dynamics, geometry, targets
+    def integrate(self, p, v, mu, *, dt: float, a_max: float, v_max: float, substeps: int = 1):
+        """(p [m], v [m/s], μ applied [m/s²]) ``(..., 3)`` after one semi-implicit Euler step of ``dt``
+        [s] in ``substeps`` substeps, μ clipped to ``a_max``, the speed to ``v_max``."""
+        raise NotImplementedError
+
+    def flight_and_aircraft(self, v, mu, *, mass: float = 1.0, gravity: float = 9.81, drag_coeff: float = 0.05):
+        """(α, β [rad], speed [m/s], {alpha, beta, bank [rad], lift, thrust [N]}) of velocities and
+        μ ``(..., 3)``, each ``(...)``."""
+        raise NotImplementedError
+
+    def collisions(self, p, center, radius, height, active, *, r_drone: float, floor: bool):
+        """(hit ``(B,)`` bool, clearance ``(B, N, M)`` [m] (inf at inactive obstacles), pair distances
+        ``(B, N(N-1)/2)`` [m]) of sphere drones at ``p`` ``(B, N, 3)``."""
+        raise NotImplementedError
+
+    def target_state(self, path, t):
+        """Target position [m] and velocity [m/s] ``(B, 3)`` on ``path`` (a TargetPath) at ``t`` ``(B,)``."""
+        raise NotImplementedError
+
+    def formation_error(self, rel, template, *, state: dict | None = None):
+        """E ``(B,)`` [m] of followers ``rel`` ``(B, N, 3)`` relative to the leader against ``template``
+        ``(N, 3)``; ``state`` is the N > 6 warm-start memory (updated)."""
+        raise NotImplementedError
+
+    # ------------------------------------------------------------------ observations
+    def observe_followers(self, state):
+        """Follower observations ``(B, N, dim)`` float32 (:func:`vapf_env.observation.follower_layout`)."""
+        raise NotImplementedError
+
+    def observe_leader(self, state):
+        """Leader observations ``(B, dim)`` float32 (:func:`vapf_env.observation.leader_layout`)."""
+        raise NotImplementedError
+
+    # ------------------------------------------------------------------ the core step (vapf_env.step)
+    def step_context(self, config, template, horizon_steps: int, num_envs: int, num_followers: int,
+                     num_obstacles: int):
+        """What :meth:`advance` and :meth:`finish` need for a core of this config and size: its
+        constants and work arrays (owned by the core that asks, reused at every step)."""
+        raise NotImplementedError
+
+    def advance(self, ctx, state, leader_field: ObstacleField, follower_accel, leader_accel,
+                obstacles_move: bool) -> step.Advanced:
+        """:func:`vapf_env.step.advance` of ``state`` with ``follower_accel`` ``(B, N, 3)`` [m/s²] and
+        (leader agents only) ``leader_accel`` ``(B, 3)``."""
+        raise NotImplementedError
+
+    def finish(self, ctx, prev, new, moved: step.Advanced, metrics_acc: metrics.MetricsAccumulator, goal_pos,
+               goal_time, residual=None, fe_state: dict | None = None) -> step.StepResult:
+        """:func:`vapf_env.step.finish`: measure ``new``, update ``metrics_acc`` in place, score the step."""
+        raise NotImplementedError
+
+
+class NumpyBackend(Backend):
+    """The numpy references, called as they are."""
+
+    name = "numpy"
+    clip_norm = staticmethod(laws.clip_norm)
+    normalised = staticmethod(laws.normalised)
+    follower_force = staticmethod(laws.follower_force)
+    obstacle_field = staticmethod(laws.obstacle_field)
+    clearance = staticmethod(laws.clearance)
+    avoidance = staticmethod(laws.avoidance)
+    leader_control = staticmethod(laws.leader_control)
+    any_inside = staticmethod(laws.any_inside)
+    integrate = staticmethod(dynamics.integrate)
+    flight_and_aircraft = staticmethod(dynamics.flight_and_aircraft)
+    collisions = staticmethod(geometry.collisions)
+    target_state = staticmethod(scenarios.target_state)
+    formation_error = staticmethod(metrics.formation_error)
+    observe_followers = staticmethod(observation.observe_followers_numpy)
+    observe_leader = staticmethod(observation.observe_leader_numpy)
+
+    def step_context(self, config, template, horizon_steps, num_envs, num_followers, num_obstacles):
+        return (config, template, int(horizon_steps))
+
+    def advance(self, ctx, state, leader_field, follower_accel, leader_accel, obstacles_move):
+        return step.advance(ctx[0], state, leader_field, follower_accel, leader_accel, obstacles_move)
+
+    def finish(self, ctx, prev, new, moved, metrics_acc, goal_pos, goal_time, residual=None, fe_state=None):
+        config, template, horizon_steps = ctx
+        return step.finish(config, template, horizon_steps, prev, new, moved, metrics_acc, goal_pos, goal_time,
+                           residual=residual, fe_state=fe_state)
+
+
+def _exact(x, shape: tuple, dtype=np.float64) -> np.ndarray:
+    """``x`` as an array of ``shape`` and ``dtype`` for a kernel, which indexes exactly that shape:
+    ``x`` itself where it is one, else converted (broadcast where its shape differs)."""
+    x = np.asarray(x, dtype=dtype)
+    if x.shape != shape:
+        x = np.ascontiguousarray(np.broadcast_to(x, shape))
+    return x
+
+
+def _field(field: ObstacleField, b: int) -> ObstacleField:
+    """``field`` with ``(b, M, 3)`` / ``(b, M)`` arrays of the kernels' dtypes."""
+    m = np.shape(field.center)[1]
+    return ObstacleField(_exact(field.center, (b, m, 3)), _exact(field.a, (b, m)), _exact(field.b, (b, m)),
+                         _exact(field.active, (b, m), bool), _exact(field.under_allowed, (b, m), bool))
+
+
+def _points(p) -> np.ndarray:
+    p = np.asarray(p, dtype=np.float64)
+    if p.ndim != 3 or p.shape[2] != 3:
+        raise ValueError(f"points must have shape (B, A, 3), got {p.shape}")
+    return p
+
+
+class NumbaBackend(Backend):
+    """The numba kernels of :mod:`vapf_env._numba` (imported when the backend is built, so
+    ImportError without numba). Each method checks its arguments' shapes, broadcasts those that
+    broadcast, and calls the kernel on its lanes (on threads where :func:`vapf_env._numba.set_num_threads`
+    asks for them and the batch is large)."""
+
+    name = "numba"
+
+    def __init__(self):
+        from . import kernels
+
+        self._k = kernels
+
+    def clip_norm(self, x, limit):
+        x = np.asarray(x, dtype=np.float64)
+        if x.ndim < 1 or x.shape[-1] != 3:
+            return laws.clip_norm(x, limit)  # a shape the kernel has no rows for: the same numbers
+        out = np.empty(x.shape)
+        self._k.clip_norm(x.reshape(-1, 3), float(limit), out.reshape(-1, 3))
+        return out
+
+    def normalised(self, x, limit):
+        laws.check_limit(limit)
+        x = np.asarray(x, dtype=np.float64)
+        if x.ndim < 1 or x.shape[-1] != 3:
+            raise ValueError(f"normalised: x must have shape (..., 3), got {x.shape}")
+        out = np.empty(x.shape)
+        rows = x.reshape(-1, 3)
+        self._k.batched(self._k.clip_norm_over, rows.shape[0])(rows, float(limit), out.reshape(-1, 3))
+        return out
+
+    def follower_force(self, p, v, p_l, v_l, gains, *, with_lean=False):
+        p = _points(p)
+        b, n, _ = p.shape
+        v, p_l, v_l = _exact(v, p.shape), _exact(p_l, (b, 3)), _exact(v_l, (b, 3))
+        out = np.empty(p.shape)
+        lean = np.empty(p.shape)
+        self._k.batched(self._k.follower_force, b)(
+            p, v, p_l, v_l, float(gains.k_s), float(gains.r_a**2), float(gains.attraction_max), float(gains.k_r),
+            float(gains.k_v), out, lean)
+        return (out, lean) if with_lean else out
+
+    def obstacle_field(self, center, radius, height, active, *, r_drone, floor, envelope="ellipsoid", inflate=0.0):
+        if envelope not in ("ellipsoid", "sphere"):
+            raise ValueError(f"envelope must be 'ellipsoid' or 'sphere', got {envelope!r}")
+        radius = np.asarray(radius, dtype=np.float64)
+        if radius.ndim != 2:
+            raise ValueError(f"radius must have shape (B, M), got {radius.shape}")
+        shape = radius.shape
+        center, height = _exact(center, shape + (3,)), _exact(height, shape)
+        a, b, under = np.empty(shape), np.empty(shape), np.empty(shape, dtype=bool)
+        self._k.obstacle_field(center, radius, height, float(r_drone), bool(floor), envelope == "sphere",
+                               float(inflate), a, b, under)
+        return ObstacleField(center, a, b, np.asarray(active, dtype=bool), under)
+
+    def clearance(self, p, field):
+        p = _points(p)
+        f = _field(field, p.shape[0])
+        out = [np.empty((p.shape[0], p.shape[1], f.center.shape[1])) for _ in range(7)]
+        self._k.clearance(p, f.center, f.a, f.b, *out)
+        return (out[0], out[1], out[2]), out[3], (out[4], out[5], out[6])
+
+    def avoidance(self, p, v, f_des, field, latch, gains, *, floor, r_drone, floor_length, vortex=True,
+                  min_speed=0.05, lean=None):
+        if lean is not None and np.shape(lean) != np.shape(f_des):
+            raise ValueError(f"avoidance: lean must have F_des's shape {np.shape(f_des)}, got {np.shape(lean)}")
+        p = _points(p)
+        b, a = p.shape[:2]
+        f = _field(field, b)
+        m = f.center.shape[1]
+        v, f_des = _exact(v, p.shape), _exact(f_des, p.shape)
+        lean = f_des if lean is None else _exact(lean, p.shape)
+        latch_in = _exact(latch, (b, a, m), np.int8)
+        mu = np.empty((b, a, 3))
+        inside = np.empty((b, a, m), dtype=bool)
+        new_latch = np.empty((b, a, m), dtype=np.int8) if vortex else latch
+        self._k.batched(self._k.avoidance, b)(
+            p, v, f_des, lean, f.center, f.a, f.b, f.active, f.under_allowed, latch_in, float(gains.delta0),
+            float(gains.k_o), float(gains.k_n), bool(vortex), bool(floor), float(r_drone), float(floor_length),
+            float(min_speed), float(gains.delta0**2), mu, new_latch if vortex else inside.view(np.int8), inside)
+        return mu, new_latch, inside
+
+    def leader_control(self, mode, p_l, v_l, p_t, v_t, field, latch, gains, *, floor, r_drone, floor_length,
+                       min_speed=0.05):
+        if mode not in ("composite", "conventional", "rigid"):
+            raise ValueError(f"leader_control: mode must be composite, conventional or rigid, got {mode!r}")
+        p_l = np.asarray(p_l, dtype=np.float64)
+        if p_l.ndim != 2 or p_l.shape[1] != 3:
+            raise ValueError(f"leader_control: p_l must have shape (B, 3), got {p_l.shape}")
+        b = p_l.shape[0]
+        f = _field(field, b)
+        m = f.center.shape[1]
+        v_l, p_t, v_t = _exact(v_l, (b, 3)), _exact(p_t, (b, 3)), _exact(v_t, (b, 3))
+        latch = _exact(latch, (b, m), np.int8)
+        vortex = mode != "conventional"
+        mu = np.empty((b, 1, 3))
+        inside = np.empty((b, 1, m), dtype=bool)
+        new_latch = np.empty((b, 1, m), dtype=np.int8) if vortex else latch[:, None]
+        self._k.batched(self._k.leader_control, b)(
+            p_l[:, None], v_l[:, None], p_t, v_t, float(gains.k_t), float(gains.k_m), float(gains.d), f.center, f.a,
+            f.b, f.active, f.under_allowed, latch[:, None], float(gains.delta0), float(gains.k_o), float(gains.k_n),
+            vortex, bool(floor), float(r_drone), float(floor_length), float(min_speed), float(gains.delta0**2),
+            bool(gains.undamped_sense), np.empty((b, 1, 3)), np.empty((b, 1, 3)), mu,
+            new_latch if vortex else inside.view(np.int8), inside)
+        return mu[:, 0], (new_latch[:, 0] if vortex else latch), inside[:, 0]
+
+    def any_inside(self, points, field, delta0):
+        p = _points(points)
+        f = _field(field, p.shape[0])
+        out = np.empty(p.shape[0], dtype=bool)
+        self._k.inside_any(p[:, :-1], p[:, -1], f.center, f.a, f.b, f.active, float(delta0), out)
+        return out
+
+    def integrate(self, p, v, mu, *, dt, a_max, v_max, substeps=1):
+        if isinstance(substeps, bool) or not isinstance(substeps, (int, np.integer)) or substeps < 1:
+            raise ValueError(f"integrate: substeps must be a positive int, got {substeps!r}")
+        p = np.asarray(p, dtype=np.float64)
+        if p.ndim < 1 or p.shape[-1] != 3:
+            raise ValueError(f"integrate: p must have shape (..., 3), got {p.shape}")
+        v, mu = _exact(v, p.shape), _exact(mu, p.shape)
+        po, vo, muo = np.empty(p.shape), np.empty(p.shape), np.empty(p.shape)
+        self._k.integrate(p.reshape(-1, 3), v.reshape(-1, 3), mu.reshape(-1, 3), float(dt), float(a_max),
+                          float(v_max), int(substeps), po.reshape(-1, 3), vo.reshape(-1, 3), muo.reshape(-1, 3))
+        return po, vo, muo
+
+    def flight_and_aircraft(self, v, mu, *, mass=1.0, gravity=9.81, drag_coeff=0.05):
+        v = np.asarray(v, dtype=np.float64)
+        if v.ndim < 1 or v.shape[-1] != 3:
+            raise ValueError(f"flight_and_aircraft: v must have shape (..., 3), got {v.shape}")
+        mu = _exact(mu, v.shape)
+        out = [np.empty(v.shape[:-1]) for _ in range(6)]
+        self._k.flight3(v.reshape(1, -1, 3), mu.reshape(1, -1, 3), float(mass), float(gravity), float(drag_coeff),
+                        *[o.reshape(1, -1) for o in out])
+        alpha, beta, speed, bank, lift, thrust = out
+        return alpha, beta, speed, {"alpha": alpha, "beta": beta, "bank": bank, "lift": lift, "thrust": thrust}
+
+    def collisions(self, p, center, radius, height, active, *, r_drone, floor):
+        p = _points(p)
+        b, n, _ = p.shape
+        m = np.shape(center)[1]
+        center = _exact(center, (b, m, 3))
+        radius, height, active = _exact(radius, (b, m)), _exact(height, (b, m)), _exact(active, (b, m), bool)
+        dist, pairs, hit = np.empty((b, n, m)), np.empty((b, n * (n - 1) // 2)), np.empty(b, dtype=bool)
+        self._k.collisions(p, center, radius, height, active, float(r_drone), bool(floor), dist, pairs, hit)
+        return hit, dist, pairs
+
+    def target_state(self, path, t):
+        t = np.asarray(t, dtype=np.float64)
+        b = t.shape[0]
+        pos, vel = np.empty((b, 3)), np.empty((b, 3))
+        arrays = [np.asarray(path.kind, dtype=np.int64)] + [np.asarray(x, dtype=np.float64) for x in path[1:]]
+        self._k.target_state(*arrays, t, pos, vel)
+        return pos, vel
+
+    def formation_error(self, rel, template, *, state=None):
+        rel = np.asarray(rel, dtype=np.float64)
+        template = np.asarray(template, dtype=np.float64)
+        b, n, _ = rel.shape
+        t2, planar = metrics.planar_basis(template)
+        if planar:
+            best = np.empty(b)
+            self._k.planar_best(rel, t2, best)
+        elif n <= 6:  # Kabsch over the N! permutations: batched LAPACK in numpy already
+            best = metrics.best_fit(rel, template)
+        else:
+            state = state if state is not None else {}
+            best = self._icp_best(rel, template, state)
+            if best is None:  # the kernel declined (non-finite or huge offsets): the reference
+                best = metrics.best_fit(rel, template, state=state)
+        return metrics.error_from_fit(rel, template, best)
+
+    def _icp_best(self, rel, template, state):
+        """The ICP fit of :func:`vapf_env.metrics.best_fit` (N > 6) by the kernel: the same per-lane
+        ICP with its own exact assignment and 3×3 SVD, equal to the reference to rounding (where
+        assignments or symmetric copies of the template tie, it may keep another of the equal
+        optima). Same ``state`` ("rot", "calls"). None, ``state`` untouched, where it declines."""
+        b = rel.shape[0]
+        prev = state.get("rot")
+        if prev is None or prev.shape[0] != b:
+            prev = np.repeat(np.eye(3)[None], b, axis=0)
+        calls = state.get("calls", 0)
+        best, rot = np.empty(b), np.empty((b, 3, 3))
+        ok = self._k.batched(self._k.icp_best, b)(
+            np.ascontiguousarray(rel), np.ascontiguousarray(template), np.ascontiguousarray(prev, dtype=np.float64),
+            metrics.RESTART_ROTATIONS, calls % 50 == 0, best, rot)
+        if not ok:
+            return None
+        state["rot"] = rot
+        state["calls"] = calls + 1
+        return best
+
+    def observe_followers(self, state):
+        c = state.config
+        b, n = state.pos.shape[:2]
+        k = int(c.num_obstacle_obs)
+        out = np.empty((b, n, 12 + 6 * (n - 1) + 7 * k), dtype=np.float32)
+        f = state.obstacle_field()
+        self._k.batched(self._k.observe_followers, b)(
+            state.pos, state.vel, state.leader_pos, state.leader_vel, state.target_pos, f.center, state.obstacle_radius,
+            state.obstacle_height, f.a, f.b, f.active, float(c.pos_scale), float(c.v_max), k, out)
+        return out
+
+    def observe_leader(self, state):
+        c = state.config
+        b, n = state.pos.shape[:2]
+        k = int(c.num_obstacle_obs)
+        out = np.empty((b, 1, 9 + 6 * n + 7 * k), dtype=np.float32)
+        f = state.obstacle_field()
+        self._k.observe_leader(state.pos, state.vel, state.leader_pos, state.leader_vel, state.target_pos,
+                               state.target_vel, f.center, state.obstacle_radius, state.obstacle_height, f.a, f.b,
+                               f.active, float(c.pos_scale), float(c.v_max), k, out)
+        return out[:, 0]
+
+    # ------------------------------------------------------------------ the core step
+    def step_context(self, config, template, horizon_steps, num_envs, num_followers, num_obstacles):
+        return _NumbaStep(config, template, horizon_steps, num_envs, num_followers, num_obstacles)
+
+    def advance(self, ctx, state, leader_field, follower_accel, leader_accel, obstacles_move):
+        return ctx.advance(self._k, state, leader_field, follower_accel, leader_accel, obstacles_move)
+
+    def finish(self, ctx, prev, new, moved, metrics_acc, goal_pos, goal_time, residual=None, fe_state=None):
+        error = None if ctx.planar else self.formation_error(new.pos - new.leader_pos[:, None, :], ctx.template,
+                                                             state=fe_state)
+        return ctx.finish(self._k, prev, new, moved, metrics_acc, goal_pos, goal_time, residual, error)
+
+
+class _NumbaStep:
+    """The numba backend's step context of one core: the config's scalars as the kernels take them
+    (converted once) and the work arrays the kernels overwrite at every step."""
+
+    def __init__(self, c, template, horizon_steps, b, n, m):
+        g, w = c.gains, c.reward
+        self.template = template
+        t2, planar = metrics.planar_basis(template)
+        self.planar = bool(planar)
+        self.t2 = np.zeros((n, 2)) if t2 is None else np.ascontiguousarray(t2)
+        self.ss = float((template * template).sum())
+        self.horizon_steps = int(horizon_steps)
+        self.motion = (float(c.dt), float(c.a_max), float(c.v_max), int(c.substeps))
+        self.leader_law = step.leader_law(c)
+        self.vortex = c.leader != "conventional"
+        self.leader_gains = (float(g.k_t), float(g.k_m), float(g.d))
+        self.leader_tail = (float(g.delta0), float(g.k_o), float(g.k_n), self.vortex, bool(c.floor), float(c.r_drone),
+                            float(c.floor_length), float(c.stall_speed), float(g.delta0**2), bool(g.undamped_sense))
+        self.measure = (float(c.r_drone), bool(c.floor), float(g.delta0), float(c.mass), float(c.gravity),
+                        float(c.drag_coeff), float(c.goal_radius), float(c.stall_speed))
+        self.accumulate = (float(c.formation_tol), float(c.hold_time), float(c.stall_speed), float(c.stall_time))
+        self.tail = (float(c.hold_time), float(c.formation_tol), float(c.goal_radius), float(c.v_max * c.dt),
+                     float(w.formation), float(w.collision), float(w.progress), float(w.effort), float(w.residual))
+        self.dt, self.a_max = float(c.dt), float(c.a_max)
+        # work arrays: every element is written by the kernels before it is read
+        self.leader_work = (np.empty((b, 1, 3)), np.empty((b, 1, 3)), np.empty((b, 1, 3)),
+                            np.empty((b, 1, m), dtype=bool))
+        dmin = np.empty(b)
+        # the clearance reduced to its lane minimum (all the accumulator reads of it), as (B, 1, 1)
+        self.measure_work = (dmin, dmin.reshape(b, 1, 1) if m else np.empty((b, n, 0)),
+                             np.empty((b, n * (n - 1) // 2)), np.empty(b, dtype=bool), np.empty((b, n)),
+                             np.empty((b, n + 1)), np.empty(b, dtype=bool), np.empty((b, n), dtype=bool), np.empty(b))
+
+    def advance(self, k, state, leader_field, follower_accel, leader_accel, obstacles_move):
+        b, n = state.pos.shape[:2]
+        m = state.obstacle_center.shape[1]
+        facc = _exact(follower_accel, (b, n, 3))
+        if self.leader_law:
+            w1, w2, lmu_cmd, inside = self.leader_work
+            latch = state.leader_latch
+            new_latch = np.empty((b, 1, m), dtype=np.int8) if self.vortex else latch[:, None]
+            f = leader_field
+            k.batched(k.leader_control, b)(
+                state.leader_pos[:, None], state.leader_vel[:, None], state.target_pos, state.target_vel,
+                *self.leader_gains, f.center, f.a, f.b, f.active, f.under_allowed, latch[:, None], *self.leader_tail,
+                w1, w2, lmu_cmd, new_latch if self.vortex else inside.view(np.int8), inside)
+            lacc = lmu_cmd[:, 0]
+            latch = new_latch[:, 0] if self.vortex else latch
+        else:
+            lacc = _exact(leader_accel, (b, 3))
+            latch = state.leader_latch
+        pos, vel, mu = np.empty((b, n, 3)), np.empty((b, n, 3)), np.empty((b, n, 3))
+        lpos, lvel, lmu = np.empty((b, 3)), np.empty((b, 3)), np.empty((b, 3))
+        time, stp = np.empty(b), np.empty(b, dtype=np.int64)
+        center = np.empty((b, m, 3)) if obstacles_move else state.obstacle_center
+        tpos, tvel = np.empty((b, 3)), np.empty((b, 3))
+        k.batched(k.advance, b)(
+            state.pos, state.vel, facc, state.leader_pos, state.leader_vel, lacc, *self.motion, state.time,
+            state.step, state.obstacle_center, state.obstacle_vel, *state.target, pos, vel, mu, lpos, lvel, lmu, time,
+            stp, center, tpos, tvel, bool(obstacles_move))
+        return step.Advanced(pos, vel, lpos, lvel, tpos, tvel, center, time, stp, latch, mu, lmu)
+
+    def finish(self, k, prev, new, moved, acc, goal_pos, goal_time, residual, error):
+        b, n = new.pos.shape[:2]
+        mu = moved.mu
+        if error is None:
+            error = np.empty(b)
+        field = new.obstacle_field()
+        dmin, dist, pairs, inside_any, speed, speed_all, leader_far, moving, d_goal = self.measure_work
+        hit, success, terminated, truncated = (np.empty(b, dtype=bool) for _ in range(4))
+        alpha, beta, bank, lift, thrust = (np.empty((b, n)) for _ in range(5))
+        reward = np.empty((b, n))
+        has_residual = residual is not None
+        residual = _exact(residual, (b, n, 3)) if has_residual else mu
+        a = acc.arrays
+        k.batched(k.step_finish, b)(
+            new.pos, new.vel, mu, new.leader_pos, new.leader_vel, new.target_pos, field.center, new.obstacle_radius,
+            new.obstacle_height, field.a, field.b, field.active, *self.measure, self.planar, self.t2, self.ss, error,
+            dmin, pairs, hit, inside_any, alpha, beta, speed, bank, lift, thrust, speed_all, leader_far, moving, d_goal,
+            self.dt, new.time, prev.pos, prev.leader_pos, dist, *self.accumulate, a.path, a.leader_path, a.err_sum,
+            a.err_max, a.err_last, a.steps, a.time, a.t_exit, a.run_start, a.formed_start, a.reconf, a.stall_timer,
+            a.stall_counted, a.stalls, a.collisions, a.min_clear, a.min_sep, a.pair_sum, a.pair_min, a.pair_max,
+            a.heading_sq, a.pitch_sq, a.rate_count, a.prev_alpha, a.prev_beta, a.prev_moving, a.effort, a.max_bank,
+            goal_pos, prev.target_pos, goal_time, new.step, self.horizon_steps, *self.tail, self.a_max, residual,
+            has_residual, a.success, a.time_to_goal, success, terminated, truncated, reward)
+        air = {"alpha": alpha, "beta": beta, "bank": bank, "lift": lift, "thrust": thrust}
+        return step.StepResult(reward, terminated, truncated, hit, success, error, air, mu, moved.leader_mu)
+
+
+# ----------------------------------------------------------------------------- process-wide choice
+def available_backends() -> tuple[str, ...]:
+    """The backends this installation can run: numba where it is installed, and numpy."""
+    return tuple(n for n in BACKENDS if n != "numba" or importlib.util.find_spec("numba") is not None)
+
+
+_INSTANCES: dict[str, Backend] = {}
+
+
+def _make(name: str) -> Backend:
+    if name not in BACKENDS:
+        raise ValueError(f"unknown backend {name!r}; choose one of {BACKENDS}")
+    hit = _INSTANCES.get(name)
+    if hit is None:
+        if name == "numba" and "numba" not in available_backends():
+            raise ImportError("backend 'numba' needs the numba package (pip install numba), or choose 'numpy'")
+        hit = _INSTANCES[name] = NumpyBackend() if name == "numpy" else NumbaBackend()
+    return hit
+
+
+def _from_environment() -> str:
+    """The backend ``VAPF_BACKEND`` / ``VAPF_NO_NUMBA`` name, else the first available one."""
+    raw = os.environ.get("VAPF_BACKEND", "").strip().lower()
+    no_numba = os.environ.get("VAPF_NO_NUMBA", "").strip().lower() in ("1", "true", "yes")
+    if raw and raw not in BACKENDS:
+        raise ValueError(f"VAPF_BACKEND must be one of {BACKENDS}, got {raw!r}")
+    if raw == "numba" and no_numba:
+        raise ValueError("VAPF_BACKEND=numba contradicts VAPF_NO_NUMBA=1; unset one of them")
+    if raw:
+        return raw
+    return "numpy" if no_numba else available_backends()[0]
+
+
+#: the process-wide backend's name, chosen at import (its instance is built on first use)
+DEFAULT = _from_environment()
+_current: dict[str, Backend | None] = {"backend": None}
+
+
+def get_backend() -> Backend:
+    """The process-wide backend (:data:`DEFAULT` unless :func:`set_backend` changed it)."""
+    b = _current["backend"]
+    if b is None:
+        b = _current["backend"] = _make(DEFAULT)
+    return b
+
+
+def resolve(backend: "str | Backend | None") -> Backend:
+    """``backend`` as a :class:`Backend`: an instance as it is, a name's shared instance, None the
+    process-wide one."""
+    if backend is None:
+        return get_backend()
+    if isinstance(backend, Backend):
+        return backend
+    if isinstance(backend, str):
+        return _make(backend)
+    raise TypeError(f"backend must be a name in {BACKENDS}, a Backend or None, got {type(backend).__name__}")
+
+
+def set_backend(backend: "str | Backend") -> Backend:
+    """Make ``backend`` (a name or an instance) the process-wide backend; returns it. Cores built
+    before keep the backend they were built with."""
+    b = resolve(backend)
+    _current["backend"] = b
+    return b
+
+
+@contextlib.contextmanager
+def use_backend(backend: "str | Backend") -> Iterator[Backend]:
+    """``with use_backend("numpy"):`` runs the block with that process-wide backend, then restores
+    the one before."""
+    saved = _current["backend"]
+    try:
+        yield set_backend(backend)
+    finally:
+        _current["backend"] = saved

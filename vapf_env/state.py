@@ -1,0 +1,113 @@
+"""The batched simulation state: one frozen dataclass of arrays.
+
+A :class:`State` and its arrays are never modified in place: a step makes a new State (most
+arrays new, the rest carried). That is what lets a state memoise its obstacle envelopes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from . import laws
+from .config import EnvConfig
+from .scenarios import TargetPath
+
+__all__ = ["State"]
+
+
+@dataclass(frozen=True)
+class State:
+    """Batched simulation state of B lanes, N followers, M (padded) obstacles.
+
+    Attributes:
+        pos, vel: ``(B, N, 3)`` follower position [m] and velocity [m/s].
+        leader_pos, leader_vel: ``(B, 3)`` virtual leader.
+        target_pos, target_vel: ``(B, 3)`` target, from its trajectory at ``time``.
+        obstacle_center, obstacle_vel: ``(B, M, 3)`` [m], [m/s]; obstacle_radius, obstacle_height:
+        ``(B, M)`` [m]; obstacle_active: ``(B, M)`` bool (padding is inactive).
+        time: ``(B,)`` [s]; step: ``(B,)`` int64; episode_id: ``(B,)`` int64, bumped at every lane
+        reset (experts use it to clear their latches).
+        leader_latch: ``(B, M)`` int8, the env leader's plane/sense latch (codes of :mod:`vapf_env.laws`).
+        target: the target trajectories; config: the resolved :class:`EnvConfig`.
+    """
+
+    pos: np.ndarray
+    vel: np.ndarray
+    leader_pos: np.ndarray
+    leader_vel: np.ndarray
+    target_pos: np.ndarray
+    target_vel: np.ndarray
+    obstacle_center: np.ndarray
+    obstacle_vel: np.ndarray
+    obstacle_radius: np.ndarray
+    obstacle_height: np.ndarray
+    obstacle_active: np.ndarray
+    time: np.ndarray
+    step: np.ndarray
+    episode_id: np.ndarray
+    leader_latch: np.ndarray
+    target: TargetPath
+    config: EnvConfig
+
+    @property
+    def num_envs(self) -> int:
+        return self.pos.shape[0]
+
+    @property
+    def num_followers(self) -> int:
+        return self.pos.shape[1]
+
+    @property
+    def num_obstacles(self) -> int:
+        return self.obstacle_radius.shape[1]
+
+    def obstacle_field(self, inflate: float = 0.0) -> laws.ObstacleField:
+        """Envelopes of the obstacles under the env's envelope shape, semi-axes + ``inflate`` [m]
+        (:func:`vapf_env.laws.obstacle_field`).
+
+        Memoised per state and ``inflate`` in :attr:`_obstacle_fields`. The core, which builds
+        every state it steps to, records there the fields it computed with its backend
+        (:meth:`remember_obstacle_field`); any other ``inflate`` is computed here by the numpy
+        reference, with the same result."""
+        key = float(inflate)
+        memo = self._obstacle_fields
+        field = memo.get(key)
+        if field is None:
+            c = self.config
+            field = memo[key] = laws.obstacle_field(
+                self.obstacle_center, self.obstacle_radius, self.obstacle_height, self.obstacle_active,
+                r_drone=c.r_drone, floor=c.floor, envelope=c.envelope, inflate=key)
+        return field
+
+    @functools.cached_property
+    def _obstacle_fields(self) -> dict[float, laws.ObstacleField]:
+        """The memo of :meth:`obstacle_field`, by ``inflate``: a dict that ``functools.cached_property``
+        stores in the instance on first use (a dataclass field it is not: ``replace`` and equality
+        ignore it, so a replaced state starts with an empty memo)."""
+        return {}
+
+    def remember_obstacle_field(self, inflate: float, field: laws.ObstacleField) -> None:
+        """Record ``field`` as this state's ``obstacle_field(inflate)``. For the code that builds
+        the state and has computed its envelopes already (the core, with its backend): ``field``
+        must be what :meth:`obstacle_field` would compute (bit for bit; it is not checked)."""
+        self._obstacle_fields[float(inflate)] = field
+
+    def replace(self, **changes: Any) -> "State":
+        """``dataclasses.replace(self, **changes)``: a new State with the named fields changed (the
+        rest carried), without ``dataclasses.replace``'s per-call field introspection."""
+        if not changes.keys() <= _FIELD_SET:
+            return dataclasses.replace(self, **changes)  # raises the usual TypeError
+        fields = {name: getattr(self, name) for name in _FIELD_NAMES}
+        fields.update(changes)
+        new = object.__new__(State)
+        new.__dict__.update(fields)  # what the generated __init__ stores, field by field
+        return new
+
+
+_FIELD_NAMES = tuple(f.name for f in dataclasses.fields(State))
+_FIELD_SET = frozenset(_FIELD_NAMES)

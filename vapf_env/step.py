@@ -1,0 +1,167 @@
+"""One step of the batched core, after the actions are in: the numpy reference.
+
+:class:`vapf_env.core.FormationCore` runs every step as two backend calls (see
+:mod:`vapf_env.backend`); the numpy backend calls the two functions here, the numba backend
+their fused twins in :mod:`vapf_env._numba.step`, which equal them:
+
+- :func:`advance`: the virtual leader's law (unless the leader is an agent), semi-implicit
+  Euler of the followers and the leader, the clock, the obstacles and the target;
+- :func:`finish`: the measurements of the new state (formation error, collisions, the
+  influence-region test, flight angles and aircraft mapping), the metric accumulator's update,
+  the outcome (success, termination, truncation) and the shaped reward.
+
+Shapes: ``B`` lanes, ``N`` followers, ``M`` obstacles; SI units (see docs/design.md for the
+laws and docs/metrics.md for the metrics).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+
+from . import laws
+from .dynamics import flight_and_aircraft, integrate
+from .geometry import collisions
+from .metrics import MetricsAccumulator, formation_error
+from .scenarios import target_state
+
+__all__ = ["Advanced", "StepResult", "advance", "finish", "shaped_reward", "leader_inflate", "leader_law"]
+
+
+class Advanced(NamedTuple):
+    """The arrays of a state after :func:`advance` (the rest of the state is carried)."""
+
+    pos: np.ndarray              # (B, N, 3) [m]
+    vel: np.ndarray              # (B, N, 3) [m/s]
+    leader_pos: np.ndarray       # (B, 3) [m]
+    leader_vel: np.ndarray       # (B, 3) [m/s]
+    target_pos: np.ndarray       # (B, 3) [m], at the new time
+    target_vel: np.ndarray       # (B, 3) [m/s]
+    obstacle_center: np.ndarray  # (B, M, 3) [m]
+    time: np.ndarray             # (B,) [s]
+    step: np.ndarray             # (B,) int64
+    leader_latch: np.ndarray     # (B, M) int8, the leader law's latch
+    mu: np.ndarray               # (B, N, 3) follower μ applied (norm-clipped to a_max) [m/s²]
+    leader_mu: np.ndarray        # (B, 3) leader μ applied [m/s²]
+
+
+@dataclass
+class StepResult:
+    """What one core step reports, all batched over lanes.
+
+    reward ``(B, N)``, terminated / truncated / collided / success ``(B,)`` bool,
+    formation_error ``(B,)`` [m], aircraft: dict of ``(B, N)`` arrays (alpha, beta, bank [rad],
+    lift, thrust [N]), mu ``(B, N, 3)`` and leader_mu ``(B, 3)`` applied [m/s²].
+    """
+
+    reward: np.ndarray
+    terminated: np.ndarray
+    truncated: np.ndarray
+    collided: np.ndarray
+    success: np.ndarray
+    formation_error: np.ndarray
+    aircraft: dict
+    mu: np.ndarray
+    leader_mu: np.ndarray
+
+
+def leader_law(config) -> bool:
+    """Whether the core's leader law drives the virtual leader (every mode but ``"agent"``)."""
+    return config.leader != "agent"
+
+
+def leader_inflate(config) -> float:
+    """How much the leader law inflates the envelopes [m]: r_a for ``"rigid"``, else 0."""
+    return float(config.gains.r_a) if config.leader == "rigid" else 0.0
+
+
+def advance(config, state, leader_field, follower_accel, leader_accel, obstacles_move: bool) -> Advanced:
+    """Advance every lane of ``state`` by one env step of ``dt``.
+
+    Args:
+        config: the state's :class:`vapf_env.config.EnvConfig`.
+        leader_field: ``state.obstacle_field(leader_inflate(config))``, the envelopes the leader
+            law avoids (unused where the leader is an agent).
+        follower_accel: ``(B, N, 3)`` commanded μ [m/s²] (norm-clipped to a_max here).
+        leader_accel: ``(B, 3)`` commanded leader μ where the leader is an agent, else None
+            (the leader law computes it).
+        obstacles_move: False where no obstacle has a velocity (the centre array is carried).
+    """
+    c = config
+    if leader_law(c):
+        leader_accel, latch, _ = laws.leader_control(
+            c.leader, state.leader_pos, state.leader_vel, state.target_pos, state.target_vel, leader_field,
+            state.leader_latch, c.gains, floor=c.floor, r_drone=c.r_drone, floor_length=c.floor_length,
+            min_speed=c.stall_speed)
+    else:
+        latch = state.leader_latch
+    pos, vel, mu = integrate(state.pos, state.vel, follower_accel, dt=c.dt, a_max=c.a_max, v_max=c.v_max,
+                             substeps=c.substeps)
+    lpos, lvel, lmu = integrate(state.leader_pos, state.leader_vel, leader_accel, dt=c.dt, a_max=c.a_max,
+                                v_max=c.v_max, substeps=c.substeps)
+    time = state.time + c.dt
+    tpos, tvel = target_state(state.target, time)
+    center = state.obstacle_center + state.obstacle_vel * c.dt if obstacles_move else state.obstacle_center
+    return Advanced(pos, vel, lpos, lvel, tpos, tvel, center, time, state.step + 1, latch, mu, lmu)
+
+
+def finish(config, template, horizon_steps: int, prev, new, moved: Advanced, metrics: MetricsAccumulator, goal_pos,
+           goal_time, residual=None, fe_state: dict | None = None) -> StepResult:
+    """Measure the state ``new`` reached from ``prev``, add the step to ``metrics`` and score it.
+
+    Args:
+        config, template: the core's config and formation template ``(N, 3)`` [m].
+        horizon_steps: the episode length in steps.
+        moved: what :func:`advance` returned (``new`` holds its arrays; μ applied is read here).
+        goal_pos, goal_time: ``(B, 3)`` the target's final position [m] and the time it gets
+            there [s] (capped at the horizon).
+        residual: ``(B, N, 3)`` normalised residual for the reward's residual term, or None.
+        fe_state: the formation error's warm-start memory (N > 6), kept by the core.
+
+    Success: no collision in the episode, the leader within ``goal_radius`` of the target's final
+    position after the target stopped, and the formation re-formed (E <= formation_tol held for
+    hold_time; at the horizon, the final E <= formation_tol).
+    """
+    c = config
+    mu = moved.mu
+    error = formation_error(new.pos - new.leader_pos[:, None, :], template, state=fe_state)
+    hit, clear, pairs = collisions(new.pos, new.obstacle_center, new.obstacle_radius, new.obstacle_height,
+                                   new.obstacle_active, r_drone=c.r_drone, floor=c.floor)
+    agents = np.concatenate([new.pos, new.leader_pos[:, None, :]], axis=1)
+    inside_any = laws.any_inside(agents, new.obstacle_field(), c.gains.delta0)
+    alpha, beta, speed, air = flight_and_aircraft(new.vel, mu, mass=c.mass, gravity=c.gravity,
+                                                  drag_coeff=c.drag_coeff)
+    d_goal = laws.norm(new.leader_pos - new.target_pos)
+    metrics.update(
+        dt=c.dt, time=new.time, pos_prev=prev.pos, pos=new.pos, leader_prev=prev.leader_pos, leader=new.leader_pos,
+        speed_all=np.concatenate([speed, laws.norm(new.leader_vel)[:, None]], axis=1),
+        leader_far=d_goal > c.goal_radius, error=error, inside_any=inside_any, collided=hit, clearance=clear,
+        pairs=pairs, alpha=alpha, beta=beta, moving=speed >= c.stall_speed, mu=mu, bank=air["bank"])
+    near_goal = laws.norm(new.leader_pos - goal_pos) < c.goal_radius
+    clean = ~hit & (metrics.collisions == 0) & near_goal & (new.time >= goal_time - 1e-9)
+    at_horizon = new.step >= horizon_steps
+    held = metrics.formed_for(new.time) >= c.hold_time - 1e-9
+    success = clean & (held | (at_horizon & (error <= c.formation_tol)))
+    metrics.mark_success(success, new.time)
+    terminated = hit | success
+    truncated = at_horizon & ~terminated
+    progress = (laws.norm(prev.leader_pos - prev.target_pos) - d_goal) / (c.v_max * c.dt)
+    reward = shaped_reward(c.reward, error=error, collided=hit.astype(float), progress=progress,
+                           action=mu / c.a_max, residual=residual)
+    return StepResult(reward=reward, terminated=terminated, truncated=truncated, collided=hit, success=success,
+                      formation_error=error, aircraft=air, mu=mu, leader_mu=moved.leader_mu)
+
+
+def shaped_reward(weights, *, error, collided, progress, action, residual=None):
+    """Shaped reward per follower ``(B, N)`` (weights in :class:`vapf_env.config.RewardWeights`).
+
+    Args: error ``(B,)`` formation error [m]; collided ``(B,)``; progress ``(B,)`` normalised
+    leader progress in [-1, 1]; action ``(B, N, 3)`` normalised; residual ``(B, N, 3)`` or None.
+    """
+    shared = -weights.formation * error - weights.collision * collided + weights.progress * progress
+    own = -weights.effort * (action * action).sum(axis=2)
+    if residual is not None:
+        own = own - weights.residual * (residual * residual).sum(axis=2)
+    return shared[:, None] + own
