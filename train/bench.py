@@ -34,6 +34,7 @@ Examples::
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
@@ -132,15 +133,31 @@ class Bench:
     _run: Callable[[int], float] | None = None
 
 
+def _thread_count():
+    """``vapf_env._numba.thread_count`` where the process-wide backend is numba, else None."""
+    from vapf_env.backend import get_backend
+
+    if get_backend().name != "numba":
+        return None
+    from vapf_env._numba import thread_count
+
+    return thread_count
+
+
+@contextlib.contextmanager
+def _one_thread(n: int):
+    yield 1
+
+
 def _core_bench(scenario, b: int, *, expert: bool, seed: int = 0, threads: int = 1):
-    """Core steps at batch ``b``; the kernels run on ``threads`` threads (kernels.set_num_threads)
-    while the row is timed, and on the caller's setting otherwise."""
+    """Core steps at batch ``b``; the kernels run on ``threads`` threads
+    (vapf_env._numba.set_num_threads) while the row is timed, and on the caller's setting otherwise."""
     def setup():
-        from vapf_env import kernels
         from vapf_env.core import FormationCore
 
-        if threads > 1 and not kernels.ENABLED:
-            raise NotAvailable("kernel threads need numba")
+        thread_count = _thread_count()
+        if threads > 1 and thread_count is None:
+            raise NotAvailable("kernel threads need the numba backend")
         core = FormationCore(scenario, num_envs=b)
         core.reset(seed=seed)
         n = core.num_followers
@@ -165,9 +182,10 @@ def _core_bench(scenario, b: int, *, expert: bool, seed: int = 0, threads: int =
                 return k * b * n
 
         def run(k: int) -> float:
-            with kernels.thread_count(threads) as got:
+            with (thread_count or _one_thread)(threads) as got:
                 if got != threads:
-                    raise NotAvailable("numba's threading layer is not usable here (see kernels.set_num_threads)")
+                    raise NotAvailable("numba's threading layer is not usable here "
+                                       "(see vapf_env._numba.set_num_threads)")
                 return steps(k)
         return run
     return setup
@@ -306,11 +324,12 @@ def build_benches(quick: bool) -> list[Bench]:
                                  agents_per_env=3))
     threads = os.cpu_count() or 1
     if threads > 1:
-        from vapf_env.kernels import PARALLEL_MIN_LANES
-
-        for b in ((PARALLEL_MIN_LANES,) if quick else (1024, 4096)):
+        # the smallest batch the kernels run on threads (vapf_env._numba.PARALLEL_MIN_LANES; without
+        # numba the rows say "not available")
+        min_lanes = 256
+        for b in ((min_lanes,) if quick else (1024, 4096)):
             benches.append(Bench(f"core/expert/B={b}/threads", f"N=3 M=8 composite expert, {threads} kernel threads "
-                                 "(kernels.set_num_threads)", "agent-steps/s",
+                                 "(vapf_env._numba.set_num_threads)", "agent-steps/s",
                                  _core_bench(scn38, b, expert=True, threads=threads), env_per_iter=b, agents_per_env=3))
     for n, m in scale:
         benches.append(Bench(f"scaling/expert/B={scale_b}/N={n} M={m}", f"B={scale_b}, composite expert", "agent-steps/s",
@@ -585,7 +604,7 @@ def main(argv: list[str] | None = None) -> int:
                   + (f", torch {m['torch']} ({m['torch_threads']} threads)" if "torch" in m else "")
                   + f"\nPPO hyperparameters (both training rows): {PPO_HPARAMS}"
                   + "\ncore and scaling rows run the kernels on 1 thread, rows ending /threads on "
-                  + f"{os.cpu_count()} (opt-in: kernels.set_num_threads / VAPF_NUM_THREADS)"
+                  + f"{os.cpu_count()} (opt-in: vapf_env._numba.set_num_threads / VAPF_NUM_THREADS)"
                   + f"\nmedian of {repeats} repeats after warm-up; spread = (max - min) / median")
         print()
         print(format_table(benches, targets, header))

@@ -175,20 +175,12 @@ class NumpyBackend(Backend):
                            residual=residual, fe_state=fe_state)
 
 
-def _exact(x, shape: tuple, dtype=np.float64) -> np.ndarray:
-    """``x`` as an array of ``shape`` and ``dtype`` for a kernel, which indexes exactly that shape:
-    ``x`` itself where it is one, else converted (broadcast where its shape differs)."""
-    x = np.asarray(x, dtype=dtype)
-    if x.shape != shape:
-        x = np.ascontiguousarray(np.broadcast_to(x, shape))
-    return x
-
-
-def _field(field: ObstacleField, b: int) -> ObstacleField:
-    """``field`` with ``(b, M, 3)`` / ``(b, M)`` arrays of the kernels' dtypes."""
+def _field(field: ObstacleField, b: int, exact) -> ObstacleField:
+    """``field`` with ``(b, M, 3)`` / ``(b, M)`` arrays of the kernels' dtypes (``exact``:
+    :func:`vapf_env._numba.exact`)."""
     m = np.shape(field.center)[1]
-    return ObstacleField(_exact(field.center, (b, m, 3)), _exact(field.a, (b, m)), _exact(field.b, (b, m)),
-                         _exact(field.active, (b, m), bool), _exact(field.under_allowed, (b, m), bool))
+    return ObstacleField(exact(field.center, (b, m, 3)), exact(field.a, (b, m)), exact(field.b, (b, m)),
+                         exact(field.active, (b, m), bool), exact(field.under_allowed, (b, m), bool))
 
 
 def _points(p) -> np.ndarray:
@@ -207,16 +199,19 @@ class NumbaBackend(Backend):
     name = "numba"
 
     def __init__(self):
-        from . import kernels
+        from . import _numba
+        from ._numba import flight, formation_fit, geometry, integration, laws, observation, step, targets
 
-        self._k = kernels
+        self._nb, self._flight, self._fit, self._geometry = _numba, flight, formation_fit, geometry
+        self._integration, self._laws, self._obs, self._step, self._targets = (integration, laws, observation, step,
+                                                                               targets)
 
     def clip_norm(self, x, limit):
         x = np.asarray(x, dtype=np.float64)
         if x.ndim < 1 or x.shape[-1] != 3:
             return laws.clip_norm(x, limit)  # a shape the kernel has no rows for: the same numbers
         out = np.empty(x.shape)
-        self._k.clip_norm(x.reshape(-1, 3), float(limit), out.reshape(-1, 3))
+        self._laws.clip_norm(x.reshape(-1, 3), float(limit), out.reshape(-1, 3))
         return out
 
     def normalised(self, x, limit):
@@ -226,16 +221,16 @@ class NumbaBackend(Backend):
             raise ValueError(f"normalised: x must have shape (..., 3), got {x.shape}")
         out = np.empty(x.shape)
         rows = x.reshape(-1, 3)
-        self._k.batched(self._k.clip_norm_over, rows.shape[0])(rows, float(limit), out.reshape(-1, 3))
+        self._nb.batched(self._laws.clip_norm_over, rows.shape[0])(rows, float(limit), out.reshape(-1, 3))
         return out
 
     def follower_force(self, p, v, p_l, v_l, gains, *, with_lean=False):
         p = _points(p)
         b, n, _ = p.shape
-        v, p_l, v_l = _exact(v, p.shape), _exact(p_l, (b, 3)), _exact(v_l, (b, 3))
+        v, p_l, v_l = self._nb.exact(v, p.shape), self._nb.exact(p_l, (b, 3)), self._nb.exact(v_l, (b, 3))
         out = np.empty(p.shape)
         lean = np.empty(p.shape)
-        self._k.batched(self._k.follower_force, b)(
+        self._nb.batched(self._laws.follower_force, b)(
             p, v, p_l, v_l, float(gains.k_s), float(gains.r_a**2), float(gains.attraction_max), float(gains.k_r),
             float(gains.k_v), out, lean)
         return (out, lean) if with_lean else out
@@ -247,17 +242,17 @@ class NumbaBackend(Backend):
         if radius.ndim != 2:
             raise ValueError(f"radius must have shape (B, M), got {radius.shape}")
         shape = radius.shape
-        center, height = _exact(center, shape + (3,)), _exact(height, shape)
+        center, height = self._nb.exact(center, shape + (3,)), self._nb.exact(height, shape)
         a, b, under = np.empty(shape), np.empty(shape), np.empty(shape, dtype=bool)
-        self._k.obstacle_field(center, radius, height, float(r_drone), bool(floor), envelope == "sphere",
+        self._laws.obstacle_field(center, radius, height, float(r_drone), bool(floor), envelope == "sphere",
                                float(inflate), a, b, under)
         return ObstacleField(center, a, b, np.asarray(active, dtype=bool), under)
 
     def clearance(self, p, field):
         p = _points(p)
-        f = _field(field, p.shape[0])
+        f = _field(field, p.shape[0], self._nb.exact)
         out = [np.empty((p.shape[0], p.shape[1], f.center.shape[1])) for _ in range(7)]
-        self._k.clearance(p, f.center, f.a, f.b, *out)
+        self._laws.clearance(p, f.center, f.a, f.b, *out)
         return (out[0], out[1], out[2]), out[3], (out[4], out[5], out[6])
 
     def avoidance(self, p, v, f_des, field, latch, gains, *, floor, r_drone, floor_length, vortex=True,
@@ -266,15 +261,15 @@ class NumbaBackend(Backend):
             raise ValueError(f"avoidance: lean must have F_des's shape {np.shape(f_des)}, got {np.shape(lean)}")
         p = _points(p)
         b, a = p.shape[:2]
-        f = _field(field, b)
+        f = _field(field, b, self._nb.exact)
         m = f.center.shape[1]
-        v, f_des = _exact(v, p.shape), _exact(f_des, p.shape)
-        lean = f_des if lean is None else _exact(lean, p.shape)
-        latch_in = _exact(latch, (b, a, m), np.int8)
+        v, f_des = self._nb.exact(v, p.shape), self._nb.exact(f_des, p.shape)
+        lean = f_des if lean is None else self._nb.exact(lean, p.shape)
+        latch_in = self._nb.exact(latch, (b, a, m), np.int8)
         mu = np.empty((b, a, 3))
         inside = np.empty((b, a, m), dtype=bool)
         new_latch = np.empty((b, a, m), dtype=np.int8) if vortex else latch
-        self._k.batched(self._k.avoidance, b)(
+        self._nb.batched(self._laws.avoidance, b)(
             p, v, f_des, lean, f.center, f.a, f.b, f.active, f.under_allowed, latch_in, float(gains.delta0),
             float(gains.k_o), float(gains.k_n), bool(vortex), bool(floor), float(r_drone), float(floor_length),
             float(min_speed), float(gains.delta0**2), mu, new_latch if vortex else inside.view(np.int8), inside)
@@ -288,15 +283,15 @@ class NumbaBackend(Backend):
         if p_l.ndim != 2 or p_l.shape[1] != 3:
             raise ValueError(f"leader_control: p_l must have shape (B, 3), got {p_l.shape}")
         b = p_l.shape[0]
-        f = _field(field, b)
+        f = _field(field, b, self._nb.exact)
         m = f.center.shape[1]
-        v_l, p_t, v_t = _exact(v_l, (b, 3)), _exact(p_t, (b, 3)), _exact(v_t, (b, 3))
-        latch = _exact(latch, (b, m), np.int8)
+        v_l, p_t, v_t = self._nb.exact(v_l, (b, 3)), self._nb.exact(p_t, (b, 3)), self._nb.exact(v_t, (b, 3))
+        latch = self._nb.exact(latch, (b, m), np.int8)
         vortex = mode != "conventional"
         mu = np.empty((b, 1, 3))
         inside = np.empty((b, 1, m), dtype=bool)
         new_latch = np.empty((b, 1, m), dtype=np.int8) if vortex else latch[:, None]
-        self._k.batched(self._k.leader_control, b)(
+        self._nb.batched(self._laws.leader_control, b)(
             p_l[:, None], v_l[:, None], p_t, v_t, float(gains.k_t), float(gains.k_m), float(gains.d), f.center, f.a,
             f.b, f.active, f.under_allowed, latch[:, None], float(gains.delta0), float(gains.k_o), float(gains.k_n),
             vortex, bool(floor), float(r_drone), float(floor_length), float(min_speed), float(gains.delta0**2),
@@ -306,9 +301,9 @@ class NumbaBackend(Backend):
 
     def any_inside(self, points, field, delta0):
         p = _points(points)
-        f = _field(field, p.shape[0])
+        f = _field(field, p.shape[0], self._nb.exact)
         out = np.empty(p.shape[0], dtype=bool)
-        self._k.inside_any(p[:, :-1], p[:, -1], f.center, f.a, f.b, f.active, float(delta0), out)
+        self._geometry.inside_any(p[:, :-1], p[:, -1], f.center, f.a, f.b, f.active, float(delta0), out)
         return out
 
     def integrate(self, p, v, mu, *, dt, a_max, v_max, substeps=1):
@@ -317,9 +312,9 @@ class NumbaBackend(Backend):
         p = np.asarray(p, dtype=np.float64)
         if p.ndim < 1 or p.shape[-1] != 3:
             raise ValueError(f"integrate: p must have shape (..., 3), got {p.shape}")
-        v, mu = _exact(v, p.shape), _exact(mu, p.shape)
+        v, mu = self._nb.exact(v, p.shape), self._nb.exact(mu, p.shape)
         po, vo, muo = np.empty(p.shape), np.empty(p.shape), np.empty(p.shape)
-        self._k.integrate(p.reshape(-1, 3), v.reshape(-1, 3), mu.reshape(-1, 3), float(dt), float(a_max),
+        self._integration.integrate(p.reshape(-1, 3), v.reshape(-1, 3), mu.reshape(-1, 3), float(dt), float(a_max),
                           float(v_max), int(substeps), po.reshape(-1, 3), vo.reshape(-1, 3), muo.reshape(-1, 3))
         return po, vo, muo
 
@@ -327,9 +322,9 @@ class NumbaBackend(Backend):
         v = np.asarray(v, dtype=np.float64)
         if v.ndim < 1 or v.shape[-1] != 3:
             raise ValueError(f"flight_and_aircraft: v must have shape (..., 3), got {v.shape}")
-        mu = _exact(mu, v.shape)
+        mu = self._nb.exact(mu, v.shape)
         out = [np.empty(v.shape[:-1]) for _ in range(6)]
-        self._k.flight3(v.reshape(1, -1, 3), mu.reshape(1, -1, 3), float(mass), float(gravity), float(drag_coeff),
+        self._flight.flight3(v.reshape(1, -1, 3), mu.reshape(1, -1, 3), float(mass), float(gravity), float(drag_coeff),
                         *[o.reshape(1, -1) for o in out])
         alpha, beta, speed, bank, lift, thrust = out
         return alpha, beta, speed, {"alpha": alpha, "beta": beta, "bank": bank, "lift": lift, "thrust": thrust}
@@ -338,10 +333,10 @@ class NumbaBackend(Backend):
         p = _points(p)
         b, n, _ = p.shape
         m = np.shape(center)[1]
-        center = _exact(center, (b, m, 3))
-        radius, height, active = _exact(radius, (b, m)), _exact(height, (b, m)), _exact(active, (b, m), bool)
+        center = self._nb.exact(center, (b, m, 3))
+        radius, height, active = self._nb.exact(radius, (b, m)), self._nb.exact(height, (b, m)), self._nb.exact(active, (b, m), bool)
         dist, pairs, hit = np.empty((b, n, m)), np.empty((b, n * (n - 1) // 2)), np.empty(b, dtype=bool)
-        self._k.collisions(p, center, radius, height, active, float(r_drone), bool(floor), dist, pairs, hit)
+        self._geometry.collisions(p, center, radius, height, active, float(r_drone), bool(floor), dist, pairs, hit)
         return hit, dist, pairs
 
     def target_state(self, path, t):
@@ -349,7 +344,7 @@ class NumbaBackend(Backend):
         b = t.shape[0]
         pos, vel = np.empty((b, 3)), np.empty((b, 3))
         arrays = [np.asarray(path.kind, dtype=np.int64)] + [np.asarray(x, dtype=np.float64) for x in path[1:]]
-        self._k.target_state(*arrays, t, pos, vel)
+        self._targets.target_state(*arrays, t, pos, vel)
         return pos, vel
 
     def formation_error(self, rel, template, *, state=None):
@@ -359,35 +354,15 @@ class NumbaBackend(Backend):
         t2, planar = metrics.planar_basis(template)
         if planar:
             best = np.empty(b)
-            self._k.planar_best(rel, t2, best)
+            self._fit.planar_best(rel, t2, best)
         elif n <= 6:  # Kabsch over the N! permutations: batched LAPACK in numpy already
             best = metrics.best_fit(rel, template)
         else:
             state = state if state is not None else {}
-            best = self._icp_best(rel, template, state)
+            best = self._fit.icp_fit(rel, template, state)
             if best is None:  # the kernel declined (non-finite or huge offsets): the reference
                 best = metrics.best_fit(rel, template, state=state)
         return metrics.error_from_fit(rel, template, best)
-
-    def _icp_best(self, rel, template, state):
-        """The ICP fit of :func:`vapf_env.metrics.best_fit` (N > 6) by the kernel: the same per-lane
-        ICP with its own exact assignment and 3×3 SVD, equal to the reference to rounding (where
-        assignments or symmetric copies of the template tie, it may keep another of the equal
-        optima). Same ``state`` ("rot", "calls"). None, ``state`` untouched, where it declines."""
-        b = rel.shape[0]
-        prev = state.get("rot")
-        if prev is None or prev.shape[0] != b:
-            prev = np.repeat(np.eye(3)[None], b, axis=0)
-        calls = state.get("calls", 0)
-        best, rot = np.empty(b), np.empty((b, 3, 3))
-        ok = self._k.batched(self._k.icp_best, b)(
-            np.ascontiguousarray(rel), np.ascontiguousarray(template), np.ascontiguousarray(prev, dtype=np.float64),
-            metrics.RESTART_ROTATIONS, calls % 50 == 0, best, rot)
-        if not ok:
-            return None
-        state["rot"] = rot
-        state["calls"] = calls + 1
-        return best
 
     def observe_followers(self, state):
         c = state.config
@@ -395,7 +370,7 @@ class NumbaBackend(Backend):
         k = int(c.num_obstacle_obs)
         out = np.empty((b, n, 12 + 6 * (n - 1) + 7 * k), dtype=np.float32)
         f = state.obstacle_field()
-        self._k.batched(self._k.observe_followers, b)(
+        self._nb.batched(self._obs.observe_followers, b)(
             state.pos, state.vel, state.leader_pos, state.leader_vel, state.target_pos, f.center, state.obstacle_radius,
             state.obstacle_height, f.a, f.b, f.active, float(c.pos_scale), float(c.v_max), k, out)
         return out
@@ -406,111 +381,22 @@ class NumbaBackend(Backend):
         k = int(c.num_obstacle_obs)
         out = np.empty((b, 1, 9 + 6 * n + 7 * k), dtype=np.float32)
         f = state.obstacle_field()
-        self._k.observe_leader(state.pos, state.vel, state.leader_pos, state.leader_vel, state.target_pos,
+        self._obs.observe_leader(state.pos, state.vel, state.leader_pos, state.leader_vel, state.target_pos,
                                state.target_vel, f.center, state.obstacle_radius, state.obstacle_height, f.a, f.b,
                                f.active, float(c.pos_scale), float(c.v_max), k, out)
         return out[:, 0]
 
     # ------------------------------------------------------------------ the core step
     def step_context(self, config, template, horizon_steps, num_envs, num_followers, num_obstacles):
-        return _NumbaStep(config, template, horizon_steps, num_envs, num_followers, num_obstacles)
+        return self._step.StepContext(config, template, horizon_steps, num_envs, num_followers, num_obstacles)
 
     def advance(self, ctx, state, leader_field, follower_accel, leader_accel, obstacles_move):
-        return ctx.advance(self._k, state, leader_field, follower_accel, leader_accel, obstacles_move)
+        return ctx.advance(state, leader_field, follower_accel, leader_accel, obstacles_move)
 
     def finish(self, ctx, prev, new, moved, metrics_acc, goal_pos, goal_time, residual=None, fe_state=None):
         error = None if ctx.planar else self.formation_error(new.pos - new.leader_pos[:, None, :], ctx.template,
                                                              state=fe_state)
-        return ctx.finish(self._k, prev, new, moved, metrics_acc, goal_pos, goal_time, residual, error)
-
-
-class _NumbaStep:
-    """The numba backend's step context of one core: the config's scalars as the kernels take them
-    (converted once) and the work arrays the kernels overwrite at every step."""
-
-    def __init__(self, c, template, horizon_steps, b, n, m):
-        g, w = c.gains, c.reward
-        self.template = template
-        t2, planar = metrics.planar_basis(template)
-        self.planar = bool(planar)
-        self.t2 = np.zeros((n, 2)) if t2 is None else np.ascontiguousarray(t2)
-        self.ss = float((template * template).sum())
-        self.horizon_steps = int(horizon_steps)
-        self.motion = (float(c.dt), float(c.a_max), float(c.v_max), int(c.substeps))
-        self.leader_law = step.leader_law(c)
-        self.vortex = c.leader != "conventional"
-        self.leader_gains = (float(g.k_t), float(g.k_m), float(g.d))
-        self.leader_tail = (float(g.delta0), float(g.k_o), float(g.k_n), self.vortex, bool(c.floor), float(c.r_drone),
-                            float(c.floor_length), float(c.stall_speed), float(g.delta0**2), bool(g.undamped_sense))
-        self.measure = (float(c.r_drone), bool(c.floor), float(g.delta0), float(c.mass), float(c.gravity),
-                        float(c.drag_coeff), float(c.goal_radius), float(c.stall_speed))
-        self.accumulate = (float(c.formation_tol), float(c.hold_time), float(c.stall_speed), float(c.stall_time))
-        self.tail = (float(c.hold_time), float(c.formation_tol), float(c.goal_radius), float(c.v_max * c.dt),
-                     float(w.formation), float(w.collision), float(w.progress), float(w.effort), float(w.residual))
-        self.dt, self.a_max = float(c.dt), float(c.a_max)
-        # work arrays: every element is written by the kernels before it is read
-        self.leader_work = (np.empty((b, 1, 3)), np.empty((b, 1, 3)), np.empty((b, 1, 3)),
-                            np.empty((b, 1, m), dtype=bool))
-        dmin = np.empty(b)
-        # the clearance reduced to its lane minimum (all the accumulator reads of it), as (B, 1, 1)
-        self.measure_work = (dmin, dmin.reshape(b, 1, 1) if m else np.empty((b, n, 0)),
-                             np.empty((b, n * (n - 1) // 2)), np.empty(b, dtype=bool), np.empty((b, n)),
-                             np.empty((b, n + 1)), np.empty(b, dtype=bool), np.empty((b, n), dtype=bool), np.empty(b))
-
-    def advance(self, k, state, leader_field, follower_accel, leader_accel, obstacles_move):
-        b, n = state.pos.shape[:2]
-        m = state.obstacle_center.shape[1]
-        facc = _exact(follower_accel, (b, n, 3))
-        if self.leader_law:
-            w1, w2, lmu_cmd, inside = self.leader_work
-            latch = state.leader_latch
-            new_latch = np.empty((b, 1, m), dtype=np.int8) if self.vortex else latch[:, None]
-            f = leader_field
-            k.batched(k.leader_control, b)(
-                state.leader_pos[:, None], state.leader_vel[:, None], state.target_pos, state.target_vel,
-                *self.leader_gains, f.center, f.a, f.b, f.active, f.under_allowed, latch[:, None], *self.leader_tail,
-                w1, w2, lmu_cmd, new_latch if self.vortex else inside.view(np.int8), inside)
-            lacc = lmu_cmd[:, 0]
-            latch = new_latch[:, 0] if self.vortex else latch
-        else:
-            lacc = _exact(leader_accel, (b, 3))
-            latch = state.leader_latch
-        pos, vel, mu = np.empty((b, n, 3)), np.empty((b, n, 3)), np.empty((b, n, 3))
-        lpos, lvel, lmu = np.empty((b, 3)), np.empty((b, 3)), np.empty((b, 3))
-        time, stp = np.empty(b), np.empty(b, dtype=np.int64)
-        center = np.empty((b, m, 3)) if obstacles_move else state.obstacle_center
-        tpos, tvel = np.empty((b, 3)), np.empty((b, 3))
-        k.batched(k.advance, b)(
-            state.pos, state.vel, facc, state.leader_pos, state.leader_vel, lacc, *self.motion, state.time,
-            state.step, state.obstacle_center, state.obstacle_vel, *state.target, pos, vel, mu, lpos, lvel, lmu, time,
-            stp, center, tpos, tvel, bool(obstacles_move))
-        return step.Advanced(pos, vel, lpos, lvel, tpos, tvel, center, time, stp, latch, mu, lmu)
-
-    def finish(self, k, prev, new, moved, acc, goal_pos, goal_time, residual, error):
-        b, n = new.pos.shape[:2]
-        mu = moved.mu
-        if error is None:
-            error = np.empty(b)
-        field = new.obstacle_field()
-        dmin, dist, pairs, inside_any, speed, speed_all, leader_far, moving, d_goal = self.measure_work
-        hit, success, terminated, truncated = (np.empty(b, dtype=bool) for _ in range(4))
-        alpha, beta, bank, lift, thrust = (np.empty((b, n)) for _ in range(5))
-        reward = np.empty((b, n))
-        has_residual = residual is not None
-        residual = _exact(residual, (b, n, 3)) if has_residual else mu
-        a = acc.arrays
-        k.batched(k.step_finish, b)(
-            new.pos, new.vel, mu, new.leader_pos, new.leader_vel, new.target_pos, field.center, new.obstacle_radius,
-            new.obstacle_height, field.a, field.b, field.active, *self.measure, self.planar, self.t2, self.ss, error,
-            dmin, pairs, hit, inside_any, alpha, beta, speed, bank, lift, thrust, speed_all, leader_far, moving, d_goal,
-            self.dt, new.time, prev.pos, prev.leader_pos, dist, *self.accumulate, a.path, a.leader_path, a.err_sum,
-            a.err_max, a.err_last, a.steps, a.time, a.t_exit, a.run_start, a.formed_start, a.reconf, a.stall_timer,
-            a.stall_counted, a.stalls, a.collisions, a.min_clear, a.min_sep, a.pair_sum, a.pair_min, a.pair_max,
-            a.heading_sq, a.pitch_sq, a.rate_count, a.prev_alpha, a.prev_beta, a.prev_moving, a.effort, a.max_bank,
-            goal_pos, prev.target_pos, goal_time, new.step, self.horizon_steps, *self.tail, self.a_max, residual,
-            has_residual, a.success, a.time_to_goal, success, terminated, truncated, reward)
-        air = {"alpha": alpha, "beta": beta, "bank": bank, "lift": lift, "thrust": thrust}
-        return step.StepResult(reward, terminated, truncated, hit, success, error, air, mu, moved.leader_mu)
+        return ctx.finish(prev, new, moved, metrics_acc, goal_pos, goal_time, residual, error)
 
 
 # ----------------------------------------------------------------------------- process-wide choice

@@ -17,7 +17,10 @@ from vapf_env.scenarios import TargetSpec, target_path_arrays
 
 needs_numba = pytest.mark.skipif("numba" not in available_backends(), reason="numba not installed")
 if "numba" in available_backends():
-    from vapf_env import kernels
+    from vapf_env import _numba
+    from vapf_env._numba import flight, formation_fit
+    from vapf_env._numba import geometry as ngeometry
+    from vapf_env._numba import metrics as nmetrics
 
 TOL = dict(rtol=1e-10, atol=1e-10)
 
@@ -187,8 +190,8 @@ def _sequential_min(dist):
 @needs_numba
 @pytest.mark.parametrize("floor", [True, False])
 def test_collisions_min_kernel_equals_collisions(floor):
-    """kernels.collisions_min (step_measure's collisions, clearance reduced to the lane minimum while
-    skipping pairs that cannot be it) equals kernels.collisions reduced as metrics_update reduces it,
+    """_numba.geometry.collisions_min (step_measure's collisions, clearance reduced to the lane minimum while
+    skipping pairs that cannot be it) equals _numba.geometry.collisions reduced as metrics_update reduces it,
     bit for bit: hits (also of skipped-looking pairs), pairs, and the minimum through ties, NaN, inf,
     inactive obstacles and pairs placed within ulps of the skip bound."""
     rng = np.random.default_rng(12)
@@ -230,9 +233,9 @@ def test_collisions_min_kernel_equals_collisions(floor):
             if j < n:
                 p[lane, j, :2] = p_j
     hit1, dist, pr1 = np.empty(b, dtype=bool), np.empty((b, n, m)), np.empty((b, n * (n - 1) // 2))
-    kernels.collisions(p, c, r, h, act, rd, floor, dist, pr1, hit1)
+    ngeometry.collisions(p, c, r, h, act, rd, floor, dist, pr1, hit1)
     hit2, dmin, pr2 = np.empty(b, dtype=bool), np.full(b, 7.0), np.empty((b, n * (n - 1) // 2))
-    kernels.collisions_min(p, c, r, h, act, rd, floor, dmin, pr2, hit2)
+    ngeometry.collisions_min(p, c, r, h, act, rd, floor, dmin, pr2, hit2)
     assert np.array_equal(hit1, hit2) and hit1.any() and (~hit1).any()
     assert np.array_equal(pr1, pr2, equal_nan=True)
     want = _sequential_min(dist)
@@ -244,8 +247,8 @@ def test_collisions_min_kernel_equals_collisions(floor):
     np.testing.assert_allclose(dmin, dn.min(axis=(1, 2)), **TOL)
     # M = 0: dmin untouched, hits and pairs as collisions
     dmin0 = np.full(b, 7.0)
-    kernels.collisions_min(p, c[:, :0], r[:, :0], h[:, :0], act[:, :0], rd, floor, dmin0, pr2, hit2)
-    kernels.collisions(p, c[:, :0], r[:, :0], h[:, :0], act[:, :0], rd, floor, dist[:, :, :0], pr1, hit1)
+    ngeometry.collisions_min(p, c[:, :0], r[:, :0], h[:, :0], act[:, :0], rd, floor, dmin0, pr2, hit2)
+    ngeometry.collisions(p, c[:, :0], r[:, :0], h[:, :0], act[:, :0], rd, floor, dist[:, :, :0], pr1, hit1)
     assert np.array_equal(hit1, hit2) and (dmin0 == 7.0).all()
 
 
@@ -507,7 +510,7 @@ def test_influence_shortcut_degenerate_envelopes(backend):
 
 @pytest.mark.parametrize("limit", [6.0, 1e-3, 1e200])
 def test_integrate_clip_shortcut_at_the_limit(limit, backend):
-    """kernels._integrate_one skips the root only where |x| is certainly not over the limit: norms
+    """the kernels' _integrate_one skips the root only where |x| is certainly not over the limit: norms
     within a few ulps of a_max and v_max give the numpy definition's result bit for bit."""
     rng = np.random.default_rng(5)
     k = 4000
@@ -534,7 +537,7 @@ def test_integrate_clip_shortcut_at_the_limit(limit, backend):
 def _kernel_update(acc, *, dt, time, pos_prev, pos, leader_prev, leader, speed_all, leader_far, error, inside_any,
                    collided, clearance, pairs, alpha, beta, moving, mu, bank):
     """MetricsAccumulator.update by the numba kernel (the fused step's metric update)."""
-    kernels.metrics_update(dt, time, pos_prev, pos, leader_prev, leader, speed_all, leader_far, error, inside_any,
+    nmetrics.metrics_update(dt, time, pos_prev, pos, leader_prev, leader, speed_all, leader_far, error, inside_any,
                            collided, clearance, pairs, alpha, beta, moving, mu, bank, acc.tol, acc.hold,
                            acc.stall_speed, acc.stall_time, *acc.arrays[:-2])
 
@@ -682,9 +685,7 @@ def test_broadcast_inputs_equal_the_reference(backend):
 # ----------------------------------------------------------------------------- ICP formation error (N > 6)
 def _icp_kernel(rel, template, state):
     """The numba ICP fit (None where it declines), as the numba backend's formation_error calls it."""
-    from vapf_env.backend import NumbaBackend
-
-    return NumbaBackend()._icp_best(rel, template, state)
+    return formation_fit.icp_fit(rel, template, state)
 
 
 def _icp_state_pair():
@@ -706,7 +707,7 @@ def _near_template(rng, t, rots, perms, noise):
 @pytest.mark.parametrize("n", [7, 9, 27])
 @pytest.mark.parametrize("template", ["thomson", "random"])
 def test_icp_kernel_equals_reference(n, template):
-    """kernels.icp_best (via metrics._icp_best_kernel) equals metrics._icp_best_reference on
+    """formation_fit.icp_best (via formation_fit.icp_fit) equals metrics._icp_best_reference on
     random lanes and on lanes near the template (rotated, permuted, 1e-3 noise, turning a few
     degrees per call), over successive calls: call 0 and call 50 restart from the 32 fixed
     rotations, the others warm-start from the stored rotation. From call 1 on the near lanes are
@@ -840,7 +841,7 @@ def test_formation_error_n9_kernel_equals_numpy(backend):
 @needs_numba
 @pytest.mark.parametrize("n", [1, 2, 5, 9, 27])
 def test_assignment_kernel_is_optimal(n):
-    """kernels._assign is an exact minimum-cost assignment (scipy's total cost), on random costs,
+    """formation_fit._assign is an exact minimum-cost assignment (scipy's total cost), on random costs,
     on small integer costs (many ties) and where every row's minimum is in its own column."""
     from scipy.optimize import linear_sum_assignment
 
@@ -856,7 +857,7 @@ def test_assignment_kernel_is_optimal(n):
         else:
             cost = rng.random((n, n)) + 10.0
             cost[np.arange(n), rng.permutation(n)] = rng.random(n)
-        assert kernels._assign(cost, n, *work, col)
+        assert formation_fit._assign(cost, n, *work, col)
         assert sorted(col.tolist()) == list(range(n))
         r, c = linear_sum_assignment(cost)
         assert cost[np.arange(n), col].sum() == pytest.approx(cost[r, c].sum(), rel=1e-12, abs=1e-12)
@@ -864,7 +865,7 @@ def test_assignment_kernel_is_optimal(n):
 
 @needs_numba
 def test_kabsch_kernel_equals_svd():
-    """kernels._kabsch: max over proper rotations of tr(RᵀH) as metrics._kabsch_score (LAPACK
+    """formation_fit._kabsch: max over proper rotations of tr(RᵀH) as metrics._kabsch_score (LAPACK
     SVD) to 1e-12 |H|, with a proper rotation attaining it, on random, reflected, scaled and
     rank-deficient H."""
     rng = np.random.default_rng(21)
@@ -875,7 +876,7 @@ def test_kabsch_kernel_equals_svd():
         hs += [u @ np.diag(sv) @ vt, u @ np.diag(sv) @ vt @ np.diag([1.0, 1.0, -1.0])]
     w, vv, rot = np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3))
     for h in hs:
-        score = kernels._kabsch(np.ascontiguousarray(h), w, vv, rot)
+        score = formation_fit._kabsch(np.ascontiguousarray(h), w, vv, rot)
         want, _ = metrics._kabsch_score(np.eye(3), h)
         scale = max(np.abs(h).max(), 1e-300)
         assert abs(score - want) <= 1e-12 * scale
@@ -886,7 +887,7 @@ def test_kabsch_kernel_equals_svd():
 
 @needs_numba
 def test_fast_atan2_matches_math_atan2():
-    """kernels._atan2 (the flight angles' atan2 through atan(y/x)): the quadrants, signed zeros,
+    """flight._atan2 (the flight angles' atan2 through atan(y/x)): the quadrants, signed zeros,
     infinities and NaN of math.atan2, and within 2 ulp of it elsewhere."""
     import math
 
@@ -894,7 +895,7 @@ def test_fast_atan2_matches_math_atan2():
             np.nan]
     for y in vals:
         for x in vals:
-            a, b = kernels._atan2(y, x), math.atan2(y, x)
+            a, b = flight._atan2(y, x), math.atan2(y, x)
             if b != b:
                 assert a != a, (y, x)
             elif b == 0.0 or abs(b) in (math.pi, math.pi / 2, math.pi / 4, 3 * math.pi / 4):
@@ -906,19 +907,19 @@ def test_fast_atan2_matches_math_atan2():
     xs = rng.normal(0, 1, 5000) * 10.0 ** rng.uniform(-8, 8, 5000)
     for y, x in zip(ys, xs):
         b = math.atan2(y, x)
-        assert abs(kernels._atan2(y, x) - b) <= 2 * np.spacing(abs(b)), (y, x)
+        assert abs(flight._atan2(y, x) - b) <= 2 * np.spacing(abs(b)), (y, x)
 
 
 @needs_numba
 def test_flight3_block_passes_equal_the_scalar_atan2():
-    """kernels.flight3 runs its three atan2 as vectorised passes over blocks of rows, with
-    math.atan2 only where a row has a zero or non-finite input: every angle equals kernels._atan2
+    """flight.flight3 runs its three atan2 as vectorised passes over blocks of rows, with
+    math.atan2 only where a row has a zero or non-finite input: every angle equals flight._atan2
     on that row bit for bit (signed zeros included), across block boundaries and through still,
     vertical, huge, inf and NaN velocities; and _atan is math.atan to 1 ulp with its specials."""
     import math
 
     rng = np.random.default_rng(11)
-    b, n = kernels.FLIGHT_BLOCK // 3 * 2 + 5, 3  # several blocks, the last one partial
+    b, n = flight.FLIGHT_BLOCK // 3 * 2 + 5, 3  # several blocks, the last one partial
     v = rng.normal(size=(b, n, 3)) * 10.0 ** rng.uniform(-3, 3, (b, n, 1))
     mu = rng.normal(size=(b, n, 3)) * 4
     special = [(0.0, 0.0, 0.0), (0.0, 0.0, 2.0), (0.0, 0.0, -2.0), (-0.0, 0.0, 1.0), (1e-7, 0.0, 0.0),
@@ -929,7 +930,7 @@ def test_flight3_block_passes_equal_the_scalar_atan2():
     mu[3, 1] = (0.0, 0.0, -9.81)  # normal = 0 at level flight: atan2(lateral, 0)
     mu[5, 2] = (np.nan, 0.0, 0.0)
     out = [np.empty((b, n)) for _ in range(6)]
-    kernels.flight3(v, mu, 1.0, 9.81, 0.05, *out)
+    flight.flight3(v, mu, 1.0, 9.81, 0.05, *out)
     alpha, beta, speed, bank, lift, thrust = out
 
     def same(x, y):
@@ -941,8 +942,8 @@ def test_flight3_block_passes_equal_the_scalar_atan2():
             s = math.sqrt(vx * vx + vy * vy + vz * vz)
             horiz = math.sqrt(vx * vx + vy * vy)
             slow = s < 1e-6
-            assert same(alpha[bi, k], 0.0 if slow else kernels._atan2(vz, horiz)), (bi, k, v[bi, k])
-            assert same(beta[bi, k], 0.0 if slow else kernels._atan2(vy, vx)), (bi, k, v[bi, k])
+            assert same(alpha[bi, k], 0.0 if slow else flight._atan2(vz, horiz)), (bi, k, v[bi, k])
+            assert same(beta[bi, k], 0.0 if slow else flight._atan2(vy, vx)), (bi, k, v[bi, k])
             cb = vx / horiz if (horiz > 0 and not slow) else 1.0
             sb = vy / horiz if (horiz > 0 and not slow) else 0.0
             ca = 1.0 if slow else horiz / s
@@ -951,13 +952,13 @@ def test_flight3_block_passes_equal_the_scalar_atan2():
             along = mx * cb + my * sb
             lateral = my * cb - mx * sb
             normal = (mz + 9.81) * ca - along * sa
-            assert same(bank[bi, k], kernels._atan2(lateral, normal)), (bi, k)
+            assert same(bank[bi, k], flight._atan2(lateral, normal)), (bi, k)
     finite = np.isfinite(v).all(axis=2)
     np.testing.assert_array_equal(speed[finite], np.sqrt((v[finite] ** 2).sum(axis=1)))
     for x in [0.0, -0.0, 1e-310, 0.3, 0.66, 0.6600000000000001, 1.0, 2.414213562373095, 2.4142135623730954,
               1e8, 1e300, np.inf, -np.inf, np.nan] + list(rng.normal(0, 1, 2000) * 10.0 ** rng.uniform(-6, 6, 2000)):
         for y in (x, -x):
-            a, want = kernels._atan(y), math.atan(y)
+            a, want = flight._atan(y), math.atan(y)
             assert same(a, want) or abs(a - want) <= np.spacing(abs(want)), (y, a, want)
 
 
@@ -975,11 +976,11 @@ def test_normalised_is_clip_norm_then_divide(backend):
     got = backend.normalised(x, 6.0)
     assert np.array_equal(got.view(np.int64), want.view(np.int64))
     if backend.name == "numba":
-        kernels.set_num_threads(2)
+        _numba.set_num_threads(2)
         try:
             got2 = backend.normalised(x, 6.0)
         finally:
-            kernels.set_num_threads(None)
+            _numba.set_num_threads(None)
         assert np.array_equal(got2.view(np.int64), want.view(np.int64))
     sub = x[:, :, ::1][::2]  # a non-contiguous view takes the same kernel on a copy
     assert np.array_equal(backend.normalised(sub, 6.0).view(np.int64), want[::2].view(np.int64))

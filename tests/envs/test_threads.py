@@ -1,4 +1,4 @@
-"""Opt-in kernel threads (vapf_env.kernels.set_num_threads): every thread count gives the same
+"""Opt-in kernel threads (vapf_env._numba.set_num_threads): every thread count gives the same
 bits, and the thread settings reject bad values."""
 
 from __future__ import annotations
@@ -9,11 +9,15 @@ import os
 import numpy as np
 import pytest
 
-from vapf_env import kernels
+from vapf_env.backend import available_backends
 from vapf_env.core import FormationCore
 from vapf_env.observation import observe_followers
 
-pytestmark = pytest.mark.skipif(not kernels.ENABLED, reason="threads need the numba kernels")
+pytestmark = pytest.mark.skipif("numba" not in available_backends(), reason="threads need the numba kernels")
+if "numba" in available_backends():
+    import vapf_env._numba as kernels
+    from vapf_env._numba import laws as nlaws
+    from vapf_env._numba import step as nstep
 
 B = kernels.PARALLEL_MIN_LANES + 37  # over the threshold, and not a multiple of any chunk count
 
@@ -28,7 +32,7 @@ def _rollout(scenario: str, threads: int, steps: int = 60, b: int = B):
     from agents import CompositeVAPF
 
     kernels.set_num_threads(threads)
-    core = FormationCore(scenario, num_envs=b)
+    core = FormationCore(scenario, num_envs=b, backend="numba")
     core.reset(seed=7)
     pol = CompositeVAPF()
     rows = []
@@ -57,21 +61,26 @@ def test_threads_give_the_same_bits(scenario, restore_threads):
 
 def test_every_parallel_kernel_is_registered():
     """Each ``K_par`` is the registered parallel form of ``K`` (what :func:`batched` calls)."""
-    pars = {name[:-4] for name in dir(kernels) if name.endswith("_par") and name != "_probe_par"}
-    assert {"avoidance", "follower_force", "step_finish", "metrics_update", "icp_best"} <= pars
-    assert {getattr(kernels, name) for name in pars} == set(kernels._PARALLEL)
-    for name in pars:
-        assert kernels._PARALLEL[getattr(kernels, name)] is getattr(kernels, name + "_par")
+    import importlib
+
+    found = {}
+    for mod in ("laws", "geometry", "integration", "flight", "formation_fit", "targets", "metrics", "observation",
+                "step"):
+        m = importlib.import_module(f"vapf_env._numba.{mod}")
+        found.update({getattr(m, name[:-4]): getattr(m, name) for name in dir(m) if name.endswith("_par")})
+    names = {k.__name__ for k in found}
+    assert {"avoidance", "follower_force", "step_finish", "advance", "icp_best", "observe_followers"} <= names
+    assert found == kernels.PARALLEL
 
 
 def test_batched_picks_serial_below_the_threshold(restore_threads):
     kernels.set_num_threads(2)
     assert kernels.threads_for(kernels.PARALLEL_MIN_LANES - 1) == 1
-    assert kernels.batched(kernels.step_tail, 1) is kernels.step_tail
+    assert kernels.batched(nstep.step_finish, 1) is nstep.step_finish
     assert kernels.threads_for(kernels.PARALLEL_MIN_LANES) == kernels.get_num_threads()
-    assert kernels.batched(kernels.clip_norm, 10**6) is kernels.clip_norm  # no parallel form: serial
+    assert kernels.batched(nlaws.clip_norm, 10**6) is nlaws.clip_norm  # no parallel form: serial
     kernels.set_num_threads(1)
-    assert kernels.batched(kernels.step_tail, 10**6) is kernels.step_tail
+    assert kernels.batched(nstep.step_finish, 10**6) is nstep.step_finish
 
 
 @pytest.mark.parametrize("bad", [0, -2, 1.5, True, "2"])
@@ -99,7 +108,7 @@ def test_env_threads_default(monkeypatch, restore_threads):
 
 @pytest.mark.parametrize("user", [None, "123"])
 def test_spin_setting_is_not_left_in_the_environment(user, monkeypatch, restore_threads):
-    """kernels sets GOMP_SPINCOUNT only while numba loads its OpenMP runtime, and never over a
+    """vapf_env._numba sets GOMP_SPINCOUNT only while numba loads its OpenMP runtime, and never over a
     value the user set."""
     if user is None:
         monkeypatch.delenv("GOMP_SPINCOUNT", raising=False)

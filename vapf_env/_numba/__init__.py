@@ -1,0 +1,249 @@
+"""The numba backend's kernels, by topic (the numpy reference of each is named in its module).
+
+=====================  =======================================================================
+module                 kernels (numpy reference)
+=====================  =======================================================================
+``laws``               ``avoidance``, ``leader_control``, ``follower_force``, ``obstacle_field``,
+                       ``clearance``, ``clip_norm``, ``clip_norm_over`` (:mod:`vapf_env.laws`)
+``geometry``           ``collisions``, ``collisions_min``, ``inside_any`` (:mod:`vapf_env.geometry`,
+                       :func:`vapf_env.laws.any_inside`)
+``integration``        ``integrate`` (:func:`vapf_env.dynamics.integrate`)
+``flight``             ``flight3`` (:func:`vapf_env.dynamics.flight_and_aircraft`; its atan2 as
+                       vectorised block passes of Cephes' atan)
+``targets``            ``target_state`` (:func:`vapf_env.scenarios.target_state`)
+``formation_fit``      ``planar_best``, ``planar_error``, ``icp_best`` (:func:`vapf_env.metrics.best_fit`;
+                       the ICP with an exact Hungarian assignment and a Jacobi 3×3 SVD: equal to
+                       rounding, not bit for bit)
+``metrics``            ``metrics_update`` (:meth:`vapf_env.metrics.MetricsAccumulator.update`)
+``observation``        ``observe_followers``, ``observe_leader`` (:mod:`vapf_env.observation`)
+``step``               ``advance``, ``step_finish`` (:mod:`vapf_env.step`)
+=====================  =======================================================================
+
+:class:`vapf_env.backend.NumbaBackend` is the only caller. The kernels use the same formulas in
+the same order, the same branch conditions and tie-breaks, and the same clipping as the numpy
+code; every lane is computed by its own loop iteration (no reductions across lanes), so a batch
+equals its lanes run one at a time, bit for bit. ``tests/envs/test_kernels.py`` holds each kernel
+equal to its numpy definition (to 1e-10; the kernels call libm for sqrt/pow/sin/cos/atan2, and a
+polynomial atan for the reported flight angles, where numpy may use its SIMD loops, so the two
+can differ in the last bits, never in a branch taken on the test states). The kernels compile
+with ``error_model="numpy"``: a float division by zero gives inf/NaN, as in the numpy code, and
+does not raise (so loops can vectorise).
+
+Threads (opt-in: :func:`set_num_threads` or ``VAPF_NUM_THREADS``). Each top-level batched kernel
+``K`` that pays for it has a ``K_par(..., nt)`` (``parallel=True``) that calls ``K`` itself on
+``nt`` chunks of lanes at once, on views ``x[lo:hi]`` of its batched arguments (the physics stays
+in ``K``). Callers pick with :func:`batched`, which gives ``K`` below :data:`PARALLEL_MIN_LANES`
+lanes or with one thread. No lane reads another's data, so every thread count gives the same bits
+(tested).
+
+Some kernels skip work whose result is known exactly, so they stay bit for bit equal to their
+unskipped form: a pair that ``laws._surely_outside`` places outside an influence region (a
+division-free bound with a 1e-9 margin) skips the exact ρ in ``avoidance`` and ``inside_any``;
+``integration._integrate_one`` skips the root of a norm certainly under its clip limit (the scale
+is then exactly 1); ``follower_force`` evaluates the pair weight once per unordered pair (r² is
+the same bit for bit both ways); ``collisions_min`` skips a pair whose clearance is certainly above
+the running minimum (a radial lower bound with a 1e-6 margin), and ``advance`` leaves the obstacle
+centres as they are where none moves (:func:`vapf_env.core.static_centres`).
+``tests/envs/test_kernels.py`` places points within ulps of each boundary. Per-lane helpers take
+scalars: an array view per lane, or an out-of-line call taking arrays, cost more than the lane's
+arithmetic here. See docs/performance.md.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+
+import numba
+import numpy as np
+
+__all__ = ["jit", "pjit", "prange", "nmax", "nmin", "exact", "set_num_threads", "get_num_threads", "thread_count",
+           "threads_for", "batched", "PARALLEL_MIN_LANES"]
+
+
+def jit(fn):
+    """A serial kernel: ``numba.njit`` cached, without the GIL, with numpy's float error model."""
+    return numba.njit(cache=True, nogil=True, error_model="numpy")(fn)
+
+
+def pjit(fn):
+    """A parallel kernel (``prange`` over chunks of lanes)."""
+    return numba.njit(cache=True, nogil=True, parallel=True, error_model="numpy")(fn)
+
+
+prange = numba.prange
+
+def exact(x, shape: tuple, dtype=np.float64) -> np.ndarray:
+    """``x`` as an array of ``shape`` and ``dtype`` for a kernel, which indexes exactly that shape:
+    ``x`` itself where it is one, else converted (broadcast where its shape differs)."""
+    x = np.asarray(x, dtype=dtype)
+    if x.shape != shape:
+        x = np.ascontiguousarray(np.broadcast_to(x, shape))
+    return x
+
+
+CLEARANCE_FLOOR = 1e-3  # vapf_env.laws.CLEARANCE_FLOOR: δ is clipped below at this value
+EPS = 1e-12  # vapf_env.laws's guard of divisions by norms
+
+
+@jit
+def nmax(x, y):
+    """np.maximum for scalars (NaN propagates)."""
+    if x != x:
+        return x
+    if y != y:
+        return y
+    return x if x >= y else y
+
+
+@jit
+def nmin(x, y):
+    """np.minimum for scalars (NaN propagates)."""
+    if x != x:
+        return x
+    if y != y:
+        return y
+    return x if x <= y else y
+
+
+# ----------------------------------------------------------------------------- threads
+#: Batches of fewer lanes than this run on one thread (a parallel launch costs more than it saves).
+PARALLEL_MIN_LANES = 256
+#: GNU OpenMP spin count set for numba's threads where the user has set none (see _usable_layer).
+GOMP_SPINCOUNT = 10_000
+# serial kernel -> its ``*_par`` form (the kernel on chunks of lanes)
+PARALLEL: dict = {}
+_threads = {"n": None, "forked": False, "explicit": False}
+
+
+def _env_threads() -> int | None:
+    raw = os.environ.get("VAPF_NUM_THREADS", "").strip()
+    if not raw:
+        return None
+    try:
+        n = int(raw)
+    except ValueError:
+        raise ValueError(f"VAPF_NUM_THREADS must be a positive integer, got {raw!r}") from None
+    if n < 1:
+        raise ValueError(f"VAPF_NUM_THREADS must be a positive integer, got {raw!r}")
+    return n
+
+
+def _usable_layer() -> bool:
+    """Launch numba's threading layer once (on two lanes) and report whether it is one that is
+    cheap to enter and safe to call from several Python threads (omp or tbb; numba's fallback
+    ``workqueue`` layer is neither: ~150 µs a launch here, and concurrent calls abort)."""
+    out = np.empty(2, dtype=np.int64)
+    # GNU OpenMP reads its settings when numba's first parallel call loads it. A waiting thread spins
+    # 300,000 times by default: where another process holds a core, a spinning thread keeps its
+    # partner off the core it needs (2 threads were 15x slower than 1 here). 10,000 spins were as fast
+    # as the default on idle cores and bounded the loss on busy ones (0.6x of one thread, measured);
+    # set only for that load, and only where the user has not chosen (GOMP_SPINCOUNT, OMP_WAIT_POLICY)
+    chosen = "GOMP_SPINCOUNT" in os.environ or "OMP_WAIT_POLICY" in os.environ
+    if not chosen:
+        os.environ["GOMP_SPINCOUNT"] = str(GOMP_SPINCOUNT)
+    try:
+        _probe_par(out, 2)
+    finally:
+        if not chosen:
+            os.environ.pop("GOMP_SPINCOUNT", None)
+    layer = numba.threading_layer()
+    if layer in ("omp", "tbb"):
+        return True
+    import warnings
+
+    warnings.warn(f"vapf_env._numba: numba's threading layer is {layer!r} (not thread-safe, slow to launch); "
+                  "the kernels run on one thread. Install tbb or a GNU/Intel OpenMP runtime for threads.",
+                  RuntimeWarning, stacklevel=3)
+    return False
+
+
+def set_num_threads(n: int | None) -> None:
+    """Threads the batched kernels use for a batch of at least :data:`PARALLEL_MIN_LANES` lanes.
+
+    ``None`` restores the default: ``VAPF_NUM_THREADS`` if set, else 1. The result is bit for bit
+    the same for every count (each lane is computed by one thread, from its own data only); only
+    the speed changes. Threads are opt-in because they pay only where the cores are free. Measured
+    at B = 4096 on this 2-core machine, 2 threads against 1: 1.65-1.8x on idle cores; 0.6x with one
+    other busy process (0.06x with GNU OpenMP's default spin count, hence :data:`GOMP_SPINCOUNT`;
+    ``OMP_WAIT_POLICY=PASSIVE`` gives 0.9x busy and 1.1-1.2x idle)."""
+    if n is not None and (isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1):
+        raise ValueError(f"set_num_threads: n must be a positive integer or None, got {n!r}")
+    if n is not None and n > 1 and not _layer_ok():
+        n = 1
+    _threads["n"] = None if n is None else int(n)
+    _threads["explicit"] = n is not None
+    _threads["forked"] = False
+
+
+def _layer_ok() -> bool:
+    """Whether numba's threading layer is usable (:func:`_usable_layer`, checked once)."""
+    ok = _threads.get("layer_ok")
+    if ok is None:
+        ok = _threads["layer_ok"] = _usable_layer()
+    return ok
+
+
+def get_num_threads() -> int:
+    """The thread count :func:`threads_for` gives a large batch (1 in a forked child that has not
+    called :func:`set_num_threads`)."""
+    if _threads["forked"] and not _threads["explicit"]:
+        return 1
+    n = _threads["n"]
+    if n is None:
+        env = _env_threads()
+        n = env if env is not None and (env == 1 or _layer_ok()) else 1
+        _threads["n"] = n
+    return n
+
+
+def threads_for(num_lanes: int) -> int:
+    """Threads for a kernel call over ``num_lanes`` lanes: 1 below :data:`PARALLEL_MIN_LANES`."""
+    if num_lanes < PARALLEL_MIN_LANES:
+        return 1
+    return get_num_threads()
+
+
+def batched(kernel, num_lanes: int):
+    """``kernel``, or its parallel form bound to :func:`threads_for` ``(num_lanes)`` threads: call
+    the result with ``kernel``'s arguments."""
+    if num_lanes < PARALLEL_MIN_LANES:
+        return kernel
+    nt = threads_for(num_lanes)
+    if nt <= 1:
+        return kernel
+    par = PARALLEL.get(kernel)
+    if par is None:  # a kernel without a parallel form
+        return kernel
+    return lambda *args: par(*args, nt)
+
+
+@pjit
+def _probe_par(out, nt):
+    for c in prange(nt):
+        out[c] = c
+
+
+@contextlib.contextmanager
+def thread_count(n: int | None):
+    """``with thread_count(n):`` runs the block as :func:`set_num_threads` ``(n)`` and then
+    restores the setting before it (explicit, from ``VAPF_NUM_THREADS`` or default); yields
+    :func:`get_num_threads` inside."""
+    saved = {k: _threads[k] for k in ("n", "forked", "explicit")}
+    set_num_threads(n)
+    try:
+        yield get_num_threads()
+    finally:
+        _threads.update(saved)
+
+
+def _after_fork_in_child() -> None:
+    # numba's GNU OpenMP layer aborts in a forked child of a process that launched it: a child
+    # runs the kernels on one thread unless it calls set_num_threads itself
+    _threads["forked"] = True
+    _threads["explicit"] = False
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_after_fork_in_child)
+

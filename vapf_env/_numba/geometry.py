@@ -1,0 +1,202 @@
+"""The geometry of :mod:`vapf_env.geometry` and the core's influence test as numba kernels:
+collisions of sphere drones with cylinders, the floor and each other, and whether any agent is
+inside an influence region."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from . import jit, nmax, nmin
+from .laws import _delta, _far_bounds, _surely_outside
+
+
+@jit
+def inside_any(pos, lpos, center, ax, bx, active, delta0, out):
+    """Any follower or the leader inside an influence region: ``out`` ``(B,)`` bool. A pair that
+    :func:`_surely_outside` places outside skips the exact test (whose result, False, it knows)."""
+    nb = pos.shape[0]
+    nn = pos.shape[1]
+    nm = center.shape[1]
+    for bi in range(nb):
+        hit = False
+        for j in range(nm):
+            if not active[bi, j]:
+                continue
+            aa = ax[bi, j]
+            bb = bx[bi, j]
+            a2 = aa * aa
+            b2 = bb * bb
+            thr, lmax = _far_bounds(aa, bb, delta0)
+            cx = center[bi, j, 0]
+            cy = center[bi, j, 1]
+            cz = center[bi, j, 2]
+            for ai in range(nn + 1):
+                if ai < nn:
+                    px = pos[bi, ai, 0]
+                    py = pos[bi, ai, 1]
+                    pz = pos[bi, ai, 2]
+                else:
+                    px = lpos[bi, 0]
+                    py = lpos[bi, 1]
+                    pz = lpos[bi, 2]
+                if _surely_outside(px - cx, py - cy, pz - cz, a2, b2, thr, lmax, True):
+                    continue
+                if _delta(px, py, pz, cx, cy, cz, aa, bb) < delta0:
+                    hit = True
+                    break
+            if hit:
+                break
+        out[bi] = hit
+
+
+@jit
+def _cyl_clearance(dx, dy, dz, rad, hgt, r_drone):
+    """One drone-cylinder term of :func:`collisions` (offset d from the centre): the distance of
+    the drone's sphere to the solid cylinder (negative inside)."""
+    radial = math.sqrt(dx * dx + dy * dy) - rad
+    vertical = abs(dz) - 0.5 * hgt
+    ins = nmin(nmax(radial, vertical), 0.0)
+    ro = nmax(radial, 0.0)
+    vo = nmax(vertical, 0.0)
+    # sqrt(fl(x²)) == x for 0 <= x without underflow: skip the root when one part is 0
+    if vo == 0.0 and (ro == 0.0 or ro > 1e-150) and ro < 1e150:
+        d = ro + ins
+    elif ro == 0.0 and vo > 1e-150 and vo < 1e150:
+        d = vo + ins
+    else:
+        d = math.sqrt(ro * ro + vo * vo) + ins
+    return d - r_drone
+
+
+@jit
+def _pair_distances(p, bi, two_r, pairs):
+    """Lane ``bi``'s follower pair distances into pairs[bi] (i < j order); True if any is below
+    ``two_r``."""
+    nn = p.shape[1]
+    h = False
+    k = 0
+    for i in range(nn):
+        for j in range(i + 1, nn):
+            dx = p[bi, i, 0] - p[bi, j, 0]
+            dy = p[bi, i, 1] - p[bi, j, 1]
+            dz = p[bi, i, 2] - p[bi, j, 2]
+            d = math.sqrt(dx * dx + dy * dy + dz * dz)
+            pairs[bi, k] = d
+            if d < two_r:
+                h = True
+            k += 1
+    return h
+
+
+@jit
+def collisions(p, center, radius, height, active, r_drone, floor, dist, pairs, hit):
+    """geometry.collisions into dist ``(B, N, M)``, pairs ``(B, P)``, hit ``(B,)``."""
+    nb = p.shape[0]
+    nn = p.shape[1]
+    nm = center.shape[1]
+    two_r = 2.0 * r_drone
+    for bi in range(nb):
+        h = False
+        for ai in range(nn):
+            for j in range(nm):
+                dx = p[bi, ai, 0] - center[bi, j, 0]
+                dy = p[bi, ai, 1] - center[bi, j, 1]
+                dz = p[bi, ai, 2] - center[bi, j, 2]
+                d = _cyl_clearance(dx, dy, dz, radius[bi, j], height[bi, j], r_drone)
+                if not active[bi, j]:
+                    d = np.inf
+                dist[bi, ai, j] = d
+                if d < 0:
+                    h = True
+            if floor and p[bi, ai, 2] < r_drone:
+                h = True
+        if _pair_distances(p, bi, two_r, pairs):
+            h = True
+        hit[bi] = h
+
+
+@jit
+def collisions_min(p, center, radius, height, active, r_drone, floor, dmin, pairs, hit):
+    """:func:`collisions` with the clearance reduced to its lane minimum: dmin ``(B,)`` is the
+    sequential np.minimum (NaN first-wins, as metrics_update reduces it) of dist over (N, M), inf
+    where there is none; pairs and hit as in :func:`collisions`.
+
+    A pair is skipped only where its clearance is certainly strictly above the running minimum
+    ``mn`` (so it can be neither the minimum nor a hit: a negative clearance above ``mn`` means
+    ``mn`` < 0 is already a hit): at an inactive obstacle (clearance inf), or where the radial
+    lower bound d >= √(dx² + dy²) − R − r_drone is above ``mn`` with a margin of
+    1e-6·(|mn| + max_j |R_j| + |r_drone|), tested as dx² + dy² > q² with
+    q = (mn + margin) + (R + r_drone) in [1e-150, 1e150] and dx² + dy² <= 1e300 (every rounding
+    step of the clearance is monotone and off by ~1e-16 of those magnitudes, far below the
+    margin). A NaN anywhere (q, dx² + dy², the vertical part) fails the test, so the exact
+    clearance is computed."""
+    nb = p.shape[0]
+    nn = p.shape[1]
+    nm = center.shape[1]
+    two_r = 2.0 * r_drone
+    rr = np.empty(nm)
+    hs = np.empty((nn, nm))  # dx² + dy² of each pair of the lane
+    for bi in range(nb):
+        h = False
+        mn = np.inf
+        rmax = abs(r_drone)
+        for j in range(nm):
+            rad = radius[bi, j]
+            rr[j] = rad + r_drone
+            rmax = nmax(rmax, abs(rad) + abs(r_drone))
+        mnm = np.inf  # mn + its margin
+        # seed mn with the exact clearance of the pair most likely to be the minimum (least
+        # dx² + dy² − (R + r_drone)²): the loop below then skips more pairs. mn stays a value the
+        # loop itself computes (the same pair, bit for bit), so the minimum is unchanged
+        best = np.inf
+        ba = -1
+        bj = -1
+        for ai in range(nn):
+            px = p[bi, ai, 0]
+            py = p[bi, ai, 1]
+            for j in range(nm):
+                dx = px - center[bi, j, 0]
+                dy = py - center[bi, j, 1]
+                sq = dx * dx + dy * dy
+                hs[ai, j] = sq  # the main loop's dx² + dy², the same expression
+                if active[bi, j]:
+                    v = sq - rr[j] * rr[j]
+                    if v < best:
+                        best = v
+                        ba = ai
+                        bj = j
+        if ba >= 0:
+            d = _cyl_clearance(p[bi, ba, 0] - center[bi, bj, 0], p[bi, ba, 1] - center[bi, bj, 1],
+                               p[bi, ba, 2] - center[bi, bj, 2], radius[bi, bj], height[bi, bj], r_drone)
+            if d == d:  # a NaN seed is left to the loop (which meets it in its own order)
+                mn = d
+                mnm = mn + 1e-6 * (abs(mn) + rmax)
+        for ai in range(nn):
+            px = p[bi, ai, 0]
+            py = p[bi, ai, 1]
+            pz = p[bi, ai, 2]
+            for j in range(nm):
+                if not active[bi, j]:
+                    continue
+                s = hs[ai, j]
+                q = mnm + rr[j]
+                dz = pz - center[bi, j, 2]
+                if q >= 1e-150 and q <= 1e150 and s > q * q and s <= 1e300:
+                    if abs(dz) - 0.5 * height[bi, j] == abs(dz) - 0.5 * height[bi, j]:
+                        continue
+                d = _cyl_clearance(px - center[bi, j, 0], py - center[bi, j, 1], dz, radius[bi, j], height[bi, j],
+                                   r_drone)
+                if not d >= mn:  # a new minimum (or NaN): mn = np.minimum(mn, d) as metrics_update takes it
+                    mn = nmin(mn, d)
+                    mnm = mn + 1e-6 * (abs(mn) + rmax)
+                if d < 0:
+                    h = True
+            if floor and pz < r_drone:
+                h = True
+        if nm:
+            dmin[bi] = mn
+        if _pair_distances(p, bi, two_r, pairs):
+            h = True
+        hit[bi] = h

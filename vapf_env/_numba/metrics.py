@@ -1,0 +1,137 @@
+"""The metric accumulator's update (:meth:`vapf_env.metrics.MetricsAccumulator.update`) as a
+numba kernel."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from . import jit, nmax, nmin
+
+
+@jit
+def metrics_update(dt, time, pos_prev, pos, leader_prev, leader, speed_all, leader_far, error, inside_any,
+                   collided, clearance, pairs, alpha, beta, moving, mu, bank, tol, hold, stall_speed, stall_time,
+                   path, leader_path, err_sum, err_max, err_last, steps, time_acc, t_exit, run_start,
+                   formed_start, reconf, stall_timer, stall_counted, stalls, collisions, min_clear, min_sep,
+                   pair_sum, pair_min, pair_max, heading_sq, pitch_sq, rate_count, prev_alpha, prev_beta,
+                   prev_moving, effort, max_bank):
+    """MetricsAccumulator.update, in place on the accumulator arrays."""
+    nb = pos.shape[0]
+    nn = pos.shape[1]
+    na = speed_all.shape[1]
+    nm = clearance.shape[2]
+    nc = clearance.shape[1]  # N, or 1 for the lane minima of kernels.collisions_min
+    npairs = pairs.shape[1]
+    for bi in range(nb):
+        for n in range(nn):
+            dx = pos[bi, n, 0] - pos_prev[bi, n, 0]
+            dy = pos[bi, n, 1] - pos_prev[bi, n, 1]
+            dz = pos[bi, n, 2] - pos_prev[bi, n, 2]
+            path[bi, n] += math.sqrt(dx * dx + dy * dy + dz * dz)
+        dx = leader[bi, 0] - leader_prev[bi, 0]
+        dy = leader[bi, 1] - leader_prev[bi, 1]
+        dz = leader[bi, 2] - leader_prev[bi, 2]
+        leader_path[bi] += math.sqrt(dx * dx + dy * dy + dz * dz)
+        e = error[bi]
+        t = time[bi]
+        err_sum[bi] += e
+        err_max[bi] = nmax(err_max[bi], e)
+        err_last[bi] = e
+        steps[bi] += 1
+        time_acc[bi] = t
+        # reconfiguration time
+        ins = inside_any[bi]
+        if ins:
+            t_exit[bi] = t
+            reconf[bi] = np.nan
+        ok = (not ins) and (e <= tol)
+        if ok:
+            if run_start[bi] != run_start[bi]:
+                run_start[bi] = t
+        else:
+            run_start[bi] = np.nan
+        rs = run_start[bi]
+        if ok and t_exit[bi] == t_exit[bi] and reconf[bi] != reconf[bi] and (t - rs >= hold - 1e-9):
+            reconf[bi] = rs - t_exit[bi]
+        if e <= tol:
+            if formed_start[bi] != formed_start[bi]:
+                formed_start[bi] = t
+        else:
+            formed_start[bi] = np.nan
+        # stalls
+        far = leader_far[bi]
+        cnt = 0
+        for k in range(na):
+            slow = (speed_all[bi, k] < stall_speed) and far
+            if slow:
+                stall_timer[bi, k] = stall_timer[bi, k] + dt
+            else:
+                stall_timer[bi, k] = 0.0
+            counted = stall_counted[bi, k] and slow
+            new = slow and (stall_timer[bi, k] >= stall_time - 1e-9) and not counted
+            if new:
+                cnt += 1
+            stall_counted[bi, k] = counted or new
+        stalls[bi] += cnt
+        # safety
+        if collided[bi]:
+            collisions[bi] += 1
+        if nm:
+            mn = clearance[bi, 0, 0]
+            for n in range(nc):
+                for j in range(nm):
+                    mn = nmin(mn, clearance[bi, n, j])
+            min_clear[bi] = nmin(min_clear[bi], mn)
+        if npairs:
+            mn = pairs[bi, 0]
+            for k in range(npairs):
+                q = pairs[bi, k]
+                mn = nmin(mn, q)
+                pair_sum[bi, k] += q
+                pair_min[bi, k] = nmin(pair_min[bi, k], q)
+                pair_max[bi, k] = nmax(pair_max[bi, k], q)
+            min_sep[bi] = nmin(min_sep[bi], mn)
+        # smoothness
+        hs = 0.0
+        ps = 0.0
+        rc = 0
+        ef = 0.0
+        bk = 0.0
+        for n in range(nn):
+            both = moving[bi, n] and prev_moving[bi, n]
+            if both:
+                x = beta[bi, n] - prev_beta[bi, n]
+                if not (x > -math.pi and x <= math.pi):  # wrapped to (-pi, pi] (NaN stays NaN)
+                    x = math.atan2(math.sin(x), math.cos(x))
+                db = x / dt
+                da = (alpha[bi, n] - prev_alpha[bi, n]) / dt
+                hs_n = db * db
+                ps_n = da * da
+                rc += 1
+            else:
+                hs_n = 0.0
+                ps_n = 0.0
+            if n == 0:
+                hs = hs_n
+                ps = ps_n
+            else:
+                hs = hs + hs_n
+                ps = ps + ps_n
+            prev_alpha[bi, n] = alpha[bi, n]
+            prev_beta[bi, n] = beta[bi, n]
+            prev_moving[bi, n] = moving[bi, n]
+            m2 = mu[bi, n, 0] * mu[bi, n, 0] + mu[bi, n, 1] * mu[bi, n, 1] + mu[bi, n, 2] * mu[bi, n, 2]
+            ab = abs(bank[bi, n])
+            if n == 0:
+                ef = m2
+                bk = ab
+            else:
+                ef = ef + m2
+                bk = nmax(bk, ab)
+        heading_sq[bi] += hs
+        pitch_sq[bi] += ps
+        rate_count[bi] += rc
+        effort[bi] += ef / nn * dt
+        max_bank[bi] = nmax(max_bank[bi], bk)
