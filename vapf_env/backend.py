@@ -175,14 +175,6 @@ class NumpyBackend(Backend):
                            residual=residual, fe_state=fe_state)
 
 
-def _field(field: ObstacleField, b: int, exact) -> ObstacleField:
-    """``field`` with ``(b, M, 3)`` / ``(b, M)`` arrays of the kernels' dtypes (``exact``:
-    :func:`vapf_env._numba.exact`)."""
-    m = np.shape(field.center)[1]
-    return ObstacleField(exact(field.center, (b, m, 3)), exact(field.a, (b, m)), exact(field.b, (b, m)),
-                         exact(field.active, (b, m), bool), exact(field.under_allowed, (b, m), bool))
-
-
 def _points(p) -> np.ndarray:
     p = np.asarray(p, dtype=np.float64)
     if p.ndim != 3 or p.shape[2] != 3:
@@ -190,21 +182,36 @@ def _points(p) -> np.ndarray:
     return p
 
 
+def _rows(x, name: str) -> np.ndarray:
+    x = np.asarray(x, dtype=np.float64)
+    if x.ndim < 1 or x.shape[-1] != 3:
+        raise ValueError(f"{name} must have shape (..., 3), got {x.shape}")
+    return x
+
+
 class NumbaBackend(Backend):
     """The numba kernels of :mod:`vapf_env._numba` (imported when the backend is built, so
     ImportError without numba). Each method checks its arguments' shapes, broadcasts those that
-    broadcast, and calls the kernel on its lanes (on threads where :func:`vapf_env._numba.set_num_threads`
-    asks for them and the batch is large)."""
+    broadcast to them, and calls the kernel on its lanes (on threads where
+    :func:`vapf_env._numba.set_num_threads` asks for them and the batch is large)."""
 
     name = "numba"
 
     def __init__(self):
         from . import _numba
-        from ._numba import flight, formation_fit, geometry, integration, laws, observation, step, targets
+        from ._numba import arrays, flight, formation_fit, geometry, integration, observation, step, targets
+        from ._numba import laws as nlaws
 
-        self._nb, self._flight, self._fit, self._geometry = _numba, flight, formation_fit, geometry
-        self._integration, self._laws, self._obs, self._step, self._targets = (integration, laws, observation, step,
-                                                                               targets)
+        self._nb, self._arrays, self._flight, self._fit = _numba, arrays, flight, formation_fit
+        self._geometry, self._integration, self._laws = geometry, integration, nlaws
+        self._obs, self._step, self._targets = observation, step, targets
+
+    def _field(self, field: ObstacleField, b: int) -> tuple:
+        """``field`` as the plain ObstacleField tuple of ``(b, M, 3)`` / ``(b, M)`` arrays the kernels take."""
+        exact = self._nb.exact
+        m = np.shape(field.center)[1]
+        return (exact(field.center, (b, m, 3)), exact(field.a, (b, m)), exact(field.b, (b, m)),
+                exact(field.active, (b, m), bool), exact(field.under_allowed, (b, m), bool))
 
     def clip_norm(self, x, limit):
         x = np.asarray(x, dtype=np.float64)
@@ -216,23 +223,20 @@ class NumbaBackend(Backend):
 
     def normalised(self, x, limit):
         laws.check_limit(limit)
-        x = np.asarray(x, dtype=np.float64)
-        if x.ndim < 1 or x.shape[-1] != 3:
-            raise ValueError(f"normalised: x must have shape (..., 3), got {x.shape}")
-        out = np.empty(x.shape)
-        rows = x.reshape(-1, 3)
-        self._nb.batched(self._laws.clip_norm_over, rows.shape[0])(rows, float(limit), out.reshape(-1, 3))
+        rows = _rows(x, "normalised: x")
+        out = np.empty(rows.shape)
+        self._nb.launch(self._laws.clip_norm_over, rows.size // 3, rows.reshape(-1, 3), float(limit),
+                        out.reshape(-1, 3))
         return out
 
     def follower_force(self, p, v, p_l, v_l, gains, *, with_lean=False):
         p = _points(p)
-        b, n, _ = p.shape
-        v, p_l, v_l = self._nb.exact(v, p.shape), self._nb.exact(p_l, (b, 3)), self._nb.exact(v_l, (b, 3))
-        out = np.empty(p.shape)
-        lean = np.empty(p.shape)
-        self._nb.batched(self._laws.follower_force, b)(
-            p, v, p_l, v_l, float(gains.k_s), float(gains.r_a**2), float(gains.attraction_max), float(gains.k_r),
-            float(gains.k_v), out, lean)
+        b = p.shape[0]
+        exact = self._nb.exact
+        out, lean = np.empty(p.shape), np.empty(p.shape)
+        self._nb.launch(self._laws.follower_force, b, p, exact(v, p.shape), exact(p_l, (b, 3)), exact(v_l, (b, 3)),
+                        float(gains.k_s), float(gains.r_a**2), float(gains.attraction_max), float(gains.k_r),
+                        float(gains.k_v), out, lean)
         return (out, lean) if with_lean else out
 
     def obstacle_field(self, center, radius, height, active, *, r_drone, floor, envelope="ellipsoid", inflate=0.0):
@@ -245,14 +249,14 @@ class NumbaBackend(Backend):
         center, height = self._nb.exact(center, shape + (3,)), self._nb.exact(height, shape)
         a, b, under = np.empty(shape), np.empty(shape), np.empty(shape, dtype=bool)
         self._laws.obstacle_field(center, radius, height, float(r_drone), bool(floor), envelope == "sphere",
-                               float(inflate), a, b, under)
+                                  float(inflate), a, b, under)
         return ObstacleField(center, a, b, np.asarray(active, dtype=bool), under)
 
     def clearance(self, p, field):
         p = _points(p)
-        f = _field(field, p.shape[0], self._nb.exact)
-        out = [np.empty((p.shape[0], p.shape[1], f.center.shape[1])) for _ in range(7)]
-        self._laws.clearance(p, f.center, f.a, f.b, *out)
+        center, a, b, _, _ = self._field(field, p.shape[0])
+        out = [np.empty((p.shape[0], p.shape[1], center.shape[1])) for _ in range(7)]
+        self._laws.clearance(p, center, a, b, *out)
         return (out[0], out[1], out[2]), out[3], (out[4], out[5], out[6])
 
     def avoidance(self, p, v, f_des, field, latch, gains, *, floor, r_drone, floor_length, vortex=True,
@@ -261,18 +265,17 @@ class NumbaBackend(Backend):
             raise ValueError(f"avoidance: lean must have F_des's shape {np.shape(f_des)}, got {np.shape(lean)}")
         p = _points(p)
         b, a = p.shape[:2]
-        f = _field(field, b, self._nb.exact)
-        m = f.center.shape[1]
-        v, f_des = self._nb.exact(v, p.shape), self._nb.exact(f_des, p.shape)
-        lean = f_des if lean is None else self._nb.exact(lean, p.shape)
-        latch_in = self._nb.exact(latch, (b, a, m), np.int8)
-        mu = np.empty((b, a, 3))
-        inside = np.empty((b, a, m), dtype=bool)
-        new_latch = np.empty((b, a, m), dtype=np.int8) if vortex else latch
-        self._nb.batched(self._laws.avoidance, b)(
-            p, v, f_des, lean, f.center, f.a, f.b, f.active, f.under_allowed, latch_in, float(gains.delta0),
-            float(gains.k_o), float(gains.k_n), bool(vortex), bool(floor), float(r_drone), float(floor_length),
-            float(min_speed), float(gains.delta0**2), mu, new_latch if vortex else inside.view(np.int8), inside)
+        exact = self._nb.exact
+        f = self._field(field, b)
+        m = f[0].shape[1]
+        f_des = exact(f_des, p.shape)
+        mu, inside = np.empty((b, a, 3)), np.empty((b, a, m), dtype=bool)
+        new_latch = np.empty((b, a, m), dtype=np.int8) if vortex else latch  # (not written without the vortex)
+        c = self._arrays.avoid(gains, vortex=vortex, floor=floor, r_drone=r_drone, floor_length=floor_length,
+                               min_speed=min_speed)
+        self._nb.launch(self._laws.avoidance, b, p, exact(v, p.shape), f_des,
+                        f_des if lean is None else exact(lean, p.shape), f, exact(latch, (b, a, m), np.int8), c, mu,
+                        new_latch if vortex else inside.view(np.int8), inside)
         return mu, new_latch, inside
 
     def leader_control(self, mode, p_l, v_l, p_t, v_t, field, latch, gains, *, floor, r_drone, floor_length,
@@ -283,49 +286,47 @@ class NumbaBackend(Backend):
         if p_l.ndim != 2 or p_l.shape[1] != 3:
             raise ValueError(f"leader_control: p_l must have shape (B, 3), got {p_l.shape}")
         b = p_l.shape[0]
-        f = _field(field, b, self._nb.exact)
-        m = f.center.shape[1]
-        v_l, p_t, v_t = self._nb.exact(v_l, (b, 3)), self._nb.exact(p_t, (b, 3)), self._nb.exact(v_t, (b, 3))
-        latch = self._nb.exact(latch, (b, m), np.int8)
+        exact, arrays = self._nb.exact, self._arrays
+        f = self._field(field, b)
+        m = f[0].shape[1]
+        latch = exact(latch, (b, m), np.int8)
         vortex = mode != "conventional"
-        mu = np.empty((b, 1, 3))
-        inside = np.empty((b, 1, m), dtype=bool)
-        new_latch = np.empty((b, 1, m), dtype=np.int8) if vortex else latch[:, None]
-        self._nb.batched(self._laws.leader_control, b)(
-            p_l[:, None], v_l[:, None], p_t, v_t, float(gains.k_t), float(gains.k_m), float(gains.d), f.center, f.a,
-            f.b, f.active, f.under_allowed, latch[:, None], float(gains.delta0), float(gains.k_o), float(gains.k_n),
-            vortex, bool(floor), float(r_drone), float(floor_length), float(min_speed), float(gains.delta0**2),
-            bool(gains.undamped_sense), np.empty((b, 1, 3)), np.empty((b, 1, 3)), mu,
-            new_latch if vortex else inside.view(np.int8), inside)
-        return mu[:, 0], (new_latch[:, 0] if vortex else latch), inside[:, 0]
+        work = arrays.LeaderArrays(np.empty((b, 1, 3)), np.empty((b, 1, 3)), np.empty((b, 1, 3)),
+                                   np.empty((b, 1, m), dtype=bool))
+        new_latch = np.empty((b, m), dtype=np.int8) if vortex else latch  # (not written without the vortex)
+        gl = (float(gains.k_t), float(gains.k_m), float(gains.d), bool(gains.undamped_sense))  # a LeaderGains
+        c = arrays.avoid(gains, vortex=vortex, floor=floor, r_drone=r_drone, floor_length=floor_length,
+                         min_speed=min_speed)
+        self._nb.launch(self._laws.leader_control, b, p_l[:, None], exact(v_l, (b, 3))[:, None], exact(p_t, (b, 3)),
+                        exact(v_t, (b, 3)), f, latch[:, None], gl, c, tuple(work), new_latch[:, None])
+        return work.mu[:, 0], new_latch, work.inside[:, 0]
 
     def any_inside(self, points, field, delta0):
         p = _points(points)
-        f = _field(field, p.shape[0], self._nb.exact)
         out = np.empty(p.shape[0], dtype=bool)
-        self._geometry.inside_any(p[:, :-1], p[:, -1], f.center, f.a, f.b, f.active, float(delta0), out)
+        self._geometry.inside_any(p[:, :-1], p[:, -1], self._field(field, p.shape[0]), float(delta0), out,
+                                  (0, p.shape[0]))
         return out
 
     def integrate(self, p, v, mu, *, dt, a_max, v_max, substeps=1):
         if isinstance(substeps, bool) or not isinstance(substeps, (int, np.integer)) or substeps < 1:
             raise ValueError(f"integrate: substeps must be a positive int, got {substeps!r}")
-        p = np.asarray(p, dtype=np.float64)
-        if p.ndim < 1 or p.shape[-1] != 3:
-            raise ValueError(f"integrate: p must have shape (..., 3), got {p.shape}")
+        p = _rows(p, "integrate: p")
         v, mu = self._nb.exact(v, p.shape), self._nb.exact(mu, p.shape)
-        po, vo, muo = np.empty(p.shape), np.empty(p.shape), np.empty(p.shape)
-        self._integration.integrate(p.reshape(-1, 3), v.reshape(-1, 3), mu.reshape(-1, 3), float(dt), float(a_max),
-                          float(v_max), int(substeps), po.reshape(-1, 3), vo.reshape(-1, 3), muo.reshape(-1, 3))
-        return po, vo, muo
+        out = (np.empty(p.shape), np.empty(p.shape), np.empty(p.shape))
+        rows = p.size // 3
+        self._integration.integrate(p.reshape(-1, 3), v.reshape(-1, 3), mu.reshape(-1, 3),
+                                    (float(dt), float(a_max), float(v_max), int(substeps)),
+                                    tuple(x.reshape(-1, 3) for x in out), (0, rows))
+        return out
 
     def flight_and_aircraft(self, v, mu, *, mass=1.0, gravity=9.81, drag_coeff=0.05):
-        v = np.asarray(v, dtype=np.float64)
-        if v.ndim < 1 or v.shape[-1] != 3:
-            raise ValueError(f"flight_and_aircraft: v must have shape (..., 3), got {v.shape}")
+        v = _rows(v, "flight_and_aircraft: v")
         mu = self._nb.exact(mu, v.shape)
         out = [np.empty(v.shape[:-1]) for _ in range(6)]
-        self._flight.flight3(v.reshape(1, -1, 3), mu.reshape(1, -1, 3), float(mass), float(gravity), float(drag_coeff),
-                        *[o.reshape(1, -1) for o in out])
+        self._flight.flight3(v.reshape(1, -1, 3), mu.reshape(1, -1, 3),
+                             (float(mass), float(gravity), float(drag_coeff)), tuple(o.reshape(1, -1) for o in out),
+                             (0, 1))
         alpha, beta, speed, bank, lift, thrust = out
         return alpha, beta, speed, {"alpha": alpha, "beta": beta, "bank": bank, "lift": lift, "thrust": thrust}
 
@@ -333,18 +334,18 @@ class NumbaBackend(Backend):
         p = _points(p)
         b, n, _ = p.shape
         m = np.shape(center)[1]
-        center = self._nb.exact(center, (b, m, 3))
-        radius, height, active = self._nb.exact(radius, (b, m)), self._nb.exact(height, (b, m)), self._nb.exact(active, (b, m), bool)
+        exact = self._nb.exact
         dist, pairs, hit = np.empty((b, n, m)), np.empty((b, n * (n - 1) // 2)), np.empty(b, dtype=bool)
-        self._geometry.collisions(p, center, radius, height, active, float(r_drone), bool(floor), dist, pairs, hit)
+        self._geometry.collisions(p, exact(center, (b, m, 3)), exact(radius, (b, m)), exact(height, (b, m)),
+                                  exact(active, (b, m), bool), float(r_drone), bool(floor), dist, pairs, hit)
         return hit, dist, pairs
 
     def target_state(self, path, t):
         t = np.asarray(t, dtype=np.float64)
         b = t.shape[0]
         pos, vel = np.empty((b, 3)), np.empty((b, 3))
-        arrays = [np.asarray(path.kind, dtype=np.int64)] + [np.asarray(x, dtype=np.float64) for x in path[1:]]
-        self._targets.target_state(*arrays, t, pos, vel)
+        arrays = (np.asarray(path.kind, dtype=np.int64),) + tuple(np.asarray(x, dtype=np.float64) for x in path[1:])
+        self._targets.target_state(arrays, t, pos, vel, (0, b))
         return pos, vel
 
     def formation_error(self, rel, template, *, state=None):
@@ -364,26 +365,22 @@ class NumbaBackend(Backend):
                 best = metrics.best_fit(rel, template, state=state)
         return metrics.error_from_fit(rel, template, best)
 
-    def observe_followers(self, state):
+    def _observe(self, state):
+        """The kernels' arguments (but the output) of an observation of ``state``."""
         c = state.config
+        return (self._arrays.bodies(state), tuple(state.obstacle_field()),
+                (float(c.pos_scale), float(c.v_max), int(c.num_obstacle_obs)))  # an Observe
+
+    def observe_followers(self, state):
         b, n = state.pos.shape[:2]
-        k = int(c.num_obstacle_obs)
-        out = np.empty((b, n, 12 + 6 * (n - 1) + 7 * k), dtype=np.float32)
-        f = state.obstacle_field()
-        self._nb.batched(self._obs.observe_followers, b)(
-            state.pos, state.vel, state.leader_pos, state.leader_vel, state.target_pos, f.center, state.obstacle_radius,
-            state.obstacle_height, f.a, f.b, f.active, float(c.pos_scale), float(c.v_max), k, out)
+        out = np.empty((b, n, 12 + 6 * (n - 1) + 7 * int(state.config.num_obstacle_obs)), dtype=np.float32)
+        self._nb.launch(self._obs.observe_followers, b, *self._observe(state), out)
         return out
 
     def observe_leader(self, state):
-        c = state.config
         b, n = state.pos.shape[:2]
-        k = int(c.num_obstacle_obs)
-        out = np.empty((b, 1, 9 + 6 * n + 7 * k), dtype=np.float32)
-        f = state.obstacle_field()
-        self._obs.observe_leader(state.pos, state.vel, state.leader_pos, state.leader_vel, state.target_pos,
-                               state.target_vel, f.center, state.obstacle_radius, state.obstacle_height, f.a, f.b,
-                               f.active, float(c.pos_scale), float(c.v_max), k, out)
+        out = np.empty((b, 1, 9 + 6 * n + 7 * int(state.config.num_obstacle_obs)), dtype=np.float32)
+        self._obs.observe_leader(*self._observe(state), out)
         return out[:, 0]
 
     # ------------------------------------------------------------------ the core step

@@ -281,8 +281,8 @@ class FormationCore:
         c = self.config
         for key in self._inflates:
             if prev is not None and not self._obstacles_rise:
-                f = prev.obstacle_field(key)
-                field = laws.ObstacleField(state.obstacle_center, f.a, f.b, f.active, f.under_allowed)
+                _, a, b, active, under = prev.obstacle_field(key)
+                field = laws.ObstacleField(state.obstacle_center, a, b, active, under)
             else:
                 field = self.backend.obstacle_field(
                     state.obstacle_center, state.obstacle_radius, state.obstacle_height, state.obstacle_active,

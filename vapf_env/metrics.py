@@ -17,7 +17,7 @@ import numpy as np
 __all__ = [
     "METRIC_NAMES", "thomson_template", "formation_error", "formation_fit", "best_fit", "error_from_fit",
     "planar_basis", "path_length", "reconfiguration_time", "count_stalls", "separation_variation",
-    "MetricsAccumulator", "MetricArrays", "info_metrics", "FIT_MAX_FOLLOWERS", "RESTART_ROTATIONS",
+    "MetricsAccumulator", "MetricArrays", "StepMeasures", "info_metrics", "FIT_MAX_FOLLOWERS", "RESTART_ROTATIONS",
 ]
 
 METRIC_NAMES = (
@@ -442,6 +442,28 @@ def _initial_arrays(b: int, n: int) -> MetricArrays:
         effort=np.zeros(b), max_bank=np.zeros(b), success=np.zeros(b, dtype=bool), time_to_goal=np.full(b, nan))
 
 
+class StepMeasures(NamedTuple):
+    """One step's measurements, as :meth:`MetricsAccumulator.update` takes them."""
+
+    time: np.ndarray         # (B,) after the step [s]
+    pos_prev: np.ndarray     # (B, N, 3) follower positions before the step [m]
+    pos: np.ndarray          # (B, N, 3) after [m]
+    leader_prev: np.ndarray  # (B, 3) [m]
+    leader: np.ndarray       # (B, 3) [m]
+    speed_all: np.ndarray    # (B, N + 1) speeds of the followers and the leader [m/s]
+    leader_far: np.ndarray   # (B,) bool: the leader is further than goal_radius from the target
+    error: np.ndarray        # (B,) formation error [m]
+    inside_any: np.ndarray   # (B,) bool: an agent is inside an influence region
+    collided: np.ndarray     # (B,) bool
+    clearance: np.ndarray    # (B, C, M) clearance to the physical cylinders [m] (C = N, or 1 for lane minima)
+    pairs: np.ndarray        # (B, P) pair distances [m]
+    alpha: np.ndarray        # (B, N) flight-path angles [rad]
+    beta: np.ndarray         # (B, N) headings [rad]
+    moving: np.ndarray       # (B, N) bool: the heading is defined
+    mu: np.ndarray           # (B, N, 3) applied accelerations [m/s²]
+    bank: np.ndarray         # (B, N) bank angles [rad]
+
+
 class MetricsAccumulator:
     """Batched running sums of every metric for B lanes with N followers and P pairs.
 
@@ -463,12 +485,11 @@ class MetricsAccumulator:
         for arr, fresh in zip(self.arrays, _initial_arrays(int(mask.sum()), self.n)):
             arr[mask] = fresh
 
-    def update(self, *, dt, time, pos_prev, pos, leader_prev, leader, speed_all, leader_far,
-               error, inside_any, collided, clearance, pairs, alpha, beta, moving, mu, bank) -> None:
-        """Add one step. ``time`` (B,) after the step; ``speed_all`` (B, N+1) speeds of the
-        followers and the leader; ``clearance`` (B, N, M) to the physical cylinders; ``pairs``
-        (B, P); ``alpha``, ``beta``, ``bank`` (B, N) [rad]; ``moving`` (B, N) heading defined;
-        ``mu`` (B, N, 3) applied accelerations."""
+    def update(self, dt: float, m: "StepMeasures") -> None:
+        """Add one step of ``dt`` [s] with the measurements ``m``."""
+        time, pos_prev, pos, leader_prev, leader = m.time, m.pos_prev, m.pos, m.leader_prev, m.leader
+        speed_all, leader_far, error, inside_any, collided = m.speed_all, m.leader_far, m.error, m.inside_any, m.collided
+        clearance, pairs, alpha, beta, moving, mu, bank = m.clearance, m.pairs, m.alpha, m.beta, m.moving, m.mu, m.bank
         a = self.arrays
         d = pos - pos_prev
         a.path[...] += np.sqrt((d * d).sum(axis=2))

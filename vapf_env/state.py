@@ -7,7 +7,6 @@ arrays new, the rest carried). That is what lets a state memoise its obstacle en
 from __future__ import annotations
 
 import dataclasses
-import functools
 from dataclasses import dataclass
 from typing import Any
 
@@ -53,6 +52,9 @@ class State:
     leader_latch: np.ndarray
     target: TargetPath
     config: EnvConfig
+    #: the memo of :meth:`obstacle_field`, by ``inflate``: not part of the state (not an argument,
+    #: not compared or shown; every new State, from ``replace`` too, starts with an empty one)
+    _obstacle_fields: dict = dataclasses.field(default_factory=dict, init=False, repr=False, compare=False)
 
     @property
     def num_envs(self) -> int:
@@ -74,22 +76,15 @@ class State:
         every state it steps to, records there the fields it computed with its backend
         (:meth:`remember_obstacle_field`); any other ``inflate`` is computed here by the numpy
         reference, with the same result."""
-        key = float(inflate)
         memo = self._obstacle_fields
-        field = memo.get(key)
-        if field is None:
+        hit = memo.get(inflate)
+        if hit is None:
             c = self.config
-            field = memo[key] = laws.obstacle_field(
+            key = float(inflate)
+            hit = memo[key] = laws.obstacle_field(
                 self.obstacle_center, self.obstacle_radius, self.obstacle_height, self.obstacle_active,
                 r_drone=c.r_drone, floor=c.floor, envelope=c.envelope, inflate=key)
-        return field
-
-    @functools.cached_property
-    def _obstacle_fields(self) -> dict[float, laws.ObstacleField]:
-        """The memo of :meth:`obstacle_field`, by ``inflate``: a dict that ``functools.cached_property``
-        stores in the instance on first use (a dataclass field it is not: ``replace`` and equality
-        ignore it, so a replaced state starts with an empty memo)."""
-        return {}
+        return hit
 
     def remember_obstacle_field(self, inflate: float, field: laws.ObstacleField) -> None:
         """Record ``field`` as this state's ``obstacle_field(inflate)``. For the code that builds
@@ -102,12 +97,12 @@ class State:
         rest carried), without ``dataclasses.replace``'s per-call field introspection."""
         if not changes.keys() <= _FIELD_SET:
             return dataclasses.replace(self, **changes)  # raises the usual TypeError
-        fields = {name: getattr(self, name) for name in _FIELD_NAMES}
-        fields.update(changes)
         new = object.__new__(State)
-        new.__dict__.update(fields)  # what the generated __init__ stores, field by field
+        d = new.__dict__  # what the generated __init__ stores, field by field
+        d.update(self.__dict__)
+        d.update(changes)
+        d["_obstacle_fields"] = {}
         return new
 
 
-_FIELD_NAMES = tuple(f.name for f in dataclasses.fields(State))
-_FIELD_SET = frozenset(_FIELD_NAMES)
+_FIELD_SET = frozenset(f.name for f in dataclasses.fields(State) if f.init)

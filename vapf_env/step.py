@@ -24,7 +24,7 @@ import numpy as np
 from . import laws
 from .dynamics import flight_and_aircraft, integrate
 from .geometry import collisions
-from .metrics import MetricsAccumulator, formation_error
+from .metrics import MetricsAccumulator, StepMeasures, formation_error
 from .scenarios import target_state
 
 __all__ = ["Advanced", "StepResult", "advance", "finish", "shaped_reward", "leader_inflate", "leader_law"]
@@ -134,11 +134,11 @@ def finish(config, template, horizon_steps: int, prev, new, moved: Advanced, met
     alpha, beta, speed, air = flight_and_aircraft(new.vel, mu, mass=c.mass, gravity=c.gravity,
                                                   drag_coeff=c.drag_coeff)
     d_goal = laws.norm(new.leader_pos - new.target_pos)
-    metrics.update(
-        dt=c.dt, time=new.time, pos_prev=prev.pos, pos=new.pos, leader_prev=prev.leader_pos, leader=new.leader_pos,
+    metrics.update(c.dt, StepMeasures(
+        time=new.time, pos_prev=prev.pos, pos=new.pos, leader_prev=prev.leader_pos, leader=new.leader_pos,
         speed_all=np.concatenate([speed, laws.norm(new.leader_vel)[:, None]], axis=1),
         leader_far=d_goal > c.goal_radius, error=error, inside_any=inside_any, collided=hit, clearance=clear,
-        pairs=pairs, alpha=alpha, beta=beta, moving=speed >= c.stall_speed, mu=mu, bank=air["bank"])
+        pairs=pairs, alpha=alpha, beta=beta, moving=speed >= c.stall_speed, mu=mu, bank=air["bank"]))
     near_goal = laws.norm(new.leader_pos - goal_pos) < c.goal_radius
     clean = ~hit & (metrics.collisions == 0) & near_goal & (new.time >= goal_time - 1e-9)
     at_horizon = new.step >= horizon_steps

@@ -235,7 +235,7 @@ def test_collisions_min_kernel_equals_collisions(floor):
     hit1, dist, pr1 = np.empty(b, dtype=bool), np.empty((b, n, m)), np.empty((b, n * (n - 1) // 2))
     ngeometry.collisions(p, c, r, h, act, rd, floor, dist, pr1, hit1)
     hit2, dmin, pr2 = np.empty(b, dtype=bool), np.full(b, 7.0), np.empty((b, n * (n - 1) // 2))
-    ngeometry.collisions_min(p, c, r, h, act, rd, floor, dmin, pr2, hit2)
+    ngeometry.collisions_min(p, c, r, h, act, rd, floor, dmin, pr2, hit2, (0, b))
     assert np.array_equal(hit1, hit2) and hit1.any() and (~hit1).any()
     assert np.array_equal(pr1, pr2, equal_nan=True)
     want = _sequential_min(dist)
@@ -247,7 +247,7 @@ def test_collisions_min_kernel_equals_collisions(floor):
     np.testing.assert_allclose(dmin, dn.min(axis=(1, 2)), **TOL)
     # M = 0: dmin untouched, hits and pairs as collisions
     dmin0 = np.full(b, 7.0)
-    ngeometry.collisions_min(p, c[:, :0], r[:, :0], h[:, :0], act[:, :0], rd, floor, dmin0, pr2, hit2)
+    ngeometry.collisions_min(p, c[:, :0], r[:, :0], h[:, :0], act[:, :0], rd, floor, dmin0, pr2, hit2, (0, b))
     ngeometry.collisions(p, c[:, :0], r[:, :0], h[:, :0], act[:, :0], rd, floor, dist[:, :, :0], pr1, hit1)
     assert np.array_equal(hit1, hit2) and (dmin0 == 7.0).all()
 
@@ -534,12 +534,10 @@ def test_integrate_clip_shortcut_at_the_limit(limit, backend):
                 np.testing.assert_array_equal(x, y)
 
 
-def _kernel_update(acc, *, dt, time, pos_prev, pos, leader_prev, leader, speed_all, leader_far, error, inside_any,
-                   collided, clearance, pairs, alpha, beta, moving, mu, bank):
+def _kernel_update(acc, dt, m):
     """MetricsAccumulator.update by the numba kernel (the fused step's metric update)."""
-    nmetrics.metrics_update(dt, time, pos_prev, pos, leader_prev, leader, speed_all, leader_far, error, inside_any,
-                           collided, clearance, pairs, alpha, beta, moving, mu, bank, acc.tol, acc.hold,
-                           acc.stall_speed, acc.stall_time, *acc.arrays[:-2])
+    nmetrics.metrics_update((dt, acc.tol, acc.hold, acc.stall_speed, acc.stall_time), tuple(m), tuple(acc.arrays),
+                            (0, acc.b))
 
 
 @needs_numba
@@ -560,14 +558,14 @@ def test_metrics_update_kernel_equals_numpy():
         speed = rng.uniform(0, 0.1, (b, n + 1)) * (rng.random((b, 1)) < 0.5)
         clear = rng.normal(size=(b, n, m))
         clear[rng.random((b, n, m)) < 0.3] = np.inf
-        args = dict(dt=0.02, time=t, pos_prev=pos, pos=npos, leader_prev=lead, leader=nlead, speed_all=speed,
-                    leader_far=rng.random(b) < 0.8, error=np.where(np.arange(b) % 2 == 0, 0.1, rng.uniform(0, 0.4, b)),
-                    inside_any=(rng.random(b) < 0.3) & (step % 30 < 8),
-                    collided=rng.random(b) < 0.05, clearance=clear, pairs=rng.uniform(0.1, 2, (b, p)),
-                    alpha=rng.uniform(-1, 1, (b, n)), beta=rng.uniform(-3.1, 3.1, (b, n)),
-                    moving=rng.random((b, n)) < 0.8, mu=rng.normal(size=(b, n, 3)), bank=rng.normal(size=(b, n)))
-        _kernel_update(accs[0], **args)
-        accs[1].update(**args)
+        args = metrics.StepMeasures(
+            time=t, pos_prev=pos, pos=npos, leader_prev=lead, leader=nlead, speed_all=speed,
+            leader_far=rng.random(b) < 0.8, error=np.where(np.arange(b) % 2 == 0, 0.1, rng.uniform(0, 0.4, b)),
+            inside_any=(rng.random(b) < 0.3) & (step % 30 < 8), collided=rng.random(b) < 0.05, clearance=clear,
+            pairs=rng.uniform(0.1, 2, (b, p)), alpha=rng.uniform(-1, 1, (b, n)), beta=rng.uniform(-3.1, 3.1, (b, n)),
+            moving=rng.random((b, n)) < 0.8, mu=rng.normal(size=(b, n, 3)), bank=rng.normal(size=(b, n)))
+        _kernel_update(accs[0], 0.02, args)
+        accs[1].update(0.02, args)
         if step == 30:
             mask = rng.random(b) < 0.3
             for acc in accs:
@@ -930,7 +928,7 @@ def test_flight3_block_passes_equal_the_scalar_atan2():
     mu[3, 1] = (0.0, 0.0, -9.81)  # normal = 0 at level flight: atan2(lateral, 0)
     mu[5, 2] = (np.nan, 0.0, 0.0)
     out = [np.empty((b, n)) for _ in range(6)]
-    flight.flight3(v, mu, 1.0, 9.81, 0.05, *out)
+    flight.flight3(v, mu, (1.0, 9.81, 0.05), tuple(out), (0, b))
     alpha, beta, speed, bank, lift, thrust = out
 
     def same(x, y):

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from vapf_env.metrics import (MetricsAccumulator, count_stalls, formation_error, path_length,
+from vapf_env.metrics import (MetricsAccumulator, StepMeasures, count_stalls, formation_error, path_length,
                               reconfiguration_time, separation_variation, thomson_template)
 
 
@@ -101,12 +101,12 @@ def _accumulate(pos, leader, err, inside, dt):
         vel = (pos[i] - pos[i - 1]) / dt
         speeds = np.concatenate([np.linalg.norm(vel, axis=1), [np.linalg.norm(leader[i] - leader[i - 1]) / dt]])
         pairs = np.linalg.norm(pos[i][:, None] - pos[i][None], axis=2)[np.triu_indices(n, 1)]
-        acc.update(dt=dt, time=np.array([i * dt]), pos_prev=pos[i - 1][None], pos=pos[i][None],
-                   leader_prev=leader[i - 1][None], leader=leader[i][None], speed_all=speeds[None],
-                   leader_far=np.array([True]), error=np.array([err[i]]), inside_any=np.array([inside[i]]),
-                   collided=np.array([False]), clearance=np.full((1, n, 1), 1.0), pairs=pairs[None],
-                   alpha=np.zeros((1, n)), beta=np.zeros((1, n)), moving=np.ones((1, n), bool),
-                   mu=np.zeros((1, n, 3)), bank=np.zeros((1, n)))
+        acc.update(dt, StepMeasures(
+            time=np.array([i * dt]), pos_prev=pos[i - 1][None], pos=pos[i][None], leader_prev=leader[i - 1][None],
+            leader=leader[i][None], speed_all=speeds[None], leader_far=np.array([True]), error=np.array([err[i]]),
+            inside_any=np.array([inside[i]]), collided=np.array([False]), clearance=np.full((1, n, 1), 1.0),
+            pairs=pairs[None], alpha=np.zeros((1, n)), beta=np.zeros((1, n)), moving=np.ones((1, n), bool),
+            mu=np.zeros((1, n, 3)), bank=np.zeros((1, n))))
     return acc.episode(0)
 
 
@@ -185,7 +185,7 @@ def test_formation_fit_rejects_bad_input():
 
 
 def heading_wrap_check(update):
-    """Check that ``update(acc, **step)`` (a metric update of MetricsAccumulator ``acc``) takes a
+    """Check that ``update(acc, dt, measures)`` (a metric update of MetricsAccumulator ``acc``) takes a
     heading that turns through ±π (3.10 → −3.10 rad is a 0.083 rad turn, not 6.2) at the rate of
     the short turn, and a change inside (−π, π] exactly."""
     from vapf_env.metrics import MetricsAccumulator
@@ -194,14 +194,13 @@ def heading_wrap_check(update):
     acc = MetricsAccumulator(b, n, tol=0.2, hold=1.0, stall_speed=0.05, stall_time=2.0)
     turns = [np.array([[3.10, 0.10], [-1.0, 1.0]]), np.array([[-3.10, 0.13], [-1.0, 1.0]])]
     for k, beta in enumerate(turns):
-        update(
-            acc,
-            dt=dt, time=np.full(b, dt * (k + 1)), pos_prev=np.zeros((b, n, 3)), pos=np.zeros((b, n, 3)),
+        update(acc, dt, StepMeasures(
+            time=np.full(b, dt * (k + 1)), pos_prev=np.zeros((b, n, 3)), pos=np.zeros((b, n, 3)),
             leader_prev=np.zeros((b, 3)), leader=np.zeros((b, 3)), speed_all=np.ones((b, n + 1)),
             leader_far=np.ones(b, bool), error=np.zeros(b), inside_any=np.zeros(b, bool),
             collided=np.zeros(b, bool), clearance=np.full((b, n, 1), 5.0), pairs=np.ones((b, 1)),
             alpha=np.zeros((b, n)), beta=beta, moving=np.ones((b, n), bool), mu=np.zeros((b, n, 3)),
-            bank=np.zeros((b, n)))
+            bank=np.zeros((b, n))))
     rms = acc.result()["heading_rate_rms"]
     short = 2 * np.pi - 6.20
     want0 = np.sqrt(((short / dt) ** 2 + ((0.13 - 0.10) / dt) ** 2) / 2)
@@ -212,4 +211,4 @@ def heading_wrap_check(update):
 def test_heading_rate_wraps_across_pi():
     """The heading rate of a turn through ±π is the short turn's (the numba kernel's update is held
     to the same check in test_kernels.py)."""
-    heading_wrap_check(lambda acc, **step: acc.update(**step))
+    heading_wrap_check(lambda acc, dt, m: acc.update(dt, m))

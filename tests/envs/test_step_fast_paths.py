@@ -25,7 +25,7 @@ from vapf_env.metrics import info_metrics
 from vapf_env.observation import observe_followers
 from vapf_env.scenarios import Obstacle, Scenario, TargetSpec
 
-FIELDS = tuple(f.name for f in dataclasses.fields(core_mod.State))[:-2]  # the arrays (not target, config)
+FIELDS = tuple(f.name for f in dataclasses.fields(core_mod.State) if f.init)[:-2]  # the arrays (not target, config)
 RESULT = ("reward", "terminated", "truncated", "collided", "success", "formation_error", "mu", "leader_mu")
 
 

@@ -16,8 +16,6 @@ from vapf_env.observation import observe_followers
 pytestmark = pytest.mark.skipif("numba" not in available_backends(), reason="threads need the numba kernels")
 if "numba" in available_backends():
     import vapf_env._numba as kernels
-    from vapf_env._numba import laws as nlaws
-    from vapf_env._numba import step as nstep
 
 B = kernels.PARALLEL_MIN_LANES + 37  # over the threshold, and not a multiple of any chunk count
 
@@ -60,7 +58,7 @@ def test_threads_give_the_same_bits(scenario, restore_threads):
 
 
 def test_every_parallel_kernel_is_registered():
-    """Each ``K_par`` is the registered parallel form of ``K`` (what :func:`batched` calls)."""
+    """Each ``K_par`` is the registered parallel form of ``K`` (what :func:`launch` calls)."""
     import importlib
 
     found = {}
@@ -69,18 +67,28 @@ def test_every_parallel_kernel_is_registered():
         m = importlib.import_module(f"vapf_env._numba.{mod}")
         found.update({getattr(m, name[:-4]): getattr(m, name) for name in dir(m) if name.endswith("_par")})
     names = {k.__name__ for k in found}
-    assert {"avoidance", "follower_force", "step_finish", "advance", "icp_best", "observe_followers"} <= names
+    assert {"avoidance", "follower_force", "leader_control", "finish", "advance", "icp_best",
+            "observe_followers"} <= names
     assert found == kernels.PARALLEL
 
 
 def test_batched_picks_serial_below_the_threshold(restore_threads):
+    """launch(K, B, ...) runs K on all B lanes, (0, B), where B is below the threshold, the count is
+    1 or K has no parallel form; else K's parallel form on the thread count."""
+    calls = []
+
+    def kernel(*args):
+        calls.append(args)
+
     kernels.set_num_threads(2)
     assert kernels.threads_for(kernels.PARALLEL_MIN_LANES - 1) == 1
-    assert kernels.batched(nstep.step_finish, 1) is nstep.step_finish
     assert kernels.threads_for(kernels.PARALLEL_MIN_LANES) == kernels.get_num_threads()
-    assert kernels.batched(nlaws.clip_norm, 10**6) is nlaws.clip_norm  # no parallel form: serial
+    kernels.launch(kernel, 10, "x", 1)
+    kernels.launch(kernel, 10**6, "y")  # no parallel form: serial
+    assert calls == [("x", 1, (0, 10)), ("y", (0, 10**6))]
     kernels.set_num_threads(1)
-    assert kernels.batched(nstep.step_finish, 10**6) is nstep.step_finish
+    kernels.launch(kernel, 10**6, "z")
+    assert calls[-1] == ("z", (0, 10**6))
 
 
 @pytest.mark.parametrize("bad", [0, -2, 1.5, True, "2"])

@@ -29,12 +29,15 @@ can differ in the last bits, never in a branch taken on the test states). The ke
 with ``error_model="numpy"``: a float division by zero gives inf/NaN, as in the numpy code, and
 does not raise (so loops can vectorise).
 
+Arguments: a kernel takes arrays, scalars, and groups of them as the tuples of
+:mod:`vapf_env._numba.arrays`; a batched kernel's last argument is the lane range ``(lo, hi)`` it
+computes (``lanes``).
+
 Threads (opt-in: :func:`set_num_threads` or ``VAPF_NUM_THREADS``). Each top-level batched kernel
 ``K`` that pays for it has a ``K_par(..., nt)`` (``parallel=True``) that calls ``K`` itself on
-``nt`` chunks of lanes at once, on views ``x[lo:hi]`` of its batched arguments (the physics stays
-in ``K``). Callers pick with :func:`batched`, which gives ``K`` below :data:`PARALLEL_MIN_LANES`
-lanes or with one thread. No lane reads another's data, so every thread count gives the same bits
-(tested).
+``nt`` chunks of lanes at once (:func:`chunk`; the physics stays in ``K``). Callers pick with
+:func:`launch`, which runs ``K`` on all lanes below :data:`PARALLEL_MIN_LANES` lanes or with one
+thread. No lane reads another's data, so every thread count gives the same bits (tested).
 
 Some kernels skip work whose result is known exactly, so they stay bit for bit equal to their
 unskipped form: a pair that ``laws._surely_outside`` places outside an influence region (a
@@ -57,8 +60,8 @@ import os
 import numba
 import numpy as np
 
-__all__ = ["jit", "pjit", "prange", "nmax", "nmin", "exact", "set_num_threads", "get_num_threads", "thread_count",
-           "threads_for", "batched", "PARALLEL_MIN_LANES"]
+__all__ = ["jit", "pjit", "prange", "nmax", "nmin", "exact", "plain", "chunk", "span", "set_num_threads",
+           "get_num_threads", "thread_count", "threads_for", "launch", "PARALLEL_MIN_LANES"]
 
 
 def jit(fn):
@@ -204,18 +207,37 @@ def threads_for(num_lanes: int) -> int:
     return get_num_threads()
 
 
-def batched(kernel, num_lanes: int):
-    """``kernel``, or its parallel form bound to :func:`threads_for` ``(num_lanes)`` threads: call
-    the result with ``kernel``'s arguments."""
-    if num_lanes < PARALLEL_MIN_LANES:
-        return kernel
-    nt = threads_for(num_lanes)
-    if nt <= 1:
-        return kernel
-    par = PARALLEL.get(kernel)
-    if par is None:  # a kernel without a parallel form
-        return kernel
-    return lambda *args: par(*args, nt)
+def launch(kernel, num_lanes: int, *args):
+    """``kernel(*args, lanes)`` over the lanes ``0 .. num_lanes`` (a batched kernel's last argument is
+    the lane range ``(lo, hi)`` it computes): its parallel form on :func:`threads_for` ``(num_lanes)``
+    threads where it has one and that is more than 1, else the kernel itself on all the lanes."""
+    if num_lanes >= PARALLEL_MIN_LANES:
+        nt = threads_for(num_lanes)
+        par = PARALLEL.get(kernel) if nt > 1 else None
+        if par is not None:
+            return par(*args, nt)
+    return kernel(*args, (0, num_lanes))
+
+
+@jit
+def chunk(c, nt, nb):
+    """The lane range ``(lo, hi)`` of chunk ``c`` of ``nt`` over ``nb`` lanes (a parallel form's c-th call)."""
+    return (c * nb // nt, (c + 1) * nb // nt)
+
+
+@jit
+def span(lanes):
+    """(lo, count) of the lane range ``lanes`` = (lo, hi), lo clamped at 0. Kernels loop
+    ``for lane in range(count): bi = lo + lane``: LLVM then knows bi >= 0 and drops numba's
+    negative-index wraparound from every array access (``for bi in range(lo, hi)`` was 10 % slower
+    in metrics_update at B = 4096, measured)."""
+    lo = max(lanes[0], 0)
+    return lo, lanes[1] - lo
+
+
+def plain(named: tuple) -> tuple:
+    """A named tuple as the plain tuple a kernel takes (:mod:`vapf_env._numba.arrays` says why)."""
+    return tuple(named)
 
 
 @pjit

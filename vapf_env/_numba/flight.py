@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 
-from . import jit
+from . import jit, span
 
 _ATAN_P = (-8.750608600031904122785e-1, -1.615753718733365076637e1, -7.500855792314704667340e1,
            -1.228866684490136173410e2, -6.485021904942025371773e1)
@@ -87,22 +87,26 @@ def _atan2_block(w, iy, ix, out, io, m):
 
 
 @jit
-def flight3(vel, mu, mass, gravity, drag_coeff, alpha, beta, speed, bank, lift, thrust):
-    """dynamics.flight_angles + aircraft_mapping on ``(B, N, 3)`` velocities and μ into six
-    ``(B, N)`` arrays: (alpha, beta, speed, bank, lift, thrust) of each drone.
+def flight3(vel, mu, c, out, lanes):
+    """dynamics.flight_angles + aircraft_mapping on the lanes ``lanes`` of ``(B, N, 3)`` velocities
+    and μ, with ``c`` = (mass, gravity, drag_coeff), into ``out``: six ``(B, N)`` arrays (alpha, beta,
+    speed, bank, lift, thrust) of each drone.
 
     cos/sin of α = atan2(v_z, |v_h|) and β = atan2(v_y, v_x) are taken as ratios (no trig; equal
     to rounding); α = β = 0 below 1e-6 m/s, and β = 0 where the velocity is vertical. The three
     atan2 run as passes over blocks of FLIGHT_BLOCK rows (:func:`_atan2_block`), which vectorise."""
-    nb = vel.shape[0]
+    mass, gravity, drag_coeff = c
+    alpha, beta, speed, bank, lift, thrust = out
     nn = vel.shape[1]
-    lanes = max(1, FLIGHT_BLOCK // max(nn, 1))
-    w = np.empty((6, lanes * max(nn, 1)))
-    o = np.empty((3, lanes * max(nn, 1)))
-    for b0 in range(0, nb, lanes):
-        b1 = min(b0 + lanes, nb)
+    block = max(1, FLIGHT_BLOCK // max(nn, 1))  # lanes per block
+    w = np.empty((6, block * max(nn, 1)))
+    o = np.empty((3, block * max(nn, 1)))
+    lo, count = span(lanes)
+    for b0 in range(0, count, block):
+        b1 = min(b0 + block, count)
         r = 0
-        for bi in range(b0, b1):
+        for lane in range(b0, b1):
+            bi = lo + lane
             for n in range(nn):
                 vx = vel[bi, n, 0]
                 vy = vel[bi, n, 1]
@@ -136,7 +140,8 @@ def flight3(vel, mu, mass, gravity, drag_coeff, alpha, beta, speed, bank, lift, 
         _atan2_block(w, 2, 3, o, 1, r)
         _atan2_block(w, 4, 5, o, 2, r)
         r = 0
-        for bi in range(b0, b1):
+        for lane in range(b0, b1):
+            bi = lo + lane
             for n in range(nn):
                 alpha[bi, n] = o[0, r]
                 beta[bi, n] = o[1, r]

@@ -9,7 +9,7 @@ import math
 import numpy as np
 
 from ..metrics import RESTART_ROTATIONS
-from . import PARALLEL, batched, jit, nmax, pjit, prange
+from . import PARALLEL, chunk, jit, launch, nmax, pjit, prange, span
 
 
 @jit
@@ -79,14 +79,16 @@ def _np_sum(a, n):
 
 
 @jit
-def planar_error(pos, lpos, t2, ss, out):
+def planar_error(pos, lpos, t2, ss, out, lanes):
     """metrics.formation_error for a planar template (t2 ``(N, 2)``, ss = Σ template²) of the
-    followers relative to the leader, into out ``(B,)``."""
-    nb = pos.shape[0]
+    followers ``pos`` ``(B, N, 3)`` relative to the leader ``lpos`` ``(B, 3)``, on the lanes ``lanes``,
+    into out ``(B,)``."""
     nn = pos.shape[1]
     rel = np.empty((1, nn, 3))
     sq = np.empty(3 * nn)
-    for bi in range(nb):
+    lo, count = span(lanes)
+    for lane in range(count):
+        bi = lo + lane
         for k in range(nn):
             for c in range(3):
                 x = pos[bi, k, c] - lpos[bi, c]
@@ -288,18 +290,17 @@ def _kabsch(h, w, vv, rot):
 
 
 @jit
-def icp_best(rel, template, prev_rot, restarts, do_restart, best_out, rot_out):
+def icp_best(rel, template, prev_rot, restarts, do_restart, best_out, rot_out, lanes):
     """metrics._icp_best_reference per lane: max over rotations R and assignments π of
     Σ_n x_n·(R s_π(n)) for ``rel`` ``(B, N, 3)`` and ``template`` ``(N, 3)``, by ICP from
     ``prev_rot[b]`` (and, with ``do_restart``, from each of ``restarts`` ``(K, 3, 3)``): at most 6
     rounds per start of {optimal assignment (:func:`_assign`) of the rotated template slots to
     the drones by squared distance, then :func:`_kabsch`}, a start stopping when its score stops
     improving by more than 1e-12; the best score and its rotation go to ``best_out`` ``(B,)``
-    and ``rot_out`` ``(B, 3, 3)``.
+    and ``rot_out`` ``(B, 3, 3)``, for the lanes ``lanes``.
 
     Returns False (outputs then incomplete) where a lane has a non-finite or huge (> 1e100)
     offset or the assignment fails; the caller then runs the numpy/scipy code."""
-    nb = rel.shape[0]
     n = rel.shape[1]
     nr = restarts.shape[0] if do_restart else 0
     half_sq = np.empty(n)
@@ -321,7 +322,9 @@ def icp_best(rel, template, prev_rot, restarts, do_restart, best_out, rot_out):
     vv = np.empty((3, 3))
     rot = np.empty((3, 3))
     brot = np.empty((3, 3))
-    for bi in range(nb):
+    lo, count = span(lanes)
+    for lane in range(count):
+        bi = lo + lane
         x = rel[bi]
         for k in range(n):
             for c in range(3):
@@ -390,14 +393,10 @@ def icp_best(rel, template, prev_rot, restarts, do_restart, best_out, rot_out):
 # ----------------------------------------------------------------------------- parallel forms
 @pjit
 def icp_best_par(rel, template, prev_rot, restarts, do_restart, best_out, rot_out, nt):
-    """:func:`icp_best` on ``nt`` chunks of lanes at once (the same call on each chunk's views)."""
-    nb = rel.shape[0]
+    """:func:`icp_best` on ``nt`` chunks of lanes at once."""
     ok = np.ones(nt, dtype=np.bool_)
     for c in prange(nt):
-        lo = c * nb // nt
-        hi = (c + 1) * nb // nt
-        ok[c] = icp_best(rel[lo:hi], template, prev_rot[lo:hi], restarts, do_restart, best_out[lo:hi],
-                         rot_out[lo:hi])
+        ok[c] = icp_best(rel, template, prev_rot, restarts, do_restart, best_out, rot_out, chunk(c, nt, rel.shape[0]))
     return ok.all()
 
 
@@ -406,9 +405,9 @@ PARALLEL[icp_best] = icp_best_par
 
 # ----------------------------------------------------------------------------- callers
 def icp_fit(rel, template, state):
-    """The ICP fit F ``(B,)`` of :func:`vapf_env.metrics.best_fit` (N > 6) by :func:`icp_best`: the same per-lane
-    ICP with its own exact assignment and 3×3 SVD, equal to the reference to rounding (where
-    assignments or symmetric copies of the template tie, it may keep another of the equal
+    """The ICP fit F ``(B,)`` of :func:`vapf_env.metrics.best_fit` (N > 6) by :func:`icp_best`: the
+    same per-lane ICP with its own exact assignment and 3×3 SVD, equal to the reference to rounding
+    (where assignments or symmetric copies of the template tie, it may keep another of the equal
     optima). Same ``state`` ("rot", "calls"). None, ``state`` untouched, where it declines."""
     b = rel.shape[0]
     prev = state.get("rot")
@@ -416,9 +415,9 @@ def icp_fit(rel, template, state):
         prev = np.repeat(np.eye(3)[None], b, axis=0)
     calls = state.get("calls", 0)
     best, rot = np.empty(b), np.empty((b, 3, 3))
-    ok = batched(icp_best, b)(
-        np.ascontiguousarray(rel), np.ascontiguousarray(template), np.ascontiguousarray(prev, dtype=np.float64),
-        RESTART_ROTATIONS, calls % 50 == 0, best, rot)
+    ok = launch(
+        icp_best, b, np.ascontiguousarray(rel), np.ascontiguousarray(template),
+        np.ascontiguousarray(prev, dtype=np.float64), RESTART_ROTATIONS, calls % 50 == 0, best, rot)
     if not ok:
         return None
     state["rot"] = rot

@@ -8,18 +8,21 @@ import math
 
 import numpy as np
 
-from . import jit, nmax, nmin
+from . import jit, nmax, nmin, span
 from .laws import _delta, _far_bounds, _surely_outside
 
 
 @jit
-def inside_any(pos, lpos, center, ax, bx, active, delta0, out):
-    """Any follower or the leader inside an influence region: ``out`` ``(B,)`` bool. A pair that
-    :func:`_surely_outside` places outside skips the exact test (whose result, False, it knows)."""
-    nb = pos.shape[0]
+def inside_any(pos, lpos, field, delta0, out, lanes):
+    """Any follower ``pos`` ``(B, N, 3)`` or the leader ``lpos`` ``(B, 3)`` inside an influence region
+    (δ < δ0) of ``field`` (an ObstacleField): ``out`` ``(B,)`` bool, on the lanes ``lanes``. A pair
+    that :func:`_surely_outside` places outside skips the exact test (whose result, False, it knows)."""
+    center, ax, bx, active, _ = field  # an ObstacleField
     nn = pos.shape[1]
     nm = center.shape[1]
-    for bi in range(nb):
+    lo, count = span(lanes)
+    for lane in range(count):
+        bi = lo + lane
         hit = False
         for j in range(nm):
             if not active[bi, j]:
@@ -118,10 +121,10 @@ def collisions(p, center, radius, height, active, r_drone, floor, dist, pairs, h
 
 
 @jit
-def collisions_min(p, center, radius, height, active, r_drone, floor, dmin, pairs, hit):
-    """:func:`collisions` with the clearance reduced to its lane minimum: dmin ``(B,)`` is the
-    sequential np.minimum (NaN first-wins, as metrics_update reduces it) of dist over (N, M), inf
-    where there is none; pairs and hit as in :func:`collisions`.
+def collisions_min(p, center, radius, height, active, r_drone, floor, dmin, pairs, hit, lanes):
+    """:func:`collisions` on the lanes ``lanes``, the clearance reduced to its lane minimum: dmin
+    ``(B,)`` is the sequential np.minimum (NaN first-wins, as metrics_update reduces it) of dist over
+    (N, M), inf where there is none; pairs and hit as in :func:`collisions`.
 
     A pair is skipped only where its clearance is certainly strictly above the running minimum
     ``mn`` (so it can be neither the minimum nor a hit: a negative clearance above ``mn`` means
@@ -132,13 +135,14 @@ def collisions_min(p, center, radius, height, active, r_drone, floor, dmin, pair
     step of the clearance is monotone and off by ~1e-16 of those magnitudes, far below the
     margin). A NaN anywhere (q, dx² + dy², the vertical part) fails the test, so the exact
     clearance is computed."""
-    nb = p.shape[0]
     nn = p.shape[1]
     nm = center.shape[1]
     two_r = 2.0 * r_drone
     rr = np.empty(nm)
     hs = np.empty((nn, nm))  # dx² + dy² of each pair of the lane
-    for bi in range(nb):
+    lo, count = span(lanes)
+    for lane in range(count):
+        bi = lo + lane
         h = False
         mn = np.inf
         rmax = abs(r_drone)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 
-from . import EPS, jit, nmax
+from . import EPS, jit, nmax, span
 
 
 @jit
@@ -18,75 +18,74 @@ def _clip_lim2(limit):
 
 
 @jit
-def _integrate_one(px, py, pz, vx, vy, vz, mx, my, mz, h, a_max, v_max, substeps, a_lim2, v_lim2):
-    """dynamics.integrate of one drone: (p, v, μ applied) as nine scalars. Where a squared norm
-    is below its ``_clip_lim2`` bound the root is skipped: the scale is then 1.0 exactly, as the
-    test n > limit would have given (a NaN fails the bound and takes the test)."""
-    s = mx * mx + my * my + mz * mz
-    if not s < a_lim2:
-        n = math.sqrt(s)
-        scale = 1.0
-        if n > a_max:
-            scale = a_max / nmax(n, EPS)
-        mx = mx * scale
-        my = my * scale
-        mz = mz * scale
+def _clip3(x, y, z, limit, lim2):
+    """(x, y, z) norm-clipped to ``limit`` (laws.clip_norm). Where the squared norm is below its
+    :func:`_clip_lim2` bound ``lim2`` the root is skipped: the scale is then 1.0 exactly, as the test
+    n > limit would have given (a NaN fails the bound and takes the test)."""
+    s = x * x + y * y + z * z
+    if s < lim2:
+        return x, y, z
+    n = math.sqrt(s)
+    scale = 1.0
+    if n > limit:
+        scale = limit / nmax(n, EPS)
+    return x * scale, y * scale, z * scale
+
+
+@jit
+def _steps(lim):
+    """(h, a_max, v_max, substeps, a_lim2, v_lim2) of the Limits ``lim``: what :func:`_integrate_one` takes."""
+    dt, a_max, v_max, substeps = lim  # a Limits
+    return dt / substeps, a_max, v_max, substeps, _clip_lim2(a_max), _clip_lim2(v_max)
+
+
+@jit
+def _integrate_one(p, v, m, c):
+    """dynamics.integrate of one drone: position ``p``, velocity ``v`` and commanded μ ``m`` (3-tuples)
+    under ``c`` = :func:`_steps`; returns (p, v, μ applied), 3-tuples."""
+    h, a_max, v_max, substeps, a_lim2, v_lim2 = c
+    mx, my, mz = _clip3(m[0], m[1], m[2], a_max, a_lim2)
+    px, py, pz = p
+    vx, vy, vz = v
     for _ in range(substeps):
-        vx = vx + mx * h
-        vy = vy + my * h
-        vz = vz + mz * h
-        s = vx * vx + vy * vy + vz * vz
-        if not s < v_lim2:
-            n = math.sqrt(s)
-            scale = 1.0
-            if n > v_max:
-                scale = v_max / nmax(n, EPS)
-            vx = vx * scale
-            vy = vy * scale
-            vz = vz * scale
+        vx, vy, vz = _clip3(vx + mx * h, vy + my * h, vz + mz * h, v_max, v_lim2)
         px = px + vx * h
         py = py + vy * h
         pz = pz + vz * h
-    return px, py, pz, vx, vy, vz, mx, my, mz
+    return (px, py, pz), (vx, vy, vz), (mx, my, mz)
 
 
 @jit
-def integrate(p, v, mu, dt, a_max, v_max, substeps, po, vo, muo):
-    """dynamics.integrate on ``(K, 3)`` rows into po, vo, muo."""
-    h = dt / substeps
-    a_lim2 = _clip_lim2(a_max)
-    v_lim2 = _clip_lim2(v_max)
-    for k in range(p.shape[0]):
-        r = _integrate_one(p[k, 0], p[k, 1], p[k, 2], v[k, 0], v[k, 1], v[k, 2], mu[k, 0], mu[k, 1], mu[k, 2],
-                           h, a_max, v_max, substeps, a_lim2, v_lim2)
-        po[k, 0] = r[0]
-        po[k, 1] = r[1]
-        po[k, 2] = r[2]
-        vo[k, 0] = r[3]
-        vo[k, 1] = r[4]
-        vo[k, 2] = r[5]
-        muo[k, 0] = r[6]
-        muo[k, 1] = r[7]
-        muo[k, 2] = r[8]
+def integrate(p, v, mu, lim, out, lanes):
+    """dynamics.integrate on the rows ``lanes`` of ``(K, 3)`` arrays ``p``, ``v``, ``mu`` under the
+    Limits ``lim``, into ``out`` = (p, v, μ applied) ``(K, 3)`` each."""
+    po, vo, muo = out
+    c = _steps(lim)
+    lo, count = span(lanes)
+    for lane in range(count):
+        k = lo + lane
+        pk, vk, mk = _integrate_one((p[k, 0], p[k, 1], p[k, 2]), (v[k, 0], v[k, 1], v[k, 2]),
+                                    (mu[k, 0], mu[k, 1], mu[k, 2]), c)
+        for i in range(3):
+            po[k, i] = pk[i]
+            vo[k, i] = vk[i]
+            muo[k, i] = mk[i]
 
 
 @jit
-def _integrate_rows(p, v, mu, dt, a_max, v_max, substeps, po, vo, muo):
-    """integrate on ``(B, A, 3)`` arrays of any layout (indexed in place: a per-lane view costs more
-    than the lane's arithmetic)."""
-    h = dt / substeps
-    a_lim2 = _clip_lim2(a_max)
-    v_lim2 = _clip_lim2(v_max)
-    for bi in range(p.shape[0]):
+def integrate_rows(p, v, mu, lim, out, lanes):
+    """:func:`integrate` on the lanes ``lanes`` of ``(B, A, 3)`` arrays of any layout (indexed in
+    place: a per-lane view costs more than the lane's arithmetic)."""
+    po, vo, muo = out
+    c = _steps(lim)
+    lo, count = span(lanes)
+    for lane in range(count):
+        bi = lo + lane
         for k in range(p.shape[1]):
-            r = _integrate_one(p[bi, k, 0], p[bi, k, 1], p[bi, k, 2], v[bi, k, 0], v[bi, k, 1], v[bi, k, 2],
-                               mu[bi, k, 0], mu[bi, k, 1], mu[bi, k, 2], h, a_max, v_max, substeps, a_lim2, v_lim2)
-            po[bi, k, 0] = r[0]
-            po[bi, k, 1] = r[1]
-            po[bi, k, 2] = r[2]
-            vo[bi, k, 0] = r[3]
-            vo[bi, k, 1] = r[4]
-            vo[bi, k, 2] = r[5]
-            muo[bi, k, 0] = r[6]
-            muo[bi, k, 1] = r[7]
-            muo[bi, k, 2] = r[8]
+            pk, vk, mk = _integrate_one((p[bi, k, 0], p[bi, k, 1], p[bi, k, 2]),
+                                        (v[bi, k, 0], v[bi, k, 1], v[bi, k, 2]),
+                                        (mu[bi, k, 0], mu[bi, k, 1], mu[bi, k, 2]), c)
+            for i in range(3):
+                po[bi, k, i] = pk[i]
+                vo[bi, k, i] = vk[i]
+                muo[bi, k, i] = mk[i]

@@ -8,7 +8,7 @@ import math
 
 import numpy as np
 
-from . import CLEARANCE_FLOOR, EPS, PARALLEL, jit, nmax, nmin, pjit, prange
+from . import CLEARANCE_FLOOR, EPS, PARALLEL, chunk, jit, nmax, nmin, pjit, prange, span
 
 
 @jit
@@ -46,10 +46,26 @@ def _surely_outside(dx, dy, dz, a2, b2, thr, lmax, act):
 
 
 @jit
-def avoidance(p, v, f, lean, center, ax, bx, active, under, latch, delta0, k_o, k_n, vortex, floor,
-              r_drone, floor_length, min_speed, d0sq, mu, latch_out, inside):
-    """laws.avoidance: writes μ ``(B, A, 3)``, the new latch and inside ``(B, A, M)``.
-    ``lean`` ``(B, A, 3)`` is the force that picks the sense on entry (laws.avoidance).
+def _normal(dx, dy, dz, a2, b2):
+    """The outward unit normal ∇ρ/|∇ρ| at the offset d from an envelope's centre, its squared
+    semi-axes a², b² (laws.clearance; +z at the exact centre, where it is undefined)."""
+    gx = dx / a2
+    gy = dy / a2
+    gz = dz / b2
+    gn = math.sqrt(gx * gx + gy * gy + gz * gz)
+    if not gn > EPS:
+        gn = 1.0
+    if gx == 0 and gy == 0 and gz == 0:
+        gz = 1.0
+    return gx / gn, gy / gn, gz / gn
+
+
+@jit
+def avoidance(p, v, f, lean, field, latch, c, mu, latch_out, inside, lanes):
+    """laws.avoidance on the lanes ``lanes`` = (lo, hi): writes μ ``(B, A, 3)``, the new latch and
+    inside ``(B, A, M)``. ``p``, ``v``, ``f`` (F_des) ``(B, A, 3)``; ``lean`` ``(B, A, 3)`` is the force
+    that picks the sense on entry (laws.avoidance); ``field`` an ObstacleField; ``latch`` ``(B, A, M)``
+    int8; ``c`` an :class:`~vapf_env._numba.arrays.Avoid`. Where ``c.vortex`` is False ``latch_out`` is not written.
 
     Outside every influence region an obstacle's term is an exact zero in laws.avoidance
     (barrier, damping and rotational magnitude are all masked to 0 and multiply finite unit
@@ -58,11 +74,12 @@ def avoidance(p, v, f, lean, center, ax, bx, active, under, latch, delta0, k_o, 
 
     Most pairs are far outside: a pair that :func:`_surely_outside` places outside (or at an
     inactive obstacle) with a finite ρ has that exact zero term and is skipped without the
-    divisions and the root. Every other pair computes ρ as written. The heading (atan2, cos, sin) is evaluated at the first pair that needs the vertical
-    tangent or the plane choice (a pair latched horizontally needs neither), |F_des| at the first
+    divisions and the root. Every other pair computes ρ as written. The heading (atan2, cos, sin)
+    is evaluated at the first pair that needs the vertical tangent or the plane choice (a pair latched horizontally needs neither), |F_des| at the first
     rotational term.
     """
-    nb = p.shape[0]
+    center, ax, bx, active, under = field  # an ObstacleField
+    delta0, k_o, k_n, vortex, floor, r_drone, floor_length, min_speed, d0sq = c  # an Avoid
     na = p.shape[1]
     nm = center.shape[1]
     inv_d0 = 1.0 / delta0
@@ -71,7 +88,9 @@ def avoidance(p, v, f, lean, center, ax, bx, active, under, latch, delta0, k_o, 
     b2s = np.empty(nm)
     thrs = np.empty(nm)
     lmaxs = np.empty(nm)
-    for bi in range(nb):
+    lo, count = span(lanes)
+    for lane in range(count):
+        bi = lo + lane
         for j in range(nm):
             aa = ax[bi, j]
             bb = bx[bi, j]
@@ -131,17 +150,7 @@ def avoidance(p, v, f, lean, center, ax, bx, active, under, latch, delta0, k_o, 
                     if vortex:
                         latch_out[bi, ai, j] = 0
                     continue
-                gx = dx / a2
-                gy = dy / a2
-                gz = dz / b2
-                gn = math.sqrt(gx * gx + gy * gy + gz * gz)
-                if not gn > EPS:
-                    gn = 1.0
-                if gx == 0 and gy == 0 and gz == 0:
-                    gz = 1.0
-                nx = gx / gn
-                ny = gy / gn
-                nz = gz / gn
+                nx, ny, nz = _normal(dx, dy, dz, a2, b2)
                 rep = 0.0
                 if ins:
                     rep = k_o * (1.0 / delta - inv_d0) / (delta * delta)
@@ -270,18 +279,21 @@ def obstacle_field(center, radius, height, r_drone, floor, sphere, inflate, a, b
 
 
 @jit
-def follower_force(p, v, pl, vl, k_s, ra2, att_max, k_r, k_v, out, lean):
-    """laws.follower_force into ``out`` ``(B, N, 3)``; its undamped part F_na + F_rn into ``lean``.
+def follower_force(p, v, pl, vl, k_s, ra2, att_max, k_r, k_v, out, lean, lanes):
+    """laws.follower_force of followers ``p``, ``v`` ``(B, N, 3)`` around the leader ``pl``, ``vl``
+    ``(B, 3)`` (gains k_s, r_a², attraction_max, k_r, k_v) on the lanes ``lanes``, into ``out``
+    ``(B, N, 3)``; its undamped part F_na + F_rn into ``lean``.
 
     The pair weight 1/(m·√m), m = max(r², ε) (= 1/m^1.5, written as laws.follower_force writes it;
     ~4x cheaper than pow) is evaluated once per unordered pair: p_i − p_n is the exact negation of
     p_n − p_i in IEEE arithmetic, so both orders have the same r² bit for bit."""
-    nb = p.shape[0]
     nn = p.shape[1]
     mks = -k_s
     mkv = -k_v
     w3 = np.empty((nn, nn))
-    for bi in range(nb):
+    lo, count = span(lanes)
+    for lane in range(count):
+        bi = lo + lane
         for n in range(nn):
             w3[n, n] = 0.0
             for i in range(n + 1, nn):
@@ -363,29 +375,21 @@ def clearance(p, center, ax, bx, dxo, dyo, dzo, delta, nxo, nyo, nzo):
                 b2 = bx[bi, j] * bx[bi, j]
                 rho = math.sqrt((dx * dx + dy * dy) / a2 + dz * dz / b2)
                 delta[bi, ai, j] = nmax(rho - 1.0, CLEARANCE_FLOOR)
-                gx = dx / a2
-                gy = dy / a2
-                gz = dz / b2
-                gn = math.sqrt(gx * gx + gy * gy + gz * gz)
-                if not gn > EPS:
-                    gn = 1.0
-                if gx == 0 and gy == 0 and gz == 0:
-                    gz = 1.0
                 dxo[bi, ai, j] = dx
                 dyo[bi, ai, j] = dy
                 dzo[bi, ai, j] = dz
-                nxo[bi, ai, j] = gx / gn
-                nyo[bi, ai, j] = gy / gn
-                nzo[bi, ai, j] = gz / gn
+                nxo[bi, ai, j], nyo[bi, ai, j], nzo[bi, ai, j] = _normal(dx, dy, dz, a2, b2)
 
 
 @jit
-def leader_force(pl, vl, pt, vt, k_t, k_m, d, out, lean):
+def leader_force(pl, vl, pt, vt, k_t, k_m, d, out, lean, lanes):
     """laws.leader_force for pl, vl ``(B, 1, 3)``, pt, vt ``(B, 3)`` into out ``(B, 1, 3)``; its
     attraction F_a into ``lean``."""
     mkt = -k_t
     mkm = -k_m
-    for bi in range(pl.shape[0]):
+    lo, count = span(lanes)
+    for lane in range(count):
+        bi = lo + lane
         ex = pl[bi, 0, 0] - pt[bi, 0]
         ey = pl[bi, 0, 1] - pt[bi, 1]
         ez = pl[bi, 0, 2] - pt[bi, 2]
@@ -405,14 +409,15 @@ def leader_force(pl, vl, pt, vt, k_t, k_m, d, out, lean):
 
 
 @jit
-def leader_control(pl, vl, pt, vt, k_t, k_m, d, center, ax, bx, active, under, latch, delta0, k_o, k_n, vortex,
-                   floor, r_drone, floor_length, min_speed, d0sq, undamped_sense, f_tmp, lean_tmp, mu, latch_out,
-                   inside):
-    """laws.leader_control: leader_force then avoidance (sense from F_a where ``undamped_sense``,
-    else from F_l), on ``(B, 1, ·)`` views."""
-    leader_force(pl, vl, pt, vt, k_t, k_m, d, f_tmp, lean_tmp)
-    avoidance(pl, vl, f_tmp, lean_tmp if undamped_sense else f_tmp, center, ax, bx, active, under, latch, delta0, k_o, k_n, vortex, floor, r_drone,
-              floor_length, min_speed, d0sq, mu, latch_out, inside)
+def leader_control(pl, vl, pt, vt, field, latch, gains, c, out, latch_out, lanes):
+    """laws.leader_control on the lanes ``lanes``: leader_force then avoidance (sense from F_a where
+    ``gains.undamped_sense``, else from F_l), on ``(B, 1, ·)`` views ``pl``, ``vl``, ``latch`` and
+    ``pt``, ``vt`` ``(B, 3)``. ``gains``: a :class:`~vapf_env._numba.arrays.LeaderGains`; ``c``: an Avoid; ``out``: a
+    :class:`~vapf_env._numba.arrays.LeaderArrays` (μ_l and the inside flags in its ``mu`` and ``inside``)."""
+    k_t, k_m, d, undamped_sense = gains  # a LeaderGains
+    f, lean, mu, inside = out  # a LeaderArrays
+    leader_force(pl, vl, pt, vt, k_t, k_m, d, f, lean, lanes)
+    avoidance(pl, vl, f, lean if undamped_sense else f, field, latch, c, mu, latch_out, inside, lanes)
 
 
 @jit
@@ -441,10 +446,12 @@ def clip_norm(x, limit, out):
 
 
 @jit
-def clip_norm_over(x, limit, out):
-    """laws.normalised on ``(K, 3)`` rows: :func:`clip_norm`, then each component divided by
-    ``limit`` (the same two roundings as clip_norm followed by ``/= limit``)."""
-    for k in range(x.shape[0]):
+def clip_norm_over(x, limit, out, lanes):
+    """laws.normalised on the rows ``lanes`` of ``(K, 3)``: :func:`clip_norm`, then each component
+    divided by ``limit`` (the same two roundings as clip_norm followed by ``/= limit``)."""
+    lo, count = span(lanes)
+    for lane in range(count):
+        k = lo + lane
         a, b, c = _clip_row(x, k, limit)
         out[k, 0] = a / limit
         out[k, 1] = b / limit
@@ -453,16 +460,10 @@ def clip_norm_over(x, limit, out):
 
 # ----------------------------------------------------------------------------- parallel forms
 @pjit
-def avoidance_par(p, v, f, lean, center, ax, bx, active, under, latch, delta0, k_o, k_n, vortex, floor, r_drone,
-                  floor_length, min_speed, d0sq, mu, latch_out, inside, nt):
-    """:func:`avoidance` on ``nt`` chunks of lanes at once (the same call on each chunk's views)."""
-    nb = p.shape[0]
-    for c in prange(nt):
-        lo = c * nb // nt
-        hi = (c + 1) * nb // nt
-        avoidance(p[lo:hi], v[lo:hi], f[lo:hi], lean[lo:hi], center[lo:hi], ax[lo:hi], bx[lo:hi], active[lo:hi],
-                  under[lo:hi], latch[lo:hi], delta0, k_o, k_n, vortex, floor, r_drone, floor_length, min_speed,
-                  d0sq, mu[lo:hi], latch_out[lo:hi], inside[lo:hi])
+def avoidance_par(p, v, f, lean, field, latch, c, mu, latch_out, inside, nt):
+    """:func:`avoidance` on ``nt`` chunks of lanes at once."""
+    for i in prange(nt):
+        avoidance(p, v, f, lean, field, latch, c, mu, latch_out, inside, chunk(i, nt, p.shape[0]))
 
 
 PARALLEL[avoidance] = avoidance_par
@@ -470,31 +471,19 @@ PARALLEL[avoidance] = avoidance_par
 
 @pjit
 def follower_force_par(p, v, pl, vl, k_s, ra2, att_max, k_r, k_v, out, lean, nt):
-    """:func:`follower_force` on ``nt`` chunks of lanes at once (the same call on each chunk's views)."""
-    nb = p.shape[0]
-    for c in prange(nt):
-        lo = c * nb // nt
-        hi = (c + 1) * nb // nt
-        follower_force(p[lo:hi], v[lo:hi], pl[lo:hi], vl[lo:hi], k_s, ra2, att_max, k_r, k_v, out[lo:hi],
-                       lean[lo:hi])
+    """:func:`follower_force` on ``nt`` chunks of lanes at once."""
+    for i in prange(nt):
+        follower_force(p, v, pl, vl, k_s, ra2, att_max, k_r, k_v, out, lean, chunk(i, nt, p.shape[0]))
 
 
 PARALLEL[follower_force] = follower_force_par
 
 
 @pjit
-def leader_control_par(pl, vl, pt, vt, k_t, k_m, d, center, ax, bx, active, under, latch, delta0, k_o, k_n, vortex,
-                       floor, r_drone, floor_length, min_speed, d0sq, undamped_sense, f_tmp, lean_tmp, mu,
-                       latch_out, inside, nt):
-    """:func:`leader_control` on ``nt`` chunks of lanes at once (the same call on each chunk's views)."""
-    nb = pl.shape[0]
-    for c in prange(nt):
-        lo = c * nb // nt
-        hi = (c + 1) * nb // nt
-        leader_control(pl[lo:hi], vl[lo:hi], pt[lo:hi], vt[lo:hi], k_t, k_m, d, center[lo:hi], ax[lo:hi],
-                       bx[lo:hi], active[lo:hi], under[lo:hi], latch[lo:hi], delta0, k_o, k_n, vortex, floor,
-                       r_drone, floor_length, min_speed, d0sq, undamped_sense, f_tmp[lo:hi], lean_tmp[lo:hi],
-                       mu[lo:hi], latch_out[lo:hi], inside[lo:hi])
+def leader_control_par(pl, vl, pt, vt, field, latch, gains, c, out, latch_out, nt):
+    """:func:`leader_control` on ``nt`` chunks of lanes at once."""
+    for i in prange(nt):
+        leader_control(pl, vl, pt, vt, field, latch, gains, c, out, latch_out, chunk(i, nt, pl.shape[0]))
 
 
 PARALLEL[leader_control] = leader_control_par
@@ -502,12 +491,9 @@ PARALLEL[leader_control] = leader_control_par
 
 @pjit
 def clip_norm_over_par(x, limit, out, nt):
-    """:func:`clip_norm_over` on ``nt`` chunks of lanes at once (the same call on each chunk's views)."""
-    nb = x.shape[0]
-    for c in prange(nt):
-        lo = c * nb // nt
-        hi = (c + 1) * nb // nt
-        clip_norm_over(x[lo:hi], limit, out[lo:hi])
+    """:func:`clip_norm_over` on ``nt`` chunks of rows at once."""
+    for i in prange(nt):
+        clip_norm_over(x, limit, out, chunk(i, nt, x.shape[0]))
 
 
 PARALLEL[clip_norm_over] = clip_norm_over_par

@@ -7,24 +7,36 @@ import math
 
 import numpy as np
 
-from . import jit, nmax, nmin
+from ..metrics import MetricArrays, StepMeasures
+from . import jit, nmax, nmin, span
 
 
 @jit
-def metrics_update(dt, time, pos_prev, pos, leader_prev, leader, speed_all, leader_far, error, inside_any,
-                   collided, clearance, pairs, alpha, beta, moving, mu, bank, tol, hold, stall_speed, stall_time,
-                   path, leader_path, err_sum, err_max, err_last, steps, time_acc, t_exit, run_start,
-                   formed_start, reconf, stall_timer, stall_counted, stalls, collisions, min_clear, min_sep,
-                   pair_sum, pair_min, pair_max, heading_sq, pitch_sq, rate_count, prev_alpha, prev_beta,
-                   prev_moving, effort, max_bank):
-    """MetricsAccumulator.update, in place on the accumulator arrays."""
-    nb = pos.shape[0]
+def metrics_update(c, m, acc, lanes):
+    """MetricsAccumulator.update on the lanes ``lanes``, in place on the accumulator's arrays ``acc``
+    (a MetricArrays): ``c`` an :class:`~vapf_env._numba.arrays.Accumulate`, ``m`` the step's
+    :class:`~vapf_env.metrics.StepMeasures`."""
+    dt, tol, hold, stall_speed, stall_time = c  # an Accumulate
+    m = StepMeasures(*m)
+    time, pos_prev, pos, leader_prev, leader = m.time, m.pos_prev, m.pos, m.leader_prev, m.leader
+    speed_all, leader_far, error, inside_any, collided = m.speed_all, m.leader_far, m.error, m.inside_any, m.collided
+    clearance, pairs, alpha, beta, moving, mu, bank = m.clearance, m.pairs, m.alpha, m.beta, m.moving, m.mu, m.bank
+    a = MetricArrays(*acc)
+    path, leader_path, err_sum, err_max, err_last = a.path, a.leader_path, a.err_sum, a.err_max, a.err_last
+    steps, time_acc, t_exit, run_start, formed_start = a.steps, a.time, a.t_exit, a.run_start, a.formed_start
+    reconf, stall_timer, stall_counted, stalls = a.reconf, a.stall_timer, a.stall_counted, a.stalls
+    collisions, min_clear, min_sep, pair_sum = a.collisions, a.min_clear, a.min_sep, a.pair_sum
+    pair_min, pair_max, heading_sq, pitch_sq = a.pair_min, a.pair_max, a.heading_sq, a.pitch_sq
+    rate_count, prev_alpha, prev_beta, prev_moving = a.rate_count, a.prev_alpha, a.prev_beta, a.prev_moving
+    effort, max_bank = a.effort, a.max_bank
     nn = pos.shape[1]
     na = speed_all.shape[1]
     nm = clearance.shape[2]
-    nc = clearance.shape[1]  # N, or 1 for the lane minima of kernels.collisions_min
+    nc = clearance.shape[1]  # N, or 1 for the lane minima of geometry.collisions_min
     npairs = pairs.shape[1]
-    for bi in range(nb):
+    lo, count = span(lanes)
+    for lane in range(count):
+        bi = lo + lane
         for n in range(nn):
             dx = pos[bi, n, 0] - pos_prev[bi, n, 0]
             dy = pos[bi, n, 1] - pos_prev[bi, n, 1]

@@ -7,7 +7,8 @@ import math
 
 import numpy as np
 
-from . import PARALLEL, jit, pjit, prange
+from . import PARALLEL, chunk, jit, pjit, prange, span
+from .arrays import Bodies
 from .laws import _delta
 
 
@@ -33,8 +34,20 @@ def _stable_argsort(key, idx, n):
 
 
 @jit
-def _neighbours_block(px, py, pz, vx, vy, vz, q, w, bi, self_idx, s, vs, out, row0, row1, off, key, idx):
-    """observation._sorted_neighbours for one agent, written at out[row0, row1, off:]."""
+def _work(nn, nm):
+    """The sort's work arrays (key, δ, idx) for N agents and M obstacles."""
+    return np.empty(max(nn, nm)), np.empty(max(nm, 1)), np.empty(max(nn, nm), dtype=np.int64)
+
+
+@jit
+def _neighbours_block(me, q, w, bi, self_idx, scale, dest, work):
+    """observation._sorted_neighbours for one agent ``me`` = (px, py, pz, vx, vy, vz) of lane ``bi``
+    among the points ``q``, ``w`` ``(B, Q, 3)`` (without ``q[bi, self_idx]`` where self_idx >= 0),
+    scaled by ``scale`` = (s, vs), written at ``dest`` = (out, row0, row1, off): out[row0, row1, off:]."""
+    px, py, pz, vx, vy, vz = me
+    s, vs = scale
+    out, row0, row1, off = dest
+    key, _, idx = work
     nq = q.shape[1]
     for k in range(nq):
         dx = q[bi, k, 0] - px
@@ -58,9 +71,15 @@ def _neighbours_block(px, py, pz, vx, vy, vz, q, w, bi, self_idx, s, vs, out, ro
 
 
 @jit
-def _obstacles_block(px, py, pz, center, radius, height, ax, bx, active, bi, s, kobs, out, row0, row1, off,
-                     key, dl, idx):
-    """observation._nearest_obstacles for one agent, written at out[row0, row1, off:off + 7K]."""
+def _obstacles_block(me, field, cyl, bi, s, kobs, dest, work):
+    """observation._nearest_obstacles for one agent at ``me`` = (px, py, pz) of lane ``bi``: the
+    ``kobs`` nearest envelopes of ``field`` (an ObstacleField) of the cylinders ``cyl`` = (radius,
+    height) ``(B, M)``, scaled by ``s``, written at ``dest`` = (out, row0, row1, off)."""
+    px, py, pz = me
+    center, ax, bx, active, _ = field  # an ObstacleField
+    radius, height = cyl
+    out, row0, row1, off = dest
+    key, dl, idx = work
     nm = center.shape[1]
     for j in range(nm):
         d = _delta(px, py, pz, center[bi, j, 0], center[bi, j, 1], center[bi, j, 2], ax[bi, j], bx[bi, j])
@@ -86,70 +105,60 @@ def _obstacles_block(px, py, pz, center, radius, height, ax, bx, active, bi, s, 
 
 
 @jit
-def observe_followers(pos, vel, lpos, lvel, tpos, center, radius, height, ax, bx, active, s, vm, kobs, out):
-    """observation.observe_followers into ``out`` ``(B, N, dim)`` float32."""
-    nb = pos.shape[0]
+def observe_followers(b, field, c, out, lanes):
+    """observation.observe_followers_numpy of the state arrays ``b`` (a Bodies) and envelopes
+    ``field`` (an ObstacleField) with ``c`` (an Observe), on the lanes ``lanes``, into ``out``
+    ``(B, N, dim)`` float32."""
+    b = Bodies(*b)
+    pos, vel, lpos, lvel, tpos = b.pos, b.vel, b.leader_pos, b.leader_vel, b.target_pos
+    s, vm, kobs = c  # an Observe
     nn = pos.shape[1]
-    nm = center.shape[1]
-    key = np.empty(max(nn, nm))
-    dl = np.empty(max(nm, 1))
-    idx = np.empty(max(nn, nm), dtype=np.int64)
+    work = _work(nn, field[0].shape[1])
+    cyl = (b.obstacle_radius, b.obstacle_height)
     vs = 2 * vm
-    for bi in range(nb):
+    lo, count = span(lanes)
+    for lane in range(count):
+        bi = lo + lane
         for n in range(nn):
-            px = pos[bi, n, 0]
-            py = pos[bi, n, 1]
-            pz = pos[bi, n, 2]
-            vx = vel[bi, n, 0]
-            vy = vel[bi, n, 1]
-            vz = vel[bi, n, 2]
-            for c in range(3):
-                out[bi, n, c] = vel[bi, n, c] / vm
-                out[bi, n, 3 + c] = (pos[bi, n, c] - lpos[bi, c]) / s
-                out[bi, n, 6 + c] = (vel[bi, n, c] - lvel[bi, c]) / vs
-                out[bi, n, 9 + c] = (tpos[bi, c] - lpos[bi, c]) / s
-            _neighbours_block(px, py, pz, vx, vy, vz, pos, vel, bi, n, s, vs, out, bi, n, 12, key, idx)
+            me = (pos[bi, n, 0], pos[bi, n, 1], pos[bi, n, 2], vel[bi, n, 0], vel[bi, n, 1], vel[bi, n, 2])
+            for k in range(3):
+                out[bi, n, k] = vel[bi, n, k] / vm
+                out[bi, n, 3 + k] = (pos[bi, n, k] - lpos[bi, k]) / s
+                out[bi, n, 6 + k] = (vel[bi, n, k] - lvel[bi, k]) / vs
+                out[bi, n, 9 + k] = (tpos[bi, k] - lpos[bi, k]) / s
+            _neighbours_block(me, pos, vel, bi, n, (s, vs), (out, bi, n, 12), work)
             if kobs > 0:
-                _obstacles_block(px, py, pz, center, radius, height, ax, bx, active, bi, s, kobs, out, bi, n,
-                                 12 + 6 * (nn - 1), key, dl, idx)
+                _obstacles_block(me[:3], field, cyl, bi, s, kobs, (out, bi, n, 12 + 6 * (nn - 1)), work)
 
 
 @jit
-def observe_leader(pos, vel, lpos, lvel, tpos, tvel, center, radius, height, ax, bx, active, s, vm, kobs, out):
-    """observation.observe_leader into ``out`` ``(B, 1, dim)`` float32."""
-    nb = pos.shape[0]
+def observe_leader(b, field, c, out):
+    """observation.observe_leader_numpy of ``b``, ``field`` and ``c`` as :func:`observe_followers`,
+    into ``out`` ``(B, 1, dim)`` float32."""
+    b = Bodies(*b)
+    pos, vel, lpos, lvel, tpos, tvel = b.pos, b.vel, b.leader_pos, b.leader_vel, b.target_pos, b.target_vel
+    s, vm, kobs = c  # an Observe
     nn = pos.shape[1]
-    nm = center.shape[1]
-    key = np.empty(max(nn, nm))
-    dl = np.empty(max(nm, 1))
-    idx = np.empty(max(nn, nm), dtype=np.int64)
+    work = _work(nn, field[0].shape[1])
+    cyl = (b.obstacle_radius, b.obstacle_height)
     vs = 2 * vm
-    for bi in range(nb):
-        px = lpos[bi, 0]
-        py = lpos[bi, 1]
-        pz = lpos[bi, 2]
-        for c in range(3):
-            out[bi, 0, c] = lvel[bi, c] / vm
-            out[bi, 0, 3 + c] = (tpos[bi, c] - lpos[bi, c]) / s
-            out[bi, 0, 6 + c] = tvel[bi, c] / vm
-        _neighbours_block(px, py, pz, lvel[bi, 0], lvel[bi, 1], lvel[bi, 2], pos, vel, bi, -1, s, vs, out, bi, 0, 9,
-                          key, idx)
+    for bi in range(pos.shape[0]):
+        me = (lpos[bi, 0], lpos[bi, 1], lpos[bi, 2], lvel[bi, 0], lvel[bi, 1], lvel[bi, 2])
+        for k in range(3):
+            out[bi, 0, k] = lvel[bi, k] / vm
+            out[bi, 0, 3 + k] = (tpos[bi, k] - lpos[bi, k]) / s
+            out[bi, 0, 6 + k] = tvel[bi, k] / vm
+        _neighbours_block(me, pos, vel, bi, -1, (s, vs), (out, bi, 0, 9), work)
         if kobs > 0:
-            _obstacles_block(px, py, pz, center, radius, height, ax, bx, active, bi, s, kobs, out, bi, 0,
-                             9 + 6 * nn, key, dl, idx)
+            _obstacles_block(me[:3], field, cyl, bi, s, kobs, (out, bi, 0, 9 + 6 * nn), work)
 
 
 # ----------------------------------------------------------------------------- parallel forms
 @pjit
-def observe_followers_par(pos, vel, lpos, lvel, tpos, center, radius, height, ax, bx, active, s, vm, kobs, out, nt):
-    """:func:`observe_followers` on ``nt`` chunks of lanes at once (the same call on each chunk's views)."""
-    nb = pos.shape[0]
-    for c in prange(nt):
-        lo = c * nb // nt
-        hi = (c + 1) * nb // nt
-        observe_followers(pos[lo:hi], vel[lo:hi], lpos[lo:hi], lvel[lo:hi], tpos[lo:hi], center[lo:hi],
-                          radius[lo:hi], height[lo:hi], ax[lo:hi], bx[lo:hi], active[lo:hi], s, vm, kobs,
-                          out[lo:hi])
+def observe_followers_par(b, field, c, out, nt):
+    """:func:`observe_followers` on ``nt`` chunks of lanes at once."""
+    for i in prange(nt):
+        observe_followers(b, field, c, out, chunk(i, nt, out.shape[0]))
 
 
 PARALLEL[observe_followers] = observe_followers_par

@@ -1,5 +1,6 @@
-"""The core step of :mod:`vapf_env.step` fused into two numba kernels: ``advance`` (integration,
-clock, obstacles, target) and ``step_finish`` (measurements, metric update, outcome, reward)."""
+"""The core step of :mod:`vapf_env.step` as two fused numba kernels: :func:`advance` (the leader
+law, integration, clock, obstacles, target) and :func:`finish` (measurements, metric update,
+outcome, reward), and :class:`StepContext`, which calls them for one core."""
 
 from __future__ import annotations
 
@@ -7,296 +8,257 @@ import math
 
 import numpy as np
 
-from ..metrics import planar_basis
+from ..laws import ObstacleField
+from ..metrics import MetricArrays, planar_basis
 from ..step import Advanced, StepResult, leader_law
-from . import PARALLEL, batched, exact, jit, nmax, pjit, prange
+from . import PARALLEL, chunk, exact, jit, launch, pjit, plain, prange, span
+from .arrays import (Actions, Bodies, Finish, Goal, LeaderArrays, LeaderGains, Motion, Previous, StepOut, Work, avoid,
+                     bodies)
 from .flight import flight3
 from .formation_fit import planar_error
 from .geometry import collisions_min, inside_any
-from .integration import _integrate_rows, integrate
+from .integration import integrate, integrate_rows
 from .laws import leader_control
 from .metrics import metrics_update
 from .targets import target_state
 
 
 @jit
-def step_measure(pos, vel, mu, lpos, lvel, tpos, center, radius, height, ax, bx, active, r_drone, floor, delta0,
-                 mass, gravity, drag_coeff, goal_radius, stall_speed, planar, t2, ss, error, dmin, pairs, hit, inside,
-                 alpha, beta, speed, bank, lift, thrust, speed_all, leader_far, moving, d_goal):
-    """FormationCore.step's measurements after the transition, in one call: collisions (the
-    clearance as its lane minimum ``dmin`` ``(B,)``, collisions_min), the influence-region test,
-    flight angles and aircraft mapping of the followers, the speeds of all agents, the leader's
-    distance to the target, leader_far and moving; with ``planar`` also the formation error
-    (planar_error)."""
-    if planar:
-        planar_error(pos, lpos, t2, ss, error)
-    collisions_min(pos, center, radius, height, active, r_drone, floor, dmin, pairs, hit)
-    inside_any(pos, lpos, center, ax, bx, active, delta0, inside)
-    nb = pos.shape[0]
-    nn = pos.shape[1]
-    flight3(vel, mu, mass, gravity, drag_coeff, alpha, beta, speed, bank, lift, thrust)
-    for bi in range(nb):
+def advance(k, gains, avoid_c, before, path, field, facc, lacc, after, work, lanes):
+    """vapf_env.step.advance on the lanes ``lanes``: the state ``before`` (a Bodies) with follower
+    accelerations ``facc`` ``(B, N, 3)`` into ``after`` (an Advanced), under ``k`` (a Motion). Where
+    ``k.leader_law`` the leader law (``gains``, a LeaderGains, and ``avoid_c``, an Avoid, on the
+    envelopes ``field``, with ``work``, a LeaderArrays) gives the leader's acceleration, else
+    ``lacc`` ``(B, 3)`` does. The target is evaluated on ``path`` (a TargetPath) at the new time.
+    Where not ``k.move`` ``after.obstacle_center`` is not written (it is the carried centre array:
+    center + velocity·dt == center bit for bit)."""
+    k = Motion(*k)
+    s = Bodies(*before)
+    a = Advanced(*after)
+    lim = (k.dt, k.a_max, k.v_max, k.substeps)  # a Limits
+    if k.leader_law:
+        w = LeaderArrays(*work)
+        leader_control(s.leader_pos[:, None], s.leader_vel[:, None], s.target_pos, s.target_vel, field,
+                       s.leader_latch[:, None], gains, avoid_c, w, a.leader_latch[:, None], lanes)
+        integrate(s.leader_pos, s.leader_vel, w.mu[:, 0], lim, (a.leader_pos, a.leader_vel, a.leader_mu), lanes)
+    else:
+        integrate(s.leader_pos, s.leader_vel, lacc, lim, (a.leader_pos, a.leader_vel, a.leader_mu), lanes)
+    integrate_rows(s.pos, s.vel, facc, lim, (a.pos, a.vel, a.mu), lanes)
+    center, ovel, dt = s.obstacle_center, s.obstacle_vel, k.dt
+    lo, count = span(lanes)
+    for lane in range(count):
+        bi = lo + lane
+        a.time[bi] = s.time[bi] + dt
+        a.step[bi] = s.step[bi] + 1
+        if k.move:
+            for j in range(center.shape[1]):
+                for c in range(3):
+                    a.obstacle_center[bi, j, c] = center[bi, j, c] + ovel[bi, j, c] * dt
+    target_state(path, a.time, a.target_pos, a.target_vel, lanes)
+
+
+@jit
+def _measure(k, now, field, act, out, work, lanes):
+    """The measurements of the state ``now`` (a Bodies; envelopes ``field``) after applying
+    ``act.mu``: collisions (the clearance as its lane minimum ``work.dmin``), the influence-region
+    test, the followers' flight angles and aircraft mapping, every agent's speed, the leader's
+    distance to the target, leader_far and moving; the formation error where ``k.planar``."""
+    if k.planar:
+        planar_error(now.pos, now.leader_pos, k.t2, k.ss, out.error, lanes)
+    collisions_min(now.pos, field.center, now.obstacle_radius, now.obstacle_height, field.active, k.r_drone, k.floor,
+                   work.dmin, work.pairs, out.hit, lanes)
+    inside_any(now.pos, now.leader_pos, field, k.delta0, work.inside, lanes)
+    flight3(now.vel, act.mu, (k.mass, k.gravity, k.drag_coeff),
+            (out.alpha, out.beta, work.speed, out.bank, out.lift, out.thrust), lanes)
+    nn = now.pos.shape[1]
+    lvel, lpos, tpos = now.leader_vel, now.leader_pos, now.target_pos
+    lo, count = span(lanes)
+    for lane in range(count):
+        bi = lo + lane
         for n in range(nn):
-            s = speed[bi, n]
-            speed_all[bi, n] = s
-            moving[bi, n] = s >= stall_speed
+            s = work.speed[bi, n]
+            work.speed_all[bi, n] = s
+            work.moving[bi, n] = s >= k.stall_speed
         vx = lvel[bi, 0]
         vy = lvel[bi, 1]
         vz = lvel[bi, 2]
-        speed_all[bi, nn] = math.sqrt(vx * vx + vy * vy + vz * vz)
+        work.speed_all[bi, nn] = math.sqrt(vx * vx + vy * vy + vz * vz)
         ex = lpos[bi, 0] - tpos[bi, 0]
         ey = lpos[bi, 1] - tpos[bi, 1]
         ez = lpos[bi, 2] - tpos[bi, 2]
         dg = math.sqrt(ex * ex + ey * ey + ez * ez)
-        d_goal[bi] = dg
-        leader_far[bi] = dg > goal_radius
+        work.d_goal[bi] = dg
+        work.leader_far[bi] = dg > k.goal_radius
 
 
 @jit
-def step_tail(lpos, goal_pos, prev_lpos, prev_tpos, d_goal, time, goal_time, step, horizon_steps, hit, n_collisions,
-              formed_start, hold_time, tol, error, goal_radius, v_dt, w_formation, w_collision, w_progress, w_effort,
-              w_residual, mu, a_max, residual, has_residual, acc_success, time_to_goal, success, terminated,
-              truncated, reward):
-    """FormationCore.step's success / termination logic, MetricsAccumulator.mark_success and
-    core.shaped_reward, in one call."""
-    nb = mu.shape[0]
-    nn = mu.shape[1]
-    mwf = -w_formation
-    mwe = -w_effort
-    for bi in range(nb):
-        gx = lpos[bi, 0] - goal_pos[bi, 0]
-        gy = lpos[bi, 1] - goal_pos[bi, 1]
-        gz = lpos[bi, 2] - goal_pos[bi, 2]
-        near_goal = math.sqrt(gx * gx + gy * gy + gz * gz) < goal_radius
-        t = time[bi]
-        h = hit[bi]
-        clean = (not h) and n_collisions[bi] == 0 and near_goal and (t >= goal_time[bi] - 1e-9)
-        at_horizon = step[bi] >= horizon_steps
-        fs = formed_start[bi]
+def _outcome(k, now, prev, goal, act, acc, out, work, lanes):
+    """The success / termination logic, MetricsAccumulator.mark_success and step.shaped_reward of
+    the step from ``prev`` (a Previous) to ``now``, into ``out`` and ``acc`` (a MetricArrays)."""
+    nn = act.mu.shape[1]
+    mwf = -k.w_formation
+    mwe = -k.w_effort
+    mu, residual, a_max = act.mu, act.residual, k.a_max
+    lo, count = span(lanes)
+    for lane in range(count):
+        bi = lo + lane
+        gx = now.leader_pos[bi, 0] - goal.pos[bi, 0]
+        gy = now.leader_pos[bi, 1] - goal.pos[bi, 1]
+        gz = now.leader_pos[bi, 2] - goal.pos[bi, 2]
+        near_goal = math.sqrt(gx * gx + gy * gy + gz * gz) < k.goal_radius
+        t = now.time[bi]
+        h = out.hit[bi]
+        clean = (not h) and acc.collisions[bi] == 0 and near_goal and (t >= goal.time[bi] - 1e-9)
+        at_horizon = now.step[bi] >= k.horizon_steps
+        fs = acc.formed_start[bi]
         formed_for = 0.0 if fs != fs else t - fs
-        held = formed_for >= hold_time - 1e-9
-        e = error[bi]
-        ok = clean and (held or (at_horizon and (e <= tol)))
-        success[bi] = ok
-        if ok and not acc_success[bi]:
-            time_to_goal[bi] = t
-        acc_success[bi] = acc_success[bi] or ok
+        held = formed_for >= k.hold_time - 1e-9
+        e = out.error[bi]
+        ok = clean and (held or (at_horizon and (e <= k.formation_tol)))
+        out.success[bi] = ok
+        if ok and not acc.success[bi]:
+            acc.time_to_goal[bi] = t
+        acc.success[bi] = acc.success[bi] or ok
         term = h or ok
-        terminated[bi] = term
-        truncated[bi] = at_horizon and not term
-        px = prev_lpos[bi, 0] - prev_tpos[bi, 0]
-        py = prev_lpos[bi, 1] - prev_tpos[bi, 1]
-        pz = prev_lpos[bi, 2] - prev_tpos[bi, 2]
-        progress = (math.sqrt(px * px + py * py + pz * pz) - d_goal[bi]) / v_dt
+        out.terminated[bi] = term
+        out.truncated[bi] = at_horizon and not term
+        px = prev.leader_pos[bi, 0] - prev.target_pos[bi, 0]
+        py = prev.leader_pos[bi, 1] - prev.target_pos[bi, 1]
+        pz = prev.leader_pos[bi, 2] - prev.target_pos[bi, 2]
+        progress = (math.sqrt(px * px + py * py + pz * pz) - work.d_goal[bi]) / k.v_dt
         coll = 1.0 if h else 0.0
-        shared = mwf * e - w_collision * coll + w_progress * progress
+        shared = mwf * e - k.w_collision * coll + k.w_progress * progress
         for n in range(nn):
             a0 = mu[bi, n, 0] / a_max
             a1 = mu[bi, n, 1] / a_max
             a2 = mu[bi, n, 2] / a_max
             own = mwe * (a0 * a0 + a1 * a1 + a2 * a2)
-            if has_residual:
+            if act.has_residual:
                 r0 = residual[bi, n, 0]
                 r1 = residual[bi, n, 1]
                 r2 = residual[bi, n, 2]
-                own = own - w_residual * (r0 * r0 + r1 * r1 + r2 * r2)
-            reward[bi, n] = shared + own
+                own = own - k.w_residual * (r0 * r0 + r1 * r1 + r2 * r2)
+            out.reward[bi, n] = shared + own
 
 
 @jit
-def step_finish(pos, vel, mu, lpos, lvel, tpos, center, radius, height, ax, bx, active, r_drone, floor, delta0,
-                mass, gravity, drag_coeff, goal_radius, stall_speed, planar, t2, ss, error, dmin, pairs, hit, inside,
-                alpha, beta, speed, bank, lift, thrust, speed_all, leader_far, moving, d_goal,
-                dt, time, pos_prev, lpos_prev, clearance, m_tol, m_hold, m_stall_speed, stall_time, path, leader_path, err_sum,
-                err_max, err_last, steps, time_acc, t_exit, run_start, formed_start, reconf, stall_timer,
-                stall_counted, stalls, collisions, min_clear, min_sep, pair_sum, pair_min, pair_max, heading_sq,
-                pitch_sq, rate_count, prev_alpha, prev_beta, prev_moving, effort, max_bank,
-                goal_pos, tpos_prev, goal_time, step, horizon_steps, hold_time, tol, t_goal_radius, v_dt,
-                w_formation,
-                w_collision, w_progress, w_effort, w_residual, a_max, residual, has_residual, acc_success,
-                time_to_goal, success, terminated, truncated, reward):
-    """FormationCore.step after the transition in one call: :func:`step_measure`, then
-    :func:`metrics_update` (the accumulator's arrays; ``clearance`` is the view of ``dmin`` that
-    step_measure's caller gives it), then :func:`step_tail`, on the same arrays in the same order
-    as the three separate calls (which cost more to enter at small B than they compute)."""
-    step_measure(pos, vel, mu, lpos, lvel, tpos, center, radius, height, ax, bx, active, r_drone, floor, delta0,
-                 mass, gravity, drag_coeff, goal_radius, stall_speed, planar, t2, ss, error, dmin, pairs, hit,
-                 inside, alpha, beta, speed, bank, lift, thrust, speed_all, leader_far, moving, d_goal)
-    metrics_update(dt, time, pos_prev, pos, lpos_prev, lpos, speed_all, leader_far, error, inside, hit, clearance,
-                   pairs, alpha, beta, moving, mu, bank, m_tol, m_hold, m_stall_speed, stall_time, path, leader_path,
-                   err_sum, err_max, err_last, steps, time_acc, t_exit, run_start, formed_start, reconf,
-                   stall_timer, stall_counted, stalls, collisions, min_clear, min_sep, pair_sum, pair_min, pair_max,
-                   heading_sq, pitch_sq, rate_count, prev_alpha, prev_beta, prev_moving, effort, max_bank)
-    step_tail(lpos, goal_pos, lpos_prev, tpos_prev, d_goal, time, goal_time, step, horizon_steps, hit, collisions,
-              formed_start, hold_time, tol, error, t_goal_radius, v_dt, w_formation, w_collision, w_progress,
-              w_effort, w_residual, mu, a_max, residual, has_residual, acc_success, time_to_goal, success,
-              terminated, truncated, reward)
-
-
-@jit
-def advance(pos, vel, facc, lpos, lvel, lacc, dt, a_max, v_max, substeps, time, step, center, ovel, kind, start,
-            velocity, amplitude, omega, radius, phase, motion_time, points, arclen, speed, pos_o, vel_o, mu_o,
-            lpos_o, lvel_o, lmu_o, time_o, step_o, center_o, tpos, tvel, move):
-    """core.transition after the leader's controller, in one call: integrate followers and leader,
-    advance time, step and obstacles, and evaluate the target at the new time. With ``move``
-    False ``center_o`` is not written (the caller knows center + ovel·dt == center bit for bit:
-    every ovel is ±0, dt finite, no centre is −0.0 or NaN)."""
-    _integrate_rows(pos, vel, facc, dt, a_max, v_max, substeps, pos_o, vel_o, mu_o)
-    integrate(lpos, lvel, lacc, dt, a_max, v_max, substeps, lpos_o, lvel_o, lmu_o)
-    for bi in range(time.shape[0]):
-        time_o[bi] = time[bi] + dt
-        step_o[bi] = step[bi] + 1
-        if move:
-            for j in range(center.shape[1]):
-                for c in range(3):
-                    center_o[bi, j, c] = center[bi, j, c] + ovel[bi, j, c] * dt
-    target_state(kind, start, velocity, amplitude, omega, radius, phase, motion_time, points, arclen, speed, time_o,
-                 tpos, tvel)
+def finish(k, now, prev, field, act, goal, acc, out, work, lanes):
+    """vapf_env.step.finish on the lanes ``lanes``, in one call: :func:`_measure`, then
+    :func:`metrics_update` of ``acc`` (a MetricArrays; the clearance is ``work.clearance``, the
+    view of the lane minima), then :func:`_outcome`. ``k``: a Finish; ``now``: a Bodies; ``prev``:
+    a Previous; ``field``: the envelopes of ``now``; ``act``: an Actions; ``goal``: a Goal; ``out``:
+    a StepOut; ``work``: a Work. (The three parts are one kernel: at small B, entering a kernel
+    costs more than they compute.)"""
+    k = Finish(*k)
+    field = ObstacleField(*field)
+    now = Bodies(*now)
+    prev = Previous(*prev)
+    act = Actions(*act)
+    goal = Goal(*goal)
+    acc = MetricArrays(*acc)
+    out = StepOut(*out)
+    work = Work(*work)
+    _measure(k, now, field, act, out, work, lanes)
+    metrics_update((k.dt, k.formation_tol, k.hold_time, k.stall_speed, k.stall_time),
+                   (now.time, prev.pos, now.pos, prev.leader_pos, now.leader_pos, work.speed_all, work.leader_far,
+                    out.error, work.inside, out.hit, work.clearance, work.pairs, out.alpha, out.beta, work.moving,
+                    act.mu, out.bank), acc, lanes)
+    _outcome(k, now, prev, goal, act, acc, out, work, lanes)
 
 
 # ----------------------------------------------------------------------------- parallel forms
 @pjit
-def advance_par(pos, vel, facc, lpos, lvel, lacc, dt, a_max, v_max, substeps, time, step, center, ovel, kind,
-                start, velocity, amplitude, omega, radius, phase, motion_time, points, arclen, speed, pos_o, vel_o,
-                mu_o, lpos_o, lvel_o, lmu_o, time_o, step_o, center_o, tpos, tvel, move, nt):
-    """:func:`advance` on ``nt`` chunks of lanes at once (the same call on each chunk's views)."""
-    nb = pos.shape[0]
-    for c in prange(nt):
-        lo = c * nb // nt
-        hi = (c + 1) * nb // nt
-        advance(pos[lo:hi], vel[lo:hi], facc[lo:hi], lpos[lo:hi], lvel[lo:hi], lacc[lo:hi], dt, a_max, v_max,
-                substeps, time[lo:hi], step[lo:hi], center[lo:hi], ovel[lo:hi], kind[lo:hi], start[lo:hi],
-                velocity[lo:hi], amplitude[lo:hi], omega[lo:hi], radius[lo:hi], phase[lo:hi], motion_time[lo:hi],
-                points[lo:hi], arclen[lo:hi], speed[lo:hi], pos_o[lo:hi], vel_o[lo:hi], mu_o[lo:hi], lpos_o[lo:hi],
-                lvel_o[lo:hi], lmu_o[lo:hi], time_o[lo:hi], step_o[lo:hi], center_o[lo:hi], tpos[lo:hi],
-                tvel[lo:hi], move)
+def advance_par(k, gains, avoid_c, before, path, field, facc, lacc, after, work, nt):
+    """:func:`advance` on ``nt`` chunks of lanes at once."""
+    for i in prange(nt):
+        advance(k, gains, avoid_c, before, path, field, facc, lacc, after, work, chunk(i, nt, facc.shape[0]))
 
 
 PARALLEL[advance] = advance_par
 
 
 @pjit
-def step_finish_par(pos, vel, mu, lpos, lvel, tpos, center, radius, height, ax, bx, active, r_drone, floor, delta0,
-                    mass, gravity, drag_coeff, goal_radius, stall_speed, planar, t2, ss, error, dmin, pairs, hit,
-                    inside, alpha, beta, speed, bank, lift, thrust, speed_all, leader_far, moving, d_goal, dt,
-                    time, pos_prev, lpos_prev, clearance, m_tol, m_hold, m_stall_speed, stall_time, path,
-                    leader_path, err_sum, err_max, err_last, steps, time_acc, t_exit, run_start, formed_start,
-                    reconf, stall_timer, stall_counted, stalls, collisions, min_clear, min_sep, pair_sum, pair_min,
-                    pair_max, heading_sq, pitch_sq, rate_count, prev_alpha, prev_beta, prev_moving, effort,
-                    max_bank, goal_pos, tpos_prev, goal_time, step, horizon_steps, hold_time, tol, t_goal_radius,
-                    v_dt, w_formation, w_collision, w_progress, w_effort, w_residual, a_max, residual,
-                    has_residual, acc_success, time_to_goal, success, terminated, truncated, reward, nt):
-    """:func:`step_finish` on ``nt`` chunks of lanes at once (the same call on each chunk's views)."""
-    nb = pos.shape[0]
-    for c in prange(nt):
-        lo = c * nb // nt
-        hi = (c + 1) * nb // nt
-        step_finish(pos[lo:hi], vel[lo:hi], mu[lo:hi], lpos[lo:hi], lvel[lo:hi], tpos[lo:hi], center[lo:hi],
-                    radius[lo:hi], height[lo:hi], ax[lo:hi], bx[lo:hi], active[lo:hi], r_drone, floor, delta0,
-                    mass, gravity, drag_coeff, goal_radius, stall_speed, planar, t2, ss, error[lo:hi], dmin[lo:hi],
-                    pairs[lo:hi], hit[lo:hi], inside[lo:hi], alpha[lo:hi], beta[lo:hi], speed[lo:hi], bank[lo:hi],
-                    lift[lo:hi], thrust[lo:hi], speed_all[lo:hi], leader_far[lo:hi], moving[lo:hi], d_goal[lo:hi],
-                    dt, time[lo:hi], pos_prev[lo:hi], lpos_prev[lo:hi], clearance[lo:hi], m_tol, m_hold,
-                    m_stall_speed, stall_time, path[lo:hi], leader_path[lo:hi], err_sum[lo:hi], err_max[lo:hi],
-                    err_last[lo:hi], steps[lo:hi], time_acc[lo:hi], t_exit[lo:hi], run_start[lo:hi],
-                    formed_start[lo:hi], reconf[lo:hi], stall_timer[lo:hi], stall_counted[lo:hi], stalls[lo:hi],
-                    collisions[lo:hi], min_clear[lo:hi], min_sep[lo:hi], pair_sum[lo:hi], pair_min[lo:hi],
-                    pair_max[lo:hi], heading_sq[lo:hi], pitch_sq[lo:hi], rate_count[lo:hi], prev_alpha[lo:hi],
-                    prev_beta[lo:hi], prev_moving[lo:hi], effort[lo:hi], max_bank[lo:hi], goal_pos[lo:hi],
-                    tpos_prev[lo:hi], goal_time[lo:hi], step[lo:hi], horizon_steps, hold_time, tol, t_goal_radius,
-                    v_dt, w_formation, w_collision, w_progress, w_effort, w_residual, a_max, residual[lo:hi],
-                    has_residual, acc_success[lo:hi], time_to_goal[lo:hi],
-                    success[lo:hi], terminated[lo:hi], truncated[lo:hi], reward[lo:hi])
+def finish_par(k, now, prev, field, act, goal, acc, out, work, nt):
+    """:func:`finish` on ``nt`` chunks of lanes at once."""
+    for i in prange(nt):
+        finish(k, now, prev, field, act, goal, acc, out, work, chunk(i, nt, now[0].shape[0]))
 
 
-PARALLEL[step_finish] = step_finish_par
+PARALLEL[finish] = finish_par
 
 
 # ----------------------------------------------------------------------------- the caller
 class StepContext:
     """The numba backend's step context of one core: the config's scalars as the kernels take them
-    (converted once) and the work arrays the kernels overwrite at every step."""
+    (converted once, at construction) and the work arrays the kernels overwrite at every step.
 
-    def __init__(self, c, template, horizon_steps, b, n, m):
-        g, w = c.gains, c.reward
-        self.template = template
+    ``config``, ``template`` ``(N, 3)``, ``horizon_steps``: the core's; ``b``, ``n``, ``m``: its B,
+    N and M."""
+
+    def __init__(self, config, template, horizon_steps, b, n, m):
+        c, g, w = config, config.gains, config.reward
         t2, planar = planar_basis(template)
+        self.template = template
         self.planar = bool(planar)
-        self.t2 = np.zeros((n, 2)) if t2 is None else np.ascontiguousarray(t2)
-        self.ss = float((template * template).sum())
-        self.horizon_steps = int(horizon_steps)
-        self.motion = (float(c.dt), float(c.a_max), float(c.v_max), int(c.substeps))
         self.leader_law = leader_law(c)
         self.vortex = c.leader != "conventional"
-        self.leader_gains = (float(g.k_t), float(g.k_m), float(g.d))
-        self.leader_tail = (float(g.delta0), float(g.k_o), float(g.k_n), self.vortex, bool(c.floor), float(c.r_drone),
-                            float(c.floor_length), float(c.stall_speed), float(g.delta0**2), bool(g.undamped_sense))
-        self.measure = (float(c.r_drone), bool(c.floor), float(g.delta0), float(c.mass), float(c.gravity),
-                        float(c.drag_coeff), float(c.goal_radius), float(c.stall_speed))
-        self.accumulate = (float(c.formation_tol), float(c.hold_time), float(c.stall_speed), float(c.stall_time))
-        self.tail = (float(c.hold_time), float(c.formation_tol), float(c.goal_radius), float(c.v_max * c.dt),
-                     float(w.formation), float(w.collision), float(w.progress), float(w.effort), float(w.residual))
-        self.dt, self.a_max = float(c.dt), float(c.a_max)
+        self._motion = (float(c.dt), float(c.a_max), float(c.v_max), int(c.substeps), self.leader_law)
+        self._gains = plain(LeaderGains(float(g.k_t), float(g.k_m), float(g.d), bool(g.undamped_sense)))
+        self._avoid = avoid(g, vortex=self.vortex, floor=c.floor, r_drone=c.r_drone, floor_length=c.floor_length,
+                            min_speed=c.stall_speed)
+        self._finish = plain(Finish(
+            dt=float(c.dt), r_drone=float(c.r_drone), floor=bool(c.floor), delta0=float(g.delta0), mass=float(c.mass),
+            gravity=float(c.gravity), drag_coeff=float(c.drag_coeff), goal_radius=float(c.goal_radius),
+            stall_speed=float(c.stall_speed), stall_time=float(c.stall_time), formation_tol=float(c.formation_tol),
+            hold_time=float(c.hold_time), planar=self.planar,
+            t2=np.zeros((n, 2)) if t2 is None else np.ascontiguousarray(t2),
+            ss=float((template * template).sum()), horizon_steps=int(horizon_steps), v_dt=float(c.v_max * c.dt),
+            a_max=float(c.a_max), w_formation=float(w.formation), w_collision=float(w.collision),
+            w_progress=float(w.progress), w_effort=float(w.effort), w_residual=float(w.residual)))
+        self._no_leader_accel = np.empty((0, 3))
         # work arrays: every element is written by the kernels before it is read
-        self.leader_work = (np.empty((b, 1, 3)), np.empty((b, 1, 3)), np.empty((b, 1, 3)),
-                            np.empty((b, 1, m), dtype=bool))
+        self._leader_work = plain(LeaderArrays(np.empty((b, 1, 3)), np.empty((b, 1, 3)), np.empty((b, 1, 3)),
+                                               np.empty((b, 1, m), dtype=bool)))
         dmin = np.empty(b)
-        # the clearance reduced to its lane minimum (all the accumulator reads of it), as (B, 1, 1)
-        self.measure_work = (dmin, dmin.reshape(b, 1, 1) if m else np.empty((b, n, 0)),
-                             np.empty((b, n * (n - 1) // 2)), np.empty(b, dtype=bool), np.empty((b, n)),
-                             np.empty((b, n + 1)), np.empty(b, dtype=bool), np.empty((b, n), dtype=bool), np.empty(b))
+        self._work = plain(Work(
+            dmin=dmin, clearance=dmin.reshape(b, 1, 1) if m else np.empty((b, n, 0)),
+            pairs=np.empty((b, n * (n - 1) // 2)), inside=np.empty(b, dtype=bool), speed=np.empty((b, n)),
+            speed_all=np.empty((b, n + 1)), leader_far=np.empty(b, dtype=bool), moving=np.empty((b, n), dtype=bool),
+            d_goal=np.empty(b)))
 
     def advance(self, state, leader_field, follower_accel, leader_accel, obstacles_move):
+        """:meth:`vapf_env.backend.Backend.advance`."""
         b, n = state.pos.shape[:2]
         m = state.obstacle_center.shape[1]
         facc = exact(follower_accel, (b, n, 3))
-        if self.leader_law:
-            w1, w2, lmu_cmd, inside = self.leader_work
-            latch = state.leader_latch
-            new_latch = np.empty((b, 1, m), dtype=np.int8) if self.vortex else latch[:, None]
-            f = leader_field
-            batched(leader_control, b)(
-                state.leader_pos[:, None], state.leader_vel[:, None], state.target_pos, state.target_vel,
-                *self.leader_gains, f.center, f.a, f.b, f.active, f.under_allowed, latch[:, None], *self.leader_tail,
-                w1, w2, lmu_cmd, new_latch if self.vortex else inside.view(np.int8), inside)
-            lacc = lmu_cmd[:, 0]
-            latch = new_latch[:, 0] if self.vortex else latch
-        else:
-            lacc = exact(leader_accel, (b, 3))
-            latch = state.leader_latch
-        pos, vel, mu = np.empty((b, n, 3)), np.empty((b, n, 3)), np.empty((b, n, 3))
-        lpos, lvel, lmu = np.empty((b, 3)), np.empty((b, 3)), np.empty((b, 3))
-        time, stp = np.empty(b), np.empty(b, dtype=np.int64)
+        law = self.leader_law
+        # (where the law drives the leader no acceleration is given; where not, the field is unread)
+        lacc = self._no_leader_accel if law else exact(leader_accel, (b, 3))
+        field = tuple(leader_field if law else state.obstacle_field())
+        # the new arrays, as views of three blocks (fewer allocations: at small B they cost more
+        # than the arithmetic)
+        pos, vel, mu = np.empty((3, b, n, 3))
+        lpos, lvel, tpos, tvel, lmu = np.empty((5, b, 3))
+        time = np.empty(b)
         center = np.empty((b, m, 3)) if obstacles_move else state.obstacle_center
-        tpos, tvel = np.empty((b, 3)), np.empty((b, 3))
-        batched(advance, b)(
-            state.pos, state.vel, facc, state.leader_pos, state.leader_vel, lacc, *self.motion, state.time,
-            state.step, state.obstacle_center, state.obstacle_vel, *state.target, pos, vel, mu, lpos, lvel, lmu, time,
-            stp, center, tpos, tvel, bool(obstacles_move))
-        return Advanced(pos, vel, lpos, lvel, tpos, tvel, center, time, stp, latch, mu, lmu)
+        out = Advanced(pos, vel, lpos, lvel, tpos, tvel, center, time, np.empty(b, dtype=np.int64),
+                       np.empty((b, m), dtype=np.int8) if law and self.vortex else state.leader_latch, mu, lmu)
+        k = self._motion + (bool(obstacles_move),)  # a Motion
+        launch(advance, b, k, self._gains, self._avoid, bodies(state), tuple(state.target), field, facc, lacc,
+               tuple(out), self._leader_work)
+        return out
 
     def finish(self, prev, new, moved, acc, goal_pos, goal_time, residual, error):
+        """:meth:`vapf_env.backend.Backend.finish`; ``error``: the formation error ``(B,)`` where the
+        template is not planar (computed by the caller), else None (computed here)."""
         b, n = new.pos.shape[:2]
         mu = moved.mu
-        if error is None:
-            error = np.empty(b)
-        field = new.obstacle_field()
-        dmin, dist, pairs, inside_any, speed, speed_all, leader_far, moving, d_goal = self.measure_work
-        hit, success, terminated, truncated = (np.empty(b, dtype=bool) for _ in range(4))
-        alpha, beta, bank, lift, thrust = (np.empty((b, n)) for _ in range(5))
-        reward = np.empty((b, n))
-        has_residual = residual is not None
-        residual = exact(residual, (b, n, 3)) if has_residual else mu
-        a = acc.arrays
-        batched(step_finish, b)(
-            new.pos, new.vel, mu, new.leader_pos, new.leader_vel, new.target_pos, field.center, new.obstacle_radius,
-            new.obstacle_height, field.a, field.b, field.active, *self.measure, self.planar, self.t2, self.ss, error,
-            dmin, pairs, hit, inside_any, alpha, beta, speed, bank, lift, thrust, speed_all, leader_far, moving, d_goal,
-            self.dt, new.time, prev.pos, prev.leader_pos, dist, *self.accumulate, a.path, a.leader_path, a.err_sum,
-            a.err_max, a.err_last, a.steps, a.time, a.t_exit, a.run_start, a.formed_start, a.reconf, a.stall_timer,
-            a.stall_counted, a.stalls, a.collisions, a.min_clear, a.min_sep, a.pair_sum, a.pair_min, a.pair_max,
-            a.heading_sq, a.pitch_sq, a.rate_count, a.prev_alpha, a.prev_beta, a.prev_moving, a.effort, a.max_bank,
-            goal_pos, prev.target_pos, goal_time, new.step, self.horizon_steps, *self.tail, self.a_max, residual,
-            has_residual, a.success, a.time_to_goal, success, terminated, truncated, reward)
+        flags = np.empty((4, b), dtype=bool)  # hit, success, terminated, truncated (views of two blocks,
+        per_drone = np.empty((6, b, n))  # reward, alpha, beta, bank, lift, thrust    as in advance)
+        out = (np.empty(b) if error is None else error, *flags, *per_drone)  # a StepOut
+        act = (mu, mu, False) if residual is None else (mu, exact(residual, (b, n, 3)), True)  # an Actions
+        launch(finish, b, self._finish, bodies(new), (prev.pos, prev.leader_pos, prev.target_pos),
+               tuple(new.obstacle_field()), act, (goal_pos, goal_time), tuple(acc.arrays), out, self._work)
+        error, hit, success, terminated, truncated, reward, alpha, beta, bank, lift, thrust = out
         air = {"alpha": alpha, "beta": beta, "bank": bank, "lift": lift, "thrust": thrust}
         return StepResult(reward, terminated, truncated, hit, success, error, air, mu, moved.leader_mu)

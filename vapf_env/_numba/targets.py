@@ -4,15 +4,18 @@ from __future__ import annotations
 
 import math
 
-from . import jit, nmin
+from . import jit, nmin, span
 
 
 @jit
-def target_state(kind, start, velocity, amplitude, omega, radius, phase, motion_time, points, arclen,
-                 speed, t, pos, vel):
-    """scenarios.target_state into pos, vel ``(B, 3)``."""
+def target_state(path, t, pos, vel, lanes):
+    """scenarios.target_state of ``path`` (a TargetPath) at times ``t`` ``(B,)`` on the lanes
+    ``lanes``, into pos, vel ``(B, 3)``."""
+    kind, start, velocity, amplitude, omega, radius, phase, motion_time, points, arclen, speed = path
     nw = arclen.shape[1]
-    for bi in range(t.shape[0]):
+    lo, count = span(lanes)
+    for lane in range(count):
+        bi = lo + lane
         tt = t[bi]
         mt = motion_time[bi]
         moving = tt < mt
