@@ -31,8 +31,8 @@ import numpy as np
 from . import dynamics, geometry, laws, metrics, observation, scenarios, step
 from .laws import ObstacleField
 
-__all__ = ["Backend", "NumpyBackend", "NumbaBackend", "BACKENDS", "available_backends", "get_backend",
-           "set_backend", "use_backend"]
+__all__ = ["Backend", "NumpyBackend", "NumbaBackend", "BACKENDS", "DEFAULT", "available_backends", "get_backend",
+           "set_backend", "use_backend", "resolve"]
 
 #: the backend names, in order of preference
 BACKENDS = ("numba", "numpy")

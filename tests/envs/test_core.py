@@ -227,3 +227,31 @@ def test_removed_reward_weights_load_only_as_zero():
         RewardWeights.from_dict({"radial_l2": 0.0})
     with pytest.raises(TypeError):
         RewardWeights(radial=0.0)
+
+
+def test_backend_is_chosen_once_and_kept_by_the_core():
+    """The process-wide backend comes from VAPF_BACKEND (VAPF_NO_NUMBA=1 means numpy), use_backend
+    changes it for a block, and a core keeps the backend it was built with."""
+    import os
+    import subprocess
+    import sys
+
+    from vapf_env import backend
+
+    with backend.use_backend("numpy") as b:
+        assert backend.get_backend() is b and b.name == "numpy"
+        core = FormationCore("paper")
+        other = FormationCore("paper", backend=backend.available_backends()[0])
+    assert core.backend.name == "numpy" and other.backend.name == backend.available_backends()[0]
+    assert backend.get_backend().name == backend.DEFAULT
+    with pytest.raises(ValueError, match="unknown backend"):
+        backend.set_backend("cuda")
+    with pytest.raises(TypeError, match="backend must be"):
+        FormationCore("paper", backend=3)
+    probe = "import vapf_env.backend as b; print(b.get_backend().name)"
+    for env, want in (({"VAPF_BACKEND": "numpy"}, "numpy"), ({"VAPF_NO_NUMBA": "1"}, "numpy"),
+                      ({"VAPF_BACKEND": "Numba", "VAPF_NO_NUMBA": "1"}, "contradicts"),
+                      ({"VAPF_BACKEND": "jax"}, "must be one of")):
+        run = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
+                             env={**os.environ, "VAPF_BACKEND": "", "VAPF_NO_NUMBA": "", **env})
+        assert want in run.stdout + run.stderr, (env, run.stdout, run.stderr[-500:])
