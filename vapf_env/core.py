@@ -135,6 +135,7 @@ class FormationCore:
         self.num_obstacles = int(self.config.max_obstacles)
         self.horizon_steps = max(1, int(round(self.config.horizon / self.config.dt)))
         self.template = thomson_template(self.num_followers, self.config.gains.r_a)
+        self._leader_law = leader_law(self.config)
         self._leader_inflate = leader_inflate(self.config)
         # the envelopes the core computes for every state it builds: the followers' and the leader law's
         self._inflates = tuple(sorted({0.0, self._leader_inflate}))
@@ -302,10 +303,12 @@ class FormationCore:
         if not self._started:
             raise RuntimeError("step() called before reset()")
         prev = self.state
-        law = _check_leader_accel(self.config, leader_accel)
-        field = prev.obstacle_field(self._leader_inflate) if law else None
-        moved = self.backend.advance(self._ctx, prev, field, follower_accel, None if law else leader_accel,
-                                     self._obstacles_move)
+        if self._leader_law:
+            moved = self.backend.advance(self._ctx, prev, prev.obstacle_field(self._leader_inflate), follower_accel,
+                                         None, self._obstacles_move)
+        else:
+            _check_leader_accel(self.config, leader_accel)
+            moved = self.backend.advance(self._ctx, prev, None, follower_accel, leader_accel, self._obstacles_move)
         new = self.state = _next_state(prev, moved)
         self._remember_fields(new, prev)
         res = self.backend.finish(self._ctx, prev, new, moved, self.metrics, self.goal_pos, self.goal_time,

@@ -60,13 +60,19 @@ import os
 import numba
 import numpy as np
 
-__all__ = ["jit", "pjit", "prange", "nmax", "nmin", "exact", "plain", "chunk", "span", "set_num_threads",
+__all__ = ["jit", "jit_inline", "pjit", "prange", "nmax", "nmin", "exact", "plain", "chunk", "span", "set_num_threads",
            "get_num_threads", "thread_count", "threads_for", "launch", "PARALLEL_MIN_LANES"]
 
 
 def jit(fn):
     """A serial kernel: ``numba.njit`` cached, without the GIL, with numpy's float error model."""
     return numba.njit(cache=True, nogil=True, error_model="numpy")(fn)
+
+
+def jit_inline(fn):
+    """A serial kernel that numba inlines into its callers (so that the tuples it takes are not
+    passed, with a reference count per array, at every call)."""
+    return numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")(fn)
 
 
 def pjit(fn):

@@ -8,10 +8,10 @@ import math
 import numpy as np
 
 from ..metrics import MetricArrays, StepMeasures
-from . import jit, nmax, nmin, span
+from . import jit_inline, nmax, nmin, span
 
 
-@jit
+@jit_inline
 def metrics_update(c, m, acc, lanes):
     """MetricsAccumulator.update on the lanes ``lanes``, in place on the accumulator's arrays ``acc``
     (a MetricArrays): ``c`` an :class:`~vapf_env._numba.arrays.Accumulate`, ``m`` the step's

@@ -11,7 +11,7 @@ import numpy as np
 from ..laws import ObstacleField
 from ..metrics import MetricArrays, planar_basis
 from ..step import Advanced, StepResult, leader_law
-from . import PARALLEL, chunk, exact, jit, launch, pjit, plain, prange, span
+from . import PARALLEL, chunk, exact, jit, jit_inline, launch, pjit, plain, prange, span
 from .arrays import (Actions, Bodies, Finish, Goal, LeaderArrays, LeaderGains, Motion, Previous, StepOut, Work, avoid,
                      bodies)
 from .flight import flight3
@@ -26,15 +26,22 @@ from .targets import target_state
 @jit
 def advance(k, gains, avoid_c, before, path, field, facc, lacc, after, work, lanes):
     """vapf_env.step.advance on the lanes ``lanes``: the state ``before`` (a Bodies) with follower
-    accelerations ``facc`` ``(B, N, 3)`` into ``after`` (an Advanced), under ``k`` (a Motion). Where
+    accelerations ``facc`` ``(B, N, 3)`` into ``after``, under ``k`` (a Motion). Where
     ``k.leader_law`` the leader law (``gains``, a LeaderGains, and ``avoid_c``, an Avoid, on the
     envelopes ``field``, with ``work``, a LeaderArrays) gives the leader's acceleration, else
     ``lacc`` ``(B, 3)`` does. The target is evaluated on ``path`` (a TargetPath) at the new time.
     Where not ``k.move`` ``after.obstacle_center`` is not written (it is the carried centre array:
-    center + velocity·dt == center bit for bit)."""
+    center + velocity·dt == center bit for bit).
+
+    ``after`` = (kin, lead, obstacle_center, time, step, leader_latch): the arrays of an Advanced,
+    the others in two blocks (one argument each: at small B every argument costs more than the
+    arithmetic), kin ``(3, B, N, 3)`` = (pos, vel, mu), lead ``(5, B, 3)`` = (leader_pos, leader_vel,
+    target_pos, target_vel, leader_mu)."""
     k = Motion(*k)
     s = Bodies(*before)
-    a = Advanced(*after)
+    kin, lead, center_o, time_o, step_o, latch_o = after
+    a = Advanced(kin[0], kin[1], lead[0], lead[1], lead[2], lead[3], center_o, time_o, step_o, latch_o, kin[2],
+                 lead[4])
     lim = (k.dt, k.a_max, k.v_max, k.substeps)  # a Limits
     if k.leader_law:
         w = LeaderArrays(*work)
@@ -57,7 +64,7 @@ def advance(k, gains, avoid_c, before, path, field, facc, lacc, after, work, lan
     target_state(path, a.time, a.target_pos, a.target_vel, lanes)
 
 
-@jit
+@jit_inline
 def _measure(k, now, field, act, out, work, lanes):
     """The measurements of the state ``now`` (a Bodies; envelopes ``field``) after applying
     ``act.mu``: collisions (the clearance as its lane minimum ``work.dmin``), the influence-region
@@ -91,7 +98,7 @@ def _measure(k, now, field, act, out, work, lanes):
         work.leader_far[bi] = dg > k.goal_radius
 
 
-@jit
+@jit_inline
 def _outcome(k, now, prev, goal, act, acc, out, work, lanes):
     """The success / termination logic, MetricsAccumulator.mark_success and step.shaped_reward of
     the step from ``prev`` (a Previous) to ``now``, into ``out`` and ``acc`` (a MetricArrays)."""
@@ -147,8 +154,9 @@ def finish(k, now, prev, field, act, goal, acc, out, work, lanes):
     :func:`metrics_update` of ``acc`` (a MetricArrays; the clearance is ``work.clearance``, the
     view of the lane minima), then :func:`_outcome`. ``k``: a Finish; ``now``: a Bodies; ``prev``:
     a Previous; ``field``: the envelopes of ``now``; ``act``: an Actions; ``goal``: a Goal; ``out``:
-    a StepOut; ``work``: a Work. (The three parts are one kernel: at small B, entering a kernel
-    costs more than they compute.)"""
+    (error ``(B,)``, flags ``(4, B)`` bool, per_drone ``(6, B, N)``), the arrays of a StepOut in
+    blocks (as in :func:`advance`); ``work``: a Work. (The three parts are one kernel: at small B,
+    entering a kernel costs more than they compute.)"""
     k = Finish(*k)
     field = ObstacleField(*field)
     now = Bodies(*now)
@@ -156,7 +164,9 @@ def finish(k, now, prev, field, act, goal, acc, out, work, lanes):
     act = Actions(*act)
     goal = Goal(*goal)
     acc = MetricArrays(*acc)
-    out = StepOut(*out)
+    error, flags, per_drone = out
+    out = StepOut(error, flags[0], flags[1], flags[2], flags[3], per_drone[0], per_drone[1], per_drone[2],
+                  per_drone[3], per_drone[4], per_drone[5])
     work = Work(*work)
     _measure(k, now, field, act, out, work, lanes)
     metrics_update((k.dt, k.formation_tol, k.hold_time, k.stall_speed, k.stall_time),
@@ -237,28 +247,30 @@ class StepContext:
         field = tuple(leader_field if law else state.obstacle_field())
         # the new arrays, as views of three blocks (fewer allocations: at small B they cost more
         # than the arithmetic)
-        pos, vel, mu = np.empty((3, b, n, 3))
-        lpos, lvel, tpos, tvel, lmu = np.empty((5, b, 3))
-        time = np.empty(b)
+        kin, lead = np.empty((3, b, n, 3)), np.empty((5, b, 3))
         center = np.empty((b, m, 3)) if obstacles_move else state.obstacle_center
-        out = Advanced(pos, vel, lpos, lvel, tpos, tvel, center, time, np.empty(b, dtype=np.int64),
-                       np.empty((b, m), dtype=np.int8) if law and self.vortex else state.leader_latch, mu, lmu)
+        time, stp = np.empty(b), np.empty(b, dtype=np.int64)
+        latch = np.empty((b, m), dtype=np.int8) if law and self.vortex else state.leader_latch
         k = self._motion + (bool(obstacles_move),)  # a Motion
         launch(advance, b, k, self._gains, self._avoid, bodies(state), tuple(state.target), field, facc, lacc,
-               tuple(out), self._leader_work)
-        return out
+               (kin, lead, center, time, stp, latch), self._leader_work)
+        pos, vel, mu = kin
+        lpos, lvel, tpos, tvel, lmu = lead
+        return Advanced(pos, vel, lpos, lvel, tpos, tvel, center, time, stp, latch, mu, lmu)
 
     def finish(self, prev, new, moved, acc, goal_pos, goal_time, residual, error):
         """:meth:`vapf_env.backend.Backend.finish`; ``error``: the formation error ``(B,)`` where the
         template is not planar (computed by the caller), else None (computed here)."""
         b, n = new.pos.shape[:2]
         mu = moved.mu
-        flags = np.empty((4, b), dtype=bool)  # hit, success, terminated, truncated (views of two blocks,
-        per_drone = np.empty((6, b, n))  # reward, alpha, beta, bank, lift, thrust    as in advance)
-        out = (np.empty(b) if error is None else error, *flags, *per_drone)  # a StepOut
+        error = np.empty(b) if error is None else error
+        flags = np.empty((4, b), dtype=bool)  # hit, success, terminated, truncated
+        per_drone = np.empty((6, b, n))  # reward, alpha, beta, bank, lift, thrust
         act = (mu, mu, False) if residual is None else (mu, exact(residual, (b, n, 3)), True)  # an Actions
         launch(finish, b, self._finish, bodies(new), (prev.pos, prev.leader_pos, prev.target_pos),
-               tuple(new.obstacle_field()), act, (goal_pos, goal_time), tuple(acc.arrays), out, self._work)
-        error, hit, success, terminated, truncated, reward, alpha, beta, bank, lift, thrust = out
+               tuple(new.obstacle_field()), act, (goal_pos, goal_time), tuple(acc.arrays), (error, flags, per_drone),
+               self._work)
+        hit, success, terminated, truncated = flags
+        reward, alpha, beta, bank, lift, thrust = per_drone
         air = {"alpha": alpha, "beta": beta, "bank": bank, "lift": lift, "thrust": thrust}
         return StepResult(reward, terminated, truncated, hit, success, error, air, mu, moved.leader_mu)
