@@ -485,8 +485,11 @@ class MetricsAccumulator:
         for arr, fresh in zip(self.arrays, _initial_arrays(int(mask.sum()), self.n)):
             arr[mask] = fresh
 
-    def update(self, dt: float, m: "StepMeasures") -> None:
-        """Add one step of ``dt`` [s] with the measurements ``m``."""
+    def update(self, dt: float, m: "StepMeasures | None" = None, **measures) -> None:
+        """Add one step of ``dt`` [s] with the measurements ``m`` (or the same as keywords:
+        ``update(dt=..., time=..., pos_prev=..., ...)``)."""
+        if m is None:
+            m = StepMeasures(**measures)
         time, pos_prev, pos, leader_prev, leader = m.time, m.pos_prev, m.pos, m.leader_prev, m.leader
         speed_all, leader_far, error, inside_any, collided = m.speed_all, m.leader_far, m.error, m.inside_any, m.collided
         clearance, pairs, alpha, beta, moving, mu, bank = m.clearance, m.pairs, m.alpha, m.beta, m.moving, m.mu, m.bank

@@ -212,3 +212,4 @@ def test_heading_rate_wraps_across_pi():
     """The heading rate of a turn through ±π is the short turn's (the numba kernel's update is held
     to the same check in test_kernels.py)."""
     heading_wrap_check(lambda acc, dt, m: acc.update(dt, m))
+    heading_wrap_check(lambda acc, dt, m: acc.update(dt=dt, **m._asdict()))  # the keyword form
