@@ -1,0 +1,276 @@
+"""The core step of :mod:`vapf_env.step` as two fused numba kernels: :func:`advance` (the leader
+law, integration, clock, obstacles, target) and :func:`finish` (measurements, metric update,
+outcome, reward), and :class:`StepContext`, which calls them for one core."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ..laws import ObstacleField
+from ..metrics import MetricArrays, planar_basis
+from ..step import Advanced, StepResult, leader_law
+from . import PARALLEL, chunk, exact, jit, jit_inline, launch, pjit, plain, prange, span
+from .arrays import (Actions, Bodies, Finish, Goal, LeaderArrays, LeaderGains, Motion, Previous, StepOut, Work, avoid,
+                     bodies)
+from .flight import flight3
+from .formation_fit import planar_error
+from .geometry import collisions_min, inside_any
+from .integration import integrate, integrate_rows
+from .laws import leader_control
+from .metrics import metrics_update
+from .targets import target_state
+
+
+@jit
+def advance(k, gains, avoid_c, before, path, field, facc, lacc, after, work, lanes):
+    """vapf_env.step.advance on the lanes ``lanes``: the state ``before`` (a Bodies) with follower
+    accelerations ``facc`` ``(B, N, 3)`` into ``after``, under ``k`` (a Motion). Where
+    ``k.leader_law`` the leader law (``gains``, a LeaderGains, and ``avoid_c``, an Avoid, on the
+    envelopes ``field``, with ``work``, a LeaderArrays) gives the leader's acceleration, else
+    ``lacc`` ``(B, 3)`` does. The target is evaluated on ``path`` (a TargetPath) at the new time.
+    Where not ``k.move`` ``after.obstacle_center`` is not written (it is the carried centre array:
+    center + velocity·dt == center bit for bit).
+
+    ``after`` = (kin, lead, obstacle_center, time, step, leader_latch): the arrays of an Advanced,
+    the others in two blocks (one argument each: at small B every argument costs more than the
+    arithmetic), kin ``(3, B, N, 3)`` = (pos, vel, mu), lead ``(5, B, 3)`` = (leader_pos, leader_vel,
+    target_pos, target_vel, leader_mu)."""
+    k = Motion(*k)
+    s = Bodies(*before)
+    kin, lead, center_o, time_o, step_o, latch_o = after
+    a = Advanced(kin[0], kin[1], lead[0], lead[1], lead[2], lead[3], center_o, time_o, step_o, latch_o, kin[2],
+                 lead[4])
+    lim = (k.dt, k.a_max, k.v_max, k.substeps)  # a Limits
+    if k.leader_law:
+        w = LeaderArrays(*work)
+        leader_control(s.leader_pos[:, None], s.leader_vel[:, None], s.target_pos, s.target_vel, field,
+                       s.leader_latch[:, None], gains, avoid_c, w, a.leader_latch[:, None], lanes)
+        integrate(s.leader_pos, s.leader_vel, w.mu[:, 0], lim, (a.leader_pos, a.leader_vel, a.leader_mu), lanes)
+    else:
+        integrate(s.leader_pos, s.leader_vel, lacc, lim, (a.leader_pos, a.leader_vel, a.leader_mu), lanes)
+    integrate_rows(s.pos, s.vel, facc, lim, (a.pos, a.vel, a.mu), lanes)
+    center, ovel, dt = s.obstacle_center, s.obstacle_vel, k.dt
+    lo, count = span(lanes)
+    for lane in range(count):
+        bi = lo + lane
+        a.time[bi] = s.time[bi] + dt
+        a.step[bi] = s.step[bi] + 1
+        if k.move:
+            for j in range(center.shape[1]):
+                for c in range(3):
+                    a.obstacle_center[bi, j, c] = center[bi, j, c] + ovel[bi, j, c] * dt
+    target_state(path, a.time, a.target_pos, a.target_vel, lanes)
+
+
+@jit_inline
+def _measure(k, now, field, act, out, work, lanes):
+    """The measurements of the state ``now`` (a Bodies; envelopes ``field``) after applying
+    ``act.mu``: collisions (the clearance as its lane minimum ``work.dmin``), the influence-region
+    test, the followers' flight angles and aircraft mapping, every agent's speed, the leader's
+    distance to the target, leader_far and moving; the formation error where ``k.planar``."""
+    if k.planar:
+        planar_error(now.pos, now.leader_pos, k.t2, k.ss, out.error, lanes)
+    collisions_min(now.pos, field.center, now.obstacle_radius, now.obstacle_height, field.active, k.r_drone, k.floor,
+                   work.dmin, work.pairs, out.hit, lanes)
+    inside_any(now.pos, now.leader_pos, field, k.delta0, work.inside, lanes)
+    flight3(now.vel, act.mu, (k.mass, k.gravity, k.drag_coeff),
+            (out.alpha, out.beta, work.speed, out.bank, out.lift, out.thrust), lanes)
+    nn = now.pos.shape[1]
+    lvel, lpos, tpos = now.leader_vel, now.leader_pos, now.target_pos
+    lo, count = span(lanes)
+    for lane in range(count):
+        bi = lo + lane
+        for n in range(nn):
+            s = work.speed[bi, n]
+            work.speed_all[bi, n] = s
+            work.moving[bi, n] = s >= k.stall_speed
+        vx = lvel[bi, 0]
+        vy = lvel[bi, 1]
+        vz = lvel[bi, 2]
+        work.speed_all[bi, nn] = math.sqrt(vx * vx + vy * vy + vz * vz)
+        ex = lpos[bi, 0] - tpos[bi, 0]
+        ey = lpos[bi, 1] - tpos[bi, 1]
+        ez = lpos[bi, 2] - tpos[bi, 2]
+        dg = math.sqrt(ex * ex + ey * ey + ez * ez)
+        work.d_goal[bi] = dg
+        work.leader_far[bi] = dg > k.goal_radius
+
+
+@jit_inline
+def _outcome(k, now, prev, goal, act, acc, out, work, lanes):
+    """The success / termination logic, MetricsAccumulator.mark_success and step.shaped_reward of
+    the step from ``prev`` (a Previous) to ``now``, into ``out`` and ``acc`` (a MetricArrays)."""
+    nn = act.mu.shape[1]
+    mwf = -k.w_formation
+    mwe = -k.w_effort
+    mu, residual, a_max = act.mu, act.residual, k.a_max
+    lo, count = span(lanes)
+    for lane in range(count):
+        bi = lo + lane
+        gx = now.leader_pos[bi, 0] - goal.pos[bi, 0]
+        gy = now.leader_pos[bi, 1] - goal.pos[bi, 1]
+        gz = now.leader_pos[bi, 2] - goal.pos[bi, 2]
+        near_goal = math.sqrt(gx * gx + gy * gy + gz * gz) < k.goal_radius
+        t = now.time[bi]
+        h = out.hit[bi]
+        clean = (not h) and acc.collisions[bi] == 0 and near_goal and (t >= goal.time[bi] - 1e-9)
+        at_horizon = now.step[bi] >= k.horizon_steps
+        fs = acc.formed_start[bi]
+        formed_for = 0.0 if fs != fs else t - fs
+        held = formed_for >= k.hold_time - 1e-9
+        e = out.error[bi]
+        ok = clean and (held or (at_horizon and (e <= k.formation_tol)))
+        out.success[bi] = ok
+        if ok and not acc.success[bi]:
+            acc.time_to_goal[bi] = t
+        acc.success[bi] = acc.success[bi] or ok
+        term = h or ok
+        out.terminated[bi] = term
+        out.truncated[bi] = at_horizon and not term
+        px = prev.leader_pos[bi, 0] - prev.target_pos[bi, 0]
+        py = prev.leader_pos[bi, 1] - prev.target_pos[bi, 1]
+        pz = prev.leader_pos[bi, 2] - prev.target_pos[bi, 2]
+        progress = (math.sqrt(px * px + py * py + pz * pz) - work.d_goal[bi]) / k.v_dt
+        coll = 1.0 if h else 0.0
+        shared = mwf * e - k.w_collision * coll + k.w_progress * progress
+        for n in range(nn):
+            a0 = mu[bi, n, 0] / a_max
+            a1 = mu[bi, n, 1] / a_max
+            a2 = mu[bi, n, 2] / a_max
+            own = mwe * (a0 * a0 + a1 * a1 + a2 * a2)
+            if act.has_residual:
+                r0 = residual[bi, n, 0]
+                r1 = residual[bi, n, 1]
+                r2 = residual[bi, n, 2]
+                own = own - k.w_residual * (r0 * r0 + r1 * r1 + r2 * r2)
+            out.reward[bi, n] = shared + own
+
+
+@jit
+def finish(k, now, prev, field, act, goal, acc, out, work, lanes):
+    """vapf_env.step.finish on the lanes ``lanes``, in one call: :func:`_measure`, then
+    :func:`metrics_update` of ``acc`` (a MetricArrays; the clearance is ``work.clearance``, the
+    view of the lane minima), then :func:`_outcome`. ``k``: a Finish; ``now``: a Bodies; ``prev``:
+    a Previous; ``field``: the envelopes of ``now``; ``act``: an Actions; ``goal``: a Goal; ``out``:
+    (error ``(B,)``, flags ``(4, B)`` bool, per_drone ``(6, B, N)``), the arrays of a StepOut in
+    blocks (as in :func:`advance`); ``work``: a Work. (The three parts are one kernel: at small B,
+    entering a kernel costs more than they compute.)"""
+    k = Finish(*k)
+    field = ObstacleField(*field)
+    now = Bodies(*now)
+    prev = Previous(*prev)
+    act = Actions(*act)
+    goal = Goal(*goal)
+    acc = MetricArrays(*acc)
+    error, flags, per_drone = out
+    out = StepOut(error, flags[0], flags[1], flags[2], flags[3], per_drone[0], per_drone[1], per_drone[2],
+                  per_drone[3], per_drone[4], per_drone[5])
+    work = Work(*work)
+    _measure(k, now, field, act, out, work, lanes)
+    metrics_update((k.dt, k.formation_tol, k.hold_time, k.stall_speed, k.stall_time),
+                   (now.time, prev.pos, now.pos, prev.leader_pos, now.leader_pos, work.speed_all, work.leader_far,
+                    out.error, work.inside, out.hit, work.clearance, work.pairs, out.alpha, out.beta, work.moving,
+                    act.mu, out.bank), acc, lanes)
+    _outcome(k, now, prev, goal, act, acc, out, work, lanes)
+
+
+# ----------------------------------------------------------------------------- parallel forms
+@pjit
+def advance_par(k, gains, avoid_c, before, path, field, facc, lacc, after, work, nt):
+    """:func:`advance` on ``nt`` chunks of lanes at once."""
+    for i in prange(nt):
+        advance(k, gains, avoid_c, before, path, field, facc, lacc, after, work, chunk(i, nt, facc.shape[0]))
+
+
+PARALLEL[advance] = advance_par
+
+
+@pjit
+def finish_par(k, now, prev, field, act, goal, acc, out, work, nt):
+    """:func:`finish` on ``nt`` chunks of lanes at once."""
+    for i in prange(nt):
+        finish(k, now, prev, field, act, goal, acc, out, work, chunk(i, nt, now[0].shape[0]))
+
+
+PARALLEL[finish] = finish_par
+
+
+# ----------------------------------------------------------------------------- the caller
+class StepContext:
+    """The numba backend's step context of one core: the config's scalars as the kernels take them
+    (converted once, at construction) and the work arrays the kernels overwrite at every step.
+
+    ``config``, ``template`` ``(N, 3)``, ``horizon_steps``: the core's; ``b``, ``n``, ``m``: its B,
+    N and M."""
+
+    def __init__(self, config, template, horizon_steps, b, n, m):
+        c, g, w = config, config.gains, config.reward
+        t2, planar = planar_basis(template)
+        self.template = template
+        self.planar = bool(planar)
+        self.leader_law = leader_law(c)
+        self.vortex = c.leader != "conventional"
+        self._motion = (float(c.dt), float(c.a_max), float(c.v_max), int(c.substeps), self.leader_law)
+        self._gains = plain(LeaderGains(float(g.k_t), float(g.k_m), float(g.d), bool(g.undamped_sense)))
+        self._avoid = avoid(g, vortex=self.vortex, floor=c.floor, r_drone=c.r_drone, floor_length=c.floor_length,
+                            min_speed=c.stall_speed)
+        self._finish = plain(Finish(
+            dt=float(c.dt), r_drone=float(c.r_drone), floor=bool(c.floor), delta0=float(g.delta0), mass=float(c.mass),
+            gravity=float(c.gravity), drag_coeff=float(c.drag_coeff), goal_radius=float(c.goal_radius),
+            stall_speed=float(c.stall_speed), stall_time=float(c.stall_time), formation_tol=float(c.formation_tol),
+            hold_time=float(c.hold_time), planar=self.planar,
+            t2=np.zeros((n, 2)) if t2 is None else np.ascontiguousarray(t2),
+            ss=float((template * template).sum()), horizon_steps=int(horizon_steps), v_dt=float(c.v_max * c.dt),
+            a_max=float(c.a_max), w_formation=float(w.formation), w_collision=float(w.collision),
+            w_progress=float(w.progress), w_effort=float(w.effort), w_residual=float(w.residual)))
+        self._no_leader_accel = np.empty((0, 3))
+        # work arrays: every element is written by the kernels before it is read
+        self._leader_work = plain(LeaderArrays(np.empty((b, 1, 3)), np.empty((b, 1, 3)), np.empty((b, 1, 3)),
+                                               np.empty((b, 1, m), dtype=bool)))
+        dmin = np.empty(b)
+        self._work = plain(Work(
+            dmin=dmin, clearance=dmin.reshape(b, 1, 1) if m else np.empty((b, n, 0)),
+            pairs=np.empty((b, n * (n - 1) // 2)), inside=np.empty(b, dtype=bool), speed=np.empty((b, n)),
+            speed_all=np.empty((b, n + 1)), leader_far=np.empty(b, dtype=bool), moving=np.empty((b, n), dtype=bool),
+            d_goal=np.empty(b)))
+
+    def advance(self, state, leader_field, follower_accel, leader_accel, obstacles_move):
+        """:meth:`vapf_env.backend.Backend.advance`."""
+        b, n = state.pos.shape[:2]
+        m = state.obstacle_center.shape[1]
+        facc = exact(follower_accel, (b, n, 3))
+        law = self.leader_law
+        # (where the law drives the leader no acceleration is given; where not, the field is unread)
+        lacc = self._no_leader_accel if law else exact(leader_accel, (b, 3))
+        field = tuple(leader_field if law else state.obstacle_field())
+        # the new arrays, as views of three blocks (fewer allocations: at small B they cost more
+        # than the arithmetic)
+        kin, lead = np.empty((3, b, n, 3)), np.empty((5, b, 3))
+        center = np.empty((b, m, 3)) if obstacles_move else state.obstacle_center
+        time, stp = np.empty(b), np.empty(b, dtype=np.int64)
+        latch = np.empty((b, m), dtype=np.int8) if law and self.vortex else state.leader_latch
+        k = self._motion + (bool(obstacles_move),)  # a Motion
+        launch(advance, b, k, self._gains, self._avoid, bodies(state), tuple(state.target), field, facc, lacc,
+               (kin, lead, center, time, stp, latch), self._leader_work)
+        pos, vel, mu = kin
+        lpos, lvel, tpos, tvel, lmu = lead
+        return Advanced(pos, vel, lpos, lvel, tpos, tvel, center, time, stp, latch, mu, lmu)
+
+    def finish(self, prev, new, moved, acc, goal_pos, goal_time, residual, error):
+        """:meth:`vapf_env.backend.Backend.finish`; ``error``: the formation error ``(B,)`` where the
+        template is not planar (computed by the caller), else None (computed here)."""
+        b, n = new.pos.shape[:2]
+        mu = moved.mu
+        error = np.empty(b) if error is None else error
+        flags = np.empty((4, b), dtype=bool)  # hit, success, terminated, truncated
+        per_drone = np.empty((6, b, n))  # reward, alpha, beta, bank, lift, thrust
+        act = (mu, mu, False) if residual is None else (mu, exact(residual, (b, n, 3)), True)  # an Actions
+        launch(finish, b, self._finish, bodies(new), (prev.pos, prev.leader_pos, prev.target_pos),
+               tuple(new.obstacle_field()), act, (goal_pos, goal_time), tuple(acc.arrays), (error, flags, per_drone),
+               self._work)
+        hit, success, terminated, truncated = flags
+        reward, alpha, beta, bank, lift, thrust = per_drone
+        air = {"alpha": alpha, "beta": beta, "bank": bank, "lift": lift, "thrust": thrust}
+        return StepResult(reward, terminated, truncated, hit, success, error, air, mu, moved.leader_mu)
