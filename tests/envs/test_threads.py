@@ -43,6 +43,7 @@ def _rollout(scenario: str, threads: int, steps: int = 60, b: int = B):
     return rows, metrics
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("scenario", ["random", "hexagon9"])
 def test_threads_give_the_same_bits(scenario, restore_threads):
     """random: obstacles, vortex latches, success/termination; hexagon9: N = 9, the ICP error."""
