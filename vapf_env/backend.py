@@ -138,7 +138,7 @@ class Backend:
         raise NotImplementedError
 
     def finish(self, ctx, prev, new, moved: step.Advanced, metrics_acc: metrics.MetricsAccumulator, goal_pos,
-               goal_time, residual=None, fe_state: dict | None = None) -> step.StepResult:
+               goal_time, fe_state: dict | None = None) -> step.StepResult:
         """:func:`vapf_env.step.finish`: measure ``new``, update ``metrics_acc`` in place, score the step."""
         raise NotImplementedError
 
@@ -169,10 +169,10 @@ class NumpyBackend(Backend):
     def advance(self, ctx, state, leader_field, follower_accel, leader_accel, obstacles_move):
         return step.advance(ctx[0], state, leader_field, follower_accel, leader_accel, obstacles_move)
 
-    def finish(self, ctx, prev, new, moved, metrics_acc, goal_pos, goal_time, residual=None, fe_state=None):
+    def finish(self, ctx, prev, new, moved, metrics_acc, goal_pos, goal_time, fe_state=None):
         config, template, horizon_steps = ctx
         return step.finish(config, template, horizon_steps, prev, new, moved, metrics_acc, goal_pos, goal_time,
-                           residual=residual, fe_state=fe_state)
+                           fe_state=fe_state)
 
 
 def _points(p) -> np.ndarray:
@@ -390,10 +390,10 @@ class NumbaBackend(Backend):
     def advance(self, ctx, state, leader_field, follower_accel, leader_accel, obstacles_move):
         return ctx.advance(state, leader_field, follower_accel, leader_accel, obstacles_move)
 
-    def finish(self, ctx, prev, new, moved, metrics_acc, goal_pos, goal_time, residual=None, fe_state=None):
+    def finish(self, ctx, prev, new, moved, metrics_acc, goal_pos, goal_time, fe_state=None):
         error = None if ctx.planar else self.formation_error(new.pos - new.leader_pos[:, None, :], ctx.template,
                                                              state=fe_state)
-        return ctx.finish(prev, new, moved, metrics_acc, goal_pos, goal_time, residual, error)
+        return ctx.finish(prev, new, moved, metrics_acc, goal_pos, goal_time, error)
 
 
 # ----------------------------------------------------------------------------- process-wide choice

@@ -203,12 +203,13 @@ class RewardWeights(_Serialisable):
     """Weights of the shaped reward (see docs/design.md).
 
     r_n = -formation·E - collision·[collided] + progress·Δ(leader distance to target)/(v_max·dt)
-          - effort·|a_n|² - residual·|residual_n|²
+          - effort·|a_n|² [- residual·|applied_n − expert_n|² in residual mode]
 
     ``E`` is the formation error [m] (shared by the followers), ``a_n`` follower n's normalised
     action (applied μ / a_max) and the progress term the decrease of the leader-target distance
-    during the step, divided by ``v_max·dt`` so that it lies in [-1, 1]. The residual term applies
-    where the core is given a residual (the residual adapters).
+    during the step, divided by ``v_max·dt`` so that it lies in [-1, 1]. The residual term is
+    subtracted by the residual adapters only, on the correction they applied
+    (:func:`vapf_env.residual.residual_penalty`).
     """
 
     formation: float = 1.0

@@ -291,14 +291,15 @@ class FormationCore:
             state.remember_obstacle_field(key, field)
 
     # ------------------------------------------------------------------ step
-    def step(self, follower_accel: np.ndarray, leader_accel: np.ndarray | None = None,
-             residual: np.ndarray | None = None) -> StepResult:
+    def step(self, follower_accel: np.ndarray, leader_accel: np.ndarray | None = None) -> StepResult:
         """Advance all lanes by one env step.
 
         Args:
             follower_accel: ``(B, N, 3)`` commanded μ [m/s²], finite (the adapters validate).
             leader_accel: ``(B, 3)`` for ``leader="agent"``.
-            residual: ``(B, N, 3)`` normalised residual for the reward's residual penalty.
+
+        The reward is the env's own; the residual adapters subtract their penalty
+        (:func:`vapf_env.residual.residual_penalty`, the one place it is computed).
         """
         if not self._started:
             raise RuntimeError("step() called before reset()")
@@ -312,7 +313,7 @@ class FormationCore:
         new = self.state = _next_state(prev, moved)
         self._remember_fields(new, prev)
         res = self.backend.finish(self._ctx, prev, new, moved, self.metrics, self.goal_pos, self.goal_time,
-                                  residual, self._fe_state)
+                                  self._fe_state)
         self.error = res.formation_error
         return res
 

@@ -108,7 +108,7 @@ def advance(config, state, leader_field, follower_accel, leader_accel, obstacles
 
 
 def finish(config, template, horizon_steps: int, prev, new, moved: Advanced, metrics: MetricsAccumulator, goal_pos,
-           goal_time, residual=None, fe_state: dict | None = None) -> StepResult:
+           goal_time, fe_state: dict | None = None) -> StepResult:
     """Measure the state ``new`` reached from ``prev``, add the step to ``metrics`` and score it.
 
     Args:
@@ -117,7 +117,6 @@ def finish(config, template, horizon_steps: int, prev, new, moved: Advanced, met
         moved: what :func:`advance` returned (``new`` holds its arrays; μ applied is read here).
         goal_pos, goal_time: ``(B, 3)`` the target's final position [m] and the time it gets
             there [s] (capped at the horizon).
-        residual: ``(B, N, 3)`` normalised residual for the reward's residual term, or None.
         fe_state: the formation error's warm-start memory (N > 6), kept by the core.
 
     Success: no collision in the episode, the leader within ``goal_radius`` of the target's final
@@ -149,19 +148,18 @@ def finish(config, template, horizon_steps: int, prev, new, moved: Advanced, met
     truncated = at_horizon & ~terminated
     progress = (laws.norm(prev.leader_pos - prev.target_pos) - d_goal) / (c.v_max * c.dt)
     reward = shaped_reward(c.reward, error=error, collided=hit.astype(float), progress=progress,
-                           action=mu / c.a_max, residual=residual)
+                           action=mu / c.a_max)
     return StepResult(reward=reward, terminated=terminated, truncated=truncated, collided=hit, success=success,
                       formation_error=error, aircraft=air, mu=mu, leader_mu=moved.leader_mu)
 
 
-def shaped_reward(weights, *, error, collided, progress, action, residual=None):
+def shaped_reward(weights, *, error, collided, progress, action):
     """Shaped reward per follower ``(B, N)`` (weights in :class:`vapf_env.config.RewardWeights`).
 
     Args: error ``(B,)`` formation error [m]; collided ``(B,)``; progress ``(B,)`` normalised
-    leader progress in [-1, 1]; action ``(B, N, 3)`` normalised; residual ``(B, N, 3)`` or None.
+    leader progress in [-1, 1]; action ``(B, N, 3)`` normalised. (The residual
+    penalty is the residual adapters' own: :func:`vapf_env.residual.residual_penalty`.)
     """
     shared = -weights.formation * error - weights.collision * collided + weights.progress * progress
     own = -weights.effort * (action * action).sum(axis=2)
-    if residual is not None:
-        own = own - weights.residual * (residual * residual).sum(axis=2)
     return shared[:, None] + own

@@ -626,7 +626,7 @@ def test_fused_core_step_equals_numpy(scenario, leader, backend):
         for k in range(150):
             a = rng.uniform(-1, 1, (6, core.num_followers, 3)) * core.config.a_max
             la = rng.uniform(-1, 1, (6, 3)) * core.config.a_max if leader == "agent" else None
-            res = core.step(a, la, residual=rng.uniform(-1, 1, a.shape) if k % 2 else None)
+            res = core.step(a, la)
             # copy now: the numpy accumulator keeps references to some result arrays, and a reset
             # writes into them
             out.append(copy.deepcopy(res))

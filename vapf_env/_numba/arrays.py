@@ -138,15 +138,12 @@ class Finish(NamedTuple):
     w_collision: float
     w_progress: float
     w_effort: float
-    w_residual: float
 
 
 class Actions(NamedTuple):
-    """What the step applied and the residual it scores."""
+    """What the step applied."""
 
     mu: np.ndarray        # (B, N, 3) follower μ applied [m/s²]
-    residual: np.ndarray  # (B, N, 3) normalised residual (mu where there is none)
-    has_residual: bool
 
 
 class Goal(NamedTuple):

@@ -105,7 +105,7 @@ def _outcome(k, now, prev, goal, act, acc, out, work, lanes):
     nn = act.mu.shape[1]
     mwf = -k.w_formation
     mwe = -k.w_effort
-    mu, residual, a_max = act.mu, act.residual, k.a_max
+    mu, a_max = act.mu, k.a_max
     lo, count = span(lanes)
     for lane in range(count):
         bi = lo + lane
@@ -140,11 +140,6 @@ def _outcome(k, now, prev, goal, act, acc, out, work, lanes):
             a1 = mu[bi, n, 1] / a_max
             a2 = mu[bi, n, 2] / a_max
             own = mwe * (a0 * a0 + a1 * a1 + a2 * a2)
-            if act.has_residual:
-                r0 = residual[bi, n, 0]
-                r1 = residual[bi, n, 1]
-                r2 = residual[bi, n, 2]
-                own = own - k.w_residual * (r0 * r0 + r1 * r1 + r2 * r2)
             out.reward[bi, n] = shared + own
 
 
@@ -224,7 +219,7 @@ class StepContext:
             t2=np.zeros((n, 2)) if t2 is None else np.ascontiguousarray(t2),
             ss=float((template * template).sum()), horizon_steps=int(horizon_steps), v_dt=float(c.v_max * c.dt),
             a_max=float(c.a_max), w_formation=float(w.formation), w_collision=float(w.collision),
-            w_progress=float(w.progress), w_effort=float(w.effort), w_residual=float(w.residual)))
+            w_progress=float(w.progress), w_effort=float(w.effort)))
         self._no_leader_accel = np.empty((0, 3))
         # work arrays: every element is written by the kernels before it is read
         self._leader_work = plain(LeaderArrays(np.empty((b, 1, 3)), np.empty((b, 1, 3)), np.empty((b, 1, 3)),
@@ -258,7 +253,7 @@ class StepContext:
         lpos, lvel, tpos, tvel, lmu = lead
         return Advanced(pos, vel, lpos, lvel, tpos, tvel, center, time, stp, latch, mu, lmu)
 
-    def finish(self, prev, new, moved, acc, goal_pos, goal_time, residual, error):
+    def finish(self, prev, new, moved, acc, goal_pos, goal_time, error):
         """:meth:`vapf_env.backend.Backend.finish`; ``error``: the formation error ``(B,)`` where the
         template is not planar (computed by the caller), else None (computed here)."""
         b, n = new.pos.shape[:2]
@@ -266,7 +261,7 @@ class StepContext:
         error = np.empty(b) if error is None else error
         flags = np.empty((4, b), dtype=bool)  # hit, success, terminated, truncated
         per_drone = np.empty((6, b, n))  # reward, alpha, beta, bank, lift, thrust
-        act = (mu, mu, False) if residual is None else (mu, exact(residual, (b, n, 3)), True)  # an Actions
+        act = (mu,)  # an Actions
         launch(finish, b, self._finish, bodies(new), (prev.pos, prev.leader_pos, prev.target_pos),
                tuple(new.obstacle_field()), act, (goal_pos, goal_time), tuple(acc.arrays), (error, flags, per_drone),
                self._work)
