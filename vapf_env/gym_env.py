@@ -51,7 +51,9 @@ class FormationEnv(gym.Env):
     As :class:`vapf_env.FormationParallelEnv`: termination on a collision or success, truncation at
     the horizon. ``info`` holds follower 0's aircraft mapping (alpha, beta, lift, thrust),
     ``formation_error`` [m], ``collided``, ``followers`` (each follower's info) and, when the
-    episode ends, ``episode`` (the episode metrics, docs/metrics.md).
+    episode ends, ``metrics`` (the episode metrics, docs/metrics.md; ``info["episode"]`` is left
+    to SB3's ``Monitor`` and Gymnasium's ``RecordEpisodeStatistics``, which write ``r``, ``l``, ``t``
+    there).
 
     ## Arguments
     ``scenario`` (name, file or Scenario), ``render_mode`` (None, "rgb_array", "human"),
@@ -102,7 +104,7 @@ class FormationEnv(gym.Env):
         if term or trunc:
             ep = info_metrics(self.core.episode_metrics(0))
             for a in self.names:
-                followers[a]["episode"] = dict(ep)
+                followers[a]["metrics"] = dict(ep)
             self._ended = True
         info = dict(followers[self.names[0]])
         info.pop("bank", None)

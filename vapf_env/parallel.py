@@ -75,8 +75,10 @@ class FormationParallelEnv(ParallelEnv):
     ## Episode End
     Termination for all agents on a collision or on success (leader within goal_radius of the
     target's final position after it stopped, E ≤ ε_f, no collision). Truncation at the horizon.
-    ``infos[agent]["episode"]`` then holds the episode metrics (docs/metrics.md), an undefined one (NaN in
+    ``infos[agent]["metrics"]`` then holds the episode metrics (docs/metrics.md), an undefined one (NaN in
     :meth:`FormationCore.episode_metrics`) as None (:func:`vapf_env.metrics.info_metrics`).
+    ``info["episode"]`` is left to the recorders that own it (SB3's ``Monitor``/``VecMonitor``,
+    Gymnasium's ``RecordEpisodeStatistics``).
 
     ## Arguments
     ``scenario`` (name, file or Scenario), ``render_mode`` (None, "rgb_array", "human") and any
@@ -178,7 +180,7 @@ class FormationParallelEnv(ParallelEnv):
         if term or trunc:
             ep = info_metrics(core.episode_metrics(0))
             for a in agents:
-                infos[a]["episode"] = dict(ep)
+                infos[a]["metrics"] = dict(ep)
             self.agents = []
         if self.render_mode == "human":
             self.render()

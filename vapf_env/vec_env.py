@@ -55,10 +55,12 @@ class VecFormationEnv(VecEnv):
     All N lanes of an environment end together (collision, success or horizon) and are reset in
     the same step, as SB3's ``DummyVecEnv`` does: the returned observation is the first one of
     the new episode, ``infos[l]["terminal_observation"]`` holds the last one,
-    ``infos[l]["TimeLimit.truncated"]`` is True on a horizon timeout (it is set every step), and
-    ``infos[l]["episode"]`` holds the episode metrics (docs/metrics.md; an undefined one as None,
-    see :func:`vapf_env.metrics.info_metrics`) plus ``r`` (that lane's return), ``l`` (length in
-    steps) and ``t`` (wall time since the env was created, s).
+    ``infos[l]["TimeLimit.truncated"]`` is True on a horizon timeout (it is set every step),
+    ``infos[l]["metrics"]`` holds the episode metrics (docs/metrics.md; an undefined one as None,
+    see :func:`vapf_env.metrics.info_metrics`) and ``infos[l]["episode"]`` is what SB3's
+    ``VecMonitor`` would write: ``r`` (that lane's return), ``l`` (length in steps) and ``t``
+    (wall time since the env was created, s), so SB3 logs ``rollout/ep_rew_mean`` without a
+    monitor wrapper (wrapping it in ``VecMonitor`` anyway gives the same keys).
 
     ## Seeding
     ``seed`` (constructor or :meth:`seed`) applies at the next :meth:`reset`: environment i gets
@@ -180,7 +182,8 @@ class VecFormationEnv(VecEnv):
                     lane = i * n + k
                     info = infos[lane]
                     info["terminal_observation"] = obs[lane].copy()
-                    info["episode"] = dict(ep, r=float(self._returns[i, k]), l=int(steps[i]), t=t_now)
+                    info["metrics"] = dict(ep)
+                    info["episode"] = {"r": float(self._returns[i, k]), "l": int(steps[i]), "t": t_now}
             self._returns[done] = 0.0
             self.core.reset(mask=done)
             new_obs = self._obs()

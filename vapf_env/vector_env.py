@@ -39,10 +39,11 @@ class FormationVectorEnv(VectorEnv):
     An env that ends is reset in the same step: the returned observation is the first of its new
     episode, and, as Gymnasium 1.x documents it, ``infos["final_obs"]`` (object array ``(B,)``)
     holds its last observation and ``infos["final_info"]`` its last info (``formation_error``,
-    ``collided``, ``episode``: the episode metrics of docs/metrics.md), masked by
+    ``collided``, ``metrics``: the episode metrics of docs/metrics.md), masked by
     ``infos["_final_obs"]`` / ``infos["_final_info"]``. Every step ``infos["formation_error"]``
     ``(B,)`` [m] and ``infos["collided"]`` ``(B,)`` hold the other envs' values (mask
-    ``infos["_formation_error"]``, ...: the envs that did not end).
+    ``infos["_formation_error"]``, ...: the envs that did not end). ``infos["episode"]`` is left to
+    ``gymnasium.wrappers.vector.RecordEpisodeStatistics``.
 
     ## Seeding
     ``reset(seed=s)``: env i gets ``s + i``; ``seed=[s_0, ..., s_B-1]``: env i gets ``s_i``;
@@ -108,7 +109,7 @@ class FormationVectorEnv(VectorEnv):
         if done.any():
             for i in np.nonzero(done)[0]:
                 last = {"formation_error": float(error[i]), "collided": bool(collided[i]),
-                        "episode": info_metrics(self.core.episode_metrics(int(i)))}
+                        "metrics": info_metrics(self.core.episode_metrics(int(i)))}
                 infos = self._add_info(infos, {"final_obs": obs[i].copy(), "final_info": last}, int(i))
             self.core.reset(mask=done)
             obs[done] = self._obs()[done]

@@ -225,7 +225,7 @@ def test_shipped_model_loads_and_completes_an_episode():
         _, _, term, trunc, infos = env.step(policy.actions(env))
         if any(term.values()) or any(trunc.values()):
             break
-    ep = infos["follower_0"]["episode"]
+    ep = infos["follower_0"]["metrics"]
     assert np.isfinite(ep["formation_error_mean"])
     assert ep["collisions"] == 0
 

@@ -76,7 +76,8 @@ def test_episode_info_holds_all_metrics_and_agents_cleared():
     while env.agents:
         _, _, terms, truncs, infos = env.step({a: np.zeros(3, np.float32) for a in env.agents})
     for a, info in infos.items():
-        assert set(METRIC_NAMES) <= set(info["episode"])
+        assert set(METRIC_NAMES) <= set(info["metrics"])
+        assert "episode" not in info  # SB3's Monitor and Gymnasium's recorders own that key
         assert "bank" in info and "thrust" in info
     assert all(truncs.values()) or all(terms.values())
 
@@ -91,8 +92,8 @@ def test_collision_terminates_all_agents():
         if not env.agents:
             break
     assert all(terms.values()) and not any(truncs.values())
-    assert infos["follower_0"]["episode"]["collisions"] >= 1
-    assert infos["follower_0"]["episode"]["success"] is False
+    assert infos["follower_0"]["metrics"]["collisions"] >= 1
+    assert infos["follower_0"]["metrics"]["success"] is False
 
 
 def test_undefined_metrics_are_none_in_infos_and_nan_in_the_metrics():
@@ -104,7 +105,7 @@ def test_undefined_metrics_are_none_in_infos_and_nan_in_the_metrics():
     down = np.array([0.0, 0.0, -1.0], np.float32)
     while env.agents:
         _, _, _, _, infos = env.step({a: down for a in env.agents})
-    ep, raw = infos["follower_0"]["episode"], env.core.episode_metrics(0)
+    ep, raw = infos["follower_0"]["metrics"], env.core.episode_metrics(0)
     assert ep["time_to_goal"] is None and np.isnan(raw["time_to_goal"])
     for key, v in raw.items():
         assert ep[key] == v if v == v else ep[key] is None, key
@@ -114,7 +115,7 @@ def test_undefined_metrics_are_none_in_infos_and_nan_in_the_metrics():
         _, _, done, vinfos = v.step(np.tile([0.0, 0.0, -1.0], (v.num_envs, 1)).astype(np.float32))
         if done.any():
             break
-    ended = [i["episode"] for i in vinfos if "episode" in i]
+    ended = [i["metrics"] for i in vinfos if "metrics" in i]
     assert ended and all(e["time_to_goal"] is None for e in ended)
 
 
@@ -164,6 +165,6 @@ def test_gym_env_is_the_parallel_env_seen_as_one_agent(scenario):
         assert info == dict(want, followers=infos)
         if t_g or tr_g:
             break
-    assert "episode" in info
+    assert "metrics" in info and "episode" not in info
     with pytest.raises(RuntimeError, match="episode ended"):
         g.step(act)

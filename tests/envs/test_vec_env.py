@@ -8,6 +8,7 @@ import pytest
 
 import vapf_env
 from vapf_env.core import FormationCore
+from vapf_env.metrics import METRIC_NAMES
 from vapf_env.observation import follower_layout, observe_followers
 from vapf_env.config import ResidualConfig
 from vapf_env.vec_env import VecFormationEnv, residual_action
@@ -67,11 +68,11 @@ def test_timeout_autoreset_terminal_observation_and_episode_info():
         assert term.shape == v.observation_space.shape and term.dtype == np.float32
         assert not np.array_equal(term, obs[lane])  # obs is already the new episode's
         ep = info["episode"]
+        assert set(ep) == {"r", "l", "t"}  # what SB3's VecMonitor writes, nothing else
         assert ep["l"] == 10
         assert ep["r"] == pytest.approx(ret[lane], rel=1e-5, abs=1e-5)
         assert ep["t"] >= 0
-        for key in ("path_length", "formation_error_mean", "collisions", "local_minima", "success"):
-            assert key in ep
+        assert set(METRIC_NAMES) <= set(info["metrics"])
     # paper has a deterministic start: the autoreset obs is the first obs again
     np.testing.assert_array_equal(obs, first)
     assert (v.core.state.step == 0).all()
@@ -88,7 +89,7 @@ def test_collision_terminates_without_timelimit_flag():
     assert done.any(), "flying into the floor must end the episode"
     for lane in np.nonzero(done)[0]:
         assert infos[lane]["TimeLimit.truncated"] is False
-        assert infos[lane]["episode"]["collisions"] >= 1
+        assert infos[lane]["metrics"]["collisions"] >= 1
         assert "terminal_observation" in infos[lane]
 
 
@@ -237,7 +238,7 @@ def test_success_termination_can_be_disabled_for_training():
         for k in range(1, v.core.horizon_steps + 1):
             _, _, dones, infos = v.step(zero)
             if dones.any():
-                ends[flag] = (k, infos[0]["episode"]["success"], infos[0]["TimeLimit.truncated"])
+                ends[flag] = (k, infos[0]["metrics"]["success"], infos[0]["TimeLimit.truncated"])
                 break
     k_on, ok_on, trunc_on = ends[True]
     k_off, ok_off, trunc_off = ends[False]

@@ -86,8 +86,8 @@ def test_record_episode_statistics_reads_same_step_autoreset():
     assert k == 24 and trunc.all()
     np.testing.assert_allclose(info["episode"]["r"], total, rtol=1e-6)
     np.testing.assert_array_equal(info["episode"]["l"], 25)
-    assert info["final_info"]["_episode"].all()
-    assert info["final_info"]["episode"]["success"].dtype == bool
+    assert info["final_info"]["_metrics"].all()
+    assert info["final_info"]["metrics"]["success"].dtype == bool
 
 
 def test_seeds_partial_reset_and_bad_input():
