@@ -11,8 +11,9 @@ docs/residual-learning.md). Known facts on residual RL that these helpers implem
   (:func:`policy_kwargs`);
 - SAC/TD3 warm up on expert-only transitions (zero residual) instead of uniform random actions
   (:func:`expert_warmup`);
-- :meth:`ResidualPolicy.load` restores a checkpoint plus its ``config.json`` and refuses an env
-  whose spaces or configuration do not match;
+- :meth:`ResidualPolicy.load` builds the network from the ``config.json`` beside a checkpoint and
+  copies in only its weights (nothing in the file is unpickled, :mod:`agents.checkpoint`), and
+  refuses an env whose spaces or configuration do not match;
 - a residual can be warm-started by behaviour cloning (DAgger) from a hand-written teacher
   (:class:`agents.teacher.EdgeOnTeacher`, :func:`behaviour_clone`) and then fine-tuned by PPO.
 """
@@ -30,15 +31,16 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.sac.policies import SACPolicy
 
 from agents import make_expert
+from agents.checkpoint import CheckpointError, config_digest, read_config_hash, read_weights, write_json
 from agents.teacher import TEACHERS, EdgeOnTeacher
 from vapf_env.config import EnvConfig, ResidualConfig
 from vapf_env.observation import follower_layout, observe_followers
-from vapf_env.residual import apply_residual, expert_actions, residual_observation
+from vapf_env.residual import apply_residual, expert_actions, residual_layout, residual_observation
 
 __all__ = ["ResidualActorCriticPolicy", "ResidualSACPolicy", "policy_kwargs", "zero_action_head",
            "expert_warmup", "ResidualPolicy", "CheckpointMismatch", "ALGOS", "write_config", "make_expert",
            "MATCH_FIELDS", "CONFIG_NAME", "EdgeOnTeacher", "TEACHERS", "behaviour_clone", "read_residual_config",
-           "REMOVED_OPTIONS", "check_removed_options",
+           "REMOVED_OPTIONS", "check_removed_options", "policy_record", "build_policy", "WeightsOnlyModel",
            "ObsSelect"]
 
 ALGOS = ("ppo", "sac")
@@ -50,8 +52,8 @@ MATCH_FIELDS = ("a_max", "v_max", "substeps", "envelope", "leader", "num_obstacl
                 "r_drone", "floor_length", "gains")
 
 
-class CheckpointMismatch(ValueError):
-    """A residual checkpoint does not fit the env (spaces or configuration)."""
+class CheckpointMismatch(CheckpointError):
+    """A residual checkpoint does not fit the env (spaces or configuration) or its config.json."""
 
 
 # ----------------------------------------------------------------------------- policies
@@ -274,17 +276,39 @@ def behaviour_clone(model, venv, teacher, lane_steps: int, *, rounds: int = 4, e
 
 
 # ----------------------------------------------------------------------------- config / experts
-def write_config(path: str | Path, *, env_config: EnvConfig, scenario: str, algo: str, expert: str | None,
-                 residual: ResidualConfig | None, extra: dict | None = None) -> dict:
-    """Write the run's ``config.json`` and return it: ``env_config`` (``EnvConfig.to_dict()``),
-    ``residual`` (true for a residual run) with ``residual_config`` (``ResidualConfig.to_dict()``,
-    None from scratch), ``expert``, ``scenario``, ``algo`` and ``extra``."""
+def policy_record(net_arch=(64, 64), log_std_init: float = -2.0, obs_indices=None) -> dict:
+    """The network a checkpoint's weights belong to, as config.json records it (key ``policy``):
+    the :func:`policy_kwargs` arguments ``net_arch``, ``log_std_init`` and ``obs_indices``."""
+    return {"net_arch": [int(x) for x in net_arch], "log_std_init": float(log_std_init),
+            "obs_indices": None if obs_indices is None else [int(i) for i in obs_indices]}
+
+
+def write_config(path: str | Path | None, *, env_config: EnvConfig, scenario: str, algo: str, expert: str | None,
+                 residual: ResidualConfig | None, num_followers: int | None = None, policy: dict | None = None,
+                 extra: dict | None = None) -> dict:
+    """Write the run's ``config.json`` atomically (``path`` None: only build it) and return it:
+    ``env_config`` (``EnvConfig.to_dict()``), ``residual`` (true for a residual run) with
+    ``residual_config`` (``ResidualConfig.to_dict()``, None from scratch), ``expert``, ``scenario``,
+    ``algo``, ``num_followers`` (default: the scenario's N), ``obs_dim`` (the lane observation
+    size), ``policy`` (:func:`policy_record`, default: :func:`policy_kwargs`' defaults; the network
+    :meth:`ResidualPolicy.load` builds) and ``extra``."""
+    if num_followers is None:
+        from vapf_env.scenarios import get_scenario
+
+        num_followers = get_scenario(scenario).num_followers
+    layout = follower_layout(int(num_followers), env_config.num_obstacle_obs)
+    if residual is not None:
+        layout = residual_layout(layout)
     data = {"format": "vapf-residual-v1", "algo": algo, "residual": residual is not None,
             "residual_config": residual.to_dict() if residual is not None else None, "expert": expert,
-            "scenario": str(scenario), "env_config": env_config.to_dict()}
+            "scenario": str(scenario), "env_config": env_config.to_dict(), "num_followers": int(num_followers),
+            "obs_dim": layout.dim, "policy": policy if policy is not None else policy_record()}
+    if data["policy"]["obs_indices"] is not None:
+        data["policy_obs_indices"] = data["policy"]["obs_indices"]
     if extra:
         data.update(extra)
-    Path(path).write_text(json.dumps(data, indent=2, sort_keys=True, default=str))
+    if path is not None:
+        write_json(path, data)
     return data
 
 
@@ -330,6 +354,58 @@ def _config_diff(saved: dict, config: EnvConfig) -> list[str]:
     return out
 
 
+def _policy_arch(config: dict, where: str = "config.json") -> dict:
+    """The :func:`policy_record` of a config.json: its ``policy`` key, or, for runs before it,
+    ``args.net_arch``, ``args.log_std_init`` and ``policy_obs_indices``."""
+    rec = config.get("policy")
+    if rec is None:
+        args = config.get("args") or {}
+        if "net_arch" not in args:
+            raise CheckpointMismatch(f"{where}: no 'policy' (network) record and no args.net_arch; cannot build the "
+                                     "network the weights belong to")
+        rec = {"net_arch": args["net_arch"], "log_std_init": args.get("log_std_init", -2.0),
+               "obs_indices": config.get("policy_obs_indices")}
+    try:
+        return policy_record(rec["net_arch"], rec["log_std_init"], rec.get("obs_indices"))
+    except (KeyError, TypeError, ValueError) as exc:
+        raise CheckpointMismatch(f"{where}: malformed 'policy' record {rec!r}: {exc}") from None
+
+
+def build_policy(config: dict, where: str = "config.json", device: str = "cpu"):
+    """The SB3 policy network (untrained) that a config.json describes: algo, residual or from
+    scratch, ``obs_dim`` (lane observation size), Box(-1, 1, (3,)) actions and the
+    :func:`policy_record` (net_arch, log_std_init, obs_indices)."""
+    algo = str(config["algo"]).lower()
+    arch = _policy_arch(config, where)
+    dim = config.get("obs_dim")
+    if isinstance(dim, bool) or not isinstance(dim, int) or not 0 < dim <= 100_000:
+        raise CheckpointMismatch(f"{where}: field 'obs_dim' must be a positive int, got {dim!r}")
+    obs_space = spaces.Box(-np.inf, np.inf, (dim,), np.float32)
+    act_space = spaces.Box(-1.0, 1.0, (3,), np.float32)
+    try:
+        pk = policy_kwargs(algo, **arch)
+        cls = pk["policy"]
+        if not config.get("residual", True):  # from scratch: vapf-train's SB3 default classes
+            cls = ActorCriticPolicy if algo == "ppo" else SACPolicy
+        policy = cls(obs_space, act_space, lambda _: 0.0, **pk["policy_kwargs"])
+    except (TypeError, ValueError) as exc:
+        raise CheckpointMismatch(f"{where}: cannot build the network {arch}: {exc}") from None
+    return policy.to(device)
+
+
+class WeightsOnlyModel:
+    """What :class:`ResidualPolicy` needs of an SB3 algorithm, around a policy network built from
+    config.json: ``policy``, ``observation_space``, ``action_space`` and ``predict``."""
+
+    def __init__(self, policy):
+        self.policy = policy
+        self.observation_space = policy.observation_space
+        self.action_space = policy.action_space
+
+    def predict(self, observation, state=None, episode_start=None, deterministic: bool = False):
+        return self.policy.predict(observation, state, episode_start, deterministic)
+
+
 class ResidualPolicy:
     """A trained residual (or from-scratch) SB3 policy with its expert, acting like an expert.
 
@@ -354,7 +430,13 @@ class ResidualPolicy:
 
     @classmethod
     def load(cls, path: str | Path, device: str = "cpu") -> "ResidualPolicy":
-        """Load ``path`` (an SB3 ``.zip``) and the ``config.json`` beside it."""
+        """Load ``path`` (a checkpoint ``.zip`` of ``vapf-train``) and the ``config.json`` beside it.
+
+        Nothing in the zip is unpickled: the network is built from config.json
+        (:func:`build_policy`) and only its weights are read (:func:`agents.checkpoint.read_weights`).
+        Raises :class:`CheckpointMismatch` (a ``ValueError``) naming what is wrong: an unsafe or
+        malformed zip, weights that do not fit the network config.json describes, or a zip whose
+        config hash is that of another config.json."""
         path = Path(path)
         if not path.exists() and path.with_suffix(".zip").exists():
             path = path.with_suffix(".zip")
@@ -365,42 +447,38 @@ class ResidualPolicy:
             raise FileNotFoundError(f"residual checkpoint {path}: no {CONFIG_NAME} beside it (written by vapf-train)")
         try:
             config = json.loads(cfg_path.read_text())
-        except json.JSONDecodeError as exc:
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise ValueError(f"{cfg_path}: invalid JSON: {exc}") from exc
+        if not isinstance(config, dict):
+            raise ValueError(f"{cfg_path}: expected a JSON object")
         for key in ("algo", "env_config"):
             if key not in config:
                 raise ValueError(f"{cfg_path}: missing field {key!r}")
         algo = str(config["algo"]).lower()
-        if algo == "ppo":
-            from stable_baselines3 import PPO as Algo
-        elif algo == "sac":
-            from stable_baselines3 import SAC as Algo
-        else:
+        if algo not in ALGOS:
             raise ValueError(f"{cfg_path}: field 'algo' must be one of {ALGOS}, got {algo!r}")
-        check_removed_options(config, str(cfg_path))  # before the (slow) model load
-        model = Algo.load(str(path), device=device)
+        check_removed_options(config, str(cfg_path))
+        saved_hash = read_config_hash(path)
+        if saved_hash is not None and saved_hash != config_digest(config):
+            raise CheckpointMismatch(
+                f"{path}: its config hash {saved_hash[:12]}... is not that of {cfg_path} ({config_digest(config)[:12]}...): "
+                "the config.json belongs with another run (a re-run that stopped before saving its model?)")
         expert = make_expert(config["expert"]) if config.get("residual", True) and config.get("expert") else None
         if config.get("residual", True) and expert is None:
             raise ValueError(f"{cfg_path}: a residual checkpoint needs field 'expert'")
+        weights = read_weights(path, device=device)
+        model = WeightsOnlyModel(build_policy(config, str(cfg_path), device=device))
+        try:
+            model.policy.load_state_dict(weights, strict=True)
+        except (RuntimeError, KeyError) as exc:
+            raise CheckpointMismatch(f"{path}: its weights do not fit the network {cfg_path} describes "
+                                     f"({_policy_arch(config, str(cfg_path))}): {exc}") from None
         policy = cls(model, config, expert, str(path))
-        want = 3
-        if model.action_space.shape != (want,):
-            raise CheckpointMismatch(f"{path}: action space {model.action_space} is not Box(-1, 1, (3,))")
-        obs_shape = tuple(model.observation_space.shape)
-        saved_dim = config.get("obs_dim")
-        if saved_dim is not None and obs_shape != (int(saved_dim),):
+        n, k = config.get("num_followers"), policy.saved_env.get("num_obstacle_obs")
+        if n is not None and k is not None and policy.obs_dim(int(n), int(k)) != config["obs_dim"]:
             raise CheckpointMismatch(
-                f"{path}: the checkpoint's observation shape {obs_shape} differs from {cfg_path}'s obs_dim "
-                f"{saved_dim}; the config.json belongs with another checkpoint")
-        n = config.get("num_followers")
-        k = policy.saved_env.get("num_obstacle_obs")
-        if n is not None and k is not None:
-            dim = policy.obs_dim(int(n), int(k))
-            if obs_shape != (dim,):
-                raise CheckpointMismatch(
-                    f"{path}: observation shape {obs_shape} does not fit {cfg_path} (N={n}, num_obstacle_obs={k}, "
-                    f"residual={policy.residual is not None} give ({dim},)); the config.json belongs with another "
-                    f"checkpoint")
+                f"{cfg_path}: obs_dim {config['obs_dim']} does not fit N={n}, num_obstacle_obs={k}, "
+                f"residual={policy.residual is not None} ({policy.obs_dim(int(n), int(k))})")
         return policy
 
     def obs_dim(self, num_followers: int, num_obstacle_obs: int) -> int:

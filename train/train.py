@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import io
 import json
 import shlex
 import sys
@@ -32,6 +33,7 @@ from typing import Sequence
 
 import numpy as np
 
+from agents.checkpoint import atomic_write_bytes, atomic_write_text, save_checkpoint, write_json
 from train.cli import dataclass_parser, from_namespace, option, parse_seeds
 
 __all__ = ["Args", "parse_args", "main", "evaluate", "plot_learning_curve", "residual_config", "RUN_DIR_LAYOUT"]
@@ -48,15 +50,20 @@ run directory (--run-dir):
                       scenario, algo, args (every option), command, obs_dim, num_followers,
                       policy_obs_indices (with --policy-obs), bc (with --bc-teacher: teacher and rounds),
                       train_seconds and timesteps_done (at the end)
-  NAME.zip            the final SB3 checkpoint; NAME is --name, default residual_ppo, residual_sac,
+  NAME.zip            the final SB3 checkpoint (carrying the hash of config.json: vapf-eval refuses a mismatch); NAME is --name, default residual_ppo, residual_sac,
                       scratch_ppo or scratch_sac. Evaluate with vapf-eval --policy residual:RUN_DIR/NAME.zip
   best/NAME.zip       the best held-out checkpoint so far that is no less safe than the expert, with
   best/config.json    config.json plus best_timesteps and best_score (mean held-out formation error)
+  checkpoint/         the last resumable checkpoint (NAME.zip, config.json, state.pt, actions.npy), written at
+                      a rollout start every --checkpoint-freq timesteps and on SIGINT/SIGTERM or an error;
+                      vapf-train --resume continues from it; removed when the run completes
   tb/                 TensorBoard logs (tensorboard --logdir RUN_DIR/tb), eval/<scenario>/<metric> included
   eval.json, eval.csv the held-out metrics (--eval-scenarios x --eval-seeds, every --eval-freq timesteps, at
                       the start and at the end): timesteps, phase (expert, bc, rl), scenario, episodes,
                       collision_episodes, the episode metrics' means, eval_seconds, best
   learning_curve.png  held-out formation error, success and collision rate against timesteps
+
+A non-empty --run-dir is refused unless --resume or --overwrite is given; every file is written atomically.
 
 example: vapf-train --run-dir runs/try --timesteps 200000 --env k_v=3 --env reward_collision=100
 (--env overrides reach the env's leader and the expert's followers alike: the expert takes the env's gains)"""
@@ -132,6 +139,13 @@ class Args:
     progress: bool = option(True, "show a progress bar")
     device: str = option("cpu", "torch device")
     torch_threads: int = option(1, "torch threads")
+    checkpoint_freq: int = option(100_000, "save a resumable checkpoint (checkpoint/) every this many timesteps, at "
+                                           "the start of a rollout; one is also saved on SIGINT/SIGTERM or an error "
+                                           "(0: only then)")
+    resume: bool = option(False, "continue the run in --run-dir from checkpoint/ (same options as the run; PPO ends "
+                                 "with the same model as an uninterrupted run)")
+    overwrite: bool = option(False, "replace the run in a non-empty --run-dir (its vapf-train files are deleted "
+                                    "first)")
     overrides: dict = option(help="EnvConfig option, gain or reward_* weight, repeatable (e.g. --env k_v=3)",
                              flag="--env", append=True, default_factory=dict, show="none")
 
@@ -151,6 +165,11 @@ def parse_args(argv: Sequence[str] | None = None) -> Args:
             p.error(f"--{name.replace('_', '-')} must be >= 1")
     if args.eval_freq < 0:
         p.error("--eval-freq must be >= 0")
+    if args.checkpoint_freq < 0:
+        p.error("--checkpoint-freq must be >= 0")
+    problem = check_run_dir(args)
+    if problem:
+        p.error(problem)
     try:
         residual_config(args)
     except ValueError as exc:
@@ -178,6 +197,37 @@ def parse_args(argv: Sequence[str] | None = None) -> Args:
     except (KeyError, ValueError, TypeError) as exc:
         p.error(f"--env: {exc.args[0] if exc.args else exc}")
     return args
+
+
+#: what vapf-train writes in a run directory (what --overwrite deletes)
+RUN_FILES = ("config.json", "best", "tb", "eval.json", "eval.csv", "learning_curve.png", "checkpoint",
+             ".checkpoint.tmp", ".checkpoint.old")
+
+
+def _ckpt_name(args: Args) -> str:
+    return f"{args.name or ('residual' if args.residual else 'scratch') + '_' + args.algo}.zip"
+
+
+def check_run_dir(args: Args) -> str | None:
+    """Why ``args.run_dir`` cannot be used as asked (None if it can): a non-empty directory
+    without ``--resume`` / ``--overwrite``, both flags, or ``--resume`` with nothing to resume."""
+    run = Path(args.run_dir)
+    if args.resume and args.overwrite:
+        return "--resume and --overwrite exclude each other"
+    if run.exists() and not run.is_dir():
+        return f"--run-dir {run} exists and is not a directory"
+    busy = run.is_dir() and any(run.iterdir())
+    if args.resume:
+        if args.algo != "ppo":
+            return "--resume needs --algo ppo (SAC's replay buffer is not checkpointed)"
+        if not (run / "checkpoint" / "state.pt").is_file():
+            done = (run / _ckpt_name(args)).is_file()
+            return (f"--resume: {run} has no resumable checkpoint (checkpoint/state.pt)"
+                    + ("; the run has completed" if done else ""))
+    elif busy and not args.overwrite:
+        return (f"--run-dir {run} exists and is not empty; pass --resume to continue that run or --overwrite "
+                "to replace it")
+    return None
 
 
 def residual_config(args: Args):
@@ -265,8 +315,10 @@ def plot_learning_curve(history: list[dict], path: Path, title: str = "") -> Non
     axes[1].legend(fontsize=8)
     fig.suptitle(title or "held-out evaluation")
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
+    buf = io.BytesIO()
+    fig.savefig(buf, dpi=100, format="png")
     plt.close(fig)
+    atomic_write_bytes(path, buf.getvalue())
 
 
 def _progress_callback(total: int):
@@ -305,6 +357,7 @@ def _make_callback(args: Args, run_dir: Path, config: dict, expert_factory, ckpt
             self.history: list[dict] = []
             self._next = 0
             self.best_score = float("inf")
+            self.resumed = False  # a resumed run has its start evaluations already
 
         def run_eval(self, phase: str | None = None, log: bool = True) -> None:
             """Evaluate now; ``phase`` labels the records (``expert``: the untrained residual,
@@ -338,20 +391,19 @@ def _make_callback(args: Args, run_dir: Path, config: dict, expert_factory, ckpt
                 self.best_score = score
                 best = run_dir / "best"
                 best.mkdir(exist_ok=True)
-                self.model.save(str(best / ckpt_name))
-                (best / "config.json").write_text(json.dumps(
-                    dict(config, best_timesteps=int(self.num_timesteps), best_score=score), indent=2,
-                    sort_keys=True, default=str))
+                save_checkpoint(self.model, best / ckpt_name, config)
+                write_json(best / "config.json", dict(config, best_timesteps=int(self.num_timesteps), best_score=score))
                 for h in now:
                     h["best"] = True
 
         def write(self) -> None:
-            (run_dir / "eval.json").write_text(json.dumps(self.history, indent=2))
+            atomic_write_text(run_dir / "eval.json", json.dumps(self.history, indent=2))
             keys = ["timesteps", "phase", "scenario", "episodes", "collision_episodes", *EVAL_KEYS, "eval_seconds", "best"]
-            with open(run_dir / "eval.csv", "w", newline="") as fh:
-                w = csv.DictWriter(fh, fieldnames=keys, extrasaction="ignore")
-                w.writeheader()
-                w.writerows(self.history)
+            buf = io.StringIO(newline="")
+            w = csv.DictWriter(buf, fieldnames=keys, extrasaction="ignore")
+            w.writeheader()
+            w.writerows(self.history)
+            atomic_write_text(run_dir / "eval.csv", buf.getvalue())
             try:
                 plot_learning_curve(self.history, run_dir / "learning_curve.png",
                                     title=f"{args.algo.upper()} {'residual' if args.residual else 'scratch'} "
@@ -360,7 +412,7 @@ def _make_callback(args: Args, run_dir: Path, config: dict, expert_factory, ckpt
                 print(f"vapf-train: could not plot the learning curve: {exc}", file=sys.stderr)
 
         def _on_training_start(self) -> None:
-            if args.eval_freq > 0:
+            if args.eval_freq > 0 and not self.resumed:
                 self.run_eval(phase="bc" if args.bc_teacher else "expert")
                 self._next = self.num_timesteps + args.eval_freq
 
@@ -378,13 +430,64 @@ def _make_callback(args: Args, run_dir: Path, config: dict, expert_factory, ckpt
 
 
 # ----------------------------------------------------------------------------- main
+def _checkpoint_callback(args: Args, run_dir: Path, name: str, config: dict, log, evaluator, stop):
+    """Snapshots the run at every rollout start, writes ``checkpoint/`` every ``--checkpoint-freq``
+    timesteps, and stops training at the next step once ``stop.requested`` (a signal) is set."""
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    from train.resume import Snapshot, write_checkpoint
+
+    class CheckpointCallback(BaseCallback):
+        def __init__(self):
+            super().__init__()
+            self.snap = None
+            self._next = args.checkpoint_freq
+
+        def _on_rollout_start(self) -> None:
+            if log is None:
+                return
+            self.snap = Snapshot(self.model, log, evaluator)
+            if args.checkpoint_freq > 0 and self.num_timesteps >= self._next:
+                write_checkpoint(run_dir, name, self.model, config, log, self.snap, reason="periodic")
+                self._next = self.num_timesteps + args.checkpoint_freq
+
+        def _on_step(self) -> bool:
+            return stop.requested is None
+
+        def save(self, reason: str) -> Path:
+            """Write checkpoint/ now: PPO from the last rollout start (resumable), SAC its weights."""
+            if log is not None and self.snap is None:
+                return None
+            return write_checkpoint(run_dir, name, self.model, config, log, self.snap, reason=reason)
+
+    return CheckpointCallback()
+
+
+def _prepare_run_dir(args: Args, run_dir: Path) -> None:
+    if args.overwrite and run_dir.is_dir():
+        import shutil
+
+        for entry in (*RUN_FILES, _ckpt_name(args)):
+            target = run_dir / entry
+            if target.is_dir():
+                shutil.rmtree(target)
+            elif target.exists():
+                target.unlink()
+    run_dir.mkdir(parents=True, exist_ok=True)
+
+
 def train(args: Args) -> Path:
+    problem = check_run_dir(args)  # parse_args checked it too; the directory may have changed since
+    if problem:
+        raise SystemExit(f"vapf-train: {problem}")
     import torch
     from stable_baselines3 import PPO, SAC
     from stable_baselines3.common.utils import set_random_seed
 
     from agents import make_expert
-    from agents.residual import expert_warmup, policy_kwargs, write_config
+    from agents.checkpoint import RUN_CONTROL_ARGS, CheckpointError, config_digest
+    from agents.residual import expert_warmup, policy_kwargs, policy_record, write_config
+    from train.resume import CHECKPOINT_DIR, ActionLog, StopOnSignal, read_checkpoint, restore
     from vapf_env.vec_env import VecFormationEnv
 
     # --- seeding: one explicit block
@@ -392,8 +495,7 @@ def train(args: Args) -> Path:
     torch.set_num_threads(max(1, args.torch_threads))
 
     run_dir = Path(args.run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    name = args.name or f"{'residual' if args.residual else 'scratch'}_{args.algo}"
+    name = _ckpt_name(args)[:-len(".zip")]
     expert = make_expert(args.expert) if args.residual else None
     overrides = dict(args.overrides)
     if expert is not None:
@@ -401,19 +503,36 @@ def train(args: Args) -> Path:
     venv = VecFormationEnv(num_envs=args.num_envs, scenario=args.scenario, seed=args.seed, expert=expert,
                            residual=residual_config(args) if args.residual else None,
                            terminate_on_success=args.success_termination, **overrides)
-    config = write_config(
-        run_dir / "config.json", env_config=venv.config, scenario=args.scenario, algo=args.algo, residual=venv.residual,
-        expert=args.expert if args.residual else None,
-        extra={"checkpoint": f"{name}.zip", "args": asdict(args),
-               "command": shlex.join(["vapf-train", *sys.argv[1:]]) if sys.argv[0].endswith("vapf-train") else None,
-               "obs_dim": int(venv.observation_space.shape[0]), "num_followers": venv.num_followers})
     obs_indices = None
     if args.policy_obs:
         try:
             obs_indices = venv.layout.indices(args.policy_obs)
         except KeyError as exc:
             raise SystemExit(f"vapf-train: --policy-obs: {exc.args[0]}") from None
-        config["policy_obs_indices"] = obs_indices
+    config = write_config(
+        None, env_config=venv.config, scenario=args.scenario, algo=args.algo, residual=venv.residual,
+        expert=args.expert if args.residual else None, num_followers=venv.num_followers,
+        policy=policy_record(args.net_arch, args.log_std_init, obs_indices),
+        extra={"checkpoint": f"{name}.zip", "args": asdict(args),
+               "command": shlex.join(["vapf-train", *sys.argv[1:]]) if sys.argv[0].endswith("vapf-train") else None})
+    state = None
+    if args.resume:
+        old = json.loads((run_dir / "config.json").read_text())
+        if config_digest(old) != config_digest(config):
+            was, now = old.get("args", {}), json.loads(json.dumps(config["args"], default=str))
+            diff = sorted(k for k in set(was) | set(now) if k not in RUN_CONTROL_ARGS and was.get(k) != now.get(k))
+            raise SystemExit(f"vapf-train: --resume: these options differ from the run's config.json: "
+                             f"{diff or 'none of the options; its env or policy settings do'}")
+        try:
+            state = read_checkpoint(run_dir, f"{name}.zip", config)
+        except CheckpointError as exc:
+            raise SystemExit(f"vapf-train: {exc}") from None
+        config = dict(old, resumed=int(state["num_timesteps"]))
+    else:
+        _prepare_run_dir(args, run_dir)
+    write_json(run_dir / "config.json", config)
+    log = ActionLog(venv) if args.algo == "ppo" else None
+    env = log if log is not None else venv
     pk = policy_kwargs(args.algo, net_arch=args.net_arch, log_std_init=args.log_std_init, obs_indices=obs_indices)
     if not args.residual:  # from scratch: the default SB3 initialisation
         from stable_baselines3.common.policies import ActorCriticPolicy
@@ -424,33 +543,65 @@ def train(args: Args) -> Path:
     common = dict(learning_rate=args.learning_rate, gamma=args.gamma, tensorboard_log=tb, seed=args.seed,
                   device=args.device, verbose=0, policy_kwargs=pk["policy_kwargs"])
     if args.algo == "ppo":
-        model = PPO(pk["policy"], venv, n_steps=args.n_steps, batch_size=args.batch_size, n_epochs=args.n_epochs,
+        model = PPO(pk["policy"], env, n_steps=args.n_steps, batch_size=args.batch_size, n_epochs=args.n_epochs,
                     ent_coef=args.ent_coef, **common)
     else:
-        model = SAC(pk["policy"], venv, buffer_size=args.buffer_size, batch_size=min(args.batch_size, 256),
+        model = SAC(pk["policy"], env, buffer_size=args.buffer_size, batch_size=min(args.batch_size, 256),
                     learning_starts=0, train_freq=1, gradient_steps=1, **common)
-        if args.residual and args.warmup_steps > 0:
-            expert_warmup(model, args.warmup_steps)
     callback = _make_callback(args, run_dir, config, lambda: make_expert(args.expert), f"{name}.zip")
-    callbacks = [callback] + ([_progress_callback(args.timesteps)] if args.progress else [])
+    stop = StopOnSignal()
+    saver = _checkpoint_callback(args, run_dir, f"{name}.zip", config, log, callback, stop)
+    callbacks = [callback, saver] + ([_progress_callback(args.timesteps)] if args.progress else [])
     t0 = time.time()
-    if args.bc_teacher is not None:
-        from agents.residual import behaviour_clone
+    with stop:
+        try:
+            if state is not None:
+                callback.init_callback(model)
+                restore(model, log, callback, state, run_dir / CHECKPOINT_DIR / f"{name}.zip")
+                callback.resumed = True
+                if state.get("bc") is not None:
+                    config["bc"] = state["bc"]
+                print(f"vapf-train: resumed {run_dir} at {model.num_timesteps} timesteps", flush=True)
+            else:
+                if args.algo == "sac" and args.residual and args.warmup_steps > 0:
+                    expert_warmup(model, args.warmup_steps)
+                if args.bc_teacher is not None:
+                    from agents.residual import behaviour_clone
 
-        callback.init_callback(model)
-        if args.eval_freq > 0:
-            callback.run_eval(phase="expert", log=False)  # the baseline of best/ selection
-        teacher = _teacher(args)
-        t_bc = time.time()
-        bc = behaviour_clone(model, venv, teacher, args.bc_steps, rounds=args.bc_rounds, epochs=args.bc_epochs,
-                             seed=args.seed, log=lambda rec: print(f"vapf-train: BC {rec}", flush=True))
-        config["bc"] = {"teacher": repr(teacher), "rounds": bc, "seconds": round(time.time() - t_bc, 1)}
-    model.learn(total_timesteps=args.timesteps, callback=callbacks, tb_log_name=name)
+                    callback.init_callback(model)
+                    if args.eval_freq > 0:
+                        callback.run_eval(phase="expert", log=False)  # the baseline of best/ selection
+                    teacher = _teacher(args)
+                    t_bc = time.time()
+                    bc = behaviour_clone(model, env, teacher, args.bc_steps, rounds=args.bc_rounds,
+                                         epochs=args.bc_epochs, seed=args.seed,
+                                         log=lambda rec: print(f"vapf-train: BC {rec}", flush=True))
+                    config["bc"] = {"teacher": repr(teacher), "rounds": bc, "seconds": round(time.time() - t_bc, 1)}
+            model.learn(total_timesteps=args.timesteps - model.num_timesteps, callback=callbacks, tb_log_name=name,
+                        reset_num_timesteps=state is None)
+        except Exception as exc:  # an error (not a second signal, which aborts): keep what was done
+            where = saver.save("error")
+            if where is not None:
+                print(f"vapf-train: {type(exc).__name__}: saved a checkpoint in {where} (vapf-train --resume "
+                      "continues it)", file=sys.stderr, flush=True)
+            raise
+    if stop.requested is not None:
+        where = saver.save(stop.requested)
+        config["stopped"] = {"signal": stop.requested, "timesteps": int(model.num_timesteps)}
+        write_json(run_dir / "config.json", config)
+        venv.close()
+        print(f"vapf-train: stopped by {stop.requested} at {model.num_timesteps} timesteps; "
+              + (f"checkpoint in {where}; continue with --resume" if where else "nothing to checkpoint yet"))
+        raise SystemExit(130 if stop.requested == "SIGINT" else 143)
     ckpt = run_dir / f"{name}.zip"
-    model.save(str(ckpt))
+    save_checkpoint(model, ckpt, config)
+    config.pop("stopped", None)
     config["train_seconds"] = round(time.time() - t0, 1)
     config["timesteps_done"] = int(model.num_timesteps)
-    (run_dir / "config.json").write_text(json.dumps(config, indent=2, sort_keys=True, default=str))
+    write_json(run_dir / "config.json", config)
+    import shutil
+
+    shutil.rmtree(run_dir / CHECKPOINT_DIR, ignore_errors=True)
     venv.close()
     print(f"vapf-train: saved {ckpt} ({model.num_timesteps} timesteps in {config['train_seconds']} s)")
     if callback.history:

@@ -151,7 +151,10 @@ def test_the_shipped_command_parses_to_the_shipped_settings():
     assert words[0] == "vapf-train"
     args = json.loads(json.dumps(dataclasses_asdict(parse_args(words[1:]))))
     recorded = shipped["args"]
-    assert {k: recorded[k] for k in args} == args
+    # options added after the shipped run steer a run (checkpoints, resume), not what it computes
+    later = {"checkpoint_freq", "resume", "overwrite"}
+    assert {k: recorded[k] for k in args if k not in later} == {k: v for k, v in args.items() if k not in later}
+    assert not args["resume"] and not args["overwrite"]
     assert set(recorded) - set(args) == {"slot_error_obs", "leader_accel_obs", "residual_common", "use_sde",
                                          "sde_sample_freq", "teacher_gate", "teacher_fade"}
     assert all(recorded[k] == v for k, v in REMOVED_OPTIONS.items() if k in recorded)
@@ -164,3 +167,94 @@ def dataclasses_asdict(obj):
     import dataclasses
 
     return dataclasses.asdict(obj)
+
+
+# ----------------------------------------------------------------------------- run directories, resume
+RUN = ["--num-envs", "2", "--n-steps", "32", "--batch-size", "64", "--n-epochs", "2", "--eval-freq", "192",
+       "--seed", "5", *TINY]
+
+
+def test_an_existing_run_dir_is_refused_unless_resume_or_overwrite(tmp_path, capsys):
+    run = tmp_path / "run"
+    assert main(["--timesteps", "192", "--run-dir", str(run), *RUN]) == 0
+    before = (run / "residual_ppo.zip").read_bytes()
+    with pytest.raises(SystemExit):
+        parse_args(["--run-dir", str(run)])
+    assert "exists and is not empty; pass --resume" in capsys.readouterr().err
+    assert (run / "residual_ppo.zip").read_bytes() == before  # nothing was touched
+    for bad, word in ((["--resume", "--overwrite"], "exclude each other"), (["--resume"], "the run has completed"),
+                      (["--resume", "--algo", "sac"], "needs --algo ppo")):
+        with pytest.raises(SystemExit):
+            parse_args(["--run-dir", str(run), *bad])
+        assert word in capsys.readouterr().err
+    (run / "mine.txt").write_text("a file of the user's")
+    assert main(["--timesteps", "192", "--run-dir", str(run), "--overwrite", "--learning-rate", "1e-3", *RUN]) == 0
+    assert (run / "mine.txt").is_file()  # --overwrite deletes only what vapf-train writes
+    assert json.loads((run / "config.json").read_text())["args"]["learning_rate"] == 1e-3
+    assert not list(run.glob(".*tmp*")) and not (run / "checkpoint").exists()
+
+
+def _interrupt_at(monkeypatch, call: int, sig=None):
+    """Send ``sig`` (SIGINT) to this process during the ``call``-th VecFormationEnv step."""
+    import os
+    import signal
+
+    from vapf_env.vec_env import VecFormationEnv
+
+    orig = VecFormationEnv.step_wait
+    count = {"n": 0}
+
+    def step_wait(self):
+        count["n"] += 1
+        if count["n"] == call:
+            os.kill(os.getpid(), sig or signal.SIGINT)
+        return orig(self)
+
+    monkeypatch.setattr(VecFormationEnv, "step_wait", step_wait)
+
+
+def _weights(path):
+    from agents.checkpoint import read_weights
+
+    return {k: v.numpy() for k, v in read_weights(path).items()}
+
+
+@pytest.mark.parametrize("bc", [False, True], ids=["ppo", "bc+ppo"])
+def test_a_signal_saves_a_checkpoint_and_resume_ends_with_the_uninterrupted_model(tmp_path, monkeypatch, capsys, bc):
+    import signal
+
+    extra = ["--bc-teacher", "edge-on", "--bc-steps", "240", "--bc-rounds", "2", "--bc-epochs", "1"] if bc else []
+    args = ["--timesteps", "768", "--checkpoint-freq", "384", *RUN, *extra]
+    full = tmp_path / "full"
+    assert main(["--run-dir", str(full), *args]) == 0
+    run = tmp_path / "stopped"
+    _interrupt_at(monkeypatch, 40 + 40 * bc, signal.SIGTERM)  # 40th PPO step: second rollout (BC steps 40)
+    with pytest.raises(SystemExit) as stop:
+        main(["--run-dir", str(run), *args])
+    assert stop.value.code == 143 and "stopped by SIGTERM" in capsys.readouterr().out
+    monkeypatch.undo()
+    cfg = json.loads((run / "config.json").read_text())
+    assert cfg["stopped"] == {"signal": "SIGTERM", "timesteps": 240} and not (run / "residual_ppo.zip").exists()
+    ckpt = run / "checkpoint" / "residual_ppo.zip"
+    assert json.loads((run / "checkpoint" / "config.json").read_text())["checkpoint_timesteps"] == 192
+    ResidualPolicy.load(ckpt)  # what was saved is a model vapf-eval can score
+    assert main(["--run-dir", str(run), "--resume", *args]) == 0
+    assert "resumed" in capsys.readouterr().out
+    a, b = _weights(full / "residual_ppo.zip"), _weights(run / "residual_ppo.zip")
+    assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)
+    strip = lambda h: [{k: v for k, v in r.items() if k != "eval_seconds"} for r in h]  # noqa: E731
+    assert strip(json.loads((run / "eval.json").read_text())) == strip(json.loads((full / "eval.json").read_text()))
+    assert not (run / "checkpoint").exists()  # removed when the run completed
+
+
+def test_resume_refuses_other_options_and_a_periodic_checkpoint_is_written(tmp_path, monkeypatch, capsys):
+    run = tmp_path / "run"
+    args = ["--timesteps", "768", "--checkpoint-freq", "192", *RUN]
+    _interrupt_at(monkeypatch, 75)  # third rollout: the periodic checkpoint of its start is there already
+    with pytest.raises(SystemExit):
+        main(["--run-dir", str(run), *args])
+    monkeypatch.undo()
+    state = run / "checkpoint" / "state.pt"
+    assert state.is_file()
+    with pytest.raises(SystemExit, match=r"differ from the run's config.json: \['learning_rate'\]"):
+        main(["--run-dir", str(run), "--resume", "--learning-rate", "1e-3", *args])
