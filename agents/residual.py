@@ -24,11 +24,15 @@ import json
 from pathlib import Path
 
 import numpy as np
-import torch as th
 from gymnasium import spaces
-from stable_baselines3.common.policies import ActorCriticPolicy
-from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
-from stable_baselines3.sac.policies import SACPolicy
+
+from vapf_env.extras import require_extra
+
+require_extra("stable_baselines3", "train", "agents.residual (SB3 residual policies)")
+th = require_extra("torch", "train", "agents.residual (SB3 residual policies)")
+from stable_baselines3.common.policies import ActorCriticPolicy  # noqa: E402
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor  # noqa: E402
+from stable_baselines3.sac.policies import SACPolicy  # noqa: E402
 
 from agents import make_expert
 from agents.checkpoint import CheckpointError, config_digest, read_config_hash, read_weights, write_json

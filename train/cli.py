@@ -10,7 +10,9 @@ import re
 import typing
 from typing import Any, Callable, Sequence
 
-__all__ = ["parse_seeds", "parse_override", "format_overrides", "option", "dataclass_parser", "from_namespace"]
+from vapf_env.extras import require_extra
+
+__all__ = ["require_extra", "parse_seeds", "parse_override", "format_overrides", "option", "dataclass_parser", "from_namespace"]
 
 
 def parse_seeds(text: str) -> list[int]:

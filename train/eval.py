@@ -24,7 +24,9 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
+import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
@@ -35,7 +37,9 @@ from vapf_env.core import FormationCore
 from vapf_env.metrics import METRIC_NAMES
 from vapf_env.scenarios import get_scenario, scenario_names
 
-from .cli import format_overrides, parse_override, parse_seeds
+from agents.checkpoint import atomic_write_text
+
+from .cli import format_overrides, parse_override, parse_seeds, require_extra
 
 __all__ = ["main", "rollout", "parse_seeds", "make_policy", "format_table", "Trace", "POLICY_NAMES"]
 
@@ -313,6 +317,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         EnvConfig.from_overrides(**overrides)
     except (KeyError, ValueError, TypeError) as exc:
         parser.error(f"--env: {exc.args[0] if exc.args else exc}")
+    json_path = plot_dir = None
+    try:  # outputs are checked before any episode runs
+        json_path = check_output_file(args.json, "--json") if args.json is not None else None
+        plot_dir = check_output_dir(args.plot, "--plot") if args.plot is not None else None
+    except ValueError as exc:
+        parser.error(str(exc))
+    if plot_dir is not None:
+        try:
+            require_extra("matplotlib", "plot", "vapf-eval --plot")
+        except ImportError as exc:
+            parser.error(str(exc))
     built = {}
     for name in policies:
         try:
@@ -323,39 +338,87 @@ def main(argv: Sequence[str] | None = None) -> int:
     from tqdm.auto import tqdm
 
     records: list[dict] = []
-    tables = []
     plots: list[Path] = []
+    errors: list[str] = []
+
+    def fail(what: str, exc: BaseException) -> None:
+        errors.append(f"{what}: {exc}")
+        print(f"vapf-eval: {what}: {exc}", file=sys.stderr, flush=True)
+
+    def write_json() -> None:
+        if json_path is not None:
+            try:
+                atomic_write_text(json_path, json.dumps(records, indent=1))
+            except OSError as exc:
+                fail(f"--json {json_path}", exc)
+
     total = len(scenarios) * len(policies) * len(seeds)
+    print(f"env overrides: {format_overrides(overrides)}", flush=True)
     with tqdm(total=total, desc="vapf-eval", unit="ep", disable=args.no_progress, file=sys.stderr) as bar:
         for scn in scenarios:
             rows: dict[str, list[dict]] = {}
             for pname, pol in built.items():
                 bar.set_postfix_str(f"{Path(scn).stem}/{pname}")
                 try:
-                    res, traces = rollout(scn, pol, seeds, record=args.plot is not None, progress=bar, **overrides)
-                except ValueError as exc:  # e.g. a checkpoint trained with other gains than --env gives
-                    parser.exit(2, f"vapf-eval: {scn} / {pname}: {exc}\n")
+                    res, traces = rollout(scn, pol, seeds, record=plot_dir is not None, progress=bar, **overrides)
+                except Exception as exc:  # noqa: BLE001 - e.g. a checkpoint that does not fit this scenario
+                    fail(f"{scn} / {pname}", exc)
+                    bar.update(len(seeds))
+                    continue
                 rows[pname] = res
                 for seed, r in zip(seeds, res):
                     rec = {"scenario": str(scn), "policy": pname, "seed": seed, "env_overrides": overrides}
                     rec.update({k: _json_value(r[k]) for k in METRIC_NAMES})
                     records.append(rec)
-                if args.plot is not None:
+                write_json()  # what finished is on disk, whatever fails later
+                if plot_dir is not None:
                     from .plots import plot_trace
 
                     label = f"{Path(scn).stem}_{pname.replace(':', '_').replace('/', '_')}_seed{seeds[0]}"
-                    plots.append(plot_trace(traces[0], args.plot / f"{label}.png",
-                                            title=f"{Path(scn).stem} / {pname} / seed {seeds[0]}"))
-            tables.append(format_table(str(scn), rows))
-    print(f"env overrides: {format_overrides(overrides)}")
-    print("\n\n".join(tables))
-    if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(records, indent=1))
-        print(f"wrote {len(records)} episode records to {args.json}")
+                    try:
+                        plots.append(plot_trace(traces[0], plot_dir / f"{label}.png",
+                                                title=f"{Path(scn).stem} / {pname} / seed {seeds[0]}"))
+                    except Exception as exc:  # noqa: BLE001 - a figure must not lose the results
+                        fail(f"--plot {plot_dir / label}.png", exc)
+            if rows:
+                bar.clear()
+                print(("\n" if scn != scenarios[0] else "") + format_table(str(scn), rows), flush=True)
+    if json_path is not None and records and not any(e.startswith("--json") for e in errors):
+        print(f"wrote {len(records)} episode records to {json_path}")
     for p in plots:
         print(f"wrote {p}")
+    if errors:
+        print(f"vapf-eval: {len(errors)} part(s) failed (the rest is above" +
+              (f" and in {json_path}" if json_path is not None else "") + "):", file=sys.stderr)
+        for e in errors:
+            print(f"  {e}", file=sys.stderr)
+        return 2
     return 0
+
+
+def check_output_file(path: Path, flag: str) -> Path:
+    """``path`` as a file that can be written (its directory is created); ``ValueError`` naming
+    ``flag`` otherwise. Nothing is written to ``path`` itself."""
+    path = Path(path)
+    if path.is_dir():
+        raise ValueError(f"{flag} {path} is a directory")
+    check_output_dir(path.parent, flag)
+    if path.exists() and not os.access(path, os.W_OK):
+        raise ValueError(f"{flag} {path} is not writable")
+    return path
+
+
+def check_output_dir(path: Path, flag: str) -> Path:
+    """``path`` as a directory that files can be created in (created if missing), proven by a
+    temporary file; ``ValueError`` naming ``flag`` otherwise."""
+    path = Path(path)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=path):
+            pass
+    except OSError as exc:
+        raise ValueError(f"{flag}: cannot write into {path}: {exc.strerror or exc}") from None
+    return path
 
 
 if __name__ == "__main__":

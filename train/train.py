@@ -613,6 +613,13 @@ def train(args: Args) -> Path:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(argv)
+    from train.cli import require_extra
+
+    try:  # before anything is written or run
+        for module in ("torch", "stable_baselines3", "tensorboard"):
+            require_extra(module, "train", "vapf-train")
+    except ImportError as exc:
+        raise SystemExit(f"vapf-train: {exc}") from None
     train(args)
     return 0
 

@@ -20,6 +20,10 @@ class Trail:
     """
 
     def __init__(self, mode: str | None):
+        if mode is not None:
+            from .extras import require_extra
+
+            require_extra("matplotlib", "plot", f"render_mode={mode!r}")
         self.mode = mode
         self.points: list[np.ndarray] = []
         self.figure = None

@@ -12,16 +12,19 @@ from typing import Any, Sequence
 
 import numpy as np
 from gymnasium import spaces
-from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 
-from .config import EnvConfig, ResidualConfig
-from .core import FormationCore
-from .metrics import info_metrics
-from .observation import follower_layout, observe_followers
-from .render import Trail
-from .residual import (apply_residual, check_expert, expert_actions, residual_action, residual_layout,
+from .extras import require_extra
+
+VecEnv = require_extra("stable_baselines3.common.vec_env.base_vec_env", "train", "vapf_env.VecFormationEnv").VecEnv
+
+from .config import EnvConfig, ResidualConfig  # noqa: E402
+from .core import FormationCore  # noqa: E402
+from .metrics import info_metrics  # noqa: E402
+from .observation import follower_layout, observe_followers  # noqa: E402
+from .render import Trail  # noqa: E402
+from .residual import (apply_residual, check_expert, expert_actions, residual_action, residual_layout,  # noqa: E402
                        residual_observation, residual_penalty, resolve_residual)
-from .validation import as_batched_actions
+from .validation import as_batched_actions  # noqa: E402
 
 __all__ = ["VecFormationEnv", "residual_action", "expert_actions"]
 

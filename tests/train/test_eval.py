@@ -100,7 +100,59 @@ def test_a_gain_override_the_shipped_residual_was_not_trained_with_is_refused(ca
     pytest.importorskip("stable_baselines3")
     if not shipped.exists():
         pytest.skip("models/residual_ppo.zip not trained yet")
-    with pytest.raises(SystemExit) as exc:
-        main(["--policy", f"residual:{shipped}", "--seeds", "0", "--env", "k_o=20", "--no-progress"])
-    assert exc.value.code == 2
+    assert main(["--policy", f"residual:{shipped}", "--seeds", "0", "--env", "k_o=20", "--no-progress"]) == 2
     assert "gains" in capsys.readouterr().err
+
+
+# ----------------------------------------------------------------------------- nothing lost
+def test_unwritable_outputs_are_refused_before_any_episode_runs(tmp_path, capsys, monkeypatch):
+    import train.eval as ev
+
+    ran = []
+    monkeypatch.setattr(ev, "rollout", lambda *a, **k: ran.append(1) or ([], None))
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a directory")
+    for flag, target, word in (("--json", blocker / "out.json", "cannot write into"),
+                               ("--plot", blocker / "figs", "cannot write into"),
+                               ("--json", tmp_path, "is a directory")):
+        with pytest.raises(SystemExit) as exc:
+            main(["--policy", "composite", "--seeds", "0", "--no-progress", flag, str(target)])
+        err = capsys.readouterr().err
+        assert exc.value.code == 2 and flag in err and word in err
+    assert not ran
+
+
+def test_a_policy_that_fails_on_one_scenario_loses_nothing_else(tmp_path, capsys):
+    """The shipped residual (N = 3) does not fit hexagon9 (N = 9): the other tables are printed
+    and every finished record is written, and the exit status says something failed."""
+    from pathlib import Path
+
+    shipped = Path(__file__).resolve().parents[2] / "models" / "residual_ppo.zip"
+    pytest.importorskip("stable_baselines3")
+    if not shipped.exists():
+        pytest.skip("models/residual_ppo.zip not shipped")
+    out = tmp_path / "o.json"
+    rc = main(["--scenario", "paper", "hexagon9", "--policy", f"composite,residual:{shipped}", "--seeds", "0",
+               "--json", str(out), "--no-progress", "--env", "horizon=2.0"])
+    cap = capsys.readouterr()
+    assert rc == 2
+    assert "scenario paper" in cap.out and "scenario hexagon9" in cap.out  # hexagon9's composite row
+    assert "hexagon9 / residual" in cap.err and "observation shape" in cap.err
+    recs = json.loads(out.read_text())
+    assert sorted((r["scenario"], r["policy"].split(":")[0]) for r in recs) == [
+        ("hexagon9", "composite"), ("paper", "composite"), ("paper", "residual")]
+
+
+def test_a_failing_figure_loses_no_results(tmp_path, capsys, monkeypatch):
+    import train.plots
+
+    def broken(*a, **k):
+        raise OSError("No space left on device")
+
+    monkeypatch.setattr(train.plots, "plot_trace", broken)
+    out = tmp_path / "o.json"
+    rc = main(["--scenario", "collinear", "--policy", "composite,conventional", "--seeds", "0", "--json", str(out),
+               "--plot", str(tmp_path / "figs"), "--no-progress", "--env", "horizon=2.0"])
+    cap = capsys.readouterr()
+    assert rc == 2 and "No space left" in cap.err
+    assert "conventional" in cap.out and len(json.loads(out.read_text())) == 2
