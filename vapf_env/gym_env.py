@@ -14,7 +14,7 @@ from .metrics import info_metrics
 from .observation import follower_layout, observe_followers
 from .parallel import follower_infos
 from .render import Trail
-from .validation import as_batched_actions
+from .validation import as_batched_actions, to_accel
 
 __all__ = ["FormationEnv", "centralised_spaces"]
 
@@ -97,7 +97,7 @@ class FormationEnv(gym.Env):
             raise RuntimeError("step() called after the episode ended; call reset()")
         n = len(self.names)
         a = as_batched_actions(action, (3 * n,), "action")
-        res = self.core.step(a.reshape(1, n, 3) * self.config.a_max)
+        res = self.core.step(to_accel(a.reshape(1, n, 3), self.config.a_max))
         self._trail.append(self.core.state)
         term, trunc = bool(res.terminated.item(0)), bool(res.truncated.item(0))
         followers = follower_infos(res, self.names)

@@ -14,7 +14,7 @@ from .core import FormationCore
 from .metrics import info_metrics
 from .observation import follower_layout, leader_layout, observe_followers, observe_leader
 from .render import Trail
-from .validation import as_action, check_action_dict
+from .validation import ACTION_RESCALE_ABOVE, as_action, bound_actions, check_action_dict, to_accel
 
 __all__ = ["FormationParallelEnv", "parallel_env", "state_vector", "follower_infos"]
 
@@ -58,7 +58,9 @@ class FormationParallelEnv(ParallelEnv):
 
     ## Action Space
     ``Box(-1, 1, (3,), float32)`` per agent: μ / a_max. μ is norm-clipped to a_max (the physical
-    limit); any finite value is accepted, NaN/inf raise ``ValueError``.
+    limit); any finite value is accepted (one beyond ±1e6 is first divided by its largest
+    component, :func:`vapf_env.validation.bound_actions`, so ±1e308 gives μ = ±a_max along its
+    direction, not an overflow), NaN/inf raise ``ValueError``.
 
     ## Observation Space
     ``Box(float32)`` per follower with the named slices of
@@ -159,7 +161,7 @@ class FormationParallelEnv(ParallelEnv):
         follower = self._follower_actions(actions)
         np.multiply(follower, self._a_max, out=follower)  # a fresh float64 array: μ = action · a_max in place
         follower = follower[None]
-        leader = as_action(actions["leader"], "leader")[None] * self.config.a_max if self.has_leader_agent else None
+        leader = to_accel(as_action(actions["leader"], "leader")[None], self.config.a_max) if self.has_leader_agent else None
         res = core.step(follower, leader)
         self._trail.append(core.state)
         names = self.follower_names
@@ -196,8 +198,12 @@ class FormationParallelEnv(ParallelEnv):
             arr = None
         # a finite sum means every entry is finite (NaN/inf propagate); a false alarm (overflow) only
         # sends a valid action through the per-agent check
-        if arr is None or arr.shape != (len(names), 3) or not math.isfinite(sum(arr.ravel().tolist())):
+        flat = arr.ravel().tolist() if arr is not None and arr.shape == (len(names), 3) else None
+        if flat is None or not math.isfinite(sum(flat)):
             arr = np.stack([as_action(actions[a], a) for a in names])
+            flat = arr.ravel().tolist()
+        if max(flat) > ACTION_RESCALE_ABOVE or min(flat) < -ACTION_RESCALE_ABOVE:
+            arr = bound_actions(arr)  # huge but finite: the same direction, no overflow in a · a_max
         return arr
 
     def state(self) -> np.ndarray:

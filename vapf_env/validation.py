@@ -7,7 +7,41 @@ from typing import Iterable, Mapping
 
 import numpy as np
 
-__all__ = ["as_action", "check_action_dict", "as_batched_actions"]
+__all__ = ["as_action", "check_action_dict", "as_batched_actions", "bound_actions", "to_accel", "ACTION_RESCALE_ABOVE",
+           "MAX_NUM_ENVS", "check_num_envs"]
+
+#: a normalised action whose largest component exceeds this is first divided by that component
+#: (the same direction, so the same μ after the dynamics' norm clip to a_max), so that scaling by
+#: a_max and squaring cannot overflow; below it the action reaches the dynamics unchanged
+ACTION_RESCALE_ABOVE = 1e6
+#: the most environments one adapter (or one vapf-eval batch) holds: each costs memory up front
+MAX_NUM_ENVS = 100_000
+
+
+def check_num_envs(value, who: str = "num_envs") -> int:
+    """``value`` as an int in [1, :data:`MAX_NUM_ENVS`]; ``ValueError`` naming ``who`` otherwise."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise ValueError(f"{who} must be an int, got {value!r}")
+    if not 1 <= value <= MAX_NUM_ENVS:
+        raise ValueError(f"{who} must be in [1, {MAX_NUM_ENVS}] (MAX_NUM_ENVS), got {value}")
+    return int(value)
+
+
+def bound_actions(arr: np.ndarray) -> np.ndarray:
+    """Normalised actions ``(..., 3)`` float64 (finite) with every row whose largest component
+    exceeds :data:`ACTION_RESCALE_ABOVE` divided by that component (in place when possible)."""
+    m = np.abs(arr).max(axis=-1)
+    big = m > ACTION_RESCALE_ABOVE
+    if big.any():
+        arr = np.array(arr, dtype=np.float64, copy=True)
+        arr[big] /= m[big][..., None]
+    return arr
+
+
+def to_accel(actions: np.ndarray, a_max: float) -> np.ndarray:
+    """μ = a · a_max [m/s²] of finite normalised actions ``(..., 3)``, huge ones first brought
+    into range by :func:`bound_actions`; the dynamics then norm-clip μ to a_max."""
+    return bound_actions(actions) * a_max
 
 
 def as_action(value, name: str, size: int = 3) -> np.ndarray:

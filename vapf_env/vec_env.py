@@ -24,7 +24,7 @@ from .observation import follower_layout, observe_followers  # noqa: E402
 from .render import Trail  # noqa: E402
 from .residual import (apply_residual, check_expert, expert_actions, residual_action, residual_layout,  # noqa: E402
                        residual_observation, residual_penalty, resolve_residual)
-from .validation import as_batched_actions  # noqa: E402
+from .validation import as_batched_actions, check_num_envs, to_accel  # noqa: E402
 
 __all__ = ["VecFormationEnv", "residual_action", "expert_actions"]
 
@@ -164,7 +164,7 @@ class VecFormationEnv(VecEnv):
             res = self.core.step(applied * self.config.a_max)
             res.reward = res.reward - residual_penalty(self.config.reward.residual, applied, self._expert_now)
         else:
-            res = self.core.step(a * self.config.a_max)
+            res = self.core.step(to_accel(a, self.config.a_max))
         self._returns += res.reward
         if not self.terminate_on_success:
             # training option: success does not end the episode, so at-rest states are visited;

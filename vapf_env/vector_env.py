@@ -14,7 +14,7 @@ from .gym_env import centralised_spaces
 from .metrics import info_metrics
 from .observation import observe_followers
 from .render import Trail
-from .validation import as_batched_actions
+from .validation import as_batched_actions, check_num_envs, to_accel
 
 __all__ = ["FormationVectorEnv"]
 
@@ -100,7 +100,7 @@ class FormationVectorEnv(VectorEnv):
             raise RuntimeError("step() called before reset()")
         b, n = self.num_envs, self.core.num_followers
         a = as_batched_actions(actions, (b, 3 * n), "FormationVectorEnv actions")
-        res = self.core.step(a.reshape(b, n, 3) * self.config.a_max)
+        res = self.core.step(to_accel(a.reshape(b, n, 3), self.config.a_max))
         obs = self._obs()
         done = res.terminated | res.truncated
         error, collided = res.formation_error.astype(np.float64), res.collided.astype(bool)

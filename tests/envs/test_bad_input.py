@@ -186,3 +186,56 @@ def test_avoidance_rejects_a_lean_of_the_wrong_shape():
     with pytest.raises(ValueError, match="lean"):
         laws.avoidance(p, p, p, field, np.zeros((1, 2, 1), np.int8), Gains(), floor=False, r_drone=0.1,
                        floor_length=0.5, lean=np.ones((1, 3, 3)))
+
+
+# ----------------------------------------------------------------------------- huge and tiny finite actions
+HUGE = [(1e308, 0.0, 0.0), (-1e308, 0.0, 0.0), (1e200, -1e200, 1e200), (1e308, -1e308, 5.0)]
+UNIT = [(1.0, 0.0, 0.0), (-1.0, 0.0, 0.0), (1.0, -1.0, 1.0), (1.0, -1.0, 5e-308)]
+
+
+def _adapters():
+    """(name, make, step(env, action (3,) for every follower) -> the core)."""
+    def pz(env, a):
+        env.step({n: np.asarray(a) for n in env.agents})
+        return env.core
+
+    def gy(env, a):
+        env.step(np.tile(a, 3))
+        return env.unwrapped.core
+
+    def vec(env, a):
+        env.step(np.tile(a, (env.num_envs, 1)))
+        return env.core
+
+    def vector(env, a):
+        env.step(np.tile(a, (env.num_envs, 3)))
+        return env.core
+
+    return [("parallel", lambda: vapf_env.parallel_env("paper"), pz, lambda e: e.reset(seed=0)),
+            ("gymnasium", lambda: gym.make("vapf_env/Formation-v0", scenario="paper"), gy, lambda e: e.reset(seed=0)),
+            ("sb3-vecenv", lambda: vapf_env.VecFormationEnv(num_envs=1, scenario="paper", seed=0), vec,
+             lambda e: e.reset()),
+            ("gym-vector", lambda: vapf_env.FormationVectorEnv(num_envs=2, scenario="paper"), vector,
+             lambda e: e.reset(seed=0))]
+
+
+@pytest.mark.parametrize("name, make, step, reset", _adapters(), ids=[a[0] for a in _adapters()])
+def test_any_finite_action_is_accepted_and_acts_as_its_direction(name, make, step, reset):
+    """Documented: any finite action is accepted, μ = a · a_max norm-clipped to a_max. ±1e308
+    overflowed to a NaN state, 1e200 overflowed the norm to a zero thrust."""
+    for huge, unit in zip(HUGE, UNIT):
+        env, ref = make(), make()
+        reset(env), reset(ref)
+        for _ in range(3):
+            core, rcore = step(env, np.array(huge)), step(ref, np.array(unit))
+        s, r = core.state, rcore.state
+        assert np.all(np.isfinite(s.pos)) and np.all(np.isfinite(s.vel)), (name, huge)
+        np.testing.assert_allclose(s.vel, r.vel, rtol=1e-12, atol=1e-12, err_msg=f"{name} {huge}")
+        assert np.abs(s.vel[0, 0]).max() > 0.1  # the thrust was not lost
+
+
+@pytest.mark.parametrize("tiny", [5e-324, -5e-324, 2.2e-308, 1e-310])
+def test_subnormal_actions_are_accepted(env, tiny):
+    env.step({a: np.array([tiny, -tiny, tiny]) for a in env.agents})
+    s = env.core.state
+    assert np.all(np.isfinite(s.pos)) and np.all(np.isfinite(s.vel))
