@@ -159,6 +159,9 @@ class FormationParallelEnv(ParallelEnv):
         if type(actions) is not dict or agents is not self._live or actions.keys() != self._live_set:
             check_action_dict(actions, agents, self.possible_agents)
         follower = self._follower_actions(actions)
+        flat = follower.ravel().tolist()
+        if max(flat) > ACTION_RESCALE_ABOVE or min(flat) < -ACTION_RESCALE_ABOVE:
+            follower = bound_actions(follower)  # huge but finite: the same direction, no overflow in a · a_max
         np.multiply(follower, self._a_max, out=follower)  # a fresh float64 array: μ = action · a_max in place
         follower = follower[None]
         leader = to_accel(as_action(actions["leader"], "leader")[None], self.config.a_max) if self.has_leader_agent else None
@@ -198,12 +201,8 @@ class FormationParallelEnv(ParallelEnv):
             arr = None
         # a finite sum means every entry is finite (NaN/inf propagate); a false alarm (overflow) only
         # sends a valid action through the per-agent check
-        flat = arr.ravel().tolist() if arr is not None and arr.shape == (len(names), 3) else None
-        if flat is None or not math.isfinite(sum(flat)):
+        if arr is None or arr.shape != (len(names), 3) or not math.isfinite(sum(arr.ravel().tolist())):
             arr = np.stack([as_action(actions[a], a) for a in names])
-            flat = arr.ravel().tolist()
-        if max(flat) > ACTION_RESCALE_ABOVE or min(flat) < -ACTION_RESCALE_ABOVE:
-            arr = bound_actions(arr)  # huge but finite: the same direction, no overflow in a · a_max
         return arr
 
     def state(self) -> np.ndarray:
