@@ -558,14 +558,23 @@ def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="vapf-bench", description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--quick", action="store_true", help="smallest configuration (B<=16, short repeats)")
-    p.add_argument("--repeats", type=int, default=None, help="repeats per figure (default 5, --quick 3)")
-    p.add_argument("--min-time", type=float, default=None,
+    from train.cli import positive_int, positive_number
+    from vapf_env.validation import check_num_envs
+
+    def batch(text: str) -> int:
+        try:
+            return check_num_envs(positive_int(text), "--soak-envs")
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(str(exc)) from None
+
+    p.add_argument("--repeats", type=positive_int, default=None, help="repeats per figure (default 5, --quick 3)")
+    p.add_argument("--min-time", type=positive_number, default=None,
                    help="seconds per repeat (default 1.0, --quick 0.05)")
     p.add_argument("--only", default=None, help="comma-separated substrings: run only matching rows")
     p.add_argument("--json", default=None, metavar="PATH", help="also write the results as JSON")
     p.add_argument("--soak", action="store_true", help="run the soak test instead of the table")
-    p.add_argument("--soak-steps", type=float, default=1e7, help="soak agent-steps (default 1e7)")
-    p.add_argument("--soak-envs", type=int, default=4096, help="soak batch size B (default 4096)")
+    p.add_argument("--soak-steps", type=positive_number, default=1e7, help="soak agent-steps (default 1e7)")
+    p.add_argument("--soak-envs", type=batch, default=4096, help="soak batch size B (default 4096)")
     p.add_argument("--seed", type=int, default=0)
     return p
 

@@ -12,14 +12,22 @@ from typing import Any, Callable, Sequence
 
 from vapf_env.extras import require_extra
 
-__all__ = ["require_extra", "parse_seeds", "parse_override", "format_overrides", "option", "dataclass_parser", "from_namespace"]
+__all__ = ["require_extra", "positive_number", "positive_int", "parse_seeds", "parse_override", "format_overrides", "option", "dataclass_parser", "from_namespace"]
 
 
-def parse_seeds(text: str) -> list[int]:
-    """``"0-19"``, ``"0,3,5"`` or a mix (``"0-4,10"``) → list of distinct non-negative ints, in order."""
+def parse_seeds(text: str, limit: int | None = None) -> list[int]:
+    """``"0-19"``, ``"0,3,5"`` or a mix (``"0-4,10"``) → list of distinct non-negative ints, in order.
+    At most ``limit`` seeds (default :data:`vapf_env.validation.MAX_NUM_ENVS`, the largest batch),
+    counted before any list is built; a reversed range (``5-1``) is an error, not an empty one."""
+    from vapf_env.validation import MAX_NUM_ENVS
+
+    limit = MAX_NUM_ENVS if limit is None else limit
     if not isinstance(text, str) or not text.strip():
         raise ValueError("empty seed list; use e.g. 0-19 or 0,3,5")
+    if len(text) > 10_000:
+        raise ValueError(f"seed list of {len(text)} characters; use ranges like 0-19")
     out: list[int] = []
+    count = 0
     for part in text.split(","):
         part = part.strip()
         m = re.fullmatch(r"(\d+)(?:-(\d+))?", part)
@@ -30,9 +38,37 @@ def parse_seeds(text: str) -> list[int]:
         hi = int(m.group(2)) if m.group(2) is not None else lo
         if hi < lo:
             raise ValueError(f"malformed seed range {part!r}: {hi} < {lo}")
+        if hi >= 2**63:
+            raise ValueError(f"seed {hi} in {part!r} is too large (at most 2**63 - 1)")
+        count += hi - lo + 1
+        if count > limit:
+            raise ValueError(f"{text!r} names more than {limit} seeds (MAX_NUM_ENVS: they run as one batch); "
+                             "split the range over several runs")
         out.extend(range(lo, hi + 1))
     seen: set[int] = set()
     return [s for s in out if not (s in seen or seen.add(s))]
+
+
+def positive_number(text: str) -> float:
+    """An ``argparse`` type: a finite number > 0 (``nan``, ``inf``, ``0`` and ``-1`` are refused)."""
+    try:
+        x = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (x == x and abs(x) != float("inf") and x > 0):
+        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text!r}")
+    return x
+
+
+def positive_int(text: str) -> int:
+    """An ``argparse`` type: an int >= 1."""
+    try:
+        x = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if x < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
+    return x
 
 
 def parse_override(text: str) -> tuple[str, Any]:

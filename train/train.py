@@ -163,6 +163,16 @@ def parse_args(argv: Sequence[str] | None = None) -> Args:
     for name in ("num_envs", "timesteps", "n_steps", "batch_size", "n_epochs"):
         if getattr(args, name) < 1:
             p.error(f"--{name.replace('_', '-')} must be >= 1")
+    from vapf_env.validation import MAX_NUM_ENVS
+
+    if args.num_envs > MAX_NUM_ENVS:
+        p.error(f"--num-envs must be at most {MAX_NUM_ENVS} (MAX_NUM_ENVS), got {args.num_envs}")
+    for name in ("learning_rate", "gamma", "scale", "residual_gate", "ent_coef", "log_std_init", "teacher_kc",
+                 "teacher_kcd", "teacher_ks", "teacher_ksd", "teacher_apex"):
+        if not np.isfinite(getattr(args, name)):
+            p.error(f"--{name.replace('_', '-')} must be finite, got {getattr(args, name)!r}")
+    if not 0 < args.gamma <= 1 or not args.learning_rate > 0:
+        p.error(f"--gamma must be in (0, 1] and --learning-rate > 0, got {args.gamma!r}, {args.learning_rate!r}")
     if args.eval_freq < 0:
         p.error("--eval-freq must be >= 0")
     if args.checkpoint_freq < 0:

@@ -3,7 +3,9 @@
 Every run records its configuration: each dataclass here serialises to a plain
 ``dict`` (``to_dict``) and back (``from_dict``), and :class:`EnvConfig` also to
 and from JSON / YAML files. :class:`ResidualConfig` is the one recipe by which a residual
-action is added to the expert's.
+action is added to the expert's. Every numeric field has a physical range (:data:`RANGES`) and a
+type (a count is an int): anything outside is refused with a ``ValueError`` naming the field,
+instead of overflowing or turning the simulation into NaN later.
 
 Defaults of the formation gains come from the paper's parameter table
 (docs/design.md). The gains the paper does not give were tuned so that the experts avoid
@@ -66,6 +68,8 @@ __all__ = [
     "check_gains",
     "LEADER_MODES",
     "ENVELOPES",
+    "RANGES",
+    "INT_FIELDS",
     "FADES",
 ]
 
@@ -73,6 +77,53 @@ LEADER_MODES = ("composite", "conventional", "rigid", "agent")
 ENVELOPES = ("ellipsoid", "sphere")
 #: whose clearance fades a residual (:class:`ResidualConfig`)
 FADES = ("own", "formation")
+
+
+#: the physical range [lo, hi] of every numeric field, by dataclass and field [SI units]; a value
+#: outside it is refused (it would overflow, underflow or turn the simulation into NaN)
+RANGES: dict[str, dict[str, tuple[float, float]]] = {
+    "EnvConfig": {"a_max": (1e-3, 1e3), "v_max": (1e-3, 1e3), "substeps": (1, 100), "floor_length": (1e-3, 1e3),
+                  "mass": (1e-3, 1e4), "gravity": (0.0, 100.0), "drag_coeff": (0.0, 1e3),
+                  "formation_tol": (1e-4, 1e3), "hold_time": (1e-3, 1e4), "stall_speed": (1e-4, 1e3),
+                  "stall_time": (1e-3, 1e4), "goal_radius": (1e-3, 1e3), "num_obstacle_obs": (0, 64),
+                  "pos_scale": (1e-2, 1e4), "max_obstacles": (0, 256), "dt": (1e-4, 1.0), "horizon": (1e-4, 1e5),
+                  "r_drone": (1e-3, 10.0)},
+    "Gains": {"r_a": (1e-3, 100.0), "k_s": (0.0, 1e4), "k_r": (0.0, 1e4), "k_t": (0.0, 1e4), "k_m": (0.0, 1e4),
+              "d": (1e-3, 1e3), "k_v": (0.0, 1e4), "k_o": (0.0, 1e4), "delta0": (1e-6, 100.0), "k_p": (0.0, 1e4),
+              "k_pv": (0.0, 1e4), "k_n": (0.0, 1e4), "attraction_max": (1e-3, 1e12)},
+    "RewardWeights": {"formation": (0.0, 1e6), "collision": (0.0, 1e6), "progress": (0.0, 1e6), "effort": (0.0, 1e6),
+                      "residual": (0.0, 1e6)},
+    "ResidualConfig": {"scale": (1e-6, 1e3), "gate": (0.0, 100.0)},
+}
+#: fields that hold a count (an int; an integral float such as 8.0 is taken as 8, 8.7 is refused)
+INT_FIELDS = ("substeps", "num_obstacle_obs", "max_obstacles")
+
+
+def _check_types(obj: Any) -> None:
+    """Every ranged field of ``obj`` is a number (not a string or bool) and a count an int (an
+    integral float becomes that int); ``ValueError`` naming the field otherwise. ``None`` passes
+    (the optional overrides)."""
+    cls = type(obj).__name__
+    for name in RANGES.get(cls, {}):
+        v = getattr(obj, name)
+        if v is None:
+            continue
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise ValueError(f"{cls}.{name} must be a number, got {v!r} ({type(v).__name__})")
+        if name in INT_FIELDS and isinstance(v, float):
+            if not (math.isfinite(v) and v.is_integer()):
+                raise ValueError(f"{cls}.{name} must be an integer, got {v!r}")
+            object.__setattr__(obj, name, int(v))
+
+
+def _check_ranges(obj: Any) -> None:
+    """Every ranged field of ``obj`` lies in its :data:`RANGES` entry (after :func:`_check_types`
+    and the sign checks, whose messages come first)."""
+    cls = type(obj).__name__
+    for name, (lo, hi) in RANGES.get(cls, {}).items():
+        v = getattr(obj, name)
+        if v is not None and not lo <= v <= hi:
+            raise ValueError(f"{cls}.{name} must be in [{lo:g}, {hi:g}], got {v!r}")
 
 
 def _check_finite(obj: Any) -> None:
@@ -170,11 +221,13 @@ class Gains(_Serialisable):
     undamped_sense: bool = True
 
     def __post_init__(self) -> None:
+        _check_types(self)
         _check_finite(self)
         _check_pos(self, ("r_a", "d", "delta0", "attraction_max"))
         _check_nonneg(self, ("k_s", "k_r", "k_t", "k_m", "k_v", "k_o", "k_p", "k_pv", "k_n"))
         if not isinstance(self.undamped_sense, bool):
             raise ValueError(f"Gains.undamped_sense must be a bool, got {self.undamped_sense!r}")
+        _check_ranges(self)
 
 
 def check_gains(explicit: "Gains | None", env: "Gains", who: str) -> "Gains":
@@ -218,8 +271,10 @@ class RewardWeights(_Serialisable):
     residual: float = 0.1
 
     def __post_init__(self) -> None:
+        _check_types(self)
         _check_finite(self)
         _check_nonneg(self, ("formation", "collision", "progress", "effort", "residual"))
+        _check_ranges(self)
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> "RewardWeights":
@@ -301,6 +356,7 @@ class EnvConfig(_Serialisable):
             raise ValueError(f"EnvConfig.gains must be a Gains, got {type(self.gains).__name__}")
         if not isinstance(self.reward, RewardWeights):
             raise ValueError(f"EnvConfig.reward must be a RewardWeights, got {type(self.reward).__name__}")
+        _check_types(self)
         _check_finite(self)
         _check_pos(self, ("a_max", "v_max", "substeps", "floor_length", "mass", "formation_tol",
                           "hold_time", "stall_speed", "stall_time", "goal_radius", "pos_scale"))
@@ -317,6 +373,12 @@ class EnvConfig(_Serialisable):
                 raise ValueError(f"EnvConfig.{name} must be > 0, got {v!r}")
         if self.max_obstacles is not None and self.max_obstacles < 0:
             raise ValueError(f"EnvConfig.max_obstacles must be >= 0, got {self.max_obstacles!r}")
+        for name in ("envelope", "leader"):
+            if not isinstance(getattr(self, name), str):
+                raise ValueError(f"EnvConfig.{name} must be a string, got {getattr(self, name)!r}")
+        if self.floor is not None and not isinstance(self.floor, bool):
+            raise ValueError(f"EnvConfig.floor must be true, false or None, got {self.floor!r}")
+        _check_ranges(self)
 
     # ------------------------------------------------------------------ files
     def to_json(self, path: str | Path | None = None) -> str:
@@ -402,11 +464,13 @@ class ResidualConfig(_Serialisable):
             if isinstance(v, bool) or not isinstance(v, (int, float)):
                 raise ValueError(f"ResidualConfig.{name} must be a number, got {v!r}")
             object.__setattr__(self, name, float(v))
+        _check_types(self)
         _check_finite(self)
         _check_pos(self, ("scale",))
         _check_nonneg(self, ("gate",))
         if self.fade not in FADES:
             raise ValueError(f"ResidualConfig.fade must be one of {FADES}, got {self.fade!r}")
+        _check_ranges(self)
 
 
 _NESTED = {("EnvConfig", "gains"): Gains, ("EnvConfig", "reward"): RewardWeights}

@@ -47,6 +47,8 @@ from typing import Any, Callable, Mapping, NamedTuple
 
 import numpy as np
 
+from .config import RANGES
+
 __all__ = [
     "Obstacle", "TargetSpec", "Scenario", "ScenarioSource", "TargetPath", "REGISTRY",
     "TARGET_KINDS", "get_scenario", "scenario_names", "load_scenario",
@@ -57,16 +59,16 @@ MAX_WAYPOINTS = 8
 #: the largest scenario file read [bytes]; a 256-obstacle layout takes about 30 kB
 MAX_FILE_BYTES = 256 * 1024
 MAX_FOLLOWERS = 64
-MAX_OBSTACLES = 256
+MAX_OBSTACLES = int(RANGES["EnvConfig"]["max_obstacles"][1])
 #: |coordinate| of any position, offset or amplitude [m]
 MAX_COORD = 1e4
 #: |component| of any velocity [m/s]
 MAX_SPEED = 100.0
 #: (lo, hi) of the scalar fields [SI units]; |period| and |phase| are ranged by magnitude
 SIZE_RANGE = (1e-3, 1e3)        # obstacle radius and height [m]
-DT_RANGE = (1e-4, 1.0)          # [s]
-HORIZON_RANGE = (1e-4, 1e5)     # [s]
-R_DRONE_RANGE = (1e-3, 10.0)    # [m]
+DT_RANGE = RANGES["EnvConfig"]["dt"]            # [s], the same as EnvConfig.dt's
+HORIZON_RANGE = RANGES["EnvConfig"]["horizon"]  # [s]
+R_DRONE_RANGE = RANGES["EnvConfig"]["r_drone"]  # [m]
 PERIOD_RANGE = (1e-2, 1e6)      # |period| [s]
 PHASE_MAX = 1e6                 # |phase| [rad]
 TARGET_SPEED_RANGE = (1e-3, MAX_SPEED)  # waypoint speed [m/s]

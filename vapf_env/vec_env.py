@@ -90,10 +90,13 @@ class VecFormationEnv(VecEnv):
                  **overrides: Any):
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        if not isinstance(terminate_on_success, (bool, np.bool_)):
+            raise ValueError(f"terminate_on_success must be a bool, got {terminate_on_success!r}")
         if expert is None and (residual is not None or scale is not None):
             raise ValueError("residual / scale need residual mode (an expert)")
         if expert is not None and not callable(expert):
             raise ValueError(f"expert must be callable as expert(state) -> (B, N, 3), got {expert!r}")
+        num_envs = check_num_envs(num_envs, "VecFormationEnv num_envs")
         self.residual = resolve_residual(residual, scale) if expert is not None else None
         self.core = FormationCore(scenario, num_envs=num_envs, config=config, **overrides)
         self.config = self.core.config
@@ -231,10 +234,37 @@ class VecFormationEnv(VecEnv):
         value = getattr(self, attr_name)
         return [value for _ in self._indices(indices)]
 
+    #: what :meth:`set_attr` may change, each validated as the constructor validates it
+    SETTABLE = ("residual", "scale", "residual_scale", "terminate_on_success", "expert")
+
     def set_attr(self, attr_name: str, value: Any, indices=None) -> None:
-        """Set an attribute of the (shared) env; it applies to every lane."""
+        """Change a setting of the (shared) env for every lane, validated as by the constructor:
+        ``residual`` (a :class:`~vapf_env.config.ResidualConfig`), ``scale`` / ``residual_scale``
+        (its scale alone), ``terminate_on_success`` (a bool) or ``expert`` (another expert for the
+        same leader mode and gains; residual mode only). Anything else raises ``ValueError``: the
+        other attributes are fixed at construction (build a new env instead)."""
         self._indices(indices)
-        setattr(self, attr_name, value)
+        if attr_name not in self.SETTABLE:
+            raise ValueError(f"VecFormationEnv.set_attr: {attr_name!r} cannot be set after construction; settable: "
+                             f"{list(self.SETTABLE)}")
+        if attr_name in ("residual", "scale", "residual_scale", "expert") and self.expert is None:
+            raise ValueError(f"VecFormationEnv.set_attr({attr_name!r}): the env is not in residual mode (no expert)")
+        if attr_name == "residual":
+            self.residual = resolve_residual(value)
+        elif attr_name in ("scale", "residual_scale"):
+            try:
+                self.residual = resolve_residual(self.residual, value)
+            except ValueError as exc:
+                raise ValueError(f"VecFormationEnv.set_attr({attr_name!r}, {value!r}): {exc}") from None
+        elif attr_name == "terminate_on_success":
+            if not isinstance(value, (bool, np.bool_)):
+                raise ValueError(f"VecFormationEnv.set_attr('terminate_on_success'): expected a bool, got {value!r}")
+            self.terminate_on_success = bool(value)
+        else:
+            if not callable(value):
+                raise ValueError(f"expert must be callable as expert(state) -> (B, N, 3), got {value!r}")
+            check_expert(value, self.config)
+            self.expert = value
 
     def env_method(self, method_name: str, *method_args, indices=None, **method_kwargs) -> list[Any]:
         """Call the shared env's method once; the result is repeated for each requested lane."""

@@ -61,6 +61,7 @@ class FormationVectorEnv(VectorEnv):
                  config: EnvConfig | None = None, **overrides: Any):
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        num_envs = check_num_envs(num_envs, "FormationVectorEnv num_envs")
         self.core = FormationCore(scenario, num_envs=num_envs, config=config, **overrides)
         self.config = self.core.config
         if self.config.leader == "agent":

@@ -239,3 +239,85 @@ def test_subnormal_actions_are_accepted(env, tiny):
     env.step({a: np.array([tiny, -tiny, tiny]) for a in env.agents})
     s = env.core.state
     assert np.all(np.isfinite(s.pos)) and np.all(np.isfinite(s.vel))
+
+
+# ----------------------------------------------------------------------------- physical ranges
+@pytest.mark.parametrize("kwargs, field", [
+    (dict(horizon=1e300), "horizon"), (dict(dt=1e-320), "dt"), (dict(k_o=1e308), "k_o"),
+    (dict(pos_scale=1e-300), "pos_scale"), (dict(a_max="6"), "a_max must be a number"),
+    (dict(num_obstacle_obs=2.5), "num_obstacle_obs must be an integer"),
+    (dict(max_obstacles=8.7), "max_obstacles must be an integer"), (dict(v_max=1e300), "v_max"),
+    (dict(substeps=10**6), "substeps"), (dict(reward_collision=1e300), "collision"), (dict(floor="yes"), "floor"),
+    (dict(attraction_max=float("nan")), "attraction_max"), (dict(r_drone=1e-300), "r_drone"),
+])
+def test_values_outside_their_physical_range_are_refused(kwargs, field):
+    """They passed validation and then broke the simulator: an OverflowError or a numba
+    TypingError at the first step, NaN observations and rewards, a silently truncated count."""
+    with pytest.raises(ValueError, match=field):
+        vapf_env.parallel_env("paper", **kwargs)
+
+
+def test_an_integral_float_count_is_taken_and_ranges_are_recorded():
+    from vapf_env.config import RANGES
+
+    assert EnvConfig(max_obstacles=8.0).max_obstacles == 8 and type(EnvConfig(max_obstacles=8.0).max_obstacles) is int
+    for cls, ranges in RANGES.items():
+        fields = {f.name for f in __import__("dataclasses").fields(getattr(vapf_env.config, cls))}
+        assert set(ranges) <= fields, cls
+
+
+def test_set_attr_validates_as_the_constructor_does():
+    from agents import CompositeVAPF
+
+    v = vapf_env.VecFormationEnv(num_envs=2, scenario="paper", seed=0, expert=CompositeVAPF())
+    v.reset()
+    for name, value, word in (("residual_scale", float("nan"), "scale must be finite"),
+                              ("scale", -1.0, "scale"), ("residual", 0.3, "ResidualConfig"),
+                              ("terminate_on_success", "no", "bool"), ("config", EnvConfig(), "cannot be set"),
+                              ("num_envs", 5, "cannot be set")):
+        with pytest.raises((ValueError, TypeError), match=word):
+            v.set_attr(name, value)
+    v.set_attr("residual_scale", 0.5)
+    assert v.residual.scale == 0.5
+    obs, rew, _, _ = v.step(np.zeros((v.num_envs, 3), np.float32))
+    assert np.all(np.isfinite(obs)) and np.all(np.isfinite(rew))
+    plain = vapf_env.VecFormationEnv(num_envs=1, scenario="paper")
+    with pytest.raises(ValueError, match="not in residual mode"):
+        plain.set_attr("scale", 0.5)
+
+
+def test_render_before_reset_returns_none_in_every_adapter():
+    for make in (lambda: vapf_env.parallel_env("paper", render_mode="rgb_array"),
+                 lambda: gym.make("vapf_env/Formation-v0", render_mode="rgb_array").unwrapped,
+                 lambda: vapf_env.VecFormationEnv(num_envs=1, render_mode="rgb_array"),
+                 lambda: vapf_env.FormationVectorEnv(num_envs=1, render_mode="rgb_array")):
+        assert make().render() is None
+
+
+def test_sizes_that_would_exhaust_memory_are_refused_up_front():
+    import time
+
+    from train.cli import parse_seeds
+    from vapf_env.validation import MAX_NUM_ENVS
+
+    t0 = time.perf_counter()
+    for make in (lambda: vapf_env.VecFormationEnv(num_envs=10**8), lambda: vapf_env.FormationVectorEnv(num_envs=10**8),
+                 lambda: vapf_env.VecFormationEnv(num_envs=2.5)):
+        with pytest.raises(ValueError, match="num_envs"):
+            make()
+    with pytest.raises(ValueError, match="more than 100000 seeds"):
+        parse_seeds("0-1000000000")
+    with pytest.raises(ValueError, match="5-1"):
+        parse_seeds("0-3,5-1")
+    assert len(parse_seeds(f"0-{MAX_NUM_ENVS - 1}")) == MAX_NUM_ENVS
+    assert time.perf_counter() - t0 < 2.0
+
+
+@pytest.mark.parametrize("argv", [["--soak", "--soak-steps", "nan"], ["--soak", "--soak-steps", "-5"],
+                                  ["--soak", "--soak-envs", "100000000"], ["--min-time", "inf"]])
+def test_bench_refuses_bad_numbers(argv, capsys):
+    from train.bench import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    assert exc.value.code == 2 and "vapf-bench: error: argument" in capsys.readouterr().err
