@@ -16,9 +16,11 @@ Rows:
   when the episode ends.
 - ``train``: SB3 PPO training fps (samples / wall time of ``learn``) on
   ``VecFormationEnv(num_envs=64)`` in residual mode, with :data:`PPO_HPARAMS`.
-- peers: mpe2 ``simple_spread_v3`` (parallel, continuous, N = 3), VMAS ``simple_spread`` and
-  ``navigation`` on CPU (N = 3, B = 4096), and SB3 PPO + SuperSuit on mpe2 (8 copies) with the
-  same PPO hyperparameters. A peer that is not installed is listed as not available.
+- peers: mpe2 ``simple_spread`` (the newest of ``simple_spread_v4`` / ``_v3`` it has; parallel,
+  continuous, N = 3), VMAS ``simple_spread`` and ``navigation`` on CPU (N = 3, B = 4096), and SB3
+  PPO + SuperSuit on mpe2 (8 copies) with the same PPO hyperparameters. Each peer row names the
+  installed version it measured (``peer_version``); a peer that is not installed, or that has none
+  of the versions, is listed as not available, saying which.
 
 ``--soak`` runs random actions over ``random`` scenarios and counts NaN/inf, exceptions and
 out-of-bounds states (speed > v_max, |μ| > a_max); the expected count is zero.
@@ -70,8 +72,8 @@ TARGETS = (
      "core/expert/B=4096/threads", "peer/vmas simple_spread/B=4096", 1.0),
     ("core_threads_vs_vmas_nav", "the same with kernel threads (opt-in) >= 10x VMAS navigation",
      "core/expert/B=4096/threads", "peer/vmas navigation/B=4096", 10.0),
-    ("env_vs_mpe", "parallel_env (B=1) >= 5x mpe2 simple_spread_v3 (env-steps/s)",
-     "env/parallel_env paper", "peer/mpe2 simple_spread_v3", 5.0),
+    ("env_vs_mpe", "parallel_env (B=1) >= 5x mpe2 simple_spread (v4, or v3 before mpe2 1.2; env-steps/s)",
+     "env/parallel_env paper", "peer/mpe2 simple_spread", 5.0),
     ("ppo_vs_supersuit", "PPO fps on VecFormationEnv >= 2x SB3+SuperSuit on mpe2",
      "train/ppo VecFormationEnv residual", "peer/ppo supersuit mpe2", 2.0),
     ("scaling_n9", "N=9 >= 50% of N=3 (B=1024, expert, agent-steps/s)",
@@ -221,13 +223,48 @@ def _parallel_runner(env, pool):
     return run
 
 
+#: the simple_spread versions a peer row takes, newest first (mpe2 1.2 has v4 and no v3)
+SIMPLE_SPREAD_VERSIONS = ("simple_spread_v4", "simple_spread_v3")
+
+
+def peer_version(dist: str) -> str | None:
+    """The installed version of the distribution ``dist`` (e.g. ``"mpe2"``), None if absent."""
+    from importlib import metadata
+
+    try:
+        return metadata.version(dist)
+    except metadata.PackageNotFoundError:
+        return None
+
+
+def simple_spread():
+    """(module, "simple_spread_vK (mpe2 X.Y.Z)") of the newest simple_spread that mpe2 has;
+    :class:`NotAvailable` saying what is missing otherwise."""
+    import importlib
+
+    version = peer_version("mpe2")
+    if version is None:
+        raise NotAvailable("mpe2 not installed; pip install 'vapf-env[bench]'")
+    errors = []
+    for name in SIMPLE_SPREAD_VERSIONS:
+        try:
+            return importlib.import_module(f"mpe2.{name}"), f"{name} (mpe2 {version})"
+        except Exception as exc:  # noqa: BLE001 - e.g. a missing pygame, or the name not in this mpe2
+            errors.append(f"{name}: {type(exc).__name__}: {exc}")
+    raise NotAvailable(f"mpe2 {version} is installed but has none of {SIMPLE_SPREAD_VERSIONS} ({'; '.join(errors)})")
+
+
+def _spread_label() -> str:
+    try:
+        return simple_spread()[1]
+    except NotAvailable:
+        return "simple_spread (mpe2 not available)"
+
+
 def _mpe_bench(seed: int = 0):
     def setup():
-        try:
-            from mpe2 import simple_spread_v3
-        except Exception as exc:  # noqa: BLE001
-            raise NotAvailable(f"mpe2 not installed ({exc}); pip install 'vapf-env[bench]'") from exc
-        env = simple_spread_v3.parallel_env(N=3, continuous_actions=True, max_cycles=MPE_MAX_CYCLES)
+        module, _ = simple_spread()
+        env = module.parallel_env(N=3, continuous_actions=True, max_cycles=MPE_MAX_CYCLES)
         env.reset(seed=seed)
         rng = np.random.default_rng(seed)
         names = list(env.possible_agents)
@@ -297,11 +334,11 @@ def _ppo_supersuit_bench(copies: int, seed: int = 0):
         try:
             import stable_baselines3  # noqa: F401
             import supersuit as ss
-            from mpe2 import simple_spread_v3
         except Exception as exc:  # noqa: BLE001
-            raise NotAvailable(f"supersuit/mpe2/stable-baselines3 not installed ({type(exc).__name__}: {exc}); "
+            raise NotAvailable(f"supersuit/stable-baselines3 not installed ({type(exc).__name__}: {exc}); "
                                "pip install 'vapf-env[bench]'") from exc
-        env = simple_spread_v3.parallel_env(N=3, continuous_actions=True, max_cycles=MPE_MAX_CYCLES)
+        module, _ = simple_spread()
+        env = module.parallel_env(N=3, continuous_actions=True, max_cycles=MPE_MAX_CYCLES)
         env = ss.pettingzoo_env_to_vec_env_v1(env)
         env = ss.concat_vec_envs_v1(env, copies, num_cpus=1, base_class="stable_baselines3")
         model = _ppo_model(env, seed)
@@ -337,15 +374,18 @@ def build_benches(quick: bool) -> list[Bench]:
                              agents_per_env=n))
     benches.append(Bench("env/parallel_env paper", "B=1, random actions, reset on episode end", "env-steps/s",
                          _parallel_env_bench(), env_per_iter=1))
-    benches.append(Bench("peer/mpe2 simple_spread_v3", f"parallel, continuous, N=3, max_cycles={MPE_MAX_CYCLES}",
+    spread = _spread_label()
+    benches.append(Bench("peer/mpe2 simple_spread", f"{spread}, parallel, continuous, N=3, max_cycles={MPE_MAX_CYCLES}",
                          "env-steps/s", _mpe_bench(), env_per_iter=1))
+    vmas_v = peer_version("vmas")
     for scn in ("simple_spread", "navigation"):
-        benches.append(Bench(f"peer/vmas {scn}/B={vmas_b}", "CPU, N=3, random actions", "agent-steps/s",
-                             _vmas_bench(scn, vmas_b), env_per_iter=vmas_b, agents_per_env=3))
+        benches.append(Bench(f"peer/vmas {scn}/B={vmas_b}", f"VMAS {vmas_v or 'n/a'}, CPU, N=3, random actions",
+                             "agent-steps/s", _vmas_bench(scn, vmas_b), env_per_iter=vmas_b, agents_per_env=3))
     ppo_envs = 4 if quick else 64
     benches.append(Bench("train/ppo VecFormationEnv residual", f"num_envs={ppo_envs} (x3 lanes), random, composite expert",
                          "samples/s", _ppo_ours_bench(ppo_envs)))
-    benches.append(Bench("peer/ppo supersuit mpe2", "8 copies of simple_spread_v3 (x3 lanes)", "samples/s",
+    benches.append(Bench("peer/ppo supersuit mpe2", f"SuperSuit {peer_version('supersuit') or 'n/a'}, SB3 "
+                         f"{peer_version('stable-baselines3') or 'n/a'}, 8 copies of {spread} (x3 lanes)", "samples/s",
                          _ppo_supersuit_bench(8)))
     return benches
 

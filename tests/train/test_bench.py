@@ -38,3 +38,25 @@ def test_tiny_soak_has_zero_faults(tmp_path, capsys):
 def test_bench_scenario_shapes():
     scn = bench.bench_scenario(9, 32)
     assert scn.num_followers == 9 and len(scn.obstacles) == 32
+
+
+def test_the_mpe2_peer_takes_the_newest_simple_spread_and_names_its_version(monkeypatch):
+    """mpe2 1.2 has simple_spread_v4 and no _v3: the peer row measured nothing ("mpe2 not
+    installed") before."""
+    import pytest
+
+    version = bench.peer_version("mpe2")
+    if version is None:
+        pytest.skip("mpe2 not installed")
+    module, label = bench.simple_spread()
+    assert label.startswith("simple_spread_v") and f"(mpe2 {version})" in label
+    assert module.__name__ == "mpe2." + label.split()[0]
+    rows = {b.key: b for b in bench.build_benches(quick=True)}
+    row = rows["peer/mpe2 simple_spread"]
+    assert label in row.config
+    run = row.setup()
+    assert run(3) == 3  # it steps
+    assert f"mpe2 {version}" in rows["peer/ppo supersuit mpe2"].config
+    monkeypatch.setattr(bench, "SIMPLE_SPREAD_VERSIONS", ("simple_spread_v99", "simple_spread_v0"))
+    with pytest.raises(bench.NotAvailable, match=rf"mpe2 {version} is installed but has none of"):
+        bench.simple_spread()
