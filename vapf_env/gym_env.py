@@ -9,6 +9,7 @@ import numpy as np
 from gymnasium import spaces
 
 from .config import EnvConfig
+from .extras import warn_torch_threads
 from .core import FormationCore
 from .metrics import info_metrics
 from .observation import follower_layout, observe_followers
@@ -70,6 +71,7 @@ class FormationEnv(gym.Env):
                  **overrides: Any):
         if render_mode not in (None, "human", "rgb_array"):
             raise ValueError(f"render_mode must be None, 'human' or 'rgb_array', got {render_mode!r}")
+        warn_torch_threads("vapf_env/Formation-v0")
         self.core = FormationCore(scenario, num_envs=1, config=config, **overrides)
         self.config = self.core.config
         if self.config.leader == "agent":

@@ -10,6 +10,7 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
 from .config import EnvConfig
+from .extras import warn_torch_threads
 from .core import FormationCore
 from .metrics import info_metrics
 from .observation import follower_layout, leader_layout, observe_followers, observe_leader
@@ -97,6 +98,7 @@ class FormationParallelEnv(ParallelEnv):
                  **overrides: Any):
         if render_mode not in (None, "human", "rgb_array"):
             raise ValueError(f"render_mode must be None, 'human' or 'rgb_array', got {render_mode!r}")
+        warn_torch_threads("FormationParallelEnv")
         self.core = FormationCore(scenario, num_envs=1, config=config, **overrides)
         self.config = self.core.config
         self._a_max = np.array(self.config.a_max, dtype=np.float64)  # 0-d: the cheapest scalar operand of a ufunc

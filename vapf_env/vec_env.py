@@ -13,7 +13,7 @@ from typing import Any, Sequence
 import numpy as np
 from gymnasium import spaces
 
-from .extras import require_extra
+from .extras import require_extra, warn_torch_threads
 
 VecEnv = require_extra("stable_baselines3.common.vec_env.base_vec_env", "train", "vapf_env.VecFormationEnv").VecEnv
 
@@ -96,6 +96,7 @@ class VecFormationEnv(VecEnv):
             raise ValueError("residual / scale need residual mode (an expert)")
         if expert is not None and not callable(expert):
             raise ValueError(f"expert must be callable as expert(state) -> (B, N, 3), got {expert!r}")
+        warn_torch_threads("VecFormationEnv")
         num_envs = check_num_envs(num_envs, "VecFormationEnv num_envs")
         self.residual = resolve_residual(residual, scale) if expert is not None else None
         self.core = FormationCore(scenario, num_envs=num_envs, config=config, **overrides)

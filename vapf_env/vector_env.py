@@ -9,6 +9,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from .config import EnvConfig
+from .extras import warn_torch_threads
 from .core import FormationCore
 from .gym_env import centralised_spaces
 from .metrics import info_metrics
@@ -61,6 +62,7 @@ class FormationVectorEnv(VectorEnv):
                  config: EnvConfig | None = None, **overrides: Any):
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        warn_torch_threads("FormationVectorEnv")
         num_envs = check_num_envs(num_envs, "FormationVectorEnv num_envs")
         self.core = FormationCore(scenario, num_envs=num_envs, config=config, **overrides)
         self.config = self.core.config

@@ -145,3 +145,28 @@ def test_torchrl_pettingzoo_wrapper_checks_and_rolls_out():
     td = env.rollout(50, break_when_any_done=True)
     assert td.batch_size[0] == 10 and bool(td["next", "truncated"][-1])
     assert td["next", "follower", "observation"].shape == (10, 3, 52)
+
+
+@pytest.mark.parametrize("threads, env, warned", [(2, {}, 1), (1, {}, 0), (2, {"OMP_NUM_THREADS": "2"}, 0)])
+def test_torch_threads_warn_once_where_they_hurt(threads, env, warned):
+    """Several torch threads made SB3 PPO 9-18x slower on a busy 2-core machine
+    (docs/performance.md#torch-threads): warned once per process, unless the user chose a count."""
+    import os
+    import subprocess
+    import sys
+
+    code = (f"import warnings, torch, vapf_env\ntorch.set_num_threads({threads})\n"
+            "from vapf_env.extras import PerformanceWarning\n"
+            "with warnings.catch_warnings(record=True) as w:\n"
+            "    warnings.simplefilter('always')\n"
+            "    vapf_env.parallel_env('paper'); vapf_env.VecFormationEnv(num_envs=1)\n"
+            "    vapf_env.parallel_env('paper')\n"
+            "hits = [x for x in w if issubclass(x.category, PerformanceWarning)]\n"
+            "print(len(hits), hits[0].message if hits else '')\n")
+    clean = {k: v for k, v in os.environ.items() if k not in ("OMP_NUM_THREADS", "MKL_NUM_THREADS",
+                                                              "TORCH_NUM_THREADS")}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                         env={**clean, **env}).stdout
+    assert out.split()[0] == str(warned), out
+    if warned:
+        assert "torch.set_num_threads(1)" in out and "FormationParallelEnv" in out
