@@ -28,15 +28,15 @@ from gymnasium import spaces
 
 from vapf_env.extras import require_extra
 
-require_extra("stable_baselines3", "train", "agents.residual (SB3 residual policies)")
-th = require_extra("torch", "train", "agents.residual (SB3 residual policies)")
+require_extra("stable_baselines3", "train", "vapf_env.agents.residual (SB3 residual policies)")
+th = require_extra("torch", "train", "vapf_env.agents.residual (SB3 residual policies)")
 from stable_baselines3.common.policies import ActorCriticPolicy  # noqa: E402
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor  # noqa: E402
 from stable_baselines3.sac.policies import SACPolicy  # noqa: E402
 
-from agents import make_expert
-from agents.checkpoint import CheckpointError, config_digest, read_config_hash, read_weights, write_json
-from agents.teacher import TEACHERS, EdgeOnTeacher
+from vapf_env.agents import make_expert
+from vapf_env.agents.checkpoint import CheckpointError, config_digest, read_config_hash, read_weights, write_json
+from vapf_env.agents.teacher import TEACHERS, EdgeOnTeacher
 from vapf_env.config import EnvConfig, ResidualConfig
 from vapf_env.observation import follower_layout, observe_followers
 from vapf_env.residual import apply_residual, expert_actions, residual_layout, residual_observation

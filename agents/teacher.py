@@ -78,7 +78,7 @@ class EdgeOnTeacher:
         self.kc, self.kcd = float(kc), float(kcd)
         self.residual = resolve_residual(residual)
         if expert is None:
-            from agents import make_expert
+            from vapf_env.agents import make_expert
 
             expert = make_expert("composite")
         self.expert = expert

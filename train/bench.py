@@ -103,7 +103,7 @@ def bench_scenario(n: int = 3, m: int = 8):
 def _expert_factory():
     """``agents.CompositeVAPF`` or None (with the reason) when it cannot be imported."""
     try:
-        from agents import CompositeVAPF
+        from vapf_env.agents import CompositeVAPF
     except Exception as exc:  # noqa: BLE001 - reported as "not available"
         return None, f"agents.CompositeVAPF not available ({type(exc).__name__}: {exc})"
     return CompositeVAPF, ""
@@ -598,7 +598,7 @@ def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="vapf-bench", description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--quick", action="store_true", help="smallest configuration (B<=16, short repeats)")
-    from train.cli import positive_int, positive_number
+    from vapf_env.train.cli import positive_int, positive_number
     from vapf_env.validation import check_num_envs
 
     def batch(text: str) -> int:

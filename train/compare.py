@@ -7,7 +7,7 @@ which B is lower, and how many seeds exceed ``--high``::
 
     vapf-eval --scenario forest --policy composite,residual:models/residual_ppo.zip --seeds 2000-2099 \\
         --json f.json
-    python -m train.compare f.json composite residual:models/residual_ppo.zip
+    python -m vapf_env.train.compare f.json composite residual:models/residual_ppo.zip
 """
 
 from __future__ import annotations
@@ -55,7 +55,7 @@ def compare(records: list[dict], a: str, b: str, metric: str = "formation_error_
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m train.compare", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m vapf_env.train.compare", description=__doc__.split("\n\n")[0])
     p.add_argument("json", type=Path, help="a vapf-eval --json file")
     p.add_argument("a", help="reference policy name as vapf-eval prints it (e.g. composite)")
     p.add_argument("b", help="the other policy")

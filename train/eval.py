@@ -37,7 +37,7 @@ from vapf_env.core import FormationCore
 from vapf_env.metrics import METRIC_NAMES
 from vapf_env.scenarios import get_scenario, scenario_names
 
-from agents.checkpoint import atomic_write_text
+from vapf_env.agents.checkpoint import atomic_write_text
 
 from .cli import format_overrides, parse_override, parse_seeds, require_extra
 
@@ -82,14 +82,14 @@ def expand_policies(specs: Sequence[str]) -> list[str]:
 
 
 def _teacher_names() -> tuple:
-    from agents.teacher import TEACHERS
+    from vapf_env.agents.teacher import TEACHERS
 
     return tuple(sorted(TEACHERS))
 
 
 def make_policy(name: str):
     """Build the policy named ``name`` (see :data:`POLICY_NAMES`, or ``residual:PATH``)."""
-    from agents import CompositeVAPF, ConventionalAPF, LeaderFollower
+    from vapf_env.agents import CompositeVAPF, ConventionalAPF, LeaderFollower
 
     if name == "composite":
         return CompositeVAPF()
@@ -100,9 +100,9 @@ def make_policy(name: str):
     if name.startswith("residual:"):
         path = name[len("residual:"):]
         try:
-            from agents.residual import ResidualPolicy
+            from vapf_env.agents.residual import ResidualPolicy
         except ImportError as exc:
-            raise RuntimeError(f"policy {name!r} needs agents.residual.ResidualPolicy, which is not "
+            raise RuntimeError(f"policy {name!r} needs vapf_env.agents.residual.ResidualPolicy, which is not "
                                f"available: {exc}") from exc
         policy = ResidualPolicy.load(path)
         if not callable(policy) or not hasattr(policy, "leader_mode"):
@@ -110,7 +110,7 @@ def make_policy(name: str):
                                "that is callable on a State")
         return policy
     if name.startswith("teacher:") and name[len("teacher:"):] in _teacher_names():
-        from agents.teacher import TEACHERS
+        from vapf_env.agents.teacher import TEACHERS
 
         return TEACHERS[name[len("teacher:"):]]()  # the hand-written residual with its default gains
     raise ValueError(f"unknown policy {name!r}; valid policies are {', '.join(POLICY_NAMES)}, all, "

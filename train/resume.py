@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common.vec_env import VecEnvWrapper
 
-from agents.checkpoint import CheckpointError, atomic_write_bytes, config_digest, save_checkpoint, write_json
+from vapf_env.agents.checkpoint import CheckpointError, atomic_write_bytes, config_digest, save_checkpoint, write_json
 
 __all__ = ["ActionLog", "StopOnSignal", "Snapshot", "write_checkpoint", "read_checkpoint", "restore", "CHECKPOINT_DIR"]
 
@@ -177,7 +177,7 @@ def read_checkpoint(run_dir: Path, name: str, config: dict) -> dict:
     run's ``config`` (its hash); raises :class:`CheckpointError` naming what is wrong."""
     import torch
 
-    from agents.checkpoint import read_config_hash
+    from vapf_env.agents.checkpoint import read_config_hash
 
     ckpt = run_dir / CHECKPOINT_DIR
     state_path, zip_path, act_path = ckpt / "state.pt", ckpt / name, ckpt / "actions.npy"
@@ -204,7 +204,7 @@ def restore(model, log: ActionLog, callback, state: dict, zip_path: Path) -> Non
     """Bring a freshly built PPO ``model``, its env ``log`` (fresh) and ``callback`` to ``state``."""
     import torch
 
-    from agents.checkpoint import read_weights
+    from vapf_env.agents.checkpoint import read_weights
 
     read_weights(zip_path)  # the zip passes the entry checks (set_parameters reads its .pth files weights-only)
     model.set_parameters(str(zip_path), exact_match=True, device=model.device)

@@ -33,8 +33,8 @@ from typing import Sequence
 
 import numpy as np
 
-from agents.checkpoint import atomic_write_bytes, atomic_write_text, save_checkpoint, write_json
-from train.cli import dataclass_parser, from_namespace, option, parse_seeds
+from vapf_env.agents.checkpoint import atomic_write_bytes, atomic_write_text, save_checkpoint, write_json
+from vapf_env.train.cli import dataclass_parser, from_namespace, option, parse_seeds
 
 __all__ = ["Args", "parse_args", "main", "evaluate", "plot_learning_curve", "residual_config", "RUN_DIR_LAYOUT"]
 
@@ -250,8 +250,8 @@ def residual_config(args: Args):
 
 def _teacher(args: Args):
     """The BC teacher of ``args`` (``--bc-teacher``), with the run's residual config."""
-    from agents import make_expert
-    from agents.teacher import TEACHERS
+    from vapf_env.agents import make_expert
+    from vapf_env.agents.teacher import TEACHERS
 
     return TEACHERS[args.bc_teacher](ks=args.teacher_ks, ksd=args.teacher_ksd, apex=args.teacher_apex,
                                      kc=args.teacher_kc, kcd=args.teacher_kcd, residual=residual_config(args),
@@ -355,7 +355,7 @@ def _progress_callback(total: int):
 def _make_callback(args: Args, run_dir: Path, config: dict, expert_factory, ckpt_name: str):
     from stable_baselines3.common.callbacks import BaseCallback
 
-    from agents.residual import ResidualPolicy
+    from vapf_env.agents.residual import ResidualPolicy
 
     class EvalCallback(BaseCallback):
         """Scores the current policy on held-out seeds with the §6 metrics every ``eval_freq``
@@ -445,7 +445,7 @@ def _checkpoint_callback(args: Args, run_dir: Path, name: str, config: dict, log
     timesteps, and stops training at the next step once ``stop.requested`` (a signal) is set."""
     from stable_baselines3.common.callbacks import BaseCallback
 
-    from train.resume import Snapshot, write_checkpoint
+    from vapf_env.train.resume import Snapshot, write_checkpoint
 
     class CheckpointCallback(BaseCallback):
         def __init__(self):
@@ -494,10 +494,10 @@ def train(args: Args) -> Path:
     from stable_baselines3 import PPO, SAC
     from stable_baselines3.common.utils import set_random_seed
 
-    from agents import make_expert
-    from agents.checkpoint import RUN_CONTROL_ARGS, CheckpointError, config_digest
-    from agents.residual import expert_warmup, policy_kwargs, policy_record, write_config
-    from train.resume import CHECKPOINT_DIR, ActionLog, StopOnSignal, read_checkpoint, restore
+    from vapf_env.agents import make_expert
+    from vapf_env.agents.checkpoint import RUN_CONTROL_ARGS, CheckpointError, config_digest
+    from vapf_env.agents.residual import expert_warmup, policy_kwargs, policy_record, write_config
+    from vapf_env.train.resume import CHECKPOINT_DIR, ActionLog, StopOnSignal, read_checkpoint, restore
     from vapf_env.vec_env import VecFormationEnv
 
     # --- seeding: one explicit block
@@ -576,7 +576,7 @@ def train(args: Args) -> Path:
                 if args.algo == "sac" and args.residual and args.warmup_steps > 0:
                     expert_warmup(model, args.warmup_steps)
                 if args.bc_teacher is not None:
-                    from agents.residual import behaviour_clone
+                    from vapf_env.agents.residual import behaviour_clone
 
                     callback.init_callback(model)
                     if args.eval_freq > 0:
@@ -623,7 +623,7 @@ def train(args: Args) -> Path:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(argv)
-    from train.cli import require_extra
+    from vapf_env.train.cli import require_extra
 
     try:  # before anything is written or run
         for module in ("torch", "stable_baselines3", "tensorboard"):

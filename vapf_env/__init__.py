@@ -10,7 +10,11 @@ from __future__ import annotations
 
 import gymnasium
 
-from . import laws, metrics, scenarios
+from . import _layout
+
+_layout.install()  # a checkout: vapf_env.agents / vapf_env.train from the folders beside this one
+
+from . import laws, metrics, scenarios  # noqa: E402
 from .config import EnvConfig, Gains, ResidualConfig, RewardWeights
 from .core import FormationCore, State
 from .parallel import FormationParallelEnv, parallel_env
