@@ -81,7 +81,12 @@ def test_a_wheel_installs_no_top_level_agents_or_train(tmp_path):
     (user / "agents").mkdir(parents=True)
     (user / "agents" / "__init__.py").write_text("MINE = True\n")
     (user / "train.py").write_text("print('the user train.py ran')\n")
-    deps = os.pathsep.join(p for p in sys.path if p.endswith("site-packages"))
+    import gymnasium
+    import numpy
+    import yaml
+
+    # where this interpreter's dependencies live (not the checkout: the wheel must be what is imported)
+    deps = os.pathsep.join(sorted({str(Path(m.__file__).parent.parent) for m in (numpy, gymnasium, yaml)}))
     env = {**os.environ, "PYTHONPATH": deps}
     code = ("import vapf_env, agents\nfrom vapf_env.agents import CompositeVAPF\nfrom vapf_env._layout import "
             "checkout_root\nimport vapf_env.train.eval\nprint(agents.MINE, checkout_root(), vapf_env.__file__)")
