@@ -8,7 +8,7 @@ with e the expert's normalised action and w the clearance fade of a
 :class:`vapf_env.config.ResidualConfig` (``scale``, ``gate``, ``fade``). The reward of each
 follower then loses ``reward.residual · |applied − e|²`` (:func:`residual_penalty`). Every
 residual adapter (:class:`vapf_env.vec_env.VecFormationEnv`, the wrappers in
-:mod:`vapf_env.wrappers`), :class:`agents.residual.ResidualPolicy` and the teacher use these
+:mod:`vapf_env.wrappers`), :class:`vapf_env.agents.residual.ResidualPolicy` and the teacher use these
 functions, so the three agree bit for bit (docs/residual-learning.md).
 """
 
