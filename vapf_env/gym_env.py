@@ -9,12 +9,13 @@ import numpy as np
 from gymnasium import spaces
 
 from .config import EnvConfig
+from .extras import warn_torch_threads
 from .core import FormationCore
 from .metrics import info_metrics
 from .observation import follower_layout, observe_followers
 from .parallel import follower_infos
 from .render import Trail
-from .validation import as_batched_actions
+from .validation import as_batched_actions, to_accel
 
 __all__ = ["FormationEnv", "centralised_spaces"]
 
@@ -51,7 +52,9 @@ class FormationEnv(gym.Env):
     As :class:`vapf_env.FormationParallelEnv`: termination on a collision or success, truncation at
     the horizon. ``info`` holds follower 0's aircraft mapping (alpha, beta, lift, thrust),
     ``formation_error`` [m], ``collided``, ``followers`` (each follower's info) and, when the
-    episode ends, ``episode`` (the episode metrics, docs/metrics.md).
+    episode ends, ``metrics`` (the episode metrics, docs/metrics.md; ``info["episode"]`` is left
+    to SB3's ``Monitor`` and Gymnasium's ``RecordEpisodeStatistics``, which write ``r``, ``l``, ``t``
+    there).
 
     ## Arguments
     ``scenario`` (name, file or Scenario), ``render_mode`` (None, "rgb_array", "human"),
@@ -68,6 +71,7 @@ class FormationEnv(gym.Env):
                  **overrides: Any):
         if render_mode not in (None, "human", "rgb_array"):
             raise ValueError(f"render_mode must be None, 'human' or 'rgb_array', got {render_mode!r}")
+        warn_torch_threads("vapf_env/Formation-v0")
         self.core = FormationCore(scenario, num_envs=1, config=config, **overrides)
         self.config = self.core.config
         if self.config.leader == "agent":
@@ -95,14 +99,14 @@ class FormationEnv(gym.Env):
             raise RuntimeError("step() called after the episode ended; call reset()")
         n = len(self.names)
         a = as_batched_actions(action, (3 * n,), "action")
-        res = self.core.step(a.reshape(1, n, 3) * self.config.a_max)
+        res = self.core.step(to_accel(a.reshape(1, n, 3), self.config.a_max))
         self._trail.append(self.core.state)
         term, trunc = bool(res.terminated.item(0)), bool(res.truncated.item(0))
         followers = follower_infos(res, self.names)
         if term or trunc:
             ep = info_metrics(self.core.episode_metrics(0))
             for a in self.names:
-                followers[a]["episode"] = dict(ep)
+                followers[a]["metrics"] = dict(ep)
             self._ended = True
         info = dict(followers[self.names[0]])
         info.pop("bank", None)

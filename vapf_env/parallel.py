@@ -10,11 +10,12 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
 from .config import EnvConfig
+from .extras import warn_torch_threads
 from .core import FormationCore
 from .metrics import info_metrics
 from .observation import follower_layout, leader_layout, observe_followers, observe_leader
 from .render import Trail
-from .validation import as_action, check_action_dict
+from .validation import ACTION_RESCALE_ABOVE, as_action, bound_actions, check_action_dict, to_accel
 
 __all__ = ["FormationParallelEnv", "parallel_env", "state_vector", "follower_infos"]
 
@@ -58,7 +59,9 @@ class FormationParallelEnv(ParallelEnv):
 
     ## Action Space
     ``Box(-1, 1, (3,), float32)`` per agent: μ / a_max. μ is norm-clipped to a_max (the physical
-    limit); any finite value is accepted, NaN/inf raise ``ValueError``.
+    limit); any finite value is accepted (one beyond ±1e6 is first divided by its largest
+    component, :func:`vapf_env.validation.bound_actions`, so ±1e308 gives μ = ±a_max along its
+    direction, not an overflow), NaN/inf raise ``ValueError``.
 
     ## Observation Space
     ``Box(float32)`` per follower with the named slices of
@@ -75,8 +78,10 @@ class FormationParallelEnv(ParallelEnv):
     ## Episode End
     Termination for all agents on a collision or on success (leader within goal_radius of the
     target's final position after it stopped, E ≤ ε_f, no collision). Truncation at the horizon.
-    ``infos[agent]["episode"]`` then holds the episode metrics (docs/metrics.md), an undefined one (NaN in
+    ``infos[agent]["metrics"]`` then holds the episode metrics (docs/metrics.md), an undefined one (NaN in
     :meth:`FormationCore.episode_metrics`) as None (:func:`vapf_env.metrics.info_metrics`).
+    ``info["episode"]`` is left to the recorders that own it (SB3's ``Monitor``/``VecMonitor``,
+    Gymnasium's ``RecordEpisodeStatistics``).
 
     ## Arguments
     ``scenario`` (name, file or Scenario), ``render_mode`` (None, "rgb_array", "human") and any
@@ -93,6 +98,7 @@ class FormationParallelEnv(ParallelEnv):
                  **overrides: Any):
         if render_mode not in (None, "human", "rgb_array"):
             raise ValueError(f"render_mode must be None, 'human' or 'rgb_array', got {render_mode!r}")
+        warn_torch_threads("FormationParallelEnv")
         self.core = FormationCore(scenario, num_envs=1, config=config, **overrides)
         self.config = self.core.config
         self._a_max = np.array(self.config.a_max, dtype=np.float64)  # 0-d: the cheapest scalar operand of a ufunc
@@ -155,9 +161,12 @@ class FormationParallelEnv(ParallelEnv):
         if type(actions) is not dict or agents is not self._live or actions.keys() != self._live_set:
             check_action_dict(actions, agents, self.possible_agents)
         follower = self._follower_actions(actions)
+        flat = follower.ravel().tolist()
+        if max(flat) > ACTION_RESCALE_ABOVE or min(flat) < -ACTION_RESCALE_ABOVE:
+            follower = bound_actions(follower)  # huge but finite: the same direction, no overflow in a · a_max
         np.multiply(follower, self._a_max, out=follower)  # a fresh float64 array: μ = action · a_max in place
         follower = follower[None]
-        leader = as_action(actions["leader"], "leader")[None] * self.config.a_max if self.has_leader_agent else None
+        leader = to_accel(as_action(actions["leader"], "leader")[None], self.config.a_max) if self.has_leader_agent else None
         res = core.step(follower, leader)
         self._trail.append(core.state)
         names = self.follower_names
@@ -178,7 +187,7 @@ class FormationParallelEnv(ParallelEnv):
         if term or trunc:
             ep = info_metrics(core.episode_metrics(0))
             for a in agents:
-                infos[a]["episode"] = dict(ep)
+                infos[a]["metrics"] = dict(ep)
             self.agents = []
         if self.render_mode == "human":
             self.render()

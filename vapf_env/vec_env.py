@@ -12,16 +12,19 @@ from typing import Any, Sequence
 
 import numpy as np
 from gymnasium import spaces
-from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 
-from .config import EnvConfig, ResidualConfig
-from .core import FormationCore
-from .metrics import info_metrics
-from .observation import follower_layout, observe_followers
-from .render import Trail
-from .residual import (apply_residual, check_expert, expert_actions, residual_action, residual_layout,
+from .extras import require_extra, warn_torch_threads
+
+VecEnv = require_extra("stable_baselines3.common.vec_env.base_vec_env", "train", "vapf_env.VecFormationEnv").VecEnv
+
+from .config import EnvConfig, ResidualConfig  # noqa: E402
+from .core import FormationCore  # noqa: E402
+from .metrics import info_metrics  # noqa: E402
+from .observation import follower_layout, observe_followers  # noqa: E402
+from .render import Trail  # noqa: E402
+from .residual import (apply_residual, check_expert, expert_actions, residual_action, residual_layout,  # noqa: E402
                        residual_observation, residual_penalty, resolve_residual)
-from .validation import as_batched_actions
+from .validation import as_batched_actions, check_num_envs, to_accel  # noqa: E402
 
 __all__ = ["VecFormationEnv", "residual_action", "expert_actions"]
 
@@ -55,10 +58,12 @@ class VecFormationEnv(VecEnv):
     All N lanes of an environment end together (collision, success or horizon) and are reset in
     the same step, as SB3's ``DummyVecEnv`` does: the returned observation is the first one of
     the new episode, ``infos[l]["terminal_observation"]`` holds the last one,
-    ``infos[l]["TimeLimit.truncated"]`` is True on a horizon timeout (it is set every step), and
-    ``infos[l]["episode"]`` holds the episode metrics (docs/metrics.md; an undefined one as None,
-    see :func:`vapf_env.metrics.info_metrics`) plus ``r`` (that lane's return), ``l`` (length in
-    steps) and ``t`` (wall time since the env was created, s).
+    ``infos[l]["TimeLimit.truncated"]`` is True on a horizon timeout (it is set every step),
+    ``infos[l]["metrics"]`` holds the episode metrics (docs/metrics.md; an undefined one as None,
+    see :func:`vapf_env.metrics.info_metrics`) and ``infos[l]["episode"]`` is what SB3's
+    ``VecMonitor`` would write: ``r`` (that lane's return), ``l`` (length in steps) and ``t``
+    (wall time since the env was created, s), so SB3 logs ``rollout/ep_rew_mean`` without a
+    monitor wrapper (wrapping it in ``VecMonitor`` anyway gives the same keys).
 
     ## Seeding
     ``seed`` (constructor or :meth:`seed`) applies at the next :meth:`reset`: environment i gets
@@ -85,10 +90,14 @@ class VecFormationEnv(VecEnv):
                  **overrides: Any):
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        if not isinstance(terminate_on_success, (bool, np.bool_)):
+            raise ValueError(f"terminate_on_success must be a bool, got {terminate_on_success!r}")
         if expert is None and (residual is not None or scale is not None):
             raise ValueError("residual / scale need residual mode (an expert)")
         if expert is not None and not callable(expert):
             raise ValueError(f"expert must be callable as expert(state) -> (B, N, 3), got {expert!r}")
+        warn_torch_threads("VecFormationEnv")
+        num_envs = check_num_envs(num_envs, "VecFormationEnv num_envs")
         self.residual = resolve_residual(residual, scale) if expert is not None else None
         self.core = FormationCore(scenario, num_envs=num_envs, config=config, **overrides)
         self.config = self.core.config
@@ -159,7 +168,7 @@ class VecFormationEnv(VecEnv):
             res = self.core.step(applied * self.config.a_max)
             res.reward = res.reward - residual_penalty(self.config.reward.residual, applied, self._expert_now)
         else:
-            res = self.core.step(a * self.config.a_max)
+            res = self.core.step(to_accel(a, self.config.a_max))
         self._returns += res.reward
         if not self.terminate_on_success:
             # training option: success does not end the episode, so at-rest states are visited;
@@ -180,7 +189,8 @@ class VecFormationEnv(VecEnv):
                     lane = i * n + k
                     info = infos[lane]
                     info["terminal_observation"] = obs[lane].copy()
-                    info["episode"] = dict(ep, r=float(self._returns[i, k]), l=int(steps[i]), t=t_now)
+                    info["metrics"] = dict(ep)
+                    info["episode"] = {"r": float(self._returns[i, k]), "l": int(steps[i]), "t": t_now}
             self._returns[done] = 0.0
             self.core.reset(mask=done)
             new_obs = self._obs()
@@ -225,10 +235,37 @@ class VecFormationEnv(VecEnv):
         value = getattr(self, attr_name)
         return [value for _ in self._indices(indices)]
 
+    #: what :meth:`set_attr` may change, each validated as the constructor validates it
+    SETTABLE = ("residual", "scale", "residual_scale", "terminate_on_success", "expert")
+
     def set_attr(self, attr_name: str, value: Any, indices=None) -> None:
-        """Set an attribute of the (shared) env; it applies to every lane."""
+        """Change a setting of the (shared) env for every lane, validated as by the constructor:
+        ``residual`` (a :class:`~vapf_env.config.ResidualConfig`), ``scale`` / ``residual_scale``
+        (its scale alone), ``terminate_on_success`` (a bool) or ``expert`` (another expert for the
+        same leader mode and gains; residual mode only). Anything else raises ``ValueError``: the
+        other attributes are fixed at construction (build a new env instead)."""
         self._indices(indices)
-        setattr(self, attr_name, value)
+        if attr_name not in self.SETTABLE:
+            raise ValueError(f"VecFormationEnv.set_attr: {attr_name!r} cannot be set after construction; settable: "
+                             f"{list(self.SETTABLE)}")
+        if attr_name in ("residual", "scale", "residual_scale", "expert") and self.expert is None:
+            raise ValueError(f"VecFormationEnv.set_attr({attr_name!r}): the env is not in residual mode (no expert)")
+        if attr_name == "residual":
+            self.residual = resolve_residual(value)
+        elif attr_name in ("scale", "residual_scale"):
+            try:
+                self.residual = resolve_residual(self.residual, value)
+            except ValueError as exc:
+                raise ValueError(f"VecFormationEnv.set_attr({attr_name!r}, {value!r}): {exc}") from None
+        elif attr_name == "terminate_on_success":
+            if not isinstance(value, (bool, np.bool_)):
+                raise ValueError(f"VecFormationEnv.set_attr('terminate_on_success'): expected a bool, got {value!r}")
+            self.terminate_on_success = bool(value)
+        else:
+            if not callable(value):
+                raise ValueError(f"expert must be callable as expert(state) -> (B, N, 3), got {value!r}")
+            check_expert(value, self.config)
+            self.expert = value
 
     def env_method(self, method_name: str, *method_args, indices=None, **method_kwargs) -> list[Any]:
         """Call the shared env's method once; the result is repeated for each requested lane."""

@@ -9,12 +9,13 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from .config import EnvConfig
+from .extras import warn_torch_threads
 from .core import FormationCore
 from .gym_env import centralised_spaces
 from .metrics import info_metrics
 from .observation import observe_followers
 from .render import Trail
-from .validation import as_batched_actions
+from .validation import as_batched_actions, check_num_envs, to_accel
 
 __all__ = ["FormationVectorEnv"]
 
@@ -39,10 +40,11 @@ class FormationVectorEnv(VectorEnv):
     An env that ends is reset in the same step: the returned observation is the first of its new
     episode, and, as Gymnasium 1.x documents it, ``infos["final_obs"]`` (object array ``(B,)``)
     holds its last observation and ``infos["final_info"]`` its last info (``formation_error``,
-    ``collided``, ``episode``: the episode metrics of docs/metrics.md), masked by
+    ``collided``, ``metrics``: the episode metrics of docs/metrics.md), masked by
     ``infos["_final_obs"]`` / ``infos["_final_info"]``. Every step ``infos["formation_error"]``
     ``(B,)`` [m] and ``infos["collided"]`` ``(B,)`` hold the other envs' values (mask
-    ``infos["_formation_error"]``, ...: the envs that did not end).
+    ``infos["_formation_error"]``, ...: the envs that did not end). ``infos["episode"]`` is left to
+    ``gymnasium.wrappers.vector.RecordEpisodeStatistics``.
 
     ## Seeding
     ``reset(seed=s)``: env i gets ``s + i``; ``seed=[s_0, ..., s_B-1]``: env i gets ``s_i``;
@@ -60,6 +62,8 @@ class FormationVectorEnv(VectorEnv):
                  config: EnvConfig | None = None, **overrides: Any):
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        warn_torch_threads("FormationVectorEnv")
+        num_envs = check_num_envs(num_envs, "FormationVectorEnv num_envs")
         self.core = FormationCore(scenario, num_envs=num_envs, config=config, **overrides)
         self.config = self.core.config
         if self.config.leader == "agent":
@@ -99,7 +103,7 @@ class FormationVectorEnv(VectorEnv):
             raise RuntimeError("step() called before reset()")
         b, n = self.num_envs, self.core.num_followers
         a = as_batched_actions(actions, (b, 3 * n), "FormationVectorEnv actions")
-        res = self.core.step(a.reshape(b, n, 3) * self.config.a_max)
+        res = self.core.step(to_accel(a.reshape(b, n, 3), self.config.a_max))
         obs = self._obs()
         done = res.terminated | res.truncated
         error, collided = res.formation_error.astype(np.float64), res.collided.astype(bool)
@@ -108,7 +112,7 @@ class FormationVectorEnv(VectorEnv):
         if done.any():
             for i in np.nonzero(done)[0]:
                 last = {"formation_error": float(error[i]), "collided": bool(collided[i]),
-                        "episode": info_metrics(self.core.episode_metrics(int(i)))}
+                        "metrics": info_metrics(self.core.episode_metrics(int(i)))}
                 infos = self._add_info(infos, {"final_obs": obs[i].copy(), "final_info": last}, int(i))
             self.core.reset(mask=done)
             obs[done] = self._obs()[done]
