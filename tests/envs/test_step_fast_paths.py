@@ -203,7 +203,7 @@ def test_parallel_env_dicts_hold_the_core_values(scenario):
         for a in names:
             assert obs[a].dtype == np.float32 and np.array_equal(obs[a], r_obs[a])
             assert type(rewards[a]) is float and rewards[a] == r_rew[a]
-            ep = infos[a].pop("episode", None)
+            ep = infos[a].pop("metrics", None)
             assert infos[a] == r_inf[a] and list(infos[a]) == list(r_inf[a])
             assert all(type(v) is float for k, v in infos[a].items() if k != "collided")
             assert type(infos[a]["collided"]) is bool
