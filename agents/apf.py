@@ -2,13 +2,14 @@
 
 Three experts share one interface:
 
-=====================  ===============  ===================================================
-class                  ``leader_mode``  follower law
-=====================  ===============  ===================================================
-:class:`CompositeVAPF`  ``composite``    F_des + Σ_j (F_rep,j + F_rot,j), latched vortex
-:class:`ConventionalAPF` ``conventional`` F_des + Σ_j F_rep,j (Khatib barrier)
-:class:`LeaderFollower` ``rigid``        k_p (p_l + s_n − p) + k_pv (v_l − v), fixed slots
-=====================  ===============  ===================================================
+=========================  ===================  ===============================================
+class                      ``leader_mode``      follower law
+=========================  ===================  ===============================================
+:class:`CompositeVAPF`     ``composite``        F_des + Σ_j (F_rep,j + F_rot,j), latched vortex
+:class:`CompositePaperVAPF` ``composite-paper`` the same, the paper's per-cylinder latch as published
+:class:`ConventionalAPF`   ``conventional``     F_des + Σ_j F_rep,j (Khatib barrier)
+:class:`LeaderFollower`    ``rigid``            k_p (p_l + s_n − p) + k_pv (v_l − v), fixed slots
+=========================  ===================  ===============================================
 
 Interface (all batched over ``B`` lanes and ``N`` followers):
 
@@ -43,7 +44,7 @@ from vapf_env.backend import get_backend
 from vapf_env.config import Gains, check_gains
 from vapf_env.core import State
 
-__all__ = ["APFExpert", "CompositeVAPF", "ConventionalAPF", "LeaderFollower", "regular_slots", "assign_slots"]
+__all__ = ["APFExpert", "CompositeVAPF", "CompositePaperVAPF", "ConventionalAPF", "LeaderFollower", "regular_slots", "assign_slots"]
 
 
 class APFExpert:
@@ -194,6 +195,16 @@ class CompositeVAPF(APFExpert):
             self._latch = latch
             self._episode = state.episode_id.copy()
         return mu
+
+
+class CompositePaperVAPF(CompositeVAPF):
+    """The composite VAPF as the paper publishes it (docs/design.md, "Composite VAPF"): the
+    per-cylinder plane/sense latch chosen on entry by the lean, for the followers and (env
+    ``leader="composite-paper"``) the virtual leader. It is kept unchanged beside
+    :class:`CompositeVAPF` so that tables can show the paper's method as published."""
+
+    leader_mode = "composite-paper"
+    name = "composite-paper"
 
 
 class ConventionalAPF(CompositeVAPF):

@@ -39,7 +39,9 @@ from .cli import format_overrides, parse_override, parse_seeds
 
 __all__ = ["main", "rollout", "parse_seeds", "make_policy", "format_table", "Trace", "POLICY_NAMES"]
 
-POLICY_NAMES = ("composite", "conventional", "leader-follower")
+POLICY_NAMES = ("composite", "composite-paper", "conventional", "leader-follower")
+#: what ``--policy all`` expands to
+ALL_POLICIES = ("composite", "conventional", "leader-follower")
 
 #: columns of the printed table: (metric, header, format)
 TABLE_COLUMNS = (
@@ -63,7 +65,7 @@ def expand_policies(specs: Sequence[str]) -> list[str]:
         for p in spec.split(",") if not spec.startswith("residual:") else [spec]:
             p = p.strip()
             if p == "all":
-                out.extend(POLICY_NAMES)
+                out.extend(ALL_POLICIES)
             elif p in POLICY_NAMES:
                 out.append(p)
             elif p.startswith("residual:") and len(p) > len("residual:"):
@@ -85,14 +87,10 @@ def _teacher_names() -> tuple:
 
 def make_policy(name: str):
     """Build the policy named ``name`` (see :data:`POLICY_NAMES`, or ``residual:PATH``)."""
-    from agents import CompositeVAPF, ConventionalAPF, LeaderFollower
+    from agents import EXPERTS
 
-    if name == "composite":
-        return CompositeVAPF()
-    if name == "conventional":
-        return ConventionalAPF()
-    if name == "leader-follower":
-        return LeaderFollower()
+    if name in POLICY_NAMES:
+        return EXPERTS[name]()
     if name.startswith("residual:"):
         path = name[len("residual:"):]
         try:
@@ -269,9 +267,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenario", nargs="+", default=["paper"], metavar="NAME|FILE",
                    help="scenario names or JSON/YAML files (several allowed; default: paper)")
     p.add_argument("--policy", nargs="+", default=["all"], metavar="POLICY",
-                   help="composite, conventional, leader-follower, all, residual:PATH, or teacher:edge-on (the "
-                        "hand-written residual that vapf-train --bc-teacher clones); several allowed, also "
-                        "comma-separated (default: all)")
+                   help="composite, composite-paper (the paper's law as published), conventional, "
+                        "leader-follower, all (composite, conventional, leader-follower), residual:PATH, or "
+                        "teacher:edge-on (the hand-written residual that vapf-train --bc-teacher clones); several "
+                        "allowed, also comma-separated (default: all)")
     p.add_argument("--seeds", default="0-9", help="seed range like 0-19, or a list like 0,3,5 (default 0-9)")
     p.add_argument("--json", type=Path, default=None, metavar="OUT.json",
                    help="write one record per episode (every metric plus scenario, policy, seed)")

@@ -280,8 +280,8 @@ class NumbaBackend(Backend):
 
     def leader_control(self, mode, p_l, v_l, p_t, v_t, field, latch, gains, *, floor, r_drone, floor_length,
                        min_speed=0.05):
-        if mode not in ("composite", "conventional", "rigid"):
-            raise ValueError(f"leader_control: mode must be composite, conventional or rigid, got {mode!r}")
+        if mode not in laws.LAW_MODES:
+            raise ValueError(f"leader_control: mode must be one of {laws.LAW_MODES}, got {mode!r}")
         p_l = np.asarray(p_l, dtype=np.float64)
         if p_l.ndim != 2 or p_l.shape[1] != 3:
             raise ValueError(f"leader_control: p_l must have shape (B, 3), got {p_l.shape}")

@@ -27,8 +27,11 @@ __all__ = [
     "ObstacleField", "norm", "clip_norm", "normalised", "leader_force", "follower_force",
     "envelope_axes", "obstacle_field", "clearance", "floor_clearance", "barrier",
     "travel_direction", "horizontal_tangent", "vertical_tangent", "choose_avoidance",
-    "update_latch", "avoidance", "leader_control", "any_inside",
+    "update_latch", "avoidance", "leader_control", "any_inside", "LAW_MODES",
 ]
+
+#: the leader modes :func:`leader_control` runs (an agent leader has no law)
+LAW_MODES = ("composite", "composite-paper", "conventional", "rigid")
 
 LATCH_NONE = 0
 LATCH_H_POS = 1  # horizontal vortex, counter-clockwise seen from above
@@ -361,14 +364,15 @@ def avoidance(p, v, f_des, field: ObstacleField, latch, gains: Gains, *, floor: 
 
 def leader_control(mode: str, p_l, v_l, p_t, v_t, field: ObstacleField, latch, gains: Gains, *,
                    floor: bool, r_drone: float, floor_length: float, min_speed: float = 0.05):
-    """The virtual leader's controller for ``mode`` in ``composite``, ``conventional`` or
-    ``rigid`` (composite on envelopes already inflated by r_a; pass such a ``field``).
+    """The virtual leader's controller for ``mode`` in :data:`LAW_MODES`: ``composite``,
+    ``composite-paper`` (the same law today, kept as the paper's literal reading), ``conventional``
+    or ``rigid`` (composite on envelopes already inflated by r_a; pass such a ``field``).
 
     Args: p_l, v_l, p_t, v_t: ``(B, 3)``; latch: ``(B, M)``.
     Returns: (μ_l ``(B, 3)``, latch ``(B, M)``, inside ``(B, M)``).
     """
-    if mode not in ("composite", "conventional", "rigid"):
-        raise ValueError(f"leader_control: mode must be composite, conventional or rigid, got {mode!r}")
+    if mode not in LAW_MODES:
+        raise ValueError(f"leader_control: mode must be one of {LAW_MODES}, got {mode!r}")
     f_l, f_a = leader_force(p_l, v_l, p_t, v_t, gains, with_lean=True)
     mu, latch, inside = avoidance(p_l[:, None], v_l[:, None], f_l[:, None], field, latch[:, None], gains,
                                   floor=floor, r_drone=r_drone, floor_length=floor_length,

@@ -26,7 +26,9 @@ File schema (JSON or YAML; lengths in m, times in s, speeds in m/s)::
     floor: true
     r_drone: 0.1
 
-A malformed file raises ``ValueError`` naming the file and the field.
+A malformed file raises ``ValueError`` naming the file and the field. So does an infeasible
+start: a follower or the leader whose start lies inside an obstacle inflated by r_drone
+(:func:`check_feasible_start`; the message names the drone and the obstacle).
 """
 
 from __future__ import annotations
@@ -40,9 +42,11 @@ from typing import Any, Callable, Mapping, NamedTuple
 
 import numpy as np
 
+from .geometry import cylinder_distance
+
 __all__ = [
     "Obstacle", "TargetSpec", "Scenario", "ScenarioSource", "TargetPath", "REGISTRY",
-    "TARGET_KINDS", "get_scenario", "scenario_names", "load_scenario",
+    "TARGET_KINDS", "get_scenario", "scenario_names", "load_scenario", "check_feasible_start",
 ]
 
 TARGET_KINDS = ("static", "line", "sinusoid", "circle", "waypoints")
@@ -170,10 +174,15 @@ class Scenario:
             raise ValueError(f"floor: expected true/false, got {self.floor!r}")
         if self.horizon < self.dt:
             raise ValueError(f"horizon: must be at least dt ({self.dt}), got {self.horizon}")
+        check_feasible_start(self)
 
     @property
     def num_followers(self) -> int:
         return len(self.followers)
+
+    def start_positions(self) -> tuple[tuple[str, tuple[float, float, float]], ...]:
+        """The drones' start positions [m] with their names: ``followers[i]`` ..., then ``leader``."""
+        return tuple((f"followers[{i}]", p) for i, p in enumerate(self.followers)) + (("leader", self.leader),)
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
@@ -252,6 +261,30 @@ class Scenario:
         if isinstance(data, Mapping) and "name" not in data:
             data = {**data, "name": path.stem}
         return cls.from_dict(data, source=str(path))
+
+
+def check_feasible_start(scenario: Scenario) -> None:
+    """``ValueError`` where a drone (a follower or the leader) starts inside an obstacle's physical
+    volume inflated by ``r_drone``: its centre closer than r_drone to the solid cylinder (the
+    collision test of docs/metrics.md, so such a start would collide at its first step). The
+    message names the drone and the obstacle (``followers[i]`` / ``leader``, ``obstacles[j]``)."""
+    if not scenario.obstacles:
+        return
+    names, points = zip(*scenario.start_positions())
+    p = np.array(points, dtype=float)[None]
+    c = np.array([o.center for o in scenario.obstacles], dtype=float)[None]
+    r = np.array([o.radius for o in scenario.obstacles], dtype=float)[None]
+    h = np.array([o.height for o in scenario.obstacles], dtype=float)[None]
+    dist = cylinder_distance(p, c, r, h)[0]  # (N + 1, M) [m], negative inside
+    bad = np.argwhere(dist < scenario.r_drone)
+    if len(bad):
+        i, j = (int(x) for x in bad[0])
+        o = scenario.obstacles[j]
+        raise ValueError(
+            f"{names[i]}: the start {tuple(round(x, 4) for x in points[i])} is inside obstacles[{j}] (centre "
+            f"{o.center}, radius {o.radius}, height {o.height}) inflated by r_drone = {scenario.r_drone}: its "
+            f"distance to the cylinder is {dist[i, j]:.3f} m < r_drone, so it would collide at the first step"
+            + (f" ({len(bad) - 1} more such drone/obstacle pairs)" if len(bad) > 1 else ""))
 
 
 # ----------------------------------------------------------------------------- batched target
@@ -457,6 +490,140 @@ def _hexagon9(rng: np.random.Generator) -> Scenario:
     return _forest(rng, name="hexagon9", followers=tuple(ring + inner))
 
 
+# ----------------------------------------------------------------------------- trap scenarios
+# Seeded layouts where per-obstacle avoidance is known to fail (docs/design.md, "Trap scenarios").
+# Each starts the formation (a unit triangle around the leader at TRAP_START) at rest on a route
+# along +x towards a static target; every layout is drawn from the env's per-lane generator.
+TRAP_START = (0.0, 0.0, 1.5)
+TRAP_GAP = (0.05, 0.15)  # physical gap between neighbouring columns of a closed row [m] (< 2 r_drone)
+TRAP_COLUMN_RADIUS = (0.3, 0.45)  # column radius range [m]
+TRAP_COLUMN_HEIGHT = (3.0, 4.0)  # column height range [m]: the tops are well above the flight height
+
+
+def _row(p0, p1, radius: float, spacing: float, *, include_end: bool = True):
+    """Column centres (x, y) from ``p0`` to ``p1`` at most ``spacing`` apart, evenly spaced."""
+    p0, p1 = np.asarray(p0, float), np.asarray(p1, float)
+    length = float(np.linalg.norm(p1 - p0))
+    k = max(1, int(math.ceil(length / spacing - 1e-9)))
+    ts = np.arange(k + 1 if include_end else k) / k
+    return [tuple(p0 + t * (p1 - p0)) for t in ts]
+
+
+def _columns(points, radius: float, height: float):
+    return tuple(Obstacle(center=(float(x), float(y), height / 2), radius=radius, height=height) for x, y in points)
+
+
+def _trap(name: str, obstacles, goal_x: float, horizon: float, goal_y: float = 0.0) -> Scenario:
+    return Scenario(followers=_triangle(TRAP_START), leader=TRAP_START,
+                    target=TargetSpec(kind="static", start=(goal_x, goal_y, TRAP_START[2])),
+                    obstacles=tuple(obstacles), horizon=horizon, name=name)
+
+
+def _closed_row_spacing(rng: np.random.Generator):
+    r = float(rng.uniform(*TRAP_COLUMN_RADIUS))
+    h = float(rng.uniform(*TRAP_COLUMN_HEIGHT))
+    return r, h, 2.0 * r + float(rng.uniform(*TRAP_GAP))
+
+
+POCKET_OPENING = (2.5, 4.5)  # axis-to-axis width of the U [m]
+POCKET_DEPTH = (1.5, 3.5)  # arm length, from the bottom row towards the start [m]
+POCKET_MAX_OBSTACLES = 20
+
+
+def _pocket(rng: np.random.Generator) -> Scenario:
+    """A U of tall columns (no drone fits between two of them) opening towards the formation, its
+    bottom across the straight route, the target 3–5 m behind the bottom: the concave trap."""
+    r, h, s = _closed_row_spacing(rng)
+    width = float(rng.uniform(*POCKET_OPENING))
+    depth = float(rng.uniform(*POCKET_DEPTH))
+    x_b = float(rng.uniform(8.0, 10.0))
+    y_c = float(rng.uniform(-0.4, 0.4))  # the straight line from the start enters the pocket
+    lo, hi = y_c - width / 2, y_c + width / 2
+    pts = _row((x_b, lo), (x_b, hi), r, s)
+    for y in (lo, hi):
+        pts += _row((x_b, y), (x_b - depth, y), r, s)[1:]
+    obstacles = _columns(pts, r, h)
+    assert len(obstacles) <= POCKET_MAX_OBSTACLES, len(obstacles)
+    return _trap("pocket", obstacles, x_b + float(rng.uniform(3.0, 5.0)), 40.0)
+
+
+WALL_GAP = (3.0, 4.0)  # surface-to-surface width of a gap [m], wider than the formation
+WALL_GAP_OFFSET = (1.5, 3.0)  # |y| of a gap's near edge [m]: the straight line meets the wall
+WALL_END = (1.5, 3.0)  # wall beyond the outermost gap edge [m]
+WALL_MAX_OBSTACLES = 28
+
+
+def _wall(rng: np.random.Generator) -> Scenario:
+    """A closed row of columns (no drone fits between two of them) across the route with one or
+    two gaps wider than the formation, none on the straight line (each gap's near edge 1.5–3 m off
+    it), the wall reaching 1.5–3 m beyond the outermost gap; the target 4–6 m behind the wall."""
+    r, h, s = _closed_row_spacing(rng)
+    x_w = float(rng.uniform(6.0, 9.0))
+    sides = [float(rng.choice([-1.0, 1.0]))]
+    if rng.uniform() < 0.5:
+        sides.append(-sides[0])
+    gaps = [(side, float(rng.uniform(*WALL_GAP_OFFSET)), float(rng.uniform(*WALL_GAP))) for side in sides]
+    half = max(near + width for _, near, width in gaps) + float(rng.uniform(*WALL_END))
+    # the wall's pieces between the gaps, as y intervals of the columns' surfaces
+    edges = sorted([-half, half] + [y for side, near, width in gaps for y in (side * near, side * (near + width))])
+    pts = []
+    for y0, y1 in zip(edges[::2], edges[1::2]):
+        pts += _row((x_w, y0 + r), (x_w, y1 - r), r, s)
+    obstacles = _columns(pts, r, h)
+    assert len(obstacles) <= WALL_MAX_OBSTACLES, len(obstacles)
+    return _trap("wall", obstacles, x_w + float(rng.uniform(4.0, 6.0)), 40.0)
+
+
+CORRIDOR_HALF_WIDTH = (2.0, 2.8)  # axis of the route to the axis of a row [m]
+CORRIDOR_LENGTH = (6.0, 9.0)  # [m]
+CORRIDOR_MAX_OBSTACLES = 24
+
+
+def _corridor(rng: np.random.Generator) -> Scenario:
+    """Two rows of columns along the route (envelopes overlapping along each row) forming a
+    corridor wider than the formation, its centre line 0–0.5 m off the straight route; the target
+    3–4 m beyond its end."""
+    r = float(rng.uniform(0.35, 0.5))
+    h = float(rng.uniform(*TRAP_COLUMN_HEIGHT))
+    s = 2.0 * r + float(rng.uniform(0.1, 0.4))
+    half = float(rng.uniform(*CORRIDOR_HALF_WIDTH))
+    length = float(rng.uniform(*CORRIDOR_LENGTH))
+    x0 = float(rng.uniform(4.0, 6.0))
+    y_c = float(rng.uniform(-0.5, 0.5))
+    pts = []
+    for side in (-1.0, 1.0):
+        pts += _row((x0, y_c + side * half), (x0 + length, y_c + side * half), r, s)
+    obstacles = _columns(pts, r, h)
+    assert len(obstacles) <= CORRIDOR_MAX_OBSTACLES, len(obstacles)
+    return _trap("corridor", obstacles, x0 + length + float(rng.uniform(3.0, 4.0)), 35.0, goal_y=y_c)
+
+
+SQUAT_RADIUS = (1.0, 2.5)  # [m]
+SQUAT_TOP_MARGIN = 0.3  # a squat cylinder's top is at most this far above the flight height [m]
+SQUAT_MAX_OBSTACLES = 3
+SQUAT_LENGTH = 22.0
+
+
+def _squat(rng: np.random.Generator) -> Scenario:
+    """One to three wide, low cylinders standing on the floor across the route, each with its top
+    between 0.6 m and the flight height + 0.3 m: going over is short, going under impossible (the
+    vertical-sense trap: an "over" that turns into a dive)."""
+    z_f = TRAP_START[2]
+    count = int(rng.integers(1, SQUAT_MAX_OBSTACLES + 1))
+    obstacles = []
+    x = 3.0
+    for _ in range(count):
+        r = float(rng.uniform(*SQUAT_RADIUS))
+        h = float(rng.uniform(0.6, z_f + SQUAT_TOP_MARGIN))
+        x = x + r + float(rng.uniform(1.5, 3.0))
+        if x + r > SQUAT_LENGTH - 3.0:
+            break
+        y = float(rng.uniform(-1.0, 1.0))
+        obstacles.append(Obstacle(center=(x, y, h / 2), radius=r, height=h))
+        x = x + r
+    return _trap("squat", obstacles, SQUAT_LENGTH, 35.0)
+
+
 RANDOM_MAX_OBSTACLES = 8
 
 
@@ -524,6 +691,14 @@ REGISTRY: dict[str, ScenarioSource] = {
                                "9 followers (the paper's scalability test) in a forest."),
     "random": ScenarioSource("random", _random, 3, RANDOM_MAX_OBSTACLES, True,
                              "Procedural: obstacle count/sizes/layout and target path type drawn per episode."),
+    "pocket": ScenarioSource("pocket", _pocket, 3, POCKET_MAX_OBSTACLES, True,
+                             "A U of columns opening towards the formation, the target behind its bottom (seeded)."),
+    "wall": ScenarioSource("wall", _wall, 3, WALL_MAX_OBSTACLES, True,
+                           "A row of columns across the route with one or two gaps off the straight line (seeded)."),
+    "corridor": ScenarioSource("corridor", _corridor, 3, CORRIDOR_MAX_OBSTACLES, True,
+                               "Two rows of columns along the route forming a corridor (seeded)."),
+    "squat": ScenarioSource("squat", _squat, 3, SQUAT_MAX_OBSTACLES, True,
+                            "Wide cylinders lower than the flight height + 0.3 m on the route (seeded)."),
 }
 
 

@@ -8,10 +8,11 @@ import pytest
 from vapf_env.config import EnvConfig
 from vapf_env.core import FormationCore
 from vapf_env.geometry import cylinder_distance
-from vapf_env.scenarios import (REGISTRY, Scenario, TargetSpec, get_scenario, target_path_arrays,
-                                target_state)
+from vapf_env.scenarios import (REGISTRY, Obstacle, Scenario, TargetSpec, check_feasible_start, get_scenario,
+                                target_path_arrays, target_state)
 
-BUILT_IN = ["paper", "collinear", "gap", "forest", "moving", "hexagon9", "random"]
+TRAPS = ["pocket", "wall", "corridor", "squat"]
+BUILT_IN = ["paper", "collinear", "gap", "forest", "moving", "hexagon9", "random"] + TRAPS
 
 
 def test_registry_has_every_built_in():
@@ -120,3 +121,148 @@ def test_core_resolves_scenario_values():
     assert core.config.dt == 0.02 and core.config.horizon == 3.0 and core.horizon_steps == 150
     assert core.config.floor is True and core.config.r_drone == 0.1
     assert core.num_obstacles == 3
+
+
+# ----------------------------------------------------------------------------- feasible starts
+# the paper's literal obstacle at (2.2, 1.5, 0.8) (r 0.5, h 2) and its start positions: the second
+# follower (2, 1, 1.5) is 0.039 m from the cylinder, inside it inflated by r_drone = 0.1 m
+PAPER_LITERAL = {"followers": [[1.0, 1.0, 1.2], [2.0, 1.0, 1.5], [1.5, 1.87, 1.35]],
+                 "target": {"kind": "static", "start": [10.0, 1.0, 1.35]},
+                 "obstacles": [{"center": [6.0, -3.0, 1.5], "radius": 0.5, "height": 3.0},
+                               {"center": [2.2, 1.5, 0.8], "radius": 0.5, "height": 2.0}]}
+
+
+@pytest.mark.parametrize("suffix", [".json", ".yaml"])
+def test_infeasible_start_in_a_file_is_refused_naming_drone_and_obstacle(tmp_path, suffix):
+    import yaml
+
+    path = tmp_path / f"literal{suffix}"
+    path.write_text(json.dumps(PAPER_LITERAL) if suffix == ".json" else yaml.safe_dump(PAPER_LITERAL))
+    with pytest.raises(ValueError, match=r"followers\[1\].*inside obstacles\[1\]") as info:
+        Scenario.from_file(path)
+    assert str(path) in str(info.value)
+    with pytest.raises(ValueError, match=r"followers\[1\].*obstacles\[1\]"):
+        FormationCore(str(path))
+    # 0.05 m further out in y the same follower is 0.089 m from the cylinder: still refused (< r_drone) ...
+    data = json.loads(json.dumps(PAPER_LITERAL))
+    data["followers"][1] = [2.0, 0.95, 1.5]
+    with pytest.raises(ValueError, match=r"followers\[1\]"):
+        Scenario.from_dict(data)
+    # ... and at 0.2 m it is accepted
+    data["followers"][1] = [2.0, 0.839, 1.5]
+    assert Scenario.from_dict(data).followers[1] == (2.0, 0.839, 1.5)
+
+
+def test_infeasible_leader_start_is_refused():
+    target = TargetSpec(kind="static", start=(10.0, 0.0, 1.5))
+    followers = ((-1.0, 0.0, 1.5), (0.5, 0.9, 1.5), (0.5, -0.9, 1.5))
+    with pytest.raises(ValueError, match=r"leader.*obstacles\[0\]"):
+        Scenario(followers=followers, leader=(0.0, 0.0, 1.5), target=target,
+                 obstacles=(Obstacle(center=(0.05, 0.0, 1.0), radius=0.2, height=2.0),))
+    # above the top (inflated by r_drone) it is feasible: a floating start over a squat cylinder
+    ok = Scenario(followers=followers, leader=(0.0, 0.0, 1.5), target=target,
+                  obstacles=(Obstacle(center=(0.0, 0.0, 0.6), radius=0.3, height=1.2),))
+    check_feasible_start(ok)
+
+
+@pytest.mark.parametrize("name", ["random", "forest", "hexagon9"] + TRAPS)
+def test_generators_never_draw_an_infeasible_start(name):
+    """Every draw is a Scenario, which refuses an infeasible start; checked here once more with the
+    exact distance for many seeds."""
+    src = get_scenario(name)
+    seeds = 300 if name == "hexagon9" else 1000
+    for seed in range(seeds):
+        s = src.build(np.random.default_rng(seed))
+        if not s.obstacles:
+            continue
+        p = np.array([q for _, q in s.start_positions()])[None]
+        c = np.array([o.center for o in s.obstacles])[None]
+        r = np.array([o.radius for o in s.obstacles])[None]
+        h = np.array([o.height for o in s.obstacles])[None]
+        assert cylinder_distance(p, c, r, h).min() > s.r_drone, (name, seed)
+
+
+# ----------------------------------------------------------------------------- trap scenarios
+def _draws(name, count=200):
+    src = get_scenario(name)
+    return [src.build(np.random.default_rng(seed)) for seed in range(count)]
+
+
+@pytest.mark.parametrize("name", TRAPS)
+def test_trap_families_are_seeded_and_fit_their_padding(name):
+    src = get_scenario(name)
+    assert src.randomised and src.num_followers == 3
+    a = _draws(name)
+    assert a[3] == src.build(np.random.default_rng(3))
+    assert len({len(s.obstacles) for s in a}) >= 2 or name == "squat"
+    assert max(len(s.obstacles) for s in a) <= src.max_obstacles
+    assert len({s.obstacles[0].center for s in a}) == len(a)  # the layout varies with the seed
+
+
+def _neighbour_gaps(s):
+    """Surface distances of each column to its nearest other column [m]."""
+    c = np.array([o.center[:2] for o in s.obstacles])
+    r = np.array([o.radius for o in s.obstacles])
+    d = np.linalg.norm(c[:, None] - c[None], axis=2) - r[:, None] - r[None]
+    np.fill_diagonal(d, np.inf)
+    return d.min(axis=1)
+
+
+def test_pocket_is_closed_and_opens_towards_the_formation():
+    for s in _draws("pocket"):
+        assert _neighbour_gaps(s).max() < 2 * s.r_drone  # no drone fits between two columns
+        xy = np.array([o.center[:2] for o in s.obstacles])
+        bottom = xy[:, 0].max()
+        assert xy[:, 1].min() < 0 < xy[:, 1].max()  # the straight route enters the U ...
+        assert s.target.start[0] > bottom + 2.5  # ... and the target lies behind its bottom
+        depth = bottom - xy[:, 0].min()
+        assert 1.4 < depth < 3.6
+        assert min(o.height for o in s.obstacles) > 2 * s.followers[0][2]  # tall: the top is no short cut
+
+
+def test_wall_gaps_are_wider_than_the_formation_and_off_the_straight_line():
+    counts = set()
+    for s in _draws("wall"):
+        xy = np.array([o.center[:2] for o in s.obstacles])
+        r = s.obstacles[0].radius
+        order = np.argsort(xy[:, 1])
+        y = xy[order, 1]
+        surface_gaps = np.diff(y) - 2 * r
+        wide = surface_gaps > 2 * s.r_drone
+        assert np.ptp(xy[:, 0]) == 0  # one straight row
+        counts.add(int(wide.sum()))
+        assert np.all(surface_gaps[wide] > 3.0 - 1e-9)  # wider than the formation (diameter ~2.3 m)
+        lo, hi = y[:-1][wide] + r, y[1:][wide] - r
+        assert np.all((lo > 1.0) | (hi < -1.0))  # the straight line y = 0 meets the wall, not a gap
+        assert y.min() < 0 < y.max()
+    assert counts == {1, 2}
+
+
+def test_corridor_is_wider_than_the_formation():
+    for s in _draws("corridor"):
+        y = np.array([o.center[1] for o in s.obstacles])
+        r = s.obstacles[0].radius
+        rows = np.unique(np.round(y, 9))
+        assert len(rows) == 2
+        assert np.diff(rows)[0] - 2 * r > 3.0  # the free width between the rows' surfaces [m]
+        assert rows[0] < s.target.start[1] < rows[1]
+
+
+def test_squat_obstacles_are_lower_than_the_flight_height_plus_margin():
+    from vapf_env.scenarios import SQUAT_TOP_MARGIN
+
+    for s in _draws("squat"):
+        z_f = s.followers[0][2]
+        for o in s.obstacles:
+            assert o.center[2] == pytest.approx(o.height / 2)  # standing on the floor
+            assert o.height <= z_f + SQUAT_TOP_MARGIN
+            assert o.radius >= 1.0
+
+
+@pytest.mark.parametrize("name", TRAPS)
+def test_trap_layouts_are_scenario_files(tmp_path, name):
+    """A drawn trap layout written in the file schema loads back equal."""
+    s = REGISTRY[name].build(np.random.default_rng(7))
+    path = tmp_path / f"{name}.json"
+    path.write_text(json.dumps(s.to_dict()))
+    assert Scenario.from_file(path) == s
