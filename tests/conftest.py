@@ -20,3 +20,13 @@ def backend(request):
     """Each backend this installation can run (numba where it is installed, numpy), for the tests
     that hold a backend equal to the numpy reference."""
     return resolve(request.param)
+
+import pytest
+
+
+@pytest.fixture(autouse=True)
+def _run_in_tmp_path(tmp_path, monkeypatch):
+    """Every test runs in its own empty working directory: nothing a test writes by a relative path
+    (a default ``runs/...`` run directory, say) lands in the checkout, and nothing already there
+    (a user's own ``runs/``) changes a test's outcome. Tests reach the repository by absolute paths."""
+    monkeypatch.chdir(tmp_path)

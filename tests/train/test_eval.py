@@ -59,7 +59,7 @@ def test_residual_hook_errors_clearly(tmp_path, capsys):
 
 def test_subprocess_console_entry(tmp_path):
     out = tmp_path / "o.json"
-    proc = subprocess.run([sys.executable, "-m", "train.eval", "--scenario", "moving", "--policy", "conventional",
+    proc = subprocess.run([sys.executable, "-m", "vapf_env.train.eval", "--scenario", "moving", "--policy", "conventional",
                            "--seeds", "0", "--json", str(out)], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     assert "conventional" in proc.stdout

@@ -130,7 +130,7 @@ def test_every_option_is_declared_once_with_help_and_default_and_help_skips_torc
     assert [a.dest for a in actions] == [f.name for f in fields]
     for a in actions:
         assert a.help and "(default: " in a.help and a.help.count("(default: ") == 1, a.dest
-    code = ("import sys\nfrom train.train import main\ntry:\n    main(['--help'])\nexcept SystemExit:\n    pass\n"
+    code = ("import sys\nfrom vapf_env.train.train import main\ntry:\n    main(['--help'])\nexcept SystemExit:\n    pass\n"
             "assert 'torch' not in sys.modules and 'stable_baselines3' not in sys.modules, 'imported'\n")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
