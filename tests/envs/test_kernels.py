@@ -440,7 +440,7 @@ def _on_shell(rng, field, b, a, rho):
 
 
 @pytest.mark.parametrize("delta0", [1.5, pytest.param(0.3, marks=pytest.mark.slow), pytest.param(1e-3, marks=pytest.mark.slow),
-                                    5e-4, pytest.param(40.0, marks=pytest.mark.slow)])
+                                    pytest.param(5e-4, marks=pytest.mark.slow), pytest.param(40.0, marks=pytest.mark.slow)])
 def test_influence_shortcut_at_the_region_boundary(delta0, backend):
     """The numba kernels' _surely_outside skips a pair only where the exact test says outside:
     agents within a few ulps .. 1e-8 (relative) of the boundary ρ = 1 + δ0 give the numpy

@@ -219,7 +219,7 @@ def _weights(path):
     return {k: v.numpy() for k, v in read_weights(path).items()}
 
 
-@pytest.mark.parametrize("bc", [False, True], ids=["ppo", "bc+ppo"])
+@pytest.mark.parametrize("bc", [False, pytest.param(True, marks=pytest.mark.slow)], ids=["ppo", "bc+ppo"])
 def test_a_signal_saves_a_checkpoint_and_resume_ends_with_the_uninterrupted_model(tmp_path, monkeypatch, capsys, bc):
     import signal
 
