@@ -75,15 +75,18 @@ class Backend:
         raise NotImplementedError
 
     def avoidance(self, p, v, f_des, field: ObstacleField, latch, gains, *, floor: bool, r_drone: float,
-                  floor_length: float, vortex: bool = True, min_speed: float = 0.05, lean=None):
+                  floor_length: float, vortex: bool = True, min_speed: float = 0.05, lean=None,
+                  keep_vertical: bool = False):
         """(μ ``(B, A, 3)`` [m/s²], latch ``(B, A, M)`` int8, inside ``(B, A, M)`` bool): F_des plus the
-        obstacle and floor terms (composite with ``vortex``, else conventional)."""
+        obstacle and floor terms (composite with ``vortex``, else conventional; ``keep_vertical``: see
+        :func:`vapf_env.laws.avoidance`)."""
         raise NotImplementedError
 
     def leader_control(self, mode: str, p_l, v_l, p_t, v_t, field: ObstacleField, latch, gains, *, floor: bool,
-                       r_drone: float, floor_length: float, min_speed: float = 0.05):
+                       r_drone: float, floor_length: float, min_speed: float = 0.05, escape=None):
         """(μ_l ``(B, 3)`` [m/s²], latch ``(B, M)`` int8, inside ``(B, M)`` bool) of the leader law in
-        ``mode`` (composite, conventional or rigid) for leader and target ``(B, 3)``."""
+        ``mode`` (one of :data:`vapf_env.laws.LAW_MODES`) for leader and target ``(B, 3)``; ``escape``
+        ``(B,)`` bool: the leader's stall-escape trigger (:func:`vapf_env.laws.leader_control`)."""
         raise NotImplementedError
 
     def any_inside(self, points, field: ObstacleField, delta0: float):
@@ -132,9 +135,10 @@ class Backend:
         raise NotImplementedError
 
     def advance(self, ctx, state, leader_field: ObstacleField, follower_accel, leader_accel,
-                obstacles_move: bool) -> step.Advanced:
+                obstacles_move: bool, stall_timer=None) -> step.Advanced:
         """:func:`vapf_env.step.advance` of ``state`` with ``follower_accel`` ``(B, N, 3)`` [m/s²] and
-        (leader agents only) ``leader_accel`` ``(B, 3)``."""
+        (leader agents only) ``leader_accel`` ``(B, 3)``; ``stall_timer`` ``(B,)`` [s] the leader's
+        stall timer for its stall escape (None: none)."""
         raise NotImplementedError
 
     def finish(self, ctx, prev, new, moved: step.Advanced, metrics_acc: metrics.MetricsAccumulator, goal_pos,
@@ -166,8 +170,8 @@ class NumpyBackend(Backend):
     def step_context(self, config, template, horizon_steps, num_envs, num_followers, num_obstacles):
         return (config, template, int(horizon_steps))
 
-    def advance(self, ctx, state, leader_field, follower_accel, leader_accel, obstacles_move):
-        return step.advance(ctx[0], state, leader_field, follower_accel, leader_accel, obstacles_move)
+    def advance(self, ctx, state, leader_field, follower_accel, leader_accel, obstacles_move, stall_timer=None):
+        return step.advance(ctx[0], state, leader_field, follower_accel, leader_accel, obstacles_move, stall_timer)
 
     def finish(self, ctx, prev, new, moved, metrics_acc, goal_pos, goal_time, residual=None, fe_state=None):
         config, template, horizon_steps = ctx
@@ -260,7 +264,7 @@ class NumbaBackend(Backend):
         return (out[0], out[1], out[2]), out[3], (out[4], out[5], out[6])
 
     def avoidance(self, p, v, f_des, field, latch, gains, *, floor, r_drone, floor_length, vortex=True,
-                  min_speed=0.05, lean=None):
+                  min_speed=0.05, lean=None, keep_vertical=False):
         if lean is not None and np.shape(lean) != np.shape(f_des):
             raise ValueError(f"avoidance: lean must have F_des's shape {np.shape(f_des)}, got {np.shape(lean)}")
         p = _points(p)
@@ -272,14 +276,14 @@ class NumbaBackend(Backend):
         mu, inside = np.empty((b, a, 3)), np.empty((b, a, m), dtype=bool)
         new_latch = np.empty((b, a, m), dtype=np.int8) if vortex else latch  # (not written without the vortex)
         c = self._arrays.avoid(gains, vortex=vortex, floor=floor, r_drone=r_drone, floor_length=floor_length,
-                               min_speed=min_speed)
+                               min_speed=min_speed, keep_vertical=keep_vertical)
         self._nb.launch(self._laws.avoidance, b, p, exact(v, p.shape), f_des,
                         f_des if lean is None else exact(lean, p.shape), f, exact(latch, (b, a, m), np.int8), c, mu,
                         new_latch if vortex else inside.view(np.int8), inside)
         return mu, new_latch, inside
 
     def leader_control(self, mode, p_l, v_l, p_t, v_t, field, latch, gains, *, floor, r_drone, floor_length,
-                       min_speed=0.05):
+                       min_speed=0.05, escape=None):
         if mode not in laws.LAW_MODES:
             raise ValueError(f"leader_control: mode must be one of {laws.LAW_MODES}, got {mode!r}")
         p_l = np.asarray(p_l, dtype=np.float64)
@@ -290,13 +294,16 @@ class NumbaBackend(Backend):
         f = self._field(field, b)
         m = f[0].shape[1]
         latch = exact(latch, (b, m), np.int8)
+        keep_vertical, escapes = laws.law_options(mode)
+        if escapes and escape is not None:  # a (B, M) update: numpy is as fast as a kernel call here
+            latch = laws.escape_latch(latch[:, None], np.asarray(escape, dtype=bool)[:, None])[0][:, 0]
         vortex = mode != "conventional"
         work = arrays.LeaderArrays(np.empty((b, 1, 3)), np.empty((b, 1, 3)), np.empty((b, 1, 3)),
                                    np.empty((b, 1, m), dtype=bool))
         new_latch = np.empty((b, m), dtype=np.int8) if vortex else latch  # (not written without the vortex)
         gl = (float(gains.k_t), float(gains.k_m), float(gains.d), bool(gains.undamped_sense))  # a LeaderGains
         c = arrays.avoid(gains, vortex=vortex, floor=floor, r_drone=r_drone, floor_length=floor_length,
-                         min_speed=min_speed)
+                         min_speed=min_speed, keep_vertical=keep_vertical)
         self._nb.launch(self._laws.leader_control, b, p_l[:, None], exact(v_l, (b, 3))[:, None], exact(p_t, (b, 3)),
                         exact(v_t, (b, 3)), f, latch[:, None], gl, c, tuple(work), new_latch[:, None])
         return work.mu[:, 0], new_latch, work.inside[:, 0]
@@ -387,8 +394,8 @@ class NumbaBackend(Backend):
     def step_context(self, config, template, horizon_steps, num_envs, num_followers, num_obstacles):
         return self._step.StepContext(config, template, horizon_steps, num_envs, num_followers, num_obstacles)
 
-    def advance(self, ctx, state, leader_field, follower_accel, leader_accel, obstacles_move):
-        return ctx.advance(state, leader_field, follower_accel, leader_accel, obstacles_move)
+    def advance(self, ctx, state, leader_field, follower_accel, leader_accel, obstacles_move, stall_timer=None):
+        return ctx.advance(state, leader_field, follower_accel, leader_accel, obstacles_move, stall_timer)
 
     def finish(self, ctx, prev, new, moved, metrics_acc, goal_pos, goal_time, residual=None, fe_state=None):
         error = None if ctx.planar else self.formation_error(new.pos - new.leader_pos[:, None, :], ctx.template,

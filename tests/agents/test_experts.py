@@ -11,7 +11,7 @@ import math
 import numpy as np
 import pytest
 
-from agents import CompositeVAPF, ConventionalAPF, LeaderFollower
+from agents import CompositePaperVAPF, CompositeVAPF, ConventionalAPF, LeaderFollower
 from vapf_env import laws
 from vapf_env.config import Gains
 from vapf_env.core import FormationCore
@@ -151,8 +151,9 @@ def _nrm(a):
 
 
 def ref_composite(pos, vel, lpos, lvel, obstacles, latch_in, g: Gains, *, r_drone, floor, floor_length,
-                  envelope="ellipsoid", min_speed=0.05):
-    """One drone at a time, plain Python: returns (μ per drone, latch per drone and obstacle)."""
+                  envelope="ellipsoid", min_speed=0.05, keep_vertical=False):
+    """One drone at a time, plain Python: returns (μ per drone, latch per drone and obstacle).
+    ``keep_vertical``: the composite law's kept vertical senses (False: the paper's law)."""
     n_drones = len(pos)
     mus, latches = [], []
     for n in range(n_drones):
@@ -223,6 +224,10 @@ def ref_composite(pos, vel, lpos, lvel, obstacles, latch_in, g: Gains, *, r_dron
             row.append(code)
             t = th if code in (laws.LATCH_H_POS, laws.LATCH_H_NEG) else tv
             sign = -1.0 if code in (laws.LATCH_H_NEG, laws.LATCH_V_NEG) else 1.0
+            if keep_vertical and code in (laws.LATCH_V_POS, laws.LATCH_V_NEG):
+                sign = -1.0 if (code == laws.LATCH_V_NEG and under) else 1.0
+                if sigma > 0 and d[0] * f[0] + d[1] * f[1] < 0:  # turned back before the axis: keep the sense
+                    sign = -sign
             rot = fmag * g.delta0 ** 2 * (1 / delta - 1 / g.delta0) if _dot(d, f) < 0 else 0.0
             for k in range(3):
                 mu[k] += rep * nhat[k] + rot * sign * t[k]
@@ -270,10 +275,10 @@ OBSTACLES = [((6.0, 0.0, 1.5), 0.5, 3.0, True),   # tall: horizontal vortex, und
              ((8.0, -2.0, 0.8), 0.6, 1.6, True)]  # paper-like
 
 
-def _compare(state, latch_in, obstacles, gains=None):
+def _compare(state, latch_in, obstacles, gains=None, cls=CompositeVAPF):
     if gains is not None:  # the env's gains, which the expert takes (one source of truth)
         state = state.replace(config=state.config.replace(gains=gains))
-    expert = CompositeVAPF()
+    expert = cls()
     b, n, m = state.pos.shape[0], state.pos.shape[1], state.num_obstacles
     expert._latch = np.array(latch_in, dtype=np.int8).reshape(b, n, m)
     expert._episode = state.episode_id.copy()
@@ -284,25 +289,27 @@ def _compare(state, latch_in, obstacles, gains=None):
         ref_mu, ref_latch = ref_composite(state.pos[lane].tolist(), state.vel[lane].tolist(),
                                           state.leader_pos[lane].tolist(), state.leader_vel[lane].tolist(),
                                           obstacles, latch_in[lane], expert.gains_for(state), r_drone=c.r_drone,
-                                          floor=c.floor, floor_length=c.floor_length)
+                                          floor=c.floor, floor_length=c.floor_length,
+                                          keep_vertical=laws.law_options(cls.leader_mode)[0])
         np.testing.assert_allclose(mu[lane], np.array(ref_mu), rtol=1e-9, atol=1e-9)
         np.testing.assert_array_equal(expert.latch[lane], np.array(ref_latch))
         codes |= set(np.array(ref_latch).ravel().tolist())
     return codes, mu
 
 
+@pytest.mark.parametrize("cls", [CompositeVAPF, CompositePaperVAPF])
 @pytest.mark.parametrize("undamped_sense", [True, False])
-def test_correspondence_random_states(undamped_sense):
+def test_correspondence_random_states(undamped_sense, cls):
     rng = np.random.default_rng(7)
     lanes = [_random_lane(rng, OBSTACLES) for _ in range(64)]
     state = _make_state(*map(list, zip(*lanes)), obstacles=OBSTACLES)
     zero = [[[0] * 3 for _ in range(3)] for _ in range(64)]
-    codes, _ = _compare(state, zero, OBSTACLES, Gains(undamped_sense=undamped_sense))
+    codes, _ = _compare(state, zero, OBSTACLES, Gains(undamped_sense=undamped_sense), cls)
     # every branch is exercised: outside, both planes and both senses
     assert codes >= {laws.LATCH_NONE, laws.LATCH_H_POS, laws.LATCH_H_NEG, laws.LATCH_V_POS, laws.LATCH_V_NEG}
     # a pre-set latch is kept while inside and cleared outside
     held = rng.integers(1, 5, size=(64, 3, 3)).tolist()
-    _compare(state, held, OBSTACLES, Gains(undamped_sense=undamped_sense))
+    _compare(state, held, OBSTACLES, Gains(undamped_sense=undamped_sense), cls)
     # normalised output: clip to a_max, norm <= 1
     act = CompositeVAPF()(state)
     assert act.shape == (64, 3, 3) and act.dtype == np.float64

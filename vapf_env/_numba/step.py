@@ -10,7 +10,8 @@ import numpy as np
 
 from ..laws import ObstacleField
 from ..metrics import MetricArrays, planar_basis
-from ..step import Advanced, StepResult, leader_law
+from .. import laws as reference
+from ..step import Advanced, StepResult, leader_escape, leader_law
 from . import PARALLEL, chunk, exact, jit, jit_inline, launch, pjit, plain, prange, span
 from .arrays import (Actions, Bodies, Finish, Goal, LeaderArrays, LeaderGains, Motion, Previous, StepOut, Work, avoid,
                      bodies)
@@ -212,10 +213,12 @@ class StepContext:
         self.planar = bool(planar)
         self.leader_law = leader_law(c)
         self.vortex = c.leader != "conventional"
+        keep_vertical, self.escapes = reference.law_options(c.leader)
+        self._config = c
         self._motion = (float(c.dt), float(c.a_max), float(c.v_max), int(c.substeps), self.leader_law)
         self._gains = plain(LeaderGains(float(g.k_t), float(g.k_m), float(g.d), bool(g.undamped_sense)))
         self._avoid = avoid(g, vortex=self.vortex, floor=c.floor, r_drone=c.r_drone, floor_length=c.floor_length,
-                            min_speed=c.stall_speed)
+                            min_speed=c.stall_speed, keep_vertical=keep_vertical)
         self._finish = plain(Finish(
             dt=float(c.dt), r_drone=float(c.r_drone), floor=bool(c.floor), delta0=float(g.delta0), mass=float(c.mass),
             gravity=float(c.gravity), drag_coeff=float(c.drag_coeff), goal_radius=float(c.goal_radius),
@@ -236,8 +239,9 @@ class StepContext:
             speed_all=np.empty((b, n + 1)), leader_far=np.empty(b, dtype=bool), moving=np.empty((b, n), dtype=bool),
             d_goal=np.empty(b)))
 
-    def advance(self, state, leader_field, follower_accel, leader_accel, obstacles_move):
-        """:meth:`vapf_env.backend.Backend.advance`."""
+    def advance(self, state, leader_field, follower_accel, leader_accel, obstacles_move, stall_timer=None):
+        """:meth:`vapf_env.backend.Backend.advance` (the leader's stall escape, a ``(B, M)`` latch update,
+        in numpy before the kernel)."""
         b, n = state.pos.shape[:2]
         m = state.obstacle_center.shape[1]
         facc = exact(follower_accel, (b, n, 3))
@@ -252,7 +256,13 @@ class StepContext:
         time, stp = np.empty(b), np.empty(b, dtype=np.int64)
         latch = np.empty((b, m), dtype=np.int8) if law and self.vortex else state.leader_latch
         k = self._motion + (bool(obstacles_move),)  # a Motion
-        launch(advance, b, k, self._gains, self._avoid, bodies(state), tuple(state.target), field, facc, lacc,
+        before = bodies(state)
+        if law and self.escapes and stall_timer is not None:
+            trigger = leader_escape(self._config, stall_timer)
+            if trigger.any():
+                escaped = reference.escape_latch(state.leader_latch[:, None], trigger[:, None])[0][:, 0]
+                before = before[:-1] + (escaped,)  # the Bodies' leader_latch
+        launch(advance, b, k, self._gains, self._avoid, before, tuple(state.target), field, facc, lacc,
                (kin, lead, center, time, stp, latch), self._leader_work)
         pos, vel, mu = kin
         lpos, lvel, tpos, tvel, lmu = lead
