@@ -39,13 +39,13 @@ import itertools
 
 import numpy as np
 
-from vapf_env import laws
+from vapf_env import clusters, laws
 from vapf_env.backend import get_backend
 from vapf_env.config import Gains, check_gains
 from vapf_env.core import State
 from vapf_env.step import escape_time
 
-__all__ = ["APFExpert", "CompositeVAPF", "CompositePaperVAPF", "ConventionalAPF", "LeaderFollower", "regular_slots", "assign_slots"]
+__all__ = ["APFExpert", "CompositeVAPF", "CompositePaperVAPF", "CompositeClusterVAPF", "ConventionalAPF", "LeaderFollower", "regular_slots", "assign_slots"]
 
 
 class APFExpert:
@@ -221,21 +221,26 @@ class CompositeVAPF(APFExpert):
             latch = self._latch  # read only: laws.avoidance returns a new latch
             if fresh.any():
                 latch = np.where(fresh[:, None, None], np.int8(laws.LATCH_NONE), latch).astype(np.int8)
-            if escapes:
-                trigger = self._stall_trigger(state, fresh)
-                if trigger.any():
-                    latch, escaped = laws.escape_latch(latch, trigger)
-                    self._escapes = self._escapes + escaped.sum(axis=1)
+            latch, memory = self._latch_in(state, latch, self._stall_trigger(state, fresh) if escapes else None, g)
         else:
-            latch = np.zeros(shape, dtype=np.int8)
+            latch, memory = np.zeros(shape, dtype=np.int8), None
         mu, latch, _ = get_backend().avoidance(state.pos, state.vel, f_des, state.obstacle_field(), latch, g,
                                                floor=c.floor, r_drone=c.r_drone, floor_length=c.floor_length,
                                                vortex=self.vortex, min_speed=c.stall_speed,
                                                lean=lean if g.undamped_sense else None, keep_vertical=keep_vertical)
         if self.vortex:
-            self._latch = latch
+            self._latch = latch if memory is None else memory
             self._episode = state.episode_id.copy()
         return mu
+
+    def _latch_in(self, state: State, latch: np.ndarray, trigger, gains: Gains):
+        """The latch ``(B, N, M)`` the avoidance law applies at ``state``, from the kept one ``latch``
+        and the stall-escape ``trigger`` ``(B, N)`` (None: no escapes), and the memory to keep instead
+        of the law's returned latch (None: keep that)."""
+        if trigger is not None and trigger.any():
+            latch, escaped = laws.escape_latch(latch, trigger)
+            self._escapes = self._escapes + escaped.sum(axis=1)
+        return latch, None
 
 
 class CompositePaperVAPF(CompositeVAPF):
@@ -246,6 +251,25 @@ class CompositePaperVAPF(CompositeVAPF):
 
     leader_mode = "composite-paper"
     name = "composite-paper"
+
+
+class CompositeClusterVAPF(CompositeVAPF):
+    """The composite VAPF with the side chosen once per obstacle cluster and shared by the formation
+    (docs/design.md, "Cluster sense"; :mod:`vapf_env.clusters`): its latch ``(B, N, M)`` is the
+    followers' cluster memory, and they take the env leader's side (``state.leader_latch``, the
+    leader's cluster memory with ``leader="composite-cluster"``) unless their own way past the
+    cluster on the other side is free."""
+
+    leader_mode = "composite-cluster"
+    name = "composite-cluster"
+
+    def _latch_in(self, state, latch, trigger, gains):
+        memory, switched = clusters.follower_cluster_latch(
+            state.pos, state.leader_pos, state.target_pos, state.target_vel, state.obstacle_field(), latch,
+            state.leader_latch, gains, trigger=trigger)
+        if trigger is not None:
+            self._escapes = self._escapes + switched.sum(axis=1)
+        return memory, memory
 
 
 class ConventionalAPF(CompositeVAPF):

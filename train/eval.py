@@ -39,7 +39,7 @@ from .cli import format_overrides, parse_override, parse_seeds
 
 __all__ = ["main", "rollout", "parse_seeds", "make_policy", "format_table", "Trace", "POLICY_NAMES"]
 
-POLICY_NAMES = ("composite", "composite-paper", "conventional", "leader-follower")
+POLICY_NAMES = ("composite", "composite-paper", "composite-cluster", "conventional", "leader-follower")
 #: what ``--policy all`` expands to
 ALL_POLICIES = ("composite", "conventional", "leader-follower")
 

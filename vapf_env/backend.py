@@ -28,7 +28,7 @@ from typing import Iterator
 
 import numpy as np
 
-from . import dynamics, geometry, laws, metrics, observation, scenarios, step
+from . import clusters, dynamics, geometry, laws, metrics, observation, scenarios, step
 from .laws import ObstacleField
 
 __all__ = ["Backend", "NumpyBackend", "NumbaBackend", "BACKENDS", "DEFAULT", "available_backends", "get_backend",
@@ -295,7 +295,11 @@ class NumbaBackend(Backend):
         m = f[0].shape[1]
         latch = exact(latch, (b, m), np.int8)
         keep_vertical, escapes = laws.law_options(mode)
-        if escapes and escape is not None:  # a (B, M) update: numpy is as fast as a kernel call here
+        memory = None
+        if mode == "composite-cluster":  # the cluster memory, batched in numpy (vapf_env.clusters)
+            latch = memory = clusters.leader_cluster_latch(p_l, exact(p_t, (b, 3)), exact(v_t, (b, 3)), field, latch,
+                                                           gains, trigger=escape)
+        elif escapes and escape is not None:  # a (B, M) update: numpy is as fast as a kernel call here
             latch = laws.escape_latch(latch[:, None], np.asarray(escape, dtype=bool)[:, None])[0][:, 0]
         vortex = mode != "conventional"
         work = arrays.LeaderArrays(np.empty((b, 1, 3)), np.empty((b, 1, 3)), np.empty((b, 1, 3)),
@@ -306,7 +310,7 @@ class NumbaBackend(Backend):
                          min_speed=min_speed, keep_vertical=keep_vertical)
         self._nb.launch(self._laws.leader_control, b, p_l[:, None], exact(v_l, (b, 3))[:, None], exact(p_t, (b, 3)),
                         exact(v_t, (b, 3)), f, latch[:, None], gl, c, tuple(work), new_latch[:, None])
-        return work.mu[:, 0], new_latch, work.inside[:, 0]
+        return work.mu[:, 0], new_latch if memory is None else memory, work.inside[:, 0]
 
     def any_inside(self, points, field, delta0):
         p = _points(points)

@@ -33,7 +33,7 @@ __all__ = [
 ]
 
 #: the leader modes :func:`leader_control` runs (an agent leader has no law)
-LAW_MODES = ("composite", "composite-paper", "conventional", "rigid")
+LAW_MODES = ("composite", "composite-paper", "composite-cluster", "conventional", "rigid")
 
 LATCH_NONE = 0
 LATCH_H_POS = 1  # horizontal vortex, counter-clockwise seen from above
@@ -45,10 +45,11 @@ LATCH_ESCAPED = 8  # flag: a stall escape set this code
 
 
 def law_options(mode: str) -> tuple[bool, bool]:
-    """(keep_vertical, escapes) of the leader mode or expert law ``mode``: ``composite`` keeps its
-    vertical senses (:func:`avoidance`) and escapes stalls (:func:`escape_latch`); the paper's law
+    """(keep_vertical, escapes) of the leader mode or expert law ``mode``: ``composite`` (and
+    ``composite-cluster``, which also shares its side per obstacle cluster, :mod:`vapf_env.clusters`)
+    keeps its vertical senses (:func:`avoidance`) and escapes stalls (:func:`escape_latch`); the paper's law
     (``composite-paper``), the rigid leader and the conventional APF do neither."""
-    return (True, True) if mode == "composite" else (False, False)
+    return (True, True) if mode in ("composite", "composite-cluster") else (False, False)
 
 CLEARANCE_FLOOR = 1e-3  # δ is clipped below at this value
 _EPS = 1e-12
@@ -436,7 +437,8 @@ def leader_control(mode: str, p_l, v_l, p_t, v_t, field: ObstacleField, latch, g
 
     ``composite`` keeps its vertical senses and, where ``escape`` ``(B,)`` bool (the leader's
     :func:`escape_trigger`) fires, switches its latch first (:func:`escape_latch`) (see
-    :func:`law_options`).
+    :func:`law_options`). ``composite-cluster`` takes its latch from its cluster memory
+    (:func:`vapf_env.clusters.leader_cluster_latch`) and returns that memory as the latch.
 
     Args: p_l, v_l, p_t, v_t: ``(B, 3)``; latch: ``(B, M)``; escape: ``(B,)`` bool or None.
     Returns: (μ_l ``(B, 3)``, latch ``(B, M)``, inside ``(B, M)``).
@@ -444,7 +446,12 @@ def leader_control(mode: str, p_l, v_l, p_t, v_t, field: ObstacleField, latch, g
     if mode not in LAW_MODES:
         raise ValueError(f"leader_control: mode must be one of {LAW_MODES}, got {mode!r}")
     keep_vertical, escapes = law_options(mode)
-    if escapes and escape is not None:
+    memory = None
+    if mode == "composite-cluster":  # the side per cluster, kept in the latch as the leader's memory
+        from .clusters import leader_cluster_latch
+
+        latch = memory = leader_cluster_latch(p_l, p_t, v_t, field, latch, gains, trigger=escape)
+    elif escapes and escape is not None:
         latch = escape_latch(latch[:, None], np.asarray(escape, dtype=bool)[:, None])[0][:, 0]
     f_l, f_a = leader_force(p_l, v_l, p_t, v_t, gains, with_lean=True)
     mu, latch, inside = avoidance(p_l[:, None], v_l[:, None], f_l[:, None], field, latch[:, None], gains,
@@ -452,7 +459,7 @@ def leader_control(mode: str, p_l, v_l, p_t, v_t, field: ObstacleField, latch, g
                                   vortex=mode != "conventional", min_speed=min_speed,
                                   lean=f_a[:, None] if gains.undamped_sense else None,
                                   keep_vertical=keep_vertical)
-    return mu[:, 0], latch[:, 0], inside[:, 0]
+    return mu[:, 0], latch[:, 0] if memory is None else memory, inside[:, 0]
 
 
 def any_inside(points, field: ObstacleField, delta0: float):

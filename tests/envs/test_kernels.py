@@ -10,7 +10,7 @@ import copy
 import numpy as np
 import pytest
 
-from vapf_env import dynamics, geometry, laws, metrics, observation, scenarios
+from vapf_env import clusters, dynamics, geometry, laws, metrics, observation, scenarios
 from vapf_env.backend import available_backends, use_backend
 from vapf_env.config import Gains
 from vapf_env.scenarios import TargetSpec, target_path_arrays
@@ -120,14 +120,17 @@ def test_leader_control_all_modes(undamped_sense, backend):
             mu1, l1, i1 = backend.leader_control(*args, escape=escape, **kw)
             keep_vertical, escapes = laws.law_options(mode)
             start = latch
-            if escapes and escape is not None:
+            if mode == "composite-cluster":
+                start = clusters.leader_cluster_latch(p, t, np.zeros((b, 3)), field, latch, g, trigger=escape)
+            elif escapes and escape is not None:
                 start = laws.escape_latch(latch[:, None], escape[:, None])[0][:, 0]
             f_l, f_a = laws.leader_force(p, v, t, np.zeros((b, 3)), g, with_lean=True)
             mu2, l2, i2 = laws.avoidance(p[:, None], v[:, None], f_l[:, None], field, start[:, None], g,
                                          vortex=mode != "conventional", keep_vertical=keep_vertical,
                                          lean=f_a[:, None] if undamped_sense else None, **kw)
             np.testing.assert_allclose(mu1, mu2[:, 0], **TOL)
-            assert np.array_equal(l1, l2[:, 0]) and np.array_equal(i1, i2[:, 0])
+            assert np.array_equal(l1, start if mode == "composite-cluster" else l2[:, 0])  # (the memory is the latch)
+            assert np.array_equal(i1, i2[:, 0])
 
 
 @pytest.mark.parametrize("n", [2, 3, 9])
@@ -371,18 +374,19 @@ def test_inside_any_kernel_equals_numpy(backend):
     assert np.any(hits) and not np.all(hits)
 
 
-@pytest.mark.parametrize("scenario,steps", [("forest", 60), ("pocket", 700)])
-def test_core_rollout_numba_equals_numpy(scenario, steps, backend):
+@pytest.mark.parametrize("scenario,steps,expert", [("forest", 60, "composite"), ("pocket", 700, "composite"),
+                                                   ("wall", 500, "composite-cluster")])
+def test_core_rollout_numba_equals_numpy(scenario, steps, expert, backend):
     """A whole core + expert rollout with the backend equals the numpy one to rounding (in a pocket
-    through the stall escapes of the followers and the leader)."""
-    from agents import CompositeVAPF
+    through the stall escapes of the followers and the leader; at a wall through the cluster sense)."""
+    from agents import EXPERTS
     from vapf_env.core import FormationCore
 
     def run(be):
         with use_backend(be):  # the expert's backend
-            core = FormationCore(scenario, num_envs=4, backend=be)
+            ex = EXPERTS[expert]()
+            core = FormationCore(scenario, num_envs=4, backend=be, leader=ex.leader_mode)
             core.reset(seed=2)
-            ex = CompositeVAPF()
             out = []
             for _ in range(steps):
                 res = core.step(ex(core.state) * core.config.a_max)
@@ -398,6 +402,8 @@ def test_core_rollout_numba_equals_numpy(scenario, steps, backend):
         assert np.array_equal(l1, l2) and np.array_equal(ll1, ll2)
     for k in ma:
         np.testing.assert_allclose(ma[k], mb[k], rtol=1e-9, atol=1e-9, equal_nan=True)
+    if expert == "composite-cluster":
+        assert sum(ll.any() for _, _, _, ll in a) > 100  # the leader remembers a side for the wall
     if scenario == "pocket":
         assert ma["stall_escapes"].sum() > 0
         assert any((ll & laws.LATCH_ESCAPED).any() for _, _, _, ll in a)  # the leader escaped
@@ -626,7 +632,7 @@ def test_observation_kernels_equal_numpy(scenario, k, backend):
 
 
 @pytest.mark.parametrize("scenario,leader", [("forest", "composite"), ("random", "conventional"), ("paper", "rigid"),
-                                             ("paper", "agent")])
+                                             ("paper", "agent"), ("wall", "composite-cluster")])
 def test_fused_core_step_equals_numpy(scenario, leader, backend):
     """FormationCore.step on the backend (the numba one fuses it into two kernels) equals the numpy
     reference step: rewards, flags, aircraft values and the episode metrics, through collisions

@@ -11,6 +11,7 @@ import numpy as np
 from ..laws import ObstacleField
 from ..metrics import MetricArrays, planar_basis
 from .. import laws as reference
+from ..clusters import leader_cluster_latch
 from ..step import Advanced, StepResult, leader_escape, leader_law
 from . import PARALLEL, chunk, exact, jit, jit_inline, launch, pjit, plain, prange, span
 from .arrays import (Actions, Bodies, Finish, Goal, LeaderArrays, LeaderGains, Motion, Previous, StepOut, Work, avoid,
@@ -257,16 +258,21 @@ class StepContext:
         latch = np.empty((b, m), dtype=np.int8) if law and self.vortex else state.leader_latch
         k = self._motion + (bool(obstacles_move),)  # a Motion
         before = bodies(state)
-        if law and self.escapes and stall_timer is not None:
-            trigger = leader_escape(self._config, stall_timer)
-            if trigger.any():
-                escaped = reference.escape_latch(state.leader_latch[:, None], trigger[:, None])[0][:, 0]
-                before = before[:-1] + (escaped,)  # the Bodies' leader_latch
+        memory = None
+        trigger = leader_escape(self._config, stall_timer) if law and self.escapes else None
+        if law and self._config.leader == "composite-cluster":  # its cluster memory, batched in numpy
+            memory = leader_cluster_latch(state.leader_pos, state.target_pos, state.target_vel, leader_field,
+                                          state.leader_latch, self._config.gains, trigger=trigger)
+            before = before[:-1] + (memory,)  # the Bodies' leader_latch
+        elif trigger is not None and trigger.any():
+            escaped = reference.escape_latch(state.leader_latch[:, None], trigger[:, None])[0][:, 0]
+            before = before[:-1] + (escaped,)
         launch(advance, b, k, self._gains, self._avoid, before, tuple(state.target), field, facc, lacc,
                (kin, lead, center, time, stp, latch), self._leader_work)
         pos, vel, mu = kin
         lpos, lvel, tpos, tvel, lmu = lead
-        return Advanced(pos, vel, lpos, lvel, tpos, tvel, center, time, stp, latch, mu, lmu)
+        return Advanced(pos, vel, lpos, lvel, tpos, tvel, center, time, stp, latch if memory is None else memory, mu,
+                        lmu)
 
     def finish(self, prev, new, moved, acc, goal_pos, goal_time, residual, error):
         """:meth:`vapf_env.backend.Backend.finish`; ``error``: the formation error ``(B,)`` where the
