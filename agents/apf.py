@@ -39,7 +39,7 @@ import itertools
 
 import numpy as np
 
-from vapf_env import clusters, laws
+from vapf_env import laws
 from vapf_env.backend import get_backend
 from vapf_env.config import Gains, check_gains
 from vapf_env.core import State
@@ -264,12 +264,12 @@ class CompositeClusterVAPF(CompositeVAPF):
     name = "composite-cluster"
 
     def _latch_in(self, state, latch, trigger, gains):
-        memory, switched = clusters.follower_cluster_latch(
+        latch, memory, switched = get_backend().follower_cluster_latch(
             state.pos, state.leader_pos, state.target_pos, state.target_vel, state.obstacle_field(), latch,
             state.leader_latch, gains, trigger=trigger)
         if trigger is not None:
             self._escapes = self._escapes + switched.sum(axis=1)
-        return memory, memory
+        return latch, memory
 
 
 class ConventionalAPF(CompositeVAPF):

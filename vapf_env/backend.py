@@ -93,6 +93,17 @@ class Backend:
         """``(B,)`` bool: any of ``points`` ``(B, A, 3)`` inside an active influence region (δ < δ0)."""
         raise NotImplementedError
 
+    def leader_cluster_latch(self, p_l, p_t, v_t, field: ObstacleField, memory, gains, *, trigger=None):
+        """:func:`vapf_env.clusters.leader_cluster_latch`: (the leader's latch, its cluster memory), ``(B, M)``
+        int8 each."""
+        raise NotImplementedError
+
+    def follower_cluster_latch(self, p, p_l, p_t, v_t, field: ObstacleField, memory, leader_memory, gains, *,
+                               trigger=None):
+        """:func:`vapf_env.clusters.follower_cluster_latch`: (the followers' latch and cluster memory
+        ``(B, N, M)`` int8 each, switched ``(B, N)`` bool)."""
+        raise NotImplementedError
+
     # ------------------------------------------------------------------ dynamics, geometry, targets
     def integrate(self, p, v, mu, *, dt: float, a_max: float, v_max: float, substeps: int = 1):
         """(p [m], v [m/s], μ applied [m/s²]) ``(..., 3)`` after one semi-implicit Euler step of ``dt``
@@ -159,6 +170,8 @@ class NumpyBackend(Backend):
     avoidance = staticmethod(laws.avoidance)
     leader_control = staticmethod(laws.leader_control)
     any_inside = staticmethod(laws.any_inside)
+    leader_cluster_latch = staticmethod(clusters.leader_cluster_latch)
+    follower_cluster_latch = staticmethod(clusters.follower_cluster_latch)
     integrate = staticmethod(dynamics.integrate)
     flight_and_aircraft = staticmethod(dynamics.flight_and_aircraft)
     collisions = staticmethod(geometry.collisions)
@@ -204,9 +217,12 @@ class NumbaBackend(Backend):
     def __init__(self):
         from . import _numba
         from ._numba import arrays, flight, formation_fit, geometry, integration, observation, step, targets
+        from ._numba import clusters as nclusters
         from ._numba import laws as nlaws
 
         self._nb, self._arrays, self._flight, self._fit = _numba, arrays, flight, formation_fit
+        self._clusters = nclusters
+        self._labels_memo = None  # (key, field arrays, labels) of the last cluster labels
         self._geometry, self._integration, self._laws = geometry, integration, nlaws
         self._obs, self._step, self._targets = observation, step, targets
 
@@ -296,9 +312,8 @@ class NumbaBackend(Backend):
         latch = exact(latch, (b, m), np.int8)
         keep_vertical, escapes = laws.law_options(mode)
         memory = None
-        if mode == "composite-cluster":  # the cluster memory, batched in numpy (vapf_env.clusters)
-            latch = memory = clusters.leader_cluster_latch(p_l, exact(p_t, (b, 3)), exact(v_t, (b, 3)), field, latch,
-                                                           gains, trigger=escape)
+        if mode == "composite-cluster":  # the cluster memory (vapf_env.clusters)
+            latch, memory = self.leader_cluster_latch(p_l, p_t, v_t, field, latch, gains, trigger=escape)
         elif escapes and escape is not None:  # a (B, M) update: numpy is as fast as a kernel call here
             latch = laws.escape_latch(latch[:, None], np.asarray(escape, dtype=bool)[:, None])[0][:, 0]
         vortex = mode != "conventional"
@@ -318,6 +333,55 @@ class NumbaBackend(Backend):
         self._geometry.inside_any(p[:, :-1], p[:, -1], self._field(field, p.shape[0]), float(delta0), out,
                                   (0, p.shape[0]))
         return out
+
+    def _labels(self, f: tuple, delta0: float, width: float) -> np.ndarray:
+        """The cluster labels ``(B, M)`` of the envelopes ``f`` (a plain ObstacleField tuple), from the
+        last call's where the same arrays come again (a State's arrays are never written in place, and
+        a core carries static obstacles' arrays from step to step, so their clusters are computed once
+        an episode; moving ones are re-clustered at every step)."""
+        key = (float(delta0), float(width))
+        hit = self._labels_memo
+        if hit is not None and hit[0] == key and all(x is y for x, y in zip(hit[1], f[:4])):
+            return hit[2]
+        out = np.empty(f[1].shape, dtype=np.int64)
+        self._nb.launch(self._clusters.cluster_labels, out.shape[0], f, float(delta0), float(width), out)
+        self._labels_memo = (key, f[:4], out)
+        return out
+
+    def _cluster_latch(self, p, goal, field, memory, shared, trigger, gains, margin):
+        p = _points(p)
+        b, a = p.shape[:2]
+        exact = self._nb.exact
+        f = self._field(field, b)
+        m = f[0].shape[1]
+        out, latch = np.empty((b, a, m), dtype=np.int8), np.empty((b, a, m), dtype=np.int8)
+        switched = np.zeros((b, a), dtype=bool)
+        trig = np.zeros((b, 0), dtype=bool) if trigger is None else exact(trigger, (b, a), bool)
+        width = clusters.CLUSTER_WIDTH * gains.r_a
+        c = (float(gains.delta0), float(width), float(margin * width))
+        labels = self._labels(f, gains.delta0, width)
+        self._nb.launch(self._clusters.cluster_latch, b, p, exact(goal, p.shape), f, labels,
+                        exact(memory, (b, a, m), np.int8), shared, trig, c, out, latch, switched)
+        return latch, out, switched
+
+    def leader_cluster_latch(self, p_l, p_t, v_t, field, memory, gains, *, trigger=None):
+        p_l = np.asarray(p_l, dtype=np.float64)
+        b = p_l.shape[0]
+        goal = clusters.leader_goal(self._nb.exact(p_t, (b, 3)), self._nb.exact(v_t, (b, 3)))
+        memory = np.asarray(memory, dtype=np.int8)
+        latch, out, _ = self._cluster_latch(p_l[:, None], goal[:, None], field, memory[:, None],
+                                            np.zeros((b, 0), np.int8),
+                                            None if trigger is None else np.asarray(trigger, dtype=bool)[:, None],
+                                            gains, 0.5)
+        return latch[:, 0], out[:, 0]
+
+    def follower_cluster_latch(self, p, p_l, p_t, v_t, field, memory, leader_memory, gains, *, trigger=None):
+        p = _points(p)
+        b = p.shape[0]
+        exact = self._nb.exact
+        goal = clusters.follower_goal(p, exact(p_l, (b, 3)), exact(p_t, (b, 3)), exact(v_t, (b, 3)))
+        m = np.shape(field.center)[1]
+        return self._cluster_latch(p, goal, field, memory, exact(leader_memory, (b, m), np.int8), trigger, gains, 0.0)
 
     def integrate(self, p, v, mu, *, dt, a_max, v_max, substeps=1):
         if isinstance(substeps, bool) or not isinstance(substeps, (int, np.integer)) or substeps < 1:

@@ -27,7 +27,7 @@ import numpy as np
 from . import laws
 
 __all__ = ["CLUSTER_WIDTH", "LOOKAHEAD", "Strip", "cluster_labels", "same_cluster", "strip", "decide",
-           "remember", "leader_goal", "leader_cluster_latch", "follower_cluster_latch"]
+           "remember", "leader_goal", "follower_goal", "leader_cluster_latch", "follower_cluster_latch"]
 
 #: the formation's width in units of r_a: envelopes closer than this (or whose influence regions
 #: overlap) form one cluster; the leader keeps half of it clear of a cluster on its side
@@ -75,13 +75,18 @@ class Strip(NamedTuple):
     the line with the cluster on its right (going left) or on its left (going right); over, under:
     how far it must climb over the highest member or descend below the lowest (inf where a member
     may not be passed below); blocked: a member's envelope, widened by the margin, crosses the line
-    between the agent and its goal."""
+    between the agent and its goal; front: how far ahead along the line the nearest member's
+    widened envelope begins (x_j − R_j; −inf where no member lies along the line); gated: the
+    cluster blocks the line by the same test, but for a single cylinder with its own envelope
+    (no margin): where it does not, the rotational term is off (:func:`gate`)."""
 
     left: np.ndarray
     right: np.ndarray
     over: np.ndarray
     under: np.ndarray
     blocked: np.ndarray
+    front: np.ndarray
+    gated: np.ndarray
 
 
 def strip(p, goal, field: laws.ObstacleField, same: np.ndarray, margin: float) -> Strip:
@@ -106,8 +111,8 @@ def strip(p, goal, field: laws.ObstacleField, same: np.ndarray, margin: float) -
     act = np.asarray(field.active, dtype=bool)[:, None, :]
     along = act & (x > -r) & (x < dist[:, :, None] + r)
     left_j, right_j = y + r, r - y
-    over_j = (field.center[:, None, :, 2] + field.b[:, None, :]) - p[:, :, None, 2]
-    under_j = p[:, :, None, 2] - (field.center[:, None, :, 2] - field.b[:, None, :])
+    over_j = (field.center[:, None, :, 2] + (field.b + margin)[:, None, :]) - p[:, :, None, 2]
+    under_j = p[:, :, None, 2] - (field.center[:, None, :, 2] - (field.b + margin)[:, None, :])
     s = same[:, None, :, :]  # (B, 1, M_i, M_j)
     members_along = s & along[:, :, None, :]
     any_along = members_along.any(axis=3)
@@ -118,7 +123,13 @@ def strip(p, goal, field: laws.ObstacleField, same: np.ndarray, margin: float) -
 
     under_ok = ~(use & ~np.asarray(field.under_allowed, dtype=bool)[:, None, None, :]).any(axis=3)
     blocked = (members_along & (np.abs(y) < r)[:, :, None, :]).any(axis=3)
-    return Strip(most(left_j), most(right_j), most(over_j), np.where(under_ok, most(under_j), np.inf), blocked)
+    front = np.where(any_along, np.where(members_along, (x - r)[:, :, None, :], np.inf).min(axis=3), -np.inf)
+    r0 = field.a[:, None, :]
+    own = act & (x > -r0) & (x < dist[:, :, None] + r0) & (np.abs(y) < r0)
+    single = (same.sum(axis=2) == 1)[:, None, :]
+    gated = np.where(single, (s & own[:, :, None, :]).any(axis=3), blocked)
+    return Strip(most(left_j), most(right_j), most(over_j), np.where(under_ok, most(under_j), np.inf), blocked,
+                 front, gated)
 
 
 def decide(st: Strip) -> np.ndarray:
@@ -161,17 +172,33 @@ def _escape(memory, in_cluster, trigger):
     return np.where(in_cluster, switched, memory).astype(np.int8), escaped
 
 
+def gate(memory, in_cluster, blocked):
+    """The latch the avoidance law applies ``(B, A, M)`` int8: the memory, but
+    :data:`vapf_env.laws.LATCH_PASS` (no rotational term) on the entries of a cluster the agent is in
+    whose way to the goal it no longer blocks."""
+    clear = in_cluster & ~blocked & (memory != laws.LATCH_NONE)
+    return np.where(clear, laws.LATCH_PASS, memory).astype(np.int8)
+
+
 def leader_goal(p_t, v_t) -> np.ndarray:
     """The leader's goal ``(B, 3)``: the target ``p_t`` [m] moved :data:`LOOKAHEAD` s along its
     velocity ``v_t`` [m/s] (a static target is its own goal)."""
     return p_t + LOOKAHEAD * v_t
 
 
+def follower_goal(p, p_l, p_t, v_t) -> np.ndarray:
+    """Each follower's goal ``(B, N, 3)``: the leader's (:func:`leader_goal`) shifted by the
+    follower's offset from the leader (the formation goes to the goal as one body)."""
+    return leader_goal(p_t, v_t)[:, None, :] + (p - p_l[:, None, :])
+
+
 def leader_cluster_latch(p_l, p_t, v_t, field: laws.ObstacleField, memory, gains, *, trigger=None):
-    """The virtual leader's cluster memory ``(B, M)`` int8 for this step, from the last one
-    ``memory`` ``(B, M)``: the latch :func:`vapf_env.laws.avoidance` then applies. ``p_l``, ``p_t``,
-    ``v_t`` ``(B, 3)``; ``field`` the envelopes the leader avoids; ``trigger`` ``(B,)`` bool the
-    leader's stall-escape trigger (switches the side of the clusters it is in) or None."""
+    """The virtual leader's latch and cluster memory for this step, from its last memory ``memory``
+    ``(B, M)``. ``p_l``, ``p_t``, ``v_t`` ``(B, 3)``; ``field`` the envelopes the leader avoids;
+    ``trigger`` ``(B,)`` bool the leader's stall-escape trigger (switches the side of the clusters it
+    is in) or None. The leader keeps half the formation's width clear of a cluster (the strip's
+    margin). Returns (latch ``(B, M)`` int8, the one :func:`vapf_env.laws.avoidance` applies, with
+    :func:`gate`; memory ``(B, M)`` int8, the one to keep)."""
     width = CLUSTER_WIDTH * gains.r_a
     labels = cluster_labels(field, gains.delta0, width)
     same = same_cluster(labels)
@@ -181,7 +208,7 @@ def leader_cluster_latch(p_l, p_t, v_t, field: laws.ObstacleField, memory, gains
     st = strip(p, leader_goal(p_t, v_t)[:, None, :], field, same, 0.5 * width)
     out, in_cluster = remember(memory[:, None, :], inside, delta, same, decide(st), st.blocked)
     out, _ = _escape(out, in_cluster, None if trigger is None else np.asarray(trigger, dtype=bool)[:, None])
-    return out[:, 0]
+    return gate(out, in_cluster, st.gated)[:, 0], out[:, 0]
 
 
 def follower_cluster_latch(p, p_l, p_t, v_t, field: laws.ObstacleField, memory, leader_memory, gains, *,
@@ -191,21 +218,25 @@ def follower_cluster_latch(p, p_l, p_t, v_t, field: laws.ObstacleField, memory, 
 
     Each follower goes to the leader's goal shifted by its own offset from the leader. It takes the
     leader's side for a cluster the leader has one for (flags dropped), except where that side is
-    around the cluster horizontally while the follower's own way past it on the other side needs no
-    shift at all (left or right ≤ 0) — it would have to cross in front of the cluster — or where its
-    own stall escape switched its side; there, and for clusters the leader has no side for, it keeps
-    its own memory (:func:`remember`). ``trigger`` ``(B, N)`` bool: the followers' stall escapes.
-    Returns (memory ``(B, N, M)`` int8, switched ``(B, N)`` bool: the followers an escape switched)."""
+    infeasible for it: the side is around the cluster horizontally, the follower's own way past the
+    cluster on the other side needs no shift at all (left or right ≤ 0), and the cluster begins
+    nearer ahead of it than the sideways shift the shared side needs (it cannot cross in front of
+    the cluster any more at 45° or less; beside or behind the cluster, always), or its own stall
+    escape switched its side. There, and for clusters the leader has no side for, it keeps its own
+    memory (:func:`remember`). ``trigger`` ``(B, N)`` bool: the followers' stall escapes.
+    Returns (latch ``(B, N, M)`` int8 for :func:`vapf_env.laws.avoidance`, with :func:`gate`; memory
+    ``(B, N, M)`` int8 to keep; switched ``(B, N)`` bool: the followers an escape switched)."""
     labels = cluster_labels(field, gains.delta0, CLUSTER_WIDTH * gains.r_a)
     same = same_cluster(labels)
     _, delta, _ = laws.clearance(p, field)
     inside = np.asarray(field.active, dtype=bool)[:, None, :] & (delta < gains.delta0)
-    goal = leader_goal(p_t, v_t)[:, None, :] + (p - p_l[:, None, :])
-    st = strip(p, goal, field, same, 0.0)
+    st = strip(p, follower_goal(p, p_l, p_t, v_t), field, same, 0.0)
     own, in_cluster = remember(memory, inside, delta, same, decide(st), st.blocked)
     own, switched = _escape(own, in_cluster, trigger)
     shared = np.broadcast_to((leader_memory & laws.LATCH_CODE)[:, None, :], own.shape)
-    crosses = ((shared == laws.LATCH_H_NEG) & (st.right <= 0)) | ((shared == laws.LATCH_H_POS) & (st.left <= 0))
+    crosses = (((shared == laws.LATCH_H_NEG) & (st.right <= 0) & (st.front < st.left))
+               | ((shared == laws.LATCH_H_POS) & (st.left <= 0) & (st.front < st.right)))
     escaped = (own & laws.LATCH_ESCAPED) != 0
     follow = (shared != laws.LATCH_NONE) & ~crosses & ~escaped
-    return np.where(follow, shared, own).astype(np.int8), switched
+    out = np.where(follow, shared, own).astype(np.int8)
+    return gate(out, in_cluster, st.gated), out, switched

@@ -29,7 +29,7 @@ __all__ = [
     "envelope_axes", "obstacle_field", "clearance", "floor_clearance", "barrier",
     "travel_direction", "horizontal_tangent", "vertical_tangent", "choose_avoidance",
     "update_latch", "avoidance", "leader_control", "any_inside", "LAW_MODES", "LATCH_ESCAPED", "LATCH_CODE",
-    "law_options", "escape_trigger", "escape_latch",
+    "law_options", "escape_trigger", "escape_latch", "LATCH_PASS",
 ]
 
 #: the leader modes :func:`leader_control` runs (an agent leader has no law)
@@ -40,6 +40,7 @@ LATCH_H_POS = 1  # horizontal vortex, counter-clockwise seen from above
 LATCH_H_NEG = 2  # horizontal vortex, clockwise
 LATCH_V_POS = 3  # vertical vortex, over the top
 LATCH_V_NEG = 4  # vertical vortex, under the bottom
+LATCH_PASS = 5  # latched, rotation off: a cluster whose way to the goal is clear (vapf_env.clusters)
 LATCH_CODE = 7  # mask of the code in a latch entry
 LATCH_ESCAPED = 8  # flag: a stall escape set this code
 
@@ -411,7 +412,7 @@ def avoidance(p, v, f_des, field: ObstacleField, latch, gains: Gains, *, floor: 
         kept = _kept_vertical_sign(latch, d, ux, uy, f_des, field.under_allowed) if keep_vertical else None
         t = _latched_tangent(latch, th, tv, kept)
         approach = inside & ((d[0] * f_des[:, :, None, 0] + d[1] * f_des[:, :, None, 1]
-                              + d[2] * f_des[:, :, None, 2]) < 0)
+                              + d[2] * f_des[:, :, None, 2]) < 0) & ((latch & LATCH_CODE) != LATCH_PASS)
         mag = np.where(approach, norm(f_des)[:, :, None] * gains.delta0**2
                        * (1.0 / delta - 1.0 / gains.delta0), 0.0)
         fx = fx + mag * t[0]
@@ -450,7 +451,7 @@ def leader_control(mode: str, p_l, v_l, p_t, v_t, field: ObstacleField, latch, g
     if mode == "composite-cluster":  # the side per cluster, kept in the latch as the leader's memory
         from .clusters import leader_cluster_latch
 
-        latch = memory = leader_cluster_latch(p_l, p_t, v_t, field, latch, gains, trigger=escape)
+        latch, memory = leader_cluster_latch(p_l, p_t, v_t, field, latch, gains, trigger=escape)
     elif escapes and escape is not None:
         latch = escape_latch(latch[:, None], np.asarray(escape, dtype=bool)[:, None])[0][:, 0]
     f_l, f_a = leader_force(p_l, v_l, p_t, v_t, gains, with_lean=True)

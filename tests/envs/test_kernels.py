@@ -119,9 +119,9 @@ def test_leader_control_all_modes(undamped_sense, backend):
             kw = dict(floor=True, r_drone=0.1, floor_length=0.8)
             mu1, l1, i1 = backend.leader_control(*args, escape=escape, **kw)
             keep_vertical, escapes = laws.law_options(mode)
-            start = latch
+            start = memory = latch
             if mode == "composite-cluster":
-                start = clusters.leader_cluster_latch(p, t, np.zeros((b, 3)), field, latch, g, trigger=escape)
+                start, memory = clusters.leader_cluster_latch(p, t, np.zeros((b, 3)), field, latch, g, trigger=escape)
             elif escapes and escape is not None:
                 start = laws.escape_latch(latch[:, None], escape[:, None])[0][:, 0]
             f_l, f_a = laws.leader_force(p, v, t, np.zeros((b, 3)), g, with_lean=True)
@@ -129,7 +129,7 @@ def test_leader_control_all_modes(undamped_sense, backend):
                                          vortex=mode != "conventional", keep_vertical=keep_vertical,
                                          lean=f_a[:, None] if undamped_sense else None, **kw)
             np.testing.assert_allclose(mu1, mu2[:, 0], **TOL)
-            assert np.array_equal(l1, start if mode == "composite-cluster" else l2[:, 0])  # (the memory is the latch)
+            assert np.array_equal(l1, memory if mode == "composite-cluster" else l2[:, 0])  # (it returns its memory)
             assert np.array_equal(i1, i2[:, 0])
 
 

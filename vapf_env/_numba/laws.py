@@ -241,7 +241,7 @@ def avoidance(p, v, f, lean, field, latch, c, mu, latch_out, inside, lanes):
                         ty = sign * tvy
                         tz = sign * tvz
                     mag = 0.0
-                    if ins and (dx * fx + dy * fy + dz * fz) < 0:
+                    if ins and code != 5 and (dx * fx + dy * fy + dz * fz) < 0:  # (5: laws.LATCH_PASS)
                         if not have_nf:
                             nf = math.sqrt(fx * fx + fy * fy + fz * fz)
                             have_nf = True

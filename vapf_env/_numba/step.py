@@ -11,7 +11,6 @@ import numpy as np
 from ..laws import ObstacleField
 from ..metrics import MetricArrays, planar_basis
 from .. import laws as reference
-from ..clusters import leader_cluster_latch
 from ..step import Advanced, StepResult, leader_escape, leader_law
 from . import PARALLEL, chunk, exact, jit, jit_inline, launch, pjit, plain, prange, span
 from .arrays import (Actions, Bodies, Finish, Goal, LeaderArrays, LeaderGains, Motion, Previous, StepOut, Work, avoid,
@@ -216,6 +215,9 @@ class StepContext:
         self.vortex = c.leader != "conventional"
         keep_vertical, self.escapes = reference.law_options(c.leader)
         self._config = c
+        from ..backend import resolve
+
+        self._backend = resolve("numba")  # its cluster kernel (vapf_env.clusters' twin)
         self._motion = (float(c.dt), float(c.a_max), float(c.v_max), int(c.substeps), self.leader_law)
         self._gains = plain(LeaderGains(float(g.k_t), float(g.k_m), float(g.d), bool(g.undamped_sense)))
         self._avoid = avoid(g, vortex=self.vortex, floor=c.floor, r_drone=c.r_drone, floor_length=c.floor_length,
@@ -261,9 +263,10 @@ class StepContext:
         memory = None
         trigger = leader_escape(self._config, stall_timer) if law and self.escapes else None
         if law and self._config.leader == "composite-cluster":  # its cluster memory, batched in numpy
-            memory = leader_cluster_latch(state.leader_pos, state.target_pos, state.target_vel, leader_field,
-                                          state.leader_latch, self._config.gains, trigger=trigger)
-            before = before[:-1] + (memory,)  # the Bodies' leader_latch
+            gated, memory = self._backend.leader_cluster_latch(state.leader_pos, state.target_pos, state.target_vel,
+                                                               leader_field, state.leader_latch, self._config.gains,
+                                                               trigger=trigger)
+            before = before[:-1] + (gated,)  # the Bodies' leader_latch
         elif trigger is not None and trigger.any():
             escaped = reference.escape_latch(state.leader_latch[:, None], trigger[:, None])[0][:, 0]
             before = before[:-1] + (escaped,)
