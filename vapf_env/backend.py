@@ -93,7 +93,12 @@ class Backend:
         """``(B,)`` bool: any of ``points`` ``(B, A, 3)`` inside an active influence region (δ < δ0)."""
         raise NotImplementedError
 
-    def leader_cluster_latch(self, p_l, p_t, v_t, field: ObstacleField, memory, gains, *, trigger=None):
+    def cluster_leader_field(self, field: ObstacleField, gains, goal):
+        """:func:`vapf_env.clusters.leader_field`: (the envelopes the composite-cluster leader going to
+        ``goal`` ``(B, 3)`` avoids, their growth ``(B, M)`` [m])."""
+        raise NotImplementedError
+
+    def leader_cluster_latch(self, p_l, p_t, v_t, field: ObstacleField, memory, gains, *, trigger=None, grow=None):
         """:func:`vapf_env.clusters.leader_cluster_latch`: (the leader's latch, its cluster memory), ``(B, M)``
         int8 each."""
         raise NotImplementedError
@@ -171,6 +176,7 @@ class NumpyBackend(Backend):
     leader_control = staticmethod(laws.leader_control)
     any_inside = staticmethod(laws.any_inside)
     leader_cluster_latch = staticmethod(clusters.leader_cluster_latch)
+    cluster_leader_field = staticmethod(clusters.leader_field)
     follower_cluster_latch = staticmethod(clusters.follower_cluster_latch)
     integrate = staticmethod(dynamics.integrate)
     flight_and_aircraft = staticmethod(dynamics.flight_and_aircraft)
@@ -222,7 +228,10 @@ class NumbaBackend(Backend):
 
         self._nb, self._arrays, self._flight, self._fit = _numba, arrays, flight, formation_fit
         self._clusters = nclusters
-        self._labels_memo = None  # (key, field arrays, labels) of the last cluster labels
+        # (key, field arrays, labels) of the last two cluster labels (they are asked for the
+        # followers' envelopes and the leader's grown ones in turn)
+        self._labels_memo = None
+        self._labels_memo2 = None
         self._geometry, self._integration, self._laws = geometry, integration, nlaws
         self._obs, self._step, self._targets = observation, step, targets
 
@@ -313,7 +322,10 @@ class NumbaBackend(Backend):
         keep_vertical, escapes = laws.law_options(mode)
         memory = None
         if mode == "composite-cluster":  # the cluster memory (vapf_env.clusters)
-            latch, memory = self.leader_cluster_latch(p_l, p_t, v_t, field, latch, gains, trigger=escape)
+            field, grow = self.cluster_leader_field(field, gains, clusters.leader_goal(exact(p_t, (b, 3)),
+                                                                                    exact(v_t, (b, 3))))
+            f = self._field(field, b)
+            latch, memory = self.leader_cluster_latch(p_l, p_t, v_t, field, latch, gains, trigger=escape, grow=grow)
         elif escapes and escape is not None:  # a (B, M) update: numpy is as fast as a kernel call here
             latch = laws.escape_latch(latch[:, None], np.asarray(escape, dtype=bool)[:, None])[0][:, 0]
         vortex = mode != "conventional"
@@ -340,15 +352,21 @@ class NumbaBackend(Backend):
         a core carries static obstacles' arrays from step to step, so their clusters are computed once
         an episode; moving ones are re-clustered at every step)."""
         key = (float(delta0), float(width))
-        hit = self._labels_memo
-        if hit is not None and hit[0] == key and all(x is y for x, y in zip(hit[1], f[:4])):
-            return hit[2]
+        for hit in (self._labels_memo, self._labels_memo2):
+            if hit is not None and hit[0] == key and all(x is y for x, y in zip(hit[1], f[:4])):
+                return hit[2]
         out = np.empty(f[1].shape, dtype=np.int64)
         self._nb.launch(self._clusters.cluster_labels, out.shape[0], f, float(delta0), float(width), out)
-        self._labels_memo = (key, f[:4], out)
+        self._labels_memo2, self._labels_memo = self._labels_memo, (key, f[:4], out)
         return out
 
+    def cluster_leader_field(self, field, gains, goal):
+        b = np.shape(field.a)[0]
+        labels = self._labels(self._field(field, b), gains.delta0, clusters.CLUSTER_WIDTH * gains.r_a)
+        return clusters.leader_field(field, gains, goal, labels)
+
     def _cluster_latch(self, p, goal, field, memory, shared, trigger, gains, margin):
+        """The cluster kernel on agents ``p``; ``margin`` a number or ``(B, M)`` [m]."""
         p = _points(p)
         b, a = p.shape[:2]
         exact = self._nb.exact
@@ -358,21 +376,22 @@ class NumbaBackend(Backend):
         switched = np.zeros((b, a), dtype=bool)
         trig = np.zeros((b, 0), dtype=bool) if trigger is None else exact(trigger, (b, a), bool)
         width = clusters.CLUSTER_WIDTH * gains.r_a
-        c = (float(gains.delta0), float(width), float(margin * width))
         labels = self._labels(f, gains.delta0, width)
         self._nb.launch(self._clusters.cluster_latch, b, p, exact(goal, p.shape), f, labels,
-                        exact(memory, (b, a, m), np.int8), shared, trig, c, out, latch, switched)
+                        exact(memory, (b, a, m), np.int8), shared, trig, (float(gains.delta0), float(width)),
+                        exact(margin, (b, m)), out, latch, switched)
         return latch, out, switched
 
-    def leader_cluster_latch(self, p_l, p_t, v_t, field, memory, gains, *, trigger=None):
+    def leader_cluster_latch(self, p_l, p_t, v_t, field, memory, gains, *, trigger=None, grow=None):
         p_l = np.asarray(p_l, dtype=np.float64)
         b = p_l.shape[0]
         goal = clusters.leader_goal(self._nb.exact(p_t, (b, 3)), self._nb.exact(v_t, (b, 3)))
         memory = np.asarray(memory, dtype=np.int8)
+        half = 0.5 * (clusters.CLUSTER_WIDTH * gains.r_a)
         latch, out, _ = self._cluster_latch(p_l[:, None], goal[:, None], field, memory[:, None],
                                             np.zeros((b, 0), np.int8),
                                             None if trigger is None else np.asarray(trigger, dtype=bool)[:, None],
-                                            gains, 0.5)
+                                            gains, half if grow is None else half - grow)
         return latch[:, 0], out[:, 0]
 
     def follower_cluster_latch(self, p, p_l, p_t, v_t, field, memory, leader_memory, gains, *, trigger=None):

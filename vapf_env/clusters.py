@@ -26,7 +26,7 @@ import numpy as np
 
 from . import laws
 
-__all__ = ["CLUSTER_WIDTH", "LOOKAHEAD", "Strip", "cluster_labels", "same_cluster", "strip", "decide",
+__all__ = ["CLUSTER_WIDTH", "LOOKAHEAD", "CLUSTER_INFLATE", "cluster_field", "leader_field", "Strip", "cluster_labels", "same_cluster", "strip", "decide",
            "remember", "leader_goal", "follower_goal", "leader_cluster_latch", "follower_cluster_latch"]
 
 #: the formation's width in units of r_a: envelopes closer than this (or whose influence regions
@@ -34,6 +34,9 @@ __all__ = ["CLUSTER_WIDTH", "LOOKAHEAD", "Strip", "cluster_labels", "same_cluste
 CLUSTER_WIDTH = 2.4
 #: the leader's goal is the target this far ahead along the target's velocity [s]
 LOOKAHEAD = 2.0
+#: the virtual leader avoids the members of a cluster of two or more with their envelopes inflated
+#: by this many r_a (:func:`leader_field`)
+CLUSTER_INFLATE = 0.8
 
 
 def cluster_labels(field: laws.ObstacleField, delta0: float, width: float) -> np.ndarray:
@@ -91,7 +94,8 @@ class Strip(NamedTuple):
 
 def strip(p, goal, field: laws.ObstacleField, same: np.ndarray, margin: float) -> Strip:
     """:class:`Strip` of agents ``p`` going to ``goal`` (both ``(B, A, 3)``), with ``same`` the
-    :func:`same_cluster` matrix and ``margin`` [m] added to every envelope's horizontal semi-axis.
+    :func:`same_cluster` matrix and ``margin`` [m] (a number or ``(B, M)``) added to every envelope's
+    semi-axes.
 
     In the horizontal frame of the line (x along it, y to its left), member j lies along the line
     when −R_j < x_j < |goal − p| + R_j, R_j = a_j + margin; it needs a shift y_j + R_j to go left of
@@ -180,6 +184,41 @@ def gate(memory, in_cluster, blocked):
     return np.where(clear, laws.LATCH_PASS, memory).astype(np.int8)
 
 
+def cluster_field(field: laws.ObstacleField, labels, inflate: float, goal=None, delta0: float = 0.0):
+    """``field`` with the gaps inside each cluster closed: every member's horizontal semi-axis grows by
+    half the gap between its envelope and the nearest other member's (not below 0, at most
+    ``inflate`` [m]), so that two members' envelopes touch where they had a gap narrower than the
+    formation and a row whose envelopes overlap is left as it is; a single obstacle does not grow,
+    and none grows so far that its influence region (δ < ``delta0``) would reach horizontally over
+    ``goal`` ``(B, 3)`` (where given), so that a goal beside a cluster stays reachable. The vertical semi-axes and the under-pass
+    flags stay. These are the envelopes the virtual leader avoids: the gaps inside a cluster are
+    closed to it, and it goes round the cluster's outside. Returns (the field, the growth of each
+    obstacle's horizontal semi-axis ``(B, M)`` [m])."""
+    same = same_cluster(labels)
+    m = labels.shape[1]
+    dx = field.center[:, :, None, 0] - field.center[:, None, :, 0]
+    dy = field.center[:, :, None, 1] - field.center[:, None, :, 1]
+    gap = np.sqrt(dx * dx + dy * dy) - (field.a[:, :, None] + field.a[:, None, :])
+    gap = np.where(same & ~np.eye(m, dtype=bool)[None], gap, np.inf)
+    nearest = gap.min(axis=2)  # inf for a single obstacle: not grown
+    grow = np.where(np.isfinite(nearest), np.minimum(np.maximum(0.5 * nearest, 0.0), inflate), 0.0)
+    if goal is not None:  # at most what keeps the goal horizontally outside the grown region
+        gx = goal[:, None, 0] - field.center[..., 0]
+        gy = goal[:, None, 1] - field.center[..., 1]
+        room = np.sqrt(gx * gx + gy * gy) / (1.0 + delta0) - field.a
+        grow = np.minimum(grow, np.maximum(room, 0.0))
+    return laws.ObstacleField(field.center, field.a + grow, field.b, field.active, field.under_allowed), grow
+
+
+def leader_field(field: laws.ObstacleField, gains, goal, labels=None):
+    """The envelopes the composite-cluster leader going to ``goal`` ``(B, 3)`` avoids and their
+    growth ``(B, M)`` [m]: :func:`cluster_field` of ``field`` with its clusters (``labels``, computed
+    where None) and :data:`CLUSTER_INFLATE` · r_a."""
+    if labels is None:
+        labels = cluster_labels(field, gains.delta0, CLUSTER_WIDTH * gains.r_a)
+    return cluster_field(field, labels, CLUSTER_INFLATE * gains.r_a, goal, gains.delta0)
+
+
 def leader_goal(p_t, v_t) -> np.ndarray:
     """The leader's goal ``(B, 3)``: the target ``p_t`` [m] moved :data:`LOOKAHEAD` s along its
     velocity ``v_t`` [m/s] (a static target is its own goal)."""
@@ -192,12 +231,13 @@ def follower_goal(p, p_l, p_t, v_t) -> np.ndarray:
     return leader_goal(p_t, v_t)[:, None, :] + (p - p_l[:, None, :])
 
 
-def leader_cluster_latch(p_l, p_t, v_t, field: laws.ObstacleField, memory, gains, *, trigger=None):
+def leader_cluster_latch(p_l, p_t, v_t, field: laws.ObstacleField, memory, gains, *, trigger=None, grow=None):
     """The virtual leader's latch and cluster memory for this step, from its last memory ``memory``
     ``(B, M)``. ``p_l``, ``p_t``, ``v_t`` ``(B, 3)``; ``field`` the envelopes the leader avoids;
     ``trigger`` ``(B,)`` bool the leader's stall-escape trigger (switches the side of the clusters it
-    is in) or None. The leader keeps half the formation's width clear of a cluster (the strip's
-    margin). Returns (latch ``(B, M)`` int8, the one :func:`vapf_env.laws.avoidance` applies, with
+    is in) or None; ``grow`` ``(B, M)`` [m] how much ``field``'s envelopes are inflated
+    (:func:`leader_field`; None: not at all). The leader keeps half the formation's width clear of
+    every obstacle's own envelope (the strip's margin: that half width less the inflation). Returns (latch ``(B, M)`` int8, the one :func:`vapf_env.laws.avoidance` applies, with
     :func:`gate`; memory ``(B, M)`` int8, the one to keep)."""
     width = CLUSTER_WIDTH * gains.r_a
     labels = cluster_labels(field, gains.delta0, width)
@@ -205,7 +245,8 @@ def leader_cluster_latch(p_l, p_t, v_t, field: laws.ObstacleField, memory, gains
     p = p_l[:, None, :]
     _, delta, _ = laws.clearance(p, field)
     inside = np.asarray(field.active, dtype=bool)[:, None, :] & (delta < gains.delta0)
-    st = strip(p, leader_goal(p_t, v_t)[:, None, :], field, same, 0.5 * width)
+    margin = 0.5 * width if grow is None else 0.5 * width - grow
+    st = strip(p, leader_goal(p_t, v_t)[:, None, :], field, same, margin)
     out, in_cluster = remember(memory[:, None, :], inside, delta, same, decide(st), st.blocked)
     out, _ = _escape(out, in_cluster, None if trigger is None else np.asarray(trigger, dtype=bool)[:, None])
     return gate(out, in_cluster, st.gated)[:, 0], out[:, 0]

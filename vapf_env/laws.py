@@ -438,7 +438,8 @@ def leader_control(mode: str, p_l, v_l, p_t, v_t, field: ObstacleField, latch, g
 
     ``composite`` keeps its vertical senses and, where ``escape`` ``(B,)`` bool (the leader's
     :func:`escape_trigger`) fires, switches its latch first (:func:`escape_latch`) (see
-    :func:`law_options`). ``composite-cluster`` takes its latch from its cluster memory
+    :func:`law_options`). ``composite-cluster`` avoids the clusters' inflated envelopes
+    (:func:`vapf_env.clusters.leader_field`), takes its latch from its cluster memory
     (:func:`vapf_env.clusters.leader_cluster_latch`) and returns that memory as the latch.
 
     Args: p_l, v_l, p_t, v_t: ``(B, 3)``; latch: ``(B, M)``; escape: ``(B,)`` bool or None.
@@ -449,9 +450,10 @@ def leader_control(mode: str, p_l, v_l, p_t, v_t, field: ObstacleField, latch, g
     keep_vertical, escapes = law_options(mode)
     memory = None
     if mode == "composite-cluster":  # the side per cluster, kept in the latch as the leader's memory
-        from .clusters import leader_cluster_latch
+        from . import clusters
 
-        latch, memory = leader_cluster_latch(p_l, p_t, v_t, field, latch, gains, trigger=escape)
+        field, grow = clusters.leader_field(field, gains, clusters.leader_goal(p_t, v_t))
+        latch, memory = clusters.leader_cluster_latch(p_l, p_t, v_t, field, latch, gains, trigger=escape, grow=grow)
     elif escapes and escape is not None:
         latch = escape_latch(latch[:, None], np.asarray(escape, dtype=bool)[:, None])[0][:, 0]
     f_l, f_a = leader_force(p_l, v_l, p_t, v_t, gains, with_lean=True)

@@ -120,12 +120,15 @@ def test_leader_control_all_modes(undamped_sense, backend):
             mu1, l1, i1 = backend.leader_control(*args, escape=escape, **kw)
             keep_vertical, escapes = laws.law_options(mode)
             start = memory = latch
+            used = field
             if mode == "composite-cluster":
-                start, memory = clusters.leader_cluster_latch(p, t, np.zeros((b, 3)), field, latch, g, trigger=escape)
+                used, grow = clusters.leader_field(field, g, clusters.leader_goal(t, np.zeros((b, 3))))
+                start, memory = clusters.leader_cluster_latch(p, t, np.zeros((b, 3)), used, latch, g, trigger=escape,
+                                                              grow=grow)
             elif escapes and escape is not None:
                 start = laws.escape_latch(latch[:, None], escape[:, None])[0][:, 0]
             f_l, f_a = laws.leader_force(p, v, t, np.zeros((b, 3)), g, with_lean=True)
-            mu2, l2, i2 = laws.avoidance(p[:, None], v[:, None], f_l[:, None], field, start[:, None], g,
+            mu2, l2, i2 = laws.avoidance(p[:, None], v[:, None], f_l[:, None], used, start[:, None], g,
                                          vortex=mode != "conventional", keep_vertical=keep_vertical,
                                          lean=f_a[:, None] if undamped_sense else None, **kw)
             np.testing.assert_allclose(mu1, mu2[:, 0], **TOL)

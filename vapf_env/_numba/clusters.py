@@ -78,19 +78,19 @@ def cluster_labels(field, delta0, width, out, lanes):
 
 
 @jit
-def cluster_latch(p, goal, field, labels_all, memory, shared, trigger, c, out, latch_out, switched, lanes):
+def cluster_latch(p, goal, field, labels_all, memory, shared, trigger, c, margins, out, latch_out, switched, lanes):
     """clusters.leader_cluster_latch (``shared`` of shape ``(B, 0)``) or
     clusters.follower_cluster_latch (``shared`` the leader's memory ``(B, M)``) on the lanes
     ``lanes``: agents ``p`` going to ``goal`` ``(B, A, 3)``, the clusters ``labels_all`` ``(B, M)``
     (:func:`cluster_labels` of ``field``), their memory ``(B, A, M)`` int8 and
     stall-escape ``trigger`` ``(B, A)`` bool (``(B, 0)``: none), ``field`` an ObstacleField, ``c`` =
-    (delta0, width, margin) [m]. Writes the new memory into ``out`` ``(B, A, M)``, the latch the
-    avoidance law applies (clusters.gate) into ``latch_out`` and the agents an escape switched into
-    ``switched`` ``(B, A)``. Each cluster's aggregates (the reference's maxima
+    (delta0, width) [m], ``margins`` ``(B, M)`` [m] the strip's margin of each obstacle. Writes the
+    new memory into ``out`` ``(B, A, M)``, the latch the avoidance law applies (clusters.gate) into
+    ``latch_out`` and the agents an escape switched into ``switched`` ``(B, A)``. Each cluster's aggregates (the reference's maxima
     over its members along the line, or over all its members) are gathered in one pass over the
     obstacles, by label."""
     center, ax, bx, active, under = field  # an ObstacleField
-    delta0, width, margin = c
+    delta0, width = c
     na = p.shape[1]
     nm = center.shape[1]
     use_shared = shared.shape[1] == nm and nm > 0
@@ -159,6 +159,7 @@ def cluster_latch(p, goal, field, labels_all, memory, shared, trigger, c, out, l
                 ry = center[bi, j, 1] - py
                 x = rx * ux + ry * uy
                 y = ux * ry - uy * rx
+                margin = margins[bi, j]
                 r = ax[bi, j] + margin
                 r0 = ax[bi, j]
                 size[lj] += 1
@@ -250,10 +251,10 @@ def cluster_latch(p, goal, field, labels_all, memory, shared, trigger, c, out, l
 
 
 @pjit
-def cluster_latch_par(p, goal, field, labels_all, memory, shared, trigger, c, out, latch_out, switched, nt):
+def cluster_latch_par(p, goal, field, labels_all, memory, shared, trigger, c, margins, out, latch_out, switched, nt):
     """:func:`cluster_latch` on ``nt`` chunks of lanes at once."""
     for i in prange(nt):
-        cluster_latch(p, goal, field, labels_all, memory, shared, trigger, c, out, latch_out, switched,
+        cluster_latch(p, goal, field, labels_all, memory, shared, trigger, c, margins, out, latch_out, switched,
                       chunk(i, nt, p.shape[0]))
 
 

@@ -11,6 +11,7 @@ import numpy as np
 from ..laws import ObstacleField
 from ..metrics import MetricArrays, planar_basis
 from .. import laws as reference
+from ..clusters import leader_goal
 from ..step import Advanced, StepResult, leader_escape, leader_law
 from . import PARALLEL, chunk, exact, jit, jit_inline, launch, pjit, plain, prange, span
 from .arrays import (Actions, Bodies, Finish, Goal, LeaderArrays, LeaderGains, Motion, Previous, StepOut, Work, avoid,
@@ -262,10 +263,14 @@ class StepContext:
         before = bodies(state)
         memory = None
         trigger = leader_escape(self._config, stall_timer) if law and self.escapes else None
-        if law and self._config.leader == "composite-cluster":  # its cluster memory, batched in numpy
+        if law and self._config.leader == "composite-cluster":  # its envelopes and its cluster memory
+            c = self._config
+            leader_field, grow = self._backend.cluster_leader_field(
+                leader_field, c.gains, leader_goal(state.target_pos, state.target_vel))
+            field = tuple(leader_field)
             gated, memory = self._backend.leader_cluster_latch(state.leader_pos, state.target_pos, state.target_vel,
-                                                               leader_field, state.leader_latch, self._config.gains,
-                                                               trigger=trigger)
+                                                               leader_field, state.leader_latch, c.gains,
+                                                               trigger=trigger, grow=grow)
             before = before[:-1] + (gated,)  # the Bodies' leader_latch
         elif trigger is not None and trigger.any():
             escaped = reference.escape_latch(state.leader_latch[:, None], trigger[:, None])[0][:, 0]
