@@ -2,13 +2,13 @@
 residual teacher (:mod:`agents.teacher`) and, in :mod:`agents.residual`, the helpers for SB3
 residual policies on top of them (needs the ``train`` extra)."""
 
-from .apf import APFExpert, CompositeClusterVAPF, CompositePaperVAPF, CompositeVAPF, ConventionalAPF, LeaderFollower
+from .apf import APFExpert, CompositePaperVAPF, CompositeVAPF, ConventionalAPF, LeaderFollower
 
-__all__ = ["APFExpert", "CompositeVAPF", "CompositePaperVAPF", "CompositeClusterVAPF", "ConventionalAPF", "LeaderFollower", "EXPERTS", "make_expert"]
+__all__ = ["APFExpert", "CompositeVAPF", "CompositePaperVAPF", "ConventionalAPF", "LeaderFollower", "EXPERTS", "make_expert"]
 
 #: ``vapf-eval --policy`` names of the experts
-EXPERTS = {"composite": CompositeVAPF, "composite-paper": CompositePaperVAPF, "composite-cluster": CompositeClusterVAPF,
-           "conventional": ConventionalAPF, "leader-follower": LeaderFollower}
+EXPERTS = {"composite": CompositeVAPF, "composite-paper": CompositePaperVAPF, "conventional": ConventionalAPF,
+           "leader-follower": LeaderFollower}
 
 
 def make_expert(name: str):

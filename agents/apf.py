@@ -5,8 +5,8 @@ Three experts share one interface:
 =========================  ===================  ===============================================
 class                      ``leader_mode``      follower law
 =========================  ===================  ===============================================
-:class:`CompositeVAPF`     ``composite``        F_des + Σ_j (F_rep,j + F_rot,j), latched vortex
-:class:`CompositePaperVAPF` ``composite-paper`` the same, the paper's per-cylinder latch as published
+:class:`CompositeVAPF`     ``composite``        F_des + Σ_j (F_rep,j + F_rot,j), side shared per cluster
+:class:`CompositePaperVAPF` ``composite-paper`` the same with the paper's per-cylinder latch
 :class:`ConventionalAPF`   ``conventional``     F_des + Σ_j F_rep,j (Khatib barrier)
 :class:`LeaderFollower`    ``rigid``            k_p (p_l + s_n − p) + k_pv (v_l − v), fixed slots
 =========================  ===================  ===============================================
@@ -45,7 +45,7 @@ from vapf_env.config import Gains, check_gains
 from vapf_env.core import State
 from vapf_env.step import escape_time
 
-__all__ = ["APFExpert", "CompositeVAPF", "CompositePaperVAPF", "CompositeClusterVAPF", "ConventionalAPF", "LeaderFollower", "regular_slots", "assign_slots"]
+__all__ = ["APFExpert", "CompositeVAPF", "CompositePaperVAPF", "ConventionalAPF", "LeaderFollower", "regular_slots", "assign_slots"]
 
 
 class APFExpert:
@@ -148,10 +148,13 @@ class APFExpert:
 
 
 class CompositeVAPF(APFExpert):
-    """The paper's composite vector APF (docs/design.md): μ = F_des + Σ_j (F_rep,j + F_rot,j).
+    """The composite vector APF (docs/design.md): μ = F_des + Σ_j (F_rep,j + F_rot,j), with the
+    vortex sense chosen once per obstacle cluster and shared by the formation (docs/design.md,
+    "Cluster sense"; :mod:`vapf_env.clusters`), its vertical senses kept and a stall escape.
 
-    The plane/sense latch ``(B, N, M)`` int8 (codes :data:`vapf_env.laws.LATCH_NONE` ...) is
-    chosen when a follower enters an obstacle's influence region and held until it leaves.
+    Its latch ``(B, N, M)`` int8 (codes :data:`vapf_env.laws.LATCH_NONE` ...) is the followers'
+    cluster memory: they take the env leader's side for a cluster (``state.leader_latch``, the
+    composite leader's cluster memory) unless it is infeasible for them.
     """
 
     leader_mode = "composite"
@@ -234,42 +237,28 @@ class CompositeVAPF(APFExpert):
         return mu
 
     def _latch_in(self, state: State, latch: np.ndarray, trigger, gains: Gains):
-        """The latch ``(B, N, M)`` the avoidance law applies at ``state``, from the kept one ``latch``
-        and the stall-escape ``trigger`` ``(B, N)`` (None: no escapes), and the memory to keep instead
-        of the law's returned latch (None: keep that)."""
-        if trigger is not None and trigger.any():
-            latch, escaped = laws.escape_latch(latch, trigger)
-            self._escapes = self._escapes + escaped.sum(axis=1)
-        return latch, None
-
-
-class CompositePaperVAPF(CompositeVAPF):
-    """The composite VAPF as the paper publishes it (docs/design.md, "Composite VAPF"): the
-    per-cylinder plane/sense latch chosen on entry by the lean, for the followers and (env
-    ``leader="composite-paper"``) the virtual leader. It is kept unchanged beside
-    :class:`CompositeVAPF` so that tables can show the paper's method as published."""
-
-    leader_mode = "composite-paper"
-    name = "composite-paper"
-
-
-class CompositeClusterVAPF(CompositeVAPF):
-    """The composite VAPF with the side chosen once per obstacle cluster and shared by the formation
-    (docs/design.md, "Cluster sense"; :mod:`vapf_env.clusters`): its latch ``(B, N, M)`` is the
-    followers' cluster memory, and they take the env leader's side (``state.leader_latch``, the
-    leader's cluster memory with ``leader="composite-cluster"``) unless their own way past the
-    cluster on the other side is free."""
-
-    leader_mode = "composite-cluster"
-    name = "composite-cluster"
-
-    def _latch_in(self, state, latch, trigger, gains):
+        """The latch ``(B, N, M)`` the avoidance law applies at ``state`` and the memory to keep, from
+        the kept one ``latch`` and the stall-escape ``trigger`` ``(B, N)`` (None: no escapes)."""
         latch, memory, switched = get_backend().follower_cluster_latch(
             state.pos, state.leader_pos, state.target_pos, state.target_vel, state.obstacle_field(), latch,
             state.leader_latch, gains, trigger=trigger)
         if trigger is not None:
             self._escapes = self._escapes + switched.sum(axis=1)
         return latch, memory
+
+
+class CompositePaperVAPF(CompositeVAPF):
+    """The composite VAPF as the paper publishes it (docs/design.md, "Composite VAPF"): the
+    per-cylinder plane/sense latch chosen on entry by the lean and held until the drone leaves the
+    region, for the followers and (env ``leader="composite-paper"``) the virtual leader; no cluster
+    sense, no kept vertical senses, no stall escape. It is kept unchanged beside
+    :class:`CompositeVAPF` so that tables can show the paper's method as published."""
+
+    leader_mode = "composite-paper"
+    name = "composite-paper"
+
+    def _latch_in(self, state, latch, trigger, gains):
+        return latch, None
 
 
 class ConventionalAPF(CompositeVAPF):

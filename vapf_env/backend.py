@@ -94,7 +94,7 @@ class Backend:
         raise NotImplementedError
 
     def cluster_leader_field(self, field: ObstacleField, gains, goal):
-        """:func:`vapf_env.clusters.leader_field`: (the envelopes the composite-cluster leader going to
+        """:func:`vapf_env.clusters.leader_field`: (the envelopes the composite leader going to
         ``goal`` ``(B, 3)`` avoids, their growth ``(B, M)`` [m])."""
         raise NotImplementedError
 
@@ -321,13 +321,12 @@ class NumbaBackend(Backend):
         latch = exact(latch, (b, m), np.int8)
         keep_vertical, escapes = laws.law_options(mode)
         memory = None
-        if mode == "composite-cluster":  # the cluster memory (vapf_env.clusters)
+        if mode == "composite":  # its envelopes and its cluster memory (vapf_env.clusters)
             field, grow = self.cluster_leader_field(field, gains, clusters.leader_goal(exact(p_t, (b, 3)),
                                                                                     exact(v_t, (b, 3))))
             f = self._field(field, b)
-            latch, memory = self.leader_cluster_latch(p_l, p_t, v_t, field, latch, gains, trigger=escape, grow=grow)
-        elif escapes and escape is not None:  # a (B, M) update: numpy is as fast as a kernel call here
-            latch = laws.escape_latch(latch[:, None], np.asarray(escape, dtype=bool)[:, None])[0][:, 0]
+            latch, memory = self.leader_cluster_latch(p_l, p_t, v_t, field, latch, gains,
+                                                      trigger=escape if escapes else None, grow=grow)
         vortex = mode != "conventional"
         work = arrays.LeaderArrays(np.empty((b, 1, 3)), np.empty((b, 1, 3)), np.empty((b, 1, 3)),
                                    np.empty((b, 1, m), dtype=bool))

@@ -200,7 +200,7 @@ def cluster_field(field: laws.ObstacleField, labels, inflate: float, goal=None, 
     dy = field.center[:, :, None, 1] - field.center[:, None, :, 1]
     gap = np.sqrt(dx * dx + dy * dy) - (field.a[:, :, None] + field.a[:, None, :])
     gap = np.where(same & ~np.eye(m, dtype=bool)[None], gap, np.inf)
-    nearest = gap.min(axis=2)  # inf for a single obstacle: not grown
+    nearest = gap.min(axis=2, initial=np.inf)  # inf for a single obstacle: not grown
     grow = np.where(np.isfinite(nearest), np.minimum(np.maximum(0.5 * nearest, 0.0), inflate), 0.0)
     if goal is not None:  # at most what keeps the goal horizontally outside the grown region
         gx = goal[:, None, 0] - field.center[..., 0]
@@ -211,7 +211,7 @@ def cluster_field(field: laws.ObstacleField, labels, inflate: float, goal=None, 
 
 
 def leader_field(field: laws.ObstacleField, gains, goal, labels=None):
-    """The envelopes the composite-cluster leader going to ``goal`` ``(B, 3)`` avoids and their
+    """The envelopes the composite leader going to ``goal`` ``(B, 3)`` avoids and their
     growth ``(B, M)`` [m]: :func:`cluster_field` of ``field`` with its clusters (``labels``, computed
     where None) and :data:`CLUSTER_INFLATE` · r_a."""
     if labels is None:

@@ -69,7 +69,7 @@ __all__ = [
     "FADES",
 ]
 
-LEADER_MODES = ("composite", "composite-paper", "composite-cluster", "conventional", "rigid", "agent")
+LEADER_MODES = ("composite", "composite-paper", "conventional", "rigid", "agent")
 ENVELOPES = ("ellipsoid", "sphere")
 #: whose clearance fades a residual (:class:`ResidualConfig`)
 FADES = ("own", "formation")
@@ -248,9 +248,9 @@ class EnvConfig(_Serialisable):
         v_max: norm limit of every drone's speed [m/s].
         substeps: semi-implicit Euler substeps per env step.
         envelope: ``"ellipsoid"`` (minimum-volume, default) or ``"sphere"`` (circumscribed).
-        leader: virtual leader controller: ``"composite"``, ``"composite-paper"`` (the paper's
-            per-cylinder latch as published, docs/design.md), ``"composite-cluster"`` (the side shared
-            per obstacle cluster, in development), ``"conventional"``, ``"rigid"``
+        leader: virtual leader controller: ``"composite"`` (the side shared per obstacle cluster,
+            docs/design.md), ``"composite-paper"`` (the paper's per-cylinder latch as published),
+            ``"conventional"``, ``"rigid"``
             (envelopes inflated by r_a) or ``"agent"`` (an RL agent named ``"leader"``).
         floor_length: ℓ_f of the floor clearance δ_f = (z - r_drone)/ℓ_f [m].
         mass: drone mass for the aircraft mapping [kg].

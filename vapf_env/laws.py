@@ -33,7 +33,7 @@ __all__ = [
 ]
 
 #: the leader modes :func:`leader_control` runs (an agent leader has no law)
-LAW_MODES = ("composite", "composite-paper", "composite-cluster", "conventional", "rigid")
+LAW_MODES = ("composite", "composite-paper", "conventional", "rigid")
 
 LATCH_NONE = 0
 LATCH_H_POS = 1  # horizontal vortex, counter-clockwise seen from above
@@ -46,11 +46,11 @@ LATCH_ESCAPED = 8  # flag: a stall escape set this code
 
 
 def law_options(mode: str) -> tuple[bool, bool]:
-    """(keep_vertical, escapes) of the leader mode or expert law ``mode``: ``composite`` (and
-    ``composite-cluster``, which also shares its side per obstacle cluster, :mod:`vapf_env.clusters`)
-    keeps its vertical senses (:func:`avoidance`) and escapes stalls (:func:`escape_latch`); the paper's law
+    """(keep_vertical, escapes) of the leader mode or expert law ``mode``: ``composite`` (which also
+    shares its side per obstacle cluster, :mod:`vapf_env.clusters`) keeps its vertical senses
+    (:func:`avoidance`) and escapes stalls (:func:`escape_latch`); the paper's law
     (``composite-paper``), the rigid leader and the conventional APF do neither."""
-    return (True, True) if mode in ("composite", "composite-cluster") else (False, False)
+    return (True, True) if mode == "composite" else (False, False)
 
 CLEARANCE_FLOOR = 1e-3  # δ is clipped below at this value
 _EPS = 1e-12
@@ -433,14 +433,13 @@ def avoidance(p, v, f_des, field: ObstacleField, latch, gains: Gains, *, floor: 
 def leader_control(mode: str, p_l, v_l, p_t, v_t, field: ObstacleField, latch, gains: Gains, *,
                    floor: bool, r_drone: float, floor_length: float, min_speed: float = 0.05, escape=None):
     """The virtual leader's controller for ``mode`` in :data:`LAW_MODES`: ``composite``,
-    ``composite-paper`` (the same law today, kept as the paper's literal reading), ``conventional``
-    or ``rigid`` (composite on envelopes already inflated by r_a; pass such a ``field``).
+    ``composite-paper`` (the paper's law as published), ``conventional`` or ``rigid`` (the paper's
+    composite law on envelopes already inflated by r_a; pass such a ``field``).
 
-    ``composite`` keeps its vertical senses and, where ``escape`` ``(B,)`` bool (the leader's
-    :func:`escape_trigger`) fires, switches its latch first (:func:`escape_latch`) (see
-    :func:`law_options`). ``composite-cluster`` avoids the clusters' inflated envelopes
-    (:func:`vapf_env.clusters.leader_field`), takes its latch from its cluster memory
-    (:func:`vapf_env.clusters.leader_cluster_latch`) and returns that memory as the latch.
+    ``composite`` avoids the clusters' grown envelopes (:func:`vapf_env.clusters.leader_field`),
+    takes its latch from its cluster memory (:func:`vapf_env.clusters.leader_cluster_latch`, where
+    ``escape`` ``(B,)`` bool, the leader's :func:`escape_trigger`, switches the side of the clusters
+    it is in), keeps its vertical senses, and returns its memory as the latch.
 
     Args: p_l, v_l, p_t, v_t: ``(B, 3)``; latch: ``(B, M)``; escape: ``(B,)`` bool or None.
     Returns: (μ_l ``(B, 3)``, latch ``(B, M)``, inside ``(B, M)``).
@@ -449,13 +448,12 @@ def leader_control(mode: str, p_l, v_l, p_t, v_t, field: ObstacleField, latch, g
         raise ValueError(f"leader_control: mode must be one of {LAW_MODES}, got {mode!r}")
     keep_vertical, escapes = law_options(mode)
     memory = None
-    if mode == "composite-cluster":  # the side per cluster, kept in the latch as the leader's memory
+    if mode == "composite":  # the side per cluster, kept in the latch as the leader's memory
         from . import clusters
 
         field, grow = clusters.leader_field(field, gains, clusters.leader_goal(p_t, v_t))
-        latch, memory = clusters.leader_cluster_latch(p_l, p_t, v_t, field, latch, gains, trigger=escape, grow=grow)
-    elif escapes and escape is not None:
-        latch = escape_latch(latch[:, None], np.asarray(escape, dtype=bool)[:, None])[0][:, 0]
+        latch, memory = clusters.leader_cluster_latch(p_l, p_t, v_t, field, latch, gains,
+                                                      trigger=escape if escapes else None, grow=grow)
     f_l, f_a = leader_force(p_l, v_l, p_t, v_t, gains, with_lean=True)
     mu, latch, inside = avoidance(p_l[:, None], v_l[:, None], f_l[:, None], field, latch[:, None], gains,
                                   floor=floor, r_drone=r_drone, floor_length=floor_length,

@@ -54,4 +54,4 @@ def test_composite_paper_is_a_policy_name():
     assert EXPERTS["composite-paper"] is CompositePaperVAPF
     assert CompositePaperVAPF.leader_mode == "composite-paper"
     assert expand_policies(["composite-paper,conventional"]) == ["composite-paper", "conventional"]
-    assert "composite-paper" not in expand_policies(["all"])
+    assert expand_policies(["all"]) == ["composite", "composite-paper", "conventional", "leader-follower"]

@@ -130,9 +130,10 @@ def test_escape_latch_switches_deterministically():
 
 
 def test_the_stall_escape_frees_pockets_and_is_counted():
-    """`pocket` seeds 0–9: the paper's law is trapped in every pocket (stalls, or collides); with the stall escape the
-    composite law stalls less, succeeds in some, counts its escapes (the metric's triggers and the
-    expert's switched follower latches), and is deterministic."""
+    """`pocket` seeds 0–9: the paper's law is trapped in every pocket (stalls, or collides); the
+    composite law (the cluster sense with its stall escape) stalls far less and succeeds in some, the
+    metric counts its escape triggers and the expert the follower latches it switched, and it is
+    deterministic."""
     seeds = list(range(10))
     paper, _ = rollout("pocket", CompositePaperVAPF(), seeds)
     expert = CompositeVAPF()

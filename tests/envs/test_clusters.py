@@ -146,7 +146,7 @@ def test_the_formation_passes_each_cluster_on_one_side():
     splits); the cluster sense for almost none."""
     for scenario in ("paper", "wall"):
         both_p, differ_p = _shared_differs("composite-paper", scenario)
-        both_c, differ_c = _shared_differs("composite-cluster", scenario)
+        both_c, differ_c = _shared_differs("composite", scenario)
         assert differ_p > 0.1 * both_p
         assert both_c > 50 and differ_c <= 0.02 * both_c
 

@@ -121,7 +121,7 @@ def test_leader_control_all_modes(undamped_sense, backend):
             keep_vertical, escapes = laws.law_options(mode)
             start = memory = latch
             used = field
-            if mode == "composite-cluster":
+            if mode == "composite":
                 used, grow = clusters.leader_field(field, g, clusters.leader_goal(t, np.zeros((b, 3))))
                 start, memory = clusters.leader_cluster_latch(p, t, np.zeros((b, 3)), used, latch, g, trigger=escape,
                                                               grow=grow)
@@ -132,7 +132,7 @@ def test_leader_control_all_modes(undamped_sense, backend):
                                          vortex=mode != "conventional", keep_vertical=keep_vertical,
                                          lean=f_a[:, None] if undamped_sense else None, **kw)
             np.testing.assert_allclose(mu1, mu2[:, 0], **TOL)
-            assert np.array_equal(l1, memory if mode == "composite-cluster" else l2[:, 0])  # (it returns its memory)
+            assert np.array_equal(l1, memory if mode == "composite" else l2[:, 0])  # (it returns its memory)
             assert np.array_equal(i1, i2[:, 0])
 
 
@@ -378,7 +378,7 @@ def test_inside_any_kernel_equals_numpy(backend):
 
 
 @pytest.mark.parametrize("scenario,steps,expert", [("forest", 60, "composite"), ("pocket", 700, "composite"),
-                                                   ("wall", 500, "composite-cluster")])
+                                                   ("wall", 500, "composite")])
 def test_core_rollout_numba_equals_numpy(scenario, steps, expert, backend):
     """A whole core + expert rollout with the backend equals the numpy one to rounding (in a pocket
     through the stall escapes of the followers and the leader; at a wall through the cluster sense)."""
@@ -405,7 +405,7 @@ def test_core_rollout_numba_equals_numpy(scenario, steps, expert, backend):
         assert np.array_equal(l1, l2) and np.array_equal(ll1, ll2)
     for k in ma:
         np.testing.assert_allclose(ma[k], mb[k], rtol=1e-9, atol=1e-9, equal_nan=True)
-    if expert == "composite-cluster":
+    if scenario == "wall":
         assert sum(ll.any() for _, _, _, ll in a) > 100  # the leader remembers a side for the wall
     if scenario == "pocket":
         assert ma["stall_escapes"].sum() > 0
@@ -635,7 +635,7 @@ def test_observation_kernels_equal_numpy(scenario, k, backend):
 
 
 @pytest.mark.parametrize("scenario,leader", [("forest", "composite"), ("random", "conventional"), ("paper", "rigid"),
-                                             ("paper", "agent"), ("wall", "composite-cluster")])
+                                             ("paper", "agent"), ("wall", "composite")])
 def test_fused_core_step_equals_numpy(scenario, leader, backend):
     """FormationCore.step on the backend (the numba one fuses it into two kernels) equals the numpy
     reference step: rewards, flags, aircraft values and the episode metrics, through collisions

@@ -244,8 +244,8 @@ class StepContext:
             d_goal=np.empty(b)))
 
     def advance(self, state, leader_field, follower_accel, leader_accel, obstacles_move, stall_timer=None):
-        """:meth:`vapf_env.backend.Backend.advance` (the leader's stall escape, a ``(B, M)`` latch update,
-        in numpy before the kernel)."""
+        """:meth:`vapf_env.backend.Backend.advance` (the composite leader's grown envelopes and cluster
+        memory, with its stall escape, before the kernel: :meth:`NumbaBackend.leader_cluster_latch`)."""
         b, n = state.pos.shape[:2]
         m = state.obstacle_center.shape[1]
         facc = exact(follower_accel, (b, n, 3))
@@ -263,7 +263,7 @@ class StepContext:
         before = bodies(state)
         memory = None
         trigger = leader_escape(self._config, stall_timer) if law and self.escapes else None
-        if law and self._config.leader == "composite-cluster":  # its envelopes and its cluster memory
+        if law and self._config.leader == "composite":  # its envelopes and its cluster memory
             c = self._config
             leader_field, grow = self._backend.cluster_leader_field(
                 leader_field, c.gains, leader_goal(state.target_pos, state.target_vel))
@@ -272,9 +272,6 @@ class StepContext:
                                                                leader_field, state.leader_latch, c.gains,
                                                                trigger=trigger, grow=grow)
             before = before[:-1] + (gated,)  # the Bodies' leader_latch
-        elif trigger is not None and trigger.any():
-            escaped = reference.escape_latch(state.leader_latch[:, None], trigger[:, None])[0][:, 0]
-            before = before[:-1] + (escaped,)
         launch(advance, b, k, self._gains, self._avoid, before, tuple(state.target), field, facc, lacc,
                (kin, lead, center, time, stp, latch), self._leader_work)
         pos, vel, mu = kin
