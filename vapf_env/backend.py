@@ -95,10 +95,11 @@ class Backend:
 
     def cluster_leader_field(self, field: ObstacleField, gains, goal):
         """:func:`vapf_env.clusters.leader_field`: (the envelopes the composite leader going to
-        ``goal`` ``(B, 3)`` avoids, their growth ``(B, M)`` [m])."""
+        ``goal`` ``(B, 3)`` avoids, their growth ``(B, M)`` [m], the clusters ``(B, M)``)."""
         raise NotImplementedError
 
-    def leader_cluster_latch(self, p_l, p_t, v_t, field: ObstacleField, memory, gains, *, trigger=None, grow=None):
+    def leader_cluster_latch(self, p_l, p_t, v_t, field: ObstacleField, memory, gains, *, trigger=None, grow=None,
+                             labels=None):
         """:func:`vapf_env.clusters.leader_cluster_latch`: (the leader's latch, its cluster memory), ``(B, M)``
         int8 each."""
         raise NotImplementedError
@@ -322,11 +323,11 @@ class NumbaBackend(Backend):
         keep_vertical, escapes = laws.law_options(mode)
         memory = None
         if mode == "composite":  # its envelopes and its cluster memory (vapf_env.clusters)
-            field, grow = self.cluster_leader_field(field, gains, clusters.leader_goal(exact(p_t, (b, 3)),
-                                                                                    exact(v_t, (b, 3))))
+            field, grow, labels = self.cluster_leader_field(field, gains, clusters.leader_goal(exact(p_t, (b, 3)),
+                                                                                            exact(v_t, (b, 3))))
             f = self._field(field, b)
             latch, memory = self.leader_cluster_latch(p_l, p_t, v_t, field, latch, gains,
-                                                      trigger=escape if escapes else None, grow=grow)
+                                                      trigger=escape if escapes else None, grow=grow, labels=labels)
         vortex = mode != "conventional"
         work = arrays.LeaderArrays(np.empty((b, 1, 3)), np.empty((b, 1, 3)), np.empty((b, 1, 3)),
                                    np.empty((b, 1, m), dtype=bool))
@@ -361,11 +362,16 @@ class NumbaBackend(Backend):
 
     def cluster_leader_field(self, field, gains, goal):
         b = np.shape(field.a)[0]
-        labels = self._labels(self._field(field, b), gains.delta0, clusters.CLUSTER_WIDTH * gains.r_a)
-        return clusters.leader_field(field, gains, goal, labels)
+        f = self._field(field, b)
+        labels = self._labels(f, gains.delta0, clusters.CLUSTER_WIDTH * gains.r_a)
+        a, grow = np.empty(f[1].shape), np.empty(f[1].shape)
+        self._nb.launch(self._clusters.cluster_grow, b, f, labels, float(clusters.CLUSTER_INFLATE * gains.r_a),
+                        self._nb.exact(goal, (b, 3)), float(gains.delta0), a, grow)
+        return ObstacleField(f[0], a, f[2], f[3], f[4]), grow, labels
 
-    def _cluster_latch(self, p, goal, field, memory, shared, trigger, gains, margin):
-        """The cluster kernel on agents ``p``; ``margin`` a number or ``(B, M)`` [m]."""
+    def _cluster_latch(self, p, goal, field, memory, shared, trigger, gains, margin, labels=None):
+        """The cluster kernel on agents ``p``; ``margin`` a number or ``(B, M)`` [m]; ``labels`` the
+        clusters (None: ``field``'s)."""
         p = _points(p)
         b, a = p.shape[:2]
         exact = self._nb.exact
@@ -375,13 +381,14 @@ class NumbaBackend(Backend):
         switched = np.zeros((b, a), dtype=bool)
         trig = np.zeros((b, 0), dtype=bool) if trigger is None else exact(trigger, (b, a), bool)
         width = clusters.CLUSTER_WIDTH * gains.r_a
-        labels = self._labels(f, gains.delta0, width)
+        if labels is None:
+            labels = self._labels(f, gains.delta0, width)
         self._nb.launch(self._clusters.cluster_latch, b, p, exact(goal, p.shape), f, labels,
                         exact(memory, (b, a, m), np.int8), shared, trig, (float(gains.delta0), float(width)),
                         exact(margin, (b, m)), out, latch, switched)
         return latch, out, switched
 
-    def leader_cluster_latch(self, p_l, p_t, v_t, field, memory, gains, *, trigger=None, grow=None):
+    def leader_cluster_latch(self, p_l, p_t, v_t, field, memory, gains, *, trigger=None, grow=None, labels=None):
         p_l = np.asarray(p_l, dtype=np.float64)
         b = p_l.shape[0]
         goal = clusters.leader_goal(self._nb.exact(p_t, (b, 3)), self._nb.exact(v_t, (b, 3)))
@@ -390,7 +397,9 @@ class NumbaBackend(Backend):
         latch, out, _ = self._cluster_latch(p_l[:, None], goal[:, None], field, memory[:, None],
                                             np.zeros((b, 0), np.int8),
                                             None if trigger is None else np.asarray(trigger, dtype=bool)[:, None],
-                                            gains, half if grow is None else half - grow)
+                                            gains, half if grow is None else half - grow,
+                                            None if labels is None else self._nb.exact(labels, (b, np.shape(field.a)[1]),
+                                                                                        np.int64))
         return latch[:, 0], out[:, 0]
 
     def follower_cluster_latch(self, p, p_l, p_t, v_t, field, memory, leader_memory, gains, *, trigger=None):

@@ -211,12 +211,13 @@ def cluster_field(field: laws.ObstacleField, labels, inflate: float, goal=None, 
 
 
 def leader_field(field: laws.ObstacleField, gains, goal, labels=None):
-    """The envelopes the composite leader going to ``goal`` ``(B, 3)`` avoids and their
-    growth ``(B, M)`` [m]: :func:`cluster_field` of ``field`` with its clusters (``labels``, computed
-    where None) and :data:`CLUSTER_INFLATE` · r_a."""
+    """The envelopes the composite leader going to ``goal`` ``(B, 3)`` avoids, their growth
+    ``(B, M)`` [m] and the clusters ``(B, M)``: :func:`cluster_field` of ``field`` with its clusters
+    (``labels``, computed where None) and :data:`CLUSTER_INFLATE` · r_a."""
     if labels is None:
         labels = cluster_labels(field, gains.delta0, CLUSTER_WIDTH * gains.r_a)
-    return cluster_field(field, labels, CLUSTER_INFLATE * gains.r_a, goal, gains.delta0)
+    grown, grow = cluster_field(field, labels, CLUSTER_INFLATE * gains.r_a, goal, gains.delta0)
+    return grown, grow, labels
 
 
 def leader_goal(p_t, v_t) -> np.ndarray:
@@ -231,16 +232,19 @@ def follower_goal(p, p_l, p_t, v_t) -> np.ndarray:
     return leader_goal(p_t, v_t)[:, None, :] + (p - p_l[:, None, :])
 
 
-def leader_cluster_latch(p_l, p_t, v_t, field: laws.ObstacleField, memory, gains, *, trigger=None, grow=None):
+def leader_cluster_latch(p_l, p_t, v_t, field: laws.ObstacleField, memory, gains, *, trigger=None, grow=None,
+                         labels=None):
     """The virtual leader's latch and cluster memory for this step, from its last memory ``memory``
     ``(B, M)``. ``p_l``, ``p_t``, ``v_t`` ``(B, 3)``; ``field`` the envelopes the leader avoids;
     ``trigger`` ``(B,)`` bool the leader's stall-escape trigger (switches the side of the clusters it
     is in) or None; ``grow`` ``(B, M)`` [m] how much ``field``'s envelopes are inflated
-    (:func:`leader_field`; None: not at all). The leader keeps half the formation's width clear of
-    every obstacle's own envelope (the strip's margin: that half width less the inflation). Returns (latch ``(B, M)`` int8, the one :func:`vapf_env.laws.avoidance` applies, with
+    (:func:`leader_field`; None: not at all) and ``labels`` ``(B, M)`` the clusters (those of the
+    envelopes before they grew; None: ``field``'s own). The leader keeps half the formation's width
+    clear of every obstacle's own envelope (the strip's margin: that half width less the growth). Returns (latch ``(B, M)`` int8, the one :func:`vapf_env.laws.avoidance` applies, with
     :func:`gate`; memory ``(B, M)`` int8, the one to keep)."""
     width = CLUSTER_WIDTH * gains.r_a
-    labels = cluster_labels(field, gains.delta0, width)
+    if labels is None:
+        labels = cluster_labels(field, gains.delta0, width)
     same = same_cluster(labels)
     p = p_l[:, None, :]
     _, delta, _ = laws.clearance(p, field)

@@ -451,9 +451,9 @@ def leader_control(mode: str, p_l, v_l, p_t, v_t, field: ObstacleField, latch, g
     if mode == "composite":  # the side per cluster, kept in the latch as the leader's memory
         from . import clusters
 
-        field, grow = clusters.leader_field(field, gains, clusters.leader_goal(p_t, v_t))
+        field, grow, labels = clusters.leader_field(field, gains, clusters.leader_goal(p_t, v_t))
         latch, memory = clusters.leader_cluster_latch(p_l, p_t, v_t, field, latch, gains,
-                                                      trigger=escape if escapes else None, grow=grow)
+                                                      trigger=escape if escapes else None, grow=grow, labels=labels)
     f_l, f_a = leader_force(p_l, v_l, p_t, v_t, gains, with_lean=True)
     mu, latch, inside = avoidance(p_l[:, None], v_l[:, None], f_l[:, None], field, latch[:, None], gains,
                                   floor=floor, r_drone=r_drone, floor_length=floor_length,

@@ -122,9 +122,9 @@ def test_leader_control_all_modes(undamped_sense, backend):
             start = memory = latch
             used = field
             if mode == "composite":
-                used, grow = clusters.leader_field(field, g, clusters.leader_goal(t, np.zeros((b, 3))))
+                used, grow, labels = clusters.leader_field(field, g, clusters.leader_goal(t, np.zeros((b, 3))))
                 start, memory = clusters.leader_cluster_latch(p, t, np.zeros((b, 3)), used, latch, g, trigger=escape,
-                                                              grow=grow)
+                                                              grow=grow, labels=labels)
             elif escapes and escape is not None:
                 start = laws.escape_latch(latch[:, None], escape[:, None])[0][:, 0]
             f_l, f_a = laws.leader_force(p, v, t, np.zeros((b, 3)), g, with_lean=True)

@@ -78,6 +78,36 @@ def cluster_labels(field, delta0, width, out, lanes):
 
 
 @jit
+def cluster_grow(field, labels_all, inflate, goal, delta0, a_out, grow_out, lanes):
+    """clusters.cluster_field's growth on the lanes ``lanes``: the grown horizontal semi-axes into
+    ``a_out`` and the growth into ``grow_out`` ``(B, M)`` [m], for the clusters ``labels_all``
+    ``(B, M)``, at most ``inflate`` [m], never over ``goal`` ``(B, 3)``."""
+    center, ax, _, _, _ = field  # an ObstacleField
+    nm = center.shape[1]
+    lo, count = span(lanes)
+    for lane in range(count):
+        bi = lo + lane
+        for i in range(nm):
+            li = labels_all[bi, i]
+            nearest = np.inf
+            for j in range(nm):
+                if j == i or li < 0 or labels_all[bi, j] != li:
+                    continue
+                dx = center[bi, i, 0] - center[bi, j, 0]
+                dy = center[bi, i, 1] - center[bi, j, 1]
+                nearest = min(nearest, math.sqrt(dx * dx + dy * dy) - (ax[bi, i] + ax[bi, j]))
+            g = 0.0
+            if nearest < np.inf:
+                g = min(max(0.5 * nearest, 0.0), inflate)
+            gx = goal[bi, 0] - center[bi, i, 0]
+            gy = goal[bi, 1] - center[bi, i, 1]
+            room = math.sqrt(gx * gx + gy * gy) / (1.0 + delta0) - ax[bi, i]
+            g = min(g, max(room, 0.0))
+            grow_out[bi, i] = g
+            a_out[bi, i] = ax[bi, i] + g
+
+
+@jit
 def cluster_latch(p, goal, field, labels_all, memory, shared, trigger, c, margins, out, latch_out, switched, lanes):
     """clusters.leader_cluster_latch (``shared`` of shape ``(B, 0)``) or
     clusters.follower_cluster_latch (``shared`` the leader's memory ``(B, M)``) on the lanes

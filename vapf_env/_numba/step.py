@@ -265,12 +265,12 @@ class StepContext:
         trigger = leader_escape(self._config, stall_timer) if law and self.escapes else None
         if law and self._config.leader == "composite":  # its envelopes and its cluster memory
             c = self._config
-            leader_field, grow = self._backend.cluster_leader_field(
+            leader_field, grow, labels = self._backend.cluster_leader_field(
                 leader_field, c.gains, leader_goal(state.target_pos, state.target_vel))
             field = tuple(leader_field)
             gated, memory = self._backend.leader_cluster_latch(state.leader_pos, state.target_pos, state.target_vel,
                                                                leader_field, state.leader_latch, c.gains,
-                                                               trigger=trigger, grow=grow)
+                                                               trigger=trigger, grow=grow, labels=labels)
             before = before[:-1] + (gated,)  # the Bodies' leader_latch
         launch(advance, b, k, self._gains, self._avoid, before, tuple(state.target), field, facc, lacc,
                (kin, lead, center, time, stp, latch), self._leader_work)
