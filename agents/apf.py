@@ -5,8 +5,8 @@ Three experts share one interface:
 =========================  ===================  ===============================================
 class                      ``leader_mode``      follower law
 =========================  ===================  ===============================================
-:class:`CompositeVAPF`     ``composite``        F_des + Σ_j (F_rep,j + F_rot,j), latched vortex
-:class:`CompositePaperVAPF` ``composite-paper`` the same, the paper's per-cylinder latch as published
+:class:`CompositeVAPF`     ``composite``        F_des + Σ_j (F_rep,j + F_rot,j), side shared per cluster
+:class:`CompositePaperVAPF` ``composite-paper`` the same with the paper's per-cylinder latch
 :class:`ConventionalAPF`   ``conventional``     F_des + Σ_j F_rep,j (Khatib barrier)
 :class:`LeaderFollower`    ``rigid``            k_p (p_l + s_n − p) + k_pv (v_l − v), fixed slots
 =========================  ===================  ===============================================
@@ -43,6 +43,7 @@ from vapf_env import laws
 from vapf_env.backend import get_backend
 from vapf_env.config import Gains, check_gains
 from vapf_env.core import State
+from vapf_env.step import escape_time
 
 __all__ = ["APFExpert", "CompositeVAPF", "CompositePaperVAPF", "ConventionalAPF", "LeaderFollower", "regular_slots", "assign_slots"]
 
@@ -147,10 +148,13 @@ class APFExpert:
 
 
 class CompositeVAPF(APFExpert):
-    """The paper's composite vector APF (docs/design.md): μ = F_des + Σ_j (F_rep,j + F_rot,j).
+    """The composite vector APF (docs/design.md): μ = F_des + Σ_j (F_rep,j + F_rot,j), with the
+    vortex sense chosen once per obstacle cluster and shared by the formation (docs/design.md,
+    "Cluster sense"; :mod:`vapf_env.clusters`), its vertical senses kept and a stall escape.
 
-    The plane/sense latch ``(B, N, M)`` int8 (codes :data:`vapf_env.laws.LATCH_NONE` ...) is
-    chosen when a follower enters an obstacle's influence region and held until it leaves.
+    Its latch ``(B, N, M)`` int8 (codes :data:`vapf_env.laws.LATCH_NONE` ...) is the followers'
+    cluster memory: they take the env leader's side for a cluster (``state.leader_latch``, the
+    composite leader's cluster memory) unless it is infeasible for them.
     """
 
     leader_mode = "composite"
@@ -161,6 +165,15 @@ class CompositeVAPF(APFExpert):
         super().__init__(gains)
         self._latch: np.ndarray | None = None
         self._episode: np.ndarray | None = None
+        self._stall: np.ndarray | None = None  # (B, N) the followers' stall timers [s]
+        self._stall_step: np.ndarray | None = None  # (B,) the step they were computed at
+        self._escapes: np.ndarray | None = None
+
+    @property
+    def escapes(self) -> np.ndarray | None:
+        """``(B,)`` int64: how often a follower's latch was switched by the stall escape in each lane's
+        current episode (docs/design.md, "Stall escape"); None before the first call."""
+        return self._escapes
 
     @property
     def latch(self) -> np.ndarray | None:
@@ -171,11 +184,37 @@ class CompositeVAPF(APFExpert):
         super().reset()
         self._latch = None
         self._episode = None
+        self._stall = None
+        self._stall_step = None
+        self._escapes = None
+
+    def _stall_trigger(self, state: State, fresh: np.ndarray) -> np.ndarray:
+        """The followers' stall-escape triggers ``(B, N)`` bool at ``state``: their stall timers, kept
+        here by the local-minima metric's definition (slower than the stall speed while the leader is
+        further than the goal radius from the target; the start state is no sample), reach a multiple
+        of :func:`vapf_env.step.escape_time`. Idempotent: a timer advances once per env step."""
+        c = state.config
+        b, n = state.num_envs, state.num_followers
+        if self._stall is None or self._stall.shape != (b, n):
+            self._stall, self._stall_step = np.zeros((b, n)), np.full(b, -1, dtype=np.int64)
+            self._escapes = np.zeros(b, dtype=np.int64)
+        stall, last, escapes = self._stall.copy(), self._stall_step.copy(), self._escapes.copy()
+        stall[fresh], last[fresh], escapes[fresh] = 0.0, -1, 0
+        new_step = state.step != last
+        far = laws.norm(state.leader_pos - state.target_pos) > c.goal_radius
+        slow = (laws.norm(state.vel) < c.stall_speed) & far[:, None] & (state.step > 0)[:, None]
+        timer = np.where(slow, stall + c.dt, 0.0)
+        trigger = laws.escape_trigger(timer, c.dt, escape_time(c)) & new_step[:, None]
+        self._stall = np.where(new_step[:, None], timer, stall)
+        self._stall_step = state.step.copy()
+        self._escapes = escapes
+        return trigger
 
     def follower_accel(self, state: State) -> np.ndarray:
         c = state.config
         g = self.gains_for(state)
         shape = (state.num_envs, state.num_followers, state.num_obstacles)
+        keep_vertical, escapes = laws.law_options(self.leader_mode)
         f_des, lean = get_backend().follower_force(state.pos, state.vel, state.leader_pos, state.leader_vel, g,
                                                    with_lean=True)
         if self.vortex:
@@ -185,26 +224,41 @@ class CompositeVAPF(APFExpert):
             latch = self._latch  # read only: laws.avoidance returns a new latch
             if fresh.any():
                 latch = np.where(fresh[:, None, None], np.int8(laws.LATCH_NONE), latch).astype(np.int8)
+            latch, memory = self._latch_in(state, latch, self._stall_trigger(state, fresh) if escapes else None, g)
         else:
-            latch = np.zeros(shape, dtype=np.int8)
+            latch, memory = np.zeros(shape, dtype=np.int8), None
         mu, latch, _ = get_backend().avoidance(state.pos, state.vel, f_des, state.obstacle_field(), latch, g,
                                                floor=c.floor, r_drone=c.r_drone, floor_length=c.floor_length,
                                                vortex=self.vortex, min_speed=c.stall_speed,
-                                               lean=lean if g.undamped_sense else None)
+                                               lean=lean if g.undamped_sense else None, keep_vertical=keep_vertical)
         if self.vortex:
-            self._latch = latch
+            self._latch = latch if memory is None else memory
             self._episode = state.episode_id.copy()
         return mu
+
+    def _latch_in(self, state: State, latch: np.ndarray, trigger, gains: Gains):
+        """The latch ``(B, N, M)`` the avoidance law applies at ``state`` and the memory to keep, from
+        the kept one ``latch`` and the stall-escape ``trigger`` ``(B, N)`` (None: no escapes)."""
+        latch, memory, switched = get_backend().follower_cluster_latch(
+            state.pos, state.leader_pos, state.target_pos, state.target_vel, state.obstacle_field(), latch,
+            state.leader_latch, gains, trigger=trigger)
+        if trigger is not None:
+            self._escapes = self._escapes + switched.sum(axis=1)
+        return latch, memory
 
 
 class CompositePaperVAPF(CompositeVAPF):
     """The composite VAPF as the paper publishes it (docs/design.md, "Composite VAPF"): the
-    per-cylinder plane/sense latch chosen on entry by the lean, for the followers and (env
-    ``leader="composite-paper"``) the virtual leader. It is kept unchanged beside
+    per-cylinder plane/sense latch chosen on entry by the lean and held until the drone leaves the
+    region, for the followers and (env ``leader="composite-paper"``) the virtual leader; no cluster
+    sense, no kept vertical senses, no stall escape. It is kept unchanged beside
     :class:`CompositeVAPF` so that tables can show the paper's method as published."""
 
     leader_mode = "composite-paper"
     name = "composite-paper"
+
+    def _latch_in(self, state, latch, trigger, gains):
+        return latch, None
 
 
 class ConventionalAPF(CompositeVAPF):

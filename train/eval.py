@@ -45,7 +45,7 @@ __all__ = ["main", "rollout", "parse_seeds", "make_policy", "format_table", "Tra
 
 POLICY_NAMES = ("composite", "composite-paper", "conventional", "leader-follower")
 #: what ``--policy all`` expands to
-ALL_POLICIES = ("composite", "conventional", "leader-follower")
+ALL_POLICIES = ("composite", "composite-paper", "conventional", "leader-follower")
 
 #: columns of the printed table: (metric, header, format)
 TABLE_COLUMNS = (
@@ -272,7 +272,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="scenario names or JSON/YAML files (several allowed; default: paper)")
     p.add_argument("--policy", nargs="+", default=["all"], metavar="POLICY",
                    help="composite, composite-paper (the paper's law as published), conventional, "
-                        "leader-follower, all (composite, conventional, leader-follower), residual:PATH, or "
+                        "leader-follower, all (these four), residual:PATH, or "
                         "teacher:edge-on (the hand-written residual that vapf-train --bc-teacher clones); several "
                         "allowed, also comma-separated (default: all)")
     p.add_argument("--seeds", default="0-9", help="seed range like 0-19, or a list like 0,3,5 (default 0-9)")

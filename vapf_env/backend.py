@@ -28,7 +28,7 @@ from typing import Iterator
 
 import numpy as np
 
-from . import dynamics, geometry, laws, metrics, observation, scenarios, step
+from . import clusters, dynamics, geometry, laws, metrics, observation, scenarios, step
 from .laws import ObstacleField
 
 __all__ = ["Backend", "NumpyBackend", "NumbaBackend", "BACKENDS", "DEFAULT", "available_backends", "get_backend",
@@ -75,19 +75,39 @@ class Backend:
         raise NotImplementedError
 
     def avoidance(self, p, v, f_des, field: ObstacleField, latch, gains, *, floor: bool, r_drone: float,
-                  floor_length: float, vortex: bool = True, min_speed: float = 0.05, lean=None):
+                  floor_length: float, vortex: bool = True, min_speed: float = 0.05, lean=None,
+                  keep_vertical: bool = False):
         """(μ ``(B, A, 3)`` [m/s²], latch ``(B, A, M)`` int8, inside ``(B, A, M)`` bool): F_des plus the
-        obstacle and floor terms (composite with ``vortex``, else conventional)."""
+        obstacle and floor terms (composite with ``vortex``, else conventional; ``keep_vertical``: see
+        :func:`vapf_env.laws.avoidance`)."""
         raise NotImplementedError
 
     def leader_control(self, mode: str, p_l, v_l, p_t, v_t, field: ObstacleField, latch, gains, *, floor: bool,
-                       r_drone: float, floor_length: float, min_speed: float = 0.05):
+                       r_drone: float, floor_length: float, min_speed: float = 0.05, escape=None):
         """(μ_l ``(B, 3)`` [m/s²], latch ``(B, M)`` int8, inside ``(B, M)`` bool) of the leader law in
-        ``mode`` (composite, conventional or rigid) for leader and target ``(B, 3)``."""
+        ``mode`` (one of :data:`vapf_env.laws.LAW_MODES`) for leader and target ``(B, 3)``; ``escape``
+        ``(B,)`` bool: the leader's stall-escape trigger (:func:`vapf_env.laws.leader_control`)."""
         raise NotImplementedError
 
     def any_inside(self, points, field: ObstacleField, delta0: float):
         """``(B,)`` bool: any of ``points`` ``(B, A, 3)`` inside an active influence region (δ < δ0)."""
+        raise NotImplementedError
+
+    def cluster_leader_field(self, field: ObstacleField, gains, goal):
+        """:func:`vapf_env.clusters.leader_field`: (the envelopes the composite leader going to
+        ``goal`` ``(B, 3)`` avoids, their growth ``(B, M)`` [m], the clusters ``(B, M)``)."""
+        raise NotImplementedError
+
+    def leader_cluster_latch(self, p_l, p_t, v_t, field: ObstacleField, memory, gains, *, trigger=None, grow=None,
+                             labels=None):
+        """:func:`vapf_env.clusters.leader_cluster_latch`: (the leader's latch, its cluster memory), ``(B, M)``
+        int8 each."""
+        raise NotImplementedError
+
+    def follower_cluster_latch(self, p, p_l, p_t, v_t, field: ObstacleField, memory, leader_memory, gains, *,
+                               trigger=None):
+        """:func:`vapf_env.clusters.follower_cluster_latch`: (the followers' latch and cluster memory
+        ``(B, N, M)`` int8 each, switched ``(B, N)`` bool)."""
         raise NotImplementedError
 
     # ------------------------------------------------------------------ dynamics, geometry, targets
@@ -132,9 +152,10 @@ class Backend:
         raise NotImplementedError
 
     def advance(self, ctx, state, leader_field: ObstacleField, follower_accel, leader_accel,
-                obstacles_move: bool) -> step.Advanced:
+                obstacles_move: bool, stall_timer=None) -> step.Advanced:
         """:func:`vapf_env.step.advance` of ``state`` with ``follower_accel`` ``(B, N, 3)`` [m/s²] and
-        (leader agents only) ``leader_accel`` ``(B, 3)``."""
+        (leader agents only) ``leader_accel`` ``(B, 3)``; ``stall_timer`` ``(B,)`` [s] the leader's
+        stall timer for its stall escape (None: none)."""
         raise NotImplementedError
 
     def finish(self, ctx, prev, new, moved: step.Advanced, metrics_acc: metrics.MetricsAccumulator, goal_pos,
@@ -155,6 +176,9 @@ class NumpyBackend(Backend):
     avoidance = staticmethod(laws.avoidance)
     leader_control = staticmethod(laws.leader_control)
     any_inside = staticmethod(laws.any_inside)
+    leader_cluster_latch = staticmethod(clusters.leader_cluster_latch)
+    cluster_leader_field = staticmethod(clusters.leader_field)
+    follower_cluster_latch = staticmethod(clusters.follower_cluster_latch)
     integrate = staticmethod(dynamics.integrate)
     flight_and_aircraft = staticmethod(dynamics.flight_and_aircraft)
     collisions = staticmethod(geometry.collisions)
@@ -166,8 +190,8 @@ class NumpyBackend(Backend):
     def step_context(self, config, template, horizon_steps, num_envs, num_followers, num_obstacles):
         return (config, template, int(horizon_steps))
 
-    def advance(self, ctx, state, leader_field, follower_accel, leader_accel, obstacles_move):
-        return step.advance(ctx[0], state, leader_field, follower_accel, leader_accel, obstacles_move)
+    def advance(self, ctx, state, leader_field, follower_accel, leader_accel, obstacles_move, stall_timer=None):
+        return step.advance(ctx[0], state, leader_field, follower_accel, leader_accel, obstacles_move, stall_timer)
 
     def finish(self, ctx, prev, new, moved, metrics_acc, goal_pos, goal_time, fe_state=None):
         config, template, horizon_steps = ctx
@@ -200,9 +224,15 @@ class NumbaBackend(Backend):
     def __init__(self):
         from . import _numba
         from ._numba import arrays, flight, formation_fit, geometry, integration, observation, step, targets
+        from ._numba import clusters as nclusters
         from ._numba import laws as nlaws
 
         self._nb, self._arrays, self._flight, self._fit = _numba, arrays, flight, formation_fit
+        self._clusters = nclusters
+        # (key, field arrays, labels) of the last two cluster labels (they are asked for the
+        # followers' envelopes and the leader's grown ones in turn)
+        self._labels_memo = None
+        self._labels_memo2 = None
         self._geometry, self._integration, self._laws = geometry, integration, nlaws
         self._obs, self._step, self._targets = observation, step, targets
 
@@ -260,7 +290,7 @@ class NumbaBackend(Backend):
         return (out[0], out[1], out[2]), out[3], (out[4], out[5], out[6])
 
     def avoidance(self, p, v, f_des, field, latch, gains, *, floor, r_drone, floor_length, vortex=True,
-                  min_speed=0.05, lean=None):
+                  min_speed=0.05, lean=None, keep_vertical=False):
         if lean is not None and np.shape(lean) != np.shape(f_des):
             raise ValueError(f"avoidance: lean must have F_des's shape {np.shape(f_des)}, got {np.shape(lean)}")
         p = _points(p)
@@ -272,14 +302,14 @@ class NumbaBackend(Backend):
         mu, inside = np.empty((b, a, 3)), np.empty((b, a, m), dtype=bool)
         new_latch = np.empty((b, a, m), dtype=np.int8) if vortex else latch  # (not written without the vortex)
         c = self._arrays.avoid(gains, vortex=vortex, floor=floor, r_drone=r_drone, floor_length=floor_length,
-                               min_speed=min_speed)
+                               min_speed=min_speed, keep_vertical=keep_vertical)
         self._nb.launch(self._laws.avoidance, b, p, exact(v, p.shape), f_des,
                         f_des if lean is None else exact(lean, p.shape), f, exact(latch, (b, a, m), np.int8), c, mu,
                         new_latch if vortex else inside.view(np.int8), inside)
         return mu, new_latch, inside
 
     def leader_control(self, mode, p_l, v_l, p_t, v_t, field, latch, gains, *, floor, r_drone, floor_length,
-                       min_speed=0.05):
+                       min_speed=0.05, escape=None):
         if mode not in laws.LAW_MODES:
             raise ValueError(f"leader_control: mode must be one of {laws.LAW_MODES}, got {mode!r}")
         p_l = np.asarray(p_l, dtype=np.float64)
@@ -290,16 +320,24 @@ class NumbaBackend(Backend):
         f = self._field(field, b)
         m = f[0].shape[1]
         latch = exact(latch, (b, m), np.int8)
+        keep_vertical, escapes = laws.law_options(mode)
+        memory = None
+        if mode == "composite":  # its envelopes and its cluster memory (vapf_env.clusters)
+            field, grow, labels = self.cluster_leader_field(field, gains, clusters.leader_goal(exact(p_t, (b, 3)),
+                                                                                            exact(v_t, (b, 3))))
+            f = self._field(field, b)
+            latch, memory = self.leader_cluster_latch(p_l, p_t, v_t, field, latch, gains,
+                                                      trigger=escape if escapes else None, grow=grow, labels=labels)
         vortex = mode != "conventional"
         work = arrays.LeaderArrays(np.empty((b, 1, 3)), np.empty((b, 1, 3)), np.empty((b, 1, 3)),
                                    np.empty((b, 1, m), dtype=bool))
         new_latch = np.empty((b, m), dtype=np.int8) if vortex else latch  # (not written without the vortex)
         gl = (float(gains.k_t), float(gains.k_m), float(gains.d), bool(gains.undamped_sense))  # a LeaderGains
         c = arrays.avoid(gains, vortex=vortex, floor=floor, r_drone=r_drone, floor_length=floor_length,
-                         min_speed=min_speed)
+                         min_speed=min_speed, keep_vertical=keep_vertical)
         self._nb.launch(self._laws.leader_control, b, p_l[:, None], exact(v_l, (b, 3))[:, None], exact(p_t, (b, 3)),
                         exact(v_t, (b, 3)), f, latch[:, None], gl, c, tuple(work), new_latch[:, None])
-        return work.mu[:, 0], new_latch, work.inside[:, 0]
+        return work.mu[:, 0], new_latch if memory is None else memory, work.inside[:, 0]
 
     def any_inside(self, points, field, delta0):
         p = _points(points)
@@ -307,6 +345,82 @@ class NumbaBackend(Backend):
         self._geometry.inside_any(p[:, :-1], p[:, -1], self._field(field, p.shape[0]), float(delta0), out,
                                   (0, p.shape[0]))
         return out
+
+    def _labels(self, f: tuple, delta0: float, width: float) -> np.ndarray:
+        """The cluster labels ``(B, M)`` of the envelopes ``f`` (a plain ObstacleField tuple), from the
+        last call's where the same arrays come again (a State's arrays are never written in place, and
+        a core carries static obstacles' arrays from step to step, so their clusters are computed once
+        an episode; moving ones are re-clustered at every step)."""
+        return self._labels_entry(f, delta0, width)[2]
+
+    def _labels_entry(self, f: tuple, delta0: float, width: float) -> list:
+        """The memo entry [key, arrays, labels, {inflate: spacing}] of :meth:`_labels`."""
+        key = (float(delta0), float(width))
+        for hit in (self._labels_memo, self._labels_memo2):
+            if hit is not None and hit[0] == key and all(x is y for x, y in zip(hit[1], f[:4])):
+                return hit
+        out = np.empty(f[1].shape, dtype=np.int64)
+        self._nb.launch(self._clusters.cluster_labels, out.shape[0], f, float(delta0), float(width), out)
+        entry = [key, f[:4], out, {}]
+        self._labels_memo2, self._labels_memo = self._labels_memo, entry
+        return entry
+
+    def cluster_leader_field(self, field, gains, goal):
+        b = np.shape(field.a)[0]
+        f = self._field(field, b)
+        entry = self._labels_entry(f, gains.delta0, clusters.CLUSTER_WIDTH * gains.r_a)
+        labels, inflate = entry[2], float(clusters.CLUSTER_INFLATE * gains.r_a)
+        spacing = entry[3].get(inflate)
+        if spacing is None:  # the goal-free part, memoised with the clusters
+            spacing = entry[3][inflate] = np.empty(f[1].shape)
+            self._nb.launch(self._clusters.cluster_spacing, b, f, labels, inflate, spacing)
+        a, grow = np.empty(f[1].shape), np.empty(f[1].shape)
+        self._nb.launch(self._clusters.cluster_grow, b, f, spacing, self._nb.exact(goal, (b, 3)),
+                        float(gains.delta0), a, grow)
+        return ObstacleField(f[0], a, f[2], f[3], f[4]), grow, labels
+
+    def _cluster_latch(self, p, goal, origin, field, memory, shared, trigger, gains, margin, labels=None):
+        """The cluster kernel on agents ``p`` going to ``goal`` ``(B, 3)`` shifted by their offsets from
+        ``origin`` ``(B, 3)`` (None: not shifted); ``margin`` a number or ``(B, M)`` [m]; ``labels`` the
+        clusters (None: ``field``'s)."""
+        p = _points(p)
+        b, a = p.shape[:2]
+        exact = self._nb.exact
+        f = self._field(field, b)
+        m = f[0].shape[1]
+        out, latch = np.empty((b, a, m), dtype=np.int8), np.empty((b, a, m), dtype=np.int8)
+        switched = np.zeros((b, a), dtype=bool)
+        trig = np.zeros((b, 0), dtype=bool) if trigger is None else exact(trigger, (b, a), bool)
+        width = clusters.CLUSTER_WIDTH * gains.r_a
+        if labels is None:
+            labels = self._labels(f, gains.delta0, width)
+        origin = np.empty((b, 0)) if origin is None else exact(origin, (b, 3))
+        self._nb.launch(self._clusters.cluster_latch, b, p, exact(goal, (b, 3)), origin, f, labels,
+                        exact(memory, (b, a, m), np.int8), shared, trig, (float(gains.delta0), float(width)),
+                        exact(margin, (b, m)), out, latch, switched)
+        return latch, out, switched
+
+    def leader_cluster_latch(self, p_l, p_t, v_t, field, memory, gains, *, trigger=None, grow=None, labels=None):
+        p_l = np.asarray(p_l, dtype=np.float64)
+        b = p_l.shape[0]
+        goal = clusters.leader_goal(self._nb.exact(p_t, (b, 3)), self._nb.exact(v_t, (b, 3)))
+        memory = np.asarray(memory, dtype=np.int8)
+        half = 0.5 * (clusters.CLUSTER_WIDTH * gains.r_a)
+        latch, out, _ = self._cluster_latch(p_l[:, None], goal, None, field, memory[:, None],
+                                            np.zeros((b, 0), np.int8),
+                                            None if trigger is None else np.asarray(trigger, dtype=bool)[:, None],
+                                            gains, half if grow is None else half - grow,
+                                            None if labels is None else self._nb.exact(labels, (b, np.shape(field.a)[1]),
+                                                                                        np.int64))
+        return latch[:, 0], out[:, 0]
+
+    def follower_cluster_latch(self, p, p_l, p_t, v_t, field, memory, leader_memory, gains, *, trigger=None):
+        p = _points(p)
+        b = p.shape[0]
+        exact = self._nb.exact
+        goal = clusters.leader_goal(exact(p_t, (b, 3)), exact(v_t, (b, 3)))  # shifted: clusters.follower_goal
+        m = np.shape(field.center)[1]
+        return self._cluster_latch(p, goal, p_l, field, memory, exact(leader_memory, (b, m), np.int8), trigger, gains, 0.0)
 
     def integrate(self, p, v, mu, *, dt, a_max, v_max, substeps=1):
         if isinstance(substeps, bool) or not isinstance(substeps, (int, np.integer)) or substeps < 1:
@@ -387,8 +501,8 @@ class NumbaBackend(Backend):
     def step_context(self, config, template, horizon_steps, num_envs, num_followers, num_obstacles):
         return self._step.StepContext(config, template, horizon_steps, num_envs, num_followers, num_obstacles)
 
-    def advance(self, ctx, state, leader_field, follower_accel, leader_accel, obstacles_move):
-        return ctx.advance(state, leader_field, follower_accel, leader_accel, obstacles_move)
+    def advance(self, ctx, state, leader_field, follower_accel, leader_accel, obstacles_move, stall_timer=None):
+        return ctx.advance(state, leader_field, follower_accel, leader_accel, obstacles_move, stall_timer)
 
     def finish(self, ctx, prev, new, moved, metrics_acc, goal_pos, goal_time, fe_state=None):
         error = None if ctx.planar else self.formation_error(new.pos - new.leader_pos[:, None, :], ctx.template,

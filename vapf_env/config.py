@@ -304,8 +304,9 @@ class EnvConfig(_Serialisable):
         v_max: norm limit of every drone's speed [m/s].
         substeps: semi-implicit Euler substeps per env step.
         envelope: ``"ellipsoid"`` (minimum-volume, default) or ``"sphere"`` (circumscribed).
-        leader: virtual leader controller: ``"composite"``, ``"composite-paper"`` (the paper's
-            per-cylinder latch as published, docs/design.md), ``"conventional"``, ``"rigid"``
+        leader: virtual leader controller: ``"composite"`` (the side shared per obstacle cluster,
+            docs/design.md), ``"composite-paper"`` (the paper's per-cylinder latch as published),
+            ``"conventional"``, ``"rigid"``
             (envelopes inflated by r_a) or ``"agent"`` (an RL agent named ``"leader"``).
         floor_length: ℓ_f of the floor clearance δ_f = (z - r_drone)/ℓ_f [m].
         mass: drone mass for the aircraft mapping [kg].

@@ -306,7 +306,7 @@ class FormationCore:
         prev = self.state
         if self._leader_law:
             moved = self.backend.advance(self._ctx, prev, prev.obstacle_field(self._leader_inflate), follower_accel,
-                                         None, self._obstacles_move)
+                                         None, self._obstacles_move, self.metrics.stall_timer[:, -1])
         else:
             _check_leader_accel(self.config, leader_accel)
             moved = self.backend.advance(self._ctx, prev, None, follower_accel, leader_accel, self._obstacles_move)

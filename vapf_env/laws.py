@@ -11,7 +11,8 @@ or the leader as ``A = 1``), ``M`` obstacles. Vectors have a trailing axis of 3
 (x, y, z; z up). All forces are accelerations in m/s² (unit mass).
 
 Latch codes (:data:`LATCH_NONE` ...) record the plane and sense that a drone
-chose when it entered an obstacle's influence region.
+chose when it entered an obstacle's influence region; the flag :data:`LATCH_ESCAPED` marks a code
+that a stall escape set (:func:`escape_latch`), and ``latch & LATCH_CODE`` is the code itself.
 """
 
 from __future__ import annotations
@@ -27,7 +28,8 @@ __all__ = [
     "ObstacleField", "norm", "clip_norm", "normalised", "leader_force", "follower_force",
     "envelope_axes", "obstacle_field", "clearance", "floor_clearance", "barrier",
     "travel_direction", "horizontal_tangent", "vertical_tangent", "choose_avoidance",
-    "update_latch", "avoidance", "leader_control", "any_inside", "LAW_MODES",
+    "update_latch", "avoidance", "leader_control", "any_inside", "LAW_MODES", "LATCH_ESCAPED", "LATCH_CODE",
+    "law_options", "escape_trigger", "escape_latch", "LATCH_PASS",
 ]
 
 #: the leader modes :func:`leader_control` runs (an agent leader has no law)
@@ -38,6 +40,17 @@ LATCH_H_POS = 1  # horizontal vortex, counter-clockwise seen from above
 LATCH_H_NEG = 2  # horizontal vortex, clockwise
 LATCH_V_POS = 3  # vertical vortex, over the top
 LATCH_V_NEG = 4  # vertical vortex, under the bottom
+LATCH_PASS = 5  # latched, rotation off: a cluster whose way to the goal is clear (vapf_env.clusters)
+LATCH_CODE = 7  # mask of the code in a latch entry
+LATCH_ESCAPED = 8  # flag: a stall escape set this code
+
+
+def law_options(mode: str) -> tuple[bool, bool]:
+    """(keep_vertical, escapes) of the leader mode or expert law ``mode``: ``composite`` (which also
+    shares its side per obstacle cluster, :mod:`vapf_env.clusters`) keeps its vertical senses
+    (:func:`avoidance`) and escapes stalls (:func:`escape_latch`); the paper's law
+    (``composite-paper``), the rigid leader and the conventional APF do neither."""
+    return (True, True) if mode == "composite" else (False, False)
 
 CLEARANCE_FLOOR = 1e-3  # δ is clipped below at this value
 _EPS = 1e-12
@@ -287,20 +300,69 @@ def choose_avoidance(d, ux, uy, f_des, field: ObstacleField, th, tv):
 
 
 def update_latch(latch, inside, choice):
-    """Keep the latched code while inside; take ``choice`` on entry; clear on exit.
-    All ``(B, A, M)``."""
+    """Keep the latched entry (code and flags) while inside; take ``choice`` on entry; clear on
+    exit. All ``(B, A, M)``."""
     return np.where(inside, np.where(latch == LATCH_NONE, choice, latch), LATCH_NONE).astype(np.int8)
 
 
-def _latched_tangent(latch, th, tv):
-    horiz = (latch == LATCH_H_POS) | (latch == LATCH_H_NEG)
-    sign = np.where((latch == LATCH_H_NEG) | (latch == LATCH_V_NEG), -1.0, 1.0)
+def _latched_tangent(latch, th, tv, kept=None):
+    """The tangent of the latch codes ``latch & LATCH_CODE``; ``kept`` (:func:`_kept_vertical_sign`)
+    replaces the vertical sign where given."""
+    code = latch & LATCH_CODE
+    horiz = (code == LATCH_H_POS) | (code == LATCH_H_NEG)
+    sign = np.where((code == LATCH_H_NEG) | (code == LATCH_V_NEG), -1.0, 1.0)
+    if kept is not None:
+        sign = np.where(horiz, sign, kept)
     return tuple(sign * np.where(horiz, h, v) for h, v in zip(th, tv))
+
+
+def _kept_vertical_sign(latch, d, ux, uy, f_des, under):
+    """The sign that keeps a latched vertical sense what it was chosen to be (docs/design.md,
+    "Vertical senses"): "over" (and "under" where going under is not allowed) is +t_v, "under" −t_v,
+    and the sign is flipped where the drone lies beyond the axis along its heading (ς = d·u > 0)
+    while the obstacle is still ahead of it along F_des (d_xy·F_des,xy < 0): there the heading has
+    turned back (t_v(−u) = −t_v(u)) and the literal tangent would point the other way vertically.
+    ``(B, A, M)``."""
+    code = latch & LATCH_CODE
+    dx, dy, _ = d
+    sigma = dx * ux[:, :, None] + dy * uy[:, :, None]
+    ahead = (dx * f_des[:, :, None, 0] + dy * f_des[:, :, None, 1]) < 0
+    down = (code == LATCH_V_NEG) & under[:, None, :]
+    sign = np.where(down, -1.0, 1.0)
+    return np.where((sigma > 0) & ahead, -sign, sign)
+
+
+def escape_trigger(timer, dt: float, escape_time: float):
+    """Where a stall timer ``(...)`` [s] (the local-minima metric's: time slower than the stall
+    speed while the leader is far from the target) has just reached a whole multiple of
+    ``escape_time`` [s], i.e. k·escape_time ∈ (timer − dt, timer] for some k ≥ 1. ``(...)`` bool."""
+    timer = np.asarray(timer, dtype=float)
+    now = np.floor(timer / escape_time + 1e-9)
+    before = np.floor((timer - dt) / escape_time + 1e-9)
+    return (now >= 1) & (now > before)
+
+
+def escape_latch(latch, trigger):
+    """The stall escape (docs/design.md, "Stall escape"): every latched entry ``(B, A, M)`` of an
+    agent whose ``trigger`` ``(B, A)`` fired is switched, deterministically: a horizontal sense not
+    yet escaped flips (± → ∓); an escaped horizontal one goes over (vertical, over the top); a
+    vertical one goes horizontal counter-clockwise if it is "over", over if it is "under"; the
+    switched entries carry :data:`LATCH_ESCAPED`. Returns (latch ``(B, A, M)`` int8, escaped
+    ``(B, A)`` bool: the agents whose latch was switched)."""
+    code = latch & LATCH_CODE
+    flagged = (latch & LATCH_ESCAPED) != 0
+    act = trigger[:, :, None] & (code != LATCH_NONE)
+    horiz = (code == LATCH_H_POS) | (code == LATCH_H_NEG)
+    flipped = np.where(code == LATCH_H_POS, LATCH_H_NEG, LATCH_H_POS)
+    new = np.where(horiz, np.where(flagged, LATCH_V_POS, flipped),
+                   np.where(code == LATCH_V_POS, LATCH_H_POS, LATCH_V_POS))
+    out = np.where(act, new | LATCH_ESCAPED, latch).astype(np.int8)
+    return out, act.any(axis=2)
 
 
 def avoidance(p, v, f_des, field: ObstacleField, latch, gains: Gains, *, floor: bool,
               r_drone: float, floor_length: float, vortex: bool = True, min_speed: float = 0.05,
-              lean=None):
+              lean=None, keep_vertical: bool = False):
     """Obstacle (and floor) avoidance added to F_des.
 
     ``vortex=False`` is the conventional APF: μ = F_des + Σ_j F_rep,j (+ floor).
@@ -316,6 +378,11 @@ def avoidance(p, v, f_des, field: ObstacleField, latch, gains: Gains, *, floor: 
     out because it points backwards whenever a drone moves faster than its pull would hold it:
     a leader cruising above k_t·d/k_m then picks the sense that leads back, and is held between
     two cylinders once it slows (measured: leader-follower, forest seed 30; see docs/design.md).
+
+    ``keep_vertical`` keeps a latched vertical sense what it was chosen to be: an "over" never
+    points down while the obstacle is still ahead, "under" only where going under is allowed
+    (:func:`_kept_vertical_sign`); False is the paper's tangent, recomputed from the heading.
+    Latch entries may carry :data:`LATCH_ESCAPED` (kept while inside, cleared on exit).
 
     Args:
         p, v, f_des: ``(B, A, 3)``; field: envelopes ``(B, M)``; latch: ``(B, A, M)`` int8
@@ -342,9 +409,10 @@ def avoidance(p, v, f_des, field: ObstacleField, latch, gains: Gains, *, floor: 
         tv = vertical_tangent(d, ux, uy, field.a, field.b)
         choice = choose_avoidance(d, ux, uy, lean, field, th, tv)
         latch = update_latch(latch, inside, choice)
-        t = _latched_tangent(latch, th, tv)
+        kept = _kept_vertical_sign(latch, d, ux, uy, f_des, field.under_allowed) if keep_vertical else None
+        t = _latched_tangent(latch, th, tv, kept)
         approach = inside & ((d[0] * f_des[:, :, None, 0] + d[1] * f_des[:, :, None, 1]
-                              + d[2] * f_des[:, :, None, 2]) < 0)
+                              + d[2] * f_des[:, :, None, 2]) < 0) & ((latch & LATCH_CODE) != LATCH_PASS)
         mag = np.where(approach, norm(f_des)[:, :, None] * gains.delta0**2
                        * (1.0 / delta - 1.0 / gains.delta0), 0.0)
         fx = fx + mag * t[0]
@@ -363,22 +431,36 @@ def avoidance(p, v, f_des, field: ObstacleField, latch, gains: Gains, *, floor: 
 
 
 def leader_control(mode: str, p_l, v_l, p_t, v_t, field: ObstacleField, latch, gains: Gains, *,
-                   floor: bool, r_drone: float, floor_length: float, min_speed: float = 0.05):
+                   floor: bool, r_drone: float, floor_length: float, min_speed: float = 0.05, escape=None):
     """The virtual leader's controller for ``mode`` in :data:`LAW_MODES`: ``composite``,
-    ``composite-paper`` (the same law today, kept as the paper's literal reading), ``conventional``
-    or ``rigid`` (composite on envelopes already inflated by r_a; pass such a ``field``).
+    ``composite-paper`` (the paper's law as published), ``conventional`` or ``rigid`` (the paper's
+    composite law on envelopes already inflated by r_a; pass such a ``field``).
 
-    Args: p_l, v_l, p_t, v_t: ``(B, 3)``; latch: ``(B, M)``.
+    ``composite`` avoids the clusters' grown envelopes (:func:`vapf_env.clusters.leader_field`),
+    takes its latch from its cluster memory (:func:`vapf_env.clusters.leader_cluster_latch`, where
+    ``escape`` ``(B,)`` bool, the leader's :func:`escape_trigger`, switches the side of the clusters
+    it is in), keeps its vertical senses, and returns its memory as the latch.
+
+    Args: p_l, v_l, p_t, v_t: ``(B, 3)``; latch: ``(B, M)``; escape: ``(B,)`` bool or None.
     Returns: (μ_l ``(B, 3)``, latch ``(B, M)``, inside ``(B, M)``).
     """
     if mode not in LAW_MODES:
         raise ValueError(f"leader_control: mode must be one of {LAW_MODES}, got {mode!r}")
+    keep_vertical, escapes = law_options(mode)
+    memory = None
+    if mode == "composite":  # the side per cluster, kept in the latch as the leader's memory
+        from . import clusters
+
+        field, grow, labels = clusters.leader_field(field, gains, clusters.leader_goal(p_t, v_t))
+        latch, memory = clusters.leader_cluster_latch(p_l, p_t, v_t, field, latch, gains,
+                                                      trigger=escape if escapes else None, grow=grow, labels=labels)
     f_l, f_a = leader_force(p_l, v_l, p_t, v_t, gains, with_lean=True)
     mu, latch, inside = avoidance(p_l[:, None], v_l[:, None], f_l[:, None], field, latch[:, None], gains,
                                   floor=floor, r_drone=r_drone, floor_length=floor_length,
                                   vortex=mode != "conventional", min_speed=min_speed,
-                                  lean=f_a[:, None] if gains.undamped_sense else None)
-    return mu[:, 0], latch[:, 0], inside[:, 0]
+                                  lean=f_a[:, None] if gains.undamped_sense else None,
+                                  keep_vertical=keep_vertical)
+    return mu[:, 0], latch[:, 0] if memory is None else memory, inside[:, 0]
 
 
 def any_inside(points, field: ObstacleField, delta0: float):

@@ -24,7 +24,7 @@ METRIC_NAMES = (
     "path_length", "leader_path_length", "formation_error_mean", "formation_error_max",
     "reconfiguration_time", "local_minima", "collisions", "min_clearance", "min_separation",
     "separation_variation", "success", "time_to_goal", "heading_rate_rms", "pitch_rate_rms",
-    "control_effort", "max_bank_angle", "episode_length", "episode_time",
+    "control_effort", "max_bank_angle", "episode_length", "episode_time", "stall_escapes",
 )
 
 
@@ -408,6 +408,7 @@ class MetricArrays(NamedTuple):
     stall_timer: np.ndarray    # (B, N + 1) how long each follower and the leader has been slow [s]
     stall_counted: np.ndarray  # (B, N + 1) bool: the current stall is counted
     stalls: np.ndarray         # (B,) int64 stall events
+    escapes: np.ndarray        # (B,) int64 stall-escape triggers (a stall timer reached a multiple of stall_time / 2)
     collisions: np.ndarray     # (B,) int64 steps with a collision
     min_clear: np.ndarray      # (B,) min clearance to the cylinders [m] (inf: none)
     min_sep: np.ndarray        # (B,) min pair distance [m] (inf: none)
@@ -435,7 +436,8 @@ def _initial_arrays(b: int, n: int) -> MetricArrays:
         err_last=np.zeros(b), steps=np.zeros(b, dtype=np.int64), time=np.zeros(b), t_exit=np.full(b, nan),
         run_start=np.full(b, nan), formed_start=np.full(b, nan), reconf=np.full(b, nan),
         stall_timer=np.zeros((b, n + 1)), stall_counted=np.zeros((b, n + 1), dtype=bool),
-        stalls=np.zeros(b, dtype=np.int64), collisions=np.zeros(b, dtype=np.int64), min_clear=np.full(b, np.inf),
+        stalls=np.zeros(b, dtype=np.int64), escapes=np.zeros(b, dtype=np.int64),
+        collisions=np.zeros(b, dtype=np.int64), min_clear=np.full(b, np.inf),
         min_sep=np.full(b, np.inf), pair_sum=np.zeros((b, p)), pair_min=np.full((b, p), np.inf),
         pair_max=np.full((b, p), -np.inf), heading_sq=np.zeros(b), pitch_sq=np.zeros(b), rate_count=np.zeros(b),
         prev_alpha=np.zeros((b, n)), prev_beta=np.zeros((b, n)), prev_moving=np.zeros((b, n), dtype=bool),
@@ -519,6 +521,10 @@ class MetricsAccumulator:
         new = slow & (a.stall_timer >= self.stall_time - 1e-9) & ~a.stall_counted
         a.stalls[...] += new.sum(axis=1)
         a.stall_counted[...] |= new
+        # stall-escape triggers: the moments the composite law switches sides (laws.escape_trigger)
+        now = np.floor(a.stall_timer / (0.5 * self.stall_time) + 1e-9)
+        before = np.floor((a.stall_timer - dt) / (0.5 * self.stall_time) + 1e-9)
+        a.escapes[...] += ((now >= 1) & (now > before)).sum(axis=1)
         # safety
         a.collisions[...] += collided
         if clearance.shape[2]:
@@ -571,6 +577,7 @@ class MetricsAccumulator:
                 "formation_error_max": self.err_max.copy(),
                 "reconfiguration_time": self.reconf.copy(),
                 "local_minima": self.stalls.copy(),
+                "stall_escapes": self.escapes.copy(),
                 "collisions": self.collisions.copy(),
                 "min_clearance": np.where(np.isinf(self.min_clear), np.nan, self.min_clear),
                 "min_separation": np.where(np.isinf(self.min_sep), np.nan, self.min_sep),

@@ -27,7 +27,8 @@ from .geometry import collisions
 from .metrics import MetricsAccumulator, StepMeasures, formation_error
 from .scenarios import target_state
 
-__all__ = ["Advanced", "StepResult", "advance", "finish", "shaped_reward", "leader_inflate", "leader_law"]
+__all__ = ["Advanced", "StepResult", "advance", "finish", "shaped_reward", "leader_inflate", "leader_law",
+           "escape_time", "leader_escape"]
 
 
 class Advanced(NamedTuple):
@@ -77,7 +78,22 @@ def leader_inflate(config) -> float:
     return float(config.gains.r_a) if config.leader == "rigid" else 0.0
 
 
-def advance(config, state, leader_field, follower_accel, leader_accel, obstacles_move: bool) -> Advanced:
+def escape_time(config) -> float:
+    """The stall-escape period [s]: half the stall time of the local-minima metric, so that the
+    composite law switches sides before a stall is counted (docs/design.md, "Stall escape")."""
+    return 0.5 * float(config.stall_time)
+
+
+def leader_escape(config, stall_timer):
+    """The virtual leader's stall-escape trigger ``(B,)`` bool from the metric accumulator's leader
+    stall timer ``stall_timer`` ``(B,)`` [s] (None: never)."""
+    if stall_timer is None:
+        return None
+    return laws.escape_trigger(stall_timer, config.dt, escape_time(config))
+
+
+def advance(config, state, leader_field, follower_accel, leader_accel, obstacles_move: bool,
+            stall_timer=None) -> Advanced:
     """Advance every lane of ``state`` by one env step of ``dt``.
 
     Args:
@@ -88,13 +104,15 @@ def advance(config, state, leader_field, follower_accel, leader_accel, obstacles
         leader_accel: ``(B, 3)`` commanded leader μ where the leader is an agent, else None
             (the leader law computes it).
         obstacles_move: False where no obstacle has a velocity (the centre array is carried).
+        stall_timer: ``(B,)`` [s] the metric accumulator's leader stall timer, for the composite
+            leader's stall escape (:func:`leader_escape`); None: no escape.
     """
     c = config
     if leader_law(c):
         leader_accel, latch, _ = laws.leader_control(
             c.leader, state.leader_pos, state.leader_vel, state.target_pos, state.target_vel, leader_field,
             state.leader_latch, c.gains, floor=c.floor, r_drone=c.r_drone, floor_length=c.floor_length,
-            min_speed=c.stall_speed)
+            min_speed=c.stall_speed, escape=leader_escape(c, stall_timer))
     else:
         latch = state.leader_latch
     pos, vel, mu = integrate(state.pos, state.vel, follower_accel, dt=c.dt, a_max=c.a_max, v_max=c.v_max,

@@ -101,9 +101,11 @@ def test_behaviour_clone_fits_the_teacher():
         return float(np.sqrt(np.mean(np.square(errs))))
 
     before = label_error()
-    # 600 steps a round: the last one's returns (γ = 0.99) leave 200 steps for the critic
-    hist = behaviour_clone(model, venv, teacher, 4 * 3 * 1200, rounds=2, epochs=15, batch_size=512, seed=0)
-    assert [h["round"] for h in hist] == [0, 1] and hist[-1]["samples"] == 4 * 3 * 1200
+    # 400 steps a round: the last one's returns (γ = 0.99) leave 200 steps for the critic. Three
+    # DAgger rounds: on the cluster-sense expert two left loss/teacher_rms² at 0.24 (measured;
+    # 0.14 after three), the side a cluster is passed on being outside these observations.
+    hist = behaviour_clone(model, venv, teacher, 4 * 3 * 1200, rounds=3, epochs=15, batch_size=512, seed=0)
+    assert [h["round"] for h in hist] == [0, 1, 2] and hist[-1]["samples"] == 4 * 3 * 1200
     assert hist[-1]["loss"] < 0.2 * hist[-1]["teacher_rms"] ** 2 and np.isfinite(hist[-1]["value_loss"])
     after = label_error()
     assert after < 0.5 * before, (before, after)

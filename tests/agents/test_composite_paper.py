@@ -11,6 +11,7 @@ import pytest
 
 from agents import EXPERTS, CompositePaperVAPF
 from train.eval import expand_policies, make_policy, rollout
+from vapf_env.backend import get_backend
 
 GOLDEN = json.loads((Path(__file__).parent / "data" / "composite_paper_table3.json").read_text())["records"]
 #: the Table 3 metrics: compared for equality
@@ -32,10 +33,16 @@ def _by_scenario():
 
 @pytest.mark.parametrize("scenario, records", _by_scenario(), ids=[s for s, _ in _by_scenario()])
 def test_composite_paper_reproduces_the_published_law(scenario, records):
+    """Exactly on the numba backend (the records' own); on the numpy one the N > 6 formation error is
+    equal to rounding only (docs/design.md, "Two backends")."""
     res, _ = rollout(scenario, CompositePaperVAPF(), [r["seed"] for r in records])
+    exact = get_backend().name == "numba" or scenario != "hexagon9"
     for want, got in zip(records, res):
         for key in TABLE3:
-            assert _same(want[key], got[key]), (scenario, want["seed"], key, want[key], got[key])
+            if exact or not isinstance(want[key], float):
+                assert _same(want[key], got[key]), (scenario, want["seed"], key, want[key], got[key])
+            else:
+                assert got[key] == pytest.approx(want[key], rel=1e-12), (scenario, want["seed"], key)
         for key, value in want.items():  # the rest: to rounding (the flight angles are within 1 ulp)
             if key in TABLE3 or key in ("scenario", "seed") or value is None:
                 continue
@@ -47,4 +54,4 @@ def test_composite_paper_is_a_policy_name():
     assert EXPERTS["composite-paper"] is CompositePaperVAPF
     assert CompositePaperVAPF.leader_mode == "composite-paper"
     assert expand_policies(["composite-paper,conventional"]) == ["composite-paper", "conventional"]
-    assert "composite-paper" not in expand_policies(["all"])
+    assert expand_policies(["all"]) == ["composite", "composite-paper", "conventional", "leader-follower"]

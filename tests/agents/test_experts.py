@@ -11,7 +11,7 @@ import math
 import numpy as np
 import pytest
 
-from agents import CompositeVAPF, ConventionalAPF, LeaderFollower
+from agents import CompositePaperVAPF, CompositeVAPF, ConventionalAPF, LeaderFollower
 from vapf_env import laws
 from vapf_env.config import Gains
 from vapf_env.core import FormationCore
@@ -151,8 +151,9 @@ def _nrm(a):
 
 
 def ref_composite(pos, vel, lpos, lvel, obstacles, latch_in, g: Gains, *, r_drone, floor, floor_length,
-                  envelope="ellipsoid", min_speed=0.05):
-    """One drone at a time, plain Python: returns (μ per drone, latch per drone and obstacle)."""
+                  envelope="ellipsoid", min_speed=0.05, keep_vertical=False):
+    """One drone at a time, plain Python: returns (μ per drone, latch per drone and obstacle).
+    ``keep_vertical``: the composite law's kept vertical senses (False: the paper's law)."""
     n_drones = len(pos)
     mus, latches = [], []
     for n in range(n_drones):
@@ -223,6 +224,10 @@ def ref_composite(pos, vel, lpos, lvel, obstacles, latch_in, g: Gains, *, r_dron
             row.append(code)
             t = th if code in (laws.LATCH_H_POS, laws.LATCH_H_NEG) else tv
             sign = -1.0 if code in (laws.LATCH_H_NEG, laws.LATCH_V_NEG) else 1.0
+            if keep_vertical and code in (laws.LATCH_V_POS, laws.LATCH_V_NEG):
+                sign = -1.0 if (code == laws.LATCH_V_NEG and under) else 1.0
+                if sigma > 0 and d[0] * f[0] + d[1] * f[1] < 0:  # turned back before the axis: keep the sense
+                    sign = -sign
             rot = fmag * g.delta0 ** 2 * (1 / delta - 1 / g.delta0) if _dot(d, f) < 0 else 0.0
             for k in range(3):
                 mu[k] += rep * nhat[k] + rot * sign * t[k]
@@ -270,10 +275,10 @@ OBSTACLES = [((6.0, 0.0, 1.5), 0.5, 3.0, True),   # tall: horizontal vortex, und
              ((8.0, -2.0, 0.8), 0.6, 1.6, True)]  # paper-like
 
 
-def _compare(state, latch_in, obstacles, gains=None):
+def _compare(state, latch_in, obstacles, gains=None, cls=CompositePaperVAPF):
     if gains is not None:  # the env's gains, which the expert takes (one source of truth)
         state = state.replace(config=state.config.replace(gains=gains))
-    expert = CompositeVAPF()
+    expert = cls()
     b, n, m = state.pos.shape[0], state.pos.shape[1], state.num_obstacles
     expert._latch = np.array(latch_in, dtype=np.int8).reshape(b, n, m)
     expert._episode = state.episode_id.copy()
@@ -284,25 +289,27 @@ def _compare(state, latch_in, obstacles, gains=None):
         ref_mu, ref_latch = ref_composite(state.pos[lane].tolist(), state.vel[lane].tolist(),
                                           state.leader_pos[lane].tolist(), state.leader_vel[lane].tolist(),
                                           obstacles, latch_in[lane], expert.gains_for(state), r_drone=c.r_drone,
-                                          floor=c.floor, floor_length=c.floor_length)
+                                          floor=c.floor, floor_length=c.floor_length,
+                                          keep_vertical=laws.law_options(cls.leader_mode)[0])
         np.testing.assert_allclose(mu[lane], np.array(ref_mu), rtol=1e-9, atol=1e-9)
         np.testing.assert_array_equal(expert.latch[lane], np.array(ref_latch))
         codes |= set(np.array(ref_latch).ravel().tolist())
     return codes, mu
 
 
+@pytest.mark.parametrize("cls", [CompositePaperVAPF])
 @pytest.mark.parametrize("undamped_sense", [True, False])
-def test_correspondence_random_states(undamped_sense):
+def test_correspondence_random_states(undamped_sense, cls):
     rng = np.random.default_rng(7)
     lanes = [_random_lane(rng, OBSTACLES) for _ in range(64)]
     state = _make_state(*map(list, zip(*lanes)), obstacles=OBSTACLES)
     zero = [[[0] * 3 for _ in range(3)] for _ in range(64)]
-    codes, _ = _compare(state, zero, OBSTACLES, Gains(undamped_sense=undamped_sense))
+    codes, _ = _compare(state, zero, OBSTACLES, Gains(undamped_sense=undamped_sense), cls)
     # every branch is exercised: outside, both planes and both senses
     assert codes >= {laws.LATCH_NONE, laws.LATCH_H_POS, laws.LATCH_H_NEG, laws.LATCH_V_POS, laws.LATCH_V_NEG}
     # a pre-set latch is kept while inside and cleared outside
     held = rng.integers(1, 5, size=(64, 3, 3)).tolist()
-    _compare(state, held, OBSTACLES, Gains(undamped_sense=undamped_sense))
+    _compare(state, held, OBSTACLES, Gains(undamped_sense=undamped_sense), cls)
     # normalised output: clip to a_max, norm <= 1
     act = CompositeVAPF()(state)
     assert act.shape == (64, 3, 3) and act.dtype == np.float64
@@ -321,16 +328,45 @@ def test_correspondence_tie_breaks():
         p = [[x0, 0.0, 1.5]] + pos[1:]
         state = _make_state([p], [zeros], [[0.0, 0.0, 1.5]], [[0.0, 0.0, 0.0]], obstacles=[obst])
         codes, _ = _compare(state, [[[0], [0], [0]]], [obst])
-        expert = CompositeVAPF()
+        expert = CompositePaperVAPF()
         expert(state)
         assert expert.latch[0, 0, 0] == want
 
 
+@pytest.mark.parametrize("undamped_sense", [True, False])
+def test_kept_vertical_senses_correspond_to_the_reference(undamped_sense):
+    """The avoidance law with the composite's kept vertical senses, on held latches, against the plain
+    reference with ``keep_vertical``."""
+    rng = np.random.default_rng(11)
+    lanes = [_random_lane(rng, OBSTACLES) for _ in range(64)]
+    state = _make_state(*map(list, zip(*lanes)), obstacles=OBSTACLES)
+    g = Gains(undamped_sense=undamped_sense)
+    held = rng.integers(1, 5, size=(64, 3, 3))
+    c = state.config
+    f_des, lean = laws.follower_force(state.pos, state.vel, state.leader_pos, state.leader_vel, g, with_lean=True)
+    mu, _, _ = laws.avoidance(state.pos, state.vel, f_des, state.obstacle_field(), held.astype(np.int8), g,
+                              floor=c.floor, r_drone=c.r_drone, floor_length=c.floor_length, min_speed=c.stall_speed,
+                              lean=lean if undamped_sense else None, keep_vertical=True)
+    flips = 0
+    for lane in range(64):
+        args = (state.pos[lane].tolist(), state.vel[lane].tolist(), state.leader_pos[lane].tolist(),
+                state.leader_vel[lane].tolist(), OBSTACLES, held[lane].tolist(), g)
+        kw = dict(r_drone=c.r_drone, floor=c.floor, floor_length=c.floor_length)
+        ref_mu, _ = ref_composite(*args, keep_vertical=True, **kw)
+        np.testing.assert_allclose(mu[lane], np.array(ref_mu), rtol=1e-9, atol=1e-9)
+        flips += not np.allclose(ref_composite(*args, **kw)[0], ref_mu)
+    assert flips > 0  # some held vertical sense was kept against the paper's tangent
+
+
 # ----------------------------------------------------------------------------- latch
-def test_latch_held_on_trajectory():
-    core = FormationCore("collinear", num_envs=1, leader="composite")
+@pytest.mark.parametrize("cls", [CompositePaperVAPF, CompositeVAPF])
+def test_latch_held_on_trajectory(cls):
+    """The paper's latch is set exactly while inside a region and held there; the composite's (its
+    cluster memory) is set wherever the drone is inside, changes there at most once (a follower that
+    decided before the leader takes the leader's side), and may outlast the region (the leave rule)."""
+    core = FormationCore("collinear", num_envs=1, leader=cls.leader_mode)
     core.reset(seed=0)
-    expert = CompositeVAPF()
+    expert = cls()
     field_inside, codes = [], []
     for _ in range(400):
         s = core.state
@@ -343,7 +379,10 @@ def test_latch_held_on_trajectory():
             break
     inside = np.stack(field_inside)[:, 0]  # (T, N, M)
     latch = np.stack(codes)[:, 0]
-    np.testing.assert_array_equal(latch == 0, ~inside)
+    if cls is CompositePaperVAPF:
+        np.testing.assert_array_equal(latch == 0, ~inside)
+    else:
+        assert (latch[inside] != 0).all()
     visits = 0
     for n in range(inside.shape[1]):
         for j in range(inside.shape[2]):
@@ -353,7 +392,10 @@ def test_latch_held_on_trajectory():
                     e = k
                     while e < len(inside) and inside[e, n, j]:
                         e += 1
-                    assert len(set(latch[k:e, n, j].tolist())) == 1, "latch changed inside the region"
+                    run = latch[k:e, n, j]
+                    # the composite's follower may switch once from its own side to the leader's
+                    changes = int((run[1:] != run[:-1]).sum())
+                    assert changes <= (0 if cls is CompositePaperVAPF else 1), "latch changed inside the region"
                     visits += e - k > 10
                     k = e
                 else:
@@ -361,10 +403,11 @@ def test_latch_held_on_trajectory():
     assert visits >= 1
 
 
-def test_latch_per_lane_reset_and_idempotent():
-    core = FormationCore("collinear", num_envs=2, leader="composite")
+@pytest.mark.parametrize("cls", [CompositePaperVAPF, CompositeVAPF])
+def test_latch_per_lane_reset_and_idempotent(cls):
+    core = FormationCore("collinear", num_envs=2, leader=cls.leader_mode)
     core.reset(seed=0)
-    expert = CompositeVAPF()
+    expert = cls()
     for _ in range(150):  # until the followers are inside the obstacle's region
         a = expert(core.state)
         core.step(a * core.config.a_max)
@@ -377,11 +420,12 @@ def test_latch_per_lane_reset_and_idempotent():
     stale0 = expert._latch[0].copy()
     core.reset(mask=np.array([False, True]))
     expert(core.state)
-    fresh = CompositeVAPF()
+    fresh = cls()
     fresh(core.state.replace(pos=core.state.pos[1:], vel=core.state.vel[1:]) if False else core.state)
     np.testing.assert_array_equal(expert.latch[1], fresh.latch[1])
     kept = stale0 != 0
-    assert np.all(expert.latch[0][kept & (expert.latch[0] != 0)] == laws.LATCH_V_NEG)
+    if cls is CompositePaperVAPF:  # (the composite's followers take the leader's side again)
+        assert np.all(expert.latch[0][kept & (expert.latch[0] != 0)] == laws.LATCH_V_NEG)
     # re-allocated when the shapes change
     core3 = FormationCore("gap", num_envs=3)
     core3.reset(seed=1)
@@ -463,7 +507,7 @@ def test_env_gain_override_reaches_leader_and_followers_in_a_rollout():
     """A gain sweep's point on ``paper``: k_o = 20, δ0 = 1 set on the env alone gave 28.06 m / 0.740 m
     in v0.1-lab (only the leader saw it); with the expert taking the env's gains, 26.79 m / 0.439 m
     (as setting both did there)."""
-    (rec,), _ = rollout("paper", CompositeVAPF(), [0], k_o=20.0, delta0=1.0)
+    (rec,), _ = rollout("paper", CompositePaperVAPF(), [0], k_o=20.0, delta0=1.0)  # (the law of v0.1-lab)
     assert round(rec["path_length"], 2) == 26.79 and round(rec["formation_error_mean"], 3) == 0.439
     with pytest.raises(ValueError, match="k_o"):
         rollout("paper", CompositeVAPF(Gains()), [0], k_o=20.0)

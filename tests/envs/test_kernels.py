@@ -10,7 +10,7 @@ import copy
 import numpy as np
 import pytest
 
-from vapf_env import dynamics, geometry, laws, metrics, observation, scenarios
+from vapf_env import clusters, dynamics, geometry, laws, metrics, observation, scenarios
 from vapf_env.backend import available_backends, use_backend
 from vapf_env.config import Gains
 from vapf_env.scenarios import TargetSpec, target_path_arrays
@@ -54,7 +54,8 @@ CASES = [(floor, env, infl) for floor in (True, False) for env in ("ellipsoid", 
 @pytest.mark.parametrize("floor,envelope,inflate", CASES)
 @pytest.mark.parametrize("vortex", [True, False])
 @pytest.mark.parametrize("gains", [Gains(), Gains(k_n=0.0)])
-def test_avoidance_kernel_equals_numpy(floor, envelope, inflate, vortex, gains, backend):
+@pytest.mark.parametrize("keep_vertical", [False, True])
+def test_avoidance_kernel_equals_numpy(floor, envelope, inflate, vortex, gains, keep_vertical, backend):
     rng = np.random.default_rng(hash((floor, envelope, inflate, vortex, gains.k_n)) % 2**32)
     b, a, m = 96, 3, 6
     field = _field(rng, b, m, floor=floor, envelope=envelope, inflate=inflate)
@@ -62,11 +63,13 @@ def test_avoidance_kernel_equals_numpy(floor, envelope, inflate, vortex, gains, 
     v = rng.normal(size=(b, a, 3)) * rng.choice([0.0, 0.01, 1.0], size=(b, a, 1))
     f = rng.normal(size=(b, a, 3)) * 3
     f[::7, :, :2] = 0.0  # no horizontal F_des: +x heading for slow drones
-    kw = dict(floor=floor, r_drone=0.1, floor_length=0.8, vortex=vortex, min_speed=0.05)
+    kw = dict(floor=floor, r_drone=0.1, floor_length=0.8, vortex=vortex, min_speed=0.05, keep_vertical=keep_vertical)
     seen = set()
     lean = f + rng.normal(size=(b, a, 3)) * 2  # a sense-picking force that differs from F_des
+    flagged = rng.integers(0, 5, (b, a, m)).astype(np.int8)
+    flagged[flagged > 0] |= laws.LATCH_ESCAPED * rng.integers(0, 2, int((flagged > 0).sum())).astype(np.int8)
     for latch, lw in ((np.zeros((b, a, m), np.int8), None), (np.zeros((b, a, m), np.int8), lean),
-                      (rng.integers(0, 5, (b, a, m)).astype(np.int8), None)):
+                      (rng.integers(0, 5, (b, a, m)).astype(np.int8), None), (flagged, lean)):
         mu1, l1, i1 = backend.avoidance(p, v, f, field, latch, gains, lean=lw, **kw)
         mu2, l2, i2 = laws.avoidance(p, v, f, field, latch, gains, lean=lw, **kw)
         np.testing.assert_allclose(mu1, mu2, **TOL)
@@ -77,7 +80,7 @@ def test_avoidance_kernel_equals_numpy(floor, envelope, inflate, vortex, gains, 
             assert l1 is latch
     assert i1.any() and (~i1).any()
     if vortex:
-        assert seen == {0, 1, 2, 3, 4}
+        assert {0, 1, 2, 3, 4} | {c | laws.LATCH_ESCAPED for c in (1, 2, 3, 4)} == seen
 
 
 def test_avoidance_kernel_degenerate_and_ties(backend):
@@ -104,21 +107,33 @@ def test_leader_control_all_modes(undamped_sense, backend):
     rng = np.random.default_rng(3)
     b, m = 64, 5
     g = Gains(undamped_sense=undamped_sense)
-    for mode in ("composite", "conventional", "rigid"):
+    for mode in laws.LAW_MODES:
         field = _field(rng, b, m, floor=True, envelope="ellipsoid", inflate=g.r_a if mode == "rigid" else 0.0)
         p = _agents_near(rng, field, b, 1)[:, 0]
         v = rng.normal(size=(b, 3))
         t = p + rng.normal(size=(b, 3)) * 3
-        latch = rng.integers(0, 5, (b, m)).astype(np.int8)
-        args = (mode, p, v, t, np.zeros((b, 3)), field, latch, g)
-        kw = dict(floor=True, r_drone=0.1, floor_length=0.8)
-        mu1, l1, i1 = backend.leader_control(*args, **kw)
-        f_l, f_a = laws.leader_force(p, v, t, np.zeros((b, 3)), g, with_lean=True)
-        mu2, l2, i2 = laws.avoidance(p[:, None], v[:, None], f_l[:, None], field, latch[:, None], g,
-                                            vortex=mode != "conventional",
-                                            lean=f_a[:, None] if undamped_sense else None, **kw)
-        np.testing.assert_allclose(mu1, mu2[:, 0], **TOL)
-        assert np.array_equal(l1, l2[:, 0]) and np.array_equal(i1, i2[:, 0])
+        latch = (rng.integers(0, 5, (b, m)) | (laws.LATCH_ESCAPED * rng.integers(0, 2, (b, m)))).astype(np.int8)
+        latch[latch == laws.LATCH_ESCAPED] = 0
+        for escape in (None, rng.random(b) < 0.5):
+            args = (mode, p, v, t, np.zeros((b, 3)), field, latch, g)
+            kw = dict(floor=True, r_drone=0.1, floor_length=0.8)
+            mu1, l1, i1 = backend.leader_control(*args, escape=escape, **kw)
+            keep_vertical, escapes = laws.law_options(mode)
+            start = memory = latch
+            used = field
+            if mode == "composite":
+                used, grow, labels = clusters.leader_field(field, g, clusters.leader_goal(t, np.zeros((b, 3))))
+                start, memory = clusters.leader_cluster_latch(p, t, np.zeros((b, 3)), used, latch, g, trigger=escape,
+                                                              grow=grow, labels=labels)
+            elif escapes and escape is not None:
+                start = laws.escape_latch(latch[:, None], escape[:, None])[0][:, 0]
+            f_l, f_a = laws.leader_force(p, v, t, np.zeros((b, 3)), g, with_lean=True)
+            mu2, l2, i2 = laws.avoidance(p[:, None], v[:, None], f_l[:, None], used, start[:, None], g,
+                                         vortex=mode != "conventional", keep_vertical=keep_vertical,
+                                         lean=f_a[:, None] if undamped_sense else None, **kw)
+            np.testing.assert_allclose(mu1, mu2[:, 0], **TOL)
+            assert np.array_equal(l1, memory if mode == "composite" else l2[:, 0])  # (it returns its memory)
+            assert np.array_equal(i1, i2[:, 0])
 
 
 @pytest.mark.parametrize("n", [2, 3, 9])
@@ -362,18 +377,21 @@ def test_inside_any_kernel_equals_numpy(backend):
     assert np.any(hits) and not np.all(hits)
 
 
-def test_core_rollout_numba_equals_numpy(backend):
-    """A whole core + expert rollout with the backend equals the numpy one to rounding."""
-    from agents import CompositeVAPF
+@pytest.mark.parametrize("scenario,steps,expert", [("forest", 60, "composite"), ("pocket", 700, "composite"),
+                                                   ("wall", 500, "composite")])
+def test_core_rollout_numba_equals_numpy(scenario, steps, expert, backend):
+    """A whole core + expert rollout with the backend equals the numpy one to rounding (in a pocket
+    through the stall escapes of the followers and the leader; at a wall through the cluster sense)."""
+    from agents import EXPERTS
     from vapf_env.core import FormationCore
 
     def run(be):
         with use_backend(be):  # the expert's backend
-            core = FormationCore("forest", num_envs=4, backend=be)
+            ex = EXPERTS[expert]()
+            core = FormationCore(scenario, num_envs=4, backend=be, leader=ex.leader_mode)
             core.reset(seed=2)
-            ex = CompositeVAPF()
             out = []
-            for _ in range(60):
+            for _ in range(steps):
                 res = core.step(ex(core.state) * core.config.a_max)
                 out.append((core.state.pos.copy(), res.reward.copy(), ex.latch.copy(),
                             core.state.leader_latch.copy()))
@@ -387,6 +405,12 @@ def test_core_rollout_numba_equals_numpy(backend):
         assert np.array_equal(l1, l2) and np.array_equal(ll1, ll2)
     for k in ma:
         np.testing.assert_allclose(ma[k], mb[k], rtol=1e-9, atol=1e-9, equal_nan=True)
+    if scenario == "wall":
+        assert sum(ll.any() for _, _, _, ll in a) > 100  # the leader remembers a side for the wall
+    if scenario == "pocket":
+        assert ma["stall_escapes"].sum() > 0
+        assert any((ll & laws.LATCH_ESCAPED).any() for _, _, _, ll in a)  # the leader escaped
+        assert any((l & laws.LATCH_ESCAPED).any() for _, _, l, _ in a)  # and a follower
 
 
 @pytest.mark.parametrize("floor", [True, False])
@@ -576,6 +600,7 @@ def test_metrics_update_kernel_equals_numpy():
     for k in r1:
         np.testing.assert_allclose(r1[k], r2[k], equal_nan=True, **TOL)
     assert np.isfinite(r1["reconfiguration_time"]).any() and (r1["local_minima"] > 0).any()
+    assert (r1["stall_escapes"] > 0).any()
     assert accs[0].formed_for(t).tolist() == pytest.approx(accs[1].formed_for(t).tolist(), abs=1e-12)
 
 
@@ -611,7 +636,7 @@ def test_observation_kernels_equal_numpy(scenario, k, backend):
 
 
 @pytest.mark.parametrize("scenario,leader", [("forest", "composite"), ("random", "conventional"), ("paper", "rigid"),
-                                             ("paper", "agent")])
+                                             ("paper", "agent"), ("wall", "composite")])
 def test_fused_core_step_equals_numpy(scenario, leader, backend):
     """FormationCore.step on the backend (the numba one fuses it into two kernels) equals the numpy
     reference step: rewards, flags, aircraft values and the episode metrics, through collisions

@@ -213,3 +213,25 @@ def test_heading_rate_wraps_across_pi():
     to the same check in test_kernels.py)."""
     heading_wrap_check(lambda acc, dt, m: acc.update(dt, m))
     heading_wrap_check(lambda acc, dt, m: acc.update(dt=dt, **m._asdict()))  # the keyword form
+
+
+@pytest.mark.parametrize("n, radius, at_scaled", [(3, 1.144, 1e-6), (6, 1.279, 1e-6), (9, 1.389, 0.04)])
+def test_the_laws_equilibrium_radius_against_the_template(n, radius, at_scaled):
+    """The unobstructed follower law (Coulomb repulsion against the attraction to the sphere of
+    r_a, damped) settles N followers round a resting leader at its own equilibrium radius: the
+    Thomson template scaled to that radius (for N = 9 up to a 0.035 m spread of the radii), which
+    the formation error at r_a scores as the bias E ≈ (radius − r_a) (docs/metrics.md, "Known bias")."""
+    from vapf_env import dynamics, laws
+    from vapf_env.config import Gains
+    from vapf_env.metrics import thomson_template
+
+    g = Gains()
+    t = thomson_template(n, g.r_a)
+    p = (1.2 * t + np.random.default_rng(0).normal(scale=0.05, size=t.shape))[None]
+    v, lead = np.zeros_like(p), np.zeros((1, 3))
+    for _ in range(8000):
+        p, v, _ = dynamics.integrate(p, v, laws.follower_force(p, v, lead, lead, g), dt=0.02, a_max=6.0, v_max=3.0)
+    r = np.linalg.norm(p[0], axis=1)
+    assert abs(r.mean() - radius) < 1e-3 and np.abs(v).max() < 1e-6
+    assert formation_error(p, t)[0] == pytest.approx(radius - g.r_a, abs=0.01)
+    assert formation_error(p, r.mean() * t)[0] < at_scaled

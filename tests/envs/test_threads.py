@@ -64,7 +64,7 @@ def test_every_parallel_kernel_is_registered():
 
     found = {}
     for mod in ("laws", "geometry", "integration", "flight", "formation_fit", "targets", "metrics", "observation",
-                "step"):
+                "step", "clusters"):
         m = importlib.import_module(f"vapf_env._numba.{mod}")
         found.update({getattr(m, name[:-4]): getattr(m, name) for name in dir(m) if name.endswith("_par")})
     names = {k.__name__ for k in found}

@@ -14,6 +14,8 @@ module                 kernels (numpy reference)
 ``formation_fit``      ``planar_best``, ``planar_error``, ``icp_best`` (:func:`vapf_env.metrics.best_fit`;
                        the ICP with an exact Hungarian assignment and a Jacobi 3×3 SVD: equal to
                        rounding, not bit for bit)
+``clusters``           ``cluster_labels``, ``cluster_latch`` (:mod:`vapf_env.clusters`: the cluster
+                       sense's labels, strips, decision, memory, escape, shared side and gate)
 ``metrics``            ``metrics_update`` (:meth:`vapf_env.metrics.MetricsAccumulator.update`)
 ``observation``        ``observe_followers``, ``observe_leader`` (:mod:`vapf_env.observation`)
 ``step``               ``advance``, ``step_finish`` (:mod:`vapf_env.step`)

@@ -64,12 +64,14 @@ class Avoid(NamedTuple):
     floor_length: float  # ℓ_f [m]
     min_speed: float     # below it the heading comes from F_des [m/s]
     d0sq: float          # δ0²
+    keep_vertical: bool  # latched vertical senses are kept (laws.avoidance's keep_vertical)
 
 
-def avoid(gains, *, vortex: bool, floor: bool, r_drone: float, floor_length: float, min_speed: float) -> tuple:
+def avoid(gains, *, vortex: bool, floor: bool, r_drone: float, floor_length: float, min_speed: float,
+          keep_vertical: bool = False) -> tuple:
     """The plain :class:`Avoid` tuple of ``gains`` (a :class:`vapf_env.config.Gains`) and the env's settings."""
     return (float(gains.delta0), float(gains.k_o), float(gains.k_n), bool(vortex), bool(floor), float(r_drone),
-            float(floor_length), float(min_speed), float(gains.delta0**2))
+            float(floor_length), float(min_speed), float(gains.delta0**2), bool(keep_vertical))
 
 
 class LeaderGains(NamedTuple):

@@ -79,7 +79,7 @@ def avoidance(p, v, f, lean, field, latch, c, mu, latch_out, inside, lanes):
     rotational term.
     """
     center, ax, bx, active, under = field  # an ObstacleField
-    delta0, k_o, k_n, vortex, floor, r_drone, floor_length, min_speed, d0sq = c  # an Avoid
+    delta0, k_o, k_n, vortex, floor, r_drone, floor_length, min_speed, d0sq, keep_vertical = c  # an Avoid
     na = p.shape[1]
     nm = center.shape[1]
     inv_d0 = 1.0 / delta0
@@ -164,9 +164,10 @@ def avoidance(p, v, f, lean, field, latch, c, mu, latch_out, inside, lanes):
                 cy = rep * ny
                 cz = rep * nz
                 if vortex:
-                    code = 0
+                    entry = 0  # the latch entry: the code and its flags (laws.LATCH_CODE, LATCH_ESCAPED)
                     if ins:
-                        code = latch[bi, ai, j]
+                        entry = latch[bi, ai, j]
+                    code = entry & 7
                     horiz = False
                     vert = False
                     if code == 0:
@@ -210,6 +211,7 @@ def avoidance(p, v, f, lean, field, latch, c, mu, latch_out, inside, lanes):
                             tvy = hh * uy / vnrm
                             tvz = vv / vnrm
                     if ins and code == 0:  # entry: plane and sense choice
+                        entry = 0
                         und = under[bi, j]
                         offset = abs(dx * uy - dy * ux)
                         c_h = ax[bi, j] - offset
@@ -223,8 +225,13 @@ def avoidance(p, v, f, lean, field, latch, c, mu, latch_out, inside, lanes):
                         else:
                             dot_v = tvx * lx + tvy * ly + tvz * lz
                             code = 4 if (dot_v < 0 and und) else 3
-                    latch_out[bi, ai, j] = code
+                        entry = code
+                    latch_out[bi, ai, j] = entry
                     sign = -1.0 if (code == 2 or code == 4) else 1.0
+                    if keep_vertical and (code == 3 or code == 4):  # laws._kept_vertical_sign
+                        sign = -1.0 if (code == 4 and under[bi, j]) else 1.0
+                        if (dx * ux + dy * uy) > 0 and (dx * fx + dy * fy) < 0:
+                            sign = -sign
                     if code == 1 or code == 2:
                         tx = sign * thx
                         ty = sign * thy
@@ -234,7 +241,7 @@ def avoidance(p, v, f, lean, field, latch, c, mu, latch_out, inside, lanes):
                         ty = sign * tvy
                         tz = sign * tvz
                     mag = 0.0
-                    if ins and (dx * fx + dy * fy + dz * fz) < 0:
+                    if ins and code != 5 and (dx * fx + dy * fy + dz * fz) < 0:  # (5: laws.LATCH_PASS)
                         if not have_nf:
                             nf = math.sqrt(fx * fx + fy * fy + fz * fz)
                             have_nf = True

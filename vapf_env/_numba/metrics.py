@@ -24,7 +24,8 @@ def metrics_update(c, m, acc, lanes):
     a = MetricArrays(*acc)
     path, leader_path, err_sum, err_max, err_last = a.path, a.leader_path, a.err_sum, a.err_max, a.err_last
     steps, time_acc, t_exit, run_start, formed_start = a.steps, a.time, a.t_exit, a.run_start, a.formed_start
-    reconf, stall_timer, stall_counted, stalls = a.reconf, a.stall_timer, a.stall_counted, a.stalls
+    reconf, stall_timer, stall_counted, stalls, escapes = a.reconf, a.stall_timer, a.stall_counted, a.stalls, a.escapes
+    half = 0.5 * stall_time
     collisions, min_clear, min_sep, pair_sum = a.collisions, a.min_clear, a.min_sep, a.pair_sum
     pair_min, pair_max, heading_sq, pitch_sq = a.pair_min, a.pair_max, a.heading_sq, a.pitch_sq
     rate_count, prev_alpha, prev_beta, prev_moving = a.rate_count, a.prev_alpha, a.prev_beta, a.prev_moving
@@ -75,6 +76,7 @@ def metrics_update(c, m, acc, lanes):
         # stalls
         far = leader_far[bi]
         cnt = 0
+        esc = 0
         for k in range(na):
             slow = (speed_all[bi, k] < stall_speed) and far
             if slow:
@@ -86,7 +88,13 @@ def metrics_update(c, m, acc, lanes):
             if new:
                 cnt += 1
             stall_counted[bi, k] = counted or new
+            # the stall-escape trigger (laws.escape_trigger)
+            st = stall_timer[bi, k]
+            now = math.floor(st / half + 1e-9)
+            if now >= 1 and now > math.floor((st - dt) / half + 1e-9):
+                esc += 1
         stalls[bi] += cnt
+        escapes[bi] += esc
         # safety
         if collided[bi]:
             collisions[bi] += 1

@@ -10,7 +10,9 @@ import numpy as np
 
 from ..laws import ObstacleField
 from ..metrics import MetricArrays, planar_basis
-from ..step import Advanced, StepResult, leader_law
+from .. import laws as reference
+from ..clusters import leader_goal
+from ..step import Advanced, StepResult, leader_escape, leader_law
 from . import PARALLEL, chunk, exact, jit, jit_inline, launch, pjit, plain, prange, span
 from .arrays import (Actions, Bodies, Finish, Goal, LeaderArrays, LeaderGains, Motion, Previous, StepOut, Work, avoid,
                      bodies)
@@ -207,10 +209,15 @@ class StepContext:
         self.planar = bool(planar)
         self.leader_law = leader_law(c)
         self.vortex = c.leader != "conventional"
+        keep_vertical, self.escapes = reference.law_options(c.leader)
+        self._config = c
+        from ..backend import resolve
+
+        self._backend = resolve("numba")  # its cluster kernel (vapf_env.clusters' twin)
         self._motion = (float(c.dt), float(c.a_max), float(c.v_max), int(c.substeps), self.leader_law)
         self._gains = plain(LeaderGains(float(g.k_t), float(g.k_m), float(g.d), bool(g.undamped_sense)))
         self._avoid = avoid(g, vortex=self.vortex, floor=c.floor, r_drone=c.r_drone, floor_length=c.floor_length,
-                            min_speed=c.stall_speed)
+                            min_speed=c.stall_speed, keep_vertical=keep_vertical)
         self._finish = plain(Finish(
             dt=float(c.dt), r_drone=float(c.r_drone), floor=bool(c.floor), delta0=float(g.delta0), mass=float(c.mass),
             gravity=float(c.gravity), drag_coeff=float(c.drag_coeff), goal_radius=float(c.goal_radius),
@@ -231,8 +238,9 @@ class StepContext:
             speed_all=np.empty((b, n + 1)), leader_far=np.empty(b, dtype=bool), moving=np.empty((b, n), dtype=bool),
             d_goal=np.empty(b)))
 
-    def advance(self, state, leader_field, follower_accel, leader_accel, obstacles_move):
-        """:meth:`vapf_env.backend.Backend.advance`."""
+    def advance(self, state, leader_field, follower_accel, leader_accel, obstacles_move, stall_timer=None):
+        """:meth:`vapf_env.backend.Backend.advance` (the composite leader's grown envelopes and cluster
+        memory, with its stall escape, before the kernel: :meth:`NumbaBackend.leader_cluster_latch`)."""
         b, n = state.pos.shape[:2]
         m = state.obstacle_center.shape[1]
         facc = exact(follower_accel, (b, n, 3))
@@ -247,11 +255,24 @@ class StepContext:
         time, stp = np.empty(b), np.empty(b, dtype=np.int64)
         latch = np.empty((b, m), dtype=np.int8) if law and self.vortex else state.leader_latch
         k = self._motion + (bool(obstacles_move),)  # a Motion
-        launch(advance, b, k, self._gains, self._avoid, bodies(state), tuple(state.target), field, facc, lacc,
+        before = bodies(state)
+        memory = None
+        trigger = leader_escape(self._config, stall_timer) if law and self.escapes else None
+        if law and self._config.leader == "composite":  # its envelopes and its cluster memory
+            c = self._config
+            leader_field, grow, labels = self._backend.cluster_leader_field(
+                leader_field, c.gains, leader_goal(state.target_pos, state.target_vel))
+            field = tuple(leader_field)
+            gated, memory = self._backend.leader_cluster_latch(state.leader_pos, state.target_pos, state.target_vel,
+                                                               leader_field, state.leader_latch, c.gains,
+                                                               trigger=trigger, grow=grow, labels=labels)
+            before = before[:-1] + (gated,)  # the Bodies' leader_latch
+        launch(advance, b, k, self._gains, self._avoid, before, tuple(state.target), field, facc, lacc,
                (kin, lead, center, time, stp, latch), self._leader_work)
         pos, vel, mu = kin
         lpos, lvel, tpos, tvel, lmu = lead
-        return Advanced(pos, vel, lpos, lvel, tpos, tvel, center, time, stp, latch, mu, lmu)
+        return Advanced(pos, vel, lpos, lvel, tpos, tvel, center, time, stp, latch if memory is None else memory, mu,
+                        lmu)
 
     def finish(self, prev, new, moved, acc, goal_pos, goal_time, error):
         """:meth:`vapf_env.backend.Backend.finish`; ``error``: the formation error ``(B,)`` where the

@@ -1,0 +1,154 @@
+"""The composite law's vertical senses and its stall escape (docs/design.md, "Vertical senses" and
+"Stall escape"), against the paper's law as published (``composite-paper``)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from agents import CompositePaperVAPF, CompositeVAPF
+from train.eval import rollout
+from vapf_env import dynamics, laws
+from vapf_env.backend import available_backends, use_backend
+from vapf_env.config import Gains
+from vapf_env.scenarios import get_scenario
+
+#: barrier and approach damping off: μ − F_des is the rotational term alone (no floor barrier either)
+VORTEX_ONLY = Gains(k_o=0.0, k_n=0.0)
+BACKENDS = available_backends()
+
+
+def _field(center, radius, height, *, floor=True, inflate=0.0):
+    return laws.obstacle_field(np.array([[center]], float), np.array([[radius]], float), np.array([[height]], float),
+                               np.ones((1, 1), bool), r_drone=0.1, floor=floor, inflate=inflate)
+
+
+def _states_around(field, count, rng):
+    """``count`` drones inside the obstacle's influence region, with random velocities and F_des."""
+    u = rng.normal(size=(count, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    rho = rng.uniform(1.05, 2.3, (count, 1))
+    axes = np.array([field.a[0, 0], field.a[0, 0], field.b[0, 0]])
+    p = field.center[0, 0] + rho * u * axes
+    v = rng.normal(size=(count, 3)) * rng.choice([0.0, 0.02, 1.5], size=(count, 1))
+    f = rng.normal(size=(count, 3)) * 3
+    return p[None], v[None], f[None]
+
+
+def _rotational(backend, p, v, f, field, code, keep):
+    latch = np.full(p.shape[:2] + (1,), code, np.int8)
+    with use_backend(backend) as be:
+        mu, out, inside = be.avoidance(p, v, f, field, latch, VORTEX_ONLY, floor=False, r_drone=0.1,
+                                       floor_length=0.5, keep_vertical=keep)
+    assert inside.all() and np.array_equal(out, latch)
+    return (mu - f)[0]
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_a_latched_over_never_points_down_at_a_squat_cylinder(backend):
+    """A squat cylinder (r 2.5, h 1.2, on the floor: going under is not allowed). Wherever the
+    cylinder is still ahead along F_des, a latched "over" (and an "under", which is not allowed there)
+    pushes up or level with the kept senses; the paper's tangent, recomputed from the heading, points
+    down for many of the same states."""
+    field = _field((8.0, 0.0, 0.6), 2.5, 1.2)
+    assert not field.under_allowed[0, 0]
+    p, v, f = _states_around(field, 4000, np.random.default_rng(0))
+    d = p[0] - field.center[0, 0]
+    ahead = (d[:, 0] * f[0, :, 0] + d[:, 1] * f[0, :, 1]) < 0
+    approach = (d * f[0]).sum(axis=1) < 0
+    for code in (laws.LATCH_V_POS, laws.LATCH_V_NEG, laws.LATCH_V_POS | laws.LATCH_ESCAPED):
+        kept = _rotational(backend, p, v, f, field, code, True)
+        assert (kept[ahead, 2] >= 0).all()
+        assert (kept[ahead & approach, 2] > 0).mean() > 0.9
+    literal = _rotational(backend, p, v, f, field, laws.LATCH_V_POS, False)
+    assert (literal[ahead & approach, 2] < 0).sum() > 100
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_under_only_where_it_is_allowed_at_a_floating_cylinder(backend):
+    """A floating cylinder (bottom 2 m above the floor: going under is allowed): a latched "under"
+    stays under (pushes down or level) and "over" stays over wherever the cylinder is ahead."""
+    field = _field((8.0, 0.0, 3.0), 1.0, 1.2)
+    assert field.under_allowed[0, 0]
+    p, v, f = _states_around(field, 4000, np.random.default_rng(1))
+    d = p[0] - field.center[0, 0]
+    ahead = (d[:, 0] * f[0, :, 0] + d[:, 1] * f[0, :, 1]) < 0
+    under = _rotational(backend, p, v, f, field, laws.LATCH_V_NEG, True)
+    over = _rotational(backend, p, v, f, field, laws.LATCH_V_POS, True)
+    assert (under[ahead, 2] <= 0).all() and (over[ahead, 2] >= 0).all()
+    np.testing.assert_allclose(under, -over, rtol=1e-12, atol=1e-12)  # the two senses of one tangent
+
+
+def _leader_over(mode, field, start, goal, steps=150):
+    p, v = np.array([start], float), np.zeros((1, 3))
+    latch, zmin = np.zeros((1, 1), np.int8), np.inf
+    for _ in range(steps):
+        mu, latch, _ = laws.leader_control(mode, p, v, np.array([goal], float), np.zeros((1, 3)), field, latch,
+                                           Gains(), floor=True, r_drone=0.1, floor_length=0.5)
+        p, v, _ = dynamics.integrate(p, v, mu, dt=0.02, a_max=6.0, v_max=3.0)
+        zmin = min(zmin, float(p[0, 2]))
+    return zmin, latch
+
+
+def test_the_leader_does_not_dive_over_a_squat_envelope():
+    """`squat` seed 28's first cylinder with its envelope inflated by r_a (as the rigid leader sees it):
+    the paper's leader law latches "over" and dives from 1.5 m into the floor in 1.3 s; the composite
+    law, with the same latch, does not descend."""
+    s = get_scenario("squat").build(np.random.default_rng(28))
+    o = s.obstacles[0]
+    field = _field(o.center, o.radius, o.height, inflate=1.0)
+    z_paper, latch_paper = _leader_over("composite-paper", field, s.leader, s.target.start)
+    z_new, latch_new = _leader_over("composite", field, s.leader, s.target.start)
+    assert latch_paper[0, 0] == latch_new[0, 0] == laws.LATCH_V_POS
+    assert z_paper < 0.1
+    assert z_new >= s.leader[2] - 1e-9
+
+
+# ----------------------------------------------------------------------------- the stall escape
+def test_escape_trigger_fires_once_per_period():
+    timer = np.cumsum(np.full(200, 0.02))  # a continuous stall of 4 s, sampled every 0.02 s
+    fired = laws.escape_trigger(timer, 0.02, 1.0)
+    assert np.flatnonzero(fired).tolist() == [49, 99, 149, 199]  # at 1, 2, 3 and 4 s
+    assert not laws.escape_trigger(np.zeros(3), 0.02, 1.0).any()
+
+
+def test_escape_latch_switches_deterministically():
+    E = laws.LATCH_ESCAPED
+    before = np.array([[[laws.LATCH_NONE, laws.LATCH_H_POS, laws.LATCH_H_NEG, laws.LATCH_V_POS, laws.LATCH_V_NEG,
+                         laws.LATCH_H_POS | E, laws.LATCH_H_NEG | E, laws.LATCH_V_POS | E]]], np.int8)
+    after, escaped = laws.escape_latch(before, np.array([[True]]))
+    assert after.tolist() == [[[0, laws.LATCH_H_NEG | E, laws.LATCH_H_POS | E, laws.LATCH_H_POS | E,
+                                laws.LATCH_V_POS | E, laws.LATCH_V_POS | E, laws.LATCH_V_POS | E,
+                                laws.LATCH_H_POS | E]]]
+    assert escaped.tolist() == [[True]]
+    same, escaped = laws.escape_latch(before, np.array([[False]]))
+    assert np.array_equal(same, before) and not escaped.any()
+    none, escaped = laws.escape_latch(np.zeros((1, 1, 3), np.int8), np.array([[True]]))
+    assert not none.any() and not escaped.any()  # nothing latched: nothing to switch
+
+
+def test_the_stall_escape_frees_pockets_and_is_counted():
+    """`pocket` seeds 0–9: the paper's law is trapped in every pocket (stalls, or collides); the
+    composite law (the cluster sense with its stall escape) stalls far less and succeeds in some, the
+    metric counts its escape triggers and the expert the follower latches it switched, and it is
+    deterministic."""
+    seeds = list(range(10))
+    paper, _ = rollout("pocket", CompositePaperVAPF(), seeds)
+    expert = CompositeVAPF()
+    new, _ = rollout("pocket", expert, seeds)
+    again, _ = rollout("pocket", CompositeVAPF(), seeds)
+    assert json.dumps(new) == json.dumps(again)  # (NaN-safe equality)
+    assert not any(r["success"] for r in paper) and sum(r["local_minima"] > 0 for r in paper) >= 8
+    assert sum(r["local_minima"] for r in new) < sum(r["local_minima"] for r in paper) / 4
+    assert sum(r["success"] for r in new) >= 3
+    assert sum(r["stall_escapes"] > 0 for r in new) >= 8
+    assert expert.escapes is not None and expert.escapes.sum() > 0
+
+
+def test_no_escape_where_nothing_stalls():
+    """On `paper` and 10 forest seeds no agent is ever slow for half the stall time: no trigger."""
+    for scenario, seeds in (("paper", [0]), ("forest", list(range(10)))):
+        res, _ = rollout(scenario, CompositeVAPF(), seeds)
+        assert all(r["stall_escapes"] == 0 for r in res)

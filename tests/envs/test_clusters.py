@@ -1,0 +1,185 @@
+"""Obstacle clusters and the formation's shared side (vapf_env.clusters; docs/design.md, "Cluster
+sense"): clustering and re-clustering, the side of the shorter way round, the leave rule, the gate,
+the followers' shared side, and the numba kernel against the numpy reference."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from vapf_env import clusters, laws
+from vapf_env.backend import available_backends, resolve
+from vapf_env.config import Gains
+from vapf_env.core import FormationCore
+from vapf_env.scenarios import Obstacle, Scenario, TargetSpec, get_scenario
+
+G = Gains()
+WIDTH = clusters.CLUSTER_WIDTH * G.r_a
+
+
+def _field(centers, radius=0.4, height=3.0, active=None):
+    c = np.array(centers, float)[None]
+    m = c.shape[1]
+    act = np.ones((1, m), bool) if active is None else np.array([active], bool)
+    return laws.obstacle_field(c, np.full((1, m), radius), np.full((1, m), height), act, r_drone=0.1, floor=True)
+
+
+def _labels(field):
+    return clusters.cluster_labels(field, G.delta0, WIDTH)[0].tolist()
+
+
+def test_clusters_are_connected_components_of_near_envelopes():
+    # a = √1.5·0.5 = 0.61: 1 m apart (envelopes overlap), a chain 0-1-2 whose ends are 2 m apart,
+    # one 2.5 m beyond (gap 1.3 m < the formation's 2.4 m: still one cluster), one 10 m away, one inactive
+    f = _field([(0, 0, 1.5), (1, 0, 1.5), (2, 0, 1.5), (4.5, 0, 1.5), (14.5, 0, 1.5), (1, 0.5, 1.5)],
+               active=[True, True, True, True, True, False])
+    assert _labels(f) == [0, 0, 0, 0, 4, -1]
+    # a floating cylinder high above another is not in its cluster
+    f = laws.obstacle_field(np.array([[(0, 0, 1.0), (0.5, 0, 9.0)]]), np.full((1, 2), 0.4), np.array([[2.0, 1.0]]),
+                            np.ones((1, 2), bool), r_drone=0.1, floor=True)
+    assert _labels(f) == [0, 1]
+
+
+def test_built_in_layouts_cluster_as_designed():
+    for name, seeds in (("forest", range(50)), ("paper", [0])):
+        for seed in seeds:
+            s = get_scenario(name).build(np.random.default_rng(seed))
+            f = _field([o.center for o in s.obstacles])
+            assert _labels(f) == list(range(len(s.obstacles)))  # ≥ 5 m between surfaces: all single
+    for seed in range(20):
+        s = get_scenario("pocket").build(np.random.default_rng(seed))
+        f = laws.obstacle_field(np.array([[o.center for o in s.obstacles]]), np.array([[o.radius for o in s.obstacles]]),
+                                np.array([[o.height for o in s.obstacles]]), np.ones((1, len(s.obstacles)), bool),
+                                r_drone=0.1, floor=True)
+        assert set(_labels(f)) == {0}  # the whole U is one obstacle
+
+
+def test_moving_cylinders_are_reclustered_every_step():
+    """Two cylinders 1 m apart, one moving away at 1 m/s: one cluster at the start, two once the gap
+    between their envelopes exceeds the formation's width."""
+    s = Scenario(followers=((-1.0, 0.0, 1.5), (0.5, 0.9, 1.5), (0.5, -0.9, 1.5)), leader=(0.0, 0.0, 1.5),
+                 target=TargetSpec(kind="static", start=(-10.0, 0.0, 1.5)),
+                 obstacles=(Obstacle(center=(8.0, 0.0, 1.5), radius=0.4, height=3.0),
+                            Obstacle(center=(9.0, 0.0, 1.5), radius=0.4, height=3.0, velocity=(1.0, 0.0, 0.0))),
+                 horizon=6.0)
+    core = FormationCore(s, leader="conventional")
+    core.reset(seed=0)
+    seen = []
+    for _ in range(250):
+        core.step(np.zeros((1, 3, 3)))
+        seen.append(tuple(clusters.cluster_labels(core.state.obstacle_field(), G.delta0, WIDTH)[0]))
+    assert seen[0] == (0, 0) and seen[-1] == (0, 1)
+    gap = 9.0 + 5.0 - 8.0 - 2 * np.sqrt(1.5) * 0.5  # the envelopes' gap at the end [m]
+    assert gap > WIDTH
+
+
+def _one(p, goal, field, memory=None):
+    """The leader's (latch, memory) at ``p`` going to ``goal`` (a static target)."""
+    m = field.center.shape[1]
+    memory = np.zeros((1, m), np.int8) if memory is None else np.array([memory], np.int8)
+    return clusters.leader_cluster_latch(np.array([p], float), np.array([goal], float), np.zeros((1, 3)), field,
+                                         memory, G)
+
+
+def test_the_side_is_the_shorter_way_round_for_the_whole_cluster():
+    """A closed wall across the route from y = −1 to y = 4 (plus the leader's margin): entering it
+    at y = 0, going right (y < 0, counter-clockwise seen from above) is the shorter way; every member
+    gets the same code, also those the leader is far from."""
+    wall = _field([(5.0, y, 1.5) for y in np.arange(-1.0, 4.01, 0.9)])
+    latch, memory = _one((3.7, 0.0, 1.5), (12.0, 0.0, 1.5), wall)
+    assert set(memory[0].tolist()) == {laws.LATCH_H_POS}
+    mirrored = _field([(5.0, -y, 1.5) for y in np.arange(-1.0, 4.01, 0.9)])
+    _, memory = _one((3.7, 0.0, 1.5), (12.0, 0.0, 1.5), mirrored)
+    assert set(memory[0].tolist()) == {laws.LATCH_H_NEG}
+    # a low wide block: over the top is shorter than around it
+    low = laws.obstacle_field(np.array([[(5.0, 0.0, 0.3)]]), np.array([[2.5]]), np.array([[0.6]]),
+                              np.ones((1, 1), bool), r_drone=0.1, floor=True)
+    _, memory = _one((2.0, 0.0, 1.5), (12.0, 0.0, 1.5), low)
+    assert memory[0].tolist() == [laws.LATCH_V_POS]
+
+
+def test_the_side_is_kept_until_the_way_is_clear():
+    """The leave rule: a side is kept outside every region of the cluster while the cluster still
+    blocks the way, and cleared once it does not; the rotational term is off (the gate) inside a
+    region whose cluster no longer blocks the way."""
+    wall = _field([(5.0, y, 1.5) for y in np.arange(-1.0, 4.01, 0.9)])
+    _, memory = _one((3.7, 0.0, 1.5), (12.0, 0.0, 1.5), wall)
+    far_behind = (-3.0, 0.0, 1.5)  # outside every region, the wall still across the way
+    _, kept = _one(far_behind, (12.0, 0.0, 1.5), wall, memory[0])
+    assert np.array_equal(kept, memory)
+    _, cleared = _one((-3.0, -6.0, 1.5), (12.0, -6.0, 1.5), wall, memory[0])  # the way is clear
+    assert not cleared.any()
+    # a single cylinder: once the leader's own line passes beside its envelope the vortex is off
+    one = _field([(5.0, 0.0, 1.5)])
+    latch, memory = _one((4.0, -0.1, 1.5), (12.0, -0.1, 1.5), one)  # the axis 0.1 m to its left: go right
+    assert latch.tolist() == memory.tolist() == [[laws.LATCH_H_POS]]
+    latch, memory = _one((5.0, -1.0, 1.5), (12.0, -1.0, 1.5), one, memory[0])
+    assert latch.tolist() == [[laws.LATCH_PASS]] and memory.tolist() == [[laws.LATCH_H_POS]]
+
+
+def _shared_differs(policy, scenario):
+    from agents import EXPERTS
+
+    expert = EXPERTS[policy]()
+    core = FormationCore(scenario, leader=expert.leader_mode)
+    core.reset(seed=0)
+    both = differ = 0
+    for _ in range(core.horizon_steps):
+        res = core.step(expert(core.state) * core.config.a_max)
+        s = core.state
+        f = s.obstacle_field()
+        _, dl, _ = laws.clearance(s.leader_pos[:, None], f)
+        _, df, _ = laws.clearance(s.pos, f)
+        fl, ll = expert.latch[0] & laws.LATCH_CODE, s.leader_latch[0] & laws.LATCH_CODE
+        m = (df[0] < G.delta0) & (dl[0] < G.delta0) & (fl != 0) & (ll[None] != 0) & (fl != laws.LATCH_PASS)
+        m &= ll[None] != laws.LATCH_PASS
+        both += int(m.sum())
+        differ += int((m & (fl != ll[None])).sum())
+        if res.terminated[0] or res.truncated[0]:
+            break
+    return both, differ
+
+
+def test_the_formation_passes_each_cluster_on_one_side():
+    """On `paper` and at a `wall`: where a follower and the leader are both in the region of one
+    obstacle, the paper's law latches opposite senses for many of those follower-steps (the triangle
+    splits); the cluster sense for almost none."""
+    for scenario in ("paper", "wall"):
+        both_p, differ_p = _shared_differs("composite-paper", scenario)
+        both_c, differ_c = _shared_differs("composite", scenario)
+        assert differ_p > 0.1 * both_p
+        assert both_c > 50 and differ_c <= 0.02 * both_c
+
+
+@pytest.mark.skipif("numba" not in available_backends(), reason="numba not installed")
+@pytest.mark.parametrize("seed", range(4))
+def test_cluster_kernel_equals_numpy(seed):
+    rng = np.random.default_rng(seed)
+    b, n, m = 48, 3, 7
+    c = rng.uniform(-3, 3, (b, m, 3))
+    c[..., 2] = rng.uniform(0.3, 3.0, (b, m))
+    field = laws.obstacle_field(c, rng.uniform(0.2, 1.0, (b, m)), rng.uniform(0.3, 3.0, (b, m)), rng.random((b, m)) < 0.85,
+                                r_drone=0.1, floor=True)
+    nb = resolve("numba")
+    labels = clusters.cluster_labels(field, G.delta0, WIDTH)
+    assert np.array_equal(nb._labels(nb._field(field, b), G.delta0, WIDTH), labels)
+    assert len(np.unique(labels)) > 3
+    p = rng.uniform(-4, 4, (b, n, 3))
+    p[..., 2] = rng.uniform(0.2, 3.5, (b, n))
+    pl, pt, vt = rng.uniform(-4, 4, (b, 3)), rng.uniform(-6, 6, (b, 3)), rng.normal(size=(b, 3))
+    codes = np.array([0, 1, 2, 3, 4, 9, 10, 11, 12], np.int8)
+    seen = set()
+    for trigger in (None, rng.random((b, n)) < 0.5):
+        memory = codes[rng.integers(0, len(codes), (b, n, m))]
+        leader_memory = codes[rng.integers(0, len(codes), (b, m))]
+        want = clusters.follower_cluster_latch(p, pl, pt, vt, field, memory, leader_memory, G, trigger=trigger)
+        got = nb.follower_cluster_latch(p, pl, pt, vt, field, memory, leader_memory, G, trigger=trigger)
+        for w, g in zip(want, got):
+            assert np.array_equal(w, g)
+        seen |= set(np.unique(want[0]).tolist())
+        lt = None if trigger is None else trigger[:, 0]
+        want = clusters.leader_cluster_latch(pl, pt, vt, field, leader_memory, G, trigger=lt)
+        got = nb.leader_cluster_latch(pl, pt, vt, field, leader_memory, G, trigger=lt)
+        for w, g in zip(want, got):
+            assert np.array_equal(w, g)
+    assert {laws.LATCH_PASS, laws.LATCH_NONE} <= seen and len(seen) >= 4

@@ -1,0 +1,332 @@
+"""The cluster sense of :mod:`vapf_env.clusters` as one numba kernel per call: the clusters of a
+lane's obstacles, each agent's strip of every cluster along its line to the goal, the decision, the
+memory with its leave rule, the stall escape on the clusters it is in and, for followers, the
+leader's shared side. Same formulas, comparisons and tie-breaks as the numpy reference, lane by
+lane."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from . import CLEARANCE_FLOOR, PARALLEL, chunk, jit, nmax, pjit, prange, span
+
+_NONE, _HP, _HN, _VP, _VN, _CODE, _ESC = 0, 1, 2, 3, 4, 7, 8  # vapf_env.laws' latch codes
+
+
+@jit
+def _surely_outside(dx, dy, dz, aa, bb, delta0):
+    """True only where the offset d lies outside the influence region δ < δ0 of an envelope with
+    semi-axes ``aa``, ``bb`` by at least a relative 1e-9 (ρ² > (1 + δ0)²(1 + 1e-9), tested without
+    a division or a root), so that the exact ρ − 1 >= δ0; False (compute it) anywhere else."""
+    a2 = aa * aa
+    b2 = bb * bb
+    ab = a2 * b2
+    if not (ab >= 1e-280 and ab <= 1e280):
+        return False
+    ell = (dx * dx + dy * dy) * b2 + dz * dz * a2
+    return ell > (1.0 + delta0) * (1.0 + delta0) * (1.0 + 1e-9) * ab and ell <= 1e300 * ab
+
+
+@jit
+def _labels(center, ax, bx, active, bi, delta0, width, labels, stack):
+    """clusters.cluster_labels of lane ``bi`` into ``labels`` ``(M,)``: the smallest index of each
+    active obstacle's connected component (−1 inactive), by a depth-first search from each
+    unlabelled obstacle in index order (its start is the component's smallest index)."""
+    nm = labels.shape[0]
+    for j in range(nm):
+        labels[j] = -1
+    for s in range(nm):
+        if not active[bi, s] or labels[s] >= 0:
+            continue
+        labels[s] = s
+        top = 0
+        stack[0] = s
+        top = 1
+        while top > 0:
+            top -= 1
+            i = stack[top]
+            for j in range(nm):
+                if labels[j] >= 0 or not active[bi, j]:
+                    continue
+                dx = center[bi, i, 0] - center[bi, j, 0]
+                dy = center[bi, i, 1] - center[bi, j, 1]
+                dz = abs(center[bi, i, 2] - center[bi, j, 2])
+                sa = ax[bi, i] + ax[bi, j]
+                sb = bx[bi, i] + bx[bi, j]
+                if (math.sqrt(dx * dx + dy * dy) - sa < nmax(delta0 * sa, width)
+                        and dz - sb < nmax(delta0 * sb, width)):
+                    labels[j] = s
+                    stack[top] = j
+                    top += 1
+
+
+@jit
+def cluster_labels(field, delta0, width, out, lanes):
+    """clusters.cluster_labels into ``out`` ``(B, M)`` int64 on the lanes ``lanes``."""
+    center, ax, bx, active, _ = field  # an ObstacleField
+    nm = center.shape[1]
+    labels = np.empty(nm, dtype=np.int64)
+    stack = np.empty(nm, dtype=np.int64)
+    lo, count = span(lanes)
+    for lane in range(count):
+        bi = lo + lane
+        _labels(center, ax, bx, active, bi, delta0, width, labels, stack)
+        for j in range(nm):
+            out[bi, j] = labels[j]
+
+
+@jit
+def cluster_spacing(field, labels_all, inflate, spacing_out, lanes):
+    """The goal-free part of clusters.cluster_field's growth on the lanes ``lanes``: half the gap
+    from each obstacle's envelope to its nearest cluster member's, clamped to [0, ``inflate``] [m]
+    (0 without another member), into ``spacing_out`` ``(B, M)``. It depends on the envelopes and the
+    clusters ``labels_all`` ``(B, M)`` only, so static obstacles need it once an episode."""
+    center, ax, _, _, _ = field  # an ObstacleField
+    nm = center.shape[1]
+    lo, count = span(lanes)
+    for lane in range(count):
+        bi = lo + lane
+        for i in range(nm):
+            li = labels_all[bi, i]
+            nearest = np.inf
+            for j in range(nm):
+                if j == i or li < 0 or labels_all[bi, j] != li:
+                    continue
+                dx = center[bi, i, 0] - center[bi, j, 0]
+                dy = center[bi, i, 1] - center[bi, j, 1]
+                nearest = min(nearest, math.sqrt(dx * dx + dy * dy) - (ax[bi, i] + ax[bi, j]))
+            g = 0.0
+            if nearest < np.inf:
+                g = min(max(0.5 * nearest, 0.0), inflate)
+            spacing_out[bi, i] = g
+
+
+@jit
+def cluster_grow(field, spacing, goal, delta0, a_out, grow_out, lanes):
+    """clusters.cluster_field's growth on the lanes ``lanes``: the grown horizontal semi-axes into
+    ``a_out`` and the growth into ``grow_out`` ``(B, M)`` [m], from :func:`cluster_spacing`'s
+    ``spacing`` ``(B, M)``, never over ``goal`` ``(B, 3)``."""
+    center, ax, _, _, _ = field  # an ObstacleField
+    nm = center.shape[1]
+    lo, count = span(lanes)
+    for lane in range(count):
+        bi = lo + lane
+        for i in range(nm):
+            gx = goal[bi, 0] - center[bi, i, 0]
+            gy = goal[bi, 1] - center[bi, i, 1]
+            room = math.sqrt(gx * gx + gy * gy) / (1.0 + delta0) - ax[bi, i]
+            g = min(spacing[bi, i], max(room, 0.0))
+            grow_out[bi, i] = g
+            a_out[bi, i] = ax[bi, i] + g
+
+
+@jit
+def cluster_latch(p, goal, origin, field, labels_all, memory, shared, trigger, c, margins, out, latch_out, switched,
+                  lanes):
+    """clusters.leader_cluster_latch (``shared`` of shape ``(B, 0)``) or
+    clusters.follower_cluster_latch (``shared`` the leader's memory ``(B, M)``) on the lanes
+    ``lanes``: agents ``p`` ``(B, A, 3)`` going to ``goal`` ``(B, 3)`` shifted by each agent's offset
+    from ``origin`` ``(B, 3)`` (clusters.follower_goal; ``(B, 0)``: not shifted), the clusters ``labels_all`` ``(B, M)``
+    (:func:`cluster_labels` of ``field``), their memory ``(B, A, M)`` int8 and
+    stall-escape ``trigger`` ``(B, A)`` bool (``(B, 0)``: none), ``field`` an ObstacleField, ``c`` =
+    (delta0, width) [m], ``margins`` ``(B, M)`` [m] the strip's margin of each obstacle. Writes the
+    new memory into ``out`` ``(B, A, M)``, the latch the avoidance law applies (clusters.gate) into
+    ``latch_out`` and the agents an escape switched into ``switched`` ``(B, A)``. Each cluster's aggregates (the reference's maxima
+    over its members along the line, or over all its members) are gathered in one pass over the
+    obstacles, by label."""
+    center, ax, bx, active, under = field  # an ObstacleField
+    delta0, width = c
+    na = p.shape[1]
+    nm = center.shape[1]
+    use_shared = shared.shape[1] == nm and nm > 0
+    has_trigger = trigger.shape[1] == na
+    shifted = origin.shape[1] == 3
+    # per cluster (indexed by its label): along-the-line maxima (0) and all-member maxima (1)
+    agg = np.empty((2, 4, nm))  # left, right, over, under
+    front = np.empty(nm)  # the nearest along-the-line member's x − R
+    under_ok = np.empty((2, nm), dtype=np.bool_)
+    any_along = np.empty(nm, dtype=np.bool_)
+    blocked = np.empty(nm, dtype=np.bool_)
+    blocked_own = np.empty(nm, dtype=np.bool_)  # by a member's own envelope (no margin)
+    size = np.empty(nm, dtype=np.int64)
+    in_cl = np.empty(nm, dtype=np.bool_)
+    best = np.empty(nm, dtype=np.int64)
+    best_key = np.empty(nm)
+    own = np.empty(nm, dtype=np.int8)
+    lo, count = span(lanes)
+    for lane in range(count):
+        bi = lo + lane
+        labels = labels_all[bi]
+        for ai in range(na):
+            px = p[bi, ai, 0]
+            py = p[bi, ai, 1]
+            pz = p[bi, ai, 2]
+            if shifted:  # the same operations as clusters.follower_goal
+                gx = (goal[bi, 0] + (px - origin[bi, 0])) - px
+                gy = (goal[bi, 1] + (py - origin[bi, 1])) - py
+            else:
+                gx = goal[bi, 0] - px
+                gy = goal[bi, 1] - py
+            dist = math.sqrt(gx * gx + gy * gy)
+            if dist > 1e-9:
+                ux = gx / dist
+                uy = gy / dist
+            else:
+                ux = 1.0
+                uy = 0.0
+            # the fast path: no memory, no shared side and surely outside every region -> all NONE
+            # (what the full pass below gives there: nothing is in a cluster, remembered or shared)
+            quiet = True
+            for j in range(nm):
+                if memory[bi, ai, j] != _NONE or (use_shared and shared[bi, j] != _NONE):
+                    quiet = False
+                    break
+                if labels[j] >= 0 and not _surely_outside(px - center[bi, j, 0], py - center[bi, j, 1],
+                                                          pz - center[bi, j, 2], ax[bi, j], bx[bi, j], delta0):
+                    quiet = False
+                    break
+            if quiet:
+                for j in range(nm):
+                    out[bi, ai, j] = _NONE
+                    latch_out[bi, ai, j] = _NONE
+                if has_trigger:
+                    switched[bi, ai] = False
+                continue
+            for k in range(nm):
+                for s in range(2):
+                    for q in range(4):
+                        agg[s, q, k] = -np.inf
+                    under_ok[s, k] = True
+                any_along[k] = False
+                front[k] = np.inf
+                blocked[k] = False
+                blocked_own[k] = False
+                size[k] = 0
+                in_cl[k] = False
+                best[k] = -1
+                best_key[k] = np.inf
+            for j in range(nm):
+                lj = labels[j]
+                if lj < 0:
+                    continue
+                dx = px - center[bi, j, 0]
+                dy = py - center[bi, j, 1]
+                dz = pz - center[bi, j, 2]
+                remembered = memory[bi, ai, j] != _NONE
+                if remembered or not _surely_outside(dx, dy, dz, ax[bi, j], bx[bi, j], delta0):
+                    a2 = ax[bi, j] * ax[bi, j]
+                    b2 = bx[bi, j] * bx[bi, j]
+                    rho = math.sqrt((dx * dx + dy * dy) / a2 + dz * dz / b2)
+                    d = nmax(rho - 1.0, CLEARANCE_FLOOR)
+                    if d < delta0:
+                        in_cl[lj] = True
+                    if remembered and d < best_key[lj]:
+                        best_key[lj] = d
+                        best[lj] = j
+                rx = center[bi, j, 0] - px
+                ry = center[bi, j, 1] - py
+                x = rx * ux + ry * uy
+                y = ux * ry - uy * rx
+                margin = margins[bi, j]
+                r = ax[bi, j] + margin
+                r0 = ax[bi, j]
+                size[lj] += 1
+                if x > -r0 and x < dist + r0 and abs(y) < r0:
+                    blocked_own[lj] = True
+                v0 = y + r
+                v1 = r - y
+                v2 = (center[bi, j, 2] + (bx[bi, j] + margin)) - pz
+                v3 = pz - (center[bi, j, 2] - (bx[bi, j] + margin))
+                ok = under[bi, j]
+                if x > -r and x < dist + r:  # along the line: the first set
+                    any_along[lj] = True
+                    front[lj] = min(front[lj], x - r)
+                    if abs(y) < r:
+                        blocked[lj] = True
+                    agg[0, 0, lj] = max(agg[0, 0, lj], v0)
+                    agg[0, 1, lj] = max(agg[0, 1, lj], v1)
+                    agg[0, 2, lj] = max(agg[0, 2, lj], v2)
+                    agg[0, 3, lj] = max(agg[0, 3, lj], v3)
+                    under_ok[0, lj] = under_ok[0, lj] and ok
+                agg[1, 0, lj] = max(agg[1, 0, lj], v0)  # all members: the second
+                agg[1, 1, lj] = max(agg[1, 1, lj], v1)
+                agg[1, 2, lj] = max(agg[1, 2, lj], v2)
+                agg[1, 3, lj] = max(agg[1, 3, lj], v3)
+                under_ok[1, lj] = under_ok[1, lj] and ok
+            any_escape = False
+            for i in range(nm):
+                li = labels[i]
+                fr = -np.inf
+                if li < 0:
+                    lf = -np.inf
+                    rt = -np.inf
+                    ov = -np.inf
+                    un = -np.inf
+                    in_cluster = False
+                    is_blocked = False
+                    gated = False
+                    bj = -1
+                else:
+                    s = 0 if any_along[li] else 1
+                    if any_along[li]:
+                        fr = front[li]
+                    lf = agg[s, 0, li]
+                    rt = agg[s, 1, li]
+                    ov = agg[s, 2, li]
+                    un = agg[s, 3, li] if under_ok[s, li] else np.inf
+                    in_cluster = in_cl[li]
+                    is_blocked = blocked[li]
+                    gated = blocked_own[li] if size[li] == 1 else is_blocked
+                    bj = best[li]
+                # clusters.decide
+                side = min(lf, rt)
+                up = min(ov, un)
+                if up < side:
+                    decision = _VN if un < ov else _VP
+                else:
+                    decision = _HN if lf < rt else _HP
+                # clusters.remember
+                remembered = memory[bi, ai, bj] if bj >= 0 else _NONE
+                if remembered != _NONE and (in_cluster or is_blocked):
+                    code = remembered
+                elif in_cluster:
+                    code = decision
+                else:
+                    code = _NONE
+                # clusters._escape (laws.escape_latch) on the clusters the agent is in
+                if has_trigger and trigger[bi, ai] and in_cluster and (code & _CODE) != _NONE:
+                    base = code & _CODE
+                    if base == _HP or base == _HN:
+                        if (code & _ESC) != 0:
+                            base = _VP
+                        else:
+                            base = _HN if base == _HP else _HP
+                    elif base == _VP:
+                        base = _HP
+                    else:
+                        base = _VP
+                    code = base | _ESC
+                    any_escape = True
+                if use_shared:  # clusters.follower_cluster_latch: the leader's side unless it crosses
+                    sh = shared[bi, i] & _CODE
+                    crosses = (sh == _HN and rt <= 0 and fr < lf) or (sh == _HP and lf <= 0 and fr < rt)
+                    if sh != _NONE and not crosses and (code & _ESC) == 0:
+                        code = sh
+                out[bi, ai, i] = code
+                latch_out[bi, ai, i] = 5 if (in_cluster and not gated and code != _NONE) else code  # clusters.gate
+            if has_trigger:
+                switched[bi, ai] = any_escape
+
+
+@pjit
+def cluster_latch_par(p, goal, origin, field, labels_all, memory, shared, trigger, c, margins, out, latch_out,
+                      switched, nt):
+    """:func:`cluster_latch` on ``nt`` chunks of lanes at once."""
+    for i in prange(nt):
+        cluster_latch(p, goal, origin, field, labels_all, memory, shared, trigger, c, margins, out, latch_out, switched,
+                      chunk(i, nt, p.shape[0]))
+
+
+PARALLEL[cluster_latch] = cluster_latch_par
