@@ -198,16 +198,12 @@ class CompositeVAPF(APFExpert):
         if self._stall is None or self._stall.shape != (b, n):
             self._stall, self._stall_step = np.zeros((b, n)), np.full(b, -1, dtype=np.int64)
             self._escapes = np.zeros(b, dtype=np.int64)
-        stall, last, escapes = self._stall.copy(), self._stall_step.copy(), self._escapes.copy()
-        stall[fresh], last[fresh], escapes[fresh] = 0.0, -1, 0
-        new_step = state.step != last
-        far = laws.norm(state.leader_pos - state.target_pos) > c.goal_radius
-        slow = (laws.norm(state.vel) < c.stall_speed) & far[:, None] & (state.step > 0)[:, None]
-        timer = np.where(slow, stall + c.dt, 0.0)
-        trigger = laws.escape_trigger(timer, c.dt, escape_time(c)) & new_step[:, None]
-        self._stall = np.where(new_step[:, None], timer, stall)
+        if fresh.any():
+            self._escapes = np.where(fresh, 0, self._escapes)
+        self._stall, trigger = get_backend().stall_step(
+            self._stall, self._stall_step, fresh, state.step, state.vel, state.leader_pos, state.target_pos,
+            dt=c.dt, stall_speed=c.stall_speed, goal_radius=c.goal_radius, escape_time=escape_time(c))
         self._stall_step = state.step.copy()
-        self._escapes = escapes
         return trigger
 
     def follower_accel(self, state: State) -> np.ndarray:

@@ -93,6 +93,12 @@ class Backend:
         """``(B,)`` bool: any of ``points`` ``(B, A, 3)`` inside an active influence region (δ < δ0)."""
         raise NotImplementedError
 
+    def stall_step(self, timer, last, fresh, step, vel, leader_pos, target_pos, *, dt: float, stall_speed: float,
+                   goal_radius: float, escape_time: float):
+        """:func:`vapf_env.laws.stall_step`: (the followers' stall timers ``(B, N)`` [s], their
+        stall-escape triggers ``(B, N)`` bool)."""
+        raise NotImplementedError
+
     def cluster_leader_field(self, field: ObstacleField, gains, goal):
         """:func:`vapf_env.clusters.leader_field`: (the envelopes the composite leader going to
         ``goal`` ``(B, 3)`` avoids, their growth ``(B, M)`` [m], the clusters ``(B, M)``)."""
@@ -177,6 +183,7 @@ class NumpyBackend(Backend):
     leader_control = staticmethod(laws.leader_control)
     any_inside = staticmethod(laws.any_inside)
     leader_cluster_latch = staticmethod(clusters.leader_cluster_latch)
+    stall_step = staticmethod(laws.stall_step)
     cluster_leader_field = staticmethod(clusters.leader_field)
     follower_cluster_latch = staticmethod(clusters.follower_cluster_latch)
     integrate = staticmethod(dynamics.integrate)
@@ -365,15 +372,33 @@ class NumbaBackend(Backend):
         self._labels_memo2, self._labels_memo = self._labels_memo, entry
         return entry
 
-    def cluster_leader_field(self, field, gains, goal):
-        b = np.shape(field.a)[0]
-        f = self._field(field, b)
+    def stall_step(self, timer, last, fresh, step, vel, leader_pos, target_pos, *, dt, stall_speed, goal_radius,
+                   escape_time):
+        exact = self._nb.exact
+        v = _points(vel)
+        b, n = v.shape[:2]
+        timer_out, trigger = np.empty((b, n)), np.empty((b, n), dtype=bool)
+        self._nb.launch(self._laws.stall_step, b, exact(timer, (b, n)), exact(last, (b,), np.int64),
+                        exact(fresh, (b,), bool), exact(step, (b,), np.int64), v, exact(leader_pos, (b, 3)),
+                        exact(target_pos, (b, 3)),
+                        (float(dt), float(stall_speed), float(goal_radius), float(escape_time)), timer_out, trigger)
+        return timer_out, trigger
+
+    def cluster_spacing(self, f: tuple, gains) -> tuple[np.ndarray, np.ndarray]:
+        """(the clusters ``(B, M)``, :func:`vapf_env._numba.clusters.cluster_spacing` ``(B, M)`` [m]) of
+        the plain ObstacleField tuple ``f``, memoised with the clusters (:meth:`_labels`)."""
         entry = self._labels_entry(f, gains.delta0, clusters.CLUSTER_WIDTH * gains.r_a)
         labels, inflate = entry[2], float(clusters.CLUSTER_INFLATE * gains.r_a)
         spacing = entry[3].get(inflate)
-        if spacing is None:  # the goal-free part, memoised with the clusters
+        if spacing is None:  # the goal-free part of the growth
             spacing = entry[3][inflate] = np.empty(f[1].shape)
-            self._nb.launch(self._clusters.cluster_spacing, b, f, labels, inflate, spacing)
+            self._nb.launch(self._clusters.cluster_spacing, labels.shape[0], f, labels, inflate, spacing)
+        return labels, spacing
+
+    def cluster_leader_field(self, field, gains, goal):
+        b = np.shape(field.a)[0]
+        f = self._field(field, b)
+        labels, spacing = self.cluster_spacing(f, gains)
         a, grow = np.empty(f[1].shape), np.empty(f[1].shape)
         self._nb.launch(self._clusters.cluster_grow, b, f, spacing, self._nb.exact(goal, (b, 3)),
                         float(gains.delta0), a, grow)

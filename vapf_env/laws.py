@@ -29,7 +29,7 @@ __all__ = [
     "envelope_axes", "obstacle_field", "clearance", "floor_clearance", "barrier",
     "travel_direction", "horizontal_tangent", "vertical_tangent", "choose_avoidance",
     "update_latch", "avoidance", "leader_control", "any_inside", "LAW_MODES", "LATCH_ESCAPED", "LATCH_CODE",
-    "law_options", "escape_trigger", "escape_latch", "LATCH_PASS",
+    "law_options", "escape_trigger", "stall_step", "escape_latch", "LATCH_PASS",
 ]
 
 #: the leader modes :func:`leader_control` runs (an agent leader has no law)
@@ -340,6 +340,26 @@ def escape_trigger(timer, dt: float, escape_time: float):
     now = np.floor(timer / escape_time + 1e-9)
     before = np.floor((timer - dt) / escape_time + 1e-9)
     return (now >= 1) & (now > before)
+
+
+def stall_step(timer, last, fresh, step, vel, leader_pos, target_pos, *, dt: float, stall_speed: float,
+               goal_radius: float, escape_time: float):
+    """The followers' stall timers and stall-escape triggers at a state (the local-minima metric's
+    definition: slower than ``stall_speed`` [m/s] while the leader is further than ``goal_radius``
+    [m] from the target; the start state, step 0, is no sample). ``timer`` ``(B, N)`` [s] the timers
+    last computed at env step ``last`` ``(B,)``; ``fresh`` ``(B,)`` bool the lanes whose episode
+    changed (their timers restart); ``step`` ``(B,)`` the state's env step, ``vel`` ``(B, N, 3)``,
+    ``leader_pos``, ``target_pos`` ``(B, 3)``. A timer advances by ``dt`` once per env step
+    (idempotent: called again at the same step it returns the same). Returns (timers ``(B, N)``,
+    triggers ``(B, N)`` bool: :func:`escape_trigger` where the step is new)."""
+    fresh = np.asarray(fresh, dtype=bool)
+    stall = np.where(fresh[:, None], 0.0, timer)
+    new_step = np.asarray(step) != np.where(fresh, -1, last)
+    far = norm(leader_pos - target_pos) > goal_radius
+    slow = (norm(vel) < stall_speed) & far[:, None] & (np.asarray(step) > 0)[:, None]
+    t = np.where(slow, stall + dt, 0.0)
+    trigger = escape_trigger(t, dt, escape_time) & new_step[:, None]
+    return np.where(new_step[:, None], t, stall), trigger
 
 
 def escape_latch(latch, trigger):

@@ -152,3 +152,37 @@ def test_no_escape_where_nothing_stalls():
     for scenario, seeds in (("paper", [0]), ("forest", list(range(10)))):
         res, _ = rollout(scenario, CompositeVAPF(), seeds)
         assert all(r["stall_escapes"] == 0 for r in res)
+
+
+def test_stall_step_backends_agree_and_are_idempotent():
+    """The followers' stall timers (laws.stall_step): both backends bit for bit, restarted on fresh
+    lanes, advanced once per env step, never at step 0, and held at rest near the goal."""
+    rng = np.random.default_rng(4)
+    b, n, dt, esc = 64, 3, 0.02, 0.5
+    timer = rng.choice([0.0, 0.47, 0.48, 0.49, 0.98, 1.2], size=(b, n))
+    last = rng.integers(0, 5, b)
+    fresh = rng.random(b) < 0.2
+    step = np.where(rng.random(b) < 0.3, last, last + 1)
+    step[:3] = 0
+    vel = rng.normal(size=(b, n, 3)) * rng.choice([0.0, 0.01, 1.0], size=(b, n, 1))
+    pl = rng.normal(size=(b, 3))
+    pt = pl + rng.normal(size=(b, 3)) * rng.choice([0.1, 3.0], size=(b, 1))
+    kw = dict(dt=dt, stall_speed=0.05, goal_radius=0.5, escape_time=esc)
+    out = {}
+    for name in BACKENDS:
+        with use_backend(name) as be:
+            out[name] = be.stall_step(timer, last, fresh, step, vel, pl, pt, **kw)
+    ref_t, ref_trig = out["numpy"]
+    for t, trig in out.values():
+        np.testing.assert_array_equal(t, ref_t)
+        np.testing.assert_array_equal(trig, ref_trig)
+    slow = (np.linalg.norm(vel, axis=2) < 0.05) & (np.linalg.norm(pl - pt, axis=1) > 0.5)[:, None] & (step > 0)[:, None]
+    new = step != np.where(fresh, -1, last)
+    base = np.where(fresh[:, None], 0.0, timer)
+    np.testing.assert_allclose(ref_t, np.where(new[:, None], np.where(slow, base + dt, 0.0), base))
+    assert not ref_trig[~new].any() and not ref_t[:3].any()
+    assert ref_trig.any()  # some timer crossed a multiple of the escape time
+    # called again at the same step: the same timers, no trigger
+    again_t, again_trig = laws.stall_step(ref_t, step, np.zeros(b, bool), step, vel, pl, pt, **kw)
+    np.testing.assert_array_equal(again_t, ref_t)
+    assert not again_trig.any()

@@ -330,3 +330,56 @@ def cluster_latch_par(p, goal, origin, field, labels_all, memory, shared, trigge
 
 
 PARALLEL[cluster_latch] = cluster_latch_par
+
+
+@jit
+def leader_cluster(lc, p_l, p_t, v_t, field, labels_all, spacing, memory, stall, work, gated, memory_out, lanes):
+    """The composite leader's cluster step on the lanes ``lanes`` in one call (what
+    vapf_env.laws.leader_control does before its avoidance law, with the numpy reference's operations):
+    its goal (clusters.leader_goal), its stall-escape trigger (step.leader_escape, from the leader's
+    stall timer ``stall`` ``(B,)`` [s]), its grown envelopes (:func:`cluster_grow` from
+    :func:`cluster_spacing`'s ``spacing``) and :func:`cluster_latch` on them with the strip's margin
+    half the formation's width less the growth.
+
+    ``lc`` = (delta0, width [m], lookahead [s], dt [s], escape_time [s]); ``p_l`` ``(B, 1, 3)``,
+    ``p_t``, ``v_t`` ``(B, 3)``; ``field`` the leader's ungrown envelopes (an ObstacleField) with
+    their clusters ``labels_all`` ``(B, M)``; ``memory`` ``(B, 1, M)`` int8 the leader's cluster
+    memory. ``work`` = (goal ``(B, 3)``, grown semi-axes ``(B, M)``, growth ``(B, M)``, margins
+    ``(B, M)``, trigger ``(B, 1)`` bool or ``(B, 0)`` (no escape), switched ``(B, 1)``), written here.
+    Writes the latch the avoidance law applies into ``gated`` and the new memory into
+    ``memory_out`` (``(B, 1, M)`` int8 each)."""
+    delta0, width, lookahead, dt, escape_time = lc
+    goal, grown, grow, margins, trigger, switched = work
+    has_trigger = trigger.shape[1] == 1
+    half = 0.5 * width
+    lo, count = span(lanes)
+    for lane in range(count):
+        bi = lo + lane
+        for c in range(3):
+            goal[bi, c] = p_t[bi, c] + lookahead * v_t[bi, c]
+        if has_trigger:  # laws.escape_trigger
+            t = stall[bi]
+            now = math.floor(t / escape_time + 1e-9)
+            before = math.floor((t - dt) / escape_time + 1e-9)
+            trigger[bi, 0] = now >= 1 and now > before
+    cluster_grow(field, spacing, goal, delta0, grown, grow, lanes)
+    nm = grow.shape[1]
+    for lane in range(count):
+        bi = lo + lane
+        for j in range(nm):
+            margins[bi, j] = half - grow[bi, j]
+    grown_field = (field[0], grown, field[2], field[3], field[4])
+    cluster_latch(p_l, goal, np.empty((p_l.shape[0], 0)), grown_field, labels_all, memory,
+                  np.empty((p_l.shape[0], 0), dtype=np.int8), trigger, (delta0, width), margins, memory_out, gated,
+                  switched, lanes)
+
+
+@pjit
+def leader_cluster_par(lc, p_l, p_t, v_t, field, labels_all, spacing, memory, stall, work, gated, memory_out, nt):
+    """:func:`leader_cluster` on ``nt`` chunks of lanes at once."""
+    for i in prange(nt):
+        leader_cluster(lc, p_l, p_t, v_t, field, labels_all, spacing, memory, stall, work, gated, memory_out,
+                       chunk(i, nt, p_l.shape[0]))
+
+
+PARALLEL[leader_cluster] = leader_cluster_par

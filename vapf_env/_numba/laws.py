@@ -428,6 +428,40 @@ def leader_control(pl, vl, pt, vt, field, latch, gains, c, out, latch_out, lanes
 
 
 @jit
+def stall_step(timer, last, fresh, step, vel, pl, pt, c, timer_out, trigger_out, lanes):
+    """vapf_env.laws.stall_step on the lanes ``lanes`` (the same operations), ``c`` = (dt,
+    stall_speed, goal_radius, escape_time); writes ``timer_out`` ``(B, N)`` [s] and ``trigger_out``
+    ``(B, N)`` bool."""
+    dt, stall_speed, goal_radius, escape_time = c
+    nn = vel.shape[1]
+    lo, count = span(lanes)
+    for lane in range(count):
+        bi = lo + lane
+        fr = fresh[bi]
+        st = step[bi]
+        new_step = st != (-1 if fr else last[bi])
+        ex = pl[bi, 0] - pt[bi, 0]
+        ey = pl[bi, 1] - pt[bi, 1]
+        ez = pl[bi, 2] - pt[bi, 2]
+        far = math.sqrt(ex * ex + ey * ey + ez * ez) > goal_radius
+        for n in range(nn):
+            old = 0.0 if fr else timer[bi, n]
+            vx = vel[bi, n, 0]
+            vy = vel[bi, n, 1]
+            vz = vel[bi, n, 2]
+            slow = math.sqrt(vx * vx + vy * vy + vz * vz) < stall_speed and far and st > 0
+            t = old + dt if slow else 0.0
+            if new_step:
+                timer_out[bi, n] = t
+                now = math.floor(t / escape_time + 1e-9)
+                before = math.floor((t - dt) / escape_time + 1e-9)
+                trigger_out[bi, n] = now >= 1 and now > before
+            else:
+                timer_out[bi, n] = old
+                trigger_out[bi, n] = False
+
+
+@jit
 def _clip_row(x, k, limit):
     """Row ``k`` of ``x`` ``(K, 3)`` norm-clipped to ``limit`` (laws.clip_norm's scale
     limit / max(n, ε) where n > limit, else 1; for limit > 0 taken without the branch, which

@@ -11,9 +11,10 @@ import numpy as np
 from ..laws import ObstacleField
 from ..metrics import MetricArrays, planar_basis
 from .. import laws as reference
-from ..clusters import leader_goal
-from ..step import Advanced, StepResult, leader_escape, leader_law
+from ..clusters import CLUSTER_WIDTH, LOOKAHEAD
+from ..step import Advanced, StepResult, escape_time, leader_law
 from . import PARALLEL, chunk, exact, jit, jit_inline, launch, pjit, plain, prange, span
+from .clusters import leader_cluster
 from .arrays import (Actions, Bodies, Finish, Goal, LeaderArrays, LeaderGains, Motion, Previous, StepOut, Work, avoid,
                      bodies)
 from .flight import flight3
@@ -228,6 +229,12 @@ class StepContext:
             a_max=float(c.a_max), w_formation=float(w.formation), w_collision=float(w.collision),
             w_progress=float(w.progress), w_effort=float(w.effort)))
         self._no_leader_accel = np.empty((0, 3))
+        # the composite leader's cluster step (clusters.leader_cluster): its scalars and work arrays
+        self._cluster_c = (float(g.delta0), float(CLUSTER_WIDTH * g.r_a), float(LOOKAHEAD), float(c.dt),
+                           float(escape_time(c)))
+        self._cluster_work = (np.empty((b, 3)), np.empty((b, m)), np.empty((b, m)), np.empty((b, m)),
+                              np.empty((b, 1), dtype=bool), np.empty((b, 1), dtype=bool))
+        self._no_trigger, self._no_stall = np.empty((b, 0), dtype=bool), np.empty(b)
         # work arrays: every element is written by the kernels before it is read
         self._leader_work = plain(LeaderArrays(np.empty((b, 1, 3)), np.empty((b, 1, 3)), np.empty((b, 1, 3)),
                                                np.empty((b, 1, m), dtype=bool)))
@@ -257,15 +264,18 @@ class StepContext:
         k = self._motion + (bool(obstacles_move),)  # a Motion
         before = bodies(state)
         memory = None
-        trigger = leader_escape(self._config, stall_timer) if law and self.escapes else None
-        if law and self._config.leader == "composite":  # its envelopes and its cluster memory
-            c = self._config
-            leader_field, grow, labels = self._backend.cluster_leader_field(
-                leader_field, c.gains, leader_goal(state.target_pos, state.target_vel))
-            field = tuple(leader_field)
-            gated, memory = self._backend.leader_cluster_latch(state.leader_pos, state.target_pos, state.target_vel,
-                                                               leader_field, state.leader_latch, c.gains,
-                                                               trigger=trigger, grow=grow, labels=labels)
+        if law and self._config.leader == "composite":  # its grown envelopes and its cluster memory
+            f = self._backend._field(leader_field, b)
+            labels, spacing = self._backend.cluster_spacing(f, self._config.gains)
+            cw = self._cluster_work
+            memory, gated = np.empty((b, m), dtype=np.int8), np.empty((b, m), dtype=np.int8)
+            stall = exact(stall_timer, (b,)) if self.escapes and stall_timer is not None else self._no_stall
+            work = cw if stall is not self._no_stall else cw[:4] + (self._no_trigger, cw[5])
+            launch(leader_cluster, b, self._cluster_c, exact(state.leader_pos, (b, 3)).reshape(b, 1, 3),
+                   exact(state.target_pos, (b, 3)), exact(state.target_vel, (b, 3)), f, labels, spacing,
+                   exact(state.leader_latch, (b, m), np.int8).reshape(b, 1, m), stall, work, gated.reshape(b, 1, m),
+                   memory.reshape(b, 1, m))
+            field = (f[0], cw[1], f[2], f[3], f[4])  # the grown envelopes (read by this step only)
             before = before[:-1] + (gated,)  # the Bodies' leader_latch
         launch(advance, b, k, self._gains, self._avoid, before, tuple(state.target), field, facc, lacc,
                (kin, lead, center, time, stp, latch), self._leader_work)
