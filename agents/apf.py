@@ -43,6 +43,7 @@ from vapf_env import laws
 from vapf_env.backend import get_backend
 from vapf_env.config import Gains, check_gains
 from vapf_env.core import State
+from vapf_env.metrics import formation_template
 from vapf_env.step import escape_time
 
 __all__ = ["APFExpert", "CompositeVAPF", "CompositePaperVAPF", "ConventionalAPF", "LeaderFollower", "regular_slots", "assign_slots"]
@@ -276,17 +277,32 @@ def regular_slots(n: int, r_a: float, theta0: float = 0.0) -> np.ndarray:
 _ROTATIONS = 360
 
 
-def assign_slots(rel: np.ndarray, r_a: float) -> np.ndarray:
-    """Nearest matching of followers to a regular N-gon: the polygon's rotation about the
-    vertical axis (1° grid) and the follower-to-vertex assignment that minimise the summed
-    squared distance. ``rel`` ``(B, N, 3)`` positions relative to the leader → slots ``(B, N, 3)``
-    where ``slots[b, n]`` is follower n's offset."""
+def _turned(template: np.ndarray, theta: float) -> np.ndarray:
+    """``template`` ``(N, 3)`` turned by ``theta`` [rad] about the vertical axis."""
+    c, s = np.cos(theta), np.sin(theta)
+    x, y = template[:, 0], template[:, 1]
+    return np.stack([c * x - s * y, s * x + c * y, template[:, 2]], axis=1)
+
+
+def assign_slots(rel: np.ndarray, template) -> np.ndarray:
+    """Nearest matching of followers to the formation template turned about the vertical axis: the
+    turn (a grid of 360 over the template's period: 2π/N for a horizontal template, which is a
+    regular N-gon, else 2π) and the follower-to-slot assignment that minimise the summed squared
+    distance. ``rel`` ``(B, N, 3)`` positions relative to the leader, ``template`` ``(N, 3)`` [m] (a
+    number: the regular N-gon of that radius) → slots ``(B, N, 3)`` where ``slots[b, n]`` is
+    follower n's offset."""
     from scipy.optimize import linear_sum_assignment
 
     b, n, _ = rel.shape
     out = np.empty_like(rel, dtype=np.float64)
-    thetas = 2.0 * np.pi / n * np.arange(_ROTATIONS) / _ROTATIONS  # the N-gon repeats after 2π/N
-    polys = np.stack([regular_slots(n, r_a, t) for t in thetas])  # (R, N, 3)
+    if np.ndim(template) == 0:
+        template = regular_slots(n, float(template))
+    template = np.asarray(template, dtype=np.float64)
+    if template.shape != (n, 3):
+        raise ValueError(f"assign_slots: template must have shape ({n}, 3), got {template.shape}")
+    period = 2.0 * np.pi / n if np.allclose(template[:, 2], 0.0) else 2.0 * np.pi
+    thetas = period * np.arange(_ROTATIONS) / _ROTATIONS
+    polys = np.stack([_turned(template, t) for t in thetas])  # (R, N, 3)
     small = n <= 6
     perms = np.array(list(itertools.permutations(range(n)))) if small else None
     for i in range(b):  # reset time only
@@ -309,8 +325,10 @@ def assign_slots(rel: np.ndarray, r_a: float) -> np.ndarray:
 class LeaderFollower(APFExpert):
     """Leader-follower-only baseline (docs/design.md): followers track fixed slots,
     μ = k_p (p_l + s_n − p) + k_pv (v_l − v), with no repulsion and no individual avoidance.
-    The slots (a regular N-gon of radius r_a in the horizontal plane) are assigned per lane at
-    the episode's first call by nearest matching; the leader (``leader_mode="rigid"``) avoids
+    The slots (the env's formation template, :func:`vapf_env.metrics.formation_template`: the
+    Thomson configuration at the law's equilibrium radius, a horizontal triangle for N = 3 and 3-D
+    beyond) are assigned per lane at the episode's first call by nearest matching over turns about
+    the vertical; the leader (``leader_mode="rigid"``) avoids
     envelopes inflated by r_a."""
 
     leader_mode = "rigid"
@@ -343,7 +361,7 @@ class LeaderFollower(APFExpert):
         if fresh.any():
             slots = self._slots.copy()
             rel = state.pos[fresh] - state.leader_pos[fresh][:, None, :]
-            slots[fresh] = assign_slots(rel, g.r_a)
+            slots[fresh] = assign_slots(rel, formation_template(state.num_followers, state.config))
             self._slots = slots
         self._episode = state.episode_id.copy()
         goal = state.leader_pos[:, None, :] + self._slots

@@ -12,6 +12,7 @@ import itertools
 import numpy as np
 
 from vapf_env.config import ResidualConfig
+from vapf_env.metrics import formation_radius
 from vapf_env.residual import apply_residual, expert_actions, resolve_residual, shape_residual
 
 __all__ = ["EdgeOnTeacher", "TEACHERS"]
@@ -29,7 +30,8 @@ class EdgeOnTeacher:
     causes) that dominate the composite's forest error.
 
     With u the unit horizontal leader velocity (+x when it is 0) and z the vertical, the slots are
-    s_k = r_a (cos φ_k u + sin φ_k z), φ_k = ``apex`` + 360°·k/N (``apex`` 0: one follower ahead
+    s_k = r (cos φ_k u + sin φ_k z), r the env's formation radius
+    (:func:`vapf_env.metrics.formation_radius`), φ_k = ``apex`` + 360°·k/N (``apex`` 0: one follower ahead
     of the leader at its height). Follower n takes slot π(n), the assignment that minimises
     Σ_n |p_n − p_l − s_π(n)|² (all N! of them; :attr:`TIE_BREAK` · Σ_n lateral_n · z(s_π(n)) is
     subtracted so that mirror-image followers, as at the start, are told apart by which side of
@@ -103,7 +105,7 @@ class EdgeOnTeacher:
         u = np.where(length > 1e-9, u / np.where(length > 1e-9, length, 1.0), np.array([1.0, 0.0, 0.0]))
         phi = np.radians(self.apex) + 2.0 * np.pi * np.arange(n) / n
         up = np.array([0.0, 0.0, 1.0])
-        slot = state.config.gains.r_a * (np.cos(phi)[None, :, None] * u[:, None, :]
+        slot = formation_radius(n, state.config) * (np.cos(phi)[None, :, None] * u[:, None, :]
                                          + np.sin(phi)[None, :, None] * up[None, None, :])  # (B, N, 3)
         perms = np.array(list(itertools.permutations(range(n))))  # (P, N): follower i -> slot perms[p, i]
         rel = state.pos - state.leader_pos[:, None, :]

@@ -75,6 +75,8 @@ __all__ = [
 
 LEADER_MODES = ("composite", "composite-paper", "conventional", "rigid", "agent")
 ENVELOPES = ("ellipsoid", "sphere")
+#: what the formation template is scaled to (vapf_env.metrics.formation_template)
+FORMATION_RADII = ("equilibrium", "r_a")
 #: whose clearance fades a residual (:class:`ResidualConfig`)
 FADES = ("own", "formation")
 
@@ -313,6 +315,11 @@ class EnvConfig(_Serialisable):
         gravity: g [m/s²].
         drag_coeff: c_D of the drag D = c_D V² [kg/m].
         formation_tol: ε_f of the reconfiguration and success tests [m].
+        formation_radius: the radius of the template the formation error is scored against (and
+            leader-follower's slots and the edge-on teacher's shape are built on):
+            ``"equilibrium"`` (default: the follower law's own equilibrium radius for the env's N,
+            :func:`vapf_env.metrics.equilibrium_radius`) or ``"r_a"`` (the gain r_a, as scored
+            before 0.3: reproduces those figures).
         hold_time: how long E ≤ ε_f must hold for reconfiguration [s].
         stall_speed: speed under which an agent counts as stalled [m/s].
         stall_time: stall duration that counts as one local minimum [s].
@@ -336,6 +343,7 @@ class EnvConfig(_Serialisable):
     gravity: float = 9.81
     drag_coeff: float = 0.05
     formation_tol: float = 0.2
+    formation_radius: str = "equilibrium"
     hold_time: float = 1.0
     stall_speed: float = 0.05
     stall_time: float = 2.0
@@ -370,13 +378,16 @@ class EnvConfig(_Serialisable):
             raise ValueError(f"EnvConfig.envelope must be one of {ENVELOPES}, got {self.envelope!r}")
         if self.leader not in LEADER_MODES:
             raise ValueError(f"EnvConfig.leader must be one of {LEADER_MODES}, got {self.leader!r}")
+        if self.formation_radius not in FORMATION_RADII:
+            raise ValueError(f"EnvConfig.formation_radius must be one of {FORMATION_RADII}, "
+                             f"got {self.formation_radius!r}")
         for name in ("dt", "horizon", "r_drone"):
             v = getattr(self, name)
             if v is not None and not (math.isfinite(v) and v > 0):
                 raise ValueError(f"EnvConfig.{name} must be > 0, got {v!r}")
         if self.max_obstacles is not None and self.max_obstacles < 0:
             raise ValueError(f"EnvConfig.max_obstacles must be >= 0, got {self.max_obstacles!r}")
-        for name in ("envelope", "leader"):
+        for name in ("envelope", "leader", "formation_radius"):
             if not isinstance(getattr(self, name), str):
                 raise ValueError(f"EnvConfig.{name} must be a string, got {getattr(self, name)!r}")
         if self.floor is not None and not isinstance(self.floor, bool):

@@ -18,7 +18,7 @@ import numpy as np
 from . import laws
 from .backend import Backend, resolve
 from .config import EnvConfig
-from .metrics import MetricsAccumulator, thomson_template
+from .metrics import MetricsAccumulator, formation_template
 from .scenarios import Scenario, ScenarioSource, TargetPath, get_scenario, target_path_arrays
 from .state import State
 from .step import Advanced, StepResult, leader_inflate, leader_law, shaped_reward
@@ -79,7 +79,7 @@ def transition(state: State, follower_accel: np.ndarray, leader_accel: np.ndarra
     b = resolve(backend)
     law = _check_leader_accel(c, leader_accel)
     n = state.num_followers
-    ctx = b.step_context(c, thomson_template(n, c.gains.r_a), 1, state.num_envs, n, state.num_obstacles)
+    ctx = b.step_context(c, formation_template(n, c), 1, state.num_envs, n, state.num_obstacles)
     field = state.obstacle_field(leader_inflate(c)) if law else None
     moved = b.advance(ctx, state, field, follower_accel, None if law else leader_accel, True)
     return _next_state(state, moved), moved.mu, moved.leader_mu
@@ -134,7 +134,7 @@ class FormationCore:
         self.num_followers = self.source.num_followers
         self.num_obstacles = int(self.config.max_obstacles)
         self.horizon_steps = max(1, int(round(self.config.horizon / self.config.dt)))
-        self.template = thomson_template(self.num_followers, self.config.gains.r_a)
+        self.template = formation_template(self.num_followers, self.config)
         self._leader_law = leader_law(self.config)
         self._leader_inflate = leader_inflate(self.config)
         # the envelopes the core computes for every state it builds: the followers' and the leader law's

@@ -15,7 +15,7 @@ from typing import NamedTuple
 import numpy as np
 
 __all__ = [
-    "METRIC_NAMES", "thomson_template", "formation_error", "formation_fit", "best_fit", "error_from_fit",
+    "METRIC_NAMES", "thomson_template", "equilibrium_radius", "formation_radius", "formation_template", "formation_error", "formation_fit", "best_fit", "error_from_fit",
     "planar_basis", "path_length", "reconfiguration_time", "count_stalls", "separation_variation",
     "MetricsAccumulator", "MetricArrays", "StepMeasures", "info_metrics", "FIT_MAX_FOLLOWERS", "RESTART_ROTATIONS",
 ]
@@ -59,6 +59,67 @@ def thomson_template(n: int, r_a: float = 1.0) -> np.ndarray:
     if n < 2:
         raise ValueError(f"thomson_template: need N >= 2, got {n}")
     return r_a * _unit_thomson(n)
+
+
+_RADIUS_CACHE: dict = {}
+
+
+def equilibrium_radius(n: int, gains) -> float:
+    """The follower law's equilibrium radius [m] for ``n`` followers with ``gains`` (a
+    :class:`vapf_env.config.Gains`): the radius R at which followers at rest on the Thomson
+    configuration of radius R around a leader at rest feel no mean radial force, i.e. where the
+    attraction −k_s x (|x|² − r_a²) (capped at attraction_max) balances the Coulomb repulsion
+    k_r Σ (x_n − x_i)/|x_n − x_i|³ (docs/metrics.md). Found by bisection on the law itself
+    (:func:`vapf_env.laws.follower_force`) to 1e-13 r_a; the Coulomb term always pushes it above
+    r_a (N = 3 with the paper's gains: 1.1443 r_a). For N ≤ 6 the Thomson configurations are
+    symmetric, so every follower is at rest there; for larger N the radial forces differ between
+    followers and the rest shape deviates from the scaled template by a few cm (N = 9: 0.035 m)."""
+    if n < 2:
+        raise ValueError(f"equilibrium_radius: need N >= 2, got {n}")
+    key = (int(n), float(gains.k_s), float(gains.r_a), float(gains.attraction_max), float(gains.k_r))
+    hit = _RADIUS_CACHE.get(key)
+    if hit is not None:
+        return hit
+    from . import laws
+
+    unit = _unit_thomson(int(n))
+    zero = np.zeros((1, 3))
+
+    def radial(r: float) -> float:
+        p = (r * unit)[None]
+        f = laws.follower_force(p, np.zeros_like(p), zero, zero, gains)
+        return float((f[0] * unit).sum(axis=1).mean())
+
+    lo, hi = float(gains.r_a), float(gains.r_a)
+    while radial(hi) > 0.0:  # repulsion wins: further out
+        hi *= 1.5
+    while radial(lo) < 0.0:  # (an attraction-dominated start: closer in)
+        lo /= 1.5
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if radial(mid) > 0.0:
+            lo = mid
+        else:
+            hi = mid
+        if hi - lo <= 1e-13 * gains.r_a:
+            break
+    out = _RADIUS_CACHE[key] = 0.5 * (lo + hi)
+    return out
+
+
+def formation_radius(n: int, config) -> float:
+    """The radius [m] of the formation template of an env with ``n`` followers and
+    :class:`vapf_env.config.EnvConfig` ``config``: :func:`equilibrium_radius` of its gains, or r_a
+    where ``config.formation_radius == "r_a"``."""
+    if config.formation_radius == "r_a":
+        return float(config.gains.r_a)
+    return equilibrium_radius(n, config.gains)
+
+
+def formation_template(n: int, config) -> np.ndarray:
+    """The ideal formation offsets ``(N, 3)`` [m] the formation error is scored against:
+    :func:`thomson_template` at :func:`formation_radius`."""
+    return thomson_template(n, formation_radius(n, config))
 
 
 _PLANAR_CACHE: dict = {}

@@ -1,5 +1,6 @@
 """The paper's composite VAPF as published (``--policy composite-paper``) reproduces the numbers
-measured before the composite expert was redesigned, exactly (docs/design.md, "Composite VAPF")."""
+measured before the composite expert was redesigned, exactly (docs/design.md, "Composite VAPF"),
+scored as they were (``formation_radius="r_a"``)."""
 
 from __future__ import annotations
 
@@ -35,7 +36,8 @@ def _by_scenario():
 def test_composite_paper_reproduces_the_published_law(scenario, records):
     """Exactly on the numba backend (the records' own); on the numpy one the N > 6 formation error is
     equal to rounding only (docs/design.md, "Two backends")."""
-    res, _ = rollout(scenario, CompositePaperVAPF(), [r["seed"] for r in records])
+    # scored as they were: against the template at r_a (EnvConfig.formation_radius)
+    res, _ = rollout(scenario, CompositePaperVAPF(), [r["seed"] for r in records], formation_radius="r_a")
     exact = get_backend().name == "numba" or scenario != "hexagon9"
     for want, got in zip(records, res):
         for key in TABLE3:

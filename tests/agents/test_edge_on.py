@@ -17,6 +17,7 @@ from agents.residual import CheckpointMismatch, EdgeOnTeacher, ResidualPolicy  #
 from train.eval import make_policy, rollout  # noqa: E402
 from train.train import parse_args  # noqa: E402
 from vapf_env import laws  # noqa: E402
+from vapf_env.metrics import formation_radius
 from vapf_env.observation import follower_layout, observe_followers  # noqa: E402
 from vapf_env.config import ResidualConfig  # noqa: E402
 from vapf_env.residual import fade_weights, shape_residual  # noqa: E402
@@ -31,8 +32,9 @@ def test_slots_are_edge_on_and_the_assignment_is_the_cheapest():
     state = _moved_state()
     t = EdgeOnTeacher()
     slots = t.slots(state)
-    r_a = state.config.gains.r_a
-    np.testing.assert_allclose(np.linalg.norm(slots, axis=2), r_a, atol=1e-12)
+    radius = formation_radius(3, state.config)  # the scored template's (the law's equilibrium radius)
+    assert radius > 1.1 * state.config.gains.r_a
+    np.testing.assert_allclose(np.linalg.norm(slots, axis=2), radius, atol=1e-12)
     v = state.leader_vel.copy()
     v[:, 2] = 0
     assert (np.linalg.norm(v, axis=1) > t.v_min).all()  # the leaders are moving: the plane holds v
@@ -40,7 +42,7 @@ def test_slots_are_edge_on_and_the_assignment_is_the_cheapest():
     np.testing.assert_allclose((slots * lateral[:, None]).sum(2), 0.0, atol=1e-12)  # width 0 seen from ahead
     # apex 0: one slot ahead of the leader at its height
     ahead = (slots * (v / np.linalg.norm(v, axis=1, keepdims=True))[:, None]).sum(2)
-    np.testing.assert_allclose(ahead.max(1), r_a, atol=1e-12)
+    np.testing.assert_allclose(ahead.max(1), radius, atol=1e-12)
     # the assignment minimises the summed squared distance over every permutation
     rel = state.pos - state.leader_pos[:, None]
     best = ((rel - slots) ** 2).sum((1, 2))

@@ -13,6 +13,7 @@ import pytest
 
 from agents import CompositePaperVAPF, CompositeVAPF, ConventionalAPF, LeaderFollower
 from vapf_env import laws
+from vapf_env.metrics import formation_radius
 from vapf_env.config import Gains
 from vapf_env.core import FormationCore
 from vapf_env.scenarios import Obstacle, Scenario, TargetSpec
@@ -75,18 +76,25 @@ def test_composite_hexagon9():
     # test_hexagon9_equilibrium_bias; so success is not asserted here.
 
 
-def test_hexagon9_equilibrium_bias():
-    """Why hexagon9 never 'succeeds': the 9-drone Coulomb equilibrium sits well outside r_a."""
+def test_hexagon9_at_rest_is_scored_against_its_equilibrium():
+    """The 9-drone Coulomb equilibrium sits well outside r_a (scored against the template at r_a the
+    formation at rest is far from formed); against the template at the law's equilibrium radius
+    (EnvConfig.formation_radius, the default) it is formed."""
     s9 = _hex_start()
     scn = Scenario(followers=s9.followers, leader=s9.leader, target=TargetSpec(kind="static", start=s9.leader),
                    horizon=20.0, floor=False, name="hex_free")
-    core = FormationCore(scn, num_envs=1, leader="composite")
-    core.reset(seed=0)
-    ex = CompositeVAPF()
-    for _ in range(900):
-        res = core.step(ex(core.state) * core.config.a_max)
-    radii = np.linalg.norm(core.state.pos[0] - core.state.leader_pos[0], axis=1)
-    assert np.all(radii > 1.25) and res.formation_error[0] > core.config.formation_tol
+    errors = {}
+    for radius in ("r_a", "equilibrium"):
+        core = FormationCore(scn, num_envs=1, leader="composite", formation_radius=radius)
+        core.reset(seed=0)
+        ex = CompositeVAPF()
+        for _ in range(2000):  # 40 s (it has settled: 0.0399 m, 0.0354 m after 100 s)
+            res = core.step(ex(core.state) * core.config.a_max)
+        radii = np.linalg.norm(core.state.pos[0] - core.state.leader_pos[0], axis=1)
+        assert np.all(radii > 1.25)
+        errors[radius] = res.formation_error[0]
+    assert errors["r_a"] > core.config.formation_tol
+    assert errors["equilibrium"] < 0.05
 
 
 def _hex_start():
@@ -465,7 +473,9 @@ def test_leader_follower_slots():
     lf(core.state)
     slots = lf.slots
     assert slots.shape == (2, 3, 3)
-    np.testing.assert_allclose(np.linalg.norm(slots, axis=2), 1.0)
+    # the scored template: the law's equilibrium radius (1.1439 r_a for N = 3)
+    np.testing.assert_allclose(np.linalg.norm(slots, axis=2), formation_radius(3, core.config))
+    assert formation_radius(3, core.config) == pytest.approx(1.1439, abs=1e-4)
     np.testing.assert_allclose(slots[..., 2], 0.0)
     # nearest matching: no other assignment of the same polygon is closer
     rel = core.state.pos[0] - core.state.leader_pos[0]
@@ -506,8 +516,9 @@ def test_env_gain_overrides_reach_the_followers_and_explicit_gains_must_agree():
 def test_env_gain_override_reaches_leader_and_followers_in_a_rollout():
     """A gain sweep's point on ``paper``: k_o = 20, δ0 = 1 set on the env alone gave 28.06 m / 0.740 m
     in v0.1-lab (only the leader saw it); with the expert taking the env's gains, 26.79 m / 0.439 m
-    (as setting both did there)."""
-    (rec,), _ = rollout("paper", CompositePaperVAPF(), [0], k_o=20.0, delta0=1.0)  # (the law of v0.1-lab)
+    (as setting both did there), scored as there (the template at r_a)."""
+    (rec,), _ = rollout("paper", CompositePaperVAPF(), [0], k_o=20.0, delta0=1.0,  # (the law of v0.1-lab)
+                        formation_radius="r_a")
     assert round(rec["path_length"], 2) == 26.79 and round(rec["formation_error_mean"], 3) == 0.439
     with pytest.raises(ValueError, match="k_o"):
         rollout("paper", CompositeVAPF(Gains()), [0], k_o=20.0)

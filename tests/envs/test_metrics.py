@@ -235,3 +235,27 @@ def test_the_laws_equilibrium_radius_against_the_template(n, radius, at_scaled):
     assert abs(r.mean() - radius) < 1e-3 and np.abs(v).max() < 1e-6
     assert formation_error(p, t)[0] == pytest.approx(radius - g.r_a, abs=0.01)
     assert formation_error(p, r.mean() * t)[0] < at_scaled
+    # the scored template (EnvConfig.formation_radius "equilibrium"): metrics.equilibrium_radius
+    # finds the radius from the law without a rollout (N <= 6: the rollout's, to 1e-6; N = 9: the
+    # root of the mean radial force, 1.381 against the rollout's mean radius 1.389)
+    from vapf_env.config import EnvConfig
+    from vapf_env.metrics import equilibrium_radius, formation_template
+
+    assert equilibrium_radius(n, g) == pytest.approx(r.mean(), abs=1e-6 if n <= 6 else 0.01)
+    assert formation_error(p, formation_template(n, EnvConfig()))[0] < max(at_scaled, 1e-5)
+    np.testing.assert_array_equal(formation_template(n, EnvConfig(formation_radius="r_a")), t)
+
+
+def test_equilibrium_radius_solves_the_triangle_balance():
+    """N = 3 on a triangle of radius R: the cubic attraction k_s R (R² − r_a²) balances the two
+    neighbours' Coulomb push k_r / (√3 R²) (side R√3, each at 30° off the radial)."""
+    from vapf_env.config import Gains
+    from vapf_env.metrics import equilibrium_radius
+
+    for g in (Gains(), Gains(r_a=2.0), Gains(k_r=1.0, k_s=8.0)):
+        r = equilibrium_radius(3, g)
+        assert g.k_s * r * (r * r - g.r_a**2) == pytest.approx(g.k_r / (np.sqrt(3.0) * r * r), rel=1e-9)
+        assert r > g.r_a
+    assert equilibrium_radius(3, Gains(k_r=1.0)) < equilibrium_radius(3, Gains()) < equilibrium_radius(9, Gains())
+    with pytest.raises(ValueError, match="N >= 2"):
+        equilibrium_radius(1, Gains())

@@ -69,11 +69,12 @@ def test_subprocess_console_entry(tmp_path):
 def test_env_overrides_reach_env_and_experts_and_are_recorded(tmp_path, capsys):
     out = tmp_path / "o.json"
     assert main(["--scenario", "paper", "--policy", "composite-paper", "--seeds", "0", "--env", "k_o=20", "--env",
-                 "delta0=1", "--json", str(out), "--no-progress"]) == 0
-    assert "env overrides: k_o=20, delta0=1" in capsys.readouterr().out
+                 "delta0=1", "--env", "formation_radius=r_a", "--json", str(out), "--no-progress"]) == 0
+    assert "env overrides: k_o=20, delta0=1, formation_radius='r_a'" in capsys.readouterr().out
     (rec,) = json.loads(out.read_text())
-    assert rec["env_overrides"] == {"k_o": 20, "delta0": 1}
-    # the followers act with the env's k_o and δ0 too (v0.1-lab's law: 28.06 m / 0.740 m, the leader only)
+    assert rec["env_overrides"] == {"k_o": 20, "delta0": 1, "formation_radius": "r_a"}
+    # the followers act with the env's k_o and δ0 too (v0.1-lab's law: 28.06 m / 0.740 m, the leader
+    # only), scored as v0.1-lab scored (the template at r_a)
     assert round(rec["path_length"], 2) == 26.79 and round(rec["formation_error_mean"], 3) == 0.439
     assert main(["--scenario", "paper", "--policy", "composite", "--seeds", "0", "--json", str(out),
                  "--no-progress"]) == 0
