@@ -220,7 +220,7 @@ def test_the_laws_equilibrium_radius_against_the_template(n, radius, at_scaled):
     """The unobstructed follower law (Coulomb repulsion against the attraction to the sphere of
     r_a, damped) settles N followers round a resting leader at its own equilibrium radius: the
     Thomson template scaled to that radius (for N = 9 up to a 0.035 m spread of the radii), which
-    the formation error at r_a scores as the bias E ≈ (radius − r_a) (docs/metrics.md, "Known bias")."""
+    the formation error at r_a scores as the bias E ≈ (radius − r_a) (docs/metrics.md, "The equilibrium radius")."""
     from vapf_env import dynamics, laws
     from vapf_env.config import Gains
     from vapf_env.metrics import thomson_template
