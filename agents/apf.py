@@ -5,8 +5,8 @@ Three experts share one interface:
 =========================  ===================  ===============================================
 class                      ``leader_mode``      follower law
 =========================  ===================  ===============================================
-:class:`CompositeVAPF`     ``composite``        F_des + Σ_j (F_rep,j + F_rot,j), latched vortex
-:class:`CompositePaperVAPF` ``composite-paper`` the same, the paper's per-cylinder latch as published
+:class:`CompositeVAPF`     ``composite``        F_des + Σ_j (F_rep,j + F_rot,j), side shared per cluster
+:class:`CompositePaperVAPF` ``composite-paper`` the same with the paper's per-cylinder latch
 :class:`ConventionalAPF`   ``conventional``     F_des + Σ_j F_rep,j (Khatib barrier)
 :class:`LeaderFollower`    ``rigid``            k_p (p_l + s_n − p) + k_pv (v_l − v), fixed slots
 =========================  ===================  ===============================================
@@ -43,6 +43,8 @@ from vapf_env import laws
 from vapf_env.backend import get_backend
 from vapf_env.config import Gains, check_gains
 from vapf_env.core import State
+from vapf_env.metrics import formation_template
+from vapf_env.step import escape_time
 
 __all__ = ["APFExpert", "CompositeVAPF", "CompositePaperVAPF", "ConventionalAPF", "LeaderFollower", "regular_slots", "assign_slots"]
 
@@ -147,10 +149,13 @@ class APFExpert:
 
 
 class CompositeVAPF(APFExpert):
-    """The paper's composite vector APF (docs/design.md): μ = F_des + Σ_j (F_rep,j + F_rot,j).
+    """The composite vector APF (docs/design.md): μ = F_des + Σ_j (F_rep,j + F_rot,j), with the
+    vortex sense chosen once per obstacle cluster and shared by the formation (docs/design.md,
+    "Cluster sense"; :mod:`vapf_env.clusters`), its vertical senses kept and a stall escape.
 
-    The plane/sense latch ``(B, N, M)`` int8 (codes :data:`vapf_env.laws.LATCH_NONE` ...) is
-    chosen when a follower enters an obstacle's influence region and held until it leaves.
+    Its latch ``(B, N, M)`` int8 (codes :data:`vapf_env.laws.LATCH_NONE` ...) is the followers'
+    cluster memory: they take the env leader's side for a cluster (``state.leader_latch``, the
+    composite leader's cluster memory) unless it is infeasible for them.
     """
 
     leader_mode = "composite"
@@ -161,6 +166,15 @@ class CompositeVAPF(APFExpert):
         super().__init__(gains)
         self._latch: np.ndarray | None = None
         self._episode: np.ndarray | None = None
+        self._stall: np.ndarray | None = None  # (B, N) the followers' stall timers [s]
+        self._stall_step: np.ndarray | None = None  # (B,) the step they were computed at
+        self._escapes: np.ndarray | None = None
+
+    @property
+    def escapes(self) -> np.ndarray | None:
+        """``(B,)`` int64: how often a follower's latch was switched by the stall escape in each lane's
+        current episode (docs/design.md, "Stall escape"); None before the first call."""
+        return self._escapes
 
     @property
     def latch(self) -> np.ndarray | None:
@@ -171,11 +185,33 @@ class CompositeVAPF(APFExpert):
         super().reset()
         self._latch = None
         self._episode = None
+        self._stall = None
+        self._stall_step = None
+        self._escapes = None
+
+    def _stall_trigger(self, state: State, fresh: np.ndarray) -> np.ndarray:
+        """The followers' stall-escape triggers ``(B, N)`` bool at ``state``: their stall timers, kept
+        here by the local-minima metric's definition (slower than the stall speed while the leader is
+        further than the goal radius from the target; the start state is no sample), reach a multiple
+        of :func:`vapf_env.step.escape_time`. Idempotent: a timer advances once per env step."""
+        c = state.config
+        b, n = state.num_envs, state.num_followers
+        if self._stall is None or self._stall.shape != (b, n):
+            self._stall, self._stall_step = np.zeros((b, n)), np.full(b, -1, dtype=np.int64)
+            self._escapes = np.zeros(b, dtype=np.int64)
+        if fresh.any():
+            self._escapes = np.where(fresh, 0, self._escapes)
+        self._stall, trigger = get_backend().stall_step(
+            self._stall, self._stall_step, fresh, state.step, state.vel, state.leader_pos, state.target_pos,
+            dt=c.dt, stall_speed=c.stall_speed, goal_radius=c.goal_radius, escape_time=escape_time(c))
+        self._stall_step = state.step.copy()
+        return trigger
 
     def follower_accel(self, state: State) -> np.ndarray:
         c = state.config
         g = self.gains_for(state)
         shape = (state.num_envs, state.num_followers, state.num_obstacles)
+        keep_vertical, escapes = laws.law_options(self.leader_mode)
         f_des, lean = get_backend().follower_force(state.pos, state.vel, state.leader_pos, state.leader_vel, g,
                                                    with_lean=True)
         if self.vortex:
@@ -185,26 +221,41 @@ class CompositeVAPF(APFExpert):
             latch = self._latch  # read only: laws.avoidance returns a new latch
             if fresh.any():
                 latch = np.where(fresh[:, None, None], np.int8(laws.LATCH_NONE), latch).astype(np.int8)
+            latch, memory = self._latch_in(state, latch, self._stall_trigger(state, fresh) if escapes else None, g)
         else:
-            latch = np.zeros(shape, dtype=np.int8)
+            latch, memory = np.zeros(shape, dtype=np.int8), None
         mu, latch, _ = get_backend().avoidance(state.pos, state.vel, f_des, state.obstacle_field(), latch, g,
                                                floor=c.floor, r_drone=c.r_drone, floor_length=c.floor_length,
                                                vortex=self.vortex, min_speed=c.stall_speed,
-                                               lean=lean if g.undamped_sense else None)
+                                               lean=lean if g.undamped_sense else None, keep_vertical=keep_vertical)
         if self.vortex:
-            self._latch = latch
+            self._latch = latch if memory is None else memory
             self._episode = state.episode_id.copy()
         return mu
+
+    def _latch_in(self, state: State, latch: np.ndarray, trigger, gains: Gains):
+        """The latch ``(B, N, M)`` the avoidance law applies at ``state`` and the memory to keep, from
+        the kept one ``latch`` and the stall-escape ``trigger`` ``(B, N)`` (None: no escapes)."""
+        latch, memory, switched = get_backend().follower_cluster_latch(
+            state.pos, state.leader_pos, state.target_pos, state.target_vel, state.obstacle_field(), latch,
+            state.leader_latch, gains, trigger=trigger)
+        if trigger is not None:
+            self._escapes = self._escapes + switched.sum(axis=1)
+        return latch, memory
 
 
 class CompositePaperVAPF(CompositeVAPF):
     """The composite VAPF as the paper publishes it (docs/design.md, "Composite VAPF"): the
-    per-cylinder plane/sense latch chosen on entry by the lean, for the followers and (env
-    ``leader="composite-paper"``) the virtual leader. It is kept unchanged beside
+    per-cylinder plane/sense latch chosen on entry by the lean and held until the drone leaves the
+    region, for the followers and (env ``leader="composite-paper"``) the virtual leader; no cluster
+    sense, no kept vertical senses, no stall escape. It is kept unchanged beside
     :class:`CompositeVAPF` so that tables can show the paper's method as published."""
 
     leader_mode = "composite-paper"
     name = "composite-paper"
+
+    def _latch_in(self, state, latch, trigger, gains):
+        return latch, None
 
 
 class ConventionalAPF(CompositeVAPF):
@@ -226,17 +277,32 @@ def regular_slots(n: int, r_a: float, theta0: float = 0.0) -> np.ndarray:
 _ROTATIONS = 360
 
 
-def assign_slots(rel: np.ndarray, r_a: float) -> np.ndarray:
-    """Nearest matching of followers to a regular N-gon: the polygon's rotation about the
-    vertical axis (1° grid) and the follower-to-vertex assignment that minimise the summed
-    squared distance. ``rel`` ``(B, N, 3)`` positions relative to the leader → slots ``(B, N, 3)``
-    where ``slots[b, n]`` is follower n's offset."""
+def _turned(template: np.ndarray, theta: float) -> np.ndarray:
+    """``template`` ``(N, 3)`` turned by ``theta`` [rad] about the vertical axis."""
+    c, s = np.cos(theta), np.sin(theta)
+    x, y = template[:, 0], template[:, 1]
+    return np.stack([c * x - s * y, s * x + c * y, template[:, 2]], axis=1)
+
+
+def assign_slots(rel: np.ndarray, template) -> np.ndarray:
+    """Nearest matching of followers to the formation template turned about the vertical axis: the
+    turn (a grid of 360 over the template's period: 2π/N for a horizontal template, which is a
+    regular N-gon, else 2π) and the follower-to-slot assignment that minimise the summed squared
+    distance. ``rel`` ``(B, N, 3)`` positions relative to the leader, ``template`` ``(N, 3)`` [m] (a
+    number: the regular N-gon of that radius) → slots ``(B, N, 3)`` where ``slots[b, n]`` is
+    follower n's offset."""
     from scipy.optimize import linear_sum_assignment
 
     b, n, _ = rel.shape
     out = np.empty_like(rel, dtype=np.float64)
-    thetas = 2.0 * np.pi / n * np.arange(_ROTATIONS) / _ROTATIONS  # the N-gon repeats after 2π/N
-    polys = np.stack([regular_slots(n, r_a, t) for t in thetas])  # (R, N, 3)
+    if np.ndim(template) == 0:
+        template = regular_slots(n, float(template))
+    template = np.asarray(template, dtype=np.float64)
+    if template.shape != (n, 3):
+        raise ValueError(f"assign_slots: template must have shape ({n}, 3), got {template.shape}")
+    period = 2.0 * np.pi / n if np.allclose(template[:, 2], 0.0) else 2.0 * np.pi
+    thetas = period * np.arange(_ROTATIONS) / _ROTATIONS
+    polys = np.stack([_turned(template, t) for t in thetas])  # (R, N, 3)
     small = n <= 6
     perms = np.array(list(itertools.permutations(range(n)))) if small else None
     for i in range(b):  # reset time only
@@ -259,8 +325,10 @@ def assign_slots(rel: np.ndarray, r_a: float) -> np.ndarray:
 class LeaderFollower(APFExpert):
     """Leader-follower-only baseline (docs/design.md): followers track fixed slots,
     μ = k_p (p_l + s_n − p) + k_pv (v_l − v), with no repulsion and no individual avoidance.
-    The slots (a regular N-gon of radius r_a in the horizontal plane) are assigned per lane at
-    the episode's first call by nearest matching; the leader (``leader_mode="rigid"``) avoids
+    The slots (the env's formation template, :func:`vapf_env.metrics.formation_template`: the
+    Thomson configuration at the law's equilibrium radius, a horizontal triangle for N = 3 and 3-D
+    beyond) are assigned per lane at the episode's first call by nearest matching over turns about
+    the vertical; the leader (``leader_mode="rigid"``) avoids
     envelopes inflated by r_a."""
 
     leader_mode = "rigid"
@@ -293,7 +361,7 @@ class LeaderFollower(APFExpert):
         if fresh.any():
             slots = self._slots.copy()
             rel = state.pos[fresh] - state.leader_pos[fresh][:, None, :]
-            slots[fresh] = assign_slots(rel, g.r_a)
+            slots[fresh] = assign_slots(rel, formation_template(state.num_followers, state.config))
             self._slots = slots
         self._episode = state.episode_id.copy()
         goal = state.leader_pos[:, None, :] + self._slots

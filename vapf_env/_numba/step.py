@@ -10,8 +10,11 @@ import numpy as np
 
 from ..laws import ObstacleField
 from ..metrics import MetricArrays, planar_basis
-from ..step import Advanced, StepResult, leader_law
+from .. import laws as reference
+from ..clusters import CLUSTER_WIDTH, LOOKAHEAD
+from ..step import Advanced, StepResult, escape_time, leader_law
 from . import PARALLEL, chunk, exact, jit, jit_inline, launch, pjit, plain, prange, span
+from .clusters import leader_cluster
 from .arrays import (Actions, Bodies, Finish, Goal, LeaderArrays, LeaderGains, Motion, Previous, StepOut, Work, avoid,
                      bodies)
 from .flight import flight3
@@ -207,10 +210,15 @@ class StepContext:
         self.planar = bool(planar)
         self.leader_law = leader_law(c)
         self.vortex = c.leader != "conventional"
+        keep_vertical, self.escapes = reference.law_options(c.leader)
+        self._config = c
+        from ..backend import resolve
+
+        self._backend = resolve("numba")  # its cluster kernel (vapf_env.clusters' twin)
         self._motion = (float(c.dt), float(c.a_max), float(c.v_max), int(c.substeps), self.leader_law)
         self._gains = plain(LeaderGains(float(g.k_t), float(g.k_m), float(g.d), bool(g.undamped_sense)))
         self._avoid = avoid(g, vortex=self.vortex, floor=c.floor, r_drone=c.r_drone, floor_length=c.floor_length,
-                            min_speed=c.stall_speed)
+                            min_speed=c.stall_speed, keep_vertical=keep_vertical)
         self._finish = plain(Finish(
             dt=float(c.dt), r_drone=float(c.r_drone), floor=bool(c.floor), delta0=float(g.delta0), mass=float(c.mass),
             gravity=float(c.gravity), drag_coeff=float(c.drag_coeff), goal_radius=float(c.goal_radius),
@@ -221,6 +229,12 @@ class StepContext:
             a_max=float(c.a_max), w_formation=float(w.formation), w_collision=float(w.collision),
             w_progress=float(w.progress), w_effort=float(w.effort)))
         self._no_leader_accel = np.empty((0, 3))
+        # the composite leader's cluster step (clusters.leader_cluster): its scalars and work arrays
+        self._cluster_c = (float(g.delta0), float(CLUSTER_WIDTH * g.r_a), float(LOOKAHEAD), float(c.dt),
+                           float(escape_time(c)))
+        self._cluster_work = (np.empty((b, 3)), np.empty((b, m)), np.empty((b, m)), np.empty((b, m)),
+                              np.empty((b, 1), dtype=bool), np.empty((b, 1), dtype=bool))
+        self._no_trigger, self._no_stall = np.empty((b, 0), dtype=bool), np.empty(b)
         # work arrays: every element is written by the kernels before it is read
         self._leader_work = plain(LeaderArrays(np.empty((b, 1, 3)), np.empty((b, 1, 3)), np.empty((b, 1, 3)),
                                                np.empty((b, 1, m), dtype=bool)))
@@ -231,8 +245,9 @@ class StepContext:
             speed_all=np.empty((b, n + 1)), leader_far=np.empty(b, dtype=bool), moving=np.empty((b, n), dtype=bool),
             d_goal=np.empty(b)))
 
-    def advance(self, state, leader_field, follower_accel, leader_accel, obstacles_move):
-        """:meth:`vapf_env.backend.Backend.advance`."""
+    def advance(self, state, leader_field, follower_accel, leader_accel, obstacles_move, stall_timer=None):
+        """:meth:`vapf_env.backend.Backend.advance` (the composite leader's grown envelopes and cluster
+        memory, with its stall escape, before the kernel: :meth:`NumbaBackend.leader_cluster_latch`)."""
         b, n = state.pos.shape[:2]
         m = state.obstacle_center.shape[1]
         facc = exact(follower_accel, (b, n, 3))
@@ -247,11 +262,27 @@ class StepContext:
         time, stp = np.empty(b), np.empty(b, dtype=np.int64)
         latch = np.empty((b, m), dtype=np.int8) if law and self.vortex else state.leader_latch
         k = self._motion + (bool(obstacles_move),)  # a Motion
-        launch(advance, b, k, self._gains, self._avoid, bodies(state), tuple(state.target), field, facc, lacc,
+        before = bodies(state)
+        memory = None
+        if law and self._config.leader == "composite":  # its grown envelopes and its cluster memory
+            f = self._backend._field(leader_field, b)
+            labels, spacing = self._backend.cluster_spacing(f, self._config.gains)
+            cw = self._cluster_work
+            memory, gated = np.empty((b, m), dtype=np.int8), np.empty((b, m), dtype=np.int8)
+            stall = exact(stall_timer, (b,)) if self.escapes and stall_timer is not None else self._no_stall
+            work = cw if stall is not self._no_stall else cw[:4] + (self._no_trigger, cw[5])
+            launch(leader_cluster, b, self._cluster_c, exact(state.leader_pos, (b, 3)).reshape(b, 1, 3),
+                   exact(state.target_pos, (b, 3)), exact(state.target_vel, (b, 3)), f, labels, spacing,
+                   exact(state.leader_latch, (b, m), np.int8).reshape(b, 1, m), stall, work, gated.reshape(b, 1, m),
+                   memory.reshape(b, 1, m))
+            field = (f[0], cw[1], f[2], f[3], f[4])  # the grown envelopes (read by this step only)
+            before = before[:-1] + (gated,)  # the Bodies' leader_latch
+        launch(advance, b, k, self._gains, self._avoid, before, tuple(state.target), field, facc, lacc,
                (kin, lead, center, time, stp, latch), self._leader_work)
         pos, vel, mu = kin
         lpos, lvel, tpos, tvel, lmu = lead
-        return Advanced(pos, vel, lpos, lvel, tpos, tvel, center, time, stp, latch, mu, lmu)
+        return Advanced(pos, vel, lpos, lvel, tpos, tvel, center, time, stp, latch if memory is None else memory, mu,
+                        lmu)
 
     def finish(self, prev, new, moved, acc, goal_pos, goal_time, error):
         """:meth:`vapf_env.backend.Backend.finish`; ``error``: the formation error ``(B,)`` where the
