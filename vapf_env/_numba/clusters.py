@@ -154,7 +154,11 @@ def cluster_latch(p, goal, origin, field, labels_all, memory, shared, trigger, c
     in_cl = np.empty(nm, dtype=np.bool_)
     best = np.empty(nm, dtype=np.int64)
     best_key = np.empty(nm)
-    own = np.empty(nm, dtype=np.int8)
+    own = np.empty(nm, dtype=np.int8)  # per cluster: its code before the shared side
+    lf_c = np.empty(nm)  # per cluster: the left / right aggregates and the front the shared side is tested on
+    rt_c = np.empty(nm)
+    fr_c = np.empty(nm)
+    gate_c = np.empty(nm, dtype=np.bool_)  # in the cluster's region and not gated (clusters.gate)
     lo, count = span(lanes)
     for lane in range(count):
         bi = lo + lane
@@ -255,31 +259,22 @@ def cluster_latch(p, goal, origin, field, labels_all, memory, shared, trigger, c
                 agg[1, 2, lj] = max(agg[1, 2, lj], v2)
                 agg[1, 3, lj] = max(agg[1, 3, lj], v3)
                 under_ok[1, lj] = under_ok[1, lj] and ok
+            # each cluster's decision, memory and escape once (at its label, its smallest index)
             any_escape = False
-            for i in range(nm):
-                li = labels[i]
-                fr = -np.inf
-                if li < 0:
-                    lf = -np.inf
-                    rt = -np.inf
-                    ov = -np.inf
-                    un = -np.inf
-                    in_cluster = False
-                    is_blocked = False
-                    gated = False
-                    bj = -1
-                else:
-                    s = 0 if any_along[li] else 1
-                    if any_along[li]:
-                        fr = front[li]
-                    lf = agg[s, 0, li]
-                    rt = agg[s, 1, li]
-                    ov = agg[s, 2, li]
-                    un = agg[s, 3, li] if under_ok[s, li] else np.inf
-                    in_cluster = in_cl[li]
-                    is_blocked = blocked[li]
-                    gated = blocked_own[li] if size[li] == 1 else is_blocked
-                    bj = best[li]
+            for k in range(nm):
+                if labels[k] != k:
+                    continue
+                s = 0 if any_along[k] else 1
+                fr_c[k] = front[k] if any_along[k] else -np.inf
+                lf = agg[s, 0, k]
+                rt = agg[s, 1, k]
+                ov = agg[s, 2, k]
+                un = agg[s, 3, k] if under_ok[s, k] else np.inf
+                lf_c[k] = lf
+                rt_c[k] = rt
+                in_cluster = in_cl[k]
+                is_blocked = blocked[k]
+                gate_c[k] = in_cluster and not (blocked_own[k] if size[k] == 1 else is_blocked)
                 # clusters.decide
                 side = min(lf, rt)
                 up = min(ov, un)
@@ -288,6 +283,7 @@ def cluster_latch(p, goal, origin, field, labels_all, memory, shared, trigger, c
                 else:
                     decision = _HN if lf < rt else _HP
                 # clusters.remember
+                bj = best[k]
                 remembered = memory[bi, ai, bj] if bj >= 0 else _NONE
                 if remembered != _NONE and (in_cluster or is_blocked):
                     code = remembered
@@ -309,13 +305,27 @@ def cluster_latch(p, goal, origin, field, labels_all, memory, shared, trigger, c
                         base = _VP
                     code = base | _ESC
                     any_escape = True
+                own[k] = code
+            for i in range(nm):
+                li = labels[i]
+                if li < 0:  # inactive: nothing of its own (lf = rt = fr = −inf: the shared side never crosses)
+                    code = _NONE
+                    if use_shared:
+                        code = shared[bi, i] & _CODE
+                    out[bi, ai, i] = code
+                    latch_out[bi, ai, i] = code
+                    continue
+                code = own[li]
                 if use_shared:  # clusters.follower_cluster_latch: the leader's side unless it crosses
                     sh = shared[bi, i] & _CODE
+                    lf = lf_c[li]
+                    rt = rt_c[li]
+                    fr = fr_c[li]
                     crosses = (sh == _HN and rt <= 0 and fr < lf) or (sh == _HP and lf <= 0 and fr < rt)
                     if sh != _NONE and not crosses and (code & _ESC) == 0:
                         code = sh
                 out[bi, ai, i] = code
-                latch_out[bi, ai, i] = 5 if (in_cluster and not gated and code != _NONE) else code  # clusters.gate
+                latch_out[bi, ai, i] = 5 if (gate_c[li] and code != _NONE) else code  # clusters.gate
             if has_trigger:
                 switched[bi, ai] = any_escape
 
