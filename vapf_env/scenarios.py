@@ -225,6 +225,16 @@ def _hexagon9(rng: np.random.Generator) -> Scenario:
     return _forest(rng, name="hexagon9", followers=tuple(ring + inner))
 
 
+def _forest6(rng: np.random.Generator) -> Scenario:
+    """Six followers on the octahedron (the N = 6 Thomson configuration) of radius 1.2 r_a round the
+    leader, in a forest."""
+    start = np.array([0.0, 0.0, 1.8])
+    from .metrics import thomson_template
+
+    ring = [tuple(float(x) for x in start + q) for q in thomson_template(6, 1.2)]
+    return _forest(rng, name="forest6", followers=tuple(ring))
+
+
 # ----------------------------------------------------------------------------- trap scenarios
 # Seeded layouts where per-obstacle avoidance is known to fail (docs/design.md, "Trap scenarios").
 # Each starts the formation (a unit triangle around the leader at TRAP_START) at rest on a route
@@ -424,6 +434,8 @@ REGISTRY: dict[str, ScenarioSource] = {
     "moving": _fixed(_moving(), "Cylinders crossing the route at constant velocity."),
     "hexagon9": ScenarioSource("hexagon9", _hexagon9, 9, FOREST_COUNT, True,
                                "9 followers (the paper's scalability test) in a forest."),
+    "forest6": ScenarioSource("forest6", _forest6, 6, FOREST_COUNT, True,
+                              "6 followers (an octahedron round the leader) in a forest."),
     "random": ScenarioSource("random", _random, 3, RANDOM_MAX_OBSTACLES, True,
                              "Procedural: obstacle count/sizes/layout and target path type drawn per episode."),
     "pocket": ScenarioSource("pocket", _pocket, 3, POCKET_MAX_OBSTACLES, True,

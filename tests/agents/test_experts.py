@@ -527,3 +527,12 @@ def test_env_gain_override_reaches_leader_and_followers_in_a_rollout():
 
     with pytest.raises(ValueError, match="k_o"):
         ResidualParallelEnv(vapf_env.parallel_env("paper", k_o=20.0), CompositeVAPF(Gains()))
+
+
+@pytest.mark.parametrize("scenario", ["hexagon9", "forest6"])
+def test_composite_flies_larger_formations_through_forests(scenario):
+    """N = 9 and N = 6 in a forest: no collision, no stall, and the formation re-forms (success),
+    scored against the template at the law's equilibrium radius."""
+    res = _rollout(CompositeVAPF, scenario, list(range(4)))
+    assert all(r["collisions"] == 0 and r["local_minima"] == 0 for r in res), res
+    assert sum(r["success"] for r in res) >= 3
