@@ -12,7 +12,7 @@ from vapf_env.scenarios import (REGISTRY, Obstacle, Scenario, TargetSpec, check_
                                 target_path_arrays, target_state)
 
 TRAPS = ["pocket", "wall", "corridor", "squat"]
-BUILT_IN = ["paper", "collinear", "gap", "forest", "moving", "hexagon9", "random"] + TRAPS
+BUILT_IN = ["paper", "collinear", "gap", "forest", "moving", "hexagon9", "forest6", "random"] + TRAPS
 
 
 def test_registry_has_every_built_in():
@@ -166,12 +166,12 @@ def test_infeasible_leader_start_is_refused():
 
 
 @pytest.mark.parametrize("many", [False, pytest.param(True, marks=pytest.mark.slow)], ids=["100-seeds", "1000-seeds"])
-@pytest.mark.parametrize("name", ["random", "forest", "hexagon9"] + TRAPS)
+@pytest.mark.parametrize("name", ["random", "forest", "hexagon9", "forest6"] + TRAPS)
 def test_generators_never_draw_an_infeasible_start(name, many):
     """Every draw is a Scenario, which refuses an infeasible start; checked here once more with the
     exact distance for many seeds (100 in the default run, 1000 under ``-m slow``; hexagon9 30/300)."""
     src = get_scenario(name)
-    seeds = (300 if many else 30) if name == "hexagon9" else (1000 if many else 100)
+    seeds = (300 if many else 30) if name in ("hexagon9", "forest6") else (1000 if many else 100)
     for seed in range(seeds):
         s = src.build(np.random.default_rng(seed))
         if not s.obstacles:
