@@ -369,6 +369,24 @@ def _squat(rng: np.random.Generator) -> Scenario:
     return _trap("squat", obstacles, SQUAT_LENGTH, 35.0)
 
 
+STOP_SPEED = (0.6, 1.0)  # the target's speed before it stops [m/s]
+
+
+def _stop(rng: np.random.Generator) -> Scenario:
+    """A mover that stops behind obstacles: a pocket or a wall (each half the draws, drawn as in
+    those families) and a target that starts 2 m ahead of the leader, moves along the route at
+    0.6–1.0 m/s and stops where that family's static target stands (behind the cluster), so that
+    the leader's look-ahead goal runs into the cluster and then stays behind it."""
+    base = (_pocket if rng.uniform() < 0.5 else _wall)(rng)
+    speed = float(rng.uniform(*STOP_SPEED))
+    x0 = TRAP_START[0] + 2.0
+    goal = base.target.start
+    target = TargetSpec(kind="line", start=(x0, goal[1], goal[2]), velocity=(speed, 0.0, 0.0),
+                        duration=(goal[0] - x0) / speed)
+    return Scenario(followers=base.followers, leader=base.leader, target=target, obstacles=base.obstacles,
+                    horizon=45.0, name="stop")
+
+
 RANDOM_MAX_OBSTACLES = 8
 
 
@@ -444,6 +462,8 @@ REGISTRY: dict[str, ScenarioSource] = {
                            "A row of columns across the route with one or two gaps off the straight line (seeded)."),
     "corridor": ScenarioSource("corridor", _corridor, 3, CORRIDOR_MAX_OBSTACLES, True,
                                "Two rows of columns along the route forming a corridor (seeded)."),
+    "stop": ScenarioSource("stop", _stop, 3, max(POCKET_MAX_OBSTACLES, WALL_MAX_OBSTACLES), True,
+                           "A target moving along the route that stops behind a pocket or a wall (seeded)."),
     "squat": ScenarioSource("squat", _squat, 3, SQUAT_MAX_OBSTACLES, True,
                             "Wide cylinders lower than the flight height + 0.3 m on the route (seeded)."),
 }

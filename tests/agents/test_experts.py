@@ -536,3 +536,15 @@ def test_composite_flies_larger_formations_through_forests(scenario):
     res = _rollout(CompositeVAPF, scenario, list(range(4)))
     assert all(r["collisions"] == 0 and r["local_minima"] == 0 for r in res), res
     assert sum(r["success"] for r in res) >= 3
+
+
+@pytest.mark.parametrize("scenario", ["pocket", "wall", "stop"])
+def test_composite_leaves_concave_traps(scenario):
+    """The trap families where per-cylinder senses cancel (a pocket, a wall, a target that stops
+    behind either): the cluster-sense composite reaches the target, without collision or stall, where
+    the paper's law stalls."""
+    seeds = list(range(4))
+    res = _rollout(CompositeVAPF, scenario, seeds)
+    assert all(r["success"] and r["collisions"] == 0 and r["local_minima"] == 0 for r in res), res
+    paper = _rollout(CompositePaperVAPF, scenario, seeds)
+    assert not any(r["success"] for r in paper) and all(r["local_minima"] > 0 for r in paper)

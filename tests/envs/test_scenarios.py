@@ -11,7 +11,7 @@ from vapf_env.geometry import cylinder_distance
 from vapf_env.scenarios import (REGISTRY, Obstacle, Scenario, TargetSpec, check_feasible_start, get_scenario,
                                 target_path_arrays, target_state)
 
-TRAPS = ["pocket", "wall", "corridor", "squat"]
+TRAPS = ["pocket", "wall", "corridor", "squat", "stop"]
 BUILT_IN = ["paper", "collinear", "gap", "forest", "moving", "hexagon9", "forest6", "random"] + TRAPS
 
 
