@@ -41,7 +41,7 @@ from vapf_env.agents.checkpoint import atomic_write_text
 
 from .cli import format_overrides, parse_override, parse_seeds, require_extra
 
-__all__ = ["main", "rollout", "parse_seeds", "make_policy", "format_table", "Trace", "POLICY_NAMES"]
+__all__ = ["main", "validate_args", "rollout", "parse_seeds", "make_policy", "format_table", "Trace", "POLICY_NAMES"]
 
 POLICY_NAMES = ("composite", "composite-paper", "conventional", "leader-follower")
 #: what ``--policy all`` expands to
@@ -287,35 +287,46 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
+def validate_args(args: argparse.Namespace) -> tuple[list[int], list[str], list[str], dict]:
+    """The seeds, policy names, scenarios and ``--env`` overrides of parsed ``vapf-eval`` arguments;
+    ``ValueError`` naming the flag (``--seeds: ...``) otherwise. Builds no policy and runs nothing
+    (``vapf-sweep`` checks its trials with it)."""
     try:
         seeds = parse_seeds(args.seeds)
     except ValueError as exc:
-        parser.error(f"--seeds: {exc}")
+        raise ValueError(f"--seeds: {exc}") from None
     try:
         policies = expand_policies(args.policy)
     except ValueError as exc:
-        parser.error(f"--policy: {exc}")
+        raise ValueError(f"--policy: {exc}") from None
     scenarios = []
     for name in args.scenario:
         try:
             get_scenario(name)
         except KeyError as exc:
-            parser.error(f"--scenario: {exc.args[0] if exc.args else exc}")
+            raise ValueError(f"--scenario: {exc.args[0] if exc.args else exc}") from None
         except (ValueError, FileNotFoundError) as exc:
-            parser.error(f"--scenario: {exc}")
+            raise ValueError(f"--scenario: {exc}") from None
         scenarios.append(name)
     overrides = dict(args.overrides)
     if "leader" in overrides:
-        parser.error("--env leader=...: vapf-eval builds each policy's env with the leader mode it belongs with")
+        raise ValueError("--env leader=...: vapf-eval builds each policy's env with the leader mode it belongs with")
     try:
         from vapf_env.config import EnvConfig
 
         EnvConfig.from_overrides(**overrides)
     except (KeyError, ValueError, TypeError) as exc:
-        parser.error(f"--env: {exc.args[0] if exc.args else exc}")
+        raise ValueError(f"--env: {exc.args[0] if exc.args else exc}") from None
+    return seeds, policies, scenarios, overrides
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        seeds, policies, scenarios, overrides = validate_args(args)
+    except ValueError as exc:
+        parser.error(str(exc))
     json_path = plot_dir = None
     try:  # outputs are checked before any episode runs
         json_path = check_output_file(args.json, "--json") if args.json is not None else None
