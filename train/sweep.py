@@ -345,12 +345,6 @@ def run_sweep(args) -> int:
         for j in jobs:
             print(shlex.join(j["command"]))
         return 0
-    from vapf_env.train.cli import require_extra
-
-    try:
-        require_extra("ray.tune", "sweep", "vapf-sweep")
-    except ImportError as exc:
-        raise SystemExit(f"vapf-sweep: {exc}") from None
     os.environ.setdefault("RAY_AIR_NEW_OUTPUT", "0")  # before Tune is imported: its tables off (verbose=0)
     t0 = time.time()
     ray = _init_ray(args, spec)
@@ -451,6 +445,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error("--resume and --overwrite exclude each other")
     if args.workers is not None and args.workers < 1:
         parser.error("--workers must be >= 1")
+    if not args.print_commands:  # before anything is written
+        from vapf_env.train.cli import require_extra
+
+        try:
+            require_extra("ray.tune", "sweep", "vapf-sweep")
+        except ImportError as exc:
+            raise SystemExit(f"vapf-sweep: {exc}") from None
     try:
         return run_sweep(args)
     except ValueError as exc:

@@ -193,7 +193,7 @@ def parse_sweep(data: Any, label: str = "<sweep>", default_name: str = "sweep") 
         _check_names(label, where, program, keys)
     both = sorted(set(fixed) & set(domains))
     if both:
-        raise _err(label, "search", f"{', '.join(both)} also in fixed; give each option in one place")
+        raise _err(label, ", ".join(f"search.{k}" for k in both), "also in fixed; give each option in one place")
     spec = SweepSpec(path=label, name=name, program=program, metric=metric, mode=mode, seed=seed,
                      num_samples=num_samples, cpus_per_trial=float(cpus), max_concurrent=max_conc,
                      scheduler=scheduler, fixed=fixed, search=domains)
