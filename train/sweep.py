@@ -118,6 +118,13 @@ def _points(program: str, trial_dir: Path) -> list[dict]:
     return [dict(_combine(v), timesteps=t) for t, v in groups.items()]
 
 
+def _timesteps(trial: Trial) -> int:
+    """A training trial's --timesteps (vapf-train's default where the file sets none)."""
+    from vapf_env.train.train import Args
+
+    return int(trial.params.get("timesteps", Args.timesteps))
+
+
 def _run_trial(config: dict) -> None:
     """The Tune trainable: run the trial's child, report each new metric point, then a final one."""
     from ray import tune
@@ -131,7 +138,8 @@ def _run_trial(config: dict) -> None:
     env.update(job["env"])
     env["PYTHONUNBUFFERED"] = "1"
     t0 = time.time()
-    with open(trial_dir / "log.txt", "a") as log:
+    log_path = trial_dir.parent / f"{trial_dir.name}.log"  # beside the run directory, which vapf-train wants empty
+    with open(log_path, "a") as log:
         log.write(f"$ {shlex.join(job['command'])}\n")
         log.flush()
         proc = subprocess.Popen(job["command"], cwd=job["cwd"], env=env, stdout=log, stderr=subprocess.STDOUT,
@@ -140,12 +148,16 @@ def _run_trial(config: dict) -> None:
         try:
             while proc.poll() is None:
                 points = _points(program, trial_dir)
-                new = points[seen:] if program == "train" else [p for p in points if p["episodes"] > seen]
+                if program == "train":  # the run's last evaluation waits for its exit: a scheduler that
+                    # stops a trial at max_t would otherwise stop it before vapf-train saves the model
+                    new = [p for p in points[seen:] if p["timesteps"] < job["timesteps"]]
+                else:
+                    new = [p for p in points if p["episodes"] > seen]
                 for p in new:
                     tune.report(dict(p, sweep_trial=job["trial_id"], final=False,
                                      trial_seconds=round(time.time() - t0, 2)))
                 if new:
-                    seen = len(points) if program == "train" else new[-1]["episodes"]
+                    seen = seen + len(new) if program == "train" else new[-1]["episodes"]
                 time.sleep(_POLL_S)
             rc = proc.returncode
         finally:
@@ -157,7 +169,7 @@ def _run_trial(config: dict) -> None:
                     proc.kill()
     seconds = round(time.time() - t0, 2)
     if rc != 0:
-        tail = (trial_dir / "log.txt").read_text().strip().splitlines()[-5:]
+        tail = log_path.read_text().strip().splitlines()[-2:]
         raise RuntimeError(f"trial {job['trial_id']}: {shlex.join(job['command'][2:3])} exited with {rc}: "
                            + " | ".join(tail))
     points = _points(program, trial_dir)
@@ -253,7 +265,7 @@ def _make_callback(spec: SweepSpec, trials: list[Trial], out: Path, rows: dict, 
         def on_trial_error(self, iteration, trials, trial, **info):
             t = by_id.get(trial.config["trial"]["trial_id"])
             rows[t.trial_id] = _row(spec, t, {}, "error", out)
-            print(f"vapf-sweep: trial {t.trial_id} failed (log: {out / 'trials' / t.trial_id / 'log.txt'})",
+            print(f"vapf-sweep: trial {t.trial_id} failed (log: {out / 'trials' / f'{t.trial_id}.log'})",
                   file=sys.stderr, flush=True)
             write_table(spec, trials_all, out, rows)
 
@@ -335,12 +347,12 @@ def run_sweep(args) -> int:
     for t in todo:
         tdir = (out / "trials" / t.trial_id).resolve()
         resume = None
-        if spec.program == "train" and tdir.is_dir() and any(p.name != "log.txt" for p in tdir.iterdir()):
+        if spec.program == "train" and tdir.is_dir() and any(tdir.iterdir()):
             resume = "--resume" if (tdir / "checkpoint" / "state.pt").is_file() else "--overwrite"
         cmd = trial_command(spec, t, tdir, threads=threads if args.pin_threads else (os.cpu_count() or 1),
                             resume=resume)
         jobs.append({"trial_id": t.trial_id, "program": spec.program, "trial_dir": str(tdir), "command": cmd,
-                     "cwd": os.getcwd(), "env": share})
+                     "cwd": os.getcwd(), "env": share, "timesteps": _timesteps(t)})
     if args.print_commands:
         for j in jobs:
             print(shlex.join(j["command"]))
@@ -366,7 +378,7 @@ def run_sweep(args) -> int:
     if spec.scheduler is not None:
         from ray.tune.schedulers import ASHAScheduler
 
-        scheduler = ASHAScheduler(time_attr="timesteps", max_t=int(trials[0].params.get("timesteps", 200_000)),
+        scheduler = ASHAScheduler(time_attr="timesteps", max_t=max(_timesteps(t) for t in trials),
                                   grace_period=spec.scheduler.grace_period,
                                   reduction_factor=spec.scheduler.reduction_factor)
     storage = (out / "ray").resolve()
@@ -398,7 +410,7 @@ def run_sweep(args) -> int:
         print(f"vapf-sweep: best {spec.metric} = {_fmt(best['value'])}: trial {best['trial_id']} "
               f"({', '.join(f'{k}={_fmt(v)}' for k, v in best['swept'].items())}); {out / 'best.json'}")
     if failed:
-        print(f"vapf-sweep: {len(failed)} trial(s) failed: {', '.join(failed)} (their log.txt); --resume reruns them",
+        print(f"vapf-sweep: {len(failed)} trial(s) failed: {', '.join(failed)} (their trials/ID.log); --resume reruns them",
               file=sys.stderr)
     if interrupted["flag"] or len(finished) + len(failed) < len(trials):
         print(f"vapf-sweep: {len(trials) - len(finished)} trial(s) not finished; continue with: "
@@ -419,8 +431,9 @@ def build_parser() -> argparse.ArgumentParser:
                "                          over its episodes; train: its last held-out evaluation), status (done,\n"
                "                          stopped by ASHA, error), trial_seconds, run_dir and the command\n"
                "  best.json               the best finished trial by the file's metric/mode, with its full params\n"
-               "  trials/ID/              the trial's run directory (train: vapf-train's layout; eval: eval.json),\n"
-               "                          log.txt (its output) and result.json (when it finished)\n"
+               "  trials/ID/              the trial's run directory (train: vapf-train's layout; eval: eval.json)\n"
+               "                          and result.json (written when it finished)\n"
+               "  trials/ID.log           the trial's output (each attempt's command first)\n"
                "  ray/                    Ray Tune's own experiment state")
     p.add_argument("file", type=Path, help="the sweep file (.yaml, .yml or .json)")
     p.add_argument("--out", type=Path, default=None, help="output directory (default: runs/sweeps/NAME)")

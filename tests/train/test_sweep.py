@@ -190,7 +190,7 @@ def test_resume_after_sigint_runs_only_the_unfinished_trials(tmp_path):
     assert f"{len(finished)} already finished" in resumed.stdout
     for tid, mtime in finished.items():  # not run again
         assert (out / "trials" / tid / "result.json").stat().st_mtime_ns == mtime
-        assert (out / "trials" / tid / "log.txt").read_text().count("$ ") == 1
+        assert (out / "trials" / f"{tid}.log").read_text().count("$ ") == 1
         assert f"trial {tid} (" not in resumed.stdout
     rows = json.loads((out / "results.json").read_text())
     assert [r["trial_id"] for r in rows] == ["000", "001", "002", "003"]
