@@ -386,7 +386,7 @@ def run_sweep(args) -> int:
     tuner = tune.Tuner(
         tune.with_resources(_run_trial, {"cpu": spec.cpus_per_trial}),
         param_space={"trial": tune.grid_search(jobs)},
-        tune_config=tune.TuneConfig(metric=spec.metric, mode=spec.mode, scheduler=scheduler,
+        tune_config=tune.TuneConfig(metric=spec.metric, mode=spec.mode, scheduler=scheduler, reuse_actors=True,
                                     max_concurrent_trials=spec.max_concurrent,
                                     trial_dirname_creator=lambda tr: f"trial_{tr.config['trial']['trial_id']}"),
         run_config=tune.RunConfig(name=f"tune-{attempt}", storage_path=str(storage), verbose=0,

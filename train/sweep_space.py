@@ -197,6 +197,12 @@ def parse_sweep(data: Any, label: str = "<sweep>", default_name: str = "sweep") 
     spec = SweepSpec(path=label, name=name, program=program, metric=metric, mode=mode, seed=seed,
                      num_samples=num_samples, cpus_per_trial=float(cpus), max_concurrent=max_conc,
                      scheduler=scheduler, fixed=fixed, search=domains)
+    if program == "train":  # the metrics of a training trial are vapf-train's held-out evaluations
+        values = spec.search["eval_freq"].values if "eval_freq" in spec.search else (spec.fixed.get("eval_freq"),)
+        if 0 in values:
+            raise _err(label, f"{'search' if 'eval_freq' in spec.search else 'fixed'}.eval_freq",
+                       "0 turns off vapf-train's held-out evaluations, which are what scores a training trial; "
+                       "give eval_freq > 0")
     for trial in expand(spec):  # every trial is a valid command line (types, ranges, scenarios, ...)
         _check_trial(spec, trial)
     return spec

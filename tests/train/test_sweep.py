@@ -71,6 +71,7 @@ BAD = [  # (the file's contents, the field the message must name, a fragment of 
     (_with(TRAIN_SPEC, search__n_steps={"grid": ["many"]}), "search.n_steps", "invalid int"),
     (_with(TRAIN_SPEC, search__run_dir={"grid": ["a"]}), "search.run_dir", "set by vapf-sweep"),
     (_with(TRAIN_SPEC, search__lr={"grid": [1e-3]}), "search.lr", "unknown vapf-train option"),
+    (_with(TRAIN_SPEC, fixed__eval_freq=0), "fixed.eval_freq", "eval_freq > 0"),
     (_with(TRAIN_SPEC, fixed__scale=0.5), "search.scale", "also in fixed"),
     (_with(TRAIN_SPEC, scheduler={"type": "hyperband"}), "scheduler.type", "asha"),
     (_with(TRAIN_SPEC, scheduler={"type": "asha", "reduction_factor": 1}), "scheduler.reduction_factor", "> 1"),
