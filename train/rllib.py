@@ -122,7 +122,7 @@ def train(iterations: int = 3, *, log=print, **config_kwargs) -> list[dict]:
     return history
 
 
-def _sb3_sampling(scenario: str, num_envs: int, steps: int, seed: int) -> float:
+def _sb3_sampling(scenario: str, num_envs: int, steps: int, seed: int) -> tuple[int, float]:
     """Agent-steps/s of SB3 PPO's rollout collection on the native ``VecFormationEnv`` (one lane per
     follower), the policy's forward pass included, no update."""
     from stable_baselines3 import PPO
@@ -140,10 +140,10 @@ def _sb3_sampling(scenario: str, num_envs: int, steps: int, seed: int) -> float:
     model.collect_rollouts(venv, callback, model.rollout_buffer, n_rollout_steps=n_steps)
     dt = time.perf_counter() - t
     venv.close()
-    return n_steps * venv.num_envs / dt
+    return n_steps * venv.num_envs, dt
 
 
-def _rllib_sampling(scenario: str, envs_per_runner: int, steps: int, seed: int) -> float:
+def _rllib_sampling(scenario: str, envs_per_runner: int, steps: int, seed: int) -> tuple[int, float]:
     """Agent-steps/s of RLlib's local env runner sampling with the PPO module (inference included)."""
     algo = build_config(scenario, seed=seed, envs_per_runner=envs_per_runner, train_batch=steps).build_algo()
     try:
@@ -155,7 +155,7 @@ def _rllib_sampling(scenario: str, envs_per_runner: int, steps: int, seed: int) 
         agent_steps = sum(e.agent_steps() for e in episodes)
     finally:
         algo.stop()
-    return agent_steps / dt
+    return agent_steps, dt
 
 
 def sampling_throughput(scenario: str = "paper", steps: int = 12_000, seed: int = 0) -> list[dict]:
@@ -167,15 +167,20 @@ def sampling_throughput(scenario: str = "paper", steps: int = 12_000, seed: int 
     torch.set_num_threads(1)
     ray.init(include_dashboard=False, logging_level="WARNING", log_to_driver=False, num_cpus=1)
     rows = []
+
+    def row(sampler, envs, measured):
+        n, dt = measured
+        rows.append({"sampler": sampler, "envs": envs, "agent_steps": int(n), "seconds": round(dt, 3),
+                     "agent_steps_per_s": round(n / dt)})
+
     try:
         for n in (1, 8):
-            rows.append({"sampler": "RLlib ParallelPettingZooEnv, local env runner", "envs": n,
-                         "agent_steps_per_s": round(_rllib_sampling(scenario, n, steps, seed))})
+            row("RLlib ParallelPettingZooEnv, local env runner", n, _rllib_sampling(scenario, n, steps, seed))
     finally:
         ray.shutdown()
-    for b in (1, 64):
-        rows.append({"sampler": "SB3 PPO.collect_rollouts on VecFormationEnv", "envs": b,
-                     "agent_steps_per_s": round(_sb3_sampling(scenario, b, steps, seed))})
+    for b in (1, 64):  # B = 64 is fast: ten times the steps, for a measurable time
+        row("SB3 PPO.collect_rollouts on VecFormationEnv", b, _sb3_sampling(scenario, b, steps * (10 if b > 1 else 1),
+                                                                            seed))
     return rows
 
 

@@ -137,7 +137,10 @@ def _run_trial(config: dict) -> None:
         env.pop(var, None)
     env.update(job["env"])
     env["PYTHONUNBUFFERED"] = "1"
+    import resource
+
     t0 = time.time()
+    cpu0 = resource.getrusage(resource.RUSAGE_CHILDREN)  # an actor runs one trial at a time
     log_path = trial_dir.parent / f"{trial_dir.name}.log"  # beside the run directory, which vapf-train wants empty
     with open(log_path, "a") as log:
         log.write(f"$ {shlex.join(job['command'])}\n")
@@ -168,6 +171,8 @@ def _run_trial(config: dict) -> None:
                 except subprocess.TimeoutExpired:
                     proc.kill()
     seconds = round(time.time() - t0, 2)
+    cpu1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = round(cpu1.ru_utime + cpu1.ru_stime - cpu0.ru_utime - cpu0.ru_stime, 2)
     if rc != 0:
         tail = log_path.read_text().strip().splitlines()[-2:]
         raise RuntimeError(f"trial {job['trial_id']}: {shlex.join(job['command'][2:3])} exited with {rc}: "
@@ -175,7 +180,7 @@ def _run_trial(config: dict) -> None:
     points = _points(program, trial_dir)
     if not points:
         raise RuntimeError(f"trial {job['trial_id']}: the run wrote no metrics (eval.json) in {trial_dir}")
-    tune.report(dict(points[-1], sweep_trial=job["trial_id"], final=True, trial_seconds=seconds))
+    tune.report(dict(points[-1], sweep_trial=job["trial_id"], final=True, trial_seconds=seconds, trial_cpu_seconds=cpu))
 
 
 # ----------------------------------------------------------------------------- the table
@@ -184,7 +189,7 @@ def _row(spec: SweepSpec, trial: Trial, result: dict, status: str, out: Path) ->
     row.update({k: (",".join(map(str, v)) if isinstance(v, (list, tuple)) else v) for k, v in trial.swept.items()})
     if spec.program == "train":
         row["timesteps"] = result.get("timesteps")
-    for k in (*EVAL_KEYS, "collision_episodes", "episodes", "trial_seconds"):
+    for k in (*EVAL_KEYS, "collision_episodes", "episodes", "trial_seconds", "trial_cpu_seconds"):
         v = result.get(k)
         row[k] = None if isinstance(v, float) and not math.isfinite(v) else v
     row["run_dir"] = str((out / "trials" / trial.trial_id).resolve())
@@ -256,7 +261,8 @@ def _make_callback(spec: SweepSpec, trials: list[Trial], out: Path, rows: dict, 
             else:
                 return  # interrupted: not finished, --resume runs it again
             keep = {k: v for k, v in result.items() if k in (*EVAL_KEYS, "collision_episodes", "episodes",
-                                                              "timesteps", "trial_seconds", "final")}
+                                                              "timesteps", "trial_seconds", "trial_cpu_seconds",
+                                                              "final")}
             write_json(out / "trials" / t.trial_id / "result.json", {"status": status, "result": keep,
                                                                       "params": t.params})
             rows[t.trial_id] = _row(spec, t, keep, status, out)
@@ -319,7 +325,11 @@ def _init_ray(args, spec: SweepSpec):
     kwargs = dict(include_dashboard=False, logging_level="WARNING", log_to_driver=False)
     address = args.address or os.environ.get("RAY_ADDRESS")
     if address:  # a cluster: its resources decide how many trials run at once
-        ray.init(address=address, **kwargs)
+        try:
+            ray.init(address=address, **kwargs)
+        except (ConnectionError, RuntimeError, ValueError) as exc:
+            raise SystemExit(f"vapf-sweep: cannot connect to the Ray cluster at {address!r} (--address or "
+                             f"RAY_ADDRESS): {exc}") from None
     else:
         workers = args.workers or max(1, int((os.cpu_count() or 1) // spec.cpus_per_trial))
         ray.init(num_cpus=workers * spec.cpus_per_trial, **kwargs)
@@ -402,9 +412,11 @@ def run_sweep(args) -> int:
     write_table(spec, trials, out, rows)
     finished = [t for t in trials if t.trial_id in rows and rows[t.trial_id]["status"] in ("done", "stopped")]
     failed = [t.trial_id for t in trials if t.trial_id in rows and rows[t.trial_id]["status"] == "error"]
-    ran = [rows[j["trial_id"]].get("trial_seconds") or 0.0 for j in jobs if j["trial_id"] in rows]
+    ran = [rows[j["trial_id"]] for j in jobs if j["trial_id"] in rows]
+    own, cpu = (sum(r.get(k) or 0.0 for r in ran) for k in ("trial_seconds", "trial_cpu_seconds"))
     print(f"vapf-sweep: {len(finished)} of {len(trials)} trials finished in {wall:.1f} s (Ray start {t_init:.1f} s, "
-          f"the trials' own commands {sum(ran):.1f} s); table in {out / 'results.csv'}", flush=True)
+          f"the trials' own commands {own:.1f} s, their CPU time {cpu:.1f} s); table in {out / 'results.csv'}",
+          flush=True)
     best = _read_json(out / "best.json")
     if best:
         print(f"vapf-sweep: best {spec.metric} = {_fmt(best['value'])}: trial {best['trial_id']} "
