@@ -38,6 +38,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Sequence
@@ -49,7 +50,9 @@ from vapf_env.train.sweep_space import SweepSpec, Trial, expand, load_sweep, tri
 __all__ = ["main", "build_parser", "run_sweep", "trial_command", "SWEEP_FILES", "THREAD_VARS"]
 
 #: what vapf-sweep writes in --out (what --overwrite deletes)
-SWEEP_FILES = ("sweep.json", "results.csv", "results.json", "best.json", "trials", "ray")
+SWEEP_FILES = ("sweep.json", "results.csv", "results.json", "best.json", "trials", "ray", ".stop")
+#: written by an interrupted sweep: its trials stop their programs (vapf-train checkpoints) and no new one starts
+STOP_FILE = ".stop"
 #: the thread-count variables a trial's child process gets (its CPU share)
 THREAD_VARS = ("VAPF_NUM_THREADS", "NUMBA_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
 _MODULES = {"train": "vapf_env.train.train", "eval": "vapf_env.train.eval"}
@@ -139,37 +142,50 @@ def _run_trial(config: dict) -> None:
     env["PYTHONUNBUFFERED"] = "1"
     import resource
 
+    stop_file, running = Path(job["stop_file"]), trial_dir.parent / f"{trial_dir.name}.running"
+    if stop_file.exists():  # the sweep was interrupted before this trial started: leave it to --resume
+        return
     t0 = time.time()
     cpu0 = resource.getrusage(resource.RUSAGE_CHILDREN)  # an actor runs one trial at a time
     log_path = trial_dir.parent / f"{trial_dir.name}.log"  # beside the run directory, which vapf-train wants empty
-    with open(log_path, "a") as log:
-        log.write(f"$ {shlex.join(job['command'])}\n")
-        log.flush()
-        proc = subprocess.Popen(job["command"], cwd=job["cwd"], env=env, stdout=log, stderr=subprocess.STDOUT,
-                                stdin=subprocess.DEVNULL, start_new_session=True, preexec_fn=_die_with_parent)
-        seen = 0  # train: eval points reported; eval: episodes in the last report
-        try:
-            while proc.poll() is None:
-                points = _points(program, trial_dir)
-                if program == "train":  # the run's last evaluation waits for its exit: a scheduler that
-                    # stops a trial at max_t would otherwise stop it before vapf-train saves the model
-                    new = [p for p in points[seen:] if p["timesteps"] < job["timesteps"]]
-                else:
-                    new = [p for p in points if p["episodes"] > seen]
-                for p in new:
-                    tune.report(dict(p, sweep_trial=job["trial_id"], final=False,
-                                     trial_seconds=round(time.time() - t0, 2)))
-                if new:
-                    seen = seen + len(new) if program == "train" else new[-1]["episodes"]
-                time.sleep(_POLL_S)
-            rc = proc.returncode
-        finally:
-            if proc.poll() is None:  # stopped by Tune (ASHA, an interrupted sweep): let vapf-train checkpoint
-                proc.terminate()
-                try:
-                    proc.wait(30)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
+    running.touch()
+    stopping = False
+    try:
+        with open(log_path, "a") as log:
+            log.write(f"$ {shlex.join(job['command'])}\n")
+            log.flush()
+            proc = subprocess.Popen(job["command"], cwd=job["cwd"], env=env, stdout=log, stderr=subprocess.STDOUT,
+                                    stdin=subprocess.DEVNULL, start_new_session=True, preexec_fn=_die_with_parent)
+            seen = 0  # train: eval points reported; eval: episodes in the last report
+            try:
+                while proc.poll() is None:
+                    if not stopping and stop_file.exists():  # interrupted: vapf-train saves a checkpoint and exits
+                        stopping = True
+                        proc.terminate()
+                    points = [] if stopping else _points(program, trial_dir)
+                    if program == "train":  # the run's last evaluation waits for its exit: a scheduler that
+                        # stops a trial at max_t would otherwise stop it before vapf-train saves the model
+                        new = [p for p in points[seen:] if p["timesteps"] < job["timesteps"]]
+                    else:
+                        new = [p for p in points if p["episodes"] > seen]
+                    for p in new:
+                        tune.report(dict(p, sweep_trial=job["trial_id"], final=False,
+                                         trial_seconds=round(time.time() - t0, 2)))
+                    if new:
+                        seen = seen + len(new) if program == "train" else new[-1]["episodes"]
+                    time.sleep(_POLL_S)
+                rc = proc.returncode
+            finally:
+                if proc.poll() is None:  # stopped by Tune (ASHA): let vapf-train checkpoint
+                    proc.terminate()
+                    try:
+                        proc.wait(30)
+                    except subprocess.TimeoutExpired:
+                        proc.kill()
+    finally:
+        running.unlink(missing_ok=True)
+    if stopping:
+        return  # not finished: no result, --resume runs it (from its checkpoint)
     seconds = round(time.time() - t0, 2)
     cpu1 = resource.getrusage(resource.RUSAGE_CHILDREN)
     cpu = round(cpu1.ru_utime + cpu1.ru_stime - cpu0.ru_utime - cpu0.ru_stime, 2)
@@ -362,7 +378,8 @@ def run_sweep(args) -> int:
         cmd = trial_command(spec, t, tdir, threads=threads if args.pin_threads else (os.cpu_count() or 1),
                             resume=resume)
         jobs.append({"trial_id": t.trial_id, "program": spec.program, "trial_dir": str(tdir), "command": cmd,
-                     "cwd": os.getcwd(), "env": share, "timesteps": _timesteps(t)})
+                     "cwd": os.getcwd(), "env": share, "timesteps": _timesteps(t),
+                     "stop_file": str((out / STOP_FILE).resolve())})
     if args.print_commands:
         for j in jobs:
             print(shlex.join(j["command"]))
@@ -375,13 +392,24 @@ def run_sweep(args) -> int:
 
     interrupted = {"flag": False}
     os.environ["TUNE_DISABLE_SIGINT_HANDLER"] = "1"  # ours below tells Tune (SIGUSR1) and remembers it
+    os.environ["TUNE_DISABLE_STRICT_METRIC_CHECKING"] = "1"  # a trial stopped by a SIGINT ends with no metrics
+
+    stop_file = out / STOP_FILE
+    stop_file.unlink(missing_ok=True)
+
+    def stop_tune_when_trials_ended():  # each running trial first lets its program save its checkpoint
+        deadline = time.time() + 120
+        while time.time() < deadline and any((out / "trials").glob("*.running")):
+            time.sleep(0.2)
+        os.kill(os.getpid(), signal.SIGUSR1)  # Tune's own "stop the experiment" signal
 
     def on_sigint(sig, frame):
         interrupted["flag"] = True
-        print("vapf-sweep: interrupted; stopping the running trials (continue with --resume)", file=sys.stderr,
-              flush=True)
+        print("vapf-sweep: interrupted; stopping the running trials (Ctrl-C again aborts at once; continue with "
+              "--resume)", file=sys.stderr, flush=True)
         signal.signal(signal.SIGINT, signal.default_int_handler)
-        os.kill(os.getpid(), signal.SIGUSR1)
+        stop_file.touch()
+        threading.Thread(target=stop_tune_when_trials_ended, daemon=True).start()
 
     previous = signal.signal(signal.SIGINT, on_sigint)
     scheduler = None
@@ -408,6 +436,7 @@ def run_sweep(args) -> int:
     finally:
         signal.signal(signal.SIGINT, previous)
         ray.shutdown()
+        stop_file.unlink(missing_ok=True)
     wall = time.time() - t0
     write_table(spec, trials, out, rows)
     finished = [t for t in trials if t.trial_id in rows and rows[t.trial_id]["status"] in ("done", "stopped")]
