@@ -159,11 +159,6 @@ def test_two_trial_eval_sweep(tmp_path):
     best = json.loads((out / "best.json").read_text())
     assert best["value"] == min(r["formation_error_mean"] for r in rows)
     assert "trial 000 (env.k_o=3)" in proc.stdout and "formation_error_mean=" in proc.stdout  # as they arrive
-    # a second run into the same --out is refused; --resume finds nothing left to do
-    again = _sweep(path, "--out", out)
-    assert again.returncode != 0 and "--resume" in again.stderr
-    resumed = _sweep(path, "--out", out, "--resume")
-    assert resumed.returncode == 0 and "nothing left to run" in resumed.stdout, resumed.stdout + resumed.stderr
 
 
 @pytest.mark.slow
@@ -196,6 +191,10 @@ def test_resume_after_sigint_runs_only_the_unfinished_trials(tmp_path):
     rows = json.loads((out / "results.json").read_text())
     assert [r["trial_id"] for r in rows] == ["000", "001", "002", "003"]
     assert all(r["status"] == "done" and r["episodes"] == 4 for r in rows)
+    again = _sweep(path, "--out", out, "--resume")
+    assert again.returncode == 0 and "nothing left to run" in again.stdout, again.stdout + again.stderr
+    refused = _sweep(path, "--out", out)  # a non-empty --out needs --resume or --overwrite
+    assert refused.returncode != 0 and "--resume" in refused.stderr
     # a changed file is not resumed into the old directory
     changed = _write(tmp_path, _with(spec, search={"env.k_o": {"grid": [3, 4]}}), "changed.yaml")
     refused = _sweep(changed, "--out", out, "--resume")
