@@ -276,22 +276,22 @@ def _make_callback(spec: SweepSpec, trials: list[Trial], out: Path, rows: dict, 
                 status = "stopped"  # by ASHA
             else:
                 return  # interrupted: not finished, --resume runs it again
-            keep = {k: v for k, v in result.items() if k in (*EVAL_KEYS, "collision_episodes", "episodes",
-                                                              "timesteps", "trial_seconds", "trial_cpu_seconds",
-                                                              "final")}
+            keep = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in result.items()
+                    if k in (*EVAL_KEYS, "collision_episodes", "episodes", "timesteps", "trial_seconds",
+                             "trial_cpu_seconds", "final")}  # undefined metrics (NaN) as null, as in vapf-eval's JSON
             write_json(out / "trials" / t.trial_id / "result.json", {"status": status, "result": keep,
                                                                       "params": t.params})
             rows[t.trial_id] = _row(spec, t, keep, status, out)
-            write_table(spec, trials_all, out, rows)
+            write_table(spec, all_trials, out, rows)
 
         def on_trial_error(self, iteration, trials, trial, **info):
             t = by_id.get(trial.config["trial"]["trial_id"])
             rows[t.trial_id] = _row(spec, t, {}, "error", out)
             print(f"vapf-sweep: trial {t.trial_id} failed (log: {out / 'trials' / f'{t.trial_id}.log'})",
                   file=sys.stderr, flush=True)
-            write_table(spec, trials_all, out, rows)
+            write_table(spec, all_trials, out, rows)
 
-    trials_all = trials
+    all_trials = trials  # the methods' own "trials" argument is Tune's list
     return Report()
 
 
@@ -465,7 +465,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="vapf-sweep", formatter_class=argparse.RawDescriptionHelpFormatter,
         description="Ray Tune trials of vapf-train or vapf-eval over the search space of a YAML/JSON file\n"
-                    "(schema: python -m vapf_env.train.sweep_space, or docs/sweeps.md).",
+                    "(the file's schema: docs/sweeps.md, or the docstring of vapf_env.train.sweep_space).",
         epilog="output directory (--out):\n"
                "  sweep.json              the validated file and the list of trials (what --resume checks)\n"
                "  results.csv, .json      one row per finished trial: its swept values, the §6 metrics (the means\n"
