@@ -348,7 +348,8 @@ def _init_ray(args, spec: SweepSpec):
                              f"RAY_ADDRESS): {exc}") from None
     else:
         workers = args.workers or max(1, int((os.cpu_count() or 1) // spec.cpus_per_trial))
-        ray.init(num_cpus=workers * spec.cpus_per_trial, **kwargs)
+        # address="local": a new local instance, never one that `ray start` left on this machine
+        ray.init(address="local", num_cpus=workers * spec.cpus_per_trial, **kwargs)
     return ray
 
 
