@@ -20,7 +20,7 @@ EXTRAS = {
     "train": "stable-baselines3, torch, tensorboard: VecFormationEnv, vapf-train, residual checkpoints",
     "plot": "matplotlib: vapf-eval --plot, vapf-train's learning curve, render()",
     "bench": "mpe2, VMAS, SuperSuit: the peers of vapf-bench",
-    "sweep": "Ray Tune: vapf-sweep",
+    "sweep": "Ray Tune (and the train extra, for training trials): vapf-sweep",
     "rllib": "Ray RLlib (pins gymnasium==1.2.2): examples/rllib_ppo.py, multi-agent PPO over the PettingZoo env",
     "dev": "the test suite (train + plot + sweep + hypothesis, SuperSuit, TorchRL)",
 }
