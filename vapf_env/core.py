@@ -15,11 +15,11 @@ from typing import Any
 
 import numpy as np
 
-from . import laws
+from . import layouts, laws
 from .backend import Backend, resolve
 from .config import EnvConfig
 from .metrics import MetricsAccumulator, thomson_template
-from .scenarios import Scenario, ScenarioSource, TargetPath, get_scenario, target_path_arrays
+from .scenarios import Scenario, ScenarioSource, TargetPath, get_scenario, target_path_arrays  # noqa: F401
 from .state import State
 from .step import Advanced, StepResult, leader_inflate, leader_law, shaped_reward
 
@@ -142,7 +142,8 @@ class FormationCore:
         self._ctx = self.backend.step_context(self.config, self.template, self.horizon_steps, self.num_envs,
                                               self.num_followers, self.num_obstacles)
         self._fe_state: dict = {}  # the formation error's warm start (N > 6), cleared at every reset
-        self._target_memo = None  # (TargetSpecs, (path, target pos, vel, goal time, goal pos)) of the last full reset
+        self._target_memo = None  # (path, target pos, vel, goal time, goal pos) of the last full reset
+        self._fixed_layout: layouts.Layouts | None = None  # a fixed scenario's one-lane layout, at its first reset
         self._obstacles_move = True  # set at reset: some obstacle has a velocity
         self._obstacles_rise = True  # set at reset: some obstacle has a vertical velocity
         self._rngs = [np.random.default_rng() for _ in range(self.num_envs)]
@@ -208,57 +209,64 @@ class FormationCore:
         idx = np.nonzero(mask)[0]
         if len(idx) == 0:
             return self.state
-        scenarios = [self.source.build(self._rngs[i]) for i in idx]  # reset-time only, not per step
-        self._write_lanes(idx, scenarios)
+        self._write_lanes(idx, self._layouts(idx))
         self.metrics.reset(mask)
         self._fe_state.clear()
         self.error = self.error.copy()
-        self.error[idx] = self.backend.formation_error(self.state.pos[idx] - self.state.leader_pos[idx, None],
-                                                       self.template)
+        self.error[idx] = _start_errors(self.backend, self.state.pos[idx] - self.state.leader_pos[idx, None],
+                                        self.template)
         self._started = True
         return self.state
 
-    def _write_lanes(self, idx: np.ndarray, scenarios: list[Scenario]) -> None:
+    def _layouts(self, idx: np.ndarray) -> layouts.Layouts:
+        """The start layouts of lanes ``idx``, drawn from their generators: tiled for a fixed
+        scenario, by the source's batched ``lanes`` where it has one, else lane by lane (``build``)."""
+        src, n, m = self.source, self.num_followers, self.num_obstacles
+        if src.fixed is not None:
+            if self._fixed_layout is None:
+                self._fixed_layout = layouts.from_scenarios([src.fixed], n, m)
+            return layouts.tile(self._fixed_layout, len(idx))
+        rngs = [self._rngs[i] for i in idx]
+        if src.lanes is None:
+            return layouts.from_scenarios([src.build(rng) for rng in rngs], n, m)  # reset-time only
+        lay = src.lanes(rngs)
+        if lay.followers.shape[1] != n:
+            raise ValueError(f"scenario {src.name!r} has {lay.followers.shape[1]} followers, the env has {n}")
+        count = lay.active.sum(axis=1)
+        if count.size and count.max() > m:
+            raise ValueError(f"scenario {src.name!r} has {int(count.max())} obstacles, more than max_obstacles={m}")
+        return lay
+
+    def _write_lanes(self, idx: np.ndarray, lay: layouts.Layouts) -> None:
         c = self.config
         s = self.state
         m = self.num_obstacles
         arrays = {k: getattr(s, k).copy() for k in (
             "pos", "vel", "leader_pos", "leader_vel", "obstacle_center", "obstacle_vel", "obstacle_radius",
             "obstacle_height", "obstacle_active", "time", "step", "episode_id", "leader_latch")}
-        for k, scn in zip(idx, scenarios):
-            if scn.num_followers != self.num_followers:
-                raise ValueError(f"scenario {scn.name!r} has {scn.num_followers} followers, the env has "
-                                 f"{self.num_followers}")
-            if len(scn.obstacles) > m:
-                raise ValueError(f"scenario {scn.name!r} has {len(scn.obstacles)} obstacles, more than "
-                                 f"max_obstacles={m}")
-            arrays["pos"][k] = scn.followers
-            arrays["leader_pos"][k] = scn.leader
-            arrays["obstacle_center"][k] = _PAD_CENTER
-            arrays["obstacle_vel"][k] = 0.0
-            arrays["obstacle_radius"][k] = 0.1
-            arrays["obstacle_height"][k] = 0.1
-            arrays["obstacle_active"][k] = False
-            for j, o in enumerate(scn.obstacles):
-                arrays["obstacle_center"][k, j] = o.center
-                arrays["obstacle_vel"][k, j] = o.velocity
-                arrays["obstacle_radius"][k, j] = o.radius
-                arrays["obstacle_height"][k, j] = o.height
-                arrays["obstacle_active"][k, j] = True
+        arrays["pos"][idx] = lay.followers
+        arrays["leader_pos"][idx] = lay.leader
+        take = min(m, lay.center.shape[1])  # slots beyond the layout's are padding; beyond m, inactive
+        for key, new, pad in (("obstacle_center", lay.center, _PAD_CENTER), ("obstacle_vel", lay.velocity, 0.0),
+                              ("obstacle_radius", lay.radius, 0.1), ("obstacle_height", lay.height, 0.1),
+                              ("obstacle_active", lay.active, False)):
+            out = arrays[key]
+            if take < m:
+                out[idx, take:] = pad
+            out[idx, :take] = new[:, :take]
         arrays["vel"][idx] = 0.0
         arrays["leader_vel"][idx] = 0.0
         arrays["time"][idx] = 0.0
         arrays["step"][idx] = 0
         arrays["episode_id"][idx] += 1
         arrays["leader_latch"][idx] = laws.LATCH_NONE
-        specs = tuple(scn.target for scn in scenarios)
         every = len(idx) == self.num_envs  # all lanes (idx is sorted and unique), so every time is 0
         memo = self._target_memo
-        if every and memo is not None and len(memo[0]) == len(specs) and all(a is b for a, b in zip(memo[0], specs)):
-            # the same (frozen) TargetSpec objects as the last full reset: the same pure results
-            path, tpos, tvel, goal_t, goal_pos = memo[1]
+        if every and memo is not None and self.source.fixed is not None:
+            # a fixed scenario's full reset: the same pure results as the last one
+            path, tpos, tvel, goal_t, goal_pos = memo
         else:
-            new_path = target_path_arrays(list(specs))
+            new_path = lay.target
             if every and all(o.dtype == w.dtype and o.shape == w.shape for o, w in zip(s.target, new_path)):
                 path = new_path  # what _set_rows would give: every row of each array replaced, same dtype
             else:
@@ -266,7 +274,7 @@ class FormationCore:
             tpos, tvel = self.backend.target_state(path, arrays["time"])
             goal_t = np.minimum(path.motion_time, c.horizon)
             goal_pos, _ = self.backend.target_state(path, goal_t)
-            self._target_memo = (specs, (path, tpos, tvel, goal_t, goal_pos)) if every else None
+            self._target_memo = (path, tpos, tvel, goal_t, goal_pos) if every else None
         self.state = s.replace(target=path, target_pos=tpos, target_vel=tvel, **arrays)
         self._remember_fields(self.state)
         self.goal_time = goal_t
@@ -329,6 +337,21 @@ class FormationCore:
     def episode_metrics(self, lane: int) -> dict:
         """The metrics of ``lane``'s current (just finished) episode (docs/metrics.md)."""
         return self.metrics.episode(lane)
+
+
+def _start_errors(backend: Backend, rel: np.ndarray, template: np.ndarray) -> np.ndarray:
+    """The formation error ``(k,)`` [m] of the start positions ``rel`` ``(k, N, 3)`` (followers
+    relative to the leader), computed once per distinct start (their bytes: a lane's error depends
+    on its own row only, so this is the per-lane result bit for bit; fixed scenarios have one)."""
+    k = len(rel)
+    if k < 2:
+        return backend.formation_error(rel, template)
+    rows = np.ascontiguousarray(rel).reshape(k, -1)
+    keys = rows.view(np.dtype((np.void, rows.dtype.itemsize * rows.shape[1]))).reshape(k)
+    _, first, inverse = np.unique(keys, return_index=True, return_inverse=True)
+    if len(first) == k:
+        return backend.formation_error(rel, template)
+    return backend.formation_error(rel[first], template)[inverse.reshape(k)]
 
 
 def _set_rows(old: np.ndarray, idx: np.ndarray, new: np.ndarray) -> np.ndarray:

@@ -9,10 +9,11 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, NamedTuple
+from typing import Callable, NamedTuple, Sequence
 
 import numpy as np
 
+from . import layouts
 from .scenario_schema import (  # noqa: F401 - re-exported: the data model and its limits
     Obstacle, TargetSpec, Scenario, check_feasible_start, TARGET_KINDS, MAX_WAYPOINTS, MAX_FILE_BYTES, MAX_FOLLOWERS, MAX_OBSTACLES, MAX_COORD, MAX_SPEED, SIZE_RANGE, DT_RANGE, HORIZON_RANGE, R_DRONE_RANGE, PERIOD_RANGE, PHASE_MAX, TARGET_SPEED_RANGE, DURATION_RANGE)
 
@@ -106,7 +107,9 @@ class ScenarioSource:
     """A named scenario family: ``build(rng)`` draws one :class:`Scenario`.
 
     ``max_obstacles`` pads every lane, ``num_followers`` is N; ``randomised`` says whether
-    ``build`` uses the rng (fixed scenarios ignore it).
+    ``build`` uses the rng (fixed scenarios ignore it). ``lanes(rngs)``, where given, draws the
+    :class:`vapf_env.layouts.Layouts` of ``len(rngs)`` lanes at once, each exactly as ``build`` on
+    its generator (the core's resets use it); ``fixed`` is the scenario of a fixed source.
     """
 
     name: str
@@ -115,10 +118,13 @@ class ScenarioSource:
     max_obstacles: int
     randomised: bool = False
     description: str = ""
+    lanes: Callable[[Sequence[np.random.Generator]], "layouts.Layouts"] | None = None
+    fixed: Scenario | None = None
 
 
 def _fixed(s: Scenario, description: str) -> ScenarioSource:
-    return ScenarioSource(s.name, lambda rng, _s=s: _s, s.num_followers, len(s.obstacles), False, description)
+    return ScenarioSource(s.name, lambda rng, _s=s: _s, s.num_followers, len(s.obstacles), False, description,
+                          fixed=s)
 
 
 PAPER_FOLLOWERS = ((1.0, 1.0, 1.2), (2.0, 1.0, 1.5), (1.5, 1.87, 1.35))
@@ -179,25 +185,35 @@ def _moving() -> Scenario:
                     horizon=30.0, name="moving")
 
 
-def _forest_obstacles(rng: np.random.Generator, count: int, x_range, y_half: float, keep_out, min_gap=0.6):
-    """Draw ``count`` ground-standing cylinders in a box, keeping ``min_gap`` between
-    cylinder surfaces and away from the points in ``keep_out`` (x, y, radius)."""
-    obstacles: list[Obstacle] = []
+def _forest_layout(rng: np.random.Generator, count: int, x_range, y_half: float, keep_out, min_gap=0.6):
+    """Draw ``count`` ground-standing cylinders in a box, keeping ``min_gap`` between cylinder
+    surfaces and away from the points in ``keep_out`` (x, y, radius), as ``(cx, cy, cz, r, h)``
+    (the reference rejection loop; :func:`vapf_env.layouts.sample_cylinders` runs it batched)."""
+    obstacles: list[tuple] = []
     tries = 0
-    while len(obstacles) < count and tries < 2000:
+    while len(obstacles) < count and tries < FOREST_TRIES:
         tries += 1
-        r = float(rng.uniform(0.3, 0.55))
-        h = float(rng.uniform(2.5, 4.0))
+        r = float(rng.uniform(*FOREST_RADIUS))
+        h = float(rng.uniform(*FOREST_HEIGHT))
         x = float(rng.uniform(*x_range))
         y = float(rng.uniform(-y_half, y_half))
         if any(math.hypot(x - kx, y - ky) < r + kr for kx, ky, kr in keep_out):
             continue
-        if any(math.hypot(x - o.center[0], y - o.center[1]) < r + o.radius + min_gap for o in obstacles):
+        if any(math.hypot(x - ox, y - oy) < r + o_r + min_gap for ox, oy, _, o_r, _ in obstacles):
             continue
-        obstacles.append(Obstacle(center=(x, y, h / 2), radius=r, height=h))
-    return tuple(obstacles)
+        obstacles.append((x, y, h / 2, r, h))
+    return obstacles
 
 
+def _forest_obstacles(rng: np.random.Generator, count: int, x_range, y_half: float, keep_out, min_gap=0.6):
+    """:func:`_forest_layout` as :class:`Obstacle` s."""
+    return tuple(Obstacle(center=(x, y, cz), radius=r, height=h)
+                 for x, y, cz, r, h in _forest_layout(rng, count, x_range, y_half, keep_out, min_gap))
+
+
+FOREST_TRIES = 2000  # candidates the rejection loop draws at most
+FOREST_RADIUS = (0.3, 0.55)  # [m]
+FOREST_HEIGHT = (2.5, 4.0)  # [m]
 FOREST_COUNT = 8
 # metres between cylinder surfaces: the rigid (leader-follower) formation, whose leader avoids
 # envelopes inflated by r_a, is trapped between cylinders closer than this
@@ -206,23 +222,53 @@ FOREST_LENGTH = 22.0  # start to target [m]
 FOREST_HALF_WIDTH = 4.0  # cylinders are drawn with |y| <= this [m]
 
 
+FOREST_START = (0.0, 0.0, 1.5)
+FOREST_GOAL = (FOREST_LENGTH, 0.0, 1.5)
+FOREST_X_RANGE = (3.5, FOREST_LENGTH - 3.0)
+FOREST_KEEP_OUT = ((0, 0, 2.5), (FOREST_GOAL[0], FOREST_GOAL[1], 2.5))
+
+
+def _forest_cylinders(rng: np.random.Generator, count=FOREST_COUNT):
+    return _forest_layout(rng, count, FOREST_X_RANGE, FOREST_HALF_WIDTH, keep_out=FOREST_KEEP_OUT,
+                          min_gap=FOREST_MIN_GAP)
+
+
 def _forest(rng: np.random.Generator, name="forest", followers=None, count=FOREST_COUNT) -> Scenario:
-    start = (0.0, 0.0, 1.5)
-    goal = (FOREST_LENGTH, 0.0, 1.5)
-    fol = followers if followers is not None else _triangle(start)
-    obstacles = _forest_obstacles(rng, count, (3.5, FOREST_LENGTH - 3.0), FOREST_HALF_WIDTH,
-                                  keep_out=[(0, 0, 2.5), (goal[0], goal[1], 2.5)], min_gap=FOREST_MIN_GAP)
-    return Scenario(followers=fol, leader=start, target=TargetSpec(kind="static", start=goal),
+    fol = followers if followers is not None else _triangle(FOREST_START)
+    obstacles = tuple(Obstacle(center=(x, y, cz), radius=r, height=h) for x, y, cz, r, h in _forest_cylinders(rng, count))
+    return Scenario(followers=fol, leader=FOREST_START, target=TargetSpec(kind="static", start=FOREST_GOAL),
                     obstacles=obstacles, horizon=35.0, name=name)
 
 
-def _hexagon9(rng: np.random.Generator) -> Scenario:
+def _forest_lanes(rngs, followers=None, count=FOREST_COUNT) -> layouts.Layouts:
+    """:func:`_forest` for k lanes at once (:func:`vapf_env.layouts.sample_cylinders`)."""
+    k = len(rngs)
+    fol = np.array(followers if followers is not None else _triangle(FOREST_START), dtype=float)
+    acc, nacc = layouts.sample_cylinders(
+        rngs, np.full(k, count), np.full(k, FOREST_X_RANGE[0]), np.full(k, FOREST_X_RANGE[1]), FOREST_HALF_WIDTH,
+        np.broadcast_to(np.array(FOREST_KEEP_OUT, dtype=float), (k, 2, 3)), FOREST_MIN_GAP,
+        reference=lambda rng, _i: _forest_cylinders(rng, count), r_range=FOREST_RADIUS, h_range=FOREST_HEIGHT,
+        max_tries=FOREST_TRIES)
+    return layouts.Layouts(np.broadcast_to(fol, (k,) + fol.shape).copy(), np.tile(FOREST_START, (k, 1)),
+                           *layouts.accepted_arrays(acc, nacc, FOREST_COUNT),
+                           layouts.static_paths(np.tile(FOREST_GOAL, (k, 1))))
+
+
+def _hexagon9_followers():
     start = (0.0, 0.0, 1.8)
     ring = [(start[0] + 1.2 * math.cos(k * math.pi / 3), start[1] + 1.2 * math.sin(k * math.pi / 3), start[2])
             for k in range(6)]
     inner = [(start[0] + 0.6 * math.cos(k * 2 * math.pi / 3 + 0.5), start[1] + 0.6 * math.sin(k * 2 * math.pi / 3 + 0.5),
               start[2] + (0.5 if k % 2 else -0.5)) for k in range(3)]
-    return _forest(rng, name="hexagon9", followers=tuple(ring + inner))
+    return tuple(ring + inner)
+
+
+def _hexagon9(rng: np.random.Generator) -> Scenario:
+    return _forest(rng, name="hexagon9", followers=_hexagon9_followers())
+
+
+def _hexagon9_lanes(rngs) -> layouts.Layouts:
+    return _forest_lanes(rngs, followers=_hexagon9_followers())
 
 
 # ----------------------------------------------------------------------------- trap scenarios
@@ -237,21 +283,37 @@ TRAP_COLUMN_HEIGHT = (3.0, 4.0)  # column height range [m]: the tops are well ab
 
 def _row(p0, p1, radius: float, spacing: float, *, include_end: bool = True):
     """Column centres (x, y) from ``p0`` to ``p1`` at most ``spacing`` apart, evenly spaced."""
-    p0, p1 = np.asarray(p0, float), np.asarray(p1, float)
-    length = float(np.linalg.norm(p1 - p0))
+    (x0, y0), (x1, y1) = (float(v) for v in p0), (float(v) for v in p1)
+    dx, dy = x1 - x0, y1 - y0
+    length = math.sqrt(dx * dx + dy * dy)
     k = max(1, int(math.ceil(length / spacing - 1e-9)))
-    ts = np.arange(k + 1 if include_end else k) / k
-    return [tuple(p0 + t * (p1 - p0)) for t in ts]
+    return [(x0 + t * dx, y0 + t * dy) for t in (i / k for i in range(k + 1 if include_end else k))]
 
 
 def _columns(points, radius: float, height: float):
-    return tuple(Obstacle(center=(float(x), float(y), height / 2), radius=radius, height=height) for x, y in points)
+    """Columns at ``points`` (x, y) as ``(cx, cy, cz, r, h)``."""
+    return [(float(x), float(y), height / 2, radius, height) for x, y in points]
 
 
-def _trap(name: str, obstacles, goal_x: float, horizon: float, goal_y: float = 0.0) -> Scenario:
+def _trap(name: str, layout, horizon: float) -> Scenario:
+    """The trap scenario of ``layout`` = (columns as ``(cx, cy, cz, r, h)``, goal x, goal y)."""
+    cols, goal_x, goal_y = layout
     return Scenario(followers=_triangle(TRAP_START), leader=TRAP_START,
                     target=TargetSpec(kind="static", start=(goal_x, goal_y, TRAP_START[2])),
-                    obstacles=tuple(obstacles), horizon=horizon, name=name)
+                    obstacles=tuple(Obstacle(center=(x, y, cz), radius=r, height=h) for x, y, cz, r, h in cols),
+                    horizon=horizon, name=name)
+
+
+def _trap_lanes(layout_fn, m: int):
+    """The lane builder of a trap scenario whose ``layout_fn(rng)`` draws (columns, goal x, goal y)."""
+    def lanes(rngs) -> layouts.Layouts:
+        k = len(rngs)
+        drawn = [layout_fn(rng) for rng in rngs]
+        goals = np.array([(gx, gy, TRAP_START[2]) for _, gx, gy in drawn], dtype=float).reshape(k, 3)
+        fol = np.array(_triangle(TRAP_START), dtype=float)
+        return layouts.Layouts(np.broadcast_to(fol, (k,) + fol.shape).copy(), np.tile(TRAP_START, (k, 1)),
+                               *layouts.obstacle_arrays([cols for cols, _, _ in drawn], m), layouts.static_paths(goals))
+    return lanes
 
 
 def _closed_row_spacing(rng: np.random.Generator):
@@ -265,7 +327,7 @@ POCKET_DEPTH = (1.5, 3.5)  # arm length, from the bottom row towards the start [
 POCKET_MAX_OBSTACLES = 20
 
 
-def _pocket(rng: np.random.Generator) -> Scenario:
+def _pocket_layout(rng: np.random.Generator):
     """A U of tall columns (no drone fits between two of them) opening towards the formation, its
     bottom across the straight route, the target 3–5 m behind the bottom: the concave trap."""
     r, h, s = _closed_row_spacing(rng)
@@ -279,7 +341,7 @@ def _pocket(rng: np.random.Generator) -> Scenario:
         pts += _row((x_b, y), (x_b - depth, y), r, s)[1:]
     obstacles = _columns(pts, r, h)
     assert len(obstacles) <= POCKET_MAX_OBSTACLES, len(obstacles)
-    return _trap("pocket", obstacles, x_b + float(rng.uniform(3.0, 5.0)), 40.0)
+    return obstacles, x_b + float(rng.uniform(3.0, 5.0)), 0.0
 
 
 WALL_GAP = (3.0, 4.0)  # surface-to-surface width of a gap [m], wider than the formation
@@ -288,7 +350,7 @@ WALL_END = (1.5, 3.0)  # wall beyond the outermost gap edge [m]
 WALL_MAX_OBSTACLES = 28
 
 
-def _wall(rng: np.random.Generator) -> Scenario:
+def _wall_layout(rng: np.random.Generator):
     """A closed row of columns (no drone fits between two of them) across the route with one or
     two gaps wider than the formation, none on the straight line (each gap's near edge 1.5–3 m off
     it), the wall reaching 1.5–3 m beyond the outermost gap; the target 4–6 m behind the wall."""
@@ -306,7 +368,7 @@ def _wall(rng: np.random.Generator) -> Scenario:
         pts += _row((x_w, y0 + r), (x_w, y1 - r), r, s)
     obstacles = _columns(pts, r, h)
     assert len(obstacles) <= WALL_MAX_OBSTACLES, len(obstacles)
-    return _trap("wall", obstacles, x_w + float(rng.uniform(4.0, 6.0)), 40.0)
+    return obstacles, x_w + float(rng.uniform(4.0, 6.0)), 0.0
 
 
 CORRIDOR_HALF_WIDTH = (2.0, 2.8)  # axis of the route to the axis of a row [m]
@@ -314,7 +376,7 @@ CORRIDOR_LENGTH = (6.0, 9.0)  # [m]
 CORRIDOR_MAX_OBSTACLES = 24
 
 
-def _corridor(rng: np.random.Generator) -> Scenario:
+def _corridor_layout(rng: np.random.Generator):
     """Two rows of columns along the route (envelopes overlapping along each row) forming a
     corridor wider than the formation, its centre line 0–0.5 m off the straight route; the target
     3–4 m beyond its end."""
@@ -330,7 +392,7 @@ def _corridor(rng: np.random.Generator) -> Scenario:
         pts += _row((x0, y_c + side * half), (x0 + length, y_c + side * half), r, s)
     obstacles = _columns(pts, r, h)
     assert len(obstacles) <= CORRIDOR_MAX_OBSTACLES, len(obstacles)
-    return _trap("corridor", obstacles, x0 + length + float(rng.uniform(3.0, 4.0)), 35.0, goal_y=y_c)
+    return obstacles, x0 + length + float(rng.uniform(3.0, 4.0)), y_c
 
 
 SQUAT_RADIUS = (1.0, 2.5)  # [m]
@@ -339,7 +401,7 @@ SQUAT_MAX_OBSTACLES = 3
 SQUAT_LENGTH = 22.0
 
 
-def _squat(rng: np.random.Generator) -> Scenario:
+def _squat_layout(rng: np.random.Generator):
     """One to three wide, low cylinders standing on the floor across the route, each with its top
     between 0.6 m and the flight height + 0.3 m: going over is short, going under impossible (the
     vertical-sense trap: an "over" that turns into a dive)."""
@@ -354,16 +416,33 @@ def _squat(rng: np.random.Generator) -> Scenario:
         if x + r > SQUAT_LENGTH - 3.0:
             break
         y = float(rng.uniform(-1.0, 1.0))
-        obstacles.append(Obstacle(center=(x, y, h / 2), radius=r, height=h))
+        obstacles.append((x, y, h / 2, r, h))
         x = x + r
-    return _trap("squat", obstacles, SQUAT_LENGTH, 35.0)
+    return obstacles, SQUAT_LENGTH, 0.0
+
+
+def _pocket(rng: np.random.Generator) -> Scenario:
+    return _trap("pocket", _pocket_layout(rng), 40.0)
+
+
+def _wall(rng: np.random.Generator) -> Scenario:
+    return _trap("wall", _wall_layout(rng), 40.0)
+
+
+def _corridor(rng: np.random.Generator) -> Scenario:
+    return _trap("corridor", _corridor_layout(rng), 35.0)
+
+
+def _squat(rng: np.random.Generator) -> Scenario:
+    return _trap("squat", _squat_layout(rng), 35.0)
 
 
 RANDOM_MAX_OBSTACLES = 8
 
 
-def _random(rng: np.random.Generator) -> Scenario:
-    """Domain randomisation: obstacle count, sizes and layout, and target path type."""
+def _random_route(rng: np.random.Generator):
+    """The first draws of :func:`_random`: the start, the heading's unit vectors, the route
+    length, the target and the obstacle count."""
     start = np.array([0.0, 0.0, float(rng.uniform(1.2, 2.0))])
     heading = float(rng.uniform(-math.pi, math.pi))
     length = float(rng.uniform(10.0, 16.0))
@@ -392,16 +471,26 @@ def _random(rng: np.random.Generator) -> Scenario:
         target = TargetSpec(kind="waypoints", start=tuple(start + 2 * fwd), points=(tuple(mid), tuple(goal)),
                             speed=speed)
     count = int(rng.integers(0, RANDOM_MAX_OBSTACLES + 1))
-    # obstacles in the route's frame, then rotated onto the heading
-    local = _forest_obstacles(rng, count, (3.0, length - 3.0), 3.0,
-                              keep_out=[(0, 0, 2.5), (length, 0, 2.5)], min_gap=0.8)
-    obstacles = []
-    for o in local:
-        x, y = o.center[0], o.center[1]
-        c = start[:2] + x * fwd[:2] + y * lateral[:2]
-        obstacles.append(Obstacle(center=(float(c[0]), float(c[1]), o.center[2]), radius=o.radius, height=o.height))
-    # start formation: a triangle at a random orientation and radius, each drone jittered by up to
-    # 0.3 m (the paper's own start is such an irregular triangle)
+    return start, fwd, lateral, length, target, count
+
+
+RANDOM_HALF_WIDTH = 3.0  # |y| of the cylinders in the route's frame [m]
+RANDOM_MIN_GAP = 0.8  # [m]
+
+
+def _random_keep_out(length: float):
+    return [(0, 0, 2.5), (length, 0, 2.5)]
+
+
+def _random_cylinders(rng: np.random.Generator, count: int, length: float):
+    """The obstacles in the route's frame (:func:`_forest_layout`)."""
+    return _forest_layout(rng, count, (3.0, length - 3.0), RANDOM_HALF_WIDTH, keep_out=_random_keep_out(length),
+                          min_gap=RANDOM_MIN_GAP)
+
+
+def _random_followers(rng: np.random.Generator, start: np.ndarray):
+    """The start formation: a triangle at a random orientation and radius, each drone jittered by
+    up to 0.3 m (the paper's own start is such an irregular triangle)."""
     spin = float(rng.uniform(-math.pi, math.pi))
     radius = float(rng.uniform(0.8, 1.3))
     fol = []
@@ -411,8 +500,43 @@ def _random(rng: np.random.Generator) -> Scenario:
         fol.append((float(start[0] + radius * math.cos(ang) + jitter[0]),
                     float(start[1] + radius * math.sin(ang) + jitter[1]),
                     float(start[2] + 0.5 * jitter[2])))
-    return Scenario(followers=tuple(fol), leader=tuple(start), target=target, obstacles=tuple(obstacles),
+    return tuple(fol)
+
+
+def _random(rng: np.random.Generator) -> Scenario:
+    """Domain randomisation: obstacle count, sizes and layout, and target path type."""
+    start, fwd, lateral, length, target, count = _random_route(rng)
+    # obstacles in the route's frame, then rotated onto the heading
+    obstacles = []
+    for x, y, cz, r, h in _random_cylinders(rng, count, length):
+        c = start[:2] + x * fwd[:2] + y * lateral[:2]
+        obstacles.append(Obstacle(center=(float(c[0]), float(c[1]), cz), radius=r, height=h))
+    fol = _random_followers(rng, start)
+    return Scenario(followers=fol, leader=tuple(start), target=target, obstacles=tuple(obstacles),
                     horizon=40.0, name="random")
+
+
+def _random_lanes(rngs) -> layouts.Layouts:
+    """:func:`_random` for k lanes at once: the route per lane, the cylinders of all lanes by
+    :func:`vapf_env.layouts.sample_cylinders`, the start formation per lane."""
+    k = len(rngs)
+    routes = [_random_route(rng) for rng in rngs]
+    start = np.array([r[0] for r in routes], dtype=float).reshape(k, 3)
+    fwd = np.array([r[1] for r in routes], dtype=float).reshape(k, 3)
+    lateral = np.array([r[2] for r in routes], dtype=float).reshape(k, 3)
+    length = np.array([r[3] for r in routes], dtype=float)
+    keep = np.zeros((k, 2, 3))
+    keep[:, :, 2] = 2.5
+    keep[:, 1, 0] = length
+    acc, nacc = layouts.sample_cylinders(
+        rngs, [r[5] for r in routes], np.full(k, 3.0), length - 3.0, RANDOM_HALF_WIDTH, keep, RANDOM_MIN_GAP,
+        reference=lambda rng, i: _random_cylinders(rng, routes[i][5], routes[i][3]), r_range=FOREST_RADIUS,
+        h_range=FOREST_HEIGHT, max_tries=FOREST_TRIES)
+    # rotated onto the heading, elementwise as in _random
+    acc[..., :2] = (start[:, None, :2] + acc[..., 0:1] * fwd[:, None, :2]) + acc[..., 1:2] * lateral[:, None, :2]
+    followers = np.array([_random_followers(rng, s) for rng, s in zip(rngs, start)], dtype=float).reshape(k, 3, 3)
+    return layouts.Layouts(followers, start, *layouts.accepted_arrays(acc, nacc, RANDOM_MAX_OBSTACLES),
+                           target_path_arrays([r[4] for r in routes]))
 
 
 REGISTRY: dict[str, ScenarioSource] = {
@@ -420,20 +544,24 @@ REGISTRY: dict[str, ScenarioSource] = {
     "collinear": _fixed(_collinear(), "Start, obstacle centre and target on one line: the classic APF trap."),
     "gap": _fixed(_gap(), "Two cylinders with a gap narrower than the formation, in front of the target."),
     "forest": ScenarioSource("forest", _forest, 3, FOREST_COUNT, True,
-                             f"{FOREST_COUNT} seeded random cylinders between start and target."),
+                             f"{FOREST_COUNT} seeded random cylinders between start and target.", _forest_lanes),
     "moving": _fixed(_moving(), "Cylinders crossing the route at constant velocity."),
     "hexagon9": ScenarioSource("hexagon9", _hexagon9, 9, FOREST_COUNT, True,
-                               "9 followers (the paper's scalability test) in a forest."),
+                               "9 followers (the paper's scalability test) in a forest.", _hexagon9_lanes),
     "random": ScenarioSource("random", _random, 3, RANDOM_MAX_OBSTACLES, True,
-                             "Procedural: obstacle count/sizes/layout and target path type drawn per episode."),
+                             "Procedural: obstacle count/sizes/layout and target path type drawn per episode.", _random_lanes),
     "pocket": ScenarioSource("pocket", _pocket, 3, POCKET_MAX_OBSTACLES, True,
-                             "A U of columns opening towards the formation, the target behind its bottom (seeded)."),
+                             "A U of columns opening towards the formation, the target behind its bottom (seeded).",
+                             _trap_lanes(_pocket_layout, POCKET_MAX_OBSTACLES)),
     "wall": ScenarioSource("wall", _wall, 3, WALL_MAX_OBSTACLES, True,
-                           "A row of columns across the route with one or two gaps off the straight line (seeded)."),
+                           "A row of columns across the route with one or two gaps off the straight line (seeded).",
+                           _trap_lanes(_wall_layout, WALL_MAX_OBSTACLES)),
     "corridor": ScenarioSource("corridor", _corridor, 3, CORRIDOR_MAX_OBSTACLES, True,
-                               "Two rows of columns along the route forming a corridor (seeded)."),
+                               "Two rows of columns along the route forming a corridor (seeded).",
+                               _trap_lanes(_corridor_layout, CORRIDOR_MAX_OBSTACLES)),
     "squat": ScenarioSource("squat", _squat, 3, SQUAT_MAX_OBSTACLES, True,
-                            "Wide cylinders lower than the flight height + 0.3 m on the route (seeded)."),
+                            "Wide cylinders lower than the flight height + 0.3 m on the route (seeded).",
+                            _trap_lanes(_squat_layout, SQUAT_MAX_OBSTACLES)),
 }
 
 

@@ -1,0 +1,145 @@
+"""The batched resets (issue 18): every built-in scenario's ``lanes`` draws, for each lane, the
+layout the scalar ``build(rng)`` draws and leaves the lane's generator in the same state, bit for
+bit, whatever the batch; and both equal the layouts recorded from the code before the batched
+resets (tests/envs/data/reset_layouts.json, seeds 0-999, two consecutive episodes each)."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from vapf_env import layouts
+from vapf_env.core import FormationCore
+from vapf_env.scenarios import REGISTRY
+
+RECORDED = json.loads((Path(__file__).parent / "data" / "reset_layouts.json").read_text())
+
+
+def _digest_lane(h, followers, leader, obs, target_row, state) -> None:
+    """The recorded digest's update for one episode: obs ``(count, 8)`` = centre, radius, height,
+    velocity of the active obstacles; ``target_row`` the lane's TargetPath row; ``state`` the
+    generator's state after the draw."""
+    for a in (followers, leader, obs):
+        h.update(np.ascontiguousarray(a, dtype=float).tobytes())
+    for a in target_row:
+        h.update(np.ascontiguousarray(a, dtype=float).tobytes())
+    h.update(repr(state).encode())
+
+
+def _layout_rows(lay: layouts.Layouts, i: int):
+    act = lay.active[i]
+    obs = np.concatenate([lay.center[i][act], lay.radius[i][act][:, None], lay.height[i][act][:, None],
+                          lay.velocity[i][act]], axis=1)
+    return lay.followers[i], lay.leader[i], obs, [x[i] for x in lay.target]
+
+
+def _draw(src, rngs):
+    if src.lanes is not None:
+        return src.lanes(rngs)
+    return layouts.from_scenarios([src.build(r) for r in rngs], src.num_followers, src.max_obstacles)
+
+
+def _equal(a: layouts.Layouts, b: layouts.Layouts) -> bool:
+    return (all(np.array_equal(x, y) for x, y in zip(a[:7], b[:7]))
+            and all(np.array_equal(x, y) for x, y in zip(a.target, b.target)))
+
+
+@pytest.mark.parametrize("name", list(REGISTRY))
+def test_batched_layouts_equal_the_recorded_ones_of_the_old_code(name):
+    src = REGISTRY[name]
+    seeds = RECORDED["seeds"]
+    rngs = [np.random.default_rng(s) for s in range(seeds)]
+    episodes = []
+    for _ in range(RECORDED["builds_per_seed"]):
+        lay = _draw(src, rngs)
+        episodes.append((lay, [r.bit_generator.state for r in rngs]))
+    h = hashlib.sha256()
+    for i in range(seeds):
+        for lay, states in episodes:
+            _digest_lane(h, *_layout_rows(lay, i), states[i])
+    assert h.hexdigest() == RECORDED["digests"][name]
+
+
+@pytest.mark.parametrize("name", [n for n, s in REGISTRY.items() if s.lanes is not None])
+def test_batched_layouts_equal_the_scalar_builds_and_leave_the_generators_alike(name):
+    src = REGISTRY[name]
+    seeds = list(range(8)) if name in ("forest", "hexagon9") else list(range(60))  # the scalar forest: ~20 ms
+    a = [np.random.default_rng(s) for s in seeds]
+    b = [np.random.default_rng(s) for s in seeds]
+    for _ in range(2):  # the second episode continues each lane's stream
+        ref = layouts.from_scenarios([src.build(r) for r in a], src.num_followers, src.max_obstacles)
+        assert _equal(src.lanes(b), ref)
+        assert all(x.bit_generator.state == y.bit_generator.state for x, y in zip(a, b))
+
+
+@pytest.mark.parametrize("name", ["forest", "random", "wall"])
+def test_a_lane_is_the_same_whatever_the_batch(name):
+    src = REGISTRY[name]
+    batch = src.lanes([np.random.default_rng(s) for s in (5, 900, 17, 3)])
+    for i, s in enumerate((5, 900, 17, 3)):
+        alone = src.lanes([np.random.default_rng(s)])
+        assert _equal(layouts.Layouts(*[x[i:i + 1] for x in batch[:7]], type(batch.target)(*[x[i:i + 1] for x in batch.target])),
+                      alone)
+
+
+def _random_lanes_with(monkeypatch, seeds, **patch):
+    for k, v in patch.items():
+        monkeypatch.setattr(layouts, k, v)
+    rngs = [np.random.default_rng(s) for s in seeds]
+    return REGISTRY["random"].lanes(rngs), [r.bit_generator.state for r in rngs]
+
+
+def test_undecided_tests_fall_back_to_the_reference_loop(monkeypatch):
+    seeds = range(40)
+    want, want_states = _random_lanes_with(monkeypatch, seeds)
+    calls = []
+    import vapf_env.scenarios as scenarios
+
+    real = scenarios._random_cylinders
+
+    def counting(*args):
+        calls.append(1)
+        return real(*args)
+
+    monkeypatch.setattr(scenarios, "_random_cylinders", counting)
+    got, states = _random_lanes_with(monkeypatch, seeds, MARGIN=0.5)  # most tests undecided
+    assert len(calls) > 10
+    assert _equal(got, want) and states == want_states
+
+
+@pytest.mark.parametrize("patch", [dict(FIRST_BLOCK=1), dict(FIRST_BLOCK=3, LANE_BLOCK=2), dict(LANE_BLOCK=1)])
+def test_blocks_of_candidates_and_lanes_change_nothing(monkeypatch, patch):
+    seeds = range(50)
+    want, want_states = _random_lanes_with(monkeypatch, seeds)
+    got, states = _random_lanes_with(monkeypatch, seeds, **patch)
+    assert _equal(got, want) and states == want_states
+
+
+def test_the_python_sampler_equals_the_kernel():
+    rngs_a = [np.random.default_rng(s) for s in range(3)]
+    rngs_b = [np.random.default_rng(s) for s in range(3)]
+    keep = np.broadcast_to(np.array([(0, 0, 2.5), (22.0, 0, 2.5)]), (3, 2, 3))
+    args = (np.full(3, 8), np.full(3, 3.5), np.full(3, 19.0), 4.0, keep, 5.0)
+    a = layouts.sample_cylinders(rngs_a, *args, reference=None, use_numba=True)
+    b = layouts.sample_cylinders(rngs_b, *args, reference=None, use_numba=False)
+    assert all(np.array_equal(x, y) for x, y in zip(a, b))
+    assert [r.bit_generator.state for r in rngs_a] == [r.bit_generator.state for r in rngs_b]
+
+
+def test_core_resets_use_the_lanes_and_check_the_obstacle_slots():
+    core = FormationCore("forest", num_envs=3)
+    core.reset(seed=4)
+    rngs = [np.random.default_rng(4 + i) for i in range(3)]
+    lay = REGISTRY["forest"].lanes(rngs)
+    assert np.array_equal(core.state.obstacle_center, lay.center)
+    assert np.array_equal(core.state.pos, lay.followers)
+    wide = FormationCore("forest", num_envs=2, max_obstacles=12)
+    wide.reset(seed=4)
+    assert np.array_equal(wide.state.obstacle_center[:, :8], lay.center[:2])
+    assert not wide.state.obstacle_active[:, 8:].any()
+    with pytest.raises(ValueError, match="more than max_obstacles=2"):
+        FormationCore("forest", num_envs=2, max_obstacles=2).reset(seed=0)

@@ -1,0 +1,286 @@
+"""Batched episode layouts: the arrays a reset writes into k lanes at once.
+
+A :class:`Layouts` holds the start state of k lanes (followers, leader, obstacles padded to M,
+target paths). :func:`from_scenarios` packs any :class:`vapf_env.scenarios.Scenario` list (the
+generic path, and the one fixed scenarios are tiled from); the built-in randomised scenarios draw
+theirs with :data:`vapf_env.scenarios.ScenarioSource.lanes`, which consumes every lane's
+generator in the order its scalar ``build(rng)`` does, so that a lane gets the same layout bit for
+bit, and leaves the generator in the same state, whatever the batch (tests/envs/test_resets.py).
+
+The rejection sampler of the forest cylinders (:func:`sample_cylinders`) is the costly part: it
+draws each lane's candidates as one block of uniforms and tests them in a kernel
+(:mod:`vapf_env._numba.resets`, or the same code in Python without numba). Its distance tests are
+made on squared distances and are decided only where they are certain (:data:`MARGIN`); a lane
+with a test closer to its threshold than that is redrawn by the scalar reference loop.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Callable, NamedTuple, Sequence
+
+import numpy as np
+
+__all__ = ["Layouts", "PAD_CENTER", "from_scenarios", "tile", "obstacle_arrays", "accepted_arrays", "static_paths", "sample_cylinders",
+           "MARGIN"]
+
+PAD_CENTER = (0.0, 0.0, -1.0e3)  # the centre of an inactive (padding) obstacle slot [m]
+PAD_SIZE = 0.1  # radius and height of a padding slot [m]
+
+#: relative margin on squared distances within which the sampler does not decide a test itself
+#: (Python's ``math.hypot``, which the reference uses, is within 1 ulp of the exact distance)
+MARGIN = 1e-12
+
+
+class Layouts(NamedTuple):
+    """The start layout of k lanes (M obstacle slots, active ones first, the rest padding)."""
+
+    followers: np.ndarray  # (k, N, 3) [m]
+    leader: np.ndarray     # (k, 3) [m]
+    center: np.ndarray     # (k, M, 3) [m], PAD_CENTER where inactive
+    velocity: np.ndarray   # (k, M, 3) [m/s]
+    radius: np.ndarray     # (k, M) [m]
+    height: np.ndarray     # (k, M) [m]
+    active: np.ndarray     # (k, M) bool
+    target: tuple          # a vapf_env.scenarios.TargetPath of k lanes
+
+
+def obstacle_arrays(per_lane: Sequence[Sequence[tuple]], m: int):
+    """Padded obstacle arrays ``(k, m, ...)`` from per-lane lists of ``(cx, cy, cz, r, h)`` (static
+    cylinders, in slot order). Returns (center, velocity, radius, height, active)."""
+    k = len(per_lane)
+    center = np.empty((k, m, 3))
+    center[:] = PAD_CENTER
+    radius = np.full((k, m), PAD_SIZE)
+    height = np.full((k, m), PAD_SIZE)
+    active = np.zeros((k, m), dtype=bool)
+    counts = np.fromiter((len(lane) for lane in per_lane), dtype=np.int64, count=k)
+    if counts.size and counts.max() > m:
+        raise ValueError(f"a layout has {int(counts.max())} obstacles, more than its {m} slots")
+    total = int(counts.sum())
+    if total:
+        flat = np.array([o for lane in per_lane for o in lane], dtype=float).reshape(total, 5)
+        lane = np.repeat(np.arange(k), counts)
+        slot = np.arange(total) - np.repeat(np.cumsum(counts) - counts, counts)
+        center[lane, slot] = flat[:, :3]
+        radius[lane, slot] = flat[:, 3]
+        height[lane, slot] = flat[:, 4]
+        active[lane, slot] = True
+    return center, np.zeros((k, m, 3)), radius, height, active
+
+
+def accepted_arrays(acc: np.ndarray, nacc: np.ndarray, m: int):
+    """Padded obstacle arrays ``(k, m, ...)`` of the sampler's accepted cylinders ``acc`` ``(k, C, 5)``
+    (``(cx, cy, cz, r, h)``, the first ``nacc[i]`` of lane i; C <= m). Returns (center, velocity,
+    radius, height, active)."""
+    k, c = acc.shape[:2]
+    if c > m:
+        raise ValueError(f"{c} accepted cylinders per lane, more than {m} slots")
+    active = np.zeros((k, m), dtype=bool)
+    active[:, :c] = np.arange(c) < nacc[:, None]
+    center = np.empty((k, m, 3))
+    center[:] = PAD_CENTER
+    radius = np.full((k, m), PAD_SIZE)
+    height = np.full((k, m), PAD_SIZE)
+    on = active[:, :c]
+    center[:, :c][on] = acc[..., :3][on]
+    radius[:, :c][on] = acc[..., 3][on]
+    height[:, :c][on] = acc[..., 4][on]
+    return center, np.zeros((k, m, 3)), radius, height, active
+
+
+def static_paths(goals: np.ndarray):
+    """The :class:`vapf_env.scenarios.TargetPath` of k static targets at ``goals`` ``(k, 3)`` [m]:
+    what :func:`vapf_env.scenarios.target_path_arrays` gives for ``TargetSpec("static", goal)``."""
+    from .scenarios import MAX_WAYPOINTS, TargetPath
+
+    goals = np.asarray(goals, dtype=float)
+    k = len(goals)
+    w = MAX_WAYPOINTS + 1
+    return TargetPath(kind=np.zeros(k, dtype=np.int64), start=goals.copy(), velocity=np.zeros((k, 3)),
+                      amplitude=np.zeros((k, 3)), omega=np.full(k, 2 * np.pi / 1.0), radius=np.zeros(k),
+                      phase=np.zeros(k), motion_time=np.zeros(k),
+                      points=np.repeat(goals[:, None, :], w, axis=1), arclen=np.zeros((k, w)), speed=np.ones(k))
+
+
+def from_scenarios(scenarios: Sequence, num_followers: int, m: int) -> Layouts:
+    """Pack ``scenarios`` (one :class:`vapf_env.scenarios.Scenario` per lane) with ``m`` obstacle
+    slots; ``ValueError`` where one has another follower count or more than ``m`` obstacles."""
+    from .scenarios import target_path_arrays
+
+    k = len(scenarios)
+    for scn in scenarios:
+        if scn.num_followers != num_followers:
+            raise ValueError(f"scenario {scn.name!r} has {scn.num_followers} followers, the env has {num_followers}")
+        if len(scn.obstacles) > m:
+            raise ValueError(f"scenario {scn.name!r} has {len(scn.obstacles)} obstacles, more than max_obstacles={m}")
+    center, velocity, radius, height, active = obstacle_arrays(
+        [[o.center + (o.radius, o.height) for o in scn.obstacles] for scn in scenarios], m)
+    for i, scn in enumerate(scenarios):
+        for j, o in enumerate(scn.obstacles):
+            velocity[i, j] = o.velocity
+    followers = np.array([scn.followers for scn in scenarios], dtype=float).reshape(k, num_followers, 3)
+    leader = np.array([scn.leader for scn in scenarios], dtype=float).reshape(k, 3)
+    return Layouts(followers, leader, center, velocity, radius, height, active,
+                   target_path_arrays([scn.target for scn in scenarios]))
+
+
+def tile(one: Layouts, k: int) -> Layouts:
+    """``k`` copies of the one-lane layout ``one``."""
+    rep = lambda x: np.repeat(x, k, axis=0)  # noqa: E731
+    return Layouts(*[rep(x) for x in one[:7]], type(one.target)(*[rep(x) for x in one.target]))
+
+
+# ----------------------------------------------------------------------------- the cylinder sampler
+def _sample_cylinders(u, lanes, drawn, box, keep, count, sizes, min_gap, max_tries, margin, acc, nacc, tries, flags):
+    """Advance the rejection sampler of lanes ``i = lanes[row]`` with ``flags[i] == 0`` over their
+    block of candidates ``u[row, :drawn[row]]`` (4 uniforms each: r, h, x, y); numba-compatible.
+
+    ``box`` ``(k, 4)``: x_lo, x_span, y_lo, y_span of the candidates' box; ``keep`` ``(k, P, 3)``
+    keep-out discs (x, y, radius); ``sizes`` = (r_lo, r_span, h_lo, h_span); ``acc`` ``(k, C, 5)``
+    the accepted (x, y, h/2, r, h), ``nacc``/``tries`` ``(k,)`` the counts so far. Sets ``flags[i]``
+    to 1 when the lane is complete (``count[i]`` accepted or ``max_tries`` tries), 2 when a test
+    fell within ``margin`` of its threshold (undecided: the caller redraws the lane by the
+    reference loop).
+    """
+    r_lo, r_span, h_lo, h_span = sizes
+    below, above = 1.0 - margin, 1.0 + margin
+    npk = keep.shape[1]
+    # the discs a candidate is tested against: the keep-out ones, then the accepted cylinders
+    # (their radius plus min_gap)
+    qx = np.empty(npk + acc.shape[1])
+    qy = np.empty(npk + acc.shape[1])
+    qr = np.empty(npk + acc.shape[1])
+    for row in range(u.shape[0]):
+        i = lanes[row]
+        if flags[i] != 0:
+            continue
+        n_acc, n_try, want, flag = nacc[i], tries[i], count[i], 0
+        for p in range(npk):
+            qx[p] = keep[i, p, 0]
+            qy[p] = keep[i, p, 1]
+            qr[p] = keep[i, p, 2]
+        for j in range(n_acc):
+            qx[npk + j] = acc[i, j, 0]
+            qy[npk + j] = acc[i, j, 1]
+            qr[npk + j] = acc[i, j, 3] + min_gap
+        nq = npk + n_acc
+        x_lo, x_span, y_lo, y_span = box[i, 0], box[i, 1], box[i, 2], box[i, 3]
+        for t in range(drawn[row]):
+            if n_acc >= want or n_try >= max_tries:
+                break
+            n_try += 1
+            r = r_lo + r_span * u[row, t, 0]
+            x = x_lo + x_span * u[row, t, 2]
+            y = y_lo + y_span * u[row, t, 3]
+            # the reference rejects where any test is "<": each is decided branch-free as surely
+            # below (rejected), surely not, or within the margin (undecided)
+            sure = 0
+            near = 0
+            for q in range(nq):
+                dx = x - qx[q]
+                dy = y - qy[q]
+                thr = r + qr[q]
+                d2 = dx * dx + dy * dy
+                t2 = thr * thr
+                sure += d2 < t2 * below
+                near += d2 <= t2 * above
+            if sure:
+                continue
+            if near:
+                flag = 2
+                break
+            h = h_lo + h_span * u[row, t, 1]
+            acc[i, n_acc, 0] = x
+            acc[i, n_acc, 1] = y
+            acc[i, n_acc, 2] = h / 2
+            acc[i, n_acc, 3] = r
+            acc[i, n_acc, 4] = h
+            qx[nq] = x
+            qy[nq] = y
+            qr[nq] = r + min_gap
+            nq += 1
+            n_acc += 1
+        if flag == 0 and (n_acc >= want or n_try >= max_tries):
+            flag = 1
+        nacc[i], tries[i], flags[i] = n_acc, n_try, flag
+
+
+def _kernel(use_numba: bool) -> Callable:
+    if use_numba and os.environ.get("VAPF_NO_NUMBA", "").strip().lower() not in ("1", "true", "yes"):
+        try:
+            from ._numba.resets import sample_cylinders as kernel
+            return kernel
+        except ImportError:
+            pass
+    return _sample_cylinders
+
+
+#: lanes sampled together (their candidates, LANE_BLOCK x 8000 doubles for the forest, stay in cache)
+LANE_BLOCK = 16
+
+#: the candidate blocks a lane draws while it is not complete (tries per block, then the rest)
+FIRST_BLOCK = 16
+
+
+def sample_cylinders(rngs: Sequence[np.random.Generator], count, x_lo, x_hi, y_half: float, keep, min_gap: float,
+                     *, reference: Callable, r_range=(0.3, 0.55), h_range=(2.5, 4.0), max_tries: int = 2000,
+                     first_block: int | None = None, use_numba: bool = True):
+    """The forest cylinders of k lanes, as the reference rejection loop
+    (:func:`vapf_env.scenarios._forest_layout`) draws them from each lane's generator, leaving
+    each generator where the loop leaves it.
+
+    Args:
+        rngs: k generators. count ``(k,)`` int: cylinders wanted; x_lo, x_hi ``(k,)`` [m]: the x
+            range; y_half [m]: |y| bound; keep ``(k, P, 3)``: keep-out discs (x, y, radius) [m];
+            min_gap [m] between surfaces; r_range, h_range [m]: radius and height ranges.
+        reference: ``reference(rng, lane) -> list[(cx, cy, cz, r, h)]``, the scalar loop for one
+            lane (used for a lane whose test is undecided within :data:`MARGIN`).
+    Returns: ``acc`` ``(k, C, 5)``: per lane the accepted ``(cx, cy, cz, r, h)`` in acceptance
+    order (C = max count), and ``nacc`` ``(k,)`` how many.
+    """
+    k = len(rngs)
+    first_block = FIRST_BLOCK if first_block is None else int(first_block)
+    count = np.asarray(count, dtype=np.int64).reshape(k)
+    x_lo = np.asarray(x_lo, dtype=float).reshape(k)
+    x_hi = np.asarray(x_hi, dtype=float).reshape(k)
+    keep = np.ascontiguousarray(keep, dtype=float).reshape(k, -1, 3)
+    # Generator.uniform(lo, hi) is lo + (hi - lo) * next_double
+    box = np.stack([x_lo, x_hi - x_lo, np.full(k, -y_half), np.full(k, y_half - (-y_half))], axis=1)
+    sizes = (float(r_range[0]), float(r_range[1]) - float(r_range[0]), float(h_range[0]),
+             float(h_range[1]) - float(h_range[0]))
+    kernel = _kernel(use_numba)
+    c = max(int(count.max()) if k else 0, 1)
+    acc = np.zeros((k, c, 5))
+    nacc = np.zeros(k, dtype=np.int64)
+    tries = np.zeros(k, dtype=np.int64)
+    flags = np.where(count <= 0, 1, 0).astype(np.int64)
+    used = np.zeros(k, dtype=np.int64)  # uniforms drawn from each generator so far
+    saved = [rng.bit_generator.state if f == 0 else None for rng, f in zip(rngs, flags)]
+    first = first_block if count.max(initial=0) < max_tries else max_tries
+    buf = np.empty((min(k, LANE_BLOCK), max_tries, 4))
+    for lo in range(0, k, LANE_BLOCK):  # blocks of lanes: their candidates stay in cache
+        block = first
+        while True:
+            todo = lo + np.nonzero(flags[lo:lo + LANE_BLOCK] == 0)[0]
+            if not len(todo):
+                break
+            want = np.minimum(block, max_tries - tries[todo])
+            u = buf[:len(todo), :int(want.max())]
+            for row, i in enumerate(todo.tolist()):
+                w = int(want[row])
+                rngs[i].random(out=buf[row, :w].reshape(-1))
+                used[i] += 4 * w
+            kernel(u, todo, want, box, keep, count, sizes, float(min_gap), max_tries, MARGIN, acc, nacc, tries, flags)
+            block = max_tries  # the rest at once
+    for i, rng in enumerate(rngs):
+        if flags[i] == 2:  # undecided within the margin: the reference loop, from the saved state
+            rng.bit_generator.state = saved[i]
+            rows = reference(rng, i)
+            nacc[i] = len(rows)
+            if rows:
+                acc[i, :len(rows)] = rows
+        elif used[i] > 4 * tries[i]:  # drew candidates the loop does not use: rewind to after the used ones
+            rng.bit_generator.state = saved[i]
+            rng.random(4 * int(tries[i]))
+    return acc, nacc
