@@ -29,6 +29,31 @@ from .validation import as_batched_actions, check_num_envs, to_accel  # noqa: E4
 __all__ = ["VecFormationEnv", "residual_action", "expert_actions"]
 
 
+class RunningInfo(dict):
+    """The ``info`` of every lane that did not end this step, ``{"TimeLimit.truncated": False}``:
+    one shared dict per step, read-only (mutating it raises ``TypeError``; ``dict(info)`` or
+    ``info.copy()`` gives a plain, writable copy; copy/deepcopy/pickle give plain dicts)."""
+
+    def _read_only(self, *args, **kwargs):
+        raise TypeError("VecFormationEnv: the info of a lane that did not end this step is shared by those lanes "
+                        "and read-only; use dict(info) for a writable copy")
+
+    __setitem__ = __delitem__ = __ior__ = _read_only
+    update = pop = popitem = clear = setdefault = _read_only
+
+    def __reduce__(self):
+        return (dict, (dict(self),))
+
+    def __copy__(self):
+        return dict(self)
+
+    def __deepcopy__(self, memo):
+        return dict(self)
+
+
+_RUNNING = RunningInfo({"TimeLimit.truncated": False})
+
+
 class VecFormationEnv(VecEnv):
     """The formation env as a native SB3 ``VecEnv`` with parameter sharing.
 
@@ -120,17 +145,62 @@ class VecFormationEnv(VecEnv):
         self._actions: np.ndarray | None = None
         self._expert_now: np.ndarray | None = None
         self._returns = np.zeros((self.num_envs_core, self.num_followers))
+        self._nearest_buf: np.ndarray | None = None  # the fused residual observation's clearances (see _obs)
+        self._nearest = None  # (state, (B, N) smallest active clearance) of the last fused observation
         self._t0 = time.time()
         self._trail = Trail(render_mode)
 
-    def _obs(self) -> np.ndarray:
-        """Lane observations ``(B·N, D)`` float32 of the current state (computes the expert)."""
+    def _obs(self, rows: np.ndarray | None = None, into: np.ndarray | None = None) -> np.ndarray:
+        """Lane observations ``(B·N, D)`` float32 of the current state (computes the expert).
+
+        In residual mode on the numba backend (:meth:`_fused`) the observation, the expert's
+        action and the fade's clearances are written by one kernel, into ``into`` ``(B·N, D)``
+        (a new array when None) on the lanes ``rows`` only (all when None; the other rows keep
+        what they hold). Otherwise ``rows`` and ``into`` are not used."""
         state = self.core.state
-        obs = observe_followers(state)
-        if self.expert is not None:
-            self._expert_now = expert_actions(self.expert, state)
-            obs = residual_observation(obs, state, self._expert_now)
-        return obs.reshape(self.num_envs, -1)
+        if self.expert is None:
+            return observe_followers(state).reshape(self.num_envs, -1)
+        self._expert_now = expert_actions(self.expert, state)
+        if not self._fused():
+            self._nearest = None
+            return residual_observation(observe_followers(state), state, self._expert_now).reshape(self.num_envs, -1)
+        b, n = self.num_envs_core, self.num_followers
+        if self._nearest_buf is None:
+            self._nearest_buf = np.empty((b, n))
+            self._all_rows = np.arange(b, dtype=np.int64)
+        out = np.empty((b, n, self.layout.dim), dtype=np.float32) if into is None else into.reshape(b, n, -1)
+        from ._numba.vecenv import observe_residual_into
+
+        observe_residual_into(state, self._expert_now, out, self._nearest_buf,
+                              self._all_rows if rows is None else np.asarray(rows, dtype=np.int64))
+        self._nearest = (state, self._nearest_buf)
+        return out.reshape(self.num_envs, -1)
+
+    def _fused(self) -> bool:
+        """Whether the residual composition and observation run as the numba kernels (the
+        process-wide backend is numba), with the numpy functions' results bit for bit."""
+        from .backend import get_backend
+
+        return get_backend().name == "numba"
+
+    def _apply(self, a: np.ndarray):
+        """(applied ``(B, N, 3)``, μ ``(B, N, 3)`` [m/s²], residual penalty ``(B, N)``) of the
+        residuals ``a`` ``(B, N, 3)`` on the current expert actions (residual mode)."""
+        state, cfg = self.core.state, self.config
+        near = self._nearest
+        if near is not None and near[0] is state and self._fused():
+            from ._numba.vecenv import compose
+
+            b, n = self.num_envs_core, self.num_followers
+            applied, accel, penalty = np.empty((b, n, 3)), np.empty((b, n, 3)), np.empty((b, n))
+            res = self.residual
+            gate = float(res.gate) if state.num_obstacles > 0 else 0.0
+            compose(np.ascontiguousarray(a), np.ascontiguousarray(self._expert_now), near[1], gate,
+                    res.fade == "formation", float(res.scale), float(cfg.a_max), float(cfg.reward.residual), applied,
+                    accel, penalty)
+            return applied, accel, penalty
+        applied = apply_residual(self.residual, self._expert_now, a, state)
+        return applied, applied * cfg.a_max, residual_penalty(cfg.reward.residual, applied, self._expert_now)
 
     # ------------------------------------------------------------------ VecEnv API
     def seed(self, seed: int | None = None) -> Sequence[int | None]:
@@ -164,9 +234,9 @@ class VecFormationEnv(VecEnv):
         a = self._actions.reshape(b, n, 3)
         self._actions = None
         if self.expert is not None:
-            applied = apply_residual(self.residual, self._expert_now, a, self.core.state)
-            res = self.core.step(applied * self.config.a_max)
-            res.reward = res.reward - residual_penalty(self.config.reward.residual, applied, self._expert_now)
+            _, accel, penalty = self._apply(a)
+            res = self.core.step(accel)
+            res.reward = res.reward - penalty
         else:
             res = self.core.step(to_accel(a, self.config.a_max))
         self._returns += res.reward
@@ -178,24 +248,28 @@ class VecFormationEnv(VecEnv):
             res.terminated, res.truncated = terminated, truncated
         done = res.terminated | res.truncated
         obs = self._obs()
-        trunc_lanes = np.repeat(res.truncated & ~res.terminated, n)
-        infos = [{"TimeLimit.truncated": bool(t)} for t in trunc_lanes]
+        # the lanes that did not finish share one read-only info; finished lanes get their own
+        infos: list[dict] = [_RUNNING] * self.num_envs
         if done.any():
             t_now = round(time.time() - self._t0, 6)
-            steps = self.core.state.step.copy()
-            for i in np.nonzero(done)[0]:
-                ep = info_metrics(self.core.episode_metrics(int(i)))
+            steps = self.core.state.step
+            ended = np.nonzero(done)[0]
+            for i in ended.tolist():
+                ep = info_metrics(self.core.episode_metrics(i))
+                trunc = bool(res.truncated[i] and not res.terminated[i])
                 for k in range(n):
                     lane = i * n + k
-                    info = infos[lane]
-                    info["terminal_observation"] = obs[lane].copy()
-                    info["metrics"] = dict(ep)
-                    info["episode"] = {"r": float(self._returns[i, k]), "l": int(steps[i]), "t": t_now}
+                    infos[lane] = {"TimeLimit.truncated": trunc, "terminal_observation": obs[lane].copy(),
+                                   "metrics": dict(ep),
+                                   "episode": {"r": float(self._returns[i, k]), "l": int(steps[i]), "t": t_now}}
             self._returns[done] = 0.0
             self.core.reset(mask=done)
-            new_obs = self._obs()
-            lanes = np.repeat(done, n)
-            obs[lanes] = new_obs[lanes]
+            if self.expert is not None and self._nearest is not None:
+                self._obs(ended, into=obs)  # the new episodes' first observations, in place
+            else:
+                new_obs = self._obs()
+                lanes = np.repeat(done, n)
+                obs[lanes] = new_obs[lanes]
         if done[0]:
             self._trail.reset(self.core.state)
         else:

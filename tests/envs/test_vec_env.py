@@ -269,3 +269,68 @@ def test_env_gain_overrides_reach_the_expert():
     assert differ
     with pytest.raises(ValueError, match="k_o=5.0 \\(env 20.0\\)"):
         VecFormationEnv(num_envs=1, scenario="paper", expert=CompositeVAPF(Gains()), k_o=20.0)
+
+
+def _rollout(env, steps, seed=0):
+    """(obs, rewards, dones, infos without the wall time) of ``steps`` random residual steps
+    (components up to ±1.5, so that the clips act)."""
+    rng = np.random.default_rng(seed)
+    out = [env.reset()]
+    for _ in range(steps):
+        obs, rew, done, infos = env.step(rng.uniform(-1.5, 1.5, (env.num_envs, 3)).astype(np.float32))
+        kept = [{k: ({**v, "t": None} if k == "episode" else v) for k, v in i.items()} for i in infos]
+        out.append((obs, rew, done, kept))
+    return out
+
+
+def _same(a, b) -> bool:
+    if isinstance(a, np.ndarray):
+        return a.dtype == b.dtype and a.shape == b.shape and np.array_equal(a, b)
+    if isinstance(a, dict):
+        return a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
+    if isinstance(a, (list, tuple)):
+        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b))
+    return a == b
+
+
+@pytest.mark.parametrize("residual", [ResidualConfig(), ResidualConfig(fade="own", gate=0.7, scale=0.5),
+                                      ResidualConfig(gate=0.0)])
+def test_fused_residual_step_equals_the_numpy_functions_bit_for_bit(monkeypatch, residual):
+    """The numba adapter kernels (observation with the fade's clearances, the residual composition,
+    the observations of the reset lanes only) against residual.apply_residual / residual_penalty /
+    residual_observation, through autoresets."""
+    from vapf_env.backend import get_backend
+
+    if get_backend().name != "numba":
+        pytest.skip("the fused path runs on the numba backend")
+    make = lambda: VecFormationEnv(num_envs=6, scenario="random", seed=3, expert=_expert(), residual=residual,  # noqa: E731
+                                   horizon=4.0)
+    fused = _rollout(make(), 300)
+    monkeypatch.setattr(VecFormationEnv, "_fused", lambda self: False)
+    reference = _rollout(make(), 300)
+    assert sum(int(d.sum()) for _, _, d, _ in fused[1:]) > 6  # autoresets happened
+    assert _same(fused, reference)
+
+
+def test_running_lanes_share_one_read_only_info():
+    import copy
+    import pickle
+
+    v = VecFormationEnv(num_envs=2, scenario="paper", seed=0, horizon=0.1)
+    v.reset()
+    _, _, dones, infos = v.step(np.zeros((v.num_envs, 3), np.float32))
+    assert not dones.any() and all(i is infos[0] for i in infos) and infos[0] == {"TimeLimit.truncated": False}
+    with pytest.raises(TypeError, match="read-only"):
+        infos[0]["x"] = 1
+    with pytest.raises(TypeError, match="read-only"):
+        infos[0].update(x=1)
+    for plain in (infos[0].copy(), dict(infos[0]), copy.copy(infos[0]), copy.deepcopy(infos[0]),
+                  pickle.loads(pickle.dumps(infos[0]))):
+        assert type(plain) is dict and plain == {"TimeLimit.truncated": False}
+        plain["x"] = 1  # writable
+    for _ in range(10):
+        _, _, dones, infos = v.step(np.zeros((v.num_envs, 3), np.float32))
+        if dones.any():
+            break
+    assert dones.all() and len({id(i) for i in infos}) == v.num_envs  # finished lanes: their own dicts
+    assert all(i["TimeLimit.truncated"] and "terminal_observation" in i for i in infos)

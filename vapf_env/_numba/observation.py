@@ -7,18 +7,19 @@ import math
 
 import numpy as np
 
-from . import PARALLEL, chunk, jit, pjit, prange, span
+from . import PARALLEL, chunk, jit, jit_inline, pjit, prange, span
 from .arrays import Bodies
+from . import CLEARANCE_FLOOR, nmax
 from .laws import _delta
 
 
-@jit
+@jit_inline
 def _sort_less(x, y):
     """numpy's sort order: NaN after everything (inf included)."""
     return x < y or (y != y and x == x)
 
 
-@jit
+@jit_inline
 def _stable_argsort(key, idx, n):
     """Stable argsort of key[:n] into idx[:n] (= np.argsort(kind="stable"))."""
     for i in range(n):
@@ -40,6 +41,30 @@ def _work(nn, nm):
 
 
 @jit
+def _lane_work(nm):
+    """A lane's obstacles as contiguous rows (cx, cy, cz, a², b², active, radius, height)
+    ``(8, M)``, so that the clearances of an agent to all of them are one vectorisable loop."""
+    return np.empty((8, max(nm, 1)))
+
+
+@jit_inline
+def _load_lane(field, cyl, bi, lane):
+    """Fill ``lane`` (:func:`_lane_work`) with lane ``bi`` of ``field`` (an ObstacleField) and
+    ``cyl`` = (radius, height) ``(B, M)``."""
+    center, ax, bx, active, _ = field
+    radius, height = cyl
+    for j in range(center.shape[1]):
+        lane[0, j] = center[bi, j, 0]
+        lane[1, j] = center[bi, j, 1]
+        lane[2, j] = center[bi, j, 2]
+        lane[3, j] = ax[bi, j] * ax[bi, j]
+        lane[4, j] = bx[bi, j] * bx[bi, j]
+        lane[5, j] = 1.0 if active[bi, j] else 0.0
+        lane[6, j] = radius[bi, j]
+        lane[7, j] = height[bi, j]
+
+
+@jit_inline
 def _neighbours_block(me, q, w, bi, self_idx, scale, dest, work):
     """observation._sorted_neighbours for one agent ``me`` = (px, py, pz, vx, vy, vz) of lane ``bi``
     among the points ``q``, ``w`` ``(B, Q, 3)`` (without ``q[bi, self_idx]`` where self_idx >= 0),
@@ -47,7 +72,7 @@ def _neighbours_block(me, q, w, bi, self_idx, scale, dest, work):
     px, py, pz, vx, vy, vz = me
     s, vs = scale
     out, row0, row1, off = dest
-    key, _, idx = work
+    key, idx = work[0], work[2]
     nq = q.shape[1]
     for k in range(nq):
         dx = q[bi, k, 0] - px
@@ -70,55 +95,81 @@ def _neighbours_block(me, q, w, bi, self_idx, scale, dest, work):
         o += 6
 
 
-@jit
-def _obstacles_block(me, field, cyl, bi, s, kobs, dest, work):
-    """observation._nearest_obstacles for one agent at ``me`` = (px, py, pz) of lane ``bi``: the
-    ``kobs`` nearest envelopes of ``field`` (an ObstacleField) of the cylinders ``cyl`` = (radius,
-    height) ``(B, M)``, scaled by ``s``, written at ``dest`` = (out, row0, row1, off)."""
-    px, py, pz = me
-    center, ax, bx, active, _ = field  # an ObstacleField
-    radius, height = cyl
-    out, row0, row1, off = dest
-    key, dl, idx = work
-    nm = center.shape[1]
+@jit_inline
+def _obstacles_block(px, py, pz, lane, nm, s, kobs, out, row0, row1, off, key, dl, idx):
+    """observation._nearest_obstacles for one agent at (px, py, pz): the ``kobs`` nearest of the
+    ``nm`` envelopes of its lane ``lane`` (:func:`_load_lane`), scaled by ``s``, written at
+    ``out[row0, row1, off:]``; ``key``, ``dl``, ``idx`` the sort's work arrays. Returns the
+    smallest δ of an active envelope (inf where none is active)."""
+    for j in range(nm):  # laws._delta, in a loop over the lane's rows that vectorises
+        dx = px - lane[0, j]
+        dy = py - lane[1, j]
+        dz = pz - lane[2, j]
+        rho = math.sqrt((dx * dx + dy * dy) / lane[3, j] + dz * dz / lane[4, j])
+        dl[j] = nmax(rho - 1.0, CLEARANCE_FLOOR)
+    nearest = np.inf
     for j in range(nm):
-        d = _delta(px, py, pz, center[bi, j, 0], center[bi, j, 1], center[bi, j, 2], ax[bi, j], bx[bi, j])
-        dl[j] = d
-        key[j] = d if active[bi, j] else np.inf
+        d = dl[j]
+        on = lane[5, j] != 0.0
+        key[j] = d if on else np.inf
+        if on and d < nearest:
+            nearest = d
     _stable_argsort(key, idx, nm)
     kk = min(kobs, nm)
     o = off
     for r in range(kobs):
-        if r < kk and active[bi, idx[r]]:
-            j = idx[r]
-            out[row0, row1, o] = (center[bi, j, 0] - px) / s
-            out[row0, row1, o + 1] = (center[bi, j, 1] - py) / s
-            out[row0, row1, o + 2] = (center[bi, j, 2] - pz) / s
-            out[row0, row1, o + 3] = radius[bi, j] / s
-            out[row0, row1, o + 4] = height[bi, j] / s
+        j = idx[r] if r < kk else 0
+        if r < kk and lane[5, j] != 0.0:
+            out[row0, row1, o] = (lane[0, j] - px) / s
+            out[row0, row1, o + 1] = (lane[1, j] - py) / s
+            out[row0, row1, o + 2] = (lane[2, j] - pz) / s
+            out[row0, row1, o + 3] = lane[6, j] / s
+            out[row0, row1, o + 4] = lane[7, j] / s
             out[row0, row1, o + 5] = dl[j]
             out[row0, row1, o + 6] = 1.0
         else:
             for c in range(7):
                 out[row0, row1, o + c] = 0.0
         o += 7
+    return nearest
 
 
-@jit
-def observe_followers(b, field, c, out, lanes):
-    """observation.observe_followers_numpy of the state arrays ``b`` (a Bodies) and envelopes
-    ``field`` (an ObstacleField) with ``c`` (an Observe), on the lanes ``lanes``, into ``out``
-    ``(B, N, dim)`` float32."""
+@jit_inline
+def _nearest_delta(me, field, bi):
+    """The smallest δ of an active envelope of ``field`` seen from ``me`` = (px, py, pz) of lane
+    ``bi`` (inf where none is active), as :func:`_obstacles_block` returns it."""
+    px, py, pz = me
+    center, ax, bx, active, _ = field
+    nearest = np.inf
+    for j in range(center.shape[1]):
+        if active[bi, j]:
+            d = _delta(px, py, pz, center[bi, j, 0], center[bi, j, 1], center[bi, j, 2], ax[bi, j], bx[bi, j])
+            if d < nearest:
+                nearest = d
+    return nearest
+
+
+@jit_inline
+def _observe(b, field, c, out, nearest, expert, rows, lanes):
+    """The follower observations of the lanes ``lanes`` (or of ``rows[lanes]`` where ``rows`` is
+    not None) into ``out[..., :dim]``; where given, each follower's smallest active δ into
+    ``nearest`` (:func:`_obstacles_block`) and ``expert`` into ``out[..., dim:]``. The arrays are
+    taken out of their tuples once, outside the loops."""
     b = Bodies(*b)
     pos, vel, lpos, lvel, tpos = b.pos, b.vel, b.leader_pos, b.leader_vel, b.target_pos
-    s, vm, kobs = c  # an Observe
-    nn = pos.shape[1]
-    work = _work(nn, field[0].shape[1])
     cyl = (b.obstacle_radius, b.obstacle_height)
+    s, vm, kobs = c  # an Observe
     vs = 2 * vm
+    nn = pos.shape[1]
+    dim = 12 + 6 * (nn - 1) + 7 * kobs
+    nm = field[0].shape[1]
+    work = _work(nn, nm)
+    key, dl, idx = work
+    lane_rows = _lane_work(nm)
     lo, count = span(lanes)
     for lane in range(count):
-        bi = lo + lane
+        bi = lo + lane if rows is None else rows[lo + lane]
+        _load_lane(field, cyl, bi, lane_rows)
         for n in range(nn):
             me = (pos[bi, n, 0], pos[bi, n, 1], pos[bi, n, 2], vel[bi, n, 0], vel[bi, n, 1], vel[bi, n, 2])
             for k in range(3):
@@ -128,7 +179,35 @@ def observe_followers(b, field, c, out, lanes):
                 out[bi, n, 9 + k] = (tpos[bi, k] - lpos[bi, k]) / s
             _neighbours_block(me, pos, vel, bi, n, (s, vs), (out, bi, n, 12), work)
             if kobs > 0:
-                _obstacles_block(me[:3], field, cyl, bi, s, kobs, (out, bi, n, 12 + 6 * (nn - 1)), work)
+                d = _obstacles_block(me[0], me[1], me[2], lane_rows, nm, s, kobs, out, bi, n, 12 + 6 * (nn - 1), key,
+                                     dl, idx)
+            elif nearest is not None:
+                d = _nearest_delta(me[:3], field, bi)
+            else:
+                d = np.inf
+            if nearest is not None:
+                nearest[bi, n] = d
+            if expert is not None:
+                for k in range(3):
+                    out[bi, n, dim + k] = expert[bi, n, k]
+
+
+@jit
+def observe_followers(b, field, c, out, lanes):
+    """observation.observe_followers_numpy of the state arrays ``b`` (a Bodies) and envelopes
+    ``field`` (an ObstacleField) with ``c`` (an Observe), on the lanes ``lanes``, into ``out``
+    ``(B, N, dim)`` float32."""
+    _observe(b, field, c, out, None, None, None, lanes)
+
+
+@jit
+def observe_residual(b, field, c, expert, out, nearest, rows, lanes):
+    """:func:`observe_followers` into ``out[..., :dim]`` ``(B, N, dim + 3)`` float32, the expert's
+    action ``expert`` ``(B, N, 3)`` into ``out[..., dim:]`` (the residual observation,
+    :func:`vapf_env.residual.residual_observation`), and each follower's smallest active δ into
+    ``nearest`` ``(B, N)`` (inf where none is active: what :func:`vapf_env.residual.fade_weights`
+    takes the minimum of), on the lanes ``rows[lo:lo + count]`` for ``lanes`` = (lo, count)."""
+    _observe(b, field, c, out, nearest, expert, rows, lanes)
 
 
 @jit
@@ -139,10 +218,14 @@ def observe_leader(b, field, c, out):
     pos, vel, lpos, lvel, tpos, tvel = b.pos, b.vel, b.leader_pos, b.leader_vel, b.target_pos, b.target_vel
     s, vm, kobs = c  # an Observe
     nn = pos.shape[1]
-    work = _work(nn, field[0].shape[1])
+    nm = field[0].shape[1]
+    work = _work(nn, nm)
+    key, dl, idx = work
+    lane_rows = _lane_work(nm)
     cyl = (b.obstacle_radius, b.obstacle_height)
     vs = 2 * vm
     for bi in range(pos.shape[0]):
+        _load_lane(field, cyl, bi, lane_rows)
         me = (lpos[bi, 0], lpos[bi, 1], lpos[bi, 2], lvel[bi, 0], lvel[bi, 1], lvel[bi, 2])
         for k in range(3):
             out[bi, 0, k] = lvel[bi, k] / vm
@@ -150,7 +233,7 @@ def observe_leader(b, field, c, out):
             out[bi, 0, 6 + k] = tvel[bi, k] / vm
         _neighbours_block(me, pos, vel, bi, -1, (s, vs), (out, bi, 0, 9), work)
         if kobs > 0:
-            _obstacles_block(me[:3], field, cyl, bi, s, kobs, (out, bi, 0, 9 + 6 * nn), work)
+            _obstacles_block(me[0], me[1], me[2], lane_rows, nm, s, kobs, out, bi, 0, 9 + 6 * nn, key, dl, idx)
 
 
 # ----------------------------------------------------------------------------- parallel forms
@@ -162,3 +245,13 @@ def observe_followers_par(b, field, c, out, nt):
 
 
 PARALLEL[observe_followers] = observe_followers_par
+
+
+@pjit
+def observe_residual_par(b, field, c, expert, out, nearest, rows, nt):
+    """:func:`observe_residual` on ``nt`` chunks of ``rows`` at once."""
+    for i in prange(nt):
+        observe_residual(b, field, c, expert, out, nearest, rows, chunk(i, nt, rows.shape[0]))
+
+
+PARALLEL[observe_residual] = observe_residual_par
