@@ -12,12 +12,19 @@ Rows:
   the composite expert (``agents.CompositeVAPF``) computed every step. Lanes are not reset.
 - ``scaling``: the same with the expert at B = 1024 for N ∈ {3, 9, 27} (M = 8) and
   M ∈ {0, 8, 32} (N = 3).
-- ``env``: PettingZoo ``parallel_env("paper")`` env-steps/s at B = 1, random actions, reset
-  when the episode ends.
+- ``vecenv``: :class:`vapf_env.vec_env.VecFormationEnv` agent-steps/s at B ∈ {64, 1024, 4096} on
+  the same scenario, plain (random actions) and residual (the composite expert, zero residual):
+  what a user trains with (observations, rewards, infos, autoreset). Its peer is VMAS's
+  ``env.step`` (which also returns observations, rewards, dones and infos) at the same B.
+- ``reset``: ``FormationCore(name, num_envs=4096).reset()`` lane-resets/s for every built-in
+  scenario (every lane draws a new layout; the generators are seeded once, at setup).
+- ``env``: PettingZoo ``parallel_env("paper")`` and ``parallel_env("random")`` env-steps/s at
+  B = 1, random actions, reset when the episode ends.
 - ``train``: SB3 PPO training fps (samples / wall time of ``learn``) on
   ``VecFormationEnv(num_envs=64)`` in residual mode, with :data:`PPO_HPARAMS`.
 - peers: mpe2 ``simple_spread`` (the newest of ``simple_spread_v4`` / ``_v3`` it has; parallel,
-  continuous, N = 3), VMAS ``simple_spread`` and ``navigation`` on CPU (N = 3, B = 4096), and SB3
+  continuous, N = 3), VMAS ``simple_spread`` and ``navigation`` on CPU (N = 3, B = 4096; simple_spread
+  also at B = 64 and 1024), and SB3
   PPO + SuperSuit on mpe2 (8 copies) with the same PPO hyperparameters. Each peer row names the
   installed version it measured (``peer_version``); a peer that is not installed, or that has none
   of the versions, is listed as not available, saying which.
@@ -78,6 +85,16 @@ TARGETS = (
      "env/parallel_env paper", "peer/mpe2 simple_spread", 5.0),
     ("ppo_vs_supersuit", "PPO fps on VecFormationEnv >= 2x SB3+SuperSuit on mpe2",
      "train/ppo VecFormationEnv residual", "peer/ppo supersuit mpe2", 2.0),
+    ("reset_forest", "issue 18: reset of a forest lane <= 50 us amortised at B=4096 (>= 20,000 lane-resets/s)",
+     "reset/forest/B=4096", None, 2.0e4),
+    ("reset_every_scenario", "issue 18: no built-in scenario's reset above 100 us a lane at B=4096 (the slowest "
+     ">= 10,000 lane-resets/s)", "reset/*/B=4096", None, 1.0e4),
+    ("vecenv_vs_core", "issue 18: VecFormationEnv residual B=4096 >= 70% of core/expert B=4096 (agent-steps/s)",
+     "vecenv/residual/B=4096", "core/expert/B=4096", 0.7),
+    ("vecenv_vs_vmas_spread", "issue 18: VecFormationEnv residual B=4096 >= 1.5x VMAS simple_spread env.step",
+     "vecenv/residual/B=4096", "peer/vmas simple_spread/B=4096", 1.5),
+    ("env_vs_mpe_8x", "issue 18: parallel_env (B=1) >= 8x mpe2 simple_spread (env-steps/s)",
+     "env/parallel_env paper", "peer/mpe2 simple_spread", 8.0),
     ("scaling_n9", "N=9 >= 50% of N=3 (B=1024, expert, agent-steps/s)",
      "scaling/expert/B=1024/N=9 M=8", "scaling/expert/B=1024/N=3 M=8", 0.5),
     ("scaling_m32", "M=32 >= 40% of M=8 (B=1024, expert, agent-steps/s)",
@@ -195,11 +212,58 @@ def _core_bench(scenario, b: int, *, expert: bool, seed: int = 0, threads: int =
     return setup
 
 
-def _parallel_env_bench(seed: int = 0):
+def _vec_env_bench(scenario, b: int, *, residual: bool, seed: int = 0):
+    """``VecFormationEnv`` steps at batch ``b`` (agent-steps/s, B·N per step): with random actions
+    (plain) or, in residual mode on the composite expert, with a zero residual (the applied action
+    is the expert's, as in ``core/expert``). Autoresets included (the episodes end at the horizon)."""
+    def setup():
+        try:
+            from vapf_env.vec_env import VecFormationEnv
+        except Exception as exc:  # noqa: BLE001
+            raise NotAvailable(f"VecFormationEnv / stable-baselines3 not available ({type(exc).__name__}: {exc})") \
+                from exc
+        expert = None
+        if residual:
+            cls, why = _expert_factory()
+            if cls is None:
+                raise NotAvailable(why)
+            expert = cls()
+        env = VecFormationEnv(num_envs=b, scenario=scenario, seed=seed, expert=expert)
+        env.reset()
+        rng = np.random.default_rng(seed)
+        pool = ([np.zeros((env.num_envs, 3), np.float32)] if residual else
+                [rng.uniform(-1.0, 1.0, (env.num_envs, 3)).astype(np.float32) for _ in range(8)])
+
+        def run(k: int) -> float:
+            for i in range(k):
+                env.step(pool[i % len(pool)])
+            return k * env.num_envs
+        return run
+    return setup
+
+
+def _reset_bench(scenario: str, b: int, seed: int = 0):
+    """Full resets of a ``b``-lane core (lane-resets/s): every lane draws a new layout from its
+    generator, as an autoreset does (the generators are seeded once, at setup)."""
+    def setup():
+        from vapf_env.core import FormationCore
+
+        core = FormationCore(scenario, num_envs=b)
+        core.reset(seed=seed)
+
+        def run(k: int) -> float:
+            for _ in range(k):
+                core.reset()
+            return k * b
+        return run
+    return setup
+
+
+def _parallel_env_bench(seed: int = 0, scenario: str = "paper"):
     def setup():
         import vapf_env
 
-        env = vapf_env.parallel_env("paper")
+        env = vapf_env.parallel_env(scenario)
         env.reset(seed=seed)
         rng = np.random.default_rng(seed)
         names = list(env.possible_agents)
@@ -278,6 +342,8 @@ def _mpe_bench(seed: int = 0):
 
 
 def _vmas_bench(scenario: str, b: int, n: int = 3, seed: int = 0):
+    """VMAS's ``env.step`` (it returns observations, rewards, dones and infos) at batch ``b`` on CPU,
+    random actions, no resets (agent-steps/s)."""
     def setup():
         try:
             import torch
@@ -374,15 +440,35 @@ def build_benches(quick: bool) -> list[Bench]:
         benches.append(Bench(f"scaling/expert/B={scale_b}/N={n} M={m}", f"B={scale_b}, composite expert", "agent-steps/s",
                              _core_bench(bench_scenario(n, m), scale_b, expert=True), env_per_iter=scale_b,
                              agents_per_env=n))
-    benches.append(Bench("env/parallel_env paper", "B=1, random actions, reset on episode end", "env-steps/s",
-                         _parallel_env_bench(), env_per_iter=1))
+    vec_b = (16,) if quick else (64, 1024, 4096)
+    for residual in (False, True):
+        label = "residual" if residual else "plain"
+        what = "residual mode on the composite expert, zero residual" if residual else "random actions"
+        for b in vec_b:
+            benches.append(Bench(f"vecenv/{label}/B={b}", f"VecFormationEnv N=3 M=8 (bench scenario), {what}",
+                                 "agent-steps/s", _vec_env_bench(scn38, b, residual=residual), env_per_iter=b,
+                                 agents_per_env=3))
+    from vapf_env.scenarios import scenario_names
+
+    reset_b = 16 if quick else 4096
+    for name in (("paper", "forest", "random") if quick else scenario_names()):
+        benches.append(Bench(f"reset/{name}/B={reset_b}", f"FormationCore({name!r}).reset() of all {reset_b} lanes",
+                             "lane-resets/s", _reset_bench(name, reset_b)))
+    for name in ("paper", "random"):
+        benches.append(Bench(f"env/parallel_env {name}", "B=1, random actions, reset on episode end", "env-steps/s",
+                             _parallel_env_bench(scenario=name), env_per_iter=1))
     spread = _spread_label()
     benches.append(Bench("peer/mpe2 simple_spread", f"{spread}, parallel, continuous, N=3, max_cycles={MPE_MAX_CYCLES}",
                          "env-steps/s", _mpe_bench(), env_per_iter=1))
     vmas_v = peer_version("vmas")
     for scn in ("simple_spread", "navigation"):
-        benches.append(Bench(f"peer/vmas {scn}/B={vmas_b}", f"VMAS {vmas_v or 'n/a'}, CPU, N=3, random actions",
+        benches.append(Bench(f"peer/vmas {scn}/B={vmas_b}", f"VMAS {vmas_v or 'n/a'}, CPU, N=3, random actions, env.step",
                              "agent-steps/s", _vmas_bench(scn, vmas_b), env_per_iter=vmas_b, agents_per_env=3))
+    if not quick:  # the peers of the smaller VecEnv rows
+        for b in (64, 1024):
+            benches.append(Bench(f"peer/vmas simple_spread/B={b}", f"VMAS {vmas_v or 'n/a'}, CPU, N=3, random actions, "
+                                 "env.step", "agent-steps/s", _vmas_bench("simple_spread", b), env_per_iter=b,
+                                 agents_per_env=3))
     ppo_envs = 4 if quick else 64
     benches.append(Bench("train/ppo VecFormationEnv residual", f"num_envs={ppo_envs} (x3 lanes), random, composite expert",
                          "samples/s", _ppo_ours_bench(ppo_envs)))
@@ -452,6 +538,11 @@ def evaluate_targets(benches: list[Bench]) -> list[dict]:
     by_key = {b.key: b for b in benches}
     out = []
     for name, desc, ours_key, ref_key, target in TARGETS:
+        if "*" in ours_key:  # the slowest of the matching rows
+            head, tail = ours_key.split("*")
+            rows = [b for b in benches if b.key.startswith(head) and b.key.endswith(tail) and b.rates]
+            if rows:
+                ours_key = min(rows, key=lambda b: statistics.median(b.rates)).key
         ours = by_key.get(ours_key)
         ref = by_key.get(ref_key) if ref_key else None
         rec: dict[str, Any] = {"name": name, "target": desc, "ours": ours_key, "reference": ref_key,

@@ -280,8 +280,13 @@ class FormationCore:
         self.goal_time = goal_t
         self.goal_pos = goal_pos
         center, vel = arrays["obstacle_center"], arrays["obstacle_vel"]
-        self._obstacles_move = not static_centres(center, vel, c.dt)
-        self._obstacles_rise = bool(vel[..., 2].any())
+        if not every and not self._obstacles_move:
+            # the other lanes' centres stood still since they were checked: only the new ones count
+            self._obstacles_move = not static_centres(center[idx], vel[idx], c.dt)
+            self._obstacles_rise = bool(vel[idx, :, 2].any())
+        else:
+            self._obstacles_move = not static_centres(center, vel, c.dt)
+            self._obstacles_rise = bool(vel[..., 2].any())
 
     def _remember_fields(self, state: State, prev: State | None = None) -> None:
         """Compute ``state``'s envelopes for :attr:`_inflates` with the backend and record them in its

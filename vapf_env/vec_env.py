@@ -17,6 +17,7 @@ from .extras import require_extra, warn_torch_threads
 
 VecEnv = require_extra("stable_baselines3.common.vec_env.base_vec_env", "train", "vapf_env.VecFormationEnv").VecEnv
 
+from .backend import get_backend  # noqa: E402
 from .config import EnvConfig, ResidualConfig  # noqa: E402
 from .core import FormationCore  # noqa: E402
 from .metrics import info_metrics  # noqa: E402
@@ -179,8 +180,6 @@ class VecFormationEnv(VecEnv):
     def _fused(self) -> bool:
         """Whether the residual composition and observation run as the numba kernels (the
         process-wide backend is numba), with the numpy functions' results bit for bit."""
-        from .backend import get_backend
-
         return get_backend().name == "numba"
 
     def _apply(self, a: np.ndarray):

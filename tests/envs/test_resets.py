@@ -143,3 +143,27 @@ def test_core_resets_use_the_lanes_and_check_the_obstacle_slots():
     assert not wide.state.obstacle_active[:, 8:].any()
     with pytest.raises(ValueError, match="more than max_obstacles=2"):
         FormationCore("forest", num_envs=2, max_obstacles=2).reset(seed=0)
+
+
+def test_a_partial_reset_keeps_the_obstacle_motion_flags_right():
+    """After a reset of some lanes only the new lanes' obstacles are checked for motion, where all
+    stood still before: a moving lane makes the batch move, and a full reset rechecks all."""
+    core = FormationCore("forest", num_envs=4)
+    core.reset(seed=0)
+    assert not core._obstacles_move and not core._obstacles_rise
+    core.reset(mask=np.array([True, False, False, True]))
+    assert not core._obstacles_move
+    from vapf_env.scenarios import ScenarioSource
+
+    still, moving = REGISTRY["collinear"].fixed, REGISTRY["moving"].fixed
+    flip = {"moving": False}
+    src = ScenarioSource("flip", lambda rng: moving if flip["moving"] else still, 3, 3, True)
+    core = FormationCore(src, num_envs=3)
+    core.reset(seed=0)
+    assert not core._obstacles_move
+    flip["moving"] = True
+    core.reset(mask=np.array([False, True, False]))  # one lane now has moving cylinders
+    assert core._obstacles_move and not core._obstacles_rise
+    flip["moving"] = False
+    core.reset()
+    assert not core._obstacles_move
