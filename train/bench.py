@@ -414,7 +414,8 @@ def _ppo_supersuit_bench(copies: int, seed: int = 0):
     return setup
 
 
-def build_benches(quick: bool) -> list[Bench]:
+def build_benches(quick: bool, reset_envs: int | None = None) -> list[Bench]:
+    """The rows; ``reset_envs`` is the reset rows' B (default 4096, 16 with ``quick``)."""
     core_b = (1, 16) if quick else (1, 64, 1024, 4096)
     scale_b = 16 if quick else 1024
     scale = ((3, 8), (9, 8), (3, 0)) if quick else ((3, 8), (9, 8), (27, 8), (3, 0), (3, 32))
@@ -450,7 +451,7 @@ def build_benches(quick: bool) -> list[Bench]:
                                  agents_per_env=3))
     from vapf_env.scenarios import scenario_names
 
-    reset_b = 16 if quick else 4096
+    reset_b = reset_envs or (16 if quick else 4096)
     for name in (("paper", "forest", "random") if quick else scenario_names()):
         benches.append(Bench(f"reset/{name}/B={reset_b}", f"FormationCore({name!r}).reset() of all {reset_b} lanes",
                              "lane-resets/s", _reset_bench(name, reset_b)))
@@ -623,7 +624,7 @@ def _parser() -> argparse.ArgumentParser:
 
     def batch(text: str) -> int:
         try:
-            return check_num_envs(positive_int(text), "--soak-envs")
+            return check_num_envs(positive_int(text), "a batch size (--soak-envs, --reset-envs)")
         except ValueError as exc:
             raise argparse.ArgumentTypeError(str(exc)) from None
 
@@ -635,6 +636,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--soak", action="store_true", help="run the soak test instead of the table")
     p.add_argument("--soak-steps", type=positive_number, default=1e7, help="soak agent-steps (default 1e7)")
     p.add_argument("--soak-envs", type=batch, default=4096, help="soak batch size B (default 4096)")
+    p.add_argument("--reset-envs", type=batch, default=None,
+                   help="B of the reset/* rows (default 4096, --quick 16; the issue-18 targets are at 4096)")
     p.add_argument("--seed", type=int, default=0)
     return p
 
@@ -661,7 +664,7 @@ def main(argv: list[str] | None = None) -> int:
         if repeats < 3:
             raise SystemExit("vapf-bench: --repeats must be at least 3")
         min_time = args.min_time or (0.05 if args.quick else 1.0)
-        benches = build_benches(args.quick)
+        benches = build_benches(args.quick, args.reset_envs)
         if args.only:
             keys = [s.strip() for s in args.only.split(",") if s.strip()]
             benches = [b for b in benches if any(k in b.key for k in keys)]

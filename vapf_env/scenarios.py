@@ -373,7 +373,7 @@ def _wall_layout(rng: np.random.Generator):
 
 CORRIDOR_HALF_WIDTH = (2.0, 2.8)  # axis of the route to the axis of a row [m]
 CORRIDOR_LENGTH = (6.0, 9.0)  # [m]
-CORRIDOR_MAX_OBSTACLES = 24
+CORRIDOR_MAX_OBSTACLES = 26  # 2 rows of at most ceil(9 / 0.8) + 1 columns (24 crashed 1 episode in ~20,000)
 
 
 def _corridor_layout(rng: np.random.Generator):

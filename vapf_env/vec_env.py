@@ -1,7 +1,7 @@
 """Native batched Stable-Baselines3 ``VecEnv``: B environments × N followers = B·N lanes.
 
 The whole batch is stepped by one :class:`vapf_env.core.FormationCore` call; the only Python
-loop in :meth:`VecFormationEnv.step_wait` builds the ``infos`` list that SB3 requires. This is the
+loop in :meth:`VecFormationEnv.step_wait` builds the ``infos`` of the lanes that ended. This is the
 only module of ``vapf_env`` that imports stable-baselines3.
 """
 
@@ -27,7 +27,7 @@ from .residual import (apply_residual, check_expert, expert_actions, residual_ac
                        residual_observation, residual_penalty, resolve_residual)
 from .validation import as_batched_actions, check_num_envs, to_accel  # noqa: E402
 
-__all__ = ["VecFormationEnv", "residual_action", "expert_actions"]
+__all__ = ["VecFormationEnv", "RunningInfo", "residual_action", "expert_actions"]
 
 
 class RunningInfo(dict):
@@ -89,7 +89,16 @@ class VecFormationEnv(VecEnv):
     see :func:`vapf_env.metrics.info_metrics`) and ``infos[l]["episode"]`` is what SB3's
     ``VecMonitor`` would write: ``r`` (that lane's return), ``l`` (length in steps) and ``t``
     (wall time since the env was created, s), so SB3 logs ``rollout/ep_rew_mean`` without a
-    monitor wrapper (wrapping it in ``VecMonitor`` anyway gives the same keys).
+    monitor wrapper (wrapping it in ``VecMonitor`` anyway gives the same keys). The lanes that did
+    not end share one read-only info, ``{"TimeLimit.truncated": False}`` (:class:`RunningInfo`:
+    writing to it raises ``TypeError``; ``dict(info)`` is a writable copy), so a step builds dicts
+    only for the lanes that ended.
+
+    ## Cost
+    In residual mode on the numba backend the observation, the expert's action in it and the
+    fade's clearances are one kernel pass, and the residual composition and penalty another
+    (:mod:`vapf_env._numba.vecenv`; bit for bit the numpy functions of :mod:`vapf_env.residual`);
+    after an autoreset only the reset lanes are observed again.
 
     ## Seeding
     ``seed`` (constructor or :meth:`seed`) applies at the next :meth:`reset`: environment i gets
@@ -154,12 +163,19 @@ class VecFormationEnv(VecEnv):
     def _obs(self, rows: np.ndarray | None = None, into: np.ndarray | None = None) -> np.ndarray:
         """Lane observations ``(B·N, D)`` float32 of the current state (computes the expert).
 
-        In residual mode on the numba backend (:meth:`_fused`) the observation, the expert's
-        action and the fade's clearances are written by one kernel, into ``into`` ``(B·N, D)``
-        (a new array when None) on the lanes ``rows`` only (all when None; the other rows keep
-        what they hold). Otherwise ``rows`` and ``into`` are not used."""
+        On the numba backend (:meth:`_fused`) with ``rows`` and ``into`` ``(B·N, D)``, only the
+        lanes ``rows`` are observed, into ``into`` (its other rows keep what they hold). In
+        residual mode there the observation, the expert's action and the fade's clearances are
+        written by one kernel (into a new array when ``into`` is None, on all lanes when ``rows``
+        is). Otherwise ``rows`` and ``into`` are not used."""
         state = self.core.state
         if self.expert is None:
+            if rows is not None and into is not None and self._fused():
+                from ._numba.vecenv import observe_rows_into
+
+                observe_rows_into(state, into.reshape(self.num_envs_core, self.num_followers, -1),
+                                  np.asarray(rows, dtype=np.int64))
+                return into
             return observe_followers(state).reshape(self.num_envs, -1)
         self._expert_now = expert_actions(self.expert, state)
         if not self._fused():
@@ -263,7 +279,7 @@ class VecFormationEnv(VecEnv):
                                    "episode": {"r": float(self._returns[i, k]), "l": int(steps[i]), "t": t_now}}
             self._returns[done] = 0.0
             self.core.reset(mask=done)
-            if self.expert is not None and self._nearest is not None:
+            if (self.expert is None and self._fused()) or (self.expert is not None and self._nearest is not None):
                 self._obs(ended, into=obs)  # the new episodes' first observations, in place
             else:
                 new_obs = self._obs()

@@ -167,3 +167,12 @@ def test_a_partial_reset_keeps_the_obstacle_motion_flags_right():
     flip["moving"] = False
     core.reset()
     assert not core._obstacles_move
+
+
+def test_corridor_has_slots_for_its_longest_rows():
+    """Two rows of up to ceil(9 / 0.8) + 1 columns: 26 (seed 1131's 9th episode has them; 24 slots
+    raised AssertionError there)."""
+    rng = np.random.default_rng(1131)
+    for _ in range(8):
+        REGISTRY["corridor"].build(rng)
+    assert len(REGISTRY["corridor"].build(rng).obstacles) == 26 == REGISTRY["corridor"].max_obstacles

@@ -294,17 +294,17 @@ def _same(a, b) -> bool:
 
 
 @pytest.mark.parametrize("residual", [ResidualConfig(), ResidualConfig(fade="own", gate=0.7, scale=0.5),
-                                      ResidualConfig(gate=0.0)])
+                                      ResidualConfig(gate=0.0), None])
 def test_fused_residual_step_equals_the_numpy_functions_bit_for_bit(monkeypatch, residual):
     """The numba adapter kernels (observation with the fade's clearances, the residual composition,
     the observations of the reset lanes only) against residual.apply_residual / residual_penalty /
-    residual_observation, through autoresets."""
+    residual_observation and the full observation, through autoresets (None: plain mode)."""
     from vapf_env.backend import get_backend
 
     if get_backend().name != "numba":
         pytest.skip("the fused path runs on the numba backend")
-    make = lambda: VecFormationEnv(num_envs=6, scenario="random", seed=3, expert=_expert(), residual=residual,  # noqa: E731
-                                   horizon=4.0)
+    kw = dict(expert=_expert(), residual=residual) if residual is not None else {}
+    make = lambda: VecFormationEnv(num_envs=6, scenario="random", seed=3, horizon=4.0, **kw)  # noqa: E731
     fused = _rollout(make(), 300)
     monkeypatch.setattr(VecFormationEnv, "_fused", lambda self: False)
     reference = _rollout(make(), 300)

@@ -9,7 +9,6 @@ import numpy as np
 
 from . import PARALLEL, chunk, jit, jit_inline, pjit, prange, span
 from .arrays import Bodies
-from . import CLEARANCE_FLOOR, nmax
 from .laws import _delta
 
 
@@ -42,8 +41,8 @@ def _work(nn, nm):
 
 @jit
 def _lane_work(nm):
-    """A lane's obstacles as contiguous rows (cx, cy, cz, a², b², active, radius, height)
-    ``(8, M)``, so that the clearances of an agent to all of them are one vectorisable loop."""
+    """A lane's obstacles as contiguous rows (cx, cy, cz, a, b, active, radius, height) ``(8, M)``,
+    loaded once for the lane's agents."""
     return np.empty((8, max(nm, 1)))
 
 
@@ -57,8 +56,8 @@ def _load_lane(field, cyl, bi, lane):
         lane[0, j] = center[bi, j, 0]
         lane[1, j] = center[bi, j, 1]
         lane[2, j] = center[bi, j, 2]
-        lane[3, j] = ax[bi, j] * ax[bi, j]
-        lane[4, j] = bx[bi, j] * bx[bi, j]
+        lane[3, j] = ax[bi, j]
+        lane[4, j] = bx[bi, j]
         lane[5, j] = 1.0 if active[bi, j] else 0.0
         lane[6, j] = radius[bi, j]
         lane[7, j] = height[bi, j]
@@ -101,12 +100,8 @@ def _obstacles_block(px, py, pz, lane, nm, s, kobs, out, row0, row1, off, key, d
     ``nm`` envelopes of its lane ``lane`` (:func:`_load_lane`), scaled by ``s``, written at
     ``out[row0, row1, off:]``; ``key``, ``dl``, ``idx`` the sort's work arrays. Returns the
     smallest δ of an active envelope (inf where none is active)."""
-    for j in range(nm):  # laws._delta, in a loop over the lane's rows that vectorises
-        dx = px - lane[0, j]
-        dy = py - lane[1, j]
-        dz = pz - lane[2, j]
-        rho = math.sqrt((dx * dx + dy * dy) / lane[3, j] + dz * dz / lane[4, j])
-        dl[j] = nmax(rho - 1.0, CLEARANCE_FLOOR)
+    for j in range(nm):
+        dl[j] = _delta(px, py, pz, lane[0, j], lane[1, j], lane[2, j], lane[3, j], lane[4, j])
     nearest = np.inf
     for j in range(nm):
         d = dl[j]
@@ -201,6 +196,12 @@ def observe_followers(b, field, c, out, lanes):
 
 
 @jit
+def observe_followers_rows(b, field, c, out, rows, lanes):
+    """:func:`observe_followers` on the lanes ``rows[lo:lo + count]`` for ``lanes`` = (lo, count)."""
+    _observe(b, field, c, out, None, None, rows, lanes)
+
+
+@jit
 def observe_residual(b, field, c, expert, out, nearest, rows, lanes):
     """:func:`observe_followers` into ``out[..., :dim]`` ``(B, N, dim + 3)`` float32, the expert's
     action ``expert`` ``(B, N, 3)`` into ``out[..., dim:]`` (the residual observation,
@@ -255,3 +256,13 @@ def observe_residual_par(b, field, c, expert, out, nearest, rows, nt):
 
 
 PARALLEL[observe_residual] = observe_residual_par
+
+
+@pjit
+def observe_followers_rows_par(b, field, c, out, rows, nt):
+    """:func:`observe_followers_rows` on ``nt`` chunks of ``rows`` at once."""
+    for i in prange(nt):
+        observe_followers_rows(b, field, c, out, rows, chunk(i, nt, rows.shape[0]))
+
+
+PARALLEL[observe_followers_rows] = observe_followers_rows_par

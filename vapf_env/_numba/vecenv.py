@@ -10,9 +10,9 @@ import numpy as np
 
 from . import jit, launch
 from .arrays import bodies
-from .observation import observe_residual
+from .observation import observe_followers_rows, observe_residual
 
-__all__ = ["compose", "observe_residual_into"]
+__all__ = ["compose", "observe_residual_into", "observe_rows_into"]
 
 
 @jit
@@ -52,11 +52,20 @@ def compose(a, expert, nearest, gate, formation, scale, a_max, weight, applied, 
             penalty[bi, n] = weight * sq
 
 
+def _observe_args(state) -> tuple:
+    c = state.config
+    return bodies(state), tuple(state.obstacle_field()), (float(c.pos_scale), float(c.v_max), int(c.num_obstacle_obs))
+
+
 def observe_residual_into(state, expert: np.ndarray, out: np.ndarray, nearest: np.ndarray, rows: np.ndarray) -> None:
     """The residual observation of ``state``'s lanes ``rows`` (int64) into ``out`` ``(B, N, dim + 3)``
     float32 and their followers' smallest active clearances into ``nearest`` ``(B, N)``
     (:func:`vapf_env._numba.observation.observe_residual`); ``expert`` ``(B, N, 3)`` float64."""
-    c = state.config
-    launch(observe_residual, len(rows), bodies(state), tuple(state.obstacle_field()),
-           (float(c.pos_scale), float(c.v_max), int(c.num_obstacle_obs)), np.ascontiguousarray(expert, dtype=np.float64),
-           out, nearest, rows)
+    launch(observe_residual, len(rows), *_observe_args(state), np.ascontiguousarray(expert, dtype=np.float64), out,
+           nearest, rows)
+
+
+def observe_rows_into(state, out: np.ndarray, rows: np.ndarray) -> None:
+    """The follower observation of ``state``'s lanes ``rows`` (int64) into ``out`` ``(B, N, dim)``
+    float32 (:func:`vapf_env._numba.observation.observe_followers_rows`)."""
+    launch(observe_followers_rows, len(rows), *_observe_args(state), out, rows)
