@@ -1,7 +1,7 @@
 """Native batched Stable-Baselines3 ``VecEnv``: B environments × N followers = B·N lanes.
 
 The whole batch is stepped by one :class:`vapf_env.core.FormationCore` call; the only Python
-loop in :meth:`VecFormationEnv.step_wait` builds the ``infos`` list that SB3 requires. This is the
+loop in :meth:`VecFormationEnv.step_wait` builds the ``infos`` of the lanes that ended. This is the
 only module of ``vapf_env`` that imports stable-baselines3.
 """
 
@@ -17,6 +17,7 @@ from .extras import require_extra, warn_torch_threads
 
 VecEnv = require_extra("stable_baselines3.common.vec_env.base_vec_env", "train", "vapf_env.VecFormationEnv").VecEnv
 
+from .backend import get_backend  # noqa: E402
 from .config import EnvConfig, ResidualConfig  # noqa: E402
 from .core import FormationCore  # noqa: E402
 from .metrics import info_metrics  # noqa: E402
@@ -26,7 +27,32 @@ from .residual import (apply_residual, check_expert, expert_actions, residual_ac
                        residual_observation, residual_penalty, resolve_residual)
 from .validation import as_batched_actions, check_num_envs, to_accel  # noqa: E402
 
-__all__ = ["VecFormationEnv", "residual_action", "expert_actions"]
+__all__ = ["VecFormationEnv", "RunningInfo", "residual_action", "expert_actions"]
+
+
+class RunningInfo(dict):
+    """The ``info`` of every lane that did not end this step, ``{"TimeLimit.truncated": False}``:
+    one shared dict per step, read-only (mutating it raises ``TypeError``; ``dict(info)`` or
+    ``info.copy()`` gives a plain, writable copy; copy/deepcopy/pickle give plain dicts)."""
+
+    def _read_only(self, *args, **kwargs):
+        raise TypeError("VecFormationEnv: the info of a lane that did not end this step is shared by those lanes "
+                        "and read-only; use dict(info) for a writable copy")
+
+    __setitem__ = __delitem__ = __ior__ = _read_only
+    update = pop = popitem = clear = setdefault = _read_only
+
+    def __reduce__(self):
+        return (dict, (dict(self),))
+
+    def __copy__(self):
+        return dict(self)
+
+    def __deepcopy__(self, memo):
+        return dict(self)
+
+
+_RUNNING = RunningInfo({"TimeLimit.truncated": False})
 
 
 class VecFormationEnv(VecEnv):
@@ -63,7 +89,16 @@ class VecFormationEnv(VecEnv):
     see :func:`vapf_env.metrics.info_metrics`) and ``infos[l]["episode"]`` is what SB3's
     ``VecMonitor`` would write: ``r`` (that lane's return), ``l`` (length in steps) and ``t``
     (wall time since the env was created, s), so SB3 logs ``rollout/ep_rew_mean`` without a
-    monitor wrapper (wrapping it in ``VecMonitor`` anyway gives the same keys).
+    monitor wrapper (wrapping it in ``VecMonitor`` anyway gives the same keys). The lanes that did
+    not end share one read-only info, ``{"TimeLimit.truncated": False}`` (:class:`RunningInfo`:
+    writing to it raises ``TypeError``; ``dict(info)`` is a writable copy), so a step builds dicts
+    only for the lanes that ended.
+
+    ## Cost
+    In residual mode on the numba backend the observation, the expert's action in it and the
+    fade's clearances are one kernel pass, and the residual composition and penalty another
+    (:mod:`vapf_env._numba.vecenv`; bit for bit the numpy functions of :mod:`vapf_env.residual`);
+    after an autoreset only the reset lanes are observed again.
 
     ## Seeding
     ``seed`` (constructor or :meth:`seed`) applies at the next :meth:`reset`: environment i gets
@@ -120,17 +155,67 @@ class VecFormationEnv(VecEnv):
         self._actions: np.ndarray | None = None
         self._expert_now: np.ndarray | None = None
         self._returns = np.zeros((self.num_envs_core, self.num_followers))
+        self._nearest_buf: np.ndarray | None = None  # the fused residual observation's clearances (see _obs)
+        self._nearest = None  # (state, (B, N) smallest active clearance) of the last fused observation
         self._t0 = time.time()
         self._trail = Trail(render_mode)
 
-    def _obs(self) -> np.ndarray:
-        """Lane observations ``(B·N, D)`` float32 of the current state (computes the expert)."""
+    def _obs(self, rows: np.ndarray | None = None, into: np.ndarray | None = None) -> np.ndarray:
+        """Lane observations ``(B·N, D)`` float32 of the current state (computes the expert).
+
+        On the numba backend (:meth:`_fused`) with ``rows`` and ``into`` ``(B·N, D)``, only the
+        lanes ``rows`` are observed, into ``into`` (its other rows keep what they hold). In
+        residual mode there the observation, the expert's action and the fade's clearances are
+        written by one kernel (into a new array when ``into`` is None, on all lanes when ``rows``
+        is). Otherwise ``rows`` and ``into`` are not used."""
         state = self.core.state
-        obs = observe_followers(state)
-        if self.expert is not None:
-            self._expert_now = expert_actions(self.expert, state)
-            obs = residual_observation(obs, state, self._expert_now)
-        return obs.reshape(self.num_envs, -1)
+        if self.expert is None:
+            if rows is not None and into is not None and self._fused():
+                from ._numba.vecenv import observe_rows_into
+
+                observe_rows_into(state, into.reshape(self.num_envs_core, self.num_followers, -1),
+                                  np.asarray(rows, dtype=np.int64))
+                return into
+            return observe_followers(state).reshape(self.num_envs, -1)
+        self._expert_now = expert_actions(self.expert, state)
+        if not self._fused():
+            self._nearest = None
+            return residual_observation(observe_followers(state), state, self._expert_now).reshape(self.num_envs, -1)
+        b, n = self.num_envs_core, self.num_followers
+        if self._nearest_buf is None:
+            self._nearest_buf = np.empty((b, n))
+            self._all_rows = np.arange(b, dtype=np.int64)
+        out = np.empty((b, n, self.layout.dim), dtype=np.float32) if into is None else into.reshape(b, n, -1)
+        from ._numba.vecenv import observe_residual_into
+
+        observe_residual_into(state, self._expert_now, out, self._nearest_buf,
+                              self._all_rows if rows is None else np.asarray(rows, dtype=np.int64))
+        self._nearest = (state, self._nearest_buf)
+        return out.reshape(self.num_envs, -1)
+
+    def _fused(self) -> bool:
+        """Whether the residual composition and observation run as the numba kernels (the
+        process-wide backend is numba), with the numpy functions' results bit for bit."""
+        return get_backend().name == "numba"
+
+    def _apply(self, a: np.ndarray):
+        """(applied ``(B, N, 3)``, μ ``(B, N, 3)`` [m/s²], residual penalty ``(B, N)``) of the
+        residuals ``a`` ``(B, N, 3)`` on the current expert actions (residual mode)."""
+        state, cfg = self.core.state, self.config
+        near = self._nearest
+        if near is not None and near[0] is state and self._fused():
+            from ._numba.vecenv import compose
+
+            b, n = self.num_envs_core, self.num_followers
+            applied, accel, penalty = np.empty((b, n, 3)), np.empty((b, n, 3)), np.empty((b, n))
+            res = self.residual
+            gate = float(res.gate) if state.num_obstacles > 0 else 0.0
+            compose(np.ascontiguousarray(a), np.ascontiguousarray(self._expert_now), near[1], gate,
+                    res.fade == "formation", float(res.scale), float(cfg.a_max), float(cfg.reward.residual), applied,
+                    accel, penalty)
+            return applied, accel, penalty
+        applied = apply_residual(self.residual, self._expert_now, a, state)
+        return applied, applied * cfg.a_max, residual_penalty(cfg.reward.residual, applied, self._expert_now)
 
     # ------------------------------------------------------------------ VecEnv API
     def seed(self, seed: int | None = None) -> Sequence[int | None]:
@@ -164,9 +249,9 @@ class VecFormationEnv(VecEnv):
         a = self._actions.reshape(b, n, 3)
         self._actions = None
         if self.expert is not None:
-            applied = apply_residual(self.residual, self._expert_now, a, self.core.state)
-            res = self.core.step(applied * self.config.a_max)
-            res.reward = res.reward - residual_penalty(self.config.reward.residual, applied, self._expert_now)
+            _, accel, penalty = self._apply(a)
+            res = self.core.step(accel)
+            res.reward = res.reward - penalty
         else:
             res = self.core.step(to_accel(a, self.config.a_max))
         self._returns += res.reward
@@ -178,24 +263,28 @@ class VecFormationEnv(VecEnv):
             res.terminated, res.truncated = terminated, truncated
         done = res.terminated | res.truncated
         obs = self._obs()
-        trunc_lanes = np.repeat(res.truncated & ~res.terminated, n)
-        infos = [{"TimeLimit.truncated": bool(t)} for t in trunc_lanes]
+        # the lanes that did not finish share one read-only info; finished lanes get their own
+        infos: list[dict] = [_RUNNING] * self.num_envs
         if done.any():
             t_now = round(time.time() - self._t0, 6)
-            steps = self.core.state.step.copy()
-            for i in np.nonzero(done)[0]:
-                ep = info_metrics(self.core.episode_metrics(int(i)))
+            steps = self.core.state.step
+            ended = np.nonzero(done)[0]
+            for i in ended.tolist():
+                ep = info_metrics(self.core.episode_metrics(i))
+                trunc = bool(res.truncated[i] and not res.terminated[i])
                 for k in range(n):
                     lane = i * n + k
-                    info = infos[lane]
-                    info["terminal_observation"] = obs[lane].copy()
-                    info["metrics"] = dict(ep)
-                    info["episode"] = {"r": float(self._returns[i, k]), "l": int(steps[i]), "t": t_now}
+                    infos[lane] = {"TimeLimit.truncated": trunc, "terminal_observation": obs[lane].copy(),
+                                   "metrics": dict(ep),
+                                   "episode": {"r": float(self._returns[i, k]), "l": int(steps[i]), "t": t_now}}
             self._returns[done] = 0.0
             self.core.reset(mask=done)
-            new_obs = self._obs()
-            lanes = np.repeat(done, n)
-            obs[lanes] = new_obs[lanes]
+            if (self.expert is None and self._fused()) or (self.expert is not None and self._nearest is not None):
+                self._obs(ended, into=obs)  # the new episodes' first observations, in place
+            else:
+                new_obs = self._obs()
+                lanes = np.repeat(done, n)
+                obs[lanes] = new_obs[lanes]
         if done[0]:
             self._trail.reset(self.core.state)
         else:
