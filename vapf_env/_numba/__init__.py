@@ -63,7 +63,7 @@ import numba
 import numpy as np
 
 __all__ = ["jit", "jit_inline", "pjit", "prange", "nmax", "nmin", "exact", "plain", "chunk", "span", "set_num_threads",
-           "get_num_threads", "thread_count", "threads_for", "launch", "PARALLEL_MIN_LANES"]
+           "get_num_threads", "thread_count", "threads_for", "threaded", "launch", "PARALLEL_MIN_LANES"]
 
 
 def jit(fn):
@@ -213,6 +213,12 @@ def threads_for(num_lanes: int) -> int:
     if num_lanes < PARALLEL_MIN_LANES:
         return 1
     return get_num_threads()
+
+
+def threaded(num_lanes: int) -> bool:
+    """Whether :func:`launch` runs a kernel that has a parallel form on more than one thread for
+    ``num_lanes`` lanes."""
+    return threads_for(num_lanes) > 1
 
 
 def launch(kernel, num_lanes: int, *args):

@@ -13,7 +13,7 @@ from ..metrics import MetricArrays, planar_basis
 from .. import laws as reference
 from ..clusters import CLUSTER_WIDTH, LOOKAHEAD
 from ..step import Advanced, StepResult, escape_time, leader_law
-from . import PARALLEL, chunk, exact, jit, jit_inline, launch, pjit, plain, prange, span
+from . import PARALLEL, chunk, exact, jit, jit_inline, launch, pjit, plain, prange, span, threaded
 from .clusters import leader_cluster
 from .arrays import (Actions, Bodies, Finish, Goal, LeaderArrays, LeaderGains, Motion, Previous, StepOut, Work, avoid,
                      bodies)
@@ -27,7 +27,7 @@ from .targets import target_state
 
 
 @jit
-def advance(k, gains, avoid_c, before, path, field, facc, lacc, after, work, lanes):
+def advance(k, gains, avoid_c, before, path, field, facc, lacc, after, work, cluster, lanes):
     """vapf_env.step.advance on the lanes ``lanes``: the state ``before`` (a Bodies) with follower
     accelerations ``facc`` ``(B, N, 3)`` into ``after``, under ``k`` (a Motion). Where
     ``k.leader_law`` the leader law (``gains``, a LeaderGains, and ``avoid_c``, an Avoid, on the
@@ -39,7 +39,12 @@ def advance(k, gains, avoid_c, before, path, field, facc, lacc, after, work, lan
     ``after`` = (kin, lead, obstacle_center, time, step, leader_latch): the arrays of an Advanced,
     the others in two blocks (one argument each: at small B every argument costs more than the
     arithmetic), kin ``(3, B, N, 3)`` = (pos, vel, mu), lead ``(5, B, 3)`` = (leader_pos, leader_vel,
-    target_pos, target_vel, leader_mu)."""
+    target_pos, target_vel, leader_mu).
+
+    ``cluster``: None, or the composite leader's cluster step (:func:`vapf_env._numba.clusters.leader_cluster`)
+    run first, as (its scalars, the clusters ``(B, M)``, the spacing ``(B, M)``, the stall timer ``(B,)``,
+    its work arrays, the block ``(2, B, 1, M)`` int8 of the new memory and the gated latch): the
+    leader law then avoids the grown envelopes with the gated latch."""
     k = Motion(*k)
     s = Bodies(*before)
     kin, lead, center_o, time_o, step_o, latch_o = after
@@ -48,8 +53,16 @@ def advance(k, gains, avoid_c, before, path, field, facc, lacc, after, work, lan
     lim = (k.dt, k.a_max, k.v_max, k.substeps)  # a Limits
     if k.leader_law:
         w = LeaderArrays(*work)
-        leader_control(s.leader_pos[:, None], s.leader_vel[:, None], s.target_pos, s.target_vel, field,
-                       s.leader_latch[:, None], gains, avoid_c, w, a.leader_latch[:, None], lanes)
+        if cluster is not None:
+            cc, labels, spacing, stall, cwork, block = cluster
+            leader_cluster(cc, s.leader_pos[:, None], s.target_pos, s.target_vel, field, labels, spacing,
+                           s.leader_latch[:, None], stall, cwork, block[1], block[0], lanes)
+            grown = (field[0], cwork[1], field[2], field[3], field[4])
+            leader_control(s.leader_pos[:, None], s.leader_vel[:, None], s.target_pos, s.target_vel, grown,
+                           block[1], gains, avoid_c, w, a.leader_latch[:, None], lanes)
+        else:
+            leader_control(s.leader_pos[:, None], s.leader_vel[:, None], s.target_pos, s.target_vel, field,
+                           s.leader_latch[:, None], gains, avoid_c, w, a.leader_latch[:, None], lanes)
         integrate(s.leader_pos, s.leader_vel, w.mu[:, 0], lim, (a.leader_pos, a.leader_vel, a.leader_mu), lanes)
     else:
         integrate(s.leader_pos, s.leader_vel, lacc, lim, (a.leader_pos, a.leader_vel, a.leader_mu), lanes)
@@ -177,9 +190,10 @@ def finish(k, now, prev, field, act, goal, acc, out, work, lanes):
 # ----------------------------------------------------------------------------- parallel forms
 @pjit
 def advance_par(k, gains, avoid_c, before, path, field, facc, lacc, after, work, nt):
-    """:func:`advance` on ``nt`` chunks of lanes at once."""
+    """:func:`advance` on ``nt`` chunks of lanes at once (without the fused cluster step: a parallel
+    form takes no nested tuples, so the caller runs :func:`leader_cluster` first on threads)."""
     for i in prange(nt):
-        advance(k, gains, avoid_c, before, path, field, facc, lacc, after, work, chunk(i, nt, facc.shape[0]))
+        advance(k, gains, avoid_c, before, path, field, facc, lacc, after, work, None, chunk(i, nt, facc.shape[0]))
 
 
 PARALLEL[advance] = advance_par
@@ -235,6 +249,7 @@ class StepContext:
         self._cluster_work = (np.empty((b, 3)), np.empty((b, m)), np.empty((b, m)), np.empty((b, m)),
                               np.empty((b, 1), dtype=bool), np.empty((b, 1), dtype=bool))
         self._no_trigger, self._no_stall = np.empty((b, 0), dtype=bool), np.empty(b)
+        self._cluster_memo = None
         # work arrays: every element is written by the kernels before it is read
         self._leader_work = plain(LeaderArrays(np.empty((b, 1, 3)), np.empty((b, 1, 3)), np.empty((b, 1, 3)),
                                                np.empty((b, 1, m), dtype=bool)))
@@ -264,25 +279,45 @@ class StepContext:
         k = self._motion + (bool(obstacles_move),)  # a Motion
         before = bodies(state)
         memory = None
+        cluster = None
         if law and self._config.leader == "composite":  # its grown envelopes and its cluster memory
-            f = self._backend._field(leader_field, b)
-            labels, spacing = self._backend.cluster_spacing(f, self._config.gains)
+            labels, spacing = self._clusters_of(field)
             cw = self._cluster_work
-            memory, gated = np.empty((b, m), dtype=np.int8), np.empty((b, m), dtype=np.int8)
-            stall = exact(stall_timer, (b,)) if self.escapes and stall_timer is not None else self._no_stall
-            work = cw if stall is not self._no_stall else cw[:4] + (self._no_trigger, cw[5])
-            launch(leader_cluster, b, self._cluster_c, exact(state.leader_pos, (b, 3)).reshape(b, 1, 3),
-                   exact(state.target_pos, (b, 3)), exact(state.target_vel, (b, 3)), f, labels, spacing,
-                   exact(state.leader_latch, (b, m), np.int8).reshape(b, 1, m), stall, work, gated.reshape(b, 1, m),
-                   memory.reshape(b, 1, m))
-            field = (f[0], cw[1], f[2], f[3], f[4])  # the grown envelopes (read by this step only)
-            before = before[:-1] + (gated,)  # the Bodies' leader_latch
-        launch(advance, b, k, self._gains, self._avoid, before, tuple(state.target), field, facc, lacc,
-               (kin, lead, center, time, stp, latch), self._leader_work)
+            block = np.empty((2, b, 1, m), dtype=np.int8)  # the new memory and the gated latch
+            stall = exact(stall_timer, (b,)) if self.escapes and stall_timer is not None else None
+            work = cw if stall is not None else cw[:4] + (self._no_trigger, cw[5])
+            stall = self._no_stall if stall is None else stall
+            memory = block[0, :, 0]
+            if threaded(b):  # the cluster step on its own (parallel) kernel first, then the law on its result
+                launch(leader_cluster, b, self._cluster_c, state.leader_pos[:, None], state.target_pos,
+                       state.target_vel, field, labels, spacing, state.leader_latch[:, None], stall, work, block[1],
+                       block[0])
+                field = (field[0], cw[1], field[2], field[3], field[4])  # the grown envelopes (this step only)
+                before = before[:-1] + (block[1, :, 0],)  # the Bodies' leader_latch: the gated one
+            else:  # fused into the step kernel (one call: at small B each call costs more than the arithmetic)
+                cluster = (self._cluster_c, labels, spacing, stall, work, block)
+        if threaded(b):  # its parallel form (no cluster argument: run above)
+            launch(advance, b, k, self._gains, self._avoid, before, tuple(state.target), field, facc, lacc,
+                   (kin, lead, center, time, stp, latch), self._leader_work)
+        else:
+            advance(k, self._gains, self._avoid, before, tuple(state.target), field, facc, lacc,
+                    (kin, lead, center, time, stp, latch), self._leader_work, cluster, (0, b))
         pos, vel, mu = kin
         lpos, lvel, tpos, tvel, lmu = lead
         return Advanced(pos, vel, lpos, lvel, tpos, tvel, center, time, stp, latch if memory is None else memory, mu,
                         lmu)
+
+    def _clusters_of(self, field: tuple):
+        """(the clusters, the goal-free growth) of the leader's envelopes ``field`` (a plain
+        ObstacleField tuple, the State's own arrays): the backend's, kept while the same arrays come
+        again (static obstacles: once an episode)."""
+        memo = self._cluster_memo
+        if memo is not None and all(x is y for x, y in zip(memo[0], field[:4])):
+            return memo[1], memo[2]
+        labels, spacing = self._backend.cluster_spacing(self._backend._field(ObstacleField(*field), field[1].shape[0]),
+                                                        self._config.gains)
+        self._cluster_memo = (field[:4], labels, spacing)
+        return labels, spacing
 
     def finish(self, prev, new, moved, acc, goal_pos, goal_time, error):
         """:meth:`vapf_env.backend.Backend.finish`; ``error``: the formation error ``(B,)`` where the
