@@ -74,8 +74,8 @@ def equilibrium_radius(n: int, gains) -> float:
     r_a (N = 3 with the paper's gains: 1.1443 r_a). For N ≤ 6 the Thomson configurations are
     symmetric, so every follower is at rest there; for larger N the radial forces differ between
     followers and the rest shape deviates from the scaled template by a few cm (N = 9: 0.035 m)."""
-    if n < 2:
-        raise ValueError(f"equilibrium_radius: need N >= 2, got {n}")
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 2:
+        raise ValueError(f"equilibrium_radius: need an int N >= 2, got {n!r}")
     key = (int(n), float(gains.k_s), float(gains.r_a), float(gains.attraction_max), float(gains.k_r))
     hit = _RADIUS_CACHE.get(key)
     if hit is not None:

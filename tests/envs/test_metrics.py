@@ -257,5 +257,6 @@ def test_equilibrium_radius_solves_the_triangle_balance():
         assert g.k_s * r * (r * r - g.r_a**2) == pytest.approx(g.k_r / (np.sqrt(3.0) * r * r), rel=1e-9)
         assert r > g.r_a
     assert equilibrium_radius(3, Gains(k_r=1.0)) < equilibrium_radius(3, Gains()) < equilibrium_radius(9, Gains())
-    with pytest.raises(ValueError, match="N >= 2"):
-        equilibrium_radius(1, Gains())
+    for bad in (1, 0, 3.5, True, "3"):
+        with pytest.raises(ValueError, match="N >= 2"):
+            equilibrium_radius(bad, Gains())
