@@ -243,7 +243,7 @@ class NumbaBackend(Backend):
         self._geometry, self._integration, self._laws = geometry, integration, nlaws
         self._obs, self._step, self._targets = observation, step, targets
 
-    def _field(self, field: ObstacleField, b: int) -> tuple:
+    def kernel_field(self, field: ObstacleField, b: int) -> tuple:
         """``field`` as the plain ObstacleField tuple of ``(b, M, 3)`` / ``(b, M)`` arrays the kernels take."""
         exact = self._nb.exact
         m = np.shape(field.center)[1]
@@ -291,7 +291,7 @@ class NumbaBackend(Backend):
 
     def clearance(self, p, field):
         p = _points(p)
-        center, a, b, _, _ = self._field(field, p.shape[0])
+        center, a, b, _, _ = self.kernel_field(field, p.shape[0])
         out = [np.empty((p.shape[0], p.shape[1], center.shape[1])) for _ in range(7)]
         self._laws.clearance(p, center, a, b, *out)
         return (out[0], out[1], out[2]), out[3], (out[4], out[5], out[6])
@@ -303,7 +303,7 @@ class NumbaBackend(Backend):
         p = _points(p)
         b, a = p.shape[:2]
         exact = self._nb.exact
-        f = self._field(field, b)
+        f = self.kernel_field(field, b)
         m = f[0].shape[1]
         f_des = exact(f_des, p.shape)
         mu, inside = np.empty((b, a, 3)), np.empty((b, a, m), dtype=bool)
@@ -324,7 +324,7 @@ class NumbaBackend(Backend):
             raise ValueError(f"leader_control: p_l must have shape (B, 3), got {p_l.shape}")
         b = p_l.shape[0]
         exact, arrays = self._nb.exact, self._arrays
-        f = self._field(field, b)
+        f = self.kernel_field(field, b)
         m = f[0].shape[1]
         latch = exact(latch, (b, m), np.int8)
         keep_vertical, escapes = laws.law_options(mode)
@@ -332,7 +332,7 @@ class NumbaBackend(Backend):
         if mode == "composite":  # its envelopes and its cluster memory (vapf_env.clusters)
             field, grow, labels = self.cluster_leader_field(field, gains, clusters.leader_goal(exact(p_t, (b, 3)),
                                                                                             exact(v_t, (b, 3))))
-            f = self._field(field, b)
+            f = self.kernel_field(field, b)
             latch, memory = self.leader_cluster_latch(p_l, p_t, v_t, field, latch, gains,
                                                       trigger=escape if escapes else None, grow=grow, labels=labels)
         vortex = mode != "conventional"
@@ -349,7 +349,7 @@ class NumbaBackend(Backend):
     def any_inside(self, points, field, delta0):
         p = _points(points)
         out = np.empty(p.shape[0], dtype=bool)
-        self._geometry.inside_any(p[:, :-1], p[:, -1], self._field(field, p.shape[0]), float(delta0), out,
+        self._geometry.inside_any(p[:, :-1], p[:, -1], self.kernel_field(field, p.shape[0]), float(delta0), out,
                                   (0, p.shape[0]))
         return out
 
@@ -397,7 +397,7 @@ class NumbaBackend(Backend):
 
     def cluster_leader_field(self, field, gains, goal):
         b = np.shape(field.a)[0]
-        f = self._field(field, b)
+        f = self.kernel_field(field, b)
         labels, spacing = self.cluster_spacing(f, gains)
         a, grow = np.empty(f[1].shape), np.empty(f[1].shape)
         self._nb.launch(self._clusters.cluster_grow, b, f, spacing, self._nb.exact(goal, (b, 3)),
@@ -411,7 +411,7 @@ class NumbaBackend(Backend):
         p = _points(p)
         b, a = p.shape[:2]
         exact = self._nb.exact
-        f = self._field(field, b)
+        f = self.kernel_field(field, b)
         m = f[0].shape[1]
         out, latch = np.empty((b, a, m), dtype=np.int8), np.empty((b, a, m), dtype=np.int8)
         switched = np.zeros((b, a), dtype=bool)

@@ -162,7 +162,7 @@ def test_cluster_kernel_equals_numpy(seed):
                                 r_drone=0.1, floor=True)
     nb = resolve("numba")
     labels = clusters.cluster_labels(field, G.delta0, WIDTH)
-    assert np.array_equal(nb._labels(nb._field(field, b), G.delta0, WIDTH), labels)
+    assert np.array_equal(nb._labels(nb.kernel_field(field, b), G.delta0, WIDTH), labels)
     assert len(np.unique(labels)) > 3
     p = rng.uniform(-4, 4, (b, n, 3))
     p[..., 2] = rng.uniform(0.2, 3.5, (b, n))

@@ -314,7 +314,7 @@ class StepContext:
         memo = self._cluster_memo
         if memo is not None and all(x is y for x, y in zip(memo[0], field[:4])):
             return memo[1], memo[2]
-        labels, spacing = self._backend.cluster_spacing(self._backend._field(ObstacleField(*field), field[1].shape[0]),
+        labels, spacing = self._backend.cluster_spacing(self._backend.kernel_field(ObstacleField(*field), field[1].shape[0]),
                                                         self._config.gains)
         self._cluster_memo = (field[:4], labels, spacing)
         return labels, spacing
