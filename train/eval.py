@@ -7,6 +7,12 @@ Example::
         --seeds 0,3,5 --json out.json --plot figures/
     vapf-eval --scenario paper --policy composite --env k_o=20 --env delta0=1
 
+``--safety`` (opt-in) evaluates every policy through the braking-feasibility safety filter
+(:func:`vapf_env.safety.filter_state`, ``--safety-margin`` / ``--safety-brake`` its
+:class:`vapf_env.config.SafetyConfig`): the table gains the column ``interv.`` (the fraction of
+follower-steps the filter changed) and each ``--json`` record ``safety_intervention_rate`` and
+``safety``. Without it nothing changes.
+
 ``--env KEY=VALUE`` (repeatable) overrides an :class:`vapf_env.config.EnvConfig` option, gain or
 reward weight of every env; the experts act with the env's gains, so a gain override reaches the
 virtual leader and the followers alike. The overrides are printed in the header and recorded in
@@ -137,7 +143,7 @@ class Trace:
 
 
 def rollout(scenario, policy, seeds: Sequence[int], *, record: bool = False, progress=None,
-            max_steps: int | None = None, **overrides: Any):
+            max_steps: int | None = None, safety=None, **overrides: Any):
     """Run ``policy`` on ``scenario`` for every seed as one batch.
 
     Args:
@@ -147,6 +153,9 @@ def rollout(scenario, policy, seeds: Sequence[int], *, record: bool = False, pro
         record: also return a :class:`Trace` per lane.
         progress: optional tqdm-like object; ``update(1)`` is called once per finished episode.
         max_steps: stop after this many steps (unfinished lanes are recorded as they stand).
+        safety: a :class:`vapf_env.config.SafetyConfig` to filter the policy's μ through
+            :func:`vapf_env.safety.filter_state` (None: unfiltered); each metric dict then also has
+            ``safety_intervention_rate``, the episode's fraction of filtered follower-steps.
         overrides: :class:`vapf_env.config.EnvConfig` options for the core.
     Returns: (list of metric dicts, one per seed in order; list of traces or None).
     """
@@ -166,6 +175,17 @@ def rollout(scenario, policy, seeds: Sequence[int], *, record: bool = False, pro
     hist: dict[str, list] = {k: [] for k in ("time", "pos", "leader", "target", "error", "pairs", "alpha",
                                              "beta", "obst")}
     end_step = np.full(b, -1)
+    monitor = None
+    if safety is not None:
+        from vapf_env.safety import InterventionMonitor, filter_state
+
+        monitor = InterventionMonitor(b, core.num_followers)
+
+    def finish(i: int) -> dict:
+        out = core.episode_metrics(i)
+        if monitor is not None:
+            out["safety_intervention_rate"] = float(monitor.episode_rate()[i].mean())
+        return out
 
     def snap(error):
         s = core.state
@@ -185,12 +205,17 @@ def rollout(scenario, policy, seeds: Sequence[int], *, record: bool = False, pro
     steps = core.horizon_steps if max_steps is None else min(max_steps, core.horizon_steps)
     for k in range(steps):
         action = np.asarray(policy(core.state), dtype=np.float64)
-        res = core.step(action * a_max)
+        if monitor is None:
+            res = core.step(action * a_max)
+        else:
+            mu, hit = filter_state(core.state, action * a_max, safety)
+            monitor.record(hit, ~done)
+            res = core.step(mu)
         if record:
             snap(res.formation_error)
         fin = (res.terminated | res.truncated) & ~done
         for i in np.nonzero(fin)[0]:
-            results[i] = core.episode_metrics(int(i))
+            results[i] = finish(int(i))
             end_step[i] = k + 1
             if progress is not None:
                 progress.update(1)
@@ -198,7 +223,7 @@ def rollout(scenario, policy, seeds: Sequence[int], *, record: bool = False, pro
         if done.all():
             break
     for i in np.nonzero(~done)[0]:  # only with max_steps
-        results[i] = core.episode_metrics(int(i))
+        results[i] = finish(int(i))
         end_step[i] = steps
         if progress is not None:
             progress.update(1)
@@ -231,12 +256,15 @@ def format_table(scenario: str, rows: dict[str, list[dict]]) -> str:
     """Table-3 style: one row per policy, mean ± std per metric over its episodes.
     Metrics that can be NaN (reconfiguration, time to goal) average the finite episodes and show
     their count in brackets when some are missing."""
-    header = ["policy"] + [h for _, h, _ in TABLE_COLUMNS]
+    columns = TABLE_COLUMNS
+    if any("safety_intervention_rate" in r for recs in rows.values() for r in recs):
+        columns = columns + (("safety_intervention_rate", "interv.", "{:.3f}"),)
+    header = ["policy"] + [h for _, h, _ in columns]
     lines = []
     for pol, recs in rows.items():
         cells = [pol]
-        for key, _, fmt in TABLE_COLUMNS:
-            ms = _mean_std([r[key] for r in recs])
+        for key, _, fmt in columns:
+            ms = _mean_std([r.get(key) for r in recs])
             if ms is None:
                 cells.append("n/a")
                 continue
@@ -283,8 +311,32 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--env", dest="overrides", type=parse_override, action="append", default=[], metavar="KEY=VALUE",
                    help="EnvConfig option, gain or reward_* weight of every env, repeatable (e.g. --env k_o=20 "
                         "--env delta0=1); the experts take the env's gains; recorded in --json as env_overrides")
+    p.add_argument("--safety", action="store_true",
+                   help="filter every policy's action through the braking-feasibility safety filter "
+                        "(vapf_env.safety; off by default); adds the column interv. (fraction of filtered follower-steps)")
+    p.add_argument("--safety-margin", type=float, default=None, metavar="M",
+                   help="with --safety: the clearance kept beyond contact [m] (default SafetyConfig's 0.05)")
+    p.add_argument("--safety-brake", type=float, default=None, metavar="F",
+                   help="with --safety: a_brake / a_max in (0, 1] (default SafetyConfig's 0.7)")
     p.add_argument("--no-progress", action="store_true", help="disable the progress bar")
     return p
+
+
+def safety_config(args: argparse.Namespace):
+    """The :class:`vapf_env.config.SafetyConfig` of ``--safety`` (None without it); ``ValueError``
+    naming the flag on a bad value or on ``--safety-*`` without ``--safety``."""
+    from vapf_env.config import SafetyConfig
+
+    extra = {k: v for k, v in (("margin", getattr(args, "safety_margin", None)),
+                                ("brake", getattr(args, "safety_brake", None))) if v is not None}
+    if not getattr(args, "safety", False):
+        if extra:
+            raise ValueError(f"--safety-{next(iter(extra))} needs --safety")
+        return None
+    try:
+        return SafetyConfig(**extra)
+    except ValueError as exc:
+        raise ValueError(f"--safety: {exc}") from None
 
 
 def validate_args(args: argparse.Namespace) -> tuple[list[int], list[str], list[str], dict]:
@@ -325,6 +377,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         seeds, policies, scenarios, overrides = validate_args(args)
+        safety = safety_config(args)
     except ValueError as exc:
         parser.error(str(exc))
     json_path = plot_dir = None
@@ -364,13 +417,16 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     total = len(scenarios) * len(policies) * len(seeds)
     print(f"env overrides: {format_overrides(overrides)}", flush=True)
+    if safety is not None:
+        print(f"safety filter: {safety.to_dict()}", flush=True)
     with tqdm(total=total, desc="vapf-eval", unit="ep", disable=args.no_progress, file=sys.stderr) as bar:
         for scn in scenarios:
             rows: dict[str, list[dict]] = {}
             for pname, pol in built.items():
                 bar.set_postfix_str(f"{Path(scn).stem}/{pname}")
                 try:
-                    res, traces = rollout(scn, pol, seeds, record=plot_dir is not None, progress=bar, **overrides)
+                    res, traces = rollout(scn, pol, seeds, record=plot_dir is not None, progress=bar, safety=safety,
+                                          **overrides)
                 except Exception as exc:  # noqa: BLE001 - e.g. a checkpoint that does not fit this scenario
                     fail(f"{scn} / {pname}", exc)
                     bar.update(len(seeds))
@@ -379,6 +435,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                 for seed, r in zip(seeds, res):
                     rec = {"scenario": str(scn), "policy": pname, "seed": seed, "env_overrides": overrides}
                     rec.update({k: _json_value(r[k]) for k in METRIC_NAMES})
+                    if safety is not None:
+                        rec["safety"] = safety.to_dict()
+                        rec["safety_intervention_rate"] = r["safety_intervention_rate"]
                     records.append(rec)
                 write_json()  # what finished is on disk, whatever fails later
                 if plot_dir is not None:

@@ -65,6 +65,7 @@ __all__ = [
     "RewardWeights",
     "EnvConfig",
     "ResidualConfig",
+    "SafetyConfig",
     "check_gains",
     "LEADER_MODES",
     "ENVELOPES",
@@ -96,9 +97,10 @@ RANGES: dict[str, dict[str, tuple[float, float]]] = {
     "RewardWeights": {"formation": (0.0, 1e6), "collision": (0.0, 1e6), "progress": (0.0, 1e6), "effort": (0.0, 1e6),
                       "residual": (0.0, 1e6)},
     "ResidualConfig": {"scale": (1e-6, 1e3), "gate": (0.0, 100.0)},
+    "SafetyConfig": {"margin": (0.0, 10.0), "brake": (1e-3, 1.0), "iterations": (1, 1000)},
 }
 #: fields that hold a count (an int; an integral float such as 8.0 is taken as 8, 8.7 is refused)
-INT_FIELDS = ("substeps", "num_obstacle_obs", "max_obstacles")
+INT_FIELDS = ("substeps", "num_obstacle_obs", "max_obstacles", "iterations")
 
 
 def _check_types(obj: Any) -> None:
@@ -484,6 +486,44 @@ class ResidualConfig(_Serialisable):
         _check_nonneg(self, ("gate",))
         if self.fade not in FADES:
             raise ValueError(f"ResidualConfig.fade must be one of {FADES}, got {self.fade!r}")
+        _check_ranges(self)
+
+
+@dataclass(frozen=True)
+class SafetyConfig(_Serialisable):
+    """The braking-feasibility safety filter of :mod:`vapf_env.safety` (docs/design.md, "Safety
+    filter"), used by the env-side safety wrappers of :mod:`vapf_env.wrappers`,
+    :class:`vapf_env.vec_env.VecFormationEnv` (``safety=``) and ``vapf-eval --safety``. Nothing
+    filters unless one of those is asked to: the envs are unfiltered by default.
+
+    Attributes:
+        margin: clearance [m] kept beyond the physical contact (the drone's sphere touching a
+            cylinder, the floor or another drone), >= 0.
+        brake: a_brake / a_max in (0, 1]: the deceleration the filter plans to stop with; the rest
+            of a_max is the slack for curvature and for several constraints at once (0.7 < 1/√2: two
+            constraints with orthogonal normals, a cylinder's side and the floor, fit in a_max together).
+        pairs: also keep drone-drone braking feasibility (each drone of a pair takes half of it).
+        iterations: Dykstra sweeps over the constraints of one drone (int >= 1).
+        enabled: False makes the filter the identity (the wrappers still report their info keys):
+            an A/B switch inside one wrapped env.
+    """
+
+    margin: float = 0.05
+    brake: float = 0.7
+    pairs: bool = True
+    iterations: int = 50
+    enabled: bool = True
+
+    def __post_init__(self) -> None:
+        for name in ("pairs", "enabled"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"SafetyConfig.{name} must be a bool, got {getattr(self, name)!r}")
+        _check_types(self)
+        _check_finite(self)
+        _check_nonneg(self, ("margin",))
+        _check_pos(self, ("brake", "iterations"))
+        object.__setattr__(self, "margin", float(self.margin))
+        object.__setattr__(self, "brake", float(self.brake))
         _check_ranges(self)
 
 

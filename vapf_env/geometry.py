@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["cylinder_distance", "pair_distances", "collisions"]
+__all__ = ["cylinder_distance", "cylinder_normal", "pair_distances", "collisions"]
 
 
 def cylinder_distance(p, center, radius, height):
@@ -40,6 +40,33 @@ def cylinder_distance(p, center, radius, height):
     np.sqrt(radial, out=radial)
     radial += inside
     return radial
+
+
+def cylinder_normal(p, center, radius, height):
+    """Outward unit normals of :func:`cylinder_distance`: its gradient in ``p``.
+
+    Outside, the unit vector from the nearest surface point to ``p`` (radial on the side, ±z
+    over the caps, between the two at the rim); inside or on the surface, the normal of the nearest
+    face (radial where the side is nearer, ±z otherwise). On the axis the radial direction is +x
+    and at mid-height ±z is +z (conventions; any unit vector is a subgradient there).
+
+    Args: as :func:`cylinder_distance`. Returns: ``(B, A, M, 3)`` unit vectors.
+    """
+    rel = p[:, :, None, :] - center[:, None, :, :]  # (B, A, M, 3)
+    rho = np.sqrt(rel[..., 0] * rel[..., 0] + rel[..., 1] * rel[..., 1])
+    on_axis = rho <= 0.0
+    safe = np.where(on_axis, 1.0, rho)
+    ex = np.where(on_axis, 1.0, rel[..., 0] / safe)
+    ey = np.where(on_axis, 0.0, rel[..., 1] / safe)
+    sz = np.where(rel[..., 2] < 0.0, -1.0, 1.0)
+    radial = rho - radius[:, None, :]
+    vertical = np.abs(rel[..., 2]) - 0.5 * height[:, None, :]
+    outside = np.maximum(radial, vertical) > 0.0
+    gr = np.where(outside, np.maximum(radial, 0.0), (radial >= vertical).astype(float))
+    gz = np.where(outside, np.maximum(vertical, 0.0), (radial < vertical).astype(float))
+    length = np.sqrt(gr * gr + gz * gz)
+    gr, gz = gr / length, gz / length
+    return np.stack([gr * ex, gr * ey, gz * sz], axis=-1)
 
 
 def pair_distances(p):

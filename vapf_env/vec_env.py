@@ -18,11 +18,12 @@ from .extras import require_extra, warn_torch_threads
 VecEnv = require_extra("stable_baselines3.common.vec_env.base_vec_env", "train", "vapf_env.VecFormationEnv").VecEnv
 
 from .backend import get_backend  # noqa: E402
-from .config import EnvConfig, ResidualConfig  # noqa: E402
+from .config import EnvConfig, ResidualConfig, SafetyConfig  # noqa: E402
 from .core import FormationCore  # noqa: E402
 from .metrics import info_metrics  # noqa: E402
 from .observation import follower_layout, observe_followers  # noqa: E402
 from .render import Trail  # noqa: E402
+from .safety import InterventionMonitor, filter_state  # noqa: E402
 from .residual import (apply_residual, check_expert, expert_actions, residual_action, residual_layout,  # noqa: E402
                        residual_observation, residual_penalty, resolve_residual)
 from .validation import as_batched_actions, check_num_envs, to_accel  # noqa: E402
@@ -112,8 +113,13 @@ class VecFormationEnv(VecEnv):
     residual mode only; default: the shipped recipe) and its shorthand ``scale``, ``render_mode``
     (None or "rgb_array": draws environment 0), ``terminate_on_success`` (default True; False keeps
     an episode running after success until a collision or the horizon, a training option that
-    shows the policy at-rest states), ``config`` and any :class:`vapf_env.config.EnvConfig` option
-    as keyword.
+    shows the policy at-rest states), ``safety`` (None, the default: no filter; a
+    :class:`vapf_env.config.SafetyConfig` filters the applied μ, after the residual composition,
+    by :func:`vapf_env.safety.filter_state`: every lane's info then carries
+    ``safety_intervention`` (bool, this step) and ``safety_intervention_rate`` (its fraction of
+    filtered steps in this episode), and :attr:`safety_intervention_rate` is the fraction of all
+    lane-steps; the residual penalty stays that of the composed, unfiltered action), ``config``
+    and any :class:`vapf_env.config.EnvConfig` option as keyword.
 
     The expert is called once per step on the new state, and a second time after an autoreset
     (experts must tolerate a repeated call on an unchanged lane; the APF experts' latches do).
@@ -122,7 +128,7 @@ class VecFormationEnv(VecEnv):
     def __init__(self, num_envs: int = 64, scenario: Any = "random", seed: int | None = 0, expert=None,
                  residual: ResidualConfig | None = None, render_mode: str | None = None,
                  config: EnvConfig | None = None, terminate_on_success: bool = True, *, scale: float | None = None,
-                 **overrides: Any):
+                 safety: SafetyConfig | None = None, **overrides: Any):
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         if not isinstance(terminate_on_success, (bool, np.bool_)):
@@ -131,6 +137,8 @@ class VecFormationEnv(VecEnv):
             raise ValueError("residual / scale need residual mode (an expert)")
         if expert is not None and not callable(expert):
             raise ValueError(f"expert must be callable as expert(state) -> (B, N, 3), got {expert!r}")
+        if safety is not None and not isinstance(safety, SafetyConfig):
+            raise ValueError(f"safety must be None or a vapf_env.config.SafetyConfig, got {safety!r}")
         warn_torch_threads("VecFormationEnv")
         num_envs = check_num_envs(num_envs, "VecFormationEnv num_envs")
         self.residual = resolve_residual(residual, scale) if expert is not None else None
@@ -159,6 +167,13 @@ class VecFormationEnv(VecEnv):
         self._nearest = None  # (state, (B, N) smallest active clearance) of the last fused observation
         self._t0 = time.time()
         self._trail = Trail(render_mode)
+        self.safety = safety
+        self._safety = InterventionMonitor(self.num_envs_core, self.num_followers) if safety is not None else None
+
+    @property
+    def safety_intervention_rate(self) -> float | None:
+        """Fraction of all lane-steps whose μ the safety filter changed (None without ``safety``)."""
+        return None if self._safety is None else self._safety.rate
 
     def _obs(self, rows: np.ndarray | None = None, into: np.ndarray | None = None) -> np.ndarray:
         """Lane observations ``(B·N, D)`` float32 of the current state (computes the expert).
@@ -233,6 +248,8 @@ class VecFormationEnv(VecEnv):
         self._seed = None  # used once, as in DummyVecEnv
         self._returns[:] = 0.0
         self._actions = None
+        if self._safety is not None:
+            self._safety.reset()
         self.reset_infos = [{} for _ in range(self.num_envs)]
         self._trail.reset(self.core.state)
         return self._obs()
@@ -248,12 +265,12 @@ class VecFormationEnv(VecEnv):
         b, n = self.num_envs_core, self.num_followers
         a = self._actions.reshape(b, n, 3)
         self._actions = None
-        if self.expert is not None:
-            _, accel, penalty = self._apply(a)
-            res = self.core.step(accel)
+        accel, penalty = self._apply(a)[1:] if self.expert is not None else (to_accel(a, self.config.a_max), None)
+        if self.safety is not None:
+            accel, filtered = filter_state(self.core.state, accel, self.safety)
+        res = self.core.step(accel)
+        if penalty is not None:
             res.reward = res.reward - penalty
-        else:
-            res = self.core.step(to_accel(a, self.config.a_max))
         self._returns += res.reward
         if not self.terminate_on_success:
             # training option: success does not end the episode, so at-rest states are visited;
@@ -285,6 +302,12 @@ class VecFormationEnv(VecEnv):
                 new_obs = self._obs()
                 lanes = np.repeat(done, n)
                 obs[lanes] = new_obs[lanes]
+        if self._safety is not None:
+            self._safety.record(filtered)
+            flags, rates = filtered.reshape(-1).tolist(), self._safety.episode_rate().reshape(-1).tolist()
+            infos = [dict(info, safety_intervention=f, safety_intervention_rate=r)
+                     for info, f, r in zip(infos, flags, rates)]
+            self._safety.reset(done)
         if done[0]:
             self._trail.reset(self.core.state)
         else:

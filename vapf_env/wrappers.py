@@ -1,4 +1,6 @@
-"""Residual wrappers: the agent's action is a correction on top of an expert (no SB3 needed).
+"""Residual and safety wrappers (no SB3 needed).
+
+Residual wrappers: the agent's action is a correction on top of an expert.
 
 Both wrappers take ANY expert as an argument (``vapf_env`` never imports ``agents``):
 
@@ -15,6 +17,13 @@ as :class:`vapf_env.vec_env.VecFormationEnv` does.
 
 The expert is evaluated once per state (at reset and after every step) and cached for the next
 action: these wrappers are stateful, in the sense of Gymnasium's ``stateful_*`` wrappers.
+
+Safety wrappers (:class:`SafetyParallelEnv`, :class:`SafetyActionEnv`; the SB3 VecEnv takes
+``VecFormationEnv(..., safety=SafetyConfig())``): the action that reaches the env is filtered by
+:func:`vapf_env.safety.filter_state` (docs/design.md, "Safety filter"). They wrap the base env
+directly, so that a residual wrapper goes outside and the filter acts on the composed, applied
+action: ``ResidualParallelEnv(SafetyParallelEnv(env), expert)``. Nothing is filtered unless an env
+is wrapped (and ``SafetyConfig(enabled=False)`` passes the actions through unchanged).
 """
 
 from __future__ import annotations
@@ -24,12 +33,14 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo.utils.wrappers import BaseParallelWrapper
 
-from .config import ResidualConfig
+from .config import ResidualConfig, SafetyConfig
 from .residual import (apply_residual, check_expert, expert_actions, residual_action, residual_layout,
                        residual_penalty, resolve_residual)
-from .validation import as_action, as_batched_actions, check_action_dict
+from .safety import InterventionMonitor, filter_state
+from .validation import as_action, as_batched_actions, check_action_dict, to_accel
 
-__all__ = ["ResidualParallelEnv", "ResidualActionEnv", "residual_action"]
+__all__ = ["ResidualParallelEnv", "ResidualActionEnv", "SafetyParallelEnv", "SafetyActionEnv", "residual_action",
+           "safe_actions"]
 
 
 class ResidualParallelEnv(BaseParallelWrapper):
@@ -163,3 +174,124 @@ class ResidualActionEnv(gym.Wrapper):
         info["expert_action"] = e.astype(np.float32)
         info["applied_action"] = applied.astype(np.float32)
         return self._extend(obs), reward, term, trunc, info
+
+
+# ----------------------------------------------------------------------------- safety
+def _safety_config(safety) -> SafetyConfig:
+    safety = SafetyConfig() if safety is None else safety
+    if not isinstance(safety, SafetyConfig):
+        raise TypeError(f"safety must be a vapf_env.config.SafetyConfig, got {type(safety).__name__}")
+    return safety
+
+
+def safe_actions(state, actions: np.ndarray, safety: SafetyConfig, a_max: float):
+    """(normalised actions ``(B, N, 3)``, intervened ``(B, N)``): ``actions`` (finite, normalised)
+    through :func:`vapf_env.safety.filter_state` as μ = action · a_max. The rows it did not filter
+    are ``actions``' own (bit for bit); a filtered row is its μ / a_max (norm ≤ 1, in the Box)."""
+    mu, hit = filter_state(state, to_accel(actions, a_max), safety)
+    out = np.array(actions, dtype=np.float64, copy=True)
+    out[hit] = mu[hit] / a_max
+    return out, hit
+
+
+class SafetyParallelEnv(BaseParallelWrapper):
+    """PettingZoo safety wrapper: the followers' actions are filtered before the env integrates them.
+
+    Args:
+        env: a :class:`vapf_env.FormationParallelEnv` itself (wrap a residual wrapper around this
+            one, not this one around it: the filter must see the applied action).
+        safety: the :class:`vapf_env.config.SafetyConfig` (default: margin 0.05 m, brake 0.7).
+
+    The spaces, observations and rewards are the env's. A filtered follower's action is replaced
+    by μ_safe / a_max; the others (and a ``leader`` agent's) reach the env unchanged.
+    ``infos[follower]["safety_intervention"]`` (bool: filtered this step),
+    ``["safety_intervention_rate"]`` (its fraction of filtered steps in this episode) and
+    ``["safe_action"]`` (float32 (3,), what the env received); :attr:`intervention_rate` is the
+    fraction of all follower-steps since construction.
+    """
+
+    def __init__(self, env, safety: SafetyConfig | None = None):
+        from .parallel import FormationParallelEnv
+
+        if not isinstance(env, FormationParallelEnv):
+            raise ValueError("SafetyParallelEnv wraps a FormationParallelEnv itself, got "
+                             f"{type(env).__name__}; put residual wrappers outside it: "
+                             "ResidualParallelEnv(SafetyParallelEnv(env), expert)")
+        super().__init__(env)
+        self.safety = _safety_config(safety)
+        self.follower_names = list(env.follower_names)
+        self.monitor = InterventionMonitor(1, len(self.follower_names))
+
+    @property
+    def intervention_rate(self) -> float:
+        return self.monitor.rate
+
+    def reset(self, seed: int | None = None, options: dict | None = None):
+        self.monitor.reset()
+        return self.env.reset(seed=seed, options=options)
+
+    def step(self, actions: dict):
+        base = self.env
+        if not base.core.started:
+            raise RuntimeError("step() called before reset()")
+        check_action_dict(actions, base.agents, base.possible_agents)
+        names = self.follower_names
+        a = np.stack([as_action(actions[n], n) for n in names])[None]
+        safe, hit = safe_actions(base.core.state, a, self.safety, base.config.a_max)
+        passed = dict(actions)
+        for i in np.nonzero(hit[0])[0].tolist():
+            passed[names[i]] = safe[0, i]
+        obs, rewards, terms, truncs, infos = base.step(passed)
+        self.monitor.record(hit)
+        rate = self.monitor.episode_rate()[0]
+        for i, n in enumerate(names):
+            infos[n]["safety_intervention"] = bool(hit[0, i])
+            infos[n]["safety_intervention_rate"] = float(rate[i])
+            infos[n]["safe_action"] = safe[0, i].astype(np.float32)
+        return obs, rewards, terms, truncs, infos
+
+
+class SafetyActionEnv(gym.Wrapper):
+    """Gymnasium safety wrapper for ``vapf_env/Formation-v0`` (centralised ``Box(-1, 1, (3N,))``).
+
+    Args: env: a Gymnasium env whose ``unwrapped`` is :class:`vapf_env.gym_env.FormationEnv`, with
+    no action-changing wrapper in between (put :class:`ResidualActionEnv` outside this one);
+    safety: the :class:`vapf_env.config.SafetyConfig`.
+
+    ``info["safety_intervention"]`` (bool ``(N,)``), ``["safety_intervention_rate"]`` (float
+    ``(N,)``, this episode) and ``["safe_action"]`` (float32 ``(3N,)``, what the env received);
+    :attr:`intervention_rate` over all follower-steps since construction.
+    """
+
+    def __init__(self, env: gym.Env, safety: SafetyConfig | None = None):
+        super().__init__(env)
+        base = env.unwrapped
+        if not hasattr(base, "core"):
+            raise ValueError(f"SafetyActionEnv needs a vapf_env FormationEnv, got {type(base).__name__}")
+        if isinstance(env, ResidualActionEnv):
+            raise ValueError("SafetyActionEnv must be inside ResidualActionEnv: "
+                             "ResidualActionEnv(SafetyActionEnv(env), expert)")
+        self.safety = _safety_config(safety)
+        self.n = base.core.num_followers
+        self.monitor = InterventionMonitor(1, self.n)
+
+    @property
+    def intervention_rate(self) -> float:
+        return self.monitor.rate
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        self.monitor.reset()
+        return self.env.reset(seed=seed, options=options)
+
+    def step(self, action):
+        base = self.env.unwrapped
+        if not base.core.started:
+            raise RuntimeError("step() called before reset()")
+        a = as_batched_actions(action, (3 * self.n,), "action").reshape(1, self.n, 3)
+        safe, hit = safe_actions(base.core.state, a, self.safety, base.config.a_max)
+        obs, reward, term, trunc, info = self.env.step(action if not hit.any() else safe.reshape(-1))
+        self.monitor.record(hit)
+        info["safety_intervention"] = hit[0].copy()
+        info["safety_intervention_rate"] = self.monitor.episode_rate()[0]
+        info["safe_action"] = safe.reshape(-1).astype(np.float32)
+        return obs, reward, term, trunc, info
