@@ -3,7 +3,8 @@
 Public entry points (docs/design.md): :func:`parallel_env` (PettingZoo), the Gymnasium id
 ``vapf_env/Formation-v0`` (``gymnasium.make``; ``gymnasium.make_vec`` gives the batched
 :class:`FormationVectorEnv`), :class:`VecFormationEnv` (SB3, needs the ``train`` extra), the residual
-wrappers of :mod:`vapf_env.wrappers` and their :class:`ResidualConfig`.
+wrappers of :mod:`vapf_env.wrappers` and their :class:`ResidualConfig`, and the opt-in safety
+filter (:mod:`vapf_env.safety`, :class:`SafetyConfig`).
 """
 
 from __future__ import annotations
@@ -15,13 +16,13 @@ from . import _layout
 _layout.install()  # a checkout: vapf_env.agents / vapf_env.train from the folders beside this one
 
 from . import laws, metrics, scenarios  # noqa: E402
-from .config import EnvConfig, Gains, ResidualConfig, RewardWeights
+from .config import EnvConfig, Gains, ResidualConfig, RewardWeights, SafetyConfig
 from .core import FormationCore, State
 from .parallel import FormationParallelEnv, parallel_env
 from .scenarios import REGISTRY, Scenario, get_scenario
 
 __version__ = "0.2.0"
-__all__ = ["EnvConfig", "Gains", "RewardWeights", "ResidualConfig", "FormationCore", "State",
+__all__ = ["EnvConfig", "Gains", "RewardWeights", "ResidualConfig", "SafetyConfig", "FormationCore", "State",
            "FormationParallelEnv", "parallel_env", "Scenario", "REGISTRY", "get_scenario", "VecFormationEnv",
            "FormationVectorEnv", "laws", "metrics", "scenarios", "wrappers"]
 

@@ -3,7 +3,7 @@
 Every run records its configuration: each dataclass here serialises to a plain
 ``dict`` (``to_dict``) and back (``from_dict``), and :class:`EnvConfig` also to
 and from JSON / YAML files. :class:`ResidualConfig` is the one recipe by which a residual
-action is added to the expert's. Every numeric field has a physical range (:data:`RANGES`) and a
+action is added to the expert's; :class:`SafetyConfig` configures the opt-in safety filter. Every numeric field has a physical range (:data:`RANGES`) and a
 type (a count is an int): anything outside is refused with a ``ValueError`` naming the field,
 instead of overflowing or turning the simulation into NaN later.
 

@@ -317,3 +317,25 @@ def test_filter_state_uses_the_state_config_and_disabled_is_identity():
     hit_floor, _, _ = collisions(low.pos, s.obstacle_center, s.obstacle_radius, s.obstacle_height,
                                  s.obstacle_active, r_drone=s.config.r_drone, floor=s.config.floor)
     assert s.config.floor and not hit_floor.any()
+
+
+def test_vapf_eval_safety_flag_is_opt_in(tmp_path, capsys):
+    import json
+
+    from train.eval import main
+
+    plain, safe = tmp_path / "plain.json", tmp_path / "safe.json"
+    assert main(["--scenario", "collinear", "--policy", "composite", "--seeds", "0", "--no-progress",
+                 "--json", str(plain)]) == 0
+    assert "interv." not in capsys.readouterr().out
+    assert main(["--scenario", "collinear", "--policy", "composite", "--seeds", "0", "--no-progress",
+                 "--json", str(safe), "--safety", "--safety-margin", "0.1"]) == 0
+    out = capsys.readouterr().out
+    assert "interv." in out and "safety filter" in out
+    (p,), (s,) = json.loads(plain.read_text()), json.loads(safe.read_text())
+    assert "safety_intervention_rate" not in p and "safety" not in p
+    assert 0.0 <= s["safety_intervention_rate"] <= 1.0 and s["safety"]["margin"] == 0.1
+    for bad, word in ((["--safety-brake", "0.5"], "needs --safety"), (["--safety", "--safety-brake", "2"], "brake")):
+        with pytest.raises(SystemExit):
+            main(["--seeds", "0", "--no-progress"] + bad)
+        assert word in capsys.readouterr().err
