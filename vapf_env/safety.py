@@ -51,6 +51,7 @@ import numpy as np
 from .config import SafetyConfig
 from .geometry import cylinder_distance, cylinder_normal
 from .laws import clip_norm, norm
+from .validation import bound_actions
 
 __all__ = ["braking_halfspace", "braking_constraints", "project", "safe_acceleration", "filter_state",
            "InterventionMonitor"]
@@ -219,7 +220,8 @@ def safe_acceleration(pos, vel, mu, center, radius, height, active, *, obstacle_
     out = mu.copy()
     if c.shape[2] == 0:
         return out, np.zeros((b, n), dtype=bool)
-    applied = clip_norm(mu, a_max)  # what the dynamics integrate
+    work = bound_actions(mu / a_max) * a_max  # a huge but finite μ keeps its direction, no overflow
+    applied = clip_norm(work, a_max)  # what the dynamics integrate
     violation = (c - (normals * applied[:, :, None, :]).sum(axis=-1)).max(axis=2)  # -inf: no constraint
     hit = violation > 0.0
     if not hit.any():
@@ -227,7 +229,7 @@ def safe_acceleration(pos, vel, mu, center, radius, height, active, *, obstacle_
     rows_n, rows_c = normals[hit], c[hit]  # (R, K, 3), (R, K)
     keep = np.isfinite(rows_c).any(axis=0)  # constraints that bind somewhere in these rows
     rows_n, rows_c = rows_n[:, keep], rows_c[:, keep]
-    x = project(mu[hit], rows_n, rows_c, a_max, iterations)
+    x = project(work[hit], rows_n, rows_c, a_max, iterations)
     left = (rows_c - (rows_n * x[:, None, :]).sum(axis=-1)).max(axis=1)
     stuck = left > INFEASIBLE_TOL * a_max
     if stuck.any():

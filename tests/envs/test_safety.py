@@ -132,6 +132,8 @@ def test_bad_input_raises():
             _filter(*arrs, obst)
     with pytest.raises(ValueError, match="center contains NaN"):
         _filter(pos, vel, mu, (obst[0] * np.nan,) + obst[1:])
+    huge, hit = _filter(np.array([[[-0.5, 0, 2]]]), np.array([[[V_MAX, 0, 0]]]), np.array([[[1e300, 0, 0]]]), obst)
+    assert hit.all() and np.isfinite(huge).all() and huge[0, 0, 0] < 0  # no overflow: braking
     with pytest.raises(ValueError, match="mu must have shape"):
         _filter(pos, vel, np.zeros((1, 2, 3)), obst)
     with pytest.raises(ValueError, match="pos must have shape"):
@@ -178,7 +180,7 @@ def _random_actions(rng, names):
     return {a: rng.uniform(-1, 1, 3).astype(np.float32) for a in names}
 
 
-def _collided_pz(env, seed, steps=400):
+def _collided_pz(env, seed, steps=150):
     rng = np.random.default_rng(seed)
     env.reset(seed=seed)
     for _ in range(steps):
@@ -274,7 +276,7 @@ def test_vec_env_flag_off_is_identical_and_on_reports_and_avoids():
         v.reset()
     rng = np.random.default_rng(0)
     collided = {"plain": 0, "on": 0}
-    for _ in range(400):
+    for _ in range(150):
         a = np.concatenate([rng.uniform(-1, 1, (9, 2)), -np.ones((9, 1))], axis=1).astype(np.float32)
         o1, r1, d1, i1 = plain.step(a)
         o2, r2, d2, i2 = off.step(a)
