@@ -258,7 +258,7 @@ def format_table(scenario: str, rows: dict[str, list[dict]]) -> str:
     their count in brackets when some are missing."""
     columns = TABLE_COLUMNS
     if any("safety_intervention_rate" in r for recs in rows.values() for r in recs):
-        columns = columns + (("safety_intervention_rate", "interv.", "{:.3f}"),)
+        columns = columns + (("safety_intervention_rate", "interv.", "{:.4f}"),)
     header = ["policy"] + [h for _, h, _ in columns]
     lines = []
     for pol, recs in rows.items():
