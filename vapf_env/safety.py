@@ -21,27 +21,30 @@ y² + 2 a_b κ y − 2 a_b D ≤ 0 for y > 0, i.e. y ≤ y* with
 and where D ≤ 0 (inside the margin, or so close that one step would cross it) y* = max(D/κ,
 −a_b·dt): d' ≥ m again after the step where that is a small correction, else a retreat at
 a_b·dt per step (a drone deep inside the margin is pushed out gently, not at a_max). This is
-the half-space n·μ ≥ c, c = (u − y*)/dt, linear in μ. The set is forward invariant:
-braking at a_b from a state that satisfies it satisfies it again after the step (semi-implicit
-Euler stops shorter than the continuous v²/2a_b), and a_max − a_b is slack for curvature and
-several constraints at once. A pair of drones i, j is one constraint on the relative motion (d =
-|p_i − p_j| − 2 r_drone, relative braking 2 a_b), split reciprocally: each drone takes
-n_ij·μ_i ≥ c_ij/2, so that the two together give n_ij·(μ_i − μ_j) ≥ c_ij.
+the half-space n·μ ≥ c, c = (u − y*)/dt, linear in μ. For one constraint the set is forward
+invariant: braking at a_b from a state that satisfies it satisfies it again after the step
+(semi-implicit Euler stops shorter than the continuous v²/2a_b), and a_max − a_b is slack for
+curvature and several constraints at once. A pair of drones i, j is one constraint on the
+relative motion (d = |p_i − p_j| − 2 r_drone, relative braking 2 a_b), split reciprocally: each
+drone takes n_ij·μ_i ≥ c_ij/2, so that the two together give n_ij·(μ_i − μ_j) ≥ c_ij.
 
-The filtered command is the Euclidean projection of μ onto the intersection of its half-spaces
-and the ball |μ| ≤ a_max (Dykstra's alternating projections, at most ``iterations`` sweeps per
-drone, converged drones frozen): the closest admissible command, so a drone is only slowed along
-the normals that need it. Where that set is empty (or the sweeps did not reach it within
-1e-3·a_max) the drone brakes with a_max along Σ_k max(c_k, 0)·n_k, its normals weighted by how
-much each demands (along the one normal where one constraint demands: "brake maximally along
-the worst normal"; braking along the single worst normal of two was measured to alternate
-between a wall and the floor and hit the floor). Half-spaces that contain the whole ball (c ≤ −a_max: far away or moving away) are
-never active, and a drone whose (norm-clipped) μ already satisfies every half-space is returned
-untouched, bit for bit.
+The filtered command is the Euclidean projection of the norm-clipped μ (what the dynamics
+integrate) onto the intersection of its half-spaces and the ball |μ| ≤ a_max (Dykstra's
+alternating projections, at most ``iterations`` sweeps per drone, converged drones frozen): the
+closest admissible command, so a drone is only slowed along the normals that need it. Where that
+set is empty (or the sweeps did not reach it within 1e-3·a_max) the drone brakes with a_max along
+Σ_k max(c_k, 0)·n_k, its normals weighted by how much each demands (along the one normal where one
+constraint demands: "brake maximally along the worst normal"; braking along the single worst
+normal of two was measured to alternate between a wall and the floor and hit the floor).
+Half-spaces that contain the whole ball (c ≤ −a_max: far away or moving away) are never active,
+and a drone whose norm-clipped μ already satisfies every half-space is returned untouched, bit
+for bit.
 
-Neglected, each on the safe side: the speed clip to v_max (it only lowers |v'|, so y and the
-displacement towards the surface), the obstacles' own acceleration (they move at constant
-velocity in every scenario). Not covered: the virtual leader (a point that collides with nothing).
+Neglected: the speed clip to v_max (it scales v' down, which only lowers an approach, so y ≤ y*
+still holds where y* ≥ 0; where it shortens a step away from the surface the predicted d' is high
+by at most a_max·dt², 2.4 mm at the defaults) and the obstacles' acceleration (they move at
+constant velocity in every scenario). Not covered: the virtual leader (a point that collides
+with nothing).
 """
 
 from __future__ import annotations
@@ -91,14 +94,25 @@ def braking_constraints(pos, vel, center, radius, height, active, *, obstacle_ve
     kappa = dt * (substeps + 1) / (2.0 * substeps)
     parts_n, parts_c = [], []
     if radius.shape[1]:
+        m = radius.shape[1]
         d = cylinder_distance(pos, center, radius, height)
         d -= r_drone
-        nrm = cylinder_normal(pos, center, radius, height)  # (B, N, M, 3)
         w = vel[:, :, None, :] if obstacle_vel is None else vel[:, :, None, :] - obstacle_vel[:, None, :, :]
-        u = -(nrm * w).sum(axis=-1)
-        c = braking_halfspace(d, u, dt=dt, kappa=kappa, a_brake=a_b, margin=margin)
+        w = np.broadcast_to(w, (b, n, m, 3))
+        # c grows with the approach speed u = −n·w ≤ |w|: a cylinder that cannot bind at u = |w|
+        # never binds, and only the others need their normals
+        near = active[:, None, :] & (braking_halfspace(d, norm(w), dt=dt, kappa=kappa, a_brake=a_b,
+                                                       margin=margin) > -a_max)
+        nrm, c = np.zeros((b, n, m, 3)), np.full((b, n, m), -np.inf)
+        if near.any():
+            bi, ni, mi = np.nonzero(near)
+            sel = cylinder_normal(pos[bi, ni][:, None], center[bi, mi][:, None], radius[bi, mi][:, None],
+                                  height[bi, mi][:, None])[:, 0, 0]  # (K, 3)
+            nrm[bi, ni, mi] = sel
+            c[bi, ni, mi] = braking_halfspace(d[bi, ni, mi], -(sel * w[bi, ni, mi]).sum(axis=-1), dt=dt,
+                                              kappa=kappa, a_brake=a_b, margin=margin)
         parts_n.append(nrm)
-        parts_c.append(np.where(active[:, None, :], c, -np.inf))
+        parts_c.append(c)
     if floor:
         up = np.zeros((b, n, 1, 3))
         up[..., 2] = 1.0
