@@ -73,6 +73,20 @@ def test_diving_at_the_floor_and_at_another_drone_stop_before_contact():
     assert not hit.any()  # pairs=False: the drones are not each other's obstacles
 
 
+def test_a_cylinder_moving_at_a_hovering_drone_is_escaped():
+    """The relative velocity counts: the obstacle comes at 1.5 m/s, the drone commanded to hover."""
+    center, radius, height, active = _cyl(x=-3.0)
+    ovel = np.array([[[1.5, 0.0, 0.0]]])
+    pos, vel = np.array([[[0.0, 0.3, 2.0]]]), np.zeros((1, 1, 3))
+    worst = np.inf
+    for _ in range(300):
+        mu, _ = _filter(pos, vel, np.zeros((1, 1, 3)), (center, radius, height, active), obstacle_vel=ovel)
+        pos, vel, _ = integrate(pos, vel, mu, dt=DT, a_max=A_MAX, v_max=V_MAX)
+        center = center + ovel * DT  # the core's obstacle motion
+        worst = min(worst, float(_clearance(pos, (center, radius, height)).min()))
+    assert worst >= 0.05 - 1e-3 and vel[0, 0, 0] > 1.0  # it flies ahead of the cylinder (or beside it)
+
+
 def test_away_or_far_is_untouched_bit_for_bit_and_the_mask_is_right():
     obst = _cyl(b=1)
     # lane of 4 drones: flying at the cylinder near it, flying away next to it, far away at full
@@ -213,6 +227,18 @@ def test_parallel_wrapper_off_is_the_env_and_on_reports_and_avoids():
     safe = sum(_collided_pz(env, s) for s in range(3))
     assert unsafe == 3 and safe == 0
     assert 0.0 < env.intervention_rate < 1.0
+
+
+def test_parallel_wrapper_passes_a_leader_agent_through():
+    env = SafetyParallelEnv(vapf_env.parallel_env("random", leader="agent"))
+    env.reset(seed=0)
+    acts = {a: np.array([0.0, 0.0, -1.0], np.float32) for a in env.agents}
+    for _ in range(100):
+        _, _, terms, truncs, infos = env.step(acts)
+        assert "safety_intervention" not in infos["leader"] and "safety_intervention" in infos["follower_0"]
+        if any(terms.values()) or any(truncs.values()):
+            break
+    assert env.unwrapped.core.metrics.collisions[0] == 0
 
 
 def _expert():
