@@ -22,8 +22,10 @@ Safety wrappers (:class:`SafetyParallelEnv`, :class:`SafetyActionEnv`; the SB3 V
 ``VecFormationEnv(..., safety=SafetyConfig())``): the action that reaches the env is filtered by
 :func:`vapf_env.safety.filter_state` (docs/design.md, "Safety filter"). They wrap the base env
 directly, so that a residual wrapper goes outside and the filter acts on the composed, applied
-action: ``ResidualParallelEnv(SafetyParallelEnv(env), expert)``. Nothing is filtered unless an env
-is wrapped (and ``SafetyConfig(enabled=False)`` passes the actions through unchanged).
+action: ``ResidualParallelEnv(SafetyParallelEnv(env), expert)`` (the residual penalty stays that of
+the composed action; ``applied_action`` and ``safe_action`` in the info show both). Nothing is
+filtered unless an env is wrapped (and ``SafetyConfig(enabled=False)`` passes the actions through
+unchanged).
 """
 
 from __future__ import annotations
