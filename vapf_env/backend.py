@@ -110,6 +110,11 @@ class Backend:
         int8 each."""
         raise NotImplementedError
 
+    def leader_aim(self, p_l, p_t, v_t, field: ObstacleField, labels, latch, margin):
+        """:func:`vapf_env.clusters.leader_aim`: the point ``(B, 3)`` the composite leader's attraction
+        pulls it to."""
+        raise NotImplementedError
+
     def follower_cluster_latch(self, p, p_l, p_t, v_t, field: ObstacleField, memory, leader_memory, gains, *,
                                trigger=None):
         """:func:`vapf_env.clusters.follower_cluster_latch`: (the followers' latch and cluster memory
@@ -183,6 +188,7 @@ class NumpyBackend(Backend):
     leader_control = staticmethod(laws.leader_control)
     any_inside = staticmethod(laws.any_inside)
     leader_cluster_latch = staticmethod(clusters.leader_cluster_latch)
+    leader_aim = staticmethod(clusters.leader_aim)
     stall_step = staticmethod(laws.stall_step)
     cluster_leader_field = staticmethod(clusters.leader_field)
     follower_cluster_latch = staticmethod(clusters.follower_cluster_latch)
@@ -335,6 +341,8 @@ class NumbaBackend(Backend):
             f = self.kernel_field(field, b)
             latch, memory = self.leader_cluster_latch(p_l, p_t, v_t, field, latch, gains,
                                                       trigger=escape if escapes else None, grow=grow, labels=labels)
+            p_t = self.leader_aim(p_l, p_t, v_t, field, labels, latch,
+                                  0.5 * (clusters.CLUSTER_WIDTH * gains.r_a) - grow)
         vortex = mode != "conventional"
         work = arrays.LeaderArrays(np.empty((b, 1, 3)), np.empty((b, 1, 3)), np.empty((b, 1, 3)),
                                    np.empty((b, 1, m), dtype=bool))
@@ -404,10 +412,12 @@ class NumbaBackend(Backend):
                         float(gains.delta0), a, grow)
         return ObstacleField(f[0], a, f[2], f[3], f[4]), grow, labels
 
-    def _cluster_latch(self, p, goal, origin, field, memory, shared, trigger, gains, margin, labels=None):
+    def _cluster_latch(self, p, goal, origin, field, memory, shared, trigger, gains, margin, labels=None,
+                       switch=-1.0):
         """The cluster kernel on agents ``p`` going to ``goal`` ``(B, 3)`` shifted by their offsets from
         ``origin`` ``(B, 3)`` (None: not shifted); ``margin`` a number or ``(B, M)`` [m]; ``labels`` the
-        clusters (None: ``field``'s)."""
+        clusters (None: ``field``'s); ``switch`` [m] the leader's clusters.switch_side margin (negative:
+        none, the followers')."""
         p = _points(p)
         b, a = p.shape[:2]
         exact = self._nb.exact
@@ -421,7 +431,8 @@ class NumbaBackend(Backend):
             labels = self._labels(f, gains.delta0, width)
         origin = np.empty((b, 0)) if origin is None else exact(origin, (b, 3))
         self._nb.launch(self._clusters.cluster_latch, b, p, exact(goal, (b, 3)), origin, f, labels,
-                        exact(memory, (b, a, m), np.int8), shared, trig, (float(gains.delta0), float(width)),
+                        exact(memory, (b, a, m), np.int8), shared, trig,
+                        (float(gains.delta0), float(width), float(switch)),
                         exact(margin, (b, m)), out, latch, switched)
         return latch, out, switched
 
@@ -436,8 +447,23 @@ class NumbaBackend(Backend):
                                             None if trigger is None else np.asarray(trigger, dtype=bool)[:, None],
                                             gains, half if grow is None else half - grow,
                                             None if labels is None else self._nb.exact(labels, (b, np.shape(field.a)[1]),
-                                                                                        np.int64))
+                                                                                        np.int64),
+                                            switch=clusters.SWITCH_MARGIN * gains.r_a)
         return latch[:, 0], out[:, 0]
+
+    def leader_aim(self, p_l, p_t, v_t, field, labels, latch, margin):
+        p_l = np.asarray(p_l, dtype=np.float64)
+        b = p_l.shape[0]
+        exact = self._nb.exact
+        f = self.kernel_field(field, b)
+        m = f[0].shape[1]
+        p_t = exact(p_t, (b, 3))
+        goal = clusters.leader_goal(p_t, exact(v_t, (b, 3)))
+        aim = np.empty((b, 3))
+        self._nb.launch(self._clusters.leader_aim, b, exact(p_l, (b, 3))[:, None], p_t, goal, f,
+                        exact(labels, (b, m), np.int64), exact(latch, (b, m), np.int8)[:, None],
+                        exact(margin, (b, m)), aim)
+        return aim
 
     def follower_cluster_latch(self, p, p_l, p_t, v_t, field, memory, leader_memory, gains, *, trigger=None):
         p = _points(p)

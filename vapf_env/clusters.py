@@ -27,7 +27,8 @@ import numpy as np
 from . import laws
 
 __all__ = ["CLUSTER_WIDTH", "LOOKAHEAD", "CLUSTER_INFLATE", "cluster_field", "leader_field", "Strip", "cluster_labels", "same_cluster", "strip", "decide",
-           "remember", "leader_goal", "follower_goal", "leader_cluster_latch", "follower_cluster_latch"]
+           "remember", "leader_goal", "follower_goal", "leader_cluster_latch", "follower_cluster_latch",
+           "SWITCH_MARGIN", "pseudo_angle", "leader_aim"]
 
 #: the formation's width in units of r_a: envelopes closer than this (or whose influence regions
 #: overlap) form one cluster; the leader keeps half of it clear of a cluster on its side
@@ -37,6 +38,9 @@ LOOKAHEAD = 2.0
 #: the virtual leader avoids the members of a cluster of two or more with their envelopes inflated
 #: by this many r_a (:func:`leader_field`)
 CLUSTER_INFLATE = 0.8
+#: the composite leader switches the side it keeps for a single obstacle still ahead of it when the other
+#: side needs less sideways shift by more than this many r_a (:func:`leader_cluster_latch`)
+SWITCH_MARGIN = 0.05
 
 
 def cluster_labels(field: laws.ObstacleField, delta0: float, width: float) -> np.ndarray:
@@ -81,7 +85,8 @@ class Strip(NamedTuple):
     between the agent and its goal; front: how far ahead along the line the nearest member's
     widened envelope begins (x_j − R_j; −inf where no member lies along the line); gated: the
     cluster blocks the line by the same test, but for a single cylinder with its own envelope
-    (no margin): where it does not, the rotational term is off (:func:`gate`)."""
+    (no margin): where it does not, the rotational term is off (:func:`gate`); ahead: every member
+    of the cluster has its centre ahead of the agent along the line (x_j > 0)."""
 
     left: np.ndarray
     right: np.ndarray
@@ -90,6 +95,7 @@ class Strip(NamedTuple):
     blocked: np.ndarray
     front: np.ndarray
     gated: np.ndarray
+    ahead: np.ndarray
 
 
 def strip(p, goal, field: laws.ObstacleField, same: np.ndarray, margin: float) -> Strip:
@@ -132,8 +138,9 @@ def strip(p, goal, field: laws.ObstacleField, same: np.ndarray, margin: float) -
     own = act & (x > -r0) & (x < dist[:, :, None] + r0) & (np.abs(y) < r0)
     single = (same.sum(axis=2) == 1)[:, None, :]
     gated = np.where(single, (s & own[:, :, None, :]).any(axis=3), blocked)
+    ahead = (~s | (x > 0)[:, :, None, :]).all(axis=3)
     return Strip(most(left_j), most(right_j), most(over_j), np.where(under_ok, most(under_j), np.inf), blocked,
-                 front, gated)
+                 front, gated, ahead)
 
 
 def decide(st: Strip) -> np.ndarray:
@@ -165,6 +172,110 @@ def remember(memory, inside, delta, same, decision, blocked):
     keep = (remembered != laws.LATCH_NONE) & (in_cluster | blocked)
     out = np.where(keep, remembered, np.where(in_cluster, decision, laws.LATCH_NONE))
     return out.astype(np.int8), in_cluster
+
+
+def switch_side(memory, decision, st: Strip, single, margin: float):
+    """The leader's memory after it re-decides the horizontal side of a single obstacle still ahead of
+    it (``st.ahead``; ``single`` ``(B, 1, M)`` bool: the obstacle is a cluster of one): a kept side
+    round it (not one an escape set) becomes the other side where :func:`decide` now takes that side
+    and it needs less sideways shift by more than ``margin`` [m]. A moving target turns the line to
+    the goal while the leader approaches: the side decided on entry may then be the long way round
+    (measured on ``paper``). Clusters of two or more keep their side (switching inside one was
+    measured to lead the leader into its gaps: `random` seed 244). All arrays ``(B, A, M)``."""
+    code = memory & laws.LATCH_CODE
+    kept_h = (code == laws.LATCH_H_POS) | (code == laws.LATCH_H_NEG)
+    new_h = (decision == laws.LATCH_H_POS) | (decision == laws.LATCH_H_NEG)
+    need_kept = np.where(code == laws.LATCH_H_NEG, st.left, st.right)
+    need_new = np.where(decision == laws.LATCH_H_NEG, st.left, st.right)
+    flip = (kept_h & new_h & (decision != memory) & ((memory & laws.LATCH_ESCAPED) == 0) & st.ahead
+            & single & (need_new + margin < need_kept))
+    return np.where(flip, decision, memory).astype(np.int8)
+
+
+def pseudo_angle(cx, cy):
+    """A monotone stand-in for ``atan2(cy, cx)`` on (−π, π] (−2 < value ≤ 2; 2 is π), from one
+    division: it orders directions as their angles do, with the same arithmetic in the numba twin."""
+    p = 1.0 - cx / (np.abs(cx) + np.abs(cy))
+    return np.where(cy < 0, -p, p)
+
+
+def leader_aim(p_l, p_t, v_t, field: laws.ObstacleField, labels, latch, margin):
+    """The point ``(B, 3)`` the composite leader's attraction pulls it to: the target ``p_t``, turned
+    horizontally about the leader onto the tangent of the nearest cluster it is latched to go round
+    (docs/design.md, "Cluster sense"), so that it heads for the cluster's edge instead of into a pocket.
+
+    For each obstacle ``j`` with a horizontal code in ``latch`` (the gated latch, ``(B, M)``: a
+    cluster whose way is clear carries LATCH_PASS and is not steered for) that lies along the line to
+    the goal (−R_j < x_j < |goal − p_l| + R_j, R_j = a_j + margin_j for a cluster of two or more, a_j
+    for a single obstacle), the tangent direction from the leader to the circle of radius R_j on the
+    latched side (left of it for H−, right for H+; straight across where the leader is within R_j).
+    The cluster of the nearest such circle (smallest |c_j − p_l| − R_j) is steered for: the direction
+    that turns furthest to its side (at most straight back), where it turns away from the goal's
+    direction at all. A cluster with the goal inside one of its circles is not steered for (the goal
+    lies among its members: the vortex alone takes the leader there). The turned point keeps the
+    target's horizontal distance and height. ``p_l``, ``p_t``, ``v_t`` ``(B, 3)``; ``field`` the
+    envelopes the leader avoids, ``labels`` ``(B, M)`` their clusters, ``margin`` ``(B, M)`` [m]."""
+    goal = leader_goal(p_t, v_t)
+    gx = goal[:, 0] - p_l[:, 0]
+    gy = goal[:, 1] - p_l[:, 1]
+    dist = np.sqrt(gx * gx + gy * gy)
+    ok = dist > 1e-9
+    ux = np.where(ok, gx / np.where(ok, dist, 1.0), 1.0)
+    uy = np.where(ok, gy / np.where(ok, dist, 1.0), 0.0)
+    rx = field.center[..., 0] - p_l[:, None, 0]
+    ry = field.center[..., 1] - p_l[:, None, 1]
+    x = rx * ux[:, None] + ry * uy[:, None]
+    y = ux[:, None] * ry - uy[:, None] * rx
+    d = np.sqrt(x * x + y * y)
+    same = same_cluster(labels)
+    single = same.sum(axis=2) == 1
+    r = np.where(single, field.a, field.a + margin)
+    act = np.asarray(field.active, dtype=bool)
+    code = np.asarray(latch) & laws.LATCH_CODE
+    along = act & (x > -r) & (x < dist[:, None] + r) & (d > 0)
+    hx = goal[:, None, 0] - field.center[..., 0]
+    hy = goal[:, None, 1] - field.center[..., 1]
+    goal_in = act & ~single & (np.sqrt(hx * hx + hy * hy) < r)
+    enclosed = (same & goal_in[:, None, :]).any(axis=2)
+    left = along & (code == laws.LATCH_H_NEG) & ~enclosed
+    right = along & (code == laws.LATCH_H_POS) & ~enclosed
+    steer = left | right
+    # the tangent directions in the line's frame: the unit vector to the centre turned by ±α,
+    # sin α = R/d (α = 90° within R)
+    dd = np.where(d > 0, d, 1.0)
+    ex, ey = x / dd, y / dd
+    wide = d > r
+    sa = np.where(wide, r / dd, 1.0)
+    ca = np.where(wide, np.sqrt(np.maximum(d * d - r * r, 0.0)) / dd, 0.0)
+    lx, ly = ex * ca - ey * sa, ex * sa + ey * ca  # turned left (+α)
+    qx, qy = ex * ca + ey * sa, ey * ca - ex * sa  # turned right (−α)
+    # past straight back: clamp to straight back
+    back_l = (ey >= 0) & (ly < 0)
+    back_r = (ey <= 0) & (qy > 0)
+    cx = np.where(left, np.where(back_l, -1.0, lx), np.where(back_r, -1.0, qx))
+    cy = np.where(left, np.where(back_l, 0.0, ly), np.where(back_r, 0.0, qy))
+    cx = np.where(steer, cx, 1.0)  # (entries not steered for: any unit vector)
+    cy = np.where(steer, cy, 0.0)
+    ang = pseudo_angle(cx, np.where(left, cy, -cy))  # the turn towards the side, larger is further
+    front = np.where(steer, d - r, np.inf)
+    near = front.argmin(axis=1)
+    has = np.take_along_axis(front, near[:, None], axis=1)[:, 0] < np.inf
+    mine = steer & (labels == np.take_along_axis(labels, near[:, None], axis=1))
+    key = np.where(mine, ang, -np.inf)
+    pick = key.argmax(axis=1)
+    best = np.take_along_axis(key, pick[:, None], axis=1)[:, 0]
+    apply = has & ok & (best > 0)
+    bx = np.take_along_axis(cx, pick[:, None], axis=1)[:, 0]
+    by = np.take_along_axis(cy, pick[:, None], axis=1)[:, 0]
+    tx = p_t[:, 0] - p_l[:, 0]
+    ty = p_t[:, 1] - p_l[:, 1]
+    length = np.sqrt(tx * tx + ty * ty)
+    wx = bx * ux - by * uy
+    wy = bx * uy + by * ux
+    aim = p_t.copy()
+    aim[:, 0] = np.where(apply, p_l[:, 0] + length * wx, p_t[:, 0])
+    aim[:, 1] = np.where(apply, p_l[:, 1] + length * wy, p_t[:, 1])
+    return aim
 
 
 def _escape(memory, in_cluster, trigger):
@@ -251,7 +362,9 @@ def leader_cluster_latch(p_l, p_t, v_t, field: laws.ObstacleField, memory, gains
     inside = np.asarray(field.active, dtype=bool)[:, None, :] & (delta < gains.delta0)
     margin = 0.5 * width if grow is None else 0.5 * width - grow
     st = strip(p, leader_goal(p_t, v_t)[:, None, :], field, same, margin)
-    out, in_cluster = remember(memory[:, None, :], inside, delta, same, decide(st), st.blocked)
+    decision = decide(st)
+    out, in_cluster = remember(memory[:, None, :], inside, delta, same, decision, st.blocked)
+    out = switch_side(out, decision, st, (same.sum(axis=2) == 1)[:, None, :], SWITCH_MARGIN * gains.r_a)
     out, _ = _escape(out, in_cluster, None if trigger is None else np.asarray(trigger, dtype=bool)[:, None])
     return gate(out, in_cluster, st.gated)[:, 0], out[:, 0]
 

@@ -474,7 +474,11 @@ def leader_control(mode: str, p_l, v_l, p_t, v_t, field: ObstacleField, latch, g
         field, grow, labels = clusters.leader_field(field, gains, clusters.leader_goal(p_t, v_t))
         latch, memory = clusters.leader_cluster_latch(p_l, p_t, v_t, field, latch, gains,
                                                       trigger=escape if escapes else None, grow=grow, labels=labels)
-    f_l, f_a = leader_force(p_l, v_l, p_t, v_t, gains, with_lean=True)
+    aim = p_t
+    if mode == "composite":  # pulled towards the edge of the cluster it goes round
+        aim = clusters.leader_aim(p_l, p_t, v_t, field, labels, latch,
+                                  0.5 * (clusters.CLUSTER_WIDTH * gains.r_a) - grow)
+    f_l, f_a = leader_force(p_l, v_l, aim, v_t, gains, with_lean=True)
     mu, latch, inside = avoidance(p_l[:, None], v_l[:, None], f_l[:, None], field, latch[:, None], gains,
                                   floor=floor, r_drone=r_drone, floor_length=floor_length,
                                   vortex=mode != "conventional", min_speed=min_speed,

@@ -129,21 +129,22 @@ def test_escape_latch_switches_deterministically():
     assert not none.any() and not escaped.any()  # nothing latched: nothing to switch
 
 
-def test_the_stall_escape_frees_pockets_and_is_counted():
+def test_the_cluster_sense_frees_pockets_and_the_stall_escape_is_counted():
     """`pocket` seeds 0–9: the paper's law is trapped in every pocket (stalls, or collides); the
-    composite law (the cluster sense with its stall escape) stalls far less and succeeds in some, the
-    metric counts its escape triggers and the expert the follower latches it switched, and it is
-    deterministic."""
+    composite law (the cluster sense, the leader pulled to the cluster's edge) never stalls there
+    and always succeeds. `random` seeds 358, 482 and 366 (found by searching 0–499): the composite's
+    stall escape triggers (the metric counts the triggers, the expert the follower latches it
+    switched) and every episode still succeeds. Both deterministic."""
     seeds = list(range(10))
     paper, _ = rollout("pocket", CompositePaperVAPF(), seeds)
-    expert = CompositeVAPF()
-    new, _ = rollout("pocket", expert, seeds)
-    again, _ = rollout("pocket", CompositeVAPF(), seeds)
-    assert json.dumps(new) == json.dumps(again)  # (NaN-safe equality)
+    new, _ = rollout("pocket", CompositeVAPF(), seeds)
     assert not any(r["success"] for r in paper) and sum(r["local_minima"] > 0 for r in paper) >= 8
-    assert sum(r["local_minima"] for r in new) < sum(r["local_minima"] for r in paper) / 4
-    assert sum(r["success"] for r in new) >= 3
-    assert sum(r["stall_escapes"] > 0 for r in new) >= 8
+    assert all(r["success"] and r["local_minima"] == 0 and r["collisions"] == 0 for r in new)
+    expert = CompositeVAPF()
+    escaped, _ = rollout("random", expert, [358, 482, 366])
+    again, _ = rollout("random", CompositeVAPF(), [358, 482, 366])
+    assert json.dumps(escaped) == json.dumps(again)  # (NaN-safe equality)
+    assert all(r["stall_escapes"] > 0 and r["success"] and r["collisions"] == 0 for r in escaped)
     assert expert.escapes is not None and expert.escapes.sum() > 0
 
 

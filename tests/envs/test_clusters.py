@@ -143,12 +143,13 @@ def _shared_differs(policy, scenario):
 def test_the_formation_passes_each_cluster_on_one_side():
     """On `paper` and at a `wall`: where a follower and the leader are both in the region of one
     obstacle, the paper's law latches opposite senses for many of those follower-steps (the triangle
-    splits); the cluster sense for almost none."""
+    splits); the cluster sense for almost none (on `paper` 10 of 479, 2 %: where the leader switches the
+    side of a cylinder its target turned away from, followers already in its region deviate)."""
     for scenario in ("paper", "wall"):
         both_p, differ_p = _shared_differs("composite-paper", scenario)
         both_c, differ_c = _shared_differs("composite", scenario)
         assert differ_p > 0.1 * both_p
-        assert both_c > 50 and differ_c <= 0.02 * both_c
+        assert both_c > 50 and differ_c <= 0.03 * both_c
 
 
 @pytest.mark.skipif("numba" not in available_backends(), reason="numba not installed")
@@ -183,3 +184,79 @@ def test_cluster_kernel_equals_numpy(seed):
         for w, g in zip(want, got):
             assert np.array_equal(w, g)
     assert {laws.LATCH_PASS, laws.LATCH_NONE} <= seen and len(seen) >= 4
+
+
+def _aim(p, target, field, latch):
+    """The composite leader's aim at ``p`` for a static ``target`` with ``latch`` (no growth)."""
+    labels = clusters.cluster_labels(field, G.delta0, WIDTH)
+    m = field.center.shape[1]
+    margin = np.full((1, m), 0.5 * WIDTH)
+    return clusters.leader_aim(np.array([p], float), np.array([target], float), np.zeros((1, 3)), field, labels,
+                               np.array([latch], np.int8), margin)[0]
+
+
+def test_the_leader_is_pulled_to_the_edge_of_the_cluster_it_goes_round():
+    """A wall across the route: latched to go right (H+) the aim turns right of the wall's lowest
+    member's circle (radius envelope + half the formation's width), keeping the target's distance and
+    height; mirrored for H−; nothing latched, or the way clear (LATCH_PASS), leaves the target; a
+    cluster with the goal inside one of its circles is not steered for."""
+    ys = np.arange(-1.0, 4.01, 0.9)
+    wall = _field([(5.0, y, 1.5) for y in ys])
+    p, target = np.array([2.0, 0.0, 1.5]), np.array([12.0, 0.0, 1.7])
+    m = len(ys)
+    aim = _aim(p, target, wall, [laws.LATCH_H_POS] * m)
+    assert np.isclose(np.linalg.norm(aim[:2] - p[:2]), 10.0) and aim[2] == target[2]
+    # the tangent to the circle round the member at y = −1 (right is −y): its side of the line
+    # from the leader through the aim leaves that circle just outside, and every other member too
+    r = wall.a[0, 0] + 0.5 * WIDTH
+    u = (aim[:2] - p[:2]) / np.linalg.norm(aim[:2] - p[:2])
+    for c in wall.center[0, :, :2]:
+        rel = c - p[:2]
+        cross = u[0] * rel[1] - u[1] * rel[0]  # > 0: the member is left of the leader's heading
+        assert cross >= r - 1e-9
+    assert np.isclose(min(u[0] * (c - p[:2])[1] - u[1] * (c - p[:2])[0] for c in wall.center[0, :, :2]), r)
+    left = _aim(p, target, wall, [laws.LATCH_H_NEG] * m)
+    assert left[1] > 0 > aim[1]
+    assert np.array_equal(_aim(p, target, wall, [0] * m), target)
+    assert np.array_equal(_aim(p, target, wall, [laws.LATCH_PASS] * m), target)
+    inside = np.array([5.0, 0.5, 1.5])  # the goal in the wall's circles: the vortex alone
+    assert np.array_equal(_aim(p, inside, wall, [laws.LATCH_H_POS] * m), inside)
+
+
+def test_the_leader_switches_the_side_of_a_single_cylinder_the_target_turned_away_from():
+    """The side of a single cylinder still ahead is re-decided: kept "left" (H−) it becomes "right"
+    (H+) once right is shorter by more than SWITCH_MARGIN · r_a; a cylinder beside the leader keeps
+    its side, and so does a cluster of two or more."""
+    one = _field([(5.0, 0.3, 1.5)])  # left of the line: right is shorter
+    _, memory = _one((3.0, 0.0, 1.5), (12.0, 0.0, 1.5), one, [laws.LATCH_H_NEG])
+    assert memory.tolist() == [[laws.LATCH_H_POS]]
+    _, memory = _one((5.2, -1.2, 1.5), (12.0, -1.2, 1.5), one, [laws.LATCH_H_NEG])  # beside: kept
+    assert memory.tolist() == [[laws.LATCH_H_NEG]]
+    pair = _field([(5.0, 0.3, 1.5), (5.0, 1.0, 1.5)])
+    _, memory = _one((3.0, 0.0, 1.5), (12.0, 0.0, 1.5), pair, [laws.LATCH_H_NEG] * 2)
+    assert memory.tolist() == [[laws.LATCH_H_NEG] * 2]
+    tie = _field([(5.0, 0.001, 1.5)])  # right shorter by less than the margin: kept
+    _, memory = _one((3.0, 0.0, 1.5), (12.0, 0.0, 1.5), tie, [laws.LATCH_H_NEG])
+    assert memory.tolist() == [[laws.LATCH_H_NEG]]
+
+
+@pytest.mark.skipif("numba" not in available_backends(), reason="numba not installed")
+@pytest.mark.parametrize("seed", range(4))
+def test_aim_kernel_equals_numpy(seed):
+    """clusters.leader_aim and its numba kernel bit for bit, over random fields, latches (with flags
+    and LATCH_PASS) and margins, including leaders within a circle and goals among the members."""
+    rng = np.random.default_rng(100 + seed)
+    b, m = 64, 7
+    c = rng.uniform(-3, 3, (b, m, 3))
+    field = laws.obstacle_field(c, rng.uniform(0.2, 1.0, (b, m)), rng.uniform(0.3, 3.0, (b, m)),
+                                rng.random((b, m)) < 0.85, r_drone=0.1, floor=True)
+    labels = clusters.cluster_labels(field, G.delta0, WIDTH)
+    codes = np.array([0, 1, 2, 3, 5, 9, 10], np.int8)
+    latch = codes[rng.integers(0, len(codes), (b, m))]
+    pl, pt, vt = rng.uniform(-4, 4, (b, 3)), rng.uniform(-6, 6, (b, 3)), rng.normal(size=(b, 3))
+    pt[:8] = c[:8, 0] + 0.1  # goals among the members
+    margin = rng.uniform(0.0, 1.2, (b, m))
+    want = clusters.leader_aim(pl, pt, vt, field, labels, latch, margin)
+    got = resolve("numba").leader_aim(pl, pt, vt, field, labels, latch, margin)
+    assert np.array_equal(want, got)
+    assert (want != pt).any(axis=1).sum() > b // 4  # many lanes steered

@@ -121,13 +121,16 @@ def test_leader_control_all_modes(undamped_sense, backend):
             keep_vertical, escapes = laws.law_options(mode)
             start = memory = latch
             used = field
+            aim = t
             if mode == "composite":
                 used, grow, labels = clusters.leader_field(field, g, clusters.leader_goal(t, np.zeros((b, 3))))
                 start, memory = clusters.leader_cluster_latch(p, t, np.zeros((b, 3)), used, latch, g, trigger=escape,
                                                               grow=grow, labels=labels)
+                aim = clusters.leader_aim(p, t, np.zeros((b, 3)), used, labels, start,
+                                          0.5 * (clusters.CLUSTER_WIDTH * g.r_a) - grow)
             elif escapes and escape is not None:
                 start = laws.escape_latch(latch[:, None], escape[:, None])[0][:, 0]
-            f_l, f_a = laws.leader_force(p, v, t, np.zeros((b, 3)), g, with_lean=True)
+            f_l, f_a = laws.leader_force(p, v, aim, np.zeros((b, 3)), g, with_lean=True)
             mu2, l2, i2 = laws.avoidance(p[:, None], v[:, None], f_l[:, None], used, start[:, None], g,
                                          vortex=mode != "conventional", keep_vertical=keep_vertical,
                                          lean=f_a[:, None] if undamped_sense else None, **kw)
@@ -377,11 +380,12 @@ def test_inside_any_kernel_equals_numpy(backend):
     assert np.any(hits) and not np.all(hits)
 
 
-@pytest.mark.parametrize("scenario,steps,expert", [("forest", 60, "composite"), ("pocket", 700, "composite"),
-                                                   ("wall", 500, "composite")])
+@pytest.mark.parametrize("scenario,steps,expert", [("forest", 60, "composite"), ("pocket", 400, "composite"),
+                                                   ("random", 800, "composite"), ("wall", 500, "composite")])
 def test_core_rollout_numba_equals_numpy(scenario, steps, expert, backend):
-    """A whole core + expert rollout with the backend equals the numpy one to rounding (in a pocket
-    through the stall escapes of the followers and the leader; at a wall through the cluster sense)."""
+    """A whole core + expert rollout with the backend equals the numpy one to rounding (on `random`
+    seeds 358, 482, 366 and 244 through the stall escapes of the followers and the leader; in a pocket
+    and at a wall through the cluster sense and the leader's aim)."""
     from agents import EXPERTS
     from vapf_env.core import FormationCore
 
@@ -389,7 +393,11 @@ def test_core_rollout_numba_equals_numpy(scenario, steps, expert, backend):
         with use_backend(be):  # the expert's backend
             ex = EXPERTS[expert]()
             core = FormationCore(scenario, num_envs=4, backend=be, leader=ex.leader_mode)
-            core.reset(seed=2)
+            if scenario == "random":  # lanes whose stall escapes trigger (searched over seeds 0–499)
+                core.seed_lanes([358, 482, 366, 244])
+                core.reset()
+            else:
+                core.reset(seed=2)
             out = []
             for _ in range(steps):
                 res = core.step(ex(core.state) * core.config.a_max)
@@ -407,7 +415,7 @@ def test_core_rollout_numba_equals_numpy(scenario, steps, expert, backend):
         np.testing.assert_allclose(ma[k], mb[k], rtol=1e-9, atol=1e-9, equal_nan=True)
     if scenario == "wall":
         assert sum(ll.any() for _, _, _, ll in a) > 100  # the leader remembers a side for the wall
-    if scenario == "pocket":
+    if scenario == "random":
         assert ma["stall_escapes"].sum() > 0
         assert any((ll & laws.LATCH_ESCAPED).any() for _, _, _, ll in a)  # the leader escaped
         assert any((l & laws.LATCH_ESCAPED).any() for _, _, l, _ in a)  # and a follower

@@ -131,13 +131,14 @@ def cluster_latch(p, goal, origin, field, labels_all, memory, shared, trigger, c
     from ``origin`` ``(B, 3)`` (clusters.follower_goal; ``(B, 0)``: not shifted), the clusters ``labels_all`` ``(B, M)``
     (:func:`cluster_labels` of ``field``), their memory ``(B, A, M)`` int8 and
     stall-escape ``trigger`` ``(B, A)`` bool (``(B, 0)``: none), ``field`` an ObstacleField, ``c`` =
-    (delta0, width) [m], ``margins`` ``(B, M)`` [m] the strip's margin of each obstacle. Writes the
+    (delta0, width [m], switch [m]: the leader's clusters.switch_side margin, negative for none),
+    ``margins`` ``(B, M)`` [m] the strip's margin of each obstacle. Writes the
     new memory into ``out`` ``(B, A, M)``, the latch the avoidance law applies (clusters.gate) into
     ``latch_out`` and the agents an escape switched into ``switched`` ``(B, A)``. Each cluster's aggregates (the reference's maxima
     over its members along the line, or over all its members) are gathered in one pass over the
     obstacles, by label."""
     center, ax, bx, active, under = field  # an ObstacleField
-    delta0, width = c
+    delta0, width, switch = c
     na = p.shape[1]
     nm = center.shape[1]
     use_shared = shared.shape[1] == nm and nm > 0
@@ -150,6 +151,7 @@ def cluster_latch(p, goal, origin, field, labels_all, memory, shared, trigger, c
     any_along = np.empty(nm, dtype=np.bool_)
     blocked = np.empty(nm, dtype=np.bool_)
     blocked_own = np.empty(nm, dtype=np.bool_)  # by a member's own envelope (no margin)
+    ahead = np.empty(nm, dtype=np.bool_)  # every member's centre ahead along the line
     size = np.empty(nm, dtype=np.int64)
     in_cl = np.empty(nm, dtype=np.bool_)
     best = np.empty(nm, dtype=np.int64)
@@ -207,6 +209,7 @@ def cluster_latch(p, goal, origin, field, labels_all, memory, shared, trigger, c
                 front[k] = np.inf
                 blocked[k] = False
                 blocked_own[k] = False
+                ahead[k] = True
                 size[k] = 0
                 in_cl[k] = False
                 best[k] = -1
@@ -237,6 +240,8 @@ def cluster_latch(p, goal, origin, field, labels_all, memory, shared, trigger, c
                 r = ax[bi, j] + margin
                 r0 = ax[bi, j]
                 size[lj] += 1
+                if not x > 0:
+                    ahead[lj] = False
                 if x > -r0 and x < dist + r0 and abs(y) < r0:
                     blocked_own[lj] = True
                 v0 = y + r
@@ -291,6 +296,13 @@ def cluster_latch(p, goal, origin, field, labels_all, memory, shared, trigger, c
                     code = decision
                 else:
                     code = _NONE
+                # clusters.switch_side (the leader's, single obstacles only)
+                if (switch >= 0 and (code == _HN or code == _HP) and (decision == _HN or decision == _HP)
+                        and decision != code and ahead[k] and size[k] == 1):
+                    need_kept = lf if code == _HN else rt
+                    need_new = lf if decision == _HN else rt
+                    if need_new + switch < need_kept:
+                        code = decision
                 # clusters._escape (laws.escape_latch) on the clusters the agent is in
                 if has_trigger and trigger[bi, ai] and in_cluster and (code & _CODE) != _NONE:
                     base = code & _CODE
@@ -355,11 +367,12 @@ def leader_cluster(lc, p_l, p_t, v_t, field, labels_all, spacing, memory, stall,
     ``p_t``, ``v_t`` ``(B, 3)``; ``field`` the leader's ungrown envelopes (an ObstacleField) with
     their clusters ``labels_all`` ``(B, M)``; ``memory`` ``(B, 1, M)`` int8 the leader's cluster
     memory. ``work`` = (goal ``(B, 3)``, grown semi-axes ``(B, M)``, growth ``(B, M)``, margins
-    ``(B, M)``, trigger ``(B, 1)`` bool or ``(B, 0)`` (no escape), switched ``(B, 1)``), written here.
-    Writes the latch the avoidance law applies into ``gated`` and the new memory into
-    ``memory_out`` (``(B, 1, M)`` int8 each)."""
-    delta0, width, lookahead, dt, escape_time = lc
-    goal, grown, grow, margins, trigger, switched = work
+    ``(B, M)``, trigger ``(B, 1)`` bool or ``(B, 0)`` (no escape), switched ``(B, 1)``, aim ``(B, 3)``),
+    written here. Writes the latch the avoidance law applies into ``gated``, the new memory into
+    ``memory_out`` (``(B, 1, M)`` int8 each) and the point the leader's attraction pulls it to
+    (clusters.leader_aim) into ``aim``."""
+    delta0, width, lookahead, dt, escape_time, switch = lc
+    goal, grown, grow, margins, trigger, switched, aim = work
     has_trigger = trigger.shape[1] == 1
     half = 0.5 * width
     lo, count = span(lanes)
@@ -380,8 +393,138 @@ def leader_cluster(lc, p_l, p_t, v_t, field, labels_all, spacing, memory, stall,
             margins[bi, j] = half - grow[bi, j]
     grown_field = (field[0], grown, field[2], field[3], field[4])
     cluster_latch(p_l, goal, np.empty((p_l.shape[0], 0)), grown_field, labels_all, memory,
-                  np.empty((p_l.shape[0], 0), dtype=np.int8), trigger, (delta0, width), margins, memory_out, gated,
-                  switched, lanes)
+                  np.empty((p_l.shape[0], 0), dtype=np.int8), trigger, (delta0, width, switch), margins, memory_out,
+                  gated, switched, lanes)
+    leader_aim(p_l, p_t, goal, grown_field, labels_all, gated, margins, aim, lanes)
+
+
+@jit
+def _pseudo_angle(cx, cy):
+    """clusters.pseudo_angle."""
+    p = 1.0 - cx / (abs(cx) + abs(cy))
+    return -p if cy < 0 else p
+
+
+@jit
+def leader_aim(p_l, p_t, goal, field, labels_all, latch, margins, aim, lanes):
+    """clusters.leader_aim on the lanes ``lanes``: ``p_l`` ``(B, 1, 3)``, ``p_t`` ``(B, 3)``, the
+    leader's ``goal`` ``(B, 3)`` (clusters.leader_goal), the envelopes it avoids ``field`` with their
+    clusters ``labels_all`` ``(B, M)``, the gated ``latch`` ``(B, 1, M)`` int8 and the margins
+    ``(B, M)`` [m]; writes ``aim`` ``(B, 3)``."""
+    center, ax = field[0], field[1]
+    nm = center.shape[1]
+    size = np.empty(nm, dtype=np.int64)
+    enclosed = np.empty(nm, dtype=np.bool_)
+    lo, count = span(lanes)
+    for lane in range(count):
+        bi = lo + lane
+        labels = labels_all[bi]
+        px = p_l[bi, 0, 0]
+        py = p_l[bi, 0, 1]
+        for c in range(3):
+            aim[bi, c] = p_t[bi, c]
+        gx = goal[bi, 0] - px
+        gy = goal[bi, 1] - py
+        dist = math.sqrt(gx * gx + gy * gy)
+        if not dist > 1e-9:
+            continue
+        steered = False
+        for j in range(nm):
+            code = latch[bi, 0, j] & _CODE
+            if labels[j] >= 0 and (code == _HN or code == _HP):
+                steered = True
+                break
+        if not steered:  # the fast path: nothing latched round: the target itself
+            continue
+        ux = gx / dist
+        uy = gy / dist
+        for k in range(nm):
+            size[k] = 0
+            enclosed[k] = False
+        for j in range(nm):
+            if labels[j] >= 0:
+                size[labels[j]] += 1
+        for j in range(nm):
+            lj = labels[j]
+            if lj >= 0 and size[lj] > 1:
+                r = ax[bi, j] + margins[bi, j]
+                hx = goal[bi, 0] - center[bi, j, 0]
+                hy = goal[bi, 1] - center[bi, j, 1]
+                if math.sqrt(hx * hx + hy * hy) < r:
+                    enclosed[lj] = True
+        # the nearest steered circle's cluster, then its member that turns furthest
+        near_front = np.inf
+        near_label = -1
+        for j in range(nm):
+            lj = labels[j]
+            if lj < 0 or enclosed[lj]:
+                continue
+            code = latch[bi, 0, j] & _CODE
+            if code != _HN and code != _HP:
+                continue
+            rx = center[bi, j, 0] - px
+            ry = center[bi, j, 1] - py
+            x = rx * ux + ry * uy
+            y = ux * ry - uy * rx
+            d = math.sqrt(x * x + y * y)
+            r = ax[bi, j] if size[lj] == 1 else ax[bi, j] + margins[bi, j]
+            if x > -r and x < dist + r and d > 0:
+                if d - r < near_front:
+                    near_front = d - r
+                    near_label = lj
+        if near_label < 0:
+            continue
+        best = -np.inf
+        bx = 0.0
+        by = 0.0
+        for j in range(nm):
+            if labels[j] != near_label:
+                continue
+            code = latch[bi, 0, j] & _CODE
+            if code != _HN and code != _HP:
+                continue
+            rx = center[bi, j, 0] - px
+            ry = center[bi, j, 1] - py
+            x = rx * ux + ry * uy
+            y = ux * ry - uy * rx
+            d = math.sqrt(x * x + y * y)
+            r = ax[bi, j] if size[near_label] == 1 else ax[bi, j] + margins[bi, j]
+            if not (x > -r and x < dist + r and d > 0):
+                continue
+            ex = x / d
+            ey = y / d
+            if d > r:
+                sa = r / d
+                ca = math.sqrt(max(d * d - r * r, 0.0)) / d
+            else:
+                sa = 1.0
+                ca = 0.0
+            if code == _HN:  # turned left (+α), past straight back: straight back
+                cx = ex * ca - ey * sa
+                cy = ex * sa + ey * ca
+                if ey >= 0 and cy < 0:
+                    cx = -1.0
+                    cy = 0.0
+                ang = _pseudo_angle(cx, cy)
+            else:  # turned right (−α)
+                cx = ex * ca + ey * sa
+                cy = ey * ca - ex * sa
+                if ey <= 0 and cy > 0:
+                    cx = -1.0
+                    cy = 0.0
+                ang = _pseudo_angle(cx, -cy)
+            if ang > best:
+                best = ang
+                bx = cx
+                by = cy
+        if best > 0:
+            tx = p_t[bi, 0] - px
+            ty = p_t[bi, 1] - py
+            length = math.sqrt(tx * tx + ty * ty)
+            wx = bx * ux - by * uy
+            wy = bx * uy + by * ux
+            aim[bi, 0] = px + length * wx
+            aim[bi, 1] = py + length * wy
 
 
 @pjit

@@ -11,7 +11,7 @@ import numpy as np
 from ..laws import ObstacleField
 from ..metrics import MetricArrays, planar_basis
 from .. import laws as reference
-from ..clusters import CLUSTER_WIDTH, LOOKAHEAD
+from ..clusters import CLUSTER_WIDTH, LOOKAHEAD, SWITCH_MARGIN
 from ..step import Advanced, StepResult, escape_time, leader_law
 from . import PARALLEL, chunk, exact, jit, jit_inline, launch, pjit, plain, prange, span, threaded
 from .clusters import leader_cluster
@@ -44,7 +44,8 @@ def advance(k, gains, avoid_c, before, path, field, facc, lacc, after, work, clu
     ``cluster``: None, or the composite leader's cluster step (:func:`vapf_env._numba.clusters.leader_cluster`)
     run first, as (its scalars, the clusters ``(B, M)``, the spacing ``(B, M)``, the stall timer ``(B,)``,
     its work arrays, the block ``(2, B, 1, M)`` int8 of the new memory and the gated latch): the
-    leader law then avoids the grown envelopes with the gated latch."""
+    leader law then avoids the grown envelopes with the gated latch, pulled to the cluster step's aim
+    (clusters.leader_aim) instead of the target."""
     k = Motion(*k)
     s = Bodies(*before)
     kin, lead, center_o, time_o, step_o, latch_o = after
@@ -58,7 +59,7 @@ def advance(k, gains, avoid_c, before, path, field, facc, lacc, after, work, clu
             leader_cluster(cc, s.leader_pos[:, None], s.target_pos, s.target_vel, field, labels, spacing,
                            s.leader_latch[:, None], stall, cwork, block[1], block[0], lanes)
             grown = (field[0], cwork[1], field[2], field[3], field[4])
-            leader_control(s.leader_pos[:, None], s.leader_vel[:, None], s.target_pos, s.target_vel, grown,
+            leader_control(s.leader_pos[:, None], s.leader_vel[:, None], cwork[6], s.target_vel, grown,
                            block[1], gains, avoid_c, w, a.leader_latch[:, None], lanes)
         else:
             leader_control(s.leader_pos[:, None], s.leader_vel[:, None], s.target_pos, s.target_vel, field,
@@ -245,9 +246,9 @@ class StepContext:
         self._no_leader_accel = np.empty((0, 3))
         # the composite leader's cluster step (clusters.leader_cluster): its scalars and work arrays
         self._cluster_c = (float(g.delta0), float(CLUSTER_WIDTH * g.r_a), float(LOOKAHEAD), float(c.dt),
-                           float(escape_time(c)))
+                           float(escape_time(c)), float(SWITCH_MARGIN * g.r_a))
         self._cluster_work = (np.empty((b, 3)), np.empty((b, m)), np.empty((b, m)), np.empty((b, m)),
-                              np.empty((b, 1), dtype=bool), np.empty((b, 1), dtype=bool))
+                              np.empty((b, 1), dtype=bool), np.empty((b, 1), dtype=bool), np.empty((b, 3)))
         self._no_trigger, self._no_stall = np.empty((b, 0), dtype=bool), np.empty(b)
         self._cluster_memo = None
         # work arrays: every element is written by the kernels before it is read
@@ -285,7 +286,7 @@ class StepContext:
             cw = self._cluster_work
             block = np.empty((2, b, 1, m), dtype=np.int8)  # the new memory and the gated latch
             stall = exact(stall_timer, (b,)) if self.escapes and stall_timer is not None else None
-            work = cw if stall is not None else cw[:4] + (self._no_trigger, cw[5])
+            work = cw if stall is not None else cw[:4] + (self._no_trigger,) + cw[5:]
             stall = self._no_stall if stall is None else stall
             memory = block[0, :, 0]
             if threaded(b):  # the cluster step on its own (parallel) kernel first, then the law on its result
@@ -293,7 +294,9 @@ class StepContext:
                        state.target_vel, field, labels, spacing, state.leader_latch[:, None], stall, work, block[1],
                        block[0])
                 field = (field[0], cw[1], field[2], field[3], field[4])  # the grown envelopes (this step only)
-                before = before[:-1] + (block[1, :, 0],)  # the Bodies' leader_latch: the gated one
+                # the Bodies' target_pos: the leader's aim (read only by the leader law), its
+                # leader_latch: the gated one
+                before = before[:4] + (cw[6],) + before[5:-1] + (block[1, :, 0],)
             else:  # fused into the step kernel (one call: at small B each call costs more than the arithmetic)
                 cluster = (self._cluster_c, labels, spacing, stall, work, block)
         if threaded(b):  # its parallel form (no cluster argument: run above)
