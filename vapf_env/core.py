@@ -319,7 +319,7 @@ class FormationCore:
         prev = self.state
         if self._leader_law:
             moved = self.backend.advance(self._ctx, prev, prev.obstacle_field(self._leader_inflate), follower_accel,
-                                         None, self._obstacles_move, self.metrics.stall_timer[:, -1])
+                                         None, self._obstacles_move, formation_stall_timer(self.metrics.stall_timer))
         else:
             _check_leader_accel(self.config, leader_accel)
             moved = self.backend.advance(self._ctx, prev, None, follower_accel, leader_accel, self._obstacles_move)
@@ -342,6 +342,15 @@ class FormationCore:
     def episode_metrics(self, lane: int) -> dict:
         """The metrics of ``lane``'s current (just finished) episode (docs/metrics.md)."""
         return self.metrics.episode(lane)
+
+
+def formation_stall_timer(timer: np.ndarray) -> np.ndarray:
+    """The timer ``(B,)`` [s] the composite leader's stall escape runs on, from the metric
+    accumulator's stall timers ``(B, N + 1)`` (the followers', then the leader's): the leader's own,
+    or, where longer, the time every follower has been slow (the formation is held while the virtual
+    leader creeps: measured on `random` seed 244, where the leader oscillated just above the stall
+    speed in a cluster's gap and never triggered its escape while its followers stalled)."""
+    return np.maximum(timer[:, -1], timer[:, :-1].min(axis=1, initial=np.inf))
 
 
 def _start_errors(backend: Backend, rel: np.ndarray, template: np.ndarray) -> np.ndarray:

@@ -187,3 +187,14 @@ def test_stall_step_backends_agree_and_are_idempotent():
     again_t, again_trig = laws.stall_step(ref_t, step, np.zeros(b, bool), step, vel, pl, pt, **kw)
     np.testing.assert_array_equal(again_t, ref_t)
     assert not again_trig.any()
+
+
+def test_the_leader_escapes_when_its_formation_is_held():
+    """The composite leader's escape timer (core.formation_stall_timer): its own stall timer, or,
+    where longer, the time every follower has been slow (the shortest follower timer)."""
+    from vapf_env.core import formation_stall_timer
+
+    timer = np.array([[1.2, 1.5, 0.9, 0.1],   # every follower slow for ≥ 0.9 s, the leader creeping
+                      [1.2, 0.0, 0.9, 0.1],   # one follower moving: the leader's own
+                      [0.0, 0.0, 0.0, 2.0]])  # the leader stalled
+    assert formation_stall_timer(timer).tolist() == [0.9, 0.1, 2.0]
