@@ -1022,3 +1022,22 @@ def test_normalised_is_clip_norm_then_divide(backend):
     ref = laws.clip_norm(x[:5], 6)  # an int limit too
     ref /= 6
     assert np.array_equal(backend.normalised(x[:5], 6).view(np.int64), ref.view(np.int64))
+
+
+def test_a_changed_kernel_source_drops_the_whole_numba_cache(tmp_path):
+    """vapf_env._numba.drop_stale_cache: cached kernels of every module go when any source changes
+    (a kernel carries the kernels it calls from other modules), and stay while none does."""
+    nb = pytest.importorskip("vapf_env._numba")
+    src, cache = tmp_path / "src", tmp_path / "src" / "__pycache__"
+    src.mkdir()
+    (src / "a.py").write_text("x = 1\n")
+    (src / "b.py").write_text("y = 2\n")
+    cache.mkdir()
+    for name in ("a.f-1.py311.nbi", "a.f-1.py311.1.nbc", "b.g-3.py311.nbi"):
+        (cache / name).write_text("cached")
+    assert nb.drop_stale_cache(src, cache)  # no stamp yet: dropped
+    assert not list(cache.glob("*.nb*"))
+    (cache / "b.g-3.py311.nbi").write_text("cached")
+    assert not nb.drop_stale_cache(src, cache) and (cache / "b.g-3.py311.nbi").exists()  # unchanged: kept
+    (src / "a.py").write_text("x = 3\n")  # another module changed
+    assert nb.drop_stale_cache(src, cache) and not (cache / "b.g-3.py311.nbi").exists()

@@ -57,13 +57,48 @@ arithmetic here. See docs/performance.md.
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import os
+from pathlib import Path
 
 import numba
 import numpy as np
 
 __all__ = ["jit", "jit_inline", "pjit", "prange", "nmax", "nmin", "exact", "plain", "chunk", "span", "set_num_threads",
            "get_num_threads", "thread_count", "threads_for", "threaded", "launch", "PARALLEL_MIN_LANES"]
+
+
+def drop_stale_cache(source_dir: Path, cache_dir: Path) -> bool:
+    """Remove numba's cached kernels in ``cache_dir`` when any kernel source in ``source_dir``
+    changed since they were written (a stamp of the sources' hash is kept beside them). numba
+    invalidates a cached function only when its *own* file changes, but a kernel compiles the
+    kernels it calls from other modules into itself: after an edit of ``clusters.py`` the cached
+    ``step.advance`` would still run the old cluster code (measured on 2026-12-16). Returns whether
+    the cache was dropped; an unwritable cache directory is left alone (numba then keeps its cache
+    elsewhere)."""
+    digest = hashlib.sha256()
+    for path in sorted(Path(source_dir).glob("*.py")):
+        digest.update(path.name.encode())
+        digest.update(path.read_bytes())
+    stamp = Path(cache_dir) / "vapf_sources.sha256"
+    want = digest.hexdigest()
+    try:
+        if stamp.is_file() and stamp.read_text() == want:
+            return False
+        dropped = False
+        if Path(cache_dir).is_dir():
+            for cached in list(Path(cache_dir).glob("*.nbi")) + list(Path(cache_dir).glob("*.nbc")):
+                cached.unlink()
+                dropped = True
+        Path(cache_dir).mkdir(exist_ok=True)
+        stamp.write_text(want)
+        return dropped
+    except OSError:
+        return False
+
+
+if not os.environ.get("NUMBA_CACHE_DIR"):
+    drop_stale_cache(Path(__file__).parent, Path(__file__).parent / "__pycache__")
 
 
 def jit(fn):
