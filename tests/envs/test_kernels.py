@@ -635,6 +635,42 @@ def test_observation_kernels_equal_numpy(scenario, k, backend):
         assert np.array_equal(fo[..., -1:] != 0, fo2[..., -1:] != 0)
 
 
+def _same_bits(x, y) -> bool:
+    return x.dtype == y.dtype and x.shape == y.shape and np.array_equal(x.view(np.int32), y.view(np.int32))
+
+
+@pytest.mark.parametrize("scenario,k", [("forest", 4), ("random", 2), ("random", 30), ("paper", 0), ("paper", 6),
+                                        ("wall", 4), ("hexagon9", 3)])
+def test_observation_kernels_equal_numpy_bit_for_bit(scenario, k, backend):
+    """The observations equal observe_followers_numpy / observe_leader_numpy bit for bit (the same
+    divisions and roots; the K nearest obstacles selected in the stable sort's order), through
+    exact δ ties between obstacles, ±0 offsets between followers, NaN positions and resets."""
+    from vapf_env.core import FormationCore
+
+    core = FormationCore(scenario, num_envs=16, num_obstacle_obs=k)
+    core.reset(seed=3)
+    rng = np.random.default_rng(1)
+    for step in range(60):
+        res = core.step(rng.uniform(-1, 1, (16, core.num_followers, 3)) * core.config.a_max)
+        state = core.state
+        if step % 7 == 3:  # obstacle 1 mirrors obstacle 0 about follower 0 (equal δ); ±0 coordinates
+            c, p = state.obstacle_center.copy(), state.pos.copy()
+            if c.shape[1] > 1:
+                c[:, 1] = c[:, 0]
+                c[:, 1, 1] = 2 * p[:, 0, 1] - c[:, 0, 1]
+            p[0, 0, 2], p[0, 1, 2] = -0.0, 0.0
+            state = state.replace(obstacle_center=c, pos=p)
+        if step == 10:  # a NaN follower (its neighbours' distances are NaN: sorted after itself)
+            p = state.pos.copy()
+            p[1, 0, 0] = np.nan
+            state = state.replace(pos=p)
+        assert _same_bits(backend.observe_followers(state), observation.observe_followers_numpy(state))
+        assert _same_bits(backend.observe_leader(state), observation.observe_leader_numpy(state))
+        done = res.terminated | res.truncated
+        if done.any():
+            core.reset(mask=done)
+
+
 @pytest.mark.parametrize("scenario,leader", [("forest", "composite"), ("random", "conventional"), ("paper", "rigid"),
                                              ("paper", "agent"), ("wall", "composite")])
 def test_fused_core_step_equals_numpy(scenario, leader, backend):

@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 
-from . import PARALLEL, chunk, jit, jit_inline, pjit, prange, span
+from . import CLEARANCE_FLOOR, PARALLEL, chunk, jit, jit_inline, pjit, prange, span
 from .arrays import Bodies
 from .laws import _delta
 
@@ -144,44 +144,151 @@ def _nearest_delta(me, field, bi):
     return nearest
 
 
+#: the sort key of a NaN in :func:`_observe`'s obstacle selection: above every other float's (numpy sorts NaN last)
+_NAN_KEY = 0x7FF8000000000000
+#: a key above every float's, for an obstacle already selected
+_TAKEN = 0x7FFFFFFFFFFFFFFF
+
+
 @jit_inline
 def _observe(b, field, c, out, nearest, expert, rows, lanes):
     """The follower observations of the lanes ``lanes`` (or of ``rows[lanes]`` where ``rows`` is
     not None) into ``out[..., :dim]``; where given, each follower's smallest active δ into
-    ``nearest`` (:func:`_obstacles_block`) and ``expert`` into ``out[..., dim:]``. The arrays are
-    taken out of their tuples once, outside the loops."""
+    ``nearest`` and ``expert`` into ``out[..., dim:]``.
+
+    The same arithmetic as :func:`_neighbours_block` and :func:`_obstacles_block` (so the bits of
+    observation.observe_followers_numpy), arranged for speed: the arrays are taken out of their
+    tuples once; what a lane's followers share is computed once per lane (its obstacles as
+    contiguous rows with a², b², r / s and h / s, the target's offset, the distances between
+    followers: |a − b| is |b − a| bit for bit); δ to all obstacles is one branch-free loop (it
+    vectorises); and the K nearest are selected, not sorted: each key becomes an int64 that orders
+    as numpy sorts the float (−0 as +0, every NaN as one key above +inf), and K passes each take
+    the first smallest key (ties in index order, as the stable sort) with selects, where the
+    insertion sort of all M mispredicted its branches."""
     b = Bodies(*b)
     pos, vel, lpos, lvel, tpos = b.pos, b.vel, b.leader_pos, b.leader_vel, b.target_pos
-    cyl = (b.obstacle_radius, b.obstacle_height)
+    radius, height = b.obstacle_radius, b.obstacle_height
+    center, ax, bx, active, _ = field
     s, vm, kobs = c  # an Observe
     vs = 2 * vm
     nn = pos.shape[1]
     dim = 12 + 6 * (nn - 1) + 7 * kobs
-    nm = field[0].shape[1]
-    work = _work(nn, nm)
-    key, dl, idx = work
-    lane_rows = _lane_work(nm)
+    off = 12 + 6 * (nn - 1)
+    nm = center.shape[1]
+    mm = max(nm, 1)
+    cx, cy, cz = np.empty(mm), np.empty(mm), np.empty(mm)
+    a2, b2, rs, hs = np.empty(mm), np.empty(mm), np.empty(mm), np.empty(mm)
+    on = np.empty(mm, dtype=np.bool_)
+    dl = np.empty(mm)
+    key = np.empty(max(nm, nn))
+    idx = np.empty(max(nm, nn), dtype=np.int64)
+    bits = np.empty(mm)
+    ikey = bits.view(np.int64)
+    slot = np.empty(kobs + 1, dtype=np.int64)
+    dist = np.empty((nn, nn))
+    rel = np.empty((nn, nn, 6))  # the followers' offsets (Δp / s, Δv / vs), row n seen from n
+    kk = min(kobs, nm)
     lo, count = span(lanes)
     for lane in range(count):
         bi = lo + lane if rows is None else rows[lo + lane]
-        _load_lane(field, cyl, bi, lane_rows)
+        for j in range(nm):
+            cx[j] = center[bi, j, 0]
+            cy[j] = center[bi, j, 1]
+            cz[j] = center[bi, j, 2]
+            a2[j] = ax[bi, j] * ax[bi, j]
+            b2[j] = bx[bi, j] * bx[bi, j]
+            on[j] = active[bi, j]
+            rs[j] = radius[bi, j] / s
+            hs[j] = height[bi, j] / s
+        t0 = (tpos[bi, 0] - lpos[bi, 0]) / s
+        t1 = (tpos[bi, 1] - lpos[bi, 1]) / s
+        t2 = (tpos[bi, 2] - lpos[bi, 2]) / s
         for n in range(nn):
-            me = (pos[bi, n, 0], pos[bi, n, 1], pos[bi, n, 2], vel[bi, n, 0], vel[bi, n, 1], vel[bi, n, 2])
+            dist[n, n] = np.inf  # itself: sorted last, dropped
+            for k in range(n + 1, nn):
+                dx = pos[bi, k, 0] - pos[bi, n, 0]
+                dy = pos[bi, k, 1] - pos[bi, n, 1]
+                dz = pos[bi, k, 2] - pos[bi, n, 2]
+                d = math.sqrt(dx * dx + dy * dy + dz * dz)
+                dist[n, k] = d
+                dist[k, n] = d
+                for q in range(3):
+                    x = (pos[bi, k, q] - pos[bi, n, q]) / s
+                    rel[n, k, q] = x
+                    # (b − a) / s is −((a − b) / s) bit for bit, but where a − b is ±0 or NaN
+                    rel[k, n, q] = -x if x != 0.0 and x == x else (pos[bi, n, q] - pos[bi, k, q]) / s
+                    w = (vel[bi, k, q] - vel[bi, n, q]) / vs
+                    rel[n, k, 3 + q] = w
+                    rel[k, n, 3 + q] = -w if w != 0.0 and w == w else (vel[bi, n, q] - vel[bi, k, q]) / vs
+        for n in range(nn):
+            px, py, pz = pos[bi, n, 0], pos[bi, n, 1], pos[bi, n, 2]
             for k in range(3):
                 out[bi, n, k] = vel[bi, n, k] / vm
                 out[bi, n, 3 + k] = (pos[bi, n, k] - lpos[bi, k]) / s
                 out[bi, n, 6 + k] = (vel[bi, n, k] - lvel[bi, k]) / vs
-                out[bi, n, 9 + k] = (tpos[bi, k] - lpos[bi, k]) / s
-            _neighbours_block(me, pos, vel, bi, n, (s, vs), (out, bi, n, 12), work)
+            out[bi, n, 9] = t0
+            out[bi, n, 10] = t1
+            out[bi, n, 11] = t2
+            for k in range(nn):
+                key[k] = dist[n, k]
+            _stable_argsort(key, idx, nn)
+            o = 12
+            for r in range(nn - 1):
+                k = idx[r]
+                if k == n:  # itself before a neighbour: only where a distance is NaN
+                    for q in range(3):
+                        out[bi, n, o + q] = (pos[bi, n, q] - pos[bi, n, q]) / s
+                        out[bi, n, o + 3 + q] = (vel[bi, n, q] - vel[bi, n, q]) / vs
+                else:
+                    for q in range(6):
+                        out[bi, n, o + q] = rel[n, k, q]
+                o += 6
+            for j in range(nm):  # laws.clearance's δ, nmax(ρ − 1, floor)
+                ex = px - cx[j]
+                ey = py - cy[j]
+                ez = pz - cz[j]
+                d = math.sqrt((ex * ex + ey * ey) / a2[j] + ez * ez / b2[j]) - 1.0
+                dl[j] = d if (d != d or d >= CLEARANCE_FLOOR) else CLEARANCE_FLOOR
+            near = np.inf
+            for j in range(nm):
+                d = dl[j]
+                key[j] = d if on[j] else np.inf
+                if on[j] and d < near:
+                    near = d
             if kobs > 0:
-                d = _obstacles_block(me[0], me[1], me[2], lane_rows, nm, s, kobs, out, bi, n, 12 + 6 * (nn - 1), key,
-                                     dl, idx)
-            elif nearest is not None:
-                d = _nearest_delta(me[:3], field, bi)
-            else:
-                d = np.inf
+                for j in range(nm):
+                    bits[j] = key[j] + 0.0  # -0.0 -> +0.0 (they compare equal)
+                for j in range(nm):
+                    x = ikey[j]
+                    x = x ^ ((x >> 63) & _TAKEN)  # negative floats: reversed, below the positive ones
+                    ikey[j] = x if key[j] == key[j] else _NAN_KEY
+                for r in range(kk):
+                    best = _TAKEN
+                    at = 0
+                    for j in range(nm):
+                        x = ikey[j]
+                        if x < best:
+                            best = x
+                            at = j
+                    slot[r] = at
+                    ikey[at] = _TAKEN
+                o = off
+                for r in range(kobs):
+                    j = slot[r] if r < kk else 0
+                    if r < kk and on[j]:
+                        out[bi, n, o] = (cx[j] - px) / s
+                        out[bi, n, o + 1] = (cy[j] - py) / s
+                        out[bi, n, o + 2] = (cz[j] - pz) / s
+                        out[bi, n, o + 3] = rs[j]
+                        out[bi, n, o + 4] = hs[j]
+                        out[bi, n, o + 5] = dl[j]
+                        out[bi, n, o + 6] = 1.0
+                    else:
+                        for q in range(7):
+                            out[bi, n, o + q] = 0.0
+                    o += 7
             if nearest is not None:
-                nearest[bi, n] = d
+                nearest[bi, n] = near
             if expert is not None:
                 for k in range(3):
                     out[bi, n, dim + k] = expert[bi, n, k]
