@@ -19,6 +19,7 @@ import numpy as np
 from . import laws
 from .config import EnvConfig, ResidualConfig, check_gains
 from .observation import ObservationLayout
+from .validation import all_finite
 
 __all__ = ["resolve_residual", "expert_actions", "check_expert", "fade_weights", "shape_residual",
            "residual_action", "apply_residual", "residual_penalty", "residual_layout", "residual_observation"]
@@ -40,7 +41,7 @@ def expert_actions(expert, state) -> np.ndarray:
     want = (state.num_envs, state.num_followers, 3)
     if out.shape != want:
         raise ValueError(f"expert {type(expert).__name__} returned shape {out.shape}, expected {want}")
-    if not np.all(np.isfinite(out)):
+    if not all_finite(out):
         raise ValueError(f"expert {type(expert).__name__} returned NaN or inf actions")
     return out
 

@@ -8,7 +8,7 @@ from typing import Iterable, Mapping
 import numpy as np
 
 __all__ = ["as_action", "check_action_dict", "as_batched_actions", "bound_actions", "to_accel", "ACTION_RESCALE_ABOVE",
-           "MAX_NUM_ENVS", "check_num_envs"]
+           "MAX_NUM_ENVS", "check_num_envs", "all_finite"]
 
 #: a normalised action whose largest component exceeds this is first divided by that component
 #: (the same direction, so the same μ after the dynamics' norm clip to a_max), so that scaling by
@@ -80,8 +80,14 @@ def as_batched_actions(actions, shape: tuple[int, ...], what: str = "actions") -
         raise ValueError(f"{what} cannot be converted to float") from exc
     if arr.shape != tuple(shape):
         raise ValueError(f"{what} must have shape {tuple(shape)}, got {arr.shape}")
-    bad = ~np.isfinite(arr)
-    if bad.any():
-        where = np.argwhere(bad)[0].tolist()
+    if not all_finite(arr):
+        where = np.argwhere(~np.isfinite(arr))[0].tolist()
         raise ValueError(f"{what} contain NaN or inf (first at index {where})")
     return arr
+
+
+def all_finite(arr: np.ndarray) -> bool:
+    """Whether every entry of the float array ``arr`` is finite: its sum is (NaN and ±inf
+    propagate through a sum) or, where the sum overflowed, the entry-wise test says so. One
+    reduction instead of a boolean array and its reduction (what costs at large batches)."""
+    return bool(np.isfinite(arr.sum())) or bool(np.isfinite(arr).all())

@@ -251,7 +251,7 @@ class VecFormationEnv(VecEnv):
         if self.expert is not None:
             _, accel, penalty = self._apply(a)
             res = self.core.step(accel)
-            res.reward = res.reward - penalty
+            np.subtract(res.reward, penalty, out=res.reward)  # a new array of this step's
         else:
             res = self.core.step(to_accel(a, self.config.a_max))
         self._returns += res.reward
