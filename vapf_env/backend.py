@@ -242,6 +242,7 @@ class NumbaBackend(Backend):
         self._labels_memo2 = None
         self._geometry, self._integration, self._laws = geometry, integration, nlaws
         self._obs, self._step, self._targets = observation, step, targets
+        self._observe_memo = (None, None)  # (config, its Observe scalars) of the last observation
 
     def kernel_field(self, field: ObstacleField, b: int) -> tuple:
         """``field`` as the plain ObstacleField tuple of ``(b, M, 3)`` / ``(b, M)`` arrays the kernels take."""
@@ -507,19 +508,25 @@ class NumbaBackend(Backend):
     def _observe(self, state):
         """The kernels' arguments (but the output) of an observation of ``state``."""
         c = state.config
-        return (self._arrays.bodies(state), tuple(state.obstacle_field()),
-                (float(c.pos_scale), float(c.v_max), int(c.num_obstacle_obs)))  # an Observe
+        if c is not self._observe_memo[0]:  # the config's scalars, converted once per config
+            self._observe_memo = (c, (float(c.pos_scale), float(c.v_max), int(c.num_obstacle_obs)))  # an Observe
+        return self._arrays.bodies(state), tuple(state.obstacle_field()), self._observe_memo[1]
 
     def observe_followers(self, state):
         b, n = state.pos.shape[:2]
-        out = np.empty((b, n, 12 + 6 * (n - 1) + 7 * int(state.config.num_obstacle_obs)), dtype=np.float32)
-        self._nb.launch(self._obs.observe_followers, b, *self._observe(state), out)
+        args = self._observe(state)
+        out = np.empty((b, n, 12 + 6 * (n - 1) + 7 * args[2][2]), dtype=np.float32)
+        if b < self._nb.PARALLEL_MIN_LANES:  # launch's one-thread case, without its call
+            self._obs.observe_followers(*args, out, (0, b))
+        else:
+            self._nb.launch(self._obs.observe_followers, b, *args, out)
         return out
 
     def observe_leader(self, state):
         b, n = state.pos.shape[:2]
-        out = np.empty((b, 1, 9 + 6 * n + 7 * int(state.config.num_obstacle_obs)), dtype=np.float32)
-        self._obs.observe_leader(*self._observe(state), out)
+        args = self._observe(state)
+        out = np.empty((b, 1, 9 + 6 * n + 7 * args[2][2]), dtype=np.float32)
+        self._obs.observe_leader(*args, out)
         return out[:, 0]
 
     # ------------------------------------------------------------------ the core step

@@ -144,6 +144,7 @@ class FormationCore:
         self._fe_state: dict = {}  # the formation error's warm start (N > 6), cleared at every reset
         self._target_memo = None  # (path, target pos, vel, goal time, goal pos) of the last full reset
         self._fixed_layout: layouts.Layouts | None = None  # a fixed scenario's one-lane layout, at its first reset
+        self._fixed_error: np.ndarray | None = None  # a fixed scenario's start formation error (1,), at its first reset
         self._obstacles_move = True  # set at reset: some obstacle has a velocity
         self._obstacles_rise = True  # set at reset: some obstacle has a vertical velocity
         self._rngs = [np.random.default_rng() for _ in range(self.num_envs)]
@@ -213,8 +214,14 @@ class FormationCore:
         self.metrics.reset(mask)
         self._fe_state.clear()
         self.error = self.error.copy()
-        self.error[idx] = _start_errors(self.backend, self.state.pos[idx] - self.state.leader_pos[idx, None],
-                                        self.template)
+        if self.source.fixed is not None:  # one start for every lane and episode: its error once
+            if self._fixed_error is None:
+                self._fixed_error = _start_errors(self.backend, self.state.pos[idx[:1]] -
+                                                  self.state.leader_pos[idx[:1], None], self.template)
+            self.error[idx] = self._fixed_error[0]
+        else:
+            self.error[idx] = _start_errors(self.backend, self.state.pos[idx] - self.state.leader_pos[idx, None],
+                                            self.template)
         self._started = True
         return self.state
 

@@ -127,7 +127,8 @@ def from_scenarios(scenarios: Sequence, num_followers: int, m: int) -> Layouts:
 
 def tile(one: Layouts, k: int) -> Layouts:
     """``k`` copies of the one-lane layout ``one``."""
-    rep = lambda x: np.repeat(x, k, axis=0)  # noqa: E731
+    # (one copy: what repeat(1) gives; the method, not np.repeat's wrapper: ~2 µs a call at B = 1)
+    rep = (lambda x: x.copy()) if k == 1 else (lambda x: x.repeat(k, axis=0))  # noqa: E731
     return Layouts(*[rep(x) for x in one[:7]], type(one.target)(*[rep(x) for x in one.target]))
 
 

@@ -543,10 +543,19 @@ class MetricsAccumulator:
         self.stall_speed, self.stall_time = stall_speed, stall_time
         self.arrays = _initial_arrays(self.b, self.n)
         self.__dict__.update(self.arrays._asdict())
+        self._fresh_memo = None  # (lane count, the fresh arrays of that many lanes) of the last reset
 
     def reset(self, mask: np.ndarray) -> None:
-        for arr, fresh in zip(self.arrays, _initial_arrays(int(mask.sum()), self.n)):
-            arr[mask] = fresh
+        count = int(mask.sum())
+        memo = self._fresh_memo
+        if memo is None or memo[0] != count:  # the fresh arrays are only read: kept for the next reset
+            memo = self._fresh_memo = (count, _initial_arrays(count, self.n))
+        if count == self.b:  # every lane (a slice assignment is cheaper than a mask's)
+            for arr, fresh in zip(self.arrays, memo[1]):
+                arr[...] = fresh
+        else:
+            for arr, fresh in zip(self.arrays, memo[1]):
+                arr[mask] = fresh
 
     def update(self, dt: float, m: "StepMeasures | None" = None, **measures) -> None:
         """Add one step of ``dt`` [s] with the measurements ``m`` (or the same as keywords:

@@ -175,21 +175,30 @@ def _sorted_neighbours(p, v, q, w, exclude_self: bool, s: float, vs: float):
     return out.reshape(p.shape[0], p.shape[1], -1)
 
 
+_GET_BACKEND: list = []
+
+
+def _get_backend():
+    """:func:`vapf_env.backend.get_backend`, imported on first use (the backend module imports this
+    one; an import statement per call costs ~1 µs, a tenth of a B = 1 observation)."""
+    if not _GET_BACKEND:
+        from .backend import get_backend
+
+        _GET_BACKEND.append(get_backend)
+    return _GET_BACKEND[0]
+
+
 def observe_followers(state) -> np.ndarray:
     """Follower observations ``(B, N, dim)`` float32 in :func:`follower_layout` order, computed by
     the process-wide backend (:func:`vapf_env.backend.get_backend`; the numpy backend runs
     :func:`observe_followers_numpy`)."""
-    from .backend import get_backend  # here: the backend module imports this one
-
-    return get_backend().observe_followers(state)
+    return _get_backend()().observe_followers(state)
 
 
 def observe_leader(state) -> np.ndarray:
     """Leader observations ``(B, dim)`` float32 in :func:`leader_layout` order, computed by the
     process-wide backend (the numpy backend runs :func:`observe_leader_numpy`)."""
-    from .backend import get_backend
-
-    return get_backend().observe_leader(state)
+    return _get_backend()().observe_leader(state)
 
 
 def observe_followers_numpy(state) -> np.ndarray:

@@ -13,7 +13,7 @@ from ..metrics import MetricArrays, planar_basis
 from .. import laws as reference
 from ..clusters import CLUSTER_WIDTH, LOOKAHEAD
 from ..step import Advanced, StepResult, escape_time, leader_law
-from . import PARALLEL, chunk, exact, jit, jit_inline, launch, pjit, plain, prange, span, threaded
+from . import PARALLEL, PARALLEL_MIN_LANES, chunk, exact, jit, jit_inline, launch, pjit, plain, prange, span, threaded
 from .clusters import leader_cluster
 from .arrays import (Actions, Bodies, Finish, Goal, LeaderArrays, LeaderGains, Motion, Previous, StepOut, Work, avoid,
                      bodies)
@@ -243,6 +243,8 @@ class StepContext:
             a_max=float(c.a_max), w_formation=float(w.formation), w_collision=float(w.collision),
             w_progress=float(w.progress), w_effort=float(w.effort)))
         self._no_leader_accel = np.empty((0, 3))
+        self._path_memo = (None, None)  # (a TargetPath, its plain tuple)
+        self._acc_memo = (None, None)  # (a MetricArrays, its plain tuple)
         # the composite leader's cluster step (clusters.leader_cluster): its scalars and work arrays
         self._cluster_c = (float(g.delta0), float(CLUSTER_WIDTH * g.r_a), float(LOOKAHEAD), float(c.dt),
                            float(escape_time(c)))
@@ -296,11 +298,15 @@ class StepContext:
                 before = before[:-1] + (block[1, :, 0],)  # the Bodies' leader_latch: the gated one
             else:  # fused into the step kernel (one call: at small B each call costs more than the arithmetic)
                 cluster = (self._cluster_c, labels, spacing, stall, work, block)
-        if threaded(b):  # its parallel form (no cluster argument: run above)
-            launch(advance, b, k, self._gains, self._avoid, before, tuple(state.target), field, facc, lacc,
+        path = state.target
+        if path is not self._path_memo[0]:  # the target path's plain tuple, once per path (an episode)
+            self._path_memo = (path, tuple(path))
+        path = self._path_memo[1]
+        if cluster is None and threaded(b):  # its parallel form (no cluster argument: run above)
+            launch(advance, b, k, self._gains, self._avoid, before, path, field, facc, lacc,
                    (kin, lead, center, time, stp, latch), self._leader_work)
         else:
-            advance(k, self._gains, self._avoid, before, tuple(state.target), field, facc, lacc,
+            advance(k, self._gains, self._avoid, before, path, field, facc, lacc,
                     (kin, lead, center, time, stp, latch), self._leader_work, cluster, (0, b))
         pos, vel, mu = kin
         lpos, lvel, tpos, tvel, lmu = lead
@@ -328,9 +334,15 @@ class StepContext:
         flags = np.empty((4, b), dtype=bool)  # hit, success, terminated, truncated
         per_drone = np.empty((6, b, n))  # reward, alpha, beta, bank, lift, thrust
         act = (mu,)  # an Actions
-        launch(finish, b, self._finish, bodies(new), (prev.pos, prev.leader_pos, prev.target_pos),
-               tuple(new.obstacle_field()), act, (goal_pos, goal_time), tuple(acc.arrays), (error, flags, per_drone),
-               self._work)
+        arrays = acc.arrays
+        if arrays is not self._acc_memo[0]:  # the accumulator's plain tuple (its arrays are updated in place)
+            self._acc_memo = (arrays, tuple(arrays))
+        args = (self._finish, bodies(new), (prev.pos, prev.leader_pos, prev.target_pos), tuple(new.obstacle_field()),
+                act, (goal_pos, goal_time), self._acc_memo[1], (error, flags, per_drone), self._work)
+        if b < PARALLEL_MIN_LANES:  # launch's one-thread case, without its call
+            finish(*args, (0, b))
+        else:
+            launch(finish, b, *args)
         hit, success, terminated, truncated = flags
         reward, alpha, beta, bank, lift, thrust = per_drone
         air = {"alpha": alpha, "beta": beta, "bank": bank, "lift": lift, "thrust": thrust}
