@@ -93,6 +93,8 @@ TARGETS = (
      "vecenv/residual/B=4096", "core/expert/B=4096", 0.7),
     ("vecenv_vs_vmas_spread", "issue 18: VecFormationEnv residual B=4096 >= 1.5x VMAS simple_spread env.step",
      "vecenv/residual/B=4096", "peer/vmas simple_spread/B=4096", 1.5),
+    ("vecenv_threads_vs_vmas_spread", "issue 18: the same with kernel threads (opt-in) >= 3x VMAS simple_spread "
+     "env.step", "vecenv/residual/B=4096/threads", "peer/vmas simple_spread/B=4096", 3.0),
     ("env_vs_mpe_8x", "issue 18: parallel_env (B=1) >= 8x mpe2 simple_spread (env-steps/s)",
      "env/parallel_env paper", "peer/mpe2 simple_spread", 8.0),
     ("scaling_n9", "N=9 >= 50% of N=3 (B=1024, expert, agent-steps/s)",
@@ -212,11 +214,15 @@ def _core_bench(scenario, b: int, *, expert: bool, seed: int = 0, threads: int =
     return setup
 
 
-def _vec_env_bench(scenario, b: int, *, residual: bool, seed: int = 0):
+def _vec_env_bench(scenario, b: int, *, residual: bool, seed: int = 0, threads: int = 1):
     """``VecFormationEnv`` steps at batch ``b`` (agent-steps/s, B·N per step): with random actions
     (plain) or, in residual mode on the composite expert, with a zero residual (the applied action
-    is the expert's, as in ``core/expert``). Autoresets included (the episodes end at the horizon)."""
+    is the expert's, as in ``core/expert``). Autoresets included (the episodes end at the horizon).
+    The kernels run on ``threads`` threads while the row is timed (as in :func:`_core_bench`)."""
     def setup():
+        thread_count = _thread_count()
+        if threads > 1 and thread_count is None:
+            raise NotAvailable("kernel threads need the numba backend")
         try:
             from vapf_env.vec_env import VecFormationEnv
         except Exception as exc:  # noqa: BLE001
@@ -235,8 +241,12 @@ def _vec_env_bench(scenario, b: int, *, residual: bool, seed: int = 0):
                 [rng.uniform(-1.0, 1.0, (env.num_envs, 3)).astype(np.float32) for _ in range(8)])
 
         def run(k: int) -> float:
-            for i in range(k):
-                env.step(pool[i % len(pool)])
+            with (thread_count or _one_thread)(threads) as got:
+                if got != threads:
+                    raise NotAvailable("numba's threading layer is not usable here "
+                                       "(see vapf_env._numba.set_num_threads)")
+                for i in range(k):
+                    env.step(pool[i % len(pool)])
             return k * env.num_envs
         return run
     return setup
@@ -449,6 +459,12 @@ def build_benches(quick: bool, reset_envs: int | None = None) -> list[Bench]:
             benches.append(Bench(f"vecenv/{label}/B={b}", f"VecFormationEnv N=3 M=8 (bench scenario), {what}",
                                  "agent-steps/s", _vec_env_bench(scn38, b, residual=residual), env_per_iter=b,
                                  agents_per_env=3))
+    if threads > 1:  # the residual VecEnv on kernel threads (opt-in), at the largest batch
+        b = 256 if quick else 4096  # (256: the smallest batch the kernels run on threads)
+        benches.append(Bench(f"vecenv/residual/B={b}/threads", f"VecFormationEnv N=3 M=8 (bench scenario), residual mode "
+                             f"on the composite expert, zero residual, {threads} kernel threads", "agent-steps/s",
+                             _vec_env_bench(scn38, b, residual=True, threads=threads), env_per_iter=b,
+                             agents_per_env=3))
     from vapf_env.scenarios import scenario_names
 
     reset_b = reset_envs or (16 if quick else 4096)
