@@ -265,12 +265,15 @@ class VecFormationEnv(VecEnv):
         b, n = self.num_envs_core, self.num_followers
         a = self._actions.reshape(b, n, 3)
         self._actions = None
-        accel, penalty = self._apply(a)[1:] if self.expert is not None else (to_accel(a, self.config.a_max), None)
+        if self.expert is not None:
+            _, accel, penalty = self._apply(a)
+        else:
+            accel, penalty = to_accel(a, self.config.a_max), None
         if self.safety is not None:
             accel, filtered = filter_state(self.core.state, accel, self.safety)
         res = self.core.step(accel)
         if penalty is not None:
-            res.reward = res.reward - penalty
+            np.subtract(res.reward, penalty, out=res.reward)  # a new array of this step's
         self._returns += res.reward
         if not self.terminate_on_success:
             # training option: success does not end the episode, so at-rest states are visited;
