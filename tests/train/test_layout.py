@@ -97,3 +97,16 @@ def test_a_wheel_installs_no_top_level_agents_or_train(tmp_path):
     out = subprocess.run([str(py), "-m", "vapf_env.train.compare", "--help"], capture_output=True, text=True,
                          timeout=120, cwd=user, env=env)
     assert "python -m vapf_env.train.compare" in out.stdout and "user train.py" not in out.stdout
+
+
+def test_one_version_everywhere():
+    """pyproject.toml, vapf_env.__version__ and CITATION.cff name the same version."""
+    import re
+    from pathlib import Path
+
+    import vapf_env
+
+    root = Path(__file__).resolve().parents[2]
+    project = re.search(r'^version = "([^"]+)"', (root / "pyproject.toml").read_text(), re.M).group(1)
+    citation = re.search(r"^version: (\S+)", (root / "CITATION.cff").read_text(), re.M).group(1)
+    assert project == vapf_env.__version__ == citation
