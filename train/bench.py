@@ -14,7 +14,10 @@ Rows:
   M ∈ {0, 8, 32} (N = 3).
 - ``vecenv``: :class:`vapf_env.vec_env.VecFormationEnv` agent-steps/s at B ∈ {64, 1024, 4096} on
   the same scenario, plain (random actions) and residual (the composite expert, zero residual):
-  what a user trains with (observations, rewards, infos, autoreset). Its peer is VMAS's
+  what a user trains with (observations, rewards, infos, autoreset). A residual row is paired with
+  ``core/expert`` at its B: both are rewound to the same start after calibration and time the same
+  number of steps per repeat, so that they time the same episode steps (a step's cost changes
+  along the episode; unpaired, the faster core row timed later, cheaper steps). Its peer is VMAS's
   ``env.step`` (which also returns observations, rewards, dones and infos) at the same B.
 - ``reset``: ``FormationCore(name, num_envs=4096).reset()`` lane-resets/s for every built-in
   scenario (every lane draws a new layout; the generators are seeded once, at setup).
@@ -150,6 +153,9 @@ class Bench:
     env_per_iter: float = 0.0  # env-steps per iteration (0: not applicable)
     agents_per_env: float = 0.0
     min_iters: int = 1
+    #: the key of a row this one is paired with: it times the same iteration count from the same
+    #: start (both rewound after calibration), so that the two time the same episode steps
+    pair: str | None = None
     rates: list[float] = field(default_factory=list)
     note: str = ""
     iters: int = 0
@@ -210,6 +216,12 @@ def _core_bench(scenario, b: int, *, expert: bool, seed: int = 0, threads: int =
                     raise NotAvailable("numba's threading layer is not usable here "
                                        "(see vapf_env._numba.set_num_threads)")
                 return steps(k)
+
+        def rewind() -> None:  # back to the start state (untimed; see Bench.pair)
+            core.reset(seed=seed)
+            if expert and hasattr(pol, "reset"):
+                pol.reset()
+        run.rewind = rewind
         return run
     return setup
 
@@ -248,6 +260,11 @@ def _vec_env_bench(scenario, b: int, *, residual: bool, seed: int = 0, threads: 
                 for i in range(k):
                     env.step(pool[i % len(pool)])
             return k * env.num_envs
+
+        def rewind() -> None:  # back to the start state (untimed; see Bench.pair)
+            env.seed(seed)
+            env.reset()
+        run.rewind = rewind
         return run
     return setup
 
@@ -458,7 +475,7 @@ def build_benches(quick: bool, reset_envs: int | None = None) -> list[Bench]:
         for b in vec_b:
             benches.append(Bench(f"vecenv/{label}/B={b}", f"VecFormationEnv N=3 M=8 (bench scenario), {what}",
                                  "agent-steps/s", _vec_env_bench(scn38, b, residual=residual), env_per_iter=b,
-                                 agents_per_env=3))
+                                 agents_per_env=3, pair=f"core/expert/B={b}" if residual else None))
     if threads > 1:  # the residual VecEnv on kernel threads (opt-in), at the largest batch
         b = 256 if quick else 4096  # (256: the smallest batch the kernels run on threads)
         benches.append(Bench(f"vecenv/residual/B={b}/threads", f"VecFormationEnv N=3 M=8 (bench scenario), residual mode "
@@ -524,6 +541,16 @@ def run_benches(benches: list[Bench], *, repeats: int, min_time: float, log=prin
             bench._run = None
             traceback.print_exc(file=sys.stderr)
         log(f"  set up {bench.key}: {bench.note or f'{bench.iters} iterations per repeat'}")
+    by_key = {b.key: b for b in benches}
+    for bench in benches:  # paired rows: the same steps from the same start (Bench.pair)
+        other = by_key.get(bench.pair) if bench.pair else None
+        if bench._run is None or other is None or other._run is None:
+            continue
+        bench.iters = other.iters = min(bench.iters, other.iters)
+        for b in (bench, other):
+            rewind = getattr(b._run, "rewind", None)
+            if rewind is not None:
+                rewind()
     for r in range(repeats):
         for bench in benches:
             if bench._run is None:

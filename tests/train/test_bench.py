@@ -60,3 +60,34 @@ def test_the_mpe2_peer_takes_the_newest_simple_spread_and_names_its_version(monk
     monkeypatch.setattr(bench, "SIMPLE_SPREAD_VERSIONS", ("simple_spread_v99", "simple_spread_v0"))
     with pytest.raises(bench.NotAvailable, match=rf"mpe2 {version} is installed but has none of"):
         bench.simple_spread()
+
+
+def test_paired_rows_time_the_same_steps_from_the_same_start():
+    """A row with ``pair`` and its partner run the same iteration count per repeat, both rewound to
+    their start after calibration: the steps they time are the same ones (counted here)."""
+    log = {"a": [], "b": []}
+
+    def setup(name, cost):
+        def make():
+            state = {"step": 0}
+
+            def run(k):
+                log[name].append((state["step"], k))
+                state["step"] += k
+                time.sleep(cost * k)
+                return float(k)
+
+            def rewind():
+                state["step"] = 0
+            run.rewind = rewind
+            return run
+        return make
+
+    import time
+
+    fast = bench.Bench("a", "", "units/s", setup("a", 1e-5))
+    slow = bench.Bench("b", "", "units/s", setup("b", 4e-5), pair="a")
+    bench.run_benches([fast, slow], repeats=3, min_time=0.02, log=lambda *_: None)
+    assert fast.iters == slow.iters > 0
+    timed_a, timed_b = log["a"][-3:], log["b"][-3:]
+    assert timed_a == timed_b and timed_a[0][0] == 0  # the same (start step, count) in every repeat
