@@ -111,8 +111,8 @@ class Backend:
         raise NotImplementedError
 
     def leader_aim(self, p_l, p_t, v_t, field: ObstacleField, labels, latch, margin):
-        """:func:`vapf_env.clusters.leader_aim`: the point ``(B, 3)`` the composite leader's attraction
-        pulls it to."""
+        """:func:`vapf_env.clusters.leader_aim`: (the point ``(B, 3)`` the composite leader's attraction
+        pulls it to, the latch ``(B, M)`` its avoidance law applies)."""
         raise NotImplementedError
 
     def follower_cluster_latch(self, p, p_l, p_t, v_t, field: ObstacleField, memory, leader_memory, gains, *,
@@ -342,8 +342,8 @@ class NumbaBackend(Backend):
             f = self.kernel_field(field, b)
             latch, memory = self.leader_cluster_latch(p_l, p_t, v_t, field, latch, gains,
                                                       trigger=escape if escapes else None, grow=grow, labels=labels)
-            p_t = self.leader_aim(p_l, p_t, v_t, field, labels, latch,
-                                  0.5 * (clusters.CLUSTER_WIDTH * gains.r_a) - grow)
+            p_t, latch = self.leader_aim(p_l, p_t, v_t, field, labels, latch,
+                                         0.5 * (clusters.CLUSTER_WIDTH * gains.r_a) - grow)
         vortex = mode != "conventional"
         work = arrays.LeaderArrays(np.empty((b, 1, 3)), np.empty((b, 1, 3)), np.empty((b, 1, 3)),
                                    np.empty((b, 1, m), dtype=bool))
@@ -461,10 +461,10 @@ class NumbaBackend(Backend):
         p_t = exact(p_t, (b, 3))
         goal = clusters.leader_goal(p_t, exact(v_t, (b, 3)))
         aim = np.empty((b, 3))
+        latch = np.array(latch, dtype=np.int8).reshape(b, m)  # a copy: the kernel writes its passes
         self._nb.launch(self._clusters.leader_aim, b, exact(p_l, (b, 3))[:, None], p_t, goal, f,
-                        exact(labels, (b, m), np.int64), exact(latch, (b, m), np.int8)[:, None],
-                        exact(margin, (b, m)), aim)
-        return aim
+                        exact(labels, (b, m), np.int64), latch[:, None], exact(margin, (b, m)), aim)
+        return aim, latch
 
     def follower_cluster_latch(self, p, p_l, p_t, v_t, field, memory, leader_memory, gains, *, trigger=None):
         p = _points(p)

@@ -476,8 +476,8 @@ def leader_control(mode: str, p_l, v_l, p_t, v_t, field: ObstacleField, latch, g
                                                       trigger=escape if escapes else None, grow=grow, labels=labels)
     aim = p_t
     if mode == "composite":  # pulled towards the edge of the cluster it goes round
-        aim = clusters.leader_aim(p_l, p_t, v_t, field, labels, latch,
-                                  0.5 * (clusters.CLUSTER_WIDTH * gains.r_a) - grow)
+        aim, latch = clusters.leader_aim(p_l, p_t, v_t, field, labels, latch,
+                                         0.5 * (clusters.CLUSTER_WIDTH * gains.r_a) - grow)
     f_l, f_a = leader_force(p_l, v_l, aim, v_t, gains, with_lean=True)
     mu, latch, inside = avoidance(p_l[:, None], v_l[:, None], f_l[:, None], field, latch[:, None], gains,
                                   floor=floor, r_drone=r_drone, floor_length=floor_length,

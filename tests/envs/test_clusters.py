@@ -192,7 +192,7 @@ def _aim(p, target, field, latch):
     m = field.center.shape[1]
     margin = np.full((1, m), 0.5 * WIDTH)
     return clusters.leader_aim(np.array([p], float), np.array([target], float), np.zeros((1, 3)), field, labels,
-                               np.array([latch], np.int8), margin)[0]
+                               np.array([latch], np.int8), margin)[0][0]
 
 
 def test_the_leader_is_pulled_to_the_edge_of_the_cluster_it_goes_round():
@@ -218,6 +218,16 @@ def test_the_leader_is_pulled_to_the_edge_of_the_cluster_it_goes_round():
     left = _aim(p, target, wall, [laws.LATCH_H_NEG] * m)
     assert left[1] > 0 > aim[1]
     assert np.array_equal(_aim(p, target, wall, [0] * m), target)
+    # a single cylinder steered for: no rotational term (LATCH_PASS), the aim goes round it
+    one = _field([(5.0, 0.2, 1.5)])
+    labels = clusters.cluster_labels(one, G.delta0, WIDTH)
+    aim1, latch1 = clusters.leader_aim(p[None], target[None], np.zeros((1, 3)), one, labels,
+                                       np.array([[laws.LATCH_H_POS]], np.int8), np.full((1, 1), 0.5 * WIDTH))
+    assert aim1[0, 1] < 0 and latch1.tolist() == [[laws.LATCH_PASS]]
+    _, kept = clusters.leader_aim(p[None], target[None], np.zeros((1, 3)), wall,
+                                  clusters.cluster_labels(wall, G.delta0, WIDTH),
+                                  np.full((1, m), laws.LATCH_H_POS, np.int8), np.full((1, m), 0.5 * WIDTH))
+    assert set(kept[0].tolist()) == {laws.LATCH_H_POS}  # a cluster keeps its vortex
     assert np.array_equal(_aim(p, target, wall, [laws.LATCH_PASS] * m), target)
     inside = np.array([5.0, 0.5, 1.5])  # the goal in the wall's circles: the vortex alone
     assert np.array_equal(_aim(p, inside, wall, [laws.LATCH_H_POS] * m), inside)
@@ -248,15 +258,19 @@ def test_aim_kernel_equals_numpy(seed):
     rng = np.random.default_rng(100 + seed)
     b, m = 64, 7
     c = rng.uniform(-3, 3, (b, m, 3))
+    c[b // 2:, :, :2] *= 4  # sparse lanes: single cylinders
     field = laws.obstacle_field(c, rng.uniform(0.2, 1.0, (b, m)), rng.uniform(0.3, 3.0, (b, m)),
                                 rng.random((b, m)) < 0.85, r_drone=0.1, floor=True)
     labels = clusters.cluster_labels(field, G.delta0, WIDTH)
     codes = np.array([0, 1, 2, 3, 5, 9, 10], np.int8)
     latch = codes[rng.integers(0, len(codes), (b, m))]
     pl, pt, vt = rng.uniform(-4, 4, (b, 3)), rng.uniform(-6, 6, (b, 3)), rng.normal(size=(b, 3))
+    pl[b // 2:] *= 3
+    pt[b // 2:] *= 3
     pt[:8] = c[:8, 0] + 0.1  # goals among the members
     margin = rng.uniform(0.0, 1.2, (b, m))
     want = clusters.leader_aim(pl, pt, vt, field, labels, latch, margin)
     got = resolve("numba").leader_aim(pl, pt, vt, field, labels, latch, margin)
-    assert np.array_equal(want, got)
-    assert (want != pt).any(axis=1).sum() > b // 4  # many lanes steered
+    assert np.array_equal(want[0], got[0]) and np.array_equal(want[1], got[1])
+    assert (want[0] != pt).any(axis=1).sum() > b // 4  # many lanes steered
+    assert ((want[1] == laws.LATCH_PASS) & (latch != laws.LATCH_PASS)).any()  # single cylinders passed

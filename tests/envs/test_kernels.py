@@ -126,8 +126,8 @@ def test_leader_control_all_modes(undamped_sense, backend):
                 used, grow, labels = clusters.leader_field(field, g, clusters.leader_goal(t, np.zeros((b, 3))))
                 start, memory = clusters.leader_cluster_latch(p, t, np.zeros((b, 3)), used, latch, g, trigger=escape,
                                                               grow=grow, labels=labels)
-                aim = clusters.leader_aim(p, t, np.zeros((b, 3)), used, labels, start,
-                                          0.5 * (clusters.CLUSTER_WIDTH * g.r_a) - grow)
+                aim, start = clusters.leader_aim(p, t, np.zeros((b, 3)), used, labels, start,
+                                                 0.5 * (clusters.CLUSTER_WIDTH * g.r_a) - grow)
             elif escapes and escape is not None:
                 start = laws.escape_latch(latch[:, None], escape[:, None])[0][:, 0]
             f_l, f_a = laws.leader_force(p, v, aim, np.zeros((b, 3)), g, with_lean=True)

@@ -410,7 +410,8 @@ def leader_aim(p_l, p_t, goal, field, labels_all, latch, margins, aim, lanes):
     """clusters.leader_aim on the lanes ``lanes``: ``p_l`` ``(B, 1, 3)``, ``p_t`` ``(B, 3)``, the
     leader's ``goal`` ``(B, 3)`` (clusters.leader_goal), the envelopes it avoids ``field`` with their
     clusters ``labels_all`` ``(B, M)``, the gated ``latch`` ``(B, 1, M)`` int8 and the margins
-    ``(B, M)`` [m]; writes ``aim`` ``(B, 3)``."""
+    ``(B, M)`` [m]; writes ``aim`` ``(B, 3)`` and LATCH_PASS into ``latch`` on a single cylinder
+    steered for (the reference's returned latch)."""
     center, ax = field[0], field[1]
     nm = center.shape[1]
     size = np.empty(nm, dtype=np.int64)
@@ -518,6 +519,10 @@ def leader_aim(p_l, p_t, goal, field, labels_all, latch, margins, aim, lanes):
                 bx = cx
                 by = cy
         if best > 0:
+            if size[near_label] == 1:  # a single cylinder: the aim goes round it, no rotational term
+                for j in range(nm):
+                    if labels[j] == near_label:
+                        latch[bi, 0, j] = 5
             tx = p_t[bi, 0] - px
             ty = p_t[bi, 1] - py
             length = math.sqrt(tx * tx + ty * ty)
