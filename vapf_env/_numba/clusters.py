@@ -406,6 +406,18 @@ def _pseudo_angle(cx, cy):
 
 
 @jit
+def _circle(cx, cy, a, margin, single, px, py, ux, uy):
+    """An obstacle's centre (cx, cy) in the frame of the line from (px, py) along (ux, uy): (x along,
+    y to its left, the distance d, the circle's radius r: ``a`` for a single obstacle, else
+    ``a + margin``), as clusters.leader_aim computes them."""
+    rx = cx - px
+    ry = cy - py
+    x = rx * ux + ry * uy
+    y = ux * ry - uy * rx
+    return x, y, math.sqrt(x * x + y * y), a if single else a + margin
+
+
+@jit
 def leader_aim(p_l, p_t, goal, field, labels_all, latch, margins, aim, lanes):
     """clusters.leader_aim on the lanes ``lanes``: ``p_l`` ``(B, 1, 3)``, ``p_t`` ``(B, 3)``, the
     leader's ``goal`` ``(B, 3)`` (clusters.leader_goal), the envelopes it avoids ``field`` with their
@@ -463,12 +475,8 @@ def leader_aim(p_l, p_t, goal, field, labels_all, latch, margins, aim, lanes):
             code = latch[bi, 0, j] & _CODE
             if code != _HN and code != _HP:
                 continue
-            rx = center[bi, j, 0] - px
-            ry = center[bi, j, 1] - py
-            x = rx * ux + ry * uy
-            y = ux * ry - uy * rx
-            d = math.sqrt(x * x + y * y)
-            r = ax[bi, j] if size[lj] == 1 else ax[bi, j] + margins[bi, j]
+            x, y, d, r = _circle(center[bi, j, 0], center[bi, j, 1], ax[bi, j], margins[bi, j], size[lj] == 1,
+                                 px, py, ux, uy)
             if x > -r and x < dist + r and d > 0:
                 if d - r < near_front:
                     near_front = d - r
@@ -484,12 +492,8 @@ def leader_aim(p_l, p_t, goal, field, labels_all, latch, margins, aim, lanes):
             code = latch[bi, 0, j] & _CODE
             if code != _HN and code != _HP:
                 continue
-            rx = center[bi, j, 0] - px
-            ry = center[bi, j, 1] - py
-            x = rx * ux + ry * uy
-            y = ux * ry - uy * rx
-            d = math.sqrt(x * x + y * y)
-            r = ax[bi, j] if size[near_label] == 1 else ax[bi, j] + margins[bi, j]
+            x, y, d, r = _circle(center[bi, j, 0], center[bi, j, 1], ax[bi, j], margins[bi, j],
+                                 size[near_label] == 1, px, py, ux, uy)
             if not (x > -r and x < dist + r and d > 0):
                 continue
             ex = x / d
