@@ -187,7 +187,7 @@ def test_resume_after_sigint_runs_only_the_unfinished_trials(tmp_path):
     for tid, mtime in finished.items():  # not run again
         assert (out / "trials" / tid / "result.json").stat().st_mtime_ns == mtime
         assert (out / "trials" / f"{tid}.log").read_text().count("$ ") == 1
-        assert f"trial {tid} (" not in resumed.stdout
+        assert f"vapf-sweep: trial {tid} (" not in resumed.stdout  # no result line (the best line may name it)
     rows = json.loads((out / "results.json").read_text())
     assert [r["trial_id"] for r in rows] == ["000", "001", "002", "003"]
     assert all(r["status"] == "done" and r["episodes"] == 4 for r in rows)
