@@ -69,10 +69,16 @@ TABLE_COLUMNS = (
 
 # ----------------------------------------------------------------------------- parsing
 def expand_policies(specs: Sequence[str]) -> list[str]:
-    """Split comma lists, expand ``all``, validate names; keep ``residual:PATH`` as is."""
+    """Split comma lists, expand ``all``, validate names. A list is split only at commas followed by
+    a policy (``residual:``, ``teacher:``, ``all`` or a name), so that ``residual:PATH`` keeps a
+    comma inside its path and ``residual:A,residual:B`` is two policies."""
+    import re
+
+    names = "|".join(re.escape(n) for n in (*POLICY_NAMES, "all"))
+    split = re.compile(rf",(?=\s*(?:residual:|teacher:|(?:{names})\s*(?:,|$)))")
     out: list[str] = []
     for spec in specs:
-        for p in spec.split(",") if not spec.startswith("residual:") else [spec]:
+        for p in split.split(spec):
             p = p.strip()
             if p == "all":
                 out.extend(ALL_POLICIES)

@@ -123,7 +123,14 @@ def test_unknown_entries_and_non_tensor_weights_are_refused(tmp_path):
 
 
 def test_weights_that_do_not_fit_the_config_are_refused(tmp_path):
-    path = _copy_run(tmp_path)
+    """The model shipped until 0.4 (no config hash in its zip, so that its config can be edited)
+    with a network its weights do not fit."""
+    legacy = Path(__file__).parent / "data" / "shipped_v0.2" / "residual_ppo.zip"
+    run = tmp_path / "run"
+    run.mkdir()
+    shutil.copy(legacy, run / legacy.name)
+    shutil.copy(legacy.parent / "config.json", run / "config.json")
+    path = run / legacy.name
     cfg = json.loads((path.parent / "config.json").read_text())
     cfg["args"]["net_arch"] = [64, 64]
     (path.parent / "config.json").write_text(json.dumps(cfg))

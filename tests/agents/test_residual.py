@@ -254,13 +254,15 @@ def test_shipped_model_beats_the_expert_on_paper_and_forest_and_matches_its_conf
 @pytest.mark.skipif(not SHIPPED.exists(), reason="models/residual_ppo.zip not trained yet")
 @pytest.mark.parametrize("scope", ["args", "top"])
 def test_removed_options_load_at_their_neutral_values_only(tmp_path, scope):
-    """models/config.json still names the options removed after v0.1-lab, at their neutral values:
-    it loads. The same config with any of them set otherwise is refused, naming the option."""
+    """The model shipped until 0.4 (tests/agents/data/shipped_v0.2: its zip, without a config hash,
+    and its config.json) still names the options removed after v0.1-lab, at their neutral values: it loads. The same
+    config with any of them set otherwise is refused, naming the option."""
     import shutil
 
     from agents.residual import REMOVED_OPTIONS
 
-    shipped = json.loads((SHIPPED.parent / "config.json").read_text())
+    legacy = Path(__file__).parent / "data" / "shipped_v0.2" / "residual_ppo.zip"
+    shipped = json.loads((legacy.parent / "config.json").read_text())
     assert {k: shipped["args"][k] for k in ("slot_error_obs", "leader_accel_obs", "residual_common", "use_sde",
                                             "sde_sample_freq")} == {k: v for k, v in REMOVED_OPTIONS.items()
                                                                     if k != "residual_lookahead"}
@@ -268,12 +270,12 @@ def test_removed_options_load_at_their_neutral_values_only(tmp_path, scope):
                        ("residual_lookahead", 0.4), ("use_sde", True), ("sde_sample_freq", 4)):
         run = tmp_path / key
         run.mkdir()
-        shutil.copy(SHIPPED, run / SHIPPED.name)
+        shutil.copy(legacy, run / legacy.name)
         cfg = json.loads(json.dumps(shipped))
         (cfg["args"] if scope == "args" else cfg)[key] = REMOVED_OPTIONS[key]
         (run / "config.json").write_text(json.dumps(cfg))
-        ResidualPolicy.load(run / SHIPPED.name)  # the neutral value is tolerated
+        ResidualPolicy.load(run / legacy.name)  # the neutral value is tolerated
         (cfg["args"] if scope == "args" else cfg)[key] = value
         (run / "config.json").write_text(json.dumps(cfg))
         with pytest.raises(CheckpointMismatch, match=rf"{key}={value!r} was removed.*v0\.1-lab"):
-            ResidualPolicy.load(run / SHIPPED.name)
+            ResidualPolicy.load(run / legacy.name)

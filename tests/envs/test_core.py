@@ -205,14 +205,15 @@ def test_follower_force_equilibrium_radius():
 
 
 def test_removed_reward_weights_load_only_as_zero():
-    """The shipped models/config.json names the removed weights radial, residual_l1 and slot with
-    the value 0: it loads (they are dropped); a non-zero value names the key and the tag."""
+    """The config.json of the model shipped until 0.4 names the removed weights radial, residual_l1
+    and slot with the value 0: it loads (they are dropped); a non-zero value names the key and the tag."""
     import json
     from pathlib import Path
 
     from vapf_env.config import EnvConfig, RewardWeights
 
-    saved = json.loads((Path(__file__).parents[2] / "models" / "config.json").read_text())["env_config"]
+    legacy = Path(__file__).parents[1] / "agents" / "data" / "shipped_v0.2" / "config.json"
+    saved = json.loads(legacy.read_text())["env_config"]
     assert {"radial", "residual_l1", "slot"} <= set(saved["reward"])
     cfg = EnvConfig.from_dict(saved)
     assert cfg.reward == RewardWeights(formation=1.0, collision=100, progress=0, effort=0.01, residual=0)

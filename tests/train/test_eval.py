@@ -157,3 +157,15 @@ def test_a_failing_figure_loses_no_results(tmp_path, capsys, monkeypatch):
     cap = capsys.readouterr()
     assert rc == 2 and "No space left" in cap.err
     assert "conventional" in cap.out and len(json.loads(out.read_text())) == 2
+
+
+def test_policy_lists_split_at_commas_before_a_policy_only():
+    """``residual:A,residual:B`` is two policies wherever it stands in a list; a comma inside a
+    checkpoint path that is not followed by a policy stays in the path."""
+    from train.eval import expand_policies
+
+    assert expand_policies(["residual:a.zip,residual:b.zip"]) == ["residual:a.zip", "residual:b.zip"]
+    assert expand_policies(["composite,residual:x,y.zip,teacher:edge-on"]) == [
+        "composite", "residual:x,y.zip", "teacher:edge-on"]
+    assert expand_policies(["residual:a.zip,all"])[1:] == ["composite", "composite-paper", "conventional",
+                                                           "leader-follower"]

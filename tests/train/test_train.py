@@ -139,7 +139,7 @@ def test_every_option_is_declared_once_with_help_and_default_and_help_skips_torc
         assert word in " ".join(proc.stdout.split()), word  # argparse wraps the help
 
 
-def test_the_shipped_command_parses_to_the_shipped_settings():
+def test_the_shipped_command_parses_to_the_shipped_settings(tmp_path):
     """models/config.json's ``command`` gives every setting its ``args`` recorded; what the
     recorded args hold beyond Args are the options removed after v0.1-lab, at neutral values."""
     import shlex
@@ -149,13 +149,15 @@ def test_the_shipped_command_parses_to_the_shipped_settings():
     shipped = json.loads((Path(__file__).resolve().parents[2] / "models" / "config.json").read_text())
     words = shlex.split(shipped["command"])
     assert words[0] == "vapf-train"
+    i = words.index("--run-dir")  # (the run directory it wrote may exist here: parse with a fresh one)
+    words[i + 1] = str(tmp_path / "run")
     args = json.loads(json.dumps(dataclasses_asdict(parse_args(words[1:]))))
-    recorded = shipped["args"]
+    recorded = dict(shipped["args"], run_dir=args["run_dir"])
     # options added after the shipped run steer a run (checkpoints, resume), not what it computes
     later = {"checkpoint_freq", "resume", "overwrite"}
     assert {k: recorded[k] for k in args if k not in later} == {k: v for k, v in args.items() if k not in later}
     assert not args["resume"] and not args["overwrite"]
-    assert set(recorded) - set(args) == {"slot_error_obs", "leader_accel_obs", "residual_common", "use_sde",
+    assert set(recorded) - set(args) <= {"slot_error_obs", "leader_accel_obs", "residual_common", "use_sde",
                                          "sde_sample_freq", "teacher_gate", "teacher_fade"}
     assert all(recorded[k] == v for k, v in REMOVED_OPTIONS.items() if k in recorded)
     from train.train import residual_config
