@@ -137,6 +137,7 @@ def _sweep(*args, **kw):
                           text=True, timeout=300, **kw)
 
 
+@pytest.mark.slow  # (starts Ray: about 12 s; `-m "not slow"` stays under 2 minutes on 2 cores)
 def test_two_trial_eval_sweep(tmp_path):
     pytest.importorskip("ray.tune")
     from vapf_env.train.callbacks import summarise
