@@ -50,6 +50,7 @@ run directory (--run-dir):
                       scratch_ppo or scratch_sac. Evaluate with vapf-eval --policy residual:RUN_DIR/NAME.zip
   best/NAME.zip       the best held-out checkpoint so far that is no less safe than the expert, with
   best/config.json    config.json plus best_timesteps and best_score (mean held-out formation error)
+  bc/NAME.zip         with --bc-teacher: the behaviour-cloned policy before any PPO update (bc/config.json beside)
   checkpoint/         the last resumable checkpoint (NAME.zip, config.json, state.pt, actions.npy), written at
                       a rollout start every --checkpoint-freq timesteps and on SIGINT/SIGTERM or an error;
                       vapf-train --resume continues from it; removed when the run completes
@@ -206,7 +207,7 @@ def parse_args(argv: Sequence[str] | None = None) -> Args:
 
 
 #: what vapf-train writes in a run directory (what --overwrite deletes)
-RUN_FILES = ("config.json", "best", "tb", "eval.json", "eval.csv", "learning_curve.png", "checkpoint",
+RUN_FILES = ("config.json", "best", "bc", "tb", "eval.json", "eval.csv", "learning_curve.png", "checkpoint",
              ".checkpoint.tmp", ".checkpoint.old")
 
 
@@ -369,6 +370,10 @@ def train(args: Args) -> Path:
                                          epochs=args.bc_epochs, seed=args.seed,
                                          log=lambda rec: print(f"vapf-train: BC {rec}", flush=True))
                     config["bc"] = {"teacher": repr(teacher), "rounds": bc, "seconds": round(time.time() - t_bc, 1)}
+                    # the clone before any PPO update: its own row in the tables (what RL adds is the rest)
+                    (run_dir / "bc").mkdir(exist_ok=True)
+                    save_checkpoint(model, run_dir / "bc" / f"{name}.zip", config)
+                    write_json(run_dir / "bc" / "config.json", config)
             model.learn(total_timesteps=args.timesteps - model.num_timesteps, callback=callbacks, tb_log_name=name,
                         reset_num_timesteps=state is None)
         except Exception as exc:  # an error (not a second signal, which aborts): keep what was done

@@ -221,6 +221,21 @@ def _weights(path):
     return {k: v.numpy() for k, v in read_weights(path).items()}
 
 
+def test_bc_teacher_keeps_the_clone_before_ppo_in_bc(tmp_path):
+    run = tmp_path / "run"
+    bc = ["--bc-teacher", "edge-on", "--bc-steps", "128", "--bc-rounds", "1", "--bc-epochs", "1"]
+    assert main(["--timesteps", "128", "--run-dir", str(run), *RUN, "--learning-rate", "1e-2", *bc]) == 0
+    clone, final = _weights(run / "bc" / "residual_ppo.zip"), _weights(run / "residual_ppo.zip")
+    cfg = json.loads((run / "bc" / "config.json").read_text())
+    assert cfg["bc"]["rounds"] and "train_seconds" not in cfg  # written after BC, before PPO
+    ResidualPolicy.load(run / "bc" / "residual_ppo.zip")  # vapf-eval --policy residual:RUN/bc/NAME.zip scores it
+    head = [k for k in clone if k.startswith("action_net")]
+    assert head and any(clone[k].any() for k in head)  # BC moved the zero-initialised head
+    assert not all(np.array_equal(clone[k], final[k]) for k in clone)  # and PPO moved it again
+    assert main(["--timesteps", "128", "--run-dir", str(run), "--overwrite", *RUN, "--learning-rate", "1e-2"]) == 0
+    assert not (run / "bc").exists()  # --overwrite clears it with the rest of the run
+
+
 @pytest.mark.parametrize("bc", [False, pytest.param(True, marks=pytest.mark.slow)], ids=["ppo", "bc+ppo"])
 def test_a_signal_saves_a_checkpoint_and_resume_ends_with_the_uninterrupted_model(tmp_path, monkeypatch, capsys, bc):
     import signal
