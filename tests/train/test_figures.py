@@ -1,0 +1,46 @@
+"""The residual's figures are drawn from run files and rollouts, and refuse what they cannot draw."""
+
+import json
+
+import pytest
+
+pytest.importorskip("matplotlib")
+
+from vapf_env.train.figures import main, plot_seed_curves, plot_seed_scatter  # noqa: E402
+
+PNG = b"\x89PNG"
+
+
+def _run(d, offset):
+    d.mkdir()
+    hist = [{"timesteps": 0, "phase": "expert", "scenario": "forest", "formation_error_mean": 0.35}]
+    hist += [{"timesteps": t, "phase": "bc" if t == 0 else "rl", "scenario": "forest",
+              "formation_error_mean": 0.1 + offset + t * 1e-7} for t in (0, 250, 500)]
+    (d / "eval.json").write_text(json.dumps(hist))
+    return d
+
+
+def test_curves_and_scatter_are_written(tmp_path):
+    runs = [_run(tmp_path / "s1", 0.0), _run(tmp_path / "s2", 0.02)]
+    out = plot_seed_curves(runs, tmp_path / "curves.png")
+    assert out.read_bytes()[:4] == PNG
+    recs = [{"scenario": "forest", "policy": p, "seed": s, "formation_error_mean": e + s / 100}
+            for p, e in (("composite", 0.3), ("residual:a/best/r.zip", 0.1), ("residual:b/best/r.zip", 0.12))
+            for s in range(5)]
+    out = plot_seed_scatter(recs, tmp_path / "scatter.png", "forest", "composite", {"ppo": "residual:*/best/*"})
+    assert out.read_bytes()[:4] == PNG
+    with pytest.raises(ValueError, match="no records of the expert"):
+        plot_seed_scatter(recs, tmp_path / "x.png", "paper", "composite", {"ppo": "residual:*"})
+    with pytest.raises(ValueError, match="group bc"):
+        plot_seed_scatter(recs, tmp_path / "x.png", "forest", "composite", {"bc": "residual:*/bc/*"})
+    with pytest.raises(ValueError, match="eval.json"):
+        plot_seed_curves([tmp_path / "missing"], tmp_path / "x.png")
+
+
+def test_traces_roll_the_policies_out(tmp_path, capsys):
+    out = tmp_path / "t.png"
+    assert main(["traces", str(out), "--scenario", "paper", "--seed", "0", "--policy", "composite",
+                 "--policy", "apf=conventional"]) == 0
+    assert out.read_bytes()[:4] == PNG and "wrote" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        main(["curves", str(out), str(tmp_path / "none")])
