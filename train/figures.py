@@ -115,31 +115,41 @@ def plot_seed_scatter(records: list[dict], path: str | Path, scenario: str, expe
 
 
 def plot_traces(traces: dict, path: str | Path, title: str = "") -> Path:
-    """Top view (x-y) of each policy's :class:`train.eval.Trace` on one episode (followers,
-    leader, target, cylinders at their last pose) and E(t) of all of them."""
+    """Top view (x-y) and side view (x-z) of each policy's :class:`train.eval.Trace` on one
+    episode (followers, leader, target, cylinders at their last pose), and E(t) of all of them."""
     plt = _plt()
     k = len(traces)
-    fig, axes = plt.subplots(1, k + 1, figsize=(4.6 * (k + 1), 4.4))
+    fig = plt.figure(figsize=(4.6 * (k + 1), 6.4))
+    gs = fig.add_gridspec(2, k + 1, height_ratios=(1.6, 1))
     colours = plt.cm.tab10(np.arange(10))
-    for ax, (name, tr) in zip(axes, traces.items()):
-        for centre, radius, _h in tr.obstacles:
-            ax.add_patch(plt.Circle(centre[-1, :2], radius, color="grey", alpha=0.4))
+    for col, (name, tr) in enumerate(traces.items()):
+        top, side = fig.add_subplot(gs[0, col]), fig.add_subplot(gs[1, col])
+        for centre, radius, height in tr.obstacles:
+            top.add_patch(plt.Circle(centre[-1, :2], radius, color="grey", alpha=0.4))
+            base = (centre[-1, 0] - radius, centre[-1, 2] - height / 2)  # the centre is mid-height
+            side.add_patch(plt.Rectangle(base, 2 * radius, height, color="grey", alpha=0.25))
         for i in range(tr.pos.shape[1]):
-            ax.plot(tr.pos[:, i, 0], tr.pos[:, i, 1], lw=1, color=colours[i % 10])
-        ax.plot(tr.leader[:, 0], tr.leader[:, 1], "k--", lw=0.8, label="leader")
-        ax.plot(tr.target[:, 0], tr.target[:, 1], "r:", lw=1, label="target")
-        ax.set_aspect("equal")
-        ax.set_title(name, fontsize=9)
-        ax.set_xlabel("x [m]")
-        ax.set_ylabel("y [m]")
-        ax.legend(fontsize=7, loc="best")
+            top.plot(tr.pos[:, i, 0], tr.pos[:, i, 1], lw=1, color=colours[i % 10])
+            side.plot(tr.pos[:, i, 0], tr.pos[:, i, 2], lw=1, color=colours[i % 10])
+        for ax, j in ((top, 1), (side, 2)):
+            ax.plot(tr.leader[:, 0], tr.leader[:, j], "k--", lw=0.8, label="leader")
+            ax.plot(tr.target[:, 0], tr.target[:, j], "r:", lw=1, label="target")
+            ax.set_xlabel("x [m]")
+        top.set_aspect("equal")
+        top.set_title(f"{name}: top view", fontsize=9)
+        top.set_ylabel("y [m]")
+        top.legend(fontsize=7, loc="best")
+        side.set_ylim(0, max(3.0, float(tr.pos[:, :, 2].max()) + 0.5))
+        side.set_title(f"{name}: side view", fontsize=9)
+        side.set_ylabel("z [m]")
+    err = fig.add_subplot(gs[:, k])
     for (name, tr), c in zip(traces.items(), colours):
-        axes[-1].plot(tr.time, tr.error, color=c, lw=1, label=f"{name} (mean {np.mean(tr.error):.3f} m)")
-    axes[-1].axhline(0.2, color="r", ls=":", lw=0.8, label="ε_f")
-    axes[-1].set_xlabel("t [s]")
-    axes[-1].set_ylabel("E(t) [m]")
-    axes[-1].set_title("formation error")
-    axes[-1].legend(fontsize=7)
+        err.plot(tr.time, tr.error, color=c, lw=1, label=f"{name} (mean {np.mean(tr.error):.3f} m)")
+    err.axhline(0.2, color="r", ls=":", lw=0.8, label="ε_f")
+    err.set_xlabel("t [s]")
+    err.set_ylabel("E(t) [m]")
+    err.set_title("formation error")
+    err.legend(fontsize=7)
     if title:
         fig.suptitle(title)
     fig.tight_layout()
