@@ -45,8 +45,8 @@ def _save(fig, path: Path) -> Path:
 
 
 def plot_seed_curves(run_dirs: Sequence[str | Path], path: str | Path, metric: str = "formation_error_mean") -> Path:
-    """Held-out ``metric`` against timesteps, one thin line per run (its ``eval.json``) and
-    scenario, with the expert's level (the run's ``expert`` phase) as a dashed line and the median
+    """``metric`` on the runs' eval seeds (``--eval-seeds``) against timesteps, one thin line per
+    run (its ``eval.json``) and scenario, with the expert's level (the run's ``expert`` phase) as a dashed line and the median
     over runs as a thick line."""
     plt = _plt()
     hists = []
@@ -74,7 +74,7 @@ def plot_seed_curves(run_dirs: Sequence[str | Path], path: str | Path, metric: s
             ax.axhline(float(np.median(expert)), color="r", ls="--", lw=1.2, label="expert")
         ax.set_title(scn)
         ax.set_xlabel("PPO timesteps (lane-steps; 0: after BC)")
-        ax.set_ylabel(f"held-out {metric}")
+        ax.set_ylabel(f"{metric} on the run's eval seeds")
         ax.set_ylim(bottom=0)
         ax.legend(fontsize=7)
     fig.tight_layout()
