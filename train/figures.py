@@ -46,8 +46,8 @@ def _save(fig, path: Path) -> Path:
 
 def plot_seed_curves(run_dirs: Sequence[str | Path], path: str | Path, metric: str = "formation_error_mean") -> Path:
     """``metric`` on the runs' eval seeds (``--eval-seeds``) against timesteps, one thin line per
-    run (its ``eval.json``) and scenario, with the expert's level (the run's ``expert`` phase) as a dashed line and the median
-    over runs as a thick line."""
+    run (its ``eval.json``) and scenario, with the expert's level (the run's ``expert`` phase) as a
+    dashed line and the median over runs as a thick line."""
     plt = _plt()
     hists = []
     for d in run_dirs:
