@@ -17,8 +17,8 @@ The IQM is the mean of the middle 50 % (``scipy.stats.trim_mean(x, 0.25)``), as 
 chance: the evaluation episodes and the runs, each with replacement. Unlike rliable's stratified
 bootstrap, which draws the runs again for each task, a run is drawn whole: a training seed acts on
 every episode alike, and drawing it per episode would average its effect away. A deterministic
-policy (one run) so gets the interval of its episodes alone. The bootstrap has its own seeded Generator: the same file gives the same
-table. Example::
+policy (one run) so gets the interval of its episodes alone. The bootstrap has its own seeded
+Generator: the same file gives the same table. Example::
 
     vapf-eval --scenario forest --seeds 0-99 --json f.json --no-progress \\
         --policy composite,residual:runs/s1/bc/residual_ppo.zip,residual:runs/s2/bc/residual_ppo.zip
@@ -148,8 +148,8 @@ def format_seed_table(table: dict) -> str:
     lines = []
     for scn, rows in table.items():
         lines += [f"### {Path(scn).stem}", "",
-                  "| policy | runs | episodes | E (m): median [min, max] | E IQM [95 % CI] | path (m): median [min, max] "
-                  "| path IQM [95 % CI] | collision episodes | stall events | successes |",
+                  "| policy | runs | episodes | E (m): median [min, max] | E IQM [95 % CI] "
+                  "| path (m): median [min, max] | path IQM [95 % CI] | collision episodes | stall events | successes |",
                   "|---|---|---|---|---|---|---|---|---|---|"]
         for label, r in rows.items():
             cells = [label, str(r["runs"]), str(r.get("episodes", "-"))]
