@@ -149,7 +149,8 @@ def format_seed_table(table: dict) -> str:
     for scn, rows in table.items():
         lines += [f"### {Path(scn).stem}", "",
                   "| policy | runs | episodes | E (m): median [min, max] | E IQM [95 % CI] "
-                  "| path (m): median [min, max] | path IQM [95 % CI] | collision episodes | stall events | successes |",
+                  "| path (m): median [min, max] | path IQM [95 % CI] "
+                  "| collision episodes | stall events | successes |",
                   "|---|---|---|---|---|---|---|---|---|---|"]
         for label, r in rows.items():
             cells = [label, str(r["runs"]), str(r.get("episodes", "-"))]
