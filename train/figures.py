@@ -4,7 +4,7 @@ on one episode, side by side. Every figure is drawn from files a run wrote (``ev
 ``vapf-train``, a ``vapf-eval --json`` file) or from a fresh rollout; nothing is typed in.
 
     python -m vapf_env.train.figures curves OUT.png RUN_DIR [RUN_DIR ...]
-    python -m vapf_env.train.figures scatter OUT.png EVAL.json --scenario forest --expert composite \\
+    python -m vapf_env.train.figures scatter OUT.png EVAL.json [EVAL.json ...] --scenario forest --expert composite \\
         --group 'residual:*/best/*'
     python -m vapf_env.train.figures traces OUT.png --scenario forest --seed 7 \\
         --policy composite --policy residual:models/residual_ppo.zip
@@ -44,26 +44,45 @@ def _save(fig, path: Path) -> Path:
     return atomic_write_bytes(path, buf.getvalue())
 
 
-def plot_seed_curves(run_dirs: Sequence[str | Path], path: str | Path, metric: str = "formation_error_mean") -> Path:
+def _history(run_dir) -> tuple[list[dict], bool]:
+    """(the run's eval.json records, whether it is a residual run: its t = 0 record is the expert)."""
+    f = Path(run_dir) / "eval.json"
+    try:
+        hist = json.loads(f.read_text())
+        residual = bool(json.loads((Path(run_dir) / "config.json").read_text()).get("residual", True))
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"{f}: not a vapf-train run directory ({exc})") from None
+    return hist, residual
+
+
+def plot_seed_curves(run_dirs: Sequence[str | Path], path: str | Path, metric: str = "formation_error_mean",
+                     expert_from: Sequence[str | Path] = (), log: bool = False) -> Path:
     """``metric`` on the runs' eval seeds (``--eval-seeds``) against timesteps, one thin line per
-    run (its ``eval.json``) and scenario, with the expert's level (the run's ``expert`` phase) as a
-    dashed line and the median over runs as a thick line."""
+    run (its ``eval.json``) and scenario, and the median over runs as a thick line. The expert's
+    level is a dashed line: the t = 0 record of the residual runs (the zero residual is the expert)
+    among ``run_dirs`` and ``expert_from`` (residual runs on the same eval seeds, for runs from
+    scratch, whose t = 0 record is their untrained policy)."""
     plt = _plt()
-    hists = []
+    hists, reference = [], []
     for d in run_dirs:
-        f = Path(d) / "eval.json"
-        try:
-            hists.append((Path(d).name, json.loads(f.read_text())))
-        except (OSError, ValueError) as exc:
-            raise ValueError(f"{f}: not a vapf-train eval.json ({exc})") from None
-    scenarios = sorted({h["scenario"] for _, hs in hists for h in hs})
+        hist, residual = _history(d)
+        hists.append((Path(d).name, hist, residual))
+    for d in expert_from:
+        hist, residual = _history(d)
+        if not residual:
+            raise ValueError(f"--expert-from {d}: a run from scratch (its t = 0 record is not the expert)")
+        reference.append(hist)
+    scenarios = sorted({h["scenario"] for _, hs, _r in hists for h in hs})
     fig, axes = plt.subplots(1, len(scenarios), figsize=(5.5 * len(scenarios), 4), squeeze=False)
     for ax, scn in zip(axes[0], scenarios):
         curves, expert = [], []
-        for name, hs in hists:
+        for hs in reference:
+            expert += [h[metric] for h in hs if h["scenario"] == scn and h.get("phase") == "expert"]
+        for name, hs, residual in hists:
             rows = [h for h in hs if h["scenario"] == scn]
-            expert += [h[metric] for h in rows if h.get("phase") == "expert"]
-            rows = [h for h in rows if h.get("phase") != "expert"]
+            if residual:
+                expert += [h[metric] for h in rows if h.get("phase") == "expert"]
+                rows = [h for h in rows if h.get("phase") != "expert"]
             x = np.array([h["timesteps"] for h in rows])
             y = np.array([h[metric] for h in rows])
             ax.plot(x, y, "-", lw=0.8, alpha=0.6, label=name)
@@ -73,9 +92,12 @@ def plot_seed_curves(run_dirs: Sequence[str | Path], path: str | Path, metric: s
         if expert:
             ax.axhline(float(np.median(expert)), color="r", ls="--", lw=1.2, label="expert")
         ax.set_title(scn)
-        ax.set_xlabel("PPO timesteps (lane-steps; 0: after BC)")
+        ax.set_xlabel("PPO timesteps (lane-steps; 0: after BC, or untrained)")
         ax.set_ylabel(f"{metric} on the run's eval seeds")
-        ax.set_ylim(bottom=0)
+        if log:
+            ax.set_yscale("log")
+        else:
+            ax.set_ylim(bottom=0)
         ax.legend(fontsize=7)
     fig.tight_layout()
     return _save(fig, Path(path))
@@ -173,9 +195,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     c = sub.add_parser("curves", help="learning curves of several runs (their eval.json)")
     c.add_argument("out", type=Path)
     c.add_argument("runs", nargs="+", type=Path)
+    c.add_argument("--expert-from", nargs="*", type=Path, default=[], metavar="RUN_DIR",
+                   help="residual runs on the same eval seeds whose t = 0 record gives the expert's line")
+    c.add_argument("--log", action="store_true", help="a logarithmic y axis")
     s = sub.add_parser("scatter", help="per-episode metric against the expert's (a vapf-eval --json file)")
     s.add_argument("out", type=Path)
-    s.add_argument("json", type=Path)
+    s.add_argument("json", type=Path, nargs="+", help="vapf-eval --json files (their records are joined)")
     s.add_argument("--scenario", required=True)
     s.add_argument("--expert", default="composite")
     s.add_argument("--group", action="append", required=True, metavar="[LABEL=]PATTERN")
@@ -188,12 +213,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = p.parse_args(argv)
     try:
         if args.kind == "curves":
-            out = plot_seed_curves(args.runs, args.out)
+            out = plot_seed_curves(args.runs, args.out, expert_from=args.expert_from, log=args.log)
         elif args.kind == "scatter":
-            try:
-                records = json.loads(args.json.read_text())
-            except (OSError, ValueError) as exc:
-                raise ValueError(f"{args.json}: {exc}") from None
+            records = []
+            for f in args.json:
+                try:
+                    records += json.loads(f.read_text())
+                except (OSError, ValueError) as exc:
+                    raise ValueError(f"{f}: {exc}") from None
             out = plot_seed_scatter(records, args.out, args.scenario, args.expert, _groups(args.group))
         else:
             from vapf_env.train.eval import make_policy, rollout

@@ -11,8 +11,9 @@ from vapf_env.train.figures import main, plot_seed_curves, plot_seed_scatter  # 
 PNG = b"\x89PNG"
 
 
-def _run(d, offset):
+def _run(d, offset, residual=True):
     d.mkdir()
+    (d / "config.json").write_text(json.dumps({"residual": residual}))
     hist = [{"timesteps": 0, "phase": "expert", "scenario": "forest", "formation_error_mean": 0.35}]
     hist += [{"timesteps": t, "phase": "bc" if t == 0 else "rl", "scenario": "forest",
               "formation_error_mean": 0.1 + offset + t * 1e-7} for t in (0, 250, 500)]
@@ -33,6 +34,11 @@ def test_curves_and_scatter_are_written(tmp_path):
         plot_seed_scatter(recs, tmp_path / "x.png", "paper", "composite", {"ppo": "residual:*"})
     with pytest.raises(ValueError, match="group bc"):
         plot_seed_scatter(recs, tmp_path / "x.png", "forest", "composite", {"bc": "residual:*/bc/*"})
+    scratch = [_run(tmp_path / "x1", 5.0, residual=False)]
+    out = plot_seed_curves(scratch, tmp_path / "scratch.png", expert_from=runs[:1], log=True)
+    assert out.read_bytes()[:4] == PNG
+    with pytest.raises(ValueError, match="from scratch"):
+        plot_seed_curves(runs, tmp_path / "x.png", expert_from=scratch)
     with pytest.raises(ValueError, match="eval.json"):
         plot_seed_curves([tmp_path / "missing"], tmp_path / "x.png")
 
