@@ -230,8 +230,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                 _, tr = rollout(args.scenario, make_policy(name), [args.seed], record=True)
                 traces[label] = tr[0]
             out = plot_traces(traces, args.out, title=f"{Path(args.scenario).stem}, seed {args.seed}")
-    except ValueError as exc:
-        p.error(str(exc))
+    except (ValueError, KeyError) as exc:  # KeyError: an unknown scenario name
+        p.error(str(exc).strip('"'))
     print(f"wrote {out}")
     return 0
 

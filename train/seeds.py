@@ -65,6 +65,8 @@ def bootstrap_ci(scores, statistic=iqm, reps: int = 2000, level: float = 0.95, s
         raise ValueError(f"scores must be a non-empty (runs, episodes) matrix, got shape {m.shape}")
     if not 0 < level < 1:
         raise ValueError(f"level must lie in (0, 1), got {level}")
+    if int(reps) < 1:
+        raise ValueError(f"reps must be >= 1, got {reps}")
     runs, eps = m.shape
     rng = np.random.default_rng(seed)
     stats = np.empty(reps)

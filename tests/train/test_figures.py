@@ -50,3 +50,6 @@ def test_traces_roll_the_policies_out(tmp_path, capsys):
     assert out.read_bytes()[:4] == PNG and "wrote" in capsys.readouterr().out
     with pytest.raises(SystemExit):
         main(["curves", str(out), str(tmp_path / "none")])
+    with pytest.raises(SystemExit):
+        main(["traces", str(out), "--scenario", "nowhere", "--seed", "0", "--policy", "composite"])
+    assert "unknown scenario 'nowhere'" in capsys.readouterr().err

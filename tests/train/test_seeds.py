@@ -31,6 +31,8 @@ def test_bootstrap_interval_is_seeded_brackets_the_iqm_and_counts_both_sources()
         bootstrap_ci(np.ones(4))
     with pytest.raises(ValueError, match="level"):
         bootstrap_ci(m, level=1.5)
+    with pytest.raises(ValueError, match="reps"):
+        bootstrap_ci(m, reps=0)
 
 
 def _records():
