@@ -289,24 +289,30 @@ def policy_record(net_arch=(64, 64), log_std_init: float = -2.0, obs_indices=Non
 
 def write_config(path: str | Path | None, *, env_config: EnvConfig, scenario: str, algo: str, expert: str | None,
                  residual: ResidualConfig | None, num_followers: int | None = None, policy: dict | None = None,
-                 extra: dict | None = None) -> dict:
+                 extra: dict | None = None, expert_observation: bool = False) -> dict:
     """Write the run's ``config.json`` atomically (``path`` None: only build it) and return it:
     ``env_config`` (``EnvConfig.to_dict()``), ``residual`` (true for a residual run) with
     ``residual_config`` (``ResidualConfig.to_dict()``, None from scratch), ``expert``, ``scenario``,
     ``algo``, ``num_followers`` (default: the scenario's N), ``obs_dim`` (the lane observation
     size), ``policy`` (:func:`policy_record`, default: :func:`policy_kwargs`' defaults; the network
-    :meth:`ResidualPolicy.load` builds) and ``extra``."""
+    :meth:`ResidualPolicy.load` builds) and ``extra``; with ``expert_observation`` (a from-scratch
+    run that observes ``expert``'s action, ``VecFormationEnv(expert_observation=True)``) also
+    ``expert_observation: true`` (the key is absent otherwise)."""
+    if expert_observation and (residual is not None or expert is None):
+        raise ValueError("write_config: expert_observation needs an expert and no residual")
     if num_followers is None:
         from vapf_env.scenarios import get_scenario
 
         num_followers = get_scenario(scenario).num_followers
     layout = follower_layout(int(num_followers), env_config.num_obstacle_obs)
-    if residual is not None:
+    if residual is not None or expert_observation:
         layout = residual_layout(layout)
     data = {"format": "vapf-residual-v1", "algo": algo, "residual": residual is not None,
             "residual_config": residual.to_dict() if residual is not None else None, "expert": expert,
             "scenario": str(scenario), "env_config": env_config.to_dict(), "num_followers": int(num_followers),
             "obs_dim": layout.dim, "policy": policy if policy is not None else policy_record()}
+    if expert_observation:
+        data["expert_observation"] = True
     if data["policy"]["obs_indices"] is not None:
         data["policy_obs_indices"] = data["policy"]["obs_indices"]
     if extra:
@@ -424,7 +430,14 @@ class ResidualPolicy:
         self.expert = expert
         self.path = path
         check_removed_options(config, path or "config.json")
+        self.expert_observation = config.get("expert_observation", False)
+        if not isinstance(self.expert_observation, bool):
+            raise CheckpointMismatch(f"{path or 'config.json'}: field 'expert_observation' must be a bool, "
+                                     f"got {self.expert_observation!r}")
         self.residual = read_residual_config(dict(config, residual=config.get("residual", expert is not None)))
+        if self.expert_observation and (self.residual is not None or expert is None):
+            raise CheckpointMismatch(f"{path or 'config.json'}: 'expert_observation' needs an expert and a "
+                                     "from-scratch run ('residual': false)")
         self.saved_env = dict(config.get("env_config", {}))
         self.leader_mode = getattr(expert, "leader_mode", self.saved_env.get("leader", "composite"))
         self.name = f"residual:{path}" if path else "residual"
@@ -467,9 +480,10 @@ class ResidualPolicy:
             raise CheckpointMismatch(
                 f"{path}: its config hash {saved_hash[:12]}... is not that of {cfg_path} ({config_digest(config)[:12]}...): "
                 "the config.json belongs with another run (a re-run that stopped before saving its model?)")
-        expert = make_expert(config["expert"]) if config.get("residual", True) and config.get("expert") else None
-        if config.get("residual", True) and expert is None:
-            raise ValueError(f"{cfg_path}: a residual checkpoint needs field 'expert'")
+        observes = config.get("residual", True) or config.get("expert_observation") is True
+        expert = make_expert(config["expert"]) if observes and config.get("expert") else None
+        if observes and expert is None:
+            raise ValueError(f"{cfg_path}: a residual (or expert-observing) checkpoint needs field 'expert'")
         weights = read_weights(path, device=device)
         model = WeightsOnlyModel(build_policy(config, str(cfg_path), device=device))
         try:
@@ -482,12 +496,14 @@ class ResidualPolicy:
         if n is not None and k is not None and policy.obs_dim(int(n), int(k)) != config["obs_dim"]:
             raise CheckpointMismatch(
                 f"{cfg_path}: obs_dim {config['obs_dim']} does not fit N={n}, num_obstacle_obs={k}, "
-                f"residual={policy.residual is not None} ({policy.obs_dim(int(n), int(k))})")
+                f"residual={policy.residual is not None}, expert_observation={policy.expert_observation} "
+                f"({policy.obs_dim(int(n), int(k))})")
         return policy
 
     def obs_dim(self, num_followers: int, num_obstacle_obs: int) -> int:
         """The lane observation size this policy builds for N followers and K obstacles."""
-        return follower_layout(num_followers, num_obstacle_obs).dim + (3 if self.residual is not None else 0)
+        observes = self.residual is not None or self.expert_observation
+        return follower_layout(num_followers, num_obstacle_obs).dim + (3 if observes else 0)
 
     # ------------------------------------------------------------------ checks
     def check_compatible(self, config: EnvConfig, num_followers: int) -> None:
@@ -498,7 +514,7 @@ class ResidualPolicy:
         if obs_shape != (dim,):
             problems.insert(0, f"observation shape: checkpoint {obs_shape} vs env ({dim},) "
                                f"(N={num_followers}, num_obstacle_obs={config.num_obstacle_obs}, "
-                               f"residual={self.residual is not None})")
+                               f"residual={self.residual is not None}, expert_observation={self.expert_observation})")
         if problems:
             raise CheckpointMismatch(f"residual checkpoint {self.path} does not match the env: " + "; ".join(problems))
 
@@ -517,7 +533,7 @@ class ResidualPolicy:
         b, n, d = obs.shape
         a, _ = self.model.predict(obs.reshape(b * n, d), deterministic=True)
         a = np.asarray(a, dtype=np.float64).reshape(b, n, 3)
-        if expert_action is None:
+        if self.residual is None:  # from scratch (the expert, if any, only observed)
             return np.clip(a, -1.0, 1.0)
         return apply_residual(self.residual, expert_action, a, state)
 

@@ -140,7 +140,7 @@ def _make_callback(args: Args, run_dir: Path, config: dict, expert_factory, ckpt
             """Evaluate now; ``phase`` labels the records (``expert``: the untrained residual,
             ``bc``: after behaviour cloning, ``rl``: during training)."""
             phase = phase or "rl"
-            policy = ResidualPolicy(self.model, config, expert_factory() if args.residual else None)
+            policy = ResidualPolicy(self.model, config, expert_factory() if args.residual or args.expert_observation else None)
             for scn in args.eval_scenarios:
                 t = time.time()
                 recs = evaluate(policy, scn, args.eval_seeds, **args.overrides)

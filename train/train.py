@@ -47,7 +47,7 @@ run directory (--run-dir):
                       policy_obs_indices (with --policy-obs), bc (with --bc-teacher: teacher and rounds),
                       train_seconds and timesteps_done (at the end)
   NAME.zip            the final SB3 checkpoint (carrying the hash of config.json: vapf-eval refuses a mismatch); NAME is --name, default residual_ppo, residual_sac,
-                      scratch_ppo or scratch_sac. Evaluate with vapf-eval --policy residual:RUN_DIR/NAME.zip
+                      scratch_ppo or scratch_sac (scratch_observed_ppo / _sac with --expert-observation). Evaluate with vapf-eval --policy residual:RUN_DIR/NAME.zip
   best/NAME.zip       the best held-out checkpoint so far that is no less safe than the expert, with
   best/config.json    config.json plus best_timesteps and best_score (mean held-out formation error)
   bc/NAME.zip         with --bc-teacher: the behaviour-cloned policy before any PPO update (bc/config.json beside)
@@ -87,7 +87,10 @@ class Args:
 
     algo: str = option("ppo", "SB3 algorithm", choices=("ppo", "sac"))
     residual: bool = option(True, "learn a residual on top of --expert (--no-residual: a policy from scratch)")
-    expert: str = option("composite", "the expert of residual mode",
+    expert_observation: bool = option(False, "with --no-residual: a policy from scratch that observes --expert's "
+                                             "action (VecFormationEnv(expert_observation=True)); not added to "
+                                             "its action")
+    expert: str = option("composite", "the expert of residual mode (or of --expert-observation)",
                          choices=("composite", "conventional", "leader-follower"))
     scenario: str = option("random", "training scenario (name or file); random is domain-randomised")
     num_envs: int = option(16, "B environments; SB3 sees B*N lanes")
@@ -181,6 +184,8 @@ def parse_args(argv: Sequence[str] | None = None) -> Args:
         residual_config(args)
     except ValueError as exc:
         p.error(f"--scale / --residual-gate / --residual-fade: {exc}")
+    if args.expert_observation and args.residual:
+        p.error("--expert-observation needs --no-residual (in residual mode the expert is observed already)")
     if args.bc_teacher is not None:
         if args.algo != "ppo" or not args.residual:
             p.error("--bc-teacher needs --algo ppo in residual mode")
@@ -212,7 +217,8 @@ RUN_FILES = ("config.json", "best", "bc", "tb", "eval.json", "eval.csv", "learni
 
 
 def _ckpt_name(args: Args) -> str:
-    return f"{args.name or ('residual' if args.residual else 'scratch') + '_' + args.algo}.zip"
+    default = "residual" if args.residual else ("scratch_observed" if args.expert_observation else "scratch")
+    return f"{args.name or default + '_' + args.algo}.zip"
 
 
 def check_run_dir(args: Args) -> str | None:
@@ -289,13 +295,13 @@ def train(args: Args) -> Path:
 
     run_dir = Path(args.run_dir)
     name = _ckpt_name(args)[:-len(".zip")]
-    expert = make_expert(args.expert) if args.residual else None
+    expert = make_expert(args.expert) if args.residual or args.expert_observation else None
     overrides = dict(args.overrides)
     if expert is not None:
         overrides.setdefault("leader", expert.leader_mode)
     venv = VecFormationEnv(num_envs=args.num_envs, scenario=args.scenario, seed=args.seed, expert=expert,
                            residual=residual_config(args) if args.residual else None,
-                           terminate_on_success=args.success_termination, **overrides)
+                           expert_observation=args.expert_observation, terminate_on_success=args.success_termination, **overrides)
     obs_indices = None
     if args.policy_obs:
         try:
@@ -304,7 +310,8 @@ def train(args: Args) -> Path:
             raise SystemExit(f"vapf-train: --policy-obs: {exc.args[0]}") from None
     config = write_config(
         None, env_config=venv.config, scenario=args.scenario, algo=args.algo, residual=venv.residual,
-        expert=args.expert if args.residual else None, num_followers=venv.num_followers,
+        expert=args.expert if expert is not None else None, num_followers=venv.num_followers,
+        expert_observation=args.expert_observation,
         policy=policy_record(args.net_arch, args.log_std_init, obs_indices),
         extra={"checkpoint": f"{name}.zip", "args": asdict(args),
                "command": shlex.join(["vapf-train", *sys.argv[1:]]) if sys.argv[0].endswith("vapf-train") else None})

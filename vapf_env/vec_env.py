@@ -69,12 +69,13 @@ class VecFormationEnv(VecEnv):
     norm-clipped to a_max). With an expert (residual mode) the lane's action ``a`` is a residual:
     the applied action is ``clip(expert + scale · w · clip(a, -1, 1), -1, 1)`` per component, with
     the scale and clearance fade w of :attr:`residual` (:func:`vapf_env.residual.apply_residual`).
-    NaN/inf or a wrong shape raise ``ValueError``.
+    With an expert and ``expert_observation=True`` the action is μ / a_max again, as without an
+    expert: the expert is only observed. NaN/inf or a wrong shape raise ``ValueError``.
 
     ## Observation Space
-    ``Box(float32)`` per lane: :func:`vapf_env.observation.follower_layout`, plus (residual mode)
-    the field ``expert_action`` (3, the expert's normalised action). :attr:`layout` names the
-    slices.
+    ``Box(float32)`` per lane: :func:`vapf_env.observation.follower_layout`, plus (with an
+    expert: residual mode or ``expert_observation``) the field ``expert_action`` (3, the expert's
+    normalised action). :attr:`layout` names the slices.
 
     ## Rewards
     The core's shaped reward per follower; in residual mode minus the residual penalty on the
@@ -110,7 +111,10 @@ class VecFormationEnv(VecEnv):
     ``num_envs`` (B), ``scenario`` (name, file or Scenario), ``seed``, ``expert`` (any object with
     ``expert(state) -> (B, N, 3)``; residual mode when given; its ``leader_mode`` and explicit
     ``gains`` must match the env's), ``residual`` (a :class:`vapf_env.config.ResidualConfig`,
-    residual mode only; default: the shipped recipe) and its shorthand ``scale``, ``render_mode``
+    residual mode only; default: the shipped recipe) and its shorthand ``scale``,
+    ``expert_observation`` (default False; True with an expert: the expert's action is observed but
+    not added to the action, no residual penalty, :attr:`residual` None, a from-scratch policy
+    that sees the expert), ``render_mode``
     (None or "rgb_array": draws environment 0), ``terminate_on_success`` (default True; False keeps
     an episode running after success until a collision or the horizon, a training option that
     shows the policy at-rest states), ``safety`` (None, the default: no filter; a
@@ -128,20 +132,27 @@ class VecFormationEnv(VecEnv):
     def __init__(self, num_envs: int = 64, scenario: Any = "random", seed: int | None = 0, expert=None,
                  residual: ResidualConfig | None = None, render_mode: str | None = None,
                  config: EnvConfig | None = None, terminate_on_success: bool = True, *, scale: float | None = None,
-                 safety: SafetyConfig | None = None, **overrides: Any):
+                 safety: SafetyConfig | None = None, expert_observation: bool = False, **overrides: Any):
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         if not isinstance(terminate_on_success, (bool, np.bool_)):
             raise ValueError(f"terminate_on_success must be a bool, got {terminate_on_success!r}")
         if expert is None and (residual is not None or scale is not None):
             raise ValueError("residual / scale need residual mode (an expert)")
+        if not isinstance(expert_observation, (bool, np.bool_)):
+            raise ValueError(f"expert_observation must be a bool, got {expert_observation!r}")
+        if expert_observation and expert is None:
+            raise ValueError("expert_observation=True needs an expert (the action it observes)")
+        if expert_observation and (residual is not None or scale is not None):
+            raise ValueError("expert_observation=True is not residual mode: residual / scale do not apply")
         if expert is not None and not callable(expert):
             raise ValueError(f"expert must be callable as expert(state) -> (B, N, 3), got {expert!r}")
         if safety is not None and not isinstance(safety, SafetyConfig):
             raise ValueError(f"safety must be None or a vapf_env.config.SafetyConfig, got {safety!r}")
         warn_torch_threads("VecFormationEnv")
         num_envs = check_num_envs(num_envs, "VecFormationEnv num_envs")
-        self.residual = resolve_residual(residual, scale) if expert is not None else None
+        self.expert_observation = bool(expert_observation)
+        self.residual = resolve_residual(residual, scale) if expert is not None and not expert_observation else None
         self.core = FormationCore(scenario, num_envs=num_envs, config=config, **overrides)
         self.config = self.core.config
         self.scenario = scenario
@@ -265,7 +276,7 @@ class VecFormationEnv(VecEnv):
         b, n = self.num_envs_core, self.num_followers
         a = self._actions.reshape(b, n, 3)
         self._actions = None
-        if self.expert is not None:
+        if self.residual is not None:
             _, accel, penalty = self._apply(a)
         else:
             accel, penalty = to_accel(a, self.config.a_max), None
@@ -357,7 +368,7 @@ class VecFormationEnv(VecEnv):
         """Change a setting of the (shared) env for every lane, validated as by the constructor:
         ``residual`` (a :class:`~vapf_env.config.ResidualConfig`), ``scale`` / ``residual_scale``
         (its scale alone), ``terminate_on_success`` (a bool) or ``expert`` (another expert for the
-        same leader mode and gains; residual mode only). Anything else raises ``ValueError``: the
+        same leader mode and gains; with an expert only). Anything else raises ``ValueError``: the
         other attributes are fixed at construction (build a new env instead)."""
         self._indices(indices)
         if attr_name not in self.SETTABLE:
@@ -365,6 +376,9 @@ class VecFormationEnv(VecEnv):
                              f"{list(self.SETTABLE)}")
         if attr_name in ("residual", "scale", "residual_scale", "expert") and self.expert is None:
             raise ValueError(f"VecFormationEnv.set_attr({attr_name!r}): the env is not in residual mode (no expert)")
+        if attr_name in ("residual", "scale", "residual_scale") and self.residual is None:
+            raise ValueError(f"VecFormationEnv.set_attr({attr_name!r}): the env observes its expert but is not in "
+                             "residual mode (expert_observation=True)")
         if attr_name == "residual":
             self.residual = resolve_residual(value)
         elif attr_name in ("scale", "residual_scale"):

@@ -334,3 +334,40 @@ def test_running_lanes_share_one_read_only_info():
             break
     assert dones.all() and len({id(i) for i in infos}) == v.num_envs  # finished lanes: their own dicts
     assert all(i["TimeLimit.truncated"] and "terminal_observation" in i for i in infos)
+
+
+def test_expert_observation_observes_the_expert_and_applies_the_raw_action():
+    """expert_observation=True: the observation is residual mode's (the expert's action appended),
+    the action and reward are plain mode's bit for bit (no composition, no residual penalty),
+    through autoresets; the residual settings are refused."""
+    b = 3
+    plain = VecFormationEnv(num_envs=b, scenario="random", seed=5, horizon=3.0)
+    seen = VecFormationEnv(num_envs=b, scenario="random", seed=5, horizon=3.0, expert=_expert(),
+                           expert_observation=True)
+    assert seen.residual is None and seen.expert_observation
+    assert seen.layout.dim == plain.layout.dim + 3 and seen.observation_space.shape == (seen.layout.dim,)
+    ref_expert = _expert()
+    o_plain, o_seen = plain.reset(), seen.reset()
+    rng = np.random.default_rng(0)
+    ends = 0
+    for _ in range(400):
+        base = seen.layout.slice("expert_action")
+        np.testing.assert_array_equal(np.delete(o_seen, np.arange(base.start, base.stop), axis=1), o_plain)
+        e = ref_expert(seen.core.state).reshape(-1, 3).astype(np.float32)
+        np.testing.assert_array_equal(o_seen[:, base], e)
+        a = rng.uniform(-1, 1, (plain.num_envs, 3)).astype(np.float32)
+        o_plain, r_plain, d_plain, _ = plain.step(a)
+        o_seen, r_seen, d_seen, i_seen = seen.step(a)
+        np.testing.assert_array_equal(r_seen, r_plain)
+        np.testing.assert_array_equal(d_seen, d_plain)
+        np.testing.assert_array_equal(seen.core.state.pos, plain.core.state.pos)
+        ends += int(d_seen.sum())
+    assert ends > 0  # autoresets happened
+    with pytest.raises(ValueError, match="not in residual mode"):
+        seen.set_attr("scale", 0.5)
+    for kw, match in ((dict(expert_observation=True), "needs an expert"),
+                      (dict(expert=_expert(), expert_observation=True, scale=0.5), "not residual mode"),
+                      (dict(expert=_expert(), expert_observation=True, residual=ResidualConfig()), "not residual mode"),
+                      (dict(expert=_expert(), expert_observation=1), "must be a bool")):
+        with pytest.raises(ValueError, match=match):
+            VecFormationEnv(num_envs=1, scenario="paper", **kw)

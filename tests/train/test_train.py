@@ -154,7 +154,8 @@ def test_the_shipped_command_parses_to_the_shipped_settings(tmp_path):
     args = json.loads(json.dumps(dataclasses_asdict(parse_args(words[1:]))))
     recorded = dict(shipped["args"], run_dir=args["run_dir"])
     # options added after the shipped run steer a run (checkpoints, resume), not what it computes
-    later = {"checkpoint_freq", "resume", "overwrite"}
+    later = {"checkpoint_freq", "resume", "overwrite", "expert_observation"}
+    assert args["expert_observation"] is False  # (added later; off in the shipped run)
     assert {k: recorded[k] for k in args if k not in later} == {k: v for k, v in args.items() if k not in later}
     assert not args["resume"] and not args["overwrite"]
     assert set(recorded) - set(args) <= {"slot_error_obs", "leader_accel_obs", "residual_common", "use_sde",
@@ -275,3 +276,32 @@ def test_resume_refuses_other_options_and_a_periodic_checkpoint_is_written(tmp_p
     assert state.is_file()
     with pytest.raises(SystemExit, match=r"differ from the run's config.json: \['learning_rate'\]"):
         main(["--run-dir", str(run), "--resume", "--learning-rate", "1e-3", *args])
+
+
+@pytest.mark.slow
+def test_ppo_from_scratch_with_the_expert_observed(tmp_path):
+    """--no-residual --expert-observation: config.json records the expert and expert_observation,
+    the loaded policy observes the expert's action and applies the network's action unchanged
+    (no residual), and --expert-observation without --no-residual is refused."""
+    from vapf_env.residual import expert_actions, residual_observation
+    from vapf_env.observation import observe_followers
+
+    with pytest.raises(SystemExit):
+        parse_args(["--expert-observation"])
+    run = tmp_path / "observed"
+    main(["--no-residual", "--expert-observation", "--timesteps", "512", "--num-envs", "1", "--n-steps", "256",
+          "--batch-size", "256", "--eval-freq", "0", "--run-dir", str(run), *TINY])
+    config = json.loads((run / "config.json").read_text())
+    assert config["residual"] is False and config["expert"] == "composite" and config["expert_observation"] is True
+    policy = ResidualPolicy.load(run / "scratch_observed_ppo.zip")
+    assert policy.residual is None and policy.expert is not None and policy.expert_observation
+    core = vapf_env.FormationCore("paper", num_envs=2, horizon=2.0)
+    core.reset(seed=0)
+    obs = residual_observation(observe_followers(core.state), core.state, expert_actions(policy.expert, core.state))
+    assert obs.shape[-1] == config["obs_dim"]
+    raw, _ = policy.model.predict(obs.reshape(-1, obs.shape[-1]), deterministic=True)
+    np.testing.assert_array_equal(policy(core.state), np.clip(np.asarray(raw, np.float64), -1, 1).reshape(2, 3, 3))
+    with pytest.raises(ValueError, match="'expert_observation' needs an expert"):
+        ResidualPolicy(policy.model, config, expert=None)
+    with pytest.raises(ValueError, match="'expert_observation' must be a bool"):
+        ResidualPolicy(policy.model, dict(config, expert_observation="yes"), expert=policy.expert)
