@@ -138,7 +138,8 @@ def _make_callback(args: Args, run_dir: Path, config: dict, expert_factory, ckpt
 
         def run_eval(self, phase: str | None = None, log: bool = True) -> None:
             """Evaluate now; ``phase`` labels the records (``expert``: the untrained residual,
-            ``bc``: after behaviour cloning, ``rl``: during training)."""
+            ``untrained``: a policy from scratch before training, ``bc``: after behaviour cloning,
+            ``rl``: during training)."""
             phase = phase or "rl"
             policy = ResidualPolicy(self.model, config, expert_factory() if args.residual or args.expert_observation else None)
             for scn in args.eval_scenarios:
@@ -190,7 +191,8 @@ def _make_callback(args: Args, run_dir: Path, config: dict, expert_factory, ckpt
 
         def _on_training_start(self) -> None:
             if args.eval_freq > 0 and not self.resumed:
-                self.run_eval(phase="bc" if args.bc_teacher else "expert")
+                # the start: after BC, the expert (a zero residual) or an untrained policy from scratch
+                self.run_eval(phase="bc" if args.bc_teacher else ("expert" if args.residual else "untrained"))
                 self._next = self.num_timesteps + args.eval_freq
 
         def _on_step(self) -> bool:

@@ -56,7 +56,7 @@ run directory (--run-dir):
                       vapf-train --resume continues from it; removed when the run completes
   tb/                 TensorBoard logs (tensorboard --logdir RUN_DIR/tb), eval/<scenario>/<metric> included
   eval.json, eval.csv the held-out metrics (--eval-scenarios x --eval-seeds, every --eval-freq timesteps, at
-                      the start and at the end): timesteps, phase (expert, bc, rl), scenario, episodes,
+                      the start and at the end): timesteps, phase (expert, untrained, bc, rl), scenario, episodes,
                       collision_episodes, the episode metrics' means, eval_seconds, best
   learning_curve.png  held-out formation error, success and collision rate against timesteps
 

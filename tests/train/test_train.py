@@ -290,7 +290,9 @@ def test_ppo_from_scratch_with_the_expert_observed(tmp_path):
         parse_args(["--expert-observation"])
     run = tmp_path / "observed"
     main(["--no-residual", "--expert-observation", "--timesteps", "512", "--num-envs", "1", "--n-steps", "256",
-          "--batch-size", "256", "--eval-freq", "0", "--run-dir", str(run), *TINY])
+          "--batch-size", "256", "--eval-freq", "512", "--run-dir", str(run), *TINY])
+    phases = [h["phase"] for h in json.loads((run / "eval.json").read_text())]
+    assert phases[0] == "untrained" and set(phases[1:]) == {"rl"}  # not "expert": nothing here is the expert
     config = json.loads((run / "config.json").read_text())
     assert config["residual"] is False and config["expert"] == "composite" and config["expert_observation"] is True
     policy = ResidualPolicy.load(run / "scratch_observed_ppo.zip")
