@@ -55,14 +55,24 @@ def _history(run_dir) -> tuple[list[dict], bool]:
     return hist, residual
 
 
-def plot_seed_curves(run_dirs: Sequence[str | Path], path: str | Path, metric: str = "formation_error_mean",
+#: eval.json fields that are fractions of the eval episodes (never drawn on a log axis)
+FRACTIONS = ("success", "collisions")
+
+
+def plot_seed_curves(run_dirs: Sequence[str | Path], path: str | Path, metric: "str | Sequence[str]" = "formation_error_mean",
                      expert_from: Sequence[str | Path] = (), log: bool = False) -> Path:
-    """``metric`` on the runs' eval seeds (``--eval-seeds``) against timesteps, one thin line per
-    run (its ``eval.json``) and scenario, and the median over runs as a thick line. The expert's
-    level is a dashed line: the t = 0 record of the residual runs (the zero residual is the expert)
-    among ``run_dirs`` and ``expert_from`` (residual runs on the same eval seeds, for runs from
-    scratch, whose t = 0 record is their untrained policy)."""
+    """``metric`` (one eval.json field, or several: one row each) on the runs' eval seeds
+    (``--eval-seeds``) against timesteps, one thin line per run (its ``eval.json``) and scenario,
+    and the median over runs as a thick line. The expert's level is a dashed line: the t = 0 record
+    of the residual runs (the zero residual is the expert) among ``run_dirs`` and ``expert_from``
+    (residual runs on the same eval seeds, for runs from scratch, whose t = 0 record is their
+    untrained policy). ``log``: a logarithmic y axis, except for the fractions of :data:`FRACTIONS`
+    (``collisions``: the fraction of eval episodes with a collision). A field that the records lack
+    raises ``ValueError`` naming it."""
     plt = _plt()
+    metrics = [metric] if isinstance(metric, str) else list(metric)
+    if not metrics:
+        raise ValueError("plot_seed_curves: no metric to draw")
     hists, reference = [], []
     for d in run_dirs:
         hist, residual = _history(d)
@@ -73,8 +83,14 @@ def plot_seed_curves(run_dirs: Sequence[str | Path], path: str | Path, metric: s
             raise ValueError(f"--expert-from {d}: a run from scratch (its t = 0 record is not the expert)")
         reference.append(hist)
     scenarios = sorted({h["scenario"] for _, hs, _r in hists for h in hs})
-    fig, axes = plt.subplots(1, len(scenarios), figsize=(5.5 * len(scenarios), 4), squeeze=False)
-    for ax, scn in zip(axes[0], scenarios):
+    for m in metrics:
+        missing = [name for name, hs, _r in hists if any(m not in h for h in hs)]
+        if missing:
+            raise ValueError(f"metric {m!r} is not in the eval.json of {missing}")
+    fig, axes = plt.subplots(len(metrics), len(scenarios), figsize=(5.5 * len(scenarios), 4 * len(metrics)),
+                             squeeze=False)
+    for (row, metric), (col, scn) in ((r, c) for r in enumerate(metrics) for c in enumerate(scenarios)):
+        ax = axes[row][col]
         curves, expert = [], []
         for hs in reference:
             expert += [h[metric] for h in hs if h["scenario"] == scn and h.get("phase") == "expert"]
@@ -94,7 +110,7 @@ def plot_seed_curves(run_dirs: Sequence[str | Path], path: str | Path, metric: s
         ax.set_title(scn)
         ax.set_xlabel("PPO timesteps (lane-steps; 0: after BC, or untrained)")
         ax.set_ylabel(f"{metric} on the run's eval seeds")
-        if log:
+        if log and metric not in FRACTIONS:
             ax.set_yscale("log")
         else:
             ax.set_ylim(bottom=0)
@@ -197,7 +213,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     c.add_argument("runs", nargs="+", type=Path)
     c.add_argument("--expert-from", nargs="*", type=Path, default=[], metavar="RUN_DIR",
                    help="residual runs on the same eval seeds whose t = 0 record gives the expert's line")
-    c.add_argument("--log", action="store_true", help="a logarithmic y axis")
+    c.add_argument("--log", action="store_true", help="a logarithmic y axis (not for fractions)")
+    c.add_argument("--metric", action="append", metavar="FIELD",
+                   help="an eval.json field, one row each (repeatable; default formation_error_mean)")
     s = sub.add_parser("scatter", help="per-episode metric against the expert's (a vapf-eval --json file)")
     s.add_argument("out", type=Path)
     s.add_argument("json", type=Path, nargs="+", help="vapf-eval --json files (their records are joined)")
@@ -213,7 +231,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = p.parse_args(argv)
     try:
         if args.kind == "curves":
-            out = plot_seed_curves(args.runs, args.out, expert_from=args.expert_from, log=args.log)
+            out = plot_seed_curves(args.runs, args.out, metric=args.metric or "formation_error_mean",
+                                   expert_from=args.expert_from, log=args.log)
         elif args.kind == "scatter":
             records = []
             for f in args.json:

@@ -41,6 +41,12 @@ def test_curves_and_scatter_are_written(tmp_path):
         plot_seed_curves(runs, tmp_path / "x.png", expert_from=scratch)
     with pytest.raises(ValueError, match="eval.json"):
         plot_seed_curves([tmp_path / "missing"], tmp_path / "x.png")
+    two = plot_seed_curves(runs, tmp_path / "two.png", metric=["formation_error_mean", "formation_error_mean"], log=True)
+    one = plot_seed_curves(runs, tmp_path / "one.png", log=True)
+    height = lambda f: int.from_bytes(f.read_bytes()[20:24], "big")  # noqa: E731 (the PNG IHDR height)
+    assert two.read_bytes()[:4] == PNG and height(two) == 2 * height(one)  # a row per metric
+    with pytest.raises(ValueError, match="'collisions' is not in the eval.json of"):
+        plot_seed_curves(runs, tmp_path / "x.png", metric=["formation_error_mean", "collisions"])
 
 
 def test_traces_roll_the_policies_out(tmp_path, capsys):
