@@ -267,6 +267,10 @@ class RewardWeights(_Serialisable):
     during the step, divided by ``v_max·dt`` so that it lies in [-1, 1]. The residual term is
     subtracted by the residual adapters only, on the correction they applied
     (:func:`vapf_env.residual.residual_penalty`).
+
+    At these defaults and γ = 0.99 a collision, which ends the episode, costs about as much as the
+    expert's discounted formation error (docs/design.md, "Known limitations"): PPO from scratch
+    learns to crash. Raise ``collision`` (e.g. ``reward_collision=100``) to train from scratch.
     """
 
     formation: float = 1.0
