@@ -270,7 +270,8 @@ class RewardWeights(_Serialisable):
 
     At these defaults and γ = 0.99 a collision, which ends the episode, costs about as much as the
     expert's discounted formation error (docs/design.md, "Known limitations"): PPO from scratch
-    learns to crash. Raise ``collision`` (e.g. ``reward_collision=100``) to train from scratch.
+    learns to crash, and ``collision`` 100 (with or without ``formation`` 0.1) did not stop it at
+    20M lane-steps (docs/residual-learning.md, "From scratch").
     """
 
     formation: float = 1.0
