@@ -78,7 +78,10 @@ def main(argv=None) -> int:
     w = max(10, *map(len, names))
     print(f"{'policy':<{w}} {'episodes':>8} {'length':>8} {'collided':>9} {'return':>10} {'discounted':>11}")
     for policy in names:
-        r = first_episodes(policy, args.scenario, args.seeds, args.gamma, overrides)
+        try:
+            r = first_episodes(policy, args.scenario, args.seeds, args.gamma, overrides)
+        except (ValueError, KeyError, FileNotFoundError) as exc:  # a bad policy, scenario, seed list or --env
+            p.error(str(exc.args[0] if exc.args else exc))
         print(f"{policy:<{w}} {r['episodes']:>8} {r['length']:>8.1f} {r['collided']:>9.2f} {r['return']:>10.1f} "
               f"{r['discounted']:>11.2f}")
     return 0

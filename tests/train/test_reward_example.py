@@ -32,3 +32,8 @@ def test_a_dive_crashes_and_pays_the_collision_weight(capsys):
         ex.first_episodes("dive", "random", [0, 2], 0.99, {})
     assert ex.main(["--seeds", "0-1", "--policy", "dive"]) == 0
     assert "dive" in capsys.readouterr().out
+    for bad, word in ((["--policy", "nobody"], "unknown policy"), (["--scenario", "nowhere"], "nowhere"),
+                      (["--seeds", "0,2"], "consecutive"), (["--env", "k_o=-1"], "k_o"), (["--gamma", "0"], "gamma")):
+        with pytest.raises(SystemExit):
+            ex.main(["--seeds", "0-1", *bad])
+        assert word in capsys.readouterr().err, bad
