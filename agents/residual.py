@@ -500,10 +500,14 @@ class ResidualPolicy:
                 f"({policy.obs_dim(int(n), int(k))})")
         return policy
 
+    @property
+    def observes_expert(self) -> bool:
+        """Whether the observation carries the expert's action (residual or expert_observation)."""
+        return self.residual is not None or self.expert_observation
+
     def obs_dim(self, num_followers: int, num_obstacle_obs: int) -> int:
         """The lane observation size this policy builds for N followers and K obstacles."""
-        observes = self.residual is not None or self.expert_observation
-        return follower_layout(num_followers, num_obstacle_obs).dim + (3 if observes else 0)
+        return follower_layout(num_followers, num_obstacle_obs).dim + (3 if self.observes_expert else 0)
 
     # ------------------------------------------------------------------ checks
     def check_compatible(self, config: EnvConfig, num_followers: int) -> None:

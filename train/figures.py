@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import fnmatch
 import io
+import itertools
 import json
 import sys
 from pathlib import Path
@@ -89,7 +90,7 @@ def plot_seed_curves(run_dirs: Sequence[str | Path], path: str | Path, metric: "
             raise ValueError(f"metric {m!r} is not in the eval.json of {missing}")
     fig, axes = plt.subplots(len(metrics), len(scenarios), figsize=(5.5 * len(scenarios), 4 * len(metrics)),
                              squeeze=False)
-    for (row, metric), (col, scn) in ((r, c) for r in enumerate(metrics) for c in enumerate(scenarios)):
+    for (row, metric), (col, scn) in itertools.product(enumerate(metrics), enumerate(scenarios)):
         ax = axes[row][col]
         curves, expert = [], []
         for hs in reference:
