@@ -21,7 +21,7 @@ from .config import EnvConfig
 from .metrics import MetricsAccumulator, formation_template
 from .scenarios import Scenario, ScenarioSource, TargetPath, get_scenario, target_path_arrays  # noqa: F401
 from .state import State
-from .step import Advanced, StepResult, leader_inflate, leader_law, shaped_reward
+from .step import Advanced, StepResult, leader_inflate, leader_law, motion_grace, shaped_reward
 
 __all__ = ["State", "StepResult", "FormationCore", "resolve_config", "leader_acceleration", "transition",
            "shaped_reward", "static_centres"]
@@ -136,6 +136,12 @@ class FormationCore:
         self.horizon_steps = max(1, int(round(self.config.horizon / self.config.dt)))
         self.template = formation_template(self.num_followers, self.config)
         self._leader_law = leader_law(self.config)
+        # the composite leader's escape also runs on its motion timer beyond a grace (docs/design.md,
+        # "Stall escape"): a leader that creeps or jitters in place while its followers do not stall
+        self._motion_escape = self.config.leader == "composite"
+        self._motion_grace = motion_grace(self.config)
+        self._anchor: np.ndarray | None = None
+        self._anchor_time: np.ndarray | None = None
         self._leader_inflate = leader_inflate(self.config)
         # the envelopes the core computes for every state it builds: the followers' and the leader law's
         self._inflates = tuple(sorted({0.0, self._leader_inflate}))
@@ -212,6 +218,10 @@ class FormationCore:
             return self.state
         self._write_lanes(idx, self._layouts(idx))
         self.metrics.reset(mask)
+        if self._anchor is None:
+            self._anchor, self._anchor_time = self.state.leader_pos.copy(), np.zeros(self.num_envs)
+        self._anchor[idx] = self.state.leader_pos[idx]
+        self._anchor_time[idx] = 0.0
         self._fe_state.clear()
         self.error = self.error.copy()
         if self.source.fixed is not None:  # one start for every lane and episode: its error once
@@ -325,8 +335,11 @@ class FormationCore:
             raise RuntimeError("step() called before reset()")
         prev = self.state
         if self._leader_law:
+            timer = formation_stall_timer(self.metrics.stall_timer)
+            if self._motion_escape:
+                timer = np.maximum(timer, self._anchor_time - self._motion_grace)
             moved = self.backend.advance(self._ctx, prev, prev.obstacle_field(self._leader_inflate), follower_accel,
-                                         None, self._obstacles_move, formation_stall_timer(self.metrics.stall_timer))
+                                         None, self._obstacles_move, timer)
         else:
             _check_leader_accel(self.config, leader_accel)
             moved = self.backend.advance(self._ctx, prev, None, follower_accel, leader_accel, self._obstacles_move)
@@ -335,7 +348,22 @@ class FormationCore:
         res = self.backend.finish(self._ctx, prev, new, moved, self.metrics, self.goal_pos, self.goal_time,
                                   self._fe_state)
         self.error = res.formation_error
+        if self._motion_escape:
+            self._anchor_step(new)
         return res
+
+    def _anchor_step(self, state: State) -> None:
+        """The leader's motion timer after a step to ``state``: the time ``(B,)`` [s] its position has
+        stayed within ``goal_radius`` of an anchor point while it is farther than ``goal_radius`` from
+        the target; the anchor moves to the leader where it leaves that ball or comes near the target
+        (then the timer restarts at 0)."""
+        r = self.config.goal_radius
+        lp = state.leader_pos
+        far = np.einsum("bi,bi->b", lp - state.target_pos, lp - state.target_pos) > r * r
+        d = lp - self._anchor
+        again = (np.einsum("bi,bi->b", d, d) > r * r) | ~far
+        self._anchor[again] = lp[again]
+        self._anchor_time = np.where(again, 0.0, self._anchor_time + self.config.dt)
 
     # ------------------------------------------------------------------ observations and metrics
     def observe_followers(self) -> np.ndarray:

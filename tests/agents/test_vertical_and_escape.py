@@ -198,3 +198,30 @@ def test_the_leader_escapes_when_its_formation_is_held():
                       [1.2, 0.0, 0.9, 0.1],   # one follower moving: the leader's own
                       [0.0, 0.0, 0.0, 2.0]])  # the leader stalled
     assert formation_stall_timer(timer).tolist() == [0.9, 0.1, 2.0]
+
+
+def test_the_leader_escapes_when_it_stays_in_place_while_its_followers_jitter():
+    """random seed 244: the composite leader halts in a cluster's gap 6.3 m from the target. Its
+    motion timer (FormationCore._anchor_step: the time within goal_radius of one point, far from the
+    target) runs its escape after the motion grace, before any follower's stall timer counts a stall
+    event (main before it: 3 stall events and success at the 40 s horizon)."""
+    from vapf_env.core import FormationCore
+    from vapf_env.step import motion_grace
+
+    core = FormationCore("random", num_envs=2)
+    core.reset(seed=244)  # lanes: seeds 244 and 245
+    assert motion_grace(core.config) == 1.5 * core.config.stall_time
+    expert = CompositeVAPF()
+    seen = []
+    while not core.state.step.max() >= core.horizon_steps:
+        fol, lead = expert.act(core.state)
+        res = core.step(fol * core.config.a_max, lead * core.config.a_max)
+        seen.append(core._anchor_time.copy())
+        if res.terminated[0] or res.truncated[0]:
+            break
+    m = core.episode_metrics(0)
+    assert m["success"] and m["local_minima"] == 0 and m["collisions"] == 0
+    peak = np.max(seen, axis=0)
+    assert peak[0] > motion_grace(core.config)  # the leader did stay in place that long
+    d = np.linalg.norm(core.state.leader_pos - core.state.target_pos, axis=-1)
+    assert core._anchor_time[d <= core.config.goal_radius].tolist() == [0.0] * int((d <= core.config.goal_radius).sum())
