@@ -21,7 +21,7 @@ from .config import EnvConfig
 from .metrics import MetricsAccumulator, formation_template
 from .scenarios import Scenario, ScenarioSource, TargetPath, get_scenario, target_path_arrays  # noqa: F401
 from .state import State
-from .step import Advanced, StepResult, leader_inflate, leader_law, motion_grace, shaped_reward
+from .step import Advanced, StepResult, escape_time, leader_inflate, leader_law, motion_grace, shaped_reward
 
 __all__ = ["State", "StepResult", "FormationCore", "resolve_config", "leader_acceleration", "transition",
            "shaped_reward", "static_centres"]
@@ -337,7 +337,7 @@ class FormationCore:
         if self._leader_law:
             timer = formation_stall_timer(self.metrics.stall_timer)
             if self._motion_escape:
-                timer = np.maximum(timer, self._anchor_time - self._motion_grace)
+                timer = self._hold_timer(timer)
             moved = self.backend.advance(self._ctx, prev, prev.obstacle_field(self._leader_inflate), follower_accel,
                                          None, self._obstacles_move, timer)
         else:
@@ -351,6 +351,19 @@ class FormationCore:
         if self._motion_escape:
             self._anchor_step(new)
         return res
+
+    def _hold_timer(self, timer: np.ndarray) -> np.ndarray:
+        """The composite leader's escape timer ``(B,)`` [s]: the formation's stall timer ``timer``
+        (:func:`formation_stall_timer`) or, where longer, the leader's hold timer beyond the motion
+        grace (:func:`vapf_env.step.motion_grace`). Counts the escapes this step triggers because of
+        the hold timer in the accumulator's ``hold_escapes`` (the ``hold_escapes`` metric)."""
+        hold = self._anchor_time - self._motion_grace
+        held = hold > timer
+        if held.any():
+            timer = np.where(held, hold, timer)
+            self.metrics.hold_escapes[...] += held & laws.escape_trigger(timer, self.config.dt,
+                                                                         escape_time(self.config))
+        return timer
 
     def _anchor_step(self, state: State) -> None:
         """The leader's motion timer after a step to ``state``: the time ``(B,)`` [s] its position has

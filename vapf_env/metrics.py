@@ -25,6 +25,7 @@ METRIC_NAMES = (
     "reconfiguration_time", "local_minima", "collisions", "min_clearance", "min_separation",
     "separation_variation", "success", "time_to_goal", "heading_rate_rms", "pitch_rate_rms",
     "control_effort", "max_bank_angle", "episode_length", "episode_time", "stall_escapes",
+    "hold_escapes",
 )
 
 
@@ -470,6 +471,7 @@ class MetricArrays(NamedTuple):
     stall_counted: np.ndarray  # (B, N + 1) bool: the current stall is counted
     stalls: np.ndarray         # (B,) int64 stall events
     escapes: np.ndarray        # (B,) int64 stall-escape triggers (a stall timer reached a multiple of stall_time / 2)
+    hold_escapes: np.ndarray   # (B,) int64 the composite leader's escape triggers from its hold timer (FormationCore)
     collisions: np.ndarray     # (B,) int64 steps with a collision
     min_clear: np.ndarray      # (B,) min clearance to the cylinders [m] (inf: none)
     min_sep: np.ndarray        # (B,) min pair distance [m] (inf: none)
@@ -498,6 +500,7 @@ def _initial_arrays(b: int, n: int) -> MetricArrays:
         run_start=np.full(b, nan), formed_start=np.full(b, nan), reconf=np.full(b, nan),
         stall_timer=np.zeros((b, n + 1)), stall_counted=np.zeros((b, n + 1), dtype=bool),
         stalls=np.zeros(b, dtype=np.int64), escapes=np.zeros(b, dtype=np.int64),
+        hold_escapes=np.zeros(b, dtype=np.int64),
         collisions=np.zeros(b, dtype=np.int64), min_clear=np.full(b, np.inf),
         min_sep=np.full(b, np.inf), pair_sum=np.zeros((b, p)), pair_min=np.full((b, p), np.inf),
         pair_max=np.full((b, p), -np.inf), heading_sq=np.zeros(b), pitch_sq=np.zeros(b), rate_count=np.zeros(b),
@@ -648,6 +651,7 @@ class MetricsAccumulator:
                 "reconfiguration_time": self.reconf.copy(),
                 "local_minima": self.stalls.copy(),
                 "stall_escapes": self.escapes.copy(),
+                "hold_escapes": self.hold_escapes.copy(),
                 "collisions": self.collisions.copy(),
                 "min_clearance": np.where(np.isinf(self.min_clear), np.nan, self.min_clear),
                 "min_separation": np.where(np.isinf(self.min_sep), np.nan, self.min_sep),

@@ -132,20 +132,22 @@ def test_escape_latch_switches_deterministically():
 def test_the_cluster_sense_frees_pockets_and_the_stall_escape_is_counted():
     """`pocket` seeds 0–9: the paper's law is trapped in every pocket (stalls, or collides); the
     composite law (the cluster sense, the leader pulled to the cluster's edge) never stalls there
-    and always succeeds. `random` seeds 358, 482 and 366 (found by searching 0–499): the composite's
-    stall escape triggers (the metric counts the triggers, the expert the follower latches it
-    switched) and every episode still succeeds. Both deterministic."""
+    and always succeeds. `random` seeds 358, 482, 366 and 244 (found by searching 0–499): the composite's
+    escape triggers (``stall_escapes`` counts the stall timers' triggers, ``hold_escapes`` the
+    leader's hold timer's, the expert the follower latches it switched) and every episode still
+    succeeds. Both deterministic."""
     seeds = list(range(10))
     paper, _ = rollout("pocket", CompositePaperVAPF(), seeds)
     new, _ = rollout("pocket", CompositeVAPF(), seeds)
     assert not any(r["success"] for r in paper) and sum(r["local_minima"] > 0 for r in paper) >= 8
     assert all(r["success"] and r["local_minima"] == 0 and r["collisions"] == 0 for r in new)
     expert = CompositeVAPF()
-    escaped, _ = rollout("random", expert, [358, 482, 366])
-    again, _ = rollout("random", CompositeVAPF(), [358, 482, 366])
+    escaped, _ = rollout("random", expert, [358, 482, 366, 244])
+    again, _ = rollout("random", CompositeVAPF(), [358, 482, 366, 244])
     assert json.dumps(escaped) == json.dumps(again)  # (NaN-safe equality)
-    assert all(r["stall_escapes"] > 0 and r["success"] and r["collisions"] == 0 for r in escaped)
-    assert expert.escapes is not None and expert.escapes.sum() > 0
+    assert all(r["stall_escapes"] + r["hold_escapes"] > 0 and r["success"] and r["collisions"] == 0 for r in escaped)
+    assert escaped[2]["hold_escapes"] > 0 == escaped[2]["stall_escapes"]  # 366: the leader's hold timer first
+    assert expert.escapes is not None and expert.escapes[3] > 0  # 244: a follower's latch switched
 
 
 def test_no_escape_where_nothing_stalls():
@@ -221,7 +223,37 @@ def test_the_leader_escapes_when_it_stays_in_place_while_its_followers_jitter():
             break
     m = core.episode_metrics(0)
     assert m["success"] and m["local_minima"] == 0 and m["collisions"] == 0
+    assert m["hold_escapes"] >= 1  # the escape came from the hold timer, and was counted
     peak = np.max(seen, axis=0)
     assert peak[0] > motion_grace(core.config)  # the leader did stay in place that long
     d = np.linalg.norm(core.state.leader_pos - core.state.target_pos, axis=-1)
     assert core._anchor_time[d <= core.config.goal_radius].tolist() == [0.0] * int((d <= core.config.goal_radius).sum())
+
+
+
+def test_hold_escapes_count_only_the_triggers_that_the_hold_timer_makes():
+    """``FormationCore._hold_timer``: the composite leader's escape timer is the formation's stall
+    timer or, where longer, its hold time beyond the motion grace; ``hold_escapes`` counts the
+    triggers (whole multiples of the escape time) that came from the hold timer, once each."""
+    from vapf_env.core import FormationCore
+    from vapf_env.step import escape_time, motion_grace
+
+    core = FormationCore("forest", num_envs=3)
+    core.reset(seed=3)
+    c = core.config
+    grace, esc = motion_grace(c), escape_time(c)
+    # lane 0: held one escape time past the grace; lane 1: the same, but the formation's own stall
+    # timer is longer (its trigger, not a hold escape); lane 2: held for less than the grace
+    core._anchor_time[:] = [grace + esc, grace + esc, grace - c.dt]
+    timer = core._hold_timer(np.array([0.0, 1.5 * esc, 0.0]))
+    assert timer.tolist() == [esc, 1.5 * esc, 0.0]
+    assert core.metrics.hold_escapes.tolist() == [1, 0, 0]
+    core._anchor_time += c.dt  # one step later: no new multiple reached
+    core._hold_timer(np.zeros(3))
+    assert core.metrics.hold_escapes.tolist() == [1, 0, 0]
+    core.reset(mask=np.array([True, False, False]))  # a new episode starts at 0
+    assert core.metrics.result()["hold_escapes"].tolist() == [0, 0, 0]
+    assert core._anchor_time[0] == 0.0
+    # the paper's literal law has no hold timer
+    paper = FormationCore("forest", num_envs=1, leader="composite-paper")
+    assert not paper._motion_escape
