@@ -21,7 +21,7 @@ from .config import EnvConfig
 from .metrics import MetricsAccumulator, formation_template
 from .scenarios import Scenario, ScenarioSource, TargetPath, get_scenario, target_path_arrays  # noqa: F401
 from .state import State
-from .step import Advanced, StepResult, escape_time, leader_inflate, leader_law, motion_grace, shaped_reward
+from .step import Advanced, StepResult, escape_time, leader_inflate, leader_law, hold_grace, shaped_reward
 
 __all__ = ["State", "StepResult", "FormationCore", "resolve_config", "leader_acceleration", "transition",
            "shaped_reward", "static_centres"]
@@ -136,12 +136,10 @@ class FormationCore:
         self.horizon_steps = max(1, int(round(self.config.horizon / self.config.dt)))
         self.template = formation_template(self.num_followers, self.config)
         self._leader_law = leader_law(self.config)
-        # the composite leader's escape also runs on its motion timer beyond a grace (docs/design.md,
+        # the composite leader's escape also runs on its hold timer beyond a grace (docs/design.md,
         # "Stall escape"): a leader that creeps or jitters in place while its followers do not stall
-        self._motion_escape = self.config.leader == "composite"
-        self._motion_grace = motion_grace(self.config)
-        self._anchor: np.ndarray | None = None
-        self._anchor_time: np.ndarray | None = None
+        self._hold_escape = self.config.leader == "composite"
+        self._hold_grace = hold_grace(self.config)
         self._leader_inflate = leader_inflate(self.config)
         # the envelopes the core computes for every state it builds: the followers' and the leader law's
         self._inflates = tuple(sorted({0.0, self._leader_inflate}))
@@ -160,7 +158,7 @@ class FormationCore:
         self.error = np.zeros(self.num_envs)
         self.metrics = MetricsAccumulator(
             self.num_envs, self.num_followers, tol=self.config.formation_tol, hold=self.config.hold_time,
-            stall_speed=self.config.stall_speed, stall_time=self.config.stall_time)
+            stall_speed=self.config.stall_speed, stall_time=self.config.stall_time, goal_radius=self.config.goal_radius)
         self._empty_state()
 
     # ------------------------------------------------------------------ reset
@@ -218,10 +216,6 @@ class FormationCore:
             return self.state
         self._write_lanes(idx, self._layouts(idx))
         self.metrics.reset(mask)
-        if self._anchor is None:
-            self._anchor, self._anchor_time = self.state.leader_pos.copy(), np.zeros(self.num_envs)
-        self._anchor[idx] = self.state.leader_pos[idx]
-        self._anchor_time[idx] = 0.0
         self._fe_state.clear()
         self.error = self.error.copy()
         if self.source.fixed is not None:  # one start for every lane and episode: its error once
@@ -336,7 +330,7 @@ class FormationCore:
         prev = self.state
         if self._leader_law:
             timer = formation_stall_timer(self.metrics.stall_timer)
-            if self._motion_escape:
+            if self._hold_escape:
                 timer = self._hold_timer(timer)
             moved = self.backend.advance(self._ctx, prev, prev.obstacle_field(self._leader_inflate), follower_accel,
                                          None, self._obstacles_move, timer)
@@ -348,35 +342,23 @@ class FormationCore:
         res = self.backend.finish(self._ctx, prev, new, moved, self.metrics, self.goal_pos, self.goal_time,
                                   self._fe_state)
         self.error = res.formation_error
-        if self._motion_escape:
-            self._anchor_step(new)
         return res
 
     def _hold_timer(self, timer: np.ndarray) -> np.ndarray:
         """The composite leader's escape timer ``(B,)`` [s]: the formation's stall timer ``timer``
-        (:func:`formation_stall_timer`) or, where longer, the leader's hold timer beyond the motion
-        grace (:func:`vapf_env.step.motion_grace`). Counts the escapes this step triggers because of
-        the hold timer in the accumulator's ``hold_escapes`` (the ``hold_escapes`` metric)."""
-        hold = self._anchor_time - self._motion_grace
+        (:func:`formation_stall_timer`) or, where longer, the leader's hold time beyond the motion
+        grace (:func:`vapf_env.step.hold_grace`). The hold time is the accumulator's ``hold_time``
+        (:meth:`vapf_env.metrics.MetricsAccumulator.update`): how long the leader has stayed within
+        ``goal_radius`` of one anchor point while further than ``goal_radius`` from the target.
+        Counts the escapes this step triggers because of the hold timer in the accumulator's
+        ``hold_escapes`` (the ``hold_escapes`` metric)."""
+        hold = self.metrics.hold_time - self._hold_grace
         held = hold > timer
         if held.any():
             timer = np.where(held, hold, timer)
             self.metrics.hold_escapes[...] += held & laws.escape_trigger(timer, self.config.dt,
                                                                          escape_time(self.config))
         return timer
-
-    def _anchor_step(self, state: State) -> None:
-        """The leader's motion timer after a step to ``state``: the time ``(B,)`` [s] its position has
-        stayed within ``goal_radius`` of an anchor point while it is farther than ``goal_radius`` from
-        the target; the anchor moves to the leader where it leaves that ball or comes near the target
-        (then the timer restarts at 0)."""
-        r = self.config.goal_radius
-        lp = state.leader_pos
-        far = np.einsum("bi,bi->b", lp - state.target_pos, lp - state.target_pos) > r * r
-        d = lp - self._anchor
-        again = (np.einsum("bi,bi->b", d, d) > r * r) | ~far
-        self._anchor[again] = lp[again]
-        self._anchor_time = np.where(again, 0.0, self._anchor_time + self.config.dt)
 
     # ------------------------------------------------------------------ observations and metrics
     def observe_followers(self) -> np.ndarray:

@@ -472,6 +472,8 @@ class MetricArrays(NamedTuple):
     stalls: np.ndarray         # (B,) int64 stall events
     escapes: np.ndarray        # (B,) int64 stall-escape triggers (a stall timer reached a multiple of stall_time / 2)
     hold_escapes: np.ndarray   # (B,) int64 the composite leader's escape triggers from its hold timer (FormationCore)
+    hold_anchor: np.ndarray    # (B, 3) the leader's hold anchor [m] (NaN: the episode's first step anchors at its start)
+    hold_time: np.ndarray      # (B,) how long the leader has stayed within goal_radius of the anchor, far from the target [s]
     collisions: np.ndarray     # (B,) int64 steps with a collision
     min_clear: np.ndarray      # (B,) min clearance to the cylinders [m] (inf: none)
     min_sep: np.ndarray        # (B,) min pair distance [m] (inf: none)
@@ -500,7 +502,7 @@ def _initial_arrays(b: int, n: int) -> MetricArrays:
         run_start=np.full(b, nan), formed_start=np.full(b, nan), reconf=np.full(b, nan),
         stall_timer=np.zeros((b, n + 1)), stall_counted=np.zeros((b, n + 1), dtype=bool),
         stalls=np.zeros(b, dtype=np.int64), escapes=np.zeros(b, dtype=np.int64),
-        hold_escapes=np.zeros(b, dtype=np.int64),
+        hold_escapes=np.zeros(b, dtype=np.int64), hold_anchor=np.full((b, 3), nan), hold_time=np.zeros(b),
         collisions=np.zeros(b, dtype=np.int64), min_clear=np.full(b, np.inf),
         min_sep=np.full(b, np.inf), pair_sum=np.zeros((b, p)), pair_min=np.full((b, p), np.inf),
         pair_max=np.full((b, p), -np.inf), heading_sq=np.zeros(b), pitch_sq=np.zeros(b), rate_count=np.zeros(b),
@@ -539,10 +541,10 @@ class MetricsAccumulator:
     """
 
     def __init__(self, num_envs: int, num_followers: int, *, tol: float, hold: float,
-                 stall_speed: float, stall_time: float):
+                 stall_speed: float, stall_time: float, goal_radius: float):
         self.b, self.n = num_envs, num_followers
         self.p = num_followers * (num_followers - 1) // 2
-        self.tol, self.hold = tol, hold
+        self.tol, self.hold, self.goal_radius = tol, hold, goal_radius
         self.stall_speed, self.stall_time = stall_speed, stall_time
         self.arrays = _initial_arrays(self.b, self.n)
         self.__dict__.update(self.arrays._asdict())
@@ -598,6 +600,16 @@ class MetricsAccumulator:
         now = np.floor(a.stall_timer / (0.5 * self.stall_time) + 1e-9)
         before = np.floor((a.stall_timer - dt) / (0.5 * self.stall_time) + 1e-9)
         a.escapes[...] += ((now >= 1) & (now > before)).sum(axis=1)
+        # the leader's hold timer (the composite leader's escape reads it, FormationCore._hold_timer):
+        # the time within goal_radius of an anchor while far from the target; the anchor moves to the
+        # leader where it leaves that ball or comes near the target, and the timer restarts
+        anchor = a.hold_anchor
+        first = np.isnan(anchor[:, 0])
+        anchor[first] = m.leader_prev[first]
+        d = m.leader - anchor
+        again = (d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + d[:, 2] * d[:, 2] > self.goal_radius * self.goal_radius) | ~leader_far
+        anchor[again] = m.leader[again]
+        a.hold_time[...] = np.where(again, 0.0, a.hold_time + dt)
         # safety
         a.collisions[...] += collided
         if clearance.shape[2]:

@@ -84,7 +84,7 @@ def escape_time(config) -> float:
     return 0.5 * float(config.stall_time)
 
 
-def motion_grace(config) -> float:
+def hold_grace(config) -> float:
     """The time [s] the composite leader may stay within ``goal_radius`` of one point, far from the
     target, before that time also runs its stall escape: 1.5 stall times (3 s at the defaults), so
     the first such escape comes at 2 stall times, as long as a stalled formation has waited."""

@@ -204,56 +204,56 @@ def test_the_leader_escapes_when_its_formation_is_held():
 
 def test_the_leader_escapes_when_it_stays_in_place_while_its_followers_jitter():
     """random seed 244: the composite leader halts in a cluster's gap 6.3 m from the target. Its
-    motion timer (FormationCore._anchor_step: the time within goal_radius of one point, far from the
-    target) runs its escape after the motion grace, before any follower's stall timer counts a stall
+    hold timer (MetricsAccumulator.update: the time within goal_radius of one point, far from the
+    target) runs its escape after the hold grace, before any follower's stall timer counts a stall
     event (main before it: 3 stall events and success at the 40 s horizon)."""
     from vapf_env.core import FormationCore
-    from vapf_env.step import motion_grace
+    from vapf_env.step import hold_grace
 
     core = FormationCore("random", num_envs=2)
     core.reset(seed=244)  # lanes: seeds 244 and 245
-    assert motion_grace(core.config) == 1.5 * core.config.stall_time
+    assert hold_grace(core.config) == 1.5 * core.config.stall_time
     expert = CompositeVAPF()
     seen = []
     while not core.state.step.max() >= core.horizon_steps:
         fol, lead = expert.act(core.state)
         res = core.step(fol * core.config.a_max, lead * core.config.a_max)
-        seen.append(core._anchor_time.copy())
+        seen.append(core.metrics.hold_time.copy())
         if res.terminated[0] or res.truncated[0]:
             break
     m = core.episode_metrics(0)
     assert m["success"] and m["local_minima"] == 0 and m["collisions"] == 0
     assert m["hold_escapes"] >= 1  # the escape came from the hold timer, and was counted
     peak = np.max(seen, axis=0)
-    assert peak[0] > motion_grace(core.config)  # the leader did stay in place that long
+    assert peak[0] > hold_grace(core.config)  # the leader did stay in place that long
     d = np.linalg.norm(core.state.leader_pos - core.state.target_pos, axis=-1)
-    assert core._anchor_time[d <= core.config.goal_radius].tolist() == [0.0] * int((d <= core.config.goal_radius).sum())
+    assert core.metrics.hold_time[d <= core.config.goal_radius].tolist() == [0.0] * int((d <= core.config.goal_radius).sum())
 
 
 
 def test_hold_escapes_count_only_the_triggers_that_the_hold_timer_makes():
     """``FormationCore._hold_timer``: the composite leader's escape timer is the formation's stall
-    timer or, where longer, its hold time beyond the motion grace; ``hold_escapes`` counts the
+    timer or, where longer, its hold time beyond the hold grace; ``hold_escapes`` counts the
     triggers (whole multiples of the escape time) that came from the hold timer, once each."""
     from vapf_env.core import FormationCore
-    from vapf_env.step import escape_time, motion_grace
+    from vapf_env.step import escape_time, hold_grace
 
     core = FormationCore("forest", num_envs=3)
     core.reset(seed=3)
     c = core.config
-    grace, esc = motion_grace(c), escape_time(c)
+    grace, esc = hold_grace(c), escape_time(c)
     # lane 0: held one escape time past the grace; lane 1: the same, but the formation's own stall
     # timer is longer (its trigger, not a hold escape); lane 2: held for less than the grace
-    core._anchor_time[:] = [grace + esc, grace + esc, grace - c.dt]
+    core.metrics.hold_time[:] = [grace + esc, grace + esc, grace - c.dt]
     timer = core._hold_timer(np.array([0.0, 1.5 * esc, 0.0]))
     assert timer.tolist() == [esc, 1.5 * esc, 0.0]
     assert core.metrics.hold_escapes.tolist() == [1, 0, 0]
-    core._anchor_time += c.dt  # one step later: no new multiple reached
+    core.metrics.hold_time += c.dt  # one step later: no new multiple reached
     core._hold_timer(np.zeros(3))
     assert core.metrics.hold_escapes.tolist() == [1, 0, 0]
     core.reset(mask=np.array([True, False, False]))  # a new episode starts at 0
     assert core.metrics.result()["hold_escapes"].tolist() == [0, 0, 0]
-    assert core._anchor_time[0] == 0.0
+    assert core.metrics.hold_time[0] == 0.0
     # the paper's literal law has no hold timer
     paper = FormationCore("forest", num_envs=1, leader="composite-paper")
-    assert not paper._motion_escape
+    assert not paper._hold_escape

@@ -569,17 +569,19 @@ def test_integrate_clip_shortcut_at_the_limit(limit, backend):
 
 def _kernel_update(acc, dt, m):
     """MetricsAccumulator.update by the numba kernel (the fused step's metric update)."""
-    nmetrics.metrics_update((dt, acc.tol, acc.hold, acc.stall_speed, acc.stall_time), tuple(m), tuple(acc.arrays),
+    nmetrics.metrics_update((dt, acc.tol, acc.hold, acc.stall_speed, acc.stall_time, acc.goal_radius), tuple(m),
+                            tuple(acc.arrays),
                             (0, acc.b))
 
 
 @needs_numba
 def test_metrics_update_kernel_equals_numpy():
-    """The accumulator through collisions, stalls, formation holds and re-entries, both ways."""
+    """The accumulator through collisions, stalls, formation holds, the leader's holds and re-anchors,
+    and re-entries, both ways."""
     rng = np.random.default_rng(8)
     b, n, m = 16, 3, 4
     p = n * (n - 1) // 2
-    kw = dict(tol=0.2, hold=0.1, stall_speed=0.05, stall_time=0.06)
+    kw = dict(tol=0.2, hold=0.1, stall_speed=0.05, stall_time=0.06, goal_radius=0.15)
     accs = [metrics.MetricsAccumulator(b, n, **kw) for _ in range(2)]
     pos = rng.normal(size=(b, n, 3))
     lead = rng.normal(size=(b, 3))
@@ -609,6 +611,9 @@ def test_metrics_update_kernel_equals_numpy():
         np.testing.assert_allclose(r1[k], r2[k], equal_nan=True, **TOL)
     assert np.isfinite(r1["reconfiguration_time"]).any() and (r1["local_minima"] > 0).any()
     assert (r1["stall_escapes"] > 0).any()
+    for name in ("hold_anchor", "hold_time"):
+        np.testing.assert_array_equal(getattr(accs[0], name), getattr(accs[1], name))
+    assert (accs[0].hold_time > 0.02).any() and (accs[0].hold_time == 0).any()
     assert accs[0].formed_for(t).tolist() == pytest.approx(accs[1].formed_for(t).tolist(), abs=1e-12)
 
 

@@ -95,7 +95,7 @@ def test_stall_detection_on_constructed_stop():
 
 def _accumulate(pos, leader, err, inside, dt):
     k, n = pos.shape[:2]
-    acc = MetricsAccumulator(1, n, tol=0.2, hold=1.0, stall_speed=0.05, stall_time=2.0)
+    acc = MetricsAccumulator(1, n, tol=0.2, hold=1.0, stall_speed=0.05, stall_time=2.0, goal_radius=0.5)
     speeds = np.zeros(n + 1)
     for i in range(1, k):
         vel = (pos[i] - pos[i - 1]) / dt
@@ -191,7 +191,7 @@ def heading_wrap_check(update):
     from vapf_env.metrics import MetricsAccumulator
 
     b, n, dt = 2, 2, 0.02
-    acc = MetricsAccumulator(b, n, tol=0.2, hold=1.0, stall_speed=0.05, stall_time=2.0)
+    acc = MetricsAccumulator(b, n, tol=0.2, hold=1.0, stall_speed=0.05, stall_time=2.0, goal_radius=0.5)
     turns = [np.array([[3.10, 0.10], [-1.0, 1.0]]), np.array([[-3.10, 0.13], [-1.0, 1.0]])]
     for k, beta in enumerate(turns):
         update(acc, dt, StepMeasures(
@@ -260,3 +260,29 @@ def test_equilibrium_radius_solves_the_triangle_balance():
     for bad in (1, 0, 3.5, True, "3"):
         with pytest.raises(ValueError, match="N >= 2"):
             equilibrium_radius(bad, Gains())
+
+
+def test_the_leader_hold_timer_anchors_at_the_start_and_restarts_on_leaving_or_arriving():
+    """``hold_time``: the time the leader has stayed within goal_radius of one anchor, far from the
+    target. The first step of an episode anchors at its start; leaving the ball re-anchors at the
+    leader (0 s), so does being near the target; a reset starts again at the next start."""
+    dt, r = 0.1, 0.5
+    acc = MetricsAccumulator(1, 1, tol=0.2, hold=1.0, stall_speed=0.05, stall_time=2.0, goal_radius=r)
+
+    def step(prev, now, far=True):
+        acc.update(dt, StepMeasures(
+            time=np.array([0.0]), pos_prev=np.zeros((1, 1, 3)), pos=np.zeros((1, 1, 3)),
+            leader_prev=np.array([prev], float), leader=np.array([now], float), speed_all=np.ones((1, 2)),
+            leader_far=np.array([far]), error=np.zeros(1), inside_any=np.array([False]), collided=np.array([False]),
+            clearance=np.ones((1, 1, 1)), pairs=np.zeros((1, 0)), alpha=np.zeros((1, 1)), beta=np.zeros((1, 1)),
+            moving=np.ones((1, 1), bool), mu=np.zeros((1, 1, 3)), bank=np.zeros((1, 1))))
+        return acc.hold_time[0], acc.hold_anchor[0].tolist()
+
+    assert step([0, 0, 0], [0.3, 0, 0]) == (dt, [0, 0, 0])          # anchored at the start
+    assert step([0.3, 0, 0], [0.45, 0.2, 0])[0] == 2 * dt          # still within 0.5 m of it
+    assert step([0.45, 0.2, 0], [0.6, 0, 0]) == (0.0, [0.6, 0, 0])  # left the ball: re-anchored
+    assert step([0.6, 0, 0], [0.7, 0, 0])[0] == dt
+    assert step([0.7, 0, 0], [0.7, 0, 0], far=False) == (0.0, [0.7, 0, 0])  # at the target
+    acc.reset(np.array([True]))
+    assert np.isnan(acc.hold_anchor).all() and acc.hold_time[0] == 0.0
+    assert step([5, 5, 5], [5, 5, 5]) == (dt, [5, 5, 5])

@@ -191,6 +191,7 @@ class Accumulate(NamedTuple):
     hold: float
     stall_speed: float
     stall_time: float
+    goal_radius: float  # [m]
 
 
 class Observe(NamedTuple):

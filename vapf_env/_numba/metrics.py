@@ -16,7 +16,7 @@ def metrics_update(c, m, acc, lanes):
     """MetricsAccumulator.update on the lanes ``lanes``, in place on the accumulator's arrays ``acc``
     (a MetricArrays): ``c`` an :class:`~vapf_env._numba.arrays.Accumulate`, ``m`` the step's
     :class:`~vapf_env.metrics.StepMeasures`."""
-    dt, tol, hold, stall_speed, stall_time = c  # an Accumulate
+    dt, tol, hold, stall_speed, stall_time, goal_radius = c  # an Accumulate
     m = StepMeasures(*m)
     time, pos_prev, pos, leader_prev, leader = m.time, m.pos_prev, m.pos, m.leader_prev, m.leader
     speed_all, leader_far, error, inside_any, collided = m.speed_all, m.leader_far, m.error, m.inside_any, m.collided
@@ -30,6 +30,8 @@ def metrics_update(c, m, acc, lanes):
     pair_min, pair_max, heading_sq, pitch_sq = a.pair_min, a.pair_max, a.heading_sq, a.pitch_sq
     rate_count, prev_alpha, prev_beta, prev_moving = a.rate_count, a.prev_alpha, a.prev_beta, a.prev_moving
     effort, max_bank = a.effort, a.max_bank
+    hold_anchor, hold_time = a.hold_anchor, a.hold_time
+    r2 = goal_radius * goal_radius
     nn = pos.shape[1]
     na = speed_all.shape[1]
     nm = clearance.shape[2]
@@ -95,6 +97,19 @@ def metrics_update(c, m, acc, lanes):
                 esc += 1
         stalls[bi] += cnt
         escapes[bi] += esc
+        # the leader's hold timer (MetricsAccumulator.update)
+        if hold_anchor[bi, 0] != hold_anchor[bi, 0]:
+            for j in range(3):
+                hold_anchor[bi, j] = leader_prev[bi, j]
+        dx = leader[bi, 0] - hold_anchor[bi, 0]
+        dy = leader[bi, 1] - hold_anchor[bi, 1]
+        dz = leader[bi, 2] - hold_anchor[bi, 2]
+        if dx * dx + dy * dy + dz * dz > r2 or not far:
+            for j in range(3):
+                hold_anchor[bi, j] = leader[bi, j]
+            hold_time[bi] = 0.0
+        else:
+            hold_time[bi] = hold_time[bi] + dt
         # safety
         if collided[bi]:
             collisions[bi] += 1

@@ -181,7 +181,7 @@ def finish(k, now, prev, field, act, goal, acc, out, work, lanes):
                   per_drone[3], per_drone[4], per_drone[5])
     work = Work(*work)
     _measure(k, now, field, act, out, work, lanes)
-    metrics_update((k.dt, k.formation_tol, k.hold_time, k.stall_speed, k.stall_time),
+    metrics_update((k.dt, k.formation_tol, k.hold_time, k.stall_speed, k.stall_time, k.goal_radius),
                    (now.time, prev.pos, now.pos, prev.leader_pos, now.leader_pos, work.speed_all, work.leader_far,
                     out.error, work.inside, out.hit, work.clearance, work.pairs, out.alpha, out.beta, work.moving,
                     act.mu, out.bank), acc, lanes)
