@@ -346,7 +346,7 @@ class FormationCore:
 
     def _hold_timer(self, timer: np.ndarray) -> np.ndarray:
         """The composite leader's escape timer ``(B,)`` [s]: the formation's stall timer ``timer``
-        (:func:`formation_stall_timer`) or, where longer, the leader's hold time beyond the motion
+        (:func:`formation_stall_timer`) or, where longer, the leader's hold time beyond the hold
         grace (:func:`vapf_env.step.hold_grace`). The hold time is the accumulator's ``hold_time``
         (:meth:`vapf_env.metrics.MetricsAccumulator.update`): how long the leader has stayed within
         ``goal_radius`` of one anchor point while further than ``goal_radius`` from the target.
