@@ -522,7 +522,7 @@ class NumbaBackend(Backend):
         if planar:
             best = np.empty(b)
             self._fit.planar_best(rel, t2, best)
-        elif n <= 6:  # Kabsch over the N! permutations: batched LAPACK in numpy already
+        elif n <= 6:  # Kabsch over the assignment classes: batched LAPACK in numpy already
             best = metrics.best_fit(rel, template)
         else:
             state = state if state is not None else {}

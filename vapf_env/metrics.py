@@ -173,7 +173,9 @@ def best_fit(rel: np.ndarray, template: np.ndarray, *, state=None) -> np.ndarray
 
     A planar template (N ≤ 3) uses the closed form max_R tr(RᵀH) = σ1 + σ2 of the 3×2
     correlation matrix (every assignment is a rotation of the regular polygon, so none is
-    searched); N ≤ 6 takes Kabsch over all permutations; N > 6 alternates Hungarian matching
+    searched); N ≤ 6 takes Kabsch over one assignment of each class that the template's rotation
+    symmetries relate (:func:`assignment_classes`: exact, 30 of the 720 for the octahedron);
+    N > 6 alternates Hungarian matching
     and Kabsch (warm-started from the previous call through ``state``, restarted from 32 fixed
     rotations).
     """
@@ -190,14 +192,49 @@ def best_fit(rel: np.ndarray, template: np.ndarray, *, state=None) -> np.ndarray
         det = np.maximum(gtg00 * gtg11 - gtg01 * gtg01, 0.0)
         return np.sqrt(np.maximum(gtg00 + gtg11 + 2 * np.sqrt(det), 0.0))
     if n <= 6:
-        perms = np.array(list(itertools.permutations(range(n))))
-        tp = template[perms]  # (P, N, 3)
+        tp = template[assignment_classes(template)]  # (P, N, 3)
         h = np.einsum("bni,pnj->bpij", rel, tp)
         sv = np.linalg.svd(h, compute_uv=False)
         sign = np.sign(np.linalg.det(h))
         sign = np.where(sign == 0, 1.0, sign)
         return (sv[..., 0] + sv[..., 1] + sign * sv[..., 2]).max(axis=1)
     return _icp_best(rel, template, state if state is not None else {})
+
+
+def assignment_classes(template: np.ndarray) -> np.ndarray:
+    """One assignment π ``(K, N)`` int of each class of assignments of ``template`` ``(N, 3)``
+    that differ by a proper rotation symmetry g of the template (s_g(m) = Q s_m with Q a rotation):
+    Σ_n x_n·R s_g(π(n)) = Σ_n x_n·(RQ) s_π(n), so the best fit over the rotations R is the same for
+    every member of a class and searching one of each is exact. The first of each class in
+    lexicographic order; computed once per template (K = N!/|G|: 2 of 24 for the tetrahedron,
+    20 of 120 for N = 5, 30 of 720 for the octahedron). Read-only."""
+    t = np.ascontiguousarray(template, dtype=float)
+    return _assignment_classes(t.shape[0], t.tobytes())
+
+
+@functools.lru_cache(maxsize=32)
+def _assignment_classes(n: int, raw: bytes) -> np.ndarray:
+    t = np.frombuffer(raw).reshape(n, 3)
+    perms = list(itertools.permutations(range(n)))
+    tol = 1e-9 * max(float(np.abs(t).max()), 1e-300)
+    group = []
+    for p in perms:  # the template's rotation symmetries, as permutations
+        tp = t[list(p)]
+        u, _, vt = np.linalg.svd(t.T @ tp)
+        d = 1.0 if np.linalg.det(u @ vt) >= 0 else -1.0
+        if np.abs(t @ (u @ np.diag([1.0, 1.0, d]) @ vt) - tp).max() <= tol:
+            group.append(p)
+    index = {p: i for i, p in enumerate(perms)}
+    covered = np.zeros(len(perms), dtype=bool)
+    classes = []
+    for i, p in enumerate(perms):
+        if not covered[i]:
+            classes.append(p)
+            for g in group:  # the class of p: g∘p for every symmetry g
+                covered[index[tuple(g[k] for k in p)]] = True
+    out = np.array(classes, dtype=np.intp)
+    out.setflags(write=False)
+    return out
 
 
 #: the largest N :func:`formation_fit` supports (the exact minimisation of :func:`formation_error`)

@@ -286,3 +286,28 @@ def test_the_leader_hold_timer_anchors_at_the_start_and_restarts_on_leaving_or_a
     acc.reset(np.array([True]))
     assert np.isnan(acc.hold_anchor).all() and acc.hold_time[0] == 0.0
     assert step([5, 5, 5], [5, 5, 5]) == (dt, [5, 5, 5])
+
+
+def test_the_fit_searches_one_assignment_per_symmetry_class_and_equals_the_full_search():
+    """best_fit for 3-D templates (N = 4, 5, 6) searches one assignment per class of assignments
+    related by the template's rotation symmetries (2, 20 and 30 of N!); the fit equals Kabsch over
+    all N! assignments to rounding."""
+    from vapf_env.config import EnvConfig
+    from vapf_env.metrics import assignment_classes, best_fit, formation_template
+
+    rng = np.random.default_rng(11)
+    for n, k in ((4, 2), (5, 20), (6, 30)):
+        t = formation_template(n, EnvConfig())
+        classes = assignment_classes(t)
+        assert classes.shape == (k, n) and not classes.flags.writeable
+        assert len({tuple(p) for p in classes}) == k and tuple(classes[0]) == tuple(range(n))
+        rel = rng.normal(size=(50, n, 3))
+        perms = np.array(list(itertools.permutations(range(n))))
+        h = np.einsum("bni,pnj->bpij", rel, t[perms])
+        sv = np.linalg.svd(h, compute_uv=False)
+        sign = np.where(np.sign(np.linalg.det(h)) == 0, 1.0, np.sign(np.linalg.det(h)))
+        full = (sv[..., 0] + sv[..., 1] + sign * sv[..., 2]).max(axis=1)
+        np.testing.assert_allclose(best_fit(rel, t), full, rtol=0, atol=1e-12)
+    # a template without symmetry keeps every assignment
+    odd = rng.normal(size=(4, 3))
+    assert assignment_classes(odd).shape == (24, 4)
