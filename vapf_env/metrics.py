@@ -15,7 +15,7 @@ from typing import NamedTuple
 import numpy as np
 
 __all__ = [
-    "METRIC_NAMES", "thomson_template", "equilibrium_radius", "formation_radius", "formation_template", "formation_error", "formation_fit", "best_fit", "error_from_fit",
+    "METRIC_NAMES", "thomson_template", "equilibrium_radius", "formation_radius", "formation_template", "formation_error", "formation_fit", "best_fit", "error_from_fit", "assignment_classes",
     "planar_basis", "path_length", "reconfiguration_time", "count_stalls", "separation_variation",
     "MetricsAccumulator", "MetricArrays", "StepMeasures", "info_metrics", "FIT_MAX_FOLLOWERS", "RESTART_ROTATIONS",
 ]
@@ -209,6 +209,11 @@ def assignment_classes(template: np.ndarray) -> np.ndarray:
     lexicographic order; computed once per template (K = N!/|G|: 2 of 24 for the tetrahedron,
     20 of 120 for N = 5, 30 of 720 for the octahedron). Read-only."""
     t = np.ascontiguousarray(template, dtype=float)
+    if t.ndim != 2 or t.shape[1] != 3 or not 1 <= t.shape[0] <= FIT_MAX_FOLLOWERS:
+        raise ValueError(f"assignment_classes: template must have shape (N, 3) with 1 <= N <= {FIT_MAX_FOLLOWERS}, "
+                         f"got {t.shape}")
+    if not np.all(np.isfinite(t)):
+        raise ValueError("assignment_classes: template contains NaN or inf")
     return _assignment_classes(t.shape[0], t.tobytes())
 
 
@@ -251,8 +256,9 @@ def formation_fit(rel: np.ndarray, template: np.ndarray) -> np.ndarray:
     A planar template uses the closed form of :func:`formation_error`: with the thin SVD
     G = U Σ Vᵀ of the 3×2 correlation matrix, Q = U Vᵀ (two orthonormal columns, the first two
     columns of a rotation) attains σ1 + σ2 and slot n is Q t2_n (no assignment is searched: for the
-    regular polygon every assignment is a rotation). Other templates with N ≤ 6 take Kabsch over all
-    permutations (the first best one where several tie). N > 6 (the ICP of :func:`formation_error`,
+    regular polygon every assignment is a rotation). Other templates with N ≤ 6 take Kabsch over
+    one assignment per symmetry class (:func:`assignment_classes`; the first best one where several
+    tie). N > 6 (the ICP of :func:`formation_error`,
     warm-started and not exact) raises ``NotImplementedError``.
     Where the optimum is not unique (a degenerate G) any optimal slot set may be returned.
     """
@@ -276,8 +282,7 @@ def formation_fit(rel: np.ndarray, template: np.ndarray) -> np.ndarray:
     if n > FIT_MAX_FOLLOWERS:
         raise NotImplementedError(f"formation_fit: N={n} > {FIT_MAX_FOLLOWERS} followers with a non-planar "
                                   f"template (formation_error uses a warm-started ICP there)")
-    perms = np.array(list(itertools.permutations(range(n))))
-    tp = template[perms]  # (P, N, 3)
+    tp = template[assignment_classes(template)]  # (P, N, 3)
     h = np.einsum("bni,pnj->bpij", rel, tp)
     u, sv, vt = np.linalg.svd(h)
     d = np.sign(np.linalg.det(h))

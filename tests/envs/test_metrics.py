@@ -311,3 +311,6 @@ def test_the_fit_searches_one_assignment_per_symmetry_class_and_equals_the_full_
     # a template without symmetry keeps every assignment
     odd = rng.normal(size=(4, 3))
     assert assignment_classes(odd).shape == (24, 4)
+    for bad, match in ((np.zeros((7, 3)), "shape"), (np.zeros((4, 2)), "shape"), (np.full((4, 3), np.nan), "NaN")):
+        with pytest.raises(ValueError, match=match):
+            assignment_classes(bad)
