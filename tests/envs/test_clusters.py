@@ -170,8 +170,11 @@ def test_cluster_kernel_equals_numpy(seed):
     pl, pt, vt = rng.uniform(-4, 4, (b, 3)), rng.uniform(-6, 6, (b, 3)), rng.normal(size=(b, 3))
     codes = np.array([0, 1, 2, 3, 4, 9, 10, 11, 12], np.int8)
     seen = set()
-    for trigger in (None, rng.random((b, n)) < 0.5):
-        memory = codes[rng.integers(0, len(codes), (b, n, m))]
+    own = codes[rng.integers(0, len(codes), (b, m))]  # one code per cluster (at its label), as the kernels keep it
+    per_cluster = np.where(labels >= 0, np.take_along_axis(own, np.maximum(labels, 0), axis=1), 0)
+    for trigger, kept in ((None, False), (rng.random((b, n)) < 0.5, False), (None, True)):
+        # memories with mixed codes within a cluster, and with one code per cluster (the usual case)
+        memory = np.repeat(per_cluster[:, None], n, axis=1) if kept else codes[rng.integers(0, len(codes), (b, n, m))]
         leader_memory = codes[rng.integers(0, len(codes), (b, m))]
         want = clusters.follower_cluster_latch(p, pl, pt, vt, field, memory, leader_memory, G, trigger=trigger)
         got = nb.follower_cluster_latch(p, pl, pt, vt, field, memory, leader_memory, G, trigger=trigger)

@@ -136,7 +136,11 @@ def cluster_latch(p, goal, origin, field, labels_all, memory, shared, trigger, c
     new memory into ``out`` ``(B, A, M)``, the latch the avoidance law applies (clusters.gate) into
     ``latch_out`` and the agents an escape switched into ``switched`` ``(B, A)``. Each cluster's aggregates (the reference's maxima
     over its members along the line, or over all its members) are gathered in one pass over the
-    obstacles, by label."""
+    obstacles, by label, in per-cluster work arrays that are reset only at the labels (the only
+    entries read). The exact ρ of a remembered obstacle that :func:`_surely_outside` places outside
+    the region is only needed to find the nearest remembered member (whose code is kept): it is
+    computed only where that choice can matter (no member inside the region's bound, and members
+    remembering different codes), else the members' common code is taken."""
     center, ax, bx, active, under = field  # an ObstacleField
     delta0, width, switch = c
     na = p.shape[1]
@@ -157,6 +161,9 @@ def cluster_latch(p, goal, origin, field, labels_all, memory, shared, trigger, c
     best = np.empty(nm, dtype=np.int64)
     best_key = np.empty(nm)
     own = np.empty(nm, dtype=np.int8)  # per cluster: its code before the shared side
+    rem_code = np.empty(nm, dtype=np.int8)
+    rem_n = np.empty(nm, dtype=np.int64)
+    rem_mixed = np.empty(nm, dtype=np.bool_)
     lf_c = np.empty(nm)  # per cluster: the left / right aggregates and the front the shared side is tested on
     rt_c = np.empty(nm)
     fr_c = np.empty(nm)
@@ -200,7 +207,9 @@ def cluster_latch(p, goal, origin, field, labels_all, memory, shared, trigger, c
                 if has_trigger:
                     switched[bi, ai] = False
                 continue
-            for k in range(nm):
+            for k in range(nm):  # per cluster, at its label (its smallest index): only those are read
+                if labels[k] != k:
+                    continue
                 for s in range(2):
                     for q in range(4):
                         agg[s, q, k] = -np.inf
@@ -214,6 +223,8 @@ def cluster_latch(p, goal, origin, field, labels_all, memory, shared, trigger, c
                 in_cl[k] = False
                 best[k] = -1
                 best_key[k] = np.inf
+                rem_n[k] = 0
+                rem_mixed[k] = False
             for j in range(nm):
                 lj = labels[j]
                 if lj < 0:
@@ -221,8 +232,16 @@ def cluster_latch(p, goal, origin, field, labels_all, memory, shared, trigger, c
                 dx = px - center[bi, j, 0]
                 dy = py - center[bi, j, 1]
                 dz = pz - center[bi, j, 2]
-                remembered = memory[bi, ai, j] != _NONE
-                if remembered or not _surely_outside(dx, dy, dz, ax[bi, j], bx[bi, j], delta0):
+                mj = memory[bi, ai, j]
+                remembered = mj != _NONE
+                if _surely_outside(dx, dy, dz, ax[bi, j], bx[bi, j], delta0):
+                    if remembered:  # its exact d > δ0 is needed only to pick the nearest: deferred
+                        if rem_n[lj] == 0:
+                            rem_code[lj] = mj
+                        elif mj != rem_code[lj]:
+                            rem_mixed[lj] = True
+                        rem_n[lj] += 1
+                else:
                     a2 = ax[bi, j] * ax[bi, j]
                     b2 = bx[bi, j] * bx[bi, j]
                     rho = math.sqrt((dx * dx + dy * dy) / a2 + dz * dz / b2)
@@ -289,7 +308,29 @@ def cluster_latch(p, goal, origin, field, labels_all, memory, shared, trigger, c
                     decision = _HN if lf < rt else _HP
                 # clusters.remember
                 bj = best[k]
-                remembered = memory[bi, ai, bj] if bj >= 0 else _NONE
+                if rem_n[k] > 0 and not (bj >= 0 and best_key[k] <= delta0):
+                    if bj < 0 and not rem_mixed[k]:
+                        remembered = rem_code[k]  # every candidate has this code
+                    else:  # the deferred members' exact d, merged in index order (rare)
+                        key = best_key[k]
+                        for j in range(nm):
+                            if labels[j] != k or memory[bi, ai, j] == _NONE:
+                                continue
+                            dx = px - center[bi, j, 0]
+                            dy = py - center[bi, j, 1]
+                            dz = pz - center[bi, j, 2]
+                            if not _surely_outside(dx, dy, dz, ax[bi, j], bx[bi, j], delta0):
+                                continue
+                            a2 = ax[bi, j] * ax[bi, j]
+                            b2 = bx[bi, j] * bx[bi, j]
+                            rho = math.sqrt((dx * dx + dy * dy) / a2 + dz * dz / b2)
+                            d = nmax(rho - 1.0, CLEARANCE_FLOOR)
+                            if d < key or (d == key and j < bj):
+                                key = d
+                                bj = j
+                        remembered = memory[bi, ai, bj] if bj >= 0 else _NONE
+                else:
+                    remembered = memory[bi, ai, bj] if bj >= 0 else _NONE
                 if remembered != _NONE and (in_cluster or is_blocked):
                     code = remembered
                 elif in_cluster:
