@@ -250,6 +250,19 @@ def test_collisions_min_kernel_equals_collisions(floor):
             p_j = c[lane, j, :2] + rad * np.array([np.cos(ang), np.sin(ang)])
             if j < n:
                 p[lane, j, :2] = p_j
+    # drones above the tops (the vertical skip bound v − r_drone > mn + margin): the first pair
+    # sets mn, the others sit at heights within ulps of that bound, some also radially close
+    for lane in range(60, 110):
+        act[lane] = True
+        c[lane, :, 2] = 1.5
+        h[lane] = rng.uniform(0.5, 3.0)
+        d0 = rng.uniform(0.05, 1.0) * rng.choice([1.0, 1e-3, 30.0])
+        for a in range(n):
+            j = a % m
+            top = 1.5 + 0.5 * h[lane, j]
+            extra = d0 * (1.0 + rng.choice([0.0, 1e-16, -1e-16, 1e-7, 2e-6, -1e-12, 0.5]))
+            p[lane, a] = c[lane, j] + [rng.uniform(-1, 1) * r[lane, j], 0.0, 0.0]
+            p[lane, a, 2] = top + rd + (d0 if a == 0 else extra)
     hit1, dist, pr1 = np.empty(b, dtype=bool), np.empty((b, n, m)), np.empty((b, n * (n - 1) // 2))
     ngeometry.collisions(p, c, r, h, act, rd, floor, dist, pr1, hit1)
     hit2, dmin, pr2 = np.empty(b, dtype=bool), np.full(b, 7.0), np.empty((b, n * (n - 1) // 2))

@@ -134,7 +134,12 @@ def collisions_min(p, center, radius, height, active, r_drone, floor, dmin, pair
     q = (mn + margin) + (R + r_drone) in [1e-150, 1e150] and dx² + dy² <= 1e300 (every rounding
     step of the clearance is monotone and off by ~1e-16 of those magnitudes, far below the
     margin). A NaN anywhere (q, dx² + dy², the vertical part) fails the test, so the exact
-    clearance is computed."""
+    clearance is computed. Likewise a pair is skipped where the vertical lower bound
+    d >= v − r_drone, v = |dz| − H/2 the height above the top (or below the bottom), is above
+    ``mn`` by the same margin: v − r_drone > mn + margin with 0 < v <= 1e150 (the clearance's
+    root is >= v less a few ulps of v, which the relative margin covers whether v is near ``mn``
+    or far above it); the drones above a cluster that the formation passes over skip most pairs
+    this way."""
     nn = p.shape[1]
     nm = center.shape[1]
     two_r = 2.0 * r_drone
@@ -187,9 +192,12 @@ def collisions_min(p, center, radius, height, active, r_drone, floor, dmin, pair
                 s = hs[ai, j]
                 q = mnm + rr[j]
                 dz = pz - center[bi, j, 2]
+                vertical = abs(dz) - 0.5 * height[bi, j]
                 if q >= 1e-150 and q <= 1e150 and s > q * q and s <= 1e300:
-                    if abs(dz) - 0.5 * height[bi, j] == abs(dz) - 0.5 * height[bi, j]:
+                    if vertical == vertical:
                         continue
+                if vertical > 0.0 and vertical <= 1e150 and vertical - r_drone > mnm:
+                    continue  # above or below the cylinder by more than the running minimum
                 d = _cyl_clearance(px - center[bi, j, 0], py - center[bi, j, 1], dz, radius[bi, j], height[bi, j],
                                    r_drone)
                 if not d >= mn:  # a new minimum (or NaN): mn = np.minimum(mn, d) as metrics_update takes it
