@@ -277,3 +277,40 @@ def test_aim_kernel_equals_numpy(seed):
     assert np.array_equal(want[0], got[0]) and np.array_equal(want[1], got[1])
     assert (want[0] != pt).any(axis=1).sum() > b // 4  # many lanes steered
     assert ((want[1] == laws.LATCH_PASS) & (latch != laws.LATCH_PASS)).any()  # single cylinders passed
+
+
+@pytest.mark.skipif("numba" not in available_backends(), reason="numba not installed")
+def test_cluster_growth_kernel_equals_numpy_near_and_far_from_the_goal():
+    """The leader's grown envelopes (clusters.leader_field): the numba kernel, which computes the
+    room to the goal only where it can be below a member's spacing, equals the numpy reference bit
+    for bit, with goals inside, beside and far from clusters and at distances within ulps of that
+    test's bound."""
+    rng = np.random.default_rng(5)
+    b, m = 96, 6
+    c = np.zeros((b, m, 3))
+    c[:, :, 0] = np.arange(m) * 1.4 + rng.uniform(-0.2, 0.2, (b, m))  # a row: one cluster
+    c[:, :, 1] = rng.uniform(-0.3, 0.3, (b, m))
+    c[:, :, 2] = 1.5
+    field = laws.obstacle_field(c, rng.uniform(0.2, 0.6, (b, m)), np.full((b, m), 3.0), rng.random((b, m)) < 0.9,
+                                r_drone=0.1, floor=True)
+    labels = clusters.cluster_labels(field, G.delta0, WIDTH)
+    _, spacing_grow, _ = clusters.leader_field(field, G, np.full((b, 3), 1e6))  # far: the growth is the spacing
+    goal = c[:, 0] + rng.normal(size=(b, 3)) * rng.choice([0.3, 1.0, 3.0, 30.0], size=(b, 1))
+    # goals at the bound: the room to member j equals its spacing (times 1 + tiny)
+    for lane in range(0, b, 3):
+        j = lane % m
+        ang = rng.uniform(0, 2 * np.pi)
+        dist = (spacing_grow[lane, j] + field.a[lane, j]) * (1.0 + G.delta0)
+        dist *= 1.0 + rng.choice([0.0, 1e-16, -1e-16, 1e-10, 5e-10, 1e-9, 2e-9])
+        goal[lane, :2] = c[lane, j, :2] + dist * np.array([np.cos(ang), np.sin(ang)])
+    goal[1, 0] = np.nan
+    goal[2] = np.inf
+    want = clusters.leader_field(field, G, goal, labels)
+    got = resolve("numba").cluster_leader_field(field, G, goal)
+    for w, g in zip(want, got[:2]):
+        w = w.a if isinstance(w, laws.ObstacleField) else w
+        g = g.a if isinstance(g, laws.ObstacleField) else g
+        assert np.array_equal(w, g, equal_nan=True)
+    assert np.array_equal(got[2], labels)
+    grow = want[1]
+    assert (grow > 0).any() and ((grow > 0) & (grow < spacing_grow)).any()  # both cases met

@@ -10,7 +10,7 @@ import math
 
 import numpy as np
 
-from . import CLEARANCE_FLOOR, PARALLEL, chunk, jit, nmax, pjit, prange, span
+from . import CLEARANCE_FLOOR, PARALLEL, chunk, jit, nmax, nmin, pjit, prange, span
 
 _NONE, _HP, _HN, _VP, _VN, _CODE, _ESC = 0, 1, 2, 3, 4, 7, 8  # vapf_env.laws' latch codes
 
@@ -107,17 +107,29 @@ def cluster_spacing(field, labels_all, inflate, spacing_out, lanes):
 def cluster_grow(field, spacing, goal, delta0, a_out, grow_out, lanes):
     """clusters.cluster_field's growth on the lanes ``lanes``: the grown horizontal semi-axes into
     ``a_out`` and the growth into ``grow_out`` ``(B, M)`` [m], from :func:`cluster_spacing`'s
-    ``spacing`` ``(B, M)``, never over ``goal`` ``(B, 3)``."""
+    ``spacing`` ``(B, M)``, never over ``goal`` ``(B, 3)``.
+
+    The room to the goal is computed (a root and a division) only where it can be below the
+    spacing: where dx² + dy² > t²(1 + 1e-9), t = (spacing + a)(1 + δ0) in [0, 1e150] and
+    dx² + dy² <= 1e300, the room exceeds the spacing by far more than its roundings, so the growth
+    is the spacing (NaN anywhere fails the test)."""
     center, ax, _, _, _ = field  # an ObstacleField
     nm = center.shape[1]
+    scale = 1.0 + delta0
     lo, count = span(lanes)
     for lane in range(count):
         bi = lo + lane
         for i in range(nm):
             gx = goal[bi, 0] - center[bi, i, 0]
             gy = goal[bi, 1] - center[bi, i, 1]
-            room = math.sqrt(gx * gx + gy * gy) / (1.0 + delta0) - ax[bi, i]
-            g = min(spacing[bi, i], max(room, 0.0))
+            sq = gx * gx + gy * gy
+            sp = spacing[bi, i]
+            t = (sp + ax[bi, i]) * scale
+            if scale > 0.0 and t >= 0.0 and t <= 1e150 and sq > t * t * (1.0 + 1e-9) and sq <= 1e300:
+                g = sp
+            else:
+                room = math.sqrt(sq) / (1.0 + delta0) - ax[bi, i]
+                g = nmin(sp, nmax(room, 0.0))  # np.minimum, np.maximum: NaN propagates
             grow_out[bi, i] = g
             a_out[bi, i] = ax[bi, i] + g
 
