@@ -162,6 +162,13 @@ class Backend:
         constants and work arrays (owned by the core that asks, reused at every step)."""
         raise NotImplementedError
 
+    def escape_timer(self, stall_timer, hold_time, hold_escapes, c: tuple):
+        """:func:`vapf_env.step.escape_timer`: the leader's stall-escape timer ``(B,)`` [s] from the
+        accumulator's ``stall_timer`` ``(B, N + 1)`` and ``hold_time`` ``(B,)``, counting the hold
+        timer's triggers in ``hold_escapes`` ``(B,)`` int64 in place; ``c`` = (hold, grace, dt,
+        escape time)."""
+        raise NotImplementedError
+
     def advance(self, ctx, state, leader_field: ObstacleField, follower_accel, leader_accel,
                 obstacles_move: bool, stall_timer=None) -> step.Advanced:
         """:func:`vapf_env.step.advance` of ``state`` with ``follower_accel`` ``(B, N, 3)`` [m/s²] and
@@ -173,6 +180,16 @@ class Backend:
                goal_time, fe_state: dict | None = None) -> step.StepResult:
         """:func:`vapf_env.step.finish`: measure ``new``, update ``metrics_acc`` in place, score the step."""
         raise NotImplementedError
+
+    def step_observe(self, ctx, prev, leader_field: ObstacleField, follower_accel, leader_accel, obstacles_move: bool,
+                     stall_timer, metrics_acc: metrics.MetricsAccumulator, goal_pos, goal_time):
+        """:meth:`advance`, :meth:`finish` of the state it reaches and :meth:`observe_followers` of that
+        state, fused where this backend can: (the Advanced, the StepResult, the observations ``(B, N,
+        dim)`` float32), the caller building the new State from the Advanced after (as between
+        :meth:`advance` and :meth:`finish`); None where it does not fuse them (the caller then runs
+        the three). Only where no obstacle moves vertically (the new state's envelopes are
+        ``prev``'s with the new centres) and no formation-error state is kept (``fe_state``)."""
+        return None
 
 
 class NumpyBackend(Backend):
@@ -199,6 +216,7 @@ class NumpyBackend(Backend):
     formation_error = staticmethod(metrics.formation_error)
     observe_followers = staticmethod(observation.observe_followers_numpy)
     observe_leader = staticmethod(observation.observe_leader_numpy)
+    escape_timer = staticmethod(step.escape_timer)
 
     def step_context(self, config, template, horizon_steps, num_envs, num_followers, num_obstacles):
         return (config, template, int(horizon_steps))
@@ -236,7 +254,7 @@ class NumbaBackend(Backend):
 
     def __init__(self):
         from . import _numba
-        from ._numba import arrays, flight, formation_fit, geometry, integration, observation, step, targets
+        from ._numba import arrays, flight, formation_fit, geometry, integration, observation, step, targets, timers
         from ._numba import clusters as nclusters
         from ._numba import laws as nlaws
 
@@ -247,8 +265,9 @@ class NumbaBackend(Backend):
         self._labels_memo = None
         self._labels_memo2 = None
         self._geometry, self._integration, self._laws = geometry, integration, nlaws
-        self._obs, self._step, self._targets = observation, step, targets
+        self._obs, self._step, self._targets, self._timers = observation, step, targets, timers
         self._observe_memo = (None, None)  # (config, its Observe scalars) of the last observation
+        self._escape_memo = (None, None)  # (the scalars given to escape_timer, as the kernel takes them)
 
     def kernel_field(self, field: ObstacleField, b: int) -> tuple:
         """``field`` as the plain ObstacleField tuple of ``(b, M, 3)`` / ``(b, M)`` arrays the kernels take."""
@@ -531,17 +550,25 @@ class NumbaBackend(Backend):
                 best = metrics.best_fit(rel, template, state=state)
         return metrics.error_from_fit(rel, template, best)
 
+    def _observe_scalars(self, c) -> tuple:
+        """The Observe of the config ``c`` (its scalars, converted once per config)."""
+        if c is not self._observe_memo[0]:
+            self._observe_memo = (c, (float(c.pos_scale), float(c.v_max), int(c.num_obstacle_obs)))  # an Observe
+        return self._observe_memo[1]
+
     def _observe(self, state):
         """The kernels' arguments (but the output) of an observation of ``state``."""
-        c = state.config
-        if c is not self._observe_memo[0]:  # the config's scalars, converted once per config
-            self._observe_memo = (c, (float(c.pos_scale), float(c.v_max), int(c.num_obstacle_obs)))  # an Observe
-        return self._arrays.bodies(state), tuple(state.obstacle_field()), self._observe_memo[1]
+        return self._arrays.bodies(state), tuple(state.obstacle_field()), self._observe_scalars(state.config)
+
+    @staticmethod
+    def _follower_obs(b: int, n: int, k: int) -> np.ndarray:
+        """The followers' observations' array ``(b, n, dim)`` float32 for ``k`` observed obstacles (unset)."""
+        return np.empty((b, n, 12 + 6 * (n - 1) + 7 * k), dtype=np.float32)
 
     def observe_followers(self, state):
         b, n = state.pos.shape[:2]
         args = self._observe(state)
-        out = np.empty((b, n, 12 + 6 * (n - 1) + 7 * args[2][2]), dtype=np.float32)
+        out = self._follower_obs(b, n, args[2][2])
         if b < self._nb.PARALLEL_MIN_LANES:  # launch's one-thread case, without its call
             self._obs.observe_followers(*args, out, (0, b))
         else:
@@ -556,11 +583,37 @@ class NumbaBackend(Backend):
         return out[:, 0]
 
     # ------------------------------------------------------------------ the core step
+    def escape_timer(self, stall_timer, hold_time, hold_escapes, c):
+        stall_timer = np.asarray(stall_timer, dtype=np.float64)
+        b = len(stall_timer)
+        if stall_timer.ndim != 2:
+            raise ValueError(f"escape_timer: stall_timer must have shape (B, N + 1), got {stall_timer.shape}")
+        if hold_escapes.shape != (b,) or hold_escapes.dtype != np.int64:  # the kernel writes it
+            raise ValueError(f"escape_timer: hold_escapes must be a ({b},) int64 array, got "
+                             f"{hold_escapes.dtype} {hold_escapes.shape}")
+        if c is not self._escape_memo[0]:  # the scalars as the kernel takes them, converted once per tuple
+            hold, grace, dt, esc = c
+            self._escape_memo = (c, (bool(hold), float(grace), float(dt), float(esc)))
+        out = np.empty(b)
+        self._timers.escape_timer(stall_timer, self._nb.exact(hold_time, (b,)), hold_escapes, self._escape_memo[1], out)
+        return out
+
     def step_context(self, config, template, horizon_steps, num_envs, num_followers, num_obstacles):
         return self._step.StepContext(config, template, horizon_steps, num_envs, num_followers, num_obstacles)
 
     def advance(self, ctx, state, leader_field, follower_accel, leader_accel, obstacles_move, stall_timer=None):
         return ctx.advance(state, leader_field, follower_accel, leader_accel, obstacles_move, stall_timer)
+
+    def step_observe(self, ctx, prev, leader_field, follower_accel, leader_accel, obstacles_move, stall_timer,
+                     metrics_acc, goal_pos, goal_time):
+        b, n = prev.pos.shape[:2]
+        if not ctx.planar or b >= self._nb.PARALLEL_MIN_LANES:  # the error comes between; or a batch for threads
+            return None
+        c = self._observe_scalars(prev.config)
+        obs = self._follower_obs(b, n, c[2])
+        moved, res = ctx.step_observe(prev, leader_field, follower_accel, leader_accel, obstacles_move, stall_timer,
+                                      prev.obstacle_field(), metrics_acc, goal_pos, goal_time, c, obs)
+        return moved, res, obs
 
     def finish(self, ctx, prev, new, moved, metrics_acc, goal_pos, goal_time, fe_state=None):
         error = None if ctx.planar else self.formation_error(new.pos - new.leader_pos[:, None, :], ctx.template,

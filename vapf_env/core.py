@@ -21,10 +21,11 @@ from .config import EnvConfig
 from .metrics import MetricsAccumulator, formation_template
 from .scenarios import Scenario, ScenarioSource, TargetPath, get_scenario, target_path_arrays  # noqa: F401
 from .state import State
-from .step import Advanced, StepResult, escape_time, leader_inflate, leader_law, hold_grace, shaped_reward
+from .step import (Advanced, StepResult, escape_time, formation_stall_timer, hold_grace, hold_timer,  # noqa: F401
+                   leader_inflate, leader_law, shaped_reward)
 
 __all__ = ["State", "StepResult", "FormationCore", "resolve_config", "leader_acceleration", "transition",
-           "shaped_reward", "static_centres"]
+           "shaped_reward", "static_centres", "formation_stall_timer"]
 
 _PAD_CENTER = np.array([0.0, 0.0, -1.0e3])
 
@@ -140,6 +141,9 @@ class FormationCore:
         # "Stall escape"): a leader that creeps or jitters in place while its followers do not stall
         self._hold_escape = self.config.leader == "composite"
         self._hold_grace = hold_grace(self.config)
+        # the escape timer's scalars (Backend.escape_timer): (hold, grace, dt, escape time)
+        self._escape_c = (self._hold_escape, float(self._hold_grace), float(self.config.dt),
+                          float(escape_time(self.config)))
         self._leader_inflate = leader_inflate(self.config)
         # the envelopes the core computes for every state it builds: the followers' and the leader law's
         self._inflates = tuple(sorted({0.0, self._leader_inflate}))
@@ -325,40 +329,50 @@ class FormationCore:
         The reward is the env's own; the residual adapters subtract their penalty
         (:func:`vapf_env.residual.residual_penalty`, the one place it is computed).
         """
+        return self._step(follower_accel, leader_accel, False)[0]
+
+    def step_observe(self, follower_accel: np.ndarray, leader_accel: np.ndarray | None = None):
+        """:meth:`step`, then :meth:`observe_followers` of the new state: (the StepResult, the
+        observations ``(B, N, dim)`` float32), as one backend call where the backend fuses them
+        (:meth:`vapf_env.backend.Backend.step_observe`)."""
+        return self._step(follower_accel, leader_accel, True)
+
+    def _step(self, follower_accel, leader_accel, observe: bool):
         if not self._started:
             raise RuntimeError("step() called before reset()")
         prev = self.state
         if self._leader_law:
-            timer = formation_stall_timer(self.metrics.stall_timer)
-            if self._hold_escape:
-                timer = self._hold_timer(timer)
-            moved = self.backend.advance(self._ctx, prev, prev.obstacle_field(self._leader_inflate), follower_accel,
-                                         None, self._obstacles_move, timer)
+            m = self.metrics
+            timer = self.backend.escape_timer(m.stall_timer, m.hold_time, m.hold_escapes, self._escape_c)
+            field = prev.obstacle_field(self._leader_inflate)
+            leader_accel = None  # (the law drives the leader)
         else:
             _check_leader_accel(self.config, leader_accel)
-            moved = self.backend.advance(self._ctx, prev, None, follower_accel, leader_accel, self._obstacles_move)
+            timer = field = None
+        fused = None
+        if observe and not self._obstacles_rise:  # the new envelopes are prev's with the new centres
+            fused = self.backend.step_observe(self._ctx, prev, field, follower_accel, leader_accel,
+                                              self._obstacles_move, timer, self.metrics, self.goal_pos, self.goal_time)
+        if fused is None:
+            moved = self.backend.advance(self._ctx, prev, field, follower_accel, leader_accel, self._obstacles_move,
+                                         timer)
+        else:
+            moved, res, obs = fused
         new = self.state = _next_state(prev, moved)
         self._remember_fields(new, prev)
-        res = self.backend.finish(self._ctx, prev, new, moved, self.metrics, self.goal_pos, self.goal_time,
-                                  self._fe_state)
+        if fused is None:
+            res = self.backend.finish(self._ctx, prev, new, moved, self.metrics, self.goal_pos, self.goal_time,
+                                      self._fe_state)
+            obs = self.observe_followers() if observe else None
         self.error = res.formation_error
-        return res
+        return res, obs
 
     def _hold_timer(self, timer: np.ndarray) -> np.ndarray:
-        """The composite leader's escape timer ``(B,)`` [s]: the formation's stall timer ``timer``
-        (:func:`formation_stall_timer`) or, where longer, the leader's hold time beyond the hold
-        grace (:func:`vapf_env.step.hold_grace`). The hold time is the accumulator's ``hold_time``
-        (:meth:`vapf_env.metrics.MetricsAccumulator.update`): how long the leader has stayed within
-        ``goal_radius`` of one anchor point while further than ``goal_radius`` from the target.
-        Counts the escapes this step triggers because of the hold timer in the accumulator's
-        ``hold_escapes`` (the ``hold_escapes`` metric)."""
-        hold = self.metrics.hold_time - self._hold_grace
-        held = hold > timer
-        if held.any():
-            timer = np.where(held, hold, timer)
-            self.metrics.hold_escapes[...] += held & laws.escape_trigger(timer, self.config.dt,
-                                                                         escape_time(self.config))
-        return timer
+        """:func:`vapf_env.step.hold_timer` of this core's accumulator (its ``hold_time``, counting in
+        its ``hold_escapes``) on the formation's stall timer ``timer`` ``(B,)`` [s]."""
+        m, c = self.metrics, self.config
+        return hold_timer(timer, m.hold_time, m.hold_escapes, grace=self._hold_grace, dt=c.dt,
+                          escape_time=escape_time(c))
 
     # ------------------------------------------------------------------ observations and metrics
     def observe_followers(self) -> np.ndarray:
@@ -372,15 +386,6 @@ class FormationCore:
     def episode_metrics(self, lane: int) -> dict:
         """The metrics of ``lane``'s current (just finished) episode (docs/metrics.md)."""
         return self.metrics.episode(lane)
-
-
-def formation_stall_timer(timer: np.ndarray) -> np.ndarray:
-    """The timer ``(B,)`` [s] the composite leader's stall escape runs on, from the metric
-    accumulator's stall timers ``(B, N + 1)`` (the followers', then the leader's): the leader's own,
-    or, where longer, the time every follower has been slow (the formation is held while the virtual
-    leader creeps: measured on `random` seed 244, where the leader oscillated just above the stall
-    speed in a cluster's gap and never triggered its escape while its followers stalled)."""
-    return np.maximum(timer[:, -1], timer[:, :-1].min(axis=1, initial=np.inf))
 
 
 def _start_errors(backend: Backend, rel: np.ndarray, template: np.ndarray) -> np.ndarray:

@@ -14,6 +14,7 @@ from .extras import warn_torch_threads
 from .core import FormationCore
 from .metrics import info_metrics
 from .observation import follower_layout, leader_layout, observe_followers, observe_leader
+from .observation import _get_backend as _process_backend
 from .render import Trail
 from .validation import ACTION_RESCALE_ABOVE, as_action, bound_actions, check_action_dict, to_accel
 
@@ -167,10 +168,14 @@ class FormationParallelEnv(ParallelEnv):
         np.multiply(follower, self._a_max, out=follower)  # a fresh float64 array: μ = action · a_max in place
         follower = follower[None]
         leader = to_accel(as_action(actions["leader"], "leader")[None], self.config.a_max) if self.has_leader_agent else None
-        res = core.step(follower, leader)
+        if _process_backend()() is core.backend:  # the observations' backend: the step and them in one call
+            res, fobs = core.step_observe(follower, leader)
+        else:
+            res = core.step(follower, leader)
+            fobs = observe_followers(core.state)
         self._trail.append(core.state)
         names = self.follower_names
-        obs = dict(zip(names, observe_followers(core.state)[0]))  # row views (self._observations without the leader)
+        obs = dict(zip(names, fobs[0]))  # row views (self._observations without the leader)
         if self.has_leader_agent:
             obs["leader"] = observe_leader(core.state)[0]
         rewards = dict(zip(names, res.reward.tolist()[0]))

@@ -28,7 +28,7 @@ from .metrics import MetricsAccumulator, StepMeasures, formation_error
 from .scenarios import target_state
 
 __all__ = ["Advanced", "StepResult", "advance", "finish", "shaped_reward", "leader_inflate", "leader_law",
-           "escape_time", "leader_escape"]
+           "escape_time", "leader_escape", "formation_stall_timer", "hold_timer", "escape_timer"]
 
 
 class Advanced(NamedTuple):
@@ -97,6 +97,42 @@ def leader_escape(config, stall_timer):
     if stall_timer is None:
         return None
     return laws.escape_trigger(stall_timer, config.dt, escape_time(config))
+
+
+def formation_stall_timer(timer: np.ndarray) -> np.ndarray:
+    """The timer ``(B,)`` [s] the composite leader's stall escape runs on, from the metric
+    accumulator's stall timers ``(B, N + 1)`` (the followers', then the leader's): the leader's own,
+    or, where longer, the time every follower has been slow (the formation is held while the virtual
+    leader creeps: measured on `random` seed 244, where the leader oscillated just above the stall
+    speed in a cluster's gap and never triggered its escape while its followers stalled)."""
+    return np.maximum(timer[:, -1], timer[:, :-1].min(axis=1, initial=np.inf))
+
+
+def hold_timer(timer: np.ndarray, hold_time: np.ndarray, hold_escapes: np.ndarray, *, grace: float, dt: float,
+               escape_time: float) -> np.ndarray:
+    """The composite leader's escape timer ``(B,)`` [s]: the formation's stall timer ``timer``
+    (:func:`formation_stall_timer`) or, where longer, the leader's hold time ``hold_time`` ``(B,)``
+    beyond the hold grace ``grace`` (:func:`hold_grace`). The hold time is the accumulator's
+    (:meth:`vapf_env.metrics.MetricsAccumulator.update`): how long the leader has stayed within
+    ``goal_radius`` of one anchor point while further than ``goal_radius`` from the target.
+    Counts the escapes this step triggers because of the hold timer in ``hold_escapes`` ``(B,)``
+    int64 (the accumulator's, in place: the ``hold_escapes`` metric)."""
+    hold = hold_time - grace
+    held = hold > timer
+    if held.any():
+        timer = np.where(held, hold, timer)
+        hold_escapes[...] += held & laws.escape_trigger(timer, dt, escape_time)
+    return timer
+
+
+def escape_timer(stall_timer: np.ndarray, hold_time: np.ndarray, hold_escapes: np.ndarray, c: tuple) -> np.ndarray:
+    """The timer ``(B,)`` [s] the leader law's stall escape runs on, from the accumulator's
+    ``stall_timer`` ``(B, N + 1)``, ``hold_time`` ``(B,)`` and ``hold_escapes`` ``(B,)`` (counted in
+    place): :func:`formation_stall_timer`, then, where ``c`` = (hold, grace, dt, escape time) has
+    ``hold`` (the composite leader), :func:`hold_timer`."""
+    hold, grace, dt, esc = c
+    timer = formation_stall_timer(stall_timer)
+    return hold_timer(timer, hold_time, hold_escapes, grace=grace, dt=dt, escape_time=esc) if hold else timer
 
 
 def advance(config, state, leader_field, follower_accel, leader_accel, obstacles_move: bool,

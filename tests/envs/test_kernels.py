@@ -1082,3 +1082,33 @@ def test_a_changed_kernel_source_drops_the_whole_numba_cache(tmp_path):
     assert not nb.drop_stale_cache(src, cache) and (cache / "b.g-3.py311.nbi").exists()  # unchanged: kept
     (src / "a.py").write_text("x = 3\n")  # another module changed
     assert nb.drop_stale_cache(src, cache) and not (cache / "b.g-3.py311.nbi").exists()
+
+
+@pytest.mark.parametrize("hold", [True, False])
+def test_escape_timer_equals_its_reference(hold, backend):
+    """Backend.escape_timer (the numba kernel) equals vapf_env.step.escape_timer bit for bit: the
+    formation's stall timer (NaN and inf included), the hold timer beyond its grace where ``hold``,
+    and the hold escapes it counts (at, just before and just after each multiple of the escape time)."""
+    from vapf_env import step
+
+    rng = np.random.default_rng(11)
+    b, n = 400, 3
+    dt, esc, grace = 0.04, 1.0, 3.0
+    stall = rng.choice([0.0, 0.04, 0.5, 0.96, 1.0, 1.02, 2.0, 2.03, np.inf, np.nan], size=(b, n + 1))
+    hold_time = grace + rng.choice([-0.04, 0.0, 0.96, 1.0, 1.0 + 1e-12, 1.02, 1.04, 2.0, 7.0, np.nan, np.inf], size=b)
+    escapes = rng.integers(0, 3, b)
+    c = (hold, grace, dt, esc)
+    want_esc = escapes.copy()
+    want = step.escape_timer(stall, hold_time, want_esc, c)
+    got_esc = escapes.copy()
+    got = backend.escape_timer(stall, hold_time, got_esc, c)
+    assert got.dtype == np.float64 and got.shape == (b,)
+    assert np.array_equal(got, want, equal_nan=True)
+    assert np.array_equal(got_esc, want_esc)
+    if hold:
+        assert (want_esc > escapes).any()  # some lanes triggered
+    if backend.name == "numba":  # the kernel writes hold_escapes: a wrong one is refused, not overrun
+        with pytest.raises(ValueError, match="hold_escapes"):
+            backend.escape_timer(stall, hold_time, escapes[:-1], c)
+        with pytest.raises(ValueError, match="hold_escapes"):
+            backend.escape_timer(stall, hold_time, escapes.astype(np.int32), c)

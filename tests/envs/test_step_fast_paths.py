@@ -241,3 +241,72 @@ def test_action_fast_path_edge_cases():
     acts = {a: np.full(3, 0.5, np.float32) for a in env.agents}
     env.step(acts)
     assert all(np.array_equal(v, np.full(3, 0.5, np.float32)) for v in acts.values())
+
+
+@pytest.mark.parametrize("scenario,b,kw", CASES + [("hexagon9", 1, {}), ("paper", 1, {"leader": "agent"}),
+                                                   ("paper", 300, {})])
+def test_step_observe_equals_step_then_observe(scenario, b, kw, backend):
+    """FormationCore.step_observe (one fused kernel call on the numba backend for a planar template
+    below PARALLEL_MIN_LANES lanes; else step, then observe_followers) equals step followed by
+    observe_followers bit for bit: states, results, observations, envelopes, metrics; and states
+    handed out before are not changed by later steps."""
+    fast = FormationCore(_scenario(scenario), num_envs=b, backend=backend, **kw)
+    slow = FormationCore(_scenario(scenario), num_envs=b, backend=backend, **kw)
+    fast.reset(seed=3)
+    slow.reset(seed=3)
+    rng = np.random.default_rng(2)
+    n = fast.num_followers
+    agent = fast.config.leader == "agent"
+    kept = []
+    for t in range(60 if b > 1 else 400):
+        a = rng.uniform(-1.0, 1.0, (b, n, 3)) * fast.config.a_max * (1.0 if t % 3 else 0.3)
+        la = rng.uniform(-1.0, 1.0, (b, 3)) * fast.config.a_max if agent else None
+        rf, obs = fast.step_observe(a, la)
+        rs = slow.step(a, la)
+        assert np.array_equal(obs, slow.observe_followers()) and obs.dtype == np.float32, t
+        for k in FIELDS:
+            assert np.array_equal(getattr(fast.state, k), getattr(slow.state, k)), (t, k)
+        for k in RESULT:
+            assert np.array_equal(getattr(rf, k), getattr(rs, k)), (t, k)
+        for k in rf.aircraft:
+            assert np.array_equal(rf.aircraft[k], rs.aircraft[k]), (t, k)
+        for inflate in fast._inflates:
+            f, g = fast.state.obstacle_field(inflate), slow.state.obstacle_field(inflate)
+            assert all(np.array_equal(x, y) for x, y in zip(f, g)), (t, inflate)
+        assert np.array_equal(fast.error, slow.error)
+        if t % 50 == 0:
+            kept.append((fast.state, {k: getattr(fast.state, k).copy() for k in FIELDS}, obs, obs.copy()))
+        done = rf.terminated | rf.truncated
+        if done.any():
+            for lane in np.nonzero(done)[0]:
+                assert _same_metrics(fast.episode_metrics(int(lane)), slow.episode_metrics(int(lane)))
+            fast.reset(mask=done)
+            slow.reset(mask=done)
+    for state, arrays, obs, copy in kept:  # nothing handed out was written again
+        assert all(np.array_equal(getattr(state, k), v) for k, v in arrays.items())
+        assert np.array_equal(obs, copy)
+
+
+def test_parallel_env_observes_with_the_process_backend_after_a_switch():
+    """The ParallelEnv's observations come from the process-wide backend (observation.observe_followers):
+    fused with the step where that is the core's backend, else computed after it; both agree."""
+    from vapf_env.backend import available_backends, use_backend
+
+    if "numba" not in available_backends():
+        pytest.skip("numba not installed")
+    with use_backend("numba"):
+        env = vapf_env.parallel_env("paper")
+        ref = vapf_env.parallel_env("paper")
+    env.reset(seed=1)
+    ref.reset(seed=1)
+    rng = np.random.default_rng(0)
+    for t in range(40):
+        acts = {a: rng.uniform(-1, 1, 3).astype(np.float32) for a in env.agents}
+        with use_backend("numba" if t % 2 else "numpy"):
+            obs = env.step(acts)[0]
+        with use_backend("numba"):
+            want = ref.step(acts)[0]
+        for a in want:
+            np.testing.assert_allclose(obs[a], want[a], rtol=1e-6, atol=1e-6)
+            if t % 2:
+                assert np.array_equal(obs[a], want[a])

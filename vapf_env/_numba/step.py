@@ -230,7 +230,12 @@ class StepContext:
         from ..backend import resolve
 
         self._backend = resolve("numba")  # its cluster kernel (vapf_env.clusters' twin)
-        self._motion = (float(c.dt), float(c.a_max), float(c.v_max), int(c.substeps), self.leader_law)
+        motion = (float(c.dt), float(c.a_max), float(c.v_max), int(c.substeps), self.leader_law)
+        self._motion_move, self._motion_still = motion + (True,), motion + (False,)  # a Motion each
+        self._composite = self.leader_law and c.leader == "composite"
+        from .fused import step_observe  # (that module imports this one)
+
+        self._step_observe = step_observe
         self._gains = plain(LeaderGains(float(g.k_t), float(g.k_m), float(g.d), bool(g.undamped_sense)))
         self._avoid = avoid(g, vortex=self.vortex, floor=c.floor, r_drone=c.r_drone, floor_length=c.floor_length,
                             min_speed=c.stall_speed, keep_vertical=keep_vertical)
@@ -252,6 +257,8 @@ class StepContext:
         self._cluster_work = (np.empty((b, 3)), np.empty((b, m)), np.empty((b, m)), np.empty((b, m)),
                               np.empty((b, 1), dtype=bool), np.empty((b, 1), dtype=bool), np.empty((b, 3)))
         self._no_trigger, self._no_stall = np.empty((b, 0), dtype=bool), np.empty(b)
+        # the work arrays without a stall trigger (no stall timer given, or a law without escapes)
+        self._cluster_work_no_trigger = self._cluster_work[:4] + (self._no_trigger,) + self._cluster_work[5:]
         self._cluster_memo = None
         # work arrays: every element is written by the kernels before it is read
         self._leader_work = plain(LeaderArrays(np.empty((b, 1, 3)), np.empty((b, 1, 3)), np.empty((b, 1, 3)),
@@ -263,9 +270,10 @@ class StepContext:
             speed_all=np.empty((b, n + 1)), leader_far=np.empty(b, dtype=bool), moving=np.empty((b, n), dtype=bool),
             d_goal=np.empty(b)))
 
-    def advance(self, state, leader_field, follower_accel, leader_accel, obstacles_move, stall_timer=None):
-        """:meth:`vapf_env.backend.Backend.advance` (the composite leader's grown envelopes and cluster
-        memory, with its stall escape, before the kernel: :meth:`NumbaBackend.leader_cluster_latch`)."""
+    def _advance_args(self, state, leader_field, follower_accel, leader_accel, obstacles_move, stall_timer):
+        """(the arguments of the :func:`advance` kernel but the lanes, the new state's leader latch)
+        for :meth:`advance`; where the composite leader's cluster step runs on threads it runs here,
+        first, and the cluster argument is None."""
         b, n = state.pos.shape[:2]
         m = state.obstacle_center.shape[1]
         facc = exact(follower_accel, (b, n, 3))
@@ -279,74 +287,124 @@ class StepContext:
         center = np.empty((b, m, 3)) if obstacles_move else state.obstacle_center
         time, stp = np.empty(b), np.empty(b, dtype=np.int64)
         latch = np.empty((b, m), dtype=np.int8) if law and self.vortex else state.leader_latch
-        k = self._motion + (bool(obstacles_move),)  # a Motion
+        k = self._motion_move if obstacles_move else self._motion_still  # a Motion
         before = bodies(state)
-        memory = None
         cluster = None
-        if law and self._config.leader == "composite":  # its grown envelopes and its cluster memory
+        if self._composite:  # its grown envelopes and its cluster memory
             labels, spacing = self._clusters_of(field)
-            cw = self._cluster_work
             block = np.empty((2, b, 1, m), dtype=np.int8)  # the new memory and the gated latch
             stall = exact(stall_timer, (b,)) if self.escapes and stall_timer is not None else None
-            work = cw if stall is not None else cw[:4] + (self._no_trigger,) + cw[5:]
+            work = self._cluster_work if stall is not None else self._cluster_work_no_trigger
             stall = self._no_stall if stall is None else stall
-            memory = block[0, :, 0]
-            if threaded(b):  # the cluster step on its own (parallel) kernel first, then the law on its result
+            if b >= PARALLEL_MIN_LANES and threaded(b):
+                # the cluster step on its own (parallel) kernel first, then the law on its result
                 launch(leader_cluster, b, self._cluster_c, state.leader_pos[:, None], state.target_pos,
                        state.target_vel, field, labels, spacing, state.leader_latch[:, None], stall, work, block[1],
                        block[0])
+                cw = self._cluster_work
                 field = (field[0], cw[1], field[2], field[3], field[4])  # the grown envelopes (this step only)
                 # the Bodies' target_pos: the leader's aim (read only by the leader law), its
                 # leader_latch: the gated one
                 before = before[:4] + (cw[6],) + before[5:-1] + (block[1, :, 0],)
             else:  # fused into the step kernel (one call: at small B each call costs more than the arithmetic)
                 cluster = (self._cluster_c, labels, spacing, stall, work, block)
+            latch_new = block[0, :, 0]  # the new state's latch: the cluster memory
+        else:
+            latch_new = latch
         path = state.target
         if path is not self._path_memo[0]:  # the target path's plain tuple, once per path (an episode)
             self._path_memo = (path, tuple(path))
-        path = self._path_memo[1]
-        if cluster is None and threaded(b):  # its parallel form (no cluster argument: run above)
-            launch(advance, b, k, self._gains, self._avoid, before, path, field, facc, lacc,
-                   (kin, lead, center, time, stp, latch), self._leader_work)
+        return (k, self._gains, self._avoid, before, self._path_memo[1], field, facc, lacc,
+                (kin, lead, center, time, stp, latch), self._leader_work, cluster), latch_new
+
+    def advance(self, state, leader_field, follower_accel, leader_accel, obstacles_move, stall_timer=None):
+        """:meth:`vapf_env.backend.Backend.advance` (the composite leader's grown envelopes and cluster
+        memory, with its stall escape, before the kernel: :meth:`NumbaBackend.leader_cluster_latch`)."""
+        args, latch = self._advance_args(state, leader_field, follower_accel, leader_accel, obstacles_move, stall_timer)
+        b = state.pos.shape[0]
+        if args[-1] is None and b >= PARALLEL_MIN_LANES and threaded(b):  # its parallel form (no cluster argument)
+            launch(advance, b, *args[:-1])
         else:
-            advance(k, self._gains, self._avoid, before, path, field, facc, lacc,
-                    (kin, lead, center, time, stp, latch), self._leader_work, cluster, (0, b))
-        pos, vel, mu = kin
-        lpos, lvel, tpos, tvel, lmu = lead
-        return Advanced(pos, vel, lpos, lvel, tpos, tvel, center, time, stp, latch if memory is None else memory, mu,
-                        lmu)
+            advance(*args, (0, b))
+        return _advanced(args[8], latch)
 
     def _clusters_of(self, field: tuple):
         """(the clusters, the goal-free growth) of the leader's envelopes ``field`` (a plain
         ObstacleField tuple, the State's own arrays): the backend's, kept while the same arrays come
         again (static obstacles: once an episode)."""
         memo = self._cluster_memo
-        if memo is not None and all(x is y for x, y in zip(memo[0], field[:4])):
-            return memo[1], memo[2]
+        if memo is not None:
+            old = memo[0]
+            if old[0] is field[0] and old[1] is field[1] and old[2] is field[2] and old[3] is field[3]:
+                return memo[1], memo[2]
         labels, spacing = self._backend.cluster_spacing(self._backend.kernel_field(ObstacleField(*field), field[1].shape[0]),
                                                         self._config.gains)
         self._cluster_memo = (field[:4], labels, spacing)
         return labels, spacing
+
+    def _outputs(self, b, n, error):
+        """The new arrays :func:`finish` writes, (error ``(B,)``, flags ``(4, B)`` = hit, success,
+        terminated, truncated, per_drone ``(6, B, N)`` = reward, alpha, beta, bank, lift, thrust),
+        ``error`` given where the template is not planar."""
+        return (np.empty(b) if error is None else error, np.empty((4, b), dtype=bool), np.empty((6, b, n)))
+
+    def _acc(self, acc) -> tuple:
+        """The plain tuple of the accumulator ``acc``'s arrays (they are updated in place: kept while
+        ``acc.arrays`` is the same tuple)."""
+        arrays = acc.arrays
+        if arrays is not self._acc_memo[0]:
+            self._acc_memo = (arrays, tuple(arrays))
+        return self._acc_memo[1]
 
     def finish(self, prev, new, moved, acc, goal_pos, goal_time, error):
         """:meth:`vapf_env.backend.Backend.finish`; ``error``: the formation error ``(B,)`` where the
         template is not planar (computed by the caller), else None (computed here)."""
         b, n = new.pos.shape[:2]
         mu = moved.mu
-        error = np.empty(b) if error is None else error
-        flags = np.empty((4, b), dtype=bool)  # hit, success, terminated, truncated
-        per_drone = np.empty((6, b, n))  # reward, alpha, beta, bank, lift, thrust
-        act = (mu,)  # an Actions
-        arrays = acc.arrays
-        if arrays is not self._acc_memo[0]:  # the accumulator's plain tuple (its arrays are updated in place)
-            self._acc_memo = (arrays, tuple(arrays))
+        out = self._outputs(b, n, error)
         args = (self._finish, bodies(new), (prev.pos, prev.leader_pos, prev.target_pos), tuple(new.obstacle_field()),
-                act, (goal_pos, goal_time), self._acc_memo[1], (error, flags, per_drone), self._work)
+                (mu,), (goal_pos, goal_time), self._acc(acc), out, self._work)
         if b < PARALLEL_MIN_LANES:  # launch's one-thread case, without its call
             finish(*args, (0, b))
         else:
             launch(finish, b, *args)
-        hit, success, terminated, truncated = flags
-        reward, alpha, beta, bank, lift, thrust = per_drone
-        air = {"alpha": alpha, "beta": beta, "bank": bank, "lift": lift, "thrust": thrust}
-        return StepResult(reward, terminated, truncated, hit, success, error, air, mu, moved.leader_mu)
+        return _result(out, mu, moved.leader_mu)
+
+    def step_observe(self, state, leader_field, follower_accel, leader_accel, obstacles_move, stall_timer, field, acc,
+                     goal_pos, goal_time, observe_c, obs):
+        """:meth:`advance`, then :meth:`finish` of the state it reaches (that State's arrays are
+        the Advanced's and ``state``'s others, its envelopes ``field``'s with the new centres: the
+        caller builds it after), then the followers' observations of that state into ``obs``
+        ``(B, N, dim)`` float32 with the Observe ``observe_c``, as one kernel call
+        (:func:`vapf_env._numba.fused.step_observe`). Returns (the Advanced, the StepResult).
+        For a planar template (the kernel computes the formation error) below
+        :data:`PARALLEL_MIN_LANES` lanes; ``field``: ``state.obstacle_field()``, where the obstacles do
+        not move vertically (the new envelopes then differ only in their centres)."""
+        if not self.planar:
+            raise ValueError("step_observe: the template is not planar (its formation error is computed in between)")
+        b, n = state.pos.shape[:2]
+        if b >= PARALLEL_MIN_LANES:
+            raise ValueError(f"step_observe: {b} lanes, the fused step runs below {PARALLEL_MIN_LANES}")
+        adv, latch = self._advance_args(state, leader_field, follower_accel, leader_accel, obstacles_move, stall_timer)
+        out = self._outputs(b, n, None)
+        self._step_observe(adv, (self._finish, latch, field[1:], (goal_pos, goal_time), self._acc(acc), out, self._work),
+                           (observe_c, obs), (0, b))
+        moved = _advanced(adv[8], latch)
+        return moved, _result(out, moved.mu, moved.leader_mu)
+
+
+def _advanced(after: tuple, latch) -> Advanced:
+    """The Advanced of the blocks :func:`advance` wrote (``after``) and the new leader latch ``latch``."""
+    kin, lead, center, time, stp, _ = after
+    pos, vel, mu = kin
+    lpos, lvel, tpos, tvel, lmu = lead
+    return Advanced(pos, vel, lpos, lvel, tpos, tvel, center, time, stp, latch, mu, lmu)
+
+
+def _result(out: tuple, mu, leader_mu) -> StepResult:
+    """The StepResult of the arrays :func:`finish` wrote (``out``) and the applied μ."""
+    error, flags, per_drone = out
+    hit, success, terminated, truncated = flags
+    reward, alpha, beta, bank, lift, thrust = per_drone
+    air = {"alpha": alpha, "beta": beta, "bank": bank, "lift": lift, "thrust": thrust}
+    return StepResult(reward, terminated, truncated, hit, success, error, air, mu, leader_mu)
