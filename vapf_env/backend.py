@@ -182,13 +182,14 @@ class Backend:
         raise NotImplementedError
 
     def step_observe(self, ctx, prev, leader_field: ObstacleField, follower_accel, leader_accel, obstacles_move: bool,
-                     stall_timer, metrics_acc: metrics.MetricsAccumulator, goal_pos, goal_time):
-        """:meth:`advance`, :meth:`finish` of the state it reaches and :meth:`observe_followers` of that
-        state, fused where this backend can: (the Advanced, the StepResult, the observations ``(B, N,
-        dim)`` float32), the caller building the new State from the Advanced after (as between
-        :meth:`advance` and :meth:`finish`); None where it does not fuse them (the caller then runs
-        the three). Only where no obstacle moves vertically (the new state's envelopes are
-        ``prev``'s with the new centres) and no formation-error state is kept (``fe_state``)."""
+                     escape, metrics_acc: metrics.MetricsAccumulator, goal_pos, goal_time):
+        """:meth:`escape_timer` ``(*escape)`` (where ``escape`` is not None) as :meth:`advance`'s stall
+        timer, :meth:`advance`, :meth:`finish` of the state it reaches and :meth:`observe_followers` of
+        that state, fused where this backend can: (the Advanced, the StepResult, the observations
+        ``(B, N, dim)`` float32), the caller building the new State from the Advanced after (as
+        between :meth:`advance` and :meth:`finish`); None where it does not fuse them (nothing is
+        computed: the caller then runs the four). Only where no obstacle moves vertically (the new
+        state's envelopes are ``prev``'s with the new centres)."""
         return None
 
 
@@ -583,7 +584,8 @@ class NumbaBackend(Backend):
         return out[:, 0]
 
     # ------------------------------------------------------------------ the core step
-    def escape_timer(self, stall_timer, hold_time, hold_escapes, c):
+    def _escape_args(self, stall_timer, hold_time, hold_escapes, c) -> tuple:
+        """The escape_timer kernel's arguments, its output ``(B,)`` (unset) last."""
         stall_timer = np.asarray(stall_timer, dtype=np.float64)
         b = len(stall_timer)
         if stall_timer.ndim != 2:
@@ -594,9 +596,12 @@ class NumbaBackend(Backend):
         if c is not self._escape_memo[0]:  # the scalars as the kernel takes them, converted once per tuple
             hold, grace, dt, esc = c
             self._escape_memo = (c, (bool(hold), float(grace), float(dt), float(esc)))
-        out = np.empty(b)
-        self._timers.escape_timer(stall_timer, self._nb.exact(hold_time, (b,)), hold_escapes, self._escape_memo[1], out)
-        return out
+        return stall_timer, self._nb.exact(hold_time, (b,)), hold_escapes, self._escape_memo[1], np.empty(b)
+
+    def escape_timer(self, stall_timer, hold_time, hold_escapes, c):
+        args = self._escape_args(stall_timer, hold_time, hold_escapes, c)
+        self._timers.escape_timer(*args)
+        return args[-1]
 
     def step_context(self, config, template, horizon_steps, num_envs, num_followers, num_obstacles):
         return self._step.StepContext(config, template, horizon_steps, num_envs, num_followers, num_obstacles)
@@ -604,14 +609,15 @@ class NumbaBackend(Backend):
     def advance(self, ctx, state, leader_field, follower_accel, leader_accel, obstacles_move, stall_timer=None):
         return ctx.advance(state, leader_field, follower_accel, leader_accel, obstacles_move, stall_timer)
 
-    def step_observe(self, ctx, prev, leader_field, follower_accel, leader_accel, obstacles_move, stall_timer,
+    def step_observe(self, ctx, prev, leader_field, follower_accel, leader_accel, obstacles_move, escape,
                      metrics_acc, goal_pos, goal_time):
         b, n = prev.pos.shape[:2]
         if not ctx.planar or b >= self._nb.PARALLEL_MIN_LANES:  # the error comes between; or a batch for threads
             return None
+        escape = None if escape is None else self._escape_args(*escape)
         c = self._observe_scalars(prev.config)
         obs = self._follower_obs(b, n, c[2])
-        moved, res = ctx.step_observe(prev, leader_field, follower_accel, leader_accel, obstacles_move, stall_timer,
+        moved, res = ctx.step_observe(prev, leader_field, follower_accel, leader_accel, obstacles_move, escape,
                                       prev.obstacle_field(), metrics_acc, goal_pos, goal_time, c, obs)
         return moved, res, obs
 

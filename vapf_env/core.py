@@ -153,6 +153,7 @@ class FormationCore:
         self._target_memo = None  # (path, target pos, vel, goal time, goal pos) of the last full reset
         self._fixed_layout: layouts.Layouts | None = None  # a fixed scenario's one-lane layout, at its first reset
         self._fixed_error: np.ndarray | None = None  # a fixed scenario's start formation error (1,), at its first reset
+        self._start_memo: dict | None = None  # a fixed scenario's start arrays (but episode_id), at its first full reset
         self._obstacles_move = True  # set at reset: some obstacle has a velocity
         self._obstacles_rise = True  # set at reset: some obstacle has a vertical velocity
         self._rngs = [np.random.default_rng() for _ in range(self.num_envs)]
@@ -218,7 +219,10 @@ class FormationCore:
         idx = np.nonzero(mask)[0]
         if len(idx) == 0:
             return self.state
-        self._write_lanes(idx, self._layouts(idx))
+        # a fixed scenario's full reset writes the same start arrays every time (but the episode ids)
+        remembered = (self._start_memo is not None and self._target_memo is not None and len(idx) == self.num_envs
+                      and self.source.fixed is not None)
+        self._write_lanes(idx, None if remembered else self._layouts(idx))
         self.metrics.reset(mask)
         self._fe_state.clear()
         self.error = self.error.copy()
@@ -252,29 +256,18 @@ class FormationCore:
             raise ValueError(f"scenario {src.name!r} has {int(count.max())} obstacles, more than max_obstacles={m}")
         return lay
 
-    def _write_lanes(self, idx: np.ndarray, lay: layouts.Layouts) -> None:
+    def _write_lanes(self, idx: np.ndarray, lay: layouts.Layouts | None) -> None:
+        """Write the start layouts ``lay`` into lanes ``idx`` (a new State); ``lay`` None: a fixed
+        scenario's full reset, from the arrays its first full reset wrote (:attr:`_start_memo`)."""
         c = self.config
         s = self.state
-        m = self.num_obstacles
-        arrays = {k: getattr(s, k).copy() for k in (
-            "pos", "vel", "leader_pos", "leader_vel", "obstacle_center", "obstacle_vel", "obstacle_radius",
-            "obstacle_height", "obstacle_active", "time", "step", "episode_id", "leader_latch")}
-        arrays["pos"][idx] = lay.followers
-        arrays["leader_pos"][idx] = lay.leader
-        take = min(m, lay.center.shape[1])  # slots beyond the layout's are padding; beyond m, inactive
-        for key, new, pad in (("obstacle_center", lay.center, _PAD_CENTER), ("obstacle_vel", lay.velocity, 0.0),
-                              ("obstacle_radius", lay.radius, 0.1), ("obstacle_height", lay.height, 0.1),
-                              ("obstacle_active", lay.active, False)):
-            out = arrays[key]
-            if take < m:
-                out[idx, take:] = pad
-            out[idx, :take] = new[:, :take]
-        arrays["vel"][idx] = 0.0
-        arrays["leader_vel"][idx] = 0.0
-        arrays["time"][idx] = 0.0
-        arrays["step"][idx] = 0
-        arrays["episode_id"][idx] += 1
-        arrays["leader_latch"][idx] = laws.LATCH_NONE
+        if lay is None:
+            arrays = {k: v.copy() for k, v in self._start_memo.items()}
+            arrays["episode_id"] = s.episode_id + 1
+        else:
+            arrays = self._start_arrays(s, idx, lay)
+            if self.source.fixed is not None and len(idx) == self.num_envs:  # every row written: s's only in the ids
+                self._start_memo = {k: v.copy() for k, v in arrays.items() if k != "episode_id"}
         every = len(idx) == self.num_envs  # all lanes (idx is sorted and unique), so every time is 0
         memo = self._target_memo
         if every and memo is not None and self.source.fixed is not None:
@@ -302,6 +295,30 @@ class FormationCore:
         else:
             self._obstacles_move = not static_centres(center, vel, c.dt)
             self._obstacles_rise = bool(vel[..., 2].any())
+
+    def _start_arrays(self, s: State, idx: np.ndarray, lay: layouts.Layouts) -> dict:
+        """The arrays of ``s`` with lanes ``idx`` set to the start layouts ``lay`` (new arrays)."""
+        m = self.num_obstacles
+        arrays = {k: getattr(s, k).copy() for k in (
+            "pos", "vel", "leader_pos", "leader_vel", "obstacle_center", "obstacle_vel", "obstacle_radius",
+            "obstacle_height", "obstacle_active", "time", "step", "episode_id", "leader_latch")}
+        arrays["pos"][idx] = lay.followers
+        arrays["leader_pos"][idx] = lay.leader
+        take = min(m, lay.center.shape[1])  # slots beyond the layout's are padding; beyond m, inactive
+        for key, new, pad in (("obstacle_center", lay.center, _PAD_CENTER), ("obstacle_vel", lay.velocity, 0.0),
+                              ("obstacle_radius", lay.radius, 0.1), ("obstacle_height", lay.height, 0.1),
+                              ("obstacle_active", lay.active, False)):
+            out = arrays[key]
+            if take < m:
+                out[idx, take:] = pad
+            out[idx, :take] = new[:, :take]
+        arrays["vel"][idx] = 0.0
+        arrays["leader_vel"][idx] = 0.0
+        arrays["time"][idx] = 0.0
+        arrays["step"][idx] = 0
+        arrays["episode_id"][idx] += 1
+        arrays["leader_latch"][idx] = laws.LATCH_NONE
+        return arrays
 
     def _remember_fields(self, state: State, prev: State | None = None) -> None:
         """Compute ``state``'s envelopes for :attr:`_inflates` with the backend and record them in its
@@ -341,19 +358,20 @@ class FormationCore:
         if not self._started:
             raise RuntimeError("step() called before reset()")
         prev = self.state
-        if self._leader_law:
+        if self._leader_law:  # its stall escape's timer (Backend.escape_timer's arguments)
             m = self.metrics
-            timer = self.backend.escape_timer(m.stall_timer, m.hold_time, m.hold_escapes, self._escape_c)
+            escape = (m.stall_timer, m.hold_time, m.hold_escapes, self._escape_c)
             field = prev.obstacle_field(self._leader_inflate)
             leader_accel = None  # (the law drives the leader)
         else:
             _check_leader_accel(self.config, leader_accel)
-            timer = field = None
+            escape = field = None
         fused = None
         if observe and not self._obstacles_rise:  # the new envelopes are prev's with the new centres
             fused = self.backend.step_observe(self._ctx, prev, field, follower_accel, leader_accel,
-                                              self._obstacles_move, timer, self.metrics, self.goal_pos, self.goal_time)
+                                              self._obstacles_move, escape, self.metrics, self.goal_pos, self.goal_time)
         if fused is None:
+            timer = None if escape is None else self.backend.escape_timer(*escape)
             moved = self.backend.advance(self._ctx, prev, field, follower_accel, leader_accel, self._obstacles_move,
                                          timer)
         else:

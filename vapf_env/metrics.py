@@ -725,6 +725,7 @@ class MetricsAccumulator:
         res = self.result()
         out = {}
         for k, v in res.items():
-            x = v[lane]
-            out[k] = bool(x) if v.dtype == bool else (int(x) if np.issubdtype(v.dtype, np.integer) else float(x))
+            x = v.item(lane)
+            kind = v.dtype.kind  # (np.issubdtype per metric cost a third of the call)
+            out[k] = bool(x) if kind == "b" else (int(x) if kind in "iu" else float(x))
         return out

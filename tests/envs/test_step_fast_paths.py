@@ -310,3 +310,41 @@ def test_parallel_env_observes_with_the_process_backend_after_a_switch():
             np.testing.assert_allclose(obs[a], want[a], rtol=1e-6, atol=1e-6)
             if t % 2:
                 assert np.array_equal(obs[a], want[a])
+
+
+@pytest.mark.parametrize("b", [1, 3])
+def test_fixed_scenario_full_resets_from_the_start_memo_equal_the_written_ones(b):
+    """A fixed scenario's full reset writes the arrays of its first one again (FormationCore._start_memo,
+    copied: no start state shares these arrays with another), after partial resets too; the start
+    states handed out earlier are not changed; and every start equals a fresh core's."""
+    core = FormationCore("paper", num_envs=b)
+    core.reset(seed=0)
+    fresh = FormationCore("paper", num_envs=b)
+    fresh.reset(seed=0)
+    starts = []
+    rng = np.random.default_rng(0)
+    for episode in range(6):
+        s = core.state
+        starts.append((s, {k: getattr(s, k).copy() for k in FIELDS}))
+        for k in FIELDS:
+            if k != "episode_id":
+                assert np.array_equal(getattr(s, k), getattr(fresh.state, k)), (episode, k)
+        for x, y in zip(s.obstacle_field(), fresh.state.obstacle_field()):
+            assert np.array_equal(x, y)
+        assert s.obstacle_field().center is s.obstacle_center
+        assert core._obstacles_move == fresh._obstacles_move and core._obstacles_rise == fresh._obstacles_rise
+        assert np.array_equal(core.error, fresh.error)
+        for _ in range(30):
+            core.step(rng.uniform(-1, 1, (b, 3, 3)) * core.config.a_max)
+        if episode % 2 and b > 1:
+            core.reset(mask=np.arange(b) == 0)  # a partial reset between (it writes from the layouts)
+        core.reset()
+        assert np.array_equal(core.state.episode_id, s.episode_id + (1 if not (episode % 2 and b > 1) else
+                                                                      np.array([2] + [1] * (b - 1))))
+    for s, arrays in starts:
+        for k, v in arrays.items():
+            assert np.array_equal(getattr(s, k), v), k
+    states = [s for s, _ in starts]
+    for k in FIELDS:  # no start shares an array (but the target's, of the older target memo)
+        if k not in ("target_pos", "target_vel"):
+            assert len({id(getattr(s, k)) for s in states}) == len(states), k

@@ -7,11 +7,13 @@ from __future__ import annotations
 from . import jit
 from .observation import observe_followers
 from .step import advance, finish
+from .timers import escape_timer
 
 
 @jit
-def step_observe(adv, fin, obs, lanes):
-    """:func:`vapf_env._numba.step.advance` ``(*adv, lanes)``, then :func:`vapf_env._numba.step.finish`
+def step_observe(escape, adv, fin, obs, lanes):
+    """:func:`vapf_env._numba.timers.escape_timer` ``(*escape)`` where ``escape`` is not None (its
+    output the stall timer in ``adv``), :func:`vapf_env._numba.step.advance` ``(*adv, lanes)``, then :func:`vapf_env._numba.step.finish`
     of the state it reached, then :func:`vapf_env._numba.observation.observe_followers` of that
     state, on the lanes ``lanes``.
 
@@ -21,6 +23,8 @@ def step_observe(adv, fin, obs, lanes):
     ``latch`` the new state's leader latch and ``field`` its envelopes but the centres
     (a, b, active, under_allowed: the centres are the new ones). ``obs`` = (an Observe, the
     observations ``(B, N, dim)`` float32 written)."""
+    if escape is not None:
+        escape_timer(escape[0], escape[1], escape[2], escape[3], escape[4])
     before, after = adv[3], adv[8]
     advance(adv[0], adv[1], adv[2], before, adv[4], adv[5], adv[6], adv[7], after, adv[9], adv[10], lanes)
     k, latch, tail, goal, acc, out, work = fin

@@ -370,24 +370,27 @@ class StepContext:
             launch(finish, b, *args)
         return _result(out, mu, moved.leader_mu)
 
-    def step_observe(self, state, leader_field, follower_accel, leader_accel, obstacles_move, stall_timer, field, acc,
+    def step_observe(self, state, leader_field, follower_accel, leader_accel, obstacles_move, escape, field, acc,
                      goal_pos, goal_time, observe_c, obs):
-        """:meth:`advance`, then :meth:`finish` of the state it reaches (that State's arrays are
-        the Advanced's and ``state``'s others, its envelopes ``field``'s with the new centres: the
-        caller builds it after), then the followers' observations of that state into ``obs``
-        ``(B, N, dim)`` float32 with the Observe ``observe_c``, as one kernel call
-        (:func:`vapf_env._numba.fused.step_observe`). Returns (the Advanced, the StepResult).
-        For a planar template (the kernel computes the formation error) below
-        :data:`PARALLEL_MIN_LANES` lanes; ``field``: ``state.obstacle_field()``, where the obstacles do
-        not move vertically (the new envelopes then differ only in their centres)."""
+        """The escape timer (where ``escape``, the :func:`vapf_env._numba.timers.escape_timer` kernel's
+        arguments, is not None; its output the stall timer), :meth:`advance`, then :meth:`finish` of
+        the state it reaches (that State's arrays are the Advanced's and ``state``'s others, its
+        envelopes ``field``'s with the new centres: the caller builds it after), then the followers'
+        observations of that state into ``obs`` ``(B, N, dim)`` float32 with the Observe
+        ``observe_c``, as one kernel call (:func:`vapf_env._numba.fused.step_observe`). Returns (the
+        Advanced, the StepResult). For a planar template (the kernel computes the formation error)
+        below :data:`PARALLEL_MIN_LANES` lanes; ``field``: ``state.obstacle_field()``, where the
+        obstacles do not move vertically (the new envelopes then differ only in their centres)."""
         if not self.planar:
             raise ValueError("step_observe: the template is not planar (its formation error is computed in between)")
         b, n = state.pos.shape[:2]
         if b >= PARALLEL_MIN_LANES:
             raise ValueError(f"step_observe: {b} lanes, the fused step runs below {PARALLEL_MIN_LANES}")
-        adv, latch = self._advance_args(state, leader_field, follower_accel, leader_accel, obstacles_move, stall_timer)
+        timer = None if escape is None else escape[4]
+        adv, latch = self._advance_args(state, leader_field, follower_accel, leader_accel, obstacles_move, timer)
         out = self._outputs(b, n, None)
-        self._step_observe(adv, (self._finish, latch, field[1:], (goal_pos, goal_time), self._acc(acc), out, self._work),
+        self._step_observe(escape, adv,
+                           (self._finish, latch, field[1:], (goal_pos, goal_time), self._acc(acc), out, self._work),
                            (observe_c, obs), (0, b))
         moved = _advanced(adv[8], latch)
         return moved, _result(out, moved.mu, moved.leader_mu)
