@@ -4,7 +4,9 @@ functions :func:`transition` and :func:`leader_acceleration` step or drive any s
 
 The PettingZoo env (B = 1), the Gymnasium envs and the SB3 VecEnv are thin adapters over
 :class:`FormationCore`. No step contains a Python loop over lanes or drones: a step is two
-backend calls, ``advance`` and ``finish`` (:mod:`vapf_env.step` is their numpy reference).
+backend calls, ``advance`` and ``finish`` (:mod:`vapf_env.step` is their numpy reference), after
+the leader's escape timer; :meth:`FormationCore.step_observe` (the PettingZoo env's step) adds
+the followers' observations, all in one call where the backend fuses them.
 """
 
 from __future__ import annotations

@@ -60,6 +60,24 @@ def _scenario(name):
     return {"lift": _lift(True), "lift-nofloor": _lift(False)}.get(name, name)
 
 
+def _assert_same_step(fast, slow, rf, rs, t):
+    """The two cores' states and the two StepResults of step ``t`` are equal bit for bit."""
+    for k in FIELDS:
+        assert np.array_equal(getattr(fast.state, k), getattr(slow.state, k)), (t, k)
+    for k in RESULT:
+        assert np.array_equal(getattr(rf, k), getattr(rs, k)), (t, k)
+    for k in rf.aircraft:
+        assert np.array_equal(rf.aircraft[k], rs.aircraft[k]), (t, k)
+
+
+def _twin_cores(scenario, b, kw, backend, *, seed):
+    """Two equal cores of ``scenario`` with B = ``b``, reset with ``seed``."""
+    cores = [FormationCore(_scenario(scenario), num_envs=b, backend=backend, **kw) for _ in range(2)]
+    for core in cores:
+        core.reset(seed=seed)
+    return cores
+
+
 def _fresh_field(state, inflate):
     c = state.config
     return laws.obstacle_field(state.obstacle_center, state.obstacle_radius, state.obstacle_height,
@@ -69,10 +87,7 @@ def _fresh_field(state, inflate):
 
 @pytest.mark.parametrize("scenario,b,kw", CASES)
 def test_core_fast_paths_equal_the_generic_paths(scenario, b, kw, backend):
-    fast = FormationCore(_scenario(scenario), num_envs=b, backend=backend, **kw)
-    slow = FormationCore(_scenario(scenario), num_envs=b, backend=backend, **kw)
-    fast.reset(seed=5)
-    slow.reset(seed=5)
+    fast, slow = _twin_cores(scenario, b, kw, backend, seed=5)
     rng = np.random.default_rng(1)
     n = fast.num_followers
     resets = 0
@@ -80,12 +95,7 @@ def test_core_fast_paths_equal_the_generic_paths(scenario, b, kw, backend):
         slow.state = slow.state.replace()  # an empty envelope memo: the reference builds them
         a = rng.uniform(-1.0, 1.0, (b, n, 3)) * fast.config.a_max * (1.0 if t % 3 else 0.3)
         rf, rs = fast.step(a), slow.step(a)
-        for k in FIELDS:
-            assert np.array_equal(getattr(fast.state, k), getattr(slow.state, k)), (t, k)
-        for k in RESULT:
-            assert np.array_equal(getattr(rf, k), getattr(rs, k)), (t, k)
-        for k in rf.aircraft:
-            assert np.array_equal(rf.aircraft[k], rs.aircraft[k]), (t, k)
+        _assert_same_step(fast, slow, rf, rs, t)
         # the carried obstacle fields equal fresh builds for the new state
         for inflate in fast._inflates:
             f = fast.state.obstacle_field(inflate)
@@ -250,10 +260,7 @@ def test_step_observe_equals_step_then_observe(scenario, b, kw, backend):
     below PARALLEL_MIN_LANES lanes; else step, then observe_followers) equals step followed by
     observe_followers bit for bit: states, results, observations, envelopes, metrics; and states
     handed out before are not changed by later steps."""
-    fast = FormationCore(_scenario(scenario), num_envs=b, backend=backend, **kw)
-    slow = FormationCore(_scenario(scenario), num_envs=b, backend=backend, **kw)
-    fast.reset(seed=3)
-    slow.reset(seed=3)
+    fast, slow = _twin_cores(scenario, b, kw, backend, seed=3)
     rng = np.random.default_rng(2)
     n = fast.num_followers
     agent = fast.config.leader == "agent"
@@ -264,12 +271,7 @@ def test_step_observe_equals_step_then_observe(scenario, b, kw, backend):
         rf, obs = fast.step_observe(a, la)
         rs = slow.step(a, la)
         assert np.array_equal(obs, slow.observe_followers()) and obs.dtype == np.float32, t
-        for k in FIELDS:
-            assert np.array_equal(getattr(fast.state, k), getattr(slow.state, k)), (t, k)
-        for k in RESULT:
-            assert np.array_equal(getattr(rf, k), getattr(rs, k)), (t, k)
-        for k in rf.aircraft:
-            assert np.array_equal(rf.aircraft[k], rs.aircraft[k]), (t, k)
+        _assert_same_step(fast, slow, rf, rs, t)
         for inflate in fast._inflates:
             f, g = fast.state.obstacle_field(inflate), slow.state.obstacle_field(inflate)
             assert all(np.array_equal(x, y) for x, y in zip(f, g)), (t, inflate)

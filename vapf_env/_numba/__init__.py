@@ -19,6 +19,9 @@ module                 kernels (numpy reference)
 ``metrics``            ``metrics_update`` (:meth:`vapf_env.metrics.MetricsAccumulator.update`)
 ``observation``        ``observe_followers``, ``observe_leader`` (:mod:`vapf_env.observation`)
 ``step``               ``advance``, ``step_finish`` (:mod:`vapf_env.step`)
+``timers``             ``escape_timer`` (:func:`vapf_env.step.escape_timer`)
+``fused``              ``step_observe``: escape timer, ``advance``, ``finish`` and ``observe_followers``
+                       as one call (:meth:`vapf_env.core.FormationCore.step_observe`)
 =====================  =======================================================================
 
 :class:`vapf_env.backend.NumbaBackend` is the only caller. The kernels use the same formulas in
