@@ -106,6 +106,9 @@ class FormationParallelEnv(ParallelEnv):
         self.render_mode = render_mode
         n = self.core.num_followers
         self.follower_names = [f"follower_{i}" for i in range(n)]
+        # (name, index of its row of lane 0 of the observations): a view by one index is half as
+        # costly as iterating the lane's rows
+        self._obs_rows = [(a, (0, i)) for i, a in enumerate(self.follower_names)]
         self.has_leader_agent = self.config.leader == "agent"
         self.possible_agents = self.follower_names + (["leader"] if self.has_leader_agent else [])
         self.agents: list[str] = []
@@ -139,7 +142,8 @@ class FormationParallelEnv(ParallelEnv):
 
     # ------------------------------------------------------------------ API
     def _observations(self) -> dict[str, np.ndarray]:
-        obs = dict(zip(self.follower_names, observe_followers(self.core.state)[0]))  # row views
+        fobs = observe_followers(self.core.state)
+        obs = {a: fobs[row] for a, row in self._obs_rows}  # row views
         if self.has_leader_agent:
             obs["leader"] = observe_leader(self.core.state)[0]
         return obs
@@ -175,7 +179,7 @@ class FormationParallelEnv(ParallelEnv):
             fobs = observe_followers(core.state)
         self._trail.append(core.state)
         names = self.follower_names
-        obs = dict(zip(names, fobs[0]))  # row views (self._observations without the leader)
+        obs = {a: fobs[row] for a, row in self._obs_rows}  # row views (self._observations without the leader)
         if self.has_leader_agent:
             obs["leader"] = observe_leader(core.state)[0]
         rewards = dict(zip(names, res.reward.tolist()[0]))

@@ -257,6 +257,7 @@ class StepContext:
         self._cluster_work = (np.empty((b, 3)), np.empty((b, m)), np.empty((b, m)), np.empty((b, m)),
                               np.empty((b, 1), dtype=bool), np.empty((b, 1), dtype=bool), np.empty((b, 3)))
         self._no_trigger, self._no_stall = np.empty((b, 0), dtype=bool), np.empty(b)
+        self._latch_work = np.empty((b, m), dtype=np.int8)  # the composite law's latch, before the cluster memory
         # the work arrays without a stall trigger (no stall timer given, or a law without escapes)
         self._cluster_work_no_trigger = self._cluster_work[:4] + (self._no_trigger,) + self._cluster_work[5:]
         self._cluster_memo = None
@@ -286,7 +287,10 @@ class StepContext:
         kin, lead = np.empty((3, b, n, 3)), np.empty((5, b, 3))
         center = np.empty((b, m, 3)) if obstacles_move else state.obstacle_center
         time, stp = np.empty(b), np.empty(b, dtype=np.int64)
-        latch = np.empty((b, m), dtype=np.int8) if law and self.vortex else state.leader_latch
+        if self._composite:  # the law's latch is its work (the new state's is the cluster memory, below)
+            latch = self._latch_work
+        else:
+            latch = np.empty((b, m), dtype=np.int8) if law and self.vortex else state.leader_latch
         k = self._motion_move if obstacles_move else self._motion_still  # a Motion
         before = bodies(state)
         cluster = None
@@ -398,16 +402,12 @@ class StepContext:
 
 def _advanced(after: tuple, latch) -> Advanced:
     """The Advanced of the blocks :func:`advance` wrote (``after``) and the new leader latch ``latch``."""
-    kin, lead, center, time, stp, _ = after
-    pos, vel, mu = kin
-    lpos, lvel, tpos, tvel, lmu = lead
-    return Advanced(pos, vel, lpos, lvel, tpos, tvel, center, time, stp, latch, mu, lmu)
+    kin, lead, center, time, stp, _ = after  # (views by index: unpacking an array iterates it, 2x slower)
+    return Advanced(kin[0], kin[1], lead[0], lead[1], lead[2], lead[3], center, time, stp, latch, kin[2], lead[4])
 
 
 def _result(out: tuple, mu, leader_mu) -> StepResult:
     """The StepResult of the arrays :func:`finish` wrote (``out``) and the applied μ."""
-    error, flags, per_drone = out
-    hit, success, terminated, truncated = flags
-    reward, alpha, beta, bank, lift, thrust = per_drone
-    air = {"alpha": alpha, "beta": beta, "bank": bank, "lift": lift, "thrust": thrust}
-    return StepResult(reward, terminated, truncated, hit, success, error, air, mu, leader_mu)
+    error, flags, d = out  # flags: hit, success, terminated, truncated; d: reward, alpha, beta, bank, lift, thrust
+    air = {"alpha": d[1], "beta": d[2], "bank": d[3], "lift": d[4], "thrust": d[5]}
+    return StepResult(d[0], flags[2], flags[3], flags[0], flags[1], error, air, mu, leader_mu)
