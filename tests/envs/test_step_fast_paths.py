@@ -60,6 +60,24 @@ def _scenario(name):
     return {"lift": _lift(True), "lift-nofloor": _lift(False)}.get(name, name)
 
 
+def _assert_same_step(fast, slow, rf, rs, t):
+    """The two cores' states and the two StepResults of step ``t`` are equal bit for bit."""
+    for k in FIELDS:
+        assert np.array_equal(getattr(fast.state, k), getattr(slow.state, k)), (t, k)
+    for k in RESULT:
+        assert np.array_equal(getattr(rf, k), getattr(rs, k)), (t, k)
+    for k in rf.aircraft:
+        assert np.array_equal(rf.aircraft[k], rs.aircraft[k]), (t, k)
+
+
+def _twin_cores(scenario, b, kw, backend, *, seed):
+    """Two equal cores of ``scenario`` with B = ``b``, reset with ``seed``."""
+    cores = [FormationCore(_scenario(scenario), num_envs=b, backend=backend, **kw) for _ in range(2)]
+    for core in cores:
+        core.reset(seed=seed)
+    return cores
+
+
 def _fresh_field(state, inflate):
     c = state.config
     return laws.obstacle_field(state.obstacle_center, state.obstacle_radius, state.obstacle_height,
@@ -69,10 +87,7 @@ def _fresh_field(state, inflate):
 
 @pytest.mark.parametrize("scenario,b,kw", CASES)
 def test_core_fast_paths_equal_the_generic_paths(scenario, b, kw, backend):
-    fast = FormationCore(_scenario(scenario), num_envs=b, backend=backend, **kw)
-    slow = FormationCore(_scenario(scenario), num_envs=b, backend=backend, **kw)
-    fast.reset(seed=5)
-    slow.reset(seed=5)
+    fast, slow = _twin_cores(scenario, b, kw, backend, seed=5)
     rng = np.random.default_rng(1)
     n = fast.num_followers
     resets = 0
@@ -80,12 +95,7 @@ def test_core_fast_paths_equal_the_generic_paths(scenario, b, kw, backend):
         slow.state = slow.state.replace()  # an empty envelope memo: the reference builds them
         a = rng.uniform(-1.0, 1.0, (b, n, 3)) * fast.config.a_max * (1.0 if t % 3 else 0.3)
         rf, rs = fast.step(a), slow.step(a)
-        for k in FIELDS:
-            assert np.array_equal(getattr(fast.state, k), getattr(slow.state, k)), (t, k)
-        for k in RESULT:
-            assert np.array_equal(getattr(rf, k), getattr(rs, k)), (t, k)
-        for k in rf.aircraft:
-            assert np.array_equal(rf.aircraft[k], rs.aircraft[k]), (t, k)
+        _assert_same_step(fast, slow, rf, rs, t)
         # the carried obstacle fields equal fresh builds for the new state
         for inflate in fast._inflates:
             f = fast.state.obstacle_field(inflate)
@@ -241,3 +251,102 @@ def test_action_fast_path_edge_cases():
     acts = {a: np.full(3, 0.5, np.float32) for a in env.agents}
     env.step(acts)
     assert all(np.array_equal(v, np.full(3, 0.5, np.float32)) for v in acts.values())
+
+
+@pytest.mark.parametrize("scenario,b,kw", CASES + [("hexagon9", 1, {}), ("paper", 1, {"leader": "agent"}),
+                                                   ("paper", 300, {})])
+def test_step_observe_equals_step_then_observe(scenario, b, kw, backend):
+    """FormationCore.step_observe (one fused kernel call on the numba backend for a planar template
+    below PARALLEL_MIN_LANES lanes; else step, then observe_followers) equals step followed by
+    observe_followers bit for bit: states, results, observations, envelopes, metrics; and states
+    handed out before are not changed by later steps."""
+    fast, slow = _twin_cores(scenario, b, kw, backend, seed=3)
+    rng = np.random.default_rng(2)
+    n = fast.num_followers
+    agent = fast.config.leader == "agent"
+    kept = []
+    for t in range(60 if b > 1 else 400):
+        a = rng.uniform(-1.0, 1.0, (b, n, 3)) * fast.config.a_max * (1.0 if t % 3 else 0.3)
+        la = rng.uniform(-1.0, 1.0, (b, 3)) * fast.config.a_max if agent else None
+        rf, obs = fast.step_observe(a, la)
+        rs = slow.step(a, la)
+        assert np.array_equal(obs, slow.observe_followers()) and obs.dtype == np.float32, t
+        _assert_same_step(fast, slow, rf, rs, t)
+        for inflate in fast._inflates:
+            f, g = fast.state.obstacle_field(inflate), slow.state.obstacle_field(inflate)
+            assert all(np.array_equal(x, y) for x, y in zip(f, g)), (t, inflate)
+        assert np.array_equal(fast.error, slow.error)
+        if t % 50 == 0:
+            kept.append((fast.state, {k: getattr(fast.state, k).copy() for k in FIELDS}, obs, obs.copy()))
+        done = rf.terminated | rf.truncated
+        if done.any():
+            for lane in np.nonzero(done)[0]:
+                assert _same_metrics(fast.episode_metrics(int(lane)), slow.episode_metrics(int(lane)))
+            fast.reset(mask=done)
+            slow.reset(mask=done)
+    for state, arrays, obs, copy in kept:  # nothing handed out was written again
+        assert all(np.array_equal(getattr(state, k), v) for k, v in arrays.items())
+        assert np.array_equal(obs, copy)
+
+
+def test_parallel_env_observes_with_the_process_backend_after_a_switch():
+    """The ParallelEnv's observations come from the process-wide backend (observation.observe_followers):
+    fused with the step where that is the core's backend, else computed after it; both agree."""
+    from vapf_env.backend import available_backends, use_backend
+
+    if "numba" not in available_backends():
+        pytest.skip("numba not installed")
+    with use_backend("numba"):
+        env = vapf_env.parallel_env("paper")
+        ref = vapf_env.parallel_env("paper")
+    env.reset(seed=1)
+    ref.reset(seed=1)
+    rng = np.random.default_rng(0)
+    for t in range(40):
+        acts = {a: rng.uniform(-1, 1, 3).astype(np.float32) for a in env.agents}
+        with use_backend("numba" if t % 2 else "numpy"):
+            obs = env.step(acts)[0]
+        with use_backend("numba"):
+            want = ref.step(acts)[0]
+        for a in want:
+            np.testing.assert_allclose(obs[a], want[a], rtol=1e-6, atol=1e-6)
+            if t % 2:
+                assert np.array_equal(obs[a], want[a])
+
+
+@pytest.mark.parametrize("b", [1, 3])
+def test_fixed_scenario_full_resets_from_the_start_memo_equal_the_written_ones(b):
+    """A fixed scenario's full reset writes the arrays of its first one again (FormationCore._start_memo,
+    copied: no start state shares these arrays with another), after partial resets too; the start
+    states handed out earlier are not changed; and every start equals a fresh core's."""
+    core = FormationCore("paper", num_envs=b)
+    core.reset(seed=0)
+    fresh = FormationCore("paper", num_envs=b)
+    fresh.reset(seed=0)
+    starts = []
+    rng = np.random.default_rng(0)
+    for episode in range(6):
+        s = core.state
+        starts.append((s, {k: getattr(s, k).copy() for k in FIELDS}))
+        for k in FIELDS:
+            if k != "episode_id":
+                assert np.array_equal(getattr(s, k), getattr(fresh.state, k)), (episode, k)
+        for x, y in zip(s.obstacle_field(), fresh.state.obstacle_field()):
+            assert np.array_equal(x, y)
+        assert s.obstacle_field().center is s.obstacle_center
+        assert core._obstacles_move == fresh._obstacles_move and core._obstacles_rise == fresh._obstacles_rise
+        assert np.array_equal(core.error, fresh.error)
+        for _ in range(30):
+            core.step(rng.uniform(-1, 1, (b, 3, 3)) * core.config.a_max)
+        if episode % 2 and b > 1:
+            core.reset(mask=np.arange(b) == 0)  # a partial reset between (it writes from the layouts)
+        core.reset()
+        assert np.array_equal(core.state.episode_id, s.episode_id + (1 if not (episode % 2 and b > 1) else
+                                                                      np.array([2] + [1] * (b - 1))))
+    for s, arrays in starts:
+        for k, v in arrays.items():
+            assert np.array_equal(getattr(s, k), v), k
+    states = [s for s, _ in starts]
+    for k in FIELDS:  # no start shares an array (but the target's, of the older target memo)
+        if k not in ("target_pos", "target_vel"):
+            assert len({id(getattr(s, k)) for s in states}) == len(states), k
