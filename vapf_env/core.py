@@ -23,7 +23,7 @@ from .config import EnvConfig
 from .metrics import MetricsAccumulator, formation_template
 from .scenarios import Scenario, ScenarioSource, TargetPath, get_scenario, target_path_arrays  # noqa: F401
 from .state import State
-from .step import (Advanced, StepResult, escape_time, formation_stall_timer, hold_grace, hold_timer,  # noqa: F401
+from .step import (Advanced, StepResult, escape_time, formation_stall_timer, hold_grace,  # noqa: F401
                    leader_inflate, leader_law, shaped_reward)
 
 __all__ = ["State", "StepResult", "FormationCore", "resolve_config", "leader_acceleration", "transition",
@@ -386,13 +386,6 @@ class FormationCore:
             obs = self.observe_followers() if observe else None
         self.error = res.formation_error
         return res, obs
-
-    def _hold_timer(self, timer: np.ndarray) -> np.ndarray:
-        """:func:`vapf_env.step.hold_timer` of this core's accumulator (its ``hold_time``, counting in
-        its ``hold_escapes``) on the formation's stall timer ``timer`` ``(B,)`` [s]."""
-        m, c = self.metrics, self.config
-        return hold_timer(timer, m.hold_time, m.hold_escapes, grace=self._hold_grace, dt=c.dt,
-                          escape_time=escape_time(c))
 
     # ------------------------------------------------------------------ observations and metrics
     def observe_followers(self) -> np.ndarray:

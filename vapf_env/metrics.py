@@ -642,7 +642,7 @@ class MetricsAccumulator:
         now = np.floor(a.stall_timer / (0.5 * self.stall_time) + 1e-9)
         before = np.floor((a.stall_timer - dt) / (0.5 * self.stall_time) + 1e-9)
         a.escapes[...] += ((now >= 1) & (now > before)).sum(axis=1)
-        # the leader's hold timer (the composite leader's escape reads it, FormationCore._hold_timer):
+        # the leader's hold timer (the composite leader's escape reads it, vapf_env.step.escape_timer):
         # the time within goal_radius of an anchor while far from the target; the anchor moves to the
         # leader where it leaves that ball or comes near the target, and the timer restarts
         anchor = a.hold_anchor

@@ -232,11 +232,11 @@ def test_the_leader_escapes_when_it_stays_in_place_while_its_followers_jitter():
 
 
 def test_hold_escapes_count_only_the_triggers_that_the_hold_timer_makes():
-    """``FormationCore._hold_timer``: the composite leader's escape timer is the formation's stall
+    """``vapf_env.step.hold_timer`` on a core's accumulator: the composite leader's escape timer is the formation's stall
     timer or, where longer, its hold time beyond the hold grace; ``hold_escapes`` counts the
     triggers (whole multiples of the escape time) that came from the hold timer, once each."""
     from vapf_env.core import FormationCore
-    from vapf_env.step import escape_time, hold_grace
+    from vapf_env.step import escape_time, hold_grace, hold_timer
 
     core = FormationCore("forest", num_envs=3)
     core.reset(seed=3)
@@ -245,11 +245,15 @@ def test_hold_escapes_count_only_the_triggers_that_the_hold_timer_makes():
     # lane 0: held one escape time past the grace; lane 1: the same, but the formation's own stall
     # timer is longer (its trigger, not a hold escape); lane 2: held for less than the grace
     core.metrics.hold_time[:] = [grace + esc, grace + esc, grace - c.dt]
-    timer = core._hold_timer(np.array([0.0, 1.5 * esc, 0.0]))
+
+    def held(timer):
+        m = core.metrics
+        return hold_timer(timer, m.hold_time, m.hold_escapes, grace=grace, dt=c.dt, escape_time=esc)
+    timer = held(np.array([0.0, 1.5 * esc, 0.0]))
     assert timer.tolist() == [esc, 1.5 * esc, 0.0]
     assert core.metrics.hold_escapes.tolist() == [1, 0, 0]
     core.metrics.hold_time += c.dt  # one step later: no new multiple reached
-    core._hold_timer(np.zeros(3))
+    held(np.zeros(3))
     assert core.metrics.hold_escapes.tolist() == [1, 0, 0]
     core.reset(mask=np.array([True, False, False]))  # a new episode starts at 0
     assert core.metrics.result()["hold_escapes"].tolist() == [0, 0, 0]
