@@ -220,8 +220,11 @@ def _kernel(use_numba: bool) -> Callable:
 #: lanes sampled together (their candidates, LANE_BLOCK x 8000 doubles for the forest, stay in cache)
 LANE_BLOCK = 16
 
-#: the candidate blocks a lane draws while it is not complete (tries per block, then the rest)
+#: the candidate blocks a lane draws while it is not complete: FIRST_BLOCK tries, then BLOCK_GROWTH
+#: times as many at each round (what a lane draws beyond the tries it uses is rewound: a random
+#: lane needs 5 tries at the median, 68 at the 99th percentile, a forest lane all 2000)
 FIRST_BLOCK = 16
+BLOCK_GROWTH = 8
 
 
 def sample_cylinders(rngs: Sequence[np.random.Generator], count, x_lo, x_hi, y_half: float, keep, min_gap: float,
@@ -237,6 +240,8 @@ def sample_cylinders(rngs: Sequence[np.random.Generator], count, x_lo, x_hi, y_h
             min_gap [m] between surfaces; r_range, h_range [m]: radius and height ranges.
         reference: ``reference(rng, lane) -> list[(cx, cy, cz, r, h)]``, the scalar loop for one
             lane (used for a lane whose test is undecided within :data:`MARGIN`).
+        first_block: tries drawn for a lane in its first round (None: :data:`FIRST_BLOCK`; the
+            result is the same for any, only the cost differs).
     Returns: ``acc`` ``(k, C, 5)``: per lane the accepted ``(cx, cy, cz, r, h)`` in acceptance
     order (C = max count), and ``nacc`` ``(k,)`` how many.
     """
@@ -273,7 +278,7 @@ def sample_cylinders(rngs: Sequence[np.random.Generator], count, x_lo, x_hi, y_h
                 rngs[i].random(out=buf[row, :w].reshape(-1))
                 used[i] += 4 * w
             kernel(u, todo, want, box, keep, count, sizes, float(min_gap), max_tries, MARGIN, acc, nacc, tries, flags)
-            block = max_tries  # the rest at once
+            block = min(block * BLOCK_GROWTH, max_tries)
     for i, rng in enumerate(rngs):
         if flags[i] == 2:  # undecided within the margin: the reference loop, from the saved state
             rng.bit_generator.state = saved[i]

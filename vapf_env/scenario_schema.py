@@ -174,12 +174,18 @@ class TargetSpec:
 
     def motion_time(self) -> float:
         """Time after which the target stands still [s]."""
-        if self.kind == "static":
-            return 0.0
-        if self.kind == "waypoints":
-            pts = np.array((self.start,) + self.points)
-            return float(np.sum(np.linalg.norm(np.diff(pts, axis=0), axis=1)) / self.speed)
-        return self.duration
+        return target_motion_time(self)
+
+
+def target_motion_time(target) -> float:
+    """Time after which the target ``target`` stands still [s]: a :class:`TargetSpec` or any object
+    with its fields (``kind``, ``start``, ``points``, ``speed``, ``duration``)."""
+    if target.kind == "static":
+        return 0.0
+    if target.kind == "waypoints":
+        pts = np.array((target.start,) + tuple(target.points))
+        return float(np.sum(np.linalg.norm(np.diff(pts, axis=0), axis=1)) / target.speed)
+    return target.duration
 
 
 @dataclass(frozen=True)

@@ -15,10 +15,10 @@ import numpy as np
 
 from . import layouts
 from .scenario_schema import (  # noqa: F401 - re-exported: the data model and its limits
-    Obstacle, TargetSpec, Scenario, check_feasible_start, TARGET_KINDS, MAX_WAYPOINTS, MAX_FILE_BYTES, MAX_FOLLOWERS, MAX_OBSTACLES, MAX_COORD, MAX_SPEED, SIZE_RANGE, DT_RANGE, HORIZON_RANGE, R_DRONE_RANGE, PERIOD_RANGE, PHASE_MAX, TARGET_SPEED_RANGE, DURATION_RANGE)
+    Obstacle, TargetSpec, Scenario, check_feasible_start, target_motion_time, TARGET_KINDS, MAX_WAYPOINTS, MAX_FILE_BYTES, MAX_FOLLOWERS, MAX_OBSTACLES, MAX_COORD, MAX_SPEED, SIZE_RANGE, DT_RANGE, HORIZON_RANGE, R_DRONE_RANGE, PERIOD_RANGE, PHASE_MAX, TARGET_SPEED_RANGE, DURATION_RANGE)
 
 __all__ = [
-    "Obstacle", "TargetSpec", "Scenario", "ScenarioSource", "TargetPath", "REGISTRY",
+    "Obstacle", "TargetSpec", "TargetFields", "Scenario", "ScenarioSource", "TargetPath", "REGISTRY",
     "TARGET_KINDS", "get_scenario", "scenario_names", "load_scenario", "check_feasible_start",
 ]
 
@@ -40,27 +40,48 @@ class TargetPath(NamedTuple):
     speed: np.ndarray      # (B,)
 
 
-def target_path_arrays(specs: list[TargetSpec]) -> TargetPath:
-    """Pack target specs into a :class:`TargetPath` of ``len(specs)`` lanes."""
+class TargetFields(NamedTuple):
+    """A :class:`TargetSpec`'s fields as plain floats, already valid: what the built-in lane
+    builders draw (``TargetSpec(**fields._asdict())`` is the spec; :func:`target_path_arrays`
+    packs either without the spec's validation, which costs more than drawing them)."""
+
+    kind: str = "static"
+    start: tuple = (0.0, 0.0, 1.0)
+    velocity: tuple = (0.0, 0.0, 0.0)
+    amplitude: tuple = (0.0, 0.0, 0.0)
+    period: float = 1.0
+    radius: float = 0.0
+    phase: float = 0.0
+    points: tuple = ()
+    speed: float = 1.0
+    duration: float = 0.0
+
+    def spec(self) -> TargetSpec:
+        return TargetSpec(**self._asdict())
+
+
+def target_path_arrays(specs: "Sequence[TargetSpec | TargetFields]") -> TargetPath:
+    """Pack target specs (or :class:`TargetFields`) into a :class:`TargetPath` of ``len(specs)`` lanes."""
     b = len(specs)
     w = MAX_WAYPOINTS + 1
-    pts = np.zeros((b, w, 3))
+    start = np.array([s.start for s in specs], dtype=float).reshape(b, 3)
+    pts = np.repeat(start[:, None, :], w, axis=1)  # the start, and the waypoints where there are some
     for i, s in enumerate(specs):
-        chain = (s.start,) + (s.points if s.kind == "waypoints" else ())
-        arr = np.array(chain, dtype=float)
-        pts[i, : len(arr)] = arr
-        pts[i, len(arr):] = arr[-1]
+        if s.kind == "waypoints" and s.points:
+            arr = np.array(s.points, dtype=float)
+            pts[i, 1:1 + len(arr)] = arr
+            pts[i, 1 + len(arr):] = arr[-1]
     seg = np.linalg.norm(np.diff(pts, axis=1), axis=2)
     arclen = np.concatenate([np.zeros((b, 1)), np.cumsum(seg, axis=1)], axis=1)
     return TargetPath(
         kind=np.array([TARGET_KINDS.index(s.kind) for s in specs], dtype=np.int64),
-        start=np.array([s.start for s in specs], dtype=float).reshape(b, 3),
+        start=start,
         velocity=np.array([s.velocity for s in specs], dtype=float).reshape(b, 3),
         amplitude=np.array([s.amplitude for s in specs], dtype=float).reshape(b, 3),
         omega=np.array([2 * np.pi / s.period for s in specs], dtype=float),
         radius=np.array([s.radius for s in specs], dtype=float),
         phase=np.array([s.phase for s in specs], dtype=float),
-        motion_time=np.array([s.motion_time() for s in specs], dtype=float),
+        motion_time=np.array([target_motion_time(s) for s in specs], dtype=float),
         points=pts,
         arclen=arclen,
         speed=np.array([s.speed for s in specs], dtype=float),
@@ -248,7 +269,7 @@ def _forest_lanes(rngs, followers=None, count=FOREST_COUNT) -> layouts.Layouts:
         rngs, np.full(k, count), np.full(k, FOREST_X_RANGE[0]), np.full(k, FOREST_X_RANGE[1]), FOREST_HALF_WIDTH,
         np.broadcast_to(np.array(FOREST_KEEP_OUT, dtype=float), (k, 2, 3)), FOREST_MIN_GAP,
         reference=lambda rng, _i: _forest_cylinders(rng, count), r_range=FOREST_RADIUS, h_range=FOREST_HEIGHT,
-        max_tries=FOREST_TRIES)
+        max_tries=FOREST_TRIES, first_block=FOREST_TRIES)  # (a forest lane never fits its 8: it uses every try)
     return layouts.Layouts(np.broadcast_to(fol, (k,) + fol.shape).copy(), np.tile(FOREST_START, (k, 1)),
                            *layouts.accepted_arrays(acc, nacc, FOREST_COUNT),
                            layouts.static_paths(np.tile(FOREST_GOAL, (k, 1))))
@@ -333,10 +354,11 @@ def _trap_lanes(layout_fn, m: int):
     return lanes
 
 
-def _closed_row_spacing(rng: np.random.Generator):
-    r = float(rng.uniform(*TRAP_COLUMN_RADIUS))
-    h = float(rng.uniform(*TRAP_COLUMN_HEIGHT))
-    return r, h, 2.0 * r + float(rng.uniform(*TRAP_GAP))
+def _closed_row_spacing(rng: np.random.Generator, *more):
+    """A closed row's column radius, height and axis spacing, then the uniforms on the ranges
+    ``more`` (drawn next: one draw for all)."""
+    r, h, gap, *rest = _uniforms(rng, TRAP_COLUMN_RADIUS, TRAP_COLUMN_HEIGHT, TRAP_GAP, *more)
+    return (r, h, 2.0 * r + gap, *rest)
 
 
 POCKET_OPENING = (2.5, 4.5)  # axis-to-axis width of the U [m]
@@ -347,18 +369,16 @@ POCKET_MAX_OBSTACLES = 20
 def _pocket_layout(rng: np.random.Generator):
     """A U of tall columns (no drone fits between two of them) opening towards the formation, its
     bottom across the straight route, the target 3–5 m behind the bottom: the concave trap."""
-    r, h, s = _closed_row_spacing(rng)
-    width = float(rng.uniform(*POCKET_OPENING))
-    depth = float(rng.uniform(*POCKET_DEPTH))
-    x_b = float(rng.uniform(8.0, 10.0))
-    y_c = float(rng.uniform(-0.4, 0.4))  # the straight line from the start enters the pocket
+    # y_c: the straight line from the start enters the pocket; behind: the target behind the bottom
+    r, h, s, width, depth, x_b, y_c, behind = _closed_row_spacing(rng, POCKET_OPENING, POCKET_DEPTH, (8.0, 10.0),
+                                                                  (-0.4, 0.4), (3.0, 5.0))
     lo, hi = y_c - width / 2, y_c + width / 2
     pts = _row((x_b, lo), (x_b, hi), r, s)
     for y in (lo, hi):
         pts += _row((x_b, y), (x_b - depth, y), r, s)[1:]
     obstacles = _columns(pts, r, h)
     assert len(obstacles) <= POCKET_MAX_OBSTACLES, len(obstacles)
-    return obstacles, x_b + float(rng.uniform(3.0, 5.0)), 0.0
+    return obstacles, x_b + behind, 0.0
 
 
 WALL_GAP = (3.0, 4.0)  # surface-to-surface width of a gap [m], wider than the formation
@@ -371,13 +391,14 @@ def _wall_layout(rng: np.random.Generator):
     """A closed row of columns (no drone fits between two of them) across the route with one or
     two gaps wider than the formation, none on the straight line (each gap's near edge 1.5–3 m off
     it), the wall reaching 1.5–3 m beyond the outermost gap; the target 4–6 m behind the wall."""
-    r, h, s = _closed_row_spacing(rng)
-    x_w = float(rng.uniform(6.0, 9.0))
-    sides = [float(rng.choice([-1.0, 1.0]))]
+    r, h, s, x_w = _closed_row_spacing(rng, (6.0, 9.0))
+    sides = [(-1.0, 1.0)[int(rng.integers(0, 2))]]  # what rng.choice([-1.0, 1.0]) draws
     if rng.uniform() < 0.5:
         sides.append(-sides[0])
-    gaps = [(side, float(rng.uniform(*WALL_GAP_OFFSET)), float(rng.uniform(*WALL_GAP))) for side in sides]
-    half = max(near + width for _, near, width in gaps) + float(rng.uniform(*WALL_END))
+    # the gaps' offsets and widths, the wall's end and the goal's distance behind it: one draw
+    *u, end, behind = _uniforms(rng, *[(WALL_GAP_OFFSET), (WALL_GAP)] * len(sides), WALL_END, (4.0, 6.0))
+    gaps = [(side, u[2 * i], u[2 * i + 1]) for i, side in enumerate(sides)]
+    half = max(near + width for _, near, width in gaps) + end
     # the wall's pieces between the gaps, as y intervals of the columns' surfaces
     edges = sorted([-half, half] + [y for side, near, width in gaps for y in (side * near, side * (near + width))])
     pts = []
@@ -385,7 +406,7 @@ def _wall_layout(rng: np.random.Generator):
         pts += _row((x_w, y0 + r), (x_w, y1 - r), r, s)
     obstacles = _columns(pts, r, h)
     assert len(obstacles) <= WALL_MAX_OBSTACLES, len(obstacles)
-    return obstacles, x_w + float(rng.uniform(4.0, 6.0)), 0.0
+    return obstacles, x_w + behind, 0.0
 
 
 CORRIDOR_HALF_WIDTH = (2.0, 2.8)  # axis of the route to the axis of a row [m]
@@ -397,19 +418,17 @@ def _corridor_layout(rng: np.random.Generator):
     """Two rows of columns along the route (envelopes overlapping along each row) forming a
     corridor wider than the formation, its centre line 0–0.5 m off the straight route; the target
     3–4 m beyond its end."""
-    r = float(rng.uniform(0.35, 0.5))
-    h = float(rng.uniform(*TRAP_COLUMN_HEIGHT))
-    s = 2.0 * r + float(rng.uniform(0.1, 0.4))
-    half = float(rng.uniform(*CORRIDOR_HALF_WIDTH))
-    length = float(rng.uniform(*CORRIDOR_LENGTH))
-    x0 = float(rng.uniform(4.0, 6.0))
-    y_c = float(rng.uniform(-0.5, 0.5))
+    # (and the goal's distance beyond the corridor: one draw)
+    r, h, gap, half, length, x0, y_c, beyond = _uniforms(rng, (0.35, 0.5), TRAP_COLUMN_HEIGHT, (0.1, 0.4),
+                                                         CORRIDOR_HALF_WIDTH, CORRIDOR_LENGTH, (4.0, 6.0),
+                                                         (-0.5, 0.5), (3.0, 4.0))
+    s = 2.0 * r + gap
     pts = []
     for side in (-1.0, 1.0):
         pts += _row((x0, y_c + side * half), (x0 + length, y_c + side * half), r, s)
     obstacles = _columns(pts, r, h)
     assert len(obstacles) <= CORRIDOR_MAX_OBSTACLES, len(obstacles)
-    return obstacles, x0 + length + float(rng.uniform(3.0, 4.0)), y_c
+    return obstacles, x0 + length + beyond, y_c
 
 
 SQUAT_RADIUS = (1.0, 2.5)  # [m]
@@ -463,18 +482,18 @@ def _stop_layout(rng: np.random.Generator):
     those families) and a target that starts 2 m ahead of the leader, moves along the route at
     0.6–1.0 m/s and stops where that family's static target stands (behind the cluster), so that
     the leader's look-ahead goal runs into the cluster and then stays behind it. Returns (columns,
-    the target's TargetSpec)."""
+    the target's TargetFields)."""
     cols, goal_x, goal_y = (_pocket_layout if rng.uniform() < 0.5 else _wall_layout)(rng)
     speed = float(rng.uniform(*STOP_SPEED))
     x0 = TRAP_START[0] + 2.0
-    target = TargetSpec(kind="line", start=(x0, goal_y, TRAP_START[2]), velocity=(speed, 0.0, 0.0),
-                        duration=(goal_x - x0) / speed)
+    target = TargetFields(kind="line", start=(x0, goal_y, float(TRAP_START[2])), velocity=(speed, 0.0, 0.0),
+                          duration=(goal_x - x0) / speed)
     return cols, target
 
 
 def _stop(rng: np.random.Generator) -> Scenario:
     cols, target = _stop_layout(rng)
-    return Scenario(followers=_triangle(TRAP_START), leader=TRAP_START, target=target,
+    return Scenario(followers=_triangle(TRAP_START), leader=TRAP_START, target=target.spec(),
                     obstacles=tuple(Obstacle(center=(x, y, cz), radius=r, height=h) for x, y, cz, r, h in cols),
                     horizon=45.0, name="stop")
 
@@ -493,37 +512,45 @@ RANDOM_MAX_OBSTACLES = 8
 
 
 def _random_route(rng: np.random.Generator):
-    """The first draws of :func:`_random`: the start, the heading's unit vectors, the route
-    length, the target and the obstacle count."""
-    start = np.array([0.0, 0.0, float(rng.uniform(1.2, 2.0))])
-    heading = float(rng.uniform(-math.pi, math.pi))
-    length = float(rng.uniform(10.0, 16.0))
-    fwd = np.array([math.cos(heading), math.sin(heading), 0.0])
-    goal = start + length * fwd
+    """The first draws of :func:`_random`: the start, the heading's unit vectors (3-tuples), the
+    route length, the target (:class:`TargetFields`) and the obstacle count. (Plain floats: the
+    same arithmetic as on numpy 3-vectors, at a fraction of the cost.)"""
+    z, heading, length = _uniforms(rng, (1.2, 2.0), (-math.pi, math.pi), (10.0, 16.0))
+    c, s = math.cos(heading), math.sin(heading)
+    start = (0.0, 0.0, z)
+    fwd = (c, s, 0.0)
+    lateral = (-s, c, 0.0)
+    goal = (0.0 + length * c, 0.0 + length * s, z + length * 0.0)
     kind = TARGET_KINDS[int(rng.integers(0, len(TARGET_KINDS)))]
     speed = float(rng.uniform(0.5, 1.0))
-    lateral = np.array([-fwd[1], fwd[0], 0.0])
+    ahead = (0.0 + 2 * c, 0.0 + 2 * s, z + 2 * 0.0)  # the start + 2 fwd
     if kind == "static":
-        target = TargetSpec(kind="static", start=tuple(goal))
+        target = TargetFields(kind="static", start=goal)
     elif kind == "line":
-        target = TargetSpec(kind="line", start=tuple(start + 2 * fwd), velocity=tuple(speed * fwd),
-                            duration=(length - 2) / speed)
+        target = TargetFields(kind="line", start=ahead, velocity=(speed * c, speed * s, speed * 0.0),
+                              duration=(length - 2) / speed)
     elif kind == "sinusoid":
-        target = TargetSpec(kind="sinusoid", start=tuple(start + 2 * fwd), velocity=tuple(speed * fwd),
-                            amplitude=tuple(float(rng.uniform(0.3, 1.2)) * lateral),
-                            period=float(rng.uniform(6, 12)), duration=(length - 2) / speed)
+        amp, period = _uniforms(rng, (0.3, 1.2), (6, 12))
+        target = TargetFields(kind="sinusoid", start=ahead, velocity=(speed * c, speed * s, speed * 0.0),
+                              amplitude=(amp * -s, amp * c, amp * 0.0), period=period, duration=(length - 2) / speed)
     elif kind == "circle":
         radius = length / 2
-        center = start + radius * fwd
-        target = TargetSpec(kind="circle", start=tuple(center), radius=radius, phase=heading + math.pi,
-                            period=float(rng.choice([-1.0, 1.0])) * 2 * math.pi * radius / speed,
-                            duration=math.pi * radius / speed)
+        center = (0.0 + radius * c, 0.0 + radius * s, z + radius * 0.0)
+        sign = (-1.0, 1.0)[int(rng.integers(0, 2))]  # what rng.choice([-1.0, 1.0]) draws
+        target = TargetFields(kind="circle", start=center, radius=radius, phase=heading + math.pi,
+                              period=sign * 2 * math.pi * radius / speed, duration=math.pi * radius / speed)
     else:
-        mid = start + 0.5 * length * fwd + float(rng.uniform(-3, 3)) * lateral
-        target = TargetSpec(kind="waypoints", start=tuple(start + 2 * fwd), points=(tuple(mid), tuple(goal)),
-                            speed=speed)
+        half, off = 0.5 * length, float(rng.uniform(-3, 3))
+        mid = ((0.0 + half * c) + off * -s, (0.0 + half * s) + off * c, (z + half * 0.0) + off * 0.0)
+        target = TargetFields(kind="waypoints", start=ahead, points=(mid, goal), speed=speed)
     count = int(rng.integers(0, RANDOM_MAX_OBSTACLES + 1))
     return start, fwd, lateral, length, target, count
+
+
+def _uniforms(rng: np.random.Generator, *ranges) -> list:
+    """``[float(rng.uniform(lo, hi)) for lo, hi in ranges]``, bit for bit, in one draw."""
+    u = rng.random(len(ranges)).tolist()
+    return [lo + (hi - lo) * x for (lo, hi), x in zip(ranges, u)]
 
 
 RANDOM_HALF_WIDTH = 3.0  # |y| of the cylinders in the route's frame [m]
@@ -540,31 +567,32 @@ def _random_cylinders(rng: np.random.Generator, count: int, length: float):
                           min_gap=RANDOM_MIN_GAP)
 
 
-def _random_followers(rng: np.random.Generator, start: np.ndarray):
+def _random_followers(rng: np.random.Generator, start):
     """The start formation: a triangle at a random orientation and radius, each drone jittered by
     up to 0.3 m (the paper's own start is such an irregular triangle)."""
-    spin = float(rng.uniform(-math.pi, math.pi))
-    radius = float(rng.uniform(0.8, 1.3))
+    # one draw for spin, radius and the 3 x 3 jitters (as uniform(-pi, pi), uniform(0.8, 1.3) and
+    # three uniform(-0.3, 0.3, size=3) draw them)
+    spin, radius, *jitter = _uniforms(rng, (-math.pi, math.pi), (0.8, 1.3), *[(-0.3, 0.3)] * 9)
+    x0, y0, z0 = (float(v) for v in start)
     fol = []
     for k in range(3):
         ang = spin + 2 * math.pi * k / 3
-        jitter = rng.uniform(-0.3, 0.3, size=3)
-        fol.append((float(start[0] + radius * math.cos(ang) + jitter[0]),
-                    float(start[1] + radius * math.sin(ang) + jitter[1]),
-                    float(start[2] + 0.5 * jitter[2])))
+        j0, j1, j2 = jitter[3 * k:3 * k + 3]
+        fol.append((x0 + radius * math.cos(ang) + j0, y0 + radius * math.sin(ang) + j1, z0 + 0.5 * j2))
     return tuple(fol)
 
 
 def _random(rng: np.random.Generator) -> Scenario:
     """Domain randomisation: obstacle count, sizes and layout, and target path type."""
     start, fwd, lateral, length, target, count = _random_route(rng)
+    start, fwd, lateral = np.array(start), np.array(fwd), np.array(lateral)
     # obstacles in the route's frame, then rotated onto the heading
     obstacles = []
     for x, y, cz, r, h in _random_cylinders(rng, count, length):
         c = start[:2] + x * fwd[:2] + y * lateral[:2]
         obstacles.append(Obstacle(center=(float(c[0]), float(c[1]), cz), radius=r, height=h))
     fol = _random_followers(rng, start)
-    return Scenario(followers=fol, leader=tuple(start), target=target, obstacles=tuple(obstacles),
+    return Scenario(followers=fol, leader=tuple(start), target=target.spec(), obstacles=tuple(obstacles),
                     horizon=40.0, name="random")
 
 

@@ -120,7 +120,8 @@ def test_undecided_tests_fall_back_to_the_reference_loop(monkeypatch):
     assert _equal(got, want) and states == want_states
 
 
-@pytest.mark.parametrize("patch", [dict(FIRST_BLOCK=1), dict(FIRST_BLOCK=3, LANE_BLOCK=2), dict(LANE_BLOCK=1)])
+@pytest.mark.parametrize("patch", [dict(FIRST_BLOCK=1), dict(FIRST_BLOCK=3, LANE_BLOCK=2), dict(LANE_BLOCK=1),
+                                   dict(FIRST_BLOCK=1, BLOCK_GROWTH=2), dict(FIRST_BLOCK=2000)])
 def test_blocks_of_candidates_and_lanes_change_nothing(monkeypatch, patch):
     seeds = range(50)
     want, want_states = _random_lanes_with(monkeypatch, seeds)

@@ -8,8 +8,8 @@ import pytest
 from vapf_env.config import EnvConfig
 from vapf_env.core import FormationCore
 from vapf_env.geometry import cylinder_distance
-from vapf_env.scenarios import (REGISTRY, Obstacle, Scenario, TargetSpec, check_feasible_start, get_scenario,
-                                target_path_arrays, target_state)
+from vapf_env.scenarios import (REGISTRY, Obstacle, Scenario, TargetFields, TargetSpec, check_feasible_start,
+                                get_scenario, target_path_arrays, target_state)
 
 TRAPS = ["pocket", "wall", "corridor", "squat", "stop"]
 BUILT_IN = ["paper", "collinear", "gap", "forest", "moving", "hexagon9", "forest6", "random"] + TRAPS
@@ -52,6 +52,21 @@ def test_random_scenario_draws_from_the_rng():
     counts = {len(s.obstacles) for s in a}
     assert len(kinds) >= 3 and len(counts) >= 3
     assert src.build(np.random.default_rng(3)) == src.build(np.random.default_rng(3))
+
+
+def test_target_fields_pack_as_their_specs():
+    """The lane builders' unvalidated TargetFields give the arrays (and the spec) their TargetSpec gives."""
+    rows = [TargetFields(kind="static", start=(1.0, 2.0, 3.0)),
+            TargetFields(kind="sinusoid", start=(0.0, 0.1, 1.0), velocity=(0.7, 0.2, 0.0), amplitude=(0.0, 0.9, 0.0),
+                         period=7.3, duration=11.0),
+            TargetFields(kind="circle", start=(1.0, 0.0, 1.2), radius=6.5, phase=2.0, period=-40.0, duration=20.0),
+            TargetFields(kind="waypoints", start=(2.0, 0.0, 1.5), points=((6.0, 2.5, 1.5), (12.0, 0.3, 1.5)),
+                         speed=0.8)]
+    specs = [r.spec() for r in rows]
+    assert all(isinstance(s, TargetSpec) for s in specs)
+    for x, y in zip(target_path_arrays(rows), target_path_arrays(specs)):
+        assert np.array_equal(x, y)
+    assert target_path_arrays(rows).motion_time[3] == specs[3].motion_time() > 0
 
 
 def test_target_trajectories():
