@@ -42,7 +42,7 @@ import numpy as np
 from vapf_env import laws
 from vapf_env.backend import get_backend
 from vapf_env.config import Gains, check_gains
-from vapf_env.core import State
+from vapf_env.core import State, feedback_error
 from vapf_env.metrics import formation_template
 from vapf_env.step import escape_time
 
@@ -109,10 +109,12 @@ class APFExpert:
         if fresh.any():
             latch = np.where(fresh[:, None], np.int8(laws.LATCH_NONE), latch).astype(np.int8)
         c = state.config
-        mu, latch, _ = get_backend().leader_control(
+        backend = get_backend()
+        mu, latch, _ = backend.leader_control(
             self.leader_mode, state.leader_pos, state.leader_vel, state.target_pos, state.target_vel,
             self._leader_field(state), latch, self.gains_for(state), floor=c.floor, r_drone=c.r_drone,
-            floor_length=c.floor_length, min_speed=c.stall_speed)
+            floor_length=c.floor_length, min_speed=c.stall_speed,
+            error=feedback_error(state, self.leader_mode, backend=backend))
         self._leader_latch = latch
         self._leader_episode = state.episode_id.copy()
         return mu

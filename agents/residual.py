@@ -37,7 +37,7 @@ from stable_baselines3.sac.policies import SACPolicy  # noqa: E402
 from vapf_env.agents import make_expert
 from vapf_env.agents.checkpoint import CheckpointError, config_digest, read_config_hash, read_weights, write_json
 from vapf_env.agents.teacher import TEACHERS, EdgeOnTeacher
-from vapf_env.config import EnvConfig, ResidualConfig
+from vapf_env.config import EnvConfig, Gains, ResidualConfig
 from vapf_env.observation import follower_layout, observe_followers
 from vapf_env.residual import apply_residual, expert_actions, residual_layout, residual_observation
 
@@ -355,12 +355,27 @@ def check_removed_options(config: dict, where: str = "config.json") -> None:
                     f"reproduce this run with git tag v0.1-lab")
 
 
+#: Gains fields added after checkpoints were first saved, with the values of the law that a
+#: checkpoint without them was trained on (0.6's formation feedback of the composite leader off)
+GAINS_ADDED = {"k_f": 0.0, "e_f": 0.1, "f_min": 0.5}
+
+
 def _config_diff(saved: dict, config: EnvConfig) -> list[str]:
     current = config.to_dict()
     out = []
     for name in MATCH_FIELDS:
-        if name in saved and saved[name] != current[name]:
-            out.append(f"{name}: checkpoint {saved[name]!r} vs env {current[name]!r}")
+        if name not in saved:
+            continue
+        value = saved[name]
+        if name == "gains" and isinstance(value, dict):
+            value = {**GAINS_ADDED, **value}
+        if value != current[name]:
+            msg = f"{name}: checkpoint {value!r} vs env {current[name]!r}"
+            if name == "gains" and isinstance(value, dict) and value.get("k_f") != current[name].get("k_f"):
+                msg += (f" (k_f: the checkpoint was trained with the composite leader's formation feedback k_f="
+                        f"{value.get('k_f')!r}; build the env with k_f={value.get('k_f')!r}, e.g. vapf-eval --env "
+                        f"k_f={value.get('k_f')!r})")
+            out.append(msg)
     return out
 
 
@@ -441,6 +456,19 @@ class ResidualPolicy:
         self.saved_env = dict(config.get("env_config", {}))
         self.leader_mode = getattr(expert, "leader_mode", self.saved_env.get("leader", "composite"))
         self.name = f"residual:{path}" if path else "residual"
+
+    @property
+    def env_overrides(self) -> dict:
+        """The env keyword overrides (``FormationCore(..., **policy.env_overrides)``) of the env this
+        checkpoint was trained in where today's defaults differ: its leader mode and the gains it
+        saved (a checkpoint saved before a gain existed is read with that gain's old law,
+        :data:`GAINS_ADDED`: e.g. ``k_f=0.0`` before 0.6's formation feedback)."""
+        out = {"leader": self.leader_mode}
+        saved = self.saved_env.get("gains")
+        if isinstance(saved, dict):
+            defaults = Gains().to_dict()
+            out.update({k: v for k, v in {**GAINS_ADDED, **saved}.items() if k in defaults and v != defaults[k]})
+        return out
 
     def __repr__(self) -> str:
         return f"ResidualPolicy(path={self.path!r}, algo={self.config.get('algo')!r}, residual={self.residual!r})"

@@ -162,14 +162,17 @@ def rollout(scenario, policy, seeds: Sequence[int], *, record: bool = False, pro
         safety: a :class:`vapf_env.config.SafetyConfig` to filter the policy's μ through
             :func:`vapf_env.safety.filter_state` (None: unfiltered); each metric dict then also has
             ``safety_intervention_rate``, the episode's fraction of filtered follower-steps.
-        overrides: :class:`vapf_env.config.EnvConfig` options for the core.
+        overrides: :class:`vapf_env.config.EnvConfig` options for the core, over the policy's own
+            ``env_overrides`` where it has them (a checkpoint's leader and gains), else its
+            ``leader_mode``.
     Returns: (list of metric dicts, one per seed in order; list of traces or None).
     """
     from vapf_env.dynamics import flight_angles
     from vapf_env.geometry import pair_distances
 
     seeds = [int(s) for s in seeds]
-    core = FormationCore(scenario, num_envs=len(seeds), leader=policy.leader_mode, **overrides)
+    env = dict(getattr(policy, "env_overrides", {"leader": policy.leader_mode}))  # (a checkpoint's own env)
+    core = FormationCore(scenario, num_envs=len(seeds), **{**env, **overrides})
     core.seed_lanes(seeds)
     core.reset()
     if hasattr(policy, "reset"):

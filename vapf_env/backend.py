@@ -83,10 +83,11 @@ class Backend:
         raise NotImplementedError
 
     def leader_control(self, mode: str, p_l, v_l, p_t, v_t, field: ObstacleField, latch, gains, *, floor: bool,
-                       r_drone: float, floor_length: float, min_speed: float = 0.05, escape=None):
+                       r_drone: float, floor_length: float, min_speed: float = 0.05, escape=None, error=None):
         """(μ_l ``(B, 3)`` [m/s²], latch ``(B, M)`` int8, inside ``(B, M)`` bool) of the leader law in
         ``mode`` (one of :data:`vapf_env.laws.LAW_MODES`) for leader and target ``(B, 3)``; ``escape``
-        ``(B,)`` bool: the leader's stall-escape trigger (:func:`vapf_env.laws.leader_control`)."""
+        ``(B,)`` bool: the leader's stall-escape trigger; ``error`` ``(B,)`` [m]: the formation error,
+        for the composite leader's formation feedback (:func:`vapf_env.laws.leader_control`)."""
         raise NotImplementedError
 
     def any_inside(self, points, field: ObstacleField, delta0: float):
@@ -170,10 +171,11 @@ class Backend:
         raise NotImplementedError
 
     def advance(self, ctx, state, leader_field: ObstacleField, follower_accel, leader_accel,
-                obstacles_move: bool, stall_timer=None) -> step.Advanced:
+                obstacles_move: bool, stall_timer=None, error=None) -> step.Advanced:
         """:func:`vapf_env.step.advance` of ``state`` with ``follower_accel`` ``(B, N, 3)`` [m/s²] and
         (leader agents only) ``leader_accel`` ``(B, 3)``; ``stall_timer`` ``(B,)`` [s] the leader's
-        stall timer for its stall escape (None: none)."""
+        stall timer for its stall escape (None: none); ``error`` ``(B,)`` [m] the formation error of
+        ``state`` for the composite leader's formation feedback (None: none)."""
         raise NotImplementedError
 
     def finish(self, ctx, prev, new, moved: step.Advanced, metrics_acc: metrics.MetricsAccumulator, goal_pos,
@@ -182,14 +184,14 @@ class Backend:
         raise NotImplementedError
 
     def step_observe(self, ctx, prev, leader_field: ObstacleField, follower_accel, leader_accel, obstacles_move: bool,
-                     escape, metrics_acc: metrics.MetricsAccumulator, goal_pos, goal_time):
+                     escape, metrics_acc: metrics.MetricsAccumulator, goal_pos, goal_time, error=None):
         """:meth:`escape_timer` ``(*escape)`` (where ``escape`` is not None) as :meth:`advance`'s stall
         timer, :meth:`advance`, :meth:`finish` of the state it reaches and :meth:`observe_followers` of
         that state, fused where this backend can: (the Advanced, the StepResult, the observations
         ``(B, N, dim)`` float32), the caller building the new State from the Advanced after (as
         between :meth:`advance` and :meth:`finish`); None where it does not fuse them (nothing is
         computed: the caller then runs the four). Only where no obstacle moves vertically (the new
-        state's envelopes are ``prev``'s with the new centres)."""
+        state's envelopes are ``prev``'s with the new centres). ``error``: as in :meth:`advance`."""
         return None
 
 
@@ -222,8 +224,10 @@ class NumpyBackend(Backend):
     def step_context(self, config, template, horizon_steps, num_envs, num_followers, num_obstacles):
         return (config, template, int(horizon_steps))
 
-    def advance(self, ctx, state, leader_field, follower_accel, leader_accel, obstacles_move, stall_timer=None):
-        return step.advance(ctx[0], state, leader_field, follower_accel, leader_accel, obstacles_move, stall_timer)
+    def advance(self, ctx, state, leader_field, follower_accel, leader_accel, obstacles_move, stall_timer=None,
+                error=None):
+        return step.advance(ctx[0], state, leader_field, follower_accel, leader_accel, obstacles_move, stall_timer,
+                            error)
 
     def finish(self, ctx, prev, new, moved, metrics_acc, goal_pos, goal_time, fe_state=None):
         config, template, horizon_steps = ctx
@@ -343,7 +347,7 @@ class NumbaBackend(Backend):
         return mu, new_latch, inside
 
     def leader_control(self, mode, p_l, v_l, p_t, v_t, field, latch, gains, *, floor, r_drone, floor_length,
-                       min_speed=0.05, escape=None):
+                       min_speed=0.05, escape=None, error=None):
         if mode not in laws.LAW_MODES:
             raise ValueError(f"leader_control: mode must be one of {laws.LAW_MODES}, got {mode!r}")
         p_l = np.asarray(p_l, dtype=np.float64)
@@ -368,7 +372,7 @@ class NumbaBackend(Backend):
         work = arrays.LeaderArrays(np.empty((b, 1, 3)), np.empty((b, 1, 3)), np.empty((b, 1, 3)),
                                    np.empty((b, 1, m), dtype=bool))
         new_latch = np.empty((b, m), dtype=np.int8) if vortex else latch  # (not written without the vortex)
-        gl = (float(gains.k_t), float(gains.k_m), float(gains.d), bool(gains.undamped_sense))  # a LeaderGains
+        gl = self._arrays.leader_gains(gains, mode, error, b)  # a LeaderGains
         c = arrays.avoid(gains, vortex=vortex, floor=floor, r_drone=r_drone, floor_length=floor_length,
                          min_speed=min_speed, keep_vertical=keep_vertical)
         self._nb.launch(self._laws.leader_control, b, p_l[:, None], exact(v_l, (b, 3))[:, None], exact(p_t, (b, 3)),
@@ -606,11 +610,12 @@ class NumbaBackend(Backend):
     def step_context(self, config, template, horizon_steps, num_envs, num_followers, num_obstacles):
         return self._step.StepContext(config, template, horizon_steps, num_envs, num_followers, num_obstacles)
 
-    def advance(self, ctx, state, leader_field, follower_accel, leader_accel, obstacles_move, stall_timer=None):
-        return ctx.advance(state, leader_field, follower_accel, leader_accel, obstacles_move, stall_timer)
+    def advance(self, ctx, state, leader_field, follower_accel, leader_accel, obstacles_move, stall_timer=None,
+                error=None):
+        return ctx.advance(state, leader_field, follower_accel, leader_accel, obstacles_move, stall_timer, error)
 
     def step_observe(self, ctx, prev, leader_field, follower_accel, leader_accel, obstacles_move, escape,
-                     metrics_acc, goal_pos, goal_time):
+                     metrics_acc, goal_pos, goal_time, error=None):
         b, n = prev.pos.shape[:2]
         if not ctx.planar or b >= self._nb.PARALLEL_MIN_LANES:  # the error comes between; or a batch for threads
             return None
@@ -618,7 +623,7 @@ class NumbaBackend(Backend):
         c = self._observe_scalars(prev.config)
         obs = self._follower_obs(b, n, c[2])
         moved, res = ctx.step_observe(prev, leader_field, follower_accel, leader_accel, obstacles_move, escape,
-                                      prev.obstacle_field(), metrics_acc, goal_pos, goal_time, c, obs)
+                                      prev.obstacle_field(), metrics_acc, goal_pos, goal_time, c, obs, error)
         return moved, res, obs
 
     def finish(self, ctx, prev, new, moved, metrics_acc, goal_pos, goal_time, fe_state=None):

@@ -28,6 +28,9 @@ k_pv        6        leader-follower velocity gain [1/s] (tuned: ζ = 1)
 k_n         6        approach damping in influence regions [1/s] (added, tuned)
 attraction_max 6     norm cap of the follower attraction F_na [m/s²] (added = a_max)
 undamped_sense True  vortex sense from the undamped desired force (added, see laws.avoidance)
+k_f         3        the composite leader's formation feedback [1/m] (added, swept)
+e_f         0.1      formation error it ignores [m] (added: half of ε_f)
+f_min       0.5      the least share of its attraction it keeps (added, swept)
 ==========  =======  ========================================================
 
 Two terms are added to the paper's laws, because with the paper's gains under the
@@ -93,7 +96,8 @@ RANGES: dict[str, dict[str, tuple[float, float]]] = {
                   "r_drone": (1e-3, 10.0)},
     "Gains": {"r_a": (1e-3, 100.0), "k_s": (0.0, 1e4), "k_r": (0.0, 1e4), "k_t": (0.0, 1e4), "k_m": (0.0, 1e4),
               "d": (1e-3, 1e3), "k_v": (0.0, 1e4), "k_o": (0.0, 1e4), "delta0": (1e-6, 100.0), "k_p": (0.0, 1e4),
-              "k_pv": (0.0, 1e4), "k_n": (0.0, 1e4), "attraction_max": (1e-3, 1e12)},
+              "k_pv": (0.0, 1e4), "k_n": (0.0, 1e4), "attraction_max": (1e-3, 1e12), "k_f": (0.0, 1e4),
+              "e_f": (0.0, 100.0), "f_min": (1e-3, 1.0)},
     "RewardWeights": {"formation": (0.0, 1e6), "collision": (0.0, 1e6), "progress": (0.0, 1e6), "effort": (0.0, 1e6),
                       "residual": (0.0, 1e6)},
     "ResidualConfig": {"scale": (1e-6, 1e3), "gate": (0.0, 100.0)},
@@ -207,6 +211,11 @@ class Gains(_Serialisable):
         undamped_sense: pick the vortex sense on entry from the desired force without its
             damping term (F_na + F_rn for a follower, F_a for the leader); False is the paper's
             literal t·F_des > 0 (see :func:`vapf_env.laws.avoidance` for why).
+        k_f, e_f, f_min: the ``composite`` leader's formation feedback: its attraction F_a is
+            scaled by g = max(f_min, 1 / (1 + k_f·max(E − e_f, 0))), E the formation error [m] of
+            the current state, so that it slows while its formation is out of shape
+            (:func:`vapf_env.laws.formation_feedback`); k_f [1/m] = 0 turns it off. No other
+            leader mode or expert reads them.
     """
 
     r_a: float = 1.0
@@ -223,12 +232,15 @@ class Gains(_Serialisable):
     k_n: float = 6.0
     attraction_max: float = 6.0
     undamped_sense: bool = True
+    k_f: float = 3.0
+    e_f: float = 0.1
+    f_min: float = 0.5
 
     def __post_init__(self) -> None:
         _check_types(self)
         _check_finite(self)
-        _check_pos(self, ("r_a", "d", "delta0", "attraction_max"))
-        _check_nonneg(self, ("k_s", "k_r", "k_t", "k_m", "k_v", "k_o", "k_p", "k_pv", "k_n"))
+        _check_pos(self, ("r_a", "d", "delta0", "attraction_max", "f_min"))
+        _check_nonneg(self, ("k_s", "k_r", "k_t", "k_m", "k_v", "k_o", "k_p", "k_pv", "k_n", "k_f", "e_f"))
         if not isinstance(self.undamped_sense, bool):
             raise ValueError(f"Gains.undamped_sense must be a bool, got {self.undamped_sense!r}")
         _check_ranges(self)

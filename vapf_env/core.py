@@ -60,11 +60,23 @@ def leader_acceleration(state: State, *, backend: "str | Backend | None" = None)
     a_max clip. Returns (μ_l ``(B, 3)`` [m/s²], latch ``(B, M)``); ``backend``: default the
     process-wide one."""
     c = state.config
-    mu, latch, _ = resolve(backend).leader_control(
+    b = resolve(backend)
+    mu, latch, _ = b.leader_control(
         c.leader, state.leader_pos, state.leader_vel, state.target_pos, state.target_vel,
         state.obstacle_field(leader_inflate(c)), state.leader_latch, c.gains, floor=c.floor, r_drone=c.r_drone,
-        floor_length=c.floor_length, min_speed=c.stall_speed)
+        floor_length=c.floor_length, min_speed=c.stall_speed, error=feedback_error(state, c.leader, backend=b))
     return mu, latch
+
+
+def feedback_error(state: State, mode: str, *, backend: "str | Backend | None" = None):
+    """The formation error ``(B,)`` [m] of ``state`` (against its config's template) where the
+    leader law in ``mode`` takes it (the ``composite`` leader's formation feedback, on where
+    ``gains.k_f`` > 0), else None. :class:`FormationCore` passes the error it keeps instead."""
+    c = state.config
+    if mode != "composite" or c.gains.k_f == 0.0:
+        return None
+    return resolve(backend).formation_error(state.pos - state.leader_pos[:, None, :],
+                                            formation_template(state.num_followers, c))
 
 
 def transition(state: State, follower_accel: np.ndarray, leader_accel: np.ndarray | None = None, *,
@@ -84,7 +96,8 @@ def transition(state: State, follower_accel: np.ndarray, leader_accel: np.ndarra
     n = state.num_followers
     ctx = b.step_context(c, formation_template(n, c), 1, state.num_envs, n, state.num_obstacles)
     field = state.obstacle_field(leader_inflate(c)) if law else None
-    moved = b.advance(ctx, state, field, follower_accel, None if law else leader_accel, True)
+    moved = b.advance(ctx, state, field, follower_accel, None if law else leader_accel, True,
+                      error=feedback_error(state, c.leader, backend=b) if law else None)
     return _next_state(state, moved), moved.mu, moved.leader_mu
 
 
@@ -371,11 +384,12 @@ class FormationCore:
         fused = None
         if observe and not self._obstacles_rise:  # the new envelopes are prev's with the new centres
             fused = self.backend.step_observe(self._ctx, prev, field, follower_accel, leader_accel,
-                                              self._obstacles_move, escape, self.metrics, self.goal_pos, self.goal_time)
+                                              self._obstacles_move, escape, self.metrics, self.goal_pos, self.goal_time,
+                                              self.error)
         if fused is None:
             timer = None if escape is None else self.backend.escape_timer(*escape)
             moved = self.backend.advance(self._ctx, prev, field, follower_accel, leader_accel, self._obstacles_move,
-                                         timer)
+                                         timer, self.error)
         else:
             moved, res, obs = fused
         new = self.state = _next_state(prev, moved)

@@ -28,7 +28,7 @@ __all__ = [
     "ObstacleField", "norm", "clip_norm", "normalised", "leader_force", "follower_force",
     "envelope_axes", "obstacle_field", "clearance", "floor_clearance", "barrier",
     "travel_direction", "horizontal_tangent", "vertical_tangent", "choose_avoidance",
-    "update_latch", "avoidance", "leader_control", "any_inside", "LAW_MODES", "LATCH_ESCAPED", "LATCH_CODE",
+    "update_latch", "avoidance", "leader_control", "formation_feedback", "any_inside", "LAW_MODES", "LATCH_ESCAPED", "LATCH_CODE",
     "law_options", "escape_trigger", "stall_step", "escape_latch", "LATCH_PASS",
 ]
 
@@ -86,12 +86,13 @@ def normalised(x: np.ndarray, limit: float) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------- formation
-def leader_force(p_l, v_l, p_t, v_t, gains: Gains, *, with_lean: bool = False):
+def leader_force(p_l, v_l, p_t, v_t, gains: Gains, *, with_lean: bool = False, feedback=None):
     """Leader law F_l = F_a + F_dam (conic far branch, docs/design.md).
 
     Args: p_l, v_l, p_t, v_t: ``(B, 3)`` leader / target position [m] and velocity [m/s].
         with_lean: also return the attraction F_a, the leader's undamped "lean" that picks the
             vortex sense (see :func:`avoidance`).
+        feedback: None, or ``(B,)`` factors g that scale F_a (:func:`formation_feedback`).
     Returns: ``(B, 3)`` acceleration [m/s²], or (F_l, F_a) with ``with_lean``.
     """
     e = p_l - p_t
@@ -99,8 +100,22 @@ def leader_force(p_l, v_l, p_t, v_t, gains: Gains, *, with_lean: bool = False):
     far = d_lt >= gains.d
     scale = np.where(far, gains.d / np.maximum(d_lt, _EPS), 1.0)
     f_a = -gains.k_t * e * scale[..., None]
+    if feedback is not None:
+        f_a = f_a * feedback[..., None]
     f_dam = -gains.k_m * (v_l - v_t)
     return (f_a + f_dam, f_a) if with_lean else f_a + f_dam
+
+
+def formation_feedback(error, gains: Gains):
+    """The ``composite`` leader's formation feedback: the factor g = max(f_min, 1 / (1 + k_f ·
+    max(E − e_f, 0))) on its attraction F_a, ``(B,)`` from the formation error E ``(B,)`` [m] of
+    the current state, so that the virtual leader slows while its formation is out of shape (and
+    not below f_min of its pull: a formation held apart by obstacles must not hold the leader
+    still). None where ``gains.k_f`` is 0 (off) or ``error`` is None."""
+    if error is None or gains.k_f == 0.0:
+        return None
+    error = np.asarray(error, dtype=np.float64)
+    return np.maximum(gains.f_min, 1.0 / (1.0 + gains.k_f * np.maximum(error - gains.e_f, 0.0)))
 
 
 def follower_force(p, v, p_l, v_l, gains: Gains, *, with_lean: bool = False):
@@ -451,7 +466,8 @@ def avoidance(p, v, f_des, field: ObstacleField, latch, gains: Gains, *, floor: 
 
 
 def leader_control(mode: str, p_l, v_l, p_t, v_t, field: ObstacleField, latch, gains: Gains, *,
-                   floor: bool, r_drone: float, floor_length: float, min_speed: float = 0.05, escape=None):
+                   floor: bool, r_drone: float, floor_length: float, min_speed: float = 0.05, escape=None,
+                   error=None):
     """The virtual leader's controller for ``mode`` in :data:`LAW_MODES`: ``composite``,
     ``composite-paper`` (the paper's law as published), ``conventional`` or ``rigid`` (the paper's
     composite law on envelopes already inflated by r_a; pass such a ``field``).
@@ -461,7 +477,11 @@ def leader_control(mode: str, p_l, v_l, p_t, v_t, field: ObstacleField, latch, g
     ``escape`` ``(B,)`` bool, the leader's :func:`escape_trigger`, switches the side of the clusters
     it is in), keeps its vertical senses, and returns its memory as the latch.
 
-    Args: p_l, v_l, p_t, v_t: ``(B, 3)``; latch: ``(B, M)``; escape: ``(B,)`` bool or None.
+    ``composite`` also slows while its formation is out of shape (:func:`formation_feedback` of
+    ``error``, the formation error ``(B,)`` [m] of the current state; None: no feedback).
+
+    Args: p_l, v_l, p_t, v_t: ``(B, 3)``; latch: ``(B, M)``; escape: ``(B,)`` bool or None;
+        error: ``(B,)`` [m] or None.
     Returns: (μ_l ``(B, 3)``, latch ``(B, M)``, inside ``(B, M)``).
     """
     if mode not in LAW_MODES:
@@ -478,7 +498,8 @@ def leader_control(mode: str, p_l, v_l, p_t, v_t, field: ObstacleField, latch, g
     if mode == "composite":  # pulled towards the edge of the cluster it goes round
         aim, latch = clusters.leader_aim(p_l, p_t, v_t, field, labels, latch,
                                          0.5 * (clusters.CLUSTER_WIDTH * gains.r_a) - grow)
-    f_l, f_a = leader_force(p_l, v_l, aim, v_t, gains, with_lean=True)
+    f_l, f_a = leader_force(p_l, v_l, aim, v_t, gains, with_lean=True,
+                            feedback=formation_feedback(error, gains) if mode == "composite" else None)
     mu, latch, inside = avoidance(p_l[:, None], v_l[:, None], f_l[:, None], field, latch[:, None], gains,
                                   floor=floor, r_drone=r_drone, floor_length=floor_length,
                                   vortex=mode != "conventional", min_speed=min_speed,

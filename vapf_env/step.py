@@ -136,7 +136,7 @@ def escape_timer(stall_timer: np.ndarray, hold_time: np.ndarray, hold_escapes: n
 
 
 def advance(config, state, leader_field, follower_accel, leader_accel, obstacles_move: bool,
-            stall_timer=None) -> Advanced:
+            stall_timer=None, error=None) -> Advanced:
     """Advance every lane of ``state`` by one env step of ``dt``.
 
     Args:
@@ -149,13 +149,15 @@ def advance(config, state, leader_field, follower_accel, leader_accel, obstacles
         obstacles_move: False where no obstacle has a velocity (the centre array is carried).
         stall_timer: ``(B,)`` [s] the metric accumulator's leader stall timer, for the composite
             leader's stall escape (:func:`leader_escape`); None: no escape.
+        error: ``(B,)`` [m] the formation error of ``state``, for the composite leader's formation
+            feedback (:func:`vapf_env.laws.formation_feedback`); None: none.
     """
     c = config
     if leader_law(c):
         leader_accel, latch, _ = laws.leader_control(
             c.leader, state.leader_pos, state.leader_vel, state.target_pos, state.target_vel, leader_field,
             state.leader_latch, c.gains, floor=c.floor, r_drone=c.r_drone, floor_length=c.floor_length,
-            min_speed=c.stall_speed, escape=leader_escape(c, stall_timer))
+            min_speed=c.stall_speed, escape=leader_escape(c, stall_timer), error=error)
     else:
         latch = state.leader_latch
     pos, vel, mu = integrate(state.pos, state.vel, follower_accel, dt=c.dt, a_max=c.a_max, v_max=c.v_max,

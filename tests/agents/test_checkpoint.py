@@ -68,7 +68,7 @@ def _payload_data(marker: Path) -> bytes:
 
 
 def _actions(policy) -> np.ndarray:
-    core = vapf_env.FormationCore("paper", num_envs=2, leader=policy.leader_mode)
+    core = vapf_env.FormationCore("paper", num_envs=2, **policy.env_overrides)
     core.reset(seed=0)
     return policy(core.state)
 
@@ -186,3 +186,15 @@ def test_atomic_write_keeps_the_old_file_when_the_rename_fails(tmp_path, monkeyp
         atomic_write_text(path, "new")
     assert path.read_text() == "old"
     assert [p.name for p in tmp_path.iterdir()] == ["eval.json"]  # no temporary left behind
+
+
+def test_a_checkpoint_from_before_the_formation_feedback_needs_an_env_without_it():
+    """The shipped model was trained before 0.6 (its gains have no k_f): it is read as trained with
+    k_f = 0, says so in ``env_overrides``, and a default env (k_f = 3) is refused naming k_f."""
+    policy = ResidualPolicy.load(SHIPPED)
+    assert policy.env_overrides == {"leader": "composite", "k_f": 0.0}
+    fresh = vapf_env.FormationCore("paper", num_envs=1, leader=policy.leader_mode)
+    fresh.reset(seed=0)
+    with pytest.raises(CheckpointMismatch, match="k_f=0.0"):
+        policy(fresh.state)
+    assert np.isfinite(_actions(policy)).all()  # (its own env)

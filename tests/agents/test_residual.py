@@ -219,7 +219,7 @@ def test_load_errors(tmp_path):
 @pytest.mark.skipif(not SHIPPED.exists(), reason="models/residual_ppo.zip not trained yet")
 def test_shipped_model_loads_and_completes_an_episode():
     policy = ResidualPolicy.load(SHIPPED)
-    env = vapf_env.parallel_env("paper", leader=policy.leader_mode)
+    env = vapf_env.parallel_env("paper", **policy.env_overrides)
     env.reset(seed=0)
     for _ in range(env.core.horizon_steps + 1):
         _, _, term, trunc, infos = env.step(policy.actions(env))
@@ -233,15 +233,17 @@ def test_shipped_model_loads_and_completes_an_episode():
 @pytest.mark.skipif(not SHIPPED.exists(), reason="models/residual_ppo.zip not trained yet")
 def test_shipped_model_beats_the_expert_on_paper_and_forest_and_matches_its_config():
     """The shipped residual's target rows (docs/residual-learning.md): on ``paper`` and on forest seeds 0-19 the shipped residual's mean
-    E is at least 30 % below the composite's, with no collision, no local minimum, every episode a
+    E is at least 30 % below the composite's it was trained on (0.5's, in the env it was trained in), with no collision, no local minimum, every episode a
     success and the path within +3 %; and it is the per-drone residual faded by the formation's
     clearance that its config.json says."""
     from train.eval import rollout
 
     policy = ResidualPolicy.load(SHIPPED)
     assert policy.residual == ResidualConfig(scale=0.8, gate=1.5, fade="formation") == ResidualConfig()
+    trained_on = {k: v for k, v in policy.env_overrides.items() if k != "leader"}  # (0.5's expert: k_f = 0)
+    assert trained_on == {"k_f": 0.0}
     for scenario, seeds in (("paper", [0]), ("forest", list(range(20)))):
-        comp, _ = rollout(scenario, CompositeVAPF(), seeds)
+        comp, _ = rollout(scenario, CompositeVAPF(), seeds, **trained_on)
         res, _ = rollout(scenario, policy, seeds)
         assert all(r["collisions"] == 0 and r["local_minima"] == 0 and r["success"] for r in res), scenario
         mean = lambda rows, k: np.mean([r[k] for r in rows])  # noqa: E731

@@ -132,8 +132,8 @@ def test_escape_latch_switches_deterministically():
 def test_the_cluster_sense_frees_pockets_and_the_stall_escape_is_counted():
     """`pocket` seeds 0–9: the paper's law is trapped in every pocket (stalls, or collides); the
     composite law (the cluster sense, the leader pulled to the cluster's edge) never stalls there
-    and always succeeds. `random` seeds 358, 482, 366 and 244 (found by searching 0–499): the composite's
-    escape triggers (``stall_escapes`` counts the stall timers' triggers, ``hold_escapes`` the
+    and always succeeds. `random` seeds 218, 244 and 295 (found by searching 0–499 on 0.6; on 0.5,
+    without the formation feedback, 358, 482, 366 and 244): the composite's escape triggers (``stall_escapes`` counts the stall timers' triggers, ``hold_escapes`` the
     leader's hold timer's, the expert the follower latches it switched) and every episode still
     succeeds. Both deterministic."""
     seeds = list(range(10))
@@ -142,12 +142,12 @@ def test_the_cluster_sense_frees_pockets_and_the_stall_escape_is_counted():
     assert not any(r["success"] for r in paper) and sum(r["local_minima"] > 0 for r in paper) >= 8
     assert all(r["success"] and r["local_minima"] == 0 and r["collisions"] == 0 for r in new)
     expert = CompositeVAPF()
-    escaped, _ = rollout("random", expert, [358, 482, 366, 244])
-    again, _ = rollout("random", CompositeVAPF(), [358, 482, 366, 244])
+    escaped, _ = rollout("random", expert, [218, 244, 295])
+    again, _ = rollout("random", CompositeVAPF(), [218, 244, 295])
     assert json.dumps(escaped) == json.dumps(again)  # (NaN-safe equality)
     assert all(r["stall_escapes"] + r["hold_escapes"] > 0 and r["success"] and r["collisions"] == 0 for r in escaped)
-    assert escaped[2]["hold_escapes"] > 0 == escaped[2]["stall_escapes"]  # 366: the leader's hold timer first
-    assert expert.escapes is not None and expert.escapes[3] > 0  # 244: a follower's latch switched
+    assert escaped[0]["hold_escapes"] > 0 == escaped[0]["stall_escapes"]  # 218: the leader's hold timer first
+    assert expert.escapes is not None and expert.escapes[1] > 0  # 244: a follower's latch switched
 
 
 def test_no_escape_where_nothing_stalls():
@@ -203,15 +203,16 @@ def test_the_leader_escapes_when_its_formation_is_held():
 
 
 def test_the_leader_escapes_when_it_stays_in_place_while_its_followers_jitter():
-    """random seed 244: the composite leader halts in a cluster's gap 6.3 m from the target. Its
-    hold timer (MetricsAccumulator.update: the time within goal_radius of one point, far from the
-    target) runs its escape after the hold grace, before any follower's stall timer counts a stall
-    event (main before it: 3 stall events and success at the 40 s horizon)."""
+    """random seed 218 (0.6; on 0.5, without the formation feedback, seed 244, where the leader
+    halted in a cluster's gap 6.3 m from the target): the composite leader stays in place for
+    longer than the hold grace. Its hold timer (MetricsAccumulator.update: the time within
+    goal_radius of one point, far from the target) runs its escape after the hold grace, before any
+    follower's stall timer counts a stall event, and the episode succeeds."""
     from vapf_env.core import FormationCore
     from vapf_env.step import hold_grace
 
     core = FormationCore("random", num_envs=2)
-    core.reset(seed=244)  # lanes: seeds 244 and 245
+    core.reset(seed=218)  # lanes: seeds 218 and 219
     assert hold_grace(core.config) == 1.5 * core.config.stall_time
     expert = CompositeVAPF()
     seen = []

@@ -114,10 +114,12 @@ def test_leader_control_all_modes(undamped_sense, backend):
         t = p + rng.normal(size=(b, 3)) * 3
         latch = (rng.integers(0, 5, (b, m)) | (laws.LATCH_ESCAPED * rng.integers(0, 2, (b, m)))).astype(np.int8)
         latch[latch == laws.LATCH_ESCAPED] = 0
-        for escape in (None, rng.random(b) < 0.5):
+        # the formation errors: none, then across the feedback's dead zone and its floor
+        for escape, error in ((None, None), (rng.random(b) < 0.5, None), (None, rng.random(b) * 1.5),
+                              (rng.random(b) < 0.5, np.where(rng.random(b) < 0.2, g.e_f, rng.random(b) * 0.5))):
             args = (mode, p, v, t, np.zeros((b, 3)), field, latch, g)
             kw = dict(floor=True, r_drone=0.1, floor_length=0.8)
-            mu1, l1, i1 = backend.leader_control(*args, escape=escape, **kw)
+            mu1, l1, i1 = backend.leader_control(*args, escape=escape, error=error, **kw)
             keep_vertical, escapes = laws.law_options(mode)
             start = memory = latch
             used = field
@@ -130,7 +132,8 @@ def test_leader_control_all_modes(undamped_sense, backend):
                                                  0.5 * (clusters.CLUSTER_WIDTH * g.r_a) - grow)
             elif escapes and escape is not None:
                 start = laws.escape_latch(latch[:, None], escape[:, None])[0][:, 0]
-            f_l, f_a = laws.leader_force(p, v, aim, np.zeros((b, 3)), g, with_lean=True)
+            feedback = laws.formation_feedback(error, g) if mode == "composite" else None
+            f_l, f_a = laws.leader_force(p, v, aim, np.zeros((b, 3)), g, with_lean=True, feedback=feedback)
             mu2, l2, i2 = laws.avoidance(p[:, None], v[:, None], f_l[:, None], used, start[:, None], g,
                                          vortex=mode != "conventional", keep_vertical=keep_vertical,
                                          lean=f_a[:, None] if undamped_sense else None, **kw)

@@ -75,12 +75,34 @@ def avoid(gains, *, vortex: bool, floor: bool, r_drone: float, floor_length: flo
 
 
 class LeaderGains(NamedTuple):
-    """The leader law's own scalars (:func:`vapf_env.laws.leader_force`)."""
+    """The leader law's own scalars (:func:`vapf_env.laws.leader_force`) and its formation
+    feedback (:func:`vapf_env.laws.formation_feedback`: off where ``k_f`` is 0)."""
 
     k_t: float            # leader-target attraction [1/s²]
     k_m: float            # leader damping [1/s]
     d: float              # switching distance [m]
     undamped_sense: bool  # the vortex sense from F_a (True) or F_l (False)
+    k_f: float            # formation feedback gain [1/m] (0: off)
+    e_f: float            # the formation error it ignores [m]
+    f_min: float          # the least factor on F_a
+    error: np.ndarray     # (B,) the formation error of the state [m] ((0,) where off)
+
+
+_NO_ERROR = np.zeros(0)
+
+
+def leader_gains(gains, mode: str, error, b: int) -> tuple:
+    """The plain :class:`LeaderGains` of ``gains`` for the leader law in ``mode`` on B = ``b`` lanes
+    whose formation error is ``error`` ``(B,)`` [m]: the feedback is on for ``"composite"`` with an
+    error and ``gains.k_f`` > 0 (as :func:`vapf_env.laws.leader_control` has it), else off."""
+    on = mode == "composite" and error is not None and gains.k_f != 0.0
+    err = _NO_ERROR
+    if on:
+        err = np.ascontiguousarray(error, dtype=np.float64)
+        if err.shape != (b,):
+            raise ValueError(f"leader_control: error must have shape ({b},), got {err.shape}")
+    return (float(gains.k_t), float(gains.k_m), float(gains.d), bool(gains.undamped_sense),
+            float(gains.k_f) if on else 0.0, float(gains.e_f), float(gains.f_min), err)
 
 
 class Limits(NamedTuple):

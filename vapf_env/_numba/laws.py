@@ -389,9 +389,11 @@ def clearance(p, center, ax, bx, dxo, dyo, dzo, delta, nxo, nyo, nzo):
 
 
 @jit
-def leader_force(pl, vl, pt, vt, k_t, k_m, d, out, lean, lanes):
+def leader_force(pl, vl, pt, vt, k_t, k_m, d, feedback, out, lean, lanes):
     """laws.leader_force for pl, vl ``(B, 1, 3)``, pt, vt ``(B, 3)`` into out ``(B, 1, 3)``; its
-    attraction F_a into ``lean``."""
+    attraction F_a into ``lean``. ``feedback`` = (k_f, e_f, f_min, error ``(B,)``): F_a scaled by
+    laws.formation_feedback where k_f is not 0."""
+    k_f, e_f, f_min, err = feedback
     mkt = -k_t
     mkm = -k_m
     lo, count = span(lanes)
@@ -407,6 +409,11 @@ def leader_force(pl, vl, pt, vt, k_t, k_m, d, out, lean, lanes):
         fax = mkt * ex * scale
         fay = mkt * ey * scale
         faz = mkt * ez * scale
+        if k_f != 0.0:  # (the numpy reference's operations: F_a, then its factor)
+            g = nmax(f_min, 1.0 / (1.0 + k_f * nmax(err[bi] - e_f, 0.0)))
+            fax = fax * g
+            fay = fay * g
+            faz = faz * g
         lean[bi, 0, 0] = fax
         lean[bi, 0, 1] = fay
         lean[bi, 0, 2] = faz
@@ -421,9 +428,9 @@ def leader_control(pl, vl, pt, vt, field, latch, gains, c, out, latch_out, lanes
     ``gains.undamped_sense``, else from F_l), on ``(B, 1, ·)`` views ``pl``, ``vl``, ``latch`` and
     ``pt``, ``vt`` ``(B, 3)``. ``gains``: a :class:`~vapf_env._numba.arrays.LeaderGains`; ``c``: an Avoid; ``out``: a
     :class:`~vapf_env._numba.arrays.LeaderArrays` (μ_l and the inside flags in its ``mu`` and ``inside``)."""
-    k_t, k_m, d, undamped_sense = gains  # a LeaderGains
+    k_t, k_m, d, undamped_sense, k_f, e_f, f_min, err = gains  # a LeaderGains
     f, lean, mu, inside = out  # a LeaderArrays
-    leader_force(pl, vl, pt, vt, k_t, k_m, d, f, lean, lanes)
+    leader_force(pl, vl, pt, vt, k_t, k_m, d, (k_f, e_f, f_min, err), f, lean, lanes)
     avoidance(pl, vl, f, lean if undamped_sense else f, field, latch, c, mu, latch_out, inside, lanes)
 
 

@@ -15,7 +15,7 @@ from ..clusters import CLUSTER_WIDTH, LOOKAHEAD, SWITCH_MARGIN
 from ..step import Advanced, StepResult, escape_time, leader_law
 from . import PARALLEL, PARALLEL_MIN_LANES, chunk, exact, jit, jit_inline, launch, pjit, plain, prange, span, threaded
 from .clusters import leader_cluster
-from .arrays import (Actions, Bodies, Finish, Goal, LeaderArrays, LeaderGains, Motion, Previous, StepOut, Work, avoid,
+from .arrays import (Actions, Bodies, Finish, Goal, LeaderArrays, Motion, Previous, StepOut, Work, avoid, leader_gains,
                      bodies)
 from .flight import flight3
 from .formation_fit import planar_error
@@ -236,7 +236,10 @@ class StepContext:
         from .fused import step_observe  # (that module imports this one)
 
         self._step_observe = step_observe
-        self._gains = plain(LeaderGains(float(g.k_t), float(g.k_m), float(g.d), bool(g.undamped_sense)))
+        # the LeaderGains without the formation error (added at each step, where the feedback is on)
+        self._gains = leader_gains(g, c.leader, np.zeros(b), b)[:-1]
+        self._feedback = self._gains[4] != 0.0
+        self._no_error = leader_gains(g, c.leader, None, b)[-1:]
         self._avoid = avoid(g, vortex=self.vortex, floor=c.floor, r_drone=c.r_drone, floor_length=c.floor_length,
                             min_speed=c.stall_speed, keep_vertical=keep_vertical)
         self._finish = plain(Finish(
@@ -271,10 +274,12 @@ class StepContext:
             speed_all=np.empty((b, n + 1)), leader_far=np.empty(b, dtype=bool), moving=np.empty((b, n), dtype=bool),
             d_goal=np.empty(b)))
 
-    def _advance_args(self, state, leader_field, follower_accel, leader_accel, obstacles_move, stall_timer):
+    def _advance_args(self, state, leader_field, follower_accel, leader_accel, obstacles_move, stall_timer,
+                      error=None):
         """(the arguments of the :func:`advance` kernel but the lanes, the new state's leader latch)
         for :meth:`advance`; where the composite leader's cluster step runs on threads it runs here,
-        first, and the cluster argument is None."""
+        first, and the cluster argument is None. ``error`` ``(B,)``: the formation error of
+        ``state`` (the composite leader's formation feedback; None: none)."""
         b, n = state.pos.shape[:2]
         m = state.obstacle_center.shape[1]
         facc = exact(follower_accel, (b, n, 3))
@@ -318,13 +323,18 @@ class StepContext:
         path = state.target
         if path is not self._path_memo[0]:  # the target path's plain tuple, once per path (an episode)
             self._path_memo = (path, tuple(path))
-        return (k, self._gains, self._avoid, before, self._path_memo[1], field, facc, lacc,
+        gains = self._gains + ((exact(error, (b,)),) if self._feedback and error is not None else self._no_error)
+        if self._feedback and error is None:  # (no error given: the feedback is off for this step)
+            gains = gains[:4] + (0.0,) + gains[5:]
+        return (k, gains, self._avoid, before, self._path_memo[1], field, facc, lacc,
                 (kin, lead, center, time, stp, latch), self._leader_work, cluster), latch_new
 
-    def advance(self, state, leader_field, follower_accel, leader_accel, obstacles_move, stall_timer=None):
+    def advance(self, state, leader_field, follower_accel, leader_accel, obstacles_move, stall_timer=None,
+                error=None):
         """:meth:`vapf_env.backend.Backend.advance` (the composite leader's grown envelopes and cluster
         memory, with its stall escape, before the kernel: :meth:`NumbaBackend.leader_cluster_latch`)."""
-        args, latch = self._advance_args(state, leader_field, follower_accel, leader_accel, obstacles_move, stall_timer)
+        args, latch = self._advance_args(state, leader_field, follower_accel, leader_accel, obstacles_move, stall_timer,
+                                         error)
         b = state.pos.shape[0]
         if args[-1] is None and b >= PARALLEL_MIN_LANES and threaded(b):  # its parallel form (no cluster argument)
             launch(advance, b, *args[:-1])
@@ -375,7 +385,7 @@ class StepContext:
         return _result(out, mu, moved.leader_mu)
 
     def step_observe(self, state, leader_field, follower_accel, leader_accel, obstacles_move, escape, field, acc,
-                     goal_pos, goal_time, observe_c, obs):
+                     goal_pos, goal_time, observe_c, obs, error=None):
         """The escape timer (where ``escape``, the :func:`vapf_env._numba.timers.escape_timer` kernel's
         arguments, is not None; its output the stall timer), :meth:`advance`, then :meth:`finish` of
         the state it reaches (that State's arrays are the Advanced's and ``state``'s others, its
@@ -391,7 +401,7 @@ class StepContext:
         if b >= PARALLEL_MIN_LANES:
             raise ValueError(f"step_observe: {b} lanes, the fused step runs below {PARALLEL_MIN_LANES}")
         timer = None if escape is None else escape[4]
-        adv, latch = self._advance_args(state, leader_field, follower_accel, leader_accel, obstacles_move, timer)
+        adv, latch = self._advance_args(state, leader_field, follower_accel, leader_accel, obstacles_move, timer, error)
         out = self._outputs(b, n, None)
         self._step_observe(escape, adv,
                            (self._finish, latch, field[1:], (goal_pos, goal_time), self._acc(acc), out, self._work),
