@@ -486,6 +486,8 @@ def leader_control(mode: str, p_l, v_l, p_t, v_t, field: ObstacleField, latch, g
     """
     if mode not in LAW_MODES:
         raise ValueError(f"leader_control: mode must be one of {LAW_MODES}, got {mode!r}")
+    if error is not None and np.shape(error) != (np.shape(p_l)[0],):
+        raise ValueError(f"leader_control: error must have shape ({np.shape(p_l)[0]},), got {np.shape(error)}")
     keep_vertical, escapes = law_options(mode)
     memory = None
     if mode == "composite":  # the side per cluster, kept in the latch as the leader's memory

@@ -60,3 +60,13 @@ def test_the_feedback_keeps_the_formation_and_shortens_its_path_through_the_fore
     mean = lambda rows, k: float(np.mean([r[k] for r in rows]))  # noqa: E731
     assert mean(with_fb, "formation_error_mean") < 0.85 * mean(without, "formation_error_mean")
     assert mean(with_fb, "path_length") < mean(without, "path_length")
+
+
+def test_an_error_of_the_wrong_shape_is_refused(backend):
+    core = FormationCore("forest", num_envs=3, backend=backend)
+    core.reset(seed=0)
+    s = core.state
+    args = ("composite", s.leader_pos, s.leader_vel, s.target_pos, s.target_vel, s.obstacle_field(), s.leader_latch,
+            core.config.gains)
+    with pytest.raises(ValueError, match=r"error must have shape \(3,\), got \(4,\)"):
+        backend.leader_control(*args, floor=True, r_drone=0.1, floor_length=0.5, error=np.zeros(4))

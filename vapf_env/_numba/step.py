@@ -236,10 +236,11 @@ class StepContext:
         from .fused import step_observe  # (that module imports this one)
 
         self._step_observe = step_observe
-        # the LeaderGains without the formation error (added at each step, where the feedback is on)
+        # the LeaderGains: with the feedback off, and (where the law has it) on but for the formation
+        # error, which each step adds
+        self._gains_off = leader_gains(g, c.leader, None, b)
         self._gains = leader_gains(g, c.leader, np.zeros(b), b)[:-1]
         self._feedback = self._gains[4] != 0.0
-        self._no_error = leader_gains(g, c.leader, None, b)[-1:]
         self._avoid = avoid(g, vortex=self.vortex, floor=c.floor, r_drone=c.r_drone, floor_length=c.floor_length,
                             min_speed=c.stall_speed, keep_vertical=keep_vertical)
         self._finish = plain(Finish(
@@ -323,9 +324,7 @@ class StepContext:
         path = state.target
         if path is not self._path_memo[0]:  # the target path's plain tuple, once per path (an episode)
             self._path_memo = (path, tuple(path))
-        gains = self._gains + ((exact(error, (b,)),) if self._feedback and error is not None else self._no_error)
-        if self._feedback and error is None:  # (no error given: the feedback is off for this step)
-            gains = gains[:4] + (0.0,) + gains[5:]
+        gains = self._gains + (exact(error, (b,)),) if self._feedback and error is not None else self._gains_off
         return (k, gains, self._avoid, before, self._path_memo[1], field, facc, lacc,
                 (kin, lead, center, time, stp, latch), self._leader_work, cluster), latch_new
 
