@@ -426,6 +426,10 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     total = len(scenarios) * len(policies) * len(seeds)
     print(f"env overrides: {format_overrides(overrides)}", flush=True)
+    for name, pol in built.items():  # a checkpoint's own env (rollout builds it under the overrides)
+        own = {k: v for k, v in getattr(pol, "env_overrides", {}).items() if k != "leader"}
+        if own:
+            print(f"{name} runs in its checkpoint's env: {format_overrides(own)}", flush=True)
     if safety is not None:
         print(f"safety filter: {safety.to_dict()}", flush=True)
     with tqdm(total=total, desc="vapf-eval", unit="ep", disable=args.no_progress, file=sys.stderr) as bar:

@@ -138,6 +138,7 @@ def test_a_policy_that_fails_on_one_scenario_loses_nothing_else(tmp_path, capsys
     cap = capsys.readouterr()
     assert rc == 2
     assert "scenario paper" in cap.out and "scenario hexagon9" in cap.out  # hexagon9's composite row
+    assert f"residual:{shipped} runs in its checkpoint's env: k_f=0.0" in cap.out  # (0.5's env: no feedback)
     assert "hexagon9 / residual" in cap.err and "observation shape" in cap.err
     recs = json.loads(out.read_text())
     assert sorted((r["scenario"], r["policy"].split(":")[0]) for r in recs) == [
