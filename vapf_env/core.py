@@ -73,6 +73,8 @@ def feedback_error(state: State, mode: str, *, backend: "str | Backend | None" =
     leader law in ``mode`` takes it (the ``composite`` leader's formation feedback, on where
     ``gains.k_f`` > 0), else None. :class:`FormationCore` passes the error it keeps instead."""
     c = state.config
+    if mode not in laws.LAW_MODES + ("agent",):
+        raise ValueError(f"feedback_error: mode must be one of {laws.LAW_MODES + ('agent',)}, got {mode!r}")
     if mode != "composite" or c.gains.k_f == 0.0:
         return None
     return resolve(backend).formation_error(state.pos - state.leader_pos[:, None, :],

@@ -64,6 +64,9 @@ def target_path_arrays(specs: "Sequence[TargetSpec | TargetFields]") -> TargetPa
     """Pack target specs (or :class:`TargetFields`) into a :class:`TargetPath` of ``len(specs)`` lanes."""
     b = len(specs)
     w = MAX_WAYPOINTS + 1
+    bad = [s.kind for s in specs if s.kind not in TARGET_KINDS]
+    if bad:
+        raise ValueError(f"target_path_arrays: target kind must be one of {TARGET_KINDS}, got {bad[0]!r}")
     start = np.array([s.start for s in specs], dtype=float).reshape(b, 3)
     pts = np.repeat(start[:, None, :], w, axis=1)  # the start, and the waypoints where there are some
     for i, s in enumerate(specs):

@@ -62,7 +62,7 @@ def test_the_feedback_keeps_the_formation_and_shortens_its_path_through_the_fore
     assert mean(with_fb, "path_length") < mean(without, "path_length")
 
 
-def test_an_error_of_the_wrong_shape_is_refused(backend):
+def test_an_error_of_the_wrong_shape_and_an_unknown_mode_are_refused(backend):
     core = FormationCore("forest", num_envs=3, backend=backend)
     core.reset(seed=0)
     s = core.state
@@ -70,3 +70,5 @@ def test_an_error_of_the_wrong_shape_is_refused(backend):
             core.config.gains)
     with pytest.raises(ValueError, match=r"error must have shape \(3,\), got \(4,\)"):
         backend.leader_control(*args, floor=True, r_drone=0.1, floor_length=0.5, error=np.zeros(4))
+    with pytest.raises(ValueError, match="feedback_error: mode must be one of"):
+        core_mod.feedback_error(s, "composit")

@@ -67,6 +67,8 @@ def test_target_fields_pack_as_their_specs():
     for x, y in zip(target_path_arrays(rows), target_path_arrays(specs)):
         assert np.array_equal(x, y)
     assert target_path_arrays(rows).motion_time[3] == specs[3].motion_time() > 0
+    with pytest.raises(ValueError, match="target kind must be one of"):
+        target_path_arrays([TargetFields(kind="spiral")])
 
 
 def test_target_trajectories():
