@@ -295,22 +295,23 @@ def test_render_before_reset_returns_none_in_every_adapter():
 
 
 def test_sizes_that_would_exhaust_memory_are_refused_up_front():
-    import time
-
+    from helpers import peak_memory
     from train.cli import parse_seeds
     from vapf_env.validation import MAX_NUM_ENVS
 
-    t0 = time.perf_counter()
-    for make in (lambda: vapf_env.VecFormationEnv(num_envs=10**8), lambda: vapf_env.FormationVectorEnv(num_envs=10**8),
-                 lambda: vapf_env.VecFormationEnv(num_envs=2.5)):
-        with pytest.raises(ValueError, match="num_envs"):
-            make()
-    with pytest.raises(ValueError, match="more than 100000 seeds"):
-        parse_seeds("0-1000000000")
+    vapf_env.VecFormationEnv(num_envs=1), vapf_env.FormationVectorEnv(num_envs=1), parse_seeds("0-1")  # imports
+    with peak_memory() as mem:
+        for make in (lambda: vapf_env.VecFormationEnv(num_envs=10**8),
+                     lambda: vapf_env.FormationVectorEnv(num_envs=10**8),
+                     lambda: vapf_env.VecFormationEnv(num_envs=2.5)):
+            with pytest.raises(ValueError, match="num_envs"):
+                make()
+        with pytest.raises(ValueError, match="more than 100000 seeds"):
+            parse_seeds("0-1000000000")
+    assert mem.peak < 16 * 2**20, mem.peak  # refused before allocating: 10**8 lanes are tens of GiB
     with pytest.raises(ValueError, match="5-1"):
         parse_seeds("0-3,5-1")
     assert len(parse_seeds(f"0-{MAX_NUM_ENVS - 1}")) == MAX_NUM_ENVS
-    assert time.perf_counter() - t0 < 2.0
 
 
 @pytest.mark.parametrize("argv", [["--soak", "--soak-steps", "nan"], ["--soak", "--soak-steps", "-5"],

@@ -1,16 +1,16 @@
 """The scenario loader's rule: every file loads or raises a ``ValueError`` naming the file and
-the field, quickly. The inputs of the loader issue, then a property-based fuzz (hypothesis): a
+the field, without hanging or blowing up (a hang guard and a memory bound, not a timing). The inputs of the loader issue, then a property-based fuzz (hypothesis): a
 few hundred examples in the default run, thousands under ``-m slow``."""
 
 from __future__ import annotations
 
 import json
 import os
-import time
 from pathlib import Path
 
 import pytest
 
+from helpers import hang_guard, peak_memory
 from vapf_env.scenarios import MAX_FILE_BYTES, MAX_OBSTACLES, Scenario, get_scenario
 
 hypothesis = pytest.importorskip("hypothesis")
@@ -24,7 +24,7 @@ FIELDS = ("followers", "leader", "obstacles", "target", "dt", "horizon", "floor"
 #: what a file-level error says instead of a field
 FILE_ERRORS = ("cannot parse", "not UTF-8", "MAX_FILE_BYTES", "anchors and aliases", "not a regular file",
                "is a directory", "nested too deeply")
-TIME_LIMIT = 1.0  # s per file
+HANG_S = 30.0  # s: a hang guard per file (a file loads in milliseconds), not a speed check
 
 VALID = {"followers": [[0, 0, 1.5], [1, 0, 1.5], [0, 1, 1.5]], "leader": [0.3, 0.3, 1.5],
          "obstacles": [{"center": [5, 0, 1.5], "radius": 0.5, "height": 3.0, "velocity": [0, 0.1, 0]}],
@@ -34,17 +34,15 @@ VALID = {"followers": [[0, 0, 1.5], [1, 0, 1.5], [0, 1, 1.5]], "leader": [0.3, 0
 
 def check_loads_or_names(path: Path) -> Scenario | None:
     """Load ``path``; a failure must be a ValueError naming the file and a field (or saying what is
-    wrong with the file itself), within TIME_LIMIT."""
-    t0 = time.perf_counter()
+    wrong with the file itself), and loading must not hang (:func:`helpers.hang_guard`)."""
     try:
-        return Scenario.from_file(path)
+        with hang_guard(HANG_S, f"loading {path}"):
+            return Scenario.from_file(path)
     except ValueError as exc:
         msg = str(exc)
         assert str(path) in msg, msg
         assert any(w in msg for w in FIELDS + FILE_ERRORS), msg
         return None
-    finally:
-        assert time.perf_counter() - t0 < TIME_LIMIT, f"{path} took {time.perf_counter() - t0:.2f} s"
 
 
 def _write(path: Path, data, fmt: str) -> Path:
@@ -120,10 +118,8 @@ def test_bad_files_are_refused_before_they_are_parsed(tmp_path):
     if hasattr(os, "mkfifo"):
         fifo = tmp_path / "fifo.yaml"
         os.mkfifo(fifo)
-        t0 = time.perf_counter()
-        with pytest.raises(ValueError, match="not a regular file"):
+        with hang_guard(HANG_S, "opening a FIFO"), pytest.raises(ValueError, match="not a regular file"):
             Scenario.from_file(fifo)  # used to block forever on open()
-        assert time.perf_counter() - t0 < TIME_LIMIT
 
 
 def test_a_yaml_alias_bomb_is_refused_at_once(tmp_path):
@@ -133,10 +129,9 @@ def test_a_yaml_alias_bomb_is_refused_at_once(tmp_path):
     p = tmp_path / "bomb.yaml"
     p.write_text("\n".join(lines) + "\nfollowers: *a8\n")
     assert p.stat().st_size < 600
-    t0 = time.perf_counter()
-    with pytest.raises(ValueError, match="bomb.yaml.*anchors and aliases"):
+    with peak_memory() as mem, pytest.raises(ValueError, match="bomb.yaml.*anchors and aliases"):
         Scenario.from_file(p)
-    assert time.perf_counter() - t0 < 0.5
+    assert mem.peak < 4 * 2**20, mem.peak  # refused before construction: 7.45 GiB before
     q = tmp_path / "one_alias.yaml"
     q.write_text("p: &p [0, 0, 1.5]\nfollowers: [*p, [1, 0, 1.5]]\ntarget: {kind: static}\n")
     with pytest.raises(ValueError, match="anchors and aliases"):
