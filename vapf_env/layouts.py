@@ -11,7 +11,11 @@ The rejection sampler of the forest cylinders (:func:`sample_cylinders`) is the 
 draws each lane's candidates as one block of uniforms and tests them in a kernel
 (:mod:`vapf_env._numba.resets`, or the same code in Python without numba). Its distance tests are
 made on squared distances and are decided only where they are certain (:data:`MARGIN`); a lane
-with a test closer to its threshold than that is redrawn by the scalar reference loop.
+with a test closer to its threshold than that is redrawn by the scalar reference loop. A lane
+whose candidates' box its discs cover (every later candidate is surely rejected: a forest lane,
+which never fits its 8 cylinders, after a few hundred of its 2000 tries in 72 % of lanes) stops
+drawing there, and its generator is skipped over the remaining tries (``PCG64.advance``), where the
+loop would have drawn them.
 """
 
 from __future__ import annotations
@@ -133,7 +137,72 @@ def tile(one: Layouts, k: int) -> Layouts:
 
 
 # ----------------------------------------------------------------------------- the cylinder sampler
-def _sample_cylinders(u, lanes, drawn, box, keep, count, sizes, min_gap, max_tries, margin, acc, nacc, tries, flags):
+
+#: the saturation test's relative shrink of each disc's squared radius (far above the roundings of
+#: the sampler's tests, ~1e-16), its quadtree depth and its budget of cells
+SATURATION_SLACK = 1e-9
+SATURATION_DEPTH = 12
+SATURATION_CELLS = 512
+
+
+def _box_saturated(x_lo, x_span, y_lo, y_span, qx, qy, qr, nq, r_min, below, cells):
+    """True only where every point of the box [x_lo, x_lo + x_span] × [y_lo, y_lo + y_span] lies
+    inside one of the discs (qx, qy) of radius (r_min + qr)·√below shrunk by SATURATION_SLACK: a
+    candidate of radius >= ``r_min`` there is surely rejected by the sampler's test
+    (d² < (r + qr)²·below). Conservative: False where the quadtree cannot decide within
+    SATURATION_DEPTH levels or SATURATION_CELLS cells; numba-compatible (``cells``: its stack)."""
+    pad = 1e-9 * (abs(x_lo) + abs(x_span) + abs(y_lo) + abs(y_span) + 1.0)
+    x0 = min(x_lo, x_lo + x_span) - pad
+    x1 = max(x_lo, x_lo + x_span) + pad
+    y0 = min(y_lo, y_lo + y_span) - pad
+    y1 = max(y_lo, y_lo + y_span) + pad
+    if not (x0 <= x1 and y0 <= y1) or nq == 0:  # (NaN bounds)
+        return False
+    shrink = below * (1.0 - SATURATION_SLACK)
+    cells[0, 0], cells[0, 1], cells[0, 2], cells[0, 3], cells[0, 4] = x0, x1, y0, y1, 0.0
+    top = 1
+    visited = 0
+    while top > 0:
+        top -= 1
+        cx0, cx1, cy0, cy1, depth = cells[top, 0], cells[top, 1], cells[top, 2], cells[top, 3], cells[top, 4]
+        visited += 1
+        if visited > SATURATION_CELLS:
+            return False
+        mx = 0.5 * (cx0 + cx1)
+        my = 0.5 * (cy0 + cy1)
+        centre_in = False
+        whole = False
+        for q in range(nq):
+            rad = r_min + qr[q]
+            if not rad > 0.0:
+                continue
+            r2 = rad * rad * shrink
+            fx = max(abs(cx0 - qx[q]), abs(cx1 - qx[q]))  # the farthest corner
+            fy = max(abs(cy0 - qy[q]), abs(cy1 - qy[q]))
+            if fx * fx + fy * fy < r2:
+                whole = True
+                break
+            ex = mx - qx[q]
+            ey = my - qy[q]
+            if ex * ex + ey * ey < r2:
+                centre_in = True
+        if whole:
+            continue
+        if not centre_in or depth >= SATURATION_DEPTH:
+            return False
+        d = depth + 1.0
+        for sx in range(2):
+            for sy in range(2):
+                cells[top, 0] = cx0 if sx == 0 else mx
+                cells[top, 1] = mx if sx == 0 else cx1
+                cells[top, 2] = cy0 if sy == 0 else my
+                cells[top, 3] = my if sy == 0 else cy1
+                cells[top, 4] = d
+                top += 1
+    return True
+
+def _sample_cylinders(u, lanes, drawn, box, keep, count, sizes, min_gap, max_tries, margin, acc, nacc, tries, flags,
+                      checked):
     """Advance the rejection sampler of lanes ``i = lanes[row]`` with ``flags[i] == 0`` over their
     block of candidates ``u[row, :drawn[row]]`` (4 uniforms each: r, h, x, y); numba-compatible.
 
@@ -142,7 +211,17 @@ def _sample_cylinders(u, lanes, drawn, box, keep, count, sizes, min_gap, max_tri
     the accepted (x, y, h/2, r, h), ``nacc``/``tries`` ``(k,)`` the counts so far. Sets ``flags[i]``
     to 1 when the lane is complete (``count[i]`` accepted or ``max_tries`` tries), 2 when a test
     fell within ``margin`` of its threshold (undecided: the caller redraws the lane by the
-    reference loop).
+    reference loop), 3 when the lane is saturated: every point of the candidates' box lies surely
+    inside a disc, so each later candidate is surely rejected and the lane's layout is complete
+    (the caller skips its generator over the remaining tries). ``checked`` ``(k,)``: the accepted
+    count at the lane's last saturation test (−1: none), which is made again only after an
+    acceptance.
+
+    The saturation test is conservative (a quadtree over the box: a cell is covered where one disc,
+    shrunk by a relative :data:`SATURATION_SLACK` and taken at the smallest candidate radius,
+    contains its four corners; a cell whose centre no disc covers proves the box uncovered; past
+    :data:`SATURATION_DEPTH` levels or :data:`SATURATION_CELLS` cells the box counts as uncovered), so
+    it never marks a lane whose next candidate could be accepted.
     """
     r_lo, r_span, h_lo, h_span = sizes
     below, above = 1.0 - margin, 1.0 + margin
@@ -152,6 +231,7 @@ def _sample_cylinders(u, lanes, drawn, box, keep, count, sizes, min_gap, max_tri
     qx = np.empty(npk + acc.shape[1])
     qy = np.empty(npk + acc.shape[1])
     qr = np.empty(npk + acc.shape[1])
+    cells = np.empty((4 * SATURATION_DEPTH + 4, 5))  # the quadtree's stack: x0, x1, y0, y1, depth
     for row in range(u.shape[0]):
         i = lanes[row]
         if flags[i] != 0:
@@ -204,6 +284,10 @@ def _sample_cylinders(u, lanes, drawn, box, keep, count, sizes, min_gap, max_tri
             n_acc += 1
         if flag == 0 and (n_acc >= want or n_try >= max_tries):
             flag = 1
+        if flag == 0 and n_acc > checked[i]:
+            checked[i] = n_acc
+            if _box_saturated(x_lo, x_span, y_lo, y_span, qx, qy, qr, nq, r_lo + min(r_span, 0.0), below, cells):
+                flag = 3
         nacc[i], tries[i], flags[i] = n_acc, n_try, flag
 
 
@@ -261,10 +345,12 @@ def sample_cylinders(rngs: Sequence[np.random.Generator], count, x_lo, x_hi, y_h
     nacc = np.zeros(k, dtype=np.int64)
     tries = np.zeros(k, dtype=np.int64)
     flags = np.where(count <= 0, 1, 0).astype(np.int64)
-    used = np.zeros(k, dtype=np.int64)  # uniforms drawn from each generator so far
+    checked = np.full(k, -1, dtype=np.int64)  # the accepted count at each lane's last saturation test
+    used = [0] * k  # uniforms drawn from each generator so far
     saved = [rng.bit_generator.state if f == 0 else None for rng, f in zip(rngs, flags)]
     first = first_block if count.max(initial=0) < max_tries else max_tries
     buf = np.empty((min(k, LANE_BLOCK), max_tries, 4))
+    rows = buf.reshape(buf.shape[0], -1)  # each lane's candidates as one row of uniforms
     for lo in range(0, k, LANE_BLOCK):  # blocks of lanes: their candidates stay in cache
         block = first
         while True:
@@ -273,20 +359,43 @@ def sample_cylinders(rngs: Sequence[np.random.Generator], count, x_lo, x_hi, y_h
                 break
             want = np.minimum(block, max_tries - tries[todo])
             u = buf[:len(todo), :int(want.max())]
-            for row, i in enumerate(todo.tolist()):
-                w = int(want[row])
-                rngs[i].random(out=buf[row, :w].reshape(-1))
+            for row, (i, w) in enumerate(zip(todo.tolist(), want.tolist())):
+                rngs[i].random(out=rows[row, :4 * w])
                 used[i] += 4 * w
-            kernel(u, todo, want, box, keep, count, sizes, float(min_gap), max_tries, MARGIN, acc, nacc, tries, flags)
+            kernel(u, todo, want, box, keep, count, sizes, float(min_gap), max_tries, MARGIN, acc, nacc, tries, flags,
+                   checked)
             block = min(block * BLOCK_GROWTH, max_tries)
-    for i, rng in enumerate(rngs):
-        if flags[i] == 2:  # undecided within the margin: the reference loop, from the saved state
+    for i, (rng, flag, n_try) in enumerate(zip(rngs, flags.tolist(), tries.tolist())):
+        if flag == 2:  # undecided within the margin: the reference loop, from the saved state
             rng.bit_generator.state = saved[i]
-            rows = reference(rng, i)
-            nacc[i] = len(rows)
-            if rows:
-                acc[i, :len(rows)] = rows
-        elif used[i] > 4 * tries[i]:  # drew candidates the loop does not use: rewind to after the used ones
+            found = reference(rng, i)
+            nacc[i] = len(found)
+            if found:
+                acc[i, :len(found)] = found
+        elif flag == 3:  # saturated: the loop's remaining tries are all rejected; skip them
+            _skip_doubles(rng, 4 * max_tries - used[i], saved[i])
+        elif used[i] > 4 * n_try:  # drew candidates the loop does not use: rewind to after the used ones
             rng.bit_generator.state = saved[i]
-            rng.random(4 * int(tries[i]))
+            rng.random(4 * n_try)
     return acc, nacc
+
+
+#: bit generators whose ``advance(n)`` is n 64-bit draws (one per double), as drawing them leaves it
+_ADVANCE_BY_DRAWS = (np.random.PCG64, np.random.PCG64DXSM)
+
+
+def _skip_doubles(rng: np.random.Generator, n: int, saved: dict):
+    """Leave ``rng`` where drawing ``n`` more doubles would (``saved``: a state of it from before
+    this sampler drew, for its buffered 32-bit half-word, which drawing doubles keeps and
+    ``advance`` clears). PCG64 jumps (``advance``); any other bit generator draws them."""
+    if n <= 0:
+        return
+    bg = rng.bit_generator
+    if type(bg) not in _ADVANCE_BY_DRAWS:
+        rng.random(n)
+        return
+    bg.advance(n)
+    if saved.get("has_uint32"):
+        state = bg.state
+        state["has_uint32"], state["uinteger"] = saved["has_uint32"], saved["uinteger"]
+        bg.state = state

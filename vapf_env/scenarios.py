@@ -236,6 +236,10 @@ def _forest_obstacles(rng: np.random.Generator, count: int, x_range, y_half: flo
 
 
 FOREST_TRIES = 2000  # candidates the rejection loop draws at most
+#: the candidates a batched forest lane draws in its first round (vapf_env.layouts.sample_cylinders;
+#: only the cost depends on it): a forest lane never fits its 8 cylinders, and 72 % of lanes end
+#: saturated, half of those by their 94th try; the others use all 2000 tries
+FOREST_FIRST_BLOCK = 128
 FOREST_RADIUS = (0.3, 0.55)  # [m]
 FOREST_HEIGHT = (2.5, 4.0)  # [m]
 FOREST_COUNT = 8
@@ -272,7 +276,7 @@ def _forest_lanes(rngs, followers=None, count=FOREST_COUNT) -> layouts.Layouts:
         rngs, np.full(k, count), np.full(k, FOREST_X_RANGE[0]), np.full(k, FOREST_X_RANGE[1]), FOREST_HALF_WIDTH,
         np.broadcast_to(np.array(FOREST_KEEP_OUT, dtype=float), (k, 2, 3)), FOREST_MIN_GAP,
         reference=lambda rng, _i: _forest_cylinders(rng, count), r_range=FOREST_RADIUS, h_range=FOREST_HEIGHT,
-        max_tries=FOREST_TRIES, first_block=FOREST_TRIES)  # (a forest lane never fits its 8: it uses every try)
+        max_tries=FOREST_TRIES, first_block=FOREST_FIRST_BLOCK)
     return layouts.Layouts(np.broadcast_to(fol, (k,) + fol.shape).copy(), np.tile(FOREST_START, (k, 1)),
                            *layouts.accepted_arrays(acc, nacc, FOREST_COUNT),
                            layouts.static_paths(np.tile(FOREST_GOAL, (k, 1))))

@@ -186,3 +186,86 @@ def test_corridor_has_slots_for_its_longest_rows():
     for _ in range(8):
         REGISTRY["corridor"].build(rng)
     assert len(REGISTRY["corridor"].build(rng).obstacles) == 26 == REGISTRY["corridor"].max_obstacles
+
+
+def _saturation_tests():
+    """The saturation test in Python and, where numba is installed, compiled."""
+    out = [layouts._box_saturated]
+    try:
+        from vapf_env._numba.resets import box_saturated
+        out.append(box_saturated)
+    except ImportError:
+        pass
+    return out
+
+
+@pytest.mark.parametrize("saturated", _saturation_tests())
+def test_the_saturation_test_proves_only_covered_boxes(saturated):
+    cells = np.empty((4 * layouts.SATURATION_DEPTH + 4, 5))
+    below = 1.0 - layouts.MARGIN
+
+    def sat(discs, box=(0.0, 4.0, 0.0, 2.0), r_min=0.0):
+        d = np.array(discs, dtype=float).reshape(-1, 3)
+        return saturated(*box, d[:, 0].copy(), d[:, 1].copy(), d[:, 2].copy(), len(d), r_min, below, cells)
+
+    assert sat([(2, 1, 2.3)])  # one disc over the whole box (corner distance 2.236)
+    assert not sat([(2, 1, 2.2)])  # the corners stick out
+    assert sat([(2, 1, 2.2)], r_min=0.05)  # ... but not for a candidate of radius 0.05 or more
+    assert sat([(1, 1, 1.5), (3, 1, 1.5)])  # two overlapping discs, the lens inside the box
+    assert not sat([(1, 1, 1.2), (3, 1, 1.2)])  # a gap between them at the box's edges
+    assert not sat([(2, 1, np.nan)]) and not sat([(2, 1, 9.0)], box=(0.0, np.nan, 0.0, 2.0))
+    assert not sat(np.empty((0, 3)))
+    # random disc sets: where it says covered, no point of the box is outside every disc
+    rng = np.random.default_rng(0)
+    proved = 0
+    for _ in range(300):
+        m = int(rng.integers(1, 7))
+        d = np.column_stack([rng.uniform(-1, 5, m), rng.uniform(-1, 3, m), rng.uniform(0.5, 3.0, m)])
+        if not sat(d):
+            continue
+        proved += 1
+        p = rng.uniform((0, 0), (4, 2), (4000, 2))
+        p = np.vstack([p, [(0, 0), (4, 0), (0, 2), (4, 2)]])
+        d2 = ((p[:, None, :] - d[None, :, :2]) ** 2).sum(-1)
+        assert (d2 < d[None, :, 2] ** 2 * below).any(axis=1).all()
+    assert proved > 20
+
+
+def _next_draws(rng):
+    """What a copy of ``rng`` draws next: doubles, then a 32-bit word (a buffered half-word first)."""
+    import copy
+
+    r = copy.deepcopy(rng)
+    return r.random(3).tolist(), int(r.integers(0, 2**31, dtype=np.uint32)), int(r.integers(0, 2**31, dtype=np.uint32))
+
+
+def test_saturated_lanes_skip_their_tries_and_leave_the_generators_as_the_loop_does(monkeypatch):
+    """A forest lane whose box is covered ends saturated: the sampler skips its generator over the
+    remaining tries (PCG64's advance, keeping a buffered 32-bit half-word; other bit generators
+    draw them), and the layout and generator equal the scalar loop's, on both sampler paths."""
+    import vapf_env.scenarios as scenarios
+
+    skipped = []
+    real = layouts._skip_doubles
+    monkeypatch.setattr(layouts, "_skip_doubles", lambda rng, n, saved: (skipped.append(n), real(rng, n, saved)))
+
+    def make():
+        rngs = [np.random.default_rng(s) for s in range(24)] + [np.random.Generator(np.random.MT19937(s)) for s in (1, 2)]
+        for r in rngs[::2]:
+            r.integers(0, 2**31, dtype=np.uint32)  # a buffered half-word in the state
+        return rngs
+
+    keep = np.broadcast_to(np.array(scenarios.FOREST_KEEP_OUT, dtype=float), (26, 2, 3))
+    args = (np.full(26, 8), np.full(26, scenarios.FOREST_X_RANGE[0]), np.full(26, scenarios.FOREST_X_RANGE[1]),
+            scenarios.FOREST_HALF_WIDTH, keep, scenarios.FOREST_MIN_GAP)
+    ref_rngs = make()
+    want = [scenarios._forest_cylinders(r) for r in ref_rngs]
+    for use_numba in (True, False):
+        skipped.clear()
+        rngs = make()
+        acc, nacc = layouts.sample_cylinders(rngs, *args, reference=None, r_range=scenarios.FOREST_RADIUS,
+                                             h_range=scenarios.FOREST_HEIGHT, max_tries=scenarios.FOREST_TRIES,
+                                             first_block=scenarios.FOREST_FIRST_BLOCK, use_numba=use_numba)
+        assert [acc[i, :nacc[i]].tolist() for i in range(26)] == [[list(c) for c in w] for w in want]
+        assert [_next_draws(r) for r in rngs] == [_next_draws(r) for r in ref_rngs]
+        assert len(skipped) >= 10 and all(n > 0 for n in skipped)  # most lanes saturate
