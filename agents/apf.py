@@ -194,8 +194,10 @@ class CompositeVAPF(APFExpert):
     def _stall_trigger(self, state: State, fresh: np.ndarray) -> np.ndarray:
         """The followers' stall-escape triggers ``(B, N)`` bool at ``state``: their stall timers, kept
         here by the local-minima metric's definition (slower than the stall speed while the leader is
-        further than the goal radius from the target; the start state is no sample), reach a multiple
-        of :func:`vapf_env.step.escape_time`. Idempotent: a timer advances once per env step."""
+        further than the goal radius from the target; the start state is no sample) and, beyond it,
+        while a follower is further than :data:`vapf_env.laws.STRAGGLER_RADIUS` r_a from the leader
+        (a straggler left behind a cluster after the leader has arrived), reach a multiple of
+        :func:`vapf_env.step.escape_time`. Idempotent: a timer advances once per env step."""
         c = state.config
         b, n = state.num_envs, state.num_followers
         if self._stall is None or self._stall.shape != (b, n):
@@ -205,7 +207,8 @@ class CompositeVAPF(APFExpert):
             self._escapes = np.where(fresh, 0, self._escapes)
         self._stall, trigger = get_backend().stall_step(
             self._stall, self._stall_step, fresh, state.step, state.vel, state.leader_pos, state.target_pos,
-            dt=c.dt, stall_speed=c.stall_speed, goal_radius=c.goal_radius, escape_time=escape_time(c))
+            dt=c.dt, stall_speed=c.stall_speed, goal_radius=c.goal_radius, escape_time=escape_time(c),
+            pos=state.pos, straggle=laws.STRAGGLER_RADIUS * self.gains_for(state).r_a)
         self._stall_step = state.step.copy()
         return trigger
 

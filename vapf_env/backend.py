@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import contextlib
 import importlib.util
+import math
 import os
 from typing import Iterator
 
@@ -95,9 +96,9 @@ class Backend:
         raise NotImplementedError
 
     def stall_step(self, timer, last, fresh, step, vel, leader_pos, target_pos, *, dt: float, stall_speed: float,
-                   goal_radius: float, escape_time: float):
+                   goal_radius: float, escape_time: float, pos=None, straggle: float = math.inf):
         """:func:`vapf_env.laws.stall_step`: (the followers' stall timers ``(B, N)`` [s], their
-        stall-escape triggers ``(B, N)`` bool)."""
+        stall-escape triggers ``(B, N)`` bool; ``pos`` and ``straggle`` [m]: the straggler test)."""
         raise NotImplementedError
 
     def cluster_leader_field(self, field: ObstacleField, gains, goal):
@@ -406,15 +407,17 @@ class NumbaBackend(Backend):
         return entry
 
     def stall_step(self, timer, last, fresh, step, vel, leader_pos, target_pos, *, dt, stall_speed, goal_radius,
-                   escape_time):
+                   escape_time, pos=None, straggle=math.inf):
         exact = self._nb.exact
         v = _points(vel)
         b, n = v.shape[:2]
+        p = np.empty((b, 0, 3)) if pos is None else exact(pos, (b, n, 3))
         timer_out, trigger = np.empty((b, n)), np.empty((b, n), dtype=bool)
         self._nb.launch(self._laws.stall_step, b, exact(timer, (b, n)), exact(last, (b,), np.int64),
-                        exact(fresh, (b,), bool), exact(step, (b,), np.int64), v, exact(leader_pos, (b, 3)),
+                        exact(fresh, (b,), bool), exact(step, (b,), np.int64), v, p, exact(leader_pos, (b, 3)),
                         exact(target_pos, (b, 3)),
-                        (float(dt), float(stall_speed), float(goal_radius), float(escape_time)), timer_out, trigger)
+                        (float(dt), float(stall_speed), float(goal_radius), float(escape_time), float(straggle)),
+                        timer_out, trigger)
         return timer_out, trigger
 
     def cluster_spacing(self, f: tuple, gains) -> tuple[np.ndarray, np.ndarray]:

@@ -293,11 +293,16 @@ def _escape(memory, in_cluster, trigger):
     return np.where(in_cluster, switched, memory).astype(np.int8), escaped
 
 
-def gate(memory, in_cluster, blocked):
+def gate(memory, in_cluster, blocked, keep_escaped: bool = False):
     """The latch the avoidance law applies ``(B, A, M)`` int8: the memory, but
     :data:`vapf_env.laws.LATCH_PASS` (no rotational term) on the entries of a cluster the agent is in
-    whose way to the goal it no longer blocks."""
+    whose way to the goal it no longer blocks; with ``keep_escaped`` (the followers) not on an entry
+    a stall escape switched (:data:`vapf_env.laws.LATCH_ESCAPED`): a follower stalled where its way
+    looks clear (held in a gap too narrow for it by the members' overlapping repulsion) goes round
+    on the escape's side."""
     clear = in_cluster & ~blocked & (memory != laws.LATCH_NONE)
+    if keep_escaped:
+        clear = clear & ((memory & laws.LATCH_ESCAPED) == 0)
     return np.where(clear, laws.LATCH_PASS, memory).astype(np.int8)
 
 
@@ -403,4 +408,4 @@ def follower_cluster_latch(p, p_l, p_t, v_t, field: laws.ObstacleField, memory, 
     escaped = (own & laws.LATCH_ESCAPED) != 0
     follow = (shared != laws.LATCH_NONE) & ~crosses & ~escaped
     out = np.where(follow, shared, own).astype(np.int8)
-    return gate(out, in_cluster, st.gated), out, switched
+    return gate(out, in_cluster, st.gated, keep_escaped=True), out, switched

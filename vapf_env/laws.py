@@ -17,6 +17,7 @@ that a stall escape set (:func:`escape_latch`), and ``latch & LATCH_CODE`` is th
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import numpy as np
@@ -29,7 +30,7 @@ __all__ = [
     "envelope_axes", "obstacle_field", "clearance", "floor_clearance", "barrier",
     "travel_direction", "horizontal_tangent", "vertical_tangent", "choose_avoidance",
     "update_latch", "avoidance", "leader_control", "formation_feedback", "any_inside", "LAW_MODES", "LATCH_ESCAPED", "LATCH_CODE",
-    "law_options", "escape_trigger", "stall_step", "escape_latch", "LATCH_PASS",
+    "law_options", "escape_trigger", "stall_step", "escape_latch", "LATCH_PASS", "STRAGGLER_RADIUS",
 ]
 
 #: the leader modes :func:`leader_control` runs (an agent leader has no law)
@@ -347,6 +348,12 @@ def _kept_vertical_sign(latch, d, ux, uy, f_des, under):
     return np.where((sigma > 0) & ahead, -sign, sign)
 
 
+#: a follower further than this many formation radii r_a from the leader is a straggler: its stall
+#: timer runs (and its stall escape fires) even where the leader is at the target
+#: (:func:`stall_step`); a formation in keeping range has |d| ≲ 1.4 r_a
+STRAGGLER_RADIUS = 3.0
+
+
 def escape_trigger(timer, dt: float, escape_time: float):
     """Where a stall timer ``(...)`` [s] (the local-minima metric's: time slower than the stall
     speed while the leader is far from the target) has just reached a whole multiple of
@@ -358,20 +365,25 @@ def escape_trigger(timer, dt: float, escape_time: float):
 
 
 def stall_step(timer, last, fresh, step, vel, leader_pos, target_pos, *, dt: float, stall_speed: float,
-               goal_radius: float, escape_time: float):
+               goal_radius: float, escape_time: float, pos=None, straggle: float = math.inf):
     """The followers' stall timers and stall-escape triggers at a state (the local-minima metric's
     definition: slower than ``stall_speed`` [m/s] while the leader is further than ``goal_radius``
     [m] from the target; the start state, step 0, is no sample). ``timer`` ``(B, N)`` [s] the timers
     last computed at env step ``last`` ``(B,)``; ``fresh`` ``(B,)`` bool the lanes whose episode
     changed (their timers restart); ``step`` ``(B,)`` the state's env step, ``vel`` ``(B, N, 3)``,
-    ``leader_pos``, ``target_pos`` ``(B, 3)``. A timer advances by ``dt`` once per env step
-    (idempotent: called again at the same step it returns the same). Returns (timers ``(B, N)``,
-    triggers ``(B, N)`` bool: :func:`escape_trigger` where the step is new)."""
+    ``leader_pos``, ``target_pos`` ``(B, 3)``. Given the followers' ``pos`` ``(B, N, 3)``, a
+    follower further than ``straggle`` [m] from the leader also counts as far (a straggler: left
+    behind an obstacle cluster after the leader has reached the target, which the metric's
+    definition no longer samples). A timer advances by ``dt`` once per env step (idempotent: called
+    again at the same step it returns the same). Returns (timers ``(B, N)``, triggers ``(B, N)``
+    bool: :func:`escape_trigger` where the step is new)."""
     fresh = np.asarray(fresh, dtype=bool)
     stall = np.where(fresh[:, None], 0.0, timer)
     new_step = np.asarray(step) != np.where(fresh, -1, last)
-    far = norm(leader_pos - target_pos) > goal_radius
-    slow = (norm(vel) < stall_speed) & far[:, None] & (np.asarray(step) > 0)[:, None]
+    far = (norm(leader_pos - target_pos) > goal_radius)[:, None]
+    if pos is not None:
+        far = far | (norm(np.asarray(pos) - np.asarray(leader_pos)[:, None, :]) > straggle)
+    slow = (norm(vel) < stall_speed) & far & (np.asarray(step) > 0)[:, None]
     t = np.where(slow, stall + dt, 0.0)
     trigger = escape_trigger(t, dt, escape_time) & new_step[:, None]
     return np.where(new_step[:, None], t, stall), trigger

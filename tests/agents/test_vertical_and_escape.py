@@ -191,6 +191,63 @@ def test_stall_step_backends_agree_and_are_idempotent():
     assert not again_trig.any()
 
 
+def test_a_straggler_runs_its_stall_timer_while_the_leader_is_at_the_target():
+    """laws.stall_step with the followers' positions: a slow follower further than ``straggle`` from
+    the leader counts as stalled even where the leader is within the goal radius of the target (a
+    follower left behind a cluster); one within it, or a moving one, does not; both backends bit for
+    bit, and without positions the metric's definition alone."""
+    b, n, dt = 4, 3, 0.02
+    pl = np.zeros((b, 3))
+    pt = np.zeros((b, 3))  # every leader at its target
+    pt[3] = (5.0, 0.0, 0.0)  # ... but lane 3's
+    pos = np.tile([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]], (b, 1, 1))
+    pos[0, 0] = (5.0, 0.0, 0.0)  # lane 0: follower 0 is 5 m away
+    pos[1, 1] = (0.0, 2.9, 0.0)  # lane 1: follower 1 within 3 m
+    pos[2, 2] = (np.nan, 0.0, 0.0)  # lane 2: a NaN position is no straggler
+    vel = np.zeros((b, n, 3))
+    vel[0, 1] = (1.0, 0.0, 0.0)  # a moving follower
+    timer, last, fresh, step = np.full((b, n), 0.49), np.full(b, 9), np.zeros(b, bool), np.full(b, 10)
+    kw = dict(dt=dt, stall_speed=0.05, goal_radius=0.5, escape_time=0.5)
+    want_t = np.zeros((b, n))
+    want_t[0, 0] = 0.51
+    want_t[3] = 0.51  # the leader far: the metric's definition
+    for name in BACKENDS:
+        with use_backend(name) as be:
+            t, trig = be.stall_step(timer, last, fresh, step, vel, pl, pt, pos=pos, straggle=3.0, **kw)
+            np.testing.assert_allclose(t, want_t)
+            np.testing.assert_array_equal(trig, want_t > 0)
+            t0, _ = be.stall_step(timer, last, fresh, step, vel, pl, pt, **kw)
+            np.testing.assert_allclose(t0, np.where(np.arange(b)[:, None] == 3, 0.51, 0.0) * np.ones(n))
+
+
+def test_an_escaped_follower_is_not_gated_where_its_way_looks_clear():
+    """clusters.gate: an entry the agent's way no longer crosses gets LATCH_PASS (no vortex), but for
+    the followers (``keep_escaped``) not an entry a stall escape switched; the leader's still does."""
+    from vapf_env import clusters
+
+    E = laws.LATCH_ESCAPED
+    memory = np.array([[[laws.LATCH_H_POS, laws.LATCH_H_NEG | E, laws.LATCH_V_POS | E, laws.LATCH_NONE]]], np.int8)
+    in_cluster = np.ones((1, 1, 4), bool)
+    blocked = np.zeros((1, 1, 4), bool)
+    P = laws.LATCH_PASS
+    assert clusters.gate(memory, in_cluster, blocked).tolist() == [[[P, P, P, 0]]]
+    assert clusters.gate(memory, in_cluster, blocked, keep_escaped=True).tolist() == [[[P, memory[0, 0, 1],
+                                                                                         memory[0, 0, 2], 0]]]
+
+
+def test_a_follower_left_behind_after_the_leader_arrived_escapes():
+    """``random`` seed 155: the leader reaches the target while follower 0 is held between two
+    cylinders of a cluster whose gap its way to the leader seems to pass (5 m behind). Its stall
+    timer runs as a straggler's, the escape switches its side, the switched entries are not gated,
+    and it rejoins: the episode succeeds, with no stall event (before: E 1.76 m, no success)."""
+    expert = CompositeVAPF()
+    res, _ = rollout("random", expert, [155])
+    r = res[0]
+    assert r["success"] and r["local_minima"] == 0 and r["collisions"] == 0
+    assert r["formation_error_mean"] < 1.2
+    assert expert.escapes.sum() >= 1 and r["stall_escapes"] == 0  # the straggler's escapes, not the metric's
+
+
 def test_the_leader_escapes_when_its_formation_is_held():
     """The composite leader's escape timer (core.formation_stall_timer): its own stall timer, or,
     where longer, the time every follower has been slow (the shortest follower timer)."""

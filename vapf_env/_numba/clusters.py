@@ -390,7 +390,9 @@ def cluster_latch(p, goal, origin, field, labels_all, memory, shared, trigger, c
                     if sh != _NONE and not crosses and (code & _ESC) == 0:
                         code = sh
                 out[bi, ai, i] = code
-                latch_out[bi, ai, i] = 5 if (gate_c[li] and code != _NONE) else code  # clusters.gate
+                # clusters.gate (keep_escaped for the followers: an escaped entry is not gated)
+                gated = gate_c[li] and code != _NONE and not (use_shared and (code & _ESC) != 0)
+                latch_out[bi, ai, i] = 5 if gated else code
             if has_trigger:
                 switched[bi, ai] = any_escape
 

@@ -435,12 +435,14 @@ def leader_control(pl, vl, pt, vt, field, latch, gains, c, out, latch_out, lanes
 
 
 @jit
-def stall_step(timer, last, fresh, step, vel, pl, pt, c, timer_out, trigger_out, lanes):
+def stall_step(timer, last, fresh, step, vel, pos, pl, pt, c, timer_out, trigger_out, lanes):
     """vapf_env.laws.stall_step on the lanes ``lanes`` (the same operations), ``c`` = (dt,
-    stall_speed, goal_radius, escape_time); writes ``timer_out`` ``(B, N)`` [s] and ``trigger_out``
-    ``(B, N)`` bool."""
-    dt, stall_speed, goal_radius, escape_time = c
+    stall_speed, goal_radius, escape_time, straggle); ``pos`` ``(B, N, 3)`` the followers'
+    positions, or ``(B, 0, 3)`` for none (no straggler test); writes ``timer_out`` ``(B, N)`` [s] and
+    ``trigger_out`` ``(B, N)`` bool."""
+    dt, stall_speed, goal_radius, escape_time, straggle = c
     nn = vel.shape[1]
+    has_pos = pos.shape[1] == nn
     lo, count = span(lanes)
     for lane in range(count):
         bi = lo + lane
@@ -456,7 +458,13 @@ def stall_step(timer, last, fresh, step, vel, pl, pt, c, timer_out, trigger_out,
             vx = vel[bi, n, 0]
             vy = vel[bi, n, 1]
             vz = vel[bi, n, 2]
-            slow = math.sqrt(vx * vx + vy * vy + vz * vz) < stall_speed and far and st > 0
+            far_n = far
+            if has_pos and not far:
+                dx = pos[bi, n, 0] - pl[bi, 0]
+                dy = pos[bi, n, 1] - pl[bi, 1]
+                dz = pos[bi, n, 2] - pl[bi, 2]
+                far_n = math.sqrt(dx * dx + dy * dy + dz * dz) > straggle
+            slow = math.sqrt(vx * vx + vy * vy + vz * vz) < stall_speed and far_n and st > 0
             t = old + dt if slow else 0.0
             if new_step:
                 timer_out[bi, n] = t
