@@ -15,7 +15,10 @@ with a test closer to its threshold than that is redrawn by the scalar reference
 whose candidates' box its discs cover (every later candidate is surely rejected: a forest lane,
 which never fits its 8 cylinders, after a few hundred of its 2000 tries in 72 % of lanes) stops
 drawing there, and its generator is skipped over the remaining tries (``PCG64.advance``), where the
-loop would have drawn them.
+loop would have drawn them. Where every lane's bit generator is numpy's ``PCG64`` and numba is
+installed, one kernel call samples all lanes, each drawing its uniforms from its own PCG64 state
+in the kernel (:func:`vapf_env._numba.resets.sample_cylinders_pcg64`): nothing is drawn to spare,
+copied or rewound.
 """
 
 from __future__ import annotations
@@ -291,14 +294,16 @@ def _sample_cylinders(u, lanes, drawn, box, keep, count, sizes, min_gap, max_tri
         nacc[i], tries[i], flags[i] = n_acc, n_try, flag
 
 
-def _kernel(use_numba: bool) -> Callable:
+def _kernels(use_numba: bool) -> tuple[Callable, Callable | None]:
+    """(the block kernel, the PCG64 kernel or None): compiled where numba is installed and allowed,
+    else the Python block kernel alone."""
     if use_numba and os.environ.get("VAPF_NO_NUMBA", "").strip().lower() not in ("1", "true", "yes"):
         try:
-            from ._numba.resets import sample_cylinders as kernel
-            return kernel
+            from ._numba.resets import sample_cylinders as kernel, sample_cylinders_pcg64
+            return kernel, sample_cylinders_pcg64
         except ImportError:
             pass
-    return _sample_cylinders
+    return _sample_cylinders, None
 
 
 #: lanes sampled together (their candidates, LANE_BLOCK x 8000 doubles for the forest, stay in cache)
@@ -339,16 +344,40 @@ def sample_cylinders(rngs: Sequence[np.random.Generator], count, x_lo, x_hi, y_h
     box = np.stack([x_lo, x_hi - x_lo, np.full(k, -y_half), np.full(k, y_half - (-y_half))], axis=1)
     sizes = (float(r_range[0]), float(r_range[1]) - float(r_range[0]), float(h_range[0]),
              float(h_range[1]) - float(h_range[0]))
-    kernel = _kernel(use_numba)
+    kernel, pcg64_kernel = _kernels(use_numba)
     c = max(int(count.max()) if k else 0, 1)
     acc = np.zeros((k, c, 5))
     nacc = np.zeros(k, dtype=np.int64)
     tries = np.zeros(k, dtype=np.int64)
     flags = np.where(count <= 0, 1, 0).astype(np.int64)
-    checked = np.full(k, -1, dtype=np.int64)  # the accepted count at each lane's last saturation test
-    used = [0] * k  # uniforms drawn from each generator so far
     saved = [rng.bit_generator.state if f == 0 else None for rng, f in zip(rngs, flags)]
     first = first_block if count.max(initial=0) < max_tries else max_tries
+    if pcg64_kernel is not None and k and all(type(rng.bit_generator) is np.random.PCG64 for rng in rngs):
+        # every lane draws in the kernel from its PCG64 state: one call, nothing drawn to spare
+        checks, total, block = [], 0, first
+        while total + block < max_tries:
+            total += block
+            checks.append(total)
+            block *= BLOCK_GROWTH
+        st = np.array([_pcg64_words(s) if s is not None else (0, 0, 0, 1) for s in saved], dtype=np.uint64)
+        pcg64_kernel(st, box, keep, count, sizes, float(min_gap), max_tries, MARGIN, np.array(checks, dtype=np.int64),
+                     acc, nacc, flags)
+        for i, (rng, flag, (hi, lo, _, _)) in enumerate(zip(rngs, flags.tolist(), st.tolist())):
+            if saved[i] is None:
+                continue
+            if flag == 2:  # undecided within the margin: the reference loop, from the saved state
+                rng.bit_generator.state = saved[i]
+                found = reference(rng, i)
+                nacc[i] = len(found)
+                if found:
+                    acc[i, :len(found)] = found
+            else:
+                state = saved[i]
+                state["state"]["state"] = (hi << 64) | lo
+                rng.bit_generator.state = state
+        return acc, nacc
+    checked = np.full(k, -1, dtype=np.int64)  # the accepted count at each lane's last saturation test
+    used = [0] * k  # uniforms drawn from each generator so far
     buf = np.empty((min(k, LANE_BLOCK), max_tries, 4))
     rows = buf.reshape(buf.shape[0], -1)  # each lane's candidates as one row of uniforms
     for lo in range(0, k, LANE_BLOCK):  # blocks of lanes: their candidates stay in cache
@@ -378,6 +407,12 @@ def sample_cylinders(rngs: Sequence[np.random.Generator], count, x_lo, x_hi, y_h
             rng.bit_generator.state = saved[i]
             rng.random(4 * n_try)
     return acc, nacc
+
+
+def _pcg64_words(state: dict) -> tuple[int, int, int, int]:
+    """A PCG64 state dict's 128-bit state and increment as (state hi, state lo, inc hi, inc lo)."""
+    s, inc = state["state"]["state"], state["state"]["inc"]
+    return s >> 64, s & 0xFFFFFFFFFFFFFFFF, inc >> 64, inc & 0xFFFFFFFFFFFFFFFF
 
 
 #: bit generators whose ``advance(n)`` is n 64-bit draws (one per double), as drawing them leaves it

@@ -269,3 +269,47 @@ def test_saturated_lanes_skip_their_tries_and_leave_the_generators_as_the_loop_d
         assert [acc[i, :nacc[i]].tolist() for i in range(26)] == [[list(c) for c in w] for w in want]
         assert [_next_draws(r) for r in rngs] == [_next_draws(r) for r in ref_rngs]
         assert len(skipped) >= 10 and all(n > 0 for n in skipped)  # most lanes saturate
+
+
+def _pcg64_kernels():
+    return pytest.importorskip("vapf_env._numba.resets")
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2**63 + 5, 12345678901234567890])
+def test_the_kernels_pcg64_draws_and_jumps_as_numpy(seed):
+    """The PCG64 of the sampler's kernel (numpy's pcg64.h: 128-bit LCG, XSL-RR output, one step per
+    double) draws what ``Generator.random`` draws, and jumps as ``PCG64.advance``."""
+    resets = _pcg64_kernels()
+    rng = np.random.default_rng(seed)
+    rng.random(3)
+    st = np.array(layouts._pcg64_words(rng.bit_generator.state), dtype=np.uint64)
+    out = np.empty(5000)
+    resets.pcg64_doubles(st, out)
+    assert np.array_equal(out, rng.random(5000))
+    for delta in (0, 1, 7, 8000, 2**40 + 3):
+        resets.pcg64_advance(st, delta)
+        rng.bit_generator.advance(delta)
+        assert layouts._pcg64_words(rng.bit_generator.state) == tuple(int(w) for w in st)
+    resets.pcg64_doubles(st, out[:10])
+    assert np.array_equal(out[:10], rng.random(10))
+
+
+@pytest.mark.parametrize("name", ["forest", "random", "hexagon9"])
+def test_the_pcg64_sampler_equals_the_block_sampler(monkeypatch, name):
+    """The kernel that draws from each lane's PCG64 itself gives the layouts and leaves the
+    generators (a buffered 32-bit half-word included) as the block sampler, over two episodes."""
+    _pcg64_kernels()
+    src = REGISTRY[name]
+
+    def lanes(kernels):
+        monkeypatch.setattr(layouts, "_kernels", kernels)
+        rngs = [np.random.default_rng(s) for s in range(40)]
+        for r in rngs[::3]:
+            r.integers(0, 2**31, dtype=np.uint32)
+        out = [src.lanes(rngs), src.lanes(rngs)]
+        return out, [_next_draws(r) for r in rngs]
+
+    real = layouts._kernels
+    want, want_next = lanes(lambda use_numba: (real(use_numba)[0], None))
+    got, got_next = lanes(real)
+    assert all(_equal(a, b) for a, b in zip(got, want)) and got_next == want_next
