@@ -21,6 +21,14 @@ def backend(request):
     that hold a backend equal to the numpy reference."""
     return resolve(request.param)
 
+
+@pytest.fixture(params=[name for name in available_backends() if name != "numpy"])
+def fast_backend(request):
+    """Each backend but the numpy reference (numba where it is installed; none: the test is
+    skipped), for the costly tests that compare a whole rollout with the reference's (against
+    itself they would only repeat it)."""
+    return resolve(request.param)
+
 import pytest
 
 

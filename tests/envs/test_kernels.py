@@ -398,7 +398,7 @@ def test_inside_any_kernel_equals_numpy(backend):
 
 @pytest.mark.parametrize("scenario,steps,expert", [("forest", 60, "composite"), ("pocket", 400, "composite"),
                                                    ("random", 800, "composite"), ("wall", 500, "composite")])
-def test_core_rollout_numba_equals_numpy(scenario, steps, expert, backend):
+def test_core_rollout_numba_equals_numpy(scenario, steps, expert, fast_backend):
     """A whole core + expert rollout with the backend equals the numpy one to rounding (on `random`
     seeds 358, 482, 366 and 244 through the stall escapes of the followers and the leader; in a pocket
     and at a wall through the cluster sense and the leader's aim)."""
@@ -421,7 +421,7 @@ def test_core_rollout_numba_equals_numpy(scenario, steps, expert, backend):
                             core.state.leader_latch.copy()))
         return out, core.metrics.result()
 
-    a, ma = run(backend)
+    a, ma = run(fast_backend)
     b, mb = run("numpy")
     for (p1, r1, l1, ll1), (p2, r2, l2, ll2) in zip(a, b):
         np.testing.assert_allclose(p1, p2, rtol=1e-9, atol=1e-9)
@@ -702,7 +702,7 @@ def test_observation_kernels_equal_numpy_bit_for_bit(scenario, k, backend):
 
 @pytest.mark.parametrize("scenario,leader", [("forest", "composite"), ("random", "conventional"), ("paper", "rigid"),
                                              ("paper", "agent"), ("wall", "composite")])
-def test_fused_core_step_equals_numpy(scenario, leader, backend):
+def test_fused_core_step_equals_numpy(scenario, leader, fast_backend):
     """FormationCore.step on the backend (the numba one fuses it into two kernels) equals the numpy
     reference step: rewards, flags, aircraft values and the episode metrics, through collisions
     and resets."""
@@ -726,7 +726,7 @@ def test_fused_core_step_equals_numpy(scenario, leader, backend):
                 core.reset(mask=done)
         return out
 
-    got, want = run(backend), run("numpy")
+    got, want = run(fast_backend), run("numpy")
     assert len(got) == len(want)
     for g, w in zip(got, want):
         if isinstance(g, list):
