@@ -348,34 +348,49 @@ def sample_cylinders(rngs: Sequence[np.random.Generator], count, x_lo, x_hi, y_h
     c = max(int(count.max()) if k else 0, 1)
     acc = np.zeros((k, c, 5))
     nacc = np.zeros(k, dtype=np.int64)
-    tries = np.zeros(k, dtype=np.int64)
     flags = np.where(count <= 0, 1, 0).astype(np.int64)
     saved = [rng.bit_generator.state if f == 0 else None for rng, f in zip(rngs, flags)]
     first = first_block if count.max(initial=0) < max_tries else max_tries
+    args = (box, keep, count, sizes, float(min_gap), max_tries)
     if pcg64_kernel is not None and k and all(type(rng.bit_generator) is np.random.PCG64 for rng in rngs):
-        # every lane draws in the kernel from its PCG64 state: one call, nothing drawn to spare
-        checks, total, block = [], 0, first
-        while total + block < max_tries:
-            total += block
-            checks.append(total)
-            block *= BLOCK_GROWTH
-        st = np.array([_pcg64_words(s) if s is not None else (0, 0, 0, 1) for s in saved], dtype=np.uint64)
-        pcg64_kernel(st, box, keep, count, sizes, float(min_gap), max_tries, MARGIN, np.array(checks, dtype=np.int64),
-                     acc, nacc, flags)
-        for i, (rng, flag, (hi, lo, _, _)) in enumerate(zip(rngs, flags.tolist(), st.tolist())):
-            if saved[i] is None:
-                continue
-            if flag == 2:  # undecided within the margin: the reference loop, from the saved state
-                rng.bit_generator.state = saved[i]
-                found = reference(rng, i)
-                nacc[i] = len(found)
-                if found:
-                    acc[i, :len(found)] = found
-            else:
-                state = saved[i]
-                state["state"]["state"] = (hi << 64) | lo
-                rng.bit_generator.state = state
-        return acc, nacc
+        _sample_in_kernel(pcg64_kernel, rngs, saved, first, args, acc, nacc, flags)
+    else:
+        _sample_blocks(kernel, rngs, saved, first, args, acc, nacc, flags)
+    for i, (rng, flag) in enumerate(zip(rngs, flags.tolist())):
+        if flag == 2:  # undecided within the margin: the reference loop, from the saved state
+            rng.bit_generator.state = saved[i]
+            found = reference(rng, i)
+            nacc[i] = len(found)
+            if found:
+                acc[i, :len(found)] = found
+    return acc, nacc
+
+
+def _sample_in_kernel(kernel, rngs, saved, first, args, acc, nacc, flags):
+    """:func:`sample_cylinders` by one call of the PCG64 kernel: each lane draws from its own
+    generator's state in the kernel (nothing drawn to spare), which is written back to it (but
+    for lanes flagged undecided, which the caller redraws)."""
+    max_tries = args[-1]
+    checks, total, block = [], 0, first  # the rounds' ends (where the block sampler tests saturation)
+    while total + block < max_tries:
+        total += block
+        checks.append(total)
+        block *= BLOCK_GROWTH
+    st = np.array([_pcg64_words(s) if s is not None else (0, 0, 0, 1) for s in saved], dtype=np.uint64)
+    kernel(st, *args, MARGIN, np.array(checks, dtype=np.int64), acc, nacc, flags)
+    for rng, state, flag, (hi, lo, _, _) in zip(rngs, saved, flags.tolist(), st.tolist()):
+        if state is not None and flag != 2:
+            state["state"]["state"] = (hi << 64) | lo  # (the saved dict, a copy, keeps its half-word)
+            rng.bit_generator.state = state
+
+
+def _sample_blocks(kernel, rngs, saved, first, args, acc, nacc, flags):
+    """:func:`sample_cylinders` by rounds of candidate blocks drawn from the generators (any bit
+    generator): each lane's generator is left after the tries it used (rewound where a block drew
+    more, skipped ahead where the lane saturated), but for lanes flagged undecided."""
+    box, keep, count, sizes, min_gap, max_tries = args
+    k = len(rngs)
+    tries = np.zeros(k, dtype=np.int64)
     checked = np.full(k, -1, dtype=np.int64)  # the accepted count at each lane's last saturation test
     used = [0] * k  # uniforms drawn from each generator so far
     buf = np.empty((min(k, LANE_BLOCK), max_tries, 4))
@@ -391,22 +406,15 @@ def sample_cylinders(rngs: Sequence[np.random.Generator], count, x_lo, x_hi, y_h
             for row, (i, w) in enumerate(zip(todo.tolist(), want.tolist())):
                 rngs[i].random(out=rows[row, :4 * w])
                 used[i] += 4 * w
-            kernel(u, todo, want, box, keep, count, sizes, float(min_gap), max_tries, MARGIN, acc, nacc, tries, flags,
+            kernel(u, todo, want, box, keep, count, sizes, min_gap, max_tries, MARGIN, acc, nacc, tries, flags,
                    checked)
             block = min(block * BLOCK_GROWTH, max_tries)
     for i, (rng, flag, n_try) in enumerate(zip(rngs, flags.tolist(), tries.tolist())):
-        if flag == 2:  # undecided within the margin: the reference loop, from the saved state
-            rng.bit_generator.state = saved[i]
-            found = reference(rng, i)
-            nacc[i] = len(found)
-            if found:
-                acc[i, :len(found)] = found
-        elif flag == 3:  # saturated: the loop's remaining tries are all rejected; skip them
+        if flag == 3:  # saturated: the loop's remaining tries are all rejected; skip them
             _skip_doubles(rng, 4 * max_tries - used[i], saved[i])
-        elif used[i] > 4 * n_try:  # drew candidates the loop does not use: rewind to after the used ones
+        elif flag != 2 and used[i] > 4 * n_try:  # drew candidates the loop does not use: rewind
             rng.bit_generator.state = saved[i]
             rng.random(4 * n_try)
-    return acc, nacc
 
 
 def _pcg64_words(state: dict) -> tuple[int, int, int, int]:
