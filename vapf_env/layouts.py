@@ -148,6 +148,38 @@ SATURATION_DEPTH = 12
 SATURATION_CELLS = 512
 
 
+def _candidate(x, y, r, qx, qy, qr, nq, below, above):
+    """The tests of a candidate cylinder at (x, y) of radius r against the discs (qx, qy) of radius
+    qr ``[:nq]``: (how many reject it surely, how many reject it or lie within the margin). The
+    reference rejects where any distance is below r + qr; each test is decided branch-free, on
+    squares, as surely below (d² < t²·below), surely not (d² > t²·above) or undecided; numba-compatible."""
+    sure = 0
+    near = 0
+    for q in range(nq):
+        dx = x - qx[q]
+        dy = y - qy[q]
+        thr = r + qr[q]
+        d2 = dx * dx + dy * dy
+        t2 = thr * thr
+        sure += d2 < t2 * below
+        near += d2 <= t2 * above
+    return sure, near
+
+
+def _accept(acc, i, n_acc, x, y, r, h, qx, qy, qr, nq, min_gap):
+    """Lane ``i``'s cylinder number ``n_acc`` at (x, y), radius r, height h into ``acc`` as
+    (x, y, h/2, r, h), and its disc (radius r + min_gap) as the ``nq``-th the next candidates are
+    tested against; numba-compatible."""
+    acc[i, n_acc, 0] = x
+    acc[i, n_acc, 1] = y
+    acc[i, n_acc, 2] = h / 2
+    acc[i, n_acc, 3] = r
+    acc[i, n_acc, 4] = h
+    qx[nq] = x
+    qy[nq] = y
+    qr[nq] = r + min_gap
+
+
 def _box_saturated(x_lo, x_span, y_lo, y_span, qx, qy, qr, nq, r_min, below, cells):
     """True only where every point of the box [x_lo, x_lo + x_span] × [y_lo, y_lo + y_span] lies
     inside one of the discs (qx, qy) of radius (r_min + qr)·√below shrunk by SATURATION_SLACK: a
@@ -257,32 +289,13 @@ def _sample_cylinders(u, lanes, drawn, box, keep, count, sizes, min_gap, max_tri
             r = r_lo + r_span * u[row, t, 0]
             x = x_lo + x_span * u[row, t, 2]
             y = y_lo + y_span * u[row, t, 3]
-            # the reference rejects where any test is "<": each is decided branch-free as surely
-            # below (rejected), surely not, or within the margin (undecided)
-            sure = 0
-            near = 0
-            for q in range(nq):
-                dx = x - qx[q]
-                dy = y - qy[q]
-                thr = r + qr[q]
-                d2 = dx * dx + dy * dy
-                t2 = thr * thr
-                sure += d2 < t2 * below
-                near += d2 <= t2 * above
+            sure, near = _candidate(x, y, r, qx, qy, qr, nq, below, above)
             if sure:
                 continue
             if near:
                 flag = 2
                 break
-            h = h_lo + h_span * u[row, t, 1]
-            acc[i, n_acc, 0] = x
-            acc[i, n_acc, 1] = y
-            acc[i, n_acc, 2] = h / 2
-            acc[i, n_acc, 3] = r
-            acc[i, n_acc, 4] = h
-            qx[nq] = x
-            qy[nq] = y
-            qr[nq] = r + min_gap
+            _accept(acc, i, n_acc, x, y, r, h_lo + h_span * u[row, t, 1], qx, qy, qr, nq, min_gap)
             nq += 1
             n_acc += 1
         if flag == 0 and (n_acc >= want or n_try >= max_tries):

@@ -29,13 +29,16 @@ from .. import layouts
 __all__ = ["sample_cylinders", "box_saturated", "sample_cylinders_pcg64", "pcg64_doubles", "pcg64_advance"]
 
 box_saturated = jit(layouts._box_saturated)
+_candidate = jit_inline(layouts._candidate)
+_accept = jit_inline(layouts._accept)
 
 
 def _with_compiled_helpers(fn):
     """``fn`` with the helpers it calls bound to their compiled forms (a compiled kernel can call
     only compiled functions; the Python original keeps calling the Python ones)."""
-    return types.FunctionType(fn.__code__, {**fn.__globals__, "_box_saturated": box_saturated}, fn.__name__,
-                              fn.__defaults__, fn.__closure__)
+    helpers = {"_box_saturated": box_saturated, "_candidate": _candidate, "_accept": _accept}
+    return types.FunctionType(fn.__code__, {**fn.__globals__, **helpers}, fn.__name__, fn.__defaults__,
+                              fn.__closure__)
 
 
 sample_cylinders = jit(_with_compiled_helpers(layouts._sample_cylinders))
@@ -165,29 +168,12 @@ def sample_cylinders_pcg64(st, box, keep, count, sizes, min_gap, max_tries, marg
             r = r_lo + r_span * u0
             x = x_lo + x_span * u2
             y = y_lo + y_span * u3
-            sure = 0
-            near = 0
-            for q in range(nq):
-                dx = x - qx[q]
-                dy = y - qy[q]
-                thr = r + qr[q]
-                d2 = dx * dx + dy * dy
-                t2 = thr * thr
-                sure += d2 < t2 * below
-                near += d2 <= t2 * above
+            sure, near = _candidate(x, y, r, qx, qy, qr, nq, below, above)
             if sure == 0:
                 if near:
                     flag = 2
                     break
-                h = h_lo + h_span * u1
-                acc[i, n_acc, 0] = x
-                acc[i, n_acc, 1] = y
-                acc[i, n_acc, 2] = h / 2
-                acc[i, n_acc, 3] = r
-                acc[i, n_acc, 4] = h
-                qx[nq] = x
-                qy[nq] = y
-                qr[nq] = r + min_gap
+                _accept(acc, i, n_acc, x, y, r, h_lo + h_span * u1, qx, qy, qr, nq, min_gap)
                 nq += 1
                 n_acc += 1
             if c < checks.shape[0] and n_try == checks[c]:
