@@ -411,6 +411,7 @@ class NumbaBackend(Backend):
         exact = self._nb.exact
         v = _points(vel)
         b, n = v.shape[:2]
+        pos = laws.straggler_args(pos, straggle, (b, n, 3))
         p = np.empty((b, 0, 3)) if pos is None else exact(pos, (b, n, 3))
         timer_out, trigger = np.empty((b, n)), np.empty((b, n), dtype=bool)
         self._nb.launch(self._laws.stall_step, b, exact(timer, (b, n)), exact(last, (b,), np.int64),

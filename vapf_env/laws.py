@@ -364,6 +364,21 @@ def escape_trigger(timer, dt: float, escape_time: float):
     return (now >= 1) & (now > before)
 
 
+def straggler_args(pos, straggle: float, shape: tuple):
+    """``pos`` as a float array of the followers' ``shape`` ``(B, N, 3)`` (None stays None), checked
+    with the straggler radius ``straggle`` [m] (a number >= 0, inf for none) for :func:`stall_step`:
+    a ValueError names what is wrong."""
+    if isinstance(straggle, bool) or not isinstance(straggle, (int, float, np.integer, np.floating)) \
+            or not straggle >= 0:
+        raise ValueError(f"stall_step: straggle must be a radius >= 0 [m] (inf: none), got {straggle!r}")
+    if pos is None:
+        return None
+    pos = np.asarray(pos, dtype=float)
+    if pos.shape != tuple(shape):
+        raise ValueError(f"stall_step: pos must have the velocities' shape {tuple(shape)}, got {pos.shape}")
+    return pos
+
+
 def stall_step(timer, last, fresh, step, vel, leader_pos, target_pos, *, dt: float, stall_speed: float,
                goal_radius: float, escape_time: float, pos=None, straggle: float = math.inf):
     """The followers' stall timers and stall-escape triggers at a state (the local-minima metric's
@@ -377,12 +392,13 @@ def stall_step(timer, last, fresh, step, vel, leader_pos, target_pos, *, dt: flo
     definition no longer samples). A timer advances by ``dt`` once per env step (idempotent: called
     again at the same step it returns the same). Returns (timers ``(B, N)``, triggers ``(B, N)``
     bool: :func:`escape_trigger` where the step is new)."""
+    pos = straggler_args(pos, straggle, np.shape(vel))
     fresh = np.asarray(fresh, dtype=bool)
     stall = np.where(fresh[:, None], 0.0, timer)
     new_step = np.asarray(step) != np.where(fresh, -1, last)
     far = (norm(leader_pos - target_pos) > goal_radius)[:, None]
     if pos is not None:
-        far = far | (norm(np.asarray(pos) - np.asarray(leader_pos)[:, None, :]) > straggle)
+        far = far | (norm(pos - np.asarray(leader_pos)[:, None, :]) > straggle)
     slow = (norm(vel) < stall_speed) & far & (np.asarray(step) > 0)[:, None]
     t = np.where(slow, stall + dt, 0.0)
     trigger = escape_trigger(t, dt, escape_time) & new_step[:, None]

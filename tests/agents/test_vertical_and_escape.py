@@ -220,6 +220,22 @@ def test_a_straggler_runs_its_stall_timer_while_the_leader_is_at_the_target():
             np.testing.assert_allclose(t0, np.where(np.arange(b)[:, None] == 3, 0.51, 0.0) * np.ones(n))
 
 
+def test_the_straggler_arguments_are_checked_by_name():
+    b, n = 2, 3
+    args = (np.zeros((b, n)), np.zeros(b, np.int64), np.zeros(b, bool), np.ones(b, np.int64), np.zeros((b, n, 3)),
+            np.zeros((b, 3)), np.zeros((b, 3)))
+    kw = dict(dt=0.02, stall_speed=0.05, goal_radius=0.5, escape_time=0.5)
+    for name in BACKENDS:
+        with use_backend(name) as be:
+            with pytest.raises(ValueError, match=r"pos must have the velocities' shape \(2, 3, 3\), got \(2, 3\)"):
+                be.stall_step(*args, pos=np.zeros((b, n)), straggle=3.0, **kw)
+            for bad in (float("nan"), -1.0, "3", True):
+                with pytest.raises(ValueError, match="straggle must be a radius >= 0"):
+                    be.stall_step(*args, pos=np.zeros((b, n, 3)), straggle=bad, **kw)
+            t, _ = be.stall_step(*args, pos=np.zeros((b, n, 3)), straggle=float("inf"), **kw)
+            assert not t.any()
+
+
 def test_an_escaped_follower_is_not_gated_where_its_way_looks_clear():
     """clusters.gate: an entry the agent's way no longer crosses gets LATCH_PASS (no vortex), but for
     the followers (``keep_escaped``) not an entry a stall escape switched; the leader's still does."""
