@@ -342,8 +342,10 @@ def sample_cylinders(rngs: Sequence[np.random.Generator], count, x_lo, x_hi, y_h
             min_gap [m] between surfaces; r_range, h_range [m]: radius and height ranges.
         reference: ``reference(rng, lane) -> list[(cx, cy, cz, r, h)]``, the scalar loop for one
             lane (used for a lane whose test is undecided within :data:`MARGIN`).
-        first_block: tries drawn for a lane in its first round (None: :data:`FIRST_BLOCK`; the
-            result is the same for any, only the cost differs).
+        first_block: tries in a lane's first round (None: :data:`FIRST_BLOCK`), then
+            :data:`BLOCK_GROWTH` times as many each round: the block sampler draws a round's
+            candidates at once, and both samplers test saturation at the rounds' ends (the result
+            is the same for any, only the cost differs).
     Returns: ``acc`` ``(k, C, 5)``: per lane the accepted ``(cx, cy, cz, r, h)`` in acceptance
     order (C = max count), and ``nacc`` ``(k,)`` how many.
     """
