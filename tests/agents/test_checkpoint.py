@@ -189,9 +189,11 @@ def test_atomic_write_keeps_the_old_file_when_the_rename_fails(tmp_path, monkeyp
 
 
 def test_a_checkpoint_from_before_the_formation_feedback_needs_an_env_without_it():
-    """The shipped model was trained before 0.6 (its gains have no k_f): it is read as trained with
-    k_f = 0, says so in ``env_overrides``, and a default env (k_f = 3) is refused naming k_f."""
-    policy = ResidualPolicy.load(SHIPPED)
+    """A model trained before 0.6 (tests/agents/data/shipped_v0.2: its gains have no k_f) is read
+    as trained with k_f = 0, says so in ``env_overrides``, and a default env (k_f = 3) is refused
+    naming k_f. The shipped model (trained on 0.6.1) runs in the default env."""
+    assert ResidualPolicy.load(SHIPPED).env_overrides == {"leader": "composite"}
+    policy = ResidualPolicy.load(Path(__file__).parent / "data" / "shipped_v0.2" / "residual_ppo.zip")
     assert policy.env_overrides == {"leader": "composite", "k_f": 0.0}
     fresh = vapf_env.FormationCore("paper", num_envs=1, leader=policy.leader_mode)
     fresh.reset(seed=0)

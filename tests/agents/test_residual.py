@@ -233,15 +233,15 @@ def test_shipped_model_loads_and_completes_an_episode():
 @pytest.mark.skipif(not SHIPPED.exists(), reason="models/residual_ppo.zip not trained yet")
 def test_shipped_model_beats_the_expert_on_paper_and_forest_and_matches_its_config():
     """The shipped residual's target rows (docs/residual-learning.md): on ``paper`` and on forest seeds 0-19 the shipped residual's mean
-    E is at least 30 % below the composite's it was trained on (0.5's, in the env it was trained in), with no collision, no local minimum, every episode a
+    E is at least 30 % below the composite's it was trained on (0.6.1's, in the default env), with no collision, no local minimum, every episode a
     success and the path within +3 %; and it is the per-drone residual faded by the formation's
     clearance that its config.json says."""
     from train.eval import rollout
 
     policy = ResidualPolicy.load(SHIPPED)
     assert policy.residual == ResidualConfig(scale=0.8, gate=1.5, fade="formation") == ResidualConfig()
-    trained_on = {k: v for k, v in policy.env_overrides.items() if k != "leader"}  # (0.5's expert: k_f = 0)
-    assert trained_on == {"k_f": 0.0}
+    trained_on = {k: v for k, v in policy.env_overrides.items() if k != "leader"}  # (0.6.1's default env)
+    assert trained_on == {}
     for scenario, seeds in (("paper", [0]), ("forest", list(range(20)))):
         comp, _ = rollout(scenario, CompositeVAPF(), seeds, **trained_on)
         res, _ = rollout(scenario, policy, seeds)

@@ -138,11 +138,23 @@ def test_a_policy_that_fails_on_one_scenario_loses_nothing_else(tmp_path, capsys
     cap = capsys.readouterr()
     assert rc == 2
     assert "scenario paper" in cap.out and "scenario hexagon9" in cap.out  # hexagon9's composite row
-    assert f"residual:{shipped} runs in its checkpoint's env: k_f=0.0" in cap.out  # (0.5's env: no feedback)
+    assert f"residual:{shipped} runs in its checkpoint's env" not in cap.out  # (trained in the default env)
     assert "hexagon9 / residual" in cap.err and "observation shape" in cap.err
     recs = json.loads(out.read_text())
     assert sorted((r["scenario"], r["policy"].split(":")[0]) for r in recs) == [
         ("hexagon9", "composite"), ("paper", "composite"), ("paper", "residual")]
+
+
+def test_a_checkpoint_from_before_the_feedback_is_scored_in_its_own_env_and_says_so(capsys):
+    """The model shipped until 0.4 (tests/agents/data/shipped_v0.2, gains without k_f): vapf-eval
+    builds its env with k_f = 0 and prints so."""
+    from pathlib import Path
+
+    pytest.importorskip("stable_baselines3")
+    legacy = Path(__file__).resolve().parents[1] / "agents" / "data" / "shipped_v0.2" / "residual_ppo.zip"
+    assert main(["--scenario", "paper", "--policy", f"residual:{legacy}", "--seeds", "0", "--no-progress",
+                 "--env", "horizon=1.0"]) == 0
+    assert f"residual:{legacy} runs in its checkpoint's env: k_f=0.0" in capsys.readouterr().out
 
 
 def test_a_failing_figure_loses_no_results(tmp_path, capsys, monkeypatch):
