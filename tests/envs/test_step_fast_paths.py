@@ -85,6 +85,7 @@ def _fresh_field(state, inflate):
                                inflate=inflate)
 
 
+@pytest.mark.slow_on_numpy
 @pytest.mark.parametrize("scenario,b,kw", CASES)
 def test_core_fast_paths_equal_the_generic_paths(scenario, b, kw, backend):
     fast, slow = _twin_cores(scenario, b, kw, backend, seed=5)
@@ -253,6 +254,7 @@ def test_action_fast_path_edge_cases():
     assert all(np.array_equal(v, np.full(3, 0.5, np.float32)) for v in acts.values())
 
 
+@pytest.mark.slow_on_numpy
 @pytest.mark.parametrize("scenario,b,kw", CASES + [("hexagon9", 1, {}), ("paper", 1, {"leader": "agent"}),
                                                    ("paper", 300, {})])
 def test_step_observe_equals_step_then_observe(scenario, b, kw, backend):
