@@ -674,6 +674,17 @@ DEFAULT = _from_environment()
 _current: dict[str, Backend | None] = {"backend": None}
 
 
+def kernels_compile_first() -> bool:
+    """Whether this process will compile the numba kernels before its first steps: the
+    process-wide backend is numba and numba's cache holds no kernels of the installed sources (the
+    first run after an install or an update: about a minute on 2 cores; later runs load them)."""
+    if (_current["backend"].name if _current["backend"] is not None else DEFAULT) != "numba":
+        return False
+    from . import _numba
+
+    return _numba.CACHE_WARM is False
+
+
 def get_backend() -> Backend:
     """The process-wide backend (:data:`DEFAULT` unless :func:`set_backend` changed it)."""
     b = _current["backend"]

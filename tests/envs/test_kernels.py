@@ -1100,6 +1100,24 @@ def test_a_changed_kernel_source_drops_the_whole_numba_cache(tmp_path):
     assert nb.drop_stale_cache(src, cache) and not (cache / "b.g-3.py311.nbi").exists()
 
 
+def test_the_cache_is_warm_only_with_kernels_of_the_current_sources(tmp_path):
+    """vapf_env._numba.cache_is_warm (vapf-eval announces a cold cache): False without a stamp,
+    without a cached kernel, or after a source changed; True with both for the current sources."""
+    nb = pytest.importorskip("vapf_env._numba")
+    src, cache = tmp_path / "src", tmp_path / "src" / "__pycache__"
+    src.mkdir()
+    (src / "a.py").write_text("x = 1\n")
+    assert not nb.cache_is_warm(src, cache)  # no cache folder
+    nb.drop_stale_cache(src, cache)  # writes the stamp
+    assert not nb.cache_is_warm(src, cache)  # a stamp, no kernel yet
+    (cache / "a.f-1.py311.nbi").write_text("cached")
+    assert nb.cache_is_warm(src, cache)
+    (src / "a.py").write_text("x = 2\n")
+    assert not nb.cache_is_warm(src, cache)
+    nb.drop_stale_cache(src, cache)
+    assert not nb.cache_is_warm(src, cache)  # the stale kernel went with the new stamp
+
+
 @pytest.mark.parametrize("hold", [True, False])
 def test_escape_timer_equals_its_reference(hold, backend):
     """Backend.escape_timer (the numba kernel) equals vapf_env.step.escape_timer bit for bit: the

@@ -38,6 +38,23 @@ def test_main_json_and_plot(tmp_path, capsys):
     assert len(pngs) == 2 and all(p.startswith("collinear_") for p in pngs)
 
 
+@pytest.mark.parametrize("cold", [True, False])
+def test_a_cold_kernel_cache_is_announced(cold, monkeypatch, capsys):
+    """The first run after an install compiles the numba kernels (about a minute, with the progress
+    bar at 0 %): vapf-eval says so on stderr; with the kernels cached it does not."""
+    nb = pytest.importorskip("vapf_env._numba")
+    from vapf_env import backend
+
+    monkeypatch.setattr(nb, "CACHE_WARM", not cold)
+    with backend.use_backend("numba"):
+        assert backend.kernels_compile_first() is cold
+        assert main(["--scenario", "collinear", "--policy", "composite", "--seeds", "0", "--no-progress"]) == 0
+    with backend.use_backend("numpy"):
+        assert not backend.kernels_compile_first()  # the numpy backend compiles nothing
+    err = capsys.readouterr().err
+    assert ("compiling the numba kernels" in err) is cold
+
+
 @pytest.mark.parametrize("args, word", [
     (["--policy", "nope"], "valid policies"),
     (["--scenario", "nowhere"], "built-in scenarios"),

@@ -100,7 +100,26 @@ def drop_stale_cache(source_dir: Path, cache_dir: Path) -> bool:
         return False
 
 
+def cache_is_warm(source_dir: Path, cache_dir: Path) -> bool:
+    """Whether ``cache_dir`` holds kernels compiled from ``source_dir``'s current sources: the stamp
+    :func:`drop_stale_cache` writes matches them and a cached kernel is there. False: the kernels
+    compile when first called (the first run after an install or an update)."""
+    digest = hashlib.sha256()
+    for path in sorted(Path(source_dir).glob("*.py")):
+        digest.update(path.name.encode())
+        digest.update(path.read_bytes())
+    stamp = Path(cache_dir) / "vapf_sources.sha256"
+    try:
+        return stamp.is_file() and stamp.read_text() == digest.hexdigest() and any(Path(cache_dir).glob("*.nbi"))
+    except OSError:
+        return False
+
+
+#: whether numba's cache held this installation's compiled kernels when this module was imported
+#: (None: unknown, ``NUMBA_CACHE_DIR`` chooses the cache); False: they compile on first use
+CACHE_WARM: "bool | None" = None
 if not os.environ.get("NUMBA_CACHE_DIR"):
+    CACHE_WARM = cache_is_warm(Path(__file__).parent, Path(__file__).parent / "__pycache__")
     drop_stale_cache(Path(__file__).parent, Path(__file__).parent / "__pycache__")
 
 
