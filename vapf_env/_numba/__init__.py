@@ -71,6 +71,19 @@ __all__ = ["jit", "jit_inline", "pjit", "prange", "nmax", "nmin", "exact", "plai
            "get_num_threads", "thread_count", "threads_for", "threaded", "launch", "PARALLEL_MIN_LANES"]
 
 
+#: the file beside the cached kernels that holds :func:`sources_digest` of the sources they came from
+STAMP = "vapf_sources.sha256"
+
+
+def sources_digest(source_dir: Path) -> str:
+    """The SHA-256 of the kernel sources in ``source_dir`` (every ``*.py``, names and contents)."""
+    digest = hashlib.sha256()
+    for path in sorted(Path(source_dir).glob("*.py")):
+        digest.update(path.name.encode())
+        digest.update(path.read_bytes())
+    return digest.hexdigest()
+
+
 def drop_stale_cache(source_dir: Path, cache_dir: Path) -> bool:
     """Remove numba's cached kernels in ``cache_dir`` when any kernel source in ``source_dir``
     changed since they were written (a stamp of the sources' hash is kept beside them). numba
@@ -79,12 +92,8 @@ def drop_stale_cache(source_dir: Path, cache_dir: Path) -> bool:
     ``step.advance`` would still run the old cluster code (measured on 2026-12-16). Returns whether
     the cache was dropped; an unwritable cache directory is left alone (numba then keeps its cache
     elsewhere)."""
-    digest = hashlib.sha256()
-    for path in sorted(Path(source_dir).glob("*.py")):
-        digest.update(path.name.encode())
-        digest.update(path.read_bytes())
-    stamp = Path(cache_dir) / "vapf_sources.sha256"
-    want = digest.hexdigest()
+    stamp = Path(cache_dir) / STAMP
+    want = sources_digest(source_dir)
     try:
         if stamp.is_file() and stamp.read_text() == want:
             return False
@@ -104,13 +113,9 @@ def cache_is_warm(source_dir: Path, cache_dir: Path) -> bool:
     """Whether ``cache_dir`` holds kernels compiled from ``source_dir``'s current sources: the stamp
     :func:`drop_stale_cache` writes matches them and a cached kernel is there. False: the kernels
     compile when first called (the first run after an install or an update)."""
-    digest = hashlib.sha256()
-    for path in sorted(Path(source_dir).glob("*.py")):
-        digest.update(path.name.encode())
-        digest.update(path.read_bytes())
-    stamp = Path(cache_dir) / "vapf_sources.sha256"
+    stamp = Path(cache_dir) / STAMP
     try:
-        return stamp.is_file() and stamp.read_text() == digest.hexdigest() and any(Path(cache_dir).glob("*.nbi"))
+        return stamp.is_file() and stamp.read_text() == sources_digest(source_dir) and any(Path(cache_dir).glob("*.nbi"))
     except OSError:
         return False
 
