@@ -125,7 +125,8 @@ def cache_is_warm(source_dir: Path, cache_dir: Path) -> bool:
 CACHE_WARM: "bool | None" = None
 if not os.environ.get("NUMBA_CACHE_DIR"):
     CACHE_WARM = cache_is_warm(Path(__file__).parent, Path(__file__).parent / "__pycache__")
-    drop_stale_cache(Path(__file__).parent, Path(__file__).parent / "__pycache__")
+    if not CACHE_WARM:  # (a warm cache's stamp matches: nothing to drop)
+        drop_stale_cache(Path(__file__).parent, Path(__file__).parent / "__pycache__")
 
 
 def jit(fn):
