@@ -60,6 +60,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from .cli import announce_compile
 from .soak import run_soak
 
 __all__ = ["main", "bench_scenario", "run_soak", "PPO_HPARAMS", "TARGETS"]
@@ -687,6 +688,7 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    announce_compile("vapf-bench")  # (the warm-up before each row's timing compiles them)
     cmd = "vapf-bench " + " ".join(sys.argv[1:] if argv is None else argv)
     result: dict[str, Any] = {"command": cmd.strip(), "machine": _machine(),
                               "started": time.strftime("%Y-%m-%d %H:%M:%S")}

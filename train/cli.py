@@ -15,6 +15,19 @@ from vapf_env.extras import require_extra
 __all__ = ["require_extra", "positive_number", "positive_int", "parse_seeds", "parse_override", "format_overrides", "option", "dataclass_parser", "from_namespace"]
 
 
+def announce_compile(prog: str) -> None:
+    """Say on stderr, once, before ``prog``'s first steps, that the numba kernels are compiling
+    (the first run after an install or an update: about a minute with nothing else to show);
+    silent where they are cached or the backend is numpy."""
+    import sys
+
+    from vapf_env.backend import kernels_compile_first
+
+    if kernels_compile_first():
+        print(f"{prog}: compiling the numba kernels (the first run after an install or an update, about a minute; "
+              "later runs load them from numba's cache)", file=sys.stderr, flush=True)
+
+
 def parse_seeds(text: str, limit: int | None = None) -> list[int]:
     """``"0-19"``, ``"0,3,5"`` or a mix (``"0-4,10"``) → list of distinct non-negative ints, in order.
     At most ``limit`` seeds (default :data:`vapf_env.validation.MAX_NUM_ENVS`, the largest batch),

@@ -39,14 +39,13 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from vapf_env.backend import kernels_compile_first
 from vapf_env.core import FormationCore
 from vapf_env.metrics import METRIC_NAMES
 from vapf_env.scenarios import get_scenario, scenario_names
 
 from vapf_env.agents.checkpoint import atomic_write_text
 
-from .cli import format_overrides, parse_override, parse_seeds, require_extra
+from .cli import announce_compile, format_overrides, parse_override, parse_seeds, require_extra
 
 __all__ = ["main", "validate_args", "rollout", "parse_seeds", "make_policy", "format_table", "Trace", "POLICY_NAMES"]
 
@@ -427,9 +426,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     total = len(scenarios) * len(policies) * len(seeds)
     print(f"env overrides: {format_overrides(overrides)}", flush=True)
-    if kernels_compile_first():
-        print("vapf-eval: compiling the numba kernels (the first run after an install or an update, about a minute; "
-              "later runs load them from numba's cache)", file=sys.stderr, flush=True)
+    announce_compile("vapf-eval")
     for name, pol in built.items():  # a checkpoint's own env (rollout builds it under the overrides)
         own = {k: v for k, v in getattr(pol, "env_overrides", {}).items() if k != "leader"}
         if own:

@@ -34,7 +34,7 @@ import numpy as np
 from vapf_env.agents.checkpoint import save_checkpoint, write_json
 from vapf_env.train.callbacks import (_checkpoint_callback, _make_callback, _progress_callback, evaluate,
                                       plot_learning_curve)
-from vapf_env.train.cli import dataclass_parser, from_namespace, option, parse_seeds
+from vapf_env.train.cli import announce_compile, dataclass_parser, from_namespace, option, parse_seeds
 
 __all__ = ["Args", "parse_args", "main", "evaluate", "plot_learning_curve", "residual_config", "RUN_DIR_LAYOUT"]
 
@@ -289,6 +289,7 @@ def train(args: Args) -> Path:
     from vapf_env.train.resume import CHECKPOINT_DIR, ActionLog, StopOnSignal, read_checkpoint, restore
     from vapf_env.vec_env import VecFormationEnv
 
+    announce_compile("vapf-train")
     # --- seeding: one explicit block
     set_random_seed(args.seed)
     torch.set_num_threads(max(1, args.torch_threads))

@@ -8,6 +8,7 @@ import sys
 
 import pytest
 
+from train.cli import announce_compile
 from train.eval import main, parse_seeds
 from vapf_env.metrics import METRIC_NAMES
 
@@ -49,10 +50,15 @@ def test_a_cold_kernel_cache_is_announced(cold, monkeypatch, capsys):
     with backend.use_backend("numba"):
         assert backend.kernels_compile_first() is cold
         assert main(["--scenario", "collinear", "--policy", "composite", "--seeds", "0", "--no-progress"]) == 0
+    err = capsys.readouterr().err
+    assert ("vapf-eval: compiling the numba kernels" in err) is cold
+    with backend.use_backend("numba"):
+        announce_compile("vapf-train")  # (vapf-train and vapf-bench call it before their first steps)
+    assert ("vapf-train: compiling the numba kernels" in capsys.readouterr().err) is cold
     with backend.use_backend("numpy"):
         assert not backend.kernels_compile_first()  # the numpy backend compiles nothing
-    err = capsys.readouterr().err
-    assert ("compiling the numba kernels" in err) is cold
+        announce_compile("vapf-train")
+    assert capsys.readouterr().err == ""
 
 
 @pytest.mark.parametrize("args, word", [
