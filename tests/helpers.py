@@ -5,6 +5,9 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+#: the residual model shipped until 0.4 (its zip has no config hash; its gains have no k_f)
+LEGACY_MODEL = Path(__file__).parent / "agents" / "data" / "shipped_v0.2" / "residual_ppo.zip"
+
 
 def edit_config(run_dir: Path, drop: tuple = (), **changes) -> dict:
     """Rewrite ``run_dir/config.json`` without the keys in ``drop`` and with ``changes`` applied

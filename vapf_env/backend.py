@@ -678,7 +678,7 @@ def kernels_compile_first() -> bool:
     """Whether this process will compile the numba kernels before its first steps: the
     process-wide backend is numba and numba's cache holds no kernels of the installed sources (the
     first run after an install or an update: about a minute on 2 cores; later runs load them)."""
-    if (_current["backend"].name if _current["backend"] is not None else DEFAULT) != "numba":
+    if get_backend().name != "numba":
         return False
     from . import _numba
 

@@ -21,11 +21,10 @@ import vapf_env  # noqa: E402
 from agents.checkpoint import (CheckpointError, atomic_write_text, config_digest, read_config_hash,  # noqa: E402
                                save_checkpoint)
 from agents.residual import CheckpointMismatch, ResidualPolicy, WeightsOnlyModel  # noqa: E402
+from helpers import LEGACY_MODEL  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
 SHIPPED = ROOT / "models" / "residual_ppo.zip"
-#: the model shipped until 0.4: no config hash in its zip, gains without k_f
-LEGACY = Path(__file__).parent / "data" / "shipped_v0.2" / "residual_ppo.zip"
 pytestmark = pytest.mark.skipif(not SHIPPED.exists(), reason="models/residual_ppo.zip not shipped")
 
 
@@ -127,7 +126,7 @@ def test_unknown_entries_and_non_tensor_weights_are_refused(tmp_path):
 def test_weights_that_do_not_fit_the_config_are_refused(tmp_path):
     """The model shipped until 0.4 (no config hash in its zip, so that its config can be edited)
     with a network its weights do not fit."""
-    legacy = LEGACY
+    legacy = LEGACY_MODEL
     run = tmp_path / "run"
     run.mkdir()
     shutil.copy(legacy, run / legacy.name)
@@ -195,7 +194,7 @@ def test_a_checkpoint_from_before_the_formation_feedback_needs_an_env_without_it
     as trained with k_f = 0, says so in ``env_overrides``, and a default env (k_f = 3) is refused
     naming k_f. The shipped model (trained on 0.6.1) runs in the default env."""
     assert ResidualPolicy.load(SHIPPED).env_overrides == {"leader": "composite"}
-    policy = ResidualPolicy.load(LEGACY)
+    policy = ResidualPolicy.load(LEGACY_MODEL)
     assert policy.env_overrides == {"leader": "composite", "k_f": 0.0}
     fresh = vapf_env.FormationCore("paper", num_envs=1, leader=policy.leader_mode)
     fresh.reset(seed=0)

@@ -22,7 +22,7 @@ from agents.residual import (CheckpointMismatch, ResidualPolicy, expert_warmup, 
                              write_config)
 from vapf_env.vec_env import VecFormationEnv  # noqa: E402
 
-from helpers import edit_config  # noqa: E402
+from helpers import LEGACY_MODEL, edit_config  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
 SHIPPED = ROOT / "models" / "residual_ppo.zip"
@@ -263,7 +263,7 @@ def test_removed_options_load_at_their_neutral_values_only(tmp_path, scope):
 
     from agents.residual import REMOVED_OPTIONS
 
-    legacy = Path(__file__).parent / "data" / "shipped_v0.2" / "residual_ppo.zip"
+    legacy = LEGACY_MODEL
     shipped = json.loads((legacy.parent / "config.json").read_text())
     assert {k: shipped["args"][k] for k in ("slot_error_obs", "leader_accel_obs", "residual_common", "use_sde",
                                             "sde_sample_freq")} == {k: v for k, v in REMOVED_OPTIONS.items()

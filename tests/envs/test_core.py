@@ -5,6 +5,7 @@ import math
 import numpy as np
 import pytest
 
+from helpers import LEGACY_MODEL
 from vapf_env import laws
 from vapf_env.core import FormationCore
 from vapf_env.dynamics import aircraft_mapping, integrate
@@ -208,11 +209,10 @@ def test_removed_reward_weights_load_only_as_zero():
     """The config.json of the model shipped until 0.4 names the removed weights radial, residual_l1
     and slot with the value 0: it loads (they are dropped); a non-zero value names the key and the tag."""
     import json
-    from pathlib import Path
 
     from vapf_env.config import EnvConfig, RewardWeights
 
-    legacy = Path(__file__).parents[1] / "agents" / "data" / "shipped_v0.2" / "config.json"
+    legacy = LEGACY_MODEL.parent / "config.json"
     saved = json.loads(legacy.read_text())["env_config"]
     assert {"radial", "residual_l1", "slot"} <= set(saved["reward"])
     cfg = EnvConfig.from_dict(saved)

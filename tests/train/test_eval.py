@@ -8,6 +8,7 @@ import sys
 
 import pytest
 
+from helpers import LEGACY_MODEL
 from train.cli import announce_compile
 from train.eval import main, parse_seeds
 from vapf_env.metrics import METRIC_NAMES
@@ -171,10 +172,8 @@ def test_a_policy_that_fails_on_one_scenario_loses_nothing_else(tmp_path, capsys
 def test_a_checkpoint_from_before_the_feedback_is_scored_in_its_own_env_and_says_so(capsys):
     """The model shipped until 0.4 (tests/agents/data/shipped_v0.2, gains without k_f): vapf-eval
     builds its env with k_f = 0 and prints so."""
-    from pathlib import Path
-
     pytest.importorskip("stable_baselines3")
-    legacy = Path(__file__).resolve().parents[1] / "agents" / "data" / "shipped_v0.2" / "residual_ppo.zip"
+    legacy = LEGACY_MODEL
     assert main(["--scenario", "paper", "--policy", f"residual:{legacy}", "--seeds", "0", "--no-progress",
                  "--env", "horizon=1.0"]) == 0
     assert f"residual:{legacy} runs in its checkpoint's env: k_f=0.0" in capsys.readouterr().out
