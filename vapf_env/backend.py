@@ -188,9 +188,10 @@ class Backend:
                      escape, metrics_acc: metrics.MetricsAccumulator, goal_pos, goal_time, error=None):
         """:meth:`escape_timer` ``(*escape)`` (where ``escape`` is not None) as :meth:`advance`'s stall
         timer, :meth:`advance`, :meth:`finish` of the state it reaches and :meth:`observe_followers` of
-        that state, fused where this backend can: (the Advanced, the StepResult, the observations
-        ``(B, N, dim)`` float32), the caller building the new State from the Advanced after (as
-        between :meth:`advance` and :meth:`finish`); None where it does not fuse them (nothing is
+        that state, fused where this backend can: (the new State's arrays, the arguments of
+        :meth:`vapf_env.state.State.stepped`; the StepResult; the observations ``(B, N, dim)``
+        float32), the caller building the new State after (as between :meth:`advance` and
+        :meth:`finish`); None where it does not fuse them (nothing is
         computed: the caller then runs the four). Only where no obstacle moves vertically (the new
         state's envelopes are ``prev``'s with the new centres). ``error``: as in :meth:`advance`."""
         return None
@@ -623,12 +624,20 @@ class NumbaBackend(Backend):
         b, n = prev.pos.shape[:2]
         if not ctx.planar or b >= self._nb.PARALLEL_MIN_LANES:  # the error comes between; or a batch for threads
             return None
-        escape = None if escape is None else self._escape_args(*escape)
+        if escape is not None:  # converted once per tuple (the core's is kept), with its output array
+            memo = ctx.escape_memo
+            if escape is not memo[0]:
+                args = self._escape_args(*escape)
+                a = metrics_acc.arrays
+                if not (args[0] is a.stall_timer and args[1] is a.hold_time and args[2] is a.hold_escapes):
+                    return None  # the fused kernel reads the accumulator's own timers
+                memo = ctx.escape_memo = (escape, args[3:])
+            escape = memo[1]
         c = self._observe_scalars(prev.config)
         obs = self._follower_obs(b, n, c[2])
-        moved, res = ctx.step_observe(prev, leader_field, follower_accel, leader_accel, obstacles_move, escape,
-                                      prev.obstacle_field(), metrics_acc, goal_pos, goal_time, c, obs, error)
-        return moved, res, obs
+        after, latch, res = ctx.step_observe(prev, leader_field, follower_accel, leader_accel, obstacles_move, escape,
+                                             prev.obstacle_field(), metrics_acc, goal_pos, goal_time, c, obs, error)
+        return self._step.stepped_arrays(after, latch), res, obs
 
     def finish(self, ctx, prev, new, moved, metrics_acc, goal_pos, goal_time, fe_state=None):
         error = None if ctx.planar else self.formation_error(new.pos - new.leader_pos[:, None, :], ctx.template,

@@ -181,6 +181,8 @@ class FormationCore:
         self.metrics = MetricsAccumulator(
             self.num_envs, self.num_followers, tol=self.config.formation_tol, hold=self.config.hold_time,
             stall_speed=self.config.stall_speed, stall_time=self.config.stall_time, goal_radius=self.config.goal_radius)
+        m = self.metrics  # the escape timer's arguments (Backend.escape_timer): the accumulator's own arrays
+        self._escape = (m.stall_timer, m.hold_time, m.hold_escapes, self._escape_c)
         self._empty_state()
 
     # ------------------------------------------------------------------ reset
@@ -376,8 +378,7 @@ class FormationCore:
             raise RuntimeError("step() called before reset()")
         prev = self.state
         if self._leader_law:  # its stall escape's timer (Backend.escape_timer's arguments)
-            m = self.metrics
-            escape = (m.stall_timer, m.hold_time, m.hold_escapes, self._escape_c)
+            escape = self._escape
             field = prev.obstacle_field(self._leader_inflate)
             leader_accel = None  # (the law drives the leader)
         else:
@@ -388,18 +389,23 @@ class FormationCore:
             fused = self.backend.step_observe(self._ctx, prev, field, follower_accel, leader_accel,
                                               self._obstacles_move, escape, self.metrics, self.goal_pos, self.goal_time,
                                               self.error)
-        if fused is None:
-            timer = None if escape is None else self.backend.escape_timer(*escape)
-            moved = self.backend.advance(self._ctx, prev, field, follower_accel, leader_accel, self._obstacles_move,
-                                         timer, self.error)
-        else:
-            moved, res, obs = fused
+        if fused is not None:
+            arrays, res, obs = fused
+            if self._obstacles_move:
+                new = self.state = prev.stepped(*arrays)
+                self._remember_fields(new, prev)
+            else:  # the same obstacle arrays: the same envelopes
+                new = self.state = prev.stepped(*arrays, prev._obstacle_fields)
+            self.error = res.formation_error
+            return res, obs
+        timer = None if escape is None else self.backend.escape_timer(*escape)
+        moved = self.backend.advance(self._ctx, prev, field, follower_accel, leader_accel, self._obstacles_move,
+                                     timer, self.error)
         new = self.state = _next_state(prev, moved)
         self._remember_fields(new, prev)
-        if fused is None:
-            res = self.backend.finish(self._ctx, prev, new, moved, self.metrics, self.goal_pos, self.goal_time,
-                                      self._fe_state)
-            obs = self.observe_followers() if observe else None
+        res = self.backend.finish(self._ctx, prev, new, moved, self.metrics, self.goal_pos, self.goal_time,
+                                  self._fe_state)
+        obs = self.observe_followers() if observe else None
         self.error = res.formation_error
         return res, obs
 

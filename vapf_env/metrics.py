@@ -534,22 +534,39 @@ class MetricArrays(NamedTuple):
     time_to_goal: np.ndarray   # (B,) time of the first success [s] (NaN: none)
 
 
-def _initial_arrays(b: int, n: int) -> MetricArrays:
-    """The :class:`MetricArrays` of B fresh episodes with N followers."""
-    p = n * (n - 1) // 2
-    nan = np.nan
-    return MetricArrays(
-        path=np.zeros((b, n)), leader_path=np.zeros(b), err_sum=np.zeros(b), err_max=np.zeros(b),
-        err_last=np.zeros(b), steps=np.zeros(b, dtype=np.int64), time=np.zeros(b), t_exit=np.full(b, nan),
-        run_start=np.full(b, nan), formed_start=np.full(b, nan), reconf=np.full(b, nan),
-        stall_timer=np.zeros((b, n + 1)), stall_counted=np.zeros((b, n + 1), dtype=bool),
-        stalls=np.zeros(b, dtype=np.int64), escapes=np.zeros(b, dtype=np.int64),
-        hold_escapes=np.zeros(b, dtype=np.int64), hold_anchor=np.full((b, 3), nan), hold_time=np.zeros(b),
-        collisions=np.zeros(b, dtype=np.int64), min_clear=np.full(b, np.inf),
-        min_sep=np.full(b, np.inf), pair_sum=np.zeros((b, p)), pair_min=np.full((b, p), np.inf),
-        pair_max=np.full((b, p), -np.inf), heading_sq=np.zeros(b), pitch_sq=np.zeros(b), rate_count=np.zeros(b),
-        prev_alpha=np.zeros((b, n)), prev_beta=np.zeros((b, n)), prev_moving=np.zeros((b, n), dtype=bool),
-        effort=np.zeros(b), max_bank=np.zeros(b), success=np.zeros(b, dtype=bool), time_to_goal=np.full(b, nan))
+#: where each :class:`MetricArrays` field is stored: (field, block, initial value). The fields
+#: live as rows of nine blocks, one per dtype and trailing shape (:data:`ACC_BLOCKS`), in the
+#: order they appear here; the fused B = 1 step passes the nine blocks instead of the 34 arrays
+#: (:func:`vapf_env._numba.metrics.metric_arrays` rebuilds the fields).
+ACC_FIELDS = (
+    ("path", "fn", 0.0), ("leader_path", "f", 0.0), ("err_sum", "f", 0.0), ("err_max", "f", 0.0),
+    ("err_last", "f", 0.0), ("steps", "i", 0), ("time", "f", 0.0), ("t_exit", "f", np.nan),
+    ("run_start", "f", np.nan), ("formed_start", "f", np.nan), ("reconf", "f", np.nan), ("stall_timer", "fn1", 0.0),
+    ("stall_counted", "bn1", False), ("stalls", "i", 0), ("escapes", "i", 0), ("hold_escapes", "i", 0),
+    ("hold_anchor", "f3", np.nan), ("hold_time", "f", 0.0), ("collisions", "i", 0), ("min_clear", "f", np.inf),
+    ("min_sep", "f", np.inf), ("pair_sum", "fp", 0.0), ("pair_min", "fp", np.inf), ("pair_max", "fp", -np.inf),
+    ("heading_sq", "f", 0.0), ("pitch_sq", "f", 0.0), ("rate_count", "f", 0.0), ("prev_alpha", "fn", 0.0),
+    ("prev_beta", "fn", 0.0), ("prev_moving", "bn", False), ("effort", "f", 0.0), ("max_bank", "f", 0.0),
+    ("success", "b", False), ("time_to_goal", "f", np.nan))
+#: the blocks of :data:`ACC_FIELDS`, in order: name -> (dtype, trailing shape as "n" = N, "n1" = N + 1,
+#: "p" = P or an int); each block is ``(rows, B, *trailing)``
+ACC_BLOCKS = {"f": (np.float64, ()), "fn": (np.float64, ("n",)), "fn1": (np.float64, ("n1",)),
+              "fp": (np.float64, ("p",)), "f3": (np.float64, (3,)), "i": (np.int64, ()),
+              "bn1": (np.bool_, ("n1",)), "bn": (np.bool_, ("n",)), "b": (np.bool_, ())}
+assert tuple(f for f, _, _ in ACC_FIELDS) == MetricArrays._fields
+
+
+def _initial_arrays(b: int, n: int) -> tuple[tuple, MetricArrays]:
+    """(the blocks, the :class:`MetricArrays` of their rows) of B fresh episodes with N followers."""
+    dims = {"n": n, "n1": n + 1, "p": n * (n - 1) // 2}
+    rows = {k: [f for f, blk, _ in ACC_FIELDS if blk == k] for k in ACC_BLOCKS}
+    blocks = {k: np.empty((len(rows[k]), b) + tuple(dims.get(d, d) for d in trailing), dtype=dtype)
+              for k, (dtype, trailing) in ACC_BLOCKS.items()}
+    views = {}
+    for f, blk, init in ACC_FIELDS:
+        view = views[f] = blocks[blk][rows[blk].index(f)]
+        view[...] = init
+    return tuple(blocks.values()), MetricArrays(**views)
 
 
 class StepMeasures(NamedTuple):
@@ -588,21 +605,22 @@ class MetricsAccumulator:
         self.p = num_followers * (num_followers - 1) // 2
         self.tol, self.hold, self.goal_radius = tol, hold, goal_radius
         self.stall_speed, self.stall_time = stall_speed, stall_time
-        self.arrays = _initial_arrays(self.b, self.n)
+        #: the storage of :attr:`arrays`: nine blocks of rows (:data:`ACC_FIELDS`)
+        self.blocks, self.arrays = _initial_arrays(self.b, self.n)
         self.__dict__.update(self.arrays._asdict())
-        self._fresh_memo = None  # (lane count, the fresh arrays of that many lanes) of the last reset
+        self._fresh_memo = None  # (lane count, the fresh blocks of that many lanes) of the last reset
 
     def reset(self, mask: np.ndarray) -> None:
         count = int(mask.sum())
         memo = self._fresh_memo
-        if memo is None or memo[0] != count:  # the fresh arrays are only read: kept for the next reset
-            memo = self._fresh_memo = (count, _initial_arrays(count, self.n))
+        if memo is None or memo[0] != count:  # the fresh blocks are only read: kept for the next reset
+            memo = self._fresh_memo = (count, _initial_arrays(count, self.n)[0])
         if count == self.b:  # every lane (a slice assignment is cheaper than a mask's)
-            for arr, fresh in zip(self.arrays, memo[1]):
-                arr[...] = fresh
+            for blk, fresh in zip(self.blocks, memo[1]):
+                blk[...] = fresh
         else:
-            for arr, fresh in zip(self.arrays, memo[1]):
-                arr[mask] = fresh
+            for blk, fresh in zip(self.blocks, memo[1]):
+                blk[:, mask] = fresh
 
     def update(self, dt: float, m: "StepMeasures | None" = None, **measures) -> None:
         """Add one step of ``dt`` [s] with the measurements ``m`` (or the same as keywords:

@@ -27,7 +27,7 @@ def follower_infos(res, names: list[str]) -> dict[str, dict]:
     """Per-follower info of lane 0 of a :class:`vapf_env.core.StepResult`: the aircraft mapping
     (``alpha``, ``beta``, ``bank`` [rad], ``lift``, ``thrust`` [N]), ``formation_error`` [m] and
     ``collided``, as Python scalars."""
-    error, collided = float(res.formation_error.item(0)), bool(res.collided.item(0))
+    error, collided = res.formation_error.item(0), res.collided.item(0)  # a float and a bool
     air = res.aircraft
     cols = [v.tolist()[0] for v in air.values()]
     if tuple(air) == _AIR_KEYS:  # always (core.StepResult's aircraft dict): a dict display per follower
@@ -103,6 +103,7 @@ class FormationParallelEnv(ParallelEnv):
         self.core = FormationCore(scenario, num_envs=1, config=config, **overrides)
         self.config = self.core.config
         self._a_max = np.array(self.config.a_max, dtype=np.float64)  # 0-d: the cheapest scalar operand of a ufunc
+        self._accel_shape = (1, self.core.num_followers, 3)
         self.render_mode = render_mode
         n = self.core.num_followers
         self.follower_names = [f"follower_{i}" for i in range(n)]
@@ -165,12 +166,7 @@ class FormationParallelEnv(ParallelEnv):
         # a plain dict keyed by exactly the live agents passes check_action_dict: skip its set work
         if type(actions) is not dict or agents is not self._live or actions.keys() != self._live_set:
             check_action_dict(actions, agents, self.possible_agents)
-        follower = self._follower_actions(actions)
-        flat = follower.ravel().tolist()
-        if max(flat) > ACTION_RESCALE_ABOVE or min(flat) < -ACTION_RESCALE_ABOVE:
-            follower = bound_actions(follower)  # huge but finite: the same direction, no overflow in a · a_max
-        np.multiply(follower, self._a_max, out=follower)  # a fresh float64 array: μ = action · a_max in place
-        follower = follower[None]
+        follower = self._follower_accel(actions)
         leader = to_accel(as_action(actions["leader"], "leader")[None], self.config.a_max) if self.has_leader_agent else None
         if _process_backend()() is core.backend:  # the observations' backend: the step and them in one call
             res, fobs = core.step_observe(follower, leader)
@@ -180,19 +176,16 @@ class FormationParallelEnv(ParallelEnv):
         self._trail.append(core.state)
         names = self.follower_names
         obs = {a: fobs[row] for a, row in self._obs_rows}  # row views (self._observations without the leader)
+        rewards = dict(zip(names, res.reward.tolist()[0]))
+        infos = follower_infos(res, names)
+        term = res.terminated.item(0)
+        trunc = res.truncated.item(0)
         if self.has_leader_agent:
             obs["leader"] = observe_leader(core.state)[0]
-        rewards = dict(zip(names, res.reward.tolist()[0]))
-        if self.has_leader_agent:
             rewards["leader"] = float(res.reward[0].mean())
-        term = bool(res.terminated.item(0))
-        trunc = bool(res.truncated.item(0))
+            infos["leader"] = {"formation_error": res.formation_error.item(0), "collided": res.collided.item(0)}
         terms = dict.fromkeys(agents, term)
         truncs = dict.fromkeys(agents, trunc)
-        infos = follower_infos(res, names)
-        if self.has_leader_agent:
-            infos["leader"] = {"formation_error": float(res.formation_error.item(0)),
-                               "collided": bool(res.collided.item(0))}
         if term or trunc:
             ep = info_metrics(core.episode_metrics(0))
             for a in agents:
@@ -202,19 +195,26 @@ class FormationParallelEnv(ParallelEnv):
             self.render()
         return obs, rewards, terms, truncs, infos
 
-    def _follower_actions(self, actions: dict) -> np.ndarray:
-        """Followers' actions ``(N, 3)`` float64: one conversion and one finiteness check for all;
-        on any problem the per-agent check runs and names the agent."""
+    def _follower_accel(self, actions: dict) -> np.ndarray:
+        """The followers' commanded μ ``(1, N, 3)`` float64 [m/s²] (a new array) of their actions:
+        one conversion and one finiteness check for all; on any problem the per-agent check runs
+        and names the agent; huge but finite actions keep their direction
+        (:func:`vapf_env.validation.bound_actions`)."""
         names = self.follower_names
         try:
-            arr = np.asarray([actions[a] for a in names], dtype=np.float64)
+            arr = np.array([[actions[a] for a in names]], dtype=np.float64)
         except (TypeError, ValueError):
             arr = None
+        if arr is None or arr.shape != self._accel_shape:
+            arr = np.stack([as_action(actions[a], a) for a in names])[None]
+        flat = arr.ravel().tolist()
         # a finite sum means every entry is finite (NaN/inf propagate); a false alarm (overflow) only
         # sends a valid action through the per-agent check
-        if arr is None or arr.shape != (len(names), 3) or not math.isfinite(sum(arr.ravel().tolist())):
-            arr = np.stack([as_action(actions[a], a) for a in names])
-        return arr
+        if not math.isfinite(sum(flat)):
+            arr = np.stack([as_action(actions[a], a) for a in names])[None]
+        if max(flat) > ACTION_RESCALE_ABOVE or min(flat) < -ACTION_RESCALE_ABOVE:
+            arr = bound_actions(arr)  # the same direction, no overflow in a · a_max
+        return np.multiply(arr, self._a_max, out=arr)  # μ = action · a_max in place
 
     def state(self) -> np.ndarray:
         return state_vector(self.core.state)[0]

@@ -104,5 +104,19 @@ class State:
         d["_obstacle_fields"] = {}
         return new
 
+    def stepped(self, pos, vel, leader_pos, leader_vel, target_pos, target_vel, obstacle_center, time, step,
+                leader_latch, fields: dict | None = None) -> "State":
+        """:meth:`replace` of the ten arrays a step makes (positional: the step's fast path).
+        ``fields``: the envelopes' memo the new State shares, where its obstacles are this State's
+        (the same arrays: the obstacles did not move), else None (a new, empty one)."""
+        new = object.__new__(State)
+        d = new.__dict__
+        d.update(self.__dict__)
+        d["pos"], d["vel"], d["leader_pos"], d["leader_vel"] = pos, vel, leader_pos, leader_vel
+        d["target_pos"], d["target_vel"], d["obstacle_center"], d["time"] = target_pos, target_vel, obstacle_center, time
+        d["step"], d["leader_latch"] = step, leader_latch
+        d["_obstacle_fields"] = {} if fields is None else fields
+        return new
+
 
 _FIELD_SET = frozenset(f.name for f in dataclasses.fields(State) if f.init)

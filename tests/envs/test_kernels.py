@@ -634,6 +634,32 @@ def test_metrics_update_kernel_equals_numpy():
 
 
 @needs_numba
+@pytest.mark.parametrize("n", [1, 3, 6])
+def test_the_accumulator_blocks_are_its_arrays(n):
+    """The fused step passes the accumulator's nine blocks: the kernel's rebuild of its fields
+    (_numba.metrics.metric_arrays) is every field's own memory, and a masked reset writes the fresh
+    values of the reset lanes only, through the blocks."""
+    import numba
+
+    rebuild = numba.njit(lambda blocks: nmetrics.metric_arrays(blocks))
+    b = 3
+    acc = metrics.MetricsAccumulator(b, n, tol=0.2, hold=1.0, stall_speed=0.05, stall_time=2.0, goal_radius=0.5)
+    assert len(acc.blocks) == 9
+    for name, want, got in zip(metrics.MetricArrays._fields, acc.arrays, rebuild(acc.blocks)):
+        assert got.__array_interface__["data"][0] == want.__array_interface__["data"][0], name
+        assert (got.shape, got.dtype) == (want.shape, want.dtype), name
+        assert getattr(acc, name) is want
+    fresh = metrics.MetricsAccumulator(b, n, tol=0.2, hold=1.0, stall_speed=0.05, stall_time=2.0, goal_radius=0.5)
+    for arr in acc.arrays:
+        arr[...] = 7
+    before = [arr.copy() for arr in acc.arrays]
+    acc.reset(np.array([False, True, False]))
+    for name, arr, new, old in zip(metrics.MetricArrays._fields, acc.arrays, fresh.arrays, before):
+        np.testing.assert_array_equal(arr[1], new[1], err_msg=name)
+        np.testing.assert_array_equal(arr[[0, 2]], old[[0, 2]], err_msg=name)
+
+
+@needs_numba
 def test_metrics_update_kernel_wraps_heading():
     from test_metrics import heading_wrap_check
 

@@ -231,9 +231,10 @@ def test_parallel_env_dicts_hold_the_core_values(scenario):
 def test_action_fast_path_edge_cases():
     env = vapf_env.parallel_env("paper")
     env.reset(seed=0)
-    # finite entries whose sum overflows: a false alarm of the one-sum check, still accepted
+    # finite entries whose sum overflows: a false alarm of the one-sum check, still accepted (and
+    # brought to the same direction: μ = a_max along (1, 1, 0) / its largest component)
     big = {a: np.array([1e308, 1e308, 0.0]) for a in env.agents}
-    assert np.array_equal(env._follower_actions(big), np.array([[1e308, 1e308, 0.0]] * 3))
+    assert np.array_equal(env._follower_accel(big), np.array([[[1.0, 1.0, 0.0]] * 3]) * env.config.a_max)
     # any Mapping, lists of floats
     env.step(collections.OrderedDict((a, [0.1, -0.2, 0.3]) for a in env.agents))
     acts = {a: np.zeros(3) for a in env.agents}

@@ -12,6 +12,17 @@ from . import jit_inline, nmax, nmin, span
 
 
 @jit_inline
+def metric_arrays(blocks):
+    """The plain MetricArrays tuple of a MetricsAccumulator's ``blocks`` (its ``blocks``: the rows
+    of :data:`vapf_env.metrics.ACC_FIELDS`, block by block in :data:`vapf_env.metrics.ACC_BLOCKS`'
+    order)."""
+    f, fn, fn1, fp, f3, i, bn1, bn, b = blocks
+    return (fn[0], f[0], f[1], f[2], f[3], i[0], f[4], f[5], f[6], f[7], f[8], fn1[0], bn1[0], i[1], i[2], i[3],
+            f3[0], f[9], i[4], f[10], f[11], fp[0], fp[1], fp[2], f[12], f[13], f[14], fn[1], fn[2], bn[0], f[15],
+            f[16], b[0], f[17])
+
+
+@jit_inline
 def metrics_update(c, m, acc, lanes):
     """MetricsAccumulator.update on the lanes ``lanes``, in place on the accumulator's arrays ``acc``
     (a MetricArrays): ``c`` an :class:`~vapf_env._numba.arrays.Accumulate`, ``m`` the step's

@@ -255,6 +255,10 @@ class StepContext:
         self._no_leader_accel = np.empty((0, 3))
         self._path_memo = (None, None)  # (a TargetPath, its plain tuple)
         self._acc_memo = (None, None)  # (a MetricArrays, its plain tuple)
+        self._tail_memo = (None, None)  # (an ObstacleField, its plain tuple but the centres)
+        # (the escape timer's arguments given, those the kernel takes; its output array is this
+        # context's, overwritten at every step): NumbaBackend.step_observe's
+        self.escape_memo = (None, None)
         # the composite leader's cluster step (clusters.leader_cluster): its scalars and work arrays
         self._cluster_c = (float(g.delta0), float(CLUSTER_WIDTH * g.r_a), float(LOOKAHEAD), float(c.dt),
                            float(escape_time(c)), float(SWITCH_MARGIN * g.r_a))
@@ -385,28 +389,39 @@ class StepContext:
 
     def step_observe(self, state, leader_field, follower_accel, leader_accel, obstacles_move, escape, field, acc,
                      goal_pos, goal_time, observe_c, obs, error=None):
-        """The escape timer (where ``escape``, the :func:`vapf_env._numba.timers.escape_timer` kernel's
-        arguments, is not None; its output the stall timer), :meth:`advance`, then :meth:`finish` of
+        """The escape timer of the accumulator ``acc``'s timers (where ``escape``, (the
+        :func:`vapf_env._numba.timers.escape_timer` kernel's scalars, its output ``(B,)``), is not
+        None; its output the stall timer), :meth:`advance`, then :meth:`finish` of
         the state it reaches (that State's arrays are the Advanced's and ``state``'s others, its
         envelopes ``field``'s with the new centres: the caller builds it after), then the followers'
         observations of that state into ``obs`` ``(B, N, dim)`` float32 with the Observe
         ``observe_c``, as one kernel call (:func:`vapf_env._numba.fused.step_observe`). Returns (the
-        Advanced, the StepResult). For a planar template (the kernel computes the formation error)
-        below :data:`PARALLEL_MIN_LANES` lanes; ``field``: ``state.obstacle_field()``, where the
-        obstacles do not move vertically (the new envelopes then differ only in their centres)."""
+        blocks :func:`advance` wrote, ``after``: read them with :func:`stepped_arrays`; the new
+        leader latch; the StepResult). For a planar template (the kernel computes the formation
+        error) below :data:`PARALLEL_MIN_LANES` lanes; ``field``: ``state.obstacle_field()``, where
+        the obstacles do not move vertically (the new envelopes then differ only in their centres)."""
         if not self.planar:
             raise ValueError("step_observe: the template is not planar (its formation error is computed in between)")
         b, n = state.pos.shape[:2]
         if b >= PARALLEL_MIN_LANES:
             raise ValueError(f"step_observe: {b} lanes, the fused step runs below {PARALLEL_MIN_LANES}")
-        timer = None if escape is None else escape[4]
+        timer = None if escape is None else escape[1]
         adv, latch = self._advance_args(state, leader_field, follower_accel, leader_accel, obstacles_move, timer, error)
         out = self._outputs(b, n, None)
-        self._step_observe(escape, adv,
-                           (self._finish, latch, field[1:], (goal_pos, goal_time), self._acc(acc), out, self._work),
-                           (observe_c, obs), (0, b))
-        moved = _advanced(adv[8], latch)
-        return moved, _result(out, moved.mu, moved.leader_mu)
+        if field is not self._tail_memo[0]:  # the envelopes but the centres (static obstacles: once an episode)
+            self._tail_memo = (field, tuple(field[1:]))
+        self._step_observe(escape, adv, (self._finish, latch, self._tail_memo[1], (goal_pos, goal_time), acc.blocks,
+                                         out, self._work), (observe_c, obs), (0, b))
+        after = adv[8]
+        return after, latch, _result(out, after[0][2], after[1][4])
+
+
+def stepped_arrays(after: tuple, latch) -> tuple:
+    """The ten arrays a step gives the new State (:meth:`vapf_env.state.State.stepped`'s
+    arguments, in its order) of the blocks :func:`advance` wrote (``after``) and the new leader
+    latch ``latch``."""
+    kin, lead = after[0], after[1]  # (views by index: unpacking an array iterates it, 2x slower)
+    return kin[0], kin[1], lead[0], lead[1], lead[2], lead[3], after[2], after[3], after[4], latch
 
 
 def _advanced(after: tuple, latch) -> Advanced:
