@@ -16,6 +16,7 @@ laws and docs/metrics.md for the metrics).
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -66,6 +67,10 @@ class StepResult:
     aircraft: dict
     mu: np.ndarray
     leader_mu: np.ndarray
+    #: where the backend wrote them as one block: ``(6, B, N)`` = reward, alpha, beta, bank, lift,
+    #: thrust (the arrays above are its rows), else None. For the B = 1 adapters, which read a lane
+    #: of it with one call.
+    per_drone: np.ndarray | None = dataclasses.field(default=None, repr=False, compare=False)
 
 
 def leader_law(config) -> bool:

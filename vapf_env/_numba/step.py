@@ -434,4 +434,4 @@ def _result(out: tuple, mu, leader_mu) -> StepResult:
     """The StepResult of the arrays :func:`finish` wrote (``out``) and the applied μ."""
     error, flags, d = out  # flags: hit, success, terminated, truncated; d: reward, alpha, beta, bank, lift, thrust
     air = {"alpha": d[1], "beta": d[2], "bank": d[3], "lift": d[4], "thrust": d[5]}
-    return StepResult(d[0], flags[2], flags[3], flags[0], flags[1], error, air, mu, leader_mu)
+    return StepResult(d[0], flags[2], flags[3], flags[0], flags[1], error, air, mu, leader_mu, d)
