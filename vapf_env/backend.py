@@ -143,6 +143,14 @@ class Backend:
         """Target position [m] and velocity [m/s] ``(B, 3)`` on ``path`` (a TargetPath) at ``t`` ``(B,)``."""
         raise NotImplementedError
 
+    def scaled_actions(self, x: np.ndarray, a_max: float, limit: float):
+        """μ = x · a_max ``(1, N, 3)`` float64 [m/s²] (a new array) of one lane's actions ``x``
+        ``(N, 3)`` (a float array), or None where an entry is not finite or beyond ±``limit`` (the
+        caller's checked path then names the agent)."""
+        if x.ndim != 2 or x.shape[1] != 3 or not np.all(np.abs(x) <= limit):  # (NaN fails it)
+            return None
+        return np.multiply(x, a_max, dtype=np.float64)[None]
+
     def formation_error(self, rel, template, *, state: dict | None = None):
         """E ``(B,)`` [m] of followers ``rel`` ``(B, N, 3)`` relative to the leader against ``template``
         ``(N, 3)``; ``state`` is the N > 6 warm-start memory (updated)."""
@@ -534,6 +542,12 @@ class NumbaBackend(Backend):
         self._geometry.collisions(p, exact(center, (b, m, 3)), exact(radius, (b, m)), exact(height, (b, m)),
                                   exact(active, (b, m), bool), float(r_drone), bool(floor), dist, pairs, hit)
         return hit, dist, pairs
+
+    def scaled_actions(self, x, a_max, limit):
+        if x.ndim != 2:
+            return None
+        out = np.empty((1, x.shape[0], 3))
+        return out if self._integration.scaled_actions(x, float(a_max), float(limit), out) else None
 
     def target_state(self, path, t):
         t = np.asarray(t, dtype=np.float64)

@@ -105,6 +105,7 @@ class FormationParallelEnv(ParallelEnv):
         self._a_max = np.array(self.config.a_max, dtype=np.float64)  # 0-d: the cheapest scalar operand of a ufunc
         self._accel_shape = (1, self.core.num_followers, 3)
         self._a_max_float = float(self.config.a_max)
+        self._action_shape = (self.core.num_followers, 3)
         self.render_mode = render_mode
         n = self.core.num_followers
         self.follower_names = [f"follower_{i}" for i in range(n)]
@@ -174,21 +175,22 @@ class FormationParallelEnv(ParallelEnv):
         else:
             res = core.step(follower, leader)
             fobs = observe_followers(core.state)
-        self._trail.append(core.state)
+        if self.render_mode is not None:
+            self._trail.append(core.state)
         names = self.follower_names
         obs = {a: fobs[row] for a, row in self._obs_rows}  # row views (self._observations without the leader)
-        d = res.per_drone
-        if d is None:
+        d, flags = res.per_drone, res.flags
+        if d is None or flags is None:
             rewards = dict(zip(names, res.reward.tolist()[0]))
             infos = follower_infos(res, names)
-        else:  # lane 0's rows of the one block, as one list per follower: one call for both
-            error, collided = res.formation_error.item(0), res.collided.item(0)
+            term, trunc = res.terminated.item(0), res.truncated.item(0)
+        else:  # lane 0 of the blocks, one call each: rewards and infos together
+            collided, _, term, trunc = flags[:, 0].tolist()
+            error = res.formation_error.item(0)
             rows = d[:, 0].T.tolist()  # per follower: reward, alpha, beta, bank, lift, thrust
             rewards = {a: r[0] for a, r in zip(names, rows)}
             infos = {a: {"alpha": r[1], "beta": r[2], "bank": r[3], "lift": r[4], "thrust": r[5],
                          "formation_error": error, "collided": collided} for a, r in zip(names, rows)}
-        term = res.terminated.item(0)
-        trunc = res.truncated.item(0)
         if self.has_leader_agent:
             obs["leader"] = observe_leader(core.state)[0]
             rewards["leader"] = float(res.reward[0].mean())
@@ -205,23 +207,20 @@ class FormationParallelEnv(ParallelEnv):
         return obs, rewards, terms, truncs, infos
 
     def _follower_accel(self, actions: dict) -> np.ndarray:
-        """The followers' commanded μ ``(1, N, 3)`` float64 [m/s²] (a new array) of their actions.
-        Float arrays of shape (3,) with finite entries below :data:`ACTION_RESCALE_ABOVE` (what a
-        policy gives) take a path of Python floats (at B = 1 each numpy call costs more than the
-        arithmetic; μ = a · a_max is the same float64 product); anything else goes through
-        :meth:`_follower_accel_checked`."""
-        flat: list = []
-        for a in self.follower_names:
-            x = actions[a]
-            if type(x) is not np.ndarray or x.shape != (3,) or x.dtype.char not in "fd":
-                return self._follower_accel_checked(actions)
-            flat += x.tolist()
-        # a finite sum means every entry is finite (NaN/inf propagate); a false alarm (overflow) only
-        # sends valid actions through the checked path
-        if not math.isfinite(sum(flat)) or max(flat) > ACTION_RESCALE_ABOVE or min(flat) < -ACTION_RESCALE_ABOVE:
-            return self._follower_accel_checked(actions)
-        a_max = self._a_max_float
-        return np.array([v * a_max for v in flat]).reshape(self._accel_shape)
+        """The followers' commanded μ ``(1, N, 3)`` float64 [m/s²] (a new array) of their actions:
+        float actions of shape (3,) with finite entries within ±:data:`ACTION_RESCALE_ABOVE` (what a
+        policy gives) as one array, checked and scaled by the core's backend in one call
+        (:meth:`vapf_env.backend.Backend.scaled_actions`: at B = 1 each numpy call costs more than
+        the arithmetic); anything else through :meth:`_follower_accel_checked`."""
+        try:
+            x = np.array([actions[a] for a in self.follower_names])
+        except (TypeError, ValueError):
+            x = None
+        if x is not None and x.dtype.char in "fd" and x.shape == self._action_shape:
+            mu = self.core.backend.scaled_actions(x, self._a_max_float, ACTION_RESCALE_ABOVE)
+            if mu is not None:
+                return mu
+        return self._follower_accel_checked(actions)
 
     def _follower_accel_checked(self, actions: dict) -> np.ndarray:
         """:meth:`_follower_accel` of any actions: one conversion and one finiteness check for all;

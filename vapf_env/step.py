@@ -71,6 +71,59 @@ class StepResult:
     #: thrust (the arrays above are its rows), else None. For the B = 1 adapters, which read a lane
     #: of it with one call.
     per_drone: np.ndarray | None = dataclasses.field(default=None, repr=False, compare=False)
+    #: likewise ``(4, B)`` bool = collided, success, terminated, truncated, or None
+    flags: np.ndarray | None = dataclasses.field(default=None, repr=False, compare=False)
+
+
+class _BlockRow:
+    """A field of a :class:`BlockStepResult`: row ``index`` of its block ``block``, made where it is
+    read (a view: writing into it writes the block); assigning the field replaces it."""
+
+    def __init__(self, block: str, index: int):
+        self.block, self.index = block, index
+
+    def __set_name__(self, owner, name: str) -> None:
+        self.name = name
+
+    def __get__(self, obj, owner=None):
+        if obj is None:
+            return self
+        hit = obj.__dict__.get(self.name)
+        return getattr(obj, self.block)[self.index] if hit is None else hit
+
+    def __set__(self, obj, value) -> None:
+        obj.__dict__[self.name] = value
+
+
+class BlockStepResult(StepResult):
+    """A :class:`StepResult` of the blocks a kernel wrote, ``per_drone`` ``(6, B, N)`` and ``flags``
+    ``(4, B)``: its per-drone and flag arrays are their rows, made where they are read (at B = 1
+    making all ten for every step costs more than the step's arithmetic). It reads, compares and
+    is assigned like a StepResult."""
+
+    def __init__(self, per_drone: np.ndarray, flags: np.ndarray, formation_error: np.ndarray, mu: np.ndarray,
+                 leader_mu: np.ndarray):
+        d = self.__dict__
+        d["per_drone"], d["flags"], d["formation_error"], d["mu"], d["leader_mu"] = (
+            per_drone, flags, formation_error, mu, leader_mu)
+
+    reward = _BlockRow("per_drone", 0)
+    collided = _BlockRow("flags", 0)
+    success = _BlockRow("flags", 1)
+    terminated = _BlockRow("flags", 2)
+    truncated = _BlockRow("flags", 3)
+
+    @property
+    def aircraft(self) -> dict:
+        hit = self.__dict__.get("aircraft")
+        if hit is None:  # made once (a caller may change the dict)
+            d = self.per_drone
+            hit = self.__dict__["aircraft"] = {"alpha": d[1], "beta": d[2], "bank": d[3], "lift": d[4], "thrust": d[5]}
+        return hit
+
+    @aircraft.setter
+    def aircraft(self, value: dict) -> None:
+        self.__dict__["aircraft"] = value
 
 
 def leader_law(config) -> bool:

@@ -633,6 +633,22 @@ def test_metrics_update_kernel_equals_numpy():
     assert accs[0].formed_for(t).tolist() == pytest.approx(accs[1].formed_for(t).tolist(), abs=1e-12)
 
 
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_scaled_actions_is_the_float64_product_or_refuses(backend, dtype):
+    """Backend.scaled_actions (parallel_env's one call for the followers' actions): μ = x · a_max
+    exactly as numpy's float64 product, and None (the adapter's checked path) for NaN, inf, entries
+    beyond the limit and wrong shapes."""
+    rng = np.random.default_rng(3)
+    x = rng.uniform(-1, 1, (3, 3)).astype(dtype)
+    np.testing.assert_array_equal(backend.scaled_actions(x, 6.0, 1e6), x.astype(np.float64)[None] * 6.0)
+    for bad in (np.nan, np.inf, -np.inf, 2e6):
+        y = x.copy()
+        y[1, 2] = bad
+        assert backend.scaled_actions(y, 6.0, 1e6) is None
+    assert backend.scaled_actions(np.zeros((3, 2), dtype), 6.0, 1e6) is None
+    assert backend.scaled_actions(np.zeros(3, dtype), 6.0, 1e6) is None
+
+
 @needs_numba
 @pytest.mark.parametrize("n", [1, 3, 6])
 def test_the_accumulator_blocks_are_its_arrays(n):

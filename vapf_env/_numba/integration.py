@@ -89,3 +89,20 @@ def integrate_rows(p, v, mu, lim, out, lanes):
                 po[bi, k, i] = pk[i]
                 vo[bi, k, i] = vk[i]
                 muo[bi, k, i] = mk[i]
+
+
+@jit
+def scaled_actions(x, a_max, limit, out):
+    """μ = x · a_max of actions ``x`` ``(N, 3)`` (any float dtype) into ``out`` ``(1, N, 3)``
+    float64 (the same float64 product as numpy's); False (``out`` partly written) where an entry is
+    not finite or beyond ±``limit``, or the shapes differ."""
+    n = x.shape[0]
+    if x.shape[1] != 3 or out.shape[1] != n or out.shape[2] != 3:
+        return False
+    for i in range(n):
+        for c in range(3):
+            v = float(x[i, c])
+            if not abs(v) <= limit:  # (NaN fails it)
+                return False
+            out[0, i, c] = v * a_max
+    return True

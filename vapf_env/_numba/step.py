@@ -12,7 +12,7 @@ from ..laws import ObstacleField
 from ..metrics import MetricArrays, planar_basis
 from .. import laws as reference
 from ..clusters import CLUSTER_WIDTH, LOOKAHEAD, SWITCH_MARGIN
-from ..step import Advanced, StepResult, escape_time, leader_law
+from ..step import Advanced, BlockStepResult, StepResult, escape_time, leader_law
 from . import PARALLEL, PARALLEL_MIN_LANES, chunk, exact, jit, jit_inline, launch, pjit, plain, prange, span, threaded
 from .clusters import leader_cluster
 from .arrays import (Actions, Bodies, Finish, Goal, LeaderArrays, Motion, Previous, StepOut, Work, avoid, leader_gains,
@@ -258,7 +258,8 @@ class StepContext:
         self._tail_memo = (None, None)  # (an ObstacleField, its plain tuple but the centres)
         # (the escape timer's arguments given, those the kernel takes; its output array is this
         # context's, overwritten at every step): NumbaBackend.step_observe's
-        self.escape_memo = (None, None)
+        self.escape_memo = (None, (None,))
+        self._field_memo = (None, None)  # (an ObstacleField, its plain tuple)
         # the composite leader's cluster step (clusters.leader_cluster): its scalars and work arrays
         self._cluster_c = (float(g.delta0), float(CLUSTER_WIDTH * g.r_a), float(LOOKAHEAD), float(c.dt),
                            float(escape_time(c)), float(SWITCH_MARGIN * g.r_a))
@@ -291,7 +292,10 @@ class StepContext:
         law = self.leader_law
         # (where the law drives the leader no acceleration is given; where not, the field is unread)
         lacc = self._no_leader_accel if law else exact(leader_accel, (b, 3))
-        field = tuple(leader_field if law else state.obstacle_field())
+        source = leader_field if law else state.obstacle_field()
+        if source is not self._field_memo[0]:  # its plain tuple (static obstacles: one ObstacleField an episode)
+            self._field_memo = (source, tuple(source))
+        field = self._field_memo[1]
         # the new arrays, as views of three blocks (fewer allocations: at small B they cost more
         # than the arithmetic)
         kin, lead = np.empty((3, b, n, 3)), np.empty((5, b, 3))
@@ -307,7 +311,12 @@ class StepContext:
         if self._composite:  # its grown envelopes and its cluster memory
             labels, spacing = self._clusters_of(field)
             block = np.empty((2, b, 1, m), dtype=np.int8)  # the new memory and the gated latch
-            stall = exact(stall_timer, (b,)) if self.escapes and stall_timer is not None else None
+            if not self.escapes or stall_timer is None:
+                stall = None
+            elif stall_timer is not self.escape_memo[1][-1]:  # (the fused step's own output array is exact)
+                stall = exact(stall_timer, (b,))
+            else:
+                stall = stall_timer
             work = self._cluster_work if stall is not None else self._cluster_work_no_trigger
             stall = self._no_stall if stall is None else stall
             if b >= PARALLEL_MIN_LANES and threaded(b):
@@ -352,11 +361,11 @@ class StepContext:
         memo = self._cluster_memo
         if memo is not None:
             old = memo[0]
-            if old[0] is field[0] and old[1] is field[1] and old[2] is field[2] and old[3] is field[3]:
+            if old is field or (old[0] is field[0] and old[1] is field[1] and old[2] is field[2] and old[3] is field[3]):
                 return memo[1], memo[2]
         labels, spacing = self._backend.cluster_spacing(self._backend.kernel_field(ObstacleField(*field), field[1].shape[0]),
                                                         self._config.gains)
-        self._cluster_memo = (field[:4], labels, spacing)
+        self._cluster_memo = (field, labels, spacing)
         return labels, spacing
 
     def _outputs(self, b, n, error):
@@ -413,7 +422,7 @@ class StepContext:
         self._step_observe(escape, adv, (self._finish, latch, self._tail_memo[1], (goal_pos, goal_time), acc.blocks,
                                          out, self._work), (observe_c, obs), (0, b))
         after = adv[8]
-        return after, latch, _result(out, after[0][2], after[1][4])
+        return after, latch, BlockStepResult(out[2], out[1], out[0], after[0][2], after[1][4])
 
 
 def stepped_arrays(after: tuple, latch) -> tuple:
@@ -434,4 +443,4 @@ def _result(out: tuple, mu, leader_mu) -> StepResult:
     """The StepResult of the arrays :func:`finish` wrote (``out``) and the applied μ."""
     error, flags, d = out  # flags: hit, success, terminated, truncated; d: reward, alpha, beta, bank, lift, thrust
     air = {"alpha": d[1], "beta": d[2], "bank": d[3], "lift": d[4], "thrust": d[5]}
-    return StepResult(d[0], flags[2], flags[3], flags[0], flags[1], error, air, mu, leader_mu, d)
+    return StepResult(d[0], flags[2], flags[3], flags[0], flags[1], error, air, mu, leader_mu, d, flags)
