@@ -635,23 +635,8 @@ class NumbaBackend(Backend):
 
     def step_observe(self, ctx, prev, leader_field, follower_accel, leader_accel, obstacles_move, escape,
                      metrics_acc, goal_pos, goal_time, error=None):
-        b, n = prev.pos.shape[:2]
-        if not ctx.planar or b >= self._nb.PARALLEL_MIN_LANES:  # the error comes between; or a batch for threads
-            return None
-        if escape is not None:  # converted once per tuple (the core's is kept), with its output array
-            memo = ctx.escape_memo
-            if escape is not memo[0]:
-                args = self._escape_args(*escape)
-                a = metrics_acc.arrays
-                if not (args[0] is a.stall_timer and args[1] is a.hold_time and args[2] is a.hold_escapes):
-                    return None  # the fused kernel reads the accumulator's own timers
-                memo = ctx.escape_memo = (escape, args[3:])
-            escape = memo[1]
-        c = self._observe_scalars(prev.config)
-        obs = self._follower_obs(b, n, c[2])
-        after, latch, res = ctx.step_observe(prev, leader_field, follower_accel, leader_accel, obstacles_move, escape,
-                                             prev.obstacle_field(), metrics_acc, goal_pos, goal_time, c, obs, error)
-        return self._step.stepped_arrays(after, latch), res, obs
+        return ctx.step_observe(prev, leader_field, follower_accel, leader_accel, obstacles_move, escape, metrics_acc,
+                                goal_pos, goal_time, error)
 
     def finish(self, ctx, prev, new, moved, metrics_acc, goal_pos, goal_time, fe_state=None):
         error = None if ctx.planar else self.formation_error(new.pos - new.leader_pos[:, None, :], ctx.template,

@@ -171,6 +171,7 @@ class FormationCore:
         self._fixed_layout: layouts.Layouts | None = None  # a fixed scenario's one-lane layout, at its first reset
         self._fixed_error: np.ndarray | None = None  # a fixed scenario's start formation error (1,), at its first reset
         self._start_memo: dict | None = None  # a fixed scenario's start arrays (but episode_id), at its first full reset
+        self._start_motion = (True, True)  # (obstacles move, rise) of the start in _start_memo
         self._obstacles_move = True  # set at reset: some obstacle has a velocity
         self._obstacles_rise = True  # set at reset: some obstacle has a vertical velocity
         self._rngs = [np.random.default_rng() for _ in range(self.num_envs)]
@@ -307,13 +308,16 @@ class FormationCore:
         self.goal_time = goal_t
         self.goal_pos = goal_pos
         center, vel = arrays["obstacle_center"], arrays["obstacle_vel"]
-        if not every and not self._obstacles_move:
+        if lay is None:  # the remembered start of a fixed scenario: its obstacles' motion as found then
+            self._obstacles_move, self._obstacles_rise = self._start_motion
+        elif not every and not self._obstacles_move:
             # the other lanes' centres stood still since they were checked: only the new ones count
             self._obstacles_move = not static_centres(center[idx], vel[idx], c.dt)
             self._obstacles_rise = bool(vel[idx, :, 2].any())
         else:
             self._obstacles_move = not static_centres(center, vel, c.dt)
             self._obstacles_rise = bool(vel[..., 2].any())
+            self._start_motion = (self._obstacles_move, self._obstacles_rise)  # (read only with _start_memo)
 
     def _start_arrays(self, s: State, idx: np.ndarray, lay: layouts.Layouts) -> dict:
         """The arrays of ``s`` with lanes ``idx`` set to the start layouts ``lay`` (new arrays)."""

@@ -29,7 +29,7 @@ class Trail:
         self.figure = None
 
     def reset(self, state) -> None:
-        self.points = [positions(state)]
+        self.points = [positions(state)] if self.mode is not None else []
 
     def append(self, state) -> None:
         if self.mode is not None:

@@ -396,41 +396,45 @@ class StepContext:
             launch(finish, b, *args)
         return _result(out, mu, moved.leader_mu)
 
-    def step_observe(self, state, leader_field, follower_accel, leader_accel, obstacles_move, escape, field, acc,
-                     goal_pos, goal_time, observe_c, obs, error=None):
-        """The escape timer of the accumulator ``acc``'s timers (where ``escape``, (the
-        :func:`vapf_env._numba.timers.escape_timer` kernel's scalars, its output ``(B,)``), is not
-        None; its output the stall timer), :meth:`advance`, then :meth:`finish` of
-        the state it reaches (that State's arrays are the Advanced's and ``state``'s others, its
-        envelopes ``field``'s with the new centres: the caller builds it after), then the followers'
-        observations of that state into ``obs`` ``(B, N, dim)`` float32 with the Observe
-        ``observe_c``, as one kernel call (:func:`vapf_env._numba.fused.step_observe`). Returns (the
-        blocks :func:`advance` wrote, ``after``: read them with :func:`stepped_arrays`; the new
-        leader latch; the StepResult). For a planar template (the kernel computes the formation
-        error) below :data:`PARALLEL_MIN_LANES` lanes; ``field``: ``state.obstacle_field()``, where
-        the obstacles do not move vertically (the new envelopes then differ only in their centres)."""
-        if not self.planar:
-            raise ValueError("step_observe: the template is not planar (its formation error is computed in between)")
+    def step_observe(self, state, leader_field, follower_accel, leader_accel, obstacles_move, escape, acc, goal_pos,
+                     goal_time, error=None):
+        """:meth:`vapf_env.backend.Backend.step_observe` for this context: the escape timer of the
+        accumulator ``acc``'s timers (where ``escape``, the core's arguments of
+        :meth:`vapf_env.backend.Backend.escape_timer`, is not None; its output the stall timer),
+        :meth:`advance`, then :meth:`finish` of the state it reaches (that State's arrays are the
+        new ones and ``state``'s others, its envelopes ``state``'s with the new centres: the caller
+        builds it after), then the followers' observations of that state, as one kernel call
+        (:func:`vapf_env._numba.fused.step_observe`). Returns (the new State's arrays, in
+        :meth:`vapf_env.state.State.stepped`'s order; the StepResult; the observations ``(B, N,
+        dim)`` float32); None where it does not fuse them: a template that is not planar (its
+        formation error comes between), :data:`PARALLEL_MIN_LANES` lanes or more, or escape arrays
+        that are not ``acc``'s (the kernel reads the accumulator's own)."""
         b, n = state.pos.shape[:2]
-        if b >= PARALLEL_MIN_LANES:
-            raise ValueError(f"step_observe: {b} lanes, the fused step runs below {PARALLEL_MIN_LANES}")
-        timer = None if escape is None else escape[1]
-        adv, latch = self._advance_args(state, leader_field, follower_accel, leader_accel, obstacles_move, timer, error)
-        out = self._outputs(b, n, None)
+        if not self.planar or b >= PARALLEL_MIN_LANES:
+            return None
+        if escape is not None:  # converted once per tuple (the core's is kept), with its output array
+            memo = self.escape_memo
+            if escape is not memo[0]:
+                args = self._backend._escape_args(*escape)
+                a = acc.arrays
+                if not (args[0] is a.stall_timer and args[1] is a.hold_time and args[2] is a.hold_escapes):
+                    return None
+                memo = self.escape_memo = (escape, args[3:])
+            escape = memo[1]
+        observe_c = self._backend._observe_scalars(state.config)
+        obs = np.empty((b, n, 12 + 6 * (n - 1) + 7 * observe_c[2]), dtype=np.float32)
+        adv, latch = self._advance_args(state, leader_field, follower_accel, leader_accel, obstacles_move,
+                                        None if escape is None else escape[1], error)
+        out = (np.empty(b), np.empty((4, b), dtype=bool), np.empty((6, b, n)))  # as _outputs(b, n, None)
+        field = state.obstacle_field()
         if field is not self._tail_memo[0]:  # the envelopes but the centres (static obstacles: once an episode)
             self._tail_memo = (field, tuple(field[1:]))
         self._step_observe(escape, adv, (self._finish, latch, self._tail_memo[1], (goal_pos, goal_time), acc.blocks,
                                          out, self._work), (observe_c, obs), (0, b))
         after = adv[8]
-        return after, latch, BlockStepResult(out[2], out[1], out[0], after[0][2], after[1][4])
-
-
-def stepped_arrays(after: tuple, latch) -> tuple:
-    """The ten arrays a step gives the new State (:meth:`vapf_env.state.State.stepped`'s
-    arguments, in its order) of the blocks :func:`advance` wrote (``after``) and the new leader
-    latch ``latch``."""
-    kin, lead = after[0], after[1]  # (views by index: unpacking an array iterates it, 2x slower)
-    return kin[0], kin[1], lead[0], lead[1], lead[2], lead[3], after[2], after[3], after[4], latch
+        kin, lead = after[0], after[1]  # (views by index: unpacking an array iterates it, 2x slower)
+        return ((kin[0], kin[1], lead[0], lead[1], lead[2], lead[3], after[2], after[3], after[4], latch),
+                BlockStepResult(out[2], out[1], out[0], kin[2], lead[4]), obs)
 
 
 def _advanced(after: tuple, latch) -> Advanced:
