@@ -202,6 +202,16 @@ class Backend:
         :meth:`finish`); None where it does not fuse them (nothing is
         computed: the caller then runs the four). Only where no obstacle moves vertically (the new
         state's envelopes are ``prev``'s with the new centres). ``error``: as in :meth:`advance`."""
+        fused = self.fused_step(ctx)
+        if fused is None:
+            return None
+        return fused(prev, leader_field, follower_accel, leader_accel, obstacles_move, escape, metrics_acc, goal_pos,
+                     goal_time, error)
+
+    def fused_step(self, ctx):
+        """The callable that does :meth:`step_observe` for the step context ``ctx`` (the same
+        arguments but ``ctx``), or None where this backend never fuses (the core keeps it: one call
+        fewer a step)."""
         return None
 
 
@@ -577,7 +587,7 @@ class NumbaBackend(Backend):
     def _observe_scalars(self, c) -> tuple:
         """The Observe of the config ``c`` (its scalars, converted once per config)."""
         if c is not self._observe_memo[0]:
-            self._observe_memo = (c, (float(c.pos_scale), float(c.v_max), int(c.num_obstacle_obs)))  # an Observe
+            self._observe_memo = (c, self._arrays.observe(c))
         return self._observe_memo[1]
 
     def _observe(self, state):
@@ -633,10 +643,8 @@ class NumbaBackend(Backend):
                 error=None):
         return ctx.advance(state, leader_field, follower_accel, leader_accel, obstacles_move, stall_timer, error)
 
-    def step_observe(self, ctx, prev, leader_field, follower_accel, leader_accel, obstacles_move, escape,
-                     metrics_acc, goal_pos, goal_time, error=None):
-        return ctx.step_observe(prev, leader_field, follower_accel, leader_accel, obstacles_move, escape, metrics_acc,
-                                goal_pos, goal_time, error)
+    def fused_step(self, ctx):
+        return ctx.step_observe
 
     def finish(self, ctx, prev, new, moved, metrics_acc, goal_pos, goal_time, fe_state=None):
         error = None if ctx.planar else self.formation_error(new.pos - new.leader_pos[:, None, :], ctx.template,

@@ -166,6 +166,7 @@ class FormationCore:
         self._inflates = tuple(sorted({0.0, self._leader_inflate}))
         self._ctx = self.backend.step_context(self.config, self.template, self.horizon_steps, self.num_envs,
                                               self.num_followers, self.num_obstacles)
+        self._fused = self.backend.fused_step(self._ctx)  # Backend.step_observe for this context, or None
         self._fe_state: dict = {}  # the formation error's warm start (N > 6), cleared at every reset
         self._target_memo = None  # (path, target pos, vel, goal time, goal pos) of the last full reset
         self._fixed_layout: layouts.Layouts | None = None  # a fixed scenario's one-lane layout, at its first reset
@@ -369,15 +370,13 @@ class FormationCore:
         The reward is the env's own; the residual adapters subtract their penalty
         (:func:`vapf_env.residual.residual_penalty`, the one place it is computed).
         """
-        return self._step(follower_accel, leader_accel, False)[0]
+        return self.step_observe(follower_accel, leader_accel, False)[0]
 
-    def step_observe(self, follower_accel: np.ndarray, leader_accel: np.ndarray | None = None):
+    def step_observe(self, follower_accel: np.ndarray, leader_accel: np.ndarray | None = None, observe: bool = True):
         """:meth:`step`, then :meth:`observe_followers` of the new state: (the StepResult, the
         observations ``(B, N, dim)`` float32), as one backend call where the backend fuses them
-        (:meth:`vapf_env.backend.Backend.step_observe`)."""
-        return self._step(follower_accel, leader_accel, True)
-
-    def _step(self, follower_accel, leader_accel, observe: bool):
+        (:meth:`vapf_env.backend.Backend.step_observe`). ``observe`` False: the observations are
+        None (:meth:`step`)."""
         if not self._started:
             raise RuntimeError("step() called before reset()")
         prev = self.state
@@ -390,9 +389,10 @@ class FormationCore:
             escape = field = None
         fused = None
         if observe and not self._obstacles_rise:  # the new envelopes are prev's with the new centres
-            fused = self.backend.step_observe(self._ctx, prev, field, follower_accel, leader_accel,
-                                              self._obstacles_move, escape, self.metrics, self.goal_pos, self.goal_time,
-                                              self.error)
+            fused = self._fused
+            if fused is not None:
+                fused = fused(prev, field, follower_accel, leader_accel, self._obstacles_move, escape, self.metrics,
+                              self.goal_pos, self.goal_time, self.error)
         if fused is not None:
             arrays, res, obs = fused
             if self._obstacles_move:

@@ -14,7 +14,7 @@ from .extras import warn_torch_threads
 from .core import FormationCore
 from .metrics import info_metrics
 from .observation import follower_layout, leader_layout, observe_followers, observe_leader
-from .observation import _get_backend as _process_backend
+from .backend import get_backend
 from .render import Trail
 from .validation import ACTION_RESCALE_ABOVE, as_action, bound_actions, check_action_dict, to_accel
 
@@ -170,7 +170,7 @@ class FormationParallelEnv(ParallelEnv):
             check_action_dict(actions, agents, self.possible_agents)
         follower = self._follower_accel(actions)
         leader = to_accel(as_action(actions["leader"], "leader")[None], self.config.a_max) if self.has_leader_agent else None
-        if _process_backend()() is core.backend:  # the observations' backend: the step and them in one call
+        if get_backend() is core.backend:  # the observations' backend: the step and them in one call
             res, fobs = core.step_observe(follower, leader)
         else:
             res = core.step(follower, leader)

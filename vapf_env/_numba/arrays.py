@@ -222,3 +222,8 @@ class Observe(NamedTuple):
     pos_scale: float  # [m]
     v_max: float      # [m/s]
     k: int            # nearest obstacles observed
+
+
+def observe(config) -> tuple:
+    """The plain :class:`Observe` tuple of ``config`` (an :class:`vapf_env.config.EnvConfig`)."""
+    return float(config.pos_scale), float(config.v_max), int(config.num_obstacle_obs)

@@ -16,7 +16,7 @@ from ..step import Advanced, BlockStepResult, StepResult, escape_time, leader_la
 from . import PARALLEL, PARALLEL_MIN_LANES, chunk, exact, jit, jit_inline, launch, pjit, plain, prange, span, threaded
 from .clusters import leader_cluster
 from .arrays import (Actions, Bodies, Finish, Goal, LeaderArrays, Motion, Previous, StepOut, Work, avoid, leader_gains,
-                     bodies)
+                     bodies, observe)
 from .flight import flight3
 from .formation_fit import planar_error
 from .geometry import collisions_min, inside_any
@@ -256,6 +256,7 @@ class StepContext:
         self._path_memo = (None, None)  # (a TargetPath, its plain tuple)
         self._acc_memo = (None, None)  # (a MetricArrays, its plain tuple)
         self._tail_memo = (None, None)  # (an ObstacleField, its plain tuple but the centres)
+        self._observe_c = observe(c)  # the config's Observe
         # (the escape timer's arguments given, those the kernel takes; its output array is this
         # context's, overwritten at every step): NumbaBackend.step_observe's
         self.escape_memo = (None, (None,))
@@ -309,7 +310,8 @@ class StepContext:
         before = bodies(state)
         cluster = None
         if self._composite:  # its grown envelopes and its cluster memory
-            labels, spacing = self._clusters_of(field)
+            memo = self._cluster_memo
+            labels, spacing = (memo[1], memo[2]) if memo is not None and memo[0] is field else self._clusters_of(field)
             block = np.empty((2, b, 1, m), dtype=np.int8)  # the new memory and the gated latch
             if not self.escapes or stall_timer is None:
                 stall = None
@@ -421,12 +423,12 @@ class StepContext:
                     return None
                 memo = self.escape_memo = (escape, args[3:])
             escape = memo[1]
-        observe_c = self._backend._observe_scalars(state.config)
+        observe_c = self._observe_c if state.config is self._config else self._backend._observe_scalars(state.config)
         obs = np.empty((b, n, 12 + 6 * (n - 1) + 7 * observe_c[2]), dtype=np.float32)
         adv, latch = self._advance_args(state, leader_field, follower_accel, leader_accel, obstacles_move,
                                         None if escape is None else escape[1], error)
         out = (np.empty(b), np.empty((4, b), dtype=bool), np.empty((6, b, n)))  # as _outputs(b, n, None)
-        field = state.obstacle_field()
+        field = state._obstacle_fields.get(0.0) or state.obstacle_field()  # (the memo's hit without a call)
         if field is not self._tail_memo[0]:  # the envelopes but the centres (static obstacles: once an episode)
             self._tail_memo = (field, tuple(field[1:]))
         self._step_observe(escape, adv, (self._finish, latch, self._tail_memo[1], (goal_pos, goal_time), acc.blocks,
