@@ -184,13 +184,13 @@ class FormationParallelEnv(ParallelEnv):
             rewards = dict(zip(names, res.reward.tolist()[0]))
             infos = follower_infos(res, names)
             term, trunc = res.terminated.item(0), res.truncated.item(0)
-        else:  # lane 0 of the blocks, one call each: rewards and infos together
-            collided, _, term, trunc = flags[:, 0].tolist()
+        else:  # the blocks of the one lane, one call each: rewards and infos together
+            (collided,), _, (term,), (trunc,) = flags.tolist()
             error = res.formation_error.item(0)
-            rows = d[:, 0].T.tolist()  # per follower: reward, alpha, beta, bank, lift, thrust
-            rewards = {a: r[0] for a, r in zip(names, rows)}
-            infos = {a: {"alpha": r[1], "beta": r[2], "bank": r[3], "lift": r[4], "thrust": r[5],
-                         "formation_error": error, "collided": collided} for a, r in zip(names, rows)}
+            (rew,), (alpha,), (beta,), (bank,), (lift,), (thrust,) = d.tolist()  # each: a value per follower
+            rewards = dict(zip(names, rew))
+            infos = {a: {"alpha": al, "beta": be, "bank": ba, "lift": li, "thrust": th, "formation_error": error,
+                         "collided": collided} for a, al, be, ba, li, th in zip(names, alpha, beta, bank, lift, thrust)}
         if self.has_leader_agent:
             obs["leader"] = observe_leader(core.state)[0]
             rewards["leader"] = float(res.reward[0].mean())
