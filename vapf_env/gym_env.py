@@ -8,12 +8,13 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from .backend import get_backend
 from .config import EnvConfig
 from .extras import warn_torch_threads
 from .core import FormationCore
 from .metrics import info_metrics
 from .observation import follower_layout, observe_followers
-from .parallel import follower_infos
+from .parallel import lane_results
 from .render import Trail
 from .validation import as_batched_actions, to_accel
 
@@ -99,10 +100,15 @@ class FormationEnv(gym.Env):
             raise RuntimeError("step() called after the episode ended; call reset()")
         n = len(self.names)
         a = as_batched_actions(action, (3 * n,), "action")
-        res = self.core.step(to_accel(a.reshape(1, n, 3), self.config.a_max))
+        accel = to_accel(a.reshape(1, n, 3), self.config.a_max)
+        if get_backend() is self.core.backend:  # the observations' backend: the step and them in one call
+            res, fobs = self.core.step_observe(accel)
+            obs = fobs[0].reshape(-1)
+        else:
+            res = self.core.step(accel)
+            obs = None
         self._trail.append(self.core.state)
-        term, trunc = bool(res.terminated.item(0)), bool(res.truncated.item(0))
-        followers = follower_infos(res, self.names)
+        _, followers, term, trunc = lane_results(res, self.names)
         if term or trunc:
             ep = info_metrics(self.core.episode_metrics(0))
             for a in self.names:
@@ -113,7 +119,7 @@ class FormationEnv(gym.Env):
         info["followers"] = followers
         if self.render_mode == "human":
             self.render()
-        return self._obs(), float(res.reward[0].mean()), term, trunc, info
+        return self._obs() if obs is None else obs, float(res.reward[0].mean()), term, trunc, info
 
     def render(self):
         return self._trail.frame(self.core.state)

@@ -18,7 +18,7 @@ from .backend import get_backend
 from .render import Trail
 from .validation import ACTION_RESCALE_ABOVE, as_action, bound_actions, check_action_dict, to_accel
 
-__all__ = ["FormationParallelEnv", "parallel_env", "state_vector", "follower_infos"]
+__all__ = ["FormationParallelEnv", "parallel_env", "state_vector", "follower_infos", "lane_results"]
 
 _AIR_KEYS = ("alpha", "beta", "bank", "lift", "thrust")
 
@@ -35,6 +35,22 @@ def follower_infos(res, names: list[str]) -> dict[str, dict]:
                     "collided": collided} for a, al, be, ba, li, th in zip(names, *cols)}
     keys = (*air, "formation_error", "collided")
     return {a: dict(zip(keys, row + (error, collided))) for a, row in zip(names, zip(*cols))}
+
+
+def lane_results(res, names: list[str]) -> tuple[dict, dict, bool, bool]:
+    """(rewards, :func:`follower_infos`, terminated, truncated) of a one-lane
+    :class:`vapf_env.core.StepResult`, as Python scalars: from its ``per_drone`` and ``flags``
+    blocks with one call each where it has them (the fused B = 1 step's), else field by field."""
+    d, flags = res.per_drone, res.flags
+    if d is None or flags is None or flags.shape[1] != 1:
+        return (dict(zip(names, res.reward.tolist()[0])), follower_infos(res, names), res.terminated.item(0),
+                res.truncated.item(0))
+    (collided,), _, (term,), (trunc,) = flags.tolist()
+    error = res.formation_error.item(0)
+    (rew,), (alpha,), (beta,), (bank,), (lift,), (thrust,) = d.tolist()  # each: a value per follower
+    infos = {a: {"alpha": al, "beta": be, "bank": ba, "lift": li, "thrust": th, "formation_error": error,
+                 "collided": collided} for a, al, be, ba, li, th in zip(names, alpha, beta, bank, lift, thrust)}
+    return dict(zip(names, rew)), infos, term, trunc
 
 
 def state_vector(state) -> np.ndarray:
@@ -179,18 +195,7 @@ class FormationParallelEnv(ParallelEnv):
             self._trail.append(core.state)
         names = self.follower_names
         obs = {a: fobs[row] for a, row in self._obs_rows}  # row views (self._observations without the leader)
-        d, flags = res.per_drone, res.flags
-        if d is None or flags is None:
-            rewards = dict(zip(names, res.reward.tolist()[0]))
-            infos = follower_infos(res, names)
-            term, trunc = res.terminated.item(0), res.truncated.item(0)
-        else:  # the blocks of the one lane, one call each: rewards and infos together
-            (collided,), _, (term,), (trunc,) = flags.tolist()
-            error = res.formation_error.item(0)
-            (rew,), (alpha,), (beta,), (bank,), (lift,), (thrust,) = d.tolist()  # each: a value per follower
-            rewards = dict(zip(names, rew))
-            infos = {a: {"alpha": al, "beta": be, "bank": ba, "lift": li, "thrust": th, "formation_error": error,
-                         "collided": collided} for a, al, be, ba, li, th in zip(names, alpha, beta, bank, lift, thrust)}
+        rewards, infos, term, trunc = lane_results(res, names)
         if self.has_leader_agent:
             obs["leader"] = observe_leader(core.state)[0]
             rewards["leader"] = float(res.reward[0].mean())

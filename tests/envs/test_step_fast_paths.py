@@ -292,6 +292,39 @@ def test_step_observe_equals_step_then_observe(scenario, b, kw, backend):
         assert np.array_equal(obs, copy)
 
 
+@pytest.mark.parametrize("scenario", ["paper", "random"])
+def test_gym_env_holds_the_core_values(scenario):
+    """The Gymnasium env (its step and observations fused where the process backend is the core's,
+    its infos from the StepResult's blocks) returns what a plain core step and observation give."""
+    from vapf_env.gym_env import FormationEnv
+
+    env = FormationEnv(scenario)
+    ref = FormationCore(scenario, num_envs=1)
+    env.reset(seed=5)
+    ref.reset(seed=5)
+    names = env.names
+    rng = np.random.default_rng(6)
+    pool = (rng.uniform(-1, 1, (8, 3 * len(names))) + np.tile([0.2, 0.0, -0.5], len(names))).astype(np.float32)
+    episodes = 0
+    for t in range(300):
+        obs, reward, term, trunc, info = env.step(pool[t % 8])
+        res = ref.step(pool[t % 8].astype(np.float64).reshape(1, -1, 3) * ref.config.a_max)
+        r_obs, _, r_inf = _reference_dicts(ref, res, names)
+        assert obs.dtype == np.float32 and np.array_equal(obs, np.concatenate([r_obs[a] for a in names]))
+        assert type(reward) is float and reward == float(res.reward[0].mean())
+        assert term is bool(res.terminated[0]) and trunc is bool(res.truncated[0])
+        for a in names:
+            ep = info["followers"][a].pop("metrics", None)
+            assert info["followers"][a] == r_inf[a]
+            if ep is not None:
+                assert _same_metrics(ep, info_metrics(ref.episode_metrics(0)))
+        if term or trunc:
+            episodes += 1
+            env.reset()
+            ref.reset()
+    assert episodes > 0
+
+
 def test_parallel_env_observes_with_the_process_backend_after_a_switch():
     """The ParallelEnv's observations come from the process-wide backend (observation.observe_followers):
     fused with the step where that is the core's backend, else computed after it; both agree."""
