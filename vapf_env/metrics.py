@@ -554,19 +554,29 @@ ACC_BLOCKS = {"f": (np.float64, ()), "fn": (np.float64, ("n",)), "fn1": (np.floa
               "fp": (np.float64, ("p",)), "f3": (np.float64, (3,)), "i": (np.int64, ()),
               "bn1": (np.bool_, ("n1",)), "bn": (np.bool_, ("n",)), "b": (np.bool_, ())}
 assert tuple(f for f, _, _ in ACC_FIELDS) == MetricArrays._fields
+#: each block's fields, in row order, and each row's initial value
+_BLOCK_FIELDS = {k: [f for f, blk, _ in ACC_FIELDS if blk == k] for k in ACC_BLOCKS}
+_BLOCK_INIT = {k: np.array([init for _, blk, init in ACC_FIELDS if blk == k], dtype=dtype)
+               for k, (dtype, _) in ACC_BLOCKS.items()}
+_FIELD_ROW = {f: (list(ACC_BLOCKS).index(blk), _BLOCK_FIELDS[blk].index(f)) for f, blk, _ in ACC_FIELDS}
+
+
+def _initial_blocks(b: int, n: int) -> tuple:
+    """The nine blocks (:data:`ACC_BLOCKS`) of B fresh episodes with N followers."""
+    dims = {"n": n, "n1": n + 1, "p": n * (n - 1) // 2}
+    blocks = []
+    for k, (dtype, trailing) in ACC_BLOCKS.items():
+        shape = (len(_BLOCK_FIELDS[k]), b) + tuple(dims.get(d, d) for d in trailing)
+        blk = np.empty(shape, dtype=dtype)
+        blk[...] = _BLOCK_INIT[k].reshape((-1,) + (1,) * (len(shape) - 1))  # each row its initial value
+        blocks.append(blk)
+    return tuple(blocks)
 
 
 def _initial_arrays(b: int, n: int) -> tuple[tuple, MetricArrays]:
     """(the blocks, the :class:`MetricArrays` of their rows) of B fresh episodes with N followers."""
-    dims = {"n": n, "n1": n + 1, "p": n * (n - 1) // 2}
-    rows = {k: [f for f, blk, _ in ACC_FIELDS if blk == k] for k in ACC_BLOCKS}
-    blocks = {k: np.empty((len(rows[k]), b) + tuple(dims.get(d, d) for d in trailing), dtype=dtype)
-              for k, (dtype, trailing) in ACC_BLOCKS.items()}
-    views = {}
-    for f, blk, init in ACC_FIELDS:
-        view = views[f] = blocks[blk][rows[blk].index(f)]
-        view[...] = init
-    return tuple(blocks.values()), MetricArrays(**views)
+    blocks = _initial_blocks(b, n)
+    return blocks, MetricArrays(*[blocks[i][row] for i, row in _FIELD_ROW.values()])
 
 
 class StepMeasures(NamedTuple):
@@ -614,7 +624,7 @@ class MetricsAccumulator:
         count = int(mask.sum())
         memo = self._fresh_memo
         if memo is None or memo[0] != count:  # the fresh blocks are only read: kept for the next reset
-            memo = self._fresh_memo = (count, _initial_arrays(count, self.n)[0])
+            memo = self._fresh_memo = (count, _initial_blocks(count, self.n))
         if count == self.b:  # every lane (a slice assignment is cheaper than a mask's)
             for blk, fresh in zip(self.blocks, memo[1]):
                 blk[...] = fresh
