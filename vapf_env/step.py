@@ -102,10 +102,14 @@ class BlockStepResult(StepResult):
     is assigned like a StepResult."""
 
     def __init__(self, per_drone: np.ndarray, flags: np.ndarray, formation_error: np.ndarray, mu: np.ndarray,
-                 leader_mu: np.ndarray):
+                 leader_mu: np.ndarray, **fields):
         d = self.__dict__
         d["per_drone"], d["flags"], d["formation_error"], d["mu"], d["leader_mu"] = (
             per_drone, flags, formation_error, mu, leader_mu)
+        for name, value in fields.items():  # StepResult's other fields given (dataclasses.replace): as assigned
+            if name not in _ROW_FIELDS:
+                raise TypeError(f"BlockStepResult got an unexpected keyword argument {name!r}")
+            setattr(self, name, value)
 
     reward = _BlockRow("per_drone", 0)
     collided = _BlockRow("flags", 0)
@@ -124,6 +128,9 @@ class BlockStepResult(StepResult):
     @aircraft.setter
     def aircraft(self, value: dict) -> None:
         self.__dict__["aircraft"] = value
+
+
+_ROW_FIELDS = frozenset({"reward", "collided", "success", "terminated", "truncated", "aircraft"})
 
 
 def leader_law(config) -> bool:

@@ -386,3 +386,32 @@ def test_fixed_scenario_full_resets_from_the_start_memo_equal_the_written_ones(b
     for k in FIELDS:  # no start shares an array (but the target's, of the older target memo)
         if k not in ("target_pos", "target_vel"):
             assert len({id(getattr(s, k)) for s in states}) == len(states), k
+
+
+def test_block_step_result_reads_and_is_assigned_like_a_step_result():
+    """The fused step's BlockStepResult: its per-drone and flag arrays are rows of its blocks (a write
+    into one reaches the block), an assignment replaces a field, and dataclasses.replace, deepcopy
+    and pickle keep what it holds."""
+    import copy
+    import dataclasses
+    import pickle
+
+    from vapf_env.step import BlockStepResult, StepResult
+
+    d = np.arange(18.0).reshape(6, 1, 3)
+    flags = np.array([[True], [False], [True], [False]])
+    res = BlockStepResult(d, flags, np.zeros(1), np.zeros((1, 3, 3)), np.zeros((1, 3)))
+    assert isinstance(res, StepResult)
+    assert np.array_equal(res.reward, d[0]) and np.array_equal(res.aircraft["thrust"], d[5])
+    assert [res.collided[0], res.success[0], res.terminated[0], res.truncated[0]] == [True, False, True, False]
+    res.reward[0, 1] = -1.0
+    assert d[0, 0, 1] == -1.0
+    res.terminated = np.array([False])
+    assert not res.terminated[0] and flags[2, 0]  # replaced, the block unchanged
+    again = dataclasses.replace(res, truncated=np.array([True]))
+    assert again.truncated[0] and not again.terminated[0] and np.array_equal(again.reward, res.reward)
+    for other in (copy.deepcopy(res), pickle.loads(pickle.dumps(res))):
+        assert np.array_equal(other.reward, res.reward) and not other.terminated[0]
+        assert np.array_equal(other.aircraft["alpha"], d[1])
+    with pytest.raises(TypeError, match="unexpected keyword"):
+        BlockStepResult(d, flags, np.zeros(1), np.zeros((1, 3, 3)), np.zeros((1, 3)), speed=1)
