@@ -53,7 +53,8 @@ class State:
     target: TargetPath
     config: EnvConfig
     #: the memo of :meth:`obstacle_field`, by ``inflate``: not part of the state (not an argument,
-    #: not compared or shown; every new State, from ``replace`` too, starts with an empty one)
+    #: not compared or shown; every new State from ``replace`` starts with an empty one; the
+    #: States of steps whose obstacles did not move share one, :meth:`stepped`)
     _obstacle_fields: dict = dataclasses.field(default_factory=dict, init=False, repr=False, compare=False)
 
     @property
