@@ -258,8 +258,8 @@ class StepContext:
         self._tail_memo = (None, None)  # (an ObstacleField, its plain tuple but the centres)
         self._observe_c = observe(c)  # the config's Observe
         # (the escape timer's arguments given, those the kernel takes; its output array is this
-        # context's, overwritten at every step): NumbaBackend.step_observe's
-        self.escape_memo = (None, (None,))
+        # context's, overwritten at every step): step_observe's
+        self._escape_memo = (None, (None,))
         self._field_memo = (None, None)  # (an ObstacleField, its plain tuple)
         # the composite leader's cluster step (clusters.leader_cluster): its scalars and work arrays
         self._cluster_c = (float(g.delta0), float(CLUSTER_WIDTH * g.r_a), float(LOOKAHEAD), float(c.dt),
@@ -310,12 +310,11 @@ class StepContext:
         before = bodies(state)
         cluster = None
         if self._composite:  # its grown envelopes and its cluster memory
-            memo = self._cluster_memo
-            labels, spacing = (memo[1], memo[2]) if memo is not None and memo[0] is field else self._clusters_of(field)
+            labels, spacing = self._clusters_of(field)
             block = np.empty((2, b, 1, m), dtype=np.int8)  # the new memory and the gated latch
             if not self.escapes or stall_timer is None:
                 stall = None
-            elif stall_timer is not self.escape_memo[1][-1]:  # (the fused step's own output array is exact)
+            elif stall_timer is not self._escape_memo[1][-1]:  # (the fused step's own output array is exact)
                 stall = exact(stall_timer, (b,))
             else:
                 stall = stall_timer
@@ -415,19 +414,19 @@ class StepContext:
         if not self.planar or b >= PARALLEL_MIN_LANES:
             return None
         if escape is not None:  # converted once per tuple (the core's is kept), with its output array
-            memo = self.escape_memo
+            memo = self._escape_memo
             if escape is not memo[0]:
                 args = self._backend._escape_args(*escape)
                 a = acc.arrays
                 if not (args[0] is a.stall_timer and args[1] is a.hold_time and args[2] is a.hold_escapes):
                     return None
-                memo = self.escape_memo = (escape, args[3:])
+                memo = self._escape_memo = (escape, args[3:])
             escape = memo[1]
         observe_c = self._observe_c if state.config is self._config else self._backend._observe_scalars(state.config)
         obs = np.empty((b, n, 12 + 6 * (n - 1) + 7 * observe_c[2]), dtype=np.float32)
         adv, latch = self._advance_args(state, leader_field, follower_accel, leader_accel, obstacles_move,
                                         None if escape is None else escape[1], error)
-        out = (np.empty(b), np.empty((4, b), dtype=bool), np.empty((6, b, n)))  # as _outputs(b, n, None)
+        out = self._outputs(b, n, None)
         field = state._obstacle_fields.get(0.0) or state.obstacle_field()  # (the memo's hit without a call)
         if field is not self._tail_memo[0]:  # the envelopes but the centres (static obstacles: once an episode)
             self._tail_memo = (field, tuple(field[1:]))
