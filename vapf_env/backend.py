@@ -192,26 +192,18 @@ class Backend:
         """:func:`vapf_env.step.finish`: measure ``new``, update ``metrics_acc`` in place, score the step."""
         raise NotImplementedError
 
-    def step_observe(self, ctx, prev, leader_field: ObstacleField, follower_accel, leader_accel, obstacles_move: bool,
-                     escape, metrics_acc: metrics.MetricsAccumulator, goal_pos, goal_time, error=None):
-        """:meth:`escape_timer` ``(*escape)`` (where ``escape`` is not None) as :meth:`advance`'s stall
-        timer, :meth:`advance`, :meth:`finish` of the state it reaches and :meth:`observe_followers` of
-        that state, fused where this backend can: (the new State's arrays, the arguments of
+    def fused_step(self, ctx):
+        """The callable that runs one step fused, for the step context ``ctx``, or None where this
+        backend never fuses (the core asks once and keeps it). Called as ``fused(prev, leader_field,
+        follower_accel, leader_accel, obstacles_move, escape, metrics_acc, goal_pos, goal_time,
+        error)``, it does :meth:`escape_timer` ``(*escape)`` (where ``escape`` is not None) as
+        :meth:`advance`'s stall timer, :meth:`advance`, :meth:`finish` of the state it reaches and
+        :meth:`observe_followers` of that state: (the new State's arrays, the arguments of
         :meth:`vapf_env.state.State.stepped`; the StepResult; the observations ``(B, N, dim)``
         float32), the caller building the new State after (as between :meth:`advance` and
-        :meth:`finish`); None where it does not fuse them (nothing is
-        computed: the caller then runs the four). Only where no obstacle moves vertically (the new
-        state's envelopes are ``prev``'s with the new centres). ``error``: as in :meth:`advance`."""
-        fused = self.fused_step(ctx)
-        if fused is None:
-            return None
-        return fused(prev, leader_field, follower_accel, leader_accel, obstacles_move, escape, metrics_acc, goal_pos,
-                     goal_time, error)
-
-    def fused_step(self, ctx):
-        """The callable that does :meth:`step_observe` for the step context ``ctx`` (the same
-        arguments but ``ctx``), or None where this backend never fuses (the core keeps it: one call
-        fewer a step)."""
+        :meth:`finish`); or None where it does not fuse this step (nothing is computed: the caller
+        then runs the four). Only where no obstacle moves vertically (the new state's envelopes are
+        ``prev``'s with the new centres). ``error``: as in :meth:`advance`."""
         return None
 
 

@@ -166,7 +166,7 @@ class FormationCore:
         self._inflates = tuple(sorted({0.0, self._leader_inflate}))
         self._ctx = self.backend.step_context(self.config, self.template, self.horizon_steps, self.num_envs,
                                               self.num_followers, self.num_obstacles)
-        self._fused = self.backend.fused_step(self._ctx)  # Backend.step_observe for this context, or None
+        self._fused = self.backend.fused_step(self._ctx)  # the backend's fused step for this context, or None
         self._fe_state: dict = {}  # the formation error's warm start (N > 6), cleared at every reset
         self._target_memo = None  # (path, target pos, vel, goal time, goal pos) of the last full reset
         self._fixed_layout: layouts.Layouts | None = None  # a fixed scenario's one-lane layout, at its first reset
@@ -375,7 +375,7 @@ class FormationCore:
     def step_observe(self, follower_accel: np.ndarray, leader_accel: np.ndarray | None = None, observe: bool = True):
         """:meth:`step`, then :meth:`observe_followers` of the new state: (the StepResult, the
         observations ``(B, N, dim)`` float32), as one backend call where the backend fuses them
-        (:meth:`vapf_env.backend.Backend.step_observe`). ``observe`` False: the observations are
+        (:meth:`vapf_env.backend.Backend.fused_step`). ``observe`` False: the observations are
         None (:meth:`step`)."""
         if not self._started:
             raise RuntimeError("step() called before reset()")

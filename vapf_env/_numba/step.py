@@ -399,7 +399,7 @@ class StepContext:
 
     def step_observe(self, state, leader_field, follower_accel, leader_accel, obstacles_move, escape, acc, goal_pos,
                      goal_time, error=None):
-        """:meth:`vapf_env.backend.Backend.step_observe` for this context: the escape timer of the
+        """The fused step of :meth:`vapf_env.backend.Backend.fused_step` for this context: the escape timer of the
         accumulator ``acc``'s timers (where ``escape``, the core's arguments of
         :meth:`vapf_env.backend.Backend.escape_timer`, is not None; its output the stall timer),
         :meth:`advance`, then :meth:`finish` of the state it reaches (that State's arrays are the
