@@ -143,13 +143,17 @@ class Backend:
         """Target position [m] and velocity [m/s] ``(B, 3)`` on ``path`` (a TargetPath) at ``t`` ``(B,)``."""
         raise NotImplementedError
 
-    def scaled_actions(self, x: np.ndarray, a_max: float, limit: float):
-        """μ = x · a_max ``(1, N, 3)`` float64 [m/s²] (a new array) of one lane's actions ``x``
-        ``(N, 3)`` (a float array), or None where an entry is not finite or beyond ±``limit`` (the
-        caller's checked path then names the agent)."""
-        if x.ndim != 2 or x.shape[1] != 3 or not np.all(np.abs(x) <= limit):  # (NaN fails it)
+    def scaled_actions(self, rows: tuple, a_max: float, limit: float):
+        """μ = a · a_max ``(1, N, 3)`` float64 [m/s²] (a new array) of one lane's actions ``rows``:
+        a tuple of N one-dimensional float32/float64 arrays (the caller checks that much), one per
+        follower. None where a row's length is not 3 or an entry is not finite or beyond ±``limit``
+        (the caller's checked path then names the agent)."""
+        if any(x.shape != (3,) for x in rows):
             return None
-        return np.multiply(x, a_max, dtype=np.float64)[None]
+        x = np.array(rows, dtype=np.float64)  # (float32 -> float64 is exact)
+        if not np.all(np.abs(x) <= limit):  # (NaN fails it)
+            return None
+        return np.multiply(x, a_max)[None]
 
     def formation_error(self, rel, template, *, state: dict | None = None):
         """E ``(B,)`` [m] of followers ``rel`` ``(B, N, 3)`` relative to the leader against ``template``
@@ -545,11 +549,9 @@ class NumbaBackend(Backend):
                                   exact(active, (b, m), bool), float(r_drone), bool(floor), dist, pairs, hit)
         return hit, dist, pairs
 
-    def scaled_actions(self, x, a_max, limit):
-        if x.ndim != 2:
-            return None
-        out = np.empty((1, x.shape[0], 3))
-        return out if self._integration.scaled_actions(x, float(a_max), float(limit), out) else None
+    def scaled_actions(self, rows, a_max, limit):
+        out = np.empty((1, len(rows), 3))
+        return out if self._integration.scaled_actions(rows, float(a_max), float(limit), out) else None
 
     def target_state(self, path, t):
         t = np.asarray(t, dtype=np.float64)

@@ -21,6 +21,9 @@ from .validation import ACTION_RESCALE_ABOVE, as_action, bound_actions, check_ac
 __all__ = ["FormationParallelEnv", "parallel_env", "state_vector", "follower_infos", "lane_results"]
 
 _AIR_KEYS = ("alpha", "beta", "bank", "lift", "thrust")
+_NDARRAY = np.ndarray
+#: the action dtypes of the one-call path (native byte order: other arrays take the checked path)
+_FLOAT_DTYPES = (np.dtype(np.float32), np.dtype(np.float64))
 
 
 def follower_infos(res, names: list[str]) -> dict[str, dict]:
@@ -213,19 +216,16 @@ class FormationParallelEnv(ParallelEnv):
 
     def _follower_accel(self, actions: dict) -> np.ndarray:
         """The followers' commanded μ ``(1, N, 3)`` float64 [m/s²] (a new array) of their actions:
-        float actions of shape (3,) with finite entries within ±:data:`ACTION_RESCALE_ABOVE` (what a
-        policy gives) as one array, checked and scaled by the core's backend in one call
+        float32/float64 arrays of shape (3,) with finite entries within ±:data:`ACTION_RESCALE_ABOVE`
+        (what a policy gives), checked and scaled by the core's backend in one call
         (:meth:`vapf_env.backend.Backend.scaled_actions`: at B = 1 each numpy call costs more than
         the arithmetic); anything else through :meth:`_follower_accel_checked`."""
-        try:
-            x = np.array([actions[a] for a in self.follower_names])
-        except (TypeError, ValueError):
-            x = None
-        if x is not None and x.dtype.char in "fd" and x.shape == self._action_shape:
-            mu = self.core.backend.scaled_actions(x, self._a_max_float, ACTION_RESCALE_ABOVE)
-            if mu is not None:
-                return mu
-        return self._follower_accel_checked(actions)
+        rows = tuple([actions[a] for a in self.follower_names])
+        for x in rows:
+            if type(x) is not _NDARRAY or x.ndim != 1 or x.dtype not in _FLOAT_DTYPES:
+                return self._follower_accel_checked(actions)
+        mu = self.core.backend.scaled_actions(rows, self._a_max_float, ACTION_RESCALE_ABOVE)
+        return self._follower_accel_checked(actions) if mu is None else mu
 
     def _follower_accel_checked(self, actions: dict) -> np.ndarray:
         """:meth:`_follower_accel` of any actions: one conversion and one finiteness check for all;

@@ -635,18 +635,30 @@ def test_metrics_update_kernel_equals_numpy():
 
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])
 def test_scaled_actions_is_the_float64_product_or_refuses(backend, dtype):
-    """Backend.scaled_actions (parallel_env's one call for the followers' actions): μ = x · a_max
-    exactly as numpy's float64 product, and None (the adapter's checked path) for NaN, inf, entries
-    beyond the limit and wrong shapes."""
+    """Backend.scaled_actions (parallel_env's one call for the followers' actions, a row each):
+    μ = a · a_max exactly as numpy's float64 product, for rows of one dtype, of mixed dtypes and
+    strided views, and None (the adapter's checked path) for NaN, inf, entries beyond the limit and
+    rows whose length is not 3."""
     rng = np.random.default_rng(3)
     x = rng.uniform(-1, 1, (3, 3)).astype(dtype)
-    np.testing.assert_array_equal(backend.scaled_actions(x, 6.0, 1e6), x.astype(np.float64)[None] * 6.0)
+    want = x.astype(np.float64)[None] * 6.0
+    np.testing.assert_array_equal(backend.scaled_actions(tuple(x), 6.0, 1e6), want)
+    mixed = (x[0], x[1].astype(np.float64), x[2].astype(np.float32))
+    np.testing.assert_array_equal(backend.scaled_actions(mixed, 6.0, 1e6),
+                                  np.array(mixed, dtype=np.float64)[None] * 6.0)
+    wide = np.zeros((3, 6), dtype)
+    wide[:, ::2] = x
+    np.testing.assert_array_equal(backend.scaled_actions(tuple(wide[:, ::2]), 6.0, 1e6), want)
+    for n in (1, 6):
+        rows = tuple(rng.uniform(-1, 1, (n, 3)).astype(dtype))
+        np.testing.assert_array_equal(backend.scaled_actions(rows, 6.0, 1e6),
+                                      np.array(rows, dtype=np.float64)[None] * 6.0)
     for bad in (np.nan, np.inf, -np.inf, 2e6):
         y = x.copy()
         y[1, 2] = bad
-        assert backend.scaled_actions(y, 6.0, 1e6) is None
-    assert backend.scaled_actions(np.zeros((3, 2), dtype), 6.0, 1e6) is None
-    assert backend.scaled_actions(np.zeros(3, dtype), 6.0, 1e6) is None
+        assert backend.scaled_actions(tuple(y), 6.0, 1e6) is None
+    assert backend.scaled_actions(tuple(np.zeros((3, 2), dtype)), 6.0, 1e6) is None
+    assert backend.scaled_actions((x[0], x[1], np.zeros(4, dtype)), 6.0, 1e6) is None
 
 
 @needs_numba

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import math
 
+from numba import literal_unroll
+
 from . import EPS, jit, nmax, span
 
 
@@ -92,17 +94,22 @@ def integrate_rows(p, v, mu, lim, out, lanes):
 
 
 @jit
-def scaled_actions(x, a_max, limit, out):
-    """μ = x · a_max of actions ``x`` ``(N, 3)`` (any float dtype) into ``out`` ``(1, N, 3)``
-    float64 (the same float64 product as numpy's); False (``out`` partly written) where an entry is
-    not finite or beyond ±``limit``, or the shapes differ."""
-    n = x.shape[0]
-    if x.shape[1] != 3 or out.shape[1] != n or out.shape[2] != 3:
-        return False
-    for i in range(n):
-        for c in range(3):
-            v = float(x[i, c])
-            if not abs(v) <= limit:  # (NaN fails it)
-                return False
-            out[0, i, c] = v * a_max
-    return True
+def scaled_actions(rows, a_max, limit, out):
+    """μ = a · a_max of one lane's actions ``rows`` (a tuple of N one-dimensional float arrays, one
+    per follower, of any float dtypes) into ``out`` ``(1, N, 3)`` float64 (the same float64
+    product as numpy's); False (``out`` partly written) where a row's length is not 3, an entry is
+    not finite or beyond ±``limit``, or N differs. (A tuple: stacking the rows with ``np.array``
+    first cost more than the whole check, measured in the B = 1 step.)"""
+    ok = len(rows) == out.shape[1] and out.shape[2] == 3
+    i = 0
+    for x in literal_unroll(rows):
+        if ok and x.shape[0] != 3:
+            ok = False
+        if ok:
+            for c in range(3):
+                v = float(x[c])
+                if not abs(v) <= limit:  # (NaN fails it)
+                    ok = False
+                out[0, i, c] = v * a_max
+        i += 1
+    return ok
