@@ -415,3 +415,62 @@ def test_block_step_result_reads_and_is_assigned_like_a_step_result():
         assert np.array_equal(other.aircraft["alpha"], d[1])
     with pytest.raises(TypeError, match="unexpected keyword"):
         BlockStepResult(d, flags, np.zeros(1), np.zeros((1, 3, 3)), np.zeros((1, 3)), speed=1)
+
+
+@pytest.mark.skipif("numba" not in vapf_env.backend.available_backends(), reason="numba not installed")
+def test_direct_fused_step_equals_the_dispatched_one_and_falls_back():
+    """The fused B = 1 step runs through the compiled overload without numba's dispatcher
+    (vapf_env._numba.direct.DirectCall) once the state is the one the last step made and the inputs
+    are plain float64 arrays; any other input (Fortran-ordered, strided or read-only actions, a
+    state built by the user, a reset) goes through the dispatcher. Every step equals a twin core's
+    that always dispatches, bit for bit."""
+    fast, slow = _twin_cores("paper", 1, {}, "numba", seed=5)
+    slow._ctx._direct._unavailable = True  # the twin: the dispatcher at every step
+    rng = np.random.default_rng(4)
+    plain = lambda: rng.uniform(-1.0, 1.0, (1, 3, 3)) * fast.config.a_max  # noqa: E731
+    strided = np.zeros((1, 3, 6))
+    readonly = plain()
+    readonly.setflags(write=False)
+    odd = {3: np.asfortranarray(plain()), 4: strided[:, :, ::2], 5: readonly}
+    active = []
+    for t in range(40):
+        a = odd.get(t)
+        a = plain() if a is None else a
+        if t == 25:  # a state the user built: its arrays are not the ones the last step made
+            for core in (fast, slow):
+                core.state = core.state.replace(pos=np.asfortranarray(core.state.pos), vel=core.state.vel.copy())
+        if t == 32:
+            fast.reset(seed=9)
+            slow.reset(seed=9)
+        rf, of = fast.step_observe(a)
+        rs, os_ = slow.step_observe(a)
+        assert np.array_equal(of, os_), t
+        _assert_same_step(fast, slow, rf, rs, t)
+        active.append(fast._ctx._direct.active)
+    assert not slow._ctx._direct.active
+    # validated by the first vouched step after a reset (a dispatched call), then taken; dropped at
+    # an input it cannot vouch for, validated again by the next vouched step
+    assert active[:3] == [False, True, True]
+    assert active[3:7] == [False, False, False, True]
+    assert active[24:27] == [True, False, True]
+    assert active[31:34] == [True, False, True] and all(active[33:])
+
+
+def test_direct_call_type_keys_tell_what_numba_types_apart():
+    """vapf_env._numba.direct.type_keys differs wherever numba's typeof does (dtype, ndim, layout,
+    writeability, a tuple's length and elements) and plain_f64 accepts only writeable C-contiguous
+    float64 ndarrays."""
+    pytest.importorskip("numba")
+    from vapf_env._numba.direct import plain_f64, type_keys
+
+    a = np.zeros((2, 3))
+    ro = a.copy()
+    ro.setflags(write=False)
+    variants = [a, a.astype(np.float32), np.zeros(6), np.asfortranarray(a), np.zeros((2, 6))[:, ::2], ro,
+                (a,), (a, a), 1.0, 1, True, None]
+    keys = [type_keys(v) for v in variants]
+    assert all(keys[i] != keys[j] for i in range(len(keys)) for j in range(i))
+    assert type_keys((a, (np.zeros((5, 1)), 2.0))) == type_keys((np.ones((2, 3)), (np.ones((7, 1)), 3.0)))
+    assert plain_f64(a) and plain_f64(np.zeros((1, 3, 3)))
+    assert not any(plain_f64(v) for v in (a.astype(np.float32), np.asfortranarray(a), np.zeros((2, 6))[:, ::2], ro,
+                                           np.zeros((2, 3), dtype=np.dtype(">f8")), a.view(type("Sub", (np.ndarray,), {}))))

@@ -5,6 +5,7 @@ outcome, reward), and :class:`StepContext`, which calls them for one core."""
 from __future__ import annotations
 
 import math
+import operator
 
 import numpy as np
 
@@ -15,6 +16,7 @@ from ..clusters import CLUSTER_WIDTH, LOOKAHEAD, SWITCH_MARGIN
 from ..step import Advanced, BlockStepResult, StepResult, escape_time, leader_law
 from . import PARALLEL, PARALLEL_MIN_LANES, chunk, exact, jit, jit_inline, launch, pjit, plain, prange, span, threaded
 from .clusters import leader_cluster
+from .direct import DirectCall, plain_f64
 from .arrays import (Actions, Bodies, Finish, Goal, LeaderArrays, Motion, Previous, StepOut, Work, avoid, leader_gains,
                      bodies, observe)
 from .flight import flight3
@@ -236,6 +238,9 @@ class StepContext:
         from .fused import step_observe  # (that module imports this one)
 
         self._step_observe = step_observe
+        self._direct = DirectCall(step_observe)  # the fused step without the dispatcher's typing (step_observe)
+        # the Bodies of the State the last fused step made (its arrays and the ones it carried)
+        self._expect: tuple = (None,) * len(Bodies._fields)
         # the LeaderGains: with the feedback off, and (where the law has it) on but for the formation
         # error, which each step adds
         self._gains_off = leader_gains(g, c.leader, None, b)
@@ -430,12 +435,23 @@ class StepContext:
         field = state._obstacle_fields.get(0.0) or state.obstacle_field()  # (the memo's hit without a call)
         if field is not self._tail_memo[0]:  # the envelopes but the centres (static obstacles: once an episode)
             self._tail_memo = (field, tuple(field[1:]))
-        self._step_observe(escape, adv, (self._finish, latch, self._tail_memo[1], (goal_pos, goal_time), acc.blocks,
-                                         out, self._work), (observe_c, obs), (0, b))
+        tail, blocks, before, cluster = self._tail_memo[1], acc.blocks, adv[3], adv[10]
+        # the call, without the dispatcher's typing where its arguments have the types of the last
+        # validated call (DirectCall): the state is the one the last call made (its new arrays, and
+        # the ones it carried), the per-step inputs are plain float64 arrays, the rest is new arrays
+        # of fixed types, this context's own, or ``kept`` (the same objects for an episode)
+        vouched = (not obstacles_move and all(map(operator.is_, before, self._expect)) and plain_f64(adv[6])
+                   and plain_f64(adv[7]) and plain_f64(adv[1][7]))
+        kept = (escape, adv[4], adv[5], tail, goal_pos, goal_time, blocks) + before[6:10]
+        if cluster is not None:
+            kept += cluster[1:4]  # the clusters, their spacing and the stall timer
+        self._direct((escape, adv, (self._finish, latch, tail, (goal_pos, goal_time), blocks, out, self._work),
+                      (observe_c, obs), (0, b)), kept, vouched)
         after = adv[8]
         kin, lead = after[0], after[1]  # (views by index: unpacking an array iterates it, 2x slower)
-        return ((kin[0], kin[1], lead[0], lead[1], lead[2], lead[3], after[2], after[3], after[4], latch),
-                BlockStepResult(out[2], out[1], out[0], kin[2], lead[4]), obs)
+        arrays = (kin[0], kin[1], lead[0], lead[1], lead[2], lead[3], after[2], after[3], after[4], latch)
+        self._expect = arrays[:7] + before[7:10] + arrays[7:]
+        return arrays, BlockStepResult(out[2], out[1], out[0], kin[2], lead[4]), obs
 
 
 def _advanced(after: tuple, latch) -> Advanced:
