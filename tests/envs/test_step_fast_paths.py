@@ -418,13 +418,15 @@ def test_block_step_result_reads_and_is_assigned_like_a_step_result():
 
 
 @pytest.mark.skipif("numba" not in vapf_env.backend.available_backends(), reason="numba not installed")
-def test_direct_fused_step_equals_the_dispatched_one_and_falls_back():
+@pytest.mark.parametrize("kw", [{}, {"leader": "conventional"}, {"leader": "agent"}, {"k_f": 0.0}])
+def test_direct_fused_step_equals_the_dispatched_one_and_falls_back(kw):
     """The fused B = 1 step runs through the compiled overload without numba's dispatcher
     (vapf_env._numba.direct.DirectCall) once the state is the one the last step made and the inputs
     are plain float64 arrays; any other input (Fortran-ordered, strided or read-only actions, a
     state built by the user, a reset) goes through the dispatcher. Every step equals a twin core's
     that always dispatches, bit for bit."""
-    fast, slow = _twin_cores("paper", 1, {}, "numba", seed=5)
+    fast, slow = _twin_cores("paper", 1, kw, "numba", seed=5)
+    agent = fast.config.leader == "agent"
     slow._ctx._direct._unavailable = True  # the twin: the dispatcher at every step
     rng = np.random.default_rng(4)
     plain = lambda: rng.uniform(-1.0, 1.0, (1, 3, 3)) * fast.config.a_max  # noqa: E731
@@ -442,8 +444,9 @@ def test_direct_fused_step_equals_the_dispatched_one_and_falls_back():
         if t == 32:
             fast.reset(seed=9)
             slow.reset(seed=9)
-        rf, of = fast.step_observe(a)
-        rs, os_ = slow.step_observe(a)
+        la = rng.uniform(-1.0, 1.0, (1, 3)) * fast.config.a_max if agent else None
+        rf, of = fast.step_observe(a, la)
+        rs, os_ = slow.step_observe(a, la)
         assert np.array_equal(of, os_), t
         _assert_same_step(fast, slow, rf, rs, t)
         active.append(fast._ctx._direct.active)

@@ -442,9 +442,11 @@ class StepContext:
         # of fixed types, this context's own, or ``kept`` (the same objects for an episode)
         vouched = (not obstacles_move and all(map(operator.is_, before, self._expect)) and plain_f64(adv[6])
                    and plain_f64(adv[7]) and plain_f64(adv[1][7]))
-        kept = (escape, adv[4], adv[5], tail, goal_pos, goal_time, blocks) + before[6:10]
+        kept = (escape, adv[4], adv[5], tail, goal_pos, goal_time, blocks) + before[6:10]  # (+ the carried arrays)
         if cluster is not None:
             kept += cluster[1:4]  # the clusters, their spacing and the stall timer
+        if latch is before[12]:  # a leader latch carried from step to step (a law without the vortex)
+            kept += (latch,)
         self._direct((escape, adv, (self._finish, latch, tail, (goal_pos, goal_time), blocks, out, self._work),
                       (observe_c, obs), (0, b)), kept, vouched)
         after = adv[8]
