@@ -276,6 +276,7 @@ class StepContext:
         # the work arrays without a stall trigger (no stall timer given, or a law without escapes)
         self._cluster_work_no_trigger = self._cluster_work[:4] + (self._no_trigger,) + self._cluster_work[5:]
         self._cluster_memo = None
+        self._consts: dict = {}  # (obstacles move, feedback on, trigger given) -> the fused kernel's consts
         # work arrays: every element is written by the kernels before it is read
         self._leader_work = plain(LeaderArrays(np.empty((b, 1, 3)), np.empty((b, 1, 3)), np.empty((b, 1, 3)),
                                                np.empty((b, 1, m), dtype=bool)))
@@ -359,6 +360,23 @@ class StepContext:
         else:
             advance(*args, (0, b))
         return _advanced(args[8], latch)
+
+    def _fused_consts(self, move: bool, feedback: bool, trigger: bool) -> np.ndarray:
+        """The ``consts`` of :func:`vapf_env._numba.fused.step_observe` (every scalar of the step, in
+        its layout) where some obstacle moves, the leader law's formation feedback is on and the
+        stall escape's trigger is given (each combination built once)."""
+        key = (move, feedback, trigger)
+        hit = self._consts.get(key)
+        if hit is None:
+            from . import fused
+
+            gains = (self._gains if feedback else self._gains_off)[:7]
+            fin = self._finish
+            scalars = ((self._motion_move if move else self._motion_still) + gains + self._avoid + self._cluster_c
+                       + (trigger,) + fin[:13] + fin[14:])
+            assert len(scalars) == fused.CONSTS_T2
+            hit = self._consts[key] = np.concatenate([np.array([float(x) for x in scalars]), fin[13].ravel()])
+        return hit
 
     def _clusters_of(self, field: tuple):
         """(the clusters, the goal-free growth) of the leader's envelopes ``field`` (a plain
@@ -447,8 +465,11 @@ class StepContext:
             kept += cluster[1:4]  # the clusters, their spacing and the stall timer
         if latch is before[12]:  # a leader latch carried from step to step (a law without the vortex)
             kept += (latch,)
-        self._direct((escape, adv, (self._finish, latch, tail, (goal_pos, goal_time), blocks, out, self._work),
-                      (observe_c, obs), (0, b)), kept, vouched)
+        cluster = None if cluster is None else (cluster[1], cluster[2], cluster[3], cluster[5])
+        consts = self._fused_consts(obstacles_move, adv[1] is not self._gains_off,
+                                    cluster is not None and adv[10][4] is self._cluster_work)
+        self._direct((escape, consts, before, adv[4], adv[5], adv[6], adv[7], adv[1][7], adv[8], cluster,
+                      (latch, tail, (goal_pos, goal_time), blocks, out), (observe_c, obs), (0, b)), kept, vouched)
         after = adv[8]
         kin, lead = after[0], after[1]  # (views by index: unpacking an array iterates it, 2x slower)
         arrays = (kin[0], kin[1], lead[0], lead[1], lead[2], lead[3], after[2], after[3], after[4], latch)
