@@ -434,7 +434,7 @@ def test_direct_fused_step_equals_the_dispatched_one_and_falls_back(kw):
     readonly = plain()
     readonly.setflags(write=False)
     odd = {3: np.asfortranarray(plain()), 4: strided[:, :, ::2], 5: readonly}
-    active = []
+    dispatched = []  # per step: 1 where it went through the dispatcher, 0 where it took the entry point
     for t in range(40):
         a = odd.get(t)
         a = plain() if a is None else a
@@ -445,18 +445,22 @@ def test_direct_fused_step_equals_the_dispatched_one_and_falls_back(kw):
             fast.reset(seed=9)
             slow.reset(seed=9)
         la = rng.uniform(-1.0, 1.0, (1, 3)) * fast.config.a_max if agent else None
+        before = fast._ctx._direct.dispatched
         rf, of = fast.step_observe(a, la)
         rs, os_ = slow.step_observe(a, la)
         assert np.array_equal(of, os_), t
         _assert_same_step(fast, slow, rf, rs, t)
-        active.append(fast._ctx._direct.active)
-    assert not slow._ctx._direct.active
-    # validated by the first vouched step after a reset (a dispatched call), then taken; dropped at
-    # an input it cannot vouch for, validated again by the next vouched step
-    assert active[:3] == [False, True, True]
-    assert active[3:7] == [False, False, False, True]
-    assert active[24:27] == [True, False, True]
-    assert active[31:34] == [True, False, True] and all(active[33:])
+        dispatched.append(fast._ctx._direct.dispatched - before)
+    assert slow._ctx._direct.dispatched >= 40 and not slow._ctx._direct.active
+    # the first step after a reset (its state is not the last step's) and the next (the kept arrays
+    # validated) are dispatched, then the entry point; a step it cannot vouch for is dispatched
+    # and the kept arrays stay validated; the user's state (t = 25) has new envelopes (computed
+    # for it), validated at the next step
+    assert dispatched[:3] == [1, 1, 0]
+    assert dispatched[3:7] == [1, 1, 1, 0]
+    assert dispatched[24:28] == [0, 1, 1, 0]
+    assert dispatched[31:33] == [0, 1] and dispatched[33] in (0, 1) and not any(dispatched[34:])
+    assert sum(dispatched) <= 9
 
 
 def test_direct_call_type_keys_tell_what_numba_types_apart():

@@ -7,7 +7,9 @@ nested tuples) that typing is about 4 µs of a ~60 µs env step (measured 2026-1
 19.5 µs through the dispatcher, 15.0 µs through the overload's entry point). Within an episode
 the step's arguments keep their types: most are the same objects at every step, the state's
 arrays are the arrays the previous step wrote, and the rest are new arrays of fixed types. The
-caller vouches for what changes from step to step; :class:`DirectCall` checks what is kept.
+caller vouches for what changes from step to step; :class:`DirectCall` checks what is kept
+(validated once for the objects it keeps: a step the caller cannot vouch for, such as the first
+after a reset, goes through the dispatcher and leaves them validated).
 
 The entry point unboxes each argument as the type it was compiled for, without checking it: an
 array of another dtype, dimension or layout would be read wrongly. So the direct call is taken
@@ -64,8 +66,9 @@ class DirectCall:
     caller's word that every other argument is of the type it had on every earlier call with
     ``vouched`` True (new arrays of fixed dtypes and shapes, or arrays checked by
     :func:`plain_f64`). The entry point runs where ``vouched`` holds and ``kept`` are the objects
-    of the last validated call; else the dispatcher runs, and a ``vouched`` call then validates its
-    ``kept``: their :func:`type_keys` against those of the call the entry point was resolved on
+    of the last validated call; else the dispatcher runs, and a ``vouched`` call with other
+    ``kept`` then validates them: their :func:`type_keys` against those of the call the entry
+    point was resolved on
     (resolved, once, from the dispatcher's own typing of ``args``: ``Dispatcher.typeof_pyval`` and
     ``Dispatcher.overloads``)."""
 
@@ -75,10 +78,12 @@ class DirectCall:
         self._keys = None  # type_keys of ``kept`` on the call it was resolved on
         self._kept: tuple | None = None  # the validated objects
         self._unavailable = False  # the overload could not be found: the dispatcher always
+        #: calls that went through the dispatcher (the others took the entry point)
+        self.dispatched = 0
 
     @property
     def active(self) -> bool:
-        """Whether the next call with the validated ``kept`` and ``vouched`` takes the entry point."""
+        """Whether a ``vouched`` call with the validated ``kept`` objects takes the entry point."""
         return self._kept is not None
 
     def __call__(self, args: tuple, kept: tuple, vouched: bool):
@@ -86,8 +91,9 @@ class DirectCall:
         if vouched and old is not None and len(kept) == len(old) and all(map(operator.is_, kept, old)):
             return self._entry(*args)
         result = self.kernel(*args)
-        self._kept = None
-        if vouched and not self._unavailable:
+        self.dispatched += 1
+        if vouched and not self._unavailable and not (old is not None and len(kept) == len(old)
+                                                      and all(map(operator.is_, kept, old))):
             self._validate(args, kept)
         return result
 
