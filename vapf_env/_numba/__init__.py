@@ -22,6 +22,8 @@ module                 kernels (numpy reference)
 ``timers``             ``escape_timer`` (:func:`vapf_env.step.escape_timer`)
 ``fused``              ``step_observe``: escape timer, ``advance``, ``finish`` and ``observe_followers``
                        as one call (:meth:`vapf_env.core.FormationCore.step_observe`)
+``direct``             ``DirectCall`` (no kernel): the fused step through its compiled overload,
+                       without the dispatcher's typing, where the argument types are known
 =====================  =======================================================================
 
 :class:`vapf_env.backend.NumbaBackend` is the only caller. The kernels use the same formulas in
