@@ -237,8 +237,7 @@ class StepContext:
         self._composite = self.leader_law and c.leader == "composite"
         from .fused import step_observe  # (that module imports this one)
 
-        self._step_observe = step_observe
-        self._direct = DirectCall(step_observe)  # the fused step without the dispatcher's typing (step_observe)
+        self._direct = DirectCall(step_observe)  # the fused step, without the dispatcher's typing where it can
         # the Bodies of the State the last fused step made (its arrays and the ones it carried)
         self._expect: tuple = (None,) * len(Bodies._fields)
         # the LeaderGains: with the feedback off, and (where the law has it) on but for the formation
