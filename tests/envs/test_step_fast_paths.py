@@ -481,3 +481,33 @@ def test_direct_call_type_keys_tell_what_numba_types_apart():
     assert plain_f64(a) and plain_f64(np.zeros((1, 3, 3)))
     assert not any(plain_f64(v) for v in (a.astype(np.float32), np.asfortranarray(a), np.zeros((2, 6))[:, ::2], ro,
                                            np.zeros((2, 3), dtype=np.dtype(">f8")), a.view(type("Sub", (np.ndarray,), {}))))
+
+
+def test_direct_call_without_an_overload_lookup_always_dispatches():
+    """Where the compiled overload cannot be looked up (another numba), DirectCall turns itself off:
+    every later call goes through the dispatcher, also with the objects validated before."""
+    pytest.importorskip("numba")
+    from vapf_env._numba import jit
+    from vapf_env._numba.direct import DirectCall
+
+    @jit
+    def twice(x, out):
+        out[0] = 2.0 * x[0]
+
+    class NoLookup:  # the kernel, without typeof_pyval and overloads
+        def __call__(self, *args):
+            return twice(*args)
+
+    direct = DirectCall(twice)
+    x, out = np.ones(1), np.zeros(1)
+    for _ in range(3):
+        direct((x, out), (x,), True)
+    assert direct.dispatched == 1 and direct.active and out[0] == 2.0
+    direct.kernel, direct._keys = NoLookup(), None  # the next other kept objects are looked up again, and fail
+    other = np.full(1, 3.0)
+    direct((other, out), (other,), True)
+    assert not direct.active and out[0] == 6.0
+    for y in (x, other, x):
+        direct((y, out), (y,), True)
+        assert out[0] == 2.0 * y[0]
+    assert direct.dispatched == 5

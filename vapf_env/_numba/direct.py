@@ -103,8 +103,8 @@ class DirectCall:
             try:  # the overload the dispatcher ran for these types
                 sig = tuple(self.kernel.typeof_pyval(a) for a in args)
                 entry = self.kernel.overloads[sig].entry_point
-            except (AttributeError, KeyError, TypeError, ValueError):  # another numba, or a converted signature
-                self._unavailable, self._entry = True, None
+            except Exception:  # noqa: BLE001 - another numba, a converted signature: the dispatcher, always
+                self._unavailable, self._entry, self._kept = True, None, None
                 return
             self._entry, self._keys = entry, keys
         self._kept = kept
