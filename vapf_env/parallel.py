@@ -124,7 +124,6 @@ class FormationParallelEnv(ParallelEnv):
         self._a_max = np.array(self.config.a_max, dtype=np.float64)  # 0-d: the cheapest scalar operand of a ufunc
         self._accel_shape = (1, self.core.num_followers, 3)
         self._a_max_float = float(self.config.a_max)
-        self._action_shape = (self.core.num_followers, 3)
         self.render_mode = render_mode
         n = self.core.num_followers
         self.follower_names = [f"follower_{i}" for i in range(n)]

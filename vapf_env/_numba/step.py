@@ -464,10 +464,11 @@ class StepContext:
             kept += cluster[1:4]  # the clusters, their spacing and the stall timer
         if latch is before[12]:  # a leader latch carried from step to step (a law without the vortex)
             kept += (latch,)
-        cluster = None if cluster is None else (cluster[1], cluster[2], cluster[3], cluster[5])
+        # the cluster step's per-episode and per-step arrays (its scalars and work arrays are the kernel's)
+        cluster_in = None if cluster is None else (cluster[1], cluster[2], cluster[3], cluster[5])
         consts = self._fused_consts(obstacles_move, adv[1] is not self._gains_off,
-                                    cluster is not None and adv[10][4] is self._cluster_work)
-        self._direct((escape, consts, before, adv[4], adv[5], adv[6], adv[7], adv[1][7], adv[8], cluster,
+                                    cluster is not None and cluster[4] is self._cluster_work)
+        self._direct((escape, consts, before, adv[4], adv[5], adv[6], adv[7], adv[1][7], adv[8], cluster_in,
                       (latch, tail, (goal_pos, goal_time), blocks, out), (observe_c, obs), (0, b)), kept, vouched)
         after = adv[8]
         kin, lead = after[0], after[1]  # (views by index: unpacking an array iterates it, 2x slower)
