@@ -202,11 +202,11 @@ class Backend:
         follower_accel, leader_accel, obstacles_move, escape, metrics_acc, goal_pos, goal_time,
         error)``, it does :meth:`escape_timer` ``(*escape)`` (where ``escape`` is not None) as
         :meth:`advance`'s stall timer, :meth:`advance`, :meth:`finish` of the state it reaches and
-        :meth:`observe_followers` of that state: (the new State's arrays, the arguments of
-        :meth:`vapf_env.state.State.stepped`; the StepResult; the observations ``(B, N, dim)``
-        float32), the caller building the new State after (as between :meth:`advance` and
-        :meth:`finish`); or None where it does not fuse this step (nothing is computed: the caller
-        then runs the four). Only where no obstacle moves vertically (the new state's envelopes are
+        :meth:`observe_followers` of that state: (the new State, made by
+        :meth:`vapf_env.state.State.stepped` and sharing ``prev``'s envelope memo where
+        ``obstacles_move`` is false (the caller records the new envelopes where it is true); the
+        StepResult; the observations ``(B, N, dim)`` float32); or None where it does not fuse this
+        step (nothing is computed: the caller then runs the four). Only where no obstacle moves vertically (the new state's envelopes are
         ``prev``'s with the new centres). ``error``: as in :meth:`advance`."""
         return None
 

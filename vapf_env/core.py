@@ -394,12 +394,10 @@ class FormationCore:
                 fused = fused(prev, field, follower_accel, leader_accel, self._obstacles_move, escape, self.metrics,
                               self.goal_pos, self.goal_time, self.error)
         if fused is not None:
-            arrays, res, obs = fused
-            if self._obstacles_move:
-                new = self.state = prev.stepped(*arrays)
+            new, res, obs = fused
+            self.state = new
+            if self._obstacles_move:  # (else the same obstacle arrays: the new State shares prev's envelopes)
                 self._remember_fields(new, prev)
-            else:  # the same obstacle arrays: the same envelopes
-                new = self.state = prev.stepped(*arrays, prev._obstacle_fields)
             self.error = res.formation_error
             return res, obs
         timer = None if escape is None else self.backend.escape_timer(*escape)

@@ -511,3 +511,64 @@ def test_direct_call_without_an_overload_lookup_always_dispatches():
         direct((y, out), (y,), True)
         assert out[0] == 2.0 * y[0]
     assert direct.dispatched == 5
+
+
+@pytest.mark.skipif("numba" not in vapf_env.backend.available_backends(), reason="numba not installed")
+@pytest.mark.parametrize("leader", ["composite", "composite-paper", "conventional", "rigid", "agent"])
+def test_replayed_fused_step_equals_the_full_one_and_falls_back(leader):
+    """A fused B = 1 step from the State the last one made, with the same kept inputs, replays that
+    step's arguments with the new arrays (StepContext._replay_step, no argument rebuilt). Every step
+    equals a twin core's that never replays, bit for bit; any changed input (a float32 or strided
+    action, a new goal, formation error or metrics object, a state built by the user, a reset) takes
+    the full path."""
+    fast, slow = _twin_cores("paper", 1, {"leader": leader}, "numba", seed=3)
+    agent = leader == "agent"
+    rng = np.random.default_rng(8)
+    plain = lambda: rng.uniform(-1.0, 1.0, (1, 3, 3)) * fast.config.a_max  # noqa: E731
+    replayed = []
+    for t in range(36):
+        a = plain()
+        if t == 4:
+            a = a.astype(np.float32)
+        if t == 6:
+            a = np.zeros((1, 3, 6))[:, :, ::2] + a[0, 0, 0]
+            a = np.lib.stride_tricks.as_strided(np.repeat(a, 2, axis=2), (1, 3, 3), (8 * 18, 8 * 6, 16))
+        for core in (fast, slow):
+            if t == 9:
+                core.goal_pos = core.goal_pos.copy()
+            if t == 12:
+                core.error = core.error.copy()
+            if t == 15:
+                core.state = core.state.replace(vel=core.state.vel.copy())
+            if t == 26:
+                core.reset(seed=4)
+        la = rng.uniform(-1.0, 1.0, (1, 3)) * fast.config.a_max if agent else None
+        if agent and t == 18:
+            la = la.astype(np.float32)
+        before = fast._ctx.replayed
+        rf, of = fast.step_observe(a, la)
+        rs, os_ = slow.step_observe(a, la)
+        slow._ctx._replay = None  # the twin: the full path at every step
+        assert np.array_equal(of, os_), t
+        _assert_same_step(fast, slow, rf, rs, t)
+        replayed.append(fast._ctx.replayed - before)
+    assert slow._ctx.replayed == 0
+    full = [t for t, r in enumerate(replayed) if not r]
+    # the first two steps (the second validates what the first left), each changed input, the step
+    # after one the dispatcher ran unvouched (a strided action, the user's state: its new envelopes
+    # are validated there) and after a reset; the rest replays
+    feedback = fast._ctx._feedback
+    expect = {0, 1, 4, 6, 7, 9, 15, 16, 26, 27} | ({12} if feedback else set()) | ({18} if agent else set())
+    assert set(full) == expect, (full, sorted(expect))
+
+
+@pytest.mark.skipif("numba" not in vapf_env.backend.available_backends(), reason="numba not installed")
+def test_moving_obstacles_never_replay_a_fused_step():
+    """Where obstacles move, the envelopes are new every step: no fused step replays the last one's
+    arguments (and each equals the unfused step, test_step_observe_equals_step_then_observe)."""
+    core = FormationCore("moving", num_envs=1, backend="numba")
+    core.reset(seed=0)
+    assert core._obstacles_move
+    for _ in range(12):
+        core.step_observe(np.zeros((1, 3, 3)))
+    assert core._ctx.replayed == 0

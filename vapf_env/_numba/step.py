@@ -240,6 +240,10 @@ class StepContext:
         self._direct = DirectCall(step_observe)  # the fused step, without the dispatcher's typing where it can
         # the Bodies of the State the last fused step made (its arrays and the ones it carried)
         self._expect: tuple = (None,) * len(Bodies._fields)
+        # the plan the last fused step left for the next one from the State it made (step_observe)
+        self._replay: tuple | None = None
+        #: fused steps that replayed the last one's arguments (:meth:`_replay_step`)
+        self.replayed = 0
         # the LeaderGains: with the feedback off, and (where the law has it) on but for the formation
         # error, which each step adds
         self._gains_off = leader_gains(g, c.leader, None, b)
@@ -425,16 +429,34 @@ class StepContext:
         accumulator ``acc``'s timers (where ``escape``, the core's arguments of
         :meth:`vapf_env.backend.Backend.escape_timer`, is not None; its output the stall timer),
         :meth:`advance`, then :meth:`finish` of the state it reaches (that State's arrays are the
-        new ones and ``state``'s others, its envelopes ``state``'s with the new centres: the caller
-        builds it after), then the followers' observations of that state, as one kernel call
-        (:func:`vapf_env._numba.fused.step_observe`). Returns (the new State's arrays, in
-        :meth:`vapf_env.state.State.stepped`'s order; the StepResult; the observations ``(B, N,
-        dim)`` float32); None where it does not fuse them: a template that is not planar (its
-        formation error comes between), :data:`PARALLEL_MIN_LANES` lanes or more, or escape arrays
-        that are not ``acc``'s (the kernel reads the accumulator's own)."""
+        new ones and ``state``'s others, its envelopes ``state``'s with the new centres), then the
+        followers' observations of that state, as one kernel call
+        (:func:`vapf_env._numba.fused.step_observe`). Returns (the new State, from
+        :meth:`vapf_env.state.State.stepped`, sharing ``state``'s envelope memo where no obstacle
+        moves; the StepResult; the observations ``(B, N, dim)`` float32); None where it does not
+        fuse them: a template that is not planar (its formation error comes between),
+        :data:`PARALLEL_MIN_LANES` lanes or more, or escape arrays that are not ``acc``'s (the
+        kernel reads the accumulator's own).
+
+        A step from the State the previous call returned, with the same ``leader_field``,
+        ``escape``, ``acc`` (and its blocks), ``goal_pos``, ``goal_time`` and (where the law takes
+        it) the formation error that call wrote, no obstacle moving, and plain float64 accelerations
+        of the same shapes, replays that call's arguments with new arrays (:meth:`_replay_step`:
+        at B = 1 rebuilding them cost about a sixth of the env step). That call must have run
+        through the compiled overload with its kept objects validated (:class:`DirectCall`), so
+        the replay has its types. Any other step takes the full path."""
+        r = self._replay
+        if (r is not None and state is r[0] and leader_field is r[1] and escape is r[2] and acc is r[3]
+                and acc.blocks is r[4] and goal_pos is r[5] and goal_time is r[6]
+                and (error is r[7] if r[7] is not None else error is None or not self._feedback)
+                and not obstacles_move and self._direct._kept is r[8] and plain_f64(follower_accel)
+                and follower_accel.shape == r[10][-1]
+                and (leader_accel is None if self.leader_law else (plain_f64(leader_accel) and leader_accel.shape == r[10][4].shape))):
+            return self._replay_step(r, follower_accel, None if self.leader_law else leader_accel)
         b, n = state.pos.shape[:2]
         if not self.planar or b >= PARALLEL_MIN_LANES:
             return None
+        escape_in = escape
         if escape is not None:  # converted once per tuple (the core's is kept), with its output array
             memo = self._escape_memo
             if escape is not memo[0]:
@@ -468,13 +490,64 @@ class StepContext:
         cluster_in = None if cluster is None else (cluster[1], cluster[2], cluster[3], cluster[5])
         consts = self._fused_consts(obstacles_move, adv[1] is not self._gains_off,
                                     cluster is not None and cluster[4] is self._cluster_work)
-        self._direct((escape, consts, before, adv[4], adv[5], adv[6], adv[7], adv[1][7], adv[8], cluster_in,
-                      (latch, tail, (goal_pos, goal_time), blocks, out), (observe_c, obs), (0, b)), kept, vouched)
+        goal = (goal_pos, goal_time)
+        direct = self._direct
+        direct((escape, consts, before, adv[4], adv[5], adv[6], adv[7], adv[1][7], adv[8], cluster_in,
+                (latch, tail, goal, blocks, out), (observe_c, obs), (0, b)), kept, vouched)
         after = adv[8]
+        new, res = self._stepped(state, before, after, latch, out, obstacles_move)
+        self._replay = None
+        if vouched and direct._kept is not None and observe_c is self._observe_c:
+            # the next step from ``new`` with the same inputs: its arguments are this step's but
+            # the new arrays (_replay_step); the kept objects stay the validated ones
+            mode = 0 if self._composite else 1 if latch is not before[12] else 2
+            fed = adv[1] is not self._gains_off  # the formation error given: the next step's is this one's
+            self._replay = (new, leader_field, escape_in, acc, blocks, goal_pos, goal_time, out[0] if fed else None,
+                            direct._kept, direct._entry,
+                            (escape, consts, adv[4], adv[5], adv[7], adv[1][7], (tail, goal, blocks), mode,
+                             None if cluster_in is None else cluster_in[:3], obs.shape, adv[6].shape))
+        return new, res, obs
+
+    def _stepped(self, state, before, after, latch, out, obstacles_move):
+        """(the new State, the BlockStepResult) of the blocks a fused step wrote (``after``: advance's
+        blocks; ``out``: finish's) from ``state`` (``before``: its Bodies), ``latch`` the new leader
+        latch; remembers the new Bodies (:attr:`_expect`)."""
         kin, lead = after[0], after[1]  # (views by index: unpacking an array iterates it, 2x slower)
-        arrays = (kin[0], kin[1], lead[0], lead[1], lead[2], lead[3], after[2], after[3], after[4], latch)
-        self._expect = arrays[:7] + before[7:10] + arrays[7:]
-        return arrays, BlockStepResult(out[2], out[1], out[0], kin[2], lead[4]), obs
+        pos, vel = kin[0], kin[1]
+        lpos, lvel, tpos, tvel = lead[0], lead[1], lead[2], lead[3]
+        self._expect = (pos, vel, lpos, lvel, tpos, tvel, after[2]) + before[7:10] + (after[3], after[4], latch)
+        new = state.stepped(pos, vel, lpos, lvel, tpos, tvel, after[2], after[3], after[4], latch,
+                            None if obstacles_move else state._obstacle_fields)
+        return new, BlockStepResult(out[2], out[1], out[0], kin[2], lead[4])
+
+    def _replay_step(self, r, facc, lacc):
+        """The fused step from the State the last one made, with that step's inputs (the plan ``r``
+        it left, :meth:`step_observe`) but the per-step ones: the follower accelerations ``facc``
+        and (where no law drives the leader) ``lacc`` (plain float64 arrays of the step's shapes);
+        the formation error, where the law takes it, is the one that step wrote. Its arguments are
+        that step's but the new arrays, so they have the types of the validated call: the compiled
+        overload runs directly."""
+        escape, consts, path, field, lacc0, err, fin, mode, cluster, obs_shape, _ = r[10]
+        before = self._expect
+        b, n = facc.shape[0], facc.shape[1]
+        kin, lead = np.empty((3, b, n, 3)), np.empty((5, b, 3))
+        time, stp = np.empty(b), np.empty(b, dtype=np.int64)
+        out = (np.empty(b), np.empty((4, b), dtype=np.bool_), np.empty((6, b, n)))
+        obs = np.empty(obs_shape, dtype=np.float32)
+        if mode == 0:  # the composite law: its latch is its work, the new state's the cluster memory
+            block = np.empty((2, b, 1, before[12].shape[1]), dtype=np.int8)
+            after_latch, latch, cluster_in = self._latch_work, block[0, :, 0], cluster + (block,)
+        else:
+            after_latch = latch = np.empty(before[12].shape, dtype=np.int8) if mode == 1 else before[12]
+            cluster_in = None
+        after = (kin, lead, before[6], time, stp, after_latch)
+        r[9](escape, consts, before, path, field, facc, lacc0 if lacc is None else lacc, err if r[7] is None else r[7],
+             after, cluster_in, (latch,) + fin + (out,), (self._observe_c, obs), (0, b))
+        new, res = self._stepped(r[0], before, after, latch, out, False)
+        self.replayed += 1
+        # the same plan from the new State (its output error the next step's input)
+        self._replay = (new,) + r[1:7] + (out[0] if r[7] is not None else None,) + r[8:]
+        return new, res, obs
 
 
 def _advanced(after: tuple, latch) -> Advanced:
