@@ -16,9 +16,12 @@ from .metrics import info_metrics
 from .observation import follower_layout, observe_followers
 from .parallel import lane_results
 from .render import Trail
-from .validation import as_batched_actions, to_accel
+from .validation import ACTION_RESCALE_ABOVE, as_batched_actions, to_accel
 
 __all__ = ["FormationEnv", "centralised_spaces"]
+
+#: the action dtypes of the one-call path (native byte order: other arrays take the checked path)
+_FLOAT_DTYPES = (np.dtype(np.float32), np.dtype(np.float64))
 
 
 def centralised_spaces(core: FormationCore):
@@ -75,6 +78,7 @@ class FormationEnv(gym.Env):
         warn_torch_threads("vapf_env/Formation-v0")
         self.core = FormationCore(scenario, num_envs=1, config=config, **overrides)
         self.config = self.core.config
+        self._a_max = float(self.config.a_max)
         if self.config.leader == "agent":
             raise ValueError("FormationEnv (centralised) does not support leader='agent'; use parallel_env")
         self.render_mode = render_mode
@@ -99,8 +103,13 @@ class FormationEnv(gym.Env):
         if self._ended:
             raise RuntimeError("step() called after the episode ended; call reset()")
         n = len(self.names)
-        a = as_batched_actions(action, (3 * n,), "action")
-        accel = to_accel(a.reshape(1, n, 3), self.config.a_max)
+        accel = None
+        if type(action) is np.ndarray and action.dtype in _FLOAT_DTYPES and action.shape == (3 * n,):
+            # (a policy's action) checked and scaled in one backend call: Backend.scaled_actions
+            accel = self.core.backend.scaled_actions(tuple(action.reshape(n, 3)), self._a_max, ACTION_RESCALE_ABOVE)
+        if accel is None:  # anything else, or out of range: checked (the errors name what is wrong)
+            a = as_batched_actions(action, (3 * n,), "action")
+            accel = to_accel(a.reshape(1, n, 3), self.config.a_max)
         if get_backend() is self.core.backend:  # the observations' backend: the step and them in one call
             res, fobs = self.core.step_observe(accel)
             obs = fobs[0].reshape(-1)
@@ -119,7 +128,8 @@ class FormationEnv(gym.Env):
         info["followers"] = followers
         if self.render_mode == "human":
             self.render()
-        return self._obs() if obs is None else obs, float(res.reward[0].mean()), term, trunc, info
+        # (the mean as numpy's: its sum over the count; the sum alone is a cheaper call at B = 1)
+        return self._obs() if obs is None else obs, float(res.reward[0].sum()) / n, term, trunc, info
 
     def render(self):
         return self._trail.frame(self.core.state)

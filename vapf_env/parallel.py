@@ -200,7 +200,7 @@ class FormationParallelEnv(ParallelEnv):
         rewards, infos, term, trunc = lane_results(res, names)
         if self.has_leader_agent:
             obs["leader"] = observe_leader(core.state)[0]
-            rewards["leader"] = float(res.reward[0].mean())
+            rewards["leader"] = float(res.reward[0].sum()) / len(names)  # (numpy's mean: the sum over the count)
             infos["leader"] = {"formation_error": res.formation_error.item(0), "collided": res.collided.item(0)}
         terms = dict.fromkeys(agents, term)
         truncs = dict.fromkeys(agents, trunc)

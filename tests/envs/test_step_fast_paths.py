@@ -572,3 +572,44 @@ def test_moving_obstacles_never_replay_a_fused_step():
     for _ in range(12):
         core.step_observe(np.zeros((1, 3, 3)))
     assert core._ctx.replayed == 0
+
+
+
+def test_gym_env_action_fast_path_equals_the_checked_one(monkeypatch):
+    """The Gymnasium env's float32/float64 array actions are checked and scaled in one backend call
+    (Backend.scaled_actions); any other action (a list, a huge or non-finite entry) takes the
+    checked path. Both give the same steps bit for bit, the reward is numpy's mean of the
+    followers' rewards (those of the PettingZoo env), and bad actions raise naming the problem."""
+    from vapf_env import gym_env
+    from vapf_env.gym_env import FormationEnv
+
+    checked = []  # the steps that took the checked path
+    to_accel = gym_env.to_accel
+    monkeypatch.setattr(gym_env, "to_accel", lambda a, m: checked.append(a) or to_accel(a, m))
+    fast, slow = FormationEnv("paper"), FormationEnv("paper")
+    peer = vapf_env.parallel_env("paper")
+    for env in (fast, slow, peer):
+        env.reset(seed=2)
+    rng = np.random.default_rng(6)
+    for t in range(60):
+        a = rng.uniform(-1.0, 1.0, 9)
+        a = a.astype(np.float32) if t % 2 else a
+        if t == 7:
+            a = np.full(9, 3e6)  # beyond the rescale threshold: both bring it into range
+        before = len(checked)
+        of, rf, tf, uf, inf = fast.step(a)
+        assert len(checked) - before == (t == 7), t
+        os_, rs, ts, us, ins = slow.step(a.tolist())  # a list: the checked path
+        assert len(checked) - before == 1 + (t == 7), t
+        _, rp, _, _, _ = peer.step({f"follower_{i}": a[3 * i:3 * i + 3] for i in range(3)})
+        assert np.array_equal(of, os_) and rf == rs and (tf, uf) == (ts, us), t
+        assert inf["followers"] == ins["followers"], t
+        assert rf == float(np.mean(list(rp.values()))), t
+        if tf or uf:
+            break
+    for bad, match in ((np.array([0.0] * 8 + [np.nan]), "NaN or inf"), (np.zeros(6), "shape"),
+                       (np.array([np.inf] + [0.0] * 8, np.float32), "NaN or inf")):
+        env = FormationEnv("paper")
+        env.reset(seed=0)
+        with pytest.raises(ValueError, match=match):
+            env.step(bad)
