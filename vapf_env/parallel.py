@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import operator
 from typing import Any
 
 import numpy as np
@@ -51,9 +52,15 @@ def lane_results(res, names: list[str]) -> tuple[dict, dict, bool, bool]:
     (collided,), _, (term,), (trunc,) = flags.tolist()
     error = res.formation_error.item(0)
     (rew,), (alpha,), (beta,), (bank,), (lift,), (thrust,) = d.tolist()  # each: a value per follower
-    infos = {a: {"alpha": al, "beta": be, "bank": ba, "lift": li, "thrust": th, "formation_error": error,
-                 "collided": collided} for a, al, be, ba, li, th in zip(names, alpha, beta, bank, lift, thrust)}
-    return dict(zip(names, rew)), infos, term, trunc
+    # (a loop by index: a comprehension over a zip of six lists cost 0.9 µs more at N = 3)
+    rewards, infos = {}, {}
+    i = 0
+    for a in names:
+        infos[a] = {"alpha": alpha[i], "beta": beta[i], "bank": bank[i], "lift": lift[i], "thrust": thrust[i],
+                    "formation_error": error, "collided": collided}
+        rewards[a] = rew[i]
+        i += 1
+    return rewards, infos, term, trunc
 
 
 def state_vector(state) -> np.ndarray:
@@ -127,6 +134,8 @@ class FormationParallelEnv(ParallelEnv):
         self.render_mode = render_mode
         n = self.core.num_followers
         self.follower_names = [f"follower_{i}" for i in range(n)]
+        # the followers' actions of an action dict in follower order, in one call (a tuple where N > 1)
+        self._rows = operator.itemgetter(*self.follower_names)
         # (name, index of its row of lane 0 of the observations): a view by one index is half as
         # costly as iterating the lane's rows
         self._obs_rows = [(a, (0, i)) for i, a in enumerate(self.follower_names)]
@@ -196,7 +205,9 @@ class FormationParallelEnv(ParallelEnv):
         if self.render_mode is not None:
             self._trail.append(core.state)
         names = self.follower_names
-        obs = {a: fobs[row] for a, row in self._obs_rows}  # row views (self._observations without the leader)
+        obs = {}
+        for a, row in self._obs_rows:  # row views (self._observations without the leader; a loop: no comprehension's call)
+            obs[a] = fobs[row]
         rewards, infos, term, trunc = lane_results(res, names)
         if self.has_leader_agent:
             obs["leader"] = observe_leader(core.state)[0]
@@ -219,7 +230,9 @@ class FormationParallelEnv(ParallelEnv):
         (what a policy gives), checked and scaled by the core's backend in one call
         (:meth:`vapf_env.backend.Backend.scaled_actions`: at B = 1 each numpy call costs more than
         the arithmetic); anything else through :meth:`_follower_accel_checked`."""
-        rows = tuple([actions[a] for a in self.follower_names])
+        rows = self._rows(actions)
+        if type(rows) is not tuple:  # N = 1: the one action itself
+            rows = (rows,)
         for x in rows:
             if type(x) is not _NDARRAY or x.ndim != 1 or x.dtype not in _FLOAT_DTYPES:
                 return self._follower_accel_checked(actions)
