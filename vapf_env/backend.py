@@ -206,8 +206,9 @@ class Backend:
         :meth:`vapf_env.state.State.stepped` and sharing ``prev``'s envelope memo where
         ``obstacles_move`` is false (the caller records the new envelopes where it is true); the
         StepResult; the observations ``(B, N, dim)`` float32); or None where it does not fuse this
-        step (nothing is computed: the caller then runs the four). Only where no obstacle moves vertically (the new state's envelopes are
-        ``prev``'s with the new centres). ``error``: as in :meth:`advance`."""
+        step (nothing is computed: the caller then runs the four). Only where no obstacle moves
+        vertically (the new state's envelopes are ``prev``'s with the new centres). ``error``: as in
+        :meth:`advance`."""
         return None
 
 

@@ -206,7 +206,7 @@ class FormationParallelEnv(ParallelEnv):
             self._trail.append(core.state)
         names = self.follower_names
         obs = {}
-        for a, row in self._obs_rows:  # row views (self._observations without the leader; a loop: no comprehension's call)
+        for a, row in self._obs_rows:  # row views (self._observations without the leader; a loop, as lane_results)
             obs[a] = fobs[row]
         rewards, infos, term, trunc = lane_results(res, names)
         if self.has_leader_agent:

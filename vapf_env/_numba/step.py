@@ -451,7 +451,8 @@ class StepContext:
                 and (error is r[7] if r[7] is not None else error is None or not self._feedback)
                 and not obstacles_move and self._direct._kept is r[8] and plain_f64(follower_accel)
                 and follower_accel.shape == r[10][-1]
-                and (leader_accel is None if self.leader_law else (plain_f64(leader_accel) and leader_accel.shape == r[10][4].shape))):
+                and (leader_accel is None if self.leader_law
+                     else plain_f64(leader_accel) and leader_accel.shape == r[10][4].shape)):
             return self._replay_step(r, follower_accel, None if self.leader_law else leader_accel)
         b, n = state.pos.shape[:2]
         if not self.planar or b >= PARALLEL_MIN_LANES:
