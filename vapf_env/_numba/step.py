@@ -533,7 +533,7 @@ class StepContext:
         b, n = facc.shape[0], facc.shape[1]
         kin, lead = np.empty((3, b, n, 3)), np.empty((5, b, 3))
         time, stp = np.empty(b), np.empty(b, dtype=np.int64)
-        out = (np.empty(b), np.empty((4, b), dtype=np.bool_), np.empty((6, b, n)))
+        out = self._outputs(b, n, None)
         obs = np.empty(obs_shape, dtype=np.float32)
         if mode == 0:  # the composite law: its latch is its work, the new state's the cluster memory
             block = np.empty((2, b, 1, before[12].shape[1]), dtype=np.int8)
