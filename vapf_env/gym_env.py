@@ -16,12 +16,10 @@ from .metrics import info_metrics
 from .observation import follower_layout, observe_followers
 from .parallel import lane_results
 from .render import Trail
-from .validation import ACTION_RESCALE_ABOVE, as_batched_actions, to_accel
+from .validation import ACTION_RESCALE_ABOVE, POLICY_DTYPES, as_batched_actions, to_accel
 
 __all__ = ["FormationEnv", "centralised_spaces"]
 
-#: the action dtypes of the one-call path (native byte order: other arrays take the checked path)
-_FLOAT_DTYPES = (np.dtype(np.float32), np.dtype(np.float64))
 
 
 def centralised_spaces(core: FormationCore):
@@ -104,7 +102,7 @@ class FormationEnv(gym.Env):
             raise RuntimeError("step() called after the episode ended; call reset()")
         n = len(self.names)
         accel = None
-        if type(action) is np.ndarray and action.dtype in _FLOAT_DTYPES and action.shape == (3 * n,):
+        if type(action) is np.ndarray and action.dtype in POLICY_DTYPES and action.shape == (3 * n,):
             # (a policy's action) checked and scaled in one backend call: Backend.scaled_actions
             accel = self.core.backend.scaled_actions(tuple(action.reshape(n, 3)), self._a_max, ACTION_RESCALE_ABOVE)
         if accel is None:  # anything else, or out of range: checked (the errors name what is wrong)

@@ -17,14 +17,12 @@ from .metrics import info_metrics
 from .observation import follower_layout, leader_layout, observe_followers, observe_leader
 from .backend import get_backend
 from .render import Trail
-from .validation import ACTION_RESCALE_ABOVE, as_action, bound_actions, check_action_dict, to_accel
+from .validation import ACTION_RESCALE_ABOVE, POLICY_DTYPES, as_action, bound_actions, check_action_dict, to_accel
 
 __all__ = ["FormationParallelEnv", "parallel_env", "state_vector", "follower_infos", "lane_results"]
 
 _AIR_KEYS = ("alpha", "beta", "bank", "lift", "thrust")
 _NDARRAY = np.ndarray
-#: the action dtypes of the one-call path (native byte order: other arrays take the checked path)
-_FLOAT_DTYPES = (np.dtype(np.float32), np.dtype(np.float64))
 
 
 def follower_infos(res, names: list[str]) -> dict[str, dict]:
@@ -134,7 +132,8 @@ class FormationParallelEnv(ParallelEnv):
         self.render_mode = render_mode
         n = self.core.num_followers
         self.follower_names = [f"follower_{i}" for i in range(n)]
-        # the followers' actions of an action dict in follower order, in one call (a tuple where N > 1)
+        # the followers' actions of an action dict in follower order, as a tuple, in one call
+        # (itemgetter of several names: scenarios have N >= 2 followers, scenario_schema)
         self._rows = operator.itemgetter(*self.follower_names)
         # (name, index of its row of lane 0 of the observations): a view by one index is half as
         # costly as iterating the lane's rows
@@ -231,10 +230,8 @@ class FormationParallelEnv(ParallelEnv):
         (:meth:`vapf_env.backend.Backend.scaled_actions`: at B = 1 each numpy call costs more than
         the arithmetic); anything else through :meth:`_follower_accel_checked`."""
         rows = self._rows(actions)
-        if type(rows) is not tuple:  # N = 1: the one action itself
-            rows = (rows,)
         for x in rows:
-            if type(x) is not _NDARRAY or x.ndim != 1 or x.dtype not in _FLOAT_DTYPES:
+            if type(x) is not _NDARRAY or x.ndim != 1 or x.dtype not in POLICY_DTYPES:
                 return self._follower_accel_checked(actions)
         mu = self.core.backend.scaled_actions(rows, self._a_max_float, ACTION_RESCALE_ABOVE)
         return self._follower_accel_checked(actions) if mu is None else mu

@@ -8,12 +8,15 @@ from typing import Iterable, Mapping
 import numpy as np
 
 __all__ = ["as_action", "check_action_dict", "as_batched_actions", "bound_actions", "to_accel", "ACTION_RESCALE_ABOVE",
-           "MAX_NUM_ENVS", "check_num_envs", "all_finite"]
+           "POLICY_DTYPES", "MAX_NUM_ENVS", "check_num_envs", "all_finite"]
 
 #: a normalised action whose largest component exceeds this is first divided by that component
 #: (the same direction, so the same μ after the dynamics' norm clip to a_max), so that scaling by
 #: a_max and squaring cannot overflow; below it the action reaches the dynamics unchanged
 ACTION_RESCALE_ABOVE = 1e6
+#: the action dtypes the adapters' one-call path takes (Backend.scaled_actions; native byte order:
+#: any other array takes the checked path)
+POLICY_DTYPES = (np.dtype(np.float32), np.dtype(np.float64))
 #: the most environments one adapter (or one vapf-eval batch) holds: each costs memory up front
 MAX_NUM_ENVS = 100_000
 
