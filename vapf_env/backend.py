@@ -49,6 +49,17 @@ class Backend:
     def __repr__(self) -> str:
         return f"{type(self).__name__}()"
 
+    # a backend is the process's shared instance of its name (:func:`resolve`; its memos are caches):
+    # a copy or an unpickled core gets that process's instance, never a copy of the kernels' modules
+    def __reduce__(self):
+        return resolve, (self.name,)
+
+    def __copy__(self):
+        return self
+
+    def __deepcopy__(self, memo):
+        return self
+
     # ------------------------------------------------------------------ laws (vapf_env.laws)
     def clip_norm(self, x, limit: float):
         """Vectors ``(..., 3)`` whose norm exceeds ``limit`` scaled back onto the ball."""

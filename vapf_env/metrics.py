@@ -573,10 +573,15 @@ def _initial_blocks(b: int, n: int) -> tuple:
     return tuple(blocks)
 
 
+def _block_rows(blocks: tuple) -> MetricArrays:
+    """The :class:`MetricArrays` of the rows of ``blocks`` (views: writing them writes the blocks)."""
+    return MetricArrays(*[blocks[i][row] for i, row in _FIELD_ROW.values()])
+
+
 def _initial_arrays(b: int, n: int) -> tuple[tuple, MetricArrays]:
     """(the blocks, the :class:`MetricArrays` of their rows) of B fresh episodes with N followers."""
     blocks = _initial_blocks(b, n)
-    return blocks, MetricArrays(*[blocks[i][row] for i, row in _FIELD_ROW.values()])
+    return blocks, _block_rows(blocks)
 
 
 class StepMeasures(NamedTuple):
@@ -619,6 +624,16 @@ class MetricsAccumulator:
         self.blocks, self.arrays = _initial_arrays(self.b, self.n)
         self.__dict__.update(self.arrays._asdict())
         self._fresh_memo = None  # (lane count, the fresh blocks of that many lanes) of the last reset
+
+    def __getstate__(self) -> dict:
+        # the running arrays are views of the blocks, which copy.deepcopy and pickle would copy
+        # apart (the kernels write the blocks): the blocks travel, their views are rebuilt
+        return {k: v for k, v in self.__dict__.items() if k != "arrays" and k not in MetricArrays._fields}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self.arrays = _block_rows(self.blocks)
+        self.__dict__.update(self.arrays._asdict())
 
     def reset(self, mask: np.ndarray) -> None:
         count = int(mask.sum())

@@ -6,6 +6,7 @@ target paths the core evaluates. The data model and the file schema (:class:`Sce
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -146,8 +147,14 @@ class ScenarioSource:
     fixed: Scenario | None = None
 
 
+def _same(s: Scenario, rng: np.random.Generator) -> Scenario:
+    """A fixed source's ``build``: ``s`` whatever the generator."""
+    return s
+
+
 def _fixed(s: Scenario, description: str) -> ScenarioSource:
-    return ScenarioSource(s.name, lambda rng, _s=s: _s, s.num_followers, len(s.obstacles), False, description,
+    # a partial of a module-level function, not a lambda: an env holding the source pickles
+    return ScenarioSource(s.name, functools.partial(_same, s), s.num_followers, len(s.obstacles), False, description,
                           fixed=s)
 
 

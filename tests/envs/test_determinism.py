@@ -127,3 +127,78 @@ def test_no_global_rng_is_used():
     np.random.seed(12345)
     t2, _ = _rollout_parallel(vapf_env.parallel_env("random"), 2, 50)
     assert np.array_equal(t1, t2)
+
+
+def _pz_run(env, rng, steps):
+    out = []
+    for _ in range(steps):
+        if not env.agents:
+            env.reset()
+        obs, rew, term, trunc, info = env.step({a: rng.uniform(-1, 1, 3).astype(np.float32) for a in env.agents})
+        out.append((env.state().tobytes(), sorted((a, o.tobytes(), rew[a], term[a], trunc[a]) for a, o in obs.items()),
+                    repr(sorted(info.items()))))
+    return out
+
+
+def _gym_run(env, rng, steps):
+    out = []
+    for _ in range(steps):
+        obs, rew, term, trunc, info = env.step(rng.uniform(-1, 1, env.action_space.shape).astype(np.float32))
+        out.append((obs.tobytes(), rew, term, trunc, repr(sorted(info.items()))))
+        if term or trunc:
+            env.reset()
+    return out
+
+
+def _vec_run(env, rng, steps):
+    out = []
+    for _ in range(steps):
+        obs, rew, done, infos = env.step(rng.uniform(-1, 1, (env.num_envs,) + env.action_space.shape).astype(np.float32))
+        for info in infos:  # SB3's episode record: its "t" is wall-clock time
+            if "episode" in info:
+                info["episode"] = {k: v for k, v in info["episode"].items() if k != "t"}
+        out.append((obs.tobytes(), rew.tobytes(), done.tobytes(), repr(infos)))
+    return out
+
+
+def _make_env(kind):
+    from vapf_env.gym_env import FormationEnv
+    from vapf_env.vec_env import VecFormationEnv
+
+    if kind == "parallel_env":
+        env = vapf_env.parallel_env("random", horizon=1.0)
+        env.reset(seed=5)
+        return env, _pz_run
+    if kind == "gym":
+        env = FormationEnv("random", horizon=1.0)
+        env.reset(seed=5)
+        return env, _gym_run
+    if kind == "vecenv":
+        env = VecFormationEnv(num_envs=3, scenario="random", seed=5, horizon=1.0)
+    else:  # residual mode: the expert's cluster memory and latches travel with it
+        from vapf_env.agents import CompositeVAPF
+
+        env = VecFormationEnv(num_envs=2, scenario="forest", seed=5, horizon=1.0, expert=CompositeVAPF())
+    env.reset()
+    return env, _vec_run
+
+
+@pytest.mark.parametrize("how", ["deepcopy", "pickle"])
+@pytest.mark.parametrize("kind", ["parallel_env", "gym", "vecenv", "residual"])
+def test_a_copied_or_unpickled_env_continues_bit_for_bit(backend, kind, how):
+    """copy.deepcopy and pickle of an env mid-episode (the backend pickles as its name: the copy
+    gets the process's instance) give an env that continues exactly as the original, across
+    episode ends, and does not share its state."""
+    import copy
+    import pickle
+
+    from vapf_env.backend import use_backend
+
+    with use_backend(backend):
+        env, run = _make_env(kind)
+        run(env, np.random.default_rng(0), 30)  # mid-episode, and the B = 1 step's plan made
+        twin = copy.deepcopy(env) if how == "deepcopy" else pickle.loads(pickle.dumps(env))
+        assert twin.core.backend is env.core.backend
+        ahead = run(env, np.random.default_rng(1), 70)  # 70 steps of 50 (horizon 1 s): an episode end
+        assert run(twin, np.random.default_rng(1), 70) == ahead
+        assert run(env, np.random.default_rng(2), 5) == run(twin, np.random.default_rng(2), 5)

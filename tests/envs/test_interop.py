@@ -65,7 +65,7 @@ def _params(model) -> np.ndarray:
 def test_sb3_ppo_on_make_vec_env_keeps_monitor_stats_and_metrics():
     from stable_baselines3.common.env_util import make_vec_env
 
-    venv = make_vec_env("vapf_env/Formation-v0", n_envs=2, seed=0, env_kwargs=dict(scenario="paper", horizon=0.3))
+    venv = make_vec_env("vapf_env:vapf_env/Formation-v0", n_envs=2, seed=0, env_kwargs=dict(scenario="paper", horizon=0.3))
     rec = InfoRecorder()
     model = PPO("MlpPolicy", venv, seed=0, **dict(PPO_KW, batch_size=32))
     model.learn(96, callback=rec)
@@ -110,6 +110,41 @@ def test_supersuit_to_sb3_ppo_is_reproducible_with_set_random_seed():
     a, b, c = run(3), run(3), run(4)
     np.testing.assert_array_equal(a, b)
     assert not np.array_equal(a, c)
+
+
+def _vector_rollout(step, reset, shape, steps=60):
+    rng = np.random.default_rng(0)
+    obs = [np.array(reset(), copy=True)]
+    for _ in range(steps):
+        obs.append(np.array(step(rng.uniform(-1, 1, shape).astype(np.float32)), copy=True))
+    return np.array(obs)
+
+
+@pytest.mark.slow
+def test_subprocess_vector_envs_equal_their_in_process_twins():
+    """SB3's SubprocVecEnv and Gymnasium's async vector env (each env built and stepped in its own
+    process) give the trajectories of DummyVecEnv and the sync vector env, which agree. The id is
+    ``"vapf_env:vapf_env/Formation-v0"``: Gymnasium imports the module (which registers the env) in
+    a child that has not imported it (here pytest's ``__main__`` does not)."""
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+
+    runs = []
+    for cls in (DummyVecEnv, SubprocVecEnv):
+        v = make_vec_env("vapf_env:vapf_env/Formation-v0", n_envs=2, seed=3, vec_env_cls=cls, env_kwargs={"scenario": "random"})
+        try:
+            runs.append(_vector_rollout(lambda a: v.step(a)[0], v.reset, (2,) + v.action_space.shape))
+        finally:
+            v.close()
+    for mode in ("sync", "async"):
+        e = gym.make_vec("vapf_env:vapf_env/Formation-v0", num_envs=2, vectorization_mode=mode, scenario="random")
+        try:
+            runs.append(_vector_rollout(lambda a: e.step(a)[0], lambda: e.reset(seed=3)[0],
+                                        (2,) + e.single_action_space.shape))
+        finally:
+            e.close()
+    for other in runs[1:]:
+        np.testing.assert_array_equal(other, runs[0])
 
 
 def test_record_episode_statistics_on_the_gymnasium_env():

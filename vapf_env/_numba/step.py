@@ -221,6 +221,7 @@ class StepContext:
     N and M."""
 
     def __init__(self, config, template, horizon_steps, b, n, m):
+        self._args = (config, template, horizon_steps, b, n, m)
         c, g, w = config, config.gains, config.reward
         t2, planar = planar_basis(template)
         self.template = template
@@ -350,6 +351,12 @@ class StepContext:
         gains = self._gains + (exact(error, (b,)),) if self._feedback and error is not None else self._gains_off
         return (k, gains, self._avoid, before, self._path_memo[1], field, facc, lacc,
                 (kin, lead, center, time, stp, latch), self._leader_work, cluster), latch_new
+
+    def __reduce__(self):
+        # a copy or an unpickled context is built anew from the core's arguments: what else it holds
+        # is caches keyed by identity, work arrays (some views of others, which a copy would part)
+        # and the replay plan, whose compiled entry point is this process's code
+        return StepContext, self._args
 
     def advance(self, state, leader_field, follower_accel, leader_accel, obstacles_move, stall_timer=None,
                 error=None):
