@@ -244,7 +244,7 @@ class CompositeVAPF(APFExpert):
         latch, memory, switched = get_backend().follower_cluster_latch(
             state.pos, state.leader_pos, state.target_pos, state.target_vel, state.obstacle_field(), latch,
             state.leader_latch, gains, trigger=trigger)
-        if trigger is not None:
+        if trigger is not None and switched.any():  # (a (B, N) sum along its short axis: ~90 µs at B = 4096)
             self._escapes = self._escapes + switched.sum(axis=1)
         return latch, memory
 

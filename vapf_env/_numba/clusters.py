@@ -188,19 +188,6 @@ def cluster_latch(p, goal, origin, field, labels_all, memory, shared, trigger, c
             px = p[bi, ai, 0]
             py = p[bi, ai, 1]
             pz = p[bi, ai, 2]
-            if shifted:  # the same operations as clusters.follower_goal
-                gx = (goal[bi, 0] + (px - origin[bi, 0])) - px
-                gy = (goal[bi, 1] + (py - origin[bi, 1])) - py
-            else:
-                gx = goal[bi, 0] - px
-                gy = goal[bi, 1] - py
-            dist = math.sqrt(gx * gx + gy * gy)
-            if dist > 1e-9:
-                ux = gx / dist
-                uy = gy / dist
-            else:
-                ux = 1.0
-                uy = 0.0
             # the fast path: no memory, no shared side and surely outside every region -> all NONE
             # (what the full pass below gives there: nothing is in a cluster, remembered or shared)
             quiet = True
@@ -219,6 +206,20 @@ def cluster_latch(p, goal, origin, field, labels_all, memory, shared, trigger, c
                 if has_trigger:
                     switched[bi, ai] = False
                 continue
+            # the line to the goal (the full pass's only: the fast path above needs none of it)
+            if shifted:  # the same operations as clusters.follower_goal
+                gx = (goal[bi, 0] + (px - origin[bi, 0])) - px
+                gy = (goal[bi, 1] + (py - origin[bi, 1])) - py
+            else:
+                gx = goal[bi, 0] - px
+                gy = goal[bi, 1] - py
+            dist = math.sqrt(gx * gx + gy * gy)
+            if dist > 1e-9:
+                ux = gx / dist
+                uy = gy / dist
+            else:
+                ux = 1.0
+                uy = 0.0
             for k in range(nm):  # per cluster, at its label (its smallest index): only those are read
                 if labels[k] != k:
                     continue
