@@ -199,6 +199,8 @@ def test_a_copied_or_unpickled_env_continues_bit_for_bit(backend, kind, how):
         run(env, np.random.default_rng(0), 30)  # mid-episode, and the B = 1 step's plan made
         twin = copy.deepcopy(env) if how == "deepcopy" else pickle.loads(pickle.dumps(env))
         assert twin.core.backend is env.core.backend
+        if twin.core._fused is not None:  # the copy's fused step is its own context's, not the original's
+            assert twin.core._fused.__self__ is twin.core._ctx is not env.core._ctx
         ahead = run(env, np.random.default_rng(1), 70)  # 70 steps of 50 (horizon 1 s): an episode end
         assert run(twin, np.random.default_rng(1), 70) == ahead
         assert run(env, np.random.default_rng(2), 5) == run(twin, np.random.default_rng(2), 5)
