@@ -424,6 +424,11 @@ class FormationCore:
         """The metrics of ``lane``'s current (just finished) episode (docs/metrics.md)."""
         return self.metrics.episode(lane)
 
+    def lanes_metrics(self, lanes) -> list[dict]:
+        """:meth:`episode_metrics` of each lane of ``lanes`` (lane indices), in that order, in one
+        call over those lanes only."""
+        return self.metrics.episodes(lanes)
+
 
 def _start_errors(backend: Backend, rel: np.ndarray, template: np.ndarray) -> np.ndarray:
     """The formation error ``(k,)`` [m] of the start positions ``rel`` ``(k, N, 3)`` (followers

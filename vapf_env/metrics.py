@@ -730,45 +730,59 @@ class MetricsAccumulator:
         self.time_to_goal[...] = np.where(first, time, self.time_to_goal)
         self.success |= success
 
-    def result(self) -> dict[str, np.ndarray]:
-        steps = np.maximum(self.steps, 1)
-        count = np.maximum(self.rate_count, 1)
-        mean_pair = self.pair_sum / steps[:, None]
+    def result(self, lanes: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """The metrics (:data:`METRIC_NAMES`) of every lane, ``(B,)`` arrays, or of the lanes
+        ``lanes`` (an index array: those rows, in that order; each lane's values are the same bits
+        either way, every metric being computed row by row)."""
+        a = self.arrays if lanes is None else MetricArrays(*[x[lanes] for x in self.arrays])
+        steps = np.maximum(a.steps, 1)
+        count = np.maximum(a.rate_count, 1)
+        mean_pair = a.pair_sum / steps[:, None]
         if self.p:
-            dev = np.maximum(self.pair_max - mean_pair, mean_pair - self.pair_min) / mean_pair
+            dev = np.maximum(a.pair_max - mean_pair, mean_pair - a.pair_min) / mean_pair
             sep_var = dev.max(axis=1)
         else:
-            sep_var = np.full(self.b, np.nan)
+            sep_var = np.full(len(steps), np.nan)
         with np.errstate(invalid="ignore"):
             return {
-                "path_length": self.path.mean(axis=1),
-                "leader_path_length": self.leader_path.copy(),
-                "formation_error_mean": self.err_sum / steps,
-                "formation_error_max": self.err_max.copy(),
-                "reconfiguration_time": self.reconf.copy(),
-                "local_minima": self.stalls.copy(),
-                "stall_escapes": self.escapes.copy(),
-                "hold_escapes": self.hold_escapes.copy(),
-                "collisions": self.collisions.copy(),
-                "min_clearance": np.where(np.isinf(self.min_clear), np.nan, self.min_clear),
-                "min_separation": np.where(np.isinf(self.min_sep), np.nan, self.min_sep),
+                "path_length": a.path.mean(axis=1),
+                "leader_path_length": a.leader_path.copy(),
+                "formation_error_mean": a.err_sum / steps,
+                "formation_error_max": a.err_max.copy(),
+                "reconfiguration_time": a.reconf.copy(),
+                "local_minima": a.stalls.copy(),
+                "stall_escapes": a.escapes.copy(),
+                "hold_escapes": a.hold_escapes.copy(),
+                "collisions": a.collisions.copy(),
+                "min_clearance": np.where(np.isinf(a.min_clear), np.nan, a.min_clear),
+                "min_separation": np.where(np.isinf(a.min_sep), np.nan, a.min_sep),
                 "separation_variation": sep_var,
-                "success": self.success.copy(),
-                "time_to_goal": self.time_to_goal.copy(),
-                "heading_rate_rms": np.sqrt(self.heading_sq / count),
-                "pitch_rate_rms": np.sqrt(self.pitch_sq / count),
-                "control_effort": self.effort / np.maximum(self.time, 1e-12),
-                "max_bank_angle": self.max_bank.copy(),
-                "episode_length": self.steps.copy(),
-                "episode_time": self.time.copy(),
+                "success": a.success.copy(),
+                "time_to_goal": a.time_to_goal.copy(),
+                "heading_rate_rms": np.sqrt(a.heading_sq / count),
+                "pitch_rate_rms": np.sqrt(a.pitch_sq / count),
+                "control_effort": a.effort / np.maximum(a.time, 1e-12),
+                "max_bank_angle": a.max_bank.copy(),
+                "episode_length": a.steps.copy(),
+                "episode_time": a.time.copy(),
             }
+
+    def episodes(self, lanes) -> list[dict]:
+        """The finished metrics of the lanes ``lanes`` (a sequence of lane indices) as JSON-ready
+        dicts of Python scalars, in that order: computed for those lanes only (an autoreset of k
+        lanes costs O(k), not O(B))."""
+        idx = np.asarray(lanes, dtype=np.intp).reshape(-1)
+        res = self.result(idx)
+        kinds = [(k, v, v.dtype.kind) for k, v in res.items()]  # (np.issubdtype per metric cost a third of the call)
+        out = []
+        for j in range(len(idx)):
+            ep = {}
+            for k, v, kind in kinds:
+                x = v.item(j)
+                ep[k] = bool(x) if kind == "b" else (int(x) if kind in "iu" else float(x))
+            out.append(ep)
+        return out
 
     def episode(self, lane: int) -> dict:
         """The finished metrics of one lane as a JSON-ready dict of Python scalars."""
-        res = self.result()
-        out = {}
-        for k, v in res.items():
-            x = v.item(lane)
-            kind = v.dtype.kind  # (np.issubdtype per metric cost a third of the call)
-            out[k] = bool(x) if kind == "b" else (int(x) if kind in "iu" else float(x))
-        return out
+        return self.episodes((lane,))[0]

@@ -300,8 +300,8 @@ class VecFormationEnv(VecEnv):
             t_now = round(time.time() - self._t0, 6)
             steps = self.core.state.step
             ended = np.nonzero(done)[0]
-            for i in ended.tolist():
-                ep = info_metrics(self.core.episode_metrics(i))
+            for i, raw in zip(ended.tolist(), self.core.lanes_metrics(ended)):
+                ep = info_metrics(raw)
                 trunc = bool(res.truncated[i] and not res.terminated[i])
                 for k in range(n):
                     lane = i * n + k

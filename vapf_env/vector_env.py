@@ -110,9 +110,10 @@ class FormationVectorEnv(VectorEnv):
         infos: dict[str, Any] = {"formation_error": np.where(done, 0.0, error), "_formation_error": ~done,
                                  "collided": collided & ~done, "_collided": ~done}
         if done.any():
-            for i in np.nonzero(done)[0]:
+            ended = np.nonzero(done)[0]
+            for i, raw in zip(ended.tolist(), self.core.lanes_metrics(ended)):
                 last = {"formation_error": float(error[i]), "collided": bool(collided[i]),
-                        "metrics": info_metrics(self.core.episode_metrics(int(i)))}
+                        "metrics": info_metrics(raw)}
                 infos = self._add_info(infos, {"final_obs": obs[i].copy(), "final_info": last}, int(i))
             self.core.reset(mask=done)
             obs[done] = self._obs()[done]

@@ -314,3 +314,35 @@ def test_the_fit_searches_one_assignment_per_symmetry_class_and_equals_the_full_
     for bad, match in ((np.zeros((7, 3)), "shape"), (np.zeros((4, 2)), "shape"), (np.full((4, 3), np.nan), "NaN")):
         with pytest.raises(ValueError, match=match):
             assignment_classes(bad)
+
+
+@pytest.mark.parametrize("scenario", ["random", "hexagon9"])
+def test_the_metrics_of_some_lanes_are_the_full_results_rows(scenario):
+    """FormationCore.lanes_metrics / episode_metrics compute the asked lanes only (an autoreset of k
+    lanes costs O(k)), with each lane's values the bits of the all-lane result (path_length's mean
+    over the followers included: N = 9 sums with numpy's pairwise blocks)."""
+    from vapf_env.core import FormationCore
+
+    core = FormationCore(scenario, num_envs=6, horizon=1.0)
+    core.seed_lanes(list(range(6)))
+    core.reset()
+    rng = np.random.default_rng(0)
+    n = core.num_followers
+    for _ in range(40):
+        core.step(rng.uniform(-1, 1, (6, n, 3)) * core.config.a_max)
+    full = core.metrics.result()
+
+    def row(i):
+        return {k: v.item(i) for k, v in full.items()}
+
+    def same(a, b):
+        return a.keys() == b.keys() and all(
+            (x != x and y != y) or (x == y and type(x) is type(y)) for x, y in ((a[k], b[k]) for k in a))
+
+    for lanes in ([3], [0, 5, 2], [4, 4, 1], list(range(6))):
+        got = core.lanes_metrics(np.array(lanes))
+        assert len(got) == len(lanes)
+        for i, ep in zip(lanes, got):
+            expect = {k: bool(v) if isinstance(v, bool) else v for k, v in row(i).items()}
+            assert same(ep, expect), (lanes, i)
+            assert same(core.episode_metrics(i), ep)
