@@ -427,11 +427,51 @@ class NumbaBackend(Backend):
         for hit in (self._labels_memo, self._labels_memo2):
             if hit is not None and hit[0] == key and all(x is y for x, y in zip(hit[1], f[:4])):
                 return hit
-        out = np.empty(f[1].shape, dtype=np.int64)
-        self._nb.launch(self._clusters.cluster_labels, out.shape[0], f, float(delta0), float(width), out)
-        entry = [key, f[:4], out, {}]
+        base, lanes = self._labels_base(key, f)
+        if base is None:
+            out = np.empty(f[1].shape, dtype=np.int64)
+            self._nb.launch(self._clusters.cluster_labels, out.shape[0], f, float(delta0), float(width), out)
+            entry = [key, f[:4], out, {}]
+        else:  # a partial reset: only the lanes whose envelopes changed are clustered again
+            sub = tuple(x[lanes] for x in f)
+            out, spacings = base[2].copy(), {}
+            part = np.empty(sub[1].shape, dtype=np.int64)
+            self._nb.launch(self._clusters.cluster_labels, len(lanes), sub, float(delta0), float(width), part)
+            out[lanes] = part
+            for inflate, old in base[3].items():  # and their spacing (clusters.cluster_spacing)
+                spacing, part_s = old.copy(), np.empty(sub[1].shape)
+                self._nb.launch(self._clusters.cluster_spacing, len(lanes), sub, part, inflate, part_s)
+                spacing[lanes] = part_s
+                spacings[inflate] = spacing
+            entry = [key, f[:4], out, spacings]
         self._labels_memo2, self._labels_memo = self._labels_memo, entry
         return entry
+
+    def _labels_base(self, key: tuple, f: tuple):
+        """(a memo entry of :meth:`_labels_entry`, the lanes ``(k,)`` where the envelopes ``f`` differ
+        from its bit for bit) where that is at most a quarter of at least 64 lanes (an autoreset of
+        some lanes: clusters and spacing are lane by lane, so the others' are that entry's), else
+        (None, None). Comparing costs ~0.1 ms at B = 4096, M = 8, where clustering all costs ~1 ms."""
+        b = f[1].shape[0]
+        if b < 64:
+            return None, None
+        for hit in (self._labels_memo, self._labels_memo2):
+            if hit is None or hit[0] != key or any(x.shape != y.shape or x.dtype != y.dtype for x, y in zip(hit[1], f[:4])):
+                continue
+            changed = np.zeros(b, dtype=bool)
+            for x, y in zip(hit[1], f[:4]):
+                if x is y:
+                    continue
+                x = np.ascontiguousarray(x).reshape(b, -1)
+                y = np.ascontiguousarray(y).reshape(b, -1)
+                if x.dtype.kind == "f":  # bits: NaN and the sign of zero count as changes
+                    x, y = x.view(np.uint64 if x.itemsize == 8 else np.uint32), y.view(np.uint64 if y.itemsize == 8
+                                                                                          else np.uint32)
+                changed[np.flatnonzero(x != y) // max(x.shape[1], 1)] = True
+            lanes = np.flatnonzero(changed)
+            if 4 * len(lanes) <= b:
+                return hit, lanes
+        return None, None
 
     def stall_step(self, timer, last, fresh, step, vel, leader_pos, target_pos, *, dt, stall_speed, goal_radius,
                    escape_time, pos=None, straggle=math.inf):

@@ -33,6 +33,8 @@ def check_num_envs(value, who: str = "num_envs") -> int:
 def bound_actions(arr: np.ndarray) -> np.ndarray:
     """Normalised actions ``(..., 3)`` float64 (finite) with every row whose largest component
     exceeds :data:`ACTION_RESCALE_ABOVE` divided by that component (in place when possible)."""
+    if np.abs(arr).max(initial=0.0) <= ACTION_RESCALE_ABOVE:  # the usual case, in one flat reduction (NaN
+        return arr  # fails it); a max along the last axis of 3 costs ~40 ns a row: 0.5 ms at B·N = 12,288
     m = np.abs(arr).max(axis=-1)
     big = m > ACTION_RESCALE_ABOVE
     if big.any():

@@ -316,3 +316,46 @@ def test_cluster_growth_kernel_equals_numpy_near_and_far_from_the_goal():
     assert np.array_equal(got[2], labels)
     grow = want[1]
     assert (grow > 0).any() and ((grow > 0) & (grow < spacing_grow)).any()  # both cases met
+
+
+@pytest.mark.skipif("numba" not in available_backends(), reason="the clusters' memo is the numba backend's")
+def test_an_autoreset_reclusters_only_the_reset_lanes_and_equals_clustering_all():
+    """After a partial reset the numba backend clusters (and spaces) only the lanes whose envelopes
+    changed, reusing the others' (clusters are lane by lane); the result equals clustering every
+    lane, and a reset of more than a quarter of the lanes clusters them all."""
+    from vapf_env.agents import CompositeVAPF
+    from vapf_env.backend import use_backend
+
+    nb = resolve("numba")
+    with use_backend(nb):
+        core = FormationCore("forest", num_envs=96)
+        core.seed_lanes(list(range(96)))
+        core.reset()
+        expert = CompositeVAPF()
+        for _ in range(3):
+            core.step(expert(core.state) * core.config.a_max)
+        g = core.config.gains
+        key = (float(g.delta0), float(clusters.CLUSTER_WIDTH * g.r_a))
+        inflate = float(clusters.CLUSTER_INFLATE * g.r_a)
+
+        def fresh(f):  # every lane clustered and spaced by the kernels themselves
+            labels = np.empty(f[1].shape, dtype=np.int64)
+            nb._nb.launch(nb._clusters.cluster_labels, 96, f, key[0], key[1], labels)
+            spacing = np.empty(f[1].shape)
+            nb._nb.launch(nb._clusters.cluster_spacing, 96, f, labels, inflate, spacing)
+            return labels, spacing
+
+        for lanes, partial in (([3, 50, 95], True), (list(range(0, 96, 3)), False)):
+            mask = np.zeros(96, dtype=bool)
+            mask[lanes] = True
+            core.reset(mask=mask)
+            f = nb.kernel_field(core.state.obstacle_field(), 96)
+            base, changed = nb._labels_base(key, f)
+            assert (base is not None) == partial
+            if partial:
+                np.testing.assert_array_equal(changed, lanes)  # each forest lane draws its own layout
+            labels, spacing = nb.cluster_spacing(f, g)
+            want_labels, want_spacing = fresh(f)
+            np.testing.assert_array_equal(labels, want_labels)
+            assert spacing.tobytes() == want_spacing.tobytes()
+            core.step(expert(core.state) * core.config.a_max)
