@@ -449,11 +449,13 @@ class NumbaBackend(Backend):
 
     def _labels_base(self, key: tuple, f: tuple):
         """(a memo entry of :meth:`_labels_entry`, the lanes ``(k,)`` where the envelopes ``f`` differ
-        from its bit for bit) where that is at most a quarter of at least 64 lanes (an autoreset of
+        from its bit for bit) where that is at most a quarter of at least 1024 lanes (an autoreset of
         some lanes: clusters and spacing are lane by lane, so the others' are that entry's), else
-        (None, None). Comparing costs ~0.1 ms at B = 4096, M = 8, where clustering all costs ~1 ms."""
+        (None, None). One lane reset in a `forest` core, best of 50 (2026-12-18): 0.14 ms this way
+        against 0.20 ms clustering all 1024 lanes, 0.22–0.41 against 0.45–0.85 ms at 4096, but
+        0.12–0.14 against 0.03–0.07 ms at 64–256 lanes (the comparison's numpy calls)."""
         b = f[1].shape[0]
-        if b < 64:
+        if b < 1024:
             return None, None
         for hit in (self._labels_memo, self._labels_memo2):
             if hit is None or hit[0] != key or any(x.shape != y.shape or x.dtype != y.dtype for x, y in zip(hit[1], f[:4])):

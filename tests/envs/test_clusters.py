@@ -320,16 +320,17 @@ def test_cluster_growth_kernel_equals_numpy_near_and_far_from_the_goal():
 
 @pytest.mark.skipif("numba" not in available_backends(), reason="the clusters' memo is the numba backend's")
 def test_an_autoreset_reclusters_only_the_reset_lanes_and_equals_clustering_all():
-    """After a partial reset the numba backend clusters (and spaces) only the lanes whose envelopes
-    changed, reusing the others' (clusters are lane by lane); the result equals clustering every
-    lane, and a reset of more than a quarter of the lanes clusters them all."""
+    """After a partial reset of a core of 1024 lanes or more the numba backend clusters (and spaces)
+    only the lanes whose envelopes changed, reusing the others' (clusters are lane by lane); the
+    result equals clustering every lane, and a reset of more than a quarter of the lanes clusters
+    them all."""
     from vapf_env.agents import CompositeVAPF
     from vapf_env.backend import use_backend
 
     nb = resolve("numba")
     with use_backend(nb):
-        core = FormationCore("forest", num_envs=96)
-        core.seed_lanes(list(range(96)))
+        core = FormationCore("forest", num_envs=1024)
+        core.seed_lanes(list(range(1024)))
         core.reset()
         expert = CompositeVAPF()
         for _ in range(3):
@@ -340,16 +341,16 @@ def test_an_autoreset_reclusters_only_the_reset_lanes_and_equals_clustering_all(
 
         def fresh(f):  # every lane clustered and spaced by the kernels themselves
             labels = np.empty(f[1].shape, dtype=np.int64)
-            nb._nb.launch(nb._clusters.cluster_labels, 96, f, key[0], key[1], labels)
+            nb._nb.launch(nb._clusters.cluster_labels, 1024, f, key[0], key[1], labels)
             spacing = np.empty(f[1].shape)
-            nb._nb.launch(nb._clusters.cluster_spacing, 96, f, labels, inflate, spacing)
+            nb._nb.launch(nb._clusters.cluster_spacing, 1024, f, labels, inflate, spacing)
             return labels, spacing
 
-        for lanes, partial in (([3, 50, 95], True), (list(range(0, 96, 3)), False)):
-            mask = np.zeros(96, dtype=bool)
+        for lanes, partial in (([3, 500, 1023], True), (list(range(0, 1024, 3)), False)):
+            mask = np.zeros(1024, dtype=bool)
             mask[lanes] = True
             core.reset(mask=mask)
-            f = nb.kernel_field(core.state.obstacle_field(), 96)
+            f = nb.kernel_field(core.state.obstacle_field(), 1024)
             base, changed = nb._labels_base(key, f)
             assert (base is not None) == partial
             if partial:
