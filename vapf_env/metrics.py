@@ -771,7 +771,13 @@ class MetricsAccumulator:
         """The finished metrics of the lanes ``lanes`` (a sequence of lane indices) as JSON-ready
         dicts of Python scalars, in that order: computed for those lanes only (an autoreset of k
         lanes costs O(k), not O(B))."""
-        idx = np.asarray(lanes, dtype=np.intp).reshape(-1)
+        raw = np.asarray(lanes)
+        if raw.ndim > 1 or (raw.size and raw.dtype.kind not in "iu"):
+            raise ValueError(f"lanes must be lane indices (ints), got {lanes!r}")
+        idx = raw.astype(np.intp).reshape(-1)
+        bad = idx[(idx < 0) | (idx >= self.b)]
+        if bad.size:
+            raise ValueError(f"lane(s) {bad.tolist()} out of range: there are {self.b} lanes (0 .. {self.b - 1})")
         res = self.result(idx)
         kinds = [(k, v, v.dtype.kind) for k, v in res.items()]  # (np.issubdtype per metric cost a third of the call)
         out = []

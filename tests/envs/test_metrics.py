@@ -346,3 +346,17 @@ def test_the_metrics_of_some_lanes_are_the_full_results_rows(scenario):
             expect = {k: bool(v) if isinstance(v, bool) else v for k, v in row(i).items()}
             assert same(ep, expect), (lanes, i)
             assert same(core.episode_metrics(i), ep)
+
+
+def test_the_metrics_of_lanes_that_do_not_exist_are_refused():
+    from vapf_env.core import FormationCore
+
+    core = FormationCore("paper", num_envs=3)
+    core.reset(seed=0)
+    assert core.lanes_metrics([]) == []
+    for bad, msg in (([3], r"lane\(s\) \[3\] out of range: there are 3 lanes"), ([0, -1], r"\[-1\] out of range"),
+                     ([0.5], "lane indices"), ([[0, 1]], "lane indices"), (True, "lane indices")):
+        with pytest.raises(ValueError, match=msg):
+            core.lanes_metrics(bad)
+    with pytest.raises(ValueError, match=r"\[7\] out of range"):
+        core.episode_metrics(7)
