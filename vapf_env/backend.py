@@ -458,7 +458,8 @@ class NumbaBackend(Backend):
         if b < 1024:
             return None, None
         for hit in (self._labels_memo, self._labels_memo2):
-            if hit is None or hit[0] != key or any(x.shape != y.shape or x.dtype != y.dtype for x, y in zip(hit[1], f[:4])):
+            if hit is None or hit[0] != key or any(x.shape != y.shape or x.dtype != y.dtype
+                                                   for x, y in zip(hit[1], f[:4])):
                 continue
             changed = np.zeros(b, dtype=bool)
             for x, y in zip(hit[1], f[:4]):
@@ -467,8 +468,8 @@ class NumbaBackend(Backend):
                 x = np.ascontiguousarray(x).reshape(b, -1)
                 y = np.ascontiguousarray(y).reshape(b, -1)
                 if x.dtype.kind == "f":  # bits: NaN and the sign of zero count as changes
-                    x, y = x.view(np.uint64 if x.itemsize == 8 else np.uint32), y.view(np.uint64 if y.itemsize == 8
-                                                                                          else np.uint32)
+                    bits = np.uint64 if x.itemsize == 8 else np.uint32
+                    x, y = x.view(bits), y.view(bits)
                 changed[np.flatnonzero(x != y) // max(x.shape[1], 1)] = True
             lanes = np.flatnonzero(changed)
             if 4 * len(lanes) <= b:

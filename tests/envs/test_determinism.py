@@ -153,7 +153,8 @@ def _gym_run(env, rng, steps):
 def _vec_run(env, rng, steps):
     out = []
     for _ in range(steps):
-        obs, rew, done, infos = env.step(rng.uniform(-1, 1, (env.num_envs,) + env.action_space.shape).astype(np.float32))
+        action = rng.uniform(-1, 1, (env.num_envs,) + env.action_space.shape).astype(np.float32)
+        obs, rew, done, infos = env.step(action)
         for info in infos:  # SB3's episode record: its "t" is wall-clock time
             if "episode" in info:
                 info["episode"] = {k: v for k, v in info["episode"].items() if k != "t"}
