@@ -162,14 +162,33 @@ def _vec_run(env, rng, steps):
     return out
 
 
+def _gym_vector_run(env, rng, steps):
+    out = []
+    for _ in range(steps):
+        obs, rew, term, trunc, info = env.step(rng.uniform(-1, 1, env.action_space.shape).astype(np.float32))
+        out.append((obs.tobytes(), rew.tobytes(), term.tobytes(), trunc.tobytes(), repr(info)))
+    return out
+
+
 def _make_env(kind):
     from vapf_env.gym_env import FormationEnv
     from vapf_env.vec_env import VecFormationEnv
 
-    if kind == "parallel_env":
+    if kind in ("parallel_env", "residual_parallel"):
         env = vapf_env.parallel_env("random", horizon=1.0)
+        if kind == "residual_parallel":  # a wrapper with an expert of its own
+            from vapf_env.agents import CompositeVAPF
+            from vapf_env.wrappers import ResidualParallelEnv
+
+            env = ResidualParallelEnv(env, CompositeVAPF())
         env.reset(seed=5)
         return env, _pz_run
+    if kind == "vector_env":
+        from vapf_env.vector_env import FormationVectorEnv
+
+        env = FormationVectorEnv(num_envs=3, scenario="random", horizon=1.0)
+        env.reset(seed=5)
+        return env, _gym_vector_run
     if kind == "gym":
         env = FormationEnv("random", horizon=1.0)
         env.reset(seed=5)
@@ -185,7 +204,7 @@ def _make_env(kind):
 
 
 @pytest.mark.parametrize("how", ["deepcopy", "pickle"])
-@pytest.mark.parametrize("kind", ["parallel_env", "gym", "vecenv", "residual"])
+@pytest.mark.parametrize("kind", ["parallel_env", "residual_parallel", "gym", "vector_env", "vecenv", "residual"])
 def test_a_copied_or_unpickled_env_continues_bit_for_bit(backend, kind, how):
     """copy.deepcopy and pickle of an env mid-episode (the backend pickles as its name: the copy
     gets the process's instance) give an env that continues exactly as the original, across
