@@ -451,9 +451,11 @@ class NumbaBackend(Backend):
         """(a memo entry of :meth:`_labels_entry`, the lanes ``(k,)`` where the envelopes ``f`` differ
         from its bit for bit) where that is at most a quarter of at least 1024 lanes (an autoreset of
         some lanes: clusters and spacing are lane by lane, so the others' are that entry's), else
-        (None, None). One lane reset in a `forest` core, best of 50 (2026-12-18): 0.14 ms this way
-        against 0.20 ms clustering all 1024 lanes, 0.22–0.41 against 0.45–0.85 ms at 4096, but
-        0.12–0.14 against 0.03–0.07 ms at 64–256 lanes (the comparison's numpy calls)."""
+        (None, None). One lane reset in a `forest` core, best of 50 (2026-12-18): 0.09–0.14 ms this
+        way against 0.10–0.20 ms clustering all 1024 lanes, 0.16–0.41 against 0.38–0.85 ms at 4096,
+        but 0.12–0.14 against 0.03–0.07 ms at 64–256 lanes (the comparison's numpy calls). Where the
+        obstacles move (every lane's centres differ) the comparison stops at the centres: ~0.09 ms a
+        step at 4096 lanes for nothing."""
         b = f[1].shape[0]
         if b < 1024:
             return None, None
@@ -470,10 +472,16 @@ class NumbaBackend(Backend):
                 if x.dtype.kind == "f":  # bits: NaN and the sign of zero count as changes
                     bits = np.uint64 if x.itemsize == 8 else np.uint32
                     x, y = x.view(bits), y.view(bits)
-                changed[np.flatnonzero(x != y) // max(x.shape[1], 1)] = True
-            lanes = np.flatnonzero(changed)
-            if 4 * len(lanes) <= b:
-                return hit, lanes
+                diff = x != y
+                count = np.count_nonzero(diff)
+                if 4 * -(-count // max(x.shape[1], 1)) > b:  # certainly more than a quarter of the lanes
+                    break  # (moving obstacles: every lane, seen in the centres)
+                if count:
+                    changed[np.flatnonzero(diff) // x.shape[1]] = True
+            else:
+                lanes = np.flatnonzero(changed)
+                if 4 * len(lanes) <= b:
+                    return hit, lanes
         return None, None
 
     def stall_step(self, timer, last, fresh, step, vel, leader_pos, target_pos, *, dt, stall_speed, goal_radius,

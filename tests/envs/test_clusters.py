@@ -360,3 +360,13 @@ def test_an_autoreset_reclusters_only_the_reset_lanes_and_equals_clustering_all(
             np.testing.assert_array_equal(labels, want_labels)
             assert spacing.tobytes() == want_spacing.tobytes()
             core.step(expert(core.state) * core.config.a_max)
+        core = FormationCore("moving", num_envs=1024)  # every lane's centres move: all are clustered
+        core.reset(seed=0)
+        nb.cluster_spacing(nb.kernel_field(core.state.obstacle_field(), 1024), g)
+        core.step(expert(core.state) * core.config.a_max)
+        f = nb.kernel_field(core.state.obstacle_field(), 1024)
+        assert nb._labels_base(key, f) == (None, None)
+        labels, spacing = nb.cluster_spacing(f, g)
+        want_labels, want_spacing = fresh(f)
+        np.testing.assert_array_equal(labels, want_labels)
+        assert spacing.tobytes() == want_spacing.tobytes()
