@@ -269,7 +269,8 @@ def test_collisions_min_kernel_equals_collisions(floor):
     hit1, dist, pr1 = np.empty(b, dtype=bool), np.empty((b, n, m)), np.empty((b, n * (n - 1) // 2))
     ngeometry.collisions(p, c, r, h, act, rd, floor, dist, pr1, hit1)
     hit2, dmin, pr2 = np.empty(b, dtype=bool), np.full(b, 7.0), np.empty((b, n * (n - 1) // 2))
-    ngeometry.collisions_min(p, c, r, h, act, rd, floor, dmin, pr2, hit2, (0, b))
+    unknown = np.full(b, np.inf)  # the episode's start: the exact lane minimum
+    ngeometry.collisions_min(p, c, r, h, act, rd, floor, unknown, dmin, pr2, hit2, (0, b))
     assert np.array_equal(hit1, hit2) and hit1.any() and (~hit1).any()
     assert np.array_equal(pr1, pr2, equal_nan=True)
     want = _sequential_min(dist)
@@ -281,9 +282,38 @@ def test_collisions_min_kernel_equals_collisions(floor):
     np.testing.assert_allclose(dmin, dn.min(axis=(1, 2)), **TOL)
     # M = 0: dmin untouched, hits and pairs as collisions
     dmin0 = np.full(b, 7.0)
-    ngeometry.collisions_min(p, c[:, :0], r[:, :0], h[:, :0], act[:, :0], rd, floor, dmin0, pr2, hit2, (0, b))
+    ngeometry.collisions_min(p, c[:, :0], r[:, :0], h[:, :0], act[:, :0], rd, floor, unknown, dmin0, pr2, hit2,
+                             (0, b))
     ngeometry.collisions(p, c[:, :0], r[:, :0], h[:, :0], act[:, :0], rd, floor, dist[:, :, :0], pr1, hit1)
     assert np.array_equal(hit1, hit2) and (dmin0 == 7.0).all()
+    # bounded by the accumulator's running minimum ``known``: the running minimum it leaves
+    # (metrics_update's nmin(known, dmin)) and the hits are the exact ones, for a known minimum
+    # below, at, within ulps of and above the lane's, negative (a collision before), ±0, NaN, inf
+    for trial in range(6):
+        scale = rng.choice([-1e-16, 0.0, 1e-16, -1e-7, 2e-6, -0.5, 0.5, 3.0], size=b)
+        with np.errstate(invalid="ignore"):
+            known = np.where(np.isfinite(want), want + scale * np.maximum(np.abs(want), 1e-3), rng.uniform(0, 1, b))
+        pick = rng.uniform(size=b)
+        known[pick < 0.05] = 0.0
+        known[(pick >= 0.05) & (pick < 0.1)] = -0.0
+        known[(pick >= 0.1) & (pick < 0.15)] = -rng.uniform(0.01, 0.5)
+        known[(pick >= 0.15) & (pick < 0.18)] = np.nan
+        known[(pick >= 0.18) & (pick < 0.22)] = np.inf
+        hit3, dmin3 = np.empty(b, dtype=bool), np.empty(b)
+        ngeometry.collisions_min(p, c, r, h, act, rd, floor, known, dmin3, pr2, hit3, (0, b))
+        assert np.array_equal(hit3, hn)
+        got = np.array([_nmin(k, d) for k, d in zip(known, dmin3)])
+        exact = np.array([_nmin(k, d) for k, d in zip(known, want)])
+        assert np.array_equal(got.view(np.int64), exact.view(np.int64)), np.flatnonzero(got.view(np.int64) != exact.view(np.int64))
+
+
+def _nmin(x: float, y: float) -> float:
+    """_numba.nmin (np.minimum of two scalars, the first NaN kept) in Python."""
+    if x != x:
+        return x
+    if y != y:
+        return y
+    return x if x <= y else y
 
 
 def test_advance_static_centres(backend):

@@ -121,10 +121,17 @@ def collisions(p, center, radius, height, active, r_drone, floor, dist, pairs, h
 
 
 @jit
-def collisions_min(p, center, radius, height, active, r_drone, floor, dmin, pairs, hit, lanes):
-    """:func:`collisions` on the lanes ``lanes``, the clearance reduced to its lane minimum: dmin
-    ``(B,)`` is the sequential np.minimum (NaN first-wins, as metrics_update reduces it) of dist over
-    (N, M), inf where there is none; pairs and hit as in :func:`collisions`.
+def collisions_min(p, center, radius, height, active, r_drone, floor, known, dmin, pairs, hit, lanes):
+    """:func:`collisions` on the lanes ``lanes``, the clearance reduced to its lane minimum as the
+    metric accumulator keeps it: np.minimum(known, dmin) is np.minimum(known, the sequential
+    np.minimum of dist over (N, M)) bit for bit (NaN first-wins, as metrics_update reduces it),
+    where ``known`` ``(B,)`` is the accumulator's running minimum before this step (the episode's
+    ``min_clear``: inf at its start); pairs and hit as in :func:`collisions`. Where ``known`` is
+    finite, dmin is that minimum of the pairs whose clearance is not certainly above
+    max(known, 0) and of max(known, 0) itself: a pair certainly above it changes neither the running
+    minimum nor the hit (after the episode's closest pass every pair is skipped, without the
+    seeding pass below). Where ``known`` is inf or NaN, dmin is the lane's exact minimum (inf where
+    there is none).
 
     A pair is skipped only where its clearance is certainly strictly above the running minimum
     ``mn`` (so it can be neither the minimum nor a hit: a negative clearance above ``mn`` means
@@ -144,7 +151,6 @@ def collisions_min(p, center, radius, height, active, r_drone, floor, dmin, pair
     nm = center.shape[1]
     two_r = 2.0 * r_drone
     rr = np.empty(nm)
-    hs = np.empty((nn, nm))  # dx² + dy² of each pair of the lane
     lo, count = span(lanes)
     for lane in range(count):
         bi = lo + lane
@@ -156,32 +162,34 @@ def collisions_min(p, center, radius, height, active, r_drone, floor, dmin, pair
             rr[j] = rad + r_drone
             rmax = nmax(rmax, abs(rad) + abs(r_drone))
         mnm = np.inf  # mn + its margin
-        # seed mn with the exact clearance of the pair most likely to be the minimum (least
-        # dx² + dy² − (R + r_drone)²): the loop below then skips more pairs. mn stays a value the
-        # loop itself computes (the same pair, bit for bit), so the minimum is unchanged
-        best = np.inf
-        ba = -1
-        bj = -1
-        for ai in range(nn):
-            px = p[bi, ai, 0]
-            py = p[bi, ai, 1]
-            for j in range(nm):
-                dx = px - center[bi, j, 0]
-                dy = py - center[bi, j, 1]
-                sq = dx * dx + dy * dy
-                hs[ai, j] = sq  # the main loop's dx² + dy², the same expression
-                if active[bi, j]:
-                    v = sq - rr[j] * rr[j]
-                    if v < best:
-                        best = v
-                        ba = ai
-                        bj = j
-        if ba >= 0:
-            d = _cyl_clearance(p[bi, ba, 0] - center[bi, bj, 0], p[bi, ba, 1] - center[bi, bj, 1],
-                               p[bi, ba, 2] - center[bi, bj, 2], radius[bi, bj], height[bi, bj], r_drone)
-            if d == d:  # a NaN seed is left to the loop (which meets it in its own order)
-                mn = d
-                mnm = mn + 1e-6 * (abs(mn) + rmax)
+        t0 = known[bi]
+        if t0 < np.inf and t0 == t0:
+            # bounded by the running minimum (or 0, for the hits, after a collision)
+            mn = nmax(t0, 0.0)
+            mnm = mn + 1e-6 * (abs(mn) + rmax)  # NaN (nothing skipped) where a radius is NaN
+        else:
+            # seed mn with the exact clearance of the pair most likely to be the minimum (least
+            # dx² + dy² − (R + r_drone)²): the loop below then skips more pairs. mn stays a value the
+            # loop itself computes (the same pair, bit for bit), so the minimum is unchanged
+            best = np.inf
+            ba = -1
+            bj = -1
+            for ai in range(nn):
+                for j in range(nm):
+                    if active[bi, j]:
+                        dx = p[bi, ai, 0] - center[bi, j, 0]
+                        dy = p[bi, ai, 1] - center[bi, j, 1]
+                        v = (dx * dx + dy * dy) - rr[j] * rr[j]
+                        if v < best:
+                            best = v
+                            ba = ai
+                            bj = j
+            if ba >= 0:
+                d = _cyl_clearance(p[bi, ba, 0] - center[bi, bj, 0], p[bi, ba, 1] - center[bi, bj, 1],
+                                   p[bi, ba, 2] - center[bi, bj, 2], radius[bi, bj], height[bi, bj], r_drone)
+                if d == d:  # a NaN seed is left to the loop (which meets it in its own order)
+                    mn = d
+                    mnm = mn + 1e-6 * (abs(mn) + rmax)
         for ai in range(nn):
             px = p[bi, ai, 0]
             py = p[bi, ai, 1]
@@ -189,7 +197,9 @@ def collisions_min(p, center, radius, height, active, r_drone, floor, dmin, pair
             for j in range(nm):
                 if not active[bi, j]:
                     continue
-                s = hs[ai, j]
+                dx = px - center[bi, j, 0]
+                dy = py - center[bi, j, 1]
+                s = dx * dx + dy * dy
                 q = mnm + rr[j]
                 dz = pz - center[bi, j, 2]
                 vertical = abs(dz) - 0.5 * height[bi, j]
@@ -198,8 +208,7 @@ def collisions_min(p, center, radius, height, active, r_drone, floor, dmin, pair
                         continue
                 if vertical > 0.0 and vertical <= 1e150 and vertical - r_drone > mnm:
                     continue  # above or below the cylinder by more than the running minimum
-                d = _cyl_clearance(px - center[bi, j, 0], py - center[bi, j, 1], dz, radius[bi, j], height[bi, j],
-                                   r_drone)
+                d = _cyl_clearance(dx, dy, dz, radius[bi, j], height[bi, j], r_drone)
                 if not d >= mn:  # a new minimum (or NaN): mn = np.minimum(mn, d) as metrics_update takes it
                     mn = nmin(mn, d)
                     mnm = mn + 1e-6 * (abs(mn) + rmax)

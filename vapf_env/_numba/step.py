@@ -84,15 +84,16 @@ def advance(k, gains, avoid_c, before, path, field, facc, lacc, after, work, clu
 
 
 @jit_inline
-def _measure(k, now, field, act, out, work, lanes):
+def _measure(k, now, field, act, out, work, known, lanes):
     """The measurements of the state ``now`` (a Bodies; envelopes ``field``) after applying
-    ``act.mu``: collisions (the clearance as its lane minimum ``work.dmin``), the influence-region
+    ``act.mu``: collisions (the clearance as its lane minimum ``work.dmin``, bounded by the
+    accumulator's running minimum ``known``: :func:`collisions_min`), the influence-region
     test, the followers' flight angles and aircraft mapping, every agent's speed, the leader's
     distance to the target, leader_far and moving; the formation error where ``k.planar``."""
     if k.planar:
         planar_error(now.pos, now.leader_pos, k.t2, k.ss, out.error, lanes)
     collisions_min(now.pos, field.center, now.obstacle_radius, now.obstacle_height, field.active, k.r_drone, k.floor,
-                   work.dmin, work.pairs, out.hit, lanes)
+                   known, work.dmin, work.pairs, out.hit, lanes)
     inside_any(now.pos, now.leader_pos, field, k.delta0, work.inside, lanes)
     flight3(now.vel, act.mu, (k.mass, k.gravity, k.drag_coeff),
             (out.alpha, out.beta, work.speed, out.bank, out.lift, out.thrust), lanes)
@@ -182,7 +183,7 @@ def finish(k, now, prev, field, act, goal, acc, out, work, lanes):
     out = StepOut(error, flags[0], flags[1], flags[2], flags[3], per_drone[0], per_drone[1], per_drone[2],
                   per_drone[3], per_drone[4], per_drone[5])
     work = Work(*work)
-    _measure(k, now, field, act, out, work, lanes)
+    _measure(k, now, field, act, out, work, acc.min_clear, lanes)
     metrics_update((k.dt, k.formation_tol, k.hold_time, k.stall_speed, k.stall_time, k.goal_radius),
                    (now.time, prev.pos, now.pos, prev.leader_pos, now.leader_pos, work.speed_all, work.leader_far,
                     out.error, work.inside, out.hit, work.clearance, work.pairs, out.alpha, out.beta, work.moving,
