@@ -6,7 +6,7 @@ import math
 
 from numba import literal_unroll
 
-from . import EPS, jit, nmax, span
+from . import EPS, jit, jit_inline, nmax, span
 
 
 @jit
@@ -41,7 +41,7 @@ def _steps(lim):
     return dt / substeps, a_max, v_max, substeps, _clip_lim2(a_max), _clip_lim2(v_max)
 
 
-@jit
+@jit_inline
 def _integrate_one(p, v, m, c):
     """dynamics.integrate of one drone: position ``p``, velocity ``v`` and commanded μ ``m`` (3-tuples)
     under ``c`` = :func:`_steps`; returns (p, v, μ applied), 3-tuples."""
@@ -66,12 +66,18 @@ def integrate(p, v, mu, lim, out, lanes):
     lo, count = span(lanes)
     for lane in range(count):
         k = lo + lane
-        pk, vk, mk = _integrate_one((p[k, 0], p[k, 1], p[k, 2]), (v[k, 0], v[k, 1], v[k, 2]),
-                                    (mu[k, 0], mu[k, 1], mu[k, 2]), c)
-        for i in range(3):
-            po[k, i] = pk[i]
-            vo[k, i] = vk[i]
-            muo[k, i] = mk[i]
+        (px, py, pz), (vx, vy, vz), (mx, my, mz) = _integrate_one(
+            (p[k, 0], p[k, 1], p[k, 2]), (v[k, 0], v[k, 1], v[k, 2]), (mu[k, 0], mu[k, 1], mu[k, 2]), c)
+        # stored element by element: a loop indexing the returned tuples (pk[i]) cost 2x the kernel
+        po[k, 0] = px
+        po[k, 1] = py
+        po[k, 2] = pz
+        vo[k, 0] = vx
+        vo[k, 1] = vy
+        vo[k, 2] = vz
+        muo[k, 0] = mx
+        muo[k, 1] = my
+        muo[k, 2] = mz
 
 
 @jit
@@ -84,13 +90,18 @@ def integrate_rows(p, v, mu, lim, out, lanes):
     for lane in range(count):
         bi = lo + lane
         for k in range(p.shape[1]):
-            pk, vk, mk = _integrate_one((p[bi, k, 0], p[bi, k, 1], p[bi, k, 2]),
-                                        (v[bi, k, 0], v[bi, k, 1], v[bi, k, 2]),
-                                        (mu[bi, k, 0], mu[bi, k, 1], mu[bi, k, 2]), c)
-            for i in range(3):
-                po[bi, k, i] = pk[i]
-                vo[bi, k, i] = vk[i]
-                muo[bi, k, i] = mk[i]
+            (px, py, pz), (vx, vy, vz), (mx, my, mz) = _integrate_one(
+                (p[bi, k, 0], p[bi, k, 1], p[bi, k, 2]), (v[bi, k, 0], v[bi, k, 1], v[bi, k, 2]),
+                (mu[bi, k, 0], mu[bi, k, 1], mu[bi, k, 2]), c)
+            po[bi, k, 0] = px  # (element by element, as in integrate)
+            po[bi, k, 1] = py
+            po[bi, k, 2] = pz
+            vo[bi, k, 0] = vx
+            vo[bi, k, 1] = vy
+            vo[bi, k, 2] = vz
+            muo[bi, k, 0] = mx
+            muo[bi, k, 1] = my
+            muo[bi, k, 2] = mz
 
 
 @jit
