@@ -9,10 +9,10 @@ import math
 import numpy as np
 
 from ..metrics import RESTART_ROTATIONS
-from . import PARALLEL, chunk, jit, launch, nmax, pjit, prange, span
+from . import PARALLEL, chunk, jit, jit_inline, launch, nmax, pjit, prange, span
 
 
-@jit
+@jit_inline
 def _planar_best_lane(rel, bi, t2):
     """planar_best of lane ``bi`` of ``rel`` ``(B, N, 3)``."""
     nn = rel.shape[1]
@@ -43,7 +43,7 @@ def planar_best(rel, t2, out):
         out[bi] = _planar_best_lane(rel, bi, t2)
 
 
-@jit
+@jit_inline
 def _np_sum(a, n):
     """numpy's add.reduce of a contiguous a[:n] (n <= 128): 8-way unrolled pairwise sum, then the
     remainder in order; below 8 elements a plain loop."""

@@ -8,7 +8,7 @@ import math
 
 import numpy as np
 
-from . import jit, nmax, nmin, span
+from . import jit, jit_inline, nmax, nmin, span
 from .laws import _delta, _far_bounds, _surely_outside
 
 
@@ -54,7 +54,7 @@ def inside_any(pos, lpos, field, delta0, out, lanes):
         out[bi] = hit
 
 
-@jit
+@jit_inline
 def _cyl_clearance(dx, dy, dz, rad, hgt, r_drone):
     """One drone-cylinder term of :func:`collisions` (offset d from the centre): the distance of
     the drone's sphere to the solid cylinder (negative inside)."""
@@ -73,7 +73,7 @@ def _cyl_clearance(dx, dy, dz, rad, hgt, r_drone):
     return d - r_drone
 
 
-@jit
+@jit_inline
 def _pair_distances(p, bi, two_r, pairs):
     """Lane ``bi``'s follower pair distances into pairs[bi] (i < j order); True if any is below
     ``two_r``."""
