@@ -52,11 +52,15 @@ division-free bound with a 1e-9 margin) skips the exact ρ in ``avoidance`` and 
 ``integration._integrate_one`` skips the root of a norm certainly under its clip limit (the scale
 is then exactly 1); ``follower_force`` evaluates the pair weight once per unordered pair (r² is
 the same bit for bit both ways); ``collisions_min`` skips a pair whose clearance is certainly above
-the running minimum (a radial lower bound with a 1e-6 margin), and ``advance`` leaves the obstacle
+the running minimum (a radial lower bound with a 1e-6 margin), which starts at the episode's
+minimum so far (the metric's ``min_clear``, or 0 after a collision), and ``advance`` leaves the obstacle
 centres as they are where none moves (:func:`vapf_env.core.static_centres`).
 ``tests/envs/test_kernels.py`` places points within ulps of each boundary. Per-lane helpers take
 scalars: an array view per lane, or an out-of-line call taking arrays, cost more than the lane's
-arithmetic here. See docs/performance.md.
+arithmetic here. A helper called once per lane or per agent that LLVM leaves out of line (one
+with a loop, or returning tuples) is ``jit_inline``: ``_integrate_one``, ``_pair_distances`` and
+``_planar_best_lane`` were calls until 0.6.7, which cost their kernels up to 2x. See
+docs/performance.md.
 """
 
 from __future__ import annotations

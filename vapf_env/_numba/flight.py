@@ -99,8 +99,10 @@ def flight3(vel, mu, c, out, lanes):
     alpha, beta, speed, bank, lift, thrust = out
     nn = vel.shape[1]
     block = max(1, FLIGHT_BLOCK // max(nn, 1))  # lanes per block
-    w = np.empty((6, block * max(nn, 1)))
-    o = np.empty((3, block * max(nn, 1)))
+    rows = block * max(nn, 1)
+    w = np.empty((6, rows))
+    o = np.empty((3, rows))
+    q = np.empty((9, rows))  # the block's v and μ as rows (gathered first: the pass over them vectorises), speed, lift, thrust
     lo, count = span(lanes)
     for b0 in range(0, count, block):
         b1 = min(b0 + block, count)
@@ -108,41 +110,52 @@ def flight3(vel, mu, c, out, lanes):
         for lane in range(b0, b1):
             bi = lo + lane
             for n in range(nn):
-                vx = vel[bi, n, 0]
-                vy = vel[bi, n, 1]
-                vz = vel[bi, n, 2]
-                mx = mu[bi, n, 0]
-                my = mu[bi, n, 1]
-                mz = mu[bi, n, 2]
-                s = math.sqrt(vx * vx + vy * vy + vz * vz)
-                horiz = math.sqrt(vx * vx + vy * vy)
-                slow = s < 1e-6
-                level = horiz > 0.0
-                ca = 1.0 if slow else horiz / s
-                sa = 0.0 if slow else vz / s
-                cb = vx / horiz if (level and not slow) else 1.0
-                sb = vy / horiz if (level and not slow) else 0.0
-                along_h = mx * cb + my * sb
-                lateral = my * cb - mx * sb
-                normal = (mz + gravity) * ca - along_h * sa
-                # atan2(0, 1) = 0: the angles of a drone below 1e-6 m/s
-                w[0, r] = 0.0 if slow else vz
-                w[1, r] = 1.0 if slow else horiz
-                w[2, r] = 0.0 if slow else vy
-                w[3, r] = 1.0 if slow else vx
-                w[4, r] = lateral
-                w[5, r] = normal
-                speed[bi, n] = s
-                lift[bi, n] = mass * math.sqrt(lateral * lateral + normal * normal)
-                thrust[bi, n] = mass * ((mz + gravity) * sa + along_h * ca) + drag_coeff * (s * s)
+                q[0, r] = vel[bi, n, 0]
+                q[1, r] = vel[bi, n, 1]
+                q[2, r] = vel[bi, n, 2]
+                q[3, r] = mu[bi, n, 0]
+                q[4, r] = mu[bi, n, 1]
+                q[5, r] = mu[bi, n, 2]
                 r += 1
-        _atan2_block(w, 0, 1, o, 0, r)
-        _atan2_block(w, 2, 3, o, 1, r)
-        _atan2_block(w, 4, 5, o, 2, r)
+        m = r
+        for r in range(m):
+            vx = q[0, r]
+            vy = q[1, r]
+            vz = q[2, r]
+            mx = q[3, r]
+            my = q[4, r]
+            mz = q[5, r]
+            s = math.sqrt(vx * vx + vy * vy + vz * vz)
+            horiz = math.sqrt(vx * vx + vy * vy)
+            slow = s < 1e-6
+            level = horiz > 0.0
+            ca = 1.0 if slow else horiz / s
+            sa = 0.0 if slow else vz / s
+            cb = vx / horiz if (level and not slow) else 1.0
+            sb = vy / horiz if (level and not slow) else 0.0
+            along_h = mx * cb + my * sb
+            lateral = my * cb - mx * sb
+            normal = (mz + gravity) * ca - along_h * sa
+            # atan2(0, 1) = 0: the angles of a drone below 1e-6 m/s
+            w[0, r] = 0.0 if slow else vz
+            w[1, r] = 1.0 if slow else horiz
+            w[2, r] = 0.0 if slow else vy
+            w[3, r] = 1.0 if slow else vx
+            w[4, r] = lateral
+            w[5, r] = normal
+            q[6, r] = s
+            q[7, r] = mass * math.sqrt(lateral * lateral + normal * normal)
+            q[8, r] = mass * ((mz + gravity) * sa + along_h * ca) + drag_coeff * (s * s)
+        _atan2_block(w, 0, 1, o, 0, m)
+        _atan2_block(w, 2, 3, o, 1, m)
+        _atan2_block(w, 4, 5, o, 2, m)
         r = 0
         for lane in range(b0, b1):
             bi = lo + lane
             for n in range(nn):
+                speed[bi, n] = q[6, r]
+                lift[bi, n] = q[7, r]
+                thrust[bi, n] = q[8, r]
                 alpha[bi, n] = o[0, r]
                 beta[bi, n] = o[1, r]
                 bank[bi, n] = o[2, r]

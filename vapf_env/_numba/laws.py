@@ -468,9 +468,12 @@ def stall_step(timer, last, fresh, step, vel, pos, pl, pt, c, timer_out, trigger
             t = old + dt if slow else 0.0
             if new_step:
                 timer_out[bi, n] = t
-                now = math.floor(t / escape_time + 1e-9)
-                before = math.floor((t - dt) / escape_time + 1e-9)
-                trigger_out[bi, n] = now >= 1 and now > before
+                if t == 0.0:  # floor(0 / escape_time + 1e-9) < 1 for every escape_time (NaN too): no trigger
+                    trigger_out[bi, n] = False
+                else:
+                    now = math.floor(t / escape_time + 1e-9)
+                    before = math.floor((t - dt) / escape_time + 1e-9)
+                    trigger_out[bi, n] = now >= 1 and now > before
             else:
                 timer_out[bi, n] = old
                 trigger_out[bi, n] = False
