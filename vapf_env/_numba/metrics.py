@@ -103,9 +103,10 @@ def metrics_update(c, m, acc, lanes):
             stall_counted[bi, k] = counted or new
             # the stall-escape trigger (laws.escape_trigger)
             st = stall_timer[bi, k]
-            now = math.floor(st / half + 1e-9)
-            if now >= 1 and now > math.floor((st - dt) / half + 1e-9):
-                esc += 1
+            if st != 0.0:  # (at 0, floor(0 / half + 1e-9) < 1 for every half, NaN too: no trigger)
+                now = math.floor(st / half + 1e-9)
+                if now >= 1 and now > math.floor((st - dt) / half + 1e-9):
+                    esc += 1
         stalls[bi] += cnt
         escapes[bi] += esc
         # the leader's hold timer (MetricsAccumulator.update)
