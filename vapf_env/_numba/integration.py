@@ -44,7 +44,8 @@ def _steps(lim):
 @jit_inline
 def _integrate_one(p, v, m, c):
     """dynamics.integrate of one drone: position ``p``, velocity ``v`` and commanded μ ``m`` (3-tuples)
-    under ``c`` = :func:`_steps`; returns (p, v, μ applied), 3-tuples."""
+    under ``c`` = :func:`_steps`; returns (p, v, μ applied), 3-tuples. Inlined: as a call (LLVM kept
+    it out of line) it cost :func:`integrate_rows` 2.2x at B = 4096."""
     h, a_max, v_max, substeps, a_lim2, v_lim2 = c
     mx, my, mz = _clip3(m[0], m[1], m[2], a_max, a_lim2)
     px, py, pz = p
@@ -68,7 +69,6 @@ def integrate(p, v, mu, lim, out, lanes):
         k = lo + lane
         (px, py, pz), (vx, vy, vz), (mx, my, mz) = _integrate_one(
             (p[k, 0], p[k, 1], p[k, 2]), (v[k, 0], v[k, 1], v[k, 2]), (mu[k, 0], mu[k, 1], mu[k, 2]), c)
-        # stored element by element: a loop indexing the returned tuples (pk[i]) cost 2x the kernel
         po[k, 0] = px
         po[k, 1] = py
         po[k, 2] = pz
@@ -93,7 +93,7 @@ def integrate_rows(p, v, mu, lim, out, lanes):
             (px, py, pz), (vx, vy, vz), (mx, my, mz) = _integrate_one(
                 (p[bi, k, 0], p[bi, k, 1], p[bi, k, 2]), (v[bi, k, 0], v[bi, k, 1], v[bi, k, 2]),
                 (mu[bi, k, 0], mu[bi, k, 1], mu[bi, k, 2]), c)
-            po[bi, k, 0] = px  # (element by element, as in integrate)
+            po[bi, k, 0] = px
             po[bi, k, 1] = py
             po[bi, k, 2] = pz
             vo[bi, k, 0] = vx
