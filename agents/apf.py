@@ -232,7 +232,8 @@ class CompositeVAPF(APFExpert):
         mu, latch, _ = get_backend().avoidance(state.pos, state.vel, f_des, state.obstacle_field(), latch, g,
                                                floor=c.floor, r_drone=c.r_drone, floor_length=c.floor_length,
                                                vortex=self.vortex, min_speed=c.stall_speed,
-                                               lean=lean if g.undamped_sense else None, keep_vertical=keep_vertical)
+                                               lean=lean if g.undamped_sense else None, keep_vertical=keep_vertical,
+                                               mu_only=memory is not None or not self.vortex)
         if self.vortex:
             self._latch = latch if memory is None else memory
             self._episode = state.episode_id.copy()

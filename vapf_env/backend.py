@@ -88,10 +88,11 @@ class Backend:
 
     def avoidance(self, p, v, f_des, field: ObstacleField, latch, gains, *, floor: bool, r_drone: float,
                   floor_length: float, vortex: bool = True, min_speed: float = 0.05, lean=None,
-                  keep_vertical: bool = False):
+                  keep_vertical: bool = False, mu_only: bool = False):
         """(μ ``(B, A, 3)`` [m/s²], latch ``(B, A, M)`` int8, inside ``(B, A, M)`` bool): F_des plus the
         obstacle and floor terms (composite with ``vortex``, else conventional; ``keep_vertical``: see
-        :func:`vapf_env.laws.avoidance`)."""
+        :func:`vapf_env.laws.avoidance`). ``mu_only``: (μ, None, None), for a caller that keeps
+        neither the latch nor the masks (the numba kernel then writes only μ)."""
         raise NotImplementedError
 
     def leader_control(self, mode: str, p_l, v_l, p_t, v_t, field: ObstacleField, latch, gains, *, floor: bool,
@@ -232,7 +233,12 @@ class NumpyBackend(Backend):
     follower_force = staticmethod(laws.follower_force)
     obstacle_field = staticmethod(laws.obstacle_field)
     clearance = staticmethod(laws.clearance)
-    avoidance = staticmethod(laws.avoidance)
+
+    @staticmethod
+    def avoidance(*args, mu_only=False, **kwargs):
+        mu, latch, inside = laws.avoidance(*args, **kwargs)
+        return (mu, None, None) if mu_only else (mu, latch, inside)
+
     leader_control = staticmethod(laws.leader_control)
     any_inside = staticmethod(laws.any_inside)
     leader_cluster_latch = staticmethod(clusters.leader_cluster_latch)
@@ -356,7 +362,7 @@ class NumbaBackend(Backend):
         return (out[0], out[1], out[2]), out[3], (out[4], out[5], out[6])
 
     def avoidance(self, p, v, f_des, field, latch, gains, *, floor, r_drone, floor_length, vortex=True,
-                  min_speed=0.05, lean=None, keep_vertical=False):
+                  min_speed=0.05, lean=None, keep_vertical=False, mu_only=False):
         if lean is not None and np.shape(lean) != np.shape(f_des):
             raise ValueError(f"avoidance: lean must have F_des's shape {np.shape(f_des)}, got {np.shape(lean)}")
         p = _points(p)
@@ -365,13 +371,19 @@ class NumbaBackend(Backend):
         f = self.kernel_field(field, b)
         m = f[0].shape[1]
         f_des = exact(f_des, p.shape)
-        mu, inside = np.empty((b, a, 3)), np.empty((b, a, m), dtype=bool)
-        new_latch = np.empty((b, a, m), dtype=np.int8) if vortex else latch  # (not written without the vortex)
+        mu = np.empty((b, a, 3))
+        if mu_only:  # (the kernel writes neither into arrays of M = 0)
+            inside, new_latch = np.empty((b, a, 0), dtype=bool), np.empty((b, a, 0), dtype=np.int8)
+        else:
+            inside = np.empty((b, a, m), dtype=bool)
+            new_latch = np.empty((b, a, m), dtype=np.int8) if vortex else latch  # (not written without the vortex)
         c = self._arrays.avoid(gains, vortex=vortex, floor=floor, r_drone=r_drone, floor_length=floor_length,
                                min_speed=min_speed, keep_vertical=keep_vertical)
         self._nb.launch(self._laws.avoidance, b, p, exact(v, p.shape), f_des,
                         f_des if lean is None else exact(lean, p.shape), f, exact(latch, (b, a, m), np.int8), c, mu,
-                        new_latch if vortex else inside.view(np.int8), inside)
+                        new_latch if vortex or mu_only else inside.view(np.int8), inside)
+        if mu_only:
+            return mu, None, None
         return mu, new_latch, inside
 
     def leader_control(self, mode, p_l, v_l, p_t, v_t, field, latch, gains, *, floor, r_drone, floor_length,

@@ -75,6 +75,9 @@ def test_avoidance_kernel_equals_numpy(floor, envelope, inflate, vortex, gains, 
         np.testing.assert_allclose(mu1, mu2, **TOL)
         assert l1.dtype == l2.dtype == np.int8 and np.array_equal(l1, l2)
         assert i1.dtype == bool and np.array_equal(i1, i2)
+        # mu_only: the same μ bit for bit, neither the latch nor the masks
+        mu3, l3, i3 = backend.avoidance(p, v, f, field, latch, gains, lean=lw, mu_only=True, **kw)
+        assert l3 is None and i3 is None and np.array_equal(mu3, mu1)
         seen |= set(np.unique(l1).tolist())
         if not vortex:
             assert l1 is latch

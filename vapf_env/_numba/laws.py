@@ -63,7 +63,8 @@ def _normal(dx, dy, dz, a2, b2):
 @jit
 def avoidance(p, v, f, lean, field, latch, c, mu, latch_out, inside, lanes):
     """laws.avoidance on the lanes ``lanes`` = (lo, hi): writes μ ``(B, A, 3)``, the new latch and
-    inside ``(B, A, M)``. ``p``, ``v``, ``f`` (F_des) ``(B, A, 3)``; ``lean`` ``(B, A, 3)`` is the force
+    inside ``(B, A, M)`` (neither where ``inside`` has no columns but M > 0: μ only, for a caller
+    that keeps neither). ``p``, ``v``, ``f`` (F_des) ``(B, A, 3)``; ``lean`` ``(B, A, 3)`` is the force
     that picks the sense on entry (laws.avoidance); ``field`` an ObstacleField; ``latch`` ``(B, A, M)``
     int8; ``c`` an :class:`~vapf_env._numba.arrays.Avoid`. Where ``c.vortex`` is False ``latch_out`` is not written.
 
@@ -84,6 +85,7 @@ def avoidance(p, v, f, lean, field, latch, c, mu, latch_out, inside, lanes):
     nm = center.shape[1]
     inv_d0 = 1.0 / delta0
     use_kn = k_n > 0
+    keep = inside.shape[2] == nm  # the inside masks and the latch are written (else μ only)
     a2s = np.empty(nm)
     b2s = np.empty(nm)
     thrs = np.empty(nm)
@@ -135,19 +137,21 @@ def avoidance(p, v, f, lean, field, latch, c, mu, latch_out, inside, lanes):
                 dy = py - center[bi, j, 1]
                 dz = pz - center[bi, j, 2]
                 if not poison and _surely_outside(dx, dy, dz, a2s[j], b2s[j], thrs[j], lmaxs[j], active[bi, j]):
-                    inside[bi, ai, j] = False
-                    if vortex:
-                        latch_out[bi, ai, j] = 0
+                    if keep:
+                        inside[bi, ai, j] = False
+                        if vortex:
+                            latch_out[bi, ai, j] = 0
                     continue
                 a2 = a2s[j]
                 b2 = b2s[j]
                 rho = math.sqrt((dx * dx + dy * dy) / a2 + dz * dz / b2)
                 delta = nmax(rho - 1.0, CLEARANCE_FLOOR)
                 ins = active[bi, j] and (delta < delta0)
-                inside[bi, ai, j] = ins
+                if keep:
+                    inside[bi, ai, j] = ins
                 if not ins and not poison and math.isfinite(rho):
                     # exact zero term (see the docstring)
-                    if vortex:
+                    if vortex and keep:
                         latch_out[bi, ai, j] = 0
                     continue
                 nx, ny, nz = _normal(dx, dy, dz, a2, b2)
@@ -226,7 +230,8 @@ def avoidance(p, v, f, lean, field, latch, c, mu, latch_out, inside, lanes):
                             dot_v = tvx * lx + tvy * ly + tvz * lz
                             code = 4 if (dot_v < 0 and und) else 3
                         entry = code
-                    latch_out[bi, ai, j] = entry
+                    if keep:
+                        latch_out[bi, ai, j] = entry
                     sign = -1.0 if (code == 2 or code == 4) else 1.0
                     if keep_vertical and (code == 3 or code == 4):  # laws._kept_vertical_sign
                         sign = -1.0 if (code == 4 and under[bi, j]) else 1.0
