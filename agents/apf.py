@@ -217,6 +217,7 @@ class CompositeVAPF(APFExpert):
         g = self.gains_for(state)
         shape = (state.num_envs, state.num_followers, state.num_obstacles)
         keep_vertical, escapes = laws.law_options(self.leader_mode)
+        free = state.region_free(g.delta0)  # (the followers clear of every region, where the step recorded it)
         f_des, lean = get_backend().follower_force(state.pos, state.vel, state.leader_pos, state.leader_vel, g,
                                                    with_lean=True)
         if self.vortex:
@@ -226,25 +227,26 @@ class CompositeVAPF(APFExpert):
             latch = self._latch  # read only: laws.avoidance returns a new latch
             if fresh.any():
                 latch = np.where(fresh[:, None, None], np.int8(laws.LATCH_NONE), latch).astype(np.int8)
-            latch, memory = self._latch_in(state, latch, self._stall_trigger(state, fresh) if escapes else None, g)
+            latch, memory = self._latch_in(state, latch, self._stall_trigger(state, fresh) if escapes else None, g, free)
         else:
             latch, memory = np.zeros(shape, dtype=np.int8), None
         mu, latch, _ = get_backend().avoidance(state.pos, state.vel, f_des, state.obstacle_field(), latch, g,
                                                floor=c.floor, r_drone=c.r_drone, floor_length=c.floor_length,
                                                vortex=self.vortex, min_speed=c.stall_speed,
                                                lean=lean if g.undamped_sense else None, keep_vertical=keep_vertical,
-                                               mu_only=memory is not None or not self.vortex)
+                                               mu_only=memory is not None or not self.vortex, free=free)
         if self.vortex:
             self._latch = latch if memory is None else memory
             self._episode = state.episode_id.copy()
         return mu
 
-    def _latch_in(self, state: State, latch: np.ndarray, trigger, gains: Gains):
+    def _latch_in(self, state: State, latch: np.ndarray, trigger, gains: Gains, free=None):
         """The latch ``(B, N, M)`` the avoidance law applies at ``state`` and the memory to keep, from
-        the kept one ``latch`` and the stall-escape ``trigger`` ``(B, N)`` (None: no escapes)."""
+        the kept one ``latch`` and the stall-escape ``trigger`` ``(B, N)`` (None: no escapes); ``free``:
+        ``state.region_free(gains.delta0)``."""
         latch, memory, switched = get_backend().follower_cluster_latch(
             state.pos, state.leader_pos, state.target_pos, state.target_vel, state.obstacle_field(), latch,
-            state.leader_latch, gains, trigger=trigger)
+            state.leader_latch, gains, trigger=trigger, free=free)
         if trigger is not None and switched.any():  # (a (B, N) sum along its short axis: ~90 µs at B = 4096)
             self._escapes = self._escapes + switched.sum(axis=1)
         return latch, memory
@@ -260,7 +262,7 @@ class CompositePaperVAPF(CompositeVAPF):
     leader_mode = "composite-paper"
     name = "composite-paper"
 
-    def _latch_in(self, state, latch, trigger, gains):
+    def _latch_in(self, state, latch, trigger, gains, free=None):
         return latch, None
 
 

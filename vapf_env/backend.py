@@ -88,11 +88,12 @@ class Backend:
 
     def avoidance(self, p, v, f_des, field: ObstacleField, latch, gains, *, floor: bool, r_drone: float,
                   floor_length: float, vortex: bool = True, min_speed: float = 0.05, lean=None,
-                  keep_vertical: bool = False, mu_only: bool = False):
+                  keep_vertical: bool = False, mu_only: bool = False, free=None):
         """(μ ``(B, A, 3)`` [m/s²], latch ``(B, A, M)`` int8, inside ``(B, A, M)`` bool): F_des plus the
         obstacle and floor terms (composite with ``vortex``, else conventional; ``keep_vertical``: see
         :func:`vapf_env.laws.avoidance`). ``mu_only``: (μ, None, None), for a caller that keeps
-        neither the latch nor the masks (the numba kernel then writes only μ)."""
+        neither the latch nor the masks (the numba kernel then writes only μ). ``free``: as in
+        :meth:`follower_cluster_latch`."""
         raise NotImplementedError
 
     def leader_control(self, mode: str, p_l, v_l, p_t, v_t, field: ObstacleField, latch, gains, *, floor: bool,
@@ -130,9 +131,11 @@ class Backend:
         raise NotImplementedError
 
     def follower_cluster_latch(self, p, p_l, p_t, v_t, field: ObstacleField, memory, leader_memory, gains, *,
-                               trigger=None):
+                               trigger=None, free=None):
         """:func:`vapf_env.clusters.follower_cluster_latch`: (the followers' latch and cluster memory
-        ``(B, N, M)`` int8 each, switched ``(B, N)`` bool)."""
+        ``(B, N, M)`` int8 each, switched ``(B, N)`` bool). ``free``: :meth:`vapf_env.state.State.region_free`
+        of ``p`` and ``field`` at ``gains.delta0`` (None: not known), which a backend may use to skip
+        the region tests it answers; the result is the same."""
         raise NotImplementedError
 
     # ------------------------------------------------------------------ dynamics, geometry, targets
@@ -235,7 +238,7 @@ class NumpyBackend(Backend):
     clearance = staticmethod(laws.clearance)
 
     @staticmethod
-    def avoidance(*args, mu_only=False, **kwargs):
+    def avoidance(*args, mu_only=False, free=None, **kwargs):
         mu, latch, inside = laws.avoidance(*args, **kwargs)
         return (mu, None, None) if mu_only else (mu, latch, inside)
 
@@ -245,7 +248,11 @@ class NumpyBackend(Backend):
     leader_aim = staticmethod(clusters.leader_aim)
     stall_step = staticmethod(laws.stall_step)
     cluster_leader_field = staticmethod(clusters.leader_field)
-    follower_cluster_latch = staticmethod(clusters.follower_cluster_latch)
+
+    @staticmethod
+    def follower_cluster_latch(*args, free=None, **kwargs):
+        return clusters.follower_cluster_latch(*args, **kwargs)
+
     integrate = staticmethod(dynamics.integrate)
     flight_and_aircraft = staticmethod(dynamics.flight_and_aircraft)
     collisions = staticmethod(geometry.collisions)
@@ -274,6 +281,16 @@ def _points(p) -> np.ndarray:
     if p.ndim != 3 or p.shape[2] != 3:
         raise ValueError(f"points must have shape (B, A, 3), got {p.shape}")
     return p
+
+
+def _free(free, b: int, a: int) -> np.ndarray:
+    """A kernel's ``free`` argument: State.region_free ``(B, A)`` bool, or ``(B, 0)`` where None."""
+    if free is None:
+        return np.zeros((b, 0), dtype=bool)
+    free = np.asarray(free)
+    if free.shape != (b, a) or free.dtype != np.bool_:
+        raise ValueError(f"free must be a bool array of shape ({b}, {a}), got {free.dtype} {free.shape}")
+    return free
 
 
 def _rows(x, name: str) -> np.ndarray:
@@ -362,7 +379,7 @@ class NumbaBackend(Backend):
         return (out[0], out[1], out[2]), out[3], (out[4], out[5], out[6])
 
     def avoidance(self, p, v, f_des, field, latch, gains, *, floor, r_drone, floor_length, vortex=True,
-                  min_speed=0.05, lean=None, keep_vertical=False, mu_only=False):
+                  min_speed=0.05, lean=None, keep_vertical=False, mu_only=False, free=None):
         if lean is not None and np.shape(lean) != np.shape(f_des):
             raise ValueError(f"avoidance: lean must have F_des's shape {np.shape(f_des)}, got {np.shape(lean)}")
         p = _points(p)
@@ -380,8 +397,8 @@ class NumbaBackend(Backend):
         c = self._arrays.avoid(gains, vortex=vortex, floor=floor, r_drone=r_drone, floor_length=floor_length,
                                min_speed=min_speed, keep_vertical=keep_vertical)
         self._nb.launch(self._laws.avoidance, b, p, exact(v, p.shape), f_des,
-                        f_des if lean is None else exact(lean, p.shape), f, exact(latch, (b, a, m), np.int8), c, mu,
-                        new_latch if vortex or mu_only else inside.view(np.int8), inside)
+                        f_des if lean is None else exact(lean, p.shape), f, exact(latch, (b, a, m), np.int8),
+                        _free(free, b, a), c, mu, new_latch if vortex or mu_only else inside.view(np.int8), inside)
         if mu_only:
             return mu, None, None
         return mu, new_latch, inside
@@ -423,7 +440,7 @@ class NumbaBackend(Backend):
         p = _points(points)
         out = np.empty(p.shape[0], dtype=bool)
         self._geometry.inside_any(p[:, :-1], p[:, -1], self.kernel_field(field, p.shape[0]), float(delta0), out,
-                                  (0, p.shape[0]))
+                                  np.empty((p.shape[0], 0), dtype=bool), (0, p.shape[0]))
         return out
 
     def _labels(self, f: tuple, delta0: float, width: float) -> np.ndarray:
@@ -532,11 +549,12 @@ class NumbaBackend(Backend):
         return ObstacleField(f[0], a, f[2], f[3], f[4]), grow, labels
 
     def _cluster_latch(self, p, goal, origin, field, memory, shared, trigger, gains, margin, labels=None,
-                       switch=-1.0):
+                       switch=-1.0, free=None):
         """The cluster kernel on agents ``p`` going to ``goal`` ``(B, 3)`` shifted by their offsets from
         ``origin`` ``(B, 3)`` (None: not shifted); ``margin`` a number or ``(B, M)`` [m]; ``labels`` the
         clusters (None: ``field``'s); ``switch`` [m] the leader's clusters.switch_side margin (negative:
-        none, the followers')."""
+        none, the followers'); ``free`` ``(B, A)`` bool: State.region_free of ``p`` and ``field`` (None:
+        not known)."""
         p = _points(p)
         b, a = p.shape[:2]
         exact = self._nb.exact
@@ -551,7 +569,7 @@ class NumbaBackend(Backend):
         origin = np.empty((b, 0)) if origin is None else exact(origin, (b, 3))
         self._nb.launch(self._clusters.cluster_latch, b, p, exact(goal, (b, 3)), origin, f, labels,
                         exact(memory, (b, a, m), np.int8), shared, trig,
-                        (float(gains.delta0), float(width), float(switch)),
+                        _free(free, b, a), (float(gains.delta0), float(width), float(switch)),
                         exact(margin, (b, m)), out, latch, switched)
         return latch, out, switched
 
@@ -584,13 +602,15 @@ class NumbaBackend(Backend):
                         exact(labels, (b, m), np.int64), latch[:, None], exact(margin, (b, m)), aim)
         return aim, latch
 
-    def follower_cluster_latch(self, p, p_l, p_t, v_t, field, memory, leader_memory, gains, *, trigger=None):
+    def follower_cluster_latch(self, p, p_l, p_t, v_t, field, memory, leader_memory, gains, *, trigger=None,
+                               free=None):
         p = _points(p)
         b = p.shape[0]
         exact = self._nb.exact
         goal = clusters.leader_goal(exact(p_t, (b, 3)), exact(v_t, (b, 3)))  # shifted: clusters.follower_goal
         m = np.shape(field.center)[1]
-        return self._cluster_latch(p, goal, p_l, field, memory, exact(leader_memory, (b, m), np.int8), trigger, gains, 0.0)
+        return self._cluster_latch(p, goal, p_l, field, memory, exact(leader_memory, (b, m), np.int8), trigger, gains, 0.0,
+                                   free=free)
 
     def integrate(self, p, v, mu, *, dt, a_max, v_max, substeps=1):
         if isinstance(substeps, bool) or not isinstance(substeps, (int, np.integer)) or substeps < 1:

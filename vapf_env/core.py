@@ -306,6 +306,11 @@ class FormationCore:
             self._target_memo = (path, tpos, tvel, goal_t, goal_pos) if every else None
         self.state = s.replace(target=path, target_pos=tpos, target_vel=tvel, **arrays)
         self._remember_fields(self.state)
+        if not every:  # the other lanes' State.region_free holds for the new state (their arrays are s's)
+            for delta0, free in s._region_free.items():
+                kept = free.copy()
+                kept[idx] = False
+                self.state.remember_region_free(delta0, kept)
         self.goal_time = goal_t
         self.goal_pos = goal_pos
         center, vel = arrays["obstacle_center"], arrays["obstacle_vel"]

@@ -56,6 +56,8 @@ class State:
     #: not compared or shown; every new State from ``replace`` starts with an empty one; the
     #: States of steps whose obstacles did not move share one, :meth:`stepped`)
     _obstacle_fields: dict = dataclasses.field(default_factory=dict, init=False, repr=False, compare=False)
+    #: the memo of :meth:`region_free`, by δ0: this State's own (every new State starts with an empty one)
+    _region_free: dict = dataclasses.field(default_factory=dict, init=False, repr=False, compare=False)
 
     @property
     def num_envs(self) -> int:
@@ -93,6 +95,22 @@ class State:
         must be what :meth:`obstacle_field` would compute (bit for bit; it is not checked)."""
         self._obstacle_fields[float(inflate)] = field
 
+    def region_free(self, delta0: float) -> np.ndarray | None:
+        """``(B, N)`` bool, or None where not known: True where a follower is clear of every
+        influence region δ < ``delta0`` of :meth:`obstacle_field` (``inflate`` 0) by the kernels' own
+        division-free test (``vapf_env._numba.laws._surely_outside``: each obstacle's term of the
+        avoidance law is an exact zero there, and the follower is outside every cluster's region).
+        The numba backend's step records it for the states it makes (it is a by-product of the
+        influence test of the metrics), and the composite expert's kernels then skip those pairs;
+        nothing else needs it, and None only means "test the pairs"."""
+        return self._region_free.get(float(delta0))
+
+    def remember_region_free(self, delta0: float, free: np.ndarray) -> None:
+        """Record ``free`` as this state's :meth:`region_free` for ``delta0``: for the code that
+        built the state and has tested its pairs already (the core's step); it must be what that
+        test gives (it is not checked)."""
+        self._region_free[float(delta0)] = free
+
     def replace(self, **changes: Any) -> "State":
         """``dataclasses.replace(self, **changes)``: a new State with the named fields changed (the
         rest carried), without ``dataclasses.replace``'s per-call field introspection."""
@@ -103,6 +121,7 @@ class State:
         d.update(self.__dict__)
         d.update(changes)
         d["_obstacle_fields"] = {}
+        d["_region_free"] = {}
         return new
 
     def stepped(self, pos, vel, leader_pos, leader_vel, target_pos, target_vel, obstacle_center, time, step,
@@ -117,6 +136,7 @@ class State:
         d["target_pos"], d["target_vel"], d["obstacle_center"], d["time"] = target_pos, target_vel, obstacle_center, time
         d["step"], d["leader_latch"] = step, leader_latch
         d["_obstacle_fields"] = {} if fields is None else fields
+        d["_region_free"] = {}
         return new
 
 

@@ -203,6 +203,7 @@ class Work(NamedTuple):
     leader_far: np.ndarray  # (B,) bool
     moving: np.ndarray      # (B, N) bool the heading is defined
     d_goal: np.ndarray      # (B,) leader-target distance [m]
+    free: np.ndarray        # (B, N) bool the followers clear of every region (State.region_free), or (B, 0)
 
 
 class Accumulate(NamedTuple):

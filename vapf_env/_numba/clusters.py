@@ -135,14 +135,16 @@ def cluster_grow(field, spacing, goal, delta0, a_out, grow_out, lanes):
 
 
 @jit
-def cluster_latch(p, goal, origin, field, labels_all, memory, shared, trigger, c, margins, out, latch_out, switched,
-                  lanes):
+def cluster_latch(p, goal, origin, field, labels_all, memory, shared, trigger, free, c, margins, out, latch_out,
+                  switched, lanes):
     """clusters.leader_cluster_latch (``shared`` of shape ``(B, 0)``) or
     clusters.follower_cluster_latch (``shared`` the leader's memory ``(B, M)``) on the lanes
     ``lanes``: agents ``p`` ``(B, A, 3)`` going to ``goal`` ``(B, 3)`` shifted by each agent's offset
     from ``origin`` ``(B, 3)`` (clusters.follower_goal; ``(B, 0)``: not shifted), the clusters ``labels_all`` ``(B, M)``
     (:func:`cluster_labels` of ``field``), their memory ``(B, A, M)`` int8 and
-    stall-escape ``trigger`` ``(B, A)`` bool (``(B, 0)``: none), ``field`` an ObstacleField, ``c`` =
+    stall-escape ``trigger`` ``(B, A)`` bool (``(B, 0)``: none), ``free`` ``(B, A)`` bool the agents
+    clear of every region of ``field`` (vapf_env.state.State.region_free: their pairs are not
+    tested again; ``(B, 0)``: not known), ``field`` an ObstacleField, ``c`` =
     (delta0, width [m], switch [m]: the leader's clusters.switch_side margin, negative for none),
     ``margins`` ``(B, M)`` [m] the strip's margin of each obstacle. Writes the
     new memory into ``out`` ``(B, A, M)``, the latch the avoidance law applies (clusters.gate) into
@@ -159,6 +161,7 @@ def cluster_latch(p, goal, origin, field, labels_all, memory, shared, trigger, c
     nm = center.shape[1]
     use_shared = shared.shape[1] == nm and nm > 0
     has_trigger = trigger.shape[1] == na
+    has_free = free.shape[1] == na
     shifted = origin.shape[1] == 3
     # per cluster (indexed by its label): along-the-line maxima (0) and all-member maxima (1)
     agg = np.empty((2, 4, nm))  # left, right, over, under
@@ -191,12 +194,14 @@ def cluster_latch(p, goal, origin, field, labels_all, memory, shared, trigger, c
             # the fast path: no memory, no shared side and surely outside every region -> all NONE
             # (what the full pass below gives there: nothing is in a cluster, remembered or shared)
             quiet = True
+            clear = has_free and free[bi, ai]  # (its every pair placed outside by the region test already)
             for j in range(nm):
                 if memory[bi, ai, j] != _NONE or (use_shared and shared[bi, j] != _NONE):
                     quiet = False
                     break
-                if labels[j] >= 0 and not _surely_outside(px - center[bi, j, 0], py - center[bi, j, 1],
-                                                          pz - center[bi, j, 2], ax[bi, j], bx[bi, j], delta0):
+                if not clear and labels[j] >= 0 and not _surely_outside(
+                        px - center[bi, j, 0], py - center[bi, j, 1], pz - center[bi, j, 2], ax[bi, j], bx[bi, j],
+                        delta0):
                     quiet = False
                     break
             if quiet:
@@ -399,12 +404,12 @@ def cluster_latch(p, goal, origin, field, labels_all, memory, shared, trigger, c
 
 
 @pjit
-def cluster_latch_par(p, goal, origin, field, labels_all, memory, shared, trigger, c, margins, out, latch_out,
+def cluster_latch_par(p, goal, origin, field, labels_all, memory, shared, trigger, free, c, margins, out, latch_out,
                       switched, nt):
     """:func:`cluster_latch` on ``nt`` chunks of lanes at once."""
     for i in prange(nt):
-        cluster_latch(p, goal, origin, field, labels_all, memory, shared, trigger, c, margins, out, latch_out, switched,
-                      chunk(i, nt, p.shape[0]))
+        cluster_latch(p, goal, origin, field, labels_all, memory, shared, trigger, free, c, margins, out, latch_out,
+                      switched, chunk(i, nt, p.shape[0]))
 
 
 PARALLEL[cluster_latch] = cluster_latch_par
@@ -449,8 +454,8 @@ def leader_cluster(lc, p_l, p_t, v_t, field, labels_all, spacing, memory, stall,
             margins[bi, j] = half - grow[bi, j]
     grown_field = (field[0], grown, field[2], field[3], field[4])
     cluster_latch(p_l, goal, np.empty((p_l.shape[0], 0)), grown_field, labels_all, memory,
-                  np.empty((p_l.shape[0], 0), dtype=np.int8), trigger, (delta0, width, switch), margins, memory_out,
-                  gated, switched, lanes)
+                  np.empty((p_l.shape[0], 0), dtype=np.int8), trigger, np.empty((p_l.shape[0], 0), dtype=np.bool_),
+                  (delta0, width, switch), margins, memory_out, gated, switched, lanes)
     leader_aim(p_l, p_t, goal, grown_field, labels_all, gated, margins, aim, lanes)
 
 

@@ -13,43 +13,61 @@ from .laws import _delta, _far_bounds, _surely_outside
 
 
 @jit
-def inside_any(pos, lpos, field, delta0, out, lanes):
+def inside_any(pos, lpos, field, delta0, out, free, lanes):
     """Any follower ``pos`` ``(B, N, 3)`` or the leader ``lpos`` ``(B, 3)`` inside an influence region
     (δ < δ0) of ``field`` (an ObstacleField): ``out`` ``(B,)`` bool, on the lanes ``lanes``. A pair
-    that :func:`_surely_outside` places outside skips the exact test (whose result, False, it knows)."""
+    that :func:`_surely_outside` places outside skips the exact test (whose result, False, it knows).
+
+    ``free`` ``(B, N)`` bool, or ``(B, 0)`` (not written): where a follower's every pair is one
+    :func:`_surely_outside` places outside (an inactive obstacle's too: its L within range), what
+    the avoidance and cluster kernels would each test again for that state (``State.region_free``):
+    there the exact term of every pair is a zero. Where ``free`` is written every follower's pairs
+    are tested up to its first pair not placed outside; else a lane stops at its first agent inside."""
     center, ax, bx, active, _ = field  # an ObstacleField
     nn = pos.shape[1]
     nm = center.shape[1]
+    flags = free.shape[1] == nn and nn > 0
+    thrs = np.empty(nm)
+    lmaxs = np.empty(nm)
+    a2s = np.empty(nm)
+    b2s = np.empty(nm)
     lo, count = span(lanes)
     for lane in range(count):
         bi = lo + lane
-        hit = False
         for j in range(nm):
-            if not active[bi, j]:
-                continue
             aa = ax[bi, j]
             bb = bx[bi, j]
-            a2 = aa * aa
-            b2 = bb * bb
-            thr, lmax = _far_bounds(aa, bb, delta0)
-            cx = center[bi, j, 0]
-            cy = center[bi, j, 1]
-            cz = center[bi, j, 2]
-            for ai in range(nn + 1):
-                if ai < nn:
-                    px = pos[bi, ai, 0]
-                    py = pos[bi, ai, 1]
-                    pz = pos[bi, ai, 2]
-                else:
-                    px = lpos[bi, 0]
-                    py = lpos[bi, 1]
-                    pz = lpos[bi, 2]
-                if _surely_outside(px - cx, py - cy, pz - cz, a2, b2, thr, lmax, True):
+            a2s[j] = aa * aa
+            b2s[j] = bb * bb
+            thrs[j], lmaxs[j] = _far_bounds(aa, bb, delta0)
+        hit = False
+        for ai in range(nn + 1):
+            if ai < nn:
+                px = pos[bi, ai, 0]
+                py = pos[bi, ai, 1]
+                pz = pos[bi, ai, 2]
+            else:
+                px = lpos[bi, 0]
+                py = lpos[bi, 1]
+                pz = lpos[bi, 2]
+            clear = True
+            for j in range(nm):
+                act = active[bi, j]
+                if not act and not flags:
                     continue
-                if _delta(px, py, pz, cx, cy, cz, aa, bb) < delta0:
+                if _surely_outside(px - center[bi, j, 0], py - center[bi, j, 1], pz - center[bi, j, 2], a2s[j],
+                                   b2s[j], thrs[j], lmaxs[j], act):
+                    continue
+                clear = False
+                if hit:
+                    break  # (the lane's result is known, and this agent's flag)
+                if act and _delta(px, py, pz, center[bi, j, 0], center[bi, j, 1], center[bi, j, 2], ax[bi, j],
+                                  bx[bi, j]) < delta0:
                     hit = True
                     break
-            if hit:
+            if flags and ai < nn:
+                free[bi, ai] = clear
+            if hit and not flags:
                 break
         out[bi] = hit
 

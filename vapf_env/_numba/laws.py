@@ -8,7 +8,7 @@ import math
 
 import numpy as np
 
-from . import CLEARANCE_FLOOR, EPS, PARALLEL, chunk, jit, nmax, nmin, pjit, prange, span
+from . import CLEARANCE_FLOOR, EPS, PARALLEL, chunk, jit, jit_inline, nmax, nmin, pjit, prange, span
 
 
 @jit
@@ -60,13 +60,25 @@ def _normal(dx, dy, dz, a2, b2):
     return gx / gn, gy / gn, gz / gn
 
 
+@jit_inline
+def _with_floor(oz, pz, floor, r_drone, floor_length, delta0, k_o, inv_d0):
+    """μ_z ``oz`` [m/s²] of a drone at height ``pz`` [m] with the floor's barrier (laws.avoidance)."""
+    if floor:
+        df = nmax((pz - r_drone) / floor_length, CLEARANCE_FLOOR)
+        if df < delta0:
+            oz += k_o * (1.0 / df - inv_d0) / (df * df)
+    return oz
+
+
 @jit
-def avoidance(p, v, f, lean, field, latch, c, mu, latch_out, inside, lanes):
+def avoidance(p, v, f, lean, field, latch, free, c, mu, latch_out, inside, lanes):
     """laws.avoidance on the lanes ``lanes`` = (lo, hi): writes μ ``(B, A, 3)``, the new latch and
     inside ``(B, A, M)`` (neither where ``inside`` has no columns but M > 0: μ only, for a caller
     that keeps neither). ``p``, ``v``, ``f`` (F_des) ``(B, A, 3)``; ``lean`` ``(B, A, 3)`` is the force
     that picks the sense on entry (laws.avoidance); ``field`` an ObstacleField; ``latch`` ``(B, A, M)``
     int8; ``c`` an :class:`~vapf_env._numba.arrays.Avoid`. Where ``c.vortex`` is False ``latch_out`` is not written.
+    ``free`` ``(B, A)`` bool (``(B, 0)``: not known): the agents whose every pair is one
+    :func:`_surely_outside` places outside (vapf_env.state.State.region_free), which skip them.
 
     Outside every influence region an obstacle's term is an exact zero in laws.avoidance
     (barrier, damping and rotational magnitude are all masked to 0 and multiply finite unit
@@ -86,6 +98,7 @@ def avoidance(p, v, f, lean, field, latch, c, mu, latch_out, inside, lanes):
     inv_d0 = 1.0 / delta0
     use_kn = k_n > 0
     keep = inside.shape[2] == nm  # the inside masks and the latch are written (else μ only)
+    has_free = free.shape[1] == na
     a2s = np.empty(nm)
     b2s = np.empty(nm)
     thrs = np.empty(nm)
@@ -132,6 +145,16 @@ def avoidance(p, v, f, lean, field, latch, c, mu, latch_out, inside, lanes):
             accx = 0.0
             accy = 0.0
             accz = 0.0
+            if has_free and free[bi, ai] and not poison:  # every pair skipped below: an exact zero term each
+                if keep:
+                    for j in range(nm):
+                        inside[bi, ai, j] = False
+                        if vortex:
+                            latch_out[bi, ai, j] = 0
+                mu[bi, ai, 0] = fx + accx
+                mu[bi, ai, 1] = fy + accy
+                mu[bi, ai, 2] = _with_floor(fz + accz, pz, floor, r_drone, floor_length, delta0, k_o, inv_d0)
+                continue
             for j in range(nm):
                 dx = px - center[bi, j, 0]
                 dy = py - center[bi, j, 1]
@@ -259,12 +282,7 @@ def avoidance(p, v, f, lean, field, latch, c, mu, latch_out, inside, lanes):
                 accz = accz + cz
             mu[bi, ai, 0] = fx + accx
             mu[bi, ai, 1] = fy + accy
-            oz = fz + accz
-            if floor:
-                df = nmax((pz - r_drone) / floor_length, CLEARANCE_FLOOR)
-                if df < delta0:
-                    oz += k_o * (1.0 / df - inv_d0) / (df * df)
-            mu[bi, ai, 2] = oz
+            mu[bi, ai, 2] = _with_floor(fz + accz, pz, floor, r_drone, floor_length, delta0, k_o, inv_d0)
 
 
 @jit
@@ -436,7 +454,8 @@ def leader_control(pl, vl, pt, vt, field, latch, gains, c, out, latch_out, lanes
     k_t, k_m, d, undamped_sense, k_f, e_f, f_min, err = gains  # a LeaderGains
     f, lean, mu, inside = out  # a LeaderArrays
     leader_force(pl, vl, pt, vt, k_t, k_m, d, (k_f, e_f, f_min, err), f, lean, lanes)
-    avoidance(pl, vl, f, lean if undamped_sense else f, field, latch, c, mu, latch_out, inside, lanes)
+    avoidance(pl, vl, f, lean if undamped_sense else f, field, latch, np.empty((pl.shape[0], 0), dtype=np.bool_), c,
+              mu, latch_out, inside, lanes)
 
 
 @jit
@@ -524,10 +543,10 @@ def clip_norm_over(x, limit, out, lanes):
 
 # ----------------------------------------------------------------------------- parallel forms
 @pjit
-def avoidance_par(p, v, f, lean, field, latch, c, mu, latch_out, inside, nt):
+def avoidance_par(p, v, f, lean, field, latch, free, c, mu, latch_out, inside, nt):
     """:func:`avoidance` on ``nt`` chunks of lanes at once."""
     for i in prange(nt):
-        avoidance(p, v, f, lean, field, latch, c, mu, latch_out, inside, chunk(i, nt, p.shape[0]))
+        avoidance(p, v, f, lean, field, latch, free, c, mu, latch_out, inside, chunk(i, nt, p.shape[0]))
 
 
 PARALLEL[avoidance] = avoidance_par

@@ -94,7 +94,7 @@ def _measure(k, now, field, act, out, work, known, lanes):
         planar_error(now.pos, now.leader_pos, k.t2, k.ss, out.error, lanes)
     collisions_min(now.pos, field.center, now.obstacle_radius, now.obstacle_height, field.active, k.r_drone, k.floor,
                    known, work.dmin, work.pairs, out.hit, lanes)
-    inside_any(now.pos, now.leader_pos, field, k.delta0, work.inside, lanes)
+    inside_any(now.pos, now.leader_pos, field, k.delta0, work.inside, work.free, lanes)
     flight3(now.vel, act.mu, (k.mass, k.gravity, k.drag_coeff),
             (out.alpha, out.beta, work.speed, out.bank, out.lift, out.thrust), lanes)
     nn = now.pos.shape[1]
@@ -290,7 +290,8 @@ class StepContext:
             dmin=dmin, clearance=dmin.reshape(b, 1, 1) if m else np.empty((b, n, 0)),
             pairs=np.empty((b, n * (n - 1) // 2)), inside=np.empty(b, dtype=bool), speed=np.empty((b, n)),
             speed_all=np.empty((b, n + 1)), leader_far=np.empty(b, dtype=bool), moving=np.empty((b, n), dtype=bool),
-            d_goal=np.empty(b)))
+            d_goal=np.empty(b), free=np.empty((b, 0), dtype=bool)))
+        self._delta0 = float(g.delta0)
 
     def _advance_args(self, state, leader_field, follower_accel, leader_accel, obstacles_move, stall_timer,
                       error=None):
@@ -423,12 +424,14 @@ class StepContext:
         b, n = new.pos.shape[:2]
         mu = moved.mu
         out = self._outputs(b, n, error)
+        free = np.empty((b, n), dtype=bool)  # the new state's State.region_free (a new array: the state keeps it)
         args = (self._finish, bodies(new), (prev.pos, prev.leader_pos, prev.target_pos), tuple(new.obstacle_field()),
-                (mu,), (goal_pos, goal_time), self._acc(acc), out, self._work)
+                (mu,), (goal_pos, goal_time), self._acc(acc), out, self._work[:-1] + (free,))
         if b < PARALLEL_MIN_LANES:  # launch's one-thread case, without its call
             finish(*args, (0, b))
         else:
             launch(finish, b, *args)
+        new.remember_region_free(self._delta0, free)
         return _result(out, mu, moved.leader_mu)
 
     def step_observe(self, state, leader_field, follower_accel, leader_accel, obstacles_move, escape, acc, goal_pos,
