@@ -590,6 +590,57 @@ def test_influence_shortcut_degenerate_envelopes(backend):
             np.testing.assert_allclose(mu1, mu2, equal_nan=True, **TOL)
 
 
+@needs_numba
+@pytest.mark.parametrize("delta0", [1.5, 1e-3])
+def test_region_free_flags_skip_only_what_the_pairs_would(delta0):
+    """The influence test's per-follower flags (State.region_free) mark only followers whose every
+    pair the kernels' own test places outside: avoidance and the followers' cluster kernel given the
+    flags equal themselves without them bit for bit, the lane result equals any_inside's, and the
+    flags are set for far followers and clear for near ones (ulps from the region boundary,
+    inactive slots with degenerate semi-axes, NaN positions)."""
+    from vapf_env.backend import resolve
+
+    nb = resolve("numba")
+    rng = np.random.default_rng(31)
+    g = Gains(delta0=delta0)
+    b, n, m = 512, 3, 6
+    field = _field(rng, b, m, floor=True, envelope="ellipsoid", inflate=0.0)
+    rel = rng.choice([-1e-8, -1e-15, 0.0, 1e-15, 1e-8, 1.0, 3.0], size=(b, n))
+    p = _on_shell(rng, field, b, n, abs(1.0 + delta0) * (1.0 + rel))
+    a = np.array(field.a)
+    a[5, 2], field.active[5, 2] = 0.0, False  # an inactive slot of zero semi-axis: its L out of range
+    a[6, 1], field.active[6, 1] = np.nan, False
+    field = field._replace(a=a)
+    p[7, 1] = np.nan
+    lead = _on_shell(rng, field, b, 1, np.full((b, 1), 2.5 + delta0))[:, 0]
+    hit, free = np.empty(b, dtype=bool), np.empty((b, n), dtype=bool)
+    with np.errstate(all="ignore"):
+        ngeometry.inside_any(p, lead, tuple(field), float(delta0), hit, free, (0, b))
+        assert np.array_equal(hit, laws.any_inside(np.concatenate([p, lead[:, None]], axis=1), field, delta0))
+        assert free.any() and (~free).any() and not free[5].any() and not free[6].any() and not free[7, 1]
+        # a free follower: outside every active region
+        _, delta, _ = laws.clearance(p, field)
+        assert (delta[free] >= delta0)[field.active[np.nonzero(free)[0]]].all()
+        v = rng.normal(size=(b, n, 3))
+        f = rng.normal(size=(b, n, 3)) * 3
+        kw = dict(floor=True, r_drone=0.1, floor_length=0.8, min_speed=0.05)
+        for vortex in (True, False):
+            latch = rng.integers(0, 5, (b, n, m)).astype(np.int8)
+            want = nb.avoidance(p, v, f, field, latch, g, vortex=vortex, **kw)
+            got = nb.avoidance(p, v, f, field, latch, g, vortex=vortex, free=free, **kw)
+            assert all(np.array_equal(x, y, equal_nan=True) for x, y in zip(want, got))
+            mu = nb.avoidance(p, v, f, field, latch, g, vortex=vortex, free=free, mu_only=True, **kw)[0]
+            assert np.array_equal(mu, want[0], equal_nan=True)
+        memory = np.where(rng.random((b, n, m)) < 0.1, rng.integers(1, 5, (b, n, m)), 0).astype(np.int8)
+        shared = np.where(rng.random((b, m)) < 0.1, rng.integers(1, 5, (b, m)), 0).astype(np.int8)
+        pl, pt, vt = lead, lead + rng.normal(size=(b, 3)) * 4, rng.normal(size=(b, 3))
+        want = nb.follower_cluster_latch(p, pl, pt, vt, field, memory, shared, g)
+        got = nb.follower_cluster_latch(p, pl, pt, vt, field, memory, shared, g, free=free)
+        assert all(np.array_equal(x, y) for x, y in zip(want, got))
+    with pytest.raises(ValueError, match="free must be a bool array"):
+        nb.avoidance(p, v, f, field, latch, g, free=free[:, :2], **kw)
+
+
 @pytest.mark.parametrize("limit", [6.0, 1e-3, 1e200])
 def test_integrate_clip_shortcut_at_the_limit(limit, backend):
     """the kernels' _integrate_one skips the root only where |x| is certainly not over the limit: norms

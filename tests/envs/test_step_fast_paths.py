@@ -613,3 +613,47 @@ def test_gym_env_action_fast_path_equals_the_checked_one(monkeypatch):
         env.reset(seed=0)
         with pytest.raises(ValueError, match=match):
             env.step(bad)
+
+
+@pytest.mark.skipif("numba" not in vapf_env.backend.available_backends(), reason="numba not installed")
+def test_region_free_is_recorded_by_the_step_and_changes_no_action():
+    """The numba step records State.region_free for the states it builds (the followers its
+    influence test placed outside every region, for the config's δ0); the composite expert given a
+    state with it returns the actions it returns on the same state without it (``replace``: an
+    empty memo), bit for bit, step after step; a free follower is outside every active region; a
+    partial reset keeps the other lanes' flags and clears the reset ones'; the numpy backend records
+    none."""
+    import copy
+
+    from vapf_env.agents import CompositeVAPF
+
+    core = FormationCore("forest", num_envs=12, backend="numba")
+    core.reset(seed=4)
+    d0 = core.config.gains.delta0
+    assert core.state.region_free(d0) is None  # (a reset state: not tested yet)
+    pol = CompositeVAPF()
+    a_max = core.config.a_max
+    seen = np.zeros(2, dtype=bool)
+    for t in range(400):
+        s = core.state
+        free = s.region_free(d0)
+        if t:
+            assert free is not None and free.dtype == bool and free.shape == s.pos.shape[:2]
+            _, delta, _ = laws.clearance(s.pos, s.obstacle_field())
+            assert np.all(np.where(s.obstacle_active[:, None, :], delta, np.inf)[free] >= d0)
+            seen |= (free.any(), (~free).any())
+            assert s.replace().region_free(d0) is None and s.region_free(d0 + 0.5) is None
+        twin = copy.deepcopy(pol)
+        act = pol(s)
+        assert np.array_equal(twin(s.replace()), act)
+        core.step(act * a_max)
+    assert seen.all()
+    before = core.state.region_free(d0).copy()
+    mask = np.arange(12) % 3 == 0
+    core.reset(mask=mask)
+    kept = core.state.region_free(d0)
+    assert not kept[mask].any() and np.array_equal(kept[~mask], before[~mask])
+    ref = FormationCore("forest", num_envs=2, backend="numpy")
+    ref.reset(seed=4)
+    ref.step(np.zeros((2, ref.num_followers, 3)))
+    assert ref.state.region_free(d0) is None
