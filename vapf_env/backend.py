@@ -433,7 +433,8 @@ class NumbaBackend(Backend):
         c = arrays.avoid(gains, vortex=vortex, floor=floor, r_drone=r_drone, floor_length=floor_length,
                          min_speed=min_speed, keep_vertical=keep_vertical)
         self._nb.launch(self._laws.leader_control, b, p_l[:, None], exact(v_l, (b, 3))[:, None], exact(p_t, (b, 3)),
-                        exact(v_t, (b, 3)), f, latch[:, None], gl, c, tuple(work), new_latch[:, None])
+                        exact(v_t, (b, 3)), f, latch[:, None], np.zeros((b, 0), dtype=bool), gl, c, tuple(work),
+                        new_latch[:, None])
         return work.mu[:, 0], new_latch if memory is None else memory, work.inside[:, 0]
 
     def any_inside(self, points, field, delta0):

@@ -11,6 +11,8 @@ import math
 import numpy as np
 
 from . import CLEARANCE_FLOOR, PARALLEL, chunk, jit, nmax, nmin, pjit, prange, span
+from .laws import _far_bounds
+from .laws import _surely_outside as _outside
 
 _NONE, _HP, _HN, _VP, _VN, _CODE, _ESC = 0, 1, 2, 3, 4, 7, 8  # vapf_env.laws' latch codes
 
@@ -416,7 +418,8 @@ PARALLEL[cluster_latch] = cluster_latch_par
 
 
 @jit
-def leader_cluster(lc, p_l, p_t, v_t, field, labels_all, spacing, memory, stall, work, gated, memory_out, lanes):
+def leader_cluster(lc, p_l, p_t, v_t, field, labels_all, spacing, memory, stall, work, gated, memory_out, clear,
+                   lanes):
     """The composite leader's cluster step on the lanes ``lanes`` in one call (what
     vapf_env.laws.leader_control does before its avoidance law, with the numpy reference's operations):
     its goal (clusters.leader_goal), its stall-escape trigger (step.leader_escape, from the leader's
@@ -431,7 +434,9 @@ def leader_cluster(lc, p_l, p_t, v_t, field, labels_all, spacing, memory, stall,
     ``(B, M)``, trigger ``(B, 1)`` bool or ``(B, 0)`` (no escape), switched ``(B, 1)``, aim ``(B, 3)``),
     written here. Writes the latch the avoidance law applies into ``gated``, the new memory into
     ``memory_out`` (``(B, 1, M)`` int8 each) and the point the leader's attraction pulls it to
-    (clusters.leader_aim) into ``aim``."""
+    (clusters.leader_aim) into ``aim``. ``clear`` ``(B, 1)`` bool, or ``(B, 0)`` (not written): where
+    the leader's every pair with the grown envelopes is one ``laws._surely_outside`` places outside
+    (what the leader law's avoidance would test; tested once here for it and the cluster kernel)."""
     delta0, width, lookahead, dt, escape_time, switch = lc
     goal, grown, grow, margins, trigger, switched, aim = work
     has_trigger = trigger.shape[1] == 1
@@ -453,9 +458,26 @@ def leader_cluster(lc, p_l, p_t, v_t, field, labels_all, spacing, memory, stall,
         for j in range(nm):
             margins[bi, j] = half - grow[bi, j]
     grown_field = (field[0], grown, field[2], field[3], field[4])
+    if clear.shape[1] == 1:
+        center, bx, active = field[0], field[2], field[3]
+        for lane in range(count):
+            bi = lo + lane
+            px = p_l[bi, 0, 0]
+            py = p_l[bi, 0, 1]
+            pz = p_l[bi, 0, 2]
+            ok = True
+            for j in range(nm):
+                aa = grown[bi, j]
+                bb = bx[bi, j]
+                thr, lmax = _far_bounds(aa, bb, delta0)
+                if not _outside(px - center[bi, j, 0], py - center[bi, j, 1], pz - center[bi, j, 2], aa * aa, bb * bb,
+                                thr, lmax, active[bi, j]):
+                    ok = False
+                    break
+            clear[bi, 0] = ok
     cluster_latch(p_l, goal, np.empty((p_l.shape[0], 0)), grown_field, labels_all, memory,
-                  np.empty((p_l.shape[0], 0), dtype=np.int8), trigger, np.empty((p_l.shape[0], 0), dtype=np.bool_),
-                  (delta0, width, switch), margins, memory_out, gated, switched, lanes)
+                  np.empty((p_l.shape[0], 0), dtype=np.int8), trigger, clear, (delta0, width, switch), margins,
+                  memory_out, gated, switched, lanes)
     leader_aim(p_l, p_t, goal, grown_field, labels_all, gated, margins, aim, lanes)
 
 
@@ -598,10 +620,11 @@ def leader_aim(p_l, p_t, goal, field, labels_all, latch, margins, aim, lanes):
 
 
 @pjit
-def leader_cluster_par(lc, p_l, p_t, v_t, field, labels_all, spacing, memory, stall, work, gated, memory_out, nt):
+def leader_cluster_par(lc, p_l, p_t, v_t, field, labels_all, spacing, memory, stall, work, gated, memory_out, clear,
+                       nt):
     """:func:`leader_cluster` on ``nt`` chunks of lanes at once."""
     for i in prange(nt):
-        leader_cluster(lc, p_l, p_t, v_t, field, labels_all, spacing, memory, stall, work, gated, memory_out,
+        leader_cluster(lc, p_l, p_t, v_t, field, labels_all, spacing, memory, stall, work, gated, memory_out, clear,
                        chunk(i, nt, p_l.shape[0]))
 
 

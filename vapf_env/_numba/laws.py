@@ -106,12 +106,7 @@ def avoidance(p, v, f, lean, field, latch, free, c, mu, latch_out, inside, lanes
     lo, count = span(lanes)
     for lane in range(count):
         bi = lo + lane
-        for j in range(nm):
-            aa = ax[bi, j]
-            bb = bx[bi, j]
-            a2s[j] = aa * aa
-            b2s[j] = bb * bb
-            thrs[j], lmaxs[j] = _far_bounds(aa, bb, delta0)
+        have_bounds = False  # the pair tests' bounds, at the lane's first agent not known free
         for ai in range(na):
             px = p[bi, ai, 0]
             py = p[bi, ai, 1]
@@ -155,6 +150,14 @@ def avoidance(p, v, f, lean, field, latch, free, c, mu, latch_out, inside, lanes
                 mu[bi, ai, 1] = fy + accy
                 mu[bi, ai, 2] = _with_floor(fz + accz, pz, floor, r_drone, floor_length, delta0, k_o, inv_d0)
                 continue
+            if not have_bounds:
+                for j in range(nm):
+                    aa = ax[bi, j]
+                    bb = bx[bi, j]
+                    a2s[j] = aa * aa
+                    b2s[j] = bb * bb
+                    thrs[j], lmaxs[j] = _far_bounds(aa, bb, delta0)
+                have_bounds = True
             for j in range(nm):
                 dx = px - center[bi, j, 0]
                 dy = py - center[bi, j, 1]
@@ -446,16 +449,16 @@ def leader_force(pl, vl, pt, vt, k_t, k_m, d, feedback, out, lean, lanes):
 
 
 @jit
-def leader_control(pl, vl, pt, vt, field, latch, gains, c, out, latch_out, lanes):
+def leader_control(pl, vl, pt, vt, field, latch, free, gains, c, out, latch_out, lanes):
     """laws.leader_control on the lanes ``lanes``: leader_force then avoidance (sense from F_a where
     ``gains.undamped_sense``, else from F_l), on ``(B, 1, ·)`` views ``pl``, ``vl``, ``latch`` and
     ``pt``, ``vt`` ``(B, 3)``. ``gains``: a :class:`~vapf_env._numba.arrays.LeaderGains`; ``c``: an Avoid; ``out``: a
-    :class:`~vapf_env._numba.arrays.LeaderArrays` (μ_l and the inside flags in its ``mu`` and ``inside``)."""
+    :class:`~vapf_env._numba.arrays.LeaderArrays` (μ_l and the inside flags in its ``mu`` and ``inside``);
+    ``free`` ``(B, 1)`` bool, or ``(B, 0)``: the avoidance's (the leader clear of every region of ``field``)."""
     k_t, k_m, d, undamped_sense, k_f, e_f, f_min, err = gains  # a LeaderGains
     f, lean, mu, inside = out  # a LeaderArrays
     leader_force(pl, vl, pt, vt, k_t, k_m, d, (k_f, e_f, f_min, err), f, lean, lanes)
-    avoidance(pl, vl, f, lean if undamped_sense else f, field, latch, np.empty((pl.shape[0], 0), dtype=np.bool_), c,
-              mu, latch_out, inside, lanes)
+    avoidance(pl, vl, f, lean if undamped_sense else f, field, latch, free, c, mu, latch_out, inside, lanes)
 
 
 @jit
@@ -563,10 +566,10 @@ PARALLEL[follower_force] = follower_force_par
 
 
 @pjit
-def leader_control_par(pl, vl, pt, vt, field, latch, gains, c, out, latch_out, nt):
+def leader_control_par(pl, vl, pt, vt, field, latch, free, gains, c, out, latch_out, nt):
     """:func:`leader_control` on ``nt`` chunks of lanes at once."""
     for i in prange(nt):
-        leader_control(pl, vl, pt, vt, field, latch, gains, c, out, latch_out, chunk(i, nt, pl.shape[0]))
+        leader_control(pl, vl, pt, vt, field, latch, free, gains, c, out, latch_out, chunk(i, nt, pl.shape[0]))
 
 
 PARALLEL[leader_control] = leader_control_par

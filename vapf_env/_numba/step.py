@@ -58,14 +58,16 @@ def advance(k, gains, avoid_c, before, path, field, facc, lacc, after, work, clu
         w = LeaderArrays(*work)
         if cluster is not None:
             cc, labels, spacing, stall, cwork, block = cluster
+            clear = np.empty((s.leader_pos.shape[0], 1), dtype=np.bool_)  # (the leader clear of the grown regions)
             leader_cluster(cc, s.leader_pos[:, None], s.target_pos, s.target_vel, field, labels, spacing,
-                           s.leader_latch[:, None], stall, cwork, block[1], block[0], lanes)
+                           s.leader_latch[:, None], stall, cwork, block[1], block[0], clear, lanes)
             grown = (field[0], cwork[1], field[2], field[3], field[4])
             leader_control(s.leader_pos[:, None], s.leader_vel[:, None], cwork[6], s.target_vel, grown,
-                           block[1], gains, avoid_c, w, a.leader_latch[:, None], lanes)
+                           block[1], clear, gains, avoid_c, w, a.leader_latch[:, None], lanes)
         else:
             leader_control(s.leader_pos[:, None], s.leader_vel[:, None], s.target_pos, s.target_vel, field,
-                           s.leader_latch[:, None], gains, avoid_c, w, a.leader_latch[:, None], lanes)
+                           s.leader_latch[:, None], np.empty((s.leader_pos.shape[0], 0), dtype=np.bool_), gains,
+                           avoid_c, w, a.leader_latch[:, None], lanes)
         integrate(s.leader_pos, s.leader_vel, w.mu[:, 0], lim, (a.leader_pos, a.leader_vel, a.leader_mu), lanes)
     else:
         integrate(s.leader_pos, s.leader_vel, lacc, lim, (a.leader_pos, a.leader_vel, a.leader_mu), lanes)
@@ -277,6 +279,7 @@ class StepContext:
         self._cluster_work = (np.empty((b, 3)), np.empty((b, m)), np.empty((b, m)), np.empty((b, m)),
                               np.empty((b, 1), dtype=bool), np.empty((b, 1), dtype=bool), np.empty((b, 3)))
         self._no_trigger, self._no_stall = np.empty((b, 0), dtype=bool), np.empty(b)
+        self._no_clear = np.empty((b, 0), dtype=bool)  # (leader_cluster on threads: the law tests its pairs itself)
         self._latch_work = np.empty((b, m), dtype=np.int8)  # the composite law's latch, before the cluster memory
         # the work arrays without a stall trigger (no stall timer given, or a law without escapes)
         self._cluster_work_no_trigger = self._cluster_work[:4] + (self._no_trigger,) + self._cluster_work[5:]
@@ -336,7 +339,7 @@ class StepContext:
                 # the cluster step on its own (parallel) kernel first, then the law on its result
                 launch(leader_cluster, b, self._cluster_c, state.leader_pos[:, None], state.target_pos,
                        state.target_vel, field, labels, spacing, state.leader_latch[:, None], stall, work, block[1],
-                       block[0])
+                       block[0], self._no_clear)
                 cw = self._cluster_work
                 field = (field[0], cw[1], field[2], field[3], field[4])  # the grown envelopes (this step only)
                 # the Bodies' target_pos: the leader's aim (read only by the leader law), its
