@@ -273,7 +273,8 @@ def test_collisions_min_kernel_equals_collisions(floor):
     ngeometry.collisions(p, c, r, h, act, rd, floor, dist, pr1, hit1)
     hit2, dmin, pr2 = np.empty(b, dtype=bool), np.full(b, 7.0), np.empty((b, n * (n - 1) // 2))
     unknown = np.full(b, np.inf)  # the episode's start: the exact lane minimum
-    ngeometry.collisions_min(p, c, r, h, act, rd, floor, unknown, dmin, pr2, hit2, (0, b))
+    none = (r, h, 1.0, np.zeros((b, 0), dtype=bool))  # (no free flags)
+    ngeometry.collisions_min(p, c, r, h, act, rd, floor, unknown, dmin, pr2, hit2, none, (0, b))
     assert np.array_equal(hit1, hit2) and hit1.any() and (~hit1).any()
     assert np.array_equal(pr1, pr2, equal_nan=True)
     want = _sequential_min(dist)
@@ -286,12 +287,13 @@ def test_collisions_min_kernel_equals_collisions(floor):
     # M = 0: dmin untouched, hits and pairs as collisions
     dmin0 = np.full(b, 7.0)
     ngeometry.collisions_min(p, c[:, :0], r[:, :0], h[:, :0], act[:, :0], rd, floor, unknown, dmin0, pr2, hit2,
-                             (0, b))
+                             (r[:, :0], h[:, :0], 1.0, none[3]), (0, b))
     ngeometry.collisions(p, c[:, :0], r[:, :0], h[:, :0], act[:, :0], rd, floor, dist[:, :, :0], pr1, hit1)
     assert np.array_equal(hit1, hit2) and (dmin0 == 7.0).all()
     # bounded by the accumulator's running minimum ``known``: the running minimum it leaves
     # (metrics_update's nmin(known, dmin)) and the hits are the exact ones, for a known minimum
     # below, at, within ulps of and above the lane's, negative (a collision before), ±0, NaN, inf
+    skipped = 0
     for trial in range(6):
         scale = rng.choice([-1e-16, 0.0, 1e-16, -1e-7, 2e-6, -0.5, 0.5, 3.0], size=b)
         with np.errstate(invalid="ignore"):
@@ -303,11 +305,23 @@ def test_collisions_min_kernel_equals_collisions(floor):
         known[(pick >= 0.15) & (pick < 0.18)] = np.nan
         known[(pick >= 0.18) & (pick < 0.22)] = np.inf
         hit3, dmin3 = np.empty(b, dtype=bool), np.empty(b)
-        ngeometry.collisions_min(p, c, r, h, act, rd, floor, known, dmin3, pr2, hit3, (0, b))
+        ngeometry.collisions_min(p, c, r, h, act, rd, floor, known, dmin3, pr2, hit3, none, (0, b))
         assert np.array_equal(hit3, hn)
         got = np.array([_nmin(k, d) for k, d in zip(known, dmin3)])
         exact = np.array([_nmin(k, d) for k, d in zip(known, want)])
         assert np.array_equal(got.view(np.int64), exact.view(np.int64)), np.flatnonzero(got.view(np.int64) != exact.view(np.int64))
+        # with inside_any's free flags (the followers clear of every region skip their pairs where the
+        # running minimum is below their clearance bound): the same bits
+        for d0 in (1.5, 0.2, 1e-3):
+            env = laws.obstacle_field(c, r, h, act, r_drone=rd, floor=floor)
+            ins, free = np.empty(b, dtype=bool), np.empty((b, n), dtype=bool)
+            ngeometry.inside_any(p, p[:, 0], tuple(env), d0, ins, free, (0, b))
+            hit4, dmin4 = np.empty(b, dtype=bool), np.empty(b)
+            ngeometry.collisions_min(p, c, r, h, act, rd, floor, known, dmin4, pr2, hit4, (env.a, env.b, d0, free),
+                                     (0, b))
+            assert np.array_equal(hit4, hn) and np.array_equal(dmin4.view(np.int64), dmin3.view(np.int64))
+            skipped += int(free.sum())
+    assert skipped > 0
 
 
 def _nmin(x: float, y: float) -> float:

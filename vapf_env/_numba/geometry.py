@@ -139,7 +139,7 @@ def collisions(p, center, radius, height, active, r_drone, floor, dist, pairs, h
 
 
 @jit
-def collisions_min(p, center, radius, height, active, r_drone, floor, known, dmin, pairs, hit, lanes):
+def collisions_min(p, center, radius, height, active, r_drone, floor, known, dmin, pairs, hit, region, lanes):
     """:func:`collisions` on the lanes ``lanes``, the clearance reduced to its lane minimum as the
     metric accumulator keeps it: np.minimum(known, dmin) is np.minimum(known, the sequential
     np.minimum of dist over (N, M)) bit for bit (NaN first-wins, as metrics_update reduces it),
@@ -164,11 +164,23 @@ def collisions_min(p, center, radius, height, active, r_drone, floor, known, dmi
     ``mn`` by the same margin: v − r_drone > mn + margin with 0 < v <= 1e150 (the clearance's
     root is >= v less a few ulps of v, which the relative margin covers whether v is near ``mn``
     or far above it); the drones above a cluster that the formation passes over skip most pairs
-    this way."""
+    this way.
+
+    ``region`` = (the envelopes' semi-axes ``a``, ``b`` ``(B, M)`` of :func:`vapf_env.laws.obstacle_field`
+    of these cylinders and ``r_drone``, δ0, ``free`` ``(B, N)`` bool, or ``(B, 0)``: none): a follower
+    that :func:`inside_any` marked free (outside every region: ρ > 1 + δ0 on every active envelope)
+    is at least δ0·min(a, b) from each envelope, which holds its inflated cylinder (the envelope's
+    definition), so its clearance to each cylinder is at least δ0·min_j min(a_j, b_j) (one bound per
+    lane); where the running minimum's ``mn`` + margin is below that bound less 1e-6 of it and
+    1e-8 m (every offset, semi-axis and centre within 1e6 m and the semi-axes within
+    [1e-6, 1e6] m: the roundings are below 1e-9 m), every pair of the follower is certainly above
+    ``mn`` and is skipped (its floor test is not)."""
     nn = p.shape[1]
     nm = center.shape[1]
     two_r = 2.0 * r_drone
     rr = np.empty(nm)
+    rax, rbx, delta0, free = region
+    flags = free.shape[1] == nn and nn > 0
     lo, count = span(lanes)
     for lane in range(count):
         bi = lo + lane
@@ -179,6 +191,8 @@ def collisions_min(p, center, radius, height, active, r_drone, floor, known, dmi
             rad = radius[bi, j]
             rr[j] = rad + r_drone
             rmax = nmax(rmax, abs(rad) + abs(r_drone))
+        bound = -np.inf  # (flags) the free followers' clearance bound, less its margins
+        have_bound = False  # (computed at the lane's first free follower)
         mnm = np.inf  # mn + its margin
         t0 = known[bi]
         if t0 < np.inf and t0 == t0:
@@ -212,6 +226,29 @@ def collisions_min(p, center, radius, height, active, r_drone, floor, known, dmi
             px = p[bi, ai, 0]
             py = p[bi, ai, 1]
             pz = p[bi, ai, 2]
+            if flags and free[bi, ai] and not have_bound:
+                have_bound = True
+                low = np.inf
+                sane = delta0 > 0.0 and delta0 < 1e6 and mnm < 1e6
+                for j in range(nm):
+                    if not sane:
+                        break
+                    if active[bi, j]:
+                        aa = rax[bi, j]
+                        bb = rbx[bi, j]
+                        sane = (aa >= 1e-6 and aa <= 1e6 and bb >= 1e-6 and bb <= 1e6
+                                and abs(center[bi, j, 0]) <= 1e6 and abs(center[bi, j, 1]) <= 1e6
+                                and abs(center[bi, j, 2]) <= 1e6)
+                        low = min(low, aa, bb)
+                        sane = sane and delta0 * low > mnm  # (else the bound cannot pass: the lane's none)
+                if sane:
+                    bound = delta0 * low
+                    bound = bound - 1e-6 * bound - 1e-8
+            if (flags and free[bi, ai] and mnm < bound and abs(px) <= 1e6 and abs(py) <= 1e6
+                    and abs(pz) <= 1e6):
+                if floor and pz < r_drone:  # (its every pair certainly above mn: only the floor)
+                    h = True
+                continue
             for j in range(nm):
                 if not active[bi, j]:
                     continue

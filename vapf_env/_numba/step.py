@@ -94,9 +94,9 @@ def _measure(k, now, field, act, out, work, known, lanes):
     distance to the target, leader_far and moving; the formation error where ``k.planar``."""
     if k.planar:
         planar_error(now.pos, now.leader_pos, k.t2, k.ss, out.error, lanes)
+    inside_any(now.pos, now.leader_pos, field, k.delta0, work.inside, work.free, lanes)  # (first: its flags)
     collisions_min(now.pos, field.center, now.obstacle_radius, now.obstacle_height, field.active, k.r_drone, k.floor,
-                   known, work.dmin, work.pairs, out.hit, lanes)
-    inside_any(now.pos, now.leader_pos, field, k.delta0, work.inside, work.free, lanes)
+                   known, work.dmin, work.pairs, out.hit, (field.a, field.b, k.delta0, work.free), lanes)
     flight3(now.vel, act.mu, (k.mass, k.gravity, k.drag_coeff),
             (out.alpha, out.beta, work.speed, out.bank, out.lift, out.thrust), lanes)
     nn = now.pos.shape[1]
