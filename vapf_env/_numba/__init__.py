@@ -54,7 +54,10 @@ is then exactly 1); ``follower_force`` evaluates the pair weight once per unorde
 the same bit for bit both ways); ``collisions_min`` skips a pair whose clearance is certainly above
 the running minimum (a radial lower bound with a 1e-6 margin), which starts at the episode's
 minimum so far (the metric's ``min_clear``, or 0 after a collision), and ``advance`` leaves the obstacle
-centres as they are where none moves (:func:`vapf_env.core.static_centres`).
+centres as they are where none moves (:func:`vapf_env.core.static_centres`). ``inside_any`` records
+which followers have every pair placed outside (``State.region_free``, since 0.6.8): the expert's
+``cluster_latch`` and ``avoidance`` skip those followers' pairs, and ``collisions_min`` their pairs
+where the running minimum is below δ0·min(a, b) (their clearance bound).
 ``tests/envs/test_kernels.py`` places points within ulps of each boundary. Per-lane helpers take
 scalars: an array view per lane, or an out-of-line call taking arrays, cost more than the lane's
 arithmetic here. A helper called once per lane or per agent that LLVM leaves out of line (one

@@ -21,53 +21,54 @@ def inside_any(pos, lpos, field, delta0, out, free, lanes):
     ``free`` ``(B, N)`` bool, or ``(B, 0)`` (not written): where a follower's every pair is one
     :func:`_surely_outside` places outside (an inactive obstacle's too: its L within range), what
     the avoidance and cluster kernels would each test again for that state (``State.region_free``):
-    there the exact term of every pair is a zero. Where ``free`` is written every follower's pairs
-    are tested up to its first pair not placed outside; else a lane stops at its first agent inside."""
+    there the exact term of every pair is a zero. A lane stops at its first agent inside, or where
+    ``free`` is written, once that and every follower's flag are known."""
     center, ax, bx, active, _ = field  # an ObstacleField
     nn = pos.shape[1]
     nm = center.shape[1]
     flags = free.shape[1] == nn and nn > 0
-    thrs = np.empty(nm)
-    lmaxs = np.empty(nm)
-    a2s = np.empty(nm)
-    b2s = np.empty(nm)
     lo, count = span(lanes)
     for lane in range(count):
         bi = lo + lane
+        hit = False
+        open_ = 0  # (flags) the followers whose flag is still True
+        if flags:
+            for ai in range(nn):
+                free[bi, ai] = True
+            open_ = nn
         for j in range(nm):
+            act = active[bi, j]
+            if not act and not flags:
+                continue
             aa = ax[bi, j]
             bb = bx[bi, j]
-            a2s[j] = aa * aa
-            b2s[j] = bb * bb
-            thrs[j], lmaxs[j] = _far_bounds(aa, bb, delta0)
-        hit = False
-        for ai in range(nn + 1):
-            if ai < nn:
-                px = pos[bi, ai, 0]
-                py = pos[bi, ai, 1]
-                pz = pos[bi, ai, 2]
-            else:
-                px = lpos[bi, 0]
-                py = lpos[bi, 1]
-                pz = lpos[bi, 2]
-            clear = True
-            for j in range(nm):
-                act = active[bi, j]
-                if not act and not flags:
+            a2 = aa * aa
+            b2 = bb * bb
+            thr, lmax = _far_bounds(aa, bb, delta0)
+            cx = center[bi, j, 0]
+            cy = center[bi, j, 1]
+            cz = center[bi, j, 2]
+            for ai in range(nn + 1):
+                if ai < nn:
+                    if hit and (not flags or not free[bi, ai]):
+                        continue  # (nothing left to learn from this pair)
+                    px = pos[bi, ai, 0]
+                    py = pos[bi, ai, 1]
+                    pz = pos[bi, ai, 2]
+                else:
+                    if hit or not act:
+                        continue
+                    px = lpos[bi, 0]
+                    py = lpos[bi, 1]
+                    pz = lpos[bi, 2]
+                if _surely_outside(px - cx, py - cy, pz - cz, a2, b2, thr, lmax, act):
                     continue
-                if _surely_outside(px - center[bi, j, 0], py - center[bi, j, 1], pz - center[bi, j, 2], a2s[j],
-                                   b2s[j], thrs[j], lmaxs[j], act):
-                    continue
-                clear = False
-                if hit:
-                    break  # (the lane's result is known, and this agent's flag)
-                if act and _delta(px, py, pz, center[bi, j, 0], center[bi, j, 1], center[bi, j, 2], ax[bi, j],
-                                  bx[bi, j]) < delta0:
+                if flags and ai < nn and free[bi, ai]:
+                    free[bi, ai] = False
+                    open_ -= 1
+                if not hit and act and _delta(px, py, pz, cx, cy, cz, aa, bb) < delta0:
                     hit = True
-                    break
-            if flags and ai < nn:
-                free[bi, ai] = clear
-            if hit and not flags:
+            if hit and open_ == 0:
                 break
         out[bi] = hit
 
