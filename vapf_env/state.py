@@ -108,7 +108,10 @@ class State:
     def remember_region_free(self, delta0: float, free: np.ndarray) -> None:
         """Record ``free`` as this state's :meth:`region_free` for ``delta0``: for the code that
         built the state and has tested its pairs already (the core's step); it must be what that
-        test gives (it is not checked)."""
+        test gives (its values are not checked; its shape and dtype are)."""
+        if not (isinstance(free, np.ndarray) and free.dtype == np.bool_ and free.shape == self.pos.shape[:2]):
+            raise ValueError(f"region_free must be a bool array of shape {self.pos.shape[:2]}, got "
+                             f"{getattr(free, 'dtype', type(free).__name__)} {np.shape(free)}")
         self._region_free[float(delta0)] = free
 
     def replace(self, **changes: Any) -> "State":

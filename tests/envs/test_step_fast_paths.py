@@ -653,6 +653,8 @@ def test_region_free_is_recorded_by_the_step_and_changes_no_action():
     core.reset(mask=mask)
     kept = core.state.region_free(d0)
     assert not kept[mask].any() and np.array_equal(kept[~mask], before[~mask])
+    with pytest.raises(ValueError, match="region_free must be a bool array of shape"):
+        core.state.remember_region_free(d0, np.ones((12, 2), dtype=bool))
     ref = FormationCore("forest", num_envs=2, backend="numpy")
     ref.reset(seed=4)
     ref.step(np.zeros((2, ref.num_followers, 3)))
