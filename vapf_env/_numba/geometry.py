@@ -21,8 +21,8 @@ def inside_any(pos, lpos, field, delta0, out, free, lanes):
     ``free`` ``(B, N)`` bool, or ``(B, 0)`` (not written): where a follower's every pair is one
     :func:`_surely_outside` places outside (an inactive obstacle's too: its L within range), what
     the avoidance and cluster kernels would each test again for that state (``State.region_free``):
-    there the exact term of every pair is a zero. A lane stops at its first agent inside, or where
-    ``free`` is written, once that and every follower's flag are known."""
+    there the exact term of every pair is a zero. A lane stops at its first agent inside (then
+    every follower's flag is False: "not known", which is always allowed)."""
     center, ax, bx, active, _ = field  # an ObstacleField
     nn = pos.shape[1]
     nm = center.shape[1]
@@ -31,11 +31,9 @@ def inside_any(pos, lpos, field, delta0, out, free, lanes):
     for lane in range(count):
         bi = lo + lane
         hit = False
-        open_ = 0  # (flags) the followers whose flag is still True
         if flags:
             for ai in range(nn):
                 free[bi, ai] = True
-            open_ = nn
         for j in range(nm):
             act = active[bi, j]
             if not act and not flags:
@@ -50,26 +48,27 @@ def inside_any(pos, lpos, field, delta0, out, free, lanes):
             cz = center[bi, j, 2]
             for ai in range(nn + 1):
                 if ai < nn:
-                    if hit and (not flags or not free[bi, ai]):
-                        continue  # (nothing left to learn from this pair)
                     px = pos[bi, ai, 0]
                     py = pos[bi, ai, 1]
                     pz = pos[bi, ai, 2]
                 else:
-                    if hit or not act:
+                    if not act:
                         continue
                     px = lpos[bi, 0]
                     py = lpos[bi, 1]
                     pz = lpos[bi, 2]
                 if _surely_outside(px - cx, py - cy, pz - cz, a2, b2, thr, lmax, act):
                     continue
-                if flags and ai < nn and free[bi, ai]:
+                if flags and ai < nn:
                     free[bi, ai] = False
-                    open_ -= 1
-                if not hit and act and _delta(px, py, pz, cx, cy, cz, aa, bb) < delta0:
+                if act and _delta(px, py, pz, cx, cy, cz, aa, bb) < delta0:
                     hit = True
-            if hit and open_ == 0:
+                    break
+            if hit:
                 break
+        if hit and flags:  # (the pairs after the hit were not tested)
+            for ai in range(nn):
+                free[bi, ai] = False
         out[bi] = hit
 
 
