@@ -216,7 +216,7 @@ class CompositeVAPF(APFExpert):
         c = state.config
         g = self.gains_for(state)
         shape = (state.num_envs, state.num_followers, state.num_obstacles)
-        keep_vertical, escapes = laws.law_options(self.leader_mode)
+        keep_vertical, escapes, unit_heading = laws.law_options(self.leader_mode)
         free = state.region_free(g.delta0)  # (the followers clear of every region, where the step recorded it)
         f_des, lean = get_backend().follower_force(state.pos, state.vel, state.leader_pos, state.leader_vel, g,
                                                    with_lean=True)
@@ -234,6 +234,7 @@ class CompositeVAPF(APFExpert):
                                                floor=c.floor, r_drone=c.r_drone, floor_length=c.floor_length,
                                                vortex=self.vortex, min_speed=c.stall_speed,
                                                lean=lean if g.undamped_sense else None, keep_vertical=keep_vertical,
+                                               unit_heading=unit_heading,
                                                mu_only=memory is not None or not self.vortex, free=free)
         if self.vortex:
             self._latch = latch if memory is None else memory

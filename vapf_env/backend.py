@@ -88,10 +88,10 @@ class Backend:
 
     def avoidance(self, p, v, f_des, field: ObstacleField, latch, gains, *, floor: bool, r_drone: float,
                   floor_length: float, vortex: bool = True, min_speed: float = 0.05, lean=None,
-                  keep_vertical: bool = False, mu_only: bool = False, free=None):
+                  keep_vertical: bool = False, unit_heading: bool = False, mu_only: bool = False, free=None):
         """(μ ``(B, A, 3)`` [m/s²], latch ``(B, A, M)`` int8, inside ``(B, A, M)`` bool): F_des plus the
-        obstacle and floor terms (composite with ``vortex``, else conventional; ``keep_vertical``: see
-        :func:`vapf_env.laws.avoidance`). ``mu_only``: (μ, None, None), for a caller that keeps
+        obstacle and floor terms (composite with ``vortex``, else conventional; ``keep_vertical``,
+        ``unit_heading``: see :func:`vapf_env.laws.avoidance`). ``mu_only``: (μ, None, None), for a caller that keeps
         neither the latch nor the masks (the numba kernel then writes only μ). ``free``: as in
         :meth:`follower_cluster_latch`."""
         raise NotImplementedError
@@ -379,7 +379,7 @@ class NumbaBackend(Backend):
         return (out[0], out[1], out[2]), out[3], (out[4], out[5], out[6])
 
     def avoidance(self, p, v, f_des, field, latch, gains, *, floor, r_drone, floor_length, vortex=True,
-                  min_speed=0.05, lean=None, keep_vertical=False, mu_only=False, free=None):
+                  min_speed=0.05, lean=None, keep_vertical=False, unit_heading=False, mu_only=False, free=None):
         if lean is not None and np.shape(lean) != np.shape(f_des):
             raise ValueError(f"avoidance: lean must have F_des's shape {np.shape(f_des)}, got {np.shape(lean)}")
         p = _points(p)
@@ -395,7 +395,7 @@ class NumbaBackend(Backend):
             inside = np.empty((b, a, m), dtype=bool)
             new_latch = np.empty((b, a, m), dtype=np.int8) if vortex else latch  # (not written without the vortex)
         c = self._arrays.avoid(gains, vortex=vortex, floor=floor, r_drone=r_drone, floor_length=floor_length,
-                               min_speed=min_speed, keep_vertical=keep_vertical)
+                               min_speed=min_speed, keep_vertical=keep_vertical, unit_heading=unit_heading)
         self._nb.launch(self._laws.avoidance, b, p, exact(v, p.shape), f_des,
                         f_des if lean is None else exact(lean, p.shape), f, exact(latch, (b, a, m), np.int8),
                         _free(free, b, a), c, mu, new_latch if vortex or mu_only else inside.view(np.int8), inside)
@@ -415,7 +415,7 @@ class NumbaBackend(Backend):
         f = self.kernel_field(field, b)
         m = f[0].shape[1]
         latch = exact(latch, (b, m), np.int8)
-        keep_vertical, escapes = laws.law_options(mode)
+        keep_vertical, escapes, unit_heading = laws.law_options(mode)
         memory = None
         if mode == "composite":  # its envelopes and its cluster memory (vapf_env.clusters)
             field, grow, labels = self.cluster_leader_field(field, gains, clusters.leader_goal(exact(p_t, (b, 3)),
@@ -431,7 +431,7 @@ class NumbaBackend(Backend):
         new_latch = np.empty((b, m), dtype=np.int8) if vortex else latch  # (not written without the vortex)
         gl = self._arrays.leader_gains(gains, mode, error, b)  # a LeaderGains
         c = arrays.avoid(gains, vortex=vortex, floor=floor, r_drone=r_drone, floor_length=floor_length,
-                         min_speed=min_speed, keep_vertical=keep_vertical)
+                         min_speed=min_speed, keep_vertical=keep_vertical, unit_heading=unit_heading)
         self._nb.launch(self._laws.leader_control, b, p_l[:, None], exact(v_l, (b, 3))[:, None], exact(p_t, (b, 3)),
                         exact(v_t, (b, 3)), f, latch[:, None], np.zeros((b, 0), dtype=bool), gl, c, tuple(work),
                         new_latch[:, None])

@@ -46,12 +46,13 @@ LATCH_CODE = 7  # mask of the code in a latch entry
 LATCH_ESCAPED = 8  # flag: a stall escape set this code
 
 
-def law_options(mode: str) -> tuple[bool, bool]:
-    """(keep_vertical, escapes) of the leader mode or expert law ``mode``: ``composite`` (which also
-    shares its side per obstacle cluster, :mod:`vapf_env.clusters`) keeps its vertical senses
-    (:func:`avoidance`) and escapes stalls (:func:`escape_latch`); the paper's law
-    (``composite-paper``), the rigid leader and the conventional APF do neither."""
-    return (True, True) if mode == "composite" else (False, False)
+def law_options(mode: str) -> tuple[bool, bool, bool]:
+    """(keep_vertical, escapes, unit_heading) of the leader mode or expert law ``mode``: ``composite``
+    (which also shares its side per obstacle cluster, :mod:`vapf_env.clusters`) keeps its vertical
+    senses (:func:`avoidance`), escapes stalls (:func:`escape_latch`) and takes its heading as h/|h|
+    (:func:`travel_direction`); the paper's law (``composite-paper``), the rigid leader and the
+    conventional APF do none of these."""
+    return (True, True, True) if mode == "composite" else (False, False, False)
 
 CLEARANCE_FLOOR = 1e-3  # δ is clipped below at this value
 _EPS = 1e-12
@@ -239,17 +240,34 @@ def barrier(delta, delta0: float, k_o: float):
 
 
 # ----------------------------------------------------------------------------- vortex fields
-def travel_direction(v, f_des, min_speed: float = 0.05):
+#: the range of |h| in which :func:`travel_direction`'s ``unit`` heading is h/|h| (beyond it, and
+#: where |h| is 0 or not a number, (cos Φ, sin Φ))
+UNIT_HEADING_RANGE = (1e-150, 1e150)
+
+
+def travel_direction(v, f_des, min_speed: float = 0.05, unit: bool = False):
     """Horizontal unit heading u = (cos Φ, sin Φ, 0), Φ = atan2(ẏ, ẋ).
 
     Uses F_des for the direction where the speed is below ``min_speed``; +x where both
     have no horizontal component. ``(B, A, 3) -> (ux, uy)`` each ``(B, A)``.
+
+    ``unit`` (the composite's, :func:`law_options`): the same vector as h/|h|, |h| = √(hx² + hy²),
+    where |h| is in :data:`UNIT_HEADING_RANGE` (two correctly rounded divisions and a root in place
+    of atan2, cos and sin: within an ulp or two of each other, and 10–20 % off the followers'
+    avoidance law over a cluster at B = 4096); (cos Φ, sin Φ) elsewhere (no horizontal component,
+    an infinite or subnormal |h|).
     """
     slow = norm(v) < min_speed
     hx = np.where(slow, f_des[..., 0], v[..., 0])
     hy = np.where(slow, f_des[..., 1], v[..., 1])
     phi = np.arctan2(hy, hx)  # atan2(0, 0) = 0 -> +x
-    return np.cos(phi), np.sin(phi)
+    if not unit:
+        return np.cos(phi), np.sin(phi)
+    n = np.sqrt(hx * hx + hy * hy)
+    lo, hi = UNIT_HEADING_RANGE
+    ok = (n > lo) & (n < hi)
+    safe = np.where(ok, n, 1.0)
+    return np.where(ok, hx / safe, np.cos(phi)), np.where(ok, hy / safe, np.sin(phi))
 
 
 def horizontal_tangent(d):
@@ -425,7 +443,7 @@ def escape_latch(latch, trigger):
 
 def avoidance(p, v, f_des, field: ObstacleField, latch, gains: Gains, *, floor: bool,
               r_drone: float, floor_length: float, vortex: bool = True, min_speed: float = 0.05,
-              lean=None, keep_vertical: bool = False):
+              lean=None, keep_vertical: bool = False, unit_heading: bool = False):
     """Obstacle (and floor) avoidance added to F_des.
 
     ``vortex=False`` is the conventional APF: μ = F_des + Σ_j F_rep,j (+ floor).
@@ -446,6 +464,8 @@ def avoidance(p, v, f_des, field: ObstacleField, latch, gains: Gains, *, floor: 
     points down while the obstacle is still ahead, "under" only where going under is allowed
     (:func:`_kept_vertical_sign`); False is the paper's tangent, recomputed from the heading.
     Latch entries may carry :data:`LATCH_ESCAPED` (kept while inside, cleared on exit).
+    ``unit_heading``: the heading of the vertical tangent and the entry choice as h/|h|
+    (:func:`travel_direction`'s ``unit``); False is (cos Φ, sin Φ), the paper's.
 
     Args:
         p, v, f_des: ``(B, A, 3)``; field: envelopes ``(B, M)``; latch: ``(B, A, M)`` int8
@@ -467,7 +487,7 @@ def avoidance(p, v, f_des, field: ObstacleField, latch, gains: Gains, *, floor: 
     fy = rep * nrm[1]
     fz = rep * nrm[2]
     if vortex:
-        ux, uy = travel_direction(v, f_des, min_speed)
+        ux, uy = travel_direction(v, f_des, min_speed, unit=unit_heading)
         th = horizontal_tangent(d)
         tv = vertical_tangent(d, ux, uy, field.a, field.b)
         choice = choose_avoidance(d, ux, uy, lean, field, th, tv)
@@ -516,7 +536,7 @@ def leader_control(mode: str, p_l, v_l, p_t, v_t, field: ObstacleField, latch, g
         raise ValueError(f"leader_control: mode must be one of {LAW_MODES}, got {mode!r}")
     if error is not None and np.shape(error) != (np.shape(p_l)[0],):
         raise ValueError(f"leader_control: error must have shape ({np.shape(p_l)[0]},), got {np.shape(error)}")
-    keep_vertical, escapes = law_options(mode)
+    keep_vertical, escapes, unit_heading = law_options(mode)
     memory = None
     if mode == "composite":  # the side per cluster, kept in the latch as the leader's memory
         from . import clusters
@@ -534,7 +554,7 @@ def leader_control(mode: str, p_l, v_l, p_t, v_t, field: ObstacleField, latch, g
                                   floor=floor, r_drone=r_drone, floor_length=floor_length,
                                   vortex=mode != "conventional", min_speed=min_speed,
                                   lean=f_a[:, None] if gains.undamped_sense else None,
-                                  keep_vertical=keep_vertical)
+                                  keep_vertical=keep_vertical, unit_heading=unit_heading)
     return mu[:, 0], latch[:, 0] if memory is None else memory, inside[:, 0]
 
 

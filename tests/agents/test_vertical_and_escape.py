@@ -335,3 +335,32 @@ def test_hold_escapes_count_only_the_triggers_that_the_hold_timer_makes():
     # the paper's literal law has no hold timer
     paper = FormationCore("forest", num_envs=1, leader="composite-paper")
     assert not paper._hold_escape
+
+
+def test_the_unit_heading_is_the_trig_heading_to_rounding():
+    """laws.travel_direction's ``unit`` heading (the composite's, laws.law_options): h/|h| where |h| is
+    in UNIT_HEADING_RANGE, within a few ulps of (cos Φ, sin Φ) and of norm 1; outside that range (no
+    horizontal component, subnormal, huge, infinite, NaN) exactly the trig heading; the paper's law
+    keeps the trig heading."""
+    rng = np.random.default_rng(5)
+    b = 20000
+    v = rng.normal(size=(1, b, 3)) * 10.0 ** rng.uniform(-3, 3, (1, b, 1))
+    f = rng.normal(size=(1, b, 3))
+    ux, uy = laws.travel_direction(v, f, 0.05, unit=True)
+    tx, ty = laws.travel_direction(v, f, 0.05)
+    assert np.abs(ux - tx).max() <= 4e-16 and np.abs(uy - ty).max() <= 4e-16
+    assert np.abs(np.hypot(ux, uy) - 1.0).max() <= 4e-16
+    slow = laws.norm(v) < 0.05
+    hx, hy = np.where(slow, f[..., 0], v[..., 0]), np.where(slow, f[..., 1], v[..., 1])
+    n = np.sqrt(hx * hx + hy * hy)
+    assert np.array_equal(ux, hx / n) and np.array_equal(uy, hy / n)  # (every |h| here is in range)
+    edge = np.array([[[0.0, 0.0, 1.0], [-0.0, 0.0, 0.0], [1e-160, -1e-161, 0.0], [-1e200, 1e199, 0.0],
+                      [np.inf, 1.0, 0.0], [np.nan, 1.0, 0.0], [3.0, -4.0, 0.0]]])
+    with np.errstate(all="ignore"):
+        eu = laws.travel_direction(edge, edge, 0.05, unit=True)
+        et = laws.travel_direction(edge, edge, 0.05)
+    for got, want in zip(eu, et):
+        np.testing.assert_array_equal(got[:, :6], want[:, :6])  # the trig heading beyond the range
+    assert (eu[0][0, 6], eu[1][0, 6]) == (3.0 / 5.0, -4.0 / 5.0)
+    assert laws.law_options("composite")[2] and not any(laws.law_options(m)[2] for m in laws.LAW_MODES
+                                                          if m != "composite")

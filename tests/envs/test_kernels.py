@@ -63,7 +63,9 @@ def test_avoidance_kernel_equals_numpy(floor, envelope, inflate, vortex, gains, 
     v = rng.normal(size=(b, a, 3)) * rng.choice([0.0, 0.01, 1.0], size=(b, a, 1))
     f = rng.normal(size=(b, a, 3)) * 3
     f[::7, :, :2] = 0.0  # no horizontal F_des: +x heading for slow drones
-    kw = dict(floor=floor, r_drone=0.1, floor_length=0.8, vortex=vortex, min_speed=0.05, keep_vertical=keep_vertical)
+    # (the composite's tangent: its vertical senses kept and its heading as h/|h|, laws.law_options)
+    kw = dict(floor=floor, r_drone=0.1, floor_length=0.8, vortex=vortex, min_speed=0.05, keep_vertical=keep_vertical,
+              unit_heading=keep_vertical)
     seen = set()
     lean = f + rng.normal(size=(b, a, 3)) * 2  # a sense-picking force that differs from F_des
     flagged = rng.integers(0, 5, (b, a, m)).astype(np.int8)
@@ -94,15 +96,22 @@ def test_avoidance_kernel_degenerate_and_ties(backend):
     field = laws.obstacle_field(np.array([[[0.0, 0.0, 1.5], [3.0, 0.0, 1.5]]]), np.array([[0.5, 1.0]]),
                                 np.array([[3.0, 0.4]]), np.array([[True, True]]), r_drone=0.1, floor=True)
     p = np.array([[[0.0, 0.0, 1.5], [0.0, 0.0, 2.0], [2.0, 0.0, 1.5], [3.0, 0.0, 0.05], [-1.0, 0.0, 1.5]]])
-    for v, f in ((np.zeros((1, 5, 3)), np.zeros((1, 5, 3))),
-                 (np.zeros((1, 5, 3)), np.tile([1.0, 0.0, 0.0], (1, 5, 1))),
-                 (np.tile([0.5, 0.0, 0.0], (1, 5, 1)), np.tile([0.0, 0.0, -1.0], (1, 5, 1)))):
+    slow = np.zeros((1, 5, 3))
+    for v, f in ((slow, np.zeros((1, 5, 3))),
+                 (slow, np.tile([1.0, 0.0, 0.0], (1, 5, 1))),
+                 (np.tile([0.5, 0.0, 0.0], (1, 5, 1)), np.tile([0.0, 0.0, -1.0], (1, 5, 1))),
+                 # the heading from F_des beyond the unit heading's range: subnormal, huge, infinite, NaN
+                 (slow, np.tile([1e-160, -1e-161, 0.0], (1, 5, 1))), (slow, np.tile([-1e200, 1e199, 0.0], (1, 5, 1))),
+                 (slow, np.tile([np.inf, 1.0, 0.0], (1, 5, 1))), (slow, np.tile([np.nan, 1.0, 0.0], (1, 5, 1))),
+                 (slow, np.tile([-0.0, 0.0, 1.0], (1, 5, 1)))):
         for latch in (np.zeros((b, 5, m), np.int8), np.full((b, 5, m), 3, np.int8)):
-            kw = dict(floor=True, r_drone=0.1, floor_length=0.8)
-            mu1, l1, i1 = backend.avoidance(p, v, f, field, latch, g, **kw)
-            mu2, l2, i2 = laws.avoidance(p, v, f, field, latch, g, **kw)
-            np.testing.assert_allclose(mu1, mu2, **TOL)
-            assert np.array_equal(l1, l2) and np.array_equal(i1, i2)
+            for unit in (False, True):
+                kw = dict(floor=True, r_drone=0.1, floor_length=0.8, unit_heading=unit)
+                with np.errstate(all="ignore"):
+                    mu1, l1, i1 = backend.avoidance(p, v, f, field, latch, g, **kw)
+                    mu2, l2, i2 = laws.avoidance(p, v, f, field, latch, g, **kw)
+                np.testing.assert_allclose(mu1, mu2, **TOL)
+                assert np.array_equal(l1, l2) and np.array_equal(i1, i2)
 
 
 @pytest.mark.parametrize("undamped_sense", [True, False])
@@ -123,7 +132,7 @@ def test_leader_control_all_modes(undamped_sense, backend):
             args = (mode, p, v, t, np.zeros((b, 3)), field, latch, g)
             kw = dict(floor=True, r_drone=0.1, floor_length=0.8)
             mu1, l1, i1 = backend.leader_control(*args, escape=escape, error=error, **kw)
-            keep_vertical, escapes = laws.law_options(mode)
+            keep_vertical, escapes, unit_heading = laws.law_options(mode)
             start = memory = latch
             used = field
             aim = t
@@ -139,7 +148,8 @@ def test_leader_control_all_modes(undamped_sense, backend):
             f_l, f_a = laws.leader_force(p, v, aim, np.zeros((b, 3)), g, with_lean=True, feedback=feedback)
             mu2, l2, i2 = laws.avoidance(p[:, None], v[:, None], f_l[:, None], used, start[:, None], g,
                                          vortex=mode != "conventional", keep_vertical=keep_vertical,
-                                         lean=f_a[:, None] if undamped_sense else None, **kw)
+                                         unit_heading=unit_heading, lean=f_a[:, None] if undamped_sense else None,
+                                         **kw)
             np.testing.assert_allclose(mu1, mu2[:, 0], **TOL)
             assert np.array_equal(l1, memory if mode == "composite" else l2[:, 0])  # (it returns its memory)
             assert np.array_equal(i1, i2[:, 0])

@@ -65,13 +65,14 @@ class Avoid(NamedTuple):
     min_speed: float     # below it the heading comes from F_des [m/s]
     d0sq: float          # δ0²
     keep_vertical: bool  # latched vertical senses are kept (laws.avoidance's keep_vertical)
+    unit_heading: bool   # the heading as h/|h| (laws.avoidance's unit_heading)
 
 
 def avoid(gains, *, vortex: bool, floor: bool, r_drone: float, floor_length: float, min_speed: float,
-          keep_vertical: bool = False) -> tuple:
+          keep_vertical: bool = False, unit_heading: bool = False) -> tuple:
     """The plain :class:`Avoid` tuple of ``gains`` (a :class:`vapf_env.config.Gains`) and the env's settings."""
     return (float(gains.delta0), float(gains.k_o), float(gains.k_n), bool(vortex), bool(floor), float(r_drone),
-            float(floor_length), float(min_speed), float(gains.delta0**2), bool(keep_vertical))
+            float(floor_length), float(min_speed), float(gains.delta0**2), bool(keep_vertical), bool(unit_heading))
 
 
 class LeaderGains(NamedTuple):

@@ -18,7 +18,7 @@ from .timers import escape_timer
 #: argument costs about as much to unbox as its share of the arithmetic): the slices of a Motion,
 #: the LeaderGains' scalars, an Avoid, the cluster step's scalars, a flag (the stall escape's
 #: trigger is given), a Finish's scalars, then the Finish's ``t2`` ``(N, 2)`` row by row
-CONSTS_MOTION, CONSTS_GAINS, CONSTS_AVOID, CONSTS_CLUSTER, CONSTS_TRIGGER, CONSTS_FINISH = 0, 6, 13, 23, 29, 30
+CONSTS_MOTION, CONSTS_GAINS, CONSTS_AVOID, CONSTS_CLUSTER, CONSTS_TRIGGER, CONSTS_FINISH = 0, 6, 13, 24, 30, 31
 CONSTS_T2 = CONSTS_FINISH + 21
 
 
@@ -56,7 +56,7 @@ def step_observe(escape, consts, before, path, field, facc, lacc, error, after, 
     gains = (c[o], c[o + 1], c[o + 2], c[o + 3] != 0.0, c[o + 4], c[o + 5], c[o + 6], error)
     o = CONSTS_AVOID
     avoid_c = (c[o], c[o + 1], c[o + 2], c[o + 3] != 0.0, c[o + 4] != 0.0, c[o + 5], c[o + 6], c[o + 7], c[o + 8],
-               c[o + 9] != 0.0)
+               c[o + 9] != 0.0, c[o + 10] != 0.0)
     lwork = (np.empty((b, 1, 3)), np.empty((b, 1, 3)), np.empty((b, 1, 3)), np.empty((b, 1, m), dtype=np.bool_))
     if cluster is None:
         advance(k, gains, avoid_c, before, path, field, facc, lacc, after, lwork, None, lanes)

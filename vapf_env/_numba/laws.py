@@ -8,8 +8,11 @@ import math
 
 import numpy as np
 
+from ..laws import UNIT_HEADING_RANGE
 from . import CLEARANCE_FLOOR, EPS, PARALLEL, chunk, jit, jit_inline, nmax, nmin, pjit, prange, span
 
+
+UNIT_LO, UNIT_HI = UNIT_HEADING_RANGE  # (laws.travel_direction's unit heading)
 
 @jit
 def _heading(vx, vy, vz, fx, fy, min_speed):
@@ -92,7 +95,7 @@ def avoidance(p, v, f, lean, field, latch, free, c, mu, latch_out, inside, lanes
     rotational term.
     """
     center, ax, bx, active, under = field  # an ObstacleField
-    delta0, k_o, k_n, vortex, floor, r_drone, floor_length, min_speed, d0sq, keep_vertical = c  # an Avoid
+    delta0, k_o, k_n, vortex, floor, r_drone, floor_length, min_speed, d0sq, keep_vertical, unit_heading = c  # an Avoid
     na = p.shape[1]
     nm = center.shape[1]
     inv_d0 = 1.0 / delta0
@@ -226,9 +229,17 @@ def avoidance(p, v, f, lean, field, latch, free, c, mu, latch_out, inside, lanes
                             if not have_h:
                                 hx, hy = _heading(vx, vy, vz, fx, fy, min_speed)
                                 have_h = True
-                            phi = math.atan2(hy, hx)
-                            ux = math.cos(phi)
-                            uy = math.sin(phi)
+                            unit = False
+                            if unit_heading:  # laws.travel_direction's unit heading
+                                hn2 = math.sqrt(hx * hx + hy * hy)
+                                unit = hn2 > UNIT_LO and hn2 < UNIT_HI
+                            if unit:
+                                ux = hx / hn2
+                                uy = hy / hn2
+                            else:
+                                phi = math.atan2(hy, hx)
+                                ux = math.cos(phi)
+                                uy = math.sin(phi)
                             have_u = True
                         sigma = dx * ux + dy * uy
                         hh = (ax[bi, j] / bx[bi, j]) * dz

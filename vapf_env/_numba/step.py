@@ -231,7 +231,7 @@ class StepContext:
         self.planar = bool(planar)
         self.leader_law = leader_law(c)
         self.vortex = c.leader != "conventional"
-        keep_vertical, self.escapes = reference.law_options(c.leader)
+        keep_vertical, self.escapes, unit_heading = reference.law_options(c.leader)
         self._config = c
         from ..backend import resolve
 
@@ -254,7 +254,7 @@ class StepContext:
         self._gains = leader_gains(g, c.leader, np.zeros(b), b)[:-1]
         self._feedback = self._gains[4] != 0.0
         self._avoid = avoid(g, vortex=self.vortex, floor=c.floor, r_drone=c.r_drone, floor_length=c.floor_length,
-                            min_speed=c.stall_speed, keep_vertical=keep_vertical)
+                            min_speed=c.stall_speed, keep_vertical=keep_vertical, unit_heading=unit_heading)
         self._finish = plain(Finish(
             dt=float(c.dt), r_drone=float(c.r_drone), floor=bool(c.floor), delta0=float(g.delta0), mass=float(c.mass),
             gravity=float(c.gravity), drag_coeff=float(c.drag_coeff), goal_radius=float(c.goal_radius),
