@@ -91,9 +91,9 @@ class Backend:
                   keep_vertical: bool = False, unit_heading: bool = False, mu_only: bool = False, free=None):
         """(μ ``(B, A, 3)`` [m/s²], latch ``(B, A, M)`` int8, inside ``(B, A, M)`` bool): F_des plus the
         obstacle and floor terms (composite with ``vortex``, else conventional; ``keep_vertical``,
-        ``unit_heading``: see :func:`vapf_env.laws.avoidance`). ``mu_only``: (μ, None, None), for a caller that keeps
-        neither the latch nor the masks (the numba kernel then writes only μ). ``free``: as in
-        :meth:`follower_cluster_latch`."""
+        ``unit_heading``: see :func:`vapf_env.laws.avoidance`). ``mu_only``: (μ, None, None), for a
+        caller that keeps neither the latch nor the masks (the numba kernel then writes only μ).
+        ``free``: as in :meth:`follower_cluster_latch`."""
         raise NotImplementedError
 
     def leader_control(self, mode: str, p_l, v_l, p_t, v_t, field: ObstacleField, latch, gains, *, floor: bool,

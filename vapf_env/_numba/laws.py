@@ -14,6 +14,7 @@ from . import CLEARANCE_FLOOR, EPS, PARALLEL, chunk, jit, jit_inline, nmax, nmin
 
 UNIT_LO, UNIT_HI = UNIT_HEADING_RANGE  # (laws.travel_direction's unit heading)
 
+
 @jit
 def _heading(vx, vy, vz, fx, fy, min_speed):
     """laws.travel_direction's heading vector (before atan2): the velocity, or F_des where the
