@@ -260,14 +260,17 @@ def travel_direction(v, f_des, min_speed: float = 0.05, unit: bool = False):
     slow = norm(v) < min_speed
     hx = np.where(slow, f_des[..., 0], v[..., 0])
     hy = np.where(slow, f_des[..., 1], v[..., 1])
+    if unit:
+        n = np.sqrt(hx * hx + hy * hy)
+        lo, hi = UNIT_HEADING_RANGE
+        ok = (n > lo) & (n < hi)
+        if ok.all():  # (the trig form only where some |h| is out of range)
+            return hx / n, hy / n
+        safe = np.where(ok, n, 1.0)
+        phi = np.arctan2(hy, hx)
+        return np.where(ok, hx / safe, np.cos(phi)), np.where(ok, hy / safe, np.sin(phi))
     phi = np.arctan2(hy, hx)  # atan2(0, 0) = 0 -> +x
-    if not unit:
-        return np.cos(phi), np.sin(phi)
-    n = np.sqrt(hx * hx + hy * hy)
-    lo, hi = UNIT_HEADING_RANGE
-    ok = (n > lo) & (n < hi)
-    safe = np.where(ok, n, 1.0)
-    return np.where(ok, hx / safe, np.cos(phi)), np.where(ok, hy / safe, np.sin(phi))
+    return np.cos(phi), np.sin(phi)
 
 
 def horizontal_tangent(d):
