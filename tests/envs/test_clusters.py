@@ -191,6 +191,54 @@ def test_cluster_kernel_equals_numpy(seed):
     assert {laws.LATCH_PASS, laws.LATCH_NONE} <= seen and len(seen) >= 4
 
 
+@pytest.mark.skipif("numba" not in available_backends(), reason="numba not installed")
+@pytest.mark.parametrize("seed", range(3))
+def test_cluster_kernel_equals_numpy_for_a_committed_formation(seed):
+    """The kernel skips the strip's aggregates where the agent remembers every obstacle, no shared
+    side is horizontal and (the leader) no cluster is a single obstacle: what the formation does
+    while it goes over a wall of columns. The same outputs as the numpy reference there, with and
+    without escapes, beside lanes where a horizontal shared side or a missing memory needs them."""
+    rng = np.random.default_rng(100 + seed)
+    b, n, m = 64, 3, 8
+    j = np.arange(m)
+    pl = np.stack([rng.uniform(2.0, 7.0, b), rng.uniform(-1.0, 1.0, b), rng.uniform(1.0, 6.0, b)], -1)
+    c = np.zeros((b, m, 3))
+    c[..., 0] = 4.0 + 1.5 * (j // 4) + rng.uniform(-0.2, 0.2, (b, m))
+    c[..., 1] = -3.0 + 2.0 * (j % 4) + rng.uniform(-0.2, 0.2, (b, m))
+    c[..., 2] = 1.5
+    h = b // 2  # lanes h..: the leader beyond the wall, a single column ahead of it (the leader's switch_side)
+    pl[h:, 0] = rng.uniform(9.0, 11.0, b - h)
+    pl[h:, 2] = rng.uniform(1.0, 2.5, b - h)
+    c[h:, 7, 0] = pl[h:, 0] + rng.uniform(0.6, 1.6, b - h)
+    c[h:, 7, 1] = pl[h:, 1] + rng.uniform(-0.5, 0.5, b - h)
+    field = laws.obstacle_field(c, rng.uniform(0.25, 0.4, (b, m)), np.full((b, m), 3.0), rng.random((b, m)) < 0.95,
+                                r_drone=0.1, floor=True)
+    nb = resolve("numba")
+    labels = clusters.cluster_labels(field, G.delta0, WIDTH)
+    p = np.stack([rng.uniform(2.0, 7.0, (b, n)), rng.uniform(-3.0, 3.0, (b, n)), rng.uniform(1.0, 6.0, (b, n))], -1)
+    pt, vt = pl + np.array([3.0, 0.0, 0.0]), np.tile([0.8, 0.0, 0.0], (b, 1))
+    vertical = np.array([3, 4, 11, 12], np.int8)  # over / under, with and without the escaped flag
+    memory = vertical[rng.integers(0, 4, (b, n, m))]
+    leader_memory = vertical[rng.integers(0, 4, (b, m))]
+    leader_memory[: b // 4, 0] = laws.LATCH_H_NEG  # a horizontal shared side: the aggregates are read
+    memory[b // 4: b // 2, 0, 1] = laws.LATCH_NONE  # a follower that remembers nothing of an obstacle
+    leader_memory[b // 2:] = np.array([1, 2, 9, 10], np.int8)[rng.integers(0, 4, (b - b // 2, m))]  # switch_side
+    several = np.array([not any((labels[i] == labels[i, k]).sum() == 1 for k in range(m) if labels[i, k] >= 0)
+                       for i in range(b)])
+    assert 0 < several.sum() < b  # lanes of clusters of several columns only, and lanes with a single one
+    for trigger in (None, rng.random((b, n)) < 0.5):
+        want = clusters.follower_cluster_latch(p, pl, pt, vt, field, memory, leader_memory, G, trigger=trigger)
+        got = nb.follower_cluster_latch(p, pl, pt, vt, field, memory, leader_memory, G, trigger=trigger)
+        for w, g in zip(want, got):
+            assert np.array_equal(w, g)
+        assert (want[0] == laws.LATCH_PASS).any() and (want[0][b // 2:] != 0).any()
+        lt = None if trigger is None else trigger[:, 0]
+        want = clusters.leader_cluster_latch(pl, pt, vt, field, leader_memory, G, trigger=lt)
+        got = nb.leader_cluster_latch(pl, pt, vt, field, leader_memory, G, trigger=lt)
+        for w, g in zip(want, got):
+            assert np.array_equal(w, g)
+
+
 def _aim(p, target, field, latch):
     """The composite leader's aim at ``p`` for a static ``target`` with ``latch`` (no growth)."""
     labels = clusters.cluster_labels(field, G.delta0, WIDTH)

@@ -245,6 +245,30 @@ def cluster_latch(p, goal, origin, field, labels_all, memory, shared, trigger, f
                 best_key[k] = np.inf
                 rem_n[k] = 0
                 rem_mixed[k] = False
+            # The strip's aggregates (left, right, over, under, front) feed the decision, the
+            # leader's switch_side and the shared side's crossing test only. A cluster with a
+            # remembered member never takes the decision (clusters.remember keeps that member's
+            # code), switch_side acts on single obstacles only, the crossing test on horizontal
+            # shared sides only: where the agent remembers every obstacle, no obstacle's shared
+            # side is horizontal and (for the leader) no cluster is a single obstacle, they are
+            # never read, and the members' pass computes only what the gate and the memory need.
+            strips = False
+            for j in range(nm):  # (no early exit: a reduction LLVM can vectorise)
+                if labels[j] >= 0:
+                    sh = shared[bi, j] & _CODE if use_shared else _NONE
+                    if memory[bi, ai, j] == _NONE or sh == _HN or sh == _HP:
+                        strips = True
+            if switch >= 0 and not strips:  # the leader: a single obstacle (no other member: members follow their label)
+                for j in range(nm):
+                    if labels[j] == j:
+                        single = True
+                        for i in range(j + 1, nm):
+                            if labels[i] == j:
+                                single = False
+                                break
+                        if single:
+                            strips = True
+                            break
             for j in range(nm):
                 lj = labels[j]
                 if lj < 0:
@@ -283,6 +307,10 @@ def cluster_latch(p, goal, origin, field, labels_all, memory, shared, trigger, f
                     ahead[lj] = False
                 if x > -r0 and x < dist + r0 and abs(y) < r0:
                     blocked_own[lj] = True
+                if not strips:
+                    if x > -r and x < dist + r and abs(y) < r:
+                        blocked[lj] = True
+                    continue
                 v0 = y + r
                 v1 = r - y
                 v2 = (center[bi, j, 2] + (bx[bi, j] + margin)) - pz
