@@ -175,6 +175,8 @@ class VecFormationEnv(VecEnv):
         self._expert_now: np.ndarray | None = None
         self._returns = np.zeros((self.num_envs_core, self.num_followers))
         self._nearest_buf: np.ndarray | None = None  # the fused residual observation's clearances (see _obs)
+        self._all_rows: np.ndarray | None = None
+        self._slots: np.ndarray | None = None  # the observation kernels' selection cache (see _selection)
         self._nearest = None  # (state, (B, N) smallest active clearance) of the last fused observation
         self._t0 = time.time()
         self._trail = Trail(render_mode)
@@ -190,18 +192,20 @@ class VecFormationEnv(VecEnv):
         """Lane observations ``(B·N, D)`` float32 of the current state (computes the expert).
 
         On the numba backend (:meth:`_fused`) with ``rows`` and ``into`` ``(B·N, D)``, only the
-        lanes ``rows`` are observed, into ``into`` (its other rows keep what they hold). In
-        residual mode there the observation, the expert's action and the fade's clearances are
-        written by one kernel (into a new array when ``into`` is None, on all lanes when ``rows``
-        is). Otherwise ``rows`` and ``into`` are not used."""
+        lanes ``rows`` are observed, into ``into`` (its other rows keep what they hold); without
+        ``into``, every lane into a new array. In residual mode there the observation, the expert's
+        action and the fade's clearances are written by one kernel. The kernels keep each
+        follower's nearest obstacles between calls (:meth:`_selection`). Otherwise ``rows`` and
+        ``into`` are not used."""
         state = self.core.state
         if self.expert is None:
-            if rows is not None and into is not None and self._fused():
+            if self._fused():
                 from ._numba.vecenv import observe_rows_into
 
-                observe_rows_into(state, into.reshape(self.num_envs_core, self.num_followers, -1),
-                                  np.asarray(rows, dtype=np.int64))
-                return into
+                b, n = self.num_envs_core, self.num_followers
+                out = np.empty((b, n, self.layout.dim), dtype=np.float32) if into is None else into.reshape(b, n, -1)
+                observe_rows_into(state, out, self._rows(rows if into is not None else None), self._selection(state))
+                return out.reshape(self.num_envs, -1)
             return observe_followers(state).reshape(self.num_envs, -1)
         self._expert_now = expert_actions(self.expert, state)
         if not self._fused():
@@ -210,14 +214,30 @@ class VecFormationEnv(VecEnv):
         b, n = self.num_envs_core, self.num_followers
         if self._nearest_buf is None:
             self._nearest_buf = np.empty((b, n))
-            self._all_rows = np.arange(b, dtype=np.int64)
         out = np.empty((b, n, self.layout.dim), dtype=np.float32) if into is None else into.reshape(b, n, -1)
         from ._numba.vecenv import observe_residual_into
 
-        observe_residual_into(state, self._expert_now, out, self._nearest_buf,
-                              self._all_rows if rows is None else np.asarray(rows, dtype=np.int64))
+        observe_residual_into(state, self._expert_now, out, self._nearest_buf, self._rows(rows if into is not None else None),
+                              self._selection(state))
         self._nearest = (state, self._nearest_buf)
         return out.reshape(self.num_envs, -1)
+
+    def _rows(self, rows) -> np.ndarray:
+        """``rows`` as int64 lane indices (None: every lane)."""
+        if rows is None:
+            if self._all_rows is None:
+                self._all_rows = np.arange(self.num_envs_core, dtype=np.int64)
+            return self._all_rows
+        return np.asarray(rows, dtype=np.int64)
+
+    def _selection(self, state) -> np.ndarray:
+        """The observation kernels' cache of each follower's nearest obstacles (a speed-up only: the
+        observation does not depend on what it holds; :func:`vapf_env._numba.vecenv.selection_cache`)."""
+        if self._slots is None:
+            from ._numba.vecenv import selection_cache
+
+            self._slots = selection_cache(state)
+        return self._slots
 
     def _fused(self) -> bool:
         """Whether the residual composition and observation run as the numba kernels (the

@@ -371,3 +371,56 @@ def test_expert_observation_observes_the_expert_and_applies_the_raw_action():
                       (dict(expert=_expert(), expert_observation=1), "must be a bool")):
         with pytest.raises(ValueError, match=match):
             VecFormationEnv(num_envs=1, scenario="paper", **kw)
+
+
+def test_the_observation_selection_cache_never_changes_the_observation():
+    """The observation kernels keep each follower's K nearest obstacles between calls and test
+    whether they still hold (vapf_env._numba.observation._observe): whatever the cache holds (no
+    selection, indices out of range, repeats, a stale or reordered selection), the observation is
+    the numpy reference's bit for bit, and the cache then holds the stable order's first K of each
+    follower (ties between duplicated obstacles in index order)."""
+    from vapf_env.backend import get_backend
+    from vapf_env.laws import clearance
+    from vapf_env.observation import observe_followers_numpy
+    from vapf_env.scenarios import Obstacle, Scenario, TargetSpec
+
+    if get_backend().name != "numba":
+        pytest.skip("the cache is the numba kernels'")
+    from vapf_env._numba.vecenv import observe_rows_into, selection_cache
+
+    cyl = [((3.0, -1.0, 1.5), 0.3), ((3.0, 1.0, 1.5), 0.3), ((5.0, 0.0, 1.5), 0.4), ((6.5, -2.0, 1.5), 0.3)]
+    obstacles = tuple(Obstacle(center=c, radius=r, height=3.0) for c, r in cyl + cyl[:3])  # 3 duplicates: ties
+    scenario = Scenario(followers=((-0.5, -0.5, 2.0), (-0.5, 0.5, 2.0), (0.5, 0.0, 2.3)), leader=(0.0, 0.0, 2.0),
+                        target=TargetSpec(kind="line", start=(2.0, 0.0, 2.0), velocity=(0.8, 0.0, 0.0), duration=10.0),
+                        obstacles=obstacles, horizon=12.0, name="ties")
+    core = FormationCore(scenario, num_envs=8)
+    core.reset(seed=0)
+    rng = np.random.default_rng(0)
+    state = core.state
+    b, n, k = state.num_envs, state.num_followers, state.config.num_obstacle_obs
+    m = state.num_obstacles
+    assert 0 < k < m
+    rows = np.arange(b, dtype=np.int64)
+    cache = selection_cache(state)
+    changed = 0
+    for step in range(60):
+        state = core.state
+        field = state.obstacle_field()
+        _, delta, _ = clearance(state.pos, field)
+        want_sel = np.argsort(np.where(field.active[:, None, :], delta, np.inf), axis=2, kind="stable")[:, :, :k]
+        want = observe_followers_numpy(state)
+        before = cache.copy()
+        kinds = (cache, selection_cache(state), rng.integers(-2, m + 2, (b, n, k)), want_sel[:, :, ::-1].copy(),
+                 np.roll(cache, 1, axis=0))
+        for given in kinds:
+            given = np.ascontiguousarray(given, dtype=np.int64)
+            out = np.zeros((b, n, want.shape[2]), np.float32)
+            observe_rows_into(state, out, rows, given)
+            assert np.array_equal(out, want)
+            assert np.array_equal(given, want_sel)
+        if step:
+            changed += int((before != want_sel).any(axis=2).sum())
+        core.step(rng.uniform(-1.0, 1.0, (b, n, 3)) * state.config.a_max)
+    assert changed > 0  # the nearest obstacles changed along the way (the cache was stale there)
+    with pytest.raises(ValueError, match="selection cache"):
+        observe_rows_into(state, np.zeros_like(want), rows, np.zeros((b, n, k + 1), np.int64))

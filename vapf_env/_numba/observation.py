@@ -151,7 +151,7 @@ _TAKEN = 0x7FFFFFFFFFFFFFFF
 
 
 @jit_inline
-def _observe(b, field, c, out, nearest, expert, rows, lanes):
+def _observe(b, field, c, out, nearest, expert, rows, cache, lanes):
     """The follower observations of the lanes ``lanes`` (or of ``rows[lanes]`` where ``rows`` is
     not None) into ``out[..., :dim]``; where given, each follower's smallest active δ into
     ``nearest`` and ``expert`` into ``out[..., dim:]``.
@@ -164,7 +164,14 @@ def _observe(b, field, c, out, nearest, expert, rows, lanes):
     vectorises); and the K nearest are selected, not sorted: each key becomes an int64 that orders
     as numpy sorts the float (−0 as +0, every NaN as one key above +inf), and K passes each take
     the first smallest key (ties in index order, as the stable sort) with selects, where the
-    insertion sort of all M mispredicted its branches."""
+    insertion sort of all M mispredicted its branches.
+
+    ``cache`` ``(B, N, ≥ K)`` int64, or None: each follower's K nearest obstacles (in order) where
+    they were last selected, read and written. Between steps they rarely change, so the kernel
+    first tests whether the cached K are still the stable order's first K, with (key, index)
+    compared lexicographically: each below the next, and exactly K − 1 keys of all M below the
+    last. That holds only for the stable order's first K, so the selection is the same whatever
+    the cache holds (indices out of [0, M) fail the test); the K passes run where it fails."""
     b = Bodies(*b)
     pos, vel, lpos, lvel, tpos = b.pos, b.vel, b.leader_pos, b.leader_vel, b.target_pos
     radius, height = b.obstacle_radius, b.obstacle_height
@@ -262,16 +269,41 @@ def _observe(b, field, c, out, nearest, expert, rows, lanes):
                     x = ikey[j]
                     x = x ^ ((x >> 63) & _TAKEN)  # negative floats: reversed, below the positive ones
                     ikey[j] = x if key[j] == key[j] else _NAN_KEY
-                for r in range(kk):
-                    best = _TAKEN
-                    at = 0
+                ok = cache is not None and kk > 0  # the cached selection, where it still holds
+                if ok:
+                    for r in range(kk):
+                        j = cache[bi, n, r]
+                        if j < 0 or j >= nm:
+                            ok = False
+                        slot[r] = j
+                if ok:
+                    for r in range(kk - 1):
+                        u = slot[r]
+                        w = slot[r + 1]
+                        if not (ikey[u] < ikey[w] or (ikey[u] == ikey[w] and u < w)):
+                            ok = False
+                if ok:
+                    u = slot[kk - 1]
+                    xu = ikey[u]
+                    below = 0
                     for j in range(nm):
                         x = ikey[j]
-                        if x < best:
-                            best = x
-                            at = j
-                    slot[r] = at
-                    ikey[at] = _TAKEN
+                        below += 1 if (x < xu or (x == xu and j < u)) else 0
+                    ok = below == kk - 1
+                if not ok:
+                    for r in range(kk):
+                        best = _TAKEN
+                        at = 0
+                        for j in range(nm):
+                            x = ikey[j]
+                            if x < best:
+                                best = x
+                                at = j
+                        slot[r] = at
+                        ikey[at] = _TAKEN
+                    if cache is not None:
+                        for r in range(kk):
+                            cache[bi, n, r] = slot[r]
                 o = off
                 for r in range(kobs):
                     j = slot[r] if r < kk else 0
@@ -299,23 +331,25 @@ def observe_followers(b, field, c, out, lanes):
     """observation.observe_followers_numpy of the state arrays ``b`` (a Bodies) and envelopes
     ``field`` (an ObstacleField) with ``c`` (an Observe), on the lanes ``lanes``, into ``out``
     ``(B, N, dim)`` float32."""
-    _observe(b, field, c, out, None, None, None, lanes)
+    _observe(b, field, c, out, None, None, None, None, lanes)
 
 
 @jit
-def observe_followers_rows(b, field, c, out, rows, lanes):
-    """:func:`observe_followers` on the lanes ``rows[lo:lo + count]`` for ``lanes`` = (lo, count)."""
-    _observe(b, field, c, out, None, None, rows, lanes)
+def observe_followers_rows(b, field, c, out, rows, cache, lanes):
+    """:func:`observe_followers` on the lanes ``rows[lo:lo + count]`` for ``lanes`` = (lo, count),
+    with the selection ``cache`` ``(B, N, ≥ K)`` int64 of :func:`_observe`."""
+    _observe(b, field, c, out, None, None, rows, cache, lanes)
 
 
 @jit
-def observe_residual(b, field, c, expert, out, nearest, rows, lanes):
+def observe_residual(b, field, c, expert, out, nearest, rows, cache, lanes):
     """:func:`observe_followers` into ``out[..., :dim]`` ``(B, N, dim + 3)`` float32, the expert's
     action ``expert`` ``(B, N, 3)`` into ``out[..., dim:]`` (the residual observation,
     :func:`vapf_env.residual.residual_observation`), and each follower's smallest active δ into
     ``nearest`` ``(B, N)`` (inf where none is active: what :func:`vapf_env.residual.fade_weights`
-    takes the minimum of), on the lanes ``rows[lo:lo + count]`` for ``lanes`` = (lo, count)."""
-    _observe(b, field, c, out, nearest, expert, rows, lanes)
+    takes the minimum of), on the lanes ``rows[lo:lo + count]`` for ``lanes`` = (lo, count), with
+    the selection ``cache`` ``(B, N, ≥ K)`` int64 of :func:`_observe`."""
+    _observe(b, field, c, out, nearest, expert, rows, cache, lanes)
 
 
 @jit
@@ -356,20 +390,20 @@ PARALLEL[observe_followers] = observe_followers_par
 
 
 @pjit
-def observe_residual_par(b, field, c, expert, out, nearest, rows, nt):
+def observe_residual_par(b, field, c, expert, out, nearest, rows, cache, nt):
     """:func:`observe_residual` on ``nt`` chunks of ``rows`` at once."""
     for i in prange(nt):
-        observe_residual(b, field, c, expert, out, nearest, rows, chunk(i, nt, rows.shape[0]))
+        observe_residual(b, field, c, expert, out, nearest, rows, cache, chunk(i, nt, rows.shape[0]))
 
 
 PARALLEL[observe_residual] = observe_residual_par
 
 
 @pjit
-def observe_followers_rows_par(b, field, c, out, rows, nt):
+def observe_followers_rows_par(b, field, c, out, rows, cache, nt):
     """:func:`observe_followers_rows` on ``nt`` chunks of ``rows`` at once."""
     for i in prange(nt):
-        observe_followers_rows(b, field, c, out, rows, chunk(i, nt, rows.shape[0]))
+        observe_followers_rows(b, field, c, out, rows, cache, chunk(i, nt, rows.shape[0]))
 
 
 PARALLEL[observe_followers_rows] = observe_followers_rows_par

@@ -12,7 +12,7 @@ from . import jit, launch
 from .arrays import bodies
 from .observation import observe_followers_rows, observe_residual
 
-__all__ = ["compose", "observe_residual_into", "observe_rows_into"]
+__all__ = ["compose", "observe_residual_into", "observe_rows_into", "selection_cache"]
 
 
 @jit
@@ -57,15 +57,35 @@ def _observe_args(state) -> tuple:
     return bodies(state), tuple(state.obstacle_field()), (float(c.pos_scale), float(c.v_max), int(c.num_obstacle_obs))
 
 
-def observe_residual_into(state, expert: np.ndarray, out: np.ndarray, nearest: np.ndarray, rows: np.ndarray) -> None:
+def selection_cache(state) -> np.ndarray:
+    """A new selection cache for :func:`observe_residual_into` and :func:`observe_rows_into`:
+    ``(B, N, K)`` int64 (K = ``num_obstacle_obs``), holding no selection yet (−1)."""
+    c = state.config
+    return np.full((state.num_envs, state.num_followers, int(c.num_obstacle_obs)), -1, dtype=np.int64)
+
+
+def _cache(state, cache: np.ndarray) -> np.ndarray:
+    """``cache`` where it is one :func:`selection_cache` of ``state``'s shape makes, else a ValueError."""
+    want = (state.num_envs, state.num_followers, int(state.config.num_obstacle_obs))
+    if not (isinstance(cache, np.ndarray) and cache.dtype == np.int64 and cache.shape == want
+            and cache.flags.c_contiguous and cache.flags.writeable):
+        raise ValueError(f"observation selection cache: need a writeable C-contiguous int64 array of shape {want}, "
+                         f"got {type(cache).__name__} {getattr(cache, 'dtype', '')} {getattr(cache, 'shape', '')}")
+    return cache
+
+
+def observe_residual_into(state, expert: np.ndarray, out: np.ndarray, nearest: np.ndarray, rows: np.ndarray,
+                          cache: np.ndarray) -> None:
     """The residual observation of ``state``'s lanes ``rows`` (int64) into ``out`` ``(B, N, dim + 3)``
     float32 and their followers' smallest active clearances into ``nearest`` ``(B, N)``
-    (:func:`vapf_env._numba.observation.observe_residual`); ``expert`` ``(B, N, 3)`` float64."""
+    (:func:`vapf_env._numba.observation.observe_residual`); ``expert`` ``(B, N, 3)`` float64;
+    ``cache`` a :func:`selection_cache` (the observation is the same whatever it holds)."""
     launch(observe_residual, len(rows), *_observe_args(state), np.ascontiguousarray(expert, dtype=np.float64), out,
-           nearest, rows)
+           nearest, rows, _cache(state, cache))
 
 
-def observe_rows_into(state, out: np.ndarray, rows: np.ndarray) -> None:
+def observe_rows_into(state, out: np.ndarray, rows: np.ndarray, cache: np.ndarray) -> None:
     """The follower observation of ``state``'s lanes ``rows`` (int64) into ``out`` ``(B, N, dim)``
-    float32 (:func:`vapf_env._numba.observation.observe_followers_rows`)."""
-    launch(observe_followers_rows, len(rows), *_observe_args(state), out, rows)
+    float32 (:func:`vapf_env._numba.observation.observe_followers_rows`); ``cache`` a
+    :func:`selection_cache`."""
+    launch(observe_followers_rows, len(rows), *_observe_args(state), out, rows, _cache(state, cache))
