@@ -57,7 +57,11 @@ minimum so far (the metric's ``min_clear``, or 0 after a collision), and ``advan
 centres as they are where none moves (:func:`vapf_env.core.static_centres`). ``inside_any`` records
 which followers have every pair placed outside (``State.region_free``, since 0.6.8): the expert's
 ``cluster_latch`` and ``avoidance`` skip those followers' pairs, and ``collisions_min`` their pairs
-where the running minimum is below δ0·min(a, b) (their clearance bound).
+where the running minimum is below δ0·min(a, b) (their clearance bound). ``cluster_latch`` skips
+the strip's aggregates where no cluster's decision, switch or crossing test can read them (the
+agent remembers every obstacle, no shared side is horizontal, the leader has no single-obstacle
+cluster: 0.6.10), and the observation kernels take each follower's K nearest obstacles from the
+VecEnv's cache of the last step where an exact test says they are still the first K (0.6.10).
 ``tests/envs/test_kernels.py`` places points within ulps of each boundary. Per-lane helpers take
 scalars: an array view per lane, or an out-of-line call taking arrays, cost more than the lane's
 arithmetic here. A helper called once per lane or per agent that LLVM leaves out of line (one
