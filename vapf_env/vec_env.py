@@ -217,8 +217,8 @@ class VecFormationEnv(VecEnv):
         out = np.empty((b, n, self.layout.dim), dtype=np.float32) if into is None else into.reshape(b, n, -1)
         from ._numba.vecenv import observe_residual_into
 
-        observe_residual_into(state, self._expert_now, out, self._nearest_buf, self._rows(rows if into is not None else None),
-                              self._selection(state))
+        lanes = self._rows(rows if into is not None else None)
+        observe_residual_into(state, self._expert_now, out, self._nearest_buf, lanes, self._selection(state))
         self._nearest = (state, self._nearest_buf)
         return out.reshape(self.num_envs, -1)
 

@@ -156,7 +156,9 @@ def cluster_latch(p, goal, origin, field, labels_all, memory, shared, trigger, f
     entries read). The exact ρ of a remembered obstacle that :func:`_surely_outside` places outside
     the region is only needed to find the nearest remembered member (whose code is kept): it is
     computed only where that choice can matter (no member inside the region's bound, and members
-    remembering different codes), else the members' common code is taken."""
+    remembering different codes), else the members' common code is taken. The strip's aggregates
+    are skipped where nothing reads them (the agent remembers every obstacle, no shared side is
+    horizontal, the leader has no single-obstacle cluster: see the pass)."""
     center, ax, bx, active, under = field  # an ObstacleField
     delta0, width, switch = c
     na = p.shape[1]
@@ -258,7 +260,7 @@ def cluster_latch(p, goal, origin, field, labels_all, memory, shared, trigger, f
                     sh = shared[bi, j] & _CODE if use_shared else _NONE
                     if memory[bi, ai, j] == _NONE or sh == _HN or sh == _HP:
                         strips = True
-            if switch >= 0 and not strips:  # the leader: a single obstacle (no other member: members follow their label)
+            if switch >= 0 and not strips:  # the leader: a single obstacle (members follow their label)
                 for j in range(nm):
                     if labels[j] == j:
                         single = True
