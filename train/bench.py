@@ -14,11 +14,18 @@ Rows:
   M ∈ {0, 8, 32} (N = 3).
 - ``vecenv``: :class:`vapf_env.vec_env.VecFormationEnv` agent-steps/s at B ∈ {64, 1024, 4096} on
   the same scenario, plain (random actions) and residual (the composite expert, zero residual):
-  what a user trains with (observations, rewards, infos, autoreset). A residual row is paired with
-  ``core/expert`` at its B: both are rewound to the same start after calibration and time the same
-  number of steps per repeat, so that they time the same episode steps (a step's cost changes
-  along the episode; unpaired, the faster core row timed later, cheaper steps). Its peer is VMAS's
+  what a user trains with (observations, rewards, infos, autoreset). Its peer is VMAS's
   ``env.step`` (which also returns observations, rewards, dones and infos) at the same B.
+
+  Each repeat of a ``core``, ``scaling`` or ``vecenv`` row times whole episodes of the bench
+  scenario (its horizon: 600 steps; :data:`QUICK_EPISODE` with ``--quick``), each from the same
+  start state (rewound, untimed), as many as take about ``--min-time`` (at least one). A step's
+  cost changes along the episode (the formation crosses the grid of columns from about step 75
+  to 375, at about twice the cost of a step after it), so every repeat times the same steps and
+  the median filters the machine's noise, not the phases of the episode (until 0.6.10 a repeat
+  timed the next ~1 s of steps, so the median depended on where the rounds fell: 0.83x VMAS with
+  3 rounds against 1.21x with 5 on the same code). A residual row is paired with ``core/expert``
+  at its B: they time the same episode.
 - ``reset``: ``FormationCore(name, num_envs=4096).reset()`` lane-resets/s for every built-in
   scenario (every lane draws a new layout; the generators are seeded once, at setup).
 - ``env``: PettingZoo ``parallel_env("paper")`` and ``parallel_env("random")`` env-steps/s at
@@ -69,6 +76,9 @@ __all__ = ["main", "bench_scenario", "run_soak", "PPO_HPARAMS", "TARGETS"]
 PPO_HPARAMS: dict[str, Any] = dict(n_steps=64, batch_size=256, n_epochs=4, learning_rate=3e-4, gamma=0.99,
                                    gae_lambda=0.95, clip_range=0.2, ent_coef=0.0,
                                    policy_kwargs=dict(net_arch=[64, 64]))
+#: the steps of a timed episode of the core, scaling and vecenv rows with ``--quick`` (a smoke run:
+#: the full table times the bench scenario's whole episode, its horizon)
+QUICK_EPISODE = 100
 #: episode length of the mpe2 peers (close to our paper horizon of 1500 steps, so that both
 #: sides reset about as often)
 MPE_MAX_CYCLES = 1500
@@ -160,6 +170,9 @@ class Bench:
     rates: list[float] = field(default_factory=list)
     note: str = ""
     iters: int = 0
+    #: episodes timed per repeat (rows whose ``run`` has ``episode`` and ``rewind``: each repeat
+    #: times whole episodes from the start state; 0: a repeat times ``iters`` iterations on)
+    episodes: int = 0
     _run: Callable[[int], float] | None = None
 
 
@@ -179,9 +192,11 @@ def _one_thread(n: int):
     yield 1
 
 
-def _core_bench(scenario, b: int, *, expert: bool, seed: int = 0, threads: int = 1):
+def _core_bench(scenario, b: int, *, expert: bool, seed: int = 0, threads: int = 1, episode: int | None = None):
     """Core steps at batch ``b``; the kernels run on ``threads`` threads
-    (vapf_env._numba.set_num_threads) while the row is timed, and on the caller's setting otherwise."""
+    (vapf_env._numba.set_num_threads) while the row is timed, and on the caller's setting otherwise.
+    A repeat times whole episodes of ``episode`` steps (None: the scenario's horizon) from the
+    start state (:func:`run_benches`)."""
     def setup():
         from vapf_env.core import FormationCore
 
@@ -223,15 +238,18 @@ def _core_bench(scenario, b: int, *, expert: bool, seed: int = 0, threads: int =
             if expert and hasattr(pol, "reset"):
                 pol.reset()
         run.rewind = rewind
+        run.episode = episode or core.horizon_steps  # (run_benches times whole episodes)
         return run
     return setup
 
 
-def _vec_env_bench(scenario, b: int, *, residual: bool, seed: int = 0, threads: int = 1):
+def _vec_env_bench(scenario, b: int, *, residual: bool, seed: int = 0, threads: int = 1,
+                   episode: int | None = None):
     """``VecFormationEnv`` steps at batch ``b`` (agent-steps/s, B·N per step): with random actions
     (plain) or, in residual mode on the composite expert, with a zero residual (the applied action
     is the expert's, as in ``core/expert``). Autoresets included (the episodes end at the horizon).
-    The kernels run on ``threads`` threads while the row is timed (as in :func:`_core_bench`)."""
+    The kernels run on ``threads`` threads while the row is timed, and a repeat times whole
+    episodes (as in :func:`_core_bench`)."""
     def setup():
         thread_count = _thread_count()
         if threads > 1 and thread_count is None:
@@ -266,6 +284,7 @@ def _vec_env_bench(scenario, b: int, *, residual: bool, seed: int = 0, threads: 
             env.seed(seed)
             env.reset()
         run.rewind = rewind
+        run.episode = episode or env.core.horizon_steps  # (run_benches times whole episodes)
         return run
     return setup
 
@@ -448,13 +467,14 @@ def build_benches(quick: bool, reset_envs: int | None = None) -> list[Bench]:
     scale_b = 16 if quick else 1024
     scale = ((3, 8), (9, 8), (3, 0)) if quick else ((3, 8), (9, 8), (27, 8), (3, 0), (3, 32))
     vmas_b = 16 if quick else 4096
+    episode = QUICK_EPISODE if quick else None  # (None: the bench scenario's horizon)
     benches: list[Bench] = []
     scn38 = bench_scenario(3, 8)
     for expert in (False, True):
         label = "expert" if expert else "random"
         for b in core_b:
             benches.append(Bench(f"core/{label}/B={b}", f"N=3 M=8 {'composite expert' if expert else 'random actions'}",
-                                 "agent-steps/s", _core_bench(scn38, b, expert=expert), env_per_iter=b,
+                                 "agent-steps/s", _core_bench(scn38, b, expert=expert, episode=episode), env_per_iter=b,
                                  agents_per_env=3))
     threads = os.cpu_count() or 1
     if threads > 1:
@@ -464,10 +484,10 @@ def build_benches(quick: bool, reset_envs: int | None = None) -> list[Bench]:
         for b in ((min_lanes,) if quick else (1024, 4096)):
             benches.append(Bench(f"core/expert/B={b}/threads", f"N=3 M=8 composite expert, {threads} kernel threads "
                                  "(vapf_env._numba.set_num_threads)", "agent-steps/s",
-                                 _core_bench(scn38, b, expert=True, threads=threads), env_per_iter=b, agents_per_env=3))
+                                 _core_bench(scn38, b, expert=True, threads=threads, episode=episode), env_per_iter=b, agents_per_env=3))
     for n, m in scale:
         benches.append(Bench(f"scaling/expert/B={scale_b}/N={n} M={m}", f"B={scale_b}, composite expert", "agent-steps/s",
-                             _core_bench(bench_scenario(n, m), scale_b, expert=True), env_per_iter=scale_b,
+                             _core_bench(bench_scenario(n, m), scale_b, expert=True, episode=episode), env_per_iter=scale_b,
                              agents_per_env=n))
     vec_b = (16,) if quick else (64, 1024, 4096)
     for residual in (False, True):
@@ -475,13 +495,14 @@ def build_benches(quick: bool, reset_envs: int | None = None) -> list[Bench]:
         what = "residual mode on the composite expert, zero residual" if residual else "random actions"
         for b in vec_b:
             benches.append(Bench(f"vecenv/{label}/B={b}", f"VecFormationEnv N=3 M=8 (bench scenario), {what}",
-                                 "agent-steps/s", _vec_env_bench(scn38, b, residual=residual), env_per_iter=b,
+                                 "agent-steps/s", _vec_env_bench(scn38, b, residual=residual, episode=episode), env_per_iter=b,
                                  agents_per_env=3, pair=f"core/expert/B={b}" if residual else None))
     if threads > 1:  # the residual VecEnv on kernel threads (opt-in), at the largest batch
         b = 256 if quick else 4096  # (256: the smallest batch the kernels run on threads)
         benches.append(Bench(f"vecenv/residual/B={b}/threads", f"VecFormationEnv N=3 M=8 (bench scenario), residual mode "
                              f"on the composite expert, zero residual, {threads} kernel threads", "agent-steps/s",
-                             _vec_env_bench(scn38, b, residual=True, threads=threads), env_per_iter=b,
+                             _vec_env_bench(scn38, b, residual=True, threads=threads,
+                                             episode=episode), env_per_iter=b,
                              agents_per_env=3))
     from vapf_env.scenarios import scenario_names
 
@@ -514,11 +535,37 @@ def build_benches(quick: bool, reset_envs: int | None = None) -> list[Bench]:
 
 
 # ----------------------------------------------------------------------------- timing
+def _episode_of(run) -> int:
+    """The episode length [iterations] of a row's ``run`` that times whole episodes (it has
+    ``episode`` and ``rewind``), else 0."""
+    return int(getattr(run, "episode", 0) or 0) if getattr(run, "rewind", None) is not None else 0
+
+
+def _timed_episodes(run, episode: int, episodes: int) -> tuple[float, float]:
+    """(units, seconds) of ``episodes`` whole episodes of ``run``, each from the start state
+    (``run.rewind()``, untimed)."""
+    units = elapsed = 0.0
+    for _ in range(episodes):
+        run.rewind()
+        t0 = time.perf_counter()
+        units += run(episode)
+        elapsed += time.perf_counter() - t0
+    return units, elapsed
+
+
 def _calibrate(bench: Bench, min_time: float) -> None:
-    """Warm up, then pick the iteration count so that one repeat takes about ``min_time``."""
+    """Warm up, then pick the iteration count so that one repeat takes about ``min_time``. A row
+    that times whole episodes (:func:`_episode_of`) times one after the warm-up and repeats
+    as many as take about ``min_time`` (at least one)."""
     run = bench._run
     k = bench.min_iters
     run(k)  # warm-up (imports, caches, first allocations)
+    episode = _episode_of(run)
+    if episode:
+        _, dt = _timed_episodes(run, episode, 1)
+        bench.iters = episode
+        bench.episodes = max(1, int(round(min_time / max(dt, 1e-9))))
+        return
     while True:
         t0 = time.perf_counter()
         run(k)
@@ -541,12 +588,16 @@ def run_benches(benches: list[Bench], *, repeats: int, min_time: float, log=prin
             bench.note = f"error: {type(exc).__name__}: {exc}"
             bench._run = None
             traceback.print_exc(file=sys.stderr)
-        log(f"  set up {bench.key}: {bench.note or f'{bench.iters} iterations per repeat'}")
+        per = (f"{bench.episodes} episode(s) of {bench.iters} steps per repeat" if bench.episodes else
+               f"{bench.iters} iterations per repeat")
+        log(f"  set up {bench.key}: {bench.note or per}")
     by_key = {b.key: b for b in benches}
     for bench in benches:  # paired rows: the same steps from the same start (Bench.pair)
         other = by_key.get(bench.pair) if bench.pair else None
         if bench._run is None or other is None or other._run is None:
             continue
+        if bench.episodes and other.episodes and bench.iters == other.iters:
+            continue  # (both time whole episodes of the same length from their start)
         bench.iters = other.iters = min(bench.iters, other.iters)
         for b in (bench, other):
             rewind = getattr(b._run, "rewind", None)
@@ -557,6 +608,10 @@ def run_benches(benches: list[Bench], *, repeats: int, min_time: float, log=prin
             if bench._run is None:
                 continue
             try:
+                if bench.episodes:
+                    units, elapsed = _timed_episodes(bench._run, bench.iters, bench.episodes)
+                    bench.rates.append(units / elapsed)
+                    continue
                 t0 = time.perf_counter()
                 units = bench._run(bench.iters)
                 bench.rates.append(units / (time.perf_counter() - t0))
@@ -722,6 +777,8 @@ def main(argv: list[str] | None = None) -> int:
                   + f"\nPPO hyperparameters (both training rows): {PPO_HPARAMS}"
                   + "\ncore and scaling rows run the kernels on 1 thread, rows ending /threads on "
                   + f"{os.cpu_count()} (opt-in: vapf_env._numba.set_num_threads / VAPF_NUM_THREADS)"
+                  + "\ncore, scaling and vecenv rows: each repeat times whole episodes from the start state"
+                  + f" ({'/'.join(str(k) for k in sorted({b.iters for b in benches if b.episodes})) or '-'} steps)"
                   + f"\nmedian of {repeats} repeats after warm-up; spread = (max - min) / median")
         print()
         print(format_table(benches, targets, header))
