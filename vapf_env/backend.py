@@ -441,7 +441,8 @@ class NumbaBackend(Backend):
         p = _points(points)
         out = np.empty(p.shape[0], dtype=bool)
         self._geometry.inside_any(p[:, :-1], p[:, -1], self.kernel_field(field, p.shape[0]), float(delta0), out,
-                                  np.empty((p.shape[0], 0), dtype=bool), (0, p.shape[0]))
+                                  np.empty((p.shape[0], 0), dtype=bool), self._geometry.no_carry(p.shape[0]),
+                                  (0, p.shape[0]))
         return out
 
     def _labels(self, f: tuple, delta0: float, width: float) -> np.ndarray:

@@ -325,7 +325,7 @@ def test_collisions_min_kernel_equals_collisions(floor):
         for d0 in (1.5, 0.2, 1e-3):
             env = laws.obstacle_field(c, r, h, act, r_drone=rd, floor=floor)
             ins, free = np.empty(b, dtype=bool), np.empty((b, n), dtype=bool)
-            ngeometry.inside_any(p, p[:, 0], tuple(env), d0, ins, free, (0, b))
+            ngeometry.inside_any(p, p[:, 0], tuple(env), d0, ins, free, ngeometry.no_carry(b), (0, b))
             hit4, dmin4 = np.empty(b, dtype=bool), np.empty(b)
             ngeometry.collisions_min(p, c, r, h, act, rd, floor, known, dmin4, pr2, hit4, (env.a, env.b, d0, free),
                                      (0, b))
@@ -639,7 +639,7 @@ def test_region_free_flags_skip_only_what_the_pairs_would(delta0):
     lead = _on_shell(rng, field, b, 1, np.full((b, 1), 2.5 + delta0))[:, 0]
     hit, free = np.empty(b, dtype=bool), np.empty((b, n), dtype=bool)
     with np.errstate(all="ignore"):
-        ngeometry.inside_any(p, lead, tuple(field), float(delta0), hit, free, (0, b))
+        ngeometry.inside_any(p, lead, tuple(field), float(delta0), hit, free, ngeometry.no_carry(b), (0, b))
         assert np.array_equal(hit, laws.any_inside(np.concatenate([p, lead[:, None]], axis=1), field, delta0))
         assert free.any() and (~free).any() and not free[5].any() and not free[6].any() and not free[7, 1]
         # a free follower: outside every active region
@@ -663,6 +663,81 @@ def test_region_free_flags_skip_only_what_the_pairs_would(delta0):
         assert all(np.array_equal(x, y) for x, y in zip(want, got))
     with pytest.raises(ValueError, match="free must be a bool array"):
         nb.avoidance(p, v, f, field, latch, g, free=free[:, :2], **kw)
+
+
+@needs_numba
+@pytest.mark.parametrize("delta0", [1.5, 0.05])
+def test_inside_any_carried_margins_give_the_flags_of_the_pair_tests(delta0):
+    """The influence test's carried margins (geometry.inside_any's ``carry``: an agent less than its
+    margin from where it was taken is not tested again) give the flags and lane results of the pair
+    tests bit for bit, along walks that cross the regions, stop at the edge of the margin toward the
+    obstacle that bounds it (at its centre's height: ulps outside the test's threshold), jump, and
+    through steps where the obstacles "moved" (nothing carried) and lanes the core reset (new
+    obstacles, a new episode). The margins are used: many agents are certified."""
+    rng = np.random.default_rng(int(47 + delta0 * 10))
+    b, n, m = 256, 3, 6
+    field = _field(rng, b, m, floor=True, envelope="ellipsoid", inflate=0.0)
+    margin, anchor, carried = ngeometry.new_carry(b, n)
+    episode = np.zeros(b, dtype=np.int64)
+    p = rng.uniform(-14.0, 14.0, (b, n + 1, 3))
+    p[..., 2] = rng.uniform(0.0, 4.0, (b, n + 1))
+    p[3, 1] = np.nan
+    certified = edge = 0
+    seen = np.zeros(4, dtype=bool)  # a hit, a lane without one, a free follower, one not free
+    with np.errstate(all="ignore"):
+        for t in range(80):
+            use = t % 13 != 6  # (t = 6, 19, ...: the obstacles "moved": the episodes given are −1)
+            if t == 32:  # the core reset some lanes: new obstacles (at agents' positions) and episodes
+                lanes = rng.random(b) < 0.4
+                other = _field(rng, b, m, floor=True, envelope="ellipsoid", inflate=0.0)
+                at = p[np.arange(b)[:, None], rng.integers(n + 1, size=(b, m))]
+                other = other._replace(center=np.where(np.isfinite(at), at + rng.normal(size=at.shape), other.center))
+                field = laws.ObstacleField(*(np.where(lanes.reshape((b,) + (1,) * (np.ndim(x) - 1)), y, x)
+                                             for x, y in zip(field, other)))
+                episode = episode + lanes
+            kind = t % 5
+            rows = np.arange(b)[:, None]
+            d = field.center[:, None, :, :2] - p[:, :, None, :2]  # (b, n + 1, m, 2)
+            h = np.sqrt((d ** 2).sum(-1)) - (field.a * (1.0 + delta0) * (1.0 + 1e-6) + 1e-6)[:, None]
+            j = np.argmin(np.where(field.active[:, None], h, np.inf), axis=2)  # the nearest region sideways
+            if kind == 0:  # small steps
+                p = p + rng.normal(size=p.shape) * rng.choice([1e-3, 0.05, 0.3], size=(b, n + 1, 1))
+            elif kind == 1:  # toward an obstacle's centre
+                c = field.center[rows, rng.integers(m, size=(b, n + 1))]
+                p = p + (c - p) * rng.choice([0.05, 0.2, 0.5], size=(b, n + 1, 1))
+            elif kind == 2:  # up or down to the centre's height of the nearest region sideways
+                p = p.copy()
+                p[..., 2] = np.where(rng.random((b, n + 1)) < 0.8, field.center[rows, j, 2], p[..., 2])
+            elif kind == 3:  # sideways to the edge of the carried margin, toward that region
+                ok = np.isfinite(margin) & (carried == episode)[:, None]
+                u = d[rows, np.arange(n + 1), j]
+                u = u / np.linalg.norm(u, axis=-1, keepdims=True)
+                frac = rng.choice([1.0 - 1e-12, 1.0 - 1e-6, 0.9, 1.0 + 1e-9], size=(b, n + 1, 1))
+                to = p.copy()
+                to[..., :2] = anchor[..., :2] + u * margin[..., None] * frac
+                to[..., 2] = anchor[..., 2]
+                p = np.where(ok[..., None], to, p)
+                edge += int((ok & (frac[..., 0] < 1.0)).sum())
+            else:  # jumps to shells near an obstacle
+                p = np.where(rng.random((b, n + 1, 1)) < 0.3,
+                             _on_shell(rng, field, b, n + 1, (1.0 + delta0) * (1.0 + rng.choice(
+                                 [-1e-9, 0.0, 1e-9, 0.1, 1.0], size=(b, n + 1)))), p)
+            f = tuple(field)
+            want_hit, want_free = np.empty(b, dtype=bool), np.empty((b, n), dtype=bool)
+            ngeometry.inside_any(p[:, :n], p[:, n], f, float(delta0), want_hit, want_free, ngeometry.no_carry(b),
+                                 (0, b))
+            dist = np.sqrt(((p - anchor) ** 2).sum(-1))
+            certified += int((use & (carried == episode))[:, None].repeat(n + 1, 1)[dist < margin].sum())
+            hit, free = np.empty(b, dtype=bool), np.empty((b, n), dtype=bool)
+            given = episode if use else np.full(b, -1, dtype=np.int64)
+            ngeometry.inside_any(p[:, :n], p[:, n], f, float(delta0), hit, free, (margin, anchor, carried, given),
+                                 (0, b))
+            assert np.array_equal(hit, want_hit), t
+            assert np.array_equal(free, want_free), t
+            assert (carried == given).all()
+            seen |= [want_hit.any(), (~want_hit).any(), want_free.any(), (~want_free).any()]
+    assert certified > 1000 and edge > 300, (certified, edge)
+    assert seen.all()
 
 
 @pytest.mark.parametrize("limit", [6.0, 1e-3, 1e200])

@@ -204,6 +204,10 @@ class Work(NamedTuple):
     leader_far: np.ndarray  # (B,) bool
     moving: np.ndarray      # (B, N) bool the heading is defined
     d_goal: np.ndarray      # (B,) leader-target distance [m]
+    margin: np.ndarray      # (B, N + 1) [m] geometry.inside_any's carried margins, or (B, 0): none
+    anchor: np.ndarray      # (B, N + 1, 3) [m] where they were taken, or (B, 0, 3)
+    carried: np.ndarray     # (B,) int64 the episode they are of, or (0,)
+    episode: np.ndarray     # (B,) int64 the state's episode ids (−1 where the obstacles moved), or (0,)
     free: np.ndarray        # (B, N) bool the followers clear of every region (State.region_free), or (B, 0)
 
 

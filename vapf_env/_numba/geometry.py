@@ -12,8 +12,46 @@ from . import jit, jit_inline, nmax, nmin, span
 from .laws import _delta, _far_bounds, _surely_outside
 
 
+#: the margin [m] :func:`_region_margin` takes off its bound (far above its roundings: every
+#: coordinate, centre and semi-axis within 1e6 m, so each is below 1e-9 m)
+CARRY_SLACK = 2e-7
+
+
+@jit_inline
+def _region_margin(px, py, pz, center, ax, bx, active, bi, delta0):
+    """A lower bound [m] on how far the point (px, py, pz) can move (the obstacles still) and stay
+    where :func:`_surely_outside` places it outside every active envelope of lane ``bi``: the least,
+    over those envelopes, of max(√(dx² + dy²) − A, |dz| − B) with A = a·(1 + δ0)·(1 + 1e-6) + 1e-6
+    and B the same of b (a point that far out has ρ² > (1 + δ0)²(1 + 2e-6), far above the test's
+    threshold), less :data:`CARRY_SLACK`; inf where no envelope is active. −inf (nothing carried)
+    unless δ0 is in [0, 1e6], the point within 1e6 m of the origin and every envelope's centre
+    there with its semi-axes in [1e-6, 1e6] m (the inactive ones' too: their pairs' L then stay
+    below the test's bound lmax). Each term is 1-Lipschitz in the point, so the bound less the
+    distance moved from where it was taken bounds the terms there."""
+    if not (delta0 >= 0.0 and delta0 <= 1e6 and abs(px) <= 1e6 and abs(py) <= 1e6 and abs(pz) <= 1e6):
+        return -np.inf
+    s = (1.0 + delta0) * (1.0 + 1e-6)
+    g = np.inf
+    for j in range(center.shape[1]):
+        aa = ax[bi, j]
+        bb = bx[bi, j]
+        cx = center[bi, j, 0]
+        cy = center[bi, j, 1]
+        cz = center[bi, j, 2]
+        if not (aa >= 1e-6 and aa <= 1e6 and bb >= 1e-6 and bb <= 1e6 and abs(cx) <= 1e6 and abs(cy) <= 1e6
+                and abs(cz) <= 1e6):
+            return -np.inf
+        if active[bi, j]:
+            dx = px - cx
+            dy = py - cy
+            h = math.sqrt(dx * dx + dy * dy) - (aa * s + 1e-6)
+            v = abs(pz - cz) - (bb * s + 1e-6)
+            g = min(g, max(h, v))
+    return g - CARRY_SLACK
+
+
 @jit
-def inside_any(pos, lpos, field, delta0, out, free, lanes):
+def inside_any(pos, lpos, field, delta0, out, free, carry, lanes):
     """Any follower ``pos`` ``(B, N, 3)`` or the leader ``lpos`` ``(B, 3)`` inside an influence region
     (δ < δ0) of ``field`` (an ObstacleField): ``out`` ``(B,)`` bool, on the lanes ``lanes``. A pair
     that :func:`_surely_outside` places outside skips the exact test (whose result, False, it knows).
@@ -22,19 +60,53 @@ def inside_any(pos, lpos, field, delta0, out, free, lanes):
     :func:`_surely_outside` places outside (an inactive obstacle's too: its L within range), what
     the avoidance and cluster kernels would each test again for that state (``State.region_free``):
     there the exact term of every pair is a zero. A lane stops at its first agent inside (then
-    every follower's flag is False: "not known", which is always allowed)."""
+    every follower's flag is False: "not known", which is always allowed).
+
+    ``carry`` = (margin ``(B, N + 1)`` [m], anchor ``(B, N + 1, 3)`` [m], carried ``(B,)`` int64, episode
+    ``(B,)`` int64): each agent's :func:`_region_margin` at the position ``anchor`` where it was
+    taken, for the episode ``carried`` of its lane (read and written; the leader last), or a margin
+    of shape ``(B, 0)``: none (with ``free`` only). Where a lane's ``episode`` is its ``carried`` one
+    and not negative (the caller gives −1 where the obstacles moved since the margins were taken),
+    an agent less than its margin from its anchor is outside every region with every pair one
+    :func:`_surely_outside` places outside, so its pairs are not tested (the same flags, bit for
+    bit). The other agents' entries are taken anew where they were found clear (−inf elsewhere),
+    and ``carried`` is set to ``episode``."""
     center, ax, bx, active, _ = field  # an ObstacleField
     nn = pos.shape[1]
     nm = center.shape[1]
     flags = free.shape[1] == nn and nn > 0
+    margin, anchor, carried, episode = carry
+    keep = flags and margin.shape[1] == nn + 1
+    cert = np.zeros(nn + 1, dtype=np.bool_)
     lo, count = span(lanes)
     for lane in range(count):
         bi = lo + lane
         hit = False
+        lfree = True  # (the leader's every active pair placed outside)
+        ncert = 0
+        valid = keep and carried[bi] == episode[bi] and episode[bi] >= 0
+        for ai in range(nn + 1):
+            c = False
+            if valid and margin[bi, ai] > 0.0:
+                if ai < nn:
+                    px = pos[bi, ai, 0]
+                    py = pos[bi, ai, 1]
+                    pz = pos[bi, ai, 2]
+                else:
+                    px = lpos[bi, 0]
+                    py = lpos[bi, 1]
+                    pz = lpos[bi, 2]
+                ex = px - anchor[bi, ai, 0]
+                ey = py - anchor[bi, ai, 1]
+                ez = pz - anchor[bi, ai, 2]
+                c = (math.sqrt(ex * ex + ey * ey + ez * ez) < margin[bi, ai] and abs(px) <= 1e6 and abs(py) <= 1e6
+                     and abs(pz) <= 1e6)
+            cert[ai] = c
+            ncert += 1 if c else 0
         if flags:
             for ai in range(nn):
                 free[bi, ai] = True
-        for j in range(nm):
+        for j in range(nm if ncert < nn + 1 else 0):
             act = active[bi, j]
             if not act and not flags:
                 continue
@@ -47,6 +119,8 @@ def inside_any(pos, lpos, field, delta0, out, free, lanes):
             cy = center[bi, j, 1]
             cz = center[bi, j, 2]
             for ai in range(nn + 1):
+                if cert[ai]:  # (every pair of it placed outside: see carry)
+                    continue
                 if ai < nn:
                     px = pos[bi, ai, 0]
                     py = pos[bi, ai, 1]
@@ -61,6 +135,8 @@ def inside_any(pos, lpos, field, delta0, out, free, lanes):
                     continue
                 if flags and ai < nn:
                     free[bi, ai] = False
+                if ai == nn:
+                    lfree = False
                 if act and _delta(px, py, pz, cx, cy, cz, aa, bb) < delta0:
                     hit = True
                     break
@@ -70,6 +146,39 @@ def inside_any(pos, lpos, field, delta0, out, free, lanes):
             for ai in range(nn):
                 free[bi, ai] = False
         out[bi] = hit
+        if keep:
+            carried[bi] = episode[bi]
+            if episode[bi] < 0:
+                continue
+            for ai in range(nn + 1):
+                if cert[ai]:  # its margin and anchor hold
+                    continue
+                if hit or not (free[bi, ai] if ai < nn else lfree):
+                    margin[bi, ai] = -np.inf  # (its anchor unread)
+                    continue
+                if ai < nn:
+                    px = pos[bi, ai, 0]
+                    py = pos[bi, ai, 1]
+                    pz = pos[bi, ai, 2]
+                else:
+                    px = lpos[bi, 0]
+                    py = lpos[bi, 1]
+                    pz = lpos[bi, 2]
+                margin[bi, ai] = _region_margin(px, py, pz, center, ax, bx, active, bi, delta0)
+                anchor[bi, ai, 0] = px
+                anchor[bi, ai, 1] = py
+                anchor[bi, ai, 2] = pz
+
+
+def no_carry(b: int) -> tuple:
+    """:func:`inside_any`'s ``carry`` argument for none (with the types of a carry)."""
+    return np.empty((b, 0)), np.empty((b, 0, 3)), np.empty(0, dtype=np.int64), np.empty(0, dtype=np.int64)
+
+
+def new_carry(b: int, n: int) -> tuple:
+    """:func:`inside_any`'s carried margins, anchors and episodes for ``b`` lanes of ``n`` followers
+    and a leader, holding nothing yet (the carried episodes −1), without the episodes."""
+    return (np.full((b, n + 1), -np.inf), np.zeros((b, n + 1, 3)), np.full(b, -1, dtype=np.int64))
 
 
 @jit_inline

@@ -21,7 +21,7 @@ from .arrays import (Actions, Bodies, Finish, Goal, LeaderArrays, Motion, Previo
                      bodies, observe)
 from .flight import flight3
 from .formation_fit import planar_error
-from .geometry import collisions_min, inside_any
+from .geometry import collisions_min, inside_any, new_carry, no_carry
 from .integration import integrate, integrate_rows
 from .laws import leader_control
 from .metrics import metrics_update
@@ -94,7 +94,8 @@ def _measure(k, now, field, act, out, work, known, lanes):
     distance to the target, leader_far and moving; the formation error where ``k.planar``."""
     if k.planar:
         planar_error(now.pos, now.leader_pos, k.t2, k.ss, out.error, lanes)
-    inside_any(now.pos, now.leader_pos, field, k.delta0, work.inside, work.free, lanes)  # (first: its flags)
+    inside_any(now.pos, now.leader_pos, field, k.delta0, work.inside, work.free,
+               (work.margin, work.anchor, work.carried, work.episode), lanes)  # (first: its flags)
     collisions_min(now.pos, field.center, now.obstacle_radius, now.obstacle_height, field.active, k.r_drone, k.floor,
                    known, work.dmin, work.pairs, out.hit, (field.a, field.b, k.delta0, work.free), lanes)
     flight3(now.vel, act.mu, (k.mass, k.gravity, k.drag_coeff),
@@ -289,11 +290,15 @@ class StepContext:
         self._leader_work = plain(LeaderArrays(np.empty((b, 1, 3)), np.empty((b, 1, 3)), np.empty((b, 1, 3)),
                                                np.empty((b, 1, m), dtype=bool)))
         dmin = np.empty(b)
+        none = no_carry(b)
         self._work = plain(Work(
             dmin=dmin, clearance=dmin.reshape(b, 1, 1) if m else np.empty((b, n, 0)),
             pairs=np.empty((b, n * (n - 1) // 2)), inside=np.empty(b, dtype=bool), speed=np.empty((b, n)),
             speed_all=np.empty((b, n + 1)), leader_far=np.empty(b, dtype=bool), moving=np.empty((b, n), dtype=bool),
-            d_goal=np.empty(b), free=np.empty((b, 0), dtype=bool)))
+            d_goal=np.empty(b), margin=none[0], anchor=none[1], carried=none[2], episode=none[3],
+            free=np.empty((b, 0), dtype=bool)))
+        self._carry = new_carry(b, n)  # (inside_any's carried margins, from the states this context made)
+        self._moved = np.full(b, -1, dtype=np.int64)  # (the episodes given where obstacles moved: none carried)
         self._delta0 = float(g.delta0)
 
     def _advance_args(self, state, leader_field, follower_accel, leader_accel, obstacles_move, stall_timer,
@@ -428,8 +433,11 @@ class StepContext:
         mu = moved.mu
         out = self._outputs(b, n, error)
         free = np.empty((b, n), dtype=bool)  # the new state's State.region_free (a new array: the state keeps it)
+        # the influence test's carried margins: for a lane's episode, while no obstacle moves
+        # (geometry.inside_any; the episode ids tell a lane the core reset)
+        carry = self._carry + (new.episode_id if new.obstacle_center is prev.obstacle_center else self._moved,)
         args = (self._finish, bodies(new), (prev.pos, prev.leader_pos, prev.target_pos), tuple(new.obstacle_field()),
-                (mu,), (goal_pos, goal_time), self._acc(acc), out, self._work[:-1] + (free,))
+                (mu,), (goal_pos, goal_time), self._acc(acc), out, self._work[:-5] + carry + (free,))
         if b < PARALLEL_MIN_LANES:  # launch's one-thread case, without its call
             finish(*args, (0, b))
         else:
