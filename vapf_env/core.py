@@ -240,10 +240,14 @@ class FormationCore:
         idx = np.nonzero(mask)[0]
         if len(idx) == 0:
             return self.state
+        before = self.state
         # a fixed scenario's full reset writes the same start arrays every time (but the episode ids)
         remembered = (self._start_memo is not None and self._target_memo is not None and len(idx) == self.num_envs
                       and self.source.fixed is not None)
         self._write_lanes(idx, None if remembered else self._layouts(idx))
+        lanes_reset = getattr(self._ctx, "lanes_reset", None)  # (the numba step context's carried margins)
+        if lanes_reset is not None:
+            lanes_reset(before, self.state)
         self.metrics.reset(mask)
         self._fe_state.clear()
         self.error = self.error.copy()

@@ -659,3 +659,46 @@ def test_region_free_is_recorded_by_the_step_and_changes_no_action():
     ref.reset(seed=4)
     ref.step(np.zeros((2, ref.num_followers, 3)))
     assert ref.state.region_free(d0) is None
+
+
+@pytest.mark.skipif("numba" not in vapf_env.backend.available_backends(), reason="numba not installed")
+def test_carried_margins_follow_the_obstacles_and_episodes_the_state_has():
+    """The numba step context carries its influence test's margins (geometry.inside_any) only for a
+    lane's episode and while its obstacles are the arrays they were taken on: through obstacles
+    replaced in a State (the episode ids unchanged), moved onto the followers, enlarged, a partial
+    and a full reset, every step's State.region_free equals the pair tests' flags of that state,
+    the margins are used (agents certified by them), and the lanes a partial reset left keep theirs."""
+    from vapf_env._numba import geometry as ngeometry
+    from vapf_env.agents import CompositeVAPF
+
+    b = 32
+    core = FormationCore("forest", num_envs=b, backend="numba")
+    core.reset(seed=2)
+    d0 = core.config.gains.delta0
+    pol = CompositeVAPF()
+    a_max = core.config.a_max
+    carried = 0
+    for t in range(260):
+        if t == 90:  # the same episodes, obstacles moved onto followers (the fields rebuilt by replace)
+            s = core.state
+            center = s.obstacle_center.copy()
+            k = min(s.num_followers, s.num_obstacles)
+            center[:, :k] = s.pos[:, :k]
+            core.state = s.replace(obstacle_center=center)
+        elif t == 130:  # larger cylinders, the same episodes
+            core.state = core.state.replace(obstacle_radius=core.state.obstacle_radius * 3.0)
+        elif t == 170:
+            core.reset(mask=np.arange(b) % 3 == 1)
+        elif t == 215:
+            core.reset(seed=9)
+        core.step(pol(core.state) * a_max)
+        s = core.state
+        free, hit = np.empty((b, s.num_followers), dtype=bool), np.empty(b, dtype=bool)
+        ngeometry.inside_any(s.pos, s.leader_pos, tuple(s.obstacle_field()), float(d0), hit, free,
+                             ngeometry.no_carry(b), (0, b))
+        assert np.array_equal(s.region_free(d0), free), t
+        margin, _, of = core._ctx._carry
+        carried += int(((of == s.episode_id)[:, None] & np.isfinite(margin)).sum())
+        if t == 170:  # the lanes not reset kept theirs (StepContext.lanes_reset)
+            assert (of == s.episode_id)[np.arange(b) % 3 != 1].all()
+    assert carried > 1000, carried

@@ -298,7 +298,8 @@ class StepContext:
             d_goal=np.empty(b), margin=none[0], anchor=none[1], carried=none[2], episode=none[3],
             free=np.empty((b, 0), dtype=bool)))
         self._carry = new_carry(b, n)  # (inside_any's carried margins, from the states this context made)
-        self._moved = np.full(b, -1, dtype=np.int64)  # (the episodes given where obstacles moved: none carried)
+        self._carry_key = None  # the obstacle arrays of the state they were last taken on (_obstacles)
+        self._moved = np.full(b, -1, dtype=np.int64)  # (the episodes given where the obstacles changed: none carried)
         self._delta0 = float(g.delta0)
 
     def _advance_args(self, state, leader_field, follower_accel, leader_accel, obstacles_move, stall_timer,
@@ -433,9 +434,13 @@ class StepContext:
         mu = moved.mu
         out = self._outputs(b, n, error)
         free = np.empty((b, n), dtype=bool)  # the new state's State.region_free (a new array: the state keeps it)
-        # the influence test's carried margins: for a lane's episode, while no obstacle moves
-        # (geometry.inside_any; the episode ids tell a lane the core reset)
-        carry = self._carry + (new.episode_id if new.obstacle_center is prev.obstacle_center else self._moved,)
+        # the influence test's carried margins (geometry.inside_any): for a lane's episode, while its
+        # obstacles are the arrays they were taken on (a moving centre is a new array every step;
+        # the episode ids tell a lane the core reset: lanes_reset)
+        key = _obstacles(new)
+        same = self._carry_key is not None and all(map(operator.is_, key, self._carry_key))
+        carry = self._carry + (new.episode_id if same else self._moved,)
+        self._carry_key = key
         args = (self._finish, bodies(new), (prev.pos, prev.leader_pos, prev.target_pos), tuple(new.obstacle_field()),
                 (mu,), (goal_pos, goal_time), self._acc(acc), out, self._work[:-5] + carry + (free,))
         if b < PARALLEL_MIN_LANES:  # launch's one-thread case, without its call
@@ -444,6 +449,13 @@ class StepContext:
             launch(finish, b, *args)
         new.remember_region_free(self._delta0, free)
         return _result(out, mu, moved.leader_mu)
+
+    def lanes_reset(self, before, after) -> None:
+        """The core reset some lanes of ``before`` into ``after`` (a new episode id each; the other
+        lanes' obstacles are ``before``'s): the margins :meth:`finish` carried for ``before``'s
+        obstacles hold for ``after``'s other lanes."""
+        if self._carry_key is not None and all(map(operator.is_, _obstacles(before), self._carry_key)):
+            self._carry_key = _obstacles(after)
 
     def step_observe(self, state, leader_field, follower_accel, leader_accel, obstacles_move, escape, acc, goal_pos,
                      goal_time, error=None):
@@ -571,6 +583,11 @@ class StepContext:
         # the same plan from the new State (its output error the next step's input)
         self._replay = (new,) + r[1:7] + (out[0] if r[7] is not None else None,) + r[8:]
         return new, res, obs
+
+
+def _obstacles(state) -> tuple:
+    """The obstacle arrays of ``state`` that its envelopes come from (the carried margins' key)."""
+    return state.obstacle_center, state.obstacle_radius, state.obstacle_height, state.obstacle_active
 
 
 def _advanced(after: tuple, latch) -> Advanced:
