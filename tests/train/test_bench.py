@@ -62,31 +62,35 @@ def test_the_mpe2_peer_takes_the_newest_simple_spread_and_names_its_version(monk
         bench.simple_spread()
 
 
+def _counted_row(log: dict, name: str, cost: float, episode: int | None = None):
+    """A row's setup whose ``run(k)`` sleeps ``cost`` s an iteration and logs (its start step, k) in
+    ``log[name]``; with a ``rewind`` (to step 0) and, where given, an ``episode`` length."""
+    import time
+
+    def make():
+        state = {"step": 0}
+
+        def run(k):
+            log[name].append((state["step"], k))
+            state["step"] += k
+            time.sleep(cost * k)
+            return float(k)
+
+        def rewind():
+            state["step"] = 0
+        run.rewind = rewind
+        if episode is not None:
+            run.episode = episode
+        return run
+    return make
+
+
 def test_paired_rows_time_the_same_steps_from_the_same_start():
     """A row with ``pair`` and its partner run the same iteration count per repeat, both rewound to
     their start after calibration: the steps they time are the same ones (counted here)."""
     log = {"a": [], "b": []}
-
-    def setup(name, cost):
-        def make():
-            state = {"step": 0}
-
-            def run(k):
-                log[name].append((state["step"], k))
-                state["step"] += k
-                time.sleep(cost * k)
-                return float(k)
-
-            def rewind():
-                state["step"] = 0
-            run.rewind = rewind
-            return run
-        return make
-
-    import time
-
-    fast = bench.Bench("a", "", "units/s", setup("a", 1e-5))
-    slow = bench.Bench("b", "", "units/s", setup("b", 4e-5), pair="a")
+    fast = bench.Bench("a", "", "units/s", _counted_row(log, "a", 1e-5))
+    slow = bench.Bench("b", "", "units/s", _counted_row(log, "b", 4e-5), pair="a")
     bench.run_benches([fast, slow], repeats=3, min_time=0.02, log=lambda *_: None)
     assert fast.iters == slow.iters > 0
     timed_a, timed_b = log["a"][-3:], log["b"][-3:]
@@ -97,29 +101,9 @@ def test_episode_rows_time_whole_episodes_from_the_start_in_every_repeat():
     """A row whose ``run`` has ``episode`` and ``rewind`` times whole episodes, each from the start
     state, in every repeat (as many as take about min_time): every repeat times the same steps,
     whatever the number of repeats. Its pair (same episode) is not cut to a common count."""
-    import time
-
     log = {"a": [], "b": [], "c": []}
-
-    def setup(name, cost, episode):
-        def make():
-            state = {"step": 0}
-
-            def run(k):
-                log[name].append((state["step"], k))
-                state["step"] += k
-                time.sleep(cost * k)
-                return float(k)
-
-            def rewind():
-                state["step"] = 0
-            run.rewind = rewind
-            run.episode = episode
-            return run
-        return make
-
-    a = bench.Bench("a", "", "units/s", setup("a", 1e-4, 40))
-    b = bench.Bench("b", "", "units/s", setup("b", 4e-4, 40), pair="a")
+    a = bench.Bench("a", "", "units/s", _counted_row(log, "a", 1e-4, 40))
+    b = bench.Bench("b", "", "units/s", _counted_row(log, "b", 4e-4, 40), pair="a")
     bench.run_benches([a, b], repeats=4, min_time=0.035, log=lambda *_: None)
     assert a.iters == b.iters == 40
     assert a.episodes >= 5 and 1 <= b.episodes < a.episodes  # ~0.035 s of episodes per repeat each
@@ -128,7 +112,7 @@ def test_episode_rows_time_whole_episodes_from_the_start_in_every_repeat():
         assert timed == [(0, 40)] * (4 * row.episodes)  # whole episodes, each from the start
         assert len(row.rates) == 4 and all(r > 0 for r in row.rates)
     # a row without ``episode`` still times the next iterations on
-    c = bench.Bench("c", "", "units/s", setup("c", 1e-4, 0))
+    c = bench.Bench("c", "", "units/s", _counted_row(log, "c", 1e-4, 0))
     bench.run_benches([c], repeats=3, min_time=0.01, log=lambda *_: None)
     assert c.episodes == 0 and [s for s, _ in log["c"][-3:]] == sorted({s for s, _ in log["c"][-3:]})
     assert log["c"][-1][0] > log["c"][-3][0]
