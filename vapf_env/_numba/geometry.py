@@ -70,7 +70,8 @@ def inside_any(pos, lpos, field, delta0, out, free, carry, lanes):
     an agent less than its margin from its anchor is outside every region with every pair one
     :func:`_surely_outside` places outside, so its pairs are not tested (the same flags, bit for
     bit). The other agents' entries are taken anew where they were found clear (−inf elsewhere),
-    and ``carried`` is set to ``episode``."""
+    and ``carried`` is set to ``episode``. (An agent's position is read in place three times: an
+    inlined helper returning it made this kernel ~20 % slower with the margins, measured.)"""
     center, ax, bx, active, _ = field  # an ObstacleField
     nn = pos.shape[1]
     nm = center.shape[1]
