@@ -18,10 +18,10 @@ Rows:
   ``env.step`` (which also returns observations, rewards, dones and infos) at the same B.
 
   Each repeat of a ``core``, ``scaling`` or ``vecenv`` row times whole episodes of the bench
-  scenario (its horizon: 600 steps; :data:`QUICK_EPISODE` with ``--quick``), each from the same
+  scenario (its horizon: 1500 steps; :data:`QUICK_EPISODE` with ``--quick``), each from the same
   start state (rewound, untimed), as many as take about ``--min-time`` (at least one). A step's
-  cost changes along the episode (the formation crosses the grid of columns from about step 75
-  to 375, at about twice the cost of a step after it), so every repeat times the same steps and
+  cost changes along the episode (the formation crosses the grid of columns from about step 90
+  to 350, at about twice the cost of a step after it), so every repeat times the same steps and
   the median filters the machine's noise, not the phases of the episode (until 0.6.10 a repeat
   timed the next ~1 s of steps, so the median depended on where the rounds fell: 0.83x VMAS with
   3 rounds against 1.21x with 5 on the same code). A residual row is paired with ``core/expert``
