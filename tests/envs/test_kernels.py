@@ -910,7 +910,8 @@ def _same_bits(x, y) -> bool:
 def test_observation_kernels_equal_numpy_bit_for_bit(scenario, k, backend):
     """The observations equal observe_followers_numpy / observe_leader_numpy bit for bit (the same
     divisions and roots; the K nearest obstacles selected in the stable sort's order), through
-    exact δ ties between obstacles, ±0 offsets between followers, NaN positions and resets."""
+    exact δ ties between obstacles, ±0 offsets between followers, NaN positions, an infinite
+    distance between followers and resets."""
     from vapf_env.core import FormationCore
 
     core = FormationCore(scenario, num_envs=16, num_obstacle_obs=k)
@@ -929,6 +930,10 @@ def test_observation_kernels_equal_numpy_bit_for_bit(scenario, k, backend):
         if step == 10:  # a NaN follower (its neighbours' distances are NaN: sorted after itself)
             p = state.pos.copy()
             p[1, 0, 0] = np.nan
+            state = state.replace(pos=p)
+        if step == 20:  # followers 0 and 1 an infinite distance apart (it ties with each one's own inf)
+            p = state.pos.copy()
+            p[2, 0, 0], p[2, 1, 0] = 1e308, -1e308
             state = state.replace(pos=p)
         assert _same_bits(backend.observe_followers(state), observation.observe_followers_numpy(state))
         assert _same_bits(backend.observe_leader(state), observation.observe_leader_numpy(state))

@@ -378,7 +378,7 @@ def test_the_observation_selection_cache_never_changes_the_observation():
     whether they still hold (vapf_env._numba.observation._observe): whatever the cache holds (no
     selection, indices out of range, repeats, a stale or reordered selection), the observation is
     the numpy reference's bit for bit, and the cache then holds the stable order's first K of each
-    follower (ties between duplicated obstacles in index order)."""
+    follower (ties between duplicated obstacles in index order, NaN clearances last)."""
     from vapf_env.backend import get_backend
     from vapf_env.laws import clearance
     from vapf_env.observation import observe_followers_numpy
@@ -405,6 +405,13 @@ def test_the_observation_selection_cache_never_changes_the_observation():
     changed = 0
     for step in range(60):
         state = core.state
+        if step in (20, 21, 30):  # NaN clearances (either sign): a follower's (all NaN), an obstacle's (sorted last)
+            p, c = state.pos.copy(), state.obstacle_center.copy()
+            if step == 30:
+                c[3, 1, 0] = -np.nan
+            else:
+                p[2, 1, 1] = np.nan if step == 20 else -np.nan
+            state = state.replace(pos=p, obstacle_center=c)
         field = state.obstacle_field()
         _, delta, _ = clearance(state.pos, field)
         want_sel = np.argsort(np.where(field.active[:, None, :], delta, np.inf), axis=2, kind="stable")[:, :, :k]
@@ -416,7 +423,7 @@ def test_the_observation_selection_cache_never_changes_the_observation():
             given = np.ascontiguousarray(given, dtype=np.int64)
             out = np.zeros((b, n, want.shape[2]), np.float32)
             observe_rows_into(state, out, rows, given)
-            assert np.array_equal(out, want)
+            assert np.array_equal(out.view(np.int32), want.view(np.int32))
             assert np.array_equal(given, want_sel)
         if step:
             changed += int((before != want_sel).any(axis=2).sum())

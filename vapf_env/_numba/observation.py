@@ -6,6 +6,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from llvmlite import ir
+from numba import types as nbtypes
+from numba.extending import intrinsic
 
 from . import CLEARANCE_FLOOR, PARALLEL, chunk, jit, jit_inline, pjit, prange, span
 from .arrays import Bodies
@@ -144,10 +147,46 @@ def _nearest_delta(me, field, bi):
     return nearest
 
 
+@intrinsic
+def _float_bits(typingctx, x):
+    """The bits of a float64 as an int64 (a bitcast)."""
+    sig = nbtypes.int64(nbtypes.float64)
+
+    def codegen(context, builder, signature, args):
+        return builder.bitcast(args[0], ir.IntType(64))
+
+    return sig, codegen
+
+
 #: the sort key of a NaN in :func:`_observe`'s obstacle selection: above every other float's (numpy sorts NaN last)
 _NAN_KEY = 0x7FF8000000000000
 #: a key above every float's, for an obstacle already selected
 _TAKEN = 0x7FFFFFFFFFFFFFFF
+#: an index type numba indexes without the negative-index wraparound
+U = np.uint64
+
+
+@jit
+def _select(key, nm, kk, slot, ikey):
+    """The stable order's first ``kk`` of ``key[:nm]`` into ``slot``: each key becomes an int64
+    that orders as numpy sorts the float (−0 as +0, every NaN as one key above +inf) in ``ikey``,
+    and ``kk`` passes each take the first smallest key (ties in index order) with selects. Out of
+    line: it runs only where the cached selection no longer holds."""
+    for j in range(nm):
+        kj = key[j]
+        x = _float_bits(kj + 0.0)  # -0.0 -> +0.0 (they compare equal)
+        x = x ^ ((x >> 63) & _TAKEN)  # negative floats: reversed, below the positive ones
+        ikey[j] = x if kj == kj else _NAN_KEY
+    for r in range(kk):
+        best = _TAKEN
+        at = 0
+        for j in range(nm):
+            x = ikey[j]
+            if x < best:
+                best = x
+                at = j
+        slot[r] = at
+        ikey[at] = _TAKEN
 
 
 @jit_inline
@@ -161,17 +200,19 @@ def _observe(b, field, c, out, nearest, expert, rows, cache, lanes):
     tuples once; what a lane's followers share is computed once per lane (its obstacles as
     contiguous rows with a², b², r / s and h / s, the target's offset, the distances between
     followers: |a − b| is |b − a| bit for bit); δ to all obstacles is one branch-free loop (it
-    vectorises); and the K nearest are selected, not sorted: each key becomes an int64 that orders
-    as numpy sorts the float (−0 as +0, every NaN as one key above +inf), and K passes each take
-    the first smallest key (ties in index order, as the stable sort) with selects, where the
-    insertion sort of all M mispredicted its branches.
+    vectorises); every index is unsigned (``U``: numba then emits no negative-index wraparound,
+    which cost a compare and a select per access); with N = 3 and finite distances the two
+    neighbours are ordered by one compare; and the K nearest are selected, not sorted
+    (:func:`_select`).
 
     ``cache`` ``(B, N, ≥ K)`` int64, or None: each follower's K nearest obstacles (in order) where
     they were last selected, read and written. Between steps they rarely change, so the kernel
     first tests whether the cached K are still the stable order's first K, with (key, index)
     compared lexicographically: each below the next, and exactly K − 1 keys of all M below the
-    last. That holds only for the stable order's first K, so the selection is the same whatever
-    the cache holds (indices out of [0, M) fail the test); the K passes run where it fails."""
+    last. The floats are compared as they are: −0 equals +0 as in the sort, and a NaN key (sorted
+    last) is below none and compares below nothing, so a cached NaN fails the test. That holds
+    only for the stable order's first K, so the selection is the same whatever the cache holds
+    (indices out of [0, M) fail the test); :func:`_select` runs where it fails."""
     b = Bodies(*b)
     pos, vel, lpos, lvel, tpos = b.pos, b.vel, b.leader_pos, b.leader_vel, b.target_pos
     radius, height = b.obstacle_radius, b.obstacle_height
@@ -181,6 +222,8 @@ def _observe(b, field, c, out, nearest, expert, rows, cache, lanes):
     nn = pos.shape[1]
     dim = 12 + 6 * (nn - 1) + 7 * kobs
     off = 12 + 6 * (nn - 1)
+    width = out.shape[2]
+    flat = out.reshape(-1)
     nm = center.shape[1]
     mm = max(nm, 1)
     cx, cy, cz = np.empty(mm), np.empty(mm), np.empty(mm)
@@ -189,15 +232,14 @@ def _observe(b, field, c, out, nearest, expert, rows, cache, lanes):
     dl = np.empty(mm)
     key = np.empty(max(nm, nn))
     idx = np.empty(max(nm, nn), dtype=np.int64)
-    bits = np.empty(mm)
-    ikey = bits.view(np.int64)
+    ikey = np.empty(mm, dtype=np.int64)
     slot = np.empty(kobs + 1, dtype=np.int64)
     dist = np.empty((nn, nn))
     rel = np.empty((nn, nn, 6))  # the followers' offsets (Δp / s, Δv / vs), row n seen from n
     kk = min(kobs, nm)
     lo, count = span(lanes)
     for lane in range(count):
-        bi = lo + lane if rows is None else rows[lo + lane]
+        bi = U(lo + lane if rows is None else rows[lo + lane])
         for j in range(nm):
             cx[j] = center[bi, j, 0]
             cy[j] = center[bi, j, 1]
@@ -210,6 +252,7 @@ def _observe(b, field, c, out, nearest, expert, rows, cache, lanes):
         t0 = (tpos[bi, 0] - lpos[bi, 0]) / s
         t1 = (tpos[bi, 1] - lpos[bi, 1]) / s
         t2 = (tpos[bi, 2] - lpos[bi, 2]) / s
+        finite = True
         for n in range(nn):
             dist[n, n] = np.inf  # itself: sorted last, dropped
             for k in range(n + 1, nn):
@@ -219,6 +262,7 @@ def _observe(b, field, c, out, nearest, expert, rows, cache, lanes):
                 d = math.sqrt(dx * dx + dy * dy + dz * dz)
                 dist[n, k] = d
                 dist[k, n] = d
+                finite &= d < np.inf
                 for q in range(3):
                     x = (pos[bi, k, q] - pos[bi, n, q]) / s
                     rel[n, k, q] = x
@@ -228,28 +272,39 @@ def _observe(b, field, c, out, nearest, expert, rows, cache, lanes):
                     rel[n, k, 3 + q] = w
                     rel[k, n, 3 + q] = -w if w != 0.0 and w == w else (vel[bi, n, q] - vel[bi, k, q]) / vs
         for n in range(nn):
+            row = (bi * nn + n) * width  # out[bi, n, 0] in ``flat``
             px, py, pz = pos[bi, n, 0], pos[bi, n, 1], pos[bi, n, 2]
             for k in range(3):
-                out[bi, n, k] = vel[bi, n, k] / vm
-                out[bi, n, 3 + k] = (pos[bi, n, k] - lpos[bi, k]) / s
-                out[bi, n, 6 + k] = (vel[bi, n, k] - lvel[bi, k]) / vs
-            out[bi, n, 9] = t0
-            out[bi, n, 10] = t1
-            out[bi, n, 11] = t2
-            for k in range(nn):
-                key[k] = dist[n, k]
-            _stable_argsort(key, idx, nn)
-            o = 12
-            for r in range(nn - 1):
-                k = idx[r]
-                if k == n:  # itself before a neighbour: only where a distance is NaN
-                    for q in range(3):
-                        out[bi, n, o + q] = (pos[bi, n, q] - pos[bi, n, q]) / s
-                        out[bi, n, o + 3 + q] = (vel[bi, n, q] - vel[bi, n, q]) / vs
-                else:
-                    for q in range(6):
-                        out[bi, n, o + q] = rel[n, k, q]
-                o += 6
+                flat[U(row + k)] = vel[bi, n, k] / vm
+                flat[U(row + 3 + k)] = (pos[bi, n, k] - lpos[bi, k]) / s
+                flat[U(row + 6 + k)] = (vel[bi, n, k] - lvel[bi, k]) / vs
+            flat[U(row + 9)] = t0
+            flat[U(row + 10)] = t1
+            flat[U(row + 11)] = t2
+            if nn == 3 and finite:  # itself last; the other two by distance, ties in index order
+                k1 = 1 if n == 0 else 0
+                k2 = 1 if n == 2 else 2
+                if dist[n, k2] < dist[n, k1]:
+                    k1, k2 = k2, k1
+                for q in range(6):
+                    flat[U(row + 12 + q)] = rel[n, k1, q]
+                for q in range(6):
+                    flat[U(row + 18 + q)] = rel[n, k2, q]
+            else:
+                for k in range(nn):
+                    key[k] = dist[n, k]
+                _stable_argsort(key, idx, nn)
+                o = row + 12
+                for r in range(nn - 1):
+                    k = idx[r]
+                    if k == n:  # itself before a neighbour: only where a distance is NaN
+                        for q in range(3):
+                            flat[U(o + q)] = (pos[bi, n, q] - pos[bi, n, q]) / s
+                            flat[U(o + 3 + q)] = (vel[bi, n, q] - vel[bi, n, q]) / vs
+                    else:
+                        for q in range(6):
+                            flat[U(o + q)] = rel[n, k, q]
+                    o += 6
             for j in range(nm):  # laws.clearance's δ, nmax(ρ − 1, floor)
                 ex = px - cx[j]
                 ey = py - cy[j]
@@ -258,17 +313,10 @@ def _observe(b, field, c, out, nearest, expert, rows, cache, lanes):
                 dl[j] = d if (d != d or d >= CLEARANCE_FLOOR) else CLEARANCE_FLOOR
             near = np.inf
             for j in range(nm):
-                d = dl[j]
-                key[j] = d if on[j] else np.inf
-                if on[j] and d < near:
-                    near = d
+                kj = dl[j] if on[j] else np.inf
+                key[j] = kj
+                near = kj if kj < near else near
             if kobs > 0:
-                for j in range(nm):
-                    bits[j] = key[j] + 0.0  # -0.0 -> +0.0 (they compare equal)
-                for j in range(nm):
-                    x = ikey[j]
-                    x = x ^ ((x >> 63) & _TAKEN)  # negative floats: reversed, below the positive ones
-                    ikey[j] = x if key[j] == key[j] else _NAN_KEY
                 ok = cache is not None and kk > 0  # the cached selection, where it still holds
                 if ok:
                     for r in range(kk):
@@ -278,52 +326,44 @@ def _observe(b, field, c, out, nearest, expert, rows, cache, lanes):
                         slot[r] = j
                 if ok:
                     for r in range(kk - 1):
-                        u = slot[r]
-                        w = slot[r + 1]
-                        if not (ikey[u] < ikey[w] or (ikey[u] == ikey[w] and u < w)):
-                            ok = False
+                        u = U(slot[r])
+                        w = U(slot[r + 1])
+                        ku = key[u]
+                        kw = key[w]
+                        ok &= (ku < kw) | ((ku == kw) & (u < w))
                 if ok:
                     u = slot[kk - 1]
-                    xu = ikey[u]
+                    xu = key[U(u)]
                     below = 0
                     for j in range(nm):
-                        x = ikey[j]
-                        below += 1 if (x < xu or (x == xu and j < u)) else 0
+                        x = key[j]
+                        below += 1 if ((x < xu) | ((x == xu) & (j < u))) else 0
                     ok = below == kk - 1
                 if not ok:
-                    for r in range(kk):
-                        best = _TAKEN
-                        at = 0
-                        for j in range(nm):
-                            x = ikey[j]
-                            if x < best:
-                                best = x
-                                at = j
-                        slot[r] = at
-                        ikey[at] = _TAKEN
+                    _select(key, nm, kk, slot, ikey)
                     if cache is not None:
                         for r in range(kk):
                             cache[bi, n, r] = slot[r]
-                o = off
+                o = row + off
                 for r in range(kobs):
-                    j = slot[r] if r < kk else 0
-                    if r < kk and on[j]:
-                        out[bi, n, o] = (cx[j] - px) / s
-                        out[bi, n, o + 1] = (cy[j] - py) / s
-                        out[bi, n, o + 2] = (cz[j] - pz) / s
-                        out[bi, n, o + 3] = rs[j]
-                        out[bi, n, o + 4] = hs[j]
-                        out[bi, n, o + 5] = dl[j]
-                        out[bi, n, o + 6] = 1.0
+                    if r < kk and on[U(slot[r])]:
+                        j = U(slot[r])
+                        flat[U(o)] = (cx[j] - px) / s
+                        flat[U(o + 1)] = (cy[j] - py) / s
+                        flat[U(o + 2)] = (cz[j] - pz) / s
+                        flat[U(o + 3)] = rs[j]
+                        flat[U(o + 4)] = hs[j]
+                        flat[U(o + 5)] = dl[j]
+                        flat[U(o + 6)] = 1.0
                     else:
                         for q in range(7):
-                            out[bi, n, o + q] = 0.0
+                            flat[U(o + q)] = 0.0
                     o += 7
             if nearest is not None:
                 nearest[bi, n] = near
             if expert is not None:
                 for k in range(3):
-                    out[bi, n, dim + k] = expert[bi, n, k]
+                    flat[U(row + dim + k)] = expert[bi, n, k]
 
 
 @jit
