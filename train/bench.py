@@ -196,7 +196,7 @@ def _core_bench(scenario, b: int, *, expert: bool, seed: int = 0, threads: int =
     """Core steps at batch ``b``; the kernels run on ``threads`` threads
     (vapf_env._numba.set_num_threads) while the row is timed, and on the caller's setting otherwise.
     A repeat times whole episodes of ``episode`` steps (None: the scenario's horizon) from the
-    start state (:func:`run_benches`)."""
+    start state (:func:`run_benches`). ``run.state()``: the state it steps."""
     def setup():
         from vapf_env.core import FormationCore
 
@@ -238,6 +238,7 @@ def _core_bench(scenario, b: int, *, expert: bool, seed: int = 0, threads: int =
             if expert and hasattr(pol, "reset"):
                 pol.reset()
         run.rewind = rewind
+        run.state = lambda: core.state
         run.episode = episode or core.horizon_steps  # (run_benches times whole episodes)
         return run
     return setup
@@ -247,9 +248,14 @@ def _vec_env_bench(scenario, b: int, *, residual: bool, seed: int = 0, threads: 
                    episode: int | None = None):
     """``VecFormationEnv`` steps at batch ``b`` (agent-steps/s, B·N per step): with random actions
     (plain) or, in residual mode on the composite expert, with a zero residual (the applied action
-    is the expert's, as in ``core/expert``). Autoresets included (the episodes end at the horizon).
-    The kernels run on ``threads`` threads while the row is timed, and a repeat times whole
-    episodes (as in :func:`_core_bench`)."""
+    is the expert's, as in ``core/expert``). Autoresets included: the episodes end at the horizon
+    or a collision (``terminate_on_success=False``), so that the residual row steps the same
+    trajectories as its ``core/expert`` row (tested) and their ratio is the adapter's cost. With
+    success ending the episode, the lanes of the bench episode succeed at about step 1250 and
+    restart the approach and the grid, whose steps cost about twice the holding steps the core row
+    times there (docs/performance.md). The kernels run on ``threads`` threads while the row is
+    timed, and a repeat times whole episodes (as in :func:`_core_bench`). ``run.state()``: the
+    state it steps."""
     def setup():
         thread_count = _thread_count()
         if threads > 1 and thread_count is None:
@@ -265,7 +271,7 @@ def _vec_env_bench(scenario, b: int, *, residual: bool, seed: int = 0, threads: 
             if cls is None:
                 raise NotAvailable(why)
             expert = cls()
-        env = VecFormationEnv(num_envs=b, scenario=scenario, seed=seed, expert=expert)
+        env = VecFormationEnv(num_envs=b, scenario=scenario, seed=seed, expert=expert, terminate_on_success=False)
         env.reset()
         rng = np.random.default_rng(seed)
         pool = ([np.zeros((env.num_envs, 3), np.float32)] if residual else
@@ -284,6 +290,7 @@ def _vec_env_bench(scenario, b: int, *, residual: bool, seed: int = 0, threads: 
             env.seed(seed)
             env.reset()
         run.rewind = rewind
+        run.state = lambda: env.core.state
         run.episode = episode or env.core.horizon_steps  # (run_benches times whole episodes)
         return run
     return setup

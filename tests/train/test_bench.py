@@ -116,3 +116,27 @@ def test_episode_rows_time_whole_episodes_from_the_start_in_every_repeat():
     bench.run_benches([c], repeats=3, min_time=0.01, log=lambda *_: None)
     assert c.episodes == 0 and [s for s, _ in log["c"][-3:]] == sorted({s for s, _ in log["c"][-3:]})
     assert log["c"][-1][0] > log["c"][-3][0]
+
+
+def test_the_residual_vecenv_row_steps_the_trajectories_of_its_core_row():
+    """The paired rows ``vecenv/residual`` and ``core/expert`` step the same states: the VecEnv's
+    episodes end at the horizon, not at success (a succeeded lane would restart its approach while
+    the core row holds at the goal, and the ratio would time other physics than the adapter's).
+    A scenario whose leaders reach their static goal well within its 30 s horizon."""
+    from vapf_env.backend import get_backend
+    from vapf_env.scenarios import Scenario, TargetSpec
+
+    scenario = Scenario(followers=((-0.5, -0.5, 2.0), (-0.5, 0.5, 2.0), (0.5, 0.0, 2.0)), leader=(0.0, 0.0, 2.0),
+                        target=TargetSpec(start=(3.0, 0.0, 2.0)), horizon=30.0, name="near")
+    core_run = bench._core_bench(scenario, 4, expert=True)()
+    vec_run = bench._vec_env_bench(scenario, 4, residual=True)()
+    succeeded = np.zeros(4, bool)
+    for _ in range(40):
+        core_run(10)
+        vec_run(10)
+        a, b = core_run.state(), vec_run.state()
+        for name in ("pos", "vel", "leader_pos", "leader_vel", "step"):
+            assert np.array_equal(getattr(a, name), getattr(b, name)), (name, get_backend().name)
+        reach = np.linalg.norm(a.leader_pos - a.target_pos, axis=1)
+        succeeded |= reach < a.config.goal_radius
+    assert succeeded.all()  # every leader reached the goal (a success) within the compared steps
