@@ -433,10 +433,11 @@ class FormationCore:
         """The metrics of ``lane``'s current (just finished) episode (docs/metrics.md)."""
         return self.metrics.episode(lane)
 
-    def lanes_metrics(self, lanes) -> list[dict]:
+    def lanes_metrics(self, lanes, info: bool = False) -> list[dict]:
         """:meth:`episode_metrics` of each lane of ``lanes`` (lane indices), in that order, in one
-        call over those lanes only."""
-        return self.metrics.episodes(lanes)
+        call over those lanes only; ``info``: as :func:`vapf_env.metrics.info_metrics` gives them
+        (NaN as None)."""
+        return self.metrics.episodes(lanes, info)
 
 
 def _start_errors(backend: Backend, rel: np.ndarray, template: np.ndarray) -> np.ndarray:

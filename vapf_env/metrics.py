@@ -432,7 +432,7 @@ def info_metrics(metrics: dict) -> dict:
     compares them at every step, the last included), and NaN != NaN, so two identical episodes
     would read as different. The metrics themselves (``episode_metrics``, ``vapf-eval``) keep NaN.
     """
-    return {k: (None if isinstance(v, float) and v != v else v) for k, v in metrics.items()}
+    return {k: (None if v != v else v) for k, v in metrics.items()}  # (only a float NaN differs from itself)
 
 
 # ----------------------------------------------------------------------------- pure helpers
@@ -767,10 +767,11 @@ class MetricsAccumulator:
                 "episode_time": a.time.copy(),
             }
 
-    def episodes(self, lanes) -> list[dict]:
+    def episodes(self, lanes, info: bool = False) -> list[dict]:
         """The finished metrics of the lanes ``lanes`` (a sequence of lane indices) as JSON-ready
         dicts of Python scalars, in that order: computed for those lanes only (an autoreset of k
-        lanes costs O(k), not O(B))."""
+        lanes costs O(k), not O(B)). ``info``: as :func:`info_metrics` gives them (an undefined
+        metric, NaN, as None)."""
         raw = np.asarray(lanes)
         if raw.ndim > 1 or (raw.size and raw.dtype.kind not in "iu"):
             raise ValueError(f"lanes must be lane indices (ints), got {lanes!r}")
@@ -779,15 +780,14 @@ class MetricsAccumulator:
         if bad.size:
             raise ValueError(f"lane(s) {bad.tolist()} out of range: there are {self.b} lanes (0 .. {self.b - 1})")
         res = self.result(idx)
-        kinds = [(k, v, v.dtype.kind) for k, v in res.items()]  # (np.issubdtype per metric cost a third of the call)
-        out = []
-        for j in range(len(idx)):
-            ep = {}
-            for k, v, kind in kinds:
-                x = v.item(j)
-                ep[k] = bool(x) if kind == "b" else (int(x) if kind in "iu" else float(x))
-            out.append(ep)
-        return out
+        # one tolist per metric (numpy's bool / int / float to Python's, as bool(), int(), float()
+        # of each item), then a dict per lane: 3-4x faster than an item() per value at 4096 lanes
+        keys = list(res)
+        columns = [v.tolist() for v in res.values()]
+        if info:
+            columns = [[None if x != x else x for x in c] if v.dtype.kind == "f" else c
+                       for c, v in zip(columns, res.values())]
+        return [dict(zip(keys, values)) for values in zip(*columns)]
 
     def episode(self, lane: int) -> dict:
         """The finished metrics of one lane as a JSON-ready dict of Python scalars."""

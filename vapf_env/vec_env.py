@@ -20,7 +20,6 @@ VecEnv = require_extra("stable_baselines3.common.vec_env.base_vec_env", "train",
 from .backend import get_backend  # noqa: E402
 from .config import EnvConfig, ResidualConfig, SafetyConfig  # noqa: E402
 from .core import FormationCore  # noqa: E402
-from .metrics import info_metrics  # noqa: E402
 from .observation import follower_layout, observe_followers  # noqa: E402
 from .render import Trail  # noqa: E402
 from .safety import InterventionMonitor, filter_state  # noqa: E402
@@ -320,14 +319,15 @@ class VecFormationEnv(VecEnv):
             t_now = round(time.time() - self._t0, 6)
             steps = self.core.state.step
             ended = np.nonzero(done)[0]
-            for i, raw in zip(ended.tolist(), self.core.lanes_metrics(ended)):
-                ep = info_metrics(raw)
-                trunc = bool(res.truncated[i] and not res.terminated[i])
+            ended_lanes = (ended[:, None] * n + np.arange(n)).reshape(-1)
+            terminal = obs[ended_lanes]  # a copy: each row stays what the lane observed at its end
+            truncs = (res.truncated[ended] & ~res.terminated[ended]).tolist()
+            returns, lengths = self._returns[ended].tolist(), steps[ended].tolist()
+            for j, (i, ep) in enumerate(zip(ended.tolist(), self.core.lanes_metrics(ended, info=True))):
                 for k in range(n):
-                    lane = i * n + k
-                    infos[lane] = {"TimeLimit.truncated": trunc, "terminal_observation": obs[lane].copy(),
-                                   "metrics": dict(ep),
-                                   "episode": {"r": float(self._returns[i, k]), "l": int(steps[i]), "t": t_now}}
+                    infos[i * n + k] = {"TimeLimit.truncated": truncs[j], "terminal_observation": terminal[j * n + k],
+                                        "metrics": dict(ep),
+                                        "episode": {"r": returns[j][k], "l": lengths[j], "t": t_now}}
             self._returns[done] = 0.0
             self.core.reset(mask=done)
             if (self.expert is None and self._fused()) or (self.expert is not None and self._nearest is not None):

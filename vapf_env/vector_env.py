@@ -12,7 +12,6 @@ from .config import EnvConfig
 from .extras import warn_torch_threads
 from .core import FormationCore
 from .gym_env import centralised_spaces
-from .metrics import info_metrics
 from .observation import observe_followers
 from .render import Trail
 from .validation import as_batched_actions, check_num_envs, to_accel
@@ -111,9 +110,8 @@ class FormationVectorEnv(VectorEnv):
                                  "collided": collided & ~done, "_collided": ~done}
         if done.any():
             ended = np.nonzero(done)[0]
-            for i, raw in zip(ended.tolist(), self.core.lanes_metrics(ended)):
-                last = {"formation_error": float(error[i]), "collided": bool(collided[i]),
-                        "metrics": info_metrics(raw)}
+            for i, ep in zip(ended.tolist(), self.core.lanes_metrics(ended, info=True)):
+                last = {"formation_error": float(error[i]), "collided": bool(collided[i]), "metrics": ep}
                 infos = self._add_info(infos, {"final_obs": obs[i].copy(), "final_info": last}, int(i))
             self.core.reset(mask=done)
             obs[done] = self._obs()[done]

@@ -320,8 +320,10 @@ def test_the_fit_searches_one_assignment_per_symmetry_class_and_equals_the_full_
 def test_the_metrics_of_some_lanes_are_the_full_results_rows(scenario):
     """FormationCore.lanes_metrics / episode_metrics compute the asked lanes only (an autoreset of k
     lanes costs O(k)), with each lane's values the bits of the all-lane result (path_length's mean
-    over the followers included: N = 9 sums with numpy's pairwise blocks)."""
+    over the followers included: N = 9 sums with numpy's pairwise blocks), and with ``info`` as
+    info_metrics gives them."""
     from vapf_env.core import FormationCore
+    from vapf_env.metrics import info_metrics
 
     core = FormationCore(scenario, num_envs=6, horizon=1.0)
     core.seed_lanes(list(range(6)))
@@ -346,6 +348,14 @@ def test_the_metrics_of_some_lanes_are_the_full_results_rows(scenario):
             expect = {k: bool(v) if isinstance(v, bool) else v for k, v in row(i).items()}
             assert same(ep, expect), (lanes, i)
             assert same(core.episode_metrics(i), ep)
+        # info=True: info_metrics of each (NaN as None), the same types
+        undefined = 0
+        for ep, info in zip(got, core.lanes_metrics(np.array(lanes), info=True)):
+            want = info_metrics(ep)
+            assert info.keys() == want.keys()
+            assert all(info[k] == want[k] and type(info[k]) is type(want[k]) for k in want)
+            undefined += sum(v is None for v in info.values())
+        assert undefined > 0  # (reconfiguration_time, time_to_goal: NaN within 1 s)
 
 
 def test_the_metrics_of_lanes_that_do_not_exist_are_refused():
