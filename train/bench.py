@@ -497,16 +497,17 @@ def build_benches(quick: bool, reset_envs: int | None = None) -> list[Bench]:
                              _core_bench(bench_scenario(n, m), scale_b, expert=True, episode=episode), env_per_iter=scale_b,
                              agents_per_env=n))
     vec_b = (16,) if quick else (64, 1024, 4096)
+    vec_what = "VecFormationEnv N=3 M=8 (bench scenario, episodes end at the horizon)"
     for residual in (False, True):
         label = "residual" if residual else "plain"
         what = "residual mode on the composite expert, zero residual" if residual else "random actions"
         for b in vec_b:
-            benches.append(Bench(f"vecenv/{label}/B={b}", f"VecFormationEnv N=3 M=8 (bench scenario), {what}",
+            benches.append(Bench(f"vecenv/{label}/B={b}", f"{vec_what}, {what}",
                                  "agent-steps/s", _vec_env_bench(scn38, b, residual=residual, episode=episode), env_per_iter=b,
                                  agents_per_env=3, pair=f"core/expert/B={b}" if residual else None))
     if threads > 1:  # the residual VecEnv on kernel threads (opt-in), at the largest batch
         b = 256 if quick else 4096  # (256: the smallest batch the kernels run on threads)
-        benches.append(Bench(f"vecenv/residual/B={b}/threads", f"VecFormationEnv N=3 M=8 (bench scenario), residual mode "
+        benches.append(Bench(f"vecenv/residual/B={b}/threads", f"{vec_what}, residual mode "
                              f"on the composite expert, zero residual, {threads} kernel threads", "agent-steps/s",
                              _vec_env_bench(scn38, b, residual=True, threads=threads,
                                              episode=episode), env_per_iter=b,

@@ -69,7 +69,10 @@ moves): an agent within it skips its pair tests (0.6.11).
 scalars: an array view per lane, or an out-of-line call taking arrays, cost more than the lane's
 arithmetic here. A helper called once per lane or per agent that LLVM leaves out of line (one
 with a loop, or returning tuples) is ``jit_inline``: ``_integrate_one``, ``_pair_distances`` and
-``_planar_best_lane`` were calls until 0.6.7, which cost their kernels up to 2x. See
+``_planar_best_lane`` were calls until 0.6.7, which cost their kernels up to 2x. Numba wraps a
+signed index it cannot prove non-negative (a compare and a select per access, on every array
+access by a computed index or a loaded one): the observation kernel's hot accesses index with
+``np.uint64``, which it does not wrap (about a quarter off that kernel, 0.6.12). See
 docs/performance.md.
 """
 
