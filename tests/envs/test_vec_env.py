@@ -312,6 +312,42 @@ def test_fused_residual_step_equals_the_numpy_functions_bit_for_bit(monkeypatch,
     assert _same(fused, reference)
 
 
+@pytest.mark.parametrize("gate,formation", [(0.7, True), (0.7, False), (0.0, True), (-1.0, False)])
+def test_the_composition_kernel_equals_the_residual_functions_bit_for_bit(gate, formation):
+    """vapf_env._numba.vecenv.compose against residual_action / residual_penalty of the fade
+    clip(δ / gate, 0, 1) (the formation's minimum or the follower's own), with residuals beyond
+    ±1, expert actions at and beyond ±1, and clearances negative, zero, infinite and NaN."""
+    pytest.importorskip("numba")
+    from vapf_env._numba.vecenv import compose
+    from vapf_env.residual import residual_penalty
+
+    rng = np.random.default_rng(11)
+    b, n = 257, 3
+    a = rng.uniform(-2.0, 2.0, (b, n, 3))
+    a[0] = [[-1.0, 1.0, 0.0], [-0.0, 5.0, -5.0], [1e300, -1e300, 0.5]]
+    e = rng.uniform(-1.2, 1.2, (b, n, 3))
+    e[1] = [[1.0, -1.0, 0.0], [-0.0, 0.99, -0.99], [2.0, -2.0, 0.0]]
+    near = rng.uniform(-0.2, 2.0, (b, n))
+    near[2] = [0.0, -0.0, -1.0]
+    near[3] = [np.inf, np.inf, np.inf]
+    near[4] = [np.nan, 0.3, 1.0]
+    near[5, 1] = np.nan
+    near[6] = [np.inf, 0.1, np.inf]
+    scale, a_max, weight = 0.37, 4.5, 0.21
+    out = np.full((b, n, 3), np.nan), np.full((b, n, 3), np.nan), np.full((b, n), np.nan)
+    compose(a, e, near, gate, formation, scale, a_max, weight, *out)
+    r = np.clip(a, -1.0, 1.0)
+    if gate > 0:
+        d = np.broadcast_to(np.min(near, axis=1, keepdims=True), near.shape) if formation else near
+        r = r * np.clip(d / gate, 0.0, 1.0)[..., None]  # (residual.fade_weights of these clearances)
+    applied = residual_action(e, r, scale)
+    for got, want in zip(out, (applied, applied * a_max, residual_penalty(weight, applied, e))):
+        assert got.dtype == want.dtype and np.array_equal(got.view(np.int64), want.view(np.int64))
+
+    fades = gate > 0  # a NaN clearance: NaN actions where it fades them (the formation's: every follower's)
+    assert np.isnan(out[0][4, 0]).all() == fades and np.isnan(out[0][4, 1:]).all() == (fades and formation)
+
+
 def test_running_lanes_share_one_read_only_info():
     import copy
     import pickle

@@ -8,11 +8,17 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import jit, launch
+from . import jit, jit_inline, launch
 from .arrays import bodies
 from .observation import observe_followers_rows, observe_residual
 
 __all__ = ["compose", "observe_residual_into", "observe_rows_into", "selection_cache"]
+
+
+@jit_inline
+def _clip1(x):
+    """x clipped to [-1, 1] (NaN stays NaN, as np.clip)."""
+    return min(max(x, -1.0), 1.0)
 
 
 @jit
@@ -21,35 +27,56 @@ def compose(a, expert, nearest, gate, formation, scale, a_max, weight, applied, 
     ``(B, N, 3)``: ``applied = clip(e + scale · clip(w · clip(a, -1, 1), -1, 1), -1, 1)`` with the
     fade ``w = clip(δ / gate, 0, 1)`` of the smallest active clearance ``nearest`` ``(B, N)`` (of the
     follower, or the formation's minimum with ``formation``; no fade with ``gate`` <= 0), into
-    ``applied``; ``accel`` = applied · a_max [m/s²]; ``penalty`` ``(B, N)`` = weight · |applied − e|²."""
+    ``applied``; ``accel`` = applied · a_max [m/s²]; ``penalty`` ``(B, N)`` = weight · |applied − e|².
+
+    All arrays C-contiguous. Two flat passes (they vectorise): the fades into ``penalty``, then
+    each follower's three components, whose penalty overwrites its fade."""
     nb, nn = expert.shape[0], expert.shape[1]
-    for bi in range(nb):
-        lane_min = np.inf
-        if formation:
-            for n in range(nn):
-                if nearest[bi, n] < lane_min:
-                    lane_min = nearest[bi, n]
-        for n in range(nn):
-            w = 1.0
-            if gate > 0:
-                d = lane_min if formation else nearest[bi, n]
-                w = min(max(d / gate, 0.0), 1.0)
-            sq = 0.0
-            for k in range(3):
-                r = min(max(a[bi, n, k], -1.0), 1.0)
-                if gate > 0:
-                    r = r * w
-                r = min(max(r, -1.0), 1.0)
-                e = expert[bi, n, k]
-                v = min(max(e + scale * r, -1.0), 1.0)
-                applied[bi, n, k] = v
-                accel[bi, n, k] = v * a_max
-                corr = v - e
-                if k == 0:
-                    sq = corr * corr
-                else:
-                    sq = sq + corr * corr
-            penalty[bi, n] = weight * sq
+    fa = a.reshape(-1)
+    fe = expert.reshape(-1)
+    fo = applied.reshape(-1)
+    fc = accel.reshape(-1)
+    fp = penalty.reshape(-1)
+    fade = gate > 0
+    if fade:
+        near = nearest.reshape(-1)
+        for bi in range(nb):
+            if formation:
+                lane_min = np.inf
+                for n in range(nn):
+                    x = near[bi * nn + n]
+                    if x < lane_min or x != x:  # NaN propagates, as np.min
+                        lane_min = x
+                for n in range(nn):
+                    fp[bi * nn + n] = min(max(lane_min / gate, 0.0), 1.0)
+            else:
+                for n in range(nn):
+                    fp[bi * nn + n] = min(max(near[bi * nn + n] / gate, 0.0), 1.0)
+    for i in range(nb * nn):
+        e0 = fe[3 * i]
+        e1 = fe[3 * i + 1]
+        e2 = fe[3 * i + 2]
+        r0 = _clip1(fa[3 * i])
+        r1 = _clip1(fa[3 * i + 1])
+        r2 = _clip1(fa[3 * i + 2])
+        if fade:  # w in [0, 1] or NaN: r · w needs no second clip
+            w = fp[i]
+            r0 = r0 * w
+            r1 = r1 * w
+            r2 = r2 * w
+        v0 = _clip1(e0 + scale * r0)
+        v1 = _clip1(e1 + scale * r1)
+        v2 = _clip1(e2 + scale * r2)
+        fo[3 * i] = v0
+        fo[3 * i + 1] = v1
+        fo[3 * i + 2] = v2
+        fc[3 * i] = v0 * a_max
+        fc[3 * i + 1] = v1 * a_max
+        fc[3 * i + 2] = v2 * a_max
+        c0 = v0 - e0
+        c1 = v1 - e1
+        c2 = v2 - e2
+        fp[i] = weight * (c0 * c0 + c1 * c1 + c2 * c2)
 
 
 def _observe_args(state) -> tuple:
