@@ -173,6 +173,7 @@ class VecFormationEnv(VecEnv):
         self._actions: np.ndarray | None = None
         self._expert_now: np.ndarray | None = None
         self._returns = np.zeros((self.num_envs_core, self.num_followers))
+        self._no_penalty = np.empty((0, self.num_followers))  # (plain mode's penalty for the settle kernel)
         self._nearest_buf: np.ndarray | None = None  # the fused residual observation's clearances (see _obs)
         self._all_rows: np.ndarray | None = None
         self._slots: np.ndarray | None = None  # the observation kernels' selection cache (see _selection)
@@ -302,16 +303,27 @@ class VecFormationEnv(VecEnv):
         if self.safety is not None:
             accel, filtered = filter_state(self.core.state, accel, self.safety)
         res = self.core.step(accel)
-        if penalty is not None:
-            np.subtract(res.reward, penalty, out=res.reward)  # a new array of this step's
-        self._returns += res.reward
-        if not self.terminate_on_success:
-            # training option: success does not end the episode, so at-rest states are visited;
-            # only collisions terminate and the horizon truncates
-            terminated = res.collided
-            truncated = (self.core.state.step >= self.core.horizon_steps) & ~terminated
-            res.terminated, res.truncated = terminated, truncated
-        done = res.terminated | res.truncated
+        if self._fused():  # the numpy operations below as one kernel, into new arrays
+            from ._numba.vecenv import settle
+
+            term, trunc, done = np.empty(b, dtype=bool), np.empty(b, dtype=bool), np.empty(b, dtype=bool)
+            rewards, dones = np.empty(b * n, dtype=np.float32), np.empty(b * n, dtype=bool)
+            settle(res.reward, self._no_penalty if penalty is None else penalty, self._returns, res.collided,
+                   res.terminated, res.truncated, self.core.state.step, self.core.horizon_steps,
+                   self.terminate_on_success, term, trunc, done, rewards, dones)
+            res.terminated, res.truncated = term, trunc
+        else:
+            if penalty is not None:
+                np.subtract(res.reward, penalty, out=res.reward)  # a new array of this step's
+            self._returns += res.reward
+            if not self.terminate_on_success:
+                # training option: success does not end the episode, so at-rest states are visited;
+                # only collisions terminate and the horizon truncates
+                terminated = res.collided
+                truncated = (self.core.state.step >= self.core.horizon_steps) & ~terminated
+                res.terminated, res.truncated = terminated, truncated
+            done = res.terminated | res.truncated
+            rewards, dones = res.reward.reshape(-1).astype(np.float32), np.repeat(done, n)
         obs = self._obs()
         # the lanes that did not finish share one read-only info; finished lanes get their own
         infos: list[dict] = [_RUNNING] * self.num_envs
@@ -346,8 +358,6 @@ class VecFormationEnv(VecEnv):
             self._trail.reset(self.core.state)
         else:
             self._trail.append(self.core.state)
-        rewards = res.reward.reshape(-1).astype(np.float32)
-        dones = np.repeat(done, n)
         return obs, rewards, dones, infos
 
     def close(self) -> None:

@@ -293,18 +293,22 @@ def _same(a, b) -> bool:
     return a == b
 
 
-@pytest.mark.parametrize("residual", [ResidualConfig(), ResidualConfig(fade="own", gate=0.7, scale=0.5),
-                                      ResidualConfig(gate=0.0), None])
-def test_fused_residual_step_equals_the_numpy_functions_bit_for_bit(monkeypatch, residual):
+@pytest.mark.parametrize("residual,success_ends", [(ResidualConfig(), True), (ResidualConfig(), False),
+                                                   (ResidualConfig(fade="own", gate=0.7, scale=0.5), True),
+                                                   (ResidualConfig(gate=0.0), True), (None, True), (None, False)])
+def test_fused_residual_step_equals_the_numpy_functions_bit_for_bit(monkeypatch, residual, success_ends):
     """The numba adapter kernels (observation with the fade's clearances, the residual composition,
-    the observations of the reset lanes only) against residual.apply_residual / residual_penalty /
-    residual_observation and the full observation, through autoresets (None: plain mode)."""
+    the observations of the reset lanes only, the rewards' and dones' bookkeeping) against
+    residual.apply_residual / residual_penalty / residual_observation, the full observation and the
+    numpy bookkeeping, through autoresets (None: plain mode), with success ending the episodes or
+    not (``terminate_on_success``)."""
     from vapf_env.backend import get_backend
 
     if get_backend().name != "numba":
         pytest.skip("the fused path runs on the numba backend")
     kw = dict(expert=_expert(), residual=residual) if residual is not None else {}
-    make = lambda: VecFormationEnv(num_envs=6, scenario="random", seed=3, horizon=4.0, **kw)  # noqa: E731
+    make = lambda: VecFormationEnv(num_envs=6, scenario="random", seed=3, horizon=4.0,  # noqa: E731
+                                   terminate_on_success=success_ends, **kw)
     fused = _rollout(make(), 300)
     monkeypatch.setattr(VecFormationEnv, "_fused", lambda self: False)
     reference = _rollout(make(), 300)

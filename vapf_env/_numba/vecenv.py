@@ -12,7 +12,7 @@ from . import jit, jit_inline, launch
 from .arrays import bodies
 from .observation import observe_followers_rows, observe_residual
 
-__all__ = ["compose", "observe_residual_into", "observe_rows_into", "selection_cache"]
+__all__ = ["compose", "observe_residual_into", "observe_rows_into", "selection_cache", "settle"]
 
 
 @jit_inline
@@ -77,6 +77,39 @@ def compose(a, expert, nearest, gate, formation, scale, a_max, weight, applied, 
         c1 = v1 - e1
         c2 = v2 - e2
         fp[i] = weight * (c0 * c0 + c1 * c1 + c2 * c2)
+
+
+@jit
+def settle(reward, penalty, returns, collided, terminated_in, truncated_in, step, horizon, success_ends, terminated,
+           truncated, done, rewards, dones):
+    """The VecEnv's bookkeeping of one core step in one pass. ``reward`` ``(B, N)`` less the residual
+    penalty ``penalty`` ``(B, N)`` (none where it has no rows), in place, and added to the episode
+    returns ``returns`` ``(B, N)``. ``terminated`` / ``truncated`` ``(B,)``: the core's
+    ``terminated_in`` / ``truncated_in`` where ``success_ends``, else ``collided`` and "at the
+    horizon (``step`` ``(B,)`` ≥ ``horizon``) and not collided". ``done`` ``(B,)`` = terminated or
+    truncated; ``rewards`` ``(B·N,)`` float32 and ``dones`` ``(B·N,)`` bool: each lane's for each
+    of its followers. The VecEnv's numpy operations, with their results bit for bit."""
+    nb, nn = reward.shape[0], reward.shape[1]
+    fade = penalty.shape[0] > 0
+    for bi in range(nb):
+        if success_ends:
+            term = terminated_in[bi]
+            trunc = truncated_in[bi]
+        else:
+            term = collided[bi]
+            trunc = step[bi] >= horizon and not term
+        terminated[bi] = term
+        truncated[bi] = trunc
+        d = term or trunc
+        done[bi] = d
+        for n in range(nn):
+            r = reward[bi, n]
+            if fade:
+                r = r - penalty[bi, n]
+                reward[bi, n] = r
+            returns[bi, n] += r
+            rewards[bi * nn + n] = r
+            dones[bi * nn + n] = d
 
 
 def _observe_args(state) -> tuple:
