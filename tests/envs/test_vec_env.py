@@ -426,7 +426,7 @@ def test_the_observation_selection_cache_never_changes_the_observation():
 
     if get_backend().name != "numba":
         pytest.skip("the cache is the numba kernels'")
-    from vapf_env._numba.vecenv import observe_rows_into, selection_cache
+    from vapf_env._numba.vecenv import observe_residual_into, observe_rows_into, selection_cache
 
     cyl = [((3.0, -1.0, 1.5), 0.3), ((3.0, 1.0, 1.5), 0.3), ((5.0, 0.0, 1.5), 0.4), ((6.5, -2.0, 1.5), 0.3)]
     obstacles = tuple(Obstacle(center=c, radius=r, height=3.0) for c, r in cyl + cyl[:3])  # 3 duplicates: ties
@@ -465,6 +465,15 @@ def test_the_observation_selection_cache_never_changes_the_observation():
             observe_rows_into(state, out, rows, given)
             assert np.array_equal(out.view(np.int32), want.view(np.int32))
             assert np.array_equal(given, want_sel)
+        # the residual observation: the same, the expert's action after it, and each follower's
+        # smallest active clearance as residual.fade_weights takes it (a NaN propagates)
+        expert = rng.uniform(-1.0, 1.0, (b, n, 3))
+        out, near = np.zeros((b, n, want.shape[2] + 3), np.float32), np.full((b, n), -1.0)
+        observe_residual_into(state, expert, out, near, rows, cache)
+        assert np.array_equal(out[..., :-3].view(np.int32), want.view(np.int32))
+        assert np.array_equal(out[..., -3:], expert.astype(np.float32))
+        want_near = np.min(np.where(field.active[:, None, :], delta, np.inf), axis=2)
+        assert np.array_equal(near, want_near, equal_nan=True) and np.isnan(near).any() == (step in (20, 21, 30))
         if step:
             changed += int((before != want_sel).any(axis=2).sum())
         core.step(rng.uniform(-1.0, 1.0, (b, n, 3)) * state.config.a_max)

@@ -315,7 +315,7 @@ def _observe(b, field, c, out, nearest, expert, rows, cache, lanes):
             for j in range(nm):
                 kj = dl[j] if on[j] else np.inf
                 key[j] = kj
-                near = kj if kj < near else near
+                near = kj if (kj < near or kj != kj) else near  # (a NaN propagates, as np.min)
             if kobs > 0:
                 ok = cache is not None and kk > 0  # the cached selection, where it still holds
                 if ok:
@@ -386,9 +386,10 @@ def observe_residual(b, field, c, expert, out, nearest, rows, cache, lanes):
     """:func:`observe_followers` into ``out[..., :dim]`` ``(B, N, dim + 3)`` float32, the expert's
     action ``expert`` ``(B, N, 3)`` into ``out[..., dim:]`` (the residual observation,
     :func:`vapf_env.residual.residual_observation`), and each follower's smallest active δ into
-    ``nearest`` ``(B, N)`` (inf where none is active: what :func:`vapf_env.residual.fade_weights`
-    takes the minimum of), on the lanes ``rows[lo:lo + count]`` for ``lanes`` = (lo, count), with
-    the selection ``cache`` ``(B, N, ≥ K)`` int64 of :func:`_observe`."""
+    ``nearest`` ``(B, N)`` (inf where none is active, NaN where a clearance is: what
+    :func:`vapf_env.residual.fade_weights` takes the minimum of), on the lanes
+    ``rows[lo:lo + count]`` for ``lanes`` = (lo, count), with the selection ``cache``
+    ``(B, N, ≥ K)`` int64 of :func:`_observe`."""
     _observe(b, field, c, out, nearest, expert, rows, cache, lanes)
 
 
