@@ -283,7 +283,8 @@ def test_collisions_min_kernel_equals_collisions(floor):
     ngeometry.collisions(p, c, r, h, act, rd, floor, dist, pr1, hit1)
     hit2, dmin, pr2 = np.empty(b, dtype=bool), np.full(b, 7.0), np.empty((b, n * (n - 1) // 2))
     unknown = np.full(b, np.inf)  # the episode's start: the exact lane minimum
-    none = (r, h, 1.0, np.zeros((b, 0), dtype=bool))  # (no free flags)
+    nothing = (np.empty((b, 0)), np.empty(0, dtype=np.int64), np.empty(0, dtype=np.int64))  # (no static carry)
+    none = (r, h, 1.0, np.zeros((b, 0), dtype=bool)) + nothing  # (no free flags)
     ngeometry.collisions_min(p, c, r, h, act, rd, floor, unknown, dmin, pr2, hit2, none, (0, b))
     assert np.array_equal(hit1, hit2) and hit1.any() and (~hit1).any()
     assert np.array_equal(pr1, pr2, equal_nan=True)
@@ -297,7 +298,7 @@ def test_collisions_min_kernel_equals_collisions(floor):
     # M = 0: dmin untouched, hits and pairs as collisions
     dmin0 = np.full(b, 7.0)
     ngeometry.collisions_min(p, c[:, :0], r[:, :0], h[:, :0], act[:, :0], rd, floor, unknown, dmin0, pr2, hit2,
-                             (r[:, :0], h[:, :0], 1.0, none[3]), (0, b))
+                             (r[:, :0], h[:, :0], 1.0, none[3]) + nothing, (0, b))
     ngeometry.collisions(p, c[:, :0], r[:, :0], h[:, :0], act[:, :0], rd, floor, dist[:, :, :0], pr1, hit1)
     assert np.array_equal(hit1, hit2) and (dmin0 == 7.0).all()
     # bounded by the accumulator's running minimum ``known``: the running minimum it leaves
@@ -327,10 +328,26 @@ def test_collisions_min_kernel_equals_collisions(floor):
             ins, free = np.empty(b, dtype=bool), np.empty((b, n), dtype=bool)
             ngeometry.inside_any(p, p[:, 0], tuple(env), d0, ins, free, ngeometry.no_carry(b), (0, b))
             hit4, dmin4 = np.empty(b, dtype=bool), np.empty(b)
-            ngeometry.collisions_min(p, c, r, h, act, rd, floor, known, dmin4, pr2, hit4, (env.a, env.b, d0, free),
-                                     (0, b))
+            ngeometry.collisions_min(p, c, r, h, act, rd, floor, known, dmin4, pr2, hit4,
+                                     (env.a, env.b, d0, free) + nothing, (0, b))
             assert np.array_equal(hit4, hn) and np.array_equal(dmin4.view(np.int64), dmin3.view(np.int64))
             skipped += int(free.sum())
+            # the bound's static part carried per lane and episode (StepContext.finish's): taken in a
+            # first call, read in a second, never where the episode is −1 or not the one it was taken
+            # for (a stale carry of other obstacles, planted): the same bits every time
+            episode = rng.integers(-1, 3, b)
+            static, static_of = np.full((b, 2), np.nan), np.full(b, -1, dtype=np.int64)
+            for call in range(3):
+                if call == 2:  # half the lanes start a new episode, holding a planted carry of other obstacles
+                    moved = rng.uniform(size=b) < 0.5
+                    static[moved] = [0.0, 1e9]
+                    static_of[moved] = episode[moved]
+                    episode = np.where(moved, episode + 1, episode)
+                hit5, dmin5 = np.empty(b, dtype=bool), np.empty(b)
+                ngeometry.collisions_min(p, c, r, h, act, rd, floor, known, dmin5, pr2, hit5,
+                                         (env.a, env.b, d0, free, static, static_of, episode), (0, b))
+                assert np.array_equal(hit5, hn) and np.array_equal(dmin5.view(np.int64), dmin3.view(np.int64))
+                assert np.array_equal(static_of, np.where(episode >= 0, episode, -1))
     assert skipped > 0
 
 

@@ -204,6 +204,8 @@ class Work(NamedTuple):
     leader_far: np.ndarray  # (B,) bool
     moving: np.ndarray      # (B, N) bool the heading is defined
     d_goal: np.ndarray      # (B,) leader-target distance [m]
+    static: np.ndarray      # (B, 2) geometry.collisions_min's carried bound parts, or (B, 0): none
+    static_of: np.ndarray   # (B,) int64 the episode they are of, or (0,)
     margin: np.ndarray      # (B, N + 1) [m] geometry.inside_any's carried margins, or (B, 0): none
     anchor: np.ndarray      # (B, N + 1, 3) [m] where they were taken, or (B, 0, 3)
     carried: np.ndarray     # (B,) int64 the episode they are of, or (0,)

@@ -80,8 +80,8 @@ def step_observe(escape, consts, before, path, field, facc, lacc, error, after, 
     dmin = np.empty(b)
     work = (dmin, dmin.reshape((b, 1, 1)) if m else np.empty((b, n, 0)), np.empty((b, n * (n - 1) // 2)),
             np.empty(b, dtype=np.bool_), np.empty((b, n)), np.empty((b, n + 1)), np.empty(b, dtype=np.bool_),
-            np.empty((b, n), dtype=np.bool_), np.empty(b),
+            np.empty((b, n), dtype=np.bool_), np.empty(b), np.empty((b, 0)), np.empty(0, dtype=np.int64),
             np.empty((b, 0)), np.empty((b, 0, 3)), np.empty(0, dtype=np.int64), np.empty(0, dtype=np.int64),
-            np.empty((b, 0), dtype=np.bool_))  # (no carried margins, no State.region_free)
+            np.empty((b, 0), dtype=np.bool_))  # (nothing carried, no State.region_free)
     finish(fk, now, (before[0], before[2], before[4]), field_now, (kin[2],), goal, acc, out, work, lanes)
     observe_followers(now, field_now, obs[0], obs[1], lanes)

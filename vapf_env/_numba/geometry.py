@@ -248,6 +248,24 @@ def collisions(p, center, radius, height, active, r_drone, floor, dist, pairs, h
         hit[bi] = h
 
 
+@jit_inline
+def _static_low(center, rax, rbx, active, bi):
+    """The least semi-axis min(a, b) [m] of lane ``bi``'s active envelopes (inf where none is
+    active), or NaN where one of them is out of what :func:`collisions_min`'s clearance bound takes
+    (semi-axes in [1e-6, 1e6] m, the centre within 1e6 m): the part of that bound that stays while
+    the obstacles do."""
+    low = np.inf
+    for j in range(center.shape[1]):
+        if active[bi, j]:
+            aa = rax[bi, j]
+            bb = rbx[bi, j]
+            if not (aa >= 1e-6 and aa <= 1e6 and bb >= 1e-6 and bb <= 1e6 and abs(center[bi, j, 0]) <= 1e6
+                    and abs(center[bi, j, 1]) <= 1e6 and abs(center[bi, j, 2]) <= 1e6):
+                return np.nan
+            low = min(low, aa, bb)
+    return low
+
+
 @jit
 def collisions_min(p, center, radius, height, active, r_drone, floor, known, dmin, pairs, hit, region, lanes):
     """:func:`collisions` on the lanes ``lanes``, the clearance reduced to its lane minimum as the
@@ -284,23 +302,41 @@ def collisions_min(p, center, radius, height, active, r_drone, floor, known, dmi
     lane); where the running minimum's ``mn`` + margin is below that bound less 1e-6 of it and
     1e-8 m (every offset, semi-axis and centre within 1e6 m and the semi-axes within
     [1e-6, 1e6] m: the roundings are below 1e-9 m), every pair of the follower is certainly above
-    ``mn`` and is skipped (its floor test is not)."""
+    ``mn`` and is skipped (its floor test is not).
+
+    ``region`` then holds that bound's static part, carried as :func:`inside_any` carries its
+    margins: ``static`` ``(B, 2)`` = (|r_drone| and every |R_j| + |r_drone|, their maximum;
+    :func:`_static_low`) per lane, taken for the episode ``static_of`` ``(B,)`` int64 of the lane,
+    and ``episode`` ``(B,)`` int64 the state's episode ids (−1 where the obstacles changed). Where a
+    lane's ``static_of`` is its ``episode`` and not negative they are read, else computed and
+    written (``static_of`` then its episode, or −1). ``static`` of shape ``(B, 0)``: none (taken
+    in every call). The same bits either way."""
     nn = p.shape[1]
     nm = center.shape[1]
     two_r = 2.0 * r_drone
-    rr = np.empty(nm)
-    rax, rbx, delta0, free = region
+    rax, rbx, delta0, free, static, static_of, episode = region
     flags = free.shape[1] == nn and nn > 0
+    keep = static.shape[1] == 2 and static_of.shape[0] > 0
     lo, count = span(lanes)
     for lane in range(count):
         bi = lo + lane
         h = False
         mn = np.inf
-        rmax = abs(r_drone)
-        for j in range(nm):
-            rad = radius[bi, j]
-            rr[j] = rad + r_drone
-            rmax = nmax(rmax, abs(rad) + abs(r_drone))
+        have_low = keep and static_of[bi] == episode[bi] and episode[bi] >= 0
+        if have_low:
+            rmax = static[bi, 0]
+            low = static[bi, 1]
+        else:
+            rmax = abs(r_drone)
+            for j in range(nm):
+                rmax = nmax(rmax, abs(radius[bi, j]) + abs(r_drone))
+            low = np.nan  # (taken where a follower needs it)
+            if keep:
+                low = _static_low(center, rax, rbx, active, bi)
+                have_low = True
+                static[bi, 0] = rmax
+                static[bi, 1] = low
+                static_of[bi] = episode[bi] if episode[bi] >= 0 else -1
         bound = -np.inf  # (flags) the free followers' clearance bound, less its margins
         have_bound = False  # (computed at the lane's first free follower)
         mnm = np.inf  # mn + its margin
@@ -321,7 +357,8 @@ def collisions_min(p, center, radius, height, active, r_drone, floor, known, dmi
                     if active[bi, j]:
                         dx = p[bi, ai, 0] - center[bi, j, 0]
                         dy = p[bi, ai, 1] - center[bi, j, 1]
-                        v = (dx * dx + dy * dy) - rr[j] * rr[j]
+                        rr = radius[bi, j] + r_drone
+                        v = (dx * dx + dy * dy) - rr * rr
                         if v < best:
                             best = v
                             ba = ai
@@ -338,20 +375,11 @@ def collisions_min(p, center, radius, height, active, r_drone, floor, known, dmi
             pz = p[bi, ai, 2]
             if flags and free[bi, ai] and not have_bound:
                 have_bound = True
-                low = np.inf
-                sane = delta0 > 0.0 and delta0 < 1e6 and mnm < 1e6
-                for j in range(nm):
-                    if not sane:
-                        break
-                    if active[bi, j]:
-                        aa = rax[bi, j]
-                        bb = rbx[bi, j]
-                        sane = (aa >= 1e-6 and aa <= 1e6 and bb >= 1e-6 and bb <= 1e6
-                                and abs(center[bi, j, 0]) <= 1e6 and abs(center[bi, j, 1]) <= 1e6
-                                and abs(center[bi, j, 2]) <= 1e6)
-                        low = min(low, aa, bb)
-                        sane = sane and delta0 * low > mnm  # (else the bound cannot pass: the lane's none)
-                if sane:
+                if not have_low:
+                    low = _static_low(center, rax, rbx, active, bi)
+                    have_low = True
+                # (a NaN low, or one the bound cannot pass: the lane has none; no active envelope: NaN)
+                if delta0 > 0.0 and delta0 < 1e6 and mnm < 1e6 and delta0 * low > mnm:
                     bound = delta0 * low
                     bound = bound - 1e-6 * bound - 1e-8
             if (flags and free[bi, ai] and mnm < bound and abs(px) <= 1e6 and abs(py) <= 1e6
@@ -365,7 +393,7 @@ def collisions_min(p, center, radius, height, active, r_drone, floor, known, dmi
                 dx = px - center[bi, j, 0]
                 dy = py - center[bi, j, 1]
                 s = dx * dx + dy * dy
-                q = mnm + rr[j]
+                q = mnm + (radius[bi, j] + r_drone)
                 dz = pz - center[bi, j, 2]
                 vertical = abs(dz) - 0.5 * height[bi, j]
                 if q >= 1e-150 and q <= 1e150 and s > q * q and s <= 1e300:

@@ -97,7 +97,8 @@ def _measure(k, now, field, act, out, work, known, lanes):
     inside_any(now.pos, now.leader_pos, field, k.delta0, work.inside, work.free,
                (work.margin, work.anchor, work.carried, work.episode), lanes)  # (first: its flags)
     collisions_min(now.pos, field.center, now.obstacle_radius, now.obstacle_height, field.active, k.r_drone, k.floor,
-                   known, work.dmin, work.pairs, out.hit, (field.a, field.b, k.delta0, work.free), lanes)
+                   known, work.dmin, work.pairs, out.hit,
+                   (field.a, field.b, k.delta0, work.free, work.static, work.static_of, work.episode), lanes)
     flight3(now.vel, act.mu, (k.mass, k.gravity, k.drag_coeff),
             (out.alpha, out.beta, work.speed, out.bank, out.lift, out.thrust), lanes)
     nn = now.pos.shape[1]
@@ -295,7 +296,8 @@ class StepContext:
             dmin=dmin, clearance=dmin.reshape(b, 1, 1) if m else np.empty((b, n, 0)),
             pairs=np.empty((b, n * (n - 1) // 2)), inside=np.empty(b, dtype=bool), speed=np.empty((b, n)),
             speed_all=np.empty((b, n + 1)), leader_far=np.empty(b, dtype=bool), moving=np.empty((b, n), dtype=bool),
-            d_goal=np.empty(b), margin=none[0], anchor=none[1], carried=none[2], episode=none[3],
+            d_goal=np.empty(b), static=np.empty((b, 2)), static_of=np.full(b, -1, dtype=np.int64),  # (carried)
+            margin=none[0], anchor=none[1], carried=none[2], episode=none[3],
             free=np.empty((b, 0), dtype=bool)))
         self._carry = new_carry(b, n)  # (inside_any's carried margins, from the states this context made)
         self._carry_key = None  # the obstacle arrays of the state they were last taken on (_obstacles)
