@@ -64,7 +64,9 @@ cluster: 0.6.10), and the observation kernels take each follower's K nearest obs
 VecEnv's cache of the last step where an exact test says they are still the first K (0.6.10).
 ``inside_any`` keeps, per agent and episode, a bound on how far it can move from where it was and
 stay outside every region by ``_surely_outside``'s test (the step context's, while no obstacle
-moves): an agent within it skips its pair tests (0.6.11).
+moves): an agent within it skips its pair tests (0.6.11); ``collisions_min`` keeps, per lane and
+episode, its clearance bound's static part (the radii's maximum, the least active semi-axis:
+0.6.13).
 ``tests/envs/test_kernels.py`` places points within ulps of each boundary. Per-lane helpers take
 scalars: an array view per lane, or an out-of-line call taking arrays, cost more than the lane's
 arithmetic here. A helper called once per lane or per agent that LLVM leaves out of line (one
