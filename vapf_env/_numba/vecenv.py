@@ -1,7 +1,7 @@
 """The VecEnv adapter's kernels: the residual composition (:func:`vapf_env.residual.apply_residual`
-and :func:`vapf_env.residual.residual_penalty` in one pass) and the residual observation with the
-fade's clearances (:func:`vapf_env._numba.observation.observe_residual`), into preallocated
-buffers. The same formulas in the same order as the numpy functions, so the results are equal
+and :func:`vapf_env.residual.residual_penalty` in one pass), the step's reward and done
+bookkeeping (:func:`settle`) and the residual observation with the fade's clearances
+(:func:`vapf_env._numba.observation.observe_residual`), into preallocated buffers. The same formulas in the same order as the numpy functions, so the results are equal
 bit for bit (tests/envs/test_vec_env.py)."""
 
 from __future__ import annotations
@@ -29,8 +29,8 @@ def compose(a, expert, nearest, gate, formation, scale, a_max, weight, applied, 
     follower, or the formation's minimum with ``formation``; no fade with ``gate`` <= 0), into
     ``applied``; ``accel`` = applied · a_max [m/s²]; ``penalty`` ``(B, N)`` = weight · |applied − e|².
 
-    All arrays C-contiguous. Two flat passes (they vectorise): the fades into ``penalty``, then
-    each follower's three components, whose penalty overwrites its fade."""
+    All arrays C-contiguous. Two flat passes: the fades into ``penalty``, then each follower's
+    three components, whose penalty overwrites its fade."""
     nb, nn = expert.shape[0], expert.shape[1]
     fa = a.reshape(-1)
     fe = expert.reshape(-1)
@@ -90,7 +90,7 @@ def settle(reward, penalty, returns, collided, terminated_in, truncated_in, step
     truncated; ``rewards`` ``(B·N,)`` float32 and ``dones`` ``(B·N,)`` bool: each lane's for each
     of its followers. The VecEnv's numpy operations, with their results bit for bit."""
     nb, nn = reward.shape[0], reward.shape[1]
-    fade = penalty.shape[0] > 0
+    has_penalty = penalty.shape[0] > 0
     for bi in range(nb):
         if success_ends:
             term = terminated_in[bi]
@@ -104,7 +104,7 @@ def settle(reward, penalty, returns, collided, terminated_in, truncated_in, step
         done[bi] = d
         for n in range(nn):
             r = reward[bi, n]
-            if fade:
+            if has_penalty:
                 r = r - penalty[bi, n]
                 reward[bi, n] = r
             returns[bi, n] += r
