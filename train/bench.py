@@ -423,7 +423,9 @@ def _ppo_model(env, seed: int):
 
     set_random_seed(seed)
     # seed=None: SuperSuit's ConcatVecEnv has no ``seed`` (SPEC §8); the same path for both rows
-    return PPO("MlpPolicy", env, seed=None, verbose=0, device="cpu", **PPO_HPARAMS)
+    from .callbacks import silent_logger
+
+    return silent_logger(PPO("MlpPolicy", env, seed=None, verbose=0, device="cpu", **PPO_HPARAMS))
 
 
 def _ppo_run(model, rollout: int):

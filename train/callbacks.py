@@ -19,11 +19,22 @@ from vapf_env.agents.checkpoint import atomic_write_bytes, atomic_write_text, sa
 if TYPE_CHECKING:
     from vapf_env.train.train import Args
 
-__all__ = ["EVAL_KEYS", "evaluate", "summarise", "plot_learning_curve"]
+__all__ = ["EVAL_KEYS", "evaluate", "summarise", "plot_learning_curve", "silent_logger"]
 
 #: metrics averaged over the held-out episodes in eval.json / eval.csv
 EVAL_KEYS = ("formation_error_mean", "formation_error_max", "path_length", "collisions", "local_minima",
              "success", "time_to_goal", "min_clearance", "reconfiguration_time", "control_effort")
+
+def silent_logger(model):
+    """Give the SB3 ``model`` a logger that writes nothing, and return it. Without one, every
+    ``learn`` (and ``_setup_learn``) of a model built without ``tensorboard_log`` makes a new empty
+    folder ``SB3-<date>`` in the system's temporary directory (SB3's ``configure``); the bench's
+    PPO rows call ``learn`` once per repeat."""
+    from stable_baselines3.common.logger import Logger
+
+    model.set_logger(Logger(folder=None, output_formats=[]))
+    return model
+
 
 # ----------------------------------------------------------------------------- evaluation
 def evaluate(policy, scenario: str, seeds: Sequence[int], **overrides) -> list[dict]:

@@ -23,7 +23,7 @@ import time
 from typing import Sequence
 
 from vapf_env.extras import require_extra
-from vapf_env.train.callbacks import EVAL_KEYS
+from vapf_env.train.callbacks import EVAL_KEYS, silent_logger
 
 __all__ = ["ENV_NAME", "POLICY_ID", "make_env", "build_config", "train", "sampling_throughput", "main"]
 
@@ -131,8 +131,8 @@ def _sb3_sampling(scenario: str, num_envs: int, steps: int, seed: int) -> tuple[
 
     venv = VecFormationEnv(num_envs=num_envs, scenario=scenario, seed=seed)
     n_steps = max(1, steps // venv.num_envs)
-    model = PPO("MlpPolicy", venv, n_steps=n_steps, batch_size=n_steps * venv.num_envs, seed=seed, device="cpu",
-                policy_kwargs={"net_arch": [64, 64]})
+    model = silent_logger(PPO("MlpPolicy", venv, n_steps=n_steps, batch_size=n_steps * venv.num_envs, seed=seed,
+                              device="cpu", policy_kwargs={"net_arch": [64, 64]}))
     _, callback = model._setup_learn(n_steps * venv.num_envs, callback=None)
     callback.on_training_start(locals(), globals())
     model.collect_rollouts(venv, callback, model.rollout_buffer, n_rollout_steps=min(n_steps, 8))  # warm-up (JIT)

@@ -140,3 +140,24 @@ def test_the_residual_vecenv_row_steps_the_trajectories_of_its_core_row():
         reach = np.linalg.norm(a.leader_pos - a.target_pos, axis=1)
         succeeded |= reach < a.config.goal_radius
     assert succeeded.all()  # every leader reached the goal (a success) within the compared steps
+
+
+def test_the_ppo_rows_leave_no_logger_folders_behind(tmp_path, monkeypatch):
+    """SB3 makes a folder ``SB3-<date>`` in the temporary directory at every ``learn`` of a model
+    without a logger of its own: the bench's PPO rows (one ``learn`` a repeat) left two a round."""
+    import tempfile
+
+    import pytest
+
+    pytest.importorskip("stable_baselines3")
+    from vapf_env.vec_env import VecFormationEnv
+
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    monkeypatch.delenv("SB3_LOGDIR", raising=False)
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp))
+    env = VecFormationEnv(num_envs=2, scenario="random", seed=0)
+    run = bench._ppo_run(bench._ppo_model(env, 0), bench.PPO_HPARAMS["n_steps"] * env.num_envs)
+    assert run(1) == bench.PPO_HPARAMS["n_steps"] * env.num_envs  # it trained a rollout
+    assert run(1) == bench.PPO_HPARAMS["n_steps"] * env.num_envs
+    assert [p.name for p in tmp.iterdir() if p.name.startswith("SB3-")] == []  # (torch puts its caches there)
