@@ -176,7 +176,7 @@ class FormationCore:
         self._obstacles_move = True  # set at reset: some obstacle has a velocity
         self._obstacles_rise = True  # set at reset: some obstacle has a vertical velocity
         self._rngs = [np.random.default_rng() for _ in range(self.num_envs)]
-        self.state: State | None = None
+        self._state: State | None = None
         self.goal_time = np.zeros(self.num_envs)
         self.goal_pos = np.zeros((self.num_envs, 3))
         self.error = np.zeros(self.num_envs)
@@ -187,11 +187,22 @@ class FormationCore:
         self._escape = (m.stall_timer, m.hold_time, m.hold_escapes, self._escape_c)
         self._empty_state()
 
+    @property
+    def state(self) -> State | None:
+        """The batched :class:`State` of the B lanes. A State assigned here (one built or changed outside the core) is taken as
+        :meth:`State.contiguous`: its arrays as the kernels are compiled for them, copied where
+        they are not."""
+        return self._state
+
+    @state.setter
+    def state(self, value: State | None) -> None:
+        self._state = None if value is None else value.contiguous()
+
     # ------------------------------------------------------------------ reset
     def _empty_state(self) -> None:
         b, n, m = self.num_envs, self.num_followers, self.num_obstacles
         spec = self.source.build(np.random.default_rng(0)).target
-        self.state = State(
+        self._state = State(
             pos=np.zeros((b, n, 3)), vel=np.zeros((b, n, 3)), leader_pos=np.zeros((b, 3)),
             leader_vel=np.zeros((b, 3)), target_pos=np.zeros((b, 3)), target_vel=np.zeros((b, 3)),
             obstacle_center=np.tile(_PAD_CENTER, (b, m, 1)), obstacle_vel=np.zeros((b, m, 3)),
@@ -308,7 +319,7 @@ class FormationCore:
             goal_t = np.minimum(path.motion_time, c.horizon)
             goal_pos, _ = self.backend.target_state(path, goal_t)
             self._target_memo = (path, tpos, tvel, goal_t, goal_pos) if every else None
-        self.state = s.replace(target=path, target_pos=tpos, target_vel=tvel, **arrays)
+        self._state = s.replace(target=path, target_pos=tpos, target_vel=tvel, **arrays)
         self._remember_fields(self.state)
         if not every:  # the other lanes' State.region_free holds for the new state (their arrays are s's)
             for delta0, free in s._region_free.items():
@@ -404,7 +415,7 @@ class FormationCore:
                               self.goal_pos, self.goal_time, self.error)
         if fused is not None:
             new, res, obs = fused
-            self.state = new
+            self._state = new
             if self._obstacles_move:  # (else the same obstacle arrays: the new State shares prev's envelopes)
                 self._remember_fields(new, prev)
             self.error = res.formation_error
@@ -412,7 +423,7 @@ class FormationCore:
         timer = None if escape is None else self.backend.escape_timer(*escape)
         moved = self.backend.advance(self._ctx, prev, field, follower_accel, leader_accel, self._obstacles_move,
                                      timer, self.error)
-        new = self.state = _next_state(prev, moved)
+        new = self._state = _next_state(prev, moved)
         self._remember_fields(new, prev)
         res = self.backend.finish(self._ctx, prev, new, moved, self.metrics, self.goal_pos, self.goal_time,
                                   self._fe_state)

@@ -19,6 +19,14 @@ from .scenarios import TargetPath
 __all__ = ["State"]
 
 
+#: the dtype of each array field of a :class:`State`
+ARRAY_DTYPES = {name: np.dtype(np.float64) for name in (
+    "pos", "vel", "leader_pos", "leader_vel", "target_pos", "target_vel", "obstacle_center", "obstacle_vel",
+    "obstacle_radius", "obstacle_height", "time")}
+ARRAY_DTYPES.update(obstacle_active=np.dtype(bool), step=np.dtype(np.int64), episode_id=np.dtype(np.int64),
+                    leader_latch=np.dtype(np.int8))
+
+
 @dataclass(frozen=True)
 class State:
     """Batched simulation state of B lanes, N followers, M (padded) obstacles.
@@ -58,6 +66,19 @@ class State:
     _obstacle_fields: dict = dataclasses.field(default_factory=dict, init=False, repr=False, compare=False)
     #: the memo of :meth:`region_free`, by δ0: this State's own (every new State starts with an empty one)
     _region_free: dict = dataclasses.field(default_factory=dict, init=False, repr=False, compare=False)
+
+    def contiguous(self) -> "State":
+        """This state with every array a writeable, aligned, C-contiguous ndarray of its field's
+        dtype (:data:`ARRAY_DTYPES`): ``self`` where they all are (every state the core makes),
+        else a new State with copies of the others. The core takes a state assigned to it this
+        way: the numba kernels are compiled for such arrays, and a Fortran-ordered, strided,
+        read-only or float32 one would make numba compile every kernel that reads it anew."""
+        changes = {}
+        for name, dtype in ARRAY_DTYPES.items():
+            x = getattr(self, name)
+            if not (x.__class__ is np.ndarray and x.dtype == dtype and x.flags.carray):
+                changes[name] = np.array(x, dtype=dtype, order="C")
+        return self.replace(**changes) if changes else self
 
     @property
     def num_envs(self) -> int:

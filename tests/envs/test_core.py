@@ -256,3 +256,32 @@ def test_backend_is_chosen_once_and_kept_by_the_core():
         run = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
                              env={**os.environ, "VAPF_BACKEND": "", "VAPF_NO_NUMBA": "", **env})
         assert want in run.stdout + run.stderr, (env, run.stdout, run.stderr[-500:])
+
+
+def test_a_state_assigned_to_the_core_is_taken_with_contiguous_arrays():
+    """State.contiguous: every array a writeable, aligned, C-contiguous ndarray of its field's
+    dtype (the kernels are compiled for those; any other layout, writeability or dtype would be
+    compiled for anew), the same values; the core's own states are already (returned as they are);
+    ``core.state = s`` takes ``s.contiguous()``."""
+    from vapf_env.state import ARRAY_DTYPES
+
+    core = FormationCore("paper", num_envs=2, backend="numpy")
+    core.reset(seed=0)
+    s = core.state
+    assert s.contiguous() is s
+    ro = s.vel.copy()
+    ro.setflags(write=False)
+    odd = s.replace(pos=np.asfortranarray(s.pos), vel=ro, leader_pos=s.leader_pos.astype(np.float32),
+                    obstacle_radius=np.repeat(s.obstacle_radius, 2, axis=1)[:, ::2], step=s.step.astype(np.int32),
+                    leader_latch=s.leader_latch.astype(np.int64))
+    core.state = odd
+    got = core.state
+    assert got is not odd
+    for name, dtype in ARRAY_DTYPES.items():
+        x = getattr(got, name)
+        assert type(x) is np.ndarray and x.dtype == dtype and x.flags.carray, name
+        assert np.array_equal(x, getattr(odd, name)), name
+        if getattr(odd, name).flags.carray and getattr(odd, name).dtype == dtype:
+            assert x is getattr(odd, name), name  # (only the others are copied)
+    assert got.target is odd.target and got.config is odd.config
+    core.step(np.zeros((2, 3, 3)))  # and it steps

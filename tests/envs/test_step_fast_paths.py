@@ -421,10 +421,14 @@ def test_block_step_result_reads_and_is_assigned_like_a_step_result():
 @pytest.mark.parametrize("kw", [{}, {"leader": "conventional"}, {"leader": "agent"}, {"k_f": 0.0}])
 def test_direct_fused_step_equals_the_dispatched_one_and_falls_back(kw):
     """The fused B = 1 step runs through the compiled overload without numba's dispatcher
-    (vapf_env._numba.direct.DirectCall) once the state is the one the last step made and the inputs
-    are plain float64 arrays; any other input (Fortran-ordered, strided or read-only actions, a
-    state built by the user, a reset) goes through the dispatcher. Every step equals a twin core's
-    that always dispatches, bit for bit."""
+    (vapf_env._numba.direct.DirectCall) once the state is the one the last step made; actions
+    that are not plain float64 arrays (Fortran-ordered, strided, read-only) are given to it as
+    plain copies (no replay of the last call's arguments, and no new compilation: numba would
+    compile the fused kernel anew for each layout); a state built by the user (a Fortran-ordered
+    position) and a reset go through the dispatcher. Every step equals a twin core's that always
+    dispatches, bit for bit."""
+    from vapf_env._numba import fused
+
     fast, slow = _twin_cores("paper", 1, kw, "numba", seed=5)
     agent = fast.config.leader == "agent"
     slow._ctx._direct._unavailable = True  # the twin: the dispatcher at every step
@@ -451,16 +455,55 @@ def test_direct_fused_step_equals_the_dispatched_one_and_falls_back(kw):
         assert np.array_equal(of, os_), t
         _assert_same_step(fast, slow, rf, rs, t)
         dispatched.append(fast._ctx._direct.dispatched - before)
+        if t == 1:
+            compiled = len(fused.step_observe.overloads)
+    assert len(fused.step_observe.overloads) == compiled  # the odd actions and state compiled nothing
     assert slow._ctx._direct.dispatched >= 40 and not slow._ctx._direct.active
     # the first step after a reset (its state is not the last step's) and the next (the kept arrays
-    # validated) are dispatched, then the entry point; a step it cannot vouch for is dispatched
-    # and the kept arrays stay validated; the user's state (t = 25) has new envelopes (computed
-    # for it), validated at the next step
+    # validated) are dispatched, then the entry point; the odd actions' plain copies take the
+    # entry point; the user's state (t = 25) has new envelopes (computed for it), validated at the
+    # next step
     assert dispatched[:3] == [1, 1, 0]
-    assert dispatched[3:7] == [1, 1, 1, 0]
+    assert dispatched[3:7] == [0, 0, 0, 0]
     assert dispatched[24:28] == [0, 1, 1, 0]
     assert dispatched[31:33] == [0, 1] and dispatched[33] in (0, 1) and not any(dispatched[34:])
     assert sum(dispatched) <= 9
+
+
+@pytest.mark.skipif("numba" not in vapf_env.backend.available_backends(), reason="numba not installed")
+def test_odd_arrays_compile_no_new_kernels_and_step_as_plain_ones():
+    """Actions and states that are not writeable C-contiguous float64 arrays (Fortran-ordered,
+    strided, read-only, float32, a list) step the batched core and observe through the kernels
+    already compiled for plain arrays, on copies: the same bits as a twin core given plain copies.
+    (numba compiles a kernel anew for each layout, writeability and dtype of an argument: tens of
+    seconds for the step kernels, at a user's first such call.)"""
+    from vapf_env._numba import observation, step
+
+    odd_core, plain_core = _twin_cores("random", 3, {}, "numba", seed=2)
+    rng = np.random.default_rng(7)
+    kernels = (step.advance, step.finish, observation.observe_followers)
+
+    def odd_forms(a):
+        strided = np.zeros((3, 3, 6))
+        strided[:, :, ::2] = a
+        readonly = a.copy()
+        readonly.setflags(write=False)
+        return np.asfortranarray(a), strided[:, :, ::2], readonly, a.astype(np.float32), a.tolist()
+
+    compiled = None
+    for t in range(12):
+        a = rng.uniform(-1.0, 1.0, (3, 3, 3)) * odd_core.config.a_max
+        odd = odd_forms(a)[t % 5] if t >= 2 else a
+        if t == 6:  # a state built by the user: Fortran-ordered and read-only arrays
+            ro = plain_core.state.vel.copy()
+            ro.setflags(write=False)
+            odd_core.state = plain_core.state.replace(pos=np.asfortranarray(plain_core.state.pos), vel=ro)
+        rf, rs = odd_core.step(odd), plain_core.step(np.array(odd, dtype=np.float64))  # (the same values)
+        assert np.array_equal(observe_followers(odd_core.state), observe_followers(plain_core.state)), t
+        _assert_same_step(odd_core, plain_core, rf, rs, t)
+        if t == 1:
+            compiled = [len(k.overloads) for k in kernels]
+    assert [len(k.overloads) for k in kernels] == compiled
 
 
 def test_direct_call_type_keys_tell_what_numba_types_apart():
@@ -555,10 +598,11 @@ def test_replayed_fused_step_equals_the_full_one_and_falls_back(leader):
     assert slow._ctx.replayed == 0
     full = [t for t, r in enumerate(replayed) if not r]
     # the first two steps (the second validates what the first left), each changed input, the step
-    # after one the dispatcher ran unvouched (a strided action, the user's state: its new envelopes
-    # are validated there) and after a reset; the rest replays
+    # after one the dispatcher ran unvouched (the user's state: its new envelopes are validated
+    # there; a strided action is given to the kernel as a plain copy, so the next step replays)
+    # and after a reset; the rest replays
     feedback = fast._ctx._feedback
-    expect = {0, 1, 4, 6, 7, 9, 15, 16, 26, 27} | ({12} if feedback else set()) | ({18} if agent else set())
+    expect = {0, 1, 4, 6, 9, 15, 16, 26, 27} | ({12} if feedback else set()) | ({18} if agent else set())
     assert set(full) == expect, (full, sorted(expect))
 
 

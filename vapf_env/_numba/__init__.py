@@ -88,7 +88,7 @@ from pathlib import Path
 import numba
 import numpy as np
 
-__all__ = ["jit", "jit_inline", "pjit", "prange", "nmax", "nmin", "exact", "plain", "chunk", "span", "set_num_threads",
+__all__ = ["jit", "jit_inline", "pjit", "prange", "nmax", "nmin", "exact", "kernel_array", "plain", "chunk", "span", "set_num_threads",
            "get_num_threads", "thread_count", "threads_for", "threaded", "launch", "PARALLEL_MIN_LANES"]
 
 
@@ -167,6 +167,16 @@ def pjit(fn):
 
 
 prange = numba.prange
+
+def kernel_array(x, dtype=np.float64) -> np.ndarray:
+    """``x`` as a writeable, aligned, C-contiguous ndarray of ``dtype``: ``x`` itself where it is
+    one, else a copy. numba compiles a kernel anew for each layout, writeability and alignment of
+    an argument (a Fortran-ordered, strided or read-only array is a type of its own: tens of
+    seconds for the step kernels), so what a user gives the core (its accelerations; its states:
+    :meth:`vapf_env.state.State.contiguous`) reaches the kernels as one."""
+    x = np.asarray(x, dtype=dtype)
+    return x if x.flags.carray else np.array(x, order="C")
+
 
 def exact(x, shape: tuple, dtype=np.float64) -> np.ndarray:
     """``x`` as an array of ``shape`` and ``dtype`` for a kernel, which indexes exactly that shape:

@@ -14,7 +14,8 @@ from ..metrics import MetricArrays, planar_basis
 from .. import laws as reference
 from ..clusters import CLUSTER_WIDTH, LOOKAHEAD, SWITCH_MARGIN
 from ..step import Advanced, BlockStepResult, StepResult, escape_time, leader_law
-from . import PARALLEL, PARALLEL_MIN_LANES, chunk, exact, jit, jit_inline, launch, pjit, plain, prange, span, threaded
+from . import (PARALLEL, PARALLEL_MIN_LANES, chunk, exact, jit, jit_inline, kernel_array, launch, pjit, plain, prange, span,
+               threaded)
 from .clusters import leader_cluster
 from .direct import DirectCall, plain_f64
 from .arrays import (Actions, Bodies, Finish, Goal, LeaderArrays, Motion, Previous, StepOut, Work, avoid, leader_gains,
@@ -262,7 +263,8 @@ class StepContext:
             gravity=float(c.gravity), drag_coeff=float(c.drag_coeff), goal_radius=float(c.goal_radius),
             stall_speed=float(c.stall_speed), stall_time=float(c.stall_time), formation_tol=float(c.formation_tol),
             hold_time=float(c.hold_time), planar=self.planar,
-            t2=np.zeros((n, 2)) if t2 is None else np.ascontiguousarray(t2),
+            t2=np.zeros((n, 2)) if t2 is None else np.array(t2),  # (a writeable copy of the read-only cached
+            # basis: one type for planar and other templates, one compilation of the kernels that take it)
             ss=float((template * template).sum()), horizon_steps=int(horizon_steps), v_dt=float(c.v_max * c.dt),
             a_max=float(c.a_max), w_formation=float(w.formation), w_collision=float(w.collision),
             w_progress=float(w.progress), w_effort=float(w.effort)))
@@ -312,10 +314,10 @@ class StepContext:
         ``state`` (the composite leader's formation feedback; None: none)."""
         b, n = state.pos.shape[:2]
         m = state.obstacle_center.shape[1]
-        facc = exact(follower_accel, (b, n, 3))
+        facc = kernel_array(exact(follower_accel, (b, n, 3)))  # (a user's array: one layout, one compilation)
         law = self.leader_law
         # (where the law drives the leader no acceleration is given; where not, the field is unread)
-        lacc = self._no_leader_accel if law else exact(leader_accel, (b, 3))
+        lacc = self._no_leader_accel if law else kernel_array(exact(leader_accel, (b, 3)))
         source = leader_field if law else state.obstacle_field()
         if source is not self._field_memo[0]:  # its plain tuple (static obstacles: one ObstacleField an episode)
             self._field_memo = (source, tuple(source))
