@@ -21,7 +21,7 @@ from .core import FormationCore, State
 from .parallel import FormationParallelEnv, parallel_env
 from .scenarios import REGISTRY, Scenario, get_scenario
 
-__version__ = "0.6.13"
+__version__ = "0.6.14"
 __all__ = ["EnvConfig", "Gains", "RewardWeights", "ResidualConfig", "SafetyConfig", "FormationCore", "State",
            "FormationParallelEnv", "parallel_env", "Scenario", "REGISTRY", "get_scenario", "VecFormationEnv",
            "FormationVectorEnv", "laws", "metrics", "scenarios", "wrappers"]
