@@ -25,6 +25,7 @@ __all__ = ["EVAL_KEYS", "evaluate", "summarise", "plot_learning_curve", "silent_
 EVAL_KEYS = ("formation_error_mean", "formation_error_max", "path_length", "collisions", "local_minima",
              "success", "time_to_goal", "min_clearance", "reconfiguration_time", "control_effort")
 
+
 def silent_logger(model):
     """Give the SB3 ``model`` a logger that writes nothing, and return it. Without one, every
     ``learn`` (and ``_setup_learn``) of a model built without ``tensorboard_log`` makes a new empty

@@ -188,15 +188,30 @@ class FormationCore:
         self._empty_state()
 
     @property
-    def state(self) -> State | None:
-        """The batched :class:`State` of the B lanes. A State assigned here (one built or changed outside the core) is taken as
-        :meth:`State.contiguous`: its arrays as the kernels are compiled for them, copied where
-        they are not."""
+    def state(self) -> State:
+        """The batched :class:`State` of the B lanes. A State assigned here (one built or changed
+        outside the core) must have this core's B, N and M and finite floats (else ValueError
+        naming the field), and is taken as :meth:`State.contiguous`: its arrays as the kernels
+        are compiled for them, copied where they are not."""
         return self._state
 
     @state.setter
-    def state(self, value: State | None) -> None:
-        self._state = None if value is None else value.contiguous()
+    def state(self, value: State) -> None:
+        if not isinstance(value, State):
+            raise TypeError(f"FormationCore.state must be a vapf_env.State, got {type(value).__name__}")
+        b, n, m = self.num_envs, self.num_followers, self.num_obstacles
+        for name, shape in (("pos", (b, n, 3)), ("vel", (b, n, 3)), ("leader_pos", (b, 3)), ("leader_vel", (b, 3)),
+                            ("target_pos", (b, 3)), ("target_vel", (b, 3)), ("obstacle_center", (b, m, 3)),
+                            ("obstacle_vel", (b, m, 3)), ("obstacle_radius", (b, m)), ("obstacle_height", (b, m)),
+                            ("obstacle_active", (b, m)), ("time", (b,)), ("step", (b,)), ("episode_id", (b,)),
+                            ("leader_latch", (b, m))):
+            x = np.asarray(getattr(value, name))
+            if x.shape != shape:
+                raise ValueError(f"FormationCore.state: {name} must have shape {shape} (B, N, M = {b}, {n}, {m}), "
+                                 f"got {x.shape}")
+            if x.dtype.kind == "f" and not np.isfinite(x).all():
+                raise ValueError(f"FormationCore.state: {name} contains NaN or inf")
+        self._state = value.contiguous()
 
     # ------------------------------------------------------------------ reset
     def _empty_state(self) -> None:

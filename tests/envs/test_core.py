@@ -285,3 +285,22 @@ def test_a_state_assigned_to_the_core_is_taken_with_contiguous_arrays():
             assert x is getattr(odd, name), name  # (only the others are copied)
     assert got.target is odd.target and got.config is odd.config
     core.step(np.zeros((2, 3, 3)))  # and it steps
+
+
+def test_a_state_assigned_to_the_core_must_fit_it():
+    """``core.state = s``: a State of this core's B, N and M with finite floats, else an error
+    naming what is wrong (not a failure deep in a kernel at the next step)."""
+    core = FormationCore("paper", num_envs=2, backend="numpy")
+    core.reset(seed=0)
+    s = core.state
+    with pytest.raises(TypeError, match="must be a vapf_env.State, got dict"):
+        core.state = {"pos": s.pos}
+    with pytest.raises(ValueError, match=r"pos must have shape \(2, 3, 3\)"):
+        core.state = s.replace(pos=s.pos[:1])
+    with pytest.raises(ValueError, match=r"obstacle_radius must have shape \(2, 3\)"):
+        core.state = s.replace(obstacle_radius=s.obstacle_radius[:, :2])
+    bad = s.vel.copy()
+    bad[1, 2, 0] = np.nan
+    with pytest.raises(ValueError, match="vel contains NaN or inf"):
+        core.state = s.replace(vel=bad)
+    assert core.state is s  # unchanged by the refused ones

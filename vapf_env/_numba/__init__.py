@@ -88,8 +88,9 @@ from pathlib import Path
 import numba
 import numpy as np
 
-__all__ = ["jit", "jit_inline", "pjit", "prange", "nmax", "nmin", "exact", "kernel_array", "plain", "chunk", "span", "set_num_threads",
-           "get_num_threads", "thread_count", "threads_for", "threaded", "launch", "PARALLEL_MIN_LANES"]
+__all__ = ["jit", "jit_inline", "pjit", "prange", "nmax", "nmin", "exact", "kernel_array", "plain", "chunk", "span",
+           "set_num_threads", "get_num_threads", "thread_count", "threads_for", "threaded", "launch",
+           "PARALLEL_MIN_LANES"]
 
 
 #: the file beside the cached kernels that holds :func:`sources_digest` of the sources they came from
@@ -167,6 +168,7 @@ def pjit(fn):
 
 
 prange = numba.prange
+
 
 def kernel_array(x, dtype=np.float64) -> np.ndarray:
     """``x`` as a writeable, aligned, C-contiguous ndarray of ``dtype``: ``x`` itself where it is

@@ -14,8 +14,8 @@ from ..metrics import MetricArrays, planar_basis
 from .. import laws as reference
 from ..clusters import CLUSTER_WIDTH, LOOKAHEAD, SWITCH_MARGIN
 from ..step import Advanced, BlockStepResult, StepResult, escape_time, leader_law
-from . import (PARALLEL, PARALLEL_MIN_LANES, chunk, exact, jit, jit_inline, kernel_array, launch, pjit, plain, prange, span,
-               threaded)
+from . import (PARALLEL, PARALLEL_MIN_LANES, chunk, exact, jit, jit_inline, kernel_array, launch, pjit, plain, prange,
+               span, threaded)
 from .clusters import leader_cluster
 from .direct import DirectCall, plain_f64
 from .arrays import (Actions, Bodies, Finish, Goal, LeaderArrays, Motion, Previous, StepOut, Work, avoid, leader_gains,
