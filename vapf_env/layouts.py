@@ -354,7 +354,9 @@ def sample_cylinders(rngs: Sequence[np.random.Generator], count, x_lo, x_hi, y_h
     count = np.asarray(count, dtype=np.int64).reshape(k)
     x_lo = np.asarray(x_lo, dtype=float).reshape(k)
     x_hi = np.asarray(x_hi, dtype=float).reshape(k)
-    keep = np.ascontiguousarray(keep, dtype=float).reshape(k, -1, 3)
+    # (writeable: a broadcast keep-out of one lane is a contiguous read-only view, which numba
+    # would compile the sampler anew for)
+    keep = np.require(keep, dtype=float, requirements="CAW").reshape(k, -1, 3)
     # Generator.uniform(lo, hi) is lo + (hi - lo) * next_double
     box = np.stack([x_lo, x_hi - x_lo, np.full(k, -y_half), np.full(k, y_half - (-y_half))], axis=1)
     sizes = (float(r_range[0]), float(r_range[1]) - float(r_range[0]), float(h_range[0]),

@@ -746,3 +746,32 @@ def test_carried_margins_follow_the_obstacles_and_episodes_the_state_has():
         if t == 170:  # the lanes not reset kept theirs (StepContext.lanes_reset)
             assert (of == s.episode_id)[np.arange(b) % 3 != 1].all()
     assert carried > 1000, carried
+
+
+@pytest.mark.skipif("numba" not in vapf_env.backend.available_backends(), reason="numba not installed")
+def test_one_lane_arrays_compile_no_new_kernels():
+    """A broadcast of one lane is a contiguous read-only view (its dimensions are all of size 1),
+    a type of its own for numba: the kernels' broadcast inputs (``vapf_env._numba.exact``) and the
+    forest sampler's keep-out discs are writeable copies, so one lane (a single autoreset, B = 1
+    with one obstacle) takes the kernels compiled for many."""
+    from vapf_env._numba import exact, resets
+    from vapf_env._numba import clusters as nclusters
+
+    x = exact(0.5, (1, 1))
+    assert x.flags.writeable and x.flags.c_contiguous and x.shape == (1, 1)
+    core = FormationCore("forest", num_envs=3)
+    core.reset(seed=0)  # three lanes drawn
+    compiled = len(resets.sample_cylinders_pcg64.overloads)
+    core.reset(mask=np.array([False, True, False]))  # one
+    assert len(resets.sample_cylinders_pcg64.overloads) == compiled
+    from agents import CompositeVAPF
+
+    pol = CompositeVAPF()
+    for scn in ("collinear", "paper"):  # M = 1, then M = 3 at B = 1
+        one = FormationCore(scn, num_envs=1)
+        one.reset(seed=0)
+        for _ in range(3):
+            one.step(pol(one.state) * one.config.a_max)
+        if scn == "collinear":
+            compiled = len(nclusters.cluster_latch.overloads)
+    assert len(nclusters.cluster_latch.overloads) == compiled

@@ -184,8 +184,9 @@ def exact(x, shape: tuple, dtype=np.float64) -> np.ndarray:
     """``x`` as an array of ``shape`` and ``dtype`` for a kernel, which indexes exactly that shape:
     ``x`` itself where it is one, else converted (broadcast where its shape differs)."""
     x = np.asarray(x, dtype=dtype)
-    if x.shape != shape:
-        x = np.ascontiguousarray(np.broadcast_to(x, shape))
+    if x.shape != shape:  # (a copy: ascontiguousarray would keep a read-only broadcast view whose
+        # dimensions are all of size 1, a type of its own for numba)
+        x = np.array(np.broadcast_to(x, shape))
     return x
 
 
