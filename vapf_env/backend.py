@@ -407,7 +407,7 @@ class NumbaBackend(Backend):
                        min_speed=0.05, escape=None, error=None):
         if mode not in laws.LAW_MODES:
             raise ValueError(f"leader_control: mode must be one of {laws.LAW_MODES}, got {mode!r}")
-        p_l = np.asarray(p_l, dtype=np.float64)
+        p_l = self._nb.kernel_array(p_l)  # (its [:, None] view goes to the kernels: one layout, one compilation)
         if p_l.ndim != 2 or p_l.shape[1] != 3:
             raise ValueError(f"leader_control: p_l must have shape (B, 3), got {p_l.shape}")
         b = p_l.shape[0]
@@ -576,7 +576,7 @@ class NumbaBackend(Backend):
         return latch, out, switched
 
     def leader_cluster_latch(self, p_l, p_t, v_t, field, memory, gains, *, trigger=None, grow=None, labels=None):
-        p_l = np.asarray(p_l, dtype=np.float64)
+        p_l = self._nb.kernel_array(p_l)  # (its [:, None] view goes to the kernels: one layout, one compilation)
         b = p_l.shape[0]
         goal = clusters.leader_goal(self._nb.exact(p_t, (b, 3)), self._nb.exact(v_t, (b, 3)))
         memory = np.asarray(memory, dtype=np.int8)
@@ -591,7 +591,7 @@ class NumbaBackend(Backend):
         return latch[:, 0], out[:, 0]
 
     def leader_aim(self, p_l, p_t, v_t, field, labels, latch, margin):
-        p_l = np.asarray(p_l, dtype=np.float64)
+        p_l = self._nb.kernel_array(p_l)  # (its [:, None] view goes to the kernels: one layout, one compilation)
         b = p_l.shape[0]
         exact = self._nb.exact
         f = self.kernel_field(field, b)

@@ -608,6 +608,33 @@ def test_influence_shortcut_at_the_region_boundary(delta0, backend):
         assert got.any() and (~got).any()
 
 
+@pytest.mark.skipif("numba" not in available_backends(), reason="numba not installed")
+def test_the_leader_kernels_take_a_strided_leader_position_without_compiling_anew():
+    """The leader's position reaches the kernels as a ``(B, 1, 3)`` view of a writeable
+    C-contiguous array, also where it is given as a strided one (a column of the followers'
+    positions): the same results, and no new overload of the leader's kernels."""
+    from vapf_env._numba import clusters as nclusters
+    from vapf_env._numba import laws as nlaws
+    from vapf_env.backend import resolve
+
+    backend = resolve("numba")
+    rng = np.random.default_rng(3)
+    b, m = 8, 5
+    field = _field(rng, b, m, floor=True, envelope="ellipsoid", inflate=0.0)
+    p = rng.normal(size=(b, 3, 3)) * 4
+    pl, vl, pt, vt = p[:, 0], rng.normal(size=(b, 3)), rng.normal(size=(b, 3)) * 4, rng.normal(size=(b, 3))
+    assert not pl.flags.c_contiguous
+    kernels = (nlaws.leader_control, nclusters.cluster_latch, nclusters.leader_aim)
+    kw = dict(floor=True, r_drone=0.1, floor_length=0.8, min_speed=0.05)
+    latch = rng.integers(0, 5, (b, m)).astype(np.int8)
+    want = backend.leader_control("composite", pl.copy(), vl, pt, vt, field, latch, Gains(), **kw)
+    compiled = [len(k.overloads) for k in kernels]
+    got = backend.leader_control("composite", pl, vl, pt, vt, field, latch, Gains(), **kw)
+    assert [len(k.overloads) for k in kernels] == compiled
+    for x, y in zip(got, want):
+        assert np.array_equal(x, y)
+
+
 def test_influence_shortcut_degenerate_envelopes(backend):
     """Tiny, huge and non-finite semi-axes and far-away or huge offsets take the exact test
     (or skip only where it is certain): the kernel equals the numpy definition."""
