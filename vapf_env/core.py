@@ -199,18 +199,7 @@ class FormationCore:
     def state(self, value: State) -> None:
         if not isinstance(value, State):
             raise TypeError(f"FormationCore.state must be a vapf_env.State, got {type(value).__name__}")
-        b, n, m = self.num_envs, self.num_followers, self.num_obstacles
-        for name, shape in (("pos", (b, n, 3)), ("vel", (b, n, 3)), ("leader_pos", (b, 3)), ("leader_vel", (b, 3)),
-                            ("target_pos", (b, 3)), ("target_vel", (b, 3)), ("obstacle_center", (b, m, 3)),
-                            ("obstacle_vel", (b, m, 3)), ("obstacle_radius", (b, m)), ("obstacle_height", (b, m)),
-                            ("obstacle_active", (b, m)), ("time", (b,)), ("step", (b,)), ("episode_id", (b,)),
-                            ("leader_latch", (b, m))):
-            x = np.asarray(getattr(value, name))
-            if x.shape != shape:
-                raise ValueError(f"FormationCore.state: {name} must have shape {shape} (B, N, M = {b}, {n}, {m}), "
-                                 f"got {x.shape}")
-            if x.dtype.kind == "f" and not np.isfinite(x).all():
-                raise ValueError(f"FormationCore.state: {name} contains NaN or inf")
+        value.check_fits(self.num_envs, self.num_followers, self.num_obstacles, "FormationCore.state")
         self._state = value.contiguous()
 
     # ------------------------------------------------------------------ reset

@@ -15,16 +15,24 @@ import numpy as np
 from . import laws
 from .config import EnvConfig
 from .scenarios import TargetPath
+from .validation import all_finite
 
 __all__ = ["State"]
 
 
-#: the dtype of each array field of a :class:`State`
-ARRAY_DTYPES = {name: np.dtype(np.float64) for name in (
-    "pos", "vel", "leader_pos", "leader_vel", "target_pos", "target_vel", "obstacle_center", "obstacle_vel",
-    "obstacle_radius", "obstacle_height", "time")}
-ARRAY_DTYPES.update(obstacle_active=np.dtype(bool), step=np.dtype(np.int64), episode_id=np.dtype(np.int64),
-                    leader_latch=np.dtype(np.int8))
+#: each array field of a :class:`State`: (its dtype, its axes: "B", "N", "M" or a length)
+ARRAY_FIELDS = {
+    "pos": (np.dtype(np.float64), ("B", "N", 3)), "vel": (np.dtype(np.float64), ("B", "N", 3)),
+    "leader_pos": (np.dtype(np.float64), ("B", 3)), "leader_vel": (np.dtype(np.float64), ("B", 3)),
+    "target_pos": (np.dtype(np.float64), ("B", 3)), "target_vel": (np.dtype(np.float64), ("B", 3)),
+    "obstacle_center": (np.dtype(np.float64), ("B", "M", 3)), "obstacle_vel": (np.dtype(np.float64), ("B", "M", 3)),
+    "obstacle_radius": (np.dtype(np.float64), ("B", "M")), "obstacle_height": (np.dtype(np.float64), ("B", "M")),
+    "obstacle_active": (np.dtype(bool), ("B", "M")), "time": (np.dtype(np.float64), ("B",)),
+    "step": (np.dtype(np.int64), ("B",)), "episode_id": (np.dtype(np.int64), ("B",)),
+    "leader_latch": (np.dtype(np.int8), ("B", "M")),
+}
+#: the dtype of each array field
+ARRAY_DTYPES = {name: dtype for name, (dtype, _) in ARRAY_FIELDS.items()}
 
 
 @dataclass(frozen=True)
@@ -79,6 +87,19 @@ class State:
             if not (x.__class__ is np.ndarray and x.dtype == dtype and x.flags.carray):
                 changes[name] = np.array(x, dtype=dtype, order="C")
         return self.replace(**changes) if changes else self
+
+    def check_fits(self, b: int, n: int, m: int, who: str = "state") -> None:
+        """Raise ValueError naming the field where an array has not the shape of B = ``b`` lanes,
+        N = ``n`` followers and M = ``m`` obstacles (:data:`ARRAY_FIELDS`) or a float array holds
+        NaN or inf."""
+        sizes = {"B": b, "N": n, "M": m}
+        for name, (dtype, axes) in ARRAY_FIELDS.items():
+            x = np.asarray(getattr(self, name))
+            shape = tuple(sizes.get(a, a) for a in axes)
+            if x.shape != shape:
+                raise ValueError(f"{who}: {name} must have shape {shape} (B, N, M = {b}, {n}, {m}), got {x.shape}")
+            if x.dtype.kind == "f" and not all_finite(x):
+                raise ValueError(f"{who}: {name} contains NaN or inf")
 
     @property
     def num_envs(self) -> int:

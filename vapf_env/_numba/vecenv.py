@@ -1,8 +1,9 @@
-"""The VecEnv adapter's kernels: the residual composition (:func:`vapf_env.residual.apply_residual`
-and :func:`vapf_env.residual.residual_penalty` in one pass), the step's reward and done
-bookkeeping (:func:`settle`) and the residual observation with the fade's clearances
-(:func:`vapf_env._numba.observation.observe_residual`), into preallocated buffers. The same formulas in the same order as the numpy functions, so the results are equal
-bit for bit (tests/envs/test_vec_env.py)."""
+"""The VecEnv adapter's kernels: the residual composition (:func:`vapf_env.residual.apply_residual` and
+:func:`vapf_env.residual.residual_penalty` in one pass), the step's reward and done bookkeeping
+(:func:`settle`) and the residual observation with the fade's clearances
+(:func:`vapf_env._numba.observation.observe_residual`), into preallocated buffers. The same formulas
+in the same order as the numpy functions, so the results are equal bit for bit
+(tests/envs/test_vec_env.py)."""
 
 from __future__ import annotations
 
